@@ -1,0 +1,123 @@
+"""Pinhole camera model and lines of sight.
+
+A BlazePose *normalized* landmark ``(x, y)`` is a fraction of the image width and height (top-left ``(0, 0)``,
+bottom-right ``(1, 1)``). With intrinsics ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels its line of
+sight, in the camera frame (x right, y down, z forward, origin at the camera centre), is
+
+    u = x · width,  v = y · height,   r = ((u − cx) / fx, (v − cy) / fy, 1),   ray = r / ‖r‖.
+
+Using ``x · width`` and ``y · height`` separately is what takes the image aspect ratio into account: normalized
+coordinates are *not* isotropic for non-square images.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+DEFAULT_LONG_SIDE_FOV_DEG = 65.0
+"""Field of view across the image's *longer* side assumed when the camera is unknown.
+
+65° covers typical laptop webcams (60–70° horizontal) and phones' main cameras filming 16:9 video (about 66–70°
+across the long side for a 26 mm-equivalent lens). It is the default of :meth:`Camera.from_fov` for portrait and
+landscape videos alike; an error of ±10° here mostly rescales depth, which the solver's gauge absorbs.
+"""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics in pixels for an image of ``width`` × ``height`` pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(f"Camera.{name} must be finite, got {value!r}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"Camera focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise ValueError(f"Camera image size must be positive, got {self.width}x{self.height}")
+
+    @classmethod
+    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> "Camera":
+        """Camera from a 3×3 intrinsic matrix ``K`` (pixels) and the image size it belongs to."""
+        K = np.asarray(K, dtype=float)
+        if K.shape != (3, 3):
+            raise ValueError(f"intrinsic matrix K must be 3x3, got shape {K.shape}")
+        if abs(K[0, 1]) > 1e-6 * abs(K[0, 0]) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
+            raise ValueError("intrinsic matrix K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float | None = None) -> "Camera":
+        """Camera with square pixels, the principal point at the image centre and a horizontal field of view.
+
+        Args:
+            width, height: image size in pixels.
+            hfov_deg: field of view across the image width, in degrees. ``None`` assumes
+                :data:`DEFAULT_LONG_SIDE_FOV_DEG` across the longer image side.
+        """
+        if width <= 0 or height <= 0:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        if hfov_deg is None:
+            f = 0.5 * max(width, height) / math.tan(math.radians(DEFAULT_LONG_SIDE_FOV_DEG) / 2)
+        else:
+            if not (0.0 < hfov_deg < 180.0):
+                raise ValueError(f"hfov_deg must be in (0, 180) degrees, got {hfov_deg}")
+            f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
+        return cls(f, f, width / 2.0, height / 2.0, int(width), int(height))
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3×3 intrinsic matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def hfov_deg(self) -> float:
+        return math.degrees(2 * math.atan(0.5 * self.width / self.fx))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Camera":
+        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+
+    def rays(self, normalized_xy: np.ndarray) -> np.ndarray:
+        """Unit lines of sight through normalized image points.
+
+        Args:
+            normalized_xy: ``(..., 2)`` (extra trailing columns such as BlazePose's z are ignored).
+
+        Returns:
+            ``(..., 3)`` unit vectors in the camera frame (z > 0).
+        """
+        xy = np.asarray(normalized_xy, dtype=float)[..., :2]
+        r = np.empty(xy.shape[:-1] + (3,))
+        r[..., 0] = (xy[..., 0] * self.width - self.cx) / self.fx
+        r[..., 1] = (xy[..., 1] * self.height - self.cy) / self.fy
+        r[..., 2] = 1.0
+        return r / np.linalg.norm(r, axis=-1, keepdims=True)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Project camera-frame points to normalized image coordinates.
+
+        Args:
+            points: ``(..., 3)`` in the camera frame, z > 0.
+
+        Returns:
+            ``(..., 2)`` normalized ``(x, y)`` (fractions of width and height).
+        """
+        p = np.asarray(points, dtype=float)
+        u = self.fx * p[..., 0] / p[..., 2] + self.cx
+        v = self.fy * p[..., 1] / p[..., 2] + self.cy
+        return np.stack([u / self.width, v / self.height], axis=-1)
