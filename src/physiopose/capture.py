@@ -1,0 +1,537 @@
+"""BlazePose front end: run MediaPipe Pose on a video (or a webcam) and collect its landmarks as arrays.
+
+Two back ends are supported:
+
+* **default** (``model=None``, or one of ``"lite"``, ``"full"``, ``"heavy"``): the legacy solution
+  ``mediapipe.solutions.pose.Pose(static_image_mode=False, model_complexity=...)`` of mediapipe 0.10.21. The
+  "full" model (``pose_landmark_full.tflite``) is bundled with the wheel, so this runs fully offline. The legacy
+  solution does not report per-landmark *presence*; it is returned as NaN.
+* **Tasks API** (``model`` = path to a ``.task`` bundle): ``mediapipe.tasks.python.vision.PoseLandmarker`` in
+  VIDEO running mode, fed the container timestamps (ms, made strictly increasing). This back end reports presence.
+
+Frames are read with OpenCV. Timestamps come from the container (``CAP_PROP_POS_MSEC`` read right after each
+frame is decoded, which is that frame's presentation time), so variable-frame-rate files get their true times.
+
+Rotation metadata: the OpenCV 4.11 wheels used here (opencv-python(-headless) 4.11.0.86, FFmpeg backend) report
+``CAP_PROP_ORIENTATION_AUTO == 0`` after opening and return *unrotated* frames for a file whose track carries a
+90° display matrix, even though ``CAP_PROP_ORIENTATION_META`` reads 90 (checked on a test file). We therefore set
+``CAP_PROP_ORIENTATION_AUTO = 1`` explicitly right after opening, before any frame is read, and take ``width``
+and ``height`` from the first decoded (rotated) frame, not from ``CAP_PROP_FRAME_WIDTH/HEIGHT`` (which keep the
+stored, unrotated size).
+
+mediapipe and OpenCV are imported lazily, so ``import physiopose.capture`` works without them; install them with
+``pip install physiopose[video]``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from physiopose.skeleton import N_LANDMARKS
+
+LEGACY_COMPLEXITY: dict[str, int] = {"lite": 0, "full": 1, "heavy": 2}
+"""Names accepted for the legacy solution's models → ``model_complexity``. Only "full" is bundled with the
+mediapipe 0.10.21 wheel; "lite"/"heavy" would be downloaded by mediapipe and therefore fail offline."""
+
+_VIDEO_HINT = "install the video extras with `pip install physiopose[video]`"
+
+
+def _import_cv2() -> Any:
+    try:
+        import cv2
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(f"OpenCV is required to read videos: {_VIDEO_HINT}") from exc
+    return cv2
+
+
+def _import_mediapipe() -> Any:
+    try:
+        import mediapipe
+    except ImportError as exc:
+        raise ImportError(f"mediapipe is required to run BlazePose: {_VIDEO_HINT}") from exc
+    return mediapipe
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class FrameLandmarks:
+    """BlazePose output for one frame. Arrays are NaN when no person was detected.
+
+    Attributes:
+        index: frame index in the source (0-based).
+        time_s: presentation time in seconds (container timestamp; wall-clock time since start for a camera).
+        normalized: ``(33, 3)`` image fractions ``x`` (of width), ``y`` (of height) and BlazePose's relative ``z``.
+        world: ``(33, 3)`` metres, hip-centred, x right, y down, z away from the camera.
+        visibility: ``(33,)`` in [0, 1].
+        presence: ``(33,)`` in [0, 1], NaN if the back end does not report it.
+        image: the decoded BGR frame ``(height, width, 3)`` if requested with ``return_images=True``, else None.
+    """
+
+    index: int
+    time_s: float
+    normalized: np.ndarray
+    world: np.ndarray
+    visibility: np.ndarray
+    presence: np.ndarray
+    image: np.ndarray | None = None
+
+    @property
+    def detected(self) -> bool:
+        """True if a person was found in this frame."""
+        return bool(np.isfinite(self.normalized[0, 0]))
+
+
+@dataclass
+class CaptureResult:
+    """BlazePose landmarks of a whole video, one row per decoded frame (frames without a person are NaN rows).
+
+    Attributes:
+        normalized: ``(T, 33, 3)`` image fractions (x of width, y of height) and BlazePose's relative z.
+        world: ``(T, 33, 3)`` metres, hip-centred, x right, y down, z away from the camera.
+        visibility: ``(T, 33)`` in [0, 1].
+        presence: ``(T, 33)`` in [0, 1], NaN where the back end does not report it.
+        time_s: ``(T,)`` container timestamps in seconds (non-decreasing).
+        fps: nominal frame rate reported by the container.
+        width, height: decoded image size in pixels, after applying rotation metadata.
+        model: which model ran, e.g. ``"mediapipe-0.10.21:solutions.pose:full"``.
+        source: the video path (or ``"camera:<index>"``).
+    """
+
+    normalized: np.ndarray
+    world: np.ndarray
+    visibility: np.ndarray
+    presence: np.ndarray
+    time_s: np.ndarray
+    fps: float
+    width: int
+    height: int
+    model: str
+    source: str = ""
+    elapsed_s: float = field(default=float("nan"), compare=False)
+    """Wall-clock seconds spent decoding and running the model (NaN when loaded from a file)."""
+
+    def __post_init__(self) -> None:
+        T = len(self.time_s)
+        for name, shape in (
+            ("normalized", (T, N_LANDMARKS, 3)),
+            ("world", (T, N_LANDMARKS, 3)),
+            ("visibility", (T, N_LANDMARKS)),
+            ("presence", (T, N_LANDMARKS)),
+        ):
+            arr = getattr(self, name)
+            if arr.shape != shape:
+                raise ValueError(f"CaptureResult.{name} must have shape {shape}, got {arr.shape}")
+
+    @property
+    def n_frames(self) -> int:
+        return int(len(self.time_s))
+
+    @property
+    def detected(self) -> np.ndarray:
+        """``(T,)`` bool: a person was found in the frame."""
+        return np.isfinite(self.normalized[:, 0, 0])
+
+    def camera(self, hfov_deg: float | None = None) -> Any:
+        """A :class:`physiopose.camera.Camera` for this video's size with an assumed field of view."""
+        from physiopose.camera import Camera
+
+        return Camera.from_fov(self.width, self.height, hfov_deg)
+
+    def save_npz(self, path: str | Path) -> None:
+        """Write the result as a compressed ``.npz`` (float32 arrays; keys as the attribute names)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            path,
+            normalized=self.normalized.astype(np.float32),
+            world=self.world.astype(np.float32),
+            visibility=self.visibility.astype(np.float32),
+            presence=self.presence.astype(np.float32),
+            time_s=self.time_s.astype(np.float64),
+            fps=np.float64(self.fps),
+            width=np.int64(self.width),
+            height=np.int64(self.height),
+            model=np.str_(self.model),
+            source=np.str_(self.source),
+        )
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> "CaptureResult":
+        """Read a file written by :meth:`save_npz` (arrays come back as float64)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"landmark file not found: {path}")
+        with np.load(path, allow_pickle=False) as z:
+            missing = {"normalized", "world", "visibility", "time_s", "fps", "width", "height"} - set(z.files)
+            if missing:
+                raise ValueError(f"{path} is not a landmark file: missing keys {sorted(missing)}")
+            T = len(z["time_s"])
+            presence = z["presence"] if "presence" in z.files else np.full((T, N_LANDMARKS), np.nan)
+            return cls(
+                normalized=z["normalized"].astype(float),
+                world=z["world"].astype(float),
+                visibility=z["visibility"].astype(float),
+                presence=presence.astype(float),
+                time_s=z["time_s"].astype(float),
+                fps=float(z["fps"]),
+                width=int(z["width"]),
+                height=int(z["height"]),
+                model=str(z["model"]) if "model" in z.files else "",
+                source=str(z["source"]) if "source" in z.files else str(path),
+            )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# pose back ends
+# ---------------------------------------------------------------------------------------------------------------
+def _nan_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return (
+        np.full((N_LANDMARKS, 3), np.nan),
+        np.full((N_LANDMARKS, 3), np.nan),
+        np.full(N_LANDMARKS, np.nan),
+        np.full(N_LANDMARKS, np.nan),
+    )
+
+
+def _landmarks_to_arrays(
+    norm_list: Any, world_list: Any, has_presence: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Convert sequences of 33 landmark objects (protobuf or Tasks dataclasses) to arrays."""
+    if len(norm_list) != N_LANDMARKS or len(world_list) != N_LANDMARKS:
+        raise RuntimeError(f"BlazePose returned {len(norm_list)} landmarks, expected {N_LANDMARKS}")
+    normalized = np.array([(p.x, p.y, p.z) for p in norm_list], dtype=float)
+    world = np.array([(p.x, p.y, p.z) for p in world_list], dtype=float)
+    vis = np.array([np.nan if p.visibility is None else p.visibility for p in norm_list], dtype=float)
+    if has_presence:
+        pres = np.array([np.nan if p.presence is None else p.presence for p in norm_list], dtype=float)
+    else:
+        pres = np.full(N_LANDMARKS, np.nan)
+    return normalized, world, vis, pres
+
+
+class _LegacyPose:
+    """``mediapipe.solutions.pose.Pose`` (bundled model, offline)."""
+
+    def __init__(self, complexity_name: str, min_detection_confidence: float, min_tracking_confidence: float):
+        mp = _import_mediapipe()
+        self._pose = mp.solutions.pose.Pose(
+            static_image_mode=False,
+            model_complexity=LEGACY_COMPLEXITY[complexity_name],
+            smooth_landmarks=True,
+            enable_segmentation=False,
+            min_detection_confidence=min_detection_confidence,
+            min_tracking_confidence=min_tracking_confidence,
+        )
+        self.name = f"mediapipe-{getattr(mp, '__version__', '?')}:solutions.pose:{complexity_name}"
+
+    def process(self, rgb: np.ndarray, timestamp_ms: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        res = self._pose.process(rgb)
+        if res.pose_landmarks is None or res.pose_world_landmarks is None:
+            return _nan_frame()
+        norm = res.pose_landmarks.landmark
+        # protobuf: an unset optional field reads as 0.0, so check it explicitly
+        has_presence = len(norm) > 0 and norm[0].HasField("presence")
+        return _landmarks_to_arrays(norm, res.pose_world_landmarks.landmark, has_presence)
+
+    def close(self) -> None:
+        self._pose.close()
+
+
+class _TasksPose:
+    """``mediapipe.tasks.python.vision.PoseLandmarker`` in VIDEO mode, from a ``.task`` bundle."""
+
+    def __init__(self, task_path: Path, min_detection_confidence: float, min_tracking_confidence: float):
+        mp = _import_mediapipe()
+        from mediapipe.tasks.python import BaseOptions
+        from mediapipe.tasks.python import vision
+
+        options = vision.PoseLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(task_path)),
+            running_mode=vision.RunningMode.VIDEO,
+            num_poses=1,
+            min_pose_detection_confidence=min_detection_confidence,
+            min_tracking_confidence=min_tracking_confidence,
+            output_segmentation_masks=False,
+        )
+        self._mp = mp
+        self._landmarker = vision.PoseLandmarker.create_from_options(options)
+        self._last_ts = -1
+        self.name = f"mediapipe-{getattr(mp, '__version__', '?')}:tasks.PoseLandmarker:{task_path.name}"
+
+    def process(self, rgb: np.ndarray, timestamp_ms: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        ts = max(int(timestamp_ms), self._last_ts + 1)  # the Tasks API needs strictly increasing timestamps
+        self._last_ts = ts
+        image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb))
+        res = self._landmarker.detect_for_video(image, ts)
+        if not res.pose_landmarks or not res.pose_world_landmarks:
+            return _nan_frame()
+        return _landmarks_to_arrays(res.pose_landmarks[0], res.pose_world_landmarks[0], has_presence=True)
+
+    def close(self) -> None:
+        self._landmarker.close()
+
+
+def _make_backend(
+    model: str | Path | None, min_detection_confidence: float, min_tracking_confidence: float
+) -> _LegacyPose | _TasksPose:
+    for name, v in (("min_detection_confidence", min_detection_confidence),
+                    ("min_tracking_confidence", min_tracking_confidence)):
+        if not (0.0 <= v <= 1.0):
+            raise ValueError(f"{name} must be in [0, 1], got {v}")
+    if model is None:
+        return _LegacyPose("full", min_detection_confidence, min_tracking_confidence)
+    if isinstance(model, str) and model.lower() in LEGACY_COMPLEXITY:
+        return _LegacyPose(model.lower(), min_detection_confidence, min_tracking_confidence)
+    path = Path(model)
+    if path.suffix.lower() != ".task":
+        raise ValueError(
+            f"model must be None, one of {sorted(LEGACY_COMPLEXITY)} or a path to a MediaPipe '.task' file, got {model!r}"
+        )
+    if not path.is_file():
+        raise FileNotFoundError(f"pose model file not found: {path}")
+    return _TasksPose(path, min_detection_confidence, min_tracking_confidence)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# video source
+# ---------------------------------------------------------------------------------------------------------------
+def _open_capture(source: str | Path | int) -> tuple[Any, str, bool]:
+    """Open a video file or camera index with rotation metadata honoured. Returns (capture, label, is_camera)."""
+    cv2 = _import_cv2()
+    if isinstance(source, (bool, np.bool_)):
+        raise ValueError(f"source must be a video path or a camera index, got {source!r}")
+    if isinstance(source, (int, np.integer)):
+        if source < 0:
+            raise ValueError(f"camera index must be >= 0, got {source}")
+        cap = cv2.VideoCapture(int(source))
+        if not cap.isOpened():
+            raise RuntimeError(f"could not open camera {source}")
+        return cap, f"camera:{int(source)}", True
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"video file not found: {path}")
+    if not path.is_file():
+        raise ValueError(f"video path is not a file: {path}")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise ValueError(f"not a readable video file (OpenCV could not open it): {path}")
+    # OpenCV 4.11 wheels leave auto-rotation off here; turn it on before decoding any frame (see module doc).
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
+    return cap, str(path), False
+
+
+class LandmarkStream:
+    """Iterate BlazePose over the frames of a video file or a camera.
+
+    Usage::
+
+        with LandmarkStream("walk.mp4") as stream:
+            for fr in stream:          # FrameLandmarks, one per decoded frame
+                ...
+            stream.fps, stream.width, stream.height, stream.model
+
+    ``width``/``height`` are known after the first frame has been decoded (they are read from the decoded,
+    rotated image); they are ``None`` before.
+
+    Args:
+        source: a video path or a camera index (int).
+        model: None (bundled "full" legacy model), "lite"/"full"/"heavy", or a path to a ``.task`` bundle.
+        max_frames: stop after this many frames (None = all).
+        progress: print a progress line to stderr.
+        return_images: attach each decoded BGR frame to its :class:`FrameLandmarks`.
+        min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
+    """
+
+    def __init__(
+        self,
+        source: str | Path | int,
+        model: str | Path | None = None,
+        *,
+        max_frames: int | None = None,
+        progress: bool = False,
+        return_images: bool = False,
+        min_detection_confidence: float = 0.5,
+        min_tracking_confidence: float = 0.5,
+    ):
+        if max_frames is not None and max_frames < 0:
+            raise ValueError(f"max_frames must be >= 0 or None, got {max_frames}")
+        self._cv2 = _import_cv2()
+        # open the source first so that a bad path fails before mediapipe is loaded
+        self._cap, self.source, self.is_camera = _open_capture(source)
+        try:
+            self._backend = _make_backend(model, min_detection_confidence, min_tracking_confidence)
+        except BaseException:
+            self._cap.release()
+            raise
+        self.model: str = self._backend.name
+        fps = float(self._cap.get(self._cv2.CAP_PROP_FPS) or 0.0)
+        self.fps: float = fps if math.isfinite(fps) and fps > 0 else float("nan")
+        n = int(self._cap.get(self._cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.frame_count_hint: int | None = None if self.is_camera or n <= 0 else n
+        self.width: int | None = None
+        self.height: int | None = None
+        self.max_frames = max_frames
+        self.progress = progress
+        self.return_images = return_images
+        self._closed = False
+        self.elapsed_s: float = 0.0
+        """Wall-clock seconds spent decoding and running the model (for throughput figures)."""
+
+    def __enter__(self) -> "LandmarkStream":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._cap.release()
+            self._backend.close()
+
+    def _timestamp_s(self, index: int, t_start: float, last: float) -> float:
+        if self.is_camera:
+            return time.monotonic() - t_start
+        ms = float(self._cap.get(self._cv2.CAP_PROP_POS_MSEC))
+        if not math.isfinite(ms) or ms < 0 or (index > 0 and ms == 0.0):
+            # container gave no usable timestamp: fall back to the nominal rate
+            ms = 1000.0 * index / self.fps if math.isfinite(self.fps) else 1000.0 * (last + 1.0 / 30.0)
+        return max(ms / 1000.0, last)
+
+    def __iter__(self) -> Iterator[FrameLandmarks]:
+        if self._closed:
+            raise RuntimeError("LandmarkStream is closed")
+        cv2 = self._cv2
+        t_start = time.monotonic()
+        last_t = 0.0
+        index = 0
+        try:
+            while self.max_frames is None or index < self.max_frames:
+                t0 = time.perf_counter()
+                ok, frame = self._cap.read()
+                if not ok or frame is None:
+                    break
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                if self.width is None:
+                    self.height, self.width = int(frame.shape[0]), int(frame.shape[1])
+                elif (frame.shape[1], frame.shape[0]) != (self.width, self.height):
+                    raise RuntimeError(
+                        f"{self.source}: frame {index} is {frame.shape[1]}x{frame.shape[0]}, "
+                        f"expected {self.width}x{self.height}"
+                    )
+                t = self._timestamp_s(index, t_start, last_t)
+                last_t = t
+                rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+                normalized, world, vis, pres = self._backend.process(rgb, int(round(t * 1000.0)))
+                self.elapsed_s += time.perf_counter() - t0
+                if self.progress and (index % 25 == 0):
+                    total = f"/{self.frame_count_hint}" if self.frame_count_hint else ""
+                    rate = (index + 1) / self.elapsed_s if self.elapsed_s > 0 else float("nan")
+                    print(f"\r{self.source}: frame {index + 1}{total} ({rate:.1f} fps)", end="", file=sys.stderr)
+                yield FrameLandmarks(
+                    index, t, normalized, world, vis, pres, frame if self.return_images else None
+                )
+                index += 1
+        finally:
+            if self.progress:
+                print(file=sys.stderr)
+
+
+def iter_landmarks(
+    video_or_camera_index: str | Path | int,
+    model: str | Path | None = None,
+    *,
+    max_frames: int | None = None,
+    progress: bool = False,
+    return_images: bool = False,
+    min_detection_confidence: float = 0.5,
+    min_tracking_confidence: float = 0.5,
+) -> Iterator[FrameLandmarks]:
+    """Yield BlazePose results frame by frame from a video file or a camera (e.g. a webcam, index 0).
+
+    Frames without a person are yielded with NaN arrays (``fr.detected`` is False). The capture and the model are
+    released when the generator is exhausted or closed. For metadata (fps, size, model name) use
+    :class:`LandmarkStream` directly. Arguments as in :class:`LandmarkStream`.
+
+    Yields:
+        :class:`FrameLandmarks`: ``normalized (33,3)``, ``world (33,3)``, ``visibility (33,)``, ``presence (33,)``.
+    """
+    with LandmarkStream(
+        video_or_camera_index,
+        model,
+        max_frames=max_frames,
+        progress=progress,
+        return_images=return_images,
+        min_detection_confidence=min_detection_confidence,
+        min_tracking_confidence=min_tracking_confidence,
+    ) as stream:
+        yield from stream
+
+
+def extract_landmarks(
+    video_path: str | Path,
+    model: str | Path | None = None,
+    progress: bool = False,
+    *,
+    max_frames: int | None = None,
+    min_detection_confidence: float = 0.5,
+    min_tracking_confidence: float = 0.5,
+) -> CaptureResult:
+    """Run BlazePose on every frame of a video file.
+
+    Args:
+        video_path: path to a video file readable by OpenCV.
+        model: None (mediapipe's bundled "full" model via ``solutions.pose``, offline), "lite"/"full"/"heavy",
+            or a path to a ``.task`` bundle (Tasks API, VIDEO mode, container timestamps).
+        progress: print progress to stderr.
+        max_frames: process only the first ``max_frames`` frames.
+        min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
+
+    Returns:
+        :class:`CaptureResult` with ``T`` = number of decoded frames; frames without a person are NaN rows.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a video OpenCV can open, or has no decodable frame.
+        ImportError: mediapipe / OpenCV missing (``pip install physiopose[video]``).
+    """
+    if isinstance(video_path, (int, np.integer)):
+        raise ValueError("extract_landmarks reads video files; use iter_landmarks for a camera index")
+    with LandmarkStream(
+        video_path,
+        model,
+        max_frames=max_frames,
+        progress=progress,
+        min_detection_confidence=min_detection_confidence,
+        min_tracking_confidence=min_tracking_confidence,
+    ) as stream:
+        frames = list(stream)
+        if not frames and max_frames != 0:
+            raise ValueError(f"no frame could be decoded from {video_path} (not a video, or empty)")
+        width, height = stream.width or 0, stream.height or 0
+        res = CaptureResult(
+            normalized=np.array([f.normalized for f in frames]).reshape(-1, N_LANDMARKS, 3),
+            world=np.array([f.world for f in frames]).reshape(-1, N_LANDMARKS, 3),
+            visibility=np.array([f.visibility for f in frames]).reshape(-1, N_LANDMARKS),
+            presence=np.array([f.presence for f in frames]).reshape(-1, N_LANDMARKS),
+            time_s=np.array([f.time_s for f in frames], dtype=float),
+            fps=stream.fps,
+            width=int(width),
+            height=int(height),
+            model=stream.model,
+            source=stream.source,
+            elapsed_s=stream.elapsed_s,
+        )
+    return res

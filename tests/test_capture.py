@@ -1,0 +1,226 @@
+"""Tests of the BlazePose front end (physiopose.capture) on short clips written at test time."""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physiopose.capture import CaptureResult, FrameLandmarks, LandmarkStream, extract_landmarks, iter_landmarks
+
+DATA = Path("/work/shared/data")
+DEMO = DATA / "sports2d-demo" / "demo.mp4"
+N_PERSON = 24
+N_BLACK = 4
+SIZE = (884, 496)  # demo.mp4 (1768x994) halved, even height for the mp4v encoder
+
+
+def _writer(path: Path, fps: float, size: tuple[int, int]):
+    cv2 = pytest.importorskip("cv2")
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    assert vw.isOpened(), "OpenCV cannot write mp4v here"
+    return vw
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """N_BLACK black frames then N_PERSON frames of the Sports2D demo (30 fps)."""
+    cv2 = pytest.importorskip("cv2")
+    if not DEMO.is_file():
+        pytest.skip(f"development video missing: {DEMO}")
+    path = tmp_path_factory.mktemp("clip") / "clip.mp4"
+    vw = _writer(path, 30.0, SIZE)
+    for _ in range(N_BLACK):
+        vw.write(np.zeros((SIZE[1], SIZE[0], 3), np.uint8))
+    cap = cv2.VideoCapture(str(DEMO))
+    for i in range(10 + N_PERSON):  # skip the demo's first frames (people still entering)
+        ok, frame = cap.read()
+        assert ok
+        if i >= 10:
+            vw.write(cv2.resize(frame, SIZE, interpolation=cv2.INTER_AREA))
+    cap.release()
+    vw.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def result(clip: Path) -> CaptureResult:
+    pytest.importorskip("mediapipe")
+    return extract_landmarks(clip)
+
+
+def test_import_is_lazy() -> None:
+    code = "import sys, physiopose.capture; print('mediapipe' in sys.modules, 'cv2' in sys.modules)"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_shapes_and_ranges(result: CaptureResult) -> None:
+    T = N_BLACK + N_PERSON
+    assert result.normalized.shape == (T, 33, 3)
+    assert result.world.shape == (T, 33, 3)
+    assert result.visibility.shape == (T, 33)
+    assert result.presence.shape == (T, 33)
+    assert result.time_s.shape == (T,)
+    assert (result.width, result.height) == SIZE
+    assert result.fps == pytest.approx(30.0)
+    assert "solutions.pose" in result.model and "full" in result.model
+    det = result.detected
+    assert det[N_BLACK:].mean() > 0.8, "the person should be found in most demo frames"
+    xy = result.normalized[det, :, :2]
+    assert np.all(np.isfinite(xy))
+    assert -0.5 < xy.min() and xy.max() < 1.5  # BlazePose may extrapolate slightly outside the image
+    body = result.normalized[det][:, [11, 12, 23, 24], :2]
+    assert 0.0 < body.min() and body.max() < 1.0
+    vis = result.visibility[det]
+    assert np.all((vis >= 0) & (vis <= 1))
+    w = result.world[det]
+    assert np.abs(w).max() < 2.0  # metres, hip-centred
+    hip_mid = 0.5 * (w[:, 23] + w[:, 24])
+    assert np.abs(hip_mid).max() < 0.05
+    assert np.all(np.isnan(result.presence))  # the legacy solution does not report presence
+
+
+def test_time_monotone(result: CaptureResult) -> None:
+    t = result.time_s
+    assert t[0] == pytest.approx(0.0, abs=1e-9)
+    assert np.all(np.diff(t) > 0)
+    np.testing.assert_allclose(t, np.arange(len(t)) / 30.0, atol=2e-3)
+
+
+def test_no_person_rows_are_nan_and_kept(result: CaptureResult) -> None:
+    assert not result.detected[:N_BLACK].any()
+    for arr in (result.normalized[:N_BLACK], result.world[:N_BLACK], result.visibility[:N_BLACK]):
+        assert np.all(np.isnan(arr))
+
+
+def test_all_black_video(tmp_path: Path) -> None:
+    pytest.importorskip("mediapipe")
+    path = tmp_path / "black.mp4"
+    vw = _writer(path, 25.0, (320, 240))
+    for _ in range(8):
+        vw.write(np.zeros((240, 320, 3), np.uint8))
+    vw.release()
+    res = extract_landmarks(path)
+    assert res.n_frames == 8 and not res.detected.any()
+    assert np.all(np.isnan(res.normalized)) and np.all(np.isnan(res.world)) and np.all(np.isnan(res.visibility))
+    assert np.all(np.diff(res.time_s) > 0) and res.fps == pytest.approx(25.0)
+
+
+def test_rotation_metadata_is_applied(tmp_path: Path) -> None:
+    """A 90° display matrix in the track header must give portrait frames (width and height swapped)."""
+    pytest.importorskip("mediapipe")
+    plain = tmp_path / "plain.mp4"
+    vw = _writer(plain, 30.0, (160, 96))
+    for _ in range(3):
+        vw.write(np.zeros((96, 160, 3), np.uint8))
+    vw.release()
+    data = bytearray(plain.read_bytes())
+    i = data.find(b"tkhd")
+    assert i > 0
+    version = data[i + 4]
+    off = i + 8 + (20 if version == 0 else 32) + 16  # fields before the matrix, then reserved/layer/volume
+    assert struct.unpack(">9i", data[off : off + 36]) == (65536, 0, 0, 0, 65536, 0, 0, 0, 1 << 30)
+    struct.pack_into(">9i", data, off, 0, 65536, 0, -65536, 0, 0, 0, 0, 1 << 30)
+    rotated = tmp_path / "rotated.mp4"
+    rotated.write_bytes(bytes(data))
+    assert (extract_landmarks(plain).width, extract_landmarks(plain).height) == (160, 96)
+    res = extract_landmarks(rotated)
+    assert (res.width, res.height) == (96, 160)
+    assert res.n_frames == 3
+
+
+def test_iter_landmarks_and_stream(clip: Path) -> None:
+    pytest.importorskip("mediapipe")
+    frames = list(iter_landmarks(clip, max_frames=N_BLACK + 3))
+    assert len(frames) == N_BLACK + 3
+    assert all(isinstance(f, FrameLandmarks) for f in frames)
+    assert [f.index for f in frames] == list(range(N_BLACK + 3))
+    assert not frames[0].detected and frames[0].normalized.shape == (33, 3)
+    with LandmarkStream(clip, max_frames=2, return_images=True) as stream:
+        got = list(stream)
+        assert (stream.width, stream.height) == SIZE and stream.fps == pytest.approx(30.0)
+    assert got[0].image is not None and got[0].image.shape == (SIZE[1], SIZE[0], 3)
+
+
+def test_npz_round_trip(result: CaptureResult, tmp_path: Path) -> None:
+    path = tmp_path / "lm" / "clip.npz"
+    result.save_npz(path)
+    back = CaptureResult.load_npz(path)
+    assert back.n_frames == result.n_frames and back.model == result.model
+    assert (back.width, back.height, back.fps) == (result.width, result.height, result.fps)
+    np.testing.assert_allclose(back.normalized, result.normalized, atol=1e-6, equal_nan=True)
+    np.testing.assert_array_equal(back.detected, result.detected)
+
+
+def _make_task_bundle(path: Path) -> Path:
+    """A PoseLandmarker ``.task`` built from the two models bundled with mediapipe 0.10.21 (no download)."""
+    mw = pytest.importorskip("mediapipe.tasks.python.metadata.metadata_writers.metadata_writer")
+    import mediapipe
+
+    modules = Path(mediapipe.__file__).parent / "modules"
+    specs = (
+        (modules / "pose_detection" / "pose_detection.tflite", "pose_detector.tflite", 127.5, 127.5, 2),
+        (modules / "pose_landmark" / "pose_landmark_full.tflite", "pose_landmarks_detector.tflite", 0.0, 255.0, 5),
+    )
+    with zipfile.ZipFile(path, "w") as z:
+        for src, name, mean, std, n_out in specs:
+            if not src.is_file():
+                pytest.skip(f"bundled model missing: {src}")
+            writer = mw.MetadataWriter.create(bytearray(src.read_bytes())).add_general_info(name)
+            writer.add_image_input([mean], [std])
+            for k in range(n_out):
+                writer.add_feature_output(name=f"output_{k}")
+            model, _ = writer.populate()
+            z.writestr(name, bytes(model))
+    return path
+
+
+def test_tasks_api_backend(clip: Path, result: CaptureResult, tmp_path: Path) -> None:
+    task = _make_task_bundle(tmp_path / "pose_landmarker_full.task")
+    res = extract_landmarks(clip, model=task)
+    assert "PoseLandmarker" in res.model
+    assert res.normalized.shape == result.normalized.shape
+    assert not res.detected[:N_BLACK].any() and res.detected[N_BLACK:].mean() > 0.7
+    both = res.detected & result.detected
+    assert both.sum() > 10
+    pres = res.presence[res.detected]
+    assert np.all((pres >= 0) & (pres <= 1))
+    diff = np.abs(res.normalized[both, :, :2] - result.normalized[both, :, :2])
+    assert np.median(diff) < 0.01  # same network, same image: nearly the same landmarks
+
+
+def test_missing_file() -> None:
+    with pytest.raises(FileNotFoundError, match="not found"):
+        extract_landmarks("/nonexistent/video.mp4")
+
+
+def test_not_a_video(tmp_path: Path) -> None:
+    pytest.importorskip("cv2")
+    bad = tmp_path / "notes.mp4"
+    bad.write_text("this is not a video\n" * 50)
+    with pytest.raises(ValueError, match="video"):
+        extract_landmarks(bad)
+    with pytest.raises(ValueError, match="not a file"):
+        extract_landmarks(tmp_path)
+
+
+def test_bad_model_argument(clip: Path, tmp_path: Path) -> None:
+    pytest.importorskip("mediapipe")
+    with pytest.raises(ValueError, match="model"):
+        extract_landmarks(clip, model="enormous")
+    with pytest.raises(FileNotFoundError):
+        extract_landmarks(clip, model=tmp_path / "absent.task")
+
+
+def test_mediapipe_missing_message(clip: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # makes `import mediapipe` raise ImportError
+    with pytest.raises(ImportError, match=r"pip install physiopose\[video\]"):
+        extract_landmarks(clip)
