@@ -121,3 +121,36 @@ class Camera:
         u = self.fx * p[..., 0] / p[..., 2] + self.cx
         v = self.fy * p[..., 1] / p[..., 2] + self.cy
         return np.stack([u / self.width, v / self.height], axis=-1)
+
+
+COMMON_ASPECTS: tuple[float, ...] = (16 / 9, 4 / 3, 1.0, 3 / 4, 9 / 16)
+
+
+def estimate_aspect_ratio(normalized: np.ndarray, world: np.ndarray) -> float:
+    """Estimate an image's width/height ratio from BlazePose landmarks alone.
+
+    Under (weak) perspective a limb's image extent is its metric extent times ``f / Z`` on both axes, so
+    ``Δx_n·W / Δx_W ≈ Δy_n·H / Δy_W``. The ratio is the median over frames of the least-squares slopes, snapped to
+    the nearest of :data:`COMMON_ASPECTS` when within 10 %.
+
+    Args:
+        normalized: ``(T, 33, 2|3)`` normalized landmarks (rows of NaN allowed).
+        world: ``(T, 33, 3)`` world landmarks.
+
+    Returns:
+        The estimated width / height.
+    """
+    n = np.asarray(normalized, dtype=float)[..., :2]
+    w = np.asarray(world, dtype=float)
+    dn = n - np.nanmean(n, axis=-2, keepdims=True)
+    dw = w[..., :2] - np.nanmean(w[..., :2], axis=-2, keepdims=True)
+    # per frame: scale_x = Σ dn_x dw_x / Σ dw_x², same for y; aspect = W/H = scale_y / scale_x · ... (see above)
+    sx = np.nansum(dn[..., 0] * dw[..., 0], axis=-1) / np.nansum(dw[..., 0] ** 2, axis=-1)
+    sy = np.nansum(dn[..., 1] * dw[..., 1], axis=-1) / np.nansum(dw[..., 1] ** 2, axis=-1)
+    ok = np.isfinite(sx) & np.isfinite(sy) & (sx > 0) & (sy > 0)
+    if not ok.any():
+        raise ValueError("cannot estimate the image aspect ratio: no frame with a person; pass a camera")
+    # Δx_n = f/(Z·W)·Δx_W and Δy_n = f/(Z·H)·Δy_W  ⇒  W/H = sy / sx
+    aspect = float(np.median(sy[ok] / sx[ok]))
+    nearest = min(COMMON_ASPECTS, key=lambda a: abs(np.log(a / aspect)))
+    return nearest if abs(nearest / aspect - 1) < 0.10 else aspect

@@ -1,0 +1,228 @@
+"""Bone-ratio estimation: a Kalman filter that learns a person's bone ratios (paper, "Bone Ratio Adjustment").
+
+State: the eight ratios of :data:`physiopose.skeleton.BONE_TYPES`, each a bone length divided by the summed
+fixed bone length ``S`` (pelvis + both sides' ulna, humerus, femur, tibia), initialised from the paper's
+"Initial" column. For the torso segments the state is the *rest* ratio ``m*`` (arms hanging); the expected ratio
+at elevation ``β`` is ``m*·u(β)`` (:mod:`physiopose.scapulohumeral`).
+
+Measurement of one bone in one frame (from the filtered BlazePose input):
+
+* image-plane length ``l = ‖z_b·p_b − z_a·p_a‖`` with ``p = ((u−cx)/fx, (v−cy)/fy)`` the landmark's focal-plane
+  coordinates and ``z`` its depth (the previous solution's, or 1 before there is one: weak perspective);
+* inclination to the image plane from the world landmarks, ``φ = atan2(|Δz_W|, ‖Δxy_W‖)``; corrected length
+  ``L = l / cos φ``; bones with ``φ > 50°`` are not measured;
+* confidence ``c = min(v_a, v_b)·cos φ``; measurement std ``σ = σ_m·b₀ / c``; below ``c_min`` no update;
+* scale ``Ŝ = Σ_j L_j / Σ_j b_j`` over the other measured fixed bones ``j`` (the bone's own type excluded, so a
+  measurement is not pulled toward its own prior); ratio ``z = L / Ŝ``, divided by ``u(β)`` for torso segments;
+* ratios more than 15 % from the initial value are rejected as outliers;
+* the two sides of a symmetric bone are fused: ``z = Σ c_s z_s / Σ c_s`` with confidence ``Σ c_s² / Σ c_s``.
+
+Each ratio is then a scalar Kalman filter with a random-walk model: ``P ← P + Q``; ``K = P / (P + σ²)``;
+``b ← b + K (z − b)``; ``P ← (1 − K) P``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.skeleton import (
+    BONE_TYPES,
+    FIXED_BONES,
+    FIXED_TYPES,
+    INITIAL_RATIOS,
+    LIMB_PAIRS,
+    TORSO_LIMB,
+    points_from_joints,
+)
+
+INITIAL: np.ndarray = np.array([INITIAL_RATIOS[t] for t in BONE_TYPES])
+N_TYPES = len(BONE_TYPES)
+
+# The 13 measured segments: the 9 fixed bones then the 4 torso segments, as (type index, point a, point b).
+_SEGMENTS: list[tuple[int, int, int]] = [(BONE_TYPES.index(t), a, b) for t, _, a, b in FIXED_BONES]
+for _name, _limbs in TORSO_LIMB.items():
+    for _l in _limbs:
+        _SEGMENTS.append((BONE_TYPES.index(_name), int(LIMB_PAIRS[_l, 0]), int(LIMB_PAIRS[_l, 1])))
+SEGMENT_TYPE = np.array([s[0] for s in _SEGMENTS])
+SEGMENT_A = np.array([s[1] for s in _SEGMENTS])
+SEGMENT_B = np.array([s[2] for s in _SEGMENTS])
+N_FIXED_SEGMENTS = len(FIXED_BONES)
+_FIXED_TYPE_IDX = np.array([BONE_TYPES.index(t) for t in FIXED_TYPES])
+
+
+@dataclass
+class BoneRatioState:
+    """A person's bone-ratio estimate: what is stored between videos ("reused" bone ratios).
+
+    Attributes:
+        ratios: ``(8,)`` ratios in :data:`BONE_TYPES` order (torso segments: rest ratios).
+        variances: ``(8,)`` Kalman posterior variances.
+        n_updates: ``(8,)`` number of accepted measurements so far.
+    """
+
+    ratios: np.ndarray = field(default_factory=lambda: INITIAL.copy())
+    variances: np.ndarray = field(default_factory=lambda: (DEFAULT_CONFIG.ratio_prior_std * INITIAL) ** 2)
+    n_updates: np.ndarray = field(default_factory=lambda: np.zeros(N_TYPES, dtype=np.int64))
+
+    def __post_init__(self) -> None:
+        self.ratios = np.array(self.ratios, dtype=float).reshape(-1)
+        self.variances = np.array(self.variances, dtype=float).reshape(-1)
+        self.n_updates = np.array(self.n_updates, dtype=np.int64).reshape(-1)
+        for name in ("ratios", "variances", "n_updates"):
+            if getattr(self, name).shape != (N_TYPES,):
+                raise ValueError(f"BoneRatioState.{name} must have {N_TYPES} entries ({', '.join(BONE_TYPES)})")
+        if not (np.all(np.isfinite(self.ratios)) and np.all(self.ratios > 0)):
+            raise ValueError("BoneRatioState.ratios must be finite and positive")
+        if not (np.all(np.isfinite(self.variances)) and np.all(self.variances > 0)):
+            raise ValueError("BoneRatioState.variances must be finite and positive")
+
+    @classmethod
+    def initial(cls, config: RefinementConfig = DEFAULT_CONFIG) -> "BoneRatioState":
+        """The paper's initial ratios with the configured prior uncertainty."""
+        return cls(INITIAL.copy(), (config.ratio_prior_std * INITIAL) ** 2, np.zeros(N_TYPES, dtype=np.int64))
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form: ``{"ratios": {type: value}, "std": {type: value}, "n_updates": {type: n}}``."""
+        return {
+            "ratios": {t: float(v) for t, v in zip(BONE_TYPES, self.ratios)},
+            "std": {t: float(np.sqrt(v)) for t, v in zip(BONE_TYPES, self.variances)},
+            "n_updates": {t: int(n) for t, n in zip(BONE_TYPES, self.n_updates)},
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BoneRatioState":
+        """Inverse of :meth:`to_dict`; raises ValueError naming a missing or unknown bone."""
+        try:
+            ratios, std = d["ratios"], d["std"]
+        except (KeyError, TypeError):
+            raise ValueError('bone-ratio state needs "ratios" and "std" mappings') from None
+        for part, mapping in (("ratios", ratios), ("std", std)):
+            missing = [t for t in BONE_TYPES if t not in mapping]
+            unknown = [k for k in mapping if k not in BONE_TYPES]
+            if missing or unknown:
+                raise ValueError(f"bone-ratio state {part}: missing {missing or 'none'}, unknown {unknown or 'none'}")
+        n = d.get("n_updates", {})
+        return cls(
+            np.array([ratios[t] for t in BONE_TYPES], dtype=float),
+            np.array([std[t] for t in BONE_TYPES], dtype=float) ** 2,
+            np.array([n.get(t, 0) for t in BONE_TYPES], dtype=np.int64),
+        )
+
+    def copy(self) -> "BoneRatioState":
+        return BoneRatioState(self.ratios.copy(), self.variances.copy(), self.n_updates.copy())
+
+
+@dataclass
+class RatioMeasurement:
+    """One frame's fused measurements: ``(8,)`` ratio values and confidences (NaN / 0 where not measured)."""
+
+    ratios: np.ndarray
+    confidence: np.ndarray
+
+
+def measure_ratios(
+    focal_xy: np.ndarray,
+    depth: np.ndarray,
+    world: np.ndarray,
+    visibility: np.ndarray,
+    torso_factors: np.ndarray,
+    current: np.ndarray,
+    config: RefinementConfig = DEFAULT_CONFIG,
+) -> RatioMeasurement:
+    """Bone-ratio measurements of one frame (see the module docstring for the equations).
+
+    Args:
+        focal_xy: ``(12, 2)`` joints' focal-plane coordinates ``((u−cx)/fx, (v−cy)/fy)``.
+        depth: ``(12,)`` joint depths (camera z) used to scale the image-plane lengths, or ones.
+        world: ``(12, 3)`` world joints (for the inclination).
+        visibility: ``(12,)`` joint visibilities.
+        torso_factors: ``(4,)`` elevation factors u(β) of (shoulder width, spine, left/right lateral trunk).
+        current: ``(8,)`` current ratio estimates (to turn the other bones into a scale).
+
+    Returns:
+        The fused per-type measurements.
+    """
+    metric = np.empty((12, 3))
+    metric[:, :2] = focal_xy * depth[:, None]
+    metric[:, 2] = 0.0
+    pts = points_from_joints(metric)[:, :2]
+    wpts = points_from_joints(world)
+    vis = np.concatenate([visibility, [visibility[0:2].min(), visibility[6:8].min()]])
+
+    l_xy = np.linalg.norm(pts[SEGMENT_B] - pts[SEGMENT_A], axis=1)
+    dw = wpts[SEGMENT_B] - wpts[SEGMENT_A]
+    incl = np.arctan2(np.abs(dw[:, 2]), np.linalg.norm(dw[:, :2], axis=1))
+    cos_i = np.cos(incl)
+    length = l_xy / cos_i
+    conf = np.minimum(vis[SEGMENT_A], vis[SEGMENT_B]) * cos_i
+    ok = (incl <= np.radians(config.max_inclination_deg)) & (conf >= config.min_confidence) & (l_xy > 0)
+
+    ratios = np.full(N_TYPES, np.nan)
+    confidence = np.zeros(N_TYPES)
+    fixed_ok = ok[:N_FIXED_SEGMENTS]
+    fixed_len = np.where(fixed_ok, length[:N_FIXED_SEGMENTS], 0.0)
+    fixed_b = np.where(fixed_ok, current[SEGMENT_TYPE[:N_FIXED_SEGMENTS]], 0.0)
+    fixed_type = SEGMENT_TYPE[:N_FIXED_SEGMENTS]
+    for k in range(N_TYPES):
+        other = fixed_type != k
+        b_sum = fixed_b[other].sum()
+        if b_sum < 0.3:  # the other measured fixed bones must cover at least 30 % of S to give a scale
+            continue
+        scale = fixed_len[other].sum() / b_sum
+        seg = np.nonzero((SEGMENT_TYPE == k) & ok)[0]
+        if seg.size == 0:
+            continue
+        z = length[seg] / scale
+        torso = seg >= N_FIXED_SEGMENTS
+        z[torso] /= torso_factors[seg[torso] - N_FIXED_SEGMENTS]
+        good = np.abs(z / INITIAL[k] - 1.0) <= config.max_ratio_deviation
+        if not good.any():
+            continue
+        c = conf[seg][good]
+        ratios[k] = np.sum(c * z[good]) / c.sum()
+        confidence[k] = np.sum(c * c) / c.sum()
+    return RatioMeasurement(ratios, confidence)
+
+
+class BoneRatioEstimator:
+    """Per-person Kalman filter over the eight bone ratios, with ``update`` per frame (filterpy style).
+
+    Args:
+        state: starting state (a person's stored ratios, "reused"), or None for the paper's initial ratios.
+        config: the refinement parameters (noise levels, gates).
+    """
+
+    def __init__(self, state: BoneRatioState | None = None, config: RefinementConfig = DEFAULT_CONFIG):
+        self.config = config
+        self.state = (state.copy() if state is not None else BoneRatioState.initial(config))
+        self._q = (config.ratio_process_std * INITIAL) ** 2
+        self._prior_std = config.ratio_prior_std * INITIAL
+
+    @property
+    def ratios(self) -> np.ndarray:
+        return self.state.ratios
+
+    def update(self, measurement: RatioMeasurement) -> np.ndarray:
+        """Predict (random walk) and correct with the measured ratios whose confidence passed the threshold.
+
+        Returns:
+            ``(8,)`` bool: which ratios were updated.
+        """
+        s = self.state
+        s.variances = s.variances + self._q
+        use = np.isfinite(measurement.ratios) & (measurement.confidence >= self.config.min_confidence)
+        if use.any():
+            r = (self.config.ratio_measurement_std * INITIAL[use] / measurement.confidence[use]) ** 2
+            gain = s.variances[use] / (s.variances[use] + r)
+            s.ratios[use] = s.ratios[use] + gain * (measurement.ratios[use] - s.ratios[use])
+            s.variances[use] = (1.0 - gain) * s.variances[use]
+            s.n_updates[use] += 1
+        return use
+
+    def consistency_gains(self) -> np.ndarray:
+        """``(8,)`` weight multipliers ``1 + g·(1 − σ/σ0)`` (≥ 1): ratio terms grow as the ratios become certain."""
+        frac = 1.0 - np.sqrt(self.state.variances) / self._prior_std
+        return 1.0 + self.config.consistency_gain * np.clip(frac, 0.0, 1.0)

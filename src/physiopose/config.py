@@ -1,0 +1,94 @@
+"""All tunable parameters of the refinement in one place.
+
+The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values); ours were chosen by
+``scripts/tune.py`` on development data only (see the README, "Tuning"). Notes on the choices that the
+paper's equations force:
+
+* ``(1 − λ·ξ)²`` with ``ξ = cos θ``: near ``θ = 0`` it is ``(1 − λ)² + λ(1 − λ)·θ² + O(θ⁴)``. With ``λ = 1`` the
+  quadratic term vanishes and the penalty grows only with ``θ⁴`` (a flat, weak minimum); with ``λ > 1`` the
+  minimum moves away from ``θ = 0``. ``λ·f ≤ 1/2`` gives the stiffest quadratic minimum at ``θ = 0``
+  (``λ(1−λ) = 1/4`` at ``λ = 1/2``) and keeps the stiffness increasing with ``f``. We therefore use
+  ``λ2 = λ3 = 0.5`` and set the strength with the weights ``w_W`` and ``w_S``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    # --- cost weights (J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M, plus the scale gauge) -----------------------
+    w_world: float = 1.0
+    """w_W: world-likeness (relative inter-limb angles + absolute limb directions)."""
+    w_sight: float = 400.0
+    """w_S: line of sight."""
+    w_bone: float = 50.0
+    """w_B: single-bone ratios (ulna, humerus, femur, tibia, pelvis)."""
+    w_multi: float = 50.0
+    """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
+    w_gauge: float = 1.0
+    """Weight of the scale gauge (Σ fixed bones / S_target − 1)²; the rest of the cost is scale invariant."""
+    lambda1: float = 0.05
+    """λ1: relative orientation (inter-limb angle differences, radians²)."""
+    lambda2: float = 0.5
+    """λ2: absolute orientation, (1 − λ2·ξ)²."""
+    lambda3: float = 0.5
+    """λ3: line of sight, (1 − λ3·f(v)·ξ)²."""
+    lambda4: float = 3.0
+    """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
+    lambda5: float = 10.0
+    """λ5: bone ratio, (λ5·(b − b*))²."""
+    consistency_gain: float = 2.0
+    """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
+    multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""
+
+    # --- bone-ratio Kalman filter ----------------------------------------------------------------------------
+    ratio_prior_std: float = 0.06
+    """Prior std of each ratio, relative to its initial value (anthropometric spread)."""
+    ratio_measurement_std: float = 0.10
+    """Std of a single full-confidence ratio measurement, relative to the initial value."""
+    ratio_process_std: float = 0.0005
+    """Per-frame random-walk std (relative): keeps the filter able to adapt slowly."""
+    max_inclination_deg: float = 50.0
+    """Limbs more inclined than this to the image plane are not measured (paper)."""
+    max_ratio_deviation: float = 0.15
+    """Ratio measurements further than this (relative) from the initial value are rejected (paper)."""
+    min_confidence: float = 0.5
+    """Measurements below this confidence (visibility · cos(inclination)) do not update the filter."""
+
+    # --- robustness beyond the paper ------------------------------------------------------------------------
+    swap_check: bool = True
+    """Test the left/right relabellings of upper and lower body against the previous solution."""
+    swap_margin: float = 0.5
+    """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
+    visibility_floor: float = 0.3
+    """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
+    and follow the bone model and the previous frame."""
+
+    # --- solver ---------------------------------------------------------------------------------------------
+    max_iterations: int = 200
+    history: int = 10
+    gtol: float = 1e-5
+    ftol: float = 2.220446049250313e-09
+
+    # --- input filtering ------------------------------------------------------------------------------------
+    cutoff_hz: float = 10.0
+    filter_order: int = 4
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RefinementConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown refinement parameters: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def with_(self, **changes) -> "RefinementConfig":
+        return replace(self, **changes)
+
+
+DEFAULT_CONFIG = RefinementConfig()

@@ -1,0 +1,235 @@
+r"""The per-frame cost of the paper (section "Cost Function"), its analytic gradient, and a plain reference.
+
+Variables: ``X`` — the twelve modelled joints (:data:`physiopose.skeleton.JOINTS` order) in the camera frame,
+metres, flattened to ``(36,)``. Derived points: shoulder and hip mid-points. Limb vectors ``k_i`` are the 13
+segments of :data:`physiopose.skeleton.LIMBS`; ``^W k_i`` the same from the (filtered) BlazePose world landmarks.
+With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖, y·z)``::
+
+    J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M + w_G·J_G
+
+    J_W   = Σ_i [ J_W,i^rel + J_W,i^abs ]                                          (world likeness)
+    J_W,i^rel = Σ_{j≠i} λ1·ω_i·ω_j·(^W α_ij − α_ij)²,   α_ij = ∠(k_i, k_j)           (inter-limb angles)
+    J_W,i^abs = ω_i·(1 − λ2·ξ(^W k_i, k_i))²                                        (limb directions)
+    J_S   = 1/K Σ_i ρ_i·(1 − λ3·f(v_i)·ξ(x_i, r_i))²,  f(v) = ½ + ½·exp(−λ4 (1 − v))  (line of sight, K = 12)
+    J_B   = 1/R Σ_i g_i·(λ5·(b_i − b_i*))²,  b_i = L_i / S,  S = Σ_fixed L            (R = 9 fixed bones)
+    J_M   = 1/M Σ_i g_i·(m_i − m_i*·u_i(β_L, β_R))²,  m_i = L_i / S                    (M = 4 torso segments)
+    J_G   = (S / S_target − 1)²                                                       (scale gauge)
+
+``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
+``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone
+ratios are consistent (:meth:`physiopose.bones.BoneRatioEstimator.consistency_gains`). The elevations ``β`` are taken
+from the world landmarks, so ``u_i`` is a constant of the frame. Every term but ``J_G`` is invariant to a scale
+about the camera centre; ``J_G`` fixes that gauge, and the solution is afterwards rescaled to exactly ``S = S_target``.
+
+:func:`cost_grad` is the compiled cost with its hand-derived gradient (used by the solver);
+:func:`cost_reference` evaluates the same cost in plain NumPy (the benchmark's finite-difference reference and a
+test oracle).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from physiopose.bones import N_FIXED_SEGMENTS, SEGMENT_A, SEGMENT_B
+from physiopose.skeleton import LIMB_PAIRS, N_JOINTS, N_LIMBS, TORSO_LIMB
+
+TORSO_LIMBS = np.array([l for limbs in TORSO_LIMB.values() for l in limbs], dtype=np.int64)
+FIXED_A = np.ascontiguousarray(SEGMENT_A[:N_FIXED_SEGMENTS])
+FIXED_B = np.ascontiguousarray(SEGMENT_B[:N_FIXED_SEGMENTS])
+LIMB_A = np.ascontiguousarray(LIMB_PAIRS[:, 0])
+LIMB_B = np.ascontiguousarray(LIMB_PAIRS[:, 1])
+
+
+class FrameProblem(NamedTuple):
+    """Everything the cost of one frame needs (a NamedTuple so that compiled code can take it).
+
+    Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
+    limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
+    torso_gain (4,); weights (9,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target).
+    """
+
+    rays: np.ndarray
+    sight_a: np.ndarray
+    sight_rho: np.ndarray
+    world_dirs: np.ndarray
+    limb_w: np.ndarray
+    world_angles: np.ndarray
+    bone_target: np.ndarray
+    bone_gain: np.ndarray
+    torso_target: np.ndarray
+    torso_gain: np.ndarray
+    weights: np.ndarray
+
+
+def visibility_weight(v: np.ndarray, lambda4: float) -> np.ndarray:
+    """The paper's f(v) = ½ + ½·exp(−λ4·(1 − v))."""
+    return 0.5 + 0.5 * np.exp(-lambda4 * (1.0 - np.asarray(v, dtype=float)))
+
+
+def limb_vectors(points: np.ndarray) -> np.ndarray:
+    """``(..., 14, 3)`` points → ``(..., 13, 3)`` limb vectors of :data:`physiopose.skeleton.LIMBS`."""
+    return points[..., LIMB_B, :] - points[..., LIMB_A, :]
+
+
+def pairwise_angles(dirs: np.ndarray) -> np.ndarray:
+    """``(..., N, 3)`` vectors → ``(..., N, N)`` angles ∠(k_i, k_j) in radians."""
+    u = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    c = np.einsum("...id,...jd->...ij", u, u)
+    s = np.linalg.norm(np.cross(u[..., :, None, :], u[..., None, :, :]), axis=-1)
+    return np.arctan2(s, c)
+
+
+@numba.njit(cache=True)
+def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
+    """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
+    w_w, w_s, w_b, w_m, w_g = p.weights[0], p.weights[1], p.weights[2], p.weights[3], p.weights[4]
+    lam1, lam2, lam5, s_target = p.weights[5], p.weights[6], p.weights[7], p.weights[8]
+    nj = 12
+    pts = np.empty((14, 3))
+    for j in range(nj):
+        for d in range(3):
+            pts[j, d] = x[3 * j + d]
+    for d in range(3):
+        pts[12, d] = 0.5 * (pts[0, d] + pts[1, d])
+        pts[13, d] = 0.5 * (pts[6, d] + pts[7, d])
+    gp = np.zeros((14, 3))
+    f = 0.0
+
+    # --- line of sight J_S ---
+    for i in range(nj):
+        xn = np.sqrt(pts[i, 0] ** 2 + pts[i, 1] ** 2 + pts[i, 2] ** 2)
+        xi = (p.rays[i, 0] * pts[i, 0] + p.rays[i, 1] * pts[i, 1] + p.rays[i, 2] * pts[i, 2]) / xn
+        res = 1.0 - p.sight_a[i] * xi
+        wt = w_s * p.sight_rho[i] / nj
+        f += wt * res * res
+        c = wt * 2.0 * res * (-p.sight_a[i]) / xn
+        for d in range(3):
+            gp[i, d] += c * (p.rays[i, d] - xi * pts[i, d] / xn)
+
+    # --- limb vectors ---
+    nl = 13
+    k = np.empty((nl, 3))
+    kn = np.empty(nl)
+    ku = np.empty((nl, 3))
+    for l in range(nl):
+        a, b = LIMB_A[l], LIMB_B[l]
+        for d in range(3):
+            k[l, d] = pts[b, d] - pts[a, d]
+        kn[l] = np.sqrt(k[l, 0] ** 2 + k[l, 1] ** 2 + k[l, 2] ** 2)
+        for d in range(3):
+            ku[l, d] = k[l, d] / kn[l]
+    gk = np.zeros((nl, 3))
+
+    # --- absolute orientation J_W^abs ---
+    for l in range(nl):
+        xi = p.world_dirs[l, 0] * ku[l, 0] + p.world_dirs[l, 1] * ku[l, 1] + p.world_dirs[l, 2] * ku[l, 2]
+        res = 1.0 - lam2 * xi
+        wt = w_w * p.limb_w[l]
+        f += wt * res * res
+        c = wt * 2.0 * res * (-lam2) / kn[l]
+        for d in range(3):
+            gk[l, d] += c * (p.world_dirs[l, d] - xi * ku[l, d])
+
+    # --- relative orientation J_W^rel (Σ_i Σ_{j≠i} = 2 Σ_{i<j}) ---
+    for i in range(nl):
+        for j in range(i + 1, nl):
+            cij = ku[i, 0] * ku[j, 0] + ku[i, 1] * ku[j, 1] + ku[i, 2] * ku[j, 2]
+            cx = ku[i, 1] * ku[j, 2] - ku[i, 2] * ku[j, 1]
+            cy = ku[i, 2] * ku[j, 0] - ku[i, 0] * ku[j, 2]
+            cz = ku[i, 0] * ku[j, 1] - ku[i, 1] * ku[j, 0]
+            sij = np.sqrt(cx * cx + cy * cy + cz * cz)
+            alpha = np.arctan2(sij, cij)
+            diff = p.world_angles[i, j] - alpha
+            wt = w_w * 2.0 * lam1 * p.limb_w[i] * p.limb_w[j]
+            f += wt * diff * diff
+            if sij > 1e-12:
+                # dα/dk_i = −(û_j − c û_i) / (s ‖k_i‖); dJ/dα = −2·wt·diff
+                c = 2.0 * wt * diff / sij
+                for d in range(3):
+                    gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
+                    gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
+
+    # --- bone ratios J_B, torso J_M, gauge J_G ---
+    nb = FIXED_A.shape[0]
+    seg_len = np.empty(nb)
+    s_sum = 0.0
+    for q in range(nb):
+        a, b = FIXED_A[q], FIXED_B[q]
+        seg_len[q] = np.sqrt((pts[b, 0] - pts[a, 0]) ** 2 + (pts[b, 1] - pts[a, 1]) ** 2 + (pts[b, 2] - pts[a, 2]) ** 2)
+        s_sum += seg_len[q]
+    d_len = np.zeros(nb)
+    d_s = 0.0
+    for q in range(nb):
+        r = seg_len[q] / s_sum
+        e = lam5 * (r - p.bone_target[q])
+        f += w_b * p.bone_gain[q] * e * e / nb
+        c = w_b * p.bone_gain[q] * 2.0 * lam5 * e / nb
+        d_len[q] += c / s_sum
+        d_s -= c * r / s_sum
+    nt = TORSO_LIMBS.shape[0]
+    for t in range(nt):
+        l = TORSO_LIMBS[t]
+        m = kn[l] / s_sum
+        e = m - p.torso_target[t]
+        f += w_m * p.torso_gain[t] * e * e / nt
+        c = w_m * p.torso_gain[t] * 2.0 * e / nt
+        for d in range(3):
+            gk[l, d] += c / s_sum * ku[l, d]
+        d_s -= c * m / s_sum
+    e = s_sum / s_target - 1.0
+    f += w_g * e * e
+    d_s += w_g * 2.0 * e / s_target
+    for q in range(nb):
+        a, b = FIXED_A[q], FIXED_B[q]
+        c = (d_len[q] + d_s) / seg_len[q]
+        for d in range(3):
+            v = c * (pts[b, d] - pts[a, d])
+            gp[b, d] += v
+            gp[a, d] -= v
+
+    # --- back to points, then to the joint variables ---
+    for l in range(nl):
+        a, b = LIMB_A[l], LIMB_B[l]
+        for d in range(3):
+            gp[b, d] += gk[l, d]
+            gp[a, d] -= gk[l, d]
+    for j in range(nj):
+        for d in range(3):
+            grad[3 * j + d] = gp[j, d]
+    for d in range(3):
+        grad[0 + d] += 0.5 * gp[12, d]
+        grad[3 + d] += 0.5 * gp[12, d]
+        grad[18 + d] += 0.5 * gp[13, d]
+        grad[21 + d] += 0.5 * gp[13, d]
+    return f
+
+
+def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
+    """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
+    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target = p.weights
+    joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
+    sh = 0.5 * (joints[0] + joints[1])
+    hip = 0.5 * (joints[6] + joints[7])
+    pts = np.vstack([joints, sh, hip])
+    # J_S
+    xi_s = np.sum(pts[:N_JOINTS] * p.rays, axis=1) / np.linalg.norm(pts[:N_JOINTS], axis=1)
+    j_s = np.mean(p.sight_rho * (1.0 - p.sight_a * xi_s) ** 2)
+    # J_W
+    k = limb_vectors(pts)
+    kn = np.linalg.norm(k, axis=1)
+    xi_w = np.sum(k * p.world_dirs, axis=1) / kn
+    j_abs = np.sum(p.limb_w * (1.0 - lam2 * xi_w) ** 2)
+    alpha = pairwise_angles(k)
+    off = ~np.eye(N_LIMBS, dtype=bool)
+    ww = np.outer(p.limb_w, p.limb_w)
+    j_rel = lam1 * np.sum((ww * (p.world_angles - alpha) ** 2)[off])
+    # J_B, J_M, J_G
+    seg = np.linalg.norm(pts[FIXED_B] - pts[FIXED_A], axis=1)
+    s = seg.sum()
+    j_b = np.mean(p.bone_gain * (lam5 * (seg / s - p.bone_target)) ** 2)
+    j_m = np.mean(p.torso_gain * (kn[TORSO_LIMBS] / s - p.torso_target) ** 2)
+    j_g = (s / s_target - 1.0) ** 2
+    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g)

@@ -1,0 +1,422 @@
+"""The refinement pipeline: BlazePose landmarks in, anatomically consistent 3D posture out.
+
+Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps over a recording):
+
+1. **Left/right relabelling** (beyond the paper): the four labellings (as given, upper body swapped, lower body
+   swapped, both) are compared with the previous solution; a relabelling is adopted only when it agrees clearly
+   better (``swap_margin``). Done on the raw input so that the filter never blends two labellings.
+2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.filtering`); a gap
+   (frame with no person) resets it and the next frame restarts it at steady state.
+3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.camera.Camera`).
+4. **Bone ratios**: one Kalman update from this frame's measurements (:mod:`physiopose.bones`).
+5. **Solve** the frame cost (:mod:`physiopose.cost`) with L-BFGS (:mod:`physiopose.solver`), warm-started from
+   the previous frame; the first frame (and the first after a gap) starts from the world landmarks placed on
+   the hip mid-point's line of sight at the depth that best explains their 2D extent.
+6. **Gauge and units**: the cost is invariant to a scale about the camera centre. A penalty
+   ``w_G (S/S_target − 1)²`` on the summed fixed bone length ``S`` fixes it during the solve, and the solution is
+   then scaled exactly to ``S = S_target`` about the camera centre (which leaves every other term unchanged).
+   ``S_target = 1.775 · height`` when the person's height is given (Winter's segment proportions with the paper's
+   ratios: the fixed bones sum to 1.646·height on both sides, 92.72 % of S), otherwise the running mean of the
+   world landmarks' own summed fixed bones (BlazePose's metric scale). Output is therefore in metres.
+7. **Carried landmarks**: face (0–10) follows the shoulder mid-point, hands (17–22) their wrist, feet (29–32)
+   their ankle, each keeping its filtered world offset from that parent (scaled to the output's scale).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from physiopose.angles import ANGLE_NAMES, body_angles
+from physiopose.bones import BoneRatioEstimator, BoneRatioState, measure_ratios
+from physiopose.camera import Camera, estimate_aspect_ratio
+from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.cost import LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
+from physiopose.filtering import StreamingLowpass
+from physiopose.scapulohumeral import torso_factors
+from physiopose.skeleton import (
+    BONE_TYPES,
+    CARRIED,
+    CARRIED_PARENTS,
+    FIXED_BONE_TYPE_INDEX,
+    JOINTS,
+    N_JOINTS,
+    N_LANDMARKS,
+    fixed_bone_sum,
+    points_from_joints,
+    swap_labels,
+)
+from physiopose.solver import solve, solve_scipy
+
+FIXED_SUM_PER_HEIGHT = 1.775
+"""Summed fixed bone length S per metre of stature (see step 6 of the module docstring)."""
+
+_SWAP_OPTIONS = ((False, False), (True, False), (False, True), (True, True))
+_TORSO_STATE = np.array([BONE_TYPES.index(t) for t in ("shoulder_width", "spine", "lateral_trunk", "lateral_trunk")])
+_L_SH, _R_SH, _L_EL, _R_EL, _L_HIP, _R_HIP = 0, 1, 2, 3, 6, 7  # joint indices
+
+
+@dataclass
+class FrameResult:
+    """Refinement of one frame. Arrays are NaN when no person was detected."""
+
+    world: np.ndarray
+    """(33, 3) metres, hip-centred, BlazePose world axes."""
+    camera_frame: np.ndarray
+    """(33, 3) metres, camera frame (origin at the camera centre, x right, y down, z forward)."""
+    angles: dict[str, float]
+    bone_ratios: np.ndarray
+    """(8,) current Kalman ratio estimates, :data:`physiopose.skeleton.BONE_TYPES` order."""
+    detected: bool
+    swapped: tuple[bool, bool] = (False, False)
+    """(upper, lower): left/right relabelling applied to this frame's input."""
+    cost: float = float("nan")
+    iterations: int = 0
+
+
+@dataclass
+class RefinementResult:
+    """Refinement of a recording; T frames."""
+
+    world: np.ndarray
+    """(T, 33, 3) metres, hip-centred, BlazePose world axes."""
+    camera_frame: np.ndarray
+    """(T, 33, 3) metres, camera frame."""
+    angles: dict[str, np.ndarray]
+    """name → (T,) degrees, :data:`physiopose.ANGLE_NAMES`."""
+    bone_ratios: BoneRatioState
+    """Final Kalman state; pass it back as ``bone_ratios=`` to reuse a person's ratios."""
+    ratio_history: np.ndarray
+    """(T, 8) ratio estimates after each frame."""
+    detected: np.ndarray
+    """(T,) bool."""
+    swapped: np.ndarray
+    """(T, 2) bool: upper/lower relabelling applied."""
+    cost: np.ndarray
+    iterations: np.ndarray
+    fps: float
+    camera: Camera
+    config: RefinementConfig = field(default=DEFAULT_CONFIG)
+
+
+def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | None:
+    if bone_ratios is None or isinstance(bone_ratios, BoneRatioState):
+        return bone_ratios
+    if isinstance(bone_ratios, dict):
+        return BoneRatioState.from_dict(bone_ratios)
+    raise TypeError(f"bone_ratios must be a BoneRatioState, its to_dict() form or None, not {type(bone_ratios).__name__}")
+
+
+def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, where: str) -> np.ndarray:
+    """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
+    lead = visibility.shape[:-1]
+    if normalized.ndim != len(lead) + 2 or normalized.shape[-2:-1] != (N_LANDMARKS,) or normalized.shape[-1] not in (2, 3):
+        raise ValueError(f"{where}normalized landmarks must have shape {(*lead, 33)} x 2 or 3, got {normalized.shape}")
+    if world.shape != (*lead, N_LANDMARKS, 3):
+        raise ValueError(f"{where}world landmarks must have shape {(*lead, 33, 3)}, got {world.shape}")
+    if visibility.shape[-1] != N_LANDMARKS:
+        raise ValueError(f"{where}visibility must have shape {(*lead, 33)}, got {visibility.shape}")
+    for name, arr in (("normalized", normalized), ("world", world), ("visibility", visibility)):
+        if np.isinf(arr).any():
+            raise ValueError(f"{where}{name} landmarks contain infinite values")
+    nan_n = np.isnan(normalized[..., :2]).reshape(*lead, -1)
+    nan_w = np.isnan(world).reshape(*lead, -1)
+    nan_v = np.isnan(visibility)
+    missing = nan_n.all(-1) & nan_w.all(-1)
+    partial = (nan_n.any(-1) | nan_w.any(-1) | nan_v.any(-1)) & ~missing
+    if partial.any():
+        idx = np.argwhere(np.atleast_1d(partial))[:5].ravel().tolist()
+        raise ValueError(
+            f"{where}frame(s) {idx} have NaN in some landmarks but not all: mark a frame without a person by "
+            "setting all its normalized and world landmarks to NaN"
+        )
+    vis = visibility[~missing]
+    if vis.size and ((vis < 0).any() or (vis > 1).any()):
+        raise ValueError(f"{where}visibility must lie in [0, 1], got values in [{vis.min():g}, {vis.max():g}]")
+    return ~missing
+
+
+class Refiner:
+    """Streaming refinement of one person's landmark stream; constant memory, one :meth:`step` per frame.
+
+    Args:
+        camera: intrinsics of the video; None estimates the aspect ratio from the first detected frame and
+            assumes :data:`physiopose.camera.DEFAULT_LONG_SIDE_FOV_DEG`.
+        fps: frame rate of the stream (must exceed twice the filter cutoff, 20 frames/s by default).
+        bone_ratios: a person's stored ratios (:class:`BoneRatioState` or its dict) to start from, or None.
+        height_m: the person's height for metric output; None uses the world landmarks' scale.
+        config: refinement parameters.
+        solver: ``"lbfgs"`` (compiled, default) or ``"scipy"`` (SciPy's L-BFGS-B on the same cost).
+    """
+
+    def __init__(
+        self,
+        camera: Camera | None = None,
+        fps: float = 30.0,
+        bone_ratios: BoneRatioState | dict | None = None,
+        height_m: float | None = None,
+        config: RefinementConfig = DEFAULT_CONFIG,
+        solver: str = "lbfgs",
+    ):
+        if camera is not None and not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a physiopose.Camera or None, not {type(camera).__name__}")
+        if height_m is not None and not (np.isfinite(height_m) and 0.5 <= height_m <= 2.8):
+            raise ValueError(f"height_m must be a person's height in metres (0.5–2.8), got {height_m!r}")
+        if solver not in ("lbfgs", "scipy"):
+            raise ValueError(f"solver must be 'lbfgs' or 'scipy', got {solver!r}")
+        self.config = config
+        self.fps = float(fps)
+        self.camera = camera
+        self.height_m = height_m
+        self.solver = solver
+        self._filter = StreamingLowpass(self.fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
+        self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
+        self._prev_x: np.ndarray | None = None
+        self._world_sum = 0.0
+        self._world_n = 0
+        self._weights_base = np.array(
+            [config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge,
+             config.lambda1, config.lambda2, config.lambda5, 1.0]
+        )
+
+    @property
+    def bone_ratios(self) -> BoneRatioState:
+        """The current Kalman state (a copy)."""
+        return self.estimator.state.copy()
+
+    # ----------------------------------------------------------------------------------------------------------
+    def step(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
+             visibility: np.ndarray | None = None) -> FrameResult:
+        """Refine one frame.
+
+        Args:
+            normalized: ``(33, 2|3)`` normalized landmarks, or None / all-NaN for "no person this frame".
+            world: ``(33, 3)`` world landmarks (metres, hip-centred).
+            visibility: ``(33,)`` in [0, 1].
+        """
+        if normalized is None or world is None or visibility is None:
+            return self._missing()
+        n = np.asarray(normalized, dtype=float)
+        w = np.asarray(world, dtype=float)
+        v = np.asarray(visibility, dtype=float)
+        detected = _check_frame_arrays(n, w, v, "")
+        if not bool(detected):
+            return self._missing()
+        return self._step(n[:, :2], w, v)
+
+    def _missing(self) -> FrameResult:
+        self._filter.reset()
+        self._prev_x = None
+        nan = np.full((N_LANDMARKS, 3), np.nan)
+        return FrameResult(nan, nan.copy(), {k: float("nan") for k in ANGLE_NAMES},
+                           self.estimator.ratios.copy(), False)
+
+    def _ensure_camera(self, n: np.ndarray, w: np.ndarray) -> Camera:
+        if self.camera is None:
+            aspect = estimate_aspect_ratio(n[None], w[None])
+            width = 1000
+            self.camera = Camera.from_fov(width, max(1, int(round(width / aspect))))
+        return self.camera
+
+    def _choose_labels(self, n: np.ndarray, w: np.ndarray, v: np.ndarray, cam: Camera) -> tuple[bool, bool]:
+        """Pick the left/right labelling of the raw input that agrees best with the previous solution."""
+        prev = self._prev_x.reshape(N_JOINTS, 3)
+        pred_2d = cam.project(prev)
+        prev_dirs = limb_vectors(points_from_joints(prev))
+        prev_dirs /= np.linalg.norm(prev_dirs, axis=1, keepdims=True)
+        size = np.linalg.norm(pred_2d.max(0) - pred_2d.min(0)) + 1e-9
+        scores = np.empty(4)
+        for i, (up, lo) in enumerate(_SWAP_OPTIONS):
+            nn = swap_labels(n, up, lo)[JOINTS]
+            ww = swap_labels(w, up, lo)[JOINTS]
+            vv = swap_labels(v, up, lo, axis=-1)[JOINTS]
+            d2 = np.sum(vv * np.sum((nn - pred_2d) ** 2, axis=1)) / (np.sum(vv) + 1e-9) / size**2
+            k = limb_vectors(points_from_joints(ww))
+            k /= np.linalg.norm(k, axis=1, keepdims=True) + 1e-12
+            dw = np.mean(1.0 - np.sum(k * prev_dirs, axis=1))
+            scores[i] = d2 + 0.1 * dw
+        best = int(np.argmin(scores))
+        if best != 0 and scores[best] < self.config.swap_margin * scores[0]:
+            return _SWAP_OPTIONS[best]
+        return (False, False)
+
+    def _initial_guess(self, rays: np.ndarray, world_joints: np.ndarray) -> np.ndarray:
+        """World joints placed on the hip mid-point's line of sight at the depth that best fits their 2D extent."""
+        focal = rays[:, :2] / rays[:, 2:3]
+        hip_f = 0.5 * (focal[_L_HIP] + focal[_R_HIP])
+        offs = world_joints - 0.5 * (world_joints[_L_HIP] + world_joints[_R_HIP])
+        dp = focal - hip_f
+        rhs = offs[:, :2] - focal * offs[:, 2:3]
+        denom = np.sum(dp * dp)
+        depth = np.sum(dp * rhs) / denom if denom > 1e-12 else 3.0
+        depth = float(np.clip(depth, 0.3, 50.0)) if np.isfinite(depth) else 3.0
+        hip = np.array([hip_f[0] * depth, hip_f[1] * depth, depth])
+        return (hip + offs).reshape(-1)
+
+    def _step(self, n_raw: np.ndarray, w_raw: np.ndarray, v: np.ndarray) -> FrameResult:
+        cfg = self.config
+        cam = self._ensure_camera(n_raw, w_raw)
+        swapped = (False, False)
+        if cfg.swap_check and self._prev_x is not None:
+            swapped = self._choose_labels(n_raw, w_raw, v, cam)
+            if swapped != (False, False):
+                n_raw = swap_labels(n_raw, *swapped)
+                w_raw = swap_labels(w_raw, *swapped)
+                v = swap_labels(v, *swapped, axis=-1)
+
+        filtered = self._filter.step(np.concatenate([n_raw.reshape(-1), w_raw.reshape(-1)]))
+        n_f = filtered[: N_LANDMARKS * 2].reshape(N_LANDMARKS, 2)
+        w_f = filtered[N_LANDMARKS * 2:].reshape(N_LANDMARKS, 3)
+        wj = w_f[JOINTS]
+        vj = v[JOINTS]
+        rays = cam.rays(n_f[JOINTS])
+
+        # arm elevations from the world landmarks → torso factors u(β)
+        def elevation(sh: int, el: int, hip: int) -> float:
+            a, b = wj[el] - wj[sh], wj[hip] - wj[sh]
+            return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
+
+        factors = torso_factors(elevation(_L_SH, _L_EL, _L_HIP), elevation(_R_SH, _R_EL, _R_HIP))
+
+        # Kalman update of the bone ratios
+        depth = self._prev_x.reshape(N_JOINTS, 3)[:, 2] if self._prev_x is not None else np.ones(N_JOINTS)
+        focal = rays[:, :2] / rays[:, 2:3]
+        est = self.estimator
+        est.update(measure_ratios(focal, depth, wj, vj, factors, est.ratios, cfg))
+        gains = est.consistency_gains()
+        ratios = est.ratios
+
+        # scale gauge target
+        s_world = float(fixed_bone_sum(w_f))
+        self._world_sum += s_world
+        self._world_n += 1
+        s_world_mean = self._world_sum / self._world_n
+        s_target = FIXED_SUM_PER_HEIGHT * self.height_m if self.height_m else s_world_mean
+
+        # the frame problem
+        rho = np.minimum(1.0, (vj / cfg.visibility_floor) ** 2) if cfg.visibility_floor > 0 else np.ones(N_JOINTS)
+        rho_pts = np.concatenate([rho, [min(rho[0], rho[1]), min(rho[6], rho[7])]])
+        wpts = points_from_joints(wj)
+        kw = limb_vectors(wpts)
+        kw_u = kw / np.linalg.norm(kw, axis=1, keepdims=True)
+        limb_w = np.minimum(rho_pts[LIMB_A], rho_pts[LIMB_B])
+        weights = self._weights_base.copy()
+        weights[8] = s_target
+        problem = FrameProblem(
+            rays=np.ascontiguousarray(rays),
+            sight_a=cfg.lambda3 * visibility_weight(vj, cfg.lambda4),
+            sight_rho=rho,
+            world_dirs=np.ascontiguousarray(kw_u),
+            limb_w=limb_w,
+            world_angles=np.ascontiguousarray(pairwise_angles(kw)),
+            bone_target=np.ascontiguousarray(ratios[FIXED_BONE_TYPE_INDEX]),
+            bone_gain=np.ascontiguousarray(gains[FIXED_BONE_TYPE_INDEX]),
+            torso_target=ratios[_TORSO_STATE] * factors,
+            torso_gain=np.ascontiguousarray(gains[_TORSO_STATE]),
+            weights=weights,
+        )
+        x0 = self._prev_x if self._prev_x is not None else self._initial_guess(rays, wj)
+        if self.solver == "lbfgs":
+            sol = solve(x0, problem, cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
+        else:
+            sol = solve_scipy(x0, problem, True, cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
+        joints = sol.x.reshape(N_JOINTS, 3)
+        joints = joints * (s_target / float(fixed_bone_sum_joints(joints)))
+        self._prev_x = joints.reshape(-1).copy()
+
+        # all 33 landmarks: joints + carried landmarks
+        pts = points_from_joints(joints)
+        cam_frame = np.empty((N_LANDMARKS, 3))
+        cam_frame[JOINTS] = joints
+        carry_scale = s_target / s_world_mean
+        cam_frame[CARRIED] = pts[CARRIED_PARENTS] + carry_scale * (w_f[CARRIED] - wpts[CARRIED_PARENTS])
+        world_out = cam_frame - pts[-1]
+        ang = body_angles(world_out)
+        return FrameResult(
+            world_out, cam_frame, {k: float(a) for k, a in ang.items()}, ratios.copy(), True, swapped,
+            sol.cost, sol.iterations,
+        )
+
+
+def fixed_bone_sum_joints(joints: np.ndarray) -> float:
+    """Summed fixed bone length of ``(12, 3)`` joints (solver order)."""
+    full = np.zeros((N_LANDMARKS, 3))
+    full[JOINTS] = joints
+    return float(fixed_bone_sum(full))
+
+
+def refine_sequence(
+    normalized: np.ndarray,
+    world: np.ndarray,
+    visibility: np.ndarray,
+    fps: float,
+    camera: Camera | None = None,
+    bone_ratios: BoneRatioState | dict | None = None,
+    height_m: float | None = None,
+    config: RefinementConfig = DEFAULT_CONFIG,
+    solver: str = "lbfgs",
+) -> RefinementResult:
+    """Refine a recording of BlazePose landmarks (one person).
+
+    Args:
+        normalized: ``(T, 33, 2|3)`` normalized landmarks (image fractions; BlazePose's z is ignored).
+        world: ``(T, 33, 3)`` world landmarks (metres, hip-centred, x right, y down, z away from the camera).
+        visibility: ``(T, 33)`` visibility in [0, 1].
+        fps: frame rate (frames/s); must exceed twice the filter cutoff (20 frames/s by default).
+        camera: intrinsics; None estimates the aspect ratio from the landmarks and assumes the default field of
+            view (:data:`physiopose.camera.DEFAULT_LONG_SIDE_FOV_DEG`).
+        bone_ratios: a person's stored ratios to start from (``result.bone_ratios`` of an earlier video).
+        height_m: the person's height for metric output; None keeps BlazePose's metric scale.
+
+    Rows of NaN (all normalized and world values of a frame) mean "no person": they come out as NaN rows and the
+    stream restarts after them.
+
+    Returns:
+        :class:`RefinementResult`.
+    """
+    normalized = np.asarray(normalized, dtype=float)
+    world = np.asarray(world, dtype=float)
+    visibility = np.asarray(visibility, dtype=float)
+    if visibility.ndim != 2:
+        raise ValueError(f"visibility must have shape (T, 33), got {visibility.shape}")
+    detected = _check_frame_arrays(normalized, world, visibility, "")
+    if not detected.any():
+        raise ValueError("no frame has a person (every frame is NaN): nothing to refine")
+    if camera is None:
+        aspect = estimate_aspect_ratio(normalized[detected], world[detected])
+        camera = Camera.from_fov(1000, max(1, int(round(1000 / aspect))))
+    refiner = Refiner(camera, fps, bone_ratios, height_m, config, solver)
+    t_total = visibility.shape[0]
+    out_world = np.full((t_total, N_LANDMARKS, 3), np.nan)
+    out_cam = np.full((t_total, N_LANDMARKS, 3), np.nan)
+    history = np.empty((t_total, len(BONE_TYPES)))
+    swapped = np.zeros((t_total, 2), dtype=bool)
+    cost = np.full(t_total, np.nan)
+    iterations = np.zeros(t_total, dtype=np.int64)
+    n2 = normalized[..., :2]
+    for t in range(t_total):
+        if detected[t]:
+            fr = refiner._step(n2[t], world[t], visibility[t])
+            out_world[t] = fr.world
+            out_cam[t] = fr.camera_frame
+            swapped[t] = fr.swapped
+            cost[t] = fr.cost
+            iterations[t] = fr.iterations
+            history[t] = fr.bone_ratios
+        else:
+            history[t] = refiner._missing().bone_ratios
+    return RefinementResult(
+        world=out_world,
+        camera_frame=out_cam,
+        angles=body_angles(out_world),
+        bone_ratios=refiner.bone_ratios,
+        ratio_history=history,
+        detected=detected,
+        swapped=swapped,
+        cost=cost,
+        iterations=iterations,
+        fps=float(fps),
+        camera=camera,
+        config=config,
+    )

@@ -1,0 +1,157 @@
+"""Per-frame minimisation of the cost (paper, "Optimization"): L-BFGS, warm-started from the previous frame.
+
+Two solvers minimise the same :func:`physiopose.cost.cost_grad`:
+
+* :func:`solve` (default): limited-memory BFGS compiled with numba, the whole iteration loop included — the
+  two-loop recursion of Nocedal & Wright (Numerical Optimization, Alg. 7.4) with memory ``m``, initial Hessian
+  scaling ``γ = sᵀy / yᵀy``, and a backtracking Armijo line search (c1 = 1e-4) with quadratic interpolation;
+  pairs with insufficient curvature (``sᵀy ≤ 1e-10‖s‖‖y‖``) are skipped. It stops like SciPy's L-BFGS-B:
+  ``max|∇J| ≤ gtol`` or a relative decrease ``(J_k − J_{k+1}) / max(|J_k|, |J_{k+1}|, 1) ≤ ftol``. The problem
+  needs no bounds (the line-of-sight term keeps joints in front of the camera), so this is L-BFGS-B with no
+  active bounds. Compiling the loop removes SciPy's per-iteration Python overhead (≈ 50 µs per iteration
+  and ≈ 150 µs per call on this machine, measured by ``benchmarks/bench_refine.py``), which alone would cap
+  the refinement below 1000 frames/s.
+* :func:`solve_scipy`: :func:`scipy.optimize.minimize` with ``method="L-BFGS-B"``, either with the analytic
+  gradient or with SciPy's finite differences on :func:`physiopose.cost.cost_reference` (the benchmark's
+  reference and the tests' check that both reach the same cost).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.optimize import minimize
+
+from physiopose.cost import FrameProblem, cost_grad, cost_reference
+
+
+@dataclass
+class SolveResult:
+    x: np.ndarray
+    cost: float
+    iterations: int
+    evaluations: int
+    status: int
+    """0: gradient below gtol; 1: relative decrease below ftol; 2: line search failed; 3: iteration limit."""
+
+
+@numba.njit(cache=True)
+def _lbfgs(x0, p, m, max_iter, gtol, ftol):
+    n = x0.shape[0]
+    x = x0.copy()
+    g = np.empty(n)
+    f = cost_grad(x, g, p)
+    nfev = 1
+    s_hist = np.zeros((m, n))
+    y_hist = np.zeros((m, n))
+    rho = np.zeros(m)
+    alpha = np.zeros(m)
+    head = 0
+    count = 0
+    gamma = 1.0
+    xn = np.empty(n)
+    gn = np.empty(n)
+    status = 3
+    it = 0
+    while it < max_iter:
+        gmax = 0.0
+        for i in range(n):
+            if abs(g[i]) > gmax:
+                gmax = abs(g[i])
+        if gmax <= gtol:
+            status = 0
+            break
+        # two-loop recursion: d = -H g
+        q = g.copy()
+        for i in range(count):
+            idx = (head - 1 - i) % m
+            a = rho[idx] * np.dot(s_hist[idx], q)
+            alpha[i] = a
+            q -= a * y_hist[idx]
+        if count == 0:
+            gamma = 1.0 / max(1.0, np.sqrt(np.dot(g, g)))
+        q *= gamma
+        for i in range(count - 1, -1, -1):
+            idx = (head - 1 - i) % m
+            b = rho[idx] * np.dot(y_hist[idx], q)
+            q += (alpha[i] - b) * s_hist[idx]
+        d = -q
+        gd = np.dot(g, d)
+        if gd >= 0.0:  # not a descent direction: restart from steepest descent
+            count = 0
+            d = -g / max(1.0, np.sqrt(np.dot(g, g)))
+            gd = np.dot(g, d)
+        # backtracking Armijo line search with quadratic interpolation
+        t = 1.0
+        ok = False
+        fn = f
+        for _ in range(40):
+            for i in range(n):
+                xn[i] = x[i] + t * d[i]
+            fn = cost_grad(xn, gn, p)
+            nfev += 1
+            if np.isfinite(fn) and fn <= f + 1e-4 * t * gd:
+                ok = True
+                break
+            if np.isfinite(fn):
+                denom = 2.0 * (fn - f - gd * t)
+                t_new = -gd * t * t / denom if denom > 0 else 0.5 * t
+                t = min(max(t_new, 0.1 * t), 0.5 * t)
+            else:
+                t *= 0.1
+        it += 1
+        if not ok:
+            status = 2
+            break
+        sy = 0.0
+        ss = 0.0
+        yy = 0.0
+        for i in range(n):
+            si = xn[i] - x[i]
+            yi = gn[i] - g[i]
+            s_hist[head, i] = si
+            y_hist[head, i] = yi
+            sy += si * yi
+            ss += si * si
+            yy += yi * yi
+        if sy > 1e-10 * np.sqrt(ss * yy):
+            rho[head] = 1.0 / sy
+            gamma = sy / yy
+            head = (head + 1) % m
+            count = min(count + 1, m)
+        decrease = f - fn
+        scale = max(abs(f), abs(fn), 1.0)
+        x[:] = xn
+        g[:] = gn
+        f = fn
+        if decrease <= ftol * scale:
+            status = 1
+            break
+    return x, f, it, nfev, status
+
+
+def solve(x0: np.ndarray, problem: FrameProblem, history: int = 10, max_iterations: int = 200,
+          gtol: float = 1e-5, ftol: float = 2.220446049250313e-09) -> SolveResult:
+    """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS."""
+    x, f, it, nfev, status = _lbfgs(np.ascontiguousarray(x0, dtype=np.float64), problem, history,
+                                    max_iterations, gtol, ftol)
+    return SolveResult(x, float(f), int(it), int(nfev), int(status))
+
+
+def solve_scipy(x0: np.ndarray, problem: FrameProblem, analytic_gradient: bool = True, history: int = 10,
+                max_iterations: int = 200, gtol: float = 1e-5,
+                ftol: float = 2.220446049250313e-09) -> SolveResult:
+    """Minimise the frame cost with SciPy's L-BFGS-B (analytic gradient, or finite differences on the
+    plain-NumPy reference cost when ``analytic_gradient`` is False)."""
+    options = {"maxcor": history, "maxiter": max_iterations, "gtol": gtol, "ftol": ftol}
+    if analytic_gradient:
+        def fun(x):
+            g = np.empty_like(x)
+            f = cost_grad(x, g, problem)
+            return f, g
+        r = minimize(fun, x0, jac=True, method="L-BFGS-B", options=options)
+    else:
+        r = minimize(cost_reference, x0, args=(problem,), jac=None, method="L-BFGS-B", options=options)
+    return SolveResult(r.x, float(r.fun), int(r.nit), int(r.nfev), 0 if r.success else 2)
