@@ -1,4 +1,4 @@
-"""Reading and writing physiopose's files: landmark tables, MediaPipe JSON dumps, OpenSim TRC/MOT, intrinsics, bone ratios.
+"""Reading and writing physiopose's files: landmarks, MediaPipe JSON, OpenSim TRC/MOT, intrinsics, bone ratios.
 
 Every format is documented in ``docs/FILES.md``. In short:
 
@@ -90,11 +90,11 @@ def _require_file(path: PathLike, what: str) -> Path:
 
 
 def _num(value: float) -> str:
-    """Shortest text that reads back as exactly ``value``; ``NaN`` for NaN."""
+    """Shortest text that reads back as exactly ``value``; ``NaN`` for NaN; ``-0.0`` printed as ``0.0``."""
     v = float(value)
     if math.isnan(v):
         return "NaN"
-    return repr(v)
+    return repr(v + 0.0)
 
 
 def _rate_text(rate: float) -> str:
@@ -366,7 +366,8 @@ def _validate_table(df: "pandas.DataFrame", where: str) -> None:
     if dup.any():
         r = key[dup].iloc[0]
         raise ValueError(
-            f"{where}: duplicated row for frame {int(r['frame'])}, landmark {int(r['landmark'])}, source {r['source']!r}"
+            f"{where}: duplicated row for frame {int(r['frame'])}, landmark {int(r['landmark'])}, "
+            f"source {r['source']!r}"
         )
     t = df["time_s"].astype(float)
     if not np.all(np.isfinite(t.to_numpy())):
@@ -560,7 +561,9 @@ def read_landmarks_table(path: PathLike) -> tuple["pandas.DataFrame", dict[str, 
             else:
                 fh.seek(0)
             try:
-                df = pd.read_csv(fh, keep_default_na=False, na_values=["", "NaN", "nan"], float_precision="round_trip")
+                df = pd.read_csv(
+                    fh, keep_default_na=False, na_values=["", "NaN", "nan"], float_precision="round_trip"
+                )
             except pd.errors.ParserError as exc:
                 raise ValueError(f"{p} is not a readable CSV landmark table: {exc}") from None
             except pd.errors.EmptyDataError:

@@ -1,0 +1,707 @@
+"""Tests for physiopose.io: landmark tables and JSON, OpenSim TRC/MOT, intrinsics and bone-ratio files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physiopose import io
+from physiopose.camera import Camera
+from physiopose.skeleton import LANDMARK_NAMES
+
+T = 5
+FPS = 30.0
+GAP = 2  # frame with no person
+
+
+# ------------------------------------------------------------------------------------------------ fixtures
+
+
+@pytest.fixture
+def time_s() -> np.ndarray:
+    return np.arange(T) / FPS
+
+
+@pytest.fixture
+def arrays(time_s: np.ndarray) -> dict[str, np.ndarray]:
+    """Landmarks for T frames with frame GAP empty (NaN rows), plus refined outputs."""
+    rng = np.random.default_rng(7)
+    normalized = rng.random((T, 33, 3))
+    world = rng.normal(scale=0.5, size=(T, 33, 3))
+    refined = world + 0.01
+    camera = world + np.array([0.0, 0.0, 3.0])
+    visibility = rng.random((T, 33))
+    for a in (normalized, world, refined, camera):
+        a[GAP] = np.nan
+    visibility[GAP] = np.nan
+    return {
+        "time_s": time_s,
+        "normalized": normalized,
+        "world": world,
+        "refined": refined,
+        "refined_camera": camera,
+        "visibility": visibility,
+    }
+
+
+@pytest.fixture
+def table(arrays: dict[str, np.ndarray]):
+    return io.landmarks_to_frame(
+        arrays["time_s"],
+        {"blazepose_normalized": arrays["normalized"], "blazepose_world": arrays["world"],
+         "refined": arrays["refined"]},
+        arrays["visibility"],
+    )
+
+
+@pytest.fixture
+def sequence(arrays: dict[str, np.ndarray]) -> io.LandmarkSequence:
+    return io.LandmarkSequence(
+        time_s=arrays["time_s"], normalized=arrays["normalized"], world=arrays["world"],
+        visibility=arrays["visibility"], fps=FPS, refined=arrays["refined"],
+        refined_camera=arrays["refined_camera"], width=1280, height=720,
+    )
+
+
+def _mp_landmarks(rng: np.random.Generator, presence: bool = False) -> list[dict[str, float]]:
+    out = []
+    for _ in range(33):
+        d = {"x": float(rng.random()), "y": float(rng.random()), "z": float(rng.random()),
+             "visibility": float(rng.random())}
+        if presence:
+            d["presence"] = 0.9
+        out.append(d)
+    return out
+
+
+@pytest.fixture
+def mediapipe_dump(tmp_path: Path) -> Path:
+    """A bare MediaPipe-style list: timestamp_ms, 'landmarks'/'world_landmarks', frame 1 without a person."""
+    rng = np.random.default_rng(3)
+    frames = [
+        {"timestamp_ms": 0, "landmarks": _mp_landmarks(rng, True), "world_landmarks": _mp_landmarks(rng)},
+        {"timestamp_ms": 40, "landmarks": [], "world_landmarks": []},
+        {"timestamp_ms": 80, "landmarks": _mp_landmarks(rng), "world_landmarks": _mp_landmarks(rng)},
+        {"timestamp_ms": 120},
+    ]
+    p = tmp_path / "dump.json"
+    p.write_text(json.dumps(frames))
+    return p
+
+
+def _write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# ------------------------------------------------------------------------------------------------ long tables
+
+
+def test_table_has_exact_columns(table) -> None:
+    assert list(table.columns) == ["frame", "time_s", "landmark", "name", "source", "x", "y", "z", "visibility"]
+
+
+def test_table_has_one_row_per_frame_landmark_source(table) -> None:
+    assert len(table) == T * 33 * 3
+
+
+def test_table_names_follow_mediapipe_indices(table) -> None:
+    rows = table[(table.frame == 0) & (table.source == "blazepose_world")]
+    assert list(rows.name) == list(LANDMARK_NAMES)
+    assert rows.set_index("landmark").loc[11, "name"] == "left_shoulder"
+
+
+def test_table_keeps_gap_rows_as_nan(table) -> None:
+    gap = table[table.frame == GAP]
+    assert len(gap) == 33 * 3
+    assert gap[["x", "y", "z"]].isna().all().all()
+
+
+def test_table_rejects_unknown_source(arrays) -> None:
+    with pytest.raises(ValueError, match="unknown landmark source 'openpose'"):
+        io.landmarks_to_frame(arrays["time_s"], {"openpose": arrays["world"]})
+
+
+def test_table_rejects_wrong_landmark_shape(arrays) -> None:
+    with pytest.raises(ValueError, match=r"'blazepose_world' must have shape \(5, 33, 3\)"):
+        io.landmarks_to_frame(arrays["time_s"], {"blazepose_world": arrays["world"][:, :17]})
+
+
+def test_table_rejects_non_increasing_time(arrays) -> None:
+    t = arrays["time_s"].copy()
+    t[3] = t[2]
+    with pytest.raises(ValueError, match="strictly increasing"):
+        io.landmarks_to_frame(t, {"blazepose_world": arrays["world"]})
+
+
+def test_table_visibility_per_source(arrays) -> None:
+    df = io.landmarks_to_frame(
+        arrays["time_s"], {"blazepose_world": arrays["world"], "refined": arrays["refined"]},
+        {"blazepose_world": arrays["visibility"]},
+    )
+    assert df[df.source == "refined"].visibility.isna().all()
+    assert df[(df.source == "blazepose_world") & (df.frame == 0)].visibility.tolist() == pytest.approx(
+        arrays["visibility"][0].tolist())
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv", ".json"])
+def test_round_trip_preserves_landmarks_and_gaps(tmp_path, table, arrays, suffix) -> None:
+    path = io.write_landmarks(tmp_path / f"lm{suffix}", table)
+    seq = io.read_landmarks(path)
+    np.testing.assert_array_equal(seq.time_s, arrays["time_s"])
+    np.testing.assert_array_equal(seq.normalized, arrays["normalized"])
+    np.testing.assert_array_equal(seq.world, arrays["world"])
+    np.testing.assert_array_equal(seq.refined, arrays["refined"])
+    np.testing.assert_array_equal(seq.visibility, arrays["visibility"])
+    assert np.isnan(seq.world[GAP]).all() and seq.n_frames == T
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv", ".json"])
+def test_round_trip_keeps_image_size(tmp_path, table, suffix) -> None:
+    seq = io.read_landmarks(io.write_landmarks(tmp_path / f"lm{suffix}", table, width=1920, height=1080))
+    assert (seq.width, seq.height) == (1920, 1080)
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv", ".json"])
+def test_round_trip_of_sequence_keeps_refined_camera(tmp_path, sequence, arrays, suffix) -> None:
+    seq = io.read_landmarks(io.write_landmarks(tmp_path / f"lm{suffix}", sequence))
+    np.testing.assert_array_equal(seq.refined_camera, arrays["refined_camera"])
+
+
+def test_write_from_arrays_mapping(tmp_path, arrays) -> None:
+    data = {"time_s": arrays["time_s"], "blazepose_normalized": arrays["normalized"],
+            "blazepose_world": arrays["world"], "visibility": arrays["visibility"]}
+    seq = io.read_landmarks(io.write_landmarks(tmp_path / "lm.parquet", data))
+    np.testing.assert_array_equal(seq.world, arrays["world"])
+
+
+def test_read_estimates_fps_from_time(tmp_path, table) -> None:
+    seq = io.read_landmarks(io.write_landmarks(tmp_path / "lm.csv", table))
+    assert seq.fps == pytest.approx(FPS)
+
+
+def test_read_without_refined_rows_gives_none(tmp_path, table) -> None:
+    df = table[table.source != "refined"]
+    seq = io.read_landmarks(io.write_landmarks(tmp_path / "lm.parquet", df))
+    assert seq.refined is None and seq.refined_camera is None
+
+
+def test_read_csv_without_metadata_line(tmp_path, table) -> None:
+    p = tmp_path / "plain.csv"
+    table.to_csv(p, index=False)
+    seq = io.read_landmarks(p)
+    assert seq.width is None and seq.n_frames == T
+
+
+def test_read_rejects_wrong_columns(tmp_path, table) -> None:
+    p = tmp_path / "bad.csv"
+    table.rename(columns={"visibility": "vis"}).to_csv(p, index=False)
+    with pytest.raises(ValueError, match=r"wrong columns \(missing \['visibility'\]; unexpected \['vis'\]\)"):
+        io.read_landmarks(p)
+
+
+def test_read_rejects_unknown_source(tmp_path, table) -> None:
+    df = table.copy()
+    df.loc[df.index[0], "source"] = "openpose"
+    p = tmp_path / "bad.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(ValueError, match="unknown source 'openpose'"):
+        io.read_landmarks(p)
+
+
+def test_read_rejects_landmark_index_out_of_range(tmp_path, table) -> None:
+    df = table.copy()
+    df.loc[df.index[0], "landmark"] = 33
+    p = tmp_path / "bad.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(ValueError, match="landmark index 33 out of range 0..32"):
+        io.read_landmarks(p)
+
+
+def test_read_rejects_duplicated_rows(tmp_path, table) -> None:
+    import pandas as pd
+
+    p = tmp_path / "bad.csv"
+    pd.concat([table, table.iloc[[5]]]).to_csv(p, index=False)
+    with pytest.raises(ValueError, match="duplicated row for frame 0, landmark 5, source 'blazepose_normalized'"):
+        io.read_landmarks(p)
+
+
+def test_read_rejects_name_not_matching_index(tmp_path, table) -> None:
+    df = table.copy()
+    df.loc[df.index[11], "name"] = "right_shoulder"
+    p = tmp_path / "bad.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(ValueError, match="landmark 11 is named 'right_shoulder', expected 'left_shoulder'"):
+        io.read_landmarks(p)
+
+
+def test_read_rejects_table_without_world_rows(tmp_path, table) -> None:
+    p = tmp_path / "bad.csv"
+    table[table.source != "blazepose_world"].to_csv(p, index=False)
+    with pytest.raises(ValueError, match="no rows with source 'blazepose_world'"):
+        io.read_landmarks(p)
+
+
+def test_error_messages_are_one_line(tmp_path, table) -> None:
+    p = tmp_path / "bad.csv"
+    table.drop(columns=["z"]).to_csv(p, index=False)
+    with pytest.raises(ValueError) as err:
+        io.read_landmarks(p)
+    assert "\n" not in str(err.value)
+
+
+def test_read_missing_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="landmark file not found"):
+        io.read_landmarks(tmp_path / "nope.parquet")
+
+
+def test_unsupported_suffix(tmp_path, table) -> None:
+    with pytest.raises(ValueError, match=r"unsupported landmark file suffix '\.xlsx'"):
+        io.write_landmarks(tmp_path / "lm.xlsx", table)
+
+
+def test_write_validates_table(tmp_path, table) -> None:
+    with pytest.raises(ValueError, match="wrong columns"):
+        io.write_landmarks(tmp_path / "lm.parquet", table.drop(columns=["name"]))
+
+
+# ------------------------------------------------------------------------------------------------ JSON
+
+
+def test_json_reads_mediapipe_list(mediapipe_dump) -> None:
+    seq = io.read_landmarks(mediapipe_dump)
+    raw = json.loads(mediapipe_dump.read_text())
+    assert seq.n_frames == 4
+    np.testing.assert_allclose(seq.time_s, [0.0, 0.04, 0.08, 0.12])
+    assert seq.normalized[2, 5, 1] == raw[2]["landmarks"][5]["y"]
+    assert seq.visibility[0, 7] == raw[0]["landmarks"][7]["visibility"]
+    assert seq.world[0, 3, 2] == raw[0]["world_landmarks"][3]["z"]
+
+
+def test_json_empty_or_missing_landmarks_are_nan_rows(mediapipe_dump) -> None:
+    seq = io.read_landmarks(mediapipe_dump)
+    assert np.isnan(seq.normalized[[1, 3]]).all() and np.isnan(seq.world[[1, 3]]).all()
+    assert np.isnan(seq.visibility[[1, 3]]).all()
+
+
+def test_json_estimates_fps(mediapipe_dump) -> None:
+    assert io.read_landmarks(mediapipe_dump).fps == pytest.approx(25.0)
+
+
+def test_json_wrapper_with_fps_and_no_times(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    frames = [{"pose_landmarks": _mp_landmarks(rng), "pose_world_landmarks": _mp_landmarks(rng)} for _ in range(3)]
+    p = _write(tmp_path, "w.json", json.dumps({"fps": 50, "width": 640, "height": 480, "frames": frames}))
+    seq = io.read_landmarks_json(p)
+    np.testing.assert_allclose(seq.time_s, [0.0, 0.02, 0.04])
+    assert (seq.width, seq.height, seq.fps) == (640, 480, pytest.approx(50.0))
+
+
+def test_json_takes_first_pose_of_multi_pose_lists(tmp_path) -> None:
+    rng = np.random.default_rng(1)
+    first, second = _mp_landmarks(rng), _mp_landmarks(rng)
+    frame = {"time_s": 0.0, "pose_landmarks": [first, second], "pose_world_landmarks": [first, second]}
+    seq = io.read_landmarks_json(_write(tmp_path, "m.json", json.dumps([frame])))
+    assert seq.normalized[0, 0, 0] == first[0]["x"]
+
+
+def test_json_missing_visibility_reads_as_one(tmp_path) -> None:
+    lms = [{"x": 0.1, "y": 0.2, "z": 0.3} for _ in range(33)]
+    seq = io.read_landmarks_json(_write(tmp_path, "v.json", json.dumps([{"time_s": 0, "landmarks": lms}])))
+    assert np.all(seq.visibility[0] == 1.0)
+
+
+def test_json_written_is_strict_json(tmp_path, sequence) -> None:
+    p = io.write_landmarks_json(tmp_path / "out.json", sequence)
+
+    def reject(token: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {token}")
+
+    doc = json.loads(p.read_text(), parse_constant=reject)
+    assert doc["frames"][GAP]["pose_landmarks"] == []
+    assert set(doc["frames"][0]) == {"frame", "time_s", "pose_landmarks", "pose_world_landmarks",
+                                     "refined_world_landmarks", "refined_camera_landmarks"}
+    assert (doc["width"], doc["height"], doc["fps"]) == (1280, 720, FPS)
+
+
+def test_json_isolated_nan_written_as_null(tmp_path, sequence) -> None:
+    sequence.world[0, 4] = np.nan
+    p = io.write_landmarks_json(tmp_path / "out.json", sequence)
+    lm = json.loads(p.read_text())["frames"][0]["pose_world_landmarks"][4]
+    assert (lm["x"], lm["y"], lm["z"]) == (None, None, None)
+    assert np.isnan(io.read_landmarks_json(p).world[0, 4]).all()
+
+
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        ({"fps": 30}, "must have a 'frames' list"),
+        ("hello", "'frames' must be a list"),
+        ([], "no frames"),
+        ([3], "frame 0 must be an object"),
+        ([{"landmarks": []}], "frame 0 has neither 'time_s' nor 'timestamp_ms'"),
+        ([{"time_s": 0, "landmarks": [{"x": 0, "y": 0, "z": 0}] * 17}], "has 17 landmarks, expected 33"),
+        ([{"time_s": 0, "landmarks": [{"x": 0, "y": 0}] * 33}], r"landmarks\[0\] has no 'z'"),
+        ([{"time_s": 0, "landmarks": [{"x": "a", "y": 0, "z": 0}] * 33}], "must be a number or null"),
+        ([{"time_s": 0, "landmarks": {"x": 0}}], "must be a list of 33 landmarks"),
+        ([{"time_s": 0}], "no frame has 'pose_landmarks'"),
+        ([{"time_s": 1, "landmarks": []}, {"time_s": 0.5, "landmarks": []}], "strictly increasing"),
+    ],
+)
+def test_json_rejects_bad_structure(tmp_path, doc, message) -> None:
+    p = _write(tmp_path, "bad.json", json.dumps(doc))
+    with pytest.raises(ValueError, match=message):
+        io.read_landmarks_json(p)
+
+
+def test_json_rejects_invalid_json(tmp_path) -> None:
+    with pytest.raises(ValueError, match="is not valid JSON"):
+        io.read_landmarks(_write(tmp_path, "bad.json", "[{"))
+
+
+# ------------------------------------------------------------------------------------------------ TRC
+
+
+@pytest.fixture
+def trc_markers() -> np.ndarray:
+    """(3 frames, 2 markers, 3) in BlazePose axes; frame 1 has no person; marker 1 is missing in frame 2."""
+    m = np.array(
+        [
+            [[0.1, 0.2, 0.3], [1.0, -0.5, 2.0]],
+            [[np.nan] * 3, [np.nan] * 3],
+            [[0.25, 0.5, -0.75], [np.nan] * 3],
+        ]
+    )
+    return m
+
+
+@pytest.fixture
+def trc_time() -> np.ndarray:
+    return np.array([0.0, 0.04, 0.08])
+
+
+def test_trc_header_lines_exact(tmp_path, trc_time, trc_markers) -> None:
+    p = io.write_trc(tmp_path / "walk.trc", trc_time, trc_markers, ["LHip", "RHip"])
+    lines = p.read_text().split("\n")
+    expected = [
+        "PathFileType\t4\t(X/Y/Z)\twalk.trc",
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
+        "25\t25\t3\t2\tm\t25\t1\t3",
+        "Frame#\tTime\tLHip\t\t\tRHip\t\t\t",
+        "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\t",
+        "",
+    ]
+    assert lines[:6] == expected
+
+
+def test_trc_data_lines_exact(tmp_path, trc_time, trc_markers) -> None:
+    p = io.write_trc(tmp_path / "walk.trc", trc_time, trc_markers, ["LHip", "RHip"])
+    lines = p.read_text().split("\n")
+    assert lines[6:] == [
+        "1\t0.0\t0.1\t-0.2\t-0.3\t1.0\t0.5\t-2.0\t",
+        "2\t0.04\t\t\t\t\t\t\t",
+        "3\t0.08\t0.25\t-0.5\t0.75\t\t\t\t",
+        "",
+    ]
+
+
+def test_trc_rows_have_full_field_count_for_opensim_tokenizer(tmp_path, trc_time, trc_markers) -> None:
+    """OpenSim splits rows on tabs, keeping empty fields but dropping what follows the last tab."""
+    p = io.write_trc(tmp_path / "walk.trc", trc_time, trc_markers, ["LHip", "RHip"])
+    for line in p.read_text().split("\n")[6:-1]:
+        fields = line.split("\t")
+        if fields[-1] == "":
+            fields = fields[:-1]
+        assert len(fields) == 2 + 3 * 2
+
+
+def test_trc_axis_conversion_on_known_point() -> None:
+    np.testing.assert_array_equal(io.BLAZEPOSE_TO_OPENSIM @ np.array([1.0, 2.0, 3.0]), [1.0, -2.0, -3.0])
+    assert np.linalg.det(io.BLAZEPOSE_TO_OPENSIM) == pytest.approx(1.0)  # a rotation: stays right-handed
+
+
+def test_trc_point_below_hips_has_negative_opensim_y(tmp_path) -> None:
+    """An ankle 0.9 m below the hips (BlazePose y down = +0.9) is at Y = -0.9 in OpenSim's Y-up frame."""
+    p = io.write_trc(tmp_path / "a.trc", np.array([0.0]), np.array([[[0.1, 0.9, 0.2]]]), ["ankle"], data_rate=30)
+    assert p.read_text().split("\n")[6] == "1\t0.0\t0.1\t-0.9\t-0.2\t"
+
+
+def test_trc_without_axis_conversion(tmp_path) -> None:
+    p = io.write_trc(tmp_path / "a.trc", np.array([0.0]), np.array([[[0.1, 0.9, 0.2]]]), ["m"],
+                     data_rate=30, convert_axes=False)
+    assert p.read_text().split("\n")[6] == "1\t0.0\t0.1\t0.9\t0.2\t"
+
+
+def test_trc_millimetres(tmp_path) -> None:
+    p = io.write_trc(tmp_path / "a.trc", np.array([0.0, 0.01]), np.array([[[0.5, 0.0, 0.0]], [[0.25, 0.0, 0.0]]]),
+                     ["m"], units="mm")
+    lines = p.read_text().split("\n")
+    assert lines[2] == "100\t100\t2\t1\tmm\t100\t1\t2"
+    assert lines[6] == "1\t0.0\t500.0\t0.0\t0.0\t"
+
+
+def test_trc_round_trip(tmp_path, trc_time, trc_markers) -> None:
+    data = io.read_trc(io.write_trc(tmp_path / "w.trc", trc_time, trc_markers, ["LHip", "RHip"], units="mm"))
+    np.testing.assert_allclose(data.markers, trc_markers, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(data.time_s, trc_time)
+    assert data.marker_names == ["LHip", "RHip"] and data.units == "mm" and data.data_rate == 25.0
+    np.testing.assert_array_equal(data.frame_numbers, [1, 2, 3])
+
+
+def test_read_trc_pose2sim_style_file(tmp_path) -> None:
+    """Hand-written in the layout Pose2Sim/OpenSim produce: no trailing tabs, no blank line, NaN literal."""
+    text = (
+        "PathFileType\t4\t(X/Y/Z)\tdemo.trc\n"
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n"
+        "60\t60\t2\t2\tm\t60\t0\t2\n"
+        "Frame#\tTime\tHip\t\t\tRKnee\n"
+        "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
+        "0\t0.0\t0.01\t0.95\t0.02\t0.05\t0.5\t0.1\n"
+        "1\t0.016667\tnan\tnan\tnan\t0.06\t0.51\t0.11\n"
+    )
+    data = io.read_trc(_write(tmp_path, "demo.trc", text), convert_axes=False)
+    assert data.marker_names == ["Hip", "RKnee"] and data.markers.shape == (2, 2, 3)
+    assert np.isnan(data.markers[1, 0]).all()
+    np.testing.assert_array_equal(data.markers[1, 1], [0.06, 0.51, 0.11])
+
+
+def test_trc_rejects_marker_name_with_space(tmp_path, trc_time, trc_markers) -> None:
+    with pytest.raises(ValueError, match="marker name 'left hip' contains whitespace"):
+        io.write_trc(tmp_path / "w.trc", trc_time, trc_markers, ["left hip", "RHip"])
+
+
+def test_trc_rejects_name_count_mismatch(tmp_path, trc_time, trc_markers) -> None:
+    with pytest.raises(ValueError, match="got 1 marker names for 2 markers"):
+        io.write_trc(tmp_path / "w.trc", trc_time, trc_markers, ["LHip"])
+
+
+def test_trc_rejects_bad_units(tmp_path, trc_time, trc_markers) -> None:
+    with pytest.raises(ValueError, match="units must be one of m, mm, cm"):
+        io.write_trc(tmp_path / "w.trc", trc_time, trc_markers, ["a", "b"], units="in")
+
+
+def test_read_trc_rejects_non_trc(tmp_path) -> None:
+    with pytest.raises(ValueError, match="not a TRC file"):
+        io.read_trc(_write(tmp_path, "x.trc", "hello\n"))
+
+
+def test_read_trc_missing_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="TRC file not found"):
+        io.read_trc(tmp_path / "none.trc")
+
+
+# ------------------------------------------------------------------------------------------------ MOT
+
+
+@pytest.fixture
+def angles() -> dict[str, np.ndarray]:
+    return {"left_knee_flexion": np.array([10.0, 12.5, np.nan]), "right_knee_flexion": np.array([0.0, 1.0, 2.0])}
+
+
+def test_mot_exact_text(tmp_path, angles) -> None:
+    p = io.write_mot(tmp_path / "angles.mot", np.array([0.0, 0.5, 1.0]), angles, name="Coordinates")
+    assert p.read_text() == (
+        "Coordinates\n"
+        "version=1\n"
+        "nRows=3\n"
+        "nColumns=3\n"
+        "inDegrees=yes\n"
+        "endheader\n"
+        "time\tleft_knee_flexion\tright_knee_flexion\n"
+        "0.0\t10.0\t0.0\n"
+        "0.5\t12.5\t1.0\n"
+        "1.0\tNaN\t2.0\n"
+    )
+
+
+def test_mot_default_name_is_file_stem(tmp_path, angles) -> None:
+    p = io.write_mot(tmp_path / "trial_01.mot", np.array([0.0, 0.5, 1.0]), angles)
+    assert p.read_text().split("\n")[0] == "trial_01"
+
+
+def test_mot_in_radians_header(tmp_path, angles) -> None:
+    p = io.write_mot(tmp_path / "a.mot", np.array([0.0, 0.5, 1.0]), angles, in_degrees=False)
+    assert "inDegrees=no" in p.read_text().split("\n")
+
+
+def test_mot_round_trip(tmp_path, angles) -> None:
+    t = np.array([0.0, 1 / 3, 2 / 3])
+    data = io.read_mot(io.write_mot(tmp_path / "a.mot", t, angles))
+    np.testing.assert_array_equal(data.time_s, t)
+    assert list(data.columns) == list(angles)
+    np.testing.assert_array_equal(data.columns["left_knee_flexion"], angles["left_knee_flexion"])
+    assert data.in_degrees is True and data.header["nColumns"] == "3"
+
+
+def test_read_mot_opensim_ik_style_header(tmp_path) -> None:
+    text = (
+        "Coordinates\n"
+        "version=1\n"
+        "nRows=2\n"
+        "nColumns=3\n"
+        "inDegrees=yes\n"
+        "\n"
+        "Units are S.I. units (second, meters, Newtons, ...)\n"
+        "If the header above contains a line with 'inDegrees', this indicates whether rotational values are in "
+        "degrees (yes) or radians (no).\n"
+        "\n"
+        "endheader\n"
+        "time\tpelvis_tilt\tknee_angle_r\n"
+        "      0.00000000\t     -3.5\t     10.25\n"
+        "      0.01000000\t     -3.6\t     11.00\n"
+    )
+    data = io.read_mot(_write(tmp_path, "ik.mot", text))
+    assert data.name == "Coordinates"
+    np.testing.assert_array_equal(data.columns["knee_angle_r"], [10.25, 11.0])
+
+
+def test_mot_rejects_time_label(tmp_path) -> None:
+    with pytest.raises(ValueError, match="'time' is reserved"):
+        io.write_mot(tmp_path / "a.mot", np.array([0.0]), {"time": np.array([0.0])})
+
+
+def test_mot_rejects_column_length_mismatch(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"MOT column 'a' must have shape \(2,\)"):
+        io.write_mot(tmp_path / "a.mot", np.array([0.0, 1.0]), {"a": np.array([0.0])})
+
+
+def test_read_mot_without_endheader(tmp_path) -> None:
+    with pytest.raises(ValueError, match="no 'endheader' line"):
+        io.read_mot(_write(tmp_path, "x.mot", "time\ta\n0\t1\n"))
+
+
+# ------------------------------------------------------------------------------------------------ intrinsics
+
+POSE2SIM_TOML = """\
+[cam_01]
+name = "cam_01"
+size = [ 1088.0, 1920.0]
+matrix = [ [ 1680.0, 0.0, 544.0], [ 0.0, 1681.0, 960.0], [ 0.0, 0.0, 1.0]]
+distortions = [ -0.05, 0.1, 0.0, 0.0]
+rotation = [ 1.6, -0.4, 0.37]
+translation = [ -1.7, 0.7, 1.6]
+fisheye = false
+
+[cam_02]
+name = "side"
+size = [ 1920.0, 1080.0]
+matrix = [ [ 1000.0, 0.0, 960.0], [ 0.0, 1000.0, 540.0], [ 0.0, 0.0, 1.0]]
+distortions = [ 0.0, 0.0, 0.0, 0.0]
+rotation = [ 0.0, 0.0, 0.0]
+translation = [ 0.0, 0.0, 0.0]
+fisheye = false
+
+[metadata]
+adjusted = false
+error = 0.0
+"""
+
+
+@pytest.fixture
+def calib_toml(tmp_path) -> Path:
+    return _write(tmp_path, "Calib.toml", POSE2SIM_TOML)
+
+
+def test_intrinsics_json_matrix(tmp_path) -> None:
+    p = _write(tmp_path, "k.json", json.dumps({"K": [[800, 0, 320], [0, 810, 240], [0, 0, 1]],
+                                               "width": 640, "height": 480}))
+    assert io.read_intrinsics(p) == Camera(800.0, 810.0, 320.0, 240.0, 640, 480)
+
+
+def test_intrinsics_json_focal_and_centre(tmp_path) -> None:
+    p = _write(tmp_path, "k.json", json.dumps({"fx": 800, "fy": 800, "cx": 320, "cy": 240,
+                                               "width": 640, "height": 480}))
+    assert io.read_intrinsics(p) == Camera(800.0, 800.0, 320.0, 240.0, 640, 480)
+
+
+def test_intrinsics_toml_takes_first_camera(calib_toml) -> None:
+    assert io.read_intrinsics(calib_toml) == Camera(1680.0, 1681.0, 544.0, 960.0, 1088, 1920)
+
+
+def test_intrinsics_toml_size_is_width_then_height(calib_toml) -> None:
+    cam = io.read_intrinsics(calib_toml, name="cam_02")
+    assert (cam.width, cam.height) == (1920, 1080)
+
+
+def test_intrinsics_toml_selects_by_name_field(calib_toml) -> None:
+    assert io.read_intrinsics(calib_toml, name="side").fx == 1000.0
+
+
+def test_intrinsics_toml_unknown_name_lists_cameras(calib_toml) -> None:
+    with pytest.raises(ValueError, match=r"no camera named 'front'; cameras: cam_01, cam_02 \(name='side'\)"):
+        io.read_intrinsics(calib_toml, name="front")
+
+
+def test_list_cameras_skips_metadata(calib_toml) -> None:
+    assert io.list_cameras(calib_toml) == ["cam_01", "cam_02"]
+
+
+def test_intrinsics_toml_without_camera(tmp_path) -> None:
+    with pytest.raises(ValueError, match="no camera table"):
+        io.read_intrinsics(_write(tmp_path, "c.toml", "[metadata]\nadjusted = false\n"))
+
+
+def test_intrinsics_missing_size(tmp_path) -> None:
+    p = _write(tmp_path, "k.json", json.dumps({"K": [[800, 0, 320], [0, 800, 240], [0, 0, 1]]}))
+    with pytest.raises(ValueError, match="image size missing"):
+        io.read_intrinsics(p)
+
+
+def test_intrinsics_bad_matrix_shape(tmp_path) -> None:
+    p = _write(tmp_path, "k.json", json.dumps({"K": [[800, 0], [0, 800]], "width": 640, "height": 480}))
+    with pytest.raises(ValueError, match=r"intrinsic matrix must be 3x3, got shape \(2, 2\)"):
+        io.read_intrinsics(p)
+
+
+def test_intrinsics_invalid_toml(tmp_path) -> None:
+    with pytest.raises(ValueError, match="is not valid TOML"):
+        io.read_intrinsics(_write(tmp_path, "c.toml", "[cam\nsize = 3"))
+
+
+def test_intrinsics_missing_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="intrinsics file not found"):
+        io.read_intrinsics(tmp_path / "none.toml")
+
+
+# ------------------------------------------------------------------------------------------------ bone ratios
+
+
+@pytest.fixture
+def state() -> dict:
+    return {"version": 1, "mean": [0.0862, 0.1015, 0.1462, 0.1297, 0.0728, 0.126, 0.1859, 0.1878],
+            "covariance": [[1e-4] * 8] * 8, "n_updates": 42}
+
+
+def test_bone_ratios_round_trip(tmp_path, state) -> None:
+    p = io.write_bone_ratios(tmp_path / "ratios.json", state)
+    assert io.read_bone_ratios(p) == state
+
+
+def test_bone_ratios_file_holds_many_participants(tmp_path, state) -> None:
+    p = tmp_path / "ratios.json"
+    io.write_bone_ratios(p, state, participant="p01")
+    other = {**state, "n_updates": 7}
+    io.write_bone_ratios(p, other, participant="p02")
+    assert io.read_bone_ratios(p, "p01") == state and io.read_bone_ratios(p, "p02") == other
+    assert io.list_participants(p) == ["p01", "p02"]
+
+
+def test_bone_ratios_unknown_participant_lists_known(tmp_path, state) -> None:
+    p = io.write_bone_ratios(tmp_path / "ratios.json", state, participant="p01")
+    with pytest.raises(ValueError, match=r"no bone-ratio state for participant 'p09'; participants: \['p01'\]"):
+        io.read_bone_ratios(p, "p09")
+
+
+def test_bone_ratios_rejects_foreign_json(tmp_path) -> None:
+    with pytest.raises(ValueError, match="not a bone-ratio file"):
+        io.read_bone_ratios(_write(tmp_path, "x.json", json.dumps({"mean": [1]})))
+
+
+def test_bone_ratios_rejects_nan(tmp_path, state) -> None:
+    with pytest.raises(ValueError, match="not JSON-serialisable with finite numbers"):
+        io.write_bone_ratios(tmp_path / "r.json", {**state, "n_updates": float("nan")})
