@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from physiopose import io
+from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera
 from physiopose.skeleton import LANDMARK_NAMES
 
@@ -673,8 +674,16 @@ def test_intrinsics_missing_file(tmp_path) -> None:
 
 @pytest.fixture
 def state() -> dict:
-    return {"version": 1, "mean": [0.0862, 0.1015, 0.1462, 0.1297, 0.0728, 0.126, 0.1859, 0.1878],
-            "covariance": [[1e-4] * 8] * 8, "n_updates": 42}
+    return BoneRatioState().to_dict()
+
+
+def test_bone_ratios_round_trip_into_engine_state(tmp_path) -> None:
+    original = BoneRatioState()
+    original.ratios[2] = 0.15
+    p = io.write_bone_ratios(tmp_path / "ratios.json", original.to_dict(), participant="p01")
+    restored = BoneRatioState.from_dict(io.read_bone_ratios(p, "p01"))
+    np.testing.assert_allclose(restored.ratios, original.ratios)
+    np.testing.assert_allclose(restored.variances, original.variances)
 
 
 def test_bone_ratios_round_trip(tmp_path, state) -> None:
@@ -685,7 +694,7 @@ def test_bone_ratios_round_trip(tmp_path, state) -> None:
 def test_bone_ratios_file_holds_many_participants(tmp_path, state) -> None:
     p = tmp_path / "ratios.json"
     io.write_bone_ratios(p, state, participant="p01")
-    other = {**state, "n_updates": 7}
+    other = {**state, "n_updates": {**state["n_updates"], "femur": 7}}
     io.write_bone_ratios(p, other, participant="p02")
     assert io.read_bone_ratios(p, "p01") == state and io.read_bone_ratios(p, "p02") == other
     assert io.list_participants(p) == ["p01", "p02"]
