@@ -432,6 +432,12 @@ def test_trc_point_below_hips_has_negative_opensim_y(tmp_path) -> None:
     assert p.read_text().split("\n")[6] == "1\t0.0\t0.1\t-0.9\t-0.2\t"
 
 
+def test_trc_rate_from_jittery_times_is_rounded(tmp_path) -> None:
+    t = np.array([0.0, 1 / 30, 2 / 30 + 1e-15])
+    p = io.write_trc(tmp_path / "a.trc", t, np.zeros((3, 1, 3)), ["m"])
+    assert p.read_text().split("\n")[2] == "30\t30\t3\t1\tm\t30\t1\t3"
+
+
 def test_trc_without_axis_conversion(tmp_path) -> None:
     p = io.write_trc(tmp_path / "a.trc", np.array([0.0]), np.array([[[0.1, 0.9, 0.2]]]), ["m"],
                      data_rate=30, convert_axes=False)

@@ -98,9 +98,9 @@ def _num(value: float) -> str:
 
 
 def _rate_text(rate: float) -> str:
-    """A rate in Hz for a header: integers without a trailing ``.0`` noise, others with full precision."""
-    r = float(rate)
-    return str(int(r)) if r.is_integer() else repr(r)
+    """A rate in Hz for a header, to 10 significant digits (``30``, ``29.97002997``): time-stamp jitter in an
+    estimated rate (``30.000000000000007``) does not reach the file."""
+    return format(float(rate), ".10g")
 
 
 def _check_time(time_s: np.ndarray, what: str = "time_s") -> np.ndarray:
