@@ -11,8 +11,8 @@ Qualisys ``.qca.txt`` files (as shipped with Pose2Sim) store, per camera, the fo
 1/64 pixel (the principal point also relative to the ``fov_video`` origin), the camera centre in millimetres
 and a rotation matrix ``M`` whose rows are read in file order (r11 r12 r13 / r21 … / r31 …). Checked on
 Pose2Sim's demo calibration: ``R_world→camera = diag(1, −1, −1) @ M`` and ``t = −R @ C`` with ``C = (x, y, z)/1000``
-give 2D BlazePose landmarks that triangulate consistently across the four views (median reprojection
-≈ 11–17 px), with ``det R = +1``.
+give 2D BlazePose landmarks that triangulate consistently across the four views (median joint reprojection
+≈ 9–18 px per view), with ``det R = +1``.
 
 Pose2Sim's own converter (``calib_qca_to_toml.py``) divides the translation by 1000 twice; we do not.
 """
@@ -20,7 +20,6 @@ Pose2Sim's own converter (``calib_qca_to_toml.py``) divides the translation by 1
 from __future__ import annotations
 
 import itertools
-import math
 import tomllib
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
