@@ -3,7 +3,7 @@
 Model (all lengths as fractions of the summed fixed bone length S, see physiopose.skeleton.INITIAL_RATIOS):
 * The glenohumeral centre (BlazePose's shoulder landmark) moves with the distal clavicle, which rotates about the
   sternoclavicular joint. Clavicle length 0.048·S (= 0.085·stature, Winter 2009, with S = 1.775·stature).
-* At rest (arms hanging, humerothoracic elevation beta = 10°) the clavicle is elevated 5° and retracted 20°.
+* At rest (arms hanging, humerothoracic elevation beta = 5°) the clavicle is elevated 5° and retracted 20°.
 * With arm elevation the clavicle elevates by 0.10° and retracts by 0.16° per degree of humerothoracic
   elevation above 20° (clavicle elevation ≈ +10° and retraction ≈ +16° between 20° and 120° of elevation in
   Ludewig et al. 2009, J Bone Joint Surg Am 91:378-389, scapular-plane elevation).
@@ -15,7 +15,7 @@ import numpy as np
 
 LC = 0.048
 EPS0, RHO0 = np.radians(5.0), np.radians(20.0)
-BETA_REST = np.radians(10.0)
+BETA_REST = np.radians(5.0)
 HALF_SW, HALF_PELVIS, SPINE = 0.1260 / 2, 0.0728 / 2, 0.1859
 
 

@@ -6,10 +6,15 @@ between two vectors:
 
 * **elbow flexion** = 180° − ∠(shoulder − elbow, wrist − elbow): 0° with the arm straight.
 * **knee flexion** = 180° − ∠(hip − knee, ankle − knee): 0° with the leg straight.
-* **shoulder elevation** (humerothoracic elevation) = ∠(elbow − shoulder, hip − shoulder), same side: 0° with the
-  arm hanging along the trunk, 90° horizontal, 180° overhead; plane of elevation ignored.
-* **hip flexion** = 180° − ∠(shoulder − hip, knee − hip), same side: 0° standing upright, 90° with the thigh
-  perpendicular to the trunk. Unsigned: hyper-extension also gives a positive angle.
+* **shoulder elevation** (humerothoracic elevation) = ∠(elbow − shoulder, hip mid-point − shoulder mid-point):
+  the upper arm against the trunk's long axis pointing down; 0° with the arm hanging parallel to the trunk, 90°
+  horizontal, 180° overhead; the plane of elevation is ignored.
+* **hip flexion** = ∠(knee − hip, hip mid-point − shoulder mid-point): the thigh against the trunk's long axis
+  pointing down; 0° standing upright, 90° with the thigh perpendicular to the trunk. Unsigned: hyper-extension
+  also gives a positive angle.
+
+The trunk axis is the spine (shoulder mid-point → hip mid-point), not the same side's shoulder → hip line, which
+leans inwards because the shoulders are wider than the hips.
 """
 
 from __future__ import annotations
@@ -32,17 +37,17 @@ ANGLE_NAMES: tuple[str, ...] = (
     "right_hip_flexion",
 )
 
-# name -> (a, vertex, b, flexion): angle at `vertex` between (a - vertex) and (b - vertex);
-# flexion angles are reported as 180° minus that angle.
-_DEFINITIONS: dict[str, tuple[int, int, int, bool]] = {
-    "left_elbow_flexion": (L_SHOULDER, L_ELBOW, L_WRIST, True),
-    "right_elbow_flexion": (R_SHOULDER, R_ELBOW, R_WRIST, True),
-    "left_shoulder_elevation": (L_ELBOW, L_SHOULDER, L_HIP, False),
-    "right_shoulder_elevation": (R_ELBOW, R_SHOULDER, R_HIP, False),
-    "left_knee_flexion": (L_HIP, L_KNEE, L_ANKLE, True),
-    "right_knee_flexion": (R_HIP, R_KNEE, R_ANKLE, True),
-    "left_hip_flexion": (L_SHOULDER, L_HIP, L_KNEE, True),
-    "right_hip_flexion": (R_SHOULDER, R_HIP, R_KNEE, True),
+# name -> (a, vertex, b, kind): for kind "joint" the angle at `vertex` between (a − vertex) and (b − vertex),
+# reported as 180° minus it (flexion); for kind "trunk" the angle between (a − vertex) and the trunk axis down.
+_DEFINITIONS: dict[str, tuple[int, int, int, str]] = {
+    "left_elbow_flexion": (L_SHOULDER, L_ELBOW, L_WRIST, "joint"),
+    "right_elbow_flexion": (R_SHOULDER, R_ELBOW, R_WRIST, "joint"),
+    "left_shoulder_elevation": (L_ELBOW, L_SHOULDER, -1, "trunk"),
+    "right_shoulder_elevation": (R_ELBOW, R_SHOULDER, -1, "trunk"),
+    "left_knee_flexion": (L_HIP, L_KNEE, L_ANKLE, "joint"),
+    "right_knee_flexion": (R_HIP, R_KNEE, R_ANKLE, "joint"),
+    "left_hip_flexion": (L_KNEE, L_HIP, -1, "trunk"),
+    "right_hip_flexion": (R_KNEE, R_HIP, -1, "trunk"),
 }
 
 
@@ -56,12 +61,19 @@ def vector_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def body_angle(landmarks: np.ndarray, name: str) -> np.ndarray:
     """One body angle (see the module docstring), ``(..., 33, 3)`` → ``(...)`` degrees."""
     try:
-        a, v, b, flexion = _DEFINITIONS[name]
+        a, v, b, kind = _DEFINITIONS[name]
     except KeyError:
         raise ValueError(f"unknown body angle {name!r}; known: {', '.join(ANGLE_NAMES)}") from None
     p = np.asarray(landmarks, dtype=float)
-    ang = vector_angle(p[..., a, :] - p[..., v, :], p[..., b, :] - p[..., v, :])
-    return 180.0 - ang if flexion else ang
+    if kind == "joint":
+        return 180.0 - vector_angle(p[..., a, :] - p[..., v, :], p[..., b, :] - p[..., v, :])
+    return vector_angle(p[..., a, :] - p[..., v, :], trunk_axis_down(p))
+
+
+def trunk_axis_down(landmarks: np.ndarray) -> np.ndarray:
+    """Trunk long axis pointing down: hip mid-point − shoulder mid-point, ``(..., 33, 3)`` → ``(..., 3)``."""
+    p = landmarks
+    return 0.5 * (p[..., L_HIP, :] + p[..., R_HIP, :]) - 0.5 * (p[..., L_SHOULDER, :] + p[..., R_SHOULDER, :])
 
 
 def body_angles(landmarks: np.ndarray) -> dict[str, np.ndarray]:

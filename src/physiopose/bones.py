@@ -18,7 +18,8 @@ Measurement of one bone in one frame (from the filtered BlazePose input):
 * the two sides of a symmetric bone are fused: ``z = Σ c_s z_s / Σ c_s`` with confidence ``Σ c_s² / Σ c_s``.
 
 Each ratio is then a scalar Kalman filter with a random-walk model: ``P ← P + Q``; ``K = P / (P + σ²)``;
-``b ← b + K (z − b)``; ``P ← (1 − K) P``.
+``b ← b + K (z − b)``; ``P ← (1 − K) P``. The state is then renormalised so that the fixed ratios sum to 1 (the
+leave-one-type-out scale alone would leave a common factor of all ratios unobservable).
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.skeleton import (
     BONE_TYPES,
     FIXED_BONES,
-    FIXED_TYPES,
     INITIAL_RATIOS,
     LIMB_PAIRS,
     TORSO_LIMB,
@@ -50,7 +50,8 @@ SEGMENT_TYPE = np.array([s[0] for s in _SEGMENTS])
 SEGMENT_A = np.array([s[1] for s in _SEGMENTS])
 SEGMENT_B = np.array([s[2] for s in _SEGMENTS])
 N_FIXED_SEGMENTS = len(FIXED_BONES)
-_FIXED_TYPE_IDX = np.array([BONE_TYPES.index(t) for t in FIXED_TYPES])
+_PELVIS = BONE_TYPES.index("pelvis")
+_LIMB_TYPES = np.array([BONE_TYPES.index(t) for t in ("ulna", "humerus", "femur", "tibia")])
 
 
 @dataclass
@@ -220,6 +221,10 @@ class BoneRatioEstimator:
             s.ratios[use] = s.ratios[use] + gain * (measurement.ratios[use] - s.ratios[use])
             s.variances[use] = (1.0 - gain) * s.variances[use]
             s.n_updates[use] += 1
+            # ratios are relative to S, so the fixed ratios must keep summing to 1 (pelvis + 2·limbs)
+            total = s.ratios[_PELVIS] + 2.0 * s.ratios[_LIMB_TYPES].sum()
+            s.ratios /= total
+            s.variances /= total * total
         return use
 
     def consistency_gains(self) -> np.ndarray:

@@ -17,7 +17,10 @@ With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖
 
 ``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
 ``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone
-ratios are consistent (:meth:`physiopose.bones.BoneRatioEstimator.consistency_gains`). The elevations ``β`` are taken
+ratios are consistent (:meth:`physiopose.bones.BoneRatioEstimator.consistency_gains`).
+The constants ``(1 − λ2)²`` and ``(1 − λ3·f(v_i))²`` (each term's value at a perfect fit, ξ = 1) are subtracted, so
+that ``J = 0`` for a perfect fit: this changes no minimiser but makes the solver's relative-decrease stopping test
+meaningful (with the constants, J ≈ 100 at the optimum and the test stopped centimetres early). The elevations ``β`` are taken
 from the world landmarks, so ``u_i`` is a constant of the frame. Every term but ``J_G`` is invariant to a scale
 about the camera centre; ``J_G`` fixes that gauge, and the solution is afterwards rescaled to exactly ``S = S_target``.
 
@@ -74,12 +77,21 @@ def limb_vectors(points: np.ndarray) -> np.ndarray:
     return points[..., LIMB_B, :] - points[..., LIMB_A, :]
 
 
+@numba.njit(cache=True)
 def pairwise_angles(dirs: np.ndarray) -> np.ndarray:
-    """``(..., N, 3)`` vectors → ``(..., N, N)`` angles ∠(k_i, k_j) in radians."""
-    u = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
-    c = np.einsum("...id,...jd->...ij", u, u)
-    s = np.linalg.norm(np.cross(u[..., :, None, :], u[..., None, :, :]), axis=-1)
-    return np.arctan2(s, c)
+    """``(N, 3)`` vectors → ``(N, N)`` angles ∠(k_i, k_j) = atan2(‖k_i × k_j‖, k_i · k_j) in radians."""
+    n = dirs.shape[0]
+    out = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = dirs[i], dirs[j]
+            cx = a[1] * b[2] - a[2] * b[1]
+            cy = a[2] * b[0] - a[0] * b[2]
+            cz = a[0] * b[1] - a[1] * b[0]
+            ang = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+            out[i, j] = ang
+            out[j, i] = ang
+    return out
 
 
 @numba.njit(cache=True)
@@ -104,7 +116,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
         xi = (p.rays[i, 0] * pts[i, 0] + p.rays[i, 1] * pts[i, 1] + p.rays[i, 2] * pts[i, 2]) / xn
         res = 1.0 - p.sight_a[i] * xi
         wt = w_s * p.sight_rho[i] / nj
-        f += wt * res * res
+        f += wt * (res * res - (1.0 - p.sight_a[i]) ** 2)
         c = wt * 2.0 * res * (-p.sight_a[i]) / xn
         for d in range(3):
             gp[i, d] += c * (p.rays[i, d] - xi * pts[i, d] / xn)
@@ -128,7 +140,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
         xi = p.world_dirs[l, 0] * ku[l, 0] + p.world_dirs[l, 1] * ku[l, 1] + p.world_dirs[l, 2] * ku[l, 2]
         res = 1.0 - lam2 * xi
         wt = w_w * p.limb_w[l]
-        f += wt * res * res
+        f += wt * (res * res - (1.0 - lam2) ** 2)
         c = wt * 2.0 * res * (-lam2) / kn[l]
         for d in range(3):
             gk[l, d] += c * (p.world_dirs[l, d] - xi * ku[l, d])
@@ -216,12 +228,12 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     pts = np.vstack([joints, sh, hip])
     # J_S
     xi_s = np.sum(pts[:N_JOINTS] * p.rays, axis=1) / np.linalg.norm(pts[:N_JOINTS], axis=1)
-    j_s = np.mean(p.sight_rho * (1.0 - p.sight_a * xi_s) ** 2)
+    j_s = np.mean(p.sight_rho * ((1.0 - p.sight_a * xi_s) ** 2 - (1.0 - p.sight_a) ** 2))
     # J_W
     k = limb_vectors(pts)
     kn = np.linalg.norm(k, axis=1)
     xi_w = np.sum(k * p.world_dirs, axis=1) / kn
-    j_abs = np.sum(p.limb_w * (1.0 - lam2 * xi_w) ** 2)
+    j_abs = np.sum(p.limb_w * ((1.0 - lam2 * xi_w) ** 2 - (1.0 - lam2) ** 2))
     alpha = pairwise_angles(k)
     off = ~np.eye(N_LIMBS, dtype=bool)
     ww = np.outer(p.limb_w, p.limb_w)

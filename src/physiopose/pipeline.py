@@ -53,8 +53,10 @@ FIXED_SUM_PER_HEIGHT = 1.775
 """Summed fixed bone length S per metre of stature (see step 6 of the module docstring)."""
 
 _SWAP_OPTIONS = ((False, False), (True, False), (False, True), (True, True))
+_SWAP_PERMS = np.stack([swap_labels(np.arange(N_LANDMARKS), up, lo, axis=-1)[JOINTS] for up, lo in _SWAP_OPTIONS])
+"""(4, 12): landmark index of each joint under the four labellings."""
 _TORSO_STATE = np.array([BONE_TYPES.index(t) for t in ("shoulder_width", "spine", "lateral_trunk", "lateral_trunk")])
-_L_SH, _R_SH, _L_EL, _R_EL, _L_HIP, _R_HIP = 0, 1, 2, 3, 6, 7  # joint indices
+_L_SH, _R_SH, _L_EL, _R_EL, _L_HIP, _R_HIP = 0, 1, 2, 3, 6, 7  # joint indices (solver order)
 
 
 @dataclass
@@ -203,7 +205,9 @@ class Refiner:
         detected = _check_frame_arrays(n, w, v, "")
         if not bool(detected):
             return self._missing()
-        return self._step(n[:, :2], w, v)
+        fr = self._step(n[:, :2], w, v)
+        fr.angles = {k: float(a) for k, a in body_angles(fr.world).items()}
+        return fr
 
     def _missing(self) -> FrameResult:
         self._filter.reset()
@@ -220,22 +224,25 @@ class Refiner:
         return self.camera
 
     def _choose_labels(self, n: np.ndarray, w: np.ndarray, v: np.ndarray, cam: Camera) -> tuple[bool, bool]:
-        """Pick the left/right labelling of the raw input that agrees best with the previous solution."""
+        """Pick the left/right labelling of the raw input that agrees best with the previous solution.
+
+        Disagreement of a labelling = visibility-weighted mean squared 2D distance between its joints and the
+        previous solution's projection (relative to the skeleton's image size), plus 0.1 × the mean
+        (1 − cos) between its world limb directions and the previous solution's.
+        """
         prev = self._prev_x.reshape(N_JOINTS, 3)
         pred_2d = cam.project(prev)
         prev_dirs = limb_vectors(points_from_joints(prev))
         prev_dirs /= np.linalg.norm(prev_dirs, axis=1, keepdims=True)
-        size = np.linalg.norm(pred_2d.max(0) - pred_2d.min(0)) + 1e-9
-        scores = np.empty(4)
-        for i, (up, lo) in enumerate(_SWAP_OPTIONS):
-            nn = swap_labels(n, up, lo)[JOINTS]
-            ww = swap_labels(w, up, lo)[JOINTS]
-            vv = swap_labels(v, up, lo, axis=-1)[JOINTS]
-            d2 = np.sum(vv * np.sum((nn - pred_2d) ** 2, axis=1)) / (np.sum(vv) + 1e-9) / size**2
-            k = limb_vectors(points_from_joints(ww))
-            k /= np.linalg.norm(k, axis=1, keepdims=True) + 1e-12
-            dw = np.mean(1.0 - np.sum(k * prev_dirs, axis=1))
-            scores[i] = d2 + 0.1 * dw
+        size2 = np.sum((pred_2d.max(0) - pred_2d.min(0)) ** 2) + 1e-12
+        nn = n[_SWAP_PERMS]  # (4, 12, 2)
+        ww = w[_SWAP_PERMS]
+        vv = v[_SWAP_PERMS]
+        d2 = np.sum(vv * np.sum((nn - pred_2d) ** 2, axis=2), axis=1) / (np.sum(vv, axis=1) + 1e-9) / size2
+        k = limb_vectors(points_from_joints(ww))
+        k /= np.linalg.norm(k, axis=2, keepdims=True) + 1e-12
+        dw = np.mean(1.0 - np.sum(k * prev_dirs, axis=2), axis=1)
+        scores = d2 + 0.1 * dw
         best = int(np.argmin(scores))
         if best != 0 and scores[best] < self.config.swap_margin * scores[0]:
             return _SWAP_OPTIONS[best]
@@ -272,12 +279,9 @@ class Refiner:
         vj = v[JOINTS]
         rays = cam.rays(n_f[JOINTS])
 
-        # arm elevations from the world landmarks → torso factors u(β)
-        def elevation(sh: int, el: int, hip: int) -> float:
-            a, b = wj[el] - wj[sh], wj[hip] - wj[sh]
-            return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
-
-        factors = torso_factors(elevation(_L_SH, _L_EL, _L_HIP), elevation(_R_SH, _R_EL, _R_HIP))
+        # arm elevations (humerothoracic, as physiopose.angles defines them) from the world landmarks → u(β)
+        down = 0.5 * (wj[_L_HIP] + wj[_R_HIP] - wj[_L_SH] - wj[_R_SH])
+        factors = torso_factors(_angle(wj[_L_EL] - wj[_L_SH], down), _angle(wj[_R_EL] - wj[_R_SH], down))
 
         # Kalman update of the bone ratios
         depth = self._prev_x.reshape(N_JOINTS, 3)[:, 2] if self._prev_x is not None else np.ones(N_JOINTS)
@@ -332,11 +336,14 @@ class Refiner:
         carry_scale = s_target / s_world_mean
         cam_frame[CARRIED] = pts[CARRIED_PARENTS] + carry_scale * (w_f[CARRIED] - wpts[CARRIED_PARENTS])
         world_out = cam_frame - pts[-1]
-        ang = body_angles(world_out)
-        return FrameResult(
-            world_out, cam_frame, {k: float(a) for k, a in ang.items()}, ratios.copy(), True, swapped,
-            sol.cost, sol.iterations,
-        )
+        # angles are filled in by step() (refine_sequence computes them for the whole recording at once)
+        return FrameResult(world_out, cam_frame, {}, ratios.copy(), True, swapped, sol.cost, sol.iterations)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two 3-vectors (radians), atan2(‖a × b‖, a · b)."""
+    c = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return float(np.arctan2(np.sqrt(c[0] ** 2 + c[1] ** 2 + c[2] ** 2), a @ b))
 
 
 def fixed_bone_sum_joints(joints: np.ndarray) -> float:

@@ -61,7 +61,7 @@ def synthetic_pose(t: np.ndarray, ratios: dict[str, float], height_m: float) -> 
         ``(T, 33, 3)`` metres.
     """
     s = 1.775 * height_m
-    L = {k: v * s for k, v in ratios.items()}
+    L = {k: v * s for k, v in ratios.items()}  # so the summed fixed bones are 1.775·height
     T = t.shape[0]
     phase = 2 * np.pi * t / 4.0  # a 4-second repetition
     squat = 0.5 * (1 - np.cos(phase))  # 0..1
@@ -122,16 +122,24 @@ def synthetic_recording(
     height_m: float = 1.75,
     distance_m: float = 3.5,
     ratio_deviation: float = 0.06,
-    world_length_jitter: float = 0.08,
-    world_depth_std: float = 0.06,
-    world_xy_std: float = 0.015,
-    image_std_px: float = 2.5,
+    world_length_jitter: float = 0.04,
+    world_depth_std: float = 0.08,
+    world_xy_std: float = 0.03,
+    image_std_px: float = 6.0,
 ) -> SyntheticRecording:
-    """A synthetic recording with ground truth (see the module docstring)."""
+    """A synthetic recording with ground truth (see the module docstring).
+
+    The default noise levels mimic what was measured on BlazePose against a multi-camera reference: world
+    landmarks ~3 cm off in the image plane and ~8 cm in depth, bone lengths jittering by ~4 %, and 2D
+    landmarks a few pixels (≈ 2–3 cm at 3.5 m) off.
+    """
     rng = np.random.default_rng(seed)
     ratios = {k: v * (1 + rng.uniform(-ratio_deviation, ratio_deviation)) for k, v in INITIAL_RATIOS.items()}
     # keep lateral trunk consistent with shoulder width, pelvis and spine (it is not independent)
     ratios["lateral_trunk"] = float(np.hypot(0.5 * (ratios["shoulder_width"] - ratios["pelvis"]), ratios["spine"]))
+    # ratios are relative to the summed fixed bones: renormalise so that they sum to 1 by definition
+    total = ratios["pelvis"] + 2 * (ratios["ulna"] + ratios["humerus"] + ratios["femur"] + ratios["tibia"])
+    ratios = {k: v / total for k, v in ratios.items()}
     t = np.arange(n_frames) / fps
     body = synthetic_pose(t, ratios, height_m)
     camera = Camera.from_fov(1280, 720, 60.0)
