@@ -21,32 +21,32 @@ class RefinementConfig:
     # --- cost weights (J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M, plus the scale gauge) -----------------------
     w_world: float = 1.0
     """w_W: world-likeness (relative inter-limb angles + absolute limb directions)."""
-    w_sight: float = 400.0
+    w_sight: float = 30000.0
     """w_S: line of sight."""
-    w_bone: float = 50.0
+    w_bone: float = 30.0
     """w_B: single-bone ratios (ulna, humerus, femur, tibia, pelvis)."""
-    w_multi: float = 50.0
+    w_multi: float = 1000.0
     """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
     w_gauge: float = 1.0
     """Weight of the scale gauge (Σ fixed bones / S_target − 1)²; the rest of the cost is scale invariant."""
-    lambda1: float = 0.05
+    lambda1: float = 0.0
     """λ1: relative orientation (inter-limb angle differences, radians²)."""
     lambda2: float = 0.5
     """λ2: absolute orientation, (1 − λ2·ξ)²."""
     lambda3: float = 0.5
     """λ3: line of sight, (1 − λ3·f(v)·ξ)²."""
-    lambda4: float = 3.0
+    lambda4: float = 6.0
     """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
     lambda5: float = 10.0
     """λ5: bone ratio, (λ5·(b − b*))²."""
-    consistency_gain: float = 2.0
+    consistency_gain: float = 1.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""
 
     # --- bone-ratio Kalman filter ----------------------------------------------------------------------------
     ratio_prior_std: float = 0.06
     """Prior std of each ratio, relative to its initial value (anthropometric spread)."""
-    ratio_measurement_std: float = 0.10
+    ratio_measurement_std: float = 0.30
     """Std of a single full-confidence ratio measurement, relative to the initial value."""
     ratio_process_std: float = 0.0005
     """Per-frame random-walk std (relative): keeps the filter able to adapt slowly."""
@@ -62,7 +62,7 @@ class RefinementConfig:
     """Test the left/right relabellings of upper and lower body against the previous solution."""
     swap_margin: float = 0.5
     """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
-    visibility_floor: float = 0.3
+    visibility_floor: float = 0.0
     """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
     and follow the bone model and the previous frame."""
 

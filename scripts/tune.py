@@ -1,0 +1,153 @@
+"""Reproducible tuning of the cost weights and λ parameters (physiopose.config) on development data only.
+
+Tuning set:   pose2sim-single cam01 and cam03 (against the leave-one-out multi-view reference of each view,
+              data/reference/pose2sim-single/reference.npz) and synthetic recordings with seeds 0 and 1.
+Held-out set: pose2sim-single cam02 and cam04, synthetic seeds 10 and 11 — never looked at while tuning;
+              ``--report`` prints them for the chosen configuration.
+
+Objective (lower is better), averaged over the tuning recordings, relative to BlazePose's world landmarks:
+    MPJPE_3D(refined) / MPJPE_3D(BlazePose) + angle_error(refined) / angle_error(BlazePose)
+    + 0.05 · log10(bone_variance(refined) / bone_variance(BlazePose))
+Search: coordinate descent over log-spaced grids, two sweeps, starting from the current defaults; w_W is fixed
+at 1 (only weight ratios matter) and λ2 = λ3 = 0.5 (see physiopose.config).
+
+Usage:
+    python scripts/tune.py            # search, print the best configuration
+    python scripts/tune.py --report   # evaluate the current defaults on tuning and held-out recordings
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import physiopose as pp
+from physiopose import metrics
+from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.synthetic import synthetic_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNING_VIEWS = ("cam01", "cam03")
+HELD_OUT_VIEWS = ("cam02", "cam04")
+TUNING_SEEDS = (0, 1)
+HELD_OUT_SEEDS = (10, 11)
+
+GRID: dict[str, list[float]] = {
+    "w_sight": [1000, 3000, 10000, 30000, 100000, 300000, 1000000],
+    "lambda1": [0.0, 0.001, 0.003, 0.01, 0.03],
+    "w_bone": [3, 10, 30, 100, 300, 1000, 3000],
+    "w_multi": [30, 100, 300, 1000, 3000, 10000, 30000],
+    "lambda4": [0.5, 1.5, 3.0, 6.0],
+    "visibility_floor": [0.0, 0.3, 0.5, 0.7],
+    "consistency_gain": [0.0, 1.0, 3.0],
+    "ratio_measurement_std": [0.03, 0.1, 0.3],
+}
+
+
+def load_view(view: str) -> dict:
+    lm = np.load(ROOT / "data/landmarks/pose2sim-single" / f"{view}.npz")
+    ref = np.load(ROOT / "data/reference/pose2sim-single/reference.npz")
+    camera = pp.Camera.from_matrix(ref[f"K_{view}"], int(lm["width"]), int(lm["height"]))
+    return {
+        "name": f"pose2sim-single/{view}",
+        "normalized": lm["normalized"], "world": lm["world"], "visibility": lm["visibility"],
+        "fps": float(lm["fps"]), "camera": camera, "reference": ref[f"loo_{view}"].astype(float),
+    }
+
+
+def load_synthetic(seed: int) -> dict:
+    rec = synthetic_recording(n_frames=240, seed=seed)
+    return {
+        "name": f"synthetic/seed{seed}",
+        "normalized": rec.normalized, "world": rec.world, "visibility": rec.visibility,
+        "fps": rec.fps, "camera": rec.camera, "reference": rec.true_world,
+    }
+
+
+def evaluate(rec: dict, config: RefinementConfig) -> dict:
+    res = pp.refine_sequence(rec["normalized"], rec["world"], rec["visibility"], rec["fps"], rec["camera"],
+                             config=config)
+    ref = rec["reference"]
+    out = {}
+    for method, x in (("blazepose", rec["world"]), ("refined", res.world)):
+        out[method] = {
+            "mpjpe_mm": 1000 * metrics.mpjpe(x, ref),
+            "mpjpe_xy_mm": 1000 * metrics.mpjpe(x, ref, plane="xy"),
+            "angle_deg": metrics.mean_angle_error(x, ref),
+            "bone_var_mm2": metrics.bone_length_variance(x, ref)["mean"],
+        }
+    out["iterations"] = float(np.mean(res.iterations[res.detected]))
+    return out
+
+
+def objective(results: list[dict]) -> float:
+    terms = []
+    for r in results:
+        b, o = r["blazepose"], r["refined"]
+        terms.append(o["mpjpe_mm"] / b["mpjpe_mm"] + o["angle_deg"] / b["angle_deg"]
+                     + 0.05 * math.log10(o["bone_var_mm2"] / b["bone_var_mm2"]))
+    return float(np.mean(terms))
+
+
+def run(recs: list[dict], config: RefinementConfig) -> tuple[float, list[dict]]:
+    results = [evaluate(r, config) for r in recs]
+    return objective(results), results
+
+
+def search(recs: list[dict], start: RefinementConfig, sweeps: int = 2) -> RefinementConfig:
+    best_cfg = start
+    best, _ = run(recs, best_cfg)
+    print(f"start objective {best:.4f}", flush=True)
+    for sweep in range(sweeps):
+        for name, values in GRID.items():
+            for v in values:
+                if getattr(best_cfg, name) == v:
+                    continue
+                cfg = best_cfg.with_(**{name: v})
+                obj, _ = run(recs, cfg)
+                if obj < best - 1e-4:
+                    best, best_cfg = obj, cfg
+                    print(f"  sweep {sweep}: {name} = {v:g} -> {obj:.4f}", flush=True)
+        print(f"after sweep {sweep}: {best:.4f}", flush=True)
+    return best_cfg
+
+
+def print_table(title: str, recs: list[dict], results: list[dict]) -> None:
+    print(f"\n{title}")
+    print(f"{'recording':28s} {'MPJPE3D bp→ref mm':>20s} {'MPJPExy bp→ref mm':>20s} {'angle bp→ref °':>17s} "
+          f"{'bone var bp→ref mm²':>22s} {'iters':>6s}")
+    for rec, r in zip(recs, results):
+        b, o = r["blazepose"], r["refined"]
+        print(f"{rec['name']:28s} {b['mpjpe_mm']:9.1f} → {o['mpjpe_mm']:7.1f} {b['mpjpe_xy_mm']:9.1f} → "
+              f"{o['mpjpe_xy_mm']:7.1f} {b['angle_deg']:7.2f} → {o['angle_deg']:6.2f} {b['bone_var_mm2']:10.0f} → "
+              f"{o['bone_var_mm2']:8.1f} {r['iterations']:6.1f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--report", action="store_true", help="evaluate the defaults on tuning and held-out data")
+    ap.add_argument("--sweeps", type=int, default=2)
+    args = ap.parse_args(argv)
+    tuning = [load_view(v) for v in TUNING_VIEWS] + [load_synthetic(s) for s in TUNING_SEEDS]
+    if args.report:
+        held = [load_view(v) for v in HELD_OUT_VIEWS] + [load_synthetic(s) for s in HELD_OUT_SEEDS]
+        for title, recs in (("TUNING recordings", tuning), ("HELD-OUT recordings", held)):
+            obj, results = run(recs, DEFAULT_CONFIG)
+            print_table(f"{title} (objective {obj:.4f})", recs, results)
+        return 0
+    t0 = time.perf_counter()
+    cfg = search(tuning, DEFAULT_CONFIG, args.sweeps)
+    changed = {k: v for k, v in cfg.to_dict().items() if v != DEFAULT_CONFIG.to_dict()[k]}
+    print(f"\nsearch took {time.perf_counter() - t0:.0f} s; changes to the defaults:")
+    print(json.dumps(changed, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
