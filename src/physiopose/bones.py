@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
@@ -35,7 +36,6 @@ from physiopose.skeleton import (
     INITIAL_RATIOS,
     LIMB_PAIRS,
     TORSO_LIMB,
-    points_from_joints,
 )
 
 INITIAL: np.ndarray = np.array([INITIAL_RATIOS[t] for t in BONE_TYPES])
@@ -146,46 +146,78 @@ def measure_ratios(
     Returns:
         The fused per-type measurements.
     """
-    metric = np.empty((12, 3))
-    metric[:, :2] = focal_xy * depth[:, None]
-    metric[:, 2] = 0.0
-    pts = points_from_joints(metric)[:, :2]
-    wpts = points_from_joints(world)
-    vis = np.concatenate([visibility, [visibility[0:2].min(), visibility[6:8].min()]])
+    ratios, confidence = _measure_ratios(
+        np.ascontiguousarray(focal_xy, dtype=np.float64), np.ascontiguousarray(depth, dtype=np.float64),
+        np.ascontiguousarray(world, dtype=np.float64), np.ascontiguousarray(visibility, dtype=np.float64),
+        np.ascontiguousarray(torso_factors, dtype=np.float64), np.ascontiguousarray(current, dtype=np.float64),
+        np.radians(config.max_inclination_deg), config.min_confidence, config.max_ratio_deviation,
+    )
+    return RatioMeasurement(ratios, confidence)
 
-    l_xy = np.linalg.norm(pts[SEGMENT_B] - pts[SEGMENT_A], axis=1)
-    dw = wpts[SEGMENT_B] - wpts[SEGMENT_A]
-    incl = np.arctan2(np.abs(dw[:, 2]), np.linalg.norm(dw[:, :2], axis=1))
-    cos_i = np.cos(incl)
-    length = l_xy / cos_i
-    conf = np.minimum(vis[SEGMENT_A], vis[SEGMENT_B]) * cos_i
-    ok = (incl <= np.radians(config.max_inclination_deg)) & (conf >= config.min_confidence) & (l_xy > 0)
 
-    ratios = np.full(N_TYPES, np.nan)
-    confidence = np.zeros(N_TYPES)
-    fixed_ok = ok[:N_FIXED_SEGMENTS]
-    fixed_len = np.where(fixed_ok, length[:N_FIXED_SEGMENTS], 0.0)
-    fixed_b = np.where(fixed_ok, current[SEGMENT_TYPE[:N_FIXED_SEGMENTS]], 0.0)
-    fixed_type = SEGMENT_TYPE[:N_FIXED_SEGMENTS]
-    for k in range(N_TYPES):
-        other = fixed_type != k
-        b_sum = fixed_b[other].sum()
+@numba.njit(cache=True)
+def _measure_ratios(focal_xy, depth, world, visibility, torso_factors, current, max_incl, min_conf, max_dev):
+    n_seg = SEGMENT_A.shape[0]
+    # points: 12 joints, shoulder mid-point (12), hip mid-point (13)
+    img = np.empty((14, 2))
+    wpt = np.empty((14, 3))
+    vis = np.empty(14)
+    for j in range(12):
+        img[j, 0] = focal_xy[j, 0] * depth[j]
+        img[j, 1] = focal_xy[j, 1] * depth[j]
+        wpt[j] = world[j]
+        vis[j] = visibility[j]
+    img[12] = 0.5 * (img[0] + img[1])
+    img[13] = 0.5 * (img[6] + img[7])
+    wpt[12] = 0.5 * (wpt[0] + wpt[1])
+    wpt[13] = 0.5 * (wpt[6] + wpt[7])
+    vis[12] = min(vis[0], vis[1])
+    vis[13] = min(vis[6], vis[7])
+
+    length = np.zeros(n_seg)
+    conf = np.zeros(n_seg)
+    ok = np.zeros(n_seg, dtype=np.bool_)
+    for q in range(n_seg):
+        a, b = SEGMENT_A[q], SEGMENT_B[q]
+        l_xy = np.hypot(img[b, 0] - img[a, 0], img[b, 1] - img[a, 1])
+        dwx, dwy, dwz = wpt[b, 0] - wpt[a, 0], wpt[b, 1] - wpt[a, 1], wpt[b, 2] - wpt[a, 2]
+        incl = np.arctan2(abs(dwz), np.hypot(dwx, dwy))
+        cos_i = np.cos(incl)
+        length[q] = l_xy / cos_i
+        conf[q] = min(vis[a], vis[b]) * cos_i
+        ok[q] = incl <= max_incl and conf[q] >= min_conf and l_xy > 0.0
+
+    n_types = current.shape[0]
+    ratios = np.full(n_types, np.nan)
+    confidence = np.zeros(n_types)
+    for k in range(n_types):
+        len_sum = 0.0
+        b_sum = 0.0
+        for q in range(N_FIXED_SEGMENTS):
+            if ok[q] and SEGMENT_TYPE[q] != k:
+                len_sum += length[q]
+                b_sum += current[SEGMENT_TYPE[q]]
         if b_sum < 0.3:  # the other measured fixed bones must cover at least 30 % of S to give a scale
             continue
-        scale = fixed_len[other].sum() / b_sum
-        seg = np.nonzero((SEGMENT_TYPE == k) & ok)[0]
-        if seg.size == 0:
-            continue
-        z = length[seg] / scale
-        torso = seg >= N_FIXED_SEGMENTS
-        z[torso] /= torso_factors[seg[torso] - N_FIXED_SEGMENTS]
-        good = np.abs(z / INITIAL[k] - 1.0) <= config.max_ratio_deviation
-        if not good.any():
-            continue
-        c = conf[seg][good]
-        ratios[k] = np.sum(c * z[good]) / c.sum()
-        confidence[k] = np.sum(c * c) / c.sum()
-    return RatioMeasurement(ratios, confidence)
+        scale = len_sum / b_sum
+        cz = 0.0
+        cc = 0.0
+        c_sum = 0.0
+        for q in range(n_seg):
+            if SEGMENT_TYPE[q] != k or not ok[q]:
+                continue
+            z = length[q] / scale
+            if q >= N_FIXED_SEGMENTS:
+                z /= torso_factors[q - N_FIXED_SEGMENTS]
+            if abs(z / INITIAL[k] - 1.0) > max_dev:
+                continue
+            cz += conf[q] * z
+            cc += conf[q] * conf[q]
+            c_sum += conf[q]
+        if c_sum > 0.0:
+            ratios[k] = cz / c_sum
+            confidence[k] = cc / c_sum
+    return ratios, confidence
 
 
 class BoneRatioEstimator:

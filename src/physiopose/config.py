@@ -67,6 +67,9 @@ class RefinementConfig:
     and follow the bone model and the previous frame."""
 
     # --- solver ---------------------------------------------------------------------------------------------
+    precondition_depth: float = 30.0
+    """Assumed curvature of the cost along the lines of sight (for the solver's preconditioning only; it changes
+    iterations, not the solution)."""
     max_iterations: int = 200
     history: int = 10
     gtol: float = 1e-5

@@ -47,7 +47,7 @@ from physiopose.skeleton import (
     points_from_joints,
     swap_labels,
 )
-from physiopose.solver import solve, solve_scipy
+from physiopose.solver import ray_basis, solve, solve_scipy
 
 FIXED_SUM_PER_HEIGHT = 1.775
 """Summed fixed bone length S per metre of stature (see step 6 of the module docstring)."""
@@ -149,7 +149,8 @@ class Refiner:
         bone_ratios: a person's stored ratios (:class:`BoneRatioState` or its dict) to start from, or None.
         height_m: the person's height for metric output; None uses the world landmarks' scale.
         config: refinement parameters.
-        solver: ``"lbfgs"`` (compiled, default) or ``"scipy"`` (SciPy's L-BFGS-B on the same cost).
+        solver: ``"lbfgs"`` (compiled, default), ``"scipy"`` (SciPy's L-BFGS-B on the same cost and gradient) or
+            ``"scipy-fd"`` (SciPy's L-BFGS-B with finite differences on the plain NumPy cost: the reference).
     """
 
     def __init__(
@@ -165,8 +166,8 @@ class Refiner:
             raise TypeError(f"camera must be a physiopose.Camera or None, not {type(camera).__name__}")
         if height_m is not None and not (np.isfinite(height_m) and 0.5 <= height_m <= 2.8):
             raise ValueError(f"height_m must be a person's height in metres (0.5–2.8), got {height_m!r}")
-        if solver not in ("lbfgs", "scipy"):
-            raise ValueError(f"solver must be 'lbfgs' or 'scipy', got {solver!r}")
+        if solver not in ("lbfgs", "scipy", "scipy-fd"):
+            raise ValueError(f"solver must be 'lbfgs', 'scipy' or 'scipy-fd', got {solver!r}")
         self.config = config
         self.fps = float(fps)
         self.camera = camera
@@ -322,9 +323,13 @@ class Refiner:
         )
         x0 = self._prev_x if self._prev_x is not None else self._initial_guess(rays, wj)
         if self.solver == "lbfgs":
-            sol = solve(x0, problem, cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
+            depth = np.linalg.norm(x0.reshape(N_JOINTS, 3), axis=1)
+            a = problem.sight_a
+            h_lat = 2 * cfg.w_sight * rho * np.maximum(a * (1 - a), 0.05) / (N_JOINTS * depth**2)
+            basis = ray_basis(rays, h_lat + cfg.precondition_depth, cfg.precondition_depth)
+            sol = solve(x0, problem, cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol, basis)
         else:
-            sol = solve_scipy(x0, problem, True, cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
+            sol = solve_scipy(x0, problem, self.solver == "scipy", cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
         joints = sol.x.reshape(N_JOINTS, 3)
         joints = joints * (s_target / float(fixed_bone_sum_joints(joints)))
         self._prev_x = joints.reshape(-1).copy()

@@ -45,11 +45,16 @@ def torso_factors(beta_left: float, beta_right: float) -> np.ndarray:
     Returns:
         ``(4,)`` factors for (shoulder width, spine, left lateral trunk, right lateral trunk).
     """
+    def u(segment: str, b: float) -> float:  # Horner on floats: this runs once per frame
+        c3, c2, c1, c0 = RHYTHM_COEFFICIENTS[segment]
+        return ((c3 * b + c2) * b + c1) * b + c0
+
+    bl, br = float(beta_left), float(beta_right)
     return np.array(
         [
-            0.5 * (rhythm_factor("shoulder_width", beta_left) + rhythm_factor("shoulder_width", beta_right)),
-            0.5 * (rhythm_factor("spine", beta_left) + rhythm_factor("spine", beta_right)),
-            rhythm_factor("lateral_trunk", beta_left),
-            rhythm_factor("lateral_trunk", beta_right),
+            0.5 * (u("shoulder_width", bl) + u("shoulder_width", br)),
+            0.5 * (u("spine", bl) + u("spine", br)),
+            u("lateral_trunk", bl),
+            u("lateral_trunk", br),
         ]
     )

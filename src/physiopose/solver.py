@@ -38,11 +38,37 @@ class SolveResult:
 
 
 @numba.njit(cache=True)
-def _lbfgs(x0, p, m, max_iter, gtol, ftol):
-    n = x0.shape[0]
-    x = x0.copy()
+def _to_x(z, basis, x):
+    # x_j = basis_j @ z_j for each joint j (basis: (12, 3, 3))
+    for j in range(basis.shape[0]):
+        for r in range(3):
+            x[3 * j + r] = basis[j, r, 0] * z[3 * j] + basis[j, r, 1] * z[3 * j + 1] + basis[j, r, 2] * z[3 * j + 2]
+
+
+@numba.njit(cache=True)
+def _to_z_grad(gx, basis, gz):
+    # dJ/dz_j = basis_jᵀ @ dJ/dx_j
+    for j in range(basis.shape[0]):
+        for c in range(3):
+            gz[3 * j + c] = basis[j, 0, c] * gx[3 * j] + basis[j, 1, c] * gx[3 * j + 1] + basis[j, 2, c] * gx[3 * j + 2]
+
+
+@numba.njit(cache=True)
+def _eval(z, g, p, basis, xbuf, gbuf):
+    _to_x(z, basis, xbuf)
+    f = cost_grad(xbuf, gbuf, p)
+    _to_z_grad(gbuf, basis, g)
+    return f
+
+
+@numba.njit(cache=True)
+def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):
+    n = z0.shape[0]
+    xbuf = np.empty(n)
+    gbuf = np.empty(n)
+    x = z0.copy()
     g = np.empty(n)
-    f = cost_grad(x, g, p)
+    f = _eval(x, g, p, basis, xbuf, gbuf)
     nfev = 1
     s_hist = np.zeros((m, n))
     y_hist = np.zeros((m, n))
@@ -90,7 +116,7 @@ def _lbfgs(x0, p, m, max_iter, gtol, ftol):
         for _ in range(40):
             for i in range(n):
                 xn[i] = x[i] + t * d[i]
-            fn = cost_grad(xn, gn, p)
+            fn = _eval(xn, gn, p, basis, xbuf, gbuf)
             nfev += 1
             if np.isfinite(fn) and fn <= f + 1e-4 * t * gd:
                 ok = True
@@ -129,14 +155,76 @@ def _lbfgs(x0, p, m, max_iter, gtol, ftol):
         if decrease <= ftol * scale:
             status = 1
             break
-    return x, f, it, nfev, status
+    _to_x(x, basis, xbuf)
+    return xbuf, f, it, nfev, status
+
+
+@numba.njit(cache=True)
+def ray_basis(rays: np.ndarray, lateral_stiffness: np.ndarray, depth_stiffness: float) -> np.ndarray:
+    """Per-joint preconditioning basis: columns along the line of sight and across it, scaled by 1/√stiffness.
+
+    In the variables ``z`` with ``x_j = B_j z_j`` the cost's curvature is roughly equal in all directions: the
+    line-of-sight term is stiff across the ray (``h_lat``) and the world and bone terms set the softer curvature
+    along it (``h_depth``). This changes the iterations, not the minimum.
+
+    Args:
+        rays: ``(12, 3)`` unit lines of sight.
+        lateral_stiffness: ``(12,)`` curvature across each ray.
+        depth_stiffness: curvature along the rays.
+
+    Returns:
+        ``(12, 3, 3)`` bases ``B_j`` (orthogonal columns).
+    """
+    n = rays.shape[0]
+    basis = np.empty((n, 3, 3))
+    for j in range(n):
+        r0, r1, r2 = rays[j, 0], rays[j, 1], rays[j, 2]
+        # e1 = r × helper, helper = y unless r is nearly along y
+        if abs(r1) < 0.9:
+            e0, e1_, e2 = -r2, 0.0, r0
+        else:
+            e0, e1_, e2 = 0.0, r2, -r1
+        ne = np.sqrt(e0 * e0 + e1_ * e1_ + e2 * e2)
+        e0, e1_, e2 = e0 / ne, e1_ / ne, e2 / ne
+        f0, f1, f2 = r1 * e2 - r2 * e1_, r2 * e0 - r0 * e2, r0 * e1_ - r1 * e0
+        sd = 1.0 / np.sqrt(depth_stiffness)
+        sl = 1.0 / np.sqrt(lateral_stiffness[j])
+        basis[j, 0, 0], basis[j, 1, 0], basis[j, 2, 0] = r0 * sd, r1 * sd, r2 * sd
+        basis[j, 0, 1], basis[j, 1, 1], basis[j, 2, 1] = e0 * sl, e1_ * sl, e2 * sl
+        basis[j, 0, 2], basis[j, 1, 2], basis[j, 2, 2] = f0 * sl, f1 * sl, f2 * sl
+    return basis
+
+
+@numba.njit(cache=True)
+def _to_z(x, basis):
+    # inverse of _to_x for bases with orthogonal columns: z_c = (b_c · x) / ‖b_c‖²
+    z = np.empty(x.shape[0])
+    for j in range(basis.shape[0]):
+        for c in range(3):
+            dot = 0.0
+            nn = 0.0
+            for r in range(3):
+                dot += basis[j, r, c] * x[3 * j + r]
+                nn += basis[j, r, c] * basis[j, r, c]
+            z[3 * j + c] = dot / nn
+    return z
+
+
+_IDENTITY = np.tile(np.eye(3), (12, 1, 1))
 
 
 def solve(x0: np.ndarray, problem: FrameProblem, history: int = 10, max_iterations: int = 200,
-          gtol: float = 1e-5, ftol: float = 2.220446049250313e-09) -> SolveResult:
-    """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS."""
-    x, f, it, nfev, status = _lbfgs(np.ascontiguousarray(x0, dtype=np.float64), problem, history,
-                                    max_iterations, gtol, ftol)
+          gtol: float = 1e-5, ftol: float = 2.220446049250313e-09, basis: np.ndarray | None = None) -> SolveResult:
+    """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS.
+
+    Args:
+        basis: optional ``(12, 3, 3)`` preconditioning bases with orthogonal columns (:func:`ray_basis`); the
+            gradient test ``gtol``
+            applies to the gradient in the preconditioned variables.
+    """
+    b = _IDENTITY if basis is None else basis
+    z0 = _to_z(np.ascontiguousarray(x0, dtype=np.float64), b)
+    x, f, it, nfev, status = _lbfgs(z0, problem, b, history, max_iterations, gtol, ftol)
     return SolveResult(x, float(f), int(it), int(nfev), int(status))
 
 

@@ -1,0 +1,86 @@
+"""Benchmark: frames/s of physiopose.refine_sequence on one core, against plain references, in one run.
+
+Methods, all minimising the same per-frame cost from the same inputs:
+* compiled  — the default: numba-compiled cost, analytic gradient and L-BFGS loop;
+* scipy     — SciPy's L-BFGS-B driving the compiled cost and analytic gradient;
+* scipy-fd  — the plain reference: SciPy's L-BFGS-B with its finite-difference gradient on the NumPy cost.
+Each method refines the whole recording (warm-started frame to frame, as in use); the finite-difference
+reference is run on the first --fd-frames frames only (it is slow), and the compiled solver's figures are also
+given on those frames. Speeds are the best of --repeat runs. Mean converged costs are printed per method.
+
+Usage:  python benchmarks/bench_refine.py [--recording data/landmarks/pose2sim-single/cam01.npz]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import physiopose as pp  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(path: Path):
+    d = np.load(path)
+    camera = pp.Camera.from_fov(int(d["width"]), int(d["height"]))
+    ref = ROOT / "data/reference/pose2sim-single/reference.npz"
+    if "pose2sim-single" in str(path) and ref.exists():
+        camera = pp.Camera.from_matrix(np.load(ref)[f"K_{path.stem}"], int(d["width"]), int(d["height"]))
+    return d["normalized"], d["world"], d["visibility"], float(d["fps"]), camera
+
+
+def timed(solver: str, data, frames: slice, repeat: int):
+    n, w, v, fps, cam = data
+    best = np.inf
+    res = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = pp.refine_sequence(n[frames], w[frames], v[frames], fps, cam, solver=solver)
+        best = min(best, time.perf_counter() - t0)
+    det = res.detected
+    return det.sum() / best, float(np.mean(res.cost[det])), float(np.mean(res.iterations[det])), res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--recording", type=Path, default=ROOT / "data/landmarks/pose2sim-single/cam01.npz")
+    ap.add_argument("--fd-frames", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
+    data = load(args.recording)
+    all_frames = slice(None)
+    head = slice(0, args.fd_frames)
+    pp.refine_sequence(*[a[:3] for a in data[:3]], data[3], data[4])  # compile (cached on disk afterwards)
+    n_frames = data[0].shape[0]
+    print(f"recording {args.recording.relative_to(ROOT) if args.recording.is_relative_to(ROOT) else args.recording}:"
+          f" {n_frames} frames at {data[3]:g} fps; one core; best of {args.repeat}")
+    print(f"{'method':10s} {'frames':>7s} {'frames/s':>10s} {'mean cost':>12s} {'iterations':>11s}")
+    rows = []
+    for label, solver, frames, repeat in (
+        ("compiled", "lbfgs", all_frames, args.repeat),
+        ("scipy", "scipy", all_frames, max(1, args.repeat // 2)),
+        ("compiled", "lbfgs", head, args.repeat),
+        ("scipy-fd", "scipy-fd", head, 1),
+    ):
+        fps, cost, its, _ = timed(solver, data, frames, repeat)
+        count = len(range(*frames.indices(n_frames)))
+        rows.append((label, count, fps, cost))
+        print(f"{label:10s} {count:7d} {fps:10.1f} {cost:12.6f} {its:11.1f}")
+    print(f"\nspeed-up of compiled over scipy (analytic gradient), whole recording: {rows[0][2] / rows[1][2]:.1f}x")
+    print(f"speed-up of compiled over the scipy finite-difference reference, first {args.fd_frames} frames: "
+          f"{rows[2][2] / rows[3][2]:.0f}x (mean cost {rows[2][3]:.6f} vs {rows[3][3]:.6f})")
+
+
+if __name__ == "__main__":
+    main()
