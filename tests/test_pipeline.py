@@ -1,0 +1,148 @@
+"""End-to-end behaviour of the refinement on a synthetic person with known bones and a known camera."""
+
+import numpy as np
+import pytest
+
+import physiopose as pp
+from physiopose import metrics
+from physiopose.pipeline import FIXED_SUM_PER_HEIGHT
+from physiopose.skeleton import JOINTS, fixed_bone_sum, swap_labels
+
+
+@pytest.fixture(scope="module")
+def refined(recording):
+    rec = recording
+    return pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+
+
+def test_refinement_recovers_the_posture_better_than_blazepose(recording, refined):
+    rec = recording
+    before = metrics.mpjpe(rec.world, rec.true_world)
+    after = metrics.mpjpe(refined.world, rec.true_world)
+    assert after < 0.88 * before, (before, after)
+    assert metrics.mean_angle_error(refined.world, rec.true_world) < 0.85 * metrics.mean_angle_error(rec.world, rec.true_world)
+
+
+def test_refinement_makes_bone_lengths_consistent(recording, refined):
+    rec = recording
+    before = metrics.bone_length_variance(rec.world, rec.true_world)["mean"]
+    after = metrics.bone_length_variance(refined.world, rec.true_world)["mean"]
+    assert after < 0.1 * before, (before, after)
+
+
+def test_output_keeps_all_33_landmarks_and_the_line_of_sight(recording, refined):
+    rec = recording
+    assert refined.world.shape == (rec.world.shape[0], 33, 3)
+    assert np.isfinite(refined.world).all() and np.isfinite(refined.camera_frame).all()
+    hips = 0.5 * (refined.world[:, 23] + refined.world[:, 24])
+    assert np.allclose(hips, 0.0, atol=1e-12)
+    # refined joints project closer to the true 2D positions than the noisy input does
+    proj = rec.camera.project(refined.camera_frame[:, JOINTS])
+    truth = rec.camera.project(rec.true_camera[:, JOINTS])
+    err_refined = np.linalg.norm((proj - truth) * [rec.camera.width, rec.camera.height], axis=-1).mean()
+    err_input = np.linalg.norm((rec.normalized[:, JOINTS, :2] - truth) * [rec.camera.width, rec.camera.height], axis=-1).mean()
+    assert err_refined < err_input
+
+
+def test_scale_gauge_gives_metres_from_height(short_recording):
+    rec = short_recording
+    res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera, height_m=1.8)
+    assert np.allclose(fixed_bone_sum(res.world), FIXED_SUM_PER_HEIGHT * 1.8, rtol=1e-9)
+    # without a height, the world landmarks' own (running mean) scale
+    res2 = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    running = np.cumsum(fixed_bone_sum(rec.world * 1.0)) / np.arange(1, rec.world.shape[0] + 1)
+    assert fixed_bone_sum(res2.world)[-1] == pytest.approx(running[-1], rel=0.02)
+
+
+def test_streaming_steps_equal_refine_sequence(short_recording):
+    rec = short_recording
+    normalized = rec.normalized.copy()
+    world = rec.world.copy()
+    normalized[20:23] = np.nan
+    world[20:23] = np.nan
+    seq = pp.refine_sequence(normalized, world, rec.visibility, rec.fps, rec.camera)
+    refiner = pp.Refiner(rec.camera, rec.fps)
+    steps = [refiner.step(normalized[t], world[t], rec.visibility[t]) for t in range(rec.world.shape[0])]
+    assert np.array_equal(np.array([s.world for s in steps]), seq.world, equal_nan=True)
+    assert np.array_equal(np.array([s.camera_frame for s in steps]), seq.camera_frame, equal_nan=True)
+    for name in pp.ANGLE_NAMES:
+        assert np.allclose([s.angles[name] for s in steps], seq.angles[name], equal_nan=True)
+    assert np.allclose(refiner.bone_ratios.ratios, seq.bone_ratios.ratios)
+
+
+def test_missing_frames_come_out_nan_and_the_stream_continues(short_recording):
+    rec = short_recording
+    n, w = rec.normalized.copy(), rec.world.copy()
+    n[10:15] = np.nan
+    w[10:15] = np.nan
+    res = pp.refine_sequence(n, w, rec.visibility, rec.fps, rec.camera)
+    assert np.isnan(res.world[10:15]).all() and not res.detected[10:15].any()
+    assert np.isfinite(res.world[15:]).all()
+    assert metrics.mpjpe(res.world[15:], rec.true_world[15:]) < metrics.mpjpe(rec.world[15:], rec.true_world[15:])
+    assert np.isnan(res.angles["left_knee_flexion"][12])
+
+
+def test_learnt_ratios_are_accepted_back(recording, refined):
+    rec = recording
+    again = pp.refine_sequence(rec.normalized[:30], rec.world[:30], rec.visibility[:30], rec.fps, rec.camera,
+                               bone_ratios=refined.bone_ratios.to_dict())
+    truth = np.array([rec.ratios[k] for k in pp.skeleton.BONE_TYPES])
+    start_err = np.abs(again.ratio_history[0, :5] / truth[:5] - 1).mean()
+    initial_err = np.abs(pp.bones.INITIAL[:5] / truth[:5] - 1).mean()
+    assert start_err < initial_err
+
+
+def test_swapped_frames_do_not_wreck_the_track(recording):
+    rec = recording
+    n, w, v = rec.normalized.copy(), rec.world.copy(), rec.visibility.copy()
+    # BlazePose-style: the upper body's left/right labels swapped for 40 frames, the legs for 25
+    n[100:140] = swap_labels(n[100:140], True, False)
+    w[100:140] = swap_labels(w[100:140], True, False)
+    v[100:140] = swap_labels(v[100:140], True, False, axis=-1)
+    n[200:225] = swap_labels(n[200:225], False, True)
+    w[200:225] = swap_labels(w[200:225], False, True)
+    checked = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
+    unchecked = pp.refine_sequence(n, w, v, rec.fps, rec.camera, config=pp.pipeline.DEFAULT_CONFIG.with_(swap_check=False))
+    assert checked.swapped[100:140, 0].mean() > 0.9 and checked.swapped[200:225, 1].mean() > 0.9
+    assert checked.swapped[:100].sum() == 0
+    e_checked = metrics.mpjpe(checked.world, rec.true_world)
+    e_unchecked = metrics.mpjpe(unchecked.world, rec.true_world)
+    assert e_checked < 0.8 * e_unchecked, (e_checked, e_unchecked)
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda n, w, v: (n[:, :20], w, v), "normalized landmarks must have shape"),
+        (lambda n, w, v: (n, w[..., :2], v), "world landmarks must have shape"),
+        (lambda n, w, v: (n, w, v * 2.0), r"visibility must lie in \[0, 1\]"),
+        (lambda n, w, v: (n, np.where(np.arange(33)[None, :, None] == 5, np.inf, w), v), "infinite"),
+        (lambda n, w, v: (n, np.where(np.arange(33)[None, :, None] == 5, np.nan, w), v), "NaN in some landmarks"),
+    ],
+)
+def test_bad_input_is_rejected_with_a_clear_message(short_recording, mutate, message):
+    rec = short_recording
+    n, w, v = mutate(rec.normalized, rec.world, rec.visibility)
+    with pytest.raises(ValueError, match=message):
+        pp.refine_sequence(n, w, v, rec.fps, rec.camera)
+
+
+@pytest.mark.parametrize("fps", [0.0, -30.0, 15.0])
+def test_bad_frame_rates_are_rejected(short_recording, fps):
+    rec = short_recording
+    with pytest.raises(ValueError, match="fps"):
+        pp.refine_sequence(rec.normalized, rec.world, rec.visibility, fps, rec.camera)
+
+
+def test_all_missing_recording_is_rejected(short_recording):
+    rec = short_recording
+    nan = np.full_like(rec.world, np.nan)
+    with pytest.raises(ValueError, match="no frame has a person"):
+        pp.refine_sequence(nan, nan, rec.visibility, rec.fps, rec.camera)
+
+
+def test_default_camera_when_none_is_given(short_recording):
+    rec = short_recording
+    res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps)
+    assert res.camera.width / res.camera.height == pytest.approx(16 / 9, rel=0.01)
+    assert metrics.mpjpe(res.world, rec.true_world) < metrics.mpjpe(rec.world, rec.true_world)
