@@ -7,9 +7,11 @@ Commands defined here: ``run``, ``refine``, ``extract``. Other modules add their
 
 from __future__ import annotations
 
-import sys
+import contextlib
+import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 
@@ -35,8 +37,13 @@ def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
     ),
+    verbose: bool = typer.Option(False, "--verbose", help="Let MediaPipe's and OpenCV's native log lines through."),
 ) -> None:
     """physiopose: video -> BlazePose -> physics-informed refinement -> posture, angles, files, pictures."""
+    if verbose:
+        from physiopose import runner
+
+        runner.VERBOSE_NATIVE_LOGS = True
 
 
 def _fail(message: str, code: int = 1) -> "typer.Exit":
@@ -45,13 +52,238 @@ def _fail(message: str, code: int = 1) -> "typer.Exit":
     return typer.Exit(code)
 
 
+# errors that are the user's input (or environment), reported as one line at the CLI boundary
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError, RuntimeError, ImportError,
+)
+
+
+@contextlib.contextmanager
+def _cli_errors() -> Iterator[None]:
+    """Turn the expected exceptions into a one-line message and exit code 1 (Ctrl-C: 130).
+
+    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback."""
+    if os.environ.get("PHYSIOPOSE_DEBUG"):
+        yield
+        return
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise _fail("interrupted", 130) from None
+    except USER_ERRORS as exc:
+        msg = str(exc) or type(exc).__name__
+        if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:
+            msg = f"{msg}: {exc.filename}"
+        raise _fail(msg) from None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# shared options
+# ---------------------------------------------------------------------------------------------------------------
+OutdirOpt = Annotated[Optional[Path], typer.Option("-o", "--outdir", help="Output folder (default: runs/<input-stem>).",
+                                                     file_okay=False)]
+IntrinsicsOpt = Annotated[Optional[Path], typer.Option(
+    "--intrinsics", help="Camera intrinsics: JSON {K, width, height} or an OpenCV/Pose2Sim calibration TOML.")]
+CameraNameOpt = Annotated[Optional[str], typer.Option(
+    "--camera-name", help="Which camera of a multi-camera TOML file (default: the first).")]
+HfovOpt = Annotated[Optional[float], typer.Option(
+    "--hfov", help="Horizontal field of view in degrees (default without --intrinsics: 65° across the long side).")]
+HeightOpt = Annotated[Optional[float], typer.Option("--height-m", help="The person's height in metres (metric output).")]
+ParticipantOpt = Annotated[Optional[str], typer.Option(
+    "--participant", help="Participant id: bone ratios are read from and stored under this id.")]
+BoneRatiosOpt = Annotated[Optional[Path], typer.Option(
+    "--bone-ratios", help="Bone-ratio file (JSON): read at start if present, updated at the end.", dir_okay=False)]
+NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
+NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
+MaxFramesOpt = Annotated[Optional[int], typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
+ModelOpt = Annotated[Optional[str], typer.Option(
+    "--model", help="BlazePose model: a MediaPipe .task file (Tasks API, e.g. the heavy model); "
+                    "default: mediapipe's bundled full model (offline).")]
+QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table.")]
+
+
+def _model_arg(model: Optional[str]) -> Optional[str]:
+    if model is None:
+        return None
+    if model.lower() in ("lite", "full", "heavy"):
+        return model.lower()
+    p = Path(model)
+    if p.suffix.lower() != ".task":
+        raise ValueError(f"--model must be a MediaPipe .task file, got {model!r}")
+    if not p.is_file():
+        raise FileNotFoundError(f"model file not found: {p}")
+    return str(p)
+
+
+def _default_outdir(stem: str) -> Path:
+    return Path("runs") / stem
+
+
+def _print_summary(summary: dict, outdir: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    s = summary["summary"]
+    tim = summary.get("timings", {})
+    console = Console()
+    t = Table(title=f"physiopose — {Path(str(summary['input']['path'])).name}", title_justify="left")
+    t.add_column("")
+    t.add_column("value", justify="right")
+    t.add_row("frames", f"{s['frames']}")
+    t.add_row("frames with a person", f"{s['frames_with_person']} ({100 * s['detection_rate']:.1f} %)")
+    t.add_row("frame rate used", f"{summary['input']['fps_used']:.3f} /s ({summary['input']['fps_source']})")
+    t.add_row("camera", f"{summary['camera']['source']}, hfov {summary['camera']['hfov_deg']:.1f}°")
+    v = s["bone_length_variance_mm2"]
+    t.add_row("bone-length variance (mean, mm²)",
+              f"BlazePose {v['blazepose']['mean']:.0f} → refined {v['refined']['mean']:.0f}")
+    for key, label in (("blazepose_fps", "BlazePose speed"), ("refinement_fps", "refinement speed")):
+        if tim.get(key):
+            t.add_row(label, f"{tim[key]:.1f} frames/s")
+    console.print(t)
+    a = Table(title="mean body angles (degrees)", title_justify="left")
+    a.add_column("angle")
+    a.add_column("BlazePose", justify="right")
+    a.add_column("refined", justify="right")
+    ma = s["mean_angles_deg"]
+    for name in ma["refined"]:
+        b, r = ma["blazepose"][name], ma["refined"][name]
+        a.add_row(name.replace("_", " "), "–" if b is None else f"{b:.1f}", "–" if r is None else f"{r:.1f}")
+    console.print(a)
+    console.print(f"outputs in {outdir}/: " + ", ".join(summary["outputs"]["files"]))
+
+
+def _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant):
+    from physiopose import runner
+
+    cam, info = runner.make_camera(data.width, data.height, intrinsics=intrinsics, camera_name=camera_name,
+                                   hfov_deg=hfov, normalized=data.normalized, world=data.world)
+    state, source = runner.load_bone_ratios(bone_ratios, participant)
+    return cam, info, state, source
+
+
+def _refine_and_write(data, outdir, *, video, intrinsics, camera_name, hfov, height_m, participant, bone_ratios,
+                      overlay, report, quiet):
+    from physiopose import runner
+
+    cam, info, state, source = _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant)
+    run_data = runner.refine_landmarks(data, cam, camera_info=info, bone_ratios=state, bone_ratios_source=source,
+                                       height_m=height_m, participant=participant)
+    summary = runner.write_outputs(outdir, run_data, video=video, bone_ratios_file=bone_ratios, overlay=overlay,
+                                   report=report)
+    if not quiet:
+        _print_summary(summary, Path(outdir))
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# commands
+# ---------------------------------------------------------------------------------------------------------------
 @app.command()
 def run(
-    video: Optional[Path] = typer.Argument(None, help="Video file (default: the bundled demo clip)."),
-    outdir: Optional[Path] = typer.Option(None, "-o", "--outdir", help="Output folder (default runs/<video-stem>)."),
+    video: Annotated[Optional[Path], typer.Argument(help="Video file (default: the bundled demo clip).")] = None,
+    outdir: OutdirOpt = None,
+    intrinsics: IntrinsicsOpt = None,
+    camera_name: CameraNameOpt = None,
+    hfov: HfovOpt = None,
+    height_m: HeightOpt = None,
+    participant: ParticipantOpt = None,
+    bone_ratios: BoneRatiosOpt = None,
+    model: ModelOpt = None,
+    webcam: Annotated[Optional[int], typer.Option(
+        "--webcam", min=0, help="Camera index: live BlazePose + refinement (window when a display exists; "
+                                "q or Ctrl-C stops), then the files as for a video.")] = None,
+    max_frames: MaxFramesOpt = None,
+    no_overlay: NoOverlayOpt = False,
+    no_report: NoReportOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
-    """Run BlazePose on a video, refine, and write landmarks, angles, OpenSim files, overlay and report."""
-    raise _fail("not implemented yet")
+    """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
+    summary.json, overlay.mp4 and report.html."""
+    from physiopose import runner
+
+    with _cli_errors():
+        if webcam is not None and video is not None:
+            raise ValueError("give either a VIDEO or --webcam, not both")
+        model_arg = _model_arg(model)
+        if webcam is not None:
+            out = outdir or _default_outdir(f"camera{webcam}")
+            if bone_ratios is not None or participant is not None:
+                _, _, state, _ = _camera_and_ratios(_dummy_size(), None, None, None, bone_ratios, participant)
+            else:
+                state = None
+            data = runner.capture_webcam(webcam, model=model_arg, max_frames=max_frames, intrinsics=intrinsics,
+                                         camera_name=camera_name, hfov_deg=hfov, bone_ratios=state, height_m=height_m,
+                                         overlay_path=None if no_overlay else Path(out) / "overlay.mp4")
+            _refine_and_write(data, out, video=None, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
+                              height_m=height_m, participant=participant, bone_ratios=bone_ratios, overlay=False,
+                              report=not no_report, quiet=quiet)
+            return
+        path = video if video is not None else runner.bundled_demo()
+        out = outdir or _default_outdir(path.stem)
+        data = runner.extract_video(path, model_arg, max_frames=max_frames)
+        _refine_and_write(data, out, video=path, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
+                          height_m=height_m, participant=participant, bone_ratios=bone_ratios,
+                          overlay=not no_overlay, report=not no_report, quiet=quiet)
+
+
+def _dummy_size():
+    """Stand-in carrying no landmarks, for reading the bone-ratio file before a webcam session."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(width=640, height=480, normalized=None, world=None)
+
+
+@app.command()
+def refine(
+    landmarks: Annotated[Path, typer.Argument(help="Landmark file: .parquet/.csv long table or MediaPipe-style .json.")],
+    outdir: OutdirOpt = None,
+    video: Annotated[Optional[Path], typer.Option(
+        "--video", help="The video the landmarks come from, to draw overlay.mp4.")] = None,
+    intrinsics: IntrinsicsOpt = None,
+    camera_name: CameraNameOpt = None,
+    hfov: HfovOpt = None,
+    height_m: HeightOpt = None,
+    participant: ParticipantOpt = None,
+    bone_ratios: BoneRatiosOpt = None,
+    no_report: NoReportOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
+    from physiopose import runner
+
+    with _cli_errors():
+        data = runner.load_landmark_file(landmarks)
+        out = outdir or _default_outdir(landmarks.stem)
+        _refine_and_write(data, out, video=video, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
+                          height_m=height_m, participant=participant, bone_ratios=bone_ratios,
+                          overlay=video is not None, report=not no_report, quiet=quiet)
+
+
+@app.command()
+def extract(
+    video: Annotated[Path, typer.Argument(help="Video file.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Landmark file to write (.parquet, .csv or .json).",
+                                         dir_okay=False)],
+    model: ModelOpt = None,
+    max_frames: MaxFramesOpt = None,
+) -> None:
+    """BlazePose only: write the video's landmarks (normalized and world) to a landmark file."""
+    from physiopose import io as pio
+    from physiopose import runner
+
+    with _cli_errors():
+        if output.suffix.lower() not in (".parquet", ".pq", ".csv", ".json"):
+            raise ValueError(f"output must end in .parquet, .csv or .json, got {output.name!r}")
+        data = runner.extract_video(video, _model_arg(model), max_frames=max_frames)
+        if not data.detected.any():
+            raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
+        fps, _ = runner.choose_fps(data.time_s, data.nominal_fps)
+        seq = pio.LandmarkSequence(time_s=data.time_s, normalized=data.normalized, world=data.world,
+                                   visibility=data.visibility, fps=fps, width=data.width, height=data.height)
+        pio.write_landmarks(output, seq, width=data.width, height=data.height, fps=fps)
+        typer.echo(f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
+                   f"({100 * data.detected.mean():.1f} %), model {data.model}, "
+                   f"{data.n_frames / data.blazepose_s:.1f} frames/s", err=True)
 
 
 # --- commands from other modules (keep these lines; each module registers its own command) ---

@@ -1,0 +1,345 @@
+"""Plots of a run and the single-file ``report.html`` (PNG figures embedded as base64), matplotlib Agg backend.
+
+Figures (each a function returning a matplotlib ``Figure``; :func:`figure_png` renders one to PNG bytes):
+
+* :func:`angles_figure` — the eight body angles over time, BlazePose world landmarks vs refined.
+* :func:`bones_figure` — bone lengths over time, BlazePose vs refined (the jitter the bone model removes).
+* :func:`ratios_figure` — the Kalman bone-ratio estimates over time.
+* :func:`skeleton_figure` — a 3D view of a few frames, BlazePose world vs refined (hip-centred, y up).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io as _io
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from physiopose.angles import ANGLE_NAMES
+from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS, bone_lengths
+
+BLAZE = "#8c8c8c"
+REFINED = "#1f5fbf"
+
+
+def _plt():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError("plots need matplotlib: pip install 'physiopose[report]'") from exc
+    return plt
+
+
+def figure_png(fig: Any, dpi: int = 110) -> bytes:
+    """Render a figure to PNG bytes and close it."""
+    plt = _plt()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _pretty(name: str) -> str:
+    return name.replace("_", " ")
+
+
+def _nan_gaps(ax: Any, t: np.ndarray, detected: np.ndarray | None) -> None:
+    """Shade the stretches without a person."""
+    if detected is None or detected.all() or t.size < 2:
+        return
+    miss = ~detected
+    dt = float(np.median(np.diff(t)))
+    start = None
+    for i, m in enumerate(np.append(miss, False)):
+        if m and start is None:
+            start = i
+        elif not m and start is not None:
+            ax.axvspan(t[start] - dt / 2, t[i - 1] + dt / 2, color="#f2d7d5", lw=0, zorder=0)
+            start = None
+
+
+# (row title, left name, right name)
+_ANGLE_ROWS = (
+    ("elbow flexion", "left_elbow_flexion", "right_elbow_flexion"),
+    ("shoulder elevation", "left_shoulder_elevation", "right_shoulder_elevation"),
+    ("hip flexion", "left_hip_flexion", "right_hip_flexion"),
+    ("knee flexion", "left_knee_flexion", "right_knee_flexion"),
+)
+
+
+def angles_figure(
+    time_s: np.ndarray,
+    blazepose: Mapping[str, np.ndarray],
+    refined: Mapping[str, np.ndarray],
+    detected: np.ndarray | None = None,
+) -> Any:
+    """Body angles over time: 4 rows (elbow, shoulder, hip, knee) × 2 columns (left, right)."""
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
+    for r, (title, left, right) in enumerate(_ANGLE_ROWS):
+        for c, name in enumerate((left, right)):
+            ax = axes[r, c]
+            _nan_gaps(ax, t, detected)
+            ax.plot(t, blazepose[name], color=BLAZE, lw=1.0, label="BlazePose (world landmarks)")
+            ax.plot(t, refined[name], color=REFINED, lw=1.8, label="refined")
+            ax.set_title(f"{'left' if c == 0 else 'right'} {title}", fontsize=11)
+            ax.set_ylabel("degrees")
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncol=2, fontsize=10, frameon=False)
+    return fig
+
+
+# (panel title, bone keys of physiopose.skeleton.bone_lengths)
+_BONE_PANELS = (
+    ("forearm (ulna)", ("left_ulna", "right_ulna")),
+    ("upper arm (humerus)", ("left_humerus", "right_humerus")),
+    ("thigh (femur)", ("left_femur", "right_femur")),
+    ("shank (tibia)", ("left_tibia", "right_tibia")),
+    ("pelvis width", ("pelvis",)),
+    ("shoulder width", ("shoulder_width",)),
+    ("spine", ("spine",)),
+    ("lateral trunk", ("left_lateral_trunk", "right_lateral_trunk")),
+)
+
+
+def _sd_mm(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(np.std(v) * 1000) if v.size > 1 else float("nan")
+
+
+def bones_figure(
+    time_s: np.ndarray,
+    blazepose_world: np.ndarray,
+    refined_world: np.ndarray,
+    detected: np.ndarray | None = None,
+) -> Any:
+    """Bone lengths over time (cm), BlazePose world landmarks vs refined; solid = left, dashed = right.
+
+    Each panel's title gives the standard deviation over frames (mm), BlazePose → refined, averaged over sides.
+    """
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    before, after = bone_lengths(np.asarray(blazepose_world)), bone_lengths(np.asarray(refined_world))
+    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
+    for ax, (title, keys) in zip(axes.ravel(), _BONE_PANELS):
+        _nan_gaps(ax, t, detected)
+        for k in keys:
+            style = "--" if k.startswith("right") else "-"
+            side = "left " if k.startswith("left") else "right " if k.startswith("right") else ""
+            ax.plot(t, 100 * before[k], style, color=BLAZE, lw=1.0, label=f"BlazePose {side}".strip())
+            ax.plot(t, 100 * after[k], style, color=REFINED, lw=1.8, label=f"refined {side}".strip())
+        sd_b = np.nanmean([_sd_mm(before[k]) for k in keys])
+        sd_a = np.nanmean([_sd_mm(after[k]) for k in keys])
+        ax.set_title(f"{title}   (SD {sd_b:.0f} mm → {sd_a:.0f} mm)", fontsize=11)
+        ax.set_ylabel("length (cm)")
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncol=4, fontsize=10, frameon=False)
+    return fig
+
+
+def ratios_figure(time_s: np.ndarray, ratio_history: np.ndarray) -> Any:
+    """Kalman bone-ratio estimates over time (bone length / summed fixed bones), with the initial values."""
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    fig, ax = plt.subplots(figsize=(12, 4.5), constrained_layout=True)
+    colours = plt.get_cmap("tab10").colors
+    for k, name in enumerate(BONE_TYPES):
+        ax.plot(t, ratio_history[:, k], color=colours[k], lw=1.8, label=_pretty(name))
+        ax.axhline(INITIAL_RATIOS[name], color=colours[k], lw=0.8, ls=":")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("ratio to summed fixed bones")
+    ax.set_title("Kalman bone-ratio estimates (dotted: initial values)", fontsize=11)
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=4, fontsize=9, loc="upper center", bbox_to_anchor=(0.5, -0.18), frameon=False)
+    return fig
+
+
+_BONES_3D = (
+    (11, 12), (11, 23), (12, 24), (23, 24), (11, 13), (13, 15), (12, 14), (14, 16),
+    (23, 25), (25, 27), (24, 26), (26, 28), (27, 31), (28, 32), (0, 11), (0, 12),
+)
+
+
+def pick_frames(detected: np.ndarray, n: int = 4) -> list[int]:
+    """``n`` frames spread evenly over the frames with a person."""
+    idx = np.flatnonzero(detected)
+    if idx.size == 0:
+        return []
+    take = np.unique(np.round(np.linspace(0, idx.size - 1, min(n, idx.size))).astype(int))
+    return [int(idx[i]) for i in take]
+
+
+def skeleton_figure(
+    blazepose_world: np.ndarray,
+    refined_world: np.ndarray,
+    frames: Sequence[int],
+    time_s: np.ndarray | None = None,
+) -> Any:
+    """3D view of a few frames: BlazePose world (grey) vs refined (blue), hip-centred, metres, y up."""
+    plt = _plt()
+    n = max(1, len(frames))
+    fig = plt.figure(figsize=(3.6 * n, 4.6), constrained_layout=True)
+
+    def to_plot(p: np.ndarray) -> np.ndarray:  # BlazePose axes (x right, y down, z away) → (x, depth, up)
+        return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
+
+    for k, f in enumerate(frames):
+        ax = fig.add_subplot(1, n, k + 1, projection="3d")
+        pts = [to_plot(np.asarray(blazepose_world[f])), to_plot(np.asarray(refined_world[f]))]
+        for p, colour, lw, label in ((pts[0], BLAZE, 1.2, "BlazePose"), (pts[1], REFINED, 2.2, "refined")):
+            first = True
+            for a, b in _BONES_3D:
+                if np.isfinite(p[[a, b]]).all():
+                    ax.plot(*p[[a, b]].T, color=colour, lw=lw, label=label if first else None)
+                    first = False
+        allp = np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts]) if any(
+            np.isfinite(q).any() for q in pts) else np.zeros((1, 3))
+        centre = 0.5 * (allp.max(0) + allp.min(0))
+        half = max(0.5 * float((allp.max(0) - allp.min(0)).max()), 0.3)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_zlim(centre[2] - half, centre[2] + half)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=12, azim=-60)
+        ax.set_xlabel("x (m)", fontsize=8, labelpad=-4)
+        ax.set_ylabel("depth (m)", fontsize=8, labelpad=-4)
+        ax.set_zlabel("up (m)", fontsize=8, labelpad=-4)
+        ax.tick_params(labelsize=7, pad=-2)
+        ts = f", t = {float(time_s[f]):.2f} s" if time_s is not None else ""
+        ax.set_title(f"frame {f}{ts}", fontsize=10)
+        if k == 0:
+            ax.legend(fontsize=8, loc="upper left")
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# HTML
+# ---------------------------------------------------------------------------------------------------------------
+_CSS = """
+body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; margin: 2em auto; max-width: 1200px;
+       color: #222; padding: 0 1em; }
+h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 1.6em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; margin: 0.5em 0; font-size: 0.92em; }
+td, th { border: 1px solid #ddd; padding: 3px 9px; text-align: right; }
+th { background: #f4f4f4; } td:first-child, th:first-child { text-align: left; }
+img { max-width: 100%; } .note { color: #666; font-size: 0.9em; }
+pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
+"""
+
+
+def _fmt(v: Any, digits: int = 1) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return "–" if not np.isfinite(v) else f"{v:.{digits}f}"
+    return html.escape(str(v))
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _img(png: bytes, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
+
+
+def report_figures(run: Any) -> dict[str, bytes]:
+    """The report's figures as PNG bytes, keyed ``angles``, ``bones``, ``ratios``, ``skeleton``."""
+    d, r = run.data, run.result
+    det = d.detected
+    return {
+        "angles": figure_png(angles_figure(d.time_s, run.blazepose_angles, r.angles, det)),
+        "bones": figure_png(bones_figure(d.time_s, d.world, r.world, det)),
+        "ratios": figure_png(ratios_figure(d.time_s, r.ratio_history)),
+        "skeleton": figure_png(skeleton_figure(d.world, r.world, pick_frames(det, 4), d.time_s)),
+    }
+
+
+def render_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str:
+    """The report page from ``summary.json``'s content and the PNG figures."""
+    s = summary.get("summary", {})
+    inp = summary.get("input", {})
+    cam = summary.get("camera", {})
+    tim = summary.get("timings", {})
+    overview = [
+        ("input", _fmt(inp.get("path"))),
+        ("frames", _fmt(s.get("frames"))),
+        ("frames with a person", f"{s.get('frames_with_person')} ({100 * (s.get('detection_rate') or 0):.1f} %)"),
+        ("duration", f"{_fmt(s.get('duration_s'), 2)} s"),
+        ("frame rate used", f"{_fmt(inp.get('fps_used'), 3)} frames/s ({_fmt(inp.get('fps_source'))})"),
+        ("image size", f"{_fmt(inp.get('width'))} × {_fmt(inp.get('height'))}"),
+        ("model", _fmt(summary.get("model"))),
+        ("camera", f"{_fmt(cam.get('source'))}: f = {_fmt(cam.get('fx'), 1)} px, "
+                   f"horizontal FOV {_fmt(cam.get('hfov_deg'), 1)}°"),
+        ("participant", _fmt(summary.get("participant"))),
+        ("height", "–" if summary.get("height_m") is None else f"{summary['height_m']:.2f} m"),
+        ("bone ratios", _fmt(summary.get("bone_ratios_source"))),
+        ("BlazePose speed", f"{_fmt(tim.get('blazepose_fps'), 1)} frames/s"),
+        ("refinement speed", f"{_fmt(tim.get('refinement_fps'), 1)} frames/s"),
+        ("physiopose", _fmt(summary.get("physiopose_version"))),
+    ]
+    var = s.get("bone_length_variance_mm2", {})
+    vb, va = var.get("blazepose", {}), var.get("refined", {})
+    var_rows = []
+    for k in vb:
+        b, a = vb.get(k), va.get(k)
+        sd_b = np.sqrt(b) if b is not None else None
+        sd_a = np.sqrt(a) if a is not None else None
+        var_rows.append([html.escape(_pretty(k)), _fmt(b, 0), _fmt(a, 0), _fmt(sd_b, 1), _fmt(sd_a, 1)])
+    ma = s.get("mean_angles_deg", {})
+    ang_rows = [[html.escape(_pretty(k)), _fmt(ma.get("blazepose", {}).get(k)), _fmt(ma.get("refined", {}).get(k))]
+                for k in ANGLE_NAMES]
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'><title>physiopose report</title>",
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>physiopose report — {html.escape(Path(str(inp.get('path', ''))).name)}</h1>",
+        _table(["", ""], [[html.escape(k), v] for k, v in overview]),
+        "<h2>Body angles over time</h2>",
+        "<p class='note'>Angles in degrees from BlazePose's world landmarks (grey) and after refinement (blue); "
+        "shaded: frames without a person.</p>",
+        _img(figures["angles"], "body angles") if "angles" in figures else "",
+        _table(["mean angle (°)", "BlazePose", "refined"], ang_rows),
+        "<h2>Bone lengths over time</h2>",
+        "<p class='note'>Each bone's length per frame; the refined skeleton keeps the Kalman-estimated "
+        "proportions, so its lengths stay nearly constant.</p>",
+        _img(figures["bones"], "bone lengths") if "bones" in figures else "",
+        _table(["bone", "variance BlazePose (mm²)", "variance refined (mm²)", "SD BlazePose (mm)", "SD refined (mm)"],
+               var_rows),
+        f"<p class='note'>{html.escape(str(var.get('note', '')))}</p>",
+        "<h2>Bone-ratio estimates</h2>",
+        _img(figures["ratios"], "bone ratios") if "ratios" in figures else "",
+        "<h2>3D view of a few frames</h2>",
+        "<p class='note'>Hip-centred, metres, y up; BlazePose world landmarks (grey) and refined (blue).</p>",
+        _img(figures["skeleton"], "3D skeletons") if "skeleton" in figures else "",
+        "<h2>Parameters</h2><details><summary>summary.json</summary><pre>",
+        html.escape(json.dumps(summary, indent=2)),
+        "</pre></details></body></html>",
+    ]
+    return "\n".join(parts)
+
+
+def write_report(path: str | Path, run: Any, summary: Mapping[str, Any]) -> Path:
+    """Write the single-file ``report.html`` for a run (:class:`physiopose.runner.RunData`)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(render_html(summary, report_figures(run)), encoding="utf-8")
+    return p

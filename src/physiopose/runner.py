@@ -1,0 +1,776 @@
+"""Orchestration behind the ``physiopose`` command: video → BlazePose landmarks → refinement → files and pictures.
+
+The CLI (:mod:`physiopose.cli`) only parses options and reports errors; everything else is here so that it can
+be used from Python too::
+
+    from physiopose import runner
+    data = runner.extract_video("squat.mp4")                 # BlazePose (physiopose.capture)
+    cam, cam_info = runner.make_camera(data.width, data.height)
+    run = runner.refine_landmarks(data, cam)                 # physiopose.Refiner, frame by frame
+    runner.write_outputs("runs/squat", run, video="squat.mp4")
+
+Frame rate: the engine filters with one rate. It is ``1 / median(diff(time_s))`` of the container time stamps
+(robust for variable-frame-rate phone videos), else the container's nominal rate, else 30 frames/s; the files
+keep the container's own time stamps (``time_s``). Below 20 frames/s the 10 Hz low-pass cutoff is lowered to
+0.4 × fps (recorded in ``summary.json``, ``parameters.cutoff_hz``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import physiopose
+from physiopose import io as pio
+from physiopose.angles import ANGLE_NAMES, body_angles
+from physiopose.bones import BoneRatioState
+from physiopose.camera import Camera, estimate_aspect_ratio
+from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.metrics import bone_length_variance
+from physiopose.pipeline import Refiner, RefinementResult
+from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, N_LANDMARKS, bone_lengths
+
+DEMO_VIDEO_NAME = "demo.mp4"
+DEFAULT_FPS = 30.0
+
+OUTPUT_FILES: tuple[str, ...] = (
+    "landmarks.parquet",
+    "landmarks.csv",
+    "angles.csv",
+    "bones.csv",
+    "refined.trc",
+    "angles.mot",
+    "bone_ratios.json",
+    "summary.json",
+    "overlay.mp4",
+    "report.html",
+)
+"""Files :func:`write_outputs` writes (``overlay.mp4`` only when a video is given)."""
+
+
+class NoPersonError(ValueError):
+    """No frame of the input contains a person."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# progress
+# ---------------------------------------------------------------------------------------------------------------
+class _NullProgress:
+    def advance(self, n: int = 1) -> None:
+        pass
+
+    def set_total(self, total: int | None) -> None:
+        pass
+
+
+class _RichProgress:
+    def __init__(self, progress: Any, task: Any):
+        self._p, self._task = progress, task
+
+    def advance(self, n: int = 1) -> None:
+        self._p.advance(self._task, n)
+
+    def set_total(self, total: int | None) -> None:
+        self._p.update(self._task, total=total)
+
+
+def progress_enabled() -> bool:
+    """Progress bars are shown only when stderr is an interactive terminal."""
+    try:
+        return console_stderr().isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+@contextlib.contextmanager
+def progress_bar(description: str, total: int | None, enabled: bool | None = None) -> Iterator[Any]:
+    """A rich progress bar on stderr (frames done/total, frames/s, time left); silent when not a TTY."""
+    if enabled is None:
+        enabled = progress_enabled()
+    if not enabled:
+        yield _NullProgress()
+        return
+    try:
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
+                                   TimeRemainingColumn)
+    except ImportError:  # pragma: no cover - rich is in the cli extra
+        yield _NullProgress()
+        return
+
+    class _Rate(TextColumn):
+        def __init__(self) -> None:
+            super().__init__("")
+
+        def render(self, task: Any) -> Any:
+            from rich.text import Text
+
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed:6.1f} fps" if speed else "     - fps", style="progress.data.speed")
+
+    progress = Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+        _Rate(), TimeRemainingColumn(), console=Console(file=console_stderr()), transient=False,
+    )
+    with progress:
+        task = progress.add_task(description, total=total)
+        yield _RichProgress(progress, task)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# inputs
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class LandmarkData:
+    """BlazePose landmarks of a recording, from a video or a landmark file."""
+
+    time_s: np.ndarray
+    normalized: np.ndarray
+    world: np.ndarray
+    visibility: np.ndarray
+    width: int | None
+    height: int | None
+    nominal_fps: float | None
+    model: str
+    source: str
+    kind: str  # "video", "landmarks", "webcam"
+    blazepose_s: float = float("nan")
+    """Wall-clock seconds spent decoding and running BlazePose (NaN for landmark files)."""
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.time_s.shape[0])
+
+    @property
+    def detected(self) -> np.ndarray:
+        return np.isfinite(self.normalized[:, :, :2]).all(axis=(1, 2)) & np.isfinite(self.world).all(axis=(1, 2))
+
+
+def bundled_demo() -> Path:
+    """Path of the bundled demo clip (first 4 s of Sports2D's demo, 640×360)."""
+    path = Path(str(resources.files("physiopose").joinpath("data", DEMO_VIDEO_NAME)))
+    if not path.is_file():  # pragma: no cover - packaging error
+        raise FileNotFoundError(f"bundled demo video missing from the installation: {path}")
+    return path
+
+
+def quiet_native_logs() -> None:
+    """Ask MediaPipe / TensorFlow Lite / glog / OpenCV to keep their INFO and WARNING lines off stderr (the
+    environment variables only help for libraries not loaded yet; see :func:`silenced_native_stderr`)."""
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
+VERBOSE_NATIVE_LOGS = False
+"""Set True (``physiopose --verbose``) to let MediaPipe's and OpenCV's native log lines through."""
+
+_console_stderr: Any = None
+
+
+def console_stderr() -> Any:
+    """A text stream on a duplicate of the original stderr, unaffected by :func:`silenced_native_stderr`."""
+    global _console_stderr
+    if _console_stderr is None:
+        try:
+            sys.stderr.flush()
+            _console_stderr = os.fdopen(os.dup(sys.stderr.fileno()), "w", buffering=1,
+                                        encoding=getattr(sys.stderr, "encoding", None) or "utf-8")
+        except (AttributeError, OSError, ValueError):  # stderr replaced (e.g. by a test runner)
+            _console_stderr = sys.stderr
+    return _console_stderr
+
+
+@contextlib.contextmanager
+def silenced_native_stderr() -> Iterator[None]:
+    """Point file descriptor 2 at /dev/null for a moment: MediaPipe (absl/glog, TensorFlow Lite) and OpenCV's
+    videoio write their start-up INFO/WARNING lines straight to fd 2, which no Python setting reaches."""
+    if VERBOSE_NATIVE_LOGS:
+        yield
+        return
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        fd = 2
+    console_stderr()
+    try:
+        sys.stderr.flush()
+        saved = os.dup(fd)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+    except OSError:
+        yield
+        return
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+def strictly_increasing(time_s: np.ndarray, fps: float | None) -> np.ndarray:
+    """Container time stamps made strictly increasing (a repeated stamp moves on by a small step)."""
+    t = np.asarray(time_s, dtype=float).copy()
+    step = 1.0 / fps if fps and math.isfinite(fps) and fps > 0 else 1.0 / DEFAULT_FPS
+    for i in range(1, t.size):
+        if not t[i] > t[i - 1]:
+            t[i] = t[i - 1] + min(step, 1e-3)
+    return t
+
+
+def extract_video(
+    video: str | Path,
+    model: str | Path | None = None,
+    *,
+    max_frames: int | None = None,
+    progress: bool | None = None,
+) -> LandmarkData:
+    """Run BlazePose on every frame of a video file (frames without a person are NaN rows).
+
+    Raises:
+        FileNotFoundError, ValueError: missing file, not a video, no decodable frame.
+        ImportError: mediapipe / OpenCV missing.
+    """
+    quiet_native_logs()
+    from physiopose.capture import LandmarkStream
+
+    with silenced_native_stderr():
+        stream = LandmarkStream(video, model, max_frames=max_frames)
+    with stream:
+        total = stream.frame_count_hint
+        if total is not None and max_frames is not None:
+            total = min(total, max_frames)
+        frames = []
+        with progress_bar("BlazePose", total, progress) as bar:
+            it = iter(stream)
+            with silenced_native_stderr():  # MediaPipe logs its graph set-up on the first frames
+                for fr in it:
+                    frames.append(fr)
+                    bar.advance()
+                    if len(frames) >= 2:
+                        break
+            for fr in it:
+                frames.append(fr)
+                bar.advance()
+        if not frames:
+            raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
+        nominal = stream.fps if math.isfinite(stream.fps) else None
+        t = strictly_increasing(np.array([f.time_s for f in frames]), nominal)
+        return LandmarkData(
+            time_s=t,
+            normalized=np.stack([f.normalized for f in frames]),
+            world=np.stack([f.world for f in frames]),
+            visibility=np.stack([f.visibility for f in frames]),
+            width=stream.width,
+            height=stream.height,
+            nominal_fps=nominal,
+            model=stream.model,
+            source=str(video),
+            kind="video",
+            blazepose_s=stream.elapsed_s,
+        )
+
+
+def load_landmark_file(path: str | Path) -> LandmarkData:
+    """Read a landmark table (``.parquet``/``.csv``) or MediaPipe-style JSON (see docs/FILES.md)."""
+    seq = pio.read_landmarks(path)
+    return LandmarkData(
+        time_s=seq.time_s,
+        normalized=seq.normalized,
+        world=seq.world,
+        visibility=seq.visibility,
+        width=seq.width,
+        height=seq.height,
+        nominal_fps=seq.fps,
+        model="(from landmark file)",
+        source=str(path),
+        kind="landmarks",
+    )
+
+
+def choose_fps(time_s: np.ndarray, nominal_fps: float | None) -> tuple[float, str]:
+    """The one frame rate the engine filters with, and where it came from."""
+    if time_s.size >= 2:
+        est = pio.estimate_fps(time_s)
+        if est is not None and math.isfinite(est) and est > 0:
+            return float(est), "median time step"
+    if nominal_fps and math.isfinite(nominal_fps) and nominal_fps > 0:
+        return float(nominal_fps), "container nominal rate"
+    return DEFAULT_FPS, "default"
+
+
+def config_for_fps(fps: float, config: RefinementConfig = DEFAULT_CONFIG) -> RefinementConfig:
+    """Lower the low-pass cutoff below Nyquist for slow streams (< 20 frames/s)."""
+    if config.cutoff_hz < fps / 2:
+        return config
+    return config.with_(cutoff_hz=0.4 * fps)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# camera
+# ---------------------------------------------------------------------------------------------------------------
+def make_camera(
+    width: int | None,
+    height: int | None,
+    *,
+    intrinsics: str | Path | None = None,
+    camera_name: str | None = None,
+    hfov_deg: float | None = None,
+    normalized: np.ndarray | None = None,
+    world: np.ndarray | None = None,
+) -> tuple[Camera, dict[str, Any]]:
+    """The camera for a recording: a calibration file, a horizontal field of view, or the default.
+
+    The default is :meth:`Camera.from_fov` for the video's size (65° across the longer side). Without an image
+    size (a landmark file without metadata) the aspect ratio is estimated from the landmarks, as the engine does.
+    A calibration for another resolution of the same aspect ratio is rescaled to the video's size.
+    """
+    if intrinsics is not None and hfov_deg is not None:
+        raise ValueError("give either --intrinsics or --hfov, not both")
+    if intrinsics is not None:
+        cam = pio.read_intrinsics(intrinsics, camera_name)
+        info: dict[str, Any] = {"source": "intrinsics", "file": str(intrinsics)}
+        if width and height and (cam.width, cam.height) != (width, height):
+            sx, sy = width / cam.width, height / cam.height
+            if abs(sx / sy - 1) > 0.01:
+                raise ValueError(
+                    f"intrinsics {intrinsics} are for {cam.width}x{cam.height} images, the video is "
+                    f"{width}x{height} (a different aspect ratio)"
+                )
+            cam = Camera(cam.fx * sx, cam.fy * sy, cam.cx * sx, cam.cy * sy, int(width), int(height))
+            info["rescaled_from"] = [int(round(width / sx)), int(round(height / sy))]
+    else:
+        if not (width and height):
+            if normalized is None or world is None:
+                raise ValueError("image size unknown: give --intrinsics, or landmarks to estimate the aspect ratio")
+            det = np.isfinite(normalized[:, 0, 0]) & np.isfinite(world[:, 0, 0])
+            aspect = estimate_aspect_ratio(normalized[det], world[det])
+            width, height = 1000, max(1, int(round(1000 / aspect)))
+            size_note = "estimated aspect ratio (image size unknown)"
+        else:
+            size_note = "video size"
+        cam = Camera.from_fov(int(width), int(height), hfov_deg)
+        info = {"source": "hfov" if hfov_deg is not None else "default", "size_from": size_note}
+        if hfov_deg is not None:
+            info["hfov_deg"] = float(hfov_deg)
+    info.update(cam.to_dict())
+    info["hfov_deg"] = cam.hfov_deg
+    return cam, info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# bone ratios
+# ---------------------------------------------------------------------------------------------------------------
+def load_bone_ratios(path: str | Path | None, participant: str | None) -> tuple[BoneRatioState | None, str]:
+    """A participant's stored ratios from ``path``; (None, reason) when there is nothing stored yet."""
+    if path is None:
+        return None, "initial (no --bone-ratios file)"
+    p = Path(path)
+    if not p.exists():
+        return None, f"initial ({p} does not exist yet; it will be created)"
+    who = participant
+    if participant is not None and participant not in pio.list_participants(p):
+        return None, f"initial (participant {participant!r} not yet in {p})"
+    try:
+        state = pio.read_bone_ratios(p, who)
+    except ValueError:
+        if who is None:  # file with participants only, no default state yet
+            return None, f"initial (no default state in {p})"
+        raise
+    return BoneRatioState.from_dict(state), f"loaded from {p}" + (f" (participant {participant!r})" if who else "")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# refinement
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class RunData:
+    """Everything a run produced: the inputs, the refinement and the figures for the summary."""
+
+    data: LandmarkData
+    result: RefinementResult
+    camera_info: dict[str, Any]
+    fps: float
+    fps_source: str
+    bone_ratios_source: str
+    participant: str | None = None
+    height_m: float | None = None
+    refine_s: float = float("nan")
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def blazepose_angles(self) -> dict[str, np.ndarray]:
+        return body_angles(self.data.world)
+
+
+def refine_landmarks(
+    data: LandmarkData,
+    camera: Camera,
+    *,
+    camera_info: dict[str, Any] | None = None,
+    bone_ratios: BoneRatioState | None = None,
+    bone_ratios_source: str = "initial",
+    height_m: float | None = None,
+    participant: str | None = None,
+    config: RefinementConfig = DEFAULT_CONFIG,
+    progress: bool | None = None,
+) -> RunData:
+    """Refine a recording with :class:`physiopose.Refiner` (one step per frame, with a progress bar).
+
+    Gives the same result as :func:`physiopose.refine_sequence` with the same camera.
+
+    Raises:
+        NoPersonError: no frame has a person.
+        ValueError: bad arrays, height, …
+    """
+    det = data.detected
+    if not det.any():
+        raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {data.source}")
+    fps, fps_source = choose_fps(data.time_s, data.nominal_fps)
+    config = config_for_fps(fps, config)
+    refiner = Refiner(camera, fps, bone_ratios, height_m, config)
+    T = data.n_frames
+    out_world = np.full((T, N_LANDMARKS, 3), np.nan)
+    out_cam = np.full((T, N_LANDMARKS, 3), np.nan)
+    history = np.empty((T, len(BONE_TYPES)))
+    swapped = np.zeros((T, 2), dtype=bool)
+    cost = np.full(T, np.nan)
+    iterations = np.zeros(T, dtype=np.int64)
+    t0 = time.perf_counter()
+    with progress_bar("Refinement", T, progress) as bar:
+        for t in range(T):
+            if det[t]:
+                fr = refiner.step(data.normalized[t], data.world[t], data.visibility[t])
+                out_world[t], out_cam[t] = fr.world, fr.camera_frame
+                swapped[t] = fr.swapped
+                cost[t], iterations[t] = fr.cost, fr.iterations
+            else:
+                fr = refiner.step(None)
+            history[t] = fr.bone_ratios
+            bar.advance()
+    refine_s = time.perf_counter() - t0
+    result = RefinementResult(
+        world=out_world,
+        camera_frame=out_cam,
+        angles=body_angles(out_world),
+        bone_ratios=refiner.bone_ratios,
+        ratio_history=history,
+        detected=det,
+        swapped=swapped,
+        cost=cost,
+        iterations=iterations,
+        fps=float(fps),
+        camera=camera,
+        config=config,
+    )
+    return RunData(
+        data=data, result=result, camera_info=camera_info or camera.to_dict(), fps=fps, fps_source=fps_source,
+        bone_ratios_source=bone_ratios_source, participant=participant, height_m=height_m, refine_s=refine_s,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# tables
+# ---------------------------------------------------------------------------------------------------------------
+def angles_table(run: RunData) -> "Any":
+    """``frame, time_s, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined)."""
+    import pandas as pd
+
+    cols: dict[str, Any] = {"frame": np.arange(run.data.n_frames), "time_s": run.data.time_s}
+    before = run.blazepose_angles
+    for name in ANGLE_NAMES:
+        cols[f"blazepose_{name}"] = before[name]
+    for name in ANGLE_NAMES:
+        cols[f"refined_{name}"] = run.result.angles[name]
+    return pd.DataFrame(cols)
+
+
+def bones_table(run: RunData) -> "Any":
+    """``frame, time_s, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
+    import pandas as pd
+
+    cols: dict[str, Any] = {"frame": np.arange(run.data.n_frames), "time_s": run.data.time_s}
+    for prefix, pts in (("blazepose", run.data.world), ("refined", run.result.world)):
+        for name, v in bone_lengths(pts).items():
+            cols[f"{prefix}_{name}"] = v
+    for k, t in enumerate(BONE_TYPES):
+        cols[f"ratio_{t}"] = run.result.ratio_history[:, k]
+    return pd.DataFrame(cols)
+
+
+def _finite_mean(v: np.ndarray) -> float | None:
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
+
+
+def summary_figures(run: RunData) -> dict[str, Any]:
+    """Frames, detection rate, bone-length variance before/after (mm²), mean angles (degrees)."""
+    d, r = run.data, run.result
+    det = d.detected
+    before = bone_length_variance(d.world)
+    after = bone_length_variance(r.world, reference=d.world)
+    ba = run.blazepose_angles
+    return {
+        "frames": d.n_frames,
+        "frames_with_person": int(det.sum()),
+        "detection_rate": float(det.mean()),
+        "duration_s": float(d.time_s[-1] - d.time_s[0]) if d.n_frames > 1 else 0.0,
+        "bone_length_variance_mm2": {
+            "blazepose": before,
+            "refined": after,
+            "note": "per bone, variance over frames; refined scaled to BlazePose's mean summed fixed bone length",
+        },
+        "mean_angles_deg": {
+            "blazepose": {k: _finite_mean(ba[k]) for k in ANGLE_NAMES},
+            "refined": {k: _finite_mean(r.angles[k]) for k in ANGLE_NAMES},
+        },
+        "left_right_relabelled_frames": {"upper": int(r.swapped[:, 0].sum()), "lower": int(r.swapped[:, 1].sum())},
+        "mean_solver_iterations": _finite_mean(r.iterations[det]),
+        "bone_ratios_final": r.bone_ratios.to_dict()["ratios"],
+    }
+
+
+def _clean_json(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _clean_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean_json(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.ndarray):
+        return _clean_json(value.tolist())
+    return value
+
+
+def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]:
+    d = run.data
+    timings = dict(run.timings)
+    timings.setdefault("refinement_s", run.refine_s)
+    if math.isfinite(d.blazepose_s):
+        timings.setdefault("blazepose_s", d.blazepose_s)
+    for key in ("blazepose", "refinement"):
+        s = timings.get(f"{key}_s")
+        if s and s > 0:
+            timings[f"{key}_fps"] = d.n_frames / s
+    return _clean_json({
+        "physiopose_version": physiopose.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "python": platform.python_version(),
+        "input": {
+            "kind": d.kind,
+            "path": d.source,
+            "width": d.width,
+            "height": d.height,
+            "frames": d.n_frames,
+            "nominal_fps": d.nominal_fps,
+            "fps_used": run.fps,
+            "fps_source": run.fps_source,
+            "time_s_first": float(d.time_s[0]),
+            "time_s_last": float(d.time_s[-1]),
+        },
+        "model": d.model,
+        "camera": run.camera_info,
+        "participant": run.participant,
+        "height_m": run.height_m,
+        "bone_ratios_source": run.bone_ratios_source,
+        "parameters": run.result.config.to_dict(),
+        "summary": summary_figures(run),
+        "timings": timings,
+        "outputs": {"dir": str(outdir), "files": files},
+    })
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------------------------
+def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
+    d, r = run.data, run.result
+    seq = pio.LandmarkSequence(
+        time_s=d.time_s, normalized=d.normalized, world=d.world, visibility=d.visibility, fps=run.fps,
+        refined=r.world, refined_camera=r.camera_frame, width=d.width, height=d.height,
+    )
+    names = []
+    for name in ("landmarks.parquet", "landmarks.csv"):
+        pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps)
+        names.append(name)
+    return names
+
+
+def write_outputs(
+    outdir: str | Path,
+    run: RunData,
+    *,
+    video: str | Path | None = None,
+    bone_ratios_file: str | Path | None = None,
+    overlay: bool = True,
+    report: bool = True,
+    progress: bool | None = None,
+) -> dict[str, Any]:
+    """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json)."""
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    d, r = run.data, run.result
+    files: list[str] = []
+    t0 = time.perf_counter()
+    files += write_landmark_files(out, run)
+    angles_table(run).to_csv(out / "angles.csv", index=False, lineterminator="\n")
+    bones_table(run).to_csv(out / "bones.csv", index=False, lineterminator="\n")
+    files += ["angles.csv", "bones.csv"]
+    pio.write_trc(out / "refined.trc", d.time_s, r.world, LANDMARK_NAMES, units="m", data_rate=run.fps)
+    pio.write_mot(out / "angles.mot", d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}, in_degrees=True)
+    files += ["refined.trc", "angles.mot"]
+    state = r.bone_ratios.to_dict()
+    pio.write_bone_ratios(out / "bone_ratios.json", state, run.participant)
+    files.append("bone_ratios.json")
+    if bone_ratios_file is not None:
+        pio.write_bone_ratios(bone_ratios_file, state, run.participant)
+    run.timings["files_s"] = time.perf_counter() - t0
+
+    if overlay and video is not None:
+        from physiopose.overlay import write_overlay
+
+        t0 = time.perf_counter()
+        with progress_bar("Overlay", d.n_frames, progress) as bar:
+            write_overlay(video, out / "overlay.mp4", d.normalized, d.visibility, r.camera_frame, r.camera,
+                          r.angles, fps=d.nominal_fps or run.fps, time_s=d.time_s, max_frames=d.n_frames,
+                          on_frame=bar.advance)
+        files.append("overlay.mp4")
+        run.timings["overlay_s"] = time.perf_counter() - t0
+
+    summary = summary_dict(run, out, files + ["summary.json"] + (["report.html"] if report else []))
+    if report:
+        from physiopose.report import write_report
+
+        t0 = time.perf_counter()
+        write_report(out / "report.html", run, summary)
+        run.timings["report_s"] = time.perf_counter() - t0
+        summary["timings"]["report_s"] = run.timings["report_s"]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# webcam
+# ---------------------------------------------------------------------------------------------------------------
+def display_available() -> bool:
+    """True if a window can be shown (a desktop session; on Linux DISPLAY or WAYLAND_DISPLAY is set)."""
+    if sys.platform.startswith("linux") or "bsd" in sys.platform:
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def capture_webcam(
+    index: int,
+    *,
+    model: str | Path | None = None,
+    max_frames: int | None = None,
+    max_seconds: float | None = None,
+    intrinsics: str | Path | None = None,
+    camera_name: str | None = None,
+    hfov_deg: float | None = None,
+    bone_ratios: BoneRatioState | None = None,
+    height_m: float | None = None,
+    overlay_path: str | Path | None = None,
+    show: bool | None = None,
+) -> LandmarkData:
+    """BlazePose + live refinement on a camera until ``q``/Esc in the window, Ctrl-C, or a frame/time limit.
+
+    With a display, a window shows the refined skeleton (:class:`physiopose.Refiner`, causal, as the frames
+    arrive). ``overlay_path`` records the annotated frames. Returns the landmarks for the offline pass
+    (:func:`refine_landmarks`) that writes the files.
+
+    Raises:
+        RuntimeError: the camera cannot be opened.
+    """
+    quiet_native_logs()
+    import cv2
+
+    from physiopose.capture import LandmarkStream
+    from physiopose.overlay import draw_frame, project_refined
+
+    show = display_available() if show is None else show
+    with silenced_native_stderr():
+        stream = LandmarkStream(int(index), model, max_frames=max_frames, return_images=True)
+    frames = []
+    refiner = None
+    writer = None
+    window = f"physiopose - camera {index} (q to stop)"
+    t_start = time.monotonic()
+    try:
+        with stream, progress_bar(f"camera {index}", None) as bar:
+            for fr in stream:
+                frames.append(fr)
+                bar.advance()
+                img = fr.image
+                if refiner is None:
+                    h, w = img.shape[:2]
+                    cam, _ = make_camera(w, h, intrinsics=intrinsics, camera_name=camera_name, hfov_deg=hfov_deg)
+                    fps = stream.fps if math.isfinite(stream.fps) and stream.fps > 0 else DEFAULT_FPS
+                    refiner = Refiner(cam, fps, bone_ratios, height_m, config_for_fps(fps))
+                    if overlay_path is not None:
+                        Path(overlay_path).parent.mkdir(parents=True, exist_ok=True)
+                        writer = cv2.VideoWriter(str(overlay_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                res = refiner.step(fr.normalized, fr.world, fr.visibility) if fr.detected else refiner.step(None)
+                proj = project_refined(res.camera_frame[None], refiner.camera)[0] if res.detected else None
+                draw_frame(img, fr.normalized, fr.visibility, proj, res.angles if res.detected else None, fr.time_s)
+                if writer is not None:
+                    writer.write(img)
+                fr.image = None  # keep memory flat on long sessions
+                if show:
+                    try:
+                        cv2.imshow(window, img)
+                        key = cv2.waitKey(1) & 0xFF
+                    except cv2.error:  # headless OpenCV build
+                        show = False
+                        key = -1
+                    if key in (ord("q"), 27):
+                        break
+                if max_seconds is not None and time.monotonic() - t_start >= max_seconds:
+                    break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if writer is not None:
+            writer.release()
+        if show:
+            with contextlib.suppress(Exception):
+                cv2.destroyWindow(window)
+    if not frames:
+        raise RuntimeError(f"camera {index} delivered no frame")
+    nominal = stream.fps if math.isfinite(stream.fps) else None
+    return LandmarkData(
+        time_s=strictly_increasing(np.array([f.time_s for f in frames]), nominal),
+        normalized=np.stack([f.normalized for f in frames]),
+        world=np.stack([f.world for f in frames]),
+        visibility=np.stack([f.visibility for f in frames]),
+        width=stream.width,
+        height=stream.height,
+        nominal_fps=nominal,
+        model=stream.model,
+        source=f"camera:{int(index)}",
+        kind="webcam",
+        blazepose_s=stream.elapsed_s,
+    )
