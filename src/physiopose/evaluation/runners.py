@@ -1,0 +1,218 @@
+"""The two ways to evaluate: a calibrated multi-view recording, or one video's landmarks against a reference file."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from physiopose.camera import Camera
+from physiopose.evaluation.core import Evaluation, SequenceInput, evaluate_sequences, split_of, write_results
+
+_REPO_ROOT = Path(__file__).resolve().parents[3]
+
+
+def _load_landmarks(path: Path) -> Any:
+    """A :class:`physiopose.capture.CaptureResult` npz, or a landmark table/JSON (:func:`physiopose.io.read_landmarks`).
+
+    Returns an object with normalized, world, visibility, time_s, fps, width, height.
+    """
+    from types import SimpleNamespace
+
+    if path.suffix.lower() == ".npz":
+        from physiopose.capture import CaptureResult
+
+        c = CaptureResult.load_npz(path)
+        return SimpleNamespace(normalized=c.normalized, world=c.world, visibility=c.visibility, time_s=c.time_s,
+                               fps=c.fps, width=c.width, height=c.height)
+    from physiopose.io import read_landmarks, read_landmarks_json
+
+    s = read_landmarks_json(path) if path.suffix.lower() == ".json" else read_landmarks(path)
+    if s.fps is None:
+        raise ValueError(f"{path}: frame rate unknown (fewer than two frames)")
+    return SimpleNamespace(normalized=s.normalized, world=s.world, visibility=s.visibility, time_s=s.time_s,
+                           fps=float(s.fps), width=s.width, height=s.height)
+
+
+def landmarks_for_recording(recording_dir: Path, cache_dir: Path, names: Sequence[str],
+                            landmarks_dir: Path | None = None, progress: bool = False) -> dict[str, Path]:
+    """BlazePose landmark files for each view: ``landmarks_dir/<view>.npz`` if given, else the cache
+    ``cache_dir/<view>.npz``, extracting (and caching) the ones missing from ``<recording_dir>/<view>.mp4``."""
+    from physiopose.capture import extract_landmarks
+
+    out: dict[str, Path] = {}
+    for n in names:
+        if landmarks_dir is not None:
+            f = landmarks_dir / f"{n}.npz"
+            if f.is_file():
+                out[n] = f
+                continue
+        f = cache_dir / f"{n}.npz"
+        if not f.is_file():
+            video = recording_dir / f"{n}.mp4"
+            if not video.is_file():
+                continue
+            extract_landmarks(video, progress=progress).save_npz(f)
+        out[n] = f
+    return out
+
+
+def evaluate_multiview(
+    recording_dir: str | Path,
+    outdir: str | Path,
+    *,
+    landmarks_dir: str | Path | None = None,
+    tuning_views: Sequence[str] | None = None,
+    views: Sequence[str] | None = None,
+    height_m: float | None = None,
+    report: bool = True,
+    command: str | None = None,
+    progress: bool = False,
+) -> Evaluation:
+    """Evaluate every view of a calibrated multi-view recording against its leave-one-out reference.
+
+    BlazePose landmarks come from ``landmarks_dir`` if given, else from ``OUTDIR/landmarks/`` (extracted from the
+    videos on first use and cached there). The reference (:func:`physiopose.multiview.build_reference`) is saved
+    as ``OUTDIR/reference.npz``. Each view is refined with its calibrated K and its *video's* image size.
+    """
+    from physiopose.multiview import _find_calibration, build_reference
+
+    rdir = Path(recording_dir)
+    out = Path(outdir)
+    if not rdir.is_dir():
+        raise FileNotFoundError(f"recording directory not found: {rdir}")
+    calib = _find_calibration(rdir)
+    names = [n for n in calib if views is None or n in views]
+    lm_files = landmarks_for_recording(rdir, out / "landmarks", names,
+                                       None if landmarks_dir is None else Path(landmarks_dir), progress)
+    if len(lm_files) < 3:
+        raise ValueError(f"a leave-one-out reference needs at least 3 views with landmarks, got {sorted(lm_files)}")
+    # build_reference reads <landmarks_dir>/<view>.npz: gather the chosen files in one folder when they differ
+    dirs = {p.parent for p in lm_files.values()}
+    if len(dirs) == 1:
+        lm_dir = dirs.pop()
+    else:
+        lm_dir = out / "landmarks"
+        lm_dir.mkdir(parents=True, exist_ok=True)
+        for n, p in lm_files.items():
+            if p.parent != lm_dir:
+                (lm_dir / p.name).write_bytes(p.read_bytes())
+    ref = build_reference(rdir, lm_dir, {n: calib[n] for n in lm_files}, extract_missing=False)
+    ref.save(out / "reference.npz")
+    noise = ref.stats()
+    seqs = []
+    for n in ref.names:
+        cap = ref.landmarks[n]
+        T = len(ref.time_s)
+        cam = ref.cameras[n]  # K with the video's image size (build_reference applied with_image_size)
+        seqs.append(SequenceInput(
+            name=n,
+            split=split_of(rdir.name, n, tuning_views),
+            normalized=cap.normalized[:T], world=cap.world[:T], visibility=cap.visibility[:T],
+            fps=float(cap.fps),
+            camera=Camera.from_matrix(cam.K, cap.width, cap.height),
+            reference=ref.loo[n],
+            info={"landmarks": str(lm_files[n]), "video_size": [int(cap.width), int(cap.height)],
+                  "calibrated_size": [int(calib[n].width), int(calib[n].height)]},
+        ))
+    ref_info = {
+        "kind": "multi-view leave-one-out triangulation of BlazePose 2D landmarks (physiopose.multiview)",
+        "file": str(out / "reference.npz"),
+        "recording_dir": str(rdir),
+        "note": "the reference of view k is triangulated from the other views only, in view k's camera frame; it "
+                "is itself BlazePose-based, so errors common to all views are not measured",
+        "noise": noise,
+    }
+    ev = evaluate_sequences(seqs, recording=rdir.name, reference_info=ref_info, height_m=height_m, command=command)
+    write_results(ev, out)
+    if report:
+        from physiopose.evaluation.report import write_report
+
+        write_report(ev, out)
+    return ev
+
+
+def evaluate_reference_file(
+    reference: str | Path,
+    landmarks: str | Path,
+    outdir: str | Path,
+    *,
+    mapping: Mapping[Any, Any] | None = None,
+    view: str | None = None,
+    time_offset_s: float | None = None,
+    extrinsics: str | Path | None = None,
+    camera_name: str | None = None,
+    convert_axes: bool | None = None,
+    intrinsics: str | Path | None = None,
+    split: str = "held-out",
+    height_m: float | None = None,
+    report: bool = True,
+    command: str | None = None,
+) -> Evaluation:
+    """Evaluate one video's BlazePose landmarks against a reference file (TRC, C3D, CSV, NPZ).
+
+    Args:
+        reference, landmarks: the files (landmarks: CaptureResult ``.npz``, landmark table or JSON).
+        mapping: reference joint names → BlazePose (see :func:`physiopose.datasets.map_to_blazepose`).
+        view: view of a multi-view reference ``.npz`` (default: the landmarks file's stem).
+        time_offset_s: ``t_reference = t_landmarks + offset``; None: 0 for a multi-view reference, else estimated
+            by cross-correlation of the body angles.
+        extrinsics, camera_name: calibration file with the camera's pose, to bring a lab-frame reference into the
+            camera frame. TRC files are then read in raw (lab) axes unless ``convert_axes`` says otherwise.
+        intrinsics: camera intrinsics for the refinement (:func:`physiopose.io.read_intrinsics`); default: K of the
+            view in a multi-view reference, else the engine's default field of view.
+        split: ``"tuning"`` or ``"held-out"`` label of this sequence.
+    """
+    from physiopose import datasets
+
+    rpath, lpath = Path(reference), Path(landmarks)
+    lm = _load_landmarks(lpath)
+    if view is None and rpath.suffix.lower() == ".npz":
+        view = lpath.stem
+    ca = (extrinsics is None) if convert_axes is None else convert_axes
+    ref = datasets.load_reference(rpath, mapping, view=view, fps=lm.fps, convert_axes=ca)
+    R = t = None
+    if extrinsics is not None:
+        R, t = datasets.extrinsics_from_calibration(extrinsics, camera_name or view)
+    is_multiview = ref.source.endswith(f":{view}") and rpath.suffix.lower() == ".npz"
+    offset = time_offset_s
+    if offset is None and is_multiview:
+        offset = 0.0
+    aligned, used_offset = datasets.align_reference(ref, lm.time_s, lm.world, offset_s=offset, R=R, t=t)
+    camera = None
+    if intrinsics is not None:
+        from physiopose.io import read_intrinsics
+
+        camera = read_intrinsics(intrinsics, camera_name or view)
+    elif is_multiview:
+        with np.load(rpath, allow_pickle=False) as z:
+            if f"K_{view}" in z.files and lm.width and lm.height:
+                camera = Camera.from_matrix(z[f"K_{view}"], int(lm.width), int(lm.height))
+    name = view or lpath.stem
+    seq = SequenceInput(name=name, split=split, normalized=lm.normalized, world=lm.world,
+                        visibility=lm.visibility, fps=float(lm.fps), camera=camera, reference=aligned,
+                        info={"landmarks": str(lpath)})
+    ref_info = {
+        "kind": f"reference file ({rpath.suffix.lstrip('.').upper()})",
+        "file": str(rpath),
+        "frame": "camera (extrinsics applied)" if R is not None else ref.frame,
+        "time_offset_s": used_offset,
+        "time_offset": "given" if time_offset_s is not None else ("same clock" if is_multiview else
+                                                                  "estimated by cross-correlation of body angles"),
+        "mapping": {str(k): v for k, v in ref.mapping.items()},
+        "extrinsics": None if extrinsics is None else {"file": str(extrinsics), "camera": camera_name or view},
+    }
+    if R is None and ref.frame == "lab":
+        ref_info["warning"] = ("the reference is in lab axes and no extrinsics were given: MPJPE 3D/XY assume its "
+                               "axes coincide with the camera's; PA-MPJPE and body angles do not depend on the axes")
+    ev = evaluate_sequences([seq], recording=lpath.stem, reference_info=ref_info, height_m=height_m,
+                            command=command)
+    out = Path(outdir)
+    write_results(ev, out)
+    if report:
+        from physiopose.evaluation.report import write_report
+
+        write_report(ev, out)
+    return ev
