@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Optional
 
+import numpy as np
 import typer
 
 app = typer.Typer(
@@ -67,7 +69,9 @@ def _cli_errors() -> Iterator[None]:
         yield
         return
     try:
-        yield
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # degenerate input: the error message says it
+            yield
     except KeyboardInterrupt:
         raise _fail("interrupted", 130) from None
     except USER_ERRORS as exc:

@@ -188,8 +188,8 @@ def console_stderr() -> Any:
             sys.stderr.flush()
             _console_stderr = os.fdopen(os.dup(sys.stderr.fileno()), "w", buffering=1,
                                         encoding=getattr(sys.stderr, "encoding", None) or "utf-8")
-        except (AttributeError, OSError, ValueError):  # stderr replaced (e.g. by a test runner)
-            _console_stderr = sys.stderr
+        except (AttributeError, OSError, ValueError):  # stderr replaced (e.g. by a test runner): no cache
+            return sys.stderr
     return _console_stderr
 
 
@@ -310,6 +310,8 @@ def choose_fps(time_s: np.ndarray, nominal_fps: float | None) -> tuple[float, st
     if time_s.size >= 2:
         est = pio.estimate_fps(time_s)
         if est is not None and math.isfinite(est) and est > 0:
+            if nominal_fps and math.isfinite(nominal_fps) and abs(est / nominal_fps - 1) < 1e-4:
+                return float(nominal_fps), "container nominal rate (= median time step)"
             return float(est), "median time step"
     if nominal_fps and math.isfinite(nominal_fps) and nominal_fps > 0:
         return float(nominal_fps), "container nominal rate"
