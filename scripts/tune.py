@@ -8,8 +8,12 @@ Held-out set: pose2sim-single cam02 and cam04, synthetic seeds 10 and 11 — nev
 Objective (lower is better), averaged over the tuning recordings, relative to BlazePose's world landmarks:
     MPJPE_3D(refined) / MPJPE_3D(BlazePose) + angle_error(refined) / angle_error(BlazePose)
     + 0.05 · log10(bone_variance(refined) / bone_variance(BlazePose))
-Search: coordinate descent over log-spaced grids, two sweeps, starting from the current defaults; w_W is fixed
-at 1 (only weight ratios matter) and λ2 = λ3 = 0.5 (see physiopose.config).
+Search: coordinate descent over log-spaced grids, three sweeps, from each of the fixed starting points STARTS
+below (our first guesses made before looking at any data; a line-of-sight-dominated guess following the team's
+measurement that BlazePose's 2D is far better than its depth; and the paper's equations with unit weights); the
+best end point wins (coordinate descent is path dependent, the objective has local minima). A change is kept only if it lowers the objective by more
+than 0.002 (smaller gains are within the noise of 4 short recordings). w_W is fixed at 1 (only weight ratios
+matter) and λ2 = λ3 = 0.5 (see physiopose.config). The result is what physiopose.config's defaults hold.
 
 Usage:
     python scripts/tune.py            # search, print the best configuration
@@ -38,15 +42,27 @@ HELD_OUT_VIEWS = ("cam02", "cam04")
 TUNING_SEEDS = (0, 1)
 HELD_OUT_SEEDS = (10, 11)
 
+_FIRST_GUESS = RefinementConfig(
+    w_world=1.0, w_sight=400.0, w_bone=50.0, w_multi=50.0, lambda1=0.05, lambda4=3.0, consistency_gain=2.0,
+    ratio_prior_std=0.06, ratio_measurement_std=0.10, visibility_floor=0.3, world_faces_hip_ray=False,
+)
+STARTS: dict[str, RefinementConfig] = {
+    "first guess": _FIRST_GUESS,
+    "line of sight dominated": _FIRST_GUESS.with_(w_sight=30000.0, lambda1=0.0),
+    "unit weights": _FIRST_GUESS.with_(w_sight=1.0, w_bone=1.0, w_multi=1.0, lambda1=1.0),
+}
+MIN_GAIN = 0.002
+
 GRID: dict[str, list[float]] = {
-    "w_sight": [1000, 3000, 10000, 30000, 100000, 300000, 1000000],
-    "lambda1": [0.0, 0.001, 0.003, 0.01, 0.03],
-    "w_bone": [3, 10, 30, 100, 300, 1000, 3000],
-    "w_multi": [30, 100, 300, 1000, 3000, 10000, 30000],
+    "w_sight": [1, 10, 100, 1000, 3000, 10000, 30000, 100000, 300000, 1000000],
+    "lambda1": [0.0, 0.001, 0.003, 0.01, 0.03, 0.1, 1.0],
+    "w_bone": [1, 3, 10, 30, 100, 300, 1000, 3000],
+    "w_multi": [1, 10, 30, 100, 300, 1000, 3000, 10000, 30000],
     "lambda4": [0.5, 1.5, 3.0, 6.0],
     "visibility_floor": [0.0, 0.3, 0.5, 0.7],
     "consistency_gain": [0.0, 1.0, 3.0],
     "ratio_measurement_std": [0.03, 0.1, 0.3],
+    "world_faces_hip_ray": [False, True],
 }
 
 
@@ -100,7 +116,7 @@ def run(recs: list[dict], config: RefinementConfig) -> tuple[float, list[dict]]:
     return objective(results), results
 
 
-def search(recs: list[dict], start: RefinementConfig, sweeps: int = 2) -> RefinementConfig:
+def search(recs: list[dict], start: RefinementConfig, sweeps: int = 3) -> RefinementConfig:
     best_cfg = start
     best, _ = run(recs, best_cfg)
     print(f"start objective {best:.4f}", flush=True)
@@ -111,7 +127,7 @@ def search(recs: list[dict], start: RefinementConfig, sweeps: int = 2) -> Refine
                     continue
                 cfg = best_cfg.with_(**{name: v})
                 obj, _ = run(recs, cfg)
-                if obj < best - 1e-4:
+                if obj < best - MIN_GAIN:
                     best, best_cfg = obj, cfg
                     print(f"  sweep {sweep}: {name} = {v:g} -> {obj:.4f}", flush=True)
         print(f"after sweep {sweep}: {best:.4f}", flush=True)
@@ -132,7 +148,7 @@ def print_table(title: str, recs: list[dict], results: list[dict]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--report", action="store_true", help="evaluate the defaults on tuning and held-out data")
-    ap.add_argument("--sweeps", type=int, default=2)
+    ap.add_argument("--sweeps", type=int, default=3)
     args = ap.parse_args(argv)
     tuning = [load_view(v) for v in TUNING_VIEWS] + [load_synthetic(s) for s in TUNING_SEEDS]
     if args.report:
@@ -142,10 +158,20 @@ def main(argv: list[str] | None = None) -> int:
             print_table(f"{title} (objective {obj:.4f})", recs, results)
         return 0
     t0 = time.perf_counter()
-    cfg = search(tuning, DEFAULT_CONFIG, args.sweeps)
-    changed = {k: v for k, v in cfg.to_dict().items() if v != DEFAULT_CONFIG.to_dict()[k]}
-    print(f"\nsearch took {time.perf_counter() - t0:.0f} s; changes to the defaults:")
-    print(json.dumps(changed, indent=2))
+    ends = {}
+    for label, start in STARTS.items():
+        print(f"== start: {label}", flush=True)
+        cfg = search(tuning, start, args.sweeps)
+        ends[label] = (run(tuning, cfg)[0], cfg)
+    best_label = min(ends, key=lambda k: ends[k][0])
+    for label, (obj, _) in ends.items():
+        print(f"end point from '{label}': objective {obj:.4f}")
+    cfg = ends[best_label][1]
+    tuned = {k: cfg.to_dict()[k] for k in GRID}
+    print(f"\nsearch took {time.perf_counter() - t0:.0f} s; tuned values:")
+    print(json.dumps(tuned, indent=2))
+    differ = {k: (v, getattr(DEFAULT_CONFIG, k)) for k, v in tuned.items() if v != getattr(DEFAULT_CONFIG, k)}
+    print("physiopose.config defaults agree" if not differ else f"differs from physiopose.config: {differ}")
     return 0
 
 

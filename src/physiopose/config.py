@@ -25,11 +25,11 @@ class RefinementConfig:
     """w_S: line of sight."""
     w_bone: float = 30.0
     """w_B: single-bone ratios (ulna, humerus, femur, tibia, pelvis)."""
-    w_multi: float = 1000.0
+    w_multi: float = 3000.0
     """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
     w_gauge: float = 1.0
     """Weight of the scale gauge (Σ fixed bones / S_target − 1)²; the rest of the cost is scale invariant."""
-    lambda1: float = 0.0
+    lambda1: float = 0.003
     """λ1: relative orientation (inter-limb angle differences, radians²)."""
     lambda2: float = 0.5
     """λ2: absolute orientation, (1 − λ2·ξ)²."""
@@ -57,6 +57,12 @@ class RefinementConfig:
     min_confidence: float = 0.5
     """Measurements below this confidence (visibility · cos(inclination)) do not update the filter."""
 
+    world_scale_prior: float = 2.65
+    """Prior of the world landmarks' summed fixed bone length S (m) for the output scale without a height:
+    BlazePose's world skeletons have S ≈ 2.5–2.7 m on all development recordings (its canonical body size)."""
+    world_scale_prior_weight: float = 10.0
+    """Weight of that prior, in full-visibility frames."""
+
     # --- robustness beyond the paper ------------------------------------------------------------------------
     swap_check: bool = True
     """Test the left/right relabellings of upper and lower body against the previous solution."""
@@ -65,6 +71,10 @@ class RefinementConfig:
     visibility_floor: float = 0.0
     """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
     and follow the bone model and the previous frame."""
+
+    world_faces_hip_ray: bool = False
+    """Treat the world landmarks' axes as those of a camera looking along the hip mid-point's line of sight
+    (BlazePose estimates them from a crop around the person) rather than along the optical axis."""
 
     # --- solver ---------------------------------------------------------------------------------------------
     precondition_depth: float = 30.0

@@ -17,7 +17,10 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    then scaled exactly to ``S = S_target`` about the camera centre (which leaves every other term unchanged).
    ``S_target = 1.775 · height`` when the person's height is given (Winter's segment proportions with the paper's
    ratios: the fixed bones sum to 1.646·height on both sides, 92.72 % of S), otherwise the running mean of the
-   world landmarks' own summed fixed bones (BlazePose's metric scale). Output is therefore in metres.
+   world landmarks' own summed fixed bones (BlazePose's metric scale), each frame weighted by its mean joint
+   visibility to the 4th power (BlazePose's skeleton is markedly smaller in frames it is unsure of, e.g. while
+   the person enters the image) and started from a prior (``world_scale_prior``: BlazePose's world skeletons
+   measure S ≈ 2.5–2.7 m on every development recording) worth ``world_scale_prior_weight`` frames. Output is therefore in metres.
 7. **Carried landmarks**: face (0–10) follows the shoulder mid-point, hands (17–22) their wrist, feet (29–32)
    their ankle, each keeping its filtered world offset from that parent (scaled to the output's scale).
 """
@@ -176,8 +179,9 @@ class Refiner:
         self._filter = StreamingLowpass(self.fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
         self._prev_x: np.ndarray | None = None
-        self._world_sum = 0.0
-        self._world_n = 0
+        # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
+        self._world_sum = config.world_scale_prior * config.world_scale_prior_weight
+        self._world_w = config.world_scale_prior_weight
         self._weights_base = np.array(
             [config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge,
              config.lambda1, config.lambda2, config.lambda5, 1.0]
@@ -276,9 +280,11 @@ class Refiner:
         filtered = self._filter.step(np.concatenate([n_raw.reshape(-1), w_raw.reshape(-1)]))
         n_f = filtered[: N_LANDMARKS * 2].reshape(N_LANDMARKS, 2)
         w_f = filtered[N_LANDMARKS * 2:].reshape(N_LANDMARKS, 3)
+        rays = cam.rays(n_f[JOINTS])
+        if cfg.world_faces_hip_ray:
+            w_f = w_f @ _look_at(0.5 * (rays[_L_HIP] + rays[_R_HIP])).T
         wj = w_f[JOINTS]
         vj = v[JOINTS]
-        rays = cam.rays(n_f[JOINTS])
 
         # arm elevations (humerothoracic, as physiopose.angles defines them) from the world landmarks → u(β)
         down = 0.5 * (wj[_L_HIP] + wj[_R_HIP] - wj[_L_SH] - wj[_R_SH])
@@ -294,9 +300,10 @@ class Refiner:
 
         # scale gauge target
         s_world = float(fixed_bone_sum(w_f))
-        self._world_sum += s_world
-        self._world_n += 1
-        s_world_mean = self._world_sum / self._world_n
+        weight = float(np.mean(vj)) ** 4  # BlazePose shrinks the skeleton it is unsure of (low visibility)
+        self._world_sum += weight * s_world
+        self._world_w += weight
+        s_world_mean = self._world_sum / self._world_w
         s_target = FIXED_SUM_PER_HEIGHT * self.height_m if self.height_m else s_world_mean
 
         # the frame problem
@@ -343,6 +350,19 @@ class Refiner:
         world_out = cam_frame - pts[-1]
         # angles are filled in by step() (refine_sequence computes them for the whole recording at once)
         return FrameResult(world_out, cam_frame, {}, ratios.copy(), True, swapped, sol.cost, sol.iterations)
+
+
+def _look_at(direction: np.ndarray) -> np.ndarray:
+    """Rotation taking the optical axis (0, 0, 1) to ``direction`` by the shortest arc (Rodrigues)."""
+    d = direction / np.linalg.norm(direction)
+    axis = np.array([-d[1], d[0], 0.0])  # (0,0,1) × d
+    s = np.linalg.norm(axis)
+    c = d[2]
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
