@@ -211,10 +211,7 @@ def run(
         model_arg = _model_arg(model)
         if webcam is not None:
             out = outdir or _default_outdir(f"camera{webcam}")
-            if bone_ratios is not None or participant is not None:
-                _, _, state, _ = _camera_and_ratios(_dummy_size(), None, None, None, bone_ratios, participant)
-            else:
-                state = None
+            state, _ = runner.load_bone_ratios(bone_ratios, participant)
             data = runner.capture_webcam(webcam, model=model_arg, max_frames=max_frames, intrinsics=intrinsics,
                                          camera_name=camera_name, hfov_deg=hfov, bone_ratios=state, height_m=height_m,
                                          overlay_path=None if no_overlay else Path(out) / "overlay.mp4")
@@ -228,13 +225,6 @@ def run(
         _refine_and_write(data, out, video=path, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
                           height_m=height_m, participant=participant, bone_ratios=bone_ratios,
                           overlay=not no_overlay, report=not no_report, quiet=quiet)
-
-
-def _dummy_size():
-    """Stand-in carrying no landmarks, for reading the bone-ratio file before a webcam session."""
-    from types import SimpleNamespace
-
-    return SimpleNamespace(width=640, height=480, normalized=None, world=None)
 
 
 @app.command()
