@@ -95,19 +95,34 @@ def test_learnt_ratios_are_accepted_back(recording, refined):
 def test_swapped_frames_do_not_wreck_the_track(recording):
     rec = recording
     n, w, v = rec.normalized.copy(), rec.world.copy(), rec.visibility.copy()
-    # BlazePose-style: the upper body's left/right labels swapped for 40 frames, the legs for 25
-    n[100:140] = swap_labels(n[100:140], True, False)
-    w[100:140] = swap_labels(w[100:140], True, False)
-    v[100:140] = swap_labels(v[100:140], True, False, axis=-1)
+    # BlazePose-style: the upper body's left/right labels swapped for 25 frames, the legs for 25 (< 1 s each)
+    n[100:125] = swap_labels(n[100:125], True, False)
+    w[100:125] = swap_labels(w[100:125], True, False)
+    v[100:125] = swap_labels(v[100:125], True, False, axis=-1)
     n[200:225] = swap_labels(n[200:225], False, True)
     w[200:225] = swap_labels(w[200:225], False, True)
     checked = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
     unchecked = pp.refine_sequence(n, w, v, rec.fps, rec.camera, config=pp.pipeline.DEFAULT_CONFIG.with_(swap_check=False))
-    assert checked.swapped[100:140, 0].mean() > 0.9 and checked.swapped[200:225, 1].mean() > 0.9
+    assert checked.swapped[100:125, 0].mean() > 0.9 and checked.swapped[200:225, 1].mean() > 0.9
     assert checked.swapped[:100].sum() == 0
     e_checked = metrics.mpjpe(checked.world, rec.true_world)
     e_unchecked = metrics.mpjpe(unchecked.world, rec.true_world)
     assert e_checked < 0.8 * e_unchecked, (e_checked, e_unchecked)
+
+
+def test_a_relabelling_that_persists_restarts_on_blazeposes_labels(short_recording):
+    """If the track itself took the wrong side, BlazePose's (correct) labels look swapped for ever: after
+    max_relabel_s the track restarts on them."""
+    rec = short_recording
+    n, w, v = rec.normalized.copy(), rec.world.copy(), rec.visibility.copy()
+    # the first 5 frames come with swapped labels, the rest right: the track starts on the wrong side
+    n[:5], w[:5], v[:5] = swap_labels(n[:5], True, True), swap_labels(w[:5], True, True), swap_labels(v[:5], True, True, axis=-1)
+    res = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
+    run = int(pp.pipeline.DEFAULT_CONFIG.max_relabel_s * rec.fps)
+    assert res.swapped[5:5 + run].all()  # consistent with its (wrong) start ...
+    assert not res.swapped[6 + run:].any()  # ... until it restarts on BlazePose's labels
+    tail = slice(10 + run, None)
+    assert metrics.mpjpe(res.world[tail], rec.true_world[tail]) < metrics.mpjpe(rec.world[tail], rec.true_world[tail])
 
 
 @pytest.mark.parametrize(

@@ -66,8 +66,10 @@ class RefinementConfig:
     # --- robustness beyond the paper ------------------------------------------------------------------------
     swap_check: bool = True
     """Test the left/right relabellings of upper and lower body against the previous solution."""
-    swap_margin: float = 0.5
+    swap_margin: float = 0.65
     """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
+    max_relabel_s: float = 1.0
+    """A relabelling kept for longer than this (s) restarts the track on BlazePose's own labels."""
     visibility_floor: float = 0.0
     """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
     and follow the bone model and the previous frame."""

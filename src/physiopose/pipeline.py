@@ -4,7 +4,9 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
 
 1. **Left/right relabelling** (beyond the paper): the four labellings (as given, upper body swapped, lower body
    swapped, both) are compared with the previous solution; a relabelling is adopted only when it agrees clearly
-   better (``swap_margin``). Done on the raw input so that the filter never blends two labellings.
+   better (``swap_margin``). Done on the raw input so that the filter never blends two labellings. BlazePose's
+   swaps last well under a second on our recordings, so a relabelling that persists longer than
+   ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
 2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.filtering`); a gap
    (frame with no person) resets it and the next frame restarts it at steady state.
 3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.camera.Camera`).
@@ -179,6 +181,8 @@ class Refiner:
         self._filter = StreamingLowpass(self.fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
         self._prev_x: np.ndarray | None = None
+        self._relabel_run = [0, 0]  # consecutive frames with the upper / lower body relabelled
+        self._prev_labels: tuple[np.ndarray, np.ndarray] | None = None  # previous input as relabelled (2D, dirs)
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
         self._world_sum = config.world_scale_prior * config.world_scale_prior_weight
         self._world_w = config.world_scale_prior_weight
@@ -217,6 +221,7 @@ class Refiner:
     def _missing(self) -> FrameResult:
         self._filter.reset()
         self._prev_x = None
+        self._relabel_run = [0, 0]
         nan = np.full((N_LANDMARKS, 3), np.nan)
         return FrameResult(nan, nan.copy(), {k: float("nan") for k in ANGLE_NAMES},
                            self.estimator.ratios.copy(), False)
@@ -228,25 +233,23 @@ class Refiner:
             self.camera = Camera.from_fov(width, max(1, int(round(width / aspect))))
         return self.camera
 
-    def _choose_labels(self, n: np.ndarray, w: np.ndarray, v: np.ndarray, cam: Camera) -> tuple[bool, bool]:
-        """Pick the left/right labelling of the raw input that agrees best with the previous solution.
+    def _choose_labels(self, n: np.ndarray, w: np.ndarray, v: np.ndarray) -> tuple[bool, bool]:
+        """Pick the left/right labelling of the raw input that agrees best with the previous frame.
 
-        Disagreement of a labelling = visibility-weighted mean squared 2D distance between its joints and the
-        previous solution's projection (relative to the skeleton's image size), plus 0.1 × the mean
-        (1 − cos) between its world limb directions and the previous solution's.
+        The reference is the previous frame's input as relabelled (not the filtered solution, which lags behind
+        fast motion). Disagreement of a labelling = visibility-weighted mean squared 2D distance of its joints to
+        the reference (relative to the skeleton's image size), plus 0.1 × the mean (1 − cos) between its world limb
+        directions and the reference's.
         """
-        prev = self._prev_x.reshape(N_JOINTS, 3)
-        pred_2d = cam.project(prev)
-        prev_dirs = limb_vectors(points_from_joints(prev))
-        prev_dirs /= np.linalg.norm(prev_dirs, axis=1, keepdims=True)
-        size2 = np.sum((pred_2d.max(0) - pred_2d.min(0)) ** 2) + 1e-12
+        ref_2d, ref_dirs = self._prev_labels
+        size2 = np.sum((ref_2d.max(0) - ref_2d.min(0)) ** 2) + 1e-12
         nn = n[_SWAP_PERMS]  # (4, 12, 2)
         ww = w[_SWAP_PERMS]
         vv = v[_SWAP_PERMS]
-        d2 = np.sum(vv * np.sum((nn - pred_2d) ** 2, axis=2), axis=1) / (np.sum(vv, axis=1) + 1e-9) / size2
+        d2 = np.sum(vv * np.sum((nn - ref_2d) ** 2, axis=2), axis=1) / (np.sum(vv, axis=1) + 1e-9) / size2
         k = limb_vectors(points_from_joints(ww))
         k /= np.linalg.norm(k, axis=2, keepdims=True) + 1e-12
-        dw = np.mean(1.0 - np.sum(k * prev_dirs, axis=2), axis=1)
+        dw = np.mean(1.0 - np.sum(k * ref_dirs, axis=2), axis=1)
         scores = d2 + 0.1 * dw
         best = int(np.argmin(scores))
         if best != 0 and scores[best] < self.config.swap_margin * scores[0]:
@@ -271,12 +274,22 @@ class Refiner:
         cam = self._ensure_camera(n_raw, w_raw)
         swapped = (False, False)
         if cfg.swap_check and self._prev_x is not None:
-            swapped = self._choose_labels(n_raw, w_raw, v, cam)
+            swapped = self._choose_labels(n_raw, w_raw, v)
+            # BlazePose's own swaps are short-lived: a relabelling that persists means that the track itself
+            # took the wrong side (e.g. while the person turned sideways); restart it on BlazePose's labels.
+            self._relabel_run = [r + 1 if sw else 0 for r, sw in zip(self._relabel_run, swapped)]
+            if max(self._relabel_run) > cfg.max_relabel_s * self.fps:
+                swapped = (False, False)
+                self._relabel_run = [0, 0]
+                self._filter.reset()
+                self._prev_x = None
             if swapped != (False, False):
                 n_raw = swap_labels(n_raw, *swapped)
                 w_raw = swap_labels(w_raw, *swapped)
                 v = swap_labels(v, *swapped, axis=-1)
 
+        k_raw = limb_vectors(points_from_joints(w_raw[JOINTS]))
+        self._prev_labels = (n_raw[JOINTS], k_raw / (np.linalg.norm(k_raw, axis=1, keepdims=True) + 1e-12))
         filtered = self._filter.step(np.concatenate([n_raw.reshape(-1), w_raw.reshape(-1)]))
         n_f = filtered[: N_LANDMARKS * 2].reshape(N_LANDMARKS, 2)
         w_f = filtered[N_LANDMARKS * 2:].reshape(N_LANDMARKS, 3)
