@@ -29,6 +29,7 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -401,6 +402,7 @@ def refine_sequence(
     height_m: float | None = None,
     config: RefinementConfig = DEFAULT_CONFIG,
     solver: str = "lbfgs",
+    progress: Callable[[], object] | None = None,
 ) -> RefinementResult:
     """Refine a recording of BlazePose landmarks (one person).
 
@@ -413,6 +415,8 @@ def refine_sequence(
             view (:data:`physiopose.camera.DEFAULT_LONG_SIDE_FOV_DEG`).
         bone_ratios: a person's stored ratios to start from (``result.bone_ratios`` of an earlier video).
         height_m: the person's height for metric output; None keeps BlazePose's metric scale.
+        config, solver: see :class:`Refiner`.
+        progress: called once after each frame (e.g. a progress bar's ``advance``).
 
     Rows of NaN (all normalized and world values of a frame) mean "no person": they come out as NaN rows and the
     stream restarts after them.
@@ -451,6 +455,8 @@ def refine_sequence(
             history[t] = fr.bone_ratios
         else:
             history[t] = refiner._missing().bone_ratios
+        if progress is not None:
+            progress()
     return RefinementResult(
         world=out_world,
         camera_frame=out_cam,

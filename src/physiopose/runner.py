@@ -6,7 +6,7 @@ be used from Python too::
     from physiopose import runner
     data = runner.extract_video("squat.mp4")                 # BlazePose (physiopose.capture)
     cam, cam_info = runner.make_camera(data.width, data.height)
-    run = runner.refine_landmarks(data, cam)                 # physiopose.Refiner, frame by frame
+    run = runner.refine_landmarks(data, cam)                 # physiopose.refine_sequence, with a progress bar
     runner.write_outputs("runs/squat", run, video="squat.mp4")
 
 Frame rate: the engine filters with one rate. It is ``1 / median(diff(time_s))`` of the container time stamps
@@ -39,8 +39,8 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.metrics import bone_length_variance
-from physiopose.pipeline import Refiner, RefinementResult
-from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, N_LANDMARKS, bone_lengths
+from physiopose.pipeline import Refiner, RefinementResult, refine_sequence
+from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
 
 DEMO_VIDEO_NAME = "demo.mp4"
 DEFAULT_FPS = 30.0
@@ -434,9 +434,7 @@ def refine_landmarks(
     config: RefinementConfig = DEFAULT_CONFIG,
     progress: bool | None = None,
 ) -> RunData:
-    """Refine a recording with :class:`physiopose.Refiner` (one step per frame, with a progress bar).
-
-    Gives the same result as :func:`physiopose.refine_sequence` with the same camera.
+    """Refine a recording with :func:`physiopose.refine_sequence`, with a progress bar.
 
     Raises:
         NoPersonError: no frame has a person.
@@ -447,41 +445,11 @@ def refine_landmarks(
         raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {data.source}")
     fps, fps_source = choose_fps(data.time_s, data.nominal_fps)
     config = config_for_fps(fps, config)
-    refiner = Refiner(camera, fps, bone_ratios, height_m, config)
-    T = data.n_frames
-    out_world = np.full((T, N_LANDMARKS, 3), np.nan)
-    out_cam = np.full((T, N_LANDMARKS, 3), np.nan)
-    history = np.empty((T, len(BONE_TYPES)))
-    swapped = np.zeros((T, 2), dtype=bool)
-    cost = np.full(T, np.nan)
-    iterations = np.zeros(T, dtype=np.int64)
     t0 = time.perf_counter()
-    with progress_bar("Refinement", T, progress) as bar:
-        for t in range(T):
-            if det[t]:
-                fr = refiner.step(data.normalized[t], data.world[t], data.visibility[t])
-                out_world[t], out_cam[t] = fr.world, fr.camera_frame
-                swapped[t] = fr.swapped
-                cost[t], iterations[t] = fr.cost, fr.iterations
-            else:
-                fr = refiner.step(None)
-            history[t] = fr.bone_ratios
-            bar.advance()
+    with progress_bar("Refinement", data.n_frames, progress) as bar:
+        result = refine_sequence(data.normalized, data.world, data.visibility, fps, camera, bone_ratios, height_m,
+                                 config, progress=bar.advance)
     refine_s = time.perf_counter() - t0
-    result = RefinementResult(
-        world=out_world,
-        camera_frame=out_cam,
-        angles=body_angles(out_world),
-        bone_ratios=refiner.bone_ratios,
-        ratio_history=history,
-        detected=det,
-        swapped=swapped,
-        cost=cost,
-        iterations=iterations,
-        fps=float(fps),
-        camera=camera,
-        config=config,
-    )
     return RunData(
         data=data, result=result, camera_info=camera_info or camera.to_dict(), fps=fps, fps_source=fps_source,
         bone_ratios_source=bone_ratios_source, participant=participant, height_m=height_m, refine_s=refine_s,

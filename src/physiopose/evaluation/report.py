@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from physiopose.angles import ANGLE_NAMES
-from physiopose.evaluation.core import JOINT_LABELS, METHOD_LABELS, METHODS, PRIMARY, Evaluation
+from physiopose.evaluation.core import JOINT_LABELS, METHOD_LABELS, METHODS, Evaluation
 
 COLORS = {
     "blazepose": "#4d4d4d", "butterworth": "#1f77b4", "one_euro": "#17becf",
