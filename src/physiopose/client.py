@@ -1,0 +1,695 @@
+"""Python client of the physiopose service (``physiopose serve``; protocol in ``docs/SERVICE.md``).
+
+::
+
+    from physiopose.client import Client
+    with Client("http://127.0.0.1:8000", api_key) as c:
+        res = c.refine_sequence(normalized, world, visibility, fps=30.0, camera=cam)   # a physiopose.RefinementResult
+        for fr in c.stream("walk.parquet", participant_id="p01"):                     # frame by frame
+            fr.world, fr.angles, fr.bone_ratios, fr.latency_s
+        for fr in c.stream(0, participant_id="p01", fps=30):                          # webcam 0 (BlazePose on this machine)
+            ...
+
+Only landmarks leave this machine; a webcam's images are processed locally by :mod:`physiopose.capture`.
+Needs ``httpx`` and ``websockets`` (the ``service`` extra).
+"""
+
+from __future__ import annotations
+
+import collections
+import io as _stdio
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from physiopose.angles import ANGLE_NAMES
+from physiopose.bones import BoneRatioState
+from physiopose.camera import Camera
+from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.pipeline import FrameResult, RefinementResult
+from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
+
+__all__ = ["Client", "StreamSession", "StreamedFrame", "ServiceError", "InvalidInput", "FrameRejected",
+           "StreamClosed"]
+
+_LANDMARK_SUFFIXES = (".json", ".parquet", ".pq", ".csv")
+
+
+class ServiceError(RuntimeError):
+    """The service refused a request. ``status`` is the HTTP status (or WebSocket close code), ``code`` a name."""
+
+    def __init__(self, message: str, status: int | None = None, code: str | None = None):
+        super().__init__(message)
+        self.status = status
+        self.code = code
+
+
+class InvalidInput(ServiceError, ValueError):
+    """The input was rejected as malformed (HTTP 422): a ValueError, as the local engine would raise."""
+
+
+class FrameRejected(ServiceError):
+    """A frame message was rejected; the stream continues. ``seq`` is the frame's sequence number."""
+
+    def __init__(self, message: str, code: str, seq: int | None):
+        super().__init__(message, None, code)
+        self.seq = seq
+
+
+class StreamClosed(ServiceError):
+    """The server closed the stream (``status`` = WebSocket close code)."""
+
+
+@dataclass
+class StreamedFrame(FrameResult):
+    """A refined frame from the service: :class:`physiopose.FrameResult` plus where and when."""
+
+    index: int = 0
+    """Frame number in the session (0, 1, ...)."""
+    seq: int | None = None
+    time_s: float | None = None
+    latency_s: float = float("nan")
+    """Round trip from sending the frame to receiving its result."""
+    server_ms: float = float("nan")
+
+
+def _camera_spec(camera: Camera | dict | None) -> dict | None:
+    if camera is None:
+        return None
+    if isinstance(camera, Camera):
+        return {k: (int(v) if k in ("width", "height") else float(v)) for k, v in camera.to_dict().items()}
+    if isinstance(camera, dict):
+        return dict(camera)
+    raise TypeError(f"camera must be a physiopose.Camera, a dict or None, not {type(camera).__name__}")
+
+
+def _state_dict(bone_ratios: BoneRatioState | dict | None) -> dict | None:
+    if bone_ratios is None:
+        return None
+    if isinstance(bone_ratios, BoneRatioState):
+        return bone_ratios.to_dict()
+    if isinstance(bone_ratios, dict):
+        return BoneRatioState.from_dict(bone_ratios).to_dict()
+    raise TypeError("bone_ratios must be a BoneRatioState, its to_dict() form or None")
+
+
+def _arr(value: Any, dtype: Any = float) -> np.ndarray:
+    return np.array(value, dtype=dtype)
+
+
+def result_from_json(d: dict[str, Any]) -> RefinementResult:
+    """A :class:`physiopose.RefinementResult` from ``POST /v1/refine``'s JSON (null becomes NaN)."""
+    t = int(d["n_frames"])
+    return RefinementResult(
+        world=_arr(d["world"]).reshape(t, N_LANDMARKS, 3),
+        camera_frame=_arr(d["camera_frame"]).reshape(t, N_LANDMARKS, 3),
+        angles={k: _arr(d["angles"][k]).reshape(t) for k in ANGLE_NAMES if k in d["angles"]},
+        bone_ratios=BoneRatioState.from_dict(d["bone_ratios"]),
+        ratio_history=_arr(d["ratio_history"]).reshape(t, len(BONE_TYPES)),
+        detected=_arr(d["detected"], bool).reshape(t),
+        swapped=_arr(d["swapped"], bool).reshape(t, 2),
+        cost=_arr(d["cost"]).reshape(t),
+        iterations=_arr(d["iterations"], np.int64).reshape(t),
+        fps=float(d["fps"]),
+        camera=Camera.from_dict(d["camera"]),
+        config=DEFAULT_CONFIG,
+    )
+
+
+def _frame_from_json(d: dict[str, Any], latency_s: float) -> StreamedFrame:
+    nan = np.full((N_LANDMARKS, 3), np.nan)
+    return StreamedFrame(
+        world=_arr(d["world"]) if d.get("world") is not None else nan,
+        camera_frame=_arr(d["camera_frame"]) if d.get("camera_frame") is not None else nan.copy(),
+        angles={k: (float(v) if v is not None else math.nan) for k, v in (d.get("angles") or {}).items()},
+        bone_ratios=np.array([d["bone_ratios"][t] for t in BONE_TYPES], dtype=float),
+        detected=bool(d["detected"]),
+        swapped=(bool(d["swapped"][0]), bool(d["swapped"][1])),
+        cost=float(d["cost"]) if d.get("cost") is not None else math.nan,
+        iterations=int(d.get("iterations", 0)),
+        index=int(d["frame"]),
+        seq=d.get("seq"),
+        time_s=d.get("timestamp_s"),
+        latency_s=latency_s,
+        server_ms=float(d.get("server_ms", math.nan)),
+    )
+
+
+def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
+    from websockets.exceptions import ConnectionClosed
+
+    try:
+        text = ws.recv(timeout=timeout)
+    except ConnectionClosed as exc:
+        rcvd = exc.rcvd
+        raise StreamClosed(f"stream closed by the server: {rcvd.code if rcvd else 'no close frame'} "
+                           f"{rcvd.reason if rcvd else ''}".strip(), rcvd.code if rcvd else None) from None
+    return json.loads(text)
+
+
+def _lists(a: np.ndarray) -> list:
+    return a.tolist()
+
+
+class StreamSession:
+    """One open ``/v1/stream`` session (from :meth:`Client.open_stream`). Not thread-safe.
+
+    ``step()`` sends a frame and waits for its result; ``send()``/``recv()`` let several frames be in flight.
+    """
+
+    def __init__(self, ws: Any, started: dict[str, Any]):
+        self._ws = ws
+        self.started = started
+        self.session_id: str = started["session_id"]
+        self.participant_id: str | None = started.get("participant_id")
+        self.resumed: bool = bool(started.get("resumed"))
+        self.initial_bone_ratios = BoneRatioState.from_dict(started["bone_ratios"])
+        self.limits: dict[str, Any] = started.get("limits", {})
+        self.fps: float = float(started["fps"])
+        self._seq = 0
+        self._sent: dict[int, float] = {}
+        self._last_ts: float | None = None
+        self.ended: dict[str, Any] | None = None
+        self.closed = False
+
+    # --- low level --------------------------------------------------------------------------------------------
+    def send_raw(self, message: str | bytes | dict) -> None:
+        """Send any message as is (a dict is JSON-encoded). For tests of the server's validation."""
+        if isinstance(message, dict):
+            message = json.dumps(message)
+        self._ws.send(message)
+
+    def recv_raw(self, timeout: float | None = 30.0) -> dict[str, Any]:
+        """The next server message as a dict; raises :class:`StreamClosed` when the server has closed."""
+        try:
+            return _recv_json(self._ws, timeout)
+        except StreamClosed:
+            self.closed = True
+            raise
+
+    def send(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
+             visibility: np.ndarray | None = None, timestamp_s: float | None = None) -> int:
+        """Send one frame (None or NaN arrays = no person); returns its sequence number."""
+        seq = self._seq
+        self._seq += 1
+        msg: dict[str, Any] = {"type": "frame", "seq": seq}
+        if timestamp_s is not None and math.isfinite(timestamp_s) and (
+                self._last_ts is None or timestamp_s > self._last_ts):
+            msg["timestamp_s"] = float(timestamp_s)
+            self._last_ts = float(timestamp_s)
+        detected = normalized is not None and world is not None and visibility is not None
+        if detected:
+            n = np.asarray(normalized, dtype=float)
+            w = np.asarray(world, dtype=float)
+            v = np.asarray(visibility, dtype=float)
+            if np.isnan(n[..., :2]).all() and np.isnan(w).all():
+                detected = False
+        if detected:
+            msg["normalized"] = _lists(n[:, :2])
+            msg["world"] = _lists(w)
+            msg["visibility"] = _lists(v)
+        else:
+            msg.update(normalized=None, world=None, visibility=None)
+        self._sent[seq] = time.perf_counter()
+        self._ws.send(json.dumps(msg))
+        return seq
+
+    def recv(self, timeout: float | None = 30.0) -> StreamedFrame:
+        """The next frame result; raises :class:`FrameRejected` for a rejected frame (the stream continues)."""
+        while True:
+            d = self.recv_raw(timeout)
+            kind = d.get("type")
+            if kind == "result":
+                t_sent = self._sent.pop(d.get("seq"), None)
+                return _frame_from_json(d, time.perf_counter() - t_sent if t_sent is not None else math.nan)
+            if kind == "error":
+                self._sent.pop(d.get("seq"), None)
+                if d.get("fatal"):
+                    try:
+                        self.recv_raw(5.0)
+                    except StreamClosed as exc:
+                        raise StreamClosed(f"{d.get('code')}: {d.get('message')}", exc.status, d.get("code")) \
+                            from None
+                    raise StreamClosed(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
+                raise FrameRejected(f"{d.get('code')}: {d.get('message')}", d.get("code", "error"), d.get("seq"))
+            if kind == "ended":
+                self.ended = d
+                raise StreamClosed("the session has ended", 1000, "ended")
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._sent)
+
+    # --- convenience ------------------------------------------------------------------------------------------
+    def step(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
+             visibility: np.ndarray | None = None, timestamp_s: float | None = None) -> StreamedFrame:
+        """Send a frame and return its result (like :meth:`physiopose.Refiner.step`)."""
+        self.send(normalized, world, visibility, timestamp_s)
+        return self.recv()
+
+    def end(self, timeout: float = 30.0) -> dict[str, Any]:
+        """End the session: the server stores the participant's state and answers ``ended`` (returned)."""
+        if self.ended is not None or self.closed:
+            return self.ended or {}
+        self._ws.send(json.dumps({"type": "end"}))
+        while self.ended is None:
+            try:
+                d = self.recv_raw(timeout)
+            except StreamClosed:
+                break
+            if d.get("type") == "ended":
+                self.ended = d
+        self.close()
+        return self.ended or {}
+
+    @property
+    def bone_ratios(self) -> BoneRatioState | None:
+        """The final state after :meth:`end`."""
+        return BoneRatioState.from_dict(self.ended["bone_ratios"]) if self.ended else None
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._ws.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def __enter__(self) -> "StreamSession":
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if exc_type is None:
+            self.end()
+        self.close()
+
+
+class Client:
+    """Client of a physiopose service.
+
+    Args:
+        url: the service's base URL, e.g. ``http://127.0.0.1:8000``.
+        api_key: a key from ``physiopose keys create --tenant NAME``.
+        timeout: seconds for HTTP requests (``refine_sequence`` of long recordings takes a while).
+    """
+
+    def __init__(self, url: str, api_key: str, *, timeout: float = 600.0):
+        import httpx
+
+        self.url = url.rstrip("/")
+        self.api_key = api_key
+        self.timeout = timeout
+        self._http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {api_key}"},
+                                  timeout=timeout)
+        if self.url.startswith("https://"):
+            self.ws_url = "wss://" + self.url[len("https://"):] + "/v1/stream"
+        elif self.url.startswith("http://"):
+            self.ws_url = "ws://" + self.url[len("http://"):] + "/v1/stream"
+        else:
+            raise ValueError(f"url must start with http:// or https://, got {url!r}")
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # --- HTTP ---------------------------------------------------------------------------------------------------
+    def _check(self, r: Any) -> Any:
+        if r.status_code < 400:
+            return r
+        try:
+            detail = r.json().get("detail")
+        except ValueError:
+            detail = r.text
+        if not isinstance(detail, str):
+            detail = json.dumps(detail)
+        cls = InvalidInput if r.status_code == 422 else ServiceError
+        raise cls(f"HTTP {r.status_code}: {detail}", r.status_code)
+
+    def health(self) -> dict[str, Any]:
+        return self._check(self._http.get("/healthz")).json()
+
+    def list_participants(self) -> list[str]:
+        return self._check(self._http.get("/v1/participants")).json()["participants"]
+
+    def get_participant(self, participant_id: str) -> dict[str, Any] | None:
+        """The participant's record (``bone_ratios``, ``frames_total``, ...), or None if unknown to your tenant."""
+        r = self._http.get(f"/v1/participants/{participant_id}")
+        if r.status_code == 404:
+            return None
+        return self._check(r).json()
+
+    def get_bone_ratios(self, participant_id: str) -> BoneRatioState | None:
+        rec = self.get_participant(participant_id)
+        return None if rec is None else BoneRatioState.from_dict(rec["bone_ratios"])
+
+    def put_participant(self, participant_id: str, bone_ratios: BoneRatioState | dict) -> dict[str, Any]:
+        return self._check(self._http.put(f"/v1/participants/{participant_id}",
+                                          json={"bone_ratios": _state_dict(bone_ratios)})).json()
+
+    def delete_participant(self, participant_id: str) -> bool:
+        r = self._http.delete(f"/v1/participants/{participant_id}")
+        if r.status_code == 404:
+            return False
+        self._check(r)
+        return True
+
+    def refine_sequence(
+        self,
+        normalized: np.ndarray,
+        world: np.ndarray,
+        visibility: np.ndarray,
+        fps: float,
+        camera: Camera | None = None,
+        bone_ratios: BoneRatioState | dict | None = None,
+        height_m: float | None = None,
+        config: RefinementConfig = DEFAULT_CONFIG,
+        solver: str = "lbfgs",
+        *,
+        participant_id: str | None = None,
+        store: bool = True,
+    ) -> RefinementResult:
+        """:func:`physiopose.refine_sequence` computed by the service; same arguments, same result type.
+
+        Extra: ``participant_id`` starts from that participant's stored ratios (unless ``bone_ratios`` is given)
+        and, with ``store``, stores the final ratios for them. The service uses its own refinement parameters,
+        so ``config`` and ``solver`` must be the defaults.
+        """
+        if config != DEFAULT_CONFIG or solver != "lbfgs":
+            raise ValueError("the service refines with the default configuration and solver")
+        normalized = np.asarray(normalized, dtype=float)
+        world = np.asarray(world, dtype=float)
+        visibility = np.asarray(visibility, dtype=float)
+        if visibility.ndim != 2 or visibility.shape[1] != N_LANDMARKS:
+            raise ValueError(f"visibility must have shape (T, 33), got {visibility.shape}")
+        t = visibility.shape[0]
+        if normalized.shape[:2] != (t, N_LANDMARKS) or normalized.shape[-1] not in (2, 3) or normalized.ndim != 3:
+            raise ValueError(f"normalized landmarks must have shape ({t}, 33, 2|3), got {normalized.shape}")
+        if world.shape != (t, N_LANDMARKS, 3):
+            raise ValueError(f"world landmarks must have shape ({t}, 33, 3), got {world.shape}")
+        if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a positive number, got {fps!r}")
+        n3 = np.zeros((t, N_LANDMARKS, 3))
+        n3[..., : normalized.shape[-1]] = normalized
+        if normalized.shape[-1] == 2:
+            n3[..., 2] = np.where(np.isnan(normalized[..., 0]), np.nan, 0.0)
+        options: dict[str, Any] = {"fps": float(fps), "store": bool(store)}
+        if camera is not None:
+            options["camera"] = _camera_spec(camera)
+        if bone_ratios is not None:
+            options["bone_ratios"] = _state_dict(bone_ratios)
+        if height_m is not None:
+            options["height_m"] = float(height_m)
+        if participant_id is not None:
+            options["participant_id"] = participant_id
+        name, payload, ctype = _encode_recording(np.arange(t) / float(fps), n3, world, visibility)
+        r = self._http.post("/v1/refine", files={"landmarks": (name, payload, ctype)},
+                            data={"options": json.dumps(options, allow_nan=False)})
+        return result_from_json(self._check(r).json())
+
+    def refine_file(self, path: str | Path, *, fps: float | None = None, camera: Camera | None = None,
+                    bone_ratios: BoneRatioState | dict | None = None, height_m: float | None = None,
+                    participant_id: str | None = None, store: bool = True) -> RefinementResult:
+        """Upload a landmark file (``.json``/``.parquet``/``.csv``, as ``physiopose.io`` writes them) and refine it."""
+        p = Path(path)
+        if p.suffix.lower() not in _LANDMARK_SUFFIXES:
+            raise ValueError(f"{p}: not a landmark file ({', '.join(_LANDMARK_SUFFIXES)})")
+        options: dict[str, Any] = {"store": bool(store)}
+        for k, v in (("fps", fps), ("camera", _camera_spec(camera)), ("bone_ratios", _state_dict(bone_ratios)),
+                     ("height_m", height_m), ("participant_id", participant_id)):
+            if v is not None:
+                options[k] = v
+        with open(p, "rb") as fh:
+            r = self._http.post("/v1/refine", files={"landmarks": (p.name, fh, "application/octet-stream")},
+                                data={"options": json.dumps(options)})
+        return result_from_json(self._check(r).json())
+
+    # --- streaming ----------------------------------------------------------------------------------------------
+    def open_stream(
+        self,
+        fps: float = 30.0,
+        camera: Camera | dict | None = None,
+        participant_id: str | None = None,
+        height_m: float | None = None,
+        bone_ratios: BoneRatioState | dict | None = None,
+        *,
+        reset: bool = False,
+        store: bool = True,
+        open_timeout: float = 30.0,
+    ) -> StreamSession:
+        """Open a WebSocket session; use :meth:`StreamSession.step` per frame and :meth:`StreamSession.end`."""
+        from websockets.sync.client import connect
+
+        # __enter__ marks the connection as managed here (websockets >= 17.1 warns otherwise); closed by the session
+        ws = connect(self.ws_url, additional_headers={"Authorization": f"Bearer {self.api_key}"},
+                     open_timeout=open_timeout, max_size=16 * 1024 * 1024, compression=None).__enter__()
+        start: dict[str, Any] = {"type": "start", "fps": float(fps), "reset": reset, "store": store}
+        if participant_id is not None:
+            start["participant_id"] = participant_id
+        if camera is not None:
+            start["camera"] = _camera_spec(camera)
+        if height_m is not None:
+            start["height_m"] = float(height_m)
+        if bone_ratios is not None:
+            start["bone_ratios"] = _state_dict(bone_ratios)
+        ws.send(json.dumps(start))
+        while True:
+            d = _recv_json(ws, open_timeout)
+            if d.get("type") == "started":
+                break
+            if d.get("type") == "error":
+                ws.close()
+                cls = InvalidInput if d.get("code") == "invalid_start" else ServiceError
+                raise cls(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
+        return StreamSession(ws, d)
+
+    def stream(
+        self,
+        source: Any,
+        *,
+        fps: float | None = None,
+        camera: Camera | dict | None = None,
+        participant_id: str | None = None,
+        height_m: float | None = None,
+        bone_ratios: BoneRatioState | dict | None = None,
+        reset: bool = False,
+        store: bool = True,
+        realtime: bool = False,
+        window: int = 8,
+        on_error: str = "raise",
+        model: str | Path | None = None,
+        max_frames: int | None = None,
+        hfov_deg: float | None = None,
+    ) -> Iterator[StreamedFrame]:
+        """Stream frames to the service and yield each refined frame, in order.
+
+        Args:
+            source: a landmark file (``.json``/``.parquet``/``.csv``, read with :func:`physiopose.io.read_landmarks`),
+                a :class:`physiopose.io.LandmarkSequence`, a camera index (int, e.g. 0 for the webcam) or a video
+                file (BlazePose runs locally via :func:`physiopose.capture.iter_landmarks`; needs the ``video``
+                extra), or an iterable of ``(normalized, world, visibility[, time_s])`` tuples or
+                :class:`physiopose.capture.FrameLandmarks`.
+            fps: frame rate; default the file's (or 30 for cameras).
+            camera: intrinsics; default the file's / the video's image size with ``hfov_deg`` (65° across the
+                long side if None), else estimated by the server from the first frame.
+            realtime: send at the recording's pace (cameras are paced by themselves); otherwise as fast as the
+                server's per-stream frame-rate limit allows.
+            window: frames in flight before waiting for results.
+            on_error: ``"raise"`` (default) or ``"skip"`` a frame the server rejects.
+        The session ends (state stored) when the source is exhausted or the generator is closed.
+        """
+        frames, meta = _frames_from_source(source, model=model, max_frames=max_frames)
+        first = next(frames, None)
+        if first is None:
+            return
+        if camera is None and meta.get("width") and meta.get("height"):
+            camera = {"width": int(meta["width"]), "height": int(meta["height"])}
+            if hfov_deg is not None:
+                camera["hfov_deg"] = float(hfov_deg)
+        rate = float(fps or meta.get("fps") or 30.0)
+        session = self.open_stream(rate, camera, participant_id, height_m, bone_ratios, reset=reset, store=store)
+        limit = float(session.limits.get("max_frame_rate", rate)) * 0.95
+        pending: collections.deque[int] = collections.deque()
+        t0 = time.perf_counter()
+        first_ts: float | None = None
+        tokens = max(1.0, limit * 0.5)
+        last = time.perf_counter()
+
+        def receive(timeout: float | None) -> Iterator[StreamedFrame]:
+            """Yield results until none is pending or none arrives within ``timeout`` (None: wait for one)."""
+            deadline = None if timeout is None else time.perf_counter() + timeout
+            while pending:
+                wait = None if deadline is None else max(0.0, deadline - time.perf_counter())
+                try:
+                    fr = session.recv(timeout=wait)
+                except TimeoutError:
+                    return
+                except FrameRejected as exc:
+                    if exc.seq in pending:
+                        pending.remove(exc.seq)
+                    elif pending:
+                        pending.popleft()
+                    if on_error != "skip":
+                        raise
+                    if deadline is None:
+                        return
+                    continue
+                if fr.seq in pending:
+                    pending.remove(fr.seq)
+                yield fr
+                if deadline is None:
+                    return
+
+        ok = False
+        try:
+            for item in _chain(first, frames):
+                n, w, v, ts = item
+                while len(pending) >= max(1, window):
+                    yield from receive(None)
+                send_at = time.perf_counter()
+                if realtime and ts is not None and not meta.get("live"):
+                    if first_ts is None:
+                        first_ts = ts
+                    send_at = max(send_at, t0 + (ts - first_ts))
+                now = time.perf_counter()
+                tokens = min(limit, tokens + (now - last) * limit)
+                last = now
+                if tokens < 1.0:
+                    send_at = max(send_at, now + (1.0 - tokens) / limit)
+                # wait for the send time while collecting results (so their latencies are measured promptly)
+                while True:
+                    remaining = send_at - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    if pending:
+                        yield from receive(remaining)
+                    else:
+                        time.sleep(remaining)
+                now = time.perf_counter()
+                tokens = min(limit, tokens + (now - last) * limit) - 1.0
+                last = now
+                pending.append(session.send(n, w, v, ts))
+                yield from receive(0.0)
+            while pending:
+                yield from receive(None)
+            ok = True
+        finally:
+            if ok or not session.closed:
+                try:
+                    session.end()
+                except Exception:  # noqa: BLE001
+                    session.close()
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+
+
+def _chain(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
+    yield first
+    yield from rest
+
+
+def _frames_from_source(source: Any, model: Any = None, max_frames: int | None = None
+                        ) -> tuple[Iterator[tuple], dict[str, Any]]:
+    """``(iterator of (normalized, world, visibility, time_s), metadata)`` for :meth:`Client.stream`."""
+    from physiopose import io as pio
+
+    seq = None
+    if isinstance(source, (str, Path)) and Path(source).suffix.lower() in _LANDMARK_SUFFIXES:
+        seq = pio.read_landmarks(source)
+    elif isinstance(source, pio.LandmarkSequence):
+        seq = source
+    if seq is not None:
+        n_total = seq.n_frames if max_frames is None else min(seq.n_frames, max_frames)
+
+        def gen_seq() -> Iterator[tuple]:
+            for i in range(n_total):
+                yield seq.normalized[i], seq.world[i], seq.visibility[i], float(seq.time_s[i])
+
+        return gen_seq(), {"fps": seq.fps, "width": seq.width, "height": seq.height}
+    if isinstance(source, (int, str, Path)) and not isinstance(source, bool):
+        from physiopose.capture import iter_landmarks
+
+        meta: dict[str, Any] = {"live": isinstance(source, int)}
+        it = iter_landmarks(source, model, max_frames=max_frames, return_images=True)
+
+        def gen_capture() -> Iterator[tuple]:
+            try:
+                for fr in it:
+                    if fr.image is not None:
+                        meta.setdefault("height", int(fr.image.shape[0]))
+                        meta.setdefault("width", int(fr.image.shape[1]))
+                        fr.image = None  # only the landmarks leave this machine
+                    yield fr.normalized, fr.world, fr.visibility, float(fr.time_s)
+            finally:
+                it.close()
+
+        g = gen_capture()
+        first = next(g, None)
+        if first is None:
+            return iter(()), meta
+        return _chain(first, g), meta
+
+    def gen_iter() -> Iterator[tuple]:
+        for k, item in enumerate(source):
+            if max_frames is not None and k >= max_frames:
+                return
+            if hasattr(item, "normalized") and hasattr(item, "world"):
+                yield item.normalized, item.world, item.visibility, getattr(item, "time_s", None)
+            else:
+                item = tuple(item)
+                if len(item) == 3:
+                    yield (*item, None)
+                elif len(item) == 4:
+                    yield item
+                else:
+                    raise ValueError("stream items must be (normalized, world, visibility[, time_s]) tuples")
+
+    if not isinstance(source, Iterable):
+        raise TypeError(f"cannot stream from {type(source).__name__}")
+    return gen_iter(), {}
+
+
+def _encode_recording(time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray
+                      ) -> tuple[str, bytes, str]:
+    """The recording as a Parquet landmark table (compact, exact floats), or landmark JSON without pyarrow."""
+    try:
+        import pandas  # noqa: F401
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return "recording.json", _encode_json(time_s, normalized, world, visibility), "application/json"
+    import tempfile
+
+    from physiopose import io as pio
+
+    with tempfile.TemporaryDirectory(prefix="physiopose-client-") as tmp:
+        path = Path(tmp) / "recording.parquet"
+        pio.write_landmarks(path, {"time_s": time_s, pio.SOURCE_NORMALIZED: normalized, pio.SOURCE_WORLD: world,
+                                   "visibility": visibility})
+        return "recording.parquet", path.read_bytes(), "application/vnd.apache.parquet"
+
+
+def _encode_json(time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> bytes:
+    def lms(xyz: np.ndarray, vis: np.ndarray) -> list:
+        if np.isnan(xyz).all():
+            return []
+        return [{"x": _num(p[0]), "y": _num(p[1]), "z": _num(p[2]), "visibility": _num(v)} for p, v in zip(xyz, vis)]
+
+    frames = [{"frame": i, "time_s": float(time_s[i]), "pose_landmarks": lms(normalized[i], visibility[i]),
+               "pose_world_landmarks": lms(world[i], visibility[i])} for i in range(len(time_s))]
+    buf = _stdio.StringIO()
+    json.dump({"format_version": 1, "frames": frames}, buf, allow_nan=False)
+    return buf.getvalue().encode("utf-8")
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None

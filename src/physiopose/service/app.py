@@ -1,0 +1,493 @@
+"""The FastAPI application: ``create_app(db_url, ...)``.
+
+Endpoints (details and message examples in ``docs/SERVICE.md``; the OpenAPI schema is at ``/openapi.json``):
+
+* ``WS /v1/stream`` — frame-by-frame refinement (:mod:`physiopose.service.streams`);
+* ``POST /v1/refine`` — a whole recording (landmark JSON, Parquet or CSV, as ``physiopose.io`` reads them);
+* ``GET/PUT/DELETE /v1/participants/{id}``, ``GET /v1/participants`` — the learnt bone ratios, per tenant;
+* ``GET /healthz``, ``GET /metrics``.
+
+There is no endpoint that accepts images or video: the service only ever sees landmarks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, AsyncIterator
+
+import anyio
+import numpy as np
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response, status
+from fastapi.responses import JSONResponse
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+
+import physiopose
+from physiopose.service import metrics
+from physiopose.service.auth import Authenticator
+from physiopose.service.codec import to_json_list
+from physiopose.service.db import Principal, Storage
+from physiopose.service.models import (
+    PARTICIPANT_ID_PATTERN,
+    BoneRatios,
+    CameraSpec,
+    ErrorMessage,
+    FrameMessage,
+    Health,
+    ParticipantList,
+    ParticipantOut,
+    ParticipantPut,
+    RefineOptions,
+    RefineResponse,
+    ResultMessage,
+    StartedMessage,
+    StartMessage,
+    EndMessage,
+    EndedMessage,
+    format_validation_error,
+)
+from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
+from physiopose.service.streams import api_key_from, stream_endpoint
+
+log = logging.getLogger("physiopose.service")
+
+_SUFFIX_BY_TYPE = {
+    "application/json": ".json",
+    "text/json": ".json",
+    "text/csv": ".csv",
+    "application/vnd.apache.parquet": ".parquet",
+    "application/x-parquet": ".parquet",
+    "application/parquet": ".parquet",
+    "application/octet-stream": ".parquet",
+}
+
+
+@dataclass
+class ServiceContext:
+    settings: ServiceSettings
+    storage: Storage
+    auth: Authenticator
+    local_streams: set[str] = field(default_factory=set)
+    refine_slots: asyncio.Semaphore | None = None
+
+    async def authenticate(self, key: str | None) -> Principal | None:
+        if not key:
+            return None
+        return await anyio.to_thread.run_sync(self.auth.verify, key)
+
+
+def warm_up() -> float:
+    """Run the engine once on a short synthetic recording (loads numba's cache or compiles); returns seconds."""
+    from physiopose.synthetic import synthetic_recording
+
+    t = time.perf_counter()
+    rec = synthetic_recording(n_frames=12, fps=30.0, seed=0)
+    physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    r = physiopose.Refiner(rec.camera, rec.fps)
+    r.step(rec.normalized[0], rec.world[0], rec.visibility[0])
+    r.step(None)
+    return time.perf_counter() - t
+
+
+async def _heartbeat(ctx: ServiceContext) -> None:
+    """Keep this worker's open streams marked alive (the per-key stream limit spans worker processes)."""
+    while True:
+        await asyncio.sleep(ctx.settings.stream_heartbeat_s)
+        try:
+            await anyio.to_thread.run_sync(ctx.storage.heartbeat_streams, sorted(ctx.local_streams))
+        except Exception:  # noqa: BLE001
+            log.exception("stream heartbeat failed")
+
+
+async def _rate_ticker() -> None:
+    while True:
+        await asyncio.sleep(1.0)
+        metrics.RATE.tick()
+
+
+# --- authentication dependency ----------------------------------------------------------------------------------
+_bearer = HTTPBearer(auto_error=False, description="API key as a bearer token: 'Authorization: Bearer ppk_...'")
+_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key in the X-API-Key header")
+
+
+async def require_principal(
+    request: Request,
+    bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
+    header_key: str | None = Depends(_header),
+) -> Principal:
+    ctx: ServiceContext = request.app.state.ctx
+    key = (bearer.credentials if bearer is not None else None) or header_key
+    principal = await ctx.authenticate(key)
+    if principal is None:
+        metrics.AUTH_FAILURES.inc()
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or invalid API key",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return principal
+
+
+def _check_participant_id(participant_id: str) -> None:
+    import re
+
+    if not re.match(PARTICIPANT_ID_PATTERN, participant_id):
+        raise HTTPException(422, "participant id must be 1-128 characters: letters, digits and . _ : @ - "
+                                 "(starting with a letter or digit)")
+
+
+def _json(content: Any, status_code: int = 200) -> Response:
+    return Response(json.dumps(content, allow_nan=False, separators=(",", ":")), status_code=status_code,
+                    media_type="application/json")
+
+
+def create_app(
+    db_url: str | None = None,
+    *,
+    settings: ServiceSettings | None = None,
+    migrate: bool = True,
+    **limits: Any,
+) -> FastAPI:
+    """Build the service application.
+
+    Args:
+        db_url: SQLAlchemy URL of the database (default: ``$PHYSIOPOSE_DB_URL`` or a SQLite file in the user's
+            data directory). SQLite files are created; the schema is brought up to date with Alembic.
+        settings: limits (:class:`ServiceSettings`); default from ``PHYSIOPOSE_*`` environment variables.
+        migrate: run the Alembic migrations now (``physiopose serve`` runs them once before starting workers).
+        **limits: individual :class:`ServiceSettings` fields overriding ``settings``.
+    """
+    db_url = db_url or default_db_url()
+    if settings is None:
+        settings = ServiceSettings.from_env(**limits)
+    elif limits:
+        from dataclasses import replace
+
+        settings = replace(settings, **limits)
+    if migrate:
+        from physiopose.service.migrate import upgrade
+
+        upgrade(db_url)
+    storage = Storage(db_url)
+    ctx = ServiceContext(settings, storage, Authenticator(storage, settings.auth_cache_s))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx.refine_slots = asyncio.Semaphore(max(1, settings.max_concurrent_refines))
+        if settings.warmup:
+            seconds = await anyio.to_thread.run_sync(warm_up)
+            log.info("engine warmed up in %.2f s", seconds)
+        tasks = [asyncio.create_task(_heartbeat(ctx)), asyncio.create_task(_rate_ticker())]
+        try:
+            yield
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            storage.close()
+
+    app = FastAPI(
+        title="physiopose service",
+        version=physiopose.__version__,
+        summary="Physics-informed refinement of BlazePose landmarks; landmarks only, never images.",
+        description=(
+            "Streaming (WebSocket `/v1/stream`) and batch (`POST /v1/refine`) refinement of MediaPipe BlazePose "
+            "landmarks into anatomically consistent 3D posture, with per-participant bone-ratio memory. "
+            "No endpoint accepts images or video. See docs/SERVICE.md for the WebSocket protocol; its message "
+            "schemas are at `GET /v1/stream/schema`."),
+        lifespan=lifespan,
+    )
+    app.state.ctx = ctx
+    app.state.settings = settings
+
+    # --- operations ---------------------------------------------------------------------------------------------
+    @app.get("/healthz", response_model=Health, tags=["operations"], summary="Liveness and database check")
+    async def healthz() -> Response:
+        from physiopose.service.migrate import current_revision
+
+        try:
+            await anyio.to_thread.run_sync(storage.ping)
+            rev = await anyio.to_thread.run_sync(current_revision, db_url)
+            return _json({"status": "ok", "version": physiopose.__version__, "database": "ok",
+                          "schema_revision": rev})
+        except Exception as exc:  # noqa: BLE001
+            return _json({"status": "degraded", "version": physiopose.__version__,
+                          "database": f"error: {type(exc).__name__}", "schema_revision": None}, 503)
+
+    @app.get("/metrics", tags=["operations"], summary="Prometheus metrics (text exposition format)",
+             response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+    async def get_metrics() -> Response:
+        body, ctype = metrics.render()
+        return Response(body, media_type=ctype)
+
+    # --- participants ---------------------------------------------------------------------------------------------
+    @app.get("/v1/participants", response_model=ParticipantList, tags=["participants"],
+             summary="Participant ids of your tenant")
+    async def list_participants(principal: Principal = Depends(require_principal)) -> Response:
+        ids = await anyio.to_thread.run_sync(storage.list_participants, principal.tenant_id)
+        return _json({"participants": ids})
+
+    @app.get("/v1/participants/{participant_id}", response_model=ParticipantOut, tags=["participants"],
+             summary="A participant's learnt bone ratios", responses={404: {"description": "no such participant"}})
+    async def get_participant(participant_id: str, principal: Principal = Depends(require_principal)) -> Response:
+        _check_participant_id(participant_id)
+        rec = await anyio.to_thread.run_sync(storage.get_participant, principal.tenant_id, participant_id)
+        if rec is None:
+            raise HTTPException(404, f"no participant {participant_id!r}")
+        return _json(rec.to_json())
+
+    @app.put("/v1/participants/{participant_id}", response_model=ParticipantOut, tags=["participants"],
+             summary="Set a participant's bone ratios (creates the participant)",
+             responses={201: {"model": ParticipantOut, "description": "created"}})
+    async def put_participant(participant_id: str, body: ParticipantPut,
+                              principal: Principal = Depends(require_principal)) -> Response:
+        _check_participant_id(participant_id)
+        try:
+            state = body.bone_ratios.to_state().to_dict()
+        except ValueError as exc:
+            raise HTTPException(422, f"bone_ratios: {exc}") from None
+        rec, created = await anyio.to_thread.run_sync(storage.put_participant, principal.tenant_id, participant_id,
+                                                      state)
+        return _json(rec.to_json(), 201 if created else 200)
+
+    @app.delete("/v1/participants/{participant_id}", status_code=204, tags=["participants"],
+                summary="Forget a participant", responses={404: {"description": "no such participant"}})
+    async def delete_participant(participant_id: str, principal: Principal = Depends(require_principal)) -> Response:
+        _check_participant_id(participant_id)
+        ok = await anyio.to_thread.run_sync(storage.delete_participant, principal.tenant_id, participant_id)
+        if not ok:
+            raise HTTPException(404, f"no participant {participant_id!r}")
+        return Response(status_code=204)
+
+    # --- batch refinement -----------------------------------------------------------------------------------------
+    @app.post(
+        "/v1/refine",
+        tags=["refinement"],
+        summary="Refine a whole recording",
+        response_model=RefineResponse,
+        responses={413: {"description": "upload too large or too many frames"},
+                   415: {"description": "unsupported content type"},
+                   422: {"description": "malformed landmarks or options"}},
+        openapi_extra={"requestBody": {"required": True, "content": {
+            "application/json": {"schema": {"type": "object", "description":
+                                            "landmark JSON (docs/FILES.md section 2)"}},
+            "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary", "description":
+                                                          "landmark table (docs/FILES.md section 1)"}},
+            "text/csv": {"schema": {"type": "string", "description": "landmark table as CSV"}},
+            "multipart/form-data": {"schema": {"type": "object", "required": ["landmarks"], "properties": {
+                "landmarks": {"type": "string", "format": "binary",
+                              "description": "a .json, .parquet or .csv landmark file"},
+                "options": {"$ref": "#/components/schemas/RefineOptions"}}}},
+        }}},
+    )
+    async def refine(
+        request: Request,
+        principal: Principal = Depends(require_principal),
+        fps: float | None = Query(None, gt=0, le=1000, description="frame rate (default: from the file's times)"),
+        participant_id: str | None = Query(None, pattern=PARTICIPANT_ID_PATTERN),
+        height_m: float | None = Query(None, ge=0.5, le=2.8),
+        width: int | None = Query(None, ge=16, le=20000, description="image width (default: the file's)"),
+        height: int | None = Query(None, ge=16, le=20000, description="image height (default: the file's)"),
+        hfov_deg: float | None = Query(None, gt=1, lt=179),
+        fx: float | None = Query(None, gt=0), fy: float | None = Query(None, gt=0),
+        cx: float | None = Query(None), cy: float | None = Query(None),
+        reset: bool = Query(False, description="ignore the participant's stored ratios"),
+        store: bool = Query(True, description="store the participant's ratios afterwards"),
+    ) -> Response:
+        t_start = time.perf_counter()
+        cap = settings.max_upload_bytes
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        clen = request.headers.get("content-length")
+        if clen is not None and (not clen.isdigit() or int(clen) > cap):
+            raise HTTPException(413, f"upload exceeds {cap} bytes")
+        query_camera = {k: v for k, v in dict(width=width, height=height, hfov_deg=hfov_deg, fx=fx, fy=fy, cx=cx,
+                                                cy=cy).items() if v is not None}
+        options: RefineOptions | None = None
+        if ctype == "multipart/form-data":
+            if clen is None:
+                raise HTTPException(411, "multipart uploads need a Content-Length header")
+            try:
+                form = await request.form(max_files=1, max_fields=2, max_part_size=cap)
+            except Exception as exc:  # noqa: BLE001 - starlette raises several kinds for broken multipart
+                raise HTTPException(422, f"malformed multipart body: {exc}") from None
+            upload = form.get("landmarks")
+            if upload is None or isinstance(upload, str):
+                raise HTTPException(422, "multipart body needs a 'landmarks' file part")
+            name = (upload.filename or "").lower()
+            suffix = Path(name).suffix if Path(name).suffix in (".json", ".parquet", ".pq", ".csv") else \
+                _SUFFIX_BY_TYPE.get((upload.content_type or "").split(";")[0].strip().lower())
+            if suffix is None:
+                raise HTTPException(415, "cannot tell the landmark file's format: name it .json, .parquet or .csv")
+            data = await upload.read()
+            raw_options = form.get("options")
+            if raw_options is not None:
+                if not isinstance(raw_options, str):
+                    raw_options = (await raw_options.read()).decode("utf-8", "replace")
+                try:
+                    options = RefineOptions.model_validate_json(raw_options)
+                except ValidationError as exc:
+                    raise HTTPException(422, f"options: {format_validation_error(exc)}") from None
+        else:
+            suffix = _SUFFIX_BY_TYPE.get(ctype)
+            if suffix is None:
+                raise HTTPException(415, f"unsupported content type {ctype or '(none)'!r}: send landmark JSON "
+                                         "(application/json), Parquet (application/vnd.apache.parquet), CSV "
+                                         "(text/csv) or a multipart upload")
+            chunks, size = [], 0
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > cap:
+                    raise HTTPException(413, f"upload exceeds {cap} bytes")
+                chunks.append(chunk)
+            data = b"".join(chunks)
+        if options is None:
+            options = RefineOptions(fps=fps, height_m=height_m, participant_id=participant_id, reset=reset,
+                                    store=store)
+        elif query_camera or any(v is not None for v in (fps, height_m, participant_id)):
+            raise HTTPException(422, "give the options either in the multipart 'options' part or as query "
+                                     "parameters, not both")
+        if not data:
+            raise HTTPException(422, "empty upload")
+
+        seq = await anyio.to_thread.run_sync(_read_upload, data, suffix)
+        n_frames = seq.n_frames
+        if n_frames > settings.max_refine_frames:
+            raise HTTPException(413, f"{n_frames} frames exceed this server's limit of {settings.max_refine_frames}")
+        rate = options.fps or seq.fps
+        if rate is None:
+            raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
+        camera = _resolve_camera(options.camera, query_camera, seq)
+        state = None
+        record = None
+        if options.bone_ratios is not None:
+            try:
+                state = options.bone_ratios.to_state()
+            except ValueError as exc:
+                raise HTTPException(422, f"bone_ratios: {exc}") from None
+        if options.participant_id is not None:
+            record = await anyio.to_thread.run_sync(storage.get_participant, principal.tenant_id,
+                                                    options.participant_id)
+            if record is not None and state is None and not options.reset:
+                state = physiopose.BoneRatioState.from_dict(record.state)
+
+        def compute() -> physiopose.RefinementResult:
+            return physiopose.refine_sequence(seq.normalized, seq.world, seq.visibility, fps=float(rate),
+                                              camera=camera, bone_ratios=state, height_m=options.height_m)
+
+        assert ctx.refine_slots is not None
+        async with ctx.refine_slots:
+            t_compute = time.perf_counter()
+            try:
+                res = await anyio.to_thread.run_sync(compute)
+            except ValueError as exc:
+                metrics.REFINES.labels("422").inc()
+                raise HTTPException(422, str(exc)) from None
+            metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
+        stored = False
+        if options.participant_id is not None and options.store:
+            base = record.frames_total if (record is not None and not options.reset
+                                           and options.bone_ratios is None) else 0
+            await anyio.to_thread.run_sync(
+                lambda: storage.put_participant(principal.tenant_id, options.participant_id,
+                                                res.bone_ratios.to_dict(), base + n_frames, new_session=True))
+            stored = True
+        body = result_to_json(res, seq.time_s)
+        body["participant_id"] = options.participant_id
+        body["stored"] = stored
+        metrics.REFINES.labels("200").inc()
+        log.info("refined %d frames for tenant %s in %.2f s", n_frames, principal.tenant,
+                 time.perf_counter() - t_start)
+        return _json(body)
+
+    # --- streaming ------------------------------------------------------------------------------------------------
+    app.add_api_websocket_route("/v1/stream", stream_endpoint, name="stream")
+
+    @app.get("/v1/stream/schema", tags=["refinement"],
+             summary="JSON Schemas of the WebSocket /v1/stream messages (for client generators)")
+    async def stream_schema() -> Response:
+        client = {m.__name__: m.model_json_schema() for m in (StartMessage, FrameMessage, EndMessage)}
+        server = {m.__name__: m.model_json_schema() for m in (StartedMessage, ResultMessage, ErrorMessage,
+                                                              EndedMessage)}
+        return _json({"url": "/v1/stream", "client_to_server": client, "server_to_client": server,
+                      "close_codes": {"1000": "session ended", "1003": "binary message",
+                                      "1007": "message is not JSON", "1008": "policy: authentication, stream "
+                                      "limit, protocol order, idle timeout or too many rejected messages",
+                                      "1009": "message too big", "1011": "internal error"}})
+
+    def openapi() -> dict[str, Any]:
+        """FastAPI's schema plus the models that no route references directly (multipart options, WebSocket)."""
+        if app.openapi_schema is None:
+            spec = FastAPI.openapi(app)
+            comps = spec.setdefault("components", {}).setdefault("schemas", {})
+            for model in (RefineOptions, StartMessage, FrameMessage, EndMessage, StartedMessage, ResultMessage,
+                          ErrorMessage, EndedMessage):
+                js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                comps.update(js.pop("$defs", {}))
+                comps.setdefault(model.__name__, js)
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+def _read_upload(data: bytes, suffix: str) -> Any:
+    """Parse an uploaded landmark file with physiopose.io's readers (the same ones the CLI uses)."""
+    from physiopose import io
+
+    with tempfile.TemporaryDirectory(prefix="physiopose-upload-") as tmp:
+        path = Path(tmp) / f"upload{suffix}"
+        path.write_bytes(data)
+        try:
+            return io.read_landmarks(path)
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+            raise HTTPException(422, str(exc).replace(str(path), "upload")) from None
+        except Exception as exc:  # noqa: BLE001 - pyarrow/pandas parser errors of a corrupt file
+            raise HTTPException(422, f"cannot read the upload as {suffix[1:]}: "
+                                     f"{str(exc).replace(str(path), 'upload')}") from None
+
+
+def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) -> Any:
+    if spec is not None:
+        return spec.to_camera()
+    if query or (seq.width and seq.height):
+        merged = dict(query)
+        merged.setdefault("width", seq.width)
+        merged.setdefault("height", seq.height)
+        if merged.get("width") is None or merged.get("height") is None:
+            raise HTTPException(422, "camera: give width and height (the file does not record the image size)")
+        try:
+            return CameraSpec(**merged).to_camera()
+        except (ValidationError, ValueError) as exc:
+            msg = format_validation_error(exc) if isinstance(exc, ValidationError) else str(exc)
+            raise HTTPException(422, f"camera: {msg}") from None
+    return None
+
+
+def result_to_json(res: "physiopose.RefinementResult", time_s: np.ndarray) -> dict[str, Any]:
+    return {
+        "n_frames": int(res.world.shape[0]),
+        "fps": float(res.fps),
+        "camera": res.camera.to_dict(),
+        "time_s": np.asarray(time_s, dtype=float).tolist(),
+        "detected": np.asarray(res.detected, dtype=bool).tolist(),
+        "world": to_json_list(res.world),
+        "camera_frame": to_json_list(res.camera_frame),
+        "angles": {k: to_json_list(v) for k, v in res.angles.items()},
+        "bone_ratios": res.bone_ratios.to_dict(),
+        "ratio_history": to_json_list(res.ratio_history),
+        "swapped": np.asarray(res.swapped, dtype=bool).tolist(),
+        "cost": to_json_list(res.cost),
+        "iterations": np.asarray(res.iterations, dtype=np.int64).tolist(),
+    }
+
+
+def app_from_env() -> FastAPI:
+    """uvicorn factory for worker processes: database from ``$PHYSIOPOSE_DB_URL``, limits from ``PHYSIOPOSE_*``."""
+    migrate = os.environ.get("PHYSIOPOSE_MIGRATE", "1") != "0"
+    return create_app(os.environ.get(ENV_DB_URL) or default_db_url(), migrate=migrate)

@@ -1,0 +1,154 @@
+"""``physiopose serve`` and ``physiopose keys create|list|revoke`` (added to the main CLI by :func:`register`).
+
+Nothing heavy is imported at module level: the main CLI imports this module for every command.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from typing import Optional
+
+import typer
+
+from physiopose.service.settings import ENV_DB_URL
+
+DB_HELP = ("SQLAlchemy database URL, e.g. sqlite:///service.sqlite3 or postgresql+psycopg://user@host/db "
+           "(default: $PHYSIOPOSE_DB_URL, else ~/.local/share/physiopose/service.sqlite3)")
+
+
+def _db(url: Optional[str]) -> str:
+    from physiopose.service.settings import default_db_url
+
+    return url or default_db_url()
+
+
+def serve(
+    host: str = typer.Option("127.0.0.1", "--host", help="interface to listen on (0.0.0.0 for all)"),
+    port: int = typer.Option(8000, "--port", help="TCP port"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    workers: int = typer.Option(0, "--workers", help="worker processes (0: one per CPU core)"),
+    log_level: str = typer.Option("info", "--log-level", help="uvicorn log level"),
+    max_streams_per_key: Optional[int] = typer.Option(None, "--max-streams-per-key",
+                                                      help="concurrent streams per API key (default 32)"),
+    max_frame_rate: Optional[float] = typer.Option(None, "--max-frame-rate",
+                                                   help="frames/s a stream may send (default 60)"),
+    store_every: Optional[int] = typer.Option(None, "--store-every",
+                                              help="store a participant's state every N frames (default 30)"),
+) -> None:
+    """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
+    import uvicorn
+
+    from physiopose.service.migrate import upgrade
+    from physiopose.service.settings import ServiceSettings
+
+    url = _db(db)
+    n_workers = workers if workers > 0 else (os.cpu_count() or 1)
+    for name, value in (("MAX_STREAMS_PER_KEY", max_streams_per_key), ("MAX_FRAME_RATE", max_frame_rate),
+                        ("STORE_EVERY", store_every)):
+        if value is not None:
+            os.environ["PHYSIOPOSE_" + name] = str(value)
+    settings = ServiceSettings.from_env()  # validates the environment before workers start
+    upgrade(url)  # once, before any worker starts (workers then find the schema at head)
+    os.environ[ENV_DB_URL] = url
+    ws_max = max(1024 * 1024, settings.max_message_bytes * 2)
+    typer.echo(f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}, "
+               f"database {_redact(url)})", err=True)
+    if n_workers > 1:
+        if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="physiopose-metrics-")
+        os.environ["PHYSIOPOSE_MIGRATE"] = "0"
+        uvicorn.run("physiopose.service.app:app_from_env", factory=True, host=host, port=port, workers=n_workers,
+                    log_level=log_level, ws_max_size=ws_max, timeout_graceful_shutdown=10)
+    else:
+        from physiopose.service.app import create_app
+
+        uvicorn.run(create_app(url, migrate=False, settings=settings), host=host, port=port, log_level=log_level,
+                    ws_max_size=ws_max, timeout_graceful_shutdown=10)
+
+
+def _redact(url: str) -> str:
+    try:
+        from sqlalchemy.engine import make_url
+
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # noqa: BLE001
+        return url
+
+
+keys_app = typer.Typer(help="Manage API keys (hashed at rest; a key is shown only when created).",
+                       no_args_is_help=True)
+
+
+@keys_app.command("create")
+def keys_create(
+    tenant: str = typer.Option(..., "--tenant", help="tenant the key belongs to (created if new)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    label: Optional[str] = typer.Option(None, "--label", help="a note stored with the key"),
+) -> None:
+    """Create an API key for TENANT and print it (it cannot be shown again)."""
+    from physiopose.service.auth import create_api_key
+    from physiopose.service.db import Storage
+    from physiopose.service.migrate import upgrade
+
+    url = _db(db)
+    upgrade(url)
+    storage = Storage(url)
+    try:
+        key = create_api_key(storage, tenant, label)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    finally:
+        storage.close()
+    typer.echo(key)
+    if sys.stderr.isatty():
+        typer.echo(f"(key for tenant {tenant!r}; store it now, only its hash is kept)", err=True)
+
+
+@keys_app.command("list")
+def keys_list(
+    tenant: Optional[str] = typer.Option(None, "--tenant", help="only this tenant's keys"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """List key ids (never the keys themselves)."""
+    from physiopose.service.db import Storage
+    from physiopose.service.migrate import upgrade
+
+    url = _db(db)
+    upgrade(url)
+    storage = Storage(url)
+    try:
+        for k in storage.list_keys(tenant):
+            state = f"revoked {k['revoked_at']}" if k["revoked_at"] else "active"
+            typer.echo(f"{k['key_id']}\t{k['tenant']}\t{state}\t{k['created_at']}\t{k['label'] or ''}")
+    finally:
+        storage.close()
+
+
+@keys_app.command("revoke")
+def keys_revoke(
+    key_id: str = typer.Argument(..., help="the key id (the 12 hex digits after 'ppk_')"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Revoke a key (running workers stop accepting it within 30 s)."""
+    from physiopose.service.db import Storage
+    from physiopose.service.migrate import upgrade
+
+    url = _db(db)
+    upgrade(url)
+    storage = Storage(url)
+    try:
+        if not storage.revoke_key(key_id):
+            typer.echo(f"error: no active key {key_id!r}", err=True)
+            raise typer.Exit(1)
+    finally:
+        storage.close()
+    typer.echo(f"revoked {key_id}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``serve`` and ``keys`` to the main ``physiopose`` command."""
+    app.command("serve")(serve)
+    app.add_typer(keys_app, name="keys")

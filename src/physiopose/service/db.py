@@ -1,0 +1,291 @@
+"""Database schema (SQLAlchemy 2) and storage: tenants, hashed API keys, participants' bone-ratio states, open streams.
+
+The schema itself is created and upgraded by the Alembic migrations in ``physiopose/service/migrations``
+(:func:`physiopose.service.migrate.upgrade`); the ORM classes here mirror it. Every participant query is filtered by
+tenant: a participant id is a name inside its tenant, so another tenant using the same id gets a different row.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (
+    BigInteger,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    delete,
+    event,
+    func,
+    select,
+    text,
+    update,
+)
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+
+
+def utcnow() -> datetime:
+    """Naive UTC (stored as such on every backend)."""
+    return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+def iso(dt: datetime | None) -> str | None:
+    return None if dt is None else dt.isoformat(timespec="milliseconds") + "Z"
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Tenant(Base):
+    __tablename__ = "tenants"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True, nullable=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
+
+
+class ApiKey(Base):
+    __tablename__ = "api_keys"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    key_id: Mapped[str] = mapped_column(String(32), unique=True, nullable=False)
+    """Public part of the key (``ppk_<key_id>_<secret>``), used to find the row; not secret."""
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), nullable=False, index=True)
+    hash: Mapped[str] = mapped_column(String(256), nullable=False)
+    """``scrypt$n$r$p$<salt hex>$<hash hex>`` of the secret part."""
+    label: Mapped[str | None] = mapped_column(String(256), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class Participant(Base):
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("tenant_id", "participant_id", name="uq_participant_tenant"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), nullable=False, index=True)
+    participant_id: Mapped[str] = mapped_column(String(128), nullable=False)
+    state: Mapped[str] = mapped_column(Text, nullable=False)
+    """``BoneRatioState.to_dict()`` as JSON."""
+    frames_total: Mapped[int] = mapped_column(BigInteger, nullable=False, default=0)
+    """Frames refined for this participant over all sessions, as of the stored state."""
+    sessions: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
+    created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
+
+
+class ActiveStream(Base):
+    __tablename__ = "active_streams"
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    api_key_id: Mapped[int] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), nullable=False, index=True)
+    tenant_id: Mapped[int] = mapped_column(Integer, nullable=False)
+    participant_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    worker_pid: Mapped[int] = mapped_column(Integer, nullable=False)
+    started_at: Mapped[float] = mapped_column(Float, nullable=False)
+    heartbeat_at: Mapped[float] = mapped_column(Float, nullable=False, index=True)
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who a request is: the tenant and the API key that authenticated it."""
+
+    tenant_id: int
+    tenant: str
+    api_key_id: int
+    key_id: str
+
+
+@dataclass
+class ParticipantRecord:
+    participant_id: str
+    state: dict[str, Any]
+    frames_total: int
+    sessions: int
+    created_at: datetime
+    updated_at: datetime
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "participant_id": self.participant_id,
+            "bone_ratios": self.state,
+            "frames_total": self.frames_total,
+            "sessions": self.sessions,
+            "created_at": iso(self.created_at),
+            "updated_at": iso(self.updated_at),
+        }
+
+
+def make_engine(db_url: str) -> Engine:
+    """An engine for ``db_url``; SQLite files get WAL journalling and a busy timeout (several worker processes)."""
+    if db_url.startswith("sqlite"):
+        from sqlalchemy.engine import make_url
+
+        url = make_url(db_url)
+        if url.database and url.database != ":memory:":
+            from pathlib import Path
+
+            Path(url.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(db_url, connect_args={"timeout": 30, "check_same_thread": False})
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")  # readers never block the writer; durable across a process crash
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA busy_timeout=30000")
+            cur.close()
+
+        return engine
+    return create_engine(db_url, pool_pre_ping=True)
+
+
+class Storage:
+    """All database access of the service (synchronous; the app calls it from a worker thread)."""
+
+    def __init__(self, db_url: str, engine: Engine | None = None):
+        self.db_url = db_url
+        self.engine = engine or make_engine(db_url)
+        self.Session = sessionmaker(self.engine, expire_on_commit=False)
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def ping(self) -> None:
+        with self.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+
+    # --- tenants and keys ------------------------------------------------------------------------------------
+    def get_or_create_tenant(self, name: str) -> int:
+        with self.Session.begin() as s:
+            t = s.scalar(select(Tenant).where(Tenant.name == name))
+            if t is None:
+                t = Tenant(name=name)
+                s.add(t)
+                s.flush()
+            return t.id
+
+    def add_api_key(self, tenant_name: str, key_id: str, hash_text: str, label: str | None = None) -> None:
+        tenant_id = self.get_or_create_tenant(tenant_name)
+        with self.Session.begin() as s:
+            s.add(ApiKey(key_id=key_id, tenant_id=tenant_id, hash=hash_text, label=label))
+
+    def find_key(self, key_id: str) -> tuple[str, Principal] | None:
+        """``(stored hash, principal)`` of an unrevoked key, or None."""
+        with self.Session() as s:
+            row = s.execute(
+                select(ApiKey, Tenant).join(Tenant, Tenant.id == ApiKey.tenant_id).where(
+                    ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None))
+            ).first()
+            if row is None:
+                return None
+            key, tenant = row
+            return key.hash, Principal(tenant.id, tenant.name, key.id, key.key_id)
+
+    def list_keys(self, tenant_name: str | None = None) -> list[dict[str, Any]]:
+        with self.Session() as s:
+            q = select(ApiKey, Tenant).join(Tenant, Tenant.id == ApiKey.tenant_id).order_by(ApiKey.id)
+            if tenant_name is not None:
+                q = q.where(Tenant.name == tenant_name)
+            return [
+                {"key_id": k.key_id, "tenant": t.name, "label": k.label, "created_at": iso(k.created_at),
+                 "revoked_at": iso(k.revoked_at)}
+                for k, t in s.execute(q).all()
+            ]
+
+    def revoke_key(self, key_id: str) -> bool:
+        with self.Session.begin() as s:
+            res = s.execute(update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None))
+                            .values(revoked_at=utcnow()))
+            return res.rowcount > 0
+
+    # --- participants ----------------------------------------------------------------------------------------
+    @staticmethod
+    def _record(p: Participant) -> ParticipantRecord:
+        return ParticipantRecord(p.participant_id, json.loads(p.state), int(p.frames_total), int(p.sessions),
+                                 p.created_at, p.updated_at)
+
+    def get_participant(self, tenant_id: int, participant_id: str) -> ParticipantRecord | None:
+        with self.Session() as s:
+            p = s.scalar(select(Participant).where(Participant.tenant_id == tenant_id,
+                                                   Participant.participant_id == participant_id))
+            return None if p is None else self._record(p)
+
+    def list_participants(self, tenant_id: int) -> list[str]:
+        with self.Session() as s:
+            return list(s.scalars(select(Participant.participant_id).where(Participant.tenant_id == tenant_id)
+                                  .order_by(Participant.participant_id)))
+
+    def put_participant(self, tenant_id: int, participant_id: str, state: dict[str, Any],
+                        frames_total: int | None = None, new_session: bool = False) -> tuple[ParticipantRecord, bool]:
+        """Insert or replace a participant's state (within the tenant). Returns ``(record, created)``."""
+        payload = json.dumps(state, allow_nan=False)
+        now = utcnow()
+        for _attempt in range(3):
+            try:
+                with self.Session.begin() as s:
+                    p = s.scalar(select(Participant).where(Participant.tenant_id == tenant_id,
+                                                           Participant.participant_id == participant_id))
+                    created = p is None
+                    if created:
+                        p = Participant(tenant_id=tenant_id, participant_id=participant_id, state=payload,
+                                        frames_total=frames_total or 0, sessions=1 if new_session else 0,
+                                        created_at=now, updated_at=now)
+                        s.add(p)
+                    else:
+                        p.state = payload
+                        if frames_total is not None:
+                            p.frames_total = frames_total
+                        if new_session:
+                            p.sessions = p.sessions + 1
+                        p.updated_at = now
+                    s.flush()
+                    return self._record(p), created
+            except IntegrityError:  # a concurrent insert of the same participant: retry as an update
+                continue
+        raise RuntimeError(f"could not store participant {participant_id!r}")
+
+    def delete_participant(self, tenant_id: int, participant_id: str) -> bool:
+        with self.Session.begin() as s:
+            res = s.execute(delete(Participant).where(Participant.tenant_id == tenant_id,
+                                                      Participant.participant_id == participant_id))
+            return res.rowcount > 0
+
+    # --- open streams (the per-key limit across worker processes) ---------------------------------------------
+    def open_stream(self, stream_id: str, principal: Principal, participant_id: str | None, worker_pid: int,
+                    limit: int, stale_s: float) -> int | None:
+        """Register an open stream; returns the key's number of open streams, or None if that exceeds ``limit``."""
+        now = time.time()
+        with self.Session.begin() as s:
+            s.execute(delete(ActiveStream).where(ActiveStream.heartbeat_at < now - stale_s))
+            s.add(ActiveStream(id=stream_id, api_key_id=principal.api_key_id, tenant_id=principal.tenant_id,
+                               participant_id=participant_id, worker_pid=worker_pid, started_at=now,
+                               heartbeat_at=now))
+            s.flush()
+            n = s.scalar(select(func.count()).select_from(ActiveStream)
+                         .where(ActiveStream.api_key_id == principal.api_key_id))
+            if n > limit:
+                s.execute(delete(ActiveStream).where(ActiveStream.id == stream_id))
+                return None
+            return int(n)
+
+    def close_stream(self, stream_id: str) -> None:
+        with self.Session.begin() as s:
+            s.execute(delete(ActiveStream).where(ActiveStream.id == stream_id))
+
+    def heartbeat_streams(self, stream_ids: list[str]) -> None:
+        if not stream_ids:
+            return
+        with self.Session.begin() as s:
+            s.execute(update(ActiveStream).where(ActiveStream.id.in_(stream_ids)).values(heartbeat_at=time.time()))

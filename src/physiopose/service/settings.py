@@ -1,0 +1,84 @@
+"""Service limits and defaults, overridable by keyword (``create_app(db_url, **limits)``) or ``PHYSIOPOSE_*`` env vars."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+ENV_DB_URL = "PHYSIOPOSE_DB_URL"
+"""Environment variable holding the database URL (``physiopose serve --db`` sets it for the worker processes)."""
+
+
+def default_db_url() -> str:
+    """``$PHYSIOPOSE_DB_URL``, else a SQLite file in the user's data directory (created on first use)."""
+    url = os.environ.get(ENV_DB_URL)
+    if url:
+        return url
+    base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share") / "physiopose"
+    return f"sqlite:///{base / 'service.sqlite3'}"
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Limits of the service. Every field can be set by ``PHYSIOPOSE_<FIELD NAME IN CAPITALS>``."""
+
+    max_message_bytes: int = 64 * 1024
+    """Largest WebSocket message accepted (a frame message is about 6 KiB); larger ones close the stream (1009)."""
+    max_frame_rate: float = 60.0
+    """Frames per second a stream may send (token bucket, one second of burst); excess frames are rejected."""
+    max_fps: float = 120.0
+    """Largest declared frame rate of a stream (``fps`` in the start message)."""
+    max_streams_per_key: int = 32
+    """Concurrent streams per API key, across all worker processes."""
+    store_every: int = 30
+    """Store a streaming participant's bone-ratio state every this many frames (and when the session ends)."""
+    idle_timeout_s: float = 60.0
+    """A stream that sends nothing for this long is closed (1008)."""
+    start_timeout_s: float = 15.0
+    """Time allowed between connecting and the start message."""
+    max_consecutive_errors: int = 50
+    """A stream whose last this-many messages were all rejected is closed (1008)."""
+    max_upload_bytes: int = 64 * 1024 * 1024
+    """Largest ``POST /v1/refine`` body."""
+    max_refine_frames: int = 36_000
+    """Longest recording ``POST /v1/refine`` accepts (20 minutes at 30 frames/s)."""
+    max_concurrent_refines: int = 1
+    """``POST /v1/refine`` jobs running at once per worker process (the others wait), so streams keep the CPU."""
+    stream_heartbeat_s: float = 10.0
+    """How often a worker marks its open streams alive in the database (for the per-key stream limit)."""
+    stream_stale_s: float = 45.0
+    """A stream not marked alive for this long (its worker died) no longer counts against the limit."""
+    auth_cache_s: float = 30.0
+    """How long a worker trusts a verified API key before hashing it again (also the revocation delay)."""
+    warmup: bool = True
+    """Compile/load the engine at startup so the first stream does not wait for numba."""
+
+    @classmethod
+    def from_env(cls, **overrides: object) -> "ServiceSettings":
+        values: dict[str, object] = {}
+        for f in fields(cls):
+            raw = os.environ.get("PHYSIOPOSE_" + f.name.upper())
+            if raw is None:
+                continue
+            typ = type(getattr(cls, f.name))
+            if typ is bool:
+                values[f.name] = raw.strip().lower() in ("1", "true", "yes", "on")
+            else:
+                try:
+                    values[f.name] = typ(raw)
+                except ValueError:
+                    raise ValueError(f"PHYSIOPOSE_{f.name.upper()}={raw!r} is not a valid {typ.__name__}") from None
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return replace(cls(), **values)
+
+    def limits(self) -> dict[str, float | int]:
+        """The limits a client needs to know (sent in the stream's ``started`` message)."""
+        return {
+            "max_message_bytes": self.max_message_bytes,
+            "max_frame_rate": self.max_frame_rate,
+            "max_fps": self.max_fps,
+            "max_streams_per_key": self.max_streams_per_key,
+            "store_every": self.store_every,
+            "idle_timeout_s": self.idle_timeout_s,
+        }

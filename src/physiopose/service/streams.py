@@ -1,0 +1,365 @@
+"""WebSocket ``/v1/stream``: one refinement session per connection (protocol in ``docs/SERVICE.md``).
+
+Close codes: 1000 normal end, 1003 binary message, 1007 not JSON, 1008 policy (authentication, stream limit,
+protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error. Every
+other bad message gets an ``error`` message and the stream continues.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import time
+import uuid
+from typing import TYPE_CHECKING, Any
+
+import anyio
+import numpy as np
+from pydantic import ValidationError
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from physiopose.service import metrics
+from physiopose.service.codec import to_json_list, to_json_scalar
+from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
+from physiopose.skeleton import BONE_TYPES
+
+if TYPE_CHECKING:
+    from physiopose.service.app import ServiceContext
+    from physiopose.service.db import Principal
+
+log = logging.getLogger("physiopose.service")
+
+CLOSE_NORMAL = 1000
+CLOSE_UNSUPPORTED = 1003
+CLOSE_INVALID_PAYLOAD = 1007
+CLOSE_POLICY = 1008
+CLOSE_TOO_BIG = 1009
+CLOSE_INTERNAL = 1011
+
+
+class _Closed(Exception):
+    """The session is over (the close has been sent or the client is gone)."""
+
+
+def api_key_from(headers: Any, query: Any) -> str | None:
+    """``Authorization: Bearer <key>``, ``X-API-Key: <key>`` or (for browsers) the ``api_key`` query parameter."""
+    auth = headers.get("authorization")
+    if auth:
+        scheme, _, value = auth.partition(" ")
+        if scheme.lower() == "bearer" and value.strip():
+            return value.strip()
+    key = headers.get("x-api-key")
+    if key:
+        return key.strip()
+    return query.get("api_key") or None
+
+
+class StreamSession:
+    def __init__(self, ctx: "ServiceContext", ws: WebSocket, principal: "Principal", stream_id: str):
+        self.ctx = ctx
+        self.settings = ctx.settings
+        self.ws = ws
+        self.principal = principal
+        self.stream_id = stream_id
+        self.refiner = None
+        self.start: StartMessage | None = None
+        self.participant_id: str | None = None
+        self.store = False
+        self.frames = 0
+        self.base_frames = 0
+        self.stored_frames = 0
+        self.last_timestamp: float | None = None
+        self.consecutive_errors = 0
+        self.tokens = float(self.settings.max_frame_rate)
+        self.last_token_time = time.monotonic()
+        self.close_code: int | None = None
+        self._store_task: asyncio.Task | None = None
+        self._scheduled_frames = 0
+
+    # --- sending ----------------------------------------------------------------------------------------------
+    async def send(self, payload: dict[str, Any]) -> None:
+        try:
+            await self.ws.send_text(json.dumps(payload, allow_nan=False, separators=(",", ":")))
+        except (WebSocketDisconnect, RuntimeError, OSError) as exc:
+            raise _Closed() from exc
+
+    async def error(self, code: str, message: str, seq: int | None = None) -> None:
+        metrics.REJECTED.labels(code).inc()
+        self.consecutive_errors += 1
+        await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": False})
+        if self.consecutive_errors >= self.settings.max_consecutive_errors:
+            await self.fail(CLOSE_POLICY, "too_many_errors",
+                            f"closing after {self.consecutive_errors} consecutive rejected messages")
+
+    async def fail(self, close_code: int, code: str, message: str, seq: int | None = None) -> None:
+        """Send a fatal error and close the stream with ``close_code``."""
+        metrics.REJECTED.labels(code).inc()
+        try:
+            await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": True})
+        except _Closed:
+            pass
+        await self.close(close_code, f"{code}: {message}")
+        raise _Closed()
+
+    async def close(self, close_code: int, reason: str = "") -> None:
+        self.close_code = close_code
+        reason_b = reason.encode("utf-8")[:120].decode("utf-8", "ignore")
+        try:
+            if self.ws.application_state != WebSocketState.DISCONNECTED:
+                await self.ws.close(close_code, reason_b)
+        except (RuntimeError, OSError, WebSocketDisconnect):
+            pass
+
+    # --- main loop --------------------------------------------------------------------------------------------
+    async def run(self) -> None:
+        s = self.settings
+        while True:
+            timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
+            try:
+                msg = await asyncio.wait_for(self.ws.receive(), timeout)
+            except asyncio.TimeoutError:
+                what = "no message" if self.refiner is not None else "no start message"
+                await self.fail(CLOSE_POLICY, "idle_timeout", f"{what} for {timeout:g} s")
+            t0 = time.perf_counter()
+            if msg["type"] == "websocket.disconnect":
+                self.close_code = msg.get("code")
+                return
+            text = msg.get("text")
+            if text is None:
+                await self.fail(CLOSE_UNSUPPORTED, "binary_not_supported",
+                                "binary messages are not accepted: send JSON text messages")
+            n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
+            if n_bytes > s.max_message_bytes:
+                await self.fail(CLOSE_TOO_BIG, "message_too_big",
+                                f"message of {n_bytes} bytes exceeds the limit of {s.max_message_bytes} bytes")
+            try:
+                m = CLIENT_MESSAGE.validate_json(text)
+            except ValidationError as exc:
+                await self._invalid(exc, text)
+                continue
+            if isinstance(m, FrameMessage):
+                await self._frame(m, t0)
+            elif isinstance(m, StartMessage):
+                await self._start(m)
+            elif isinstance(m, EndMessage):
+                await self._end()
+                return
+
+    async def _invalid(self, exc: ValidationError, text: str) -> None:
+        kinds = {e.get("type") for e in exc.errors(include_url=False)}
+        if "json_invalid" in kinds:
+            await self.fail(CLOSE_INVALID_PAYLOAD, "invalid_json", "message is not valid JSON")
+        seq = None
+        kind = None
+        try:
+            raw = json.loads(text)
+            if isinstance(raw, dict):
+                kind = raw.get("type")
+                if isinstance(raw.get("seq"), int) and not isinstance(raw.get("seq"), bool):
+                    seq = raw["seq"]
+        except ValueError:
+            pass
+        code = {"frame": "invalid_frame", "start": "invalid_start"}.get(kind, "invalid_message")
+        message = format_validation_error(exc)
+        if kind not in ("frame", "start", "end"):
+            message = ('messages are JSON objects with "type": "start", "frame" or "end"; ' + message)
+        await self.error(code, message, seq)
+
+    # --- start --------------------------------------------------------------------------------------------------
+    async def _start(self, m: StartMessage) -> None:
+        if self.refiner is not None:
+            await self.fail(CLOSE_POLICY, "protocol_error", "the session has already started")
+        if m.fps > self.settings.max_fps:
+            await self.error("invalid_start", f"fps={m.fps:g} exceeds this server's limit of {self.settings.max_fps:g}")
+            return
+        from physiopose.pipeline import Refiner
+
+        state = None
+        resumed = False
+        if m.bone_ratios is not None:
+            try:
+                state = m.bone_ratios.to_state()
+            except ValueError as exc:
+                await self.error("invalid_start", f"bone_ratios: {exc}")
+                return
+        record = None
+        if m.participant_id is not None:
+            record = await anyio.to_thread.run_sync(self.ctx.storage.get_participant, self.principal.tenant_id,
+                                                    m.participant_id)
+            if record is not None and state is None and not m.reset:
+                from physiopose.bones import BoneRatioState
+
+                state = BoneRatioState.from_dict(record.state)
+                resumed = True
+        try:
+            camera = m.camera.to_camera() if m.camera is not None else None
+            refiner = Refiner(camera=camera, fps=m.fps, bone_ratios=state, height_m=m.height_m)
+        except ValueError as exc:
+            await self.error("invalid_start", str(exc))
+            return
+        self.refiner = refiner
+        self.start = m
+        self.participant_id = m.participant_id
+        self.store = m.participant_id is not None and m.store
+        self.base_frames = record.frames_total if (record is not None and resumed) else 0
+        self.consecutive_errors = 0
+        initial = refiner.bone_ratios.to_dict()
+        if self.store:
+            await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True)
+        cam = refiner.camera.to_dict() if refiner.camera is not None else None
+        await self.send({
+            "type": "started", "session_id": self.stream_id, "participant_id": self.participant_id,
+            "resumed": resumed, "bone_ratios": initial, "camera": cam, "fps": refiner.fps,
+            "limits": self.settings.limits(),
+        })
+
+    def _put(self, state: dict, frames_total: int, new_session: bool = False) -> None:
+        self.ctx.storage.put_participant(self.principal.tenant_id, self.participant_id, state, frames_total,
+                                         new_session=new_session)
+
+    # --- frames -------------------------------------------------------------------------------------------------
+    def _take_token(self) -> bool:
+        rate = self.settings.max_frame_rate
+        now = time.monotonic()
+        self.tokens = min(rate, self.tokens + (now - self.last_token_time) * rate)
+        self.last_token_time = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+    async def _frame(self, m: FrameMessage, t0: float) -> None:
+        if self.refiner is None:
+            await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', m.seq)
+        if not self._take_token():
+            await self.error("rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped",
+                             m.seq)
+            return
+        if m.timestamp_s is not None:
+            if self.last_timestamp is not None and not m.timestamp_s > self.last_timestamp:
+                await self.error("invalid_frame", f"timestamp_s={m.timestamp_s!r} does not increase (previous "
+                                 f"{self.last_timestamp!r})", m.seq)
+                return
+        try:
+            if m.normalized is None:
+                fr = self.refiner.step(None)
+            else:
+                n = np.array([p[:2] for p in m.normalized], dtype=float)
+                fr = self.refiner.step(n, np.array(m.world, dtype=float), np.array(m.visibility, dtype=float))
+        except ValueError as exc:
+            await self.error("invalid_frame", str(exc), m.seq)
+            return
+        if m.timestamp_s is not None:
+            self.last_timestamp = m.timestamp_s
+        index = self.frames
+        self.frames += 1
+        self.consecutive_errors = 0
+        detected = bool(fr.detected)
+        payload = {
+            "type": "result", "frame": index, "seq": m.seq, "timestamp_s": m.timestamp_s, "detected": detected,
+            "world": to_json_list(fr.world) if detected else None,
+            "camera_frame": to_json_list(fr.camera_frame) if detected else None,
+            "angles": {k: to_json_scalar(v) for k, v in fr.angles.items()},
+            "bone_ratios": dict(zip(BONE_TYPES, np.asarray(fr.bone_ratios, dtype=float).tolist())),
+            "swapped": [bool(fr.swapped[0]), bool(fr.swapped[1])],
+            "cost": to_json_scalar(fr.cost), "iterations": int(fr.iterations),
+            "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
+        }
+        await self.send(payload)
+        metrics.FRAMES.labels("true" if detected else "false").inc()
+        metrics.RATE.add()
+        metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
+        if self.store and self.frames % self.settings.store_every == 0:
+            self._schedule_store()
+
+    # --- storing the participant's state ------------------------------------------------------------------------
+    def _schedule_store(self) -> asyncio.Task:
+        snapshot = self.refiner.bone_ratios.to_dict()
+        frames = self.frames
+        self._scheduled_frames = frames
+        prev = self._store_task
+        self._store_task = asyncio.create_task(self._store(prev, snapshot, frames))
+        return self._store_task
+
+    async def _store(self, prev: asyncio.Task | None, state: dict, frames: int) -> None:
+        if prev is not None:
+            await asyncio.gather(prev, return_exceptions=True)
+        try:
+            await anyio.to_thread.run_sync(self._put, state, self.base_frames + frames)
+            self.stored_frames = max(self.stored_frames, frames)
+            metrics.STATE_STORES.labels("ok").inc()
+        except Exception:  # noqa: BLE001 - a failed store must not end the stream; the next one retries
+            metrics.STATE_STORES.labels("error").inc()
+            log.exception("storing participant %s (tenant %s) failed", self.participant_id, self.principal.tenant)
+
+    async def flush(self) -> bool:
+        """Store the current state if frames were refined since the last store; wait for every pending store."""
+        if self.store and self.refiner is not None and self.frames > self._scheduled_frames:
+            self._schedule_store()
+        if self._store_task is not None:
+            await asyncio.gather(self._store_task, return_exceptions=True)
+        return self.store and self.stored_frames == self.frames
+
+    async def _end(self) -> None:
+        if self.refiner is None:
+            await self.fail(CLOSE_POLICY, "protocol_error", 'nothing to end: send a "start" message first')
+        stored = await self.flush()
+        await self.send({"type": "ended", "frames": self.frames, "stored": stored,
+                         "bone_ratios": self.refiner.bone_ratios.to_dict()})
+        await self.close(CLOSE_NORMAL, "session ended")
+
+
+async def stream_endpoint(websocket: WebSocket) -> None:
+    ctx: ServiceContext = websocket.app.state.ctx
+    await websocket.accept()
+    stream_id = uuid.uuid4().hex
+    principal = await ctx.authenticate(api_key_from(websocket.headers, websocket.query_params))
+    session = None
+    registered = False
+    try:
+        if principal is None:
+            metrics.AUTH_FAILURES.inc()
+            tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
+            await tmp.fail(CLOSE_POLICY, "unauthorized", "missing or invalid API key (send 'Authorization: Bearer "
+                           "<key>', 'X-API-Key: <key>' or ?api_key=<key>)")
+        n_open = await anyio.to_thread.run_sync(
+            ctx.storage.open_stream, stream_id, principal, None, os.getpid(), ctx.settings.max_streams_per_key,
+            ctx.settings.stream_stale_s)
+        session = StreamSession(ctx, websocket, principal, stream_id)
+        if n_open is None:
+            await session.fail(CLOSE_POLICY, "too_many_streams", f"this API key already has "
+                               f"{ctx.settings.max_streams_per_key} open streams")
+        registered = True
+        ctx.local_streams.add(stream_id)
+        metrics.OPEN_STREAMS.inc()
+        try:
+            await session.run()
+        except _Closed:
+            pass
+        except Exception:  # noqa: BLE001 - never let one stream take the worker down
+            log.exception("stream %s failed", stream_id)
+            try:
+                await session.fail(CLOSE_INTERNAL, "internal_error", "internal server error; the stream was closed "
+                                   "and the participant's state stored")
+            except _Closed:
+                pass
+    except _Closed:
+        pass
+    finally:
+        if session is not None:
+            try:
+                await asyncio.shield(session.flush())
+            except Exception:  # noqa: BLE001
+                log.exception("final store of stream %s failed", stream_id)
+            code = session.close_code
+            metrics.STREAM_CLOSES.labels(str(code if code is not None else "none")).inc()
+        if registered:
+            metrics.OPEN_STREAMS.dec()
+            ctx.local_streams.discard(stream_id)
+            try:
+                await anyio.to_thread.run_sync(ctx.storage.close_stream, stream_id)
+            except Exception:  # noqa: BLE001
+                log.exception("unregistering stream %s failed", stream_id)
+

@@ -1,0 +1,128 @@
+"""Helpers for the service tests: real servers (uvicorn subprocesses, or uvicorn in a thread), real SQLite files."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("websockets")
+pytest.importorskip("httpx")
+
+import httpx  # noqa: E402
+
+from physiopose.service.auth import create_api_key  # noqa: E402
+from physiopose.service.db import Storage  # noqa: E402
+from physiopose.service.migrate import upgrade  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_healthy(url: str, timeout: float = 60.0, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            out = proc.stdout.read() if proc.stdout else ""
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{out}")
+        try:
+            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"server at {url} did not become healthy in {timeout} s")
+
+
+@dataclass
+class ServerProcess:
+    """``python -m physiopose.service serve`` in a subprocess (the way ``physiopose serve`` runs it)."""
+
+    db_url: str
+    env: dict[str, str] = field(default_factory=dict)
+    workers: int = 1
+    port: int = 0
+    proc: subprocess.Popen | None = None
+    log_path: Path | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> "ServerProcess":
+        self.port = free_port()
+        env = dict(os.environ)
+        env.update(self.env)
+        env.pop("PROMETHEUS_MULTIPROC_DIR", None)
+        log = open(self.log_path, "a") if self.log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "physiopose.service", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+             "--db", self.db_url, "--workers", str(self.workers), "--log-level", "warning"],
+            env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+        wait_healthy(self.url, proc=self.proc)
+        return self
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown handler runs."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+class ThreadServer:
+    """``create_app`` served by ``uvicorn.Server`` in a thread of the test process (for limit settings)."""
+
+    def __init__(self, db_url: str, **limits):
+        import uvicorn
+
+        from physiopose.service.app import create_app
+
+        self.port = free_port()
+        self.app = create_app(db_url, **limits)
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
+                                                    ws_max_size=4 * 1024 * 1024))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> "ThreadServer":
+        self.thread.start()
+        wait_healthy(self.url)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(20)
+
+
+def make_key(db_url: str, tenant: str) -> str:
+    upgrade(db_url)
+    storage = Storage(db_url)
+    try:
+        return create_api_key(storage, tenant)
+    finally:
+        storage.close()
+
+

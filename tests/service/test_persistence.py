@@ -1,0 +1,116 @@
+"""Per-person memory: a participant's bone ratios survive a server restart and a SIGKILL mid-stream."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import physiopose
+from physiopose.client import Client
+
+from service_helpers import ServerProcess, make_key
+
+STORE_EVERY = 20
+
+
+def local_state_after(rec, n_frames: int, start=None) -> dict:
+    r = physiopose.Refiner(rec.camera, rec.fps, bone_ratios=start)
+    for t in range(n_frames):
+        r.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+    return r.bone_ratios.to_dict()
+
+
+def assert_state_equal(stored: dict, expected: dict) -> None:
+    assert stored["n_updates"] == expected["n_updates"]
+    for part in ("ratios", "std"):
+        for k, v in expected[part].items():
+            assert stored[part][k] == pytest.approx(v, rel=1e-12, abs=0), (part, k)
+
+
+def test_ratios_persist_across_restart(tmp_path, svc_recording):
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'persist.sqlite3'}"
+    key = make_key(db_url, "clinic")
+    env = {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": str(STORE_EVERY)}
+    srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
+    try:
+        with Client(srv.url, key) as c:
+            frames = list(c.stream(zip(rec.normalized[:60], rec.world[:60], rec.visibility[:60]), fps=rec.fps,
+                                   camera=rec.camera, participant_id="anna"))
+            assert len(frames) == 60
+            rec_a = c.get_participant("anna")
+        expected = local_state_after(rec, 60)
+        assert rec_a["frames_total"] == 60 and rec_a["sessions"] == 1
+        assert_state_equal(rec_a["bone_ratios"], expected)
+    finally:
+        srv.stop()
+    assert srv.proc.returncode is not None
+
+    srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
+    try:
+        with Client(srv.url, key) as c:
+            rec_b = c.get_participant("anna")
+            assert rec_b["bone_ratios"] == rec_a["bone_ratios"] and rec_b["frames_total"] == 60
+            # the next session starts from the stored state
+            s = c.open_stream(rec.fps, rec.camera, participant_id="anna")
+            assert s.resumed
+            assert s.initial_bone_ratios.to_dict() == rec_a["bone_ratios"]
+            start = physiopose.BoneRatioState.from_dict(rec_a["bone_ratios"])
+            r = physiopose.Refiner(rec.camera, rec.fps, bone_ratios=start)
+            for t in range(60, 90):
+                fr = s.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+                np.testing.assert_allclose(fr.world, r.step(rec.normalized[t], rec.world[t], rec.visibility[t]).world,
+                                           rtol=0, atol=1e-12)
+            ended = s.end()
+            assert ended["stored"] and ended["frames"] == 30
+            after = c.get_participant("anna")
+            assert after["frames_total"] == 90 and after["sessions"] == 2
+            assert_state_equal(after["bone_ratios"], r.bone_ratios.to_dict())
+            # reset: start from the initial ratios even though a state is stored
+            s = c.open_stream(rec.fps, rec.camera, participant_id="anna", reset=True, store=False)
+            assert not s.resumed
+            assert s.initial_bone_ratios.to_dict() == physiopose.BoneRatioState.initial().to_dict()
+            s.end()
+            assert c.get_participant("anna")["bone_ratios"] == after["bone_ratios"]
+    finally:
+        srv.stop()
+
+
+def test_sigkill_mid_stream_loses_at_most_store_every_frames(tmp_path, svc_recording):
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'crash.sqlite3'}"
+    key = make_key(db_url, "clinic")
+    env = {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": str(STORE_EVERY)}
+    srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
+    sent = 67
+    try:
+        c = Client(srv.url, key)
+        s = c.open_stream(rec.fps, rec.camera, participant_id="bob")
+        for t in range(sent):  # every frame answered, so the server has refined all of them
+            s.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+        time.sleep(0.3)  # let the store scheduled after frame 60 reach the database
+        srv.kill()  # SIGKILL mid-stream: no shutdown code runs, the session never ends
+        assert srv.proc.returncode == -9
+        s.close()
+        c.close()
+    finally:
+        srv.kill()
+
+    srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
+    try:
+        with Client(srv.url, key) as c:
+            stored = c.get_participant("bob")
+            assert stored is not None
+            k = stored["frames_total"]
+            assert sent - k < STORE_EVERY, f"lost {sent - k} frames of learning (store every {STORE_EVERY})"
+            assert k % STORE_EVERY == 0
+            # exactly the state the engine had after those k frames
+            assert_state_equal(stored["bone_ratios"], local_state_after(rec, k))
+            # and the stream can go on from it after the restart
+            s = c.open_stream(rec.fps, rec.camera, participant_id="bob")
+            assert s.resumed and s.initial_bone_ratios.to_dict() == stored["bone_ratios"]
+            s.end()
+    finally:
+        srv.stop()
