@@ -29,7 +29,7 @@ class RefinementConfig:
     """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
     w_gauge: float = 1.0
     """Weight of the scale gauge (Σ fixed bones / S_target − 1)²; the rest of the cost is scale invariant."""
-    lambda1: float = 0.003
+    lambda1: float = 0.0
     """λ1: relative orientation (inter-limb angle differences, radians²)."""
     lambda2: float = 0.5
     """λ2: absolute orientation, (1 − λ2·ξ)²."""
@@ -39,7 +39,7 @@ class RefinementConfig:
     """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
     lambda5: float = 10.0
     """λ5: bone ratio, (λ5·(b − b*))²."""
-    consistency_gain: float = 1.0
+    consistency_gain: float = 0.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""
 
@@ -70,7 +70,7 @@ class RefinementConfig:
     """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
     max_relabel_s: float = 1.0
     """A relabelling kept for longer than this (s) restarts the track on BlazePose's own labels."""
-    visibility_floor: float = 0.0
+    visibility_floor: float = 0.3
     """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
     and follow the bone model and the previous frame."""
 
