@@ -81,9 +81,8 @@ def test_bad_state_is_rejected_with_the_bone_named():
 
 
 def test_confidence_gains_grow_as_ratios_become_certain():
-    est = BoneRatioEstimator()
-    g0 = est.consistency_gains()
-    assert np.allclose(g0, 1.0)
-    est.state.variances = est.state.variances * 0.01
-    assert np.all(est.consistency_gains() > 1.5)
-    assert np.all(est.consistency_gains() <= 1 + DEFAULT_CONFIG.consistency_gain)
+    config = DEFAULT_CONFIG.with_(consistency_gain=2.0)
+    est = BoneRatioEstimator(config=config)
+    assert np.allclose(est.consistency_gains(), 1.0)
+    est.state.variances = est.state.variances * 0.01  # σ = σ0 / 10
+    assert np.allclose(est.consistency_gains(), 1 + 2.0 * 0.9)
