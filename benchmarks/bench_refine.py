@@ -61,7 +61,7 @@ def main() -> None:
     data = load(args.recording)
     all_frames = slice(None)
     head = slice(0, args.fd_frames)
-    pp.refine_sequence(*[a[:3] for a in data[:3]], data[3], data[4])  # compile (cached on disk afterwards)
+    pp.refine_sequence(*data[:3], data[3], data[4])  # warm-up: compile (cached on disk afterwards)
     n_frames = data[0].shape[0]
     print(f"recording {args.recording.relative_to(ROOT) if args.recording.is_relative_to(ROOT) else args.recording}:"
           f" {n_frames} frames at {data[3]:g} fps; one core; best of {args.repeat}")
