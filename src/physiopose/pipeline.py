@@ -32,13 +32,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from physiopose.angles import ANGLE_NAMES, body_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState, measure_ratios
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
+from physiopose.cost import FIXED_A, FIXED_B, LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
 from physiopose.filtering import StreamingLowpass
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import (
@@ -240,18 +241,10 @@ class Refiner:
         The reference is the previous frame's input as relabelled (not the filtered solution, which lags behind
         fast motion). Disagreement of a labelling = visibility-weighted mean squared 2D distance of its joints to
         the reference (relative to the skeleton's image size), plus 0.1 × the mean (1 − cos) between its world limb
-        directions and the reference's.
+        directions and the reference's (:func:`_label_scores`).
         """
         ref_2d, ref_dirs = self._prev_labels
-        size2 = np.sum((ref_2d.max(0) - ref_2d.min(0)) ** 2) + 1e-12
-        nn = n[_SWAP_PERMS]  # (4, 12, 2)
-        ww = w[_SWAP_PERMS]
-        vv = v[_SWAP_PERMS]
-        d2 = np.sum(vv * np.sum((nn - ref_2d) ** 2, axis=2), axis=1) / (np.sum(vv, axis=1) + 1e-9) / size2
-        k = limb_vectors(points_from_joints(ww))
-        k /= np.linalg.norm(k, axis=2, keepdims=True) + 1e-12
-        dw = np.mean(1.0 - np.sum(k * ref_dirs, axis=2), axis=1)
-        scores = d2 + 0.1 * dw
+        scores = _label_scores(np.ascontiguousarray(n), np.ascontiguousarray(w), v, ref_2d, ref_dirs, _SWAP_PERMS)
         best = int(np.argmin(scores))
         if best != 0 and scores[best] < self.config.swap_margin * scores[0]:
             return _SWAP_OPTIONS[best]
@@ -289,8 +282,7 @@ class Refiner:
                 w_raw = swap_labels(w_raw, *swapped)
                 v = swap_labels(v, *swapped, axis=-1)
 
-        k_raw = limb_vectors(points_from_joints(w_raw[JOINTS]))
-        self._prev_labels = (n_raw[JOINTS], k_raw / (np.linalg.norm(k_raw, axis=1, keepdims=True) + 1e-12))
+        self._prev_labels = (n_raw[JOINTS], _unit_limbs(w_raw[JOINTS]))
         filtered = self._filter.step(np.concatenate([n_raw.reshape(-1), w_raw.reshape(-1)]))
         n_f = filtered[: N_LANDMARKS * 2].reshape(N_LANDMARKS, 2)
         w_f = filtered[N_LANDMARKS * 2:].reshape(N_LANDMARKS, 3)
@@ -366,6 +358,51 @@ class Refiner:
         return FrameResult(world_out, cam_frame, {}, ratios.copy(), True, swapped, sol.cost, sol.iterations)
 
 
+@numba.njit(cache=True)
+def _label_scores(n, w, v, ref_2d, ref_dirs, perms):
+    """Disagreement of each labelling (rows of ``perms``: joint → landmark index) with the reference frame."""
+    n_opt, n_j = perms.shape
+    lo0 = np.full(2, np.inf)
+    hi0 = np.full(2, -np.inf)
+    for j in range(n_j):
+        for d in range(2):
+            lo0[d] = min(lo0[d], ref_2d[j, d])
+            hi0[d] = max(hi0[d], ref_2d[j, d])
+    size2 = (hi0[0] - lo0[0]) ** 2 + (hi0[1] - lo0[1]) ** 2 + 1e-12
+    scores = np.empty(n_opt)
+    joints = np.empty((n_j, 3))
+    for o in range(n_opt):
+        num = 0.0
+        den = 0.0
+        for j in range(n_j):
+            lm = perms[o, j]
+            num += v[lm] * ((n[lm, 0] - ref_2d[j, 0]) ** 2 + (n[lm, 1] - ref_2d[j, 1]) ** 2)
+            den += v[lm]
+            for d in range(3):
+                joints[j, d] = w[lm, d]
+        d2 = num / (den + 1e-9) / size2
+        dirs = _unit_limbs(joints)
+        dw = 0.0
+        for l in range(dirs.shape[0]):
+            dw += 1.0 - (dirs[l, 0] * ref_dirs[l, 0] + dirs[l, 1] * ref_dirs[l, 1] + dirs[l, 2] * ref_dirs[l, 2])
+        scores[o] = d2 + 0.1 * dw / dirs.shape[0]
+    return scores
+
+
+@numba.njit(cache=True)
+def _unit_limbs(joints):
+    """``(12, 3)`` joints → ``(13, 3)`` unit limb vectors of :data:`physiopose.skeleton.LIMBS`."""
+    pts = np.empty((14, 3))
+    pts[:12] = joints
+    pts[12] = 0.5 * (joints[0] + joints[1])
+    pts[13] = 0.5 * (joints[6] + joints[7])
+    out = np.empty((LIMB_A.shape[0], 3))
+    for l in range(LIMB_A.shape[0]):
+        k = pts[LIMB_B[l]] - pts[LIMB_A[l]]
+        out[l] = k / (np.sqrt(k[0] ** 2 + k[1] ** 2 + k[2] ** 2) + 1e-12)
+    return out
+
+
 def _look_at(direction: np.ndarray) -> np.ndarray:
     """Rotation taking the optical axis (0, 0, 1) to ``direction`` by the shortest arc (Rodrigues)."""
     d = direction / np.linalg.norm(direction)
@@ -387,9 +424,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 def fixed_bone_sum_joints(joints: np.ndarray) -> float:
     """Summed fixed bone length of ``(12, 3)`` joints (solver order)."""
-    full = np.zeros((N_LANDMARKS, 3))
-    full[JOINTS] = joints
-    return float(fixed_bone_sum(full))
+    d = joints[FIXED_B] - joints[FIXED_A]
+    return float(np.sqrt((d * d).sum(axis=1)).sum())
 
 
 def refine_sequence(
