@@ -78,7 +78,7 @@ def tree_cpu_seconds(pid: int) -> float:
     return total
 
 
-def start_server(db_url: str, workers: int, port: int, log_path: Path) -> subprocess.Popen:
+def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: list[str] = ()) -> subprocess.Popen:
     import httpx
 
     env = dict(os.environ)
@@ -86,7 +86,7 @@ def start_server(db_url: str, workers: int, port: int, log_path: Path) -> subpro
     log = open(log_path, "w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "physiopose.service", "serve", "--host", "127.0.0.1", "--port", str(port), "--db",
-         db_url, "--workers", str(workers), "--log-level", "warning", "--max-streams-per-key", "10000"],
+         db_url, "--workers", str(workers), "--log-level", "warning", "--max-streams-per-key", "10000", *extra],
         env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 120
     healthy = 0
@@ -240,6 +240,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="server worker processes (default 2)")
     ap.add_argument("--connect-interval", type=float, default=0.05,
                     help="seconds between opening two streams (default 0.05; 0 = all at once)")
+    ap.add_argument("--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--ws auto'")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
     counts = [int(x) for x in args.sweep.split(",")] if args.sweep else [args.streams]
@@ -258,7 +259,7 @@ def main() -> None:
         key = create_api_key(storage, "load")
         storage.close()
         port = free_port()
-        proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log")
+        proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log", args.server_args.split())
         try:
             # a short warm-up load first, so one-time allocations (first frames, imports) are not counted per stream
             asyncio.run(run_load(f"ws://127.0.0.1:{port}/v1/stream", key, 2, 2.0, args.fps, 0.5, proc.pid, msgs,

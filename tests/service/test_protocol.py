@@ -163,7 +163,7 @@ def test_stream_limits(tmp_path, svc_recording):
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'limits.sqlite3'}"
     key = make_key(db_url, "t")
-    with ThreadServer(db_url, max_frame_rate=20.0, max_streams_per_key=2, max_consecutive_errors=15,
+    with ThreadServer(db_url, max_frame_rate=20.0, rate_burst_s=1.0, max_streams_per_key=2, max_consecutive_errors=15,
                       idle_timeout_s=2.5, warmup=False, max_upload_bytes=10_000) as srv:
         # frame-rate cap: a burst beyond the bucket is rejected frame by frame, the stream continues
         ws = open_session(srv.url, key, rec)

@@ -36,6 +36,10 @@ def serve(
                                                    help="frames/s a stream may send (default 60)"),
     store_every: Optional[int] = typer.Option(None, "--store-every",
                                               help="store a participant's state every N frames (default 30)"),
+    ws_impl: str = typer.Option("auto", "--ws", help="uvicorn WebSocket implementation (auto, websockets, "
+                                "websockets-sansio, wsproto)"),
+    ws_deflate: bool = typer.Option(True, "--ws-deflate/--no-ws-deflate",
+                                    help="offer permessage-deflate compression (smaller messages, a little more CPU)"),
 ) -> None:
     """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
     import uvicorn
@@ -60,12 +64,13 @@ def serve(
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="physiopose-metrics-")
         os.environ["PHYSIOPOSE_MIGRATE"] = "0"
         uvicorn.run("physiopose.service.app:app_from_env", factory=True, host=host, port=port, workers=n_workers,
-                    log_level=log_level, ws_max_size=ws_max, timeout_graceful_shutdown=10)
+                    log_level=log_level, ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate,
+                    timeout_graceful_shutdown=10)
     else:
         from physiopose.service.app import create_app
 
         uvicorn.run(create_app(url, migrate=False, settings=settings), host=host, port=port, log_level=log_level,
-                    ws_max_size=ws_max, timeout_graceful_shutdown=10)
+                    ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate, timeout_graceful_shutdown=10)
 
 
 def _redact(url: str) -> str:

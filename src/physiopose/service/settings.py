@@ -26,7 +26,9 @@ class ServiceSettings:
     max_message_bytes: int = 64 * 1024
     """Largest WebSocket message accepted (a frame message is about 6 KiB); larger ones close the stream (1009)."""
     max_frame_rate: float = 60.0
-    """Frames per second a stream may send (token bucket, one second of burst); excess frames are rejected."""
+    """Frames per second a stream may send (token bucket); excess frames are rejected (``rate_limited``)."""
+    rate_burst_s: float = 2.0
+    """Seconds of ``max_frame_rate`` a stream may send at once (network jitter, a server catching up)."""
     max_fps: float = 120.0
     """Largest declared frame rate of a stream (``fps`` in the start message)."""
     max_streams_per_key: int = 32

@@ -31,6 +31,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("physiopose.service")
 
+_HAS_TIMEOUT = hasattr(asyncio, "timeout")
+
 CLOSE_NORMAL = 1000
 CLOSE_UNSUPPORTED = 1003
 CLOSE_INVALID_PAYLOAD = 1007
@@ -72,7 +74,8 @@ class StreamSession:
         self.stored_frames = 0
         self.last_timestamp: float | None = None
         self.consecutive_errors = 0
-        self.tokens = float(self.settings.max_frame_rate)
+        self.burst = max(1.0, self.settings.max_frame_rate * self.settings.rate_burst_s)
+        self.tokens = self.burst
         self.last_token_time = time.monotonic()
         self.close_code: int | None = None
         self._store_task: asyncio.Task | None = None
@@ -118,8 +121,12 @@ class StreamSession:
         while True:
             timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
             try:
-                msg = await asyncio.wait_for(self.ws.receive(), timeout)
-            except asyncio.TimeoutError:
+                if _HAS_TIMEOUT:  # no task per message (asyncio.wait_for creates one before Python 3.12)
+                    async with asyncio.timeout(timeout):
+                        msg = await self.ws.receive()
+                else:
+                    msg = await asyncio.wait_for(self.ws.receive(), timeout)
+            except (asyncio.TimeoutError, TimeoutError):
                 what = "no message" if self.refiner is not None else "no start message"
                 await self.fail(CLOSE_POLICY, "idle_timeout", f"{what} for {timeout:g} s")
             t0 = time.perf_counter()
@@ -223,7 +230,7 @@ class StreamSession:
     def _take_token(self) -> bool:
         rate = self.settings.max_frame_rate
         now = time.monotonic()
-        self.tokens = min(rate, self.tokens + (now - self.last_token_time) * rate)
+        self.tokens = min(self.burst, self.tokens + (now - self.last_token_time) * rate)
         self.last_token_time = now
         if self.tokens >= 1.0:
             self.tokens -= 1.0
