@@ -47,3 +47,10 @@ def test_knee_and_hip_flexion_sitting(standing):
 def test_unknown_angle_is_rejected(standing):
     with pytest.raises(ValueError, match="unknown body angle"):
         body_angle(standing, "neck_flexion")
+
+
+def test_vectorised_angles_equal_the_one_by_one_definitions(short_recording):
+    x = short_recording.world
+    all_at_once = body_angles(x)
+    for name in ANGLE_NAMES:
+        assert np.allclose(all_at_once[name], body_angle(x, name))

@@ -53,9 +53,10 @@ _DEFINITIONS: dict[str, tuple[int, int, int, str]] = {
 
 def vector_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Unsigned angle between vectors, ``atan2(‖a × b‖, a · b)`` in degrees; ``(..., 3)`` → ``(...)``."""
-    cross = np.linalg.norm(np.cross(a, b), axis=-1)
-    dot = np.sum(a * b, axis=-1)
-    return np.degrees(np.arctan2(cross, dot))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    cross = np.sqrt((a1 * b2 - a2 * b1) ** 2 + (a2 * b0 - a0 * b2) ** 2 + (a0 * b1 - a1 * b0) ** 2)
+    return np.degrees(np.arctan2(cross, a0 * b0 + a1 * b1 + a2 * b2))
 
 
 def body_angle(landmarks: np.ndarray, name: str) -> np.ndarray:
@@ -76,6 +77,20 @@ def trunk_axis_down(landmarks: np.ndarray) -> np.ndarray:
     return 0.5 * (p[..., L_HIP, :] + p[..., R_HIP, :]) - 0.5 * (p[..., L_SHOULDER, :] + p[..., R_SHOULDER, :])
 
 
+_A = np.array([_DEFINITIONS[k][0] for k in ANGLE_NAMES])
+_V = np.array([_DEFINITIONS[k][1] for k in ANGLE_NAMES])
+_B = np.array([max(_DEFINITIONS[k][2], 0) for k in ANGLE_NAMES])
+_JOINT = np.array([_DEFINITIONS[k][3] == "joint" for k in ANGLE_NAMES])
+
+
 def body_angles(landmarks: np.ndarray) -> dict[str, np.ndarray]:
-    """All eight body angles, ``(..., 33, 3)`` → ``{name: (...) degrees}`` in :data:`ANGLE_NAMES` order."""
-    return {name: body_angle(landmarks, name) for name in ANGLE_NAMES}
+    """All eight body angles, ``(..., 33, 3)`` → ``{name: (...) degrees}`` in :data:`ANGLE_NAMES` order.
+
+    The same values as :func:`body_angle` for each name, computed in one vectorised pass.
+    """
+    p = np.asarray(landmarks, dtype=float)
+    u = p[..., _A, :] - p[..., _V, :]
+    w = np.where(_JOINT[:, None], p[..., _B, :] - p[..., _V, :], trunk_axis_down(p)[..., None, :])
+    ang = vector_angle(u, w)
+    ang = np.where(_JOINT, 180.0 - ang, ang)
+    return {name: ang[..., i] for i, name in enumerate(ANGLE_NAMES)}
