@@ -720,3 +720,12 @@ def test_bone_ratios_rejects_foreign_json(tmp_path) -> None:
 def test_bone_ratios_rejects_nan(tmp_path, state) -> None:
     with pytest.raises(ValueError, match="not JSON-serialisable with finite numbers"):
         io.write_bone_ratios(tmp_path / "r.json", {**state, "n_updates": float("nan")})
+
+
+def test_declared_frame_rate_wins_when_the_time_stamps_agree():
+    from physiopose.io import _frame_rate
+
+    t = np.arange(60) / 30.0  # 1/median(diff) is 30.000000000000007 in floating point
+    assert _frame_rate(t, 30.0) == 30.0
+    assert _frame_rate(t, 25.0) == pytest.approx(30.0)  # a declared rate the stamps contradict is ignored
+    assert _frame_rate(t[:1], 30.0) == 30.0

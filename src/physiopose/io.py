@@ -133,6 +133,15 @@ def estimate_fps(time_s: np.ndarray) -> float | None:
     return 1.0 / dt
 
 
+def _frame_rate(time_s: np.ndarray, declared: float | None) -> float | None:
+    """The declared frame rate when the time stamps agree with it (within 1 %), else the time stamps' estimate."""
+    est = estimate_fps(time_s)
+    if declared is not None and math.isfinite(float(declared)) and float(declared) > 0:
+        if est is None or abs(est / float(declared) - 1.0) < 0.01:
+            return float(declared)
+    return est
+
+
 def _write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder, so readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -410,9 +419,7 @@ def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where:
             raise ValueError(f"{where}: no rows with source {s!r}; a landmark file needs both "
                              f"{SOURCE_NORMALIZED!r} and {SOURCE_WORLD!r}")
     visibility = np.where(np.isnan(visib[SOURCE_NORMALIZED]), visib[SOURCE_WORLD], visib[SOURCE_NORMALIZED])
-    fps = estimate_fps(time_s)
-    if fps is None and meta.get("fps") is not None:
-        fps = float(meta["fps"])
+    fps = _frame_rate(time_s, meta.get("fps"))
     return LandmarkSequence(
         time_s=time_s,
         normalized=arrays[SOURCE_NORMALIZED],
@@ -700,9 +707,7 @@ def read_landmarks_json(path: PathLike) -> LandmarkSequence:
     if not (seen[SOURCE_NORMALIZED] or seen[SOURCE_WORLD]):
         raise ValueError(f"{p}: no frame has 'pose_landmarks'/'landmarks' or 'pose_world_landmarks'/'world_landmarks'")
     visibility = np.where(np.isnan(vis[SOURCE_NORMALIZED]), vis[SOURCE_WORLD], vis[SOURCE_NORMALIZED])
-    fps = estimate_fps(time_s)
-    if fps is None and fps_meta is not None:
-        fps = float(fps_meta)
+    fps = _frame_rate(time_s, fps_meta)
     return LandmarkSequence(
         time_s=time_s,
         normalized=arrays[SOURCE_NORMALIZED],
