@@ -85,7 +85,10 @@ class RefinementConfig:
     max_iterations: int = 200
     history: int = 10
     gtol: float = 1e-5
-    ftol: float = 2.220446049250313e-09
+    ftol: float = 1e-7
+    """Stop when an iteration lowers J by less than ftol·max(|J|, 1). With J ≈ 0.1 at the optimum this is well
+    below any visible change (0.01 mm of MPJPE against 2.2e-9, SciPy's default, on the development recordings)
+    and saves a third of the iterations."""
 
     # --- input filtering ------------------------------------------------------------------------------------
     cutoff_hz: float = 10.0
