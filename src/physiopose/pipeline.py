@@ -3,8 +3,9 @@
 Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps over a recording):
 
 1. **Left/right relabelling** (beyond the paper): the four labellings (as given, upper body swapped, lower body
-   swapped, both) are compared with the previous solution; a relabelling is adopted only when it agrees clearly
-   better (``swap_margin``). Done on the raw input so that the filter never blends two labellings. BlazePose's
+   swapped, both) are compared with the previous frame's input as relabelled (2D positions and world limb
+   directions); a relabelling is adopted only when it agrees clearly better (``swap_margin``). Done on the raw
+   input so that the filter never blends two labellings. BlazePose's
    swaps last well under a second on our recordings, so a relabelling that persists longer than
    ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
 2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.filtering`); a gap
@@ -22,7 +23,10 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    world landmarks' own summed fixed bones (BlazePose's metric scale), each frame weighted by its mean joint
    visibility to the 4th power (BlazePose's skeleton is markedly smaller in frames it is unsure of, e.g. while
    the person enters the image) and started from a prior (``world_scale_prior``: BlazePose's world skeletons
-   measure S ≈ 2.5–2.7 m on every development recording) worth ``world_scale_prior_weight`` frames. Output is therefore in metres.
+   measure S ≈ 2.5–2.7 m on every development recording) worth ``world_scale_prior_weight`` frames. Output is
+   therefore in metres.
+   Low-visibility joints (below ``visibility_floor``) lose line-of-sight and world-direction weight ∝ (v/floor)²
+   and follow the bone model and the previous frame instead of their noise.
 7. **Carried landmarks**: face (0–10) follows the shoulder mid-point, hands (17–22) their wrist, feet (29–32)
    their ankle, each keeping its filtered world offset from that parent (scaled to the output's scale).
 """
