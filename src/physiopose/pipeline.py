@@ -15,6 +15,8 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
 5. **Solve** the frame cost (:mod:`physiopose.cost`) with L-BFGS (:mod:`physiopose.solver`), warm-started from
    the previous frame; the first frame (and the first after a gap) starts from the world landmarks placed on
    the hip mid-point's line of sight at the depth that best explains their 2D extent.
+   Low-visibility joints (below ``visibility_floor``) lose line-of-sight and world-direction weight ∝ (v/floor)²
+   and follow the bone model and the previous frame instead of their noise.
 6. **Gauge and units**: the cost is invariant to a scale about the camera centre. A penalty
    ``w_G (S/S_target − 1)²`` on the summed fixed bone length ``S`` fixes it during the solve, and the solution is
    then scaled exactly to ``S = S_target`` about the camera centre (which leaves every other term unchanged).
@@ -25,8 +27,6 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    the person enters the image) and started from a prior (``world_scale_prior``: BlazePose's world skeletons
    measure S ≈ 2.5–2.7 m on every development recording) worth ``world_scale_prior_weight`` frames. Output is
    therefore in metres.
-   Low-visibility joints (below ``visibility_floor``) lose line-of-sight and world-direction weight ∝ (v/floor)²
-   and follow the bone model and the previous frame instead of their noise.
 7. **Carried landmarks**: face (0–10) follows the shoulder mid-point, hands (17–22) their wrist, feet (29–32)
    their ankle, each keeping its filtered world offset from that parent (scaled to the output's scale).
 """
