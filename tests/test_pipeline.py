@@ -161,3 +161,19 @@ def test_default_camera_when_none_is_given(short_recording):
     res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps)
     assert res.camera.width / res.camera.height == pytest.approx(16 / 9, rel=0.01)
     assert metrics.mpjpe(res.world, rec.true_world) < metrics.mpjpe(rec.world, rec.true_world)
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda n, w, v: (n, w, np.full(33, 1.5)), r"visibility must lie in \[0, 1\]"),
+        (lambda n, w, v: (n[:30], w, v), "normalized landmarks must have shape"),
+        (lambda n, w, v: (n, np.where(np.arange(33)[:, None] == 3, np.inf, w), v), "infinite"),
+    ],
+)
+def test_refiner_step_rejects_a_bad_frame(short_recording, mutate, message):
+    rec = short_recording
+    refiner = pp.Refiner(rec.camera, rec.fps)
+    n, w, v = mutate(rec.normalized[0], rec.world[0], rec.visibility[0])
+    with pytest.raises(ValueError, match=message):
+        refiner.step(n, w, v)

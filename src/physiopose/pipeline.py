@@ -54,7 +54,6 @@ from physiopose.skeleton import (
     JOINTS,
     N_JOINTS,
     N_LANDMARKS,
-    fixed_bone_sum,
     points_from_joints,
     swap_labels,
 )
@@ -124,6 +123,13 @@ def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | Non
 def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, where: str) -> np.ndarray:
     """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
     lead = visibility.shape[:-1]
+    if (  # fast path for the common case (one frame, everything finite and in range)
+        normalized.ndim == 2 and normalized.shape[0] == N_LANDMARKS and normalized.shape[1] in (2, 3)
+        and world.shape == (N_LANDMARKS, 3) and visibility.shape == (N_LANDMARKS,)
+        and np.isfinite(normalized).all() and np.isfinite(world).all()
+        and 0.0 <= visibility.min() and visibility.max() <= 1.0
+    ):
+        return np.array(True)
     if normalized.ndim != len(lead) + 2 or normalized.shape[-2:-1] != (N_LANDMARKS,) or normalized.shape[-1] not in (2, 3):
         raise ValueError(f"{where}normalized landmarks must have shape {(*lead, 33)} x 2 or 3, got {normalized.shape}")
     if world.shape != (*lead, N_LANDMARKS, 3):
@@ -309,8 +315,8 @@ class Refiner:
         ratios = est.ratios
 
         # scale gauge target
-        s_world = float(fixed_bone_sum(w_f))
-        weight = float(np.mean(vj)) ** 4  # BlazePose shrinks the skeleton it is unsure of (low visibility)
+        s_world = fixed_bone_sum_joints(wj)
+        weight = (float(vj.sum()) / N_JOINTS) ** 4  # BlazePose shrinks the skeleton it is unsure of (low visibility)
         self._world_sum += weight * s_world
         self._world_w += weight
         s_world_mean = self._world_sum / self._world_w
