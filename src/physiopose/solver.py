@@ -8,9 +8,9 @@ Two solvers minimise the same :func:`physiopose.cost.cost_grad`:
   pairs with insufficient curvature (``sᵀy ≤ 1e-10‖s‖‖y‖``) are skipped. It stops like SciPy's L-BFGS-B:
   ``max|∇J| ≤ gtol`` or a relative decrease ``(J_k − J_{k+1}) / max(|J_k|, |J_{k+1}|, 1) ≤ ftol``. The problem
   needs no bounds (the line-of-sight term keeps joints in front of the camera), so this is L-BFGS-B with no
-  active bounds. Compiling the loop removes SciPy's per-iteration Python overhead (≈ 50 µs per iteration
-  and ≈ 150 µs per call on this machine, measured by ``benchmarks/bench_refine.py``), which alone would cap
-  the refinement below 1000 frames/s.
+  active bounds. Compiling the loop removes SciPy's per-call and per-iteration Python overhead (about 150 µs
+  per call and 50 µs per iteration measured on this machine with a trivial cost), which alone would cap the
+  refinement below 1000 frames/s; ``benchmarks/bench_refine.py`` measures the whole refinement both ways.
 * :func:`solve_scipy`: :func:`scipy.optimize.minimize` with ``method="L-BFGS-B"``, either with the analytic
   gradient or with SciPy's finite differences on :func:`physiopose.cost.cost_reference` (the benchmark's
   reference and the tests' check that both reach the same cost).
