@@ -11,8 +11,14 @@ Objective (lower is better), averaged over the tuning recordings, relative to Bl
 Search: coordinate descent over log-spaced grids, three sweeps, from each of the fixed starting points STARTS
 below (our first guesses made before looking at any data; a line-of-sight-dominated guess following the team's
 measurement that BlazePose's 2D is far better than its depth; and the paper's equations with unit weights); the
-best end point wins (coordinate descent is path dependent, the objective has local minima). A change is kept only if it lowers the objective by more
-than 0.002 (smaller gains are within the noise of 4 short recordings). w_W is fixed at 1 (only weight ratios
+best end point wins (coordinate descent is path dependent, the objective has local minima). A change is kept only if it lowers the objective
+by more than 0.002 (smaller gains are within the noise of 4 short recordings).
+
+The grid of ratio_measurement_std stops at 0.3 on purpose: larger values make the Kalman filter trust its prior so
+much that it barely learns a person within a few hundred frames, against the specification ("learns the
+individual's anatomy from confident frames"). On these short recordings of one near-average person that looks
+better (cam03 alone drives the objective down; the synthetic people, whose ratios differ from the prior, get
+worse), so it is excluded as a design constraint rather than left to the search. w_W is fixed at 1 (only weight ratios
 matter) and λ2 = λ3 = 0.5 (see physiopose.config). The result is what physiopose.config's defaults hold.
 
 Usage:
@@ -61,7 +67,7 @@ GRID: dict[str, list[float]] = {
     "lambda4": [0.5, 1.5, 3.0, 6.0],
     "visibility_floor": [0.0, 0.3, 0.5, 0.7],
     "consistency_gain": [0.0, 1.0, 3.0],
-    "ratio_measurement_std": [0.03, 0.1, 0.3],
+    "ratio_measurement_std": [0.03, 0.1, 0.3],  # capped: see the module docstring
     "world_faces_hip_ray": [False, True],
 }
 
@@ -102,13 +108,18 @@ def evaluate(rec: dict, config: RefinementConfig) -> dict:
     return out
 
 
-def objective(results: list[dict]) -> float:
+def objective_terms(results: list[dict]) -> np.ndarray:
+    """Per-recording objective (lower is better)."""
     terms = []
     for r in results:
         b, o = r["blazepose"], r["refined"]
         terms.append(o["mpjpe_mm"] / b["mpjpe_mm"] + o["angle_deg"] / b["angle_deg"]
                      + 0.05 * math.log10(o["bone_var_mm2"] / b["bone_var_mm2"]))
-    return float(np.mean(terms))
+    return np.array(terms)
+
+
+def objective(results: list[dict]) -> float:
+    return float(np.mean(objective_terms(results)))
 
 
 def run(recs: list[dict], config: RefinementConfig) -> tuple[float, list[dict]]:

@@ -35,7 +35,7 @@ class RefinementConfig:
     """λ2: absolute orientation, (1 − λ2·ξ)²."""
     lambda3: float = 0.5
     """λ3: line of sight, (1 − λ3·f(v)·ξ)²."""
-    lambda4: float = 6.0
+    lambda4: float = 3.0
     """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
     lambda5: float = 10.0
     """λ5: bone ratio, (λ5·(b − b*))²."""
