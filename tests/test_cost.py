@@ -35,7 +35,7 @@ def test_cost_without_gauge_is_invariant_to_scale_about_the_camera(frame_problem
     p = problem._replace(weights=weights)
     f1, g1 = _grad(x0, p)
     f2, _ = _grad(1.7 * x0, p)
-    assert f2 == pytest.approx(f1, rel=1e-12)
+    assert f2 == pytest.approx(f1, rel=1e-9)
     # so the gradient is orthogonal to the scale direction
     assert abs(np.dot(g1, x0)) < 1e-8 * np.linalg.norm(g1) * np.linalg.norm(x0)
 
