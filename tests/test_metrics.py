@@ -62,7 +62,7 @@ def test_bone_length_variance_in_mm2_after_one_scale(gt):
     rng = np.random.default_rng(0)
     est[:, 27] = est[:, 25] + (est[:, 27] - est[:, 25]) * (1 + rng.normal(0, 0.05, (gt.shape[0], 1)))
     v = metrics.bone_length_variance(est, reference=gt)
-    assert v["right_tibia"] == pytest.approx(0.0, abs=1e-12) if "right_tibia" in v else True
+    assert v["right_tibia"] == pytest.approx(0.0, abs=1e-9)  # untouched bone of the rigid synthetic person
     assert v["left_tibia"] > 10.0
     assert v["left_femur"] < 1e-6
 
