@@ -271,21 +271,25 @@ def extract_video(
                 bar.advance()
         if not frames:
             raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
-        nominal = stream.fps if math.isfinite(stream.fps) else None
-        t = strictly_increasing(np.array([f.time_s for f in frames]), nominal)
-        return LandmarkData(
-            time_s=t,
-            normalized=np.stack([f.normalized for f in frames]),
-            world=np.stack([f.world for f in frames]),
-            visibility=np.stack([f.visibility for f in frames]),
-            width=stream.width,
-            height=stream.height,
-            nominal_fps=nominal,
-            model=stream.model,
-            source=str(video),
-            kind="video",
-            blazepose_s=stream.elapsed_s,
-        )
+        return _stream_data(frames, stream, source=str(video), kind="video")
+
+
+def _stream_data(frames: list[Any], stream: Any, source: str, kind: str) -> LandmarkData:
+    """Stack the per-frame results of a :class:`physiopose.capture.LandmarkStream` into a recording."""
+    nominal = stream.fps if math.isfinite(stream.fps) else None
+    return LandmarkData(
+        time_s=strictly_increasing(np.array([f.time_s for f in frames]), nominal),
+        normalized=np.stack([f.normalized for f in frames]),
+        world=np.stack([f.world for f in frames]),
+        visibility=np.stack([f.visibility for f in frames]),
+        width=stream.width,
+        height=stream.height,
+        nominal_fps=nominal,
+        model=stream.model,
+        source=source,
+        kind=kind,
+        blazepose_s=stream.elapsed_s,
+    )
 
 
 def load_landmark_file(path: str | Path) -> LandmarkData:
@@ -518,23 +522,6 @@ def summary_figures(run: RunData) -> dict[str, Any]:
     }
 
 
-def _clean_json(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _clean_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean_json(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.ndarray):
-        return _clean_json(value.tolist())
-    return value
-
-
 def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]:
     d = run.data
     timings = dict(run.timings)
@@ -545,7 +532,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
         s = timings.get(f"{key}_s")
         if s and s > 0:
             timings[f"{key}_fps"] = d.n_frames / s
-    return _clean_json({
+    return pio.to_jsonable({
         "physiopose_version": physiopose.__version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "python": platform.python_version(),
@@ -730,17 +717,4 @@ def capture_webcam(
                 cv2.destroyWindow(window)
     if not frames:
         raise RuntimeError(f"camera {index} delivered no frame")
-    nominal = stream.fps if math.isfinite(stream.fps) else None
-    return LandmarkData(
-        time_s=strictly_increasing(np.array([f.time_s for f in frames]), nominal),
-        normalized=np.stack([f.normalized for f in frames]),
-        world=np.stack([f.world for f in frames]),
-        visibility=np.stack([f.visibility for f in frames]),
-        width=stream.width,
-        height=stream.height,
-        nominal_fps=nominal,
-        model=stream.model,
-        source=f"camera:{int(index)}",
-        kind="webcam",
-        blazepose_s=stream.elapsed_s,
-    )
+    return _stream_data(frames, stream, source=f"camera:{int(index)}", kind="webcam")

@@ -14,7 +14,6 @@ nothing to reuse, so its two refined results are identical).
 from __future__ import annotations
 
 import json
-import math
 import platform
 import time
 from collections.abc import Sequence
@@ -28,6 +27,7 @@ from physiopose import baselines, metrics
 from physiopose.angles import ANGLE_NAMES
 from physiopose.camera import Camera
 from physiopose.evaluation import stats
+from physiopose.io import to_jsonable
 from physiopose.skeleton import JOINTS, LANDMARK_NAMES, bone_lengths, fixed_bone_sum
 
 SCHEMA = "physiopose.evaluation/1"
@@ -282,23 +282,6 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
 # ---------------------------------------------------------------------------------------------------------------
 # the whole evaluation
 # ---------------------------------------------------------------------------------------------------------------
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def split_of(recording: str, view: str, tuning_views: Sequence[str] | None = None) -> str:
     """``"tuning"`` if the engine was tuned on this view (:data:`TUNING_VIEWS` or ``tuning_views``), else ``"held-out"``."""
     tv = TUNING_VIEWS.get(recording, ()) if tuning_views is None else tuple(tuning_views)
@@ -429,7 +412,7 @@ def evaluate_sequences(
                         for g in summary_groups},
         },
     }
-    return Evaluation(_jsonable(results), scores, estimates, refs, splits)
+    return Evaluation(to_jsonable(results), scores, estimates, refs, splits)
 
 
 def write_results(evaluation: Evaluation, outdir: str | Path) -> Path:
