@@ -7,7 +7,12 @@ input unit unless stated, mm where the name says so) and ignore frames where eit
   moved to the hip mid-point origin, the estimate is scaled per frame by the least-squares factor
   ``s = Σ e·g / Σ e·e``, and ``PE = ‖s·e − g‖`` (3D) or its x, y components only (XY / image plane).
 * **PA-MPJPE** (the field's second convention): per-frame similarity Procrustes (rotation, scale, translation).
-* **Angle error**: ``|θ − θ_GT|`` of the eight body angles of :mod:`physiopose.angles`.
+* **Angle error**: ``|θ − θ_GT|`` of the eight body angles of :mod:`physiopose.angles`; summarised by its mean,
+  its share under the 12° clinical threshold (:func:`share_below`) and its 95th percentile over all (frame, angle)
+  pairs (:func:`angle_error_percentile`).
+* **Spikes** (:func:`spike_frames`, :func:`angle_spikes`): frames where an estimated angle jumps by more than 40°
+  and back within at most three frames while the reference does not (a false peak for whoever reads the maximum
+  of an angle column).
 * **Bone-length variance**: per bone, the variance over frames (mm²) after one scale per sequence that brings the
   sequence's mean summed fixed bone length to the reference's (or leaves it when there is no reference).
 """
@@ -21,6 +26,8 @@ from physiopose.skeleton import JOINTS, L_HIP, R_HIP, bone_lengths, fixed_bone_s
 
 EVAL_JOINTS = JOINTS
 CLINICAL_THRESHOLD_DEG = 12.0
+SPIKE_THRESHOLD_DEG = 40.0
+SPIKE_MAX_FRAMES = 3
 
 
 def _centre(x: np.ndarray) -> np.ndarray:
@@ -104,6 +111,87 @@ def share_below(errors: dict[str, np.ndarray], threshold_deg: float = CLINICAL_T
     v = np.concatenate([np.asarray(e).ravel() for e in errors.values()])
     v = v[np.isfinite(v)]
     return float(np.mean(v < threshold_deg)) if v.size else float("nan")
+
+
+def angle_error_percentile(errors: dict[str, np.ndarray], q: float = 95.0) -> float:
+    """The ``q``-th percentile (95th by default) of all (frame, angle) errors pooled over the angles given.
+
+    ``errors``: name → ``(T,)`` degrees (e.g. :func:`angle_errors`, or several sequences' errors concatenated);
+    NaN entries are ignored; NaN when nothing is left. Linear interpolation between order statistics
+    (:func:`numpy.percentile`'s default).
+    """
+    v = np.concatenate([np.asarray(e, dtype=float).ravel() for e in errors.values()])
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, q)) if v.size else float("nan")
+
+
+def _runs_beyond(x: np.ndarray, threshold: float, max_run: int) -> list[tuple[int, int, int]]:
+    """Candidate spike runs of a series: ``[(start, length, sign)]`` (see :func:`spike_frames`)."""
+    out = []
+    T = x.shape[0]
+    with np.errstate(invalid="ignore"):
+        for n in range(1, max_run + 1):
+            if T < n + 2:
+                break
+            m = T - n - 1  # runs start at 1 … T − n − 1
+            run = np.stack([x[1 + k: 1 + k + m] for k in range(n)])  # (n, m)
+            before, after = x[:m], x[n + 1: n + 1 + m]
+            lo, hi = run.min(axis=0), run.max(axis=0)  # NaN propagates: such runs never qualify
+            up = (lo - np.maximum(before, after) > threshold)
+            down = (np.minimum(before, after) - hi > threshold)
+            for i in np.flatnonzero(up):
+                out.append((int(i + 1), n, 1))
+            for i in np.flatnonzero(down):
+                out.append((int(i + 1), n, -1))
+    return out
+
+
+def spike_frames(angle: np.ndarray, reference: np.ndarray | None = None,
+                 threshold_deg: float = SPIKE_THRESHOLD_DEG, max_frames: int = SPIKE_MAX_FRAMES) -> np.ndarray:
+    """Frames of an angle series that belong to a spike: ``(T,)`` bool.
+
+    A **spike** is a run of ``n`` consecutive frames ``t0 … t0+n−1`` with ``1 ≤ n ≤ max_frames`` (3) such that
+    the frames just before (``t0−1``) and just after (``t0+n``) the run exist and *every* frame of the run differs
+    from *both* of them by more than ``threshold_deg`` (40°) *with the same sign* (all higher, or all lower):
+    ``min(run) − max(x[t0−1], x[t0+n]) > threshold`` or ``min(x[t0−1], x[t0+n]) − max(run) > threshold``.
+    A run with a NaN in it or at either end never qualifies.
+
+    With ``reference`` (the ground truth's angle on the same frames), a run is **not** a spike when the reference
+    is finite on ``t0−1 … t0+n`` and forms a spike by the same rule over the same frames with the same sign (the
+    motion itself jumped), nor when the reference has a NaN there (nothing to judge against).
+
+    A frame is a spike frame when it belongs to at least one spike run (overlapping runs, e.g. a one-frame peak
+    inside a three-frame one, count their frames once). Counting spikes = counting spike frames.
+    """
+    x = np.asarray(angle, dtype=float).ravel()
+    r = None if reference is None else np.asarray(reference, dtype=float).ravel()
+    if r is not None and r.shape != x.shape:
+        raise ValueError(f"angle and reference must have the same length, got {x.shape} and {r.shape}")
+    if threshold_deg <= 0 or max_frames < 1:
+        raise ValueError("threshold_deg must be > 0 and max_frames ≥ 1")
+    out = np.zeros(x.shape, dtype=bool)
+    ref_runs = set() if r is None else set(_runs_beyond(r, threshold_deg, max_frames))
+    for t0, n, sign in _runs_beyond(x, threshold_deg, max_frames):
+        if r is not None:
+            if not np.all(np.isfinite(r[t0 - 1: t0 + n + 1])) or (t0, n, sign) in ref_runs:
+                continue
+        out[t0: t0 + n] = True
+    return out
+
+
+def angle_spikes(est: np.ndarray, gt: np.ndarray | None = None, threshold_deg: float = SPIKE_THRESHOLD_DEG,
+                 max_frames: int = SPIKE_MAX_FRAMES) -> dict[str, np.ndarray]:
+    """:func:`spike_frames` of each of the eight body angles of ``est`` (against ``gt``'s angles when given).
+
+    Returns:
+        name → ``(T,)`` bool; ``sum()`` of an entry is that angle's spike count (frames).
+    """
+    est = np.asarray(est, dtype=float)
+    if gt is not None:
+        est, gt = _check_pair(est, gt)
+    a = body_angles(est)
+    b = None if gt is None else body_angles(gt)
+    return {k: spike_frames(a[k], None if b is None else b[k], threshold_deg, max_frames) for k in ANGLE_NAMES}
 
 
 def bone_length_variance(x: np.ndarray, reference: np.ndarray | None = None, to_mm: float = 1000.0) -> dict[str, float]:

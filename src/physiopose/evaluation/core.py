@@ -9,6 +9,9 @@ Methods, side by side (:data:`METHODS`): BlazePose world as-is, the causal 10 Hz
 bone-length-only, and the physiopose refinement with bone ratios reset at each video or reused from the previous
 video of the same person (the paper's ablation; sequences are processed in the given order and the first one has
 nothing to reuse, so its two refined results are identical).
+
+Splits: :data:`TUNING_VIEWS` (multi-view recordings) and :data:`TOTALCAPTURE_TUNING_SEQUENCES` (TotalCapture
+takes) name what the engine's weights are tuned on; everything else is held out (confirmation).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from __future__ import annotations
 import json
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +59,10 @@ TUNING_VIEWS: dict[str, tuple[str, ...]] = {
 }
 """Views the engine's weights were tuned on (``scripts/tune.py``); every other view is held out."""
 
+TOTALCAPTURE_TUNING_SEQUENCES: tuple[str, ...] = ("acting3", "freestyle1")
+"""TotalCapture takes (every subject, every camera) the engine may be tuned on; every other take is held out
+(confirmation). See :func:`physiopose.evaluation.runners.evaluate_totalcapture`."""
+
 
 @dataclass
 class SequenceInput:
@@ -91,18 +98,27 @@ class SequenceScores:
     angles: dict[str, np.ndarray]  # name -> (T,) degrees
     bone_var: dict[str, float]  # bone -> mm², + "mean"
     bone_bias: dict[str, float]  # bone -> mm, mean length (one scale per sequence) minus the reference's
+    spikes: dict[str, np.ndarray] = field(default_factory=dict)  # angle -> (T,) bool (metrics.spike_frames)
 
     @property
     def frame_3d(self) -> np.ndarray:
-        return np.nanmean(self.joint_3d, axis=1)
+        return _row_mean(self.joint_3d)
 
     @property
     def frame_xy(self) -> np.ndarray:
-        return np.nanmean(self.joint_xy, axis=1)
+        return _row_mean(self.joint_xy)
 
     @property
     def frame_angle(self) -> np.ndarray:
-        return np.nanmean(np.stack([self.angles[k] for k in ANGLE_NAMES], axis=1), axis=1)
+        return _row_mean(np.stack([self.angles[k] for k in ANGLE_NAMES], axis=1))
+
+
+def _row_mean(x: np.ndarray) -> np.ndarray:
+    """Mean of each row over its finite entries; NaN for a row with none (no warning)."""
+    ok = np.isfinite(x)
+    n = ok.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.where(ok, x, 0.0).sum(axis=1) / n, np.nan)
 
 
 @dataclass
@@ -143,6 +159,7 @@ def score_sequence(est: np.ndarray, ref: np.ndarray) -> SequenceScores:
         angles=metrics.angle_errors(e, r),
         bone_var=var,
         bone_bias=bias,
+        spikes=metrics.angle_spikes(e, r),
     )
 
 
@@ -150,15 +167,18 @@ def _stat(v: np.ndarray) -> dict[str, float]:
     v = np.asarray(v, dtype=float).ravel()
     v = v[np.isfinite(v)]
     if not v.size:
-        return {"mean": float("nan"), "std": float("nan"), "median": float("nan"), "n": 0}
-    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v)), "n": int(v.size)}
+        return {"mean": float("nan"), "std": float("nan"), "median": float("nan"), "p95": float("nan"), "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v)),
+            "p95": float(np.percentile(v, 95)), "n": int(v.size)}
 
 
 def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
     """Metrics of one method pooled over the frames of one or more sequences.
 
-    MPJPE/PA-MPJPE mean and std are over all (frame, joint) errors; angle errors over frames; bone-length
-    variance is per sequence, so it is averaged over the sequences.
+    MPJPE/PA-MPJPE mean and std are over all (frame, joint) errors; angle errors over frames; the 95th
+    percentile and the share under 12° over all (frame, angle) errors; spikes (frames,
+    :func:`physiopose.metrics.spike_frames`) summed per angle and in total; bone-length variance is per sequence,
+    so it is averaged over the sequences.
     """
     cat = lambda f: np.concatenate([f(s) for s in scores])  # noqa: E731
     j3 = cat(lambda s: s.joint_3d)
@@ -174,6 +194,9 @@ def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
     }
     out["angle_error_deg"]["mean"] = float(np.mean([out["angle_error_deg"][k]["mean"] for k in ANGLE_NAMES]))
     out["share_below_12deg"] = metrics.share_below(ang, metrics.CLINICAL_THRESHOLD_DEG)
+    out["angle_error_p95_deg"] = metrics.angle_error_percentile(ang, 95.0)
+    sp = {k: int(sum(int(np.sum(s.spikes[k])) for s in scores if k in s.spikes)) for k in ANGLE_NAMES}
+    out["spikes"] = {**sp, "total": int(sum(sp.values()))}
     bones = list(scores[0].bone_var)
     out["bone_length_variance_mm2"] = {b: float(np.mean([s.bone_var[b] for s in scores])) for b in bones}
     out["bone_length_bias_mm"] = {b: float(np.mean([s.bone_bias[b] for s in scores])) for b in scores[0].bone_bias}
@@ -230,22 +253,38 @@ def _p_table(pairs: dict[str, tuple[np.ndarray, np.ndarray]], alpha: float) -> d
 
 
 def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str, list[str]],
-                 methods: Sequence[str], alpha: float = 0.05) -> dict[str, Any]:
+                 methods: Sequence[str], alpha: float = 0.05, block_frames: dict[str, int] | None = None,
+                 block_s: float | None = None) -> dict[str, Any]:
     """p-value tables (Wilcoxon signed-rank, Holm–Bonferroni within each table).
 
     * ``per_landmark`` / ``per_angle``: refined (reset) vs BlazePose, per joint / per angle, for every group
       (each sequence and the pooled groups); one Holm family per table.
     * ``summary``: every other method vs BlazePose and refined (reset) vs every baseline, on per-frame MPJPE 3D,
       MPJPE XY and mean angle error, over all sequences; one Holm family.
+
+    The unit of a test is a frame, or, with ``block_frames`` (sequence → frames per block; ``block_s`` its
+    duration, for the wording), a block: each sequence's paired per-frame errors are first reduced to block means
+    (:func:`physiopose.evaluation.stats.paired_block_means`), then the blocks of a group's sequences are pooled.
     """
     a_m, b_m = PRIMARY
+
+    def pair(views: Sequence[str], f: Callable[[SequenceScores], np.ndarray], a: str, b: str
+             ) -> tuple[np.ndarray, np.ndarray]:
+        xs, ys = [], []
+        for v in views:
+            x, y = f(scores[v][a]), f(scores[v][b])
+            if block_frames is not None:
+                x, y = stats.paired_block_means(x, y, block_frames[v])
+            xs.append(x)
+            ys.append(y)
+        return np.concatenate(xs), np.concatenate(ys)
+
     lm_pairs, an_pairs = {}, {}
     for g, views in groups.items():
-        ca = lambda f, m: np.concatenate([f(scores[v][m]) for v in views])  # noqa: E731
         for i, j in enumerate(JOINT_LABELS):
-            lm_pairs[f"{g}|{j}"] = (ca(lambda s: s.joint_3d[:, i], a_m), ca(lambda s: s.joint_3d[:, i], b_m))
+            lm_pairs[f"{g}|{j}"] = pair(views, lambda s, i=i: s.joint_3d[:, i], a_m, b_m)
         for k in ANGLE_NAMES:
-            an_pairs[f"{g}|{k}"] = (ca(lambda s: s.angles[k], a_m), ca(lambda s: s.angles[k], b_m))
+            an_pairs[f"{g}|{k}"] = pair(views, lambda s, k=k: s.angles[k], a_m, b_m)
     lm, an = _p_table(lm_pairs, alpha), _p_table(an_pairs, alpha)
 
     def nest(t: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -264,14 +303,16 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
     for a, b in comps:
         for metric, f in (("mpjpe_3d", lambda s: s.frame_3d), ("mpjpe_xy", lambda s: s.frame_xy),
                           ("angle_mean", lambda s: s.frame_angle)):
-            sm_pairs[f"{a} vs {b}|{metric}"] = (np.concatenate([f(scores[v][a]) for v in allv]),
-                                               np.concatenate([f(scores[v][b]) for v in allv]))
+            sm_pairs[f"{a} vs {b}|{metric}"] = pair(allv, f, a, b)
     sm = _p_table(sm_pairs, alpha)
+    blocks = block_frames is not None
     return {
-        "test": stats.TEST_NAME,
+        "test": stats.block_test_name(block_s or 0.0) if blocks else stats.TEST_NAME,
+        "unit": "block" if blocks else "frame",
+        "block_s": block_s if blocks else None,
         "correction": stats.CORRECTION_NAME,
         "alpha": alpha,
-        "caveat": stats.INDEPENDENCE_CAVEAT,
+        "caveat": stats.block_caveat(block_s or 0.0) if blocks else stats.INDEPENDENCE_CAVEAT,
         "primary_comparison": f"{a_m} vs {b_m} (differences {a_m} − {b_m}: negative = refined better)",
         "per_landmark": {"family_size": len(lm), "groups": nest(lm)},
         "per_angle": {"family_size": len(an), "groups": nest(an)},
@@ -296,8 +337,19 @@ def evaluate_sequences(
     height_m: float | None = None,
     alpha: float = 0.05,
     command: str | None = None,
+    block_s: float | None = None,
+    conventions: dict[str, str] | None = None,
+    extra: dict[str, Any] | None = None,
+    on_sequence: Callable[[int, int, str], None] | None = None,
 ) -> Evaluation:
     """Run every method on every sequence (in order, for the bone-ratio reuse), score, pool and test.
+
+    Args:
+        block_s: when given, the Wilcoxon tests run on the means of non-overlapping blocks of this many seconds
+            within each sequence instead of on single frames (:func:`significance`).
+        conventions: entries added to (or replacing) ``results["conventions"]``.
+        extra: top-level entries added to ``results`` (e.g. the TotalCapture route's ``rejected``).
+        on_sequence: called as ``on_sequence(k, n, name)`` before sequence ``k`` (0-based) of ``n`` is processed.
 
     Returns:
         :class:`Evaluation` (``results`` is the JSON document, see ``docs/EVALUATION.md``).
@@ -312,7 +364,9 @@ def evaluate_sequences(
     views: dict[str, Any] = {}
     previous: dict[str, Any] = {}
     ablation_rows: dict[str, Any] = {}
-    for seq in sequences:
+    for k_seq, seq in enumerate(sequences):
+        if on_sequence is not None:
+            on_sequence(k_seq, len(sequences), seq.name)
         prev = previous.get(seq.person)
         est, info = run_methods(seq, prev, height_m)
         previous[seq.person] = info["ratios_reused"]
@@ -351,6 +405,8 @@ def evaluate_sequences(
                                      "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_deg"]["mean"]},
             "share_below_12deg": {"reset": views[seq.name]["methods"]["refined_reset"]["share_below_12deg"],
                                   "reused": views[seq.name]["methods"]["refined_reused"]["share_below_12deg"]},
+            "angle_error_p95_deg": {"reset": views[seq.name]["methods"]["refined_reset"]["angle_error_p95_deg"],
+                                    "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_p95_deg"]},
             "bone_length_variance_mean_mm2": {
                 "reset": a.bone_var["mean"], "reused": b.bone_var["mean"]},
         }
@@ -372,10 +428,17 @@ def evaluate_sequences(
             "pa_mpjpe_mm": float(np.mean([views[v]["methods"][m]["pa_mpjpe_mm"]["mean"] for v in members])),
             "angle_error_mean_deg": float(np.mean([views[v]["methods"][m]["angle_error_deg"]["mean"] for v in members])),
             "share_below_12deg": float(np.mean([views[v]["methods"][m]["share_below_12deg"] for v in members])),
+            "angle_error_p95_deg": float(np.mean([views[v]["methods"][m]["angle_error_p95_deg"] for v in members])),
+            "spikes_total": float(np.mean([views[v]["methods"][m]["spikes"]["total"] for v in members])),
             "bone_length_variance_mean_mm2": float(np.mean(
                 [views[v]["methods"][m]["bone_length_variance_mm2"]["mean"] for v in members])),
         } for m in methods} for g, members in summary_groups.items()}
-    sig = significance(scores, {**groups, **summary_groups}, methods, alpha)
+    block_frames = None
+    if block_s is not None:
+        if not block_s > 0:
+            raise ValueError(f"block_s must be > 0, got {block_s}")
+        block_frames = {s.name: max(1, int(round(block_s * s.fps))) for s in sequences}
+    sig = significance(scores, {**groups, **summary_groups}, methods, alpha, block_frames, block_s)
     results = {
         "schema": SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -391,16 +454,23 @@ def evaluate_sequences(
             "pa_mpjpe": "per-frame similarity Procrustes (rotation, scale, translation); the field's second convention",
             "angle_error": "|theta - theta_ref| of the eight body angles; 'mean' = average of the eight angle means",
             "share_below_12deg": "share of (frame, angle) errors below the 12 degree clinical threshold",
+            "angle_error_p95_deg": "95th percentile of all (frame, angle) errors, the eight angles pooled",
+            "spikes": f"frames of an angle that belong to a run of 1-{metrics.SPIKE_MAX_FRAMES} frames differing by "
+                      f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
+                      "before and the frame after the run, where the reference angle does not do the same "
+                      "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
             "bone_length_variance": "per bone, variance over frames after one scale per sequence matching the "
                                     "reference's mean summed fixed bone length",
             "bone_length_bias": "mean bone length (after that scale) minus the reference's mean bone length",
             "summary": "frames pooled over the sequences of a group; bone-length variance averaged over sequences",
             "splits": "'tuning': the engine's weights were tuned on this view (scripts/tune.py); 'held-out': not",
+            **(conventions or {}),
         },
         "methods": METHODS,
         "sequences": names,
         "splits": splits,
         "views": views,
+        **(extra or {}),
         "summary": summary,
         "mean_of_views": mean_of_views,
         "statistics": sig,

@@ -1,4 +1,5 @@
-"""The two ways to evaluate: a calibrated multi-view recording, or one video's landmarks against a reference file."""
+"""The ways to evaluate: a calibrated multi-view recording, one video's landmarks against a reference file, or
+TotalCapture's motion capture with BlazePose landmarks (:func:`evaluate_totalcapture`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,14 @@ from typing import Any
 import numpy as np
 
 from physiopose.camera import Camera
-from physiopose.evaluation.core import Evaluation, SequenceInput, evaluate_sequences, split_of, write_results
+from physiopose.evaluation.core import (
+    TOTALCAPTURE_TUNING_SEQUENCES,
+    Evaluation,
+    SequenceInput,
+    evaluate_sequences,
+    split_of,
+    write_results,
+)
 
 _REPO_ROOT = Path(__file__).resolve().parents[3]
 
@@ -209,6 +217,158 @@ def evaluate_reference_file(
                                "axes coincide with the camera's; PA-MPJPE and body angles do not depend on the axes")
     ev = evaluate_sequences([seq], recording=lpath.stem, reference_info=ref_info, height_m=height_m,
                             command=command)
+    out = Path(outdir)
+    write_results(ev, out)
+    if report:
+        from physiopose.evaluation.report import write_report
+
+        write_report(ev, out)
+    return ev
+
+
+TOTALCAPTURE_BLOCK_S = 2.0
+"""Length (s) of the blocks of frames the TotalCapture route's Wilcoxon tests run on."""
+
+
+def _progress_printer(enabled: bool) -> Any:
+    import sys
+
+    if not (enabled and sys.stderr.isatty()):
+        return None
+
+    def show(k: int, n: int, name: str) -> None:
+        print(f"\r[{k + 1}/{n}] {name:<40}", end="" if k + 1 < n else "\n", file=sys.stderr, flush=True)
+
+    return show
+
+
+def evaluate_totalcapture(
+    root: str | Path,
+    outdir: str | Path,
+    *,
+    subjects: Sequence[str] = ("S1",),
+    sequences: Sequence[str] | None = None,
+    cameras: Sequence[int] | None = None,
+    intrinsics: bool = True,
+    max_reprojection_px: float = 40.0,
+    report: bool = True,
+    command: str | None = None,
+    progress: bool = False,
+) -> Evaluation:
+    """Evaluate every camera-sequence of a local TotalCapture copy (:mod:`physiopose.evaluation.totalcapture`).
+
+    Each camera-sequence (``"S1/acting3/cam1"``: one camera's view of one take) is one sequence of the evaluation,
+    processed in the order subject, take, camera; ``person`` is the subject (so ``refined_reused`` carries the bone
+    ratios from camera to camera and take to take of one subject). Its reference is the Vicon ground truth in that
+    camera's frame, shifted by the lag estimated on BlazePose's raw 2D (:func:`totalcapture.align`); every method
+    is scored with that lag. Takes in :data:`TOTALCAPTURE_TUNING_SEQUENCES` are ``"tuning"``, the others
+    ``"held-out"``.
+
+    Args:
+        root: the folder holding ``blazeposeall/`` and ``totalcapture_dataset/``.
+        subjects, sequences, cameras: what to evaluate (default: every take and camera of S1).
+        intrinsics: refine with the calibrated camera (True) or with ``camera=None``, the engine's default field of
+            view (False). The lag and the calibration check always use the calibration.
+        max_reprojection_px: a camera-sequence whose median reprojection distance (ground truth vs BlazePose's 2D,
+            at its lag) exceeds this is not scored; it is listed in ``results["rejected"]``, the report and the CLI.
+
+    Statistics run on 2 s blocks of frames (:data:`TOTALCAPTURE_BLOCK_S`), not on single frames.
+
+    Raises:
+        FileNotFoundError: ``root`` is not a TotalCapture folder, a subject or the calibration file is missing.
+        ValueError: nothing to evaluate (no matching camera-sequence, or every one rejected).
+    """
+    from physiopose.evaluation import totalcapture as tc
+
+    r = Path(root)
+    if not r.is_dir():
+        raise FileNotFoundError(f"TotalCapture folder not found: {r}")
+    subjects = [str(x) for x in subjects]
+    if not subjects:
+        raise ValueError("no subject given")
+    found = tc.find_sequences(r, subjects, sequences, cameras)
+    if sequences is not None:
+        missing = sorted(set(sequences) - {f[1] for f in found})
+        if missing:
+            raise ValueError(f"take(s) {', '.join(missing)} not found with landmarks and ground truth for "
+                             f"{', '.join(subjects)} in {r}")
+    if cameras is not None:
+        missing_c = sorted(set(int(c) for c in cameras) - {f[2] for f in found})
+        if missing_c:
+            raise ValueError(f"camera(s) {', '.join(map(str, missing_c))} not found for {', '.join(subjects)} in {r}")
+    if not found:
+        raise ValueError(f"{r}: no camera-sequence with both BlazePose landmarks (blazeposeall/<S>/<take>/"
+                         f"blaze_<S>_<take>_cam<k>.npy) and ground truth (totalcapture_dataset/positions/<S>/<take>/"
+                         f"gt_skel_gbl_pos.txt) for {', '.join(subjects)}")
+    calib_file = r / "totalcapture_dataset" / "calibration_params.json"
+    if not calib_file.is_file():
+        raise FileNotFoundError(f"calibration file not found: {calib_file}")
+    calib = tc.read_calibration(calib_file)
+
+    seqs: list[SequenceInput] = []
+    rejected: list[dict[str, Any]] = []
+    lags: dict[str, int] = {}
+    for subject, take, cam_id, lm_file, gt_file in found:
+        name = f"{subject}/{take}/cam{cam_id}"
+        if cam_id not in calib:
+            rejected.append({"name": name, "subject": subject, "sequence": take, "camera": cam_id,
+                             "median_reprojection_px": None, "lag_frames": None,
+                             "reason": f"camera {cam_id} is not in {calib_file.name}"})
+            continue
+        cs = tc.load_camera_sequence(lm_file, gt_file, calib[cam_id], subject, take, cam_id)
+        lags[name] = cs.lag
+        info = {
+            "subject": subject, "sequence": take, "camera_id": cam_id,
+            "landmarks": str(lm_file), "ground_truth": str(gt_file),
+            "lag_frames": cs.lag, "lag_s": cs.lag / tc.FPS,
+            "reprojection_px": cs.reprojection_px,
+            "lag_errors_px": {str(k): v for k, v in cs.lag_errors_px.items()},
+            "intrinsics": "calibrated" if intrinsics else "none (engine's default field of view)",
+        }
+        if not np.isfinite(cs.reprojection_px) or cs.reprojection_px > max_reprojection_px:
+            rejected.append({"name": name, "subject": subject, "sequence": take, "camera": cam_id,
+                             "median_reprojection_px": cs.reprojection_px, "lag_frames": cs.lag,
+                             "reason": f"the calibration does not fit the landmarks: the ground truth reprojects "
+                                       f"{cs.reprojection_px:.0f} px (median) from BlazePose's 2D, above the "
+                                       f"{max_reprojection_px:g} px bound"})
+            continue
+        seqs.append(SequenceInput(
+            name=name,
+            split="tuning" if take in TOTALCAPTURE_TUNING_SEQUENCES else "held-out",
+            normalized=cs.normalized, world=cs.world, visibility=cs.visibility, fps=tc.FPS,
+            camera=cs.calibration.camera if intrinsics else None,
+            reference=cs.reference, person=subject, info=info,
+        ))
+    if not seqs:
+        raise ValueError(f"every camera-sequence was rejected ({len(rejected)}): "
+                         + "; ".join(f"{d['name']}: {d['reason']}" for d in rejected[:3]))
+    ref_info = {
+        "kind": "TotalCapture Vicon joint positions (gt_skel_gbl_pos.txt), inches -> metres, lab frame -> each "
+                "camera's frame with its calibration (physiopose.evaluation.totalcapture)",
+        "recording_dir": str(r),
+        "note": "12 joints (TotalCapture's skeleton joint centres, not BlazePose's landmark definitions: part of "
+                "every method's error is that definition gap); BlazePose lags the ground truth by a few frames, "
+                "estimated per camera-sequence on BlazePose's raw 2D and applied to every method",
+        "lag_frames": lags,
+        "max_reprojection_px": max_reprojection_px,
+        "intrinsics": "calibrated K per camera" if intrinsics else "none: camera=None (the engine's default "
+                                                                   "field of view)",
+    }
+    conventions = {
+        "splits": f"'tuning': TotalCapture takes {', '.join(TOTALCAPTURE_TUNING_SEQUENCES)} (every camera; "
+                  "physiopose.evaluation.core.TOTALCAPTURE_TUNING_SEQUENCES) that the engine may be tuned on; "
+                  "'held-out': every other take (confirmation)",
+        "lag": f"reference[t] = ground truth[t - lag]; lag in 0..{tc.MAX_LAG} frames minimising the median "
+               "distance between the projected ground truth and BlazePose's raw 2D landmarks over the 12 joints "
+               "(per camera-sequence, the same lag for every method)",
+        "rejected": f"camera-sequences whose median reprojection distance exceeds {max_reprojection_px:g} px are not "
+                    "scored (results.rejected)",
+        "statistics": f"Wilcoxon tests on {TOTALCAPTURE_BLOCK_S:g} s block means, not single frames",
+    }
+    ev = evaluate_sequences(seqs, recording="TotalCapture " + ",".join(subjects), reference_info=ref_info,
+                            command=command, block_s=TOTALCAPTURE_BLOCK_S, conventions=conventions,
+                            extra={"dataset": "totalcapture", "rejected": rejected},
+                            on_sequence=_progress_printer(progress))
     out = Path(outdir)
     write_results(ev, out)
     if report:

@@ -5,9 +5,15 @@
   ``zero_method="wilcox"`` (zero differences dropped). Pairs with a NaN on either side are dropped; identical
   inputs (all differences zero) give ``p = 1``.
 * :func:`holm`: Holm–Bonferroni step-down adjustment of a family of p-values (controls the family-wise error rate).
+* :func:`paired_block_means`: the unit of a test can be a **block** of frames instead of a frame: the mean error
+  of each method over non-overlapping blocks (e.g. 2 s) of one sequence, on the frames where both methods have a
+  value, blocks with too few such frames dropped. The TotalCapture route tests on 2 s blocks; the multi-view and
+  reference-file routes (100-frame clips, shorter than one block) still test on frames.
 
 Caveat, stated in every report: consecutive video frames are not independent, so per-frame tests over-state the
 evidence (the effective sample size is smaller than the number of frames); treat the p-values as descriptive.
+Blocks reduce the autocorrelation but do not remove it (neighbouring blocks share slow errors, and the camera
+views of one take share its motion), so block p-values are descriptive too, if less over-confident.
 """
 
 from __future__ import annotations
@@ -21,6 +27,51 @@ TEST_NAME = "two-sided Wilcoxon signed-rank test on paired per-frame absolute er
 CORRECTION_NAME = "Holm–Bonferroni step-down over all tests of one table (family-wise error rate)"
 INDEPENDENCE_CAVEAT = ("frames of a video are autocorrelated, so per-frame tests over-state the evidence; "
                        "p-values are descriptive")
+BLOCK_MIN_SHARE = 0.5
+"""A block enters a test only when at least this share of its frames has a value for both methods."""
+
+
+def block_test_name(block_s: float) -> str:
+    return (f"two-sided Wilcoxon signed-rank test on paired block means: mean absolute error of each method over "
+            f"non-overlapping {block_s:g} s blocks of frames within each sequence (frames where either method has "
+            f"no value dropped; blocks with fewer than {BLOCK_MIN_SHARE:.0%} of their frames dropped); "
+            "scipy.stats.wilcoxon, zero differences dropped")
+
+
+def block_caveat(block_s: float) -> str:
+    return (f"the unit of each test is a {block_s:g} s block of frames, not a frame (frames are strongly "
+            "autocorrelated); neighbouring blocks still share slow errors and the camera views of one take share "
+            "its motion, so the blocks are not independent either: p-values are descriptive, if less "
+            "over-confident than per-frame ones")
+
+
+def paired_block_means(a: np.ndarray, b: np.ndarray, block: int,
+                       min_frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Paired per-frame values of one sequence → paired block means.
+
+    Frames ``k·block … (k+1)·block − 1`` form block ``k`` (the last block may be shorter). Frames where ``a`` or
+    ``b`` is NaN are dropped from both; a block with fewer than ``min_frames`` remaining frames (default
+    ``ceil(BLOCK_MIN_SHARE · block)``) is dropped.
+
+    Returns:
+        ``(a_means, b_means)``, one value per kept block, in time order.
+    """
+    a = np.asarray(a, dtype=float).ravel()
+    b = np.asarray(b, dtype=float).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have the same length, got {a.shape} and {b.shape}")
+    if block < 1:
+        raise ValueError(f"block must be at least 1 frame, got {block}")
+    need = int(np.ceil(BLOCK_MIN_SHARE * block)) if min_frames is None else int(min_frames)
+    need = max(need, 1)
+    ok = np.isfinite(a) & np.isfinite(b)
+    idx = np.arange(a.size) // block
+    nb = int(idx[-1]) + 1 if a.size else 0
+    cnt = np.bincount(idx[ok], minlength=nb)
+    sa = np.bincount(idx[ok], weights=a[ok], minlength=nb)
+    sb = np.bincount(idx[ok], weights=b[ok], minlength=nb)
+    keep = cnt >= need
+    return sa[keep] / cnt[keep], sb[keep] / cnt[keep]
 
 
 def paired_wilcoxon(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
