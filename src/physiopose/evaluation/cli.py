@@ -16,9 +16,39 @@ def _fail(message: str, code: int = 1) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _print_pooled(results: dict) -> None:
+    """One block per pooled group (all / tuning / held-out), one line per method: readable with 30 sequences."""
+    from physiopose.evaluation.core import METHOD_LABELS
+
+    n_by = {g: sum(1 for v in results["sequences"] if g == "all" or results["splits"][v] == g)
+            for g in results["summary"]}
+    cols = ("MPJPE 3D", "XY", "angle", "p95", "<12°", "spikes", "bone var")
+    typer.echo("frames pooled per group; MPJPE mm, angle errors deg (mean, 95th percentile, share < 12 deg), "
+               "spikes = frames, bone-length variance mm^2")
+    for g, per in results["summary"].items():
+        frames = per["blazepose"]["n_frames"]
+        typer.echo(f"{g} ({n_by[g]} sequences, {frames} frames)")
+        typer.echo(f"  {'method':<18}" + "".join(f"{c:>10}" for c in cols))
+        for m in results["methods"]:
+            d = per[m]
+            vals = (f"{d['mpjpe_3d_mm']['mean']:.1f}", f"{d['mpjpe_xy_mm']['mean']:.1f}",
+                    f"{d['angle_error_deg']['mean']:.2f}", f"{d['angle_error_p95_deg']:.1f}",
+                    f"{100 * d['share_below_12deg']:.1f}%", f"{d['spikes']['total']}",
+                    f"{d['bone_length_variance_mm2']['mean']:.0f}")
+            typer.echo(f"  {METHOD_LABELS[m]:<18}" + "".join(f"{v:>10}" for v in vals))
+    rej = results.get("rejected") or []
+    if rej:
+        typer.echo(f"rejected ({len(rej)}, not scored):")
+        for d in rej:
+            typer.echo(f"  {d['name']}: {d['reason']}")
+
+
 def _print_summary(results: dict) -> None:
     from physiopose.evaluation.core import METHOD_LABELS
 
+    if "rejected" in results or len(results["sequences"]) > 4:
+        _print_pooled(results)
+        return
     views = results["sequences"]
     head = f"{'method':<18}" + "".join(f"{v + ' (' + results['views'][v]['split'] + ')':>24}" for v in views)
     head += f"{'mean of views':>20}"
@@ -41,6 +71,17 @@ def evaluate(
         None, "--multiview", help="Calibrated multi-view recording: <view>.mp4 videos + *.qca.txt or *.toml."),
     reference: Optional[Path] = typer.Option(
         None, "--reference", help="Reference file: .trc, .c3d, .csv, .npz (joint arrays or a multi-view reference)."),
+    totalcapture: Optional[Path] = typer.Option(
+        None, "--totalcapture", help="TotalCapture with BlazePose landmarks: the folder holding blazeposeall/ and "
+                                     "totalcapture_dataset/ (the Blaze2Cap layout)."),
+    subjects: str = typer.Option("S1", "--subjects", help="With --totalcapture: comma-separated subjects."),
+    sequences: Optional[str] = typer.Option(
+        None, "--sequences", help="With --totalcapture: comma-separated takes (e.g. acting3,freestyle1); default all."),
+    cameras: Optional[str] = typer.Option(
+        None, "--cameras", help="With --totalcapture: comma-separated camera numbers (e.g. 1,2); default all."),
+    no_intrinsics: bool = typer.Option(
+        False, "--no-intrinsics", help="With --totalcapture: refine without the calibrated intrinsics (camera=None, "
+                                       "the engine's default field of view)."),
     landmarks: Optional[Path] = typer.Option(
         None, "--landmarks", help="With --reference: the video's BlazePose landmarks (.npz, .parquet, .csv, .json). "
                                   "With --multiview: folder of <view>.npz files to use instead of extracting."),
@@ -64,15 +105,39 @@ def evaluate(
 ) -> None:
     """Evaluate BlazePose, baselines and the refinement against a reference; write results.json and a report."""
     command = "physiopose evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else None
-    if (multiview is None) == (reference is None):
-        raise _fail("give exactly one of --multiview DIR or --reference FILE (with --landmarks FILE)", 2)
+    if sum(x is not None for x in (multiview, reference, totalcapture)) != 1:
+        raise _fail("give exactly one of --multiview DIR, --reference FILE (with --landmarks FILE) or "
+                    "--totalcapture DIR", 2)
     if split not in ("tuning", "held-out"):
         raise _fail(f"--split must be 'tuning' or 'held-out', got {split!r}", 2)
-    from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file
+    from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
+
+    def items(text: Optional[str]) -> Optional[list[str]]:
+        return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+
+    tc_subjects, tc_sequences, tc_cameras = items(subjects) or [], items(sequences), None
+    if totalcapture is not None:
+        if not tc_subjects:
+            raise _fail("--subjects needs at least one subject, e.g. --subjects S1", 2)
+        if cameras is not None:
+            try:
+                tc_cameras = [int(c.removeprefix("cam")) for c in items(cameras) or []]
+            except ValueError:
+                raise _fail(f"--cameras must be comma-separated camera numbers such as 1,2, got {cameras!r}", 2) from None
+            if not tc_cameras:
+                raise _fail("--cameras is empty", 2)
+        if tc_sequences is not None and not tc_sequences:
+            raise _fail("--sequences is empty", 2)
+    elif sequences is not None or cameras is not None or no_intrinsics or subjects != "S1":
+        raise _fail("--subjects, --sequences, --cameras and --no-intrinsics go with --totalcapture", 2)
 
     tv = None if tuning_views is None else [v.strip() for v in tuning_views.split(",") if v.strip()]
     try:
-        if multiview is not None:
+        if totalcapture is not None:
+            ev = evaluate_totalcapture(totalcapture, outdir, subjects=tc_subjects, sequences=tc_sequences,
+                                       cameras=tc_cameras, intrinsics=not no_intrinsics, report=not no_report,
+                                       command=command, progress=True)
+        elif multiview is not None:
             ev = evaluate_multiview(multiview, outdir, landmarks_dir=landmarks, tuning_views=tv, height_m=height_m,
                                     report=not no_report, command=command, progress=True)
         else:

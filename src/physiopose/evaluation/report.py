@@ -1,4 +1,10 @@
-"""Markdown + PNG report of an :class:`physiopose.evaluation.core.Evaluation` (the paper's Results tables/figures)."""
+"""Markdown + PNG report of an :class:`physiopose.evaluation.core.Evaluation` (the paper's Results tables/figures).
+
+With few sequences (the multi-view and reference-file routes) every table has a column per sequence and per
+pooled group. With many (more than :data:`COMPACT_ABOVE`, e.g. TotalCapture's 30 camera-sequences) the tables
+show the pooled groups (all / tuning / held-out) only, one compact table has a row per sequence, and the figures
+are pooled (no figure or panel per sequence).
+"""
 
 from __future__ import annotations
 
@@ -18,6 +24,19 @@ _ANGLE_SHORT = {k: k.replace("_flexion", " flex.").replace("_elevation", " elev.
                 .replace("right_", "R ") for k in ANGLE_NAMES}
 _ANGLE_FIG = {k: v.replace(" flex.", "\nflex.").replace(" elev.", "\nelev.") for k, v in _ANGLE_SHORT.items()}
 _JOINT_SHORT = {j: j.replace("left_", "L ").replace("right_", "R ") for j in JOINT_LABELS}
+COMPACT_ABOVE = 6
+"""More sequences than this: pooled tables and figures, one row per sequence (see the module docstring)."""
+
+
+def _compact(res: dict[str, Any]) -> bool:
+    return len(res["sequences"]) > COMPACT_ABOVE
+
+
+def _columns(res: dict[str, Any]) -> list[str]:
+    """Columns of the per-group tables: every sequence and pooled group, or the pooled groups only (compact)."""
+    views = res["sequences"]
+    pooled = [g for g in _groups(res) if g not in views]
+    return pooled if _compact(res) else views + pooled
 
 
 def _f(v: Any, nd: int = 1) -> str:
@@ -45,7 +64,8 @@ def _groups(res: dict[str, Any]) -> list[str]:
 def _col(res: dict[str, Any], g: str) -> str:
     if g in res["views"]:
         return f"{g} ({res['views'][g]['split']})"
-    return {"all": "all views", "tuning": "tuning views", "held-out": "held-out views"}.get(g, g)
+    unit = "sequences" if res.get("dataset") == "totalcapture" else "views"
+    return {"all": f"all {unit}", "tuning": f"tuning {unit}", "held-out": f"held-out {unit}"}.get(g, g)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -88,8 +108,9 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     plt = _plt()
     res = ev.results
     views = res["sequences"]
-    groups = views + [g for g in _groups(res) if g not in views]
-    cats = [_col(res, g).replace(" (", "\n(").replace(" views", "\nviews") for g in groups]
+    groups = _columns(res)
+    cats = [_col(res, g).replace(" (", "\n(").replace(" views", "\nviews").replace(" sequences", "\nsequences")
+            for g in groups]
     methods = list(METHODS)
 
     def val(g: str, m: str, *keys: str) -> float:
@@ -118,7 +139,8 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
           {m: [val("all", m, "angle_error_deg", k, "mean") for k in ANGLE_NAMES]
            + [val("all", m, "angle_error_deg", "mean")] for m in methods}, None, "mean absolute error (°)",
           annotate=".1f")
-    ax.set_title("Body-angle errors, all views pooled")
+    ax.set_title("Body-angle errors, all " + ("sequences" if res.get("dataset") == "totalcapture" else "views")
+                 + " pooled")
     ax.legend(ncol=3, fontsize=9, loc="upper left")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.3)
     fig.tight_layout()
@@ -126,16 +148,21 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     fig.savefig(outdir / files["angles"])
     plt.close(fig)
 
-    # 3. angle error and share < 12° per sequence
-    fig, axes = plt.subplots(2, 1, figsize=(11, 7.5), sharex=True)
+    # 3. angle error, 95th percentile and share < 12° per sequence (compact: per pooled group)
+    fig, axes = plt.subplots(3, 1, figsize=(11, 10.5), sharex=True)
+    per = "pooled group" if _compact(res) else "sequence"
     _bars(axes[0], cats, {m: [val(g, m, "angle_error_deg", "mean") for g in groups] for m in methods}, None,
           "mean of the 8 angle errors (°)", annotate=".1f")
-    axes[0].set_title("Mean body-angle error per sequence")
+    axes[0].set_title(f"Mean body-angle error per {per}")
     axes[0].set_ylim(0, axes[0].get_ylim()[1] * 1.35)
-    _bars(axes[1], cats, {m: [100 * val(g, m, "share_below_12deg") for g in groups] for m in methods}, None,
+    _bars(axes[1], cats, {m: [val(g, m, "angle_error_p95_deg") for g in groups] for m in methods}, None,
+          "95th percentile (°)", annotate=".0f")
+    axes[1].set_title("95th percentile of the (frame, angle) errors")
+    axes[1].set_ylim(0, axes[1].get_ylim()[1] * 1.35)
+    _bars(axes[2], cats, {m: [100 * val(g, m, "share_below_12deg") for g in groups] for m in methods}, None,
           "% of (frame, angle) errors < 12°", annotate=".0f")
-    axes[1].set_title("Share of angle errors under the 12° clinical threshold")
-    axes[1].set_ylim(0, 100)
+    axes[2].set_title("Share of angle errors under the 12° clinical threshold")
+    axes[2].set_ylim(0, 100)
     axes[0].legend(ncol=3, fontsize=9, loc="upper left")
     fig.tight_layout()
     files["angles_per_sequence"] = "fig_angles_per_sequence.png"
@@ -161,7 +188,7 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     ax.scatter(np.arange(len(bones) + 1), ref_var, marker="_", s=300, color="crimson", zorder=5,
                label="reference's own")
     ax.set_yscale("log")
-    ax.set_title("Bone-length variance per bone (mean over views; one scale per sequence)")
+    ax.set_title("Bone-length variance per bone (mean over sequences; one scale per sequence)")
     ax.legend(ncol=4, fontsize=8, loc="upper left")
     ax.tick_params(axis="x", labelsize=8, rotation=30)
     ax.set_ylim(floor, ax.get_ylim()[1] * 8)
@@ -169,6 +196,10 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     files["bones"] = "fig_bone_variance.png"
     fig.savefig(outdir / files["bones"])
     plt.close(fig)
+
+    if _compact(res):
+        files.update(_per_sequence_figure(plt, ev, outdir))
+        return files
 
     # 5. per-frame MPJPE over time
     n = len(views)
@@ -193,14 +224,92 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     return files
 
 
+def _per_sequence_figure(plt: Any, ev: Evaluation, outdir: Path) -> dict[str, str]:
+    """Compact mode: MPJPE 3D and mean angle error of BlazePose and the refinement, one bar pair per sequence."""
+    res = ev.results
+    views = res["sequences"]
+    ms = ("blazepose", "refined_reset")
+    fig, axes = plt.subplots(2, 1, figsize=(max(11, 0.42 * len(views) + 2), 7.5), sharex=True)
+    labels = [v + (" *" if res["views"][v]["split"] == "tuning" else "") for v in views]
+    for ax, keys, ylabel in ((axes[0], ("mpjpe_3d_mm", "mean"), "MPJPE 3D (mm)"),
+                             (axes[1], ("angle_error_deg", "mean"), "mean angle error (°)")):
+        ser = {}
+        for m in ms:
+            vals = []
+            for v in views:
+                d = res["views"][v]["methods"][m]
+                for k in keys:
+                    d = d[k]
+                vals.append(np.nan if d is None else float(d))
+            ser[m] = vals
+        _bars(ax, labels, ser, None, ylabel)
+        ax.set_ylim(bottom=0)
+    axes[0].set_title("Per sequence (* = tuning take)")
+    axes[0].legend(ncol=2, fontsize=9, loc="upper left")
+    axes[1].tick_params(axis="x", labelsize=7, rotation=90)
+    fig.tight_layout()
+    name = "fig_per_sequence.png"
+    fig.savefig(outdir / name)
+    plt.close(fig)
+    return {"per_sequence": name}
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # markdown
 # ---------------------------------------------------------------------------------------------------------------
+def _pooled_tables(res: dict[str, Any], methods: list[str]) -> list[str]:
+    """One table per pooled group: every method with all headline metrics."""
+    L = []
+    views = res["sequences"]
+    for g in [g for g in _groups(res) if g not in views]:
+        per = res["summary"][g]
+        n_seq = sum(1 for v in views if g == "all" or res["views"][v]["split"] == g)
+        L.append(f"**{_col(res, g)}** ({n_seq} sequences, {per['blazepose']['n_frames']} frames pooled)\n")
+        rows = []
+        for m in methods:
+            d = per[m]
+            rows.append([METHOD_LABELS[m], _f(d["mpjpe_3d_mm"]["mean"]), _f(d["mpjpe_xy_mm"]["mean"]),
+                         _f(d["pa_mpjpe_mm"]["mean"]), _f(d["angle_error_deg"]["mean"], 2),
+                         _f(d["angle_error_p95_deg"]), _f(100 * d["share_below_12deg"], 1) + " %",
+                         str(d["spikes"]["total"]), _f(d["bone_length_variance_mm2"]["mean"], 0)])
+        L.append(_table(["method", "MPJPE 3D (mm)", "MPJPE XY (mm)", "PA-MPJPE (mm)", "mean angle (°)",
+                         "p95 angle (°)", "angles < 12°", "spikes (frames)", "bone var. (mm²)"], rows))
+    return L
+
+
+def _per_sequence_table(res: dict[str, Any]) -> str:
+    """One row per sequence: split, frames, lag, reprojection, BlazePose → Refined (reset) on the headline metrics."""
+    rows = []
+    for v in res["sequences"]:
+        d = res["views"][v]
+        a, b = d["methods"]["blazepose"], d["methods"]["refined_reset"]
+
+        def ab(key: tuple[str, ...], nd: int = 1, scale: float = 1.0) -> str:
+            x, y = a, b
+            for k in key:
+                x, y = x[k], y[k]
+            fx = None if x is None else scale * x
+            fy = None if y is None else scale * y
+            return f"{_f(fx, nd)} → {_f(fy, nd)}"
+
+        rows.append([v, d["split"], str(d["methods"]["blazepose"]["n_frames"]),
+                     str(d.get("lag_frames", "–")), _f(d.get("reprojection_px")),
+                     ab(("mpjpe_3d_mm", "mean")), ab(("mpjpe_xy_mm", "mean")), ab(("angle_error_deg", "mean")),
+                     ab(("angle_error_p95_deg",), 0), ab(("share_below_12deg",), 0, 100.0),
+                     ab(("spikes", "total"), 0), ab(("bone_length_variance_mm2", "mean"), 0)])
+    return _table(["sequence", "split", "frames scored", "lag (frames)", "reproj. (px)", "MPJPE 3D (mm)", "MPJPE XY (mm)",
+                   "mean angle (°)", "p95 angle (°)", "< 12° (%)", "spikes", "bone var. (mm²)"], rows)
+
+
 def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     res = ev.results
     views = res["sequences"]
-    groups = views + [g for g in _groups(res) if g not in views]
+    groups = _columns(res)
+    pooled = [g for g in _groups(res) if g not in views]
+    compact = _compact(res)
+    tc = res.get("dataset") == "totalcapture"
     methods = list(METHODS)
+    unit = "sequences" if tc else "views"
 
     def M(g: str, m: str) -> dict[str, Any]:
         return res["views"][g]["methods"][m] if g in res["views"] else res["summary"][g][m]
@@ -210,11 +319,44 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     L.append(f"physiopose {res['physiopose_version']}, {res['created']}. Command: `{res['command'] or '(API)'}`\n")
     ref = res["reference"]
     L.append(f"**Reference**: {ref.get('kind', '?')}. {ref.get('note', '')}\n")
-    split_txt = ", ".join(f"{v}: **{res['views'][v]['split']}**" for v in views)
-    L.append(f"**Tuning discipline**: {split_txt}. 'tuning' views were used to tune the engine's weights "
-             "(`scripts/tune.py`); only 'held-out' views measure generalisation.\n")
+    if compact:
+        n_t = sum(1 for v in views if res["views"][v]["split"] == "tuning")
+        split_txt = f"{n_t} tuning and {len(views) - n_t} held-out {unit} (listed below)"
+    else:
+        split_txt = ", ".join(f"{v}: **{res['views'][v]['split']}**" for v in views)
+    if tc:
+        L.append(f"**Tuning discipline**: {split_txt}. {res['conventions'].get('splits', '')}; only 'held-out' "
+                 "sequences measure generalisation.\n")
+    else:
+        L.append(f"**Tuning discipline**: {split_txt}. 'tuning' views were used to tune the engine's weights "
+                 "(`scripts/tune.py`); only 'held-out' views measure generalisation.\n")
     L.append("Methods: " + "; ".join(f"**{METHOD_LABELS[m]}**: {d}" for m, d in METHODS.items()) + ".\n")
     L.append("Conventions: " + " ".join(f"*{k}*: {v}." for k, v in res["conventions"].items()) + "\n")
+
+    # pooled summary
+    L.append("## Summary (frames pooled per group)\n")
+    L.append("Mean angle = mean of the eight angles' mean absolute errors; p95 = 95th percentile of all (frame, "
+             "angle) errors; spikes = frames of an angle in a 1–3-frame jump of more than 40° and back that the "
+             "reference does not make (summed over angles and sequences); bone variance averaged over sequences.\n")
+    L.extend(_pooled_tables(res, methods))
+    rejected = res.get("rejected")
+    if tc or rejected:
+        L.append("## Sequences\n")
+        lags = [res["views"][v].get("lag_frames") for v in views]
+        lags = [x for x in lags if x is not None]
+        if lags:
+            hist = ", ".join(f"{k} frames: {lags.count(k)}" for k in sorted(set(lags)))
+            L.append(f"**Lag** of BlazePose behind the reference, per scored camera-sequence ({hist}); every method "
+                     "is scored with its sequence's lag. BlazePose → Refined (reset) per sequence:\n")
+        L.append(_per_sequence_table(res))
+        L.append(f"![per sequence]({files['per_sequence']})\n" if "per_sequence" in files else "")
+        L.append("### Rejected (not scored)\n")
+        if rejected:
+            rows = [[d["name"], _f(d.get("median_reprojection_px")), str(d.get("lag_frames", "–")), d["reason"]]
+                    for d in rejected]
+            L.append(_table(["sequence", "median reprojection (px)", "lag (frames)", "reason"], rows))
+        else:
+            L.append("None.\n")
 
     # MPJPE
     L.append("## MPJPE\n")
@@ -225,37 +367,52 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
         rows = [[METHOD_LABELS[m]] + [f"{_f(M(g, m)[key]['mean'])} ± {_f(M(g, m)[key]['std'])}" for g in groups]
                 for m in methods]
         L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
-    L.append("**MPJPE 3D per joint (mm, all views pooled)**\n")
+    L.append(f"**MPJPE 3D per joint (mm, all {unit} pooled)**\n")
     rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["mpjpe_3d_mm"]["per_joint"][j]) for j in JOINT_LABELS]
             for m in methods]
     L.append(_table(["method"] + [_JOINT_SHORT[j] for j in JOINT_LABELS], rows))
-    L.append(f"![MPJPE over time]({files['timeline']})\n")
+    if "timeline" in files:
+        L.append(f"![MPJPE over time]({files['timeline']})\n")
 
     # angles
     L.append("## Body-angle errors\n")
     L.append(f"![angles]({files['angles']})\n")
-    L.append("**Mean absolute angle error per angle (°, all views pooled)**\n")
-    rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
-            + [_f(M("all", m)["angle_error_deg"]["mean"]), _f(100 * M("all", m)["share_below_12deg"], 0) + " %"]
-            for m in methods]
-    L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["mean", "< 12°"], rows))
-    L.append(f"![angles per sequence]({files['angles_per_sequence']})\n")
-    L.append("**Mean angle error per sequence (°) / share of (frame, angle) errors under 12°**\n")
-    rows = [[METHOD_LABELS[m]] + [f"{_f(M(g, m)['angle_error_deg']['mean'])} / "
-                                  f"{_f(100 * M(g, m)['share_below_12deg'], 0)} %" for g in groups] for m in methods]
-    L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
-    for v in views:
-        L.append(f"<details><summary>{v}: per-angle errors (°)</summary>\n")
-        rows = [[METHOD_LABELS[m]] + [_f(M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
+    for g in pooled:
+        L.append(f"**Mean absolute angle error per angle (°, {_col(res, g)} pooled)**; p95 and < 12° over all "
+                 "(frame, angle) errors of the group\n")
+        rows = [[METHOD_LABELS[m]] + [_f(M(g, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
+                + [_f(M(g, m)["angle_error_deg"]["mean"]), _f(M(g, m)["angle_error_p95_deg"]),
+                   _f(100 * M(g, m)["share_below_12deg"], 0) + " %"]
                 for m in methods]
-        L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES], rows))
-        L.append("</details>\n")
+        L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["mean", "p95", "< 12°"], rows))
+    L.append(f"**Spikes per angle (frames, all {unit})**: a run of 1–3 frames more than 40° away (same sign) from "
+             "the frames on both sides, where the reference does not do the same (`physiopose.metrics.spike_frames`)\n")
+    rows = [[METHOD_LABELS[m]] + [str(M("all", m)["spikes"][k]) for k in ANGLE_NAMES] + [str(M("all", m)["spikes"]["total"])]
+            for m in methods]
+    L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["total"], rows))
+    L.append(f"![angles per sequence]({files['angles_per_sequence']})\n")
+    if not compact:
+        L.append("**Mean angle error per sequence (°) / 95th percentile (°) / share of (frame, angle) errors under "
+                 "12°**\n")
+        rows = [[METHOD_LABELS[m]] + [f"{_f(M(g, m)['angle_error_deg']['mean'])} / "
+                                      f"{_f(M(g, m)['angle_error_p95_deg'])} / "
+                                      f"{_f(100 * M(g, m)['share_below_12deg'], 0)} %" for g in groups]
+                for m in methods]
+        L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
+        for v in views:
+            L.append(f"<details><summary>{v}: per-angle errors (°)</summary>\n")
+            rows = [[METHOD_LABELS[m]] + [_f(M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
+                    for m in methods]
+            L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES], rows))
+            L.append("</details>\n")
+    else:
+        L.append("Per-sequence, per-angle errors: `results.json` → `views.<sequence>.methods.<method>.angle_error_deg`.\n")
 
     # bones
     L.append("## Bone-length consistency\n")
     L.append(f"![bone variance]({files['bones']})\n")
     bones = [b for b in M("all", "blazepose")["bone_length_variance_mm2"] if b != "mean"]
-    L.append("**Bone-length variance (mm², mean over views)**; last row: the reference's own variance\n")
+    L.append(f"**Bone-length variance (mm², mean over {unit})**; last row: the reference's own variance\n")
     rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_variance_mm2"][b], 0) for b in bones + ["mean"]]
             for m in methods]
     rows.append(["reference"] + [_f(np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b]
@@ -267,37 +424,37 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
 
     # statistics
     st = res["statistics"]
+    per = "block" if st.get("unit") == "block" else "frame"
     L.append("## Statistical significance\n")
     L.append(f"Test: {st['test']}. Correction: {st['correction']} (α = {st['alpha']}). "
              f"Caveat: {st['caveat']}. Primary comparison: {st['primary_comparison']}. "
-             "Cells: Holm-adjusted p (median per-frame difference, mm or °); **bold** = significant.\n")
-    for key, title, lab, unit in (("per_landmark", "per landmark (MPJPE 3D)", _JOINT_SHORT, "mm"),
-                                  ("per_angle", "per angle", _ANGLE_SHORT, "°")):
+             f"Cells: Holm-adjusted p (median per-{per} difference, mm or °; n = {per}s); **bold** = significant.\n")
+    if compact:
+        L.append("Tables show the pooled groups; the per-sequence tests (in the same Holm families) are in "
+                 "`results.json` → `statistics`.\n")
+
+    def cell(c: dict[str, Any]) -> str:
+        if c["median_diff"] is None:
+            return "–"
+        s_ = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f}; n = {c['n']})"
+        return f"**{s_}**" if c["significant"] else s_
+
+    for key, title, lab in (("per_landmark", "per landmark (MPJPE 3D)", _JOINT_SHORT),
+                            ("per_angle", "per angle", _ANGLE_SHORT)):
         tab = st[key]
-        gs = list(tab["groups"])
+        gs = [g for g in tab["groups"] if not compact or g not in res["views"]]
         names = list(tab["groups"][gs[0]])
         L.append(f"**p-values {title}, refined (reset) vs BlazePose** (Holm family of {tab['family_size']} tests)\n")
-        rows = []
-        for n in names:
-            row = [lab.get(n, n)]
-            for g in gs:
-                c = tab["groups"][g][n]
-                s = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f})" if c["median_diff"] is not None else "–"
-                row.append(f"**{s}**" if c["significant"] else s)
-            rows.append(row)
+        rows = [[lab.get(n, n)] + [cell(tab["groups"][g][n]) for g in gs] for n in names]
         L.append(_table([""] + [_col(res, g) for g in gs], rows))
     sm = st["summary"]
-    L.append(f"**Summary tests over all views** (Holm family of {sm['family_size']} tests; cells: Holm p "
-             "(median per-frame difference))\n")
+    L.append(f"**Summary tests over all {unit}** (Holm family of {sm['family_size']} tests; cells: Holm p "
+             f"(median per-{per} difference))\n")
     rows = []
     for comp, d in sm["groups"].items():
         a, b = comp.split(" vs ")
-        row = [f"{METHOD_LABELS[a]} vs {METHOD_LABELS[b]}"]
-        for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean"):
-            c = d[metric]
-            s = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f})"
-            row.append(f"**{s}**" if c["significant"] else s)
-        rows.append(row)
+        rows.append([f"{METHOD_LABELS[a]} vs {METHOD_LABELS[b]}"]
+                    + [cell(d[metric]) for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean")])
     L.append(_table(["comparison", "MPJPE 3D (mm)", "MPJPE XY (mm)", "mean angle (°)"], rows))
 
     # ablation
@@ -317,7 +474,7 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     for g, d in ab["summary"].items():
         if g in res["views"]:
             continue
-        rows.append([_col(res, g), "mean of views"]
+        rows.append([_col(res, g), f"mean of {unit}"]
                     + [f"{_f(d['reset'][k], nd)} → {_f(d['reused'][k], nd)}" for k, nd in
                        (("mpjpe_3d_mm", 1), ("mpjpe_xy_mm", 1), ("angle_error_mean_deg", 1))]
                     + [f"{_f(100 * d['reset']['share_below_12deg'], 0)} → {_f(100 * d['reused']['share_below_12deg'], 0)} %",
@@ -339,7 +496,7 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
         rows = [[b, _f(1000 * m, 0), _f(1000 * s, 1)] for b, (m, s) in noise["bones"].items()]
         L.append("**Bone lengths of the all-view triangulation (mm, mean / std over frames)**\n")
         L.append(_table(["bone", "mean", "std"], rows))
-    for k in ("time_offset_s", "time_offset", "frame", "mapping", "warning"):
+    for k in ("time_offset_s", "time_offset", "frame", "mapping", "intrinsics", "max_reprojection_px", "warning"):
         if k in ref:
             L.append(f"- reference {k}: `{ref[k]}`\n")
     return "\n".join(L)
