@@ -316,7 +316,6 @@ def evaluate_totalcapture(
                              "reason": f"camera {cam_id} is not in {calib_file.name}"})
             continue
         cs = tc.load_camera_sequence(lm_file, gt_file, calib[cam_id], subject, take, cam_id)
-        lags[name] = cs.lag
         info = {
             "subject": subject, "sequence": take, "camera_id": cam_id,
             "landmarks": str(lm_file), "ground_truth": str(gt_file),
@@ -332,6 +331,7 @@ def evaluate_totalcapture(
                                        f"{cs.reprojection_px:.0f} px (median) from BlazePose's 2D, above the "
                                        f"{max_reprojection_px:g} px bound"})
             continue
+        lags[name] = cs.lag
         seqs.append(SequenceInput(
             name=name,
             split="tuning" if take in TOTALCAPTURE_TUNING_SEQUENCES else "held-out",
@@ -349,7 +349,7 @@ def evaluate_totalcapture(
         "note": "12 joints (TotalCapture's skeleton joint centres, not BlazePose's landmark definitions: part of "
                 "every method's error is that definition gap); BlazePose lags the ground truth by a few frames, "
                 "estimated per camera-sequence on BlazePose's raw 2D and applied to every method",
-        "lag_frames": lags,
+        "lag_frames": lags,  # scored camera-sequences; the rejected ones carry theirs in results["rejected"]
         "max_reprojection_px": max_reprojection_px,
         "intrinsics": "calibrated K per camera" if intrinsics else "none: camera=None (the engine's default "
                                                                    "field of view)",
