@@ -45,6 +45,32 @@ def test_holm_on_hand_values():
     assert fam["b"]["p_holm"] == pytest.approx(0.04) and fam["b"]["significant"]
 
 
+def test_paired_block_means_on_hand_values():
+    a = np.arange(10.0)
+    b = np.zeros(10)
+    am, bm = stats.paired_block_means(a, b, 4)  # blocks 0-3, 4-7, 8-9 (the last one short but half full)
+    assert np.allclose(am, [1.5, 5.5, 8.5]) and np.allclose(bm, 0)
+    a2 = a.copy()
+    a2[4:7] = np.nan  # block 2 keeps one frame of four: dropped
+    b2 = b.copy()
+    b2[0] = np.nan  # a NaN on one side drops the frame from both
+    am, bm = stats.paired_block_means(a2, b2, 4)
+    assert np.allclose(am, [2.0, 8.5]) and np.allclose(bm, [0.0, 0.0])
+    am, _ = stats.paired_block_means(a2, b2, 4, min_frames=1)
+    assert np.allclose(am, [2.0, 7.0, 8.5])
+    with pytest.raises(ValueError, match="same length"):
+        stats.paired_block_means(a, b[:5], 4)
+
+
+def test_block_tests_count_blocks_not_frames(short_recording):
+    rec = short_recording
+    seq = SequenceInput("v", "held-out", rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera,
+                        rec.true_camera)
+    st = evaluate_sequences([seq], block_s=0.5).results["statistics"]  # 60 frames at 30 fps: 4 blocks of 15
+    assert st["unit"] == "block" and st["per_angle"]["groups"]["v"]["left_knee_flexion"]["n"] == 4
+    assert "block" in st["test"] and "block" in st["caveat"]
+
+
 # --- scoring and the harness --------------------------------------------------------------------------------
 def test_score_of_a_scaled_shifted_copy_is_zero(short_recording):
     gt = short_recording.true_world
@@ -83,6 +109,11 @@ def test_results_have_every_method_view_and_metric(evaluation, tmp_path):
     assert res["views"]["v2"]["refinement"]["reused_from_previous_video"]
     st = res["statistics"]
     assert "Holm" in st["correction"] and "Wilcoxon" in st["test"]
+    assert st["unit"] == "frame" and st["per_angle"]["groups"]["v1"]["left_knee_flexion"]["n"] == 40
+    for v in ("v1", "v2"):
+        d = res["views"][v]["methods"]["refined_reset"]
+        assert d["angle_error_p95_deg"] >= d["angle_error_deg"]["mean"]
+        assert d["spikes"]["total"] == sum(d["spikes"][k] for k in d["spikes"] if k != "total")
     assert st["per_landmark"]["family_size"] == 12 * 5  # v1, v2, all, tuning, held-out
     assert st["per_angle"]["family_size"] == 8 * 5
     p = write_results(evaluation, tmp_path)

@@ -70,3 +70,66 @@ def test_bone_length_variance_in_mm2_after_one_scale(gt):
 def test_mismatched_shapes_are_rejected(gt):
     with pytest.raises(ValueError, match="T, 33, 3"):
         metrics.mpjpe(gt[:, :20], gt)
+
+
+# --- 95th percentile, share under 12°, spikes (hand-built arrays) -------------------------------------------------
+def test_angle_error_percentile_pools_the_angles():
+    # 0, 1, …, 100 split over two angles, NaN ignored: the 95th percentile of 101 values 0..100 is 95
+    errs = {"a": np.r_[np.arange(0.0, 50.0), np.nan], "b": np.arange(50.0, 101.0)}
+    assert metrics.angle_error_percentile(errs) == pytest.approx(95.0)
+    assert metrics.angle_error_percentile({"a": np.array([1.0, 3.0])}, 50) == pytest.approx(2.0)
+    assert np.isnan(metrics.angle_error_percentile({"a": np.array([np.nan])}))
+
+
+def test_share_below_on_hand_values():
+    errs = {"a": np.array([5.0, 11.9, np.nan]), "b": np.array([12.0, 30.0])}
+    assert metrics.share_below(errs) == pytest.approx(0.5)  # 12.0 itself is not below 12
+
+
+@pytest.mark.parametrize("x, expected", [
+    ([10, 10, 60, 10, 10], [2]),  # one frame up by 50 and back
+    ([10, 10, 50, 10, 10], []),  # exactly 40: not more than 40
+    ([100, 100, 40, 100, 100], [2]),  # downwards
+    ([0, 0, 50, 55, 50, 0, 0], [2, 3, 4]),  # a three-frame run
+    ([0, 0, 50, 50, 50, 50, 0, 0], []),  # four frames: a movement, not a spike
+    ([0, 0, 50, 50, 50], []),  # a step that does not come back
+    ([0, 45, 0, 0], [1]),
+    ([0, 45, 30, 0], []),  # as a two-frame run its lower frame is only 30 above the neighbours
+    ([60, 10, 10], []),  # no frame before the first one
+    ([10, 10, 60], []),  # no frame after the last one
+    ([10, np.nan, 60, 10], []),  # a NaN neighbour
+    ([10, 10, 60, 80, 10, 10], [2, 3]),  # nested: the 80 alone is only 20 above the 60, but the pair is a spike
+    ([0, 0, 50, 0, 0, 10, 70, 10], [2, 6]),  # two separate spikes
+])
+def test_spike_frames_on_hand_built_series(x, expected):
+    got = metrics.spike_frames(np.array(x, dtype=float))
+    assert np.flatnonzero(got).tolist() == expected
+
+
+def test_spike_frames_against_the_reference():
+    x = np.array([10, 10, 60, 10, 10], dtype=float)
+    assert metrics.spike_frames(x, np.full(5, 20.0)).sum() == 1  # the reference is flat: a spike
+    assert metrics.spike_frames(x, x + 5).sum() == 0  # the reference makes the same jump: not a spike
+    assert metrics.spike_frames(x, 200 - x).sum() == 1  # the reference jumps the other way: still a spike
+    ref = np.full(5, 20.0)
+    ref[3] = np.nan
+    assert metrics.spike_frames(x, ref).sum() == 0  # nothing to judge against
+    with pytest.raises(ValueError, match="same length"):
+        metrics.spike_frames(x, x[:4])
+
+
+def test_angle_spikes_on_landmarks(gt):
+    from physiopose.angles import ANGLE_NAMES, body_angles
+
+    est = gt.copy()
+    t = 20
+    # fold the left forearm back on the upper arm in one frame: left elbow flexion jumps by far more than 40°
+    sh, el, wr = est[t, 11], est[t, 13], est[t, 15]
+    est[t, 15] = el + (sh - el) / np.linalg.norm(sh - el) * np.linalg.norm(wr - el) * 0.9 + [0.0, 0.0, 0.02]
+    jump = body_angles(est)["left_elbow_flexion"][t] - body_angles(gt)["left_elbow_flexion"][t - 1: t + 2: 2]
+    assert np.all(jump > 40)
+    sp = metrics.angle_spikes(est, gt)
+    assert set(sp) == set(ANGLE_NAMES)
+    assert np.flatnonzero(sp["left_elbow_flexion"]).tolist() == [t]
+    assert sum(int(v.sum()) for k, v in sp.items() if k != "left_elbow_flexion") == 0
+    assert sum(int(v.sum()) for v in metrics.angle_spikes(gt, gt).values()) == 0
