@@ -26,6 +26,9 @@ Two things do not come with the files and are estimated per camera-sequence (:fu
 
 TotalCapture is licensed for research use without redistribution: physiopose reads a local copy and ships none
 of it (the tests use a synthetic folder in the same layout).
+
+The evaluation route built on this module is :func:`physiopose.evaluation.runners.evaluate_totalcapture`
+(``physiopose evaluate --totalcapture DIR``; ``docs/EVALUATION.md``).
 """
 
 from __future__ import annotations
