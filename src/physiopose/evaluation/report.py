@@ -292,12 +292,12 @@ def _per_sequence_table(res: dict[str, Any]) -> str:
             fy = None if y is None else scale * y
             return f"{_f(fx, nd)} → {_f(fy, nd)}"
 
-        rows.append([v, d["split"], str(d["methods"]["blazepose"]["n_frames"]),
+        rows.append([v, d["split"], f"{d['methods']['blazepose']['n_frames']} / {d['n_frames']}",
                      str(d.get("lag_frames", "–")), _f(d.get("reprojection_px")),
                      ab(("mpjpe_3d_mm", "mean")), ab(("mpjpe_xy_mm", "mean")), ab(("angle_error_deg", "mean")),
                      ab(("angle_error_p95_deg",), 0), ab(("share_below_12deg",), 0, 100.0),
                      ab(("spikes", "total"), 0), ab(("bone_length_variance_mm2", "mean"), 0)])
-    return _table(["sequence", "split", "frames scored", "lag (frames)", "reproj. (px)", "MPJPE 3D (mm)", "MPJPE XY (mm)",
+    return _table(["sequence", "split", "frames scored / total", "lag (frames)", "reproj. (px)", "MPJPE 3D (mm)", "MPJPE XY (mm)",
                    "mean angle (°)", "p95 angle (°)", "< 12° (%)", "spikes", "bone var. (mm²)"], rows)
 
 
