@@ -11,6 +11,7 @@ from websockets.sync.client import connect
 
 import physiopose
 from physiopose.client import Client, ServiceError
+from physiopose.service.auth import parse_key
 
 
 def ws_url(srv) -> str:
@@ -76,7 +77,10 @@ def test_keys_are_hashed_at_rest(shared_server):
         dump = "\n".join(conn.iterdump())
     assert len(rows) >= 3
     for key in shared_server.keys.values():
-        secret = key.rsplit("_", 1)[1]
+        parsed = parse_key(key)  # the secret itself may contain "_": split with the key format, not on "_"
+        assert parsed is not None
+        key_id, secret = parsed
+        assert len(secret) >= 40 and key_id in dump  # the id is stored (to find the row), the secret is not
         assert secret not in dump and key not in dump
     assert all(h.startswith("scrypt$") for _, h in rows)
 

@@ -81,6 +81,7 @@ class StreamSession:
         self.close_code: int | None = None
         self._store_task: asyncio.Task | None = None
         self._scheduled_frames = 0
+        self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
 
     # --- sending ----------------------------------------------------------------------------------------------
     async def send(self, payload: dict[str, Any]) -> None:
@@ -108,9 +109,30 @@ class StreamSession:
         await self.close(close_code, f"{code}: {message}")
         raise _Closed()
 
+    async def release(self) -> None:
+        """Store what was learnt and free this stream's slot in the per-key count (idempotent).
+
+        Runs *before* the close frame is sent, so that a client which reconnects as soon as it sees the close
+        finds its slot free and its participant's state stored.
+        """
+        try:
+            await asyncio.shield(self.flush())
+        except Exception:  # noqa: BLE001 - a failed store must not keep the slot
+            log.exception("final store of stream %s failed", self.stream_id)
+        if not self.registered:
+            return
+        self.registered = False
+        metrics.OPEN_STREAMS.dec()
+        self.ctx.local_streams.discard(self.stream_id)
+        try:
+            await anyio.to_thread.run_sync(self.ctx.storage.close_stream, self.stream_id)
+        except Exception:  # noqa: BLE001
+            log.exception("unregistering stream %s failed", self.stream_id)
+
     async def close(self, close_code: int, reason: str = "") -> None:
         self.close_code = close_code
         reason_b = reason.encode("utf-8")[:120].decode("utf-8", "ignore")
+        await self.release()
         try:
             if self.ws.application_state != WebSocketState.DISCONNECTED:
                 await self.ws.close(close_code, reason_b)
@@ -326,7 +348,6 @@ async def stream_endpoint(websocket: WebSocket) -> None:
     stream_id = uuid.uuid4().hex
     principal = await ctx.authenticate(api_key_from(websocket.headers, websocket.query_params))
     session = None
-    registered = False
     try:
         if principal is None:
             metrics.AUTH_FAILURES.inc()
@@ -340,7 +361,7 @@ async def stream_endpoint(websocket: WebSocket) -> None:
         if n_open is None:
             await session.fail(CLOSE_POLICY, "too_many_streams", f"this API key already has "
                                f"{ctx.settings.max_streams_per_key} open streams")
-        registered = True
+        session.registered = True
         ctx.local_streams.add(stream_id)
         metrics.OPEN_STREAMS.inc()
         try:
@@ -358,17 +379,6 @@ async def stream_endpoint(websocket: WebSocket) -> None:
         pass
     finally:
         if session is not None:
-            try:
-                await asyncio.shield(session.flush())
-            except Exception:  # noqa: BLE001
-                log.exception("final store of stream %s failed", stream_id)
+            await session.release()  # no-op when the close already released it
             code = session.close_code
             metrics.STREAM_CLOSES.labels(str(code if code is not None else "none")).inc()
-        if registered:
-            metrics.OPEN_STREAMS.dec()
-            ctx.local_streams.discard(stream_id)
-            try:
-                await anyio.to_thread.run_sync(ctx.storage.close_stream, stream_id)
-            except Exception:  # noqa: BLE001
-                log.exception("unregistering stream %s failed", stream_id)
-
