@@ -18,10 +18,30 @@ def test_compiled_cost_equals_the_plain_reference(frame_problem):
     assert f == pytest.approx(cost_reference(x, problem), rel=1e-12)
 
 
-def test_analytic_gradient_matches_finite_differences(frame_problem):
+def _with_weights(problem, **named):
+    """The problem with some weights changed by name (FrameProblem.weights order)."""
+    order = ("w_world", "w_sight", "w_bone", "w_multi", "w_gauge", "lambda1", "lambda2", "lambda5", "s_target",
+             "w_angle_trust", "angle_trust")
+    w = problem.weights.copy()
+    for k, v in named.items():
+        w[order.index(k)] = v
+    return problem._replace(weights=w)
+
+
+@pytest.mark.parametrize("named", [
+    {},
+    {"lambda1": 0.3},                                  # relative inter-limb angles on
+    {"w_angle_trust": 5.0, "angle_trust": 0.05},       # trust region, most pairs beyond δ
+    {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
+], ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin"])
+@pytest.mark.parametrize("gain", [1.0, 2.5], ids=["gain1", "gain2.5"])
+def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain):
     problem, x0 = frame_problem
+    problem = _with_weights(problem, **named)._replace(bone_gain=problem.bone_gain * gain,
+                                                       torso_gain=problem.torso_gain * gain)
     x = x0 + np.random.default_rng(1).normal(0, 0.05, x0.shape)
-    _, g = _grad(x, problem)
+    f, g = _grad(x, problem)
+    assert f == pytest.approx(cost_reference(x, problem), rel=1e-12)
     h = 1e-6
     fd = np.array([(cost_reference(x + h * e, problem) - cost_reference(x - h * e, problem)) / (2 * h)
                    for e in np.eye(x.size)])
@@ -50,6 +70,24 @@ def test_gauge_penalises_only_the_summed_fixed_bones(frame_problem):
     assert f_at == pytest.approx(f_free, rel=1e-12)
     f_off, _ = _grad(1.1 * x, problem)
     assert f_off - f_free == pytest.approx(problem.weights[4] * 0.1**2, rel=1e-9)
+
+
+def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame_problem):
+    """J_H = Σ ω_i ω_j max(0, |Δα| − δ)²: nothing within δ; beyond, exactly w_H·(|Δα| − δ)² for the one pair."""
+    from physiopose.cost import ANGLE_LIMB_PAIRS, pairwise_angles, limb_vectors
+    from physiopose.skeleton import points_from_joints
+
+    problem, x0 = frame_problem
+    alpha = pairwise_angles(limb_vectors(points_from_joints(x0.reshape(12, 3))))
+    i, j = ANGLE_LIMB_PAIRS[0]  # left upper arm – left forearm (left elbow flexion)
+    world_angles = alpha.copy()  # the world agrees with x0 on every pair ...
+    world_angles[i, j] = world_angles[j, i] = alpha[i, j] + 0.5  # ... but the left elbow, 0.5 rad more
+    p = problem._replace(world_angles=world_angles, limb_w=np.ones_like(problem.limb_w))
+    base = cost_reference(x0, _with_weights(p, w_angle_trust=0.0, lambda1=0.0))
+    within = cost_reference(x0, _with_weights(p, w_angle_trust=7.0, angle_trust=0.6, lambda1=0.0))
+    beyond = cost_reference(x0, _with_weights(p, w_angle_trust=7.0, angle_trust=0.2, lambda1=0.0))
+    assert within == pytest.approx(base, rel=1e-12)
+    assert beyond - base == pytest.approx(7.0 * 0.3**2, rel=1e-9)
 
 
 def test_line_of_sight_term_is_quadratic_not_quartic_at_lambda_half():

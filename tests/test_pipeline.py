@@ -177,3 +177,44 @@ def test_refiner_step_rejects_a_bad_frame(short_recording, mutate, message):
     n, w, v = mutate(rec.normalized[0], rec.world[0], rec.visibility[0])
     with pytest.raises(ValueError, match=message):
         refiner.step(n, w, v)
+
+
+def test_inclination_dirs_keep_the_world_inclination_and_take_the_2d_direction():
+    """Hand-built: the left forearm's start on the optical axis, its end's 2D to the right (+x) of it."""
+    from physiopose.cost import LIMB_A, LIMB_B
+    from physiopose.pipeline import inclination_dirs
+
+    cam = pp.Camera.from_fov(1000, 1000, 60.0)
+    joints = np.tile([0.0, 0.0, 3.0], (12, 1)) + np.random.default_rng(0).normal(0, 0.3, (12, 3))
+    joints[2] = [0.0, 0.0, 3.0]  # left elbow (solver index 2) on the optical axis
+    joints[4] = [0.2, 0.0, 3.4]  # left wrist: right of it in the image, and further away
+    rays = cam.rays(cam.project(joints))
+    world = np.random.default_rng(1).normal(size=(13, 3))
+    world /= np.linalg.norm(world, axis=1, keepdims=True)
+    world[0] = [0.0, 0.6, 0.8]  # left forearm (limb 0): inclination 0.8 along the elbow's ray, 2D part along +y
+    out = inclination_dirs(world, rays)
+    assert LIMB_A[0] == 2 and LIMB_B[0] == 4
+    assert np.allclose(np.linalg.norm(out, axis=1), 1.0)
+    # the component along the start's line of sight is the world's; the rest points along the 2D limb (+x)
+    assert out[0] == pytest.approx([0.6, 0.0, 0.8], abs=1e-12)
+    # every limb keeps its world component along its start's ray
+    pts = np.vstack([rays, 0.5 * (rays[0] + rays[1]), 0.5 * (rays[6] + rays[7])])
+    ra = pts[LIMB_A] / np.linalg.norm(pts[LIMB_A], axis=1, keepdims=True)
+    assert np.allclose(np.sum(out * ra, axis=1), np.sum(world * ra, axis=1), atol=1e-12)
+
+
+def test_inclination_dirs_leave_a_direction_that_agrees_with_the_2d_unchanged():
+    from physiopose.cost import limb_vectors
+    from physiopose.pipeline import inclination_dirs
+    from physiopose.skeleton import points_from_joints
+
+    cam = pp.Camera.from_fov(1000, 800)
+    joints = np.array([0.0, 0.0, 3.0]) + np.random.default_rng(2).normal(0, 0.4, (12, 3))
+    k = limb_vectors(points_from_joints(joints))
+    k /= np.linalg.norm(k, axis=1, keepdims=True)
+    out = inclination_dirs(k, cam.rays(cam.project(joints)))
+    exact = [l for l in range(13) if l != 10]  # all but the spine, whose ends are mid-points (see below)
+    assert np.allclose(out[exact], k[exact], atol=1e-9)
+    # the spine's ends are shoulder and hip mid-points, whose lines of sight are taken as the mean of the two
+    # joints' (exact only at equal depths): close, not equal
+    assert np.degrees(np.arccos(np.clip(out[10] @ k[10], -1, 1))) < 3.0

@@ -10,8 +10,9 @@ def _cost(x, problem):
 def test_compiled_lbfgs_reaches_scipy_lbfgsb_cost(frame_problem):
     problem, x0 = frame_problem
     start = x0 + np.random.default_rng(2).normal(0, 0.04, x0.shape)
-    ours = solve(start, problem)
-    ref = solve_scipy(start, problem, analytic_gradient=True)
+    # without the pipeline's preconditioning the stiff bone terms need more than the default 200 iterations
+    ours = solve(start, problem, max_iterations=2000)
+    ref = solve_scipy(start, problem, analytic_gradient=True, max_iterations=2000)
     assert ours.status in (0, 1)
     # same converged cost: within 1e-4 of the decrease both achieved from the start
     assert ours.cost - ref.cost <= 1e-4 * (_cost(start, problem) - ref.cost)

@@ -1,8 +1,19 @@
 """All tunable parameters of the refinement in one place.
 
-The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values); ours were chosen by
-``scripts/tune.py`` on development data only (see the README, "Tuning"). Notes on the choices that the
-paper's equations force:
+The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values). They were first chosen by
+``scripts/tune.py`` on the pose2sim development views, then revised on motion capture: a coordinate search on the
+TotalCapture *tuning* takes of subject S1 (acting3, freestyle1; ``physiopose evaluate --totalcapture``), confirmed
+on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". What changed there and why:
+
+* ``world_faces_hip_ray`` and ``world_inclination_only`` on: the world landmarks are used for what they are good
+  at (each limb's inclination out of the image plane, in axes facing the person's crop) and the 2D for the rest.
+* ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: BlazePose heavy's visibility is low on many correct landmarks;
+  down-weighting them let joints drift to the bone model and produced more jumps, not fewer.
+* ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) on.
+* Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowers the mean angle error by 0.02–0.05°
+  but doubles the single-frame spikes), the Kalman noise.
+
+Notes on the choices that the paper's equations force:
 
 * ``(1 − λ·ξ)²`` with ``ξ = cos θ``: near ``θ = 0`` it is ``(1 − λ)² + λ(1 − λ)·θ² + O(θ⁴)``. With ``λ = 1`` the
   quadratic term vanishes and the penalty grows only with ``θ⁴`` (a flat, weak minimum); with ``λ > 1`` the
@@ -23,7 +34,7 @@ class RefinementConfig:
     """w_W: world-likeness (relative inter-limb angles + absolute limb directions)."""
     w_sight: float = 30000.0
     """w_S: line of sight."""
-    w_bone: float = 30.0
+    w_bone: float = 100.0
     """w_B: single-bone ratios (ulna, humerus, femur, tibia, pelvis)."""
     w_multi: float = 3000.0
     """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
@@ -35,10 +46,14 @@ class RefinementConfig:
     """λ2: absolute orientation, (1 − λ2·ξ)²."""
     lambda3: float = 0.5
     """λ3: line of sight, (1 − λ3·f(v)·ξ)²."""
-    lambda4: float = 3.0
+    lambda4: float = 1.0
     """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
     lambda5: float = 10.0
     """λ5: bone ratio, (λ5·(b − b*))²."""
+    w_angle_trust: float = 10.0
+    """w_H: weight of the clinical-angle trust region J_H (beyond the paper; see :mod:`physiopose.cost`)."""
+    angle_trust_deg: float = 40.0
+    """δ: J_H is zero while each body angle stays within this many degrees of the world landmarks' angle."""
     consistency_gain: float = 0.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""
@@ -70,13 +85,18 @@ class RefinementConfig:
     """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
     max_relabel_s: float = 1.0
     """A relabelling kept for longer than this (s) restarts the track on BlazePose's own labels."""
-    visibility_floor: float = 0.3
+    visibility_floor: float = 0.0
     """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
-    and follow the bone model and the previous frame."""
+    and follow the bone model and the previous frame (0: off, the default since the motion-capture tuning)."""
 
-    world_faces_hip_ray: bool = False
+    world_faces_hip_ray: bool = True
     """Treat the world landmarks' axes as those of a camera looking along the hip mid-point's line of sight
     (BlazePose estimates them from a crop around the person) rather than along the optical axis."""
+
+    world_inclination_only: bool = True
+    """Use only the world limbs' inclination out of the image plane (the depth evidence); their direction within
+    the image plane comes from the 2D landmarks (:func:`physiopose.pipeline.inclination_dirs`). On TotalCapture S1
+    this lowers the world directions' error against the ground truth from 17.8° to 16.7° (mean of 10 limbs)."""
 
     # --- solver ---------------------------------------------------------------------------------------------
     precondition_depth: float = 30.0

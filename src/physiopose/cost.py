@@ -5,7 +5,7 @@ metres, flattened to ``(36,)``. Derived points: shoulder and hip mid-points. Lim
 segments of :data:`physiopose.skeleton.LIMBS`; ``^W k_i`` the same from the (filtered) BlazePose world landmarks.
 With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖, y·z)``::
 
-    J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M + w_G·J_G
+    J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M + w_G·J_G + w_H·J_H
 
     J_W   = Σ_i [ J_W,i^rel + J_W,i^abs ]                                          (world likeness)
     J_W,i^rel = Σ_{j≠i} λ1·ω_i·ω_j·(^W α_ij − α_ij)²,   α_ij = ∠(k_i, k_j)           (inter-limb angles)
@@ -14,6 +14,15 @@ With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖
     J_B   = 1/R Σ_i g_i·(λ5·(b_i − b_i*))²,  b_i = L_i / S,  S = Σ_fixed L            (R = 9 fixed bones)
     J_M   = 1/M Σ_i g_i·(m_i − m_i*·u_i(β_L, β_R))²,  m_i = L_i / S                    (M = 4 torso segments)
     J_G   = (S / S_target − 1)²                                                       (scale gauge)
+    J_H   = Σ_(i,j)∈A ω_i·ω_j·max(0, |^W α_ij − α_ij| − δ)²                            (clinical-angle trust region)
+
+``J_H`` goes beyond the paper: ``A`` are the limb pairs of the eight body angles (:data:`ANGLE_LIMB_PAIRS`: upper
+arm–forearm, thigh–shank, upper arm–spine, thigh–spine). Within ``δ`` of the world landmarks' own angle it is zero,
+so it leaves the solution alone; beyond, it stops the solve from trading a joint angle far away from BlazePose's for
+a slightly better fit elsewhere. That happens when a limb's two depth branches (towards or away from the camera,
+both on the line of sight with the same length) are nearly equally good: limbs then cross from one branch to the
+other on different frames, and a 40–100° single-frame spike of an elbow or knee angle appears that neither
+BlazePose nor the person made (measured on TotalCapture, see the README).
 
 ``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
 ``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone
@@ -37,7 +46,7 @@ import numba
 import numpy as np
 
 from physiopose.bones import N_FIXED_SEGMENTS, SEGMENT_A, SEGMENT_B
-from physiopose.skeleton import LIMB_PAIRS, N_JOINTS, N_LIMBS, TORSO_LIMB
+from physiopose.skeleton import LIMB_PAIRS, LIMBS, N_JOINTS, N_LIMBS, TORSO_LIMB
 
 TORSO_LIMBS = np.array([l for limbs in TORSO_LIMB.values() for l in limbs], dtype=np.int64)
 FIXED_A = np.ascontiguousarray(SEGMENT_A[:N_FIXED_SEGMENTS])
@@ -45,13 +54,24 @@ FIXED_B = np.ascontiguousarray(SEGMENT_B[:N_FIXED_SEGMENTS])
 LIMB_A = np.ascontiguousarray(LIMB_PAIRS[:, 0])
 LIMB_B = np.ascontiguousarray(LIMB_PAIRS[:, 1])
 
+_LIMB_INDEX = {name: i for i, (name, _, _) in enumerate(LIMBS)}
+ANGLE_LIMB_PAIRS = np.array([
+    (_LIMB_INDEX[a], _LIMB_INDEX[b]) for a, b in (
+        ("left_upper_arm", "left_forearm"), ("right_upper_arm", "right_forearm"),      # elbow flexion
+        ("left_upper_arm", "spine"), ("right_upper_arm", "spine"),                     # shoulder elevation
+        ("left_thigh", "left_shank"), ("right_thigh", "right_shank"),                  # knee flexion
+        ("left_thigh", "spine"), ("right_thigh", "spine"),                             # hip flexion
+    )], dtype=np.int64)
+"""(8, 2) limb indices whose angle defines each body angle (:data:`physiopose.angles.ANGLE_NAMES` order): the
+body angle is that angle or 180° minus it, so both deviate from the world landmarks' by the same amount."""
+
 
 class FrameProblem(NamedTuple):
     """Everything the cost of one frame needs (a NamedTuple so that compiled code can take it).
 
     Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
     limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
-    torso_gain (4,); weights (9,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target).
+    torso_gain (4,); weights (11,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ [radians]).
     """
 
     rays: np.ndarray
@@ -99,6 +119,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
     w_w, w_s, w_b, w_m, w_g = p.weights[0], p.weights[1], p.weights[2], p.weights[3], p.weights[4]
     lam1, lam2, lam5, s_target = p.weights[5], p.weights[6], p.weights[7], p.weights[8]
+    w_h, delta = p.weights[9], p.weights[10]
     nj = 12
     pts = np.empty((14, 3))
     for j in range(nj):
@@ -164,6 +185,30 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
                     gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
                     gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
 
+    # --- clinical-angle trust region J_H: the relative-angle gradient above, on the excess beyond δ ---
+    if w_h > 0.0:
+        for q in range(ANGLE_LIMB_PAIRS.shape[0]):
+            i, j = ANGLE_LIMB_PAIRS[q, 0], ANGLE_LIMB_PAIRS[q, 1]
+            cij = ku[i, 0] * ku[j, 0] + ku[i, 1] * ku[j, 1] + ku[i, 2] * ku[j, 2]
+            cx = ku[i, 1] * ku[j, 2] - ku[i, 2] * ku[j, 1]
+            cy = ku[i, 2] * ku[j, 0] - ku[i, 0] * ku[j, 2]
+            cz = ku[i, 0] * ku[j, 1] - ku[i, 1] * ku[j, 0]
+            sij = np.sqrt(cx * cx + cy * cy + cz * cz)
+            diff = p.world_angles[i, j] - np.arctan2(sij, cij)
+            if diff > delta:
+                excess = diff - delta
+            elif diff < -delta:
+                excess = diff + delta
+            else:
+                continue
+            wt = w_h * p.limb_w[i] * p.limb_w[j]
+            f += wt * excess * excess
+            if sij > 1e-12:
+                c = 2.0 * wt * excess / sij
+                for d in range(3):
+                    gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
+                    gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
+
     # --- bone ratios J_B, torso J_M, gauge J_G ---
     nb = FIXED_A.shape[0]
     seg_len = np.empty(nb)
@@ -221,7 +266,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
 
 def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
-    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target = p.weights
+    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta = p.weights
     joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
     sh = 0.5 * (joints[0] + joints[1])
     hip = 0.5 * (joints[6] + joints[7])
@@ -238,10 +283,13 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     off = ~np.eye(N_LIMBS, dtype=bool)
     ww = np.outer(p.limb_w, p.limb_w)
     j_rel = lam1 * np.sum((ww * (p.world_angles - alpha) ** 2)[off])
+    ai, aj = ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]
+    excess = np.maximum(0.0, np.abs(p.world_angles[ai, aj] - alpha[ai, aj]) - delta)
+    j_h = np.sum(p.limb_w[ai] * p.limb_w[aj] * excess**2)
     # J_B, J_M, J_G
     seg = np.linalg.norm(pts[FIXED_B] - pts[FIXED_A], axis=1)
     s = seg.sum()
     j_b = np.mean(p.bone_gain * (lam5 * (seg / s - p.bone_target)) ** 2)
     j_m = np.mean(p.torso_gain * (kn[TORSO_LIMBS] / s - p.torso_target) ** 2)
     j_g = (s / s_target - 1.0) ** 2
-    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g)
+    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g + w_h * j_h)

@@ -10,13 +10,18 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
 2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.filtering`); a gap
    (frame with no person) resets it and the next frame restarts it at steady state.
-3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.camera.Camera`).
+3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.camera.Camera`). The world
+   landmarks are turned to face the hip mid-point's line of sight (``world_faces_hip_ray``: BlazePose estimates
+   them from a crop around the person), and each world limb keeps only its inclination out of the image plane,
+   its direction within the image plane coming from the 2D (``world_inclination_only``, :func:`inclination_dirs`).
 4. **Bone ratios**: one Kalman update from this frame's measurements (:mod:`physiopose.bones`).
 5. **Solve** the frame cost (:mod:`physiopose.cost`) with L-BFGS (:mod:`physiopose.solver`), warm-started from
    the previous frame; the first frame (and the first after a gap) starts from the world landmarks placed on
    the hip mid-point's line of sight at the depth that best explains their 2D extent.
-   Low-visibility joints (below ``visibility_floor``) lose line-of-sight and world-direction weight ∝ (v/floor)²
-   and follow the bone model and the previous frame instead of their noise.
+   Low-visibility joints (below ``visibility_floor``, off by default) lose line-of-sight and world-direction
+   weight ∝ (v/floor)² and follow the bone model and the previous frame instead of their noise. The clinical-angle
+   trust region (:mod:`physiopose.cost`, ``J_H``) keeps each body angle within ``angle_trust_deg`` of the world
+   landmarks' own unless the rest of the evidence pays for more.
 6. **Gauge and units**: the cost is invariant to a scale about the camera centre. A penalty
    ``w_G (S/S_target − 1)²`` on the summed fixed bone length ``S`` fixes it during the solve, and the solution is
    then scaled exactly to ``S = S_target`` about the camera centre (which leaves every other term unchanged).
@@ -200,7 +205,8 @@ class Refiner:
         self._world_w = config.world_scale_prior_weight
         self._weights_base = np.array(
             [config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge,
-             config.lambda1, config.lambda2, config.lambda5, 1.0]
+             config.lambda1, config.lambda2, config.lambda5, 1.0, config.w_angle_trust,
+             np.radians(config.angle_trust_deg)]
         )
 
     @property
@@ -328,6 +334,9 @@ class Refiner:
         wpts = points_from_joints(wj)
         kw = limb_vectors(wpts)
         kw_u = kw / np.linalg.norm(kw, axis=1, keepdims=True)
+        if cfg.world_inclination_only:
+            kw_u = inclination_dirs(kw_u, rays)
+            kw = kw_u * np.linalg.norm(kw, axis=1, keepdims=True)
         limb_w = np.minimum(rho_pts[LIMB_A], rho_pts[LIMB_B])
         weights = self._weights_base.copy()
         weights[8] = s_target
@@ -411,6 +420,30 @@ def _unit_limbs(joints):
         k = pts[LIMB_B[l]] - pts[LIMB_A[l]]
         out[l] = k / (np.sqrt(k[0] ** 2 + k[1] ** 2 + k[2] ** 2) + 1e-12)
     return out
+
+
+def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """World limb directions with their image-plane part replaced by the 2D landmarks' (13, 3).
+
+    For limb a → b with line of sight r_a at its start: keep the world direction's component along r_a (its
+    inclination out of the image plane: the depth evidence) and point its perpendicular part along the 2D limb,
+    (r_b / (r_b · r_a) − r_a) made perpendicular to r_a.
+    """
+    pts = np.empty((14, 3))
+    pts[:12] = rays
+    pts[12] = 0.5 * (rays[0] + rays[1])
+    pts[13] = 0.5 * (rays[6] + rays[7])
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    ra, rb = pts[LIMB_A], pts[LIMB_B]
+    d2 = rb / np.sum(rb * ra, axis=1, keepdims=True) - ra
+    d2 -= np.sum(d2 * ra, axis=1, keepdims=True) * ra
+    n2 = np.linalg.norm(d2, axis=1, keepdims=True)
+    wz = np.sum(world_dirs * ra, axis=1, keepdims=True)
+    perp = world_dirs - wz * ra
+    # where the 2D limb is (nearly) a point, keep the world's own perpendicular direction
+    d2 = np.where(n2 > 1e-9, d2 / np.maximum(n2, 1e-12), perp / np.maximum(np.linalg.norm(perp, axis=1, keepdims=True), 1e-12))
+    out = d2 * np.sqrt(np.maximum(0.0, 1.0 - wz**2)) + wz * ra
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
 def _look_at(direction: np.ndarray) -> np.ndarray:
