@@ -422,41 +422,66 @@ def _unit_limbs(joints):
     return out
 
 
+@numba.njit(cache=True)
 def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """World limb directions with their image-plane part replaced by the 2D landmarks' (13, 3).
 
-    For limb a → b with line of sight r_a at its start: keep the world direction's component along r_a (its
-    inclination out of the image plane: the depth evidence) and point its perpendicular part along the 2D limb,
-    (r_b / (r_b · r_a) − r_a) made perpendicular to r_a.
+    For limb a → b with unit line of sight r_a at its start: keep the world direction's component along r_a,
+    ``w_z = ŵ · r_a`` (its inclination out of the image plane: the depth evidence), and point its perpendicular part
+    along the 2D limb ``d = r_b / (r_b · r_a) − r_a`` (the limb's image, made perpendicular to r_a)::
+
+        out = √(1 − w_z²) · d / ‖d‖ + w_z · r_a
+
+    The shoulder and hip mid-points' lines of sight are the normalised means of the two joints' (exact when both
+    joints are at the same depth). Where the 2D limb is a point, the world's own perpendicular part is kept.
+
+    Args:
+        world_dirs: ``(13, 3)`` unit world limb directions (:data:`physiopose.skeleton.LIMBS`).
+        rays: ``(12, 3)`` unit lines of sight of the joints.
     """
     pts = np.empty((14, 3))
     pts[:12] = rays
-    pts[12] = 0.5 * (rays[0] + rays[1])
-    pts[13] = 0.5 * (rays[6] + rays[7])
-    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
-    ra, rb = pts[LIMB_A], pts[LIMB_B]
-    d2 = rb / np.sum(rb * ra, axis=1, keepdims=True) - ra
-    d2 -= np.sum(d2 * ra, axis=1, keepdims=True) * ra
-    n2 = np.linalg.norm(d2, axis=1, keepdims=True)
-    wz = np.sum(world_dirs * ra, axis=1, keepdims=True)
-    perp = world_dirs - wz * ra
-    # where the 2D limb is (nearly) a point, keep the world's own perpendicular direction
-    d2 = np.where(n2 > 1e-9, d2 / np.maximum(n2, 1e-12), perp / np.maximum(np.linalg.norm(perp, axis=1, keepdims=True), 1e-12))
-    out = d2 * np.sqrt(np.maximum(0.0, 1.0 - wz**2)) + wz * ra
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    for d in range(3):
+        pts[12, d] = 0.5 * (rays[0, d] + rays[1, d])
+        pts[13, d] = 0.5 * (rays[6, d] + rays[7, d])
+    for q in (12, 13):
+        n = np.sqrt(pts[q, 0] ** 2 + pts[q, 1] ** 2 + pts[q, 2] ** 2)
+        for d in range(3):
+            pts[q, d] /= n
+    out = np.empty((LIMB_A.shape[0], 3))
+    for l in range(LIMB_A.shape[0]):
+        ra = pts[LIMB_A[l]]
+        rb = pts[LIMB_B[l]]
+        rab = rb[0] * ra[0] + rb[1] * ra[1] + rb[2] * ra[2]
+        dv = rb / rab - ra
+        dv -= (dv[0] * ra[0] + dv[1] * ra[1] + dv[2] * ra[2]) * ra
+        wz = world_dirs[l, 0] * ra[0] + world_dirs[l, 1] * ra[1] + world_dirs[l, 2] * ra[2]
+        n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2)
+        if n2 <= 1e-9:  # the 2D limb is (nearly) a point: keep the world's own perpendicular direction
+            dv = world_dirs[l] - wz * ra
+            n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) + 1e-300
+        perp = np.sqrt(max(0.0, 1.0 - wz * wz))
+        v = perp * dv / n2 + wz * ra
+        out[l] = v / np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+    return out
 
 
+@numba.njit(cache=True)
 def _look_at(direction: np.ndarray) -> np.ndarray:
     """Rotation taking the optical axis (0, 0, 1) to ``direction`` by the shortest arc (Rodrigues)."""
-    d = direction / np.linalg.norm(direction)
-    axis = np.array([-d[1], d[0], 0.0])  # (0,0,1) × d
-    s = np.linalg.norm(axis)
+    d = direction / np.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
+    s = np.sqrt(d[0] ** 2 + d[1] ** 2)  # ‖(0,0,1) × d‖, the axis being (−d_y, d_x, 0)
     c = d[2]
+    out = np.eye(3)
     if s < 1e-12:
-        return np.eye(3)
-    k = axis / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+        return out
+    kx = np.zeros((3, 3))
+    k0, k1 = -d[1] / s, d[0] / s
+    kx[0, 2] = k1
+    kx[1, 2] = -k0
+    kx[2, 0] = -k1
+    kx[2, 1] = k0
+    return out + s * kx + (1 - c) * (kx @ kx)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
