@@ -58,6 +58,7 @@ from physiopose.skeleton import (
     FIXED_BONE_TYPE_INDEX,
     JOINTS,
     N_JOINTS,
+    LIMBS,
     N_LANDMARKS,
     points_from_joints,
     swap_labels,
@@ -133,6 +134,7 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
         and world.shape == (N_LANDMARKS, 3) and visibility.shape == (N_LANDMARKS,)
         and np.isfinite(normalized).all() and np.isfinite(world).all()
         and 0.0 <= visibility.min() and visibility.max() <= 1.0
+        and _degenerate(normalized[None], world[None])[0] is None
     ):
         return np.array(True)
     if normalized.ndim != len(lead) + 2 or normalized.shape[-2:-1] != (N_LANDMARKS,) or normalized.shape[-1] not in (2, 3):
@@ -158,7 +160,40 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
     vis = visibility[~missing]
     if vis.size and ((vis < 0).any() or (vis > 1).any()):
         raise ValueError(f"{where}visibility must lie in [0, 1], got values in [{vis.min():g}, {vis.max():g}]")
+    detected = np.atleast_1d(~missing)
+    bad, problem = _degenerate(normalized.reshape(-1, *normalized.shape[-2:])[detected],
+                               world.reshape(-1, N_LANDMARKS, 3)[detected])
+    if bad is not None:
+        idx = np.flatnonzero(detected)[bad][:5].tolist()
+        raise ValueError(f"{where}frame(s) {idx}: {problem}")
     return ~missing
+
+
+MAX_ABS_COORDINATE = 1e3
+"""Largest |coordinate| of a detected frame: normalized landmarks in image sizes, world landmarks in metres
+(BlazePose's lie within a few units; far beyond, the frame is not BlazePose output and squares overflow)."""
+MIN_LIMB_M = 1e-4
+"""Shortest world limb of a detected frame (0.1 mm): a modelled limb without length has no direction, and the
+cost (which divides by limb lengths) is undefined at the initial guess built from it."""
+
+
+def _degenerate(normalized: np.ndarray, world: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """``(K,33,2|3)``, ``(K,33,3)`` finite frames → (indices of frames the engine cannot refine, why) or (None, "")."""
+    if normalized.shape[0] == 0:
+        return None, ""
+    big = (np.abs(normalized[..., :2]).max(axis=(1, 2)) > MAX_ABS_COORDINATE) | (
+        np.abs(world).max(axis=(1, 2)) > MAX_ABS_COORDINATE)
+    if big.any():
+        return np.flatnonzero(big), (f"landmarks beyond ±{MAX_ABS_COORDINATE:g} (normalized: image sizes, world: "
+                                     "metres) are not BlazePose output")
+    k = limb_vectors(points_from_joints(world[:, JOINTS]))
+    short = np.einsum("kld,kld->kl", k, k) < MIN_LIMB_M ** 2
+    if short.any():
+        frames = np.flatnonzero(short.any(axis=1))
+        limb = int(np.argmax(short[frames[0]]))
+        return frames, (f"the world landmarks give the {LIMBS[limb][0]} a length under {MIN_LIMB_M * 1e3:g} mm "
+                        "(coinciding landmarks: a degenerate skeleton; world landmarks are metres)")
+    return None, ""
 
 
 class Refiner:

@@ -206,7 +206,7 @@ def _to_z(x, basis):
             for r in range(3):
                 dot += basis[j, r, c] * x[3 * j + r]
                 nn += basis[j, r, c] * basis[j, r, c]
-            z[3 * j + c] = dot / nn
+            z[3 * j + c] = dot / nn if nn > 0.0 else 0.0  # a zero column (infinite stiffness): no freedom
     return z
 
 
