@@ -21,7 +21,7 @@ def test_compiled_cost_equals_the_plain_reference(frame_problem):
 def _with_weights(problem, **named):
     """The problem with some weights changed by name (FrameProblem.weights order)."""
     order = ("w_world", "w_sight", "w_bone", "w_multi", "w_gauge", "lambda1", "lambda2", "lambda5", "s_target",
-             "w_angle_trust", "angle_trust")
+             "w_angle_trust", "angle_trust", "w_angle_rate", "angle_rate")
     w = problem.weights.copy()
     for k, v in named.items():
         w[order.index(k)] = v
@@ -33,12 +33,18 @@ def _with_weights(problem, **named):
     {"lambda1": 0.3},                                  # relative inter-limb angles on
     {"w_angle_trust": 5.0, "angle_trust": 0.05},       # trust region, most pairs beyond δ
     {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
-], ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin"])
+    {"w_angle_rate": 5.0, "angle_rate": 0.02},        # rate band (the problem's rate targets are set below)
+], ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin", "angle-rate"])
 @pytest.mark.parametrize("gain", [1.0, 2.5], ids=["gain1", "gain2.5"])
 def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain):
     problem, x0 = frame_problem
     problem = _with_weights(problem, **named)._replace(bone_gain=problem.bone_gain * gain,
                                                        torso_gain=problem.torso_gain * gain)
+    if "w_angle_rate" in named:  # targets away from x0's angles, one of them missing (NaN: skipped)
+        from physiopose.cost import ANGLE_LIMB_PAIRS
+        targets = problem.world_angles[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]] + 0.3
+        targets[3] = np.nan
+        problem = problem._replace(rate_targets=targets)
     x = x0 + np.random.default_rng(1).normal(0, 0.05, x0.shape)
     f, g = _grad(x, problem)
     assert f == pytest.approx(cost_reference(x, problem), rel=1e-12)

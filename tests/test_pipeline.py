@@ -218,3 +218,27 @@ def test_inclination_dirs_leave_a_direction_that_agrees_with_the_2d_unchanged():
     # the spine's ends are shoulder and hip mid-points, whose lines of sight are taken as the mean of the two
     # joints' (exact only at equal depths): close, not equal
     assert np.degrees(np.arccos(np.clip(out[10] @ k[10], -1, 1))) < 3.0
+
+
+def test_agreed_change_is_the_smaller_change_of_the_same_sign():
+    from physiopose.pipeline import _agreed_change
+
+    filtered = np.array([0.3, -0.2, 0.5, 0.1, 0.0, -0.4])
+    raw = np.array([0.1, -0.6, -0.5, 0.1, 0.2, -0.1])
+    assert _agreed_change(filtered, raw) == pytest.approx([0.1, -0.2, 0.0, 0.1, 0.0, -0.1])
+
+
+def test_rate_band_removes_a_single_frame_elbow_jump_that_the_world_does_not_make(short_recording):
+    """A 2D glitch of one wrist in one frame: without J_R the elbow angle may jump; with it the jump is bounded."""
+    from physiopose.config import RefinementConfig
+
+    rec = short_recording
+    n = rec.normalized.copy()
+    n[30, 15, :2] += [0.06, -0.06]  # left wrist, one frame
+    off = pp.refine_sequence(n, rec.world, rec.visibility, rec.fps, rec.camera,
+                             config=RefinementConfig(w_angle_rate=0.0))
+    on = pp.refine_sequence(n, rec.world, rec.visibility, rec.fps, rec.camera)
+    jump = lambda r: np.abs(np.diff(r.angles["left_elbow_flexion"][27:34])).max()  # noqa: E731
+    world = np.abs(np.diff(pp.angles.body_angles(rec.world)["left_elbow_flexion"][27:34])).max()
+    assert jump(on) < jump(off)
+    assert jump(on) <= world + pp.config.DEFAULT_CONFIG.angle_rate_deg + 5.0, (jump(on), world)

@@ -54,6 +54,11 @@ class RefinementConfig:
     """w_H: weight of the clinical-angle trust region J_H (beyond the paper; see :mod:`physiopose.cost`)."""
     angle_trust_deg: float = 40.0
     """δ: J_H is zero while each body angle stays within this many degrees of the world landmarks' angle."""
+    w_angle_rate: float = 10.0
+    """w_R: weight of the angle-rate band J_R (beyond the paper; see :mod:`physiopose.cost`)."""
+    angle_rate_deg: float = 10.0
+    """ε: J_R is zero while each body angle changes from the previous frame by at most the world landmarks' change
+    plus this many degrees."""
     consistency_gain: float = 0.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""

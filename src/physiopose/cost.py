@@ -15,6 +15,7 @@ With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖
     J_M   = 1/M Σ_i g_i·(m_i − m_i*·u_i(β_L, β_R))²,  m_i = L_i / S                    (M = 4 torso segments)
     J_G   = (S / S_target − 1)²                                                       (scale gauge)
     J_H   = Σ_(i,j)∈A ω_i·ω_j·max(0, |^W α_ij − α_ij| − δ)²                            (clinical-angle trust region)
+    J_R   = Σ_(i,j)∈A ω_i·ω_j·max(0, |α'_ij + (^W α_ij − ^W α'_ij) − α_ij| − ε)²            (angle-rate band)
 
 ``J_H`` goes beyond the paper: ``A`` are the limb pairs of the eight body angles (:data:`ANGLE_LIMB_PAIRS`: upper
 arm–forearm, thigh–shank, upper arm–spine, thigh–spine). Within ``δ`` of the world landmarks' own angle it is zero,
@@ -23,6 +24,11 @@ a slightly better fit elsewhere. That happens when a limb's two depth branches (
 both on the line of sight with the same length) are nearly equally good: limbs then cross from one branch to the
 other on different frames, and a 40–100° single-frame spike of an elbow or knee angle appears that neither
 BlazePose nor the person made (measured on TotalCapture, see the README).
+
+``J_R`` (also beyond the paper; weights ``w_R = w_angle_rate``, ``ε``) limits the same thing from frame to frame:
+``α'`` is the previous frame's solution and ``^W α'`` the previous frame's world angle, so a body angle may change
+by as much as the world landmarks' angle changed, plus ``ε``, for free. It is causal (only the previous frame) and
+does not choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
 
 ``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
 ``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone
@@ -71,7 +77,8 @@ class FrameProblem(NamedTuple):
 
     Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
     limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
-    torso_gain (4,); weights (11,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ [radians]).
+    torso_gain (4,); rate_targets (8,) radians, α' + (^Wα − ^Wα') per body angle (NaN: none, e.g. a first frame);
+    weights (13,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ, w_R, ε) with δ, ε in radians.
     """
 
     rays: np.ndarray
@@ -85,6 +92,7 @@ class FrameProblem(NamedTuple):
     torso_target: np.ndarray
     torso_gain: np.ndarray
     weights: np.ndarray
+    rate_targets: np.ndarray
 
 
 def visibility_weight(v: np.ndarray, lambda4: float) -> np.ndarray:
@@ -115,11 +123,45 @@ def pairwise_angles(dirs: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _angle_band(ku, kn, gk, targets, margin, weight, limb_w):
+    """Σ_q ω_i ω_j · weight · max(0, |target_q − α_q| − margin)² over :data:`ANGLE_LIMB_PAIRS` (NaN targets are
+    skipped); adds its gradient with respect to the limb vectors into ``gk`` and returns its value.
+
+    dα/dk_i = −(û_j − cos α · û_i) / (sin α · ‖k_i‖), the same derivative as the relative-angle term's.
+    """
+    f = 0.0
+    for q in range(ANGLE_LIMB_PAIRS.shape[0]):
+        if not np.isfinite(targets[q]):
+            continue
+        i, j = ANGLE_LIMB_PAIRS[q, 0], ANGLE_LIMB_PAIRS[q, 1]
+        cij = ku[i, 0] * ku[j, 0] + ku[i, 1] * ku[j, 1] + ku[i, 2] * ku[j, 2]
+        cx = ku[i, 1] * ku[j, 2] - ku[i, 2] * ku[j, 1]
+        cy = ku[i, 2] * ku[j, 0] - ku[i, 0] * ku[j, 2]
+        cz = ku[i, 0] * ku[j, 1] - ku[i, 1] * ku[j, 0]
+        sij = np.sqrt(cx * cx + cy * cy + cz * cz)
+        diff = targets[q] - np.arctan2(sij, cij)
+        if diff > margin:
+            excess = diff - margin
+        elif diff < -margin:
+            excess = diff + margin
+        else:
+            continue
+        wt = weight * limb_w[i] * limb_w[j]
+        f += wt * excess * excess
+        if sij > 1e-12:
+            c = 2.0 * wt * excess / sij
+            for d in range(3):
+                gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
+                gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
+    return f
+
+
+@numba.njit(cache=True)
 def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
     w_w, w_s, w_b, w_m, w_g = p.weights[0], p.weights[1], p.weights[2], p.weights[3], p.weights[4]
     lam1, lam2, lam5, s_target = p.weights[5], p.weights[6], p.weights[7], p.weights[8]
-    w_h, delta = p.weights[9], p.weights[10]
+    w_h, delta, w_r, eps = p.weights[9], p.weights[10], p.weights[11], p.weights[12]
     nj = 12
     pts = np.empty((14, 3))
     for j in range(nj):
@@ -185,29 +227,14 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
                     gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
                     gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
 
-    # --- clinical-angle trust region J_H: the relative-angle gradient above, on the excess beyond δ ---
+    # --- clinical-angle trust region J_H and angle-rate band J_R ---
     if w_h > 0.0:
+        targets = np.empty(ANGLE_LIMB_PAIRS.shape[0])
         for q in range(ANGLE_LIMB_PAIRS.shape[0]):
-            i, j = ANGLE_LIMB_PAIRS[q, 0], ANGLE_LIMB_PAIRS[q, 1]
-            cij = ku[i, 0] * ku[j, 0] + ku[i, 1] * ku[j, 1] + ku[i, 2] * ku[j, 2]
-            cx = ku[i, 1] * ku[j, 2] - ku[i, 2] * ku[j, 1]
-            cy = ku[i, 2] * ku[j, 0] - ku[i, 0] * ku[j, 2]
-            cz = ku[i, 0] * ku[j, 1] - ku[i, 1] * ku[j, 0]
-            sij = np.sqrt(cx * cx + cy * cy + cz * cz)
-            diff = p.world_angles[i, j] - np.arctan2(sij, cij)
-            if diff > delta:
-                excess = diff - delta
-            elif diff < -delta:
-                excess = diff + delta
-            else:
-                continue
-            wt = w_h * p.limb_w[i] * p.limb_w[j]
-            f += wt * excess * excess
-            if sij > 1e-12:
-                c = 2.0 * wt * excess / sij
-                for d in range(3):
-                    gk[i, d] += c * (ku[j, d] - cij * ku[i, d]) / kn[i]
-                    gk[j, d] += c * (ku[i, d] - cij * ku[j, d]) / kn[j]
+            targets[q] = p.world_angles[ANGLE_LIMB_PAIRS[q, 0], ANGLE_LIMB_PAIRS[q, 1]]
+        f += _angle_band(ku, kn, gk, targets, delta, w_h, p.limb_w)
+    if w_r > 0.0:
+        f += _angle_band(ku, kn, gk, p.rate_targets, eps, w_r, p.limb_w)
 
     # --- bone ratios J_B, torso J_M, gauge J_G ---
     nb = FIXED_A.shape[0]
@@ -266,7 +293,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
 
 def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
-    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta = p.weights
+    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta, w_r, eps = p.weights
     joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
     sh = 0.5 * (joints[0] + joints[1])
     hip = 0.5 * (joints[6] + joints[7])
@@ -286,10 +313,13 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     ai, aj = ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]
     excess = np.maximum(0.0, np.abs(p.world_angles[ai, aj] - alpha[ai, aj]) - delta)
     j_h = np.sum(p.limb_w[ai] * p.limb_w[aj] * excess**2)
+    ok = np.isfinite(p.rate_targets)
+    excess_r = np.maximum(0.0, np.abs(p.rate_targets[ok] - alpha[ai, aj][ok]) - eps)
+    j_r = np.sum((p.limb_w[ai] * p.limb_w[aj])[ok] * excess_r**2)
     # J_B, J_M, J_G
     seg = np.linalg.norm(pts[FIXED_B] - pts[FIXED_A], axis=1)
     s = seg.sum()
     j_b = np.mean(p.bone_gain * (lam5 * (seg / s - p.bone_target)) ** 2)
     j_m = np.mean(p.torso_gain * (kn[TORSO_LIMBS] / s - p.torso_target) ** 2)
     j_g = (s / s_target - 1.0) ** 2
-    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g + w_h * j_h)
+    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g + w_h * j_h + w_r * j_r)

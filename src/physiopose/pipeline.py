@@ -48,7 +48,7 @@ from physiopose.angles import ANGLE_NAMES, body_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState, measure_ratios
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import FIXED_A, FIXED_B, LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
+from physiopose.cost import ANGLE_LIMB_PAIRS, FIXED_A, FIXED_B, LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
 from physiopose.filtering import StreamingLowpass
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import (
@@ -233,6 +233,7 @@ class Refiner:
         self._filter = StreamingLowpass(self.fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
         self._prev_x: np.ndarray | None = None
+        self._prev_pair_angles: np.ndarray | None = None  # (3, 8): previous solution's, filtered and raw world's
         self._relabel_run = [0, 0]  # consecutive frames with the upper / lower body relabelled
         self._prev_labels: tuple[np.ndarray, np.ndarray] | None = None  # previous input as relabelled (2D, dirs)
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
@@ -241,7 +242,7 @@ class Refiner:
         self._weights_base = np.array(
             [config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge,
              config.lambda1, config.lambda2, config.lambda5, 1.0, config.w_angle_trust,
-             np.radians(config.angle_trust_deg)]
+             np.radians(config.angle_trust_deg), config.w_angle_rate, np.radians(config.angle_rate_deg)]
         )
 
     @property
@@ -373,6 +374,14 @@ class Refiner:
             kw_u = inclination_dirs(kw_u, rays)
             kw = kw_u * np.linalg.norm(kw, axis=1, keepdims=True)
         limb_w = np.minimum(rho_pts[LIMB_A], rho_pts[LIMB_B])
+        world_angles = pairwise_angles(kw)
+        filt_pairs = _pair_angles(w_f[JOINTS])
+        raw_pairs = _pair_angles(w_raw[JOINTS])
+        if self._prev_pair_angles is not None and self._prev_x is not None:
+            rate_targets = self._prev_pair_angles[0] + _agreed_change(filt_pairs - self._prev_pair_angles[1],
+                                                                      raw_pairs - self._prev_pair_angles[2])
+        else:
+            rate_targets = np.full(len(ANGLE_LIMB_PAIRS), np.nan)
         weights = self._weights_base.copy()
         weights[8] = s_target
         problem = FrameProblem(
@@ -381,12 +390,13 @@ class Refiner:
             sight_rho=rho,
             world_dirs=np.ascontiguousarray(kw_u),
             limb_w=limb_w,
-            world_angles=np.ascontiguousarray(pairwise_angles(kw)),
+            world_angles=world_angles,
             bone_target=np.ascontiguousarray(ratios[FIXED_BONE_TYPE_INDEX]),
             bone_gain=np.ascontiguousarray(gains[FIXED_BONE_TYPE_INDEX]),
             torso_target=ratios[_TORSO_STATE] * factors,
             torso_gain=np.ascontiguousarray(gains[_TORSO_STATE]),
             weights=weights,
+            rate_targets=rate_targets,
         )
         x0 = self._prev_x if self._prev_x is not None else self._initial_guess(rays, wj)
         if self.solver == "lbfgs":
@@ -400,6 +410,9 @@ class Refiner:
         joints = sol.x.reshape(N_JOINTS, 3)
         joints = joints * (s_target / float(fixed_bone_sum_joints(joints)))
         self._prev_x = joints.reshape(-1).copy()
+        sol_angles = pairwise_angles(limb_vectors(points_from_joints(joints)))
+        self._prev_pair_angles = np.stack([sol_angles[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]], filt_pairs,
+                                           raw_pairs])
 
         # all 33 landmarks: joints + carried landmarks
         pts = points_from_joints(joints)
@@ -410,6 +423,21 @@ class Refiner:
         world_out = cam_frame - pts[-1]
         # angles are filled in by step() (refine_sequence computes them for the whole recording at once)
         return FrameResult(world_out, cam_frame, {}, ratios.copy(), True, swapped, sol.cost, sol.iterations)
+
+
+def _pair_angles(joints: np.ndarray) -> np.ndarray:
+    """``(12, 3)`` joints → ``(8,)`` angles (radians) between the limb pairs of the body angles
+    (:data:`physiopose.cost.ANGLE_LIMB_PAIRS`)."""
+    a = pairwise_angles(limb_vectors(points_from_joints(joints)))
+    return a[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]]
+
+
+def _agreed_change(filtered: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """The change of a body angle that the filtered and the raw world landmarks agree on: the smaller of the two
+    where they have the same sign, else 0. A single-frame outlier of BlazePose moves the raw angle only; the filter's
+    response to a jump (it blends two postures into one that neither shows) moves the filtered one only."""
+    same = np.sign(filtered) == np.sign(raw)
+    return np.where(same, np.sign(raw) * np.minimum(np.abs(filtered), np.abs(raw)), 0.0)
 
 
 @numba.njit(cache=True)
