@@ -408,11 +408,14 @@ def _validate_table(df: "pandas.DataFrame", where: str) -> None:
         raise ValueError(f"{where}: frame {f} has more than one time_s value")
 
 
-def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where: str) -> LandmarkSequence:
+def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where: str,
+                         max_frames: int | None = None) -> LandmarkSequence:
     _validate_table(df, where)
     frame_col = df["frame"].astype(np.int64).to_numpy()
     frames, inverse = np.unique(frame_col, return_inverse=True)
     T = frames.shape[0]
+    if max_frames is not None and T > max_frames:
+        raise LandmarkLimitError(f"{where}: {T} frames, more than the limit of {max_frames}")
     time_s = np.empty(T)
     time_s[inverse] = df["time_s"].astype(float).to_numpy()
     _check_time(time_s, f"{where}: time_s (ordered by frame)")
@@ -556,8 +559,12 @@ def write_landmarks(
     return p
 
 
-def read_landmarks_table(path: PathLike) -> tuple["pandas.DataFrame", dict[str, Any]]:
+def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tuple["pandas.DataFrame", dict[str, Any]]:
     """Read a ``.parquet``/``.pq``/``.csv`` landmark table without converting it.
+
+    With ``max_frames``, a table with more rows than that many frames can have (one per source and landmark) is
+    refused before it is loaded (:class:`LandmarkLimitError`); for Parquet also one whose uncompressed data
+    exceed 400 bytes a row (a compression bomb).
 
     Returns:
         ``(df, metadata)``: the validated long table and the file's metadata dict (``width``, ``height``, ``fps``
@@ -569,12 +576,17 @@ def read_landmarks_table(path: PathLike) -> tuple["pandas.DataFrame", dict[str, 
     if kind == ".json":
         raise ValueError(f"{p} is a JSON dump, not a table; use read_landmarks or read_landmarks_json")
     meta: dict[str, Any] = {}
+    max_rows = None if max_frames is None else max_frames * len(SOURCES) * N_LANDMARKS
     if kind in (".parquet", ".pq"):
         import pyarrow.parquet as pq
 
         try:
+            if max_rows is not None:
+                _check_parquet_size(pq.ParquetFile(p).metadata, max_rows, p)
             table = pq.read_table(p)
         except (OSError, ValueError) as exc:
+            if isinstance(exc, LandmarkLimitError):
+                raise
             raise ValueError(f"{p} is not a readable parquet file: {exc}") from None
         raw = (table.schema.metadata or {}).get(_PARQUET_META_KEY)
         if raw is not None:
@@ -589,14 +601,30 @@ def read_landmarks_table(path: PathLike) -> tuple["pandas.DataFrame", dict[str, 
                 fh.seek(0)
             try:
                 df = pd.read_csv(
-                    fh, keep_default_na=False, na_values=["", "NaN", "nan"], float_precision="round_trip"
+                    fh, keep_default_na=False, na_values=["", "NaN", "nan"], float_precision="round_trip",
+                    nrows=None if max_rows is None else max_rows + 1,
                 )
             except pd.errors.ParserError as exc:
                 raise ValueError(f"{p} is not a readable CSV landmark table: {exc}") from None
             except pd.errors.EmptyDataError:
                 raise ValueError(f"{p}: landmark table is empty") from None
+    if max_rows is not None and len(df) > max_rows:
+        raise LandmarkLimitError(f"{p}: more than {max_rows} rows, more than {max_frames} frames can have")
     _validate_table(df, str(p))
     return df, meta
+
+
+_PARQUET_BYTES_PER_ROW = 400
+"""Uncompressed bytes a landmark-table row may take (9 columns: a few numbers and two short names)."""
+
+
+def _check_parquet_size(metadata: Any, max_rows: int, p: Path) -> None:
+    if metadata.num_rows > max_rows:
+        raise LandmarkLimitError(f"{p}: {metadata.num_rows} rows, more than {max_rows} (the frame limit)")
+    size = sum(metadata.row_group(i).total_byte_size for i in range(metadata.num_row_groups))
+    if size > _PARQUET_BYTES_PER_ROW * max(metadata.num_rows, 1):
+        raise LandmarkLimitError(f"{p}: {size} bytes of uncompressed data for {metadata.num_rows} rows; "
+                                 "not a landmark table")
 
 
 def _parse_meta(text: str, p: Path) -> dict[str, Any]:
@@ -609,22 +637,31 @@ def _parse_meta(text: str, p: Path) -> dict[str, Any]:
     return meta
 
 
-def read_landmarks(path: PathLike) -> LandmarkSequence:
+class LandmarkLimitError(ValueError):
+    """A landmark file has more frames (or, for Parquet, more rows or data) than the reader was allowed to load."""
+
+
+def read_landmarks(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:
     """Read landmarks from a ``.parquet``/``.pq``/``.csv`` long table or a MediaPipe-style ``.json`` dump.
 
     Missing (frame, source, landmark) rows read as NaN; the table must contain ``blazepose_normalized`` and
     ``blazepose_world`` rows.
 
+    Args:
+        max_frames: refuse files with more frames, before allocating anything per frame (a server reading
+            uploads); None: no limit.
+
     Raises:
         FileNotFoundError: no such file.
+        LandmarkLimitError: more than ``max_frames`` frames (a ValueError).
         ValueError: one line naming the problem (wrong columns, unknown source, landmark index out of 0..32,
             duplicated rows, inconsistent time, unsupported suffix, bad JSON structure).
     """
     p = Path(path)
     if _suffix(p) == ".json":
-        return read_landmarks_json(p)
-    df, meta = read_landmarks_table(p)
-    return _sequence_from_table(df, meta, str(p))
+        return read_landmarks_json(p, max_frames=max_frames)
+    df, meta = read_landmarks_table(p, max_frames=max_frames)
+    return _sequence_from_table(df, meta, str(p), max_frames)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -667,7 +704,7 @@ def _json_float(value: Any, where: str) -> float:
     return float(value)
 
 
-def read_landmarks_json(path: PathLike) -> LandmarkSequence:
+def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:
     """Read a MediaPipe-style JSON dump (schema in ``docs/FILES.md``).
 
     Accepts a list of frames or ``{"fps": .., "width": .., "height": .., "frames": [...]}``. Each frame is an
@@ -676,7 +713,8 @@ def read_landmarks_json(path: PathLike) -> LandmarkSequence:
     ``"pose_world_landmarks"``/``"world_landmarks"`` (optionally ``"refined_world_landmarks"``,
     ``"refined_camera_landmarks"``): 33 × ``{x, y, z[, visibility][, presence]}``. Empty or missing landmark
     lists mean no person (NaN rows). ``presence`` is ignored; a missing ``visibility`` reads as 1.0; ``null``
-    coordinates read as NaN.
+    coordinates read as NaN. With ``max_frames``, more frames raise :class:`LandmarkLimitError`. Nothing is
+    allocated per frame before every item has been checked to be a frame object.
     """
     p = Path(path)
     doc = _load_json(p, "landmark JSON")
@@ -697,6 +735,11 @@ def read_landmarks_json(path: PathLike) -> LandmarkSequence:
                                  or not fps_meta > 0):
         raise ValueError(f"{p}: 'fps' must be a positive number, got {fps_meta!r}")
     T = len(frames)
+    if max_frames is not None and T > max_frames:
+        raise LandmarkLimitError(f"{p}: {T} frames, more than the limit of {max_frames}")
+    for i, fr in enumerate(frames):  # before allocating (T, 33, 3) arrays for whatever the list holds
+        if not isinstance(fr, Mapping):
+            raise ValueError(f"{p}: frame {i} must be an object, got {type(fr).__name__}")
     time_s = np.empty(T)
     arrays = {s: np.full((T, N_LANDMARKS, 3), np.nan) for s in SOURCES}
     vis = {s: np.full((T, N_LANDMARKS), np.nan) for s in SOURCES}

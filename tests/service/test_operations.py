@@ -14,7 +14,7 @@ from physiopose.client import Client
 def test_healthz_and_metrics(shared_server, svc_recording):
     rec = svc_recording
     h = httpx.get(shared_server.url + "/healthz").json()
-    assert h["status"] == "ok" and h["database"] == "ok" and h["schema_revision"] == "0001"
+    assert h["status"] == "ok" and h["database"] == "ok" and h["schema_revision"] == "0002"
     with Client(shared_server.url, shared_server.keys["A"]) as c:
         s = c.open_stream(rec.fps, rec.camera)
         for t in range(5):
@@ -68,7 +68,7 @@ def test_migrations_match_the_orm_models(tmp_path):
     url = f"sqlite:///{tmp_path / 'm.sqlite3'}"
     upgrade(url)
     upgrade(url)  # idempotent
-    assert current_revision(url) == head_revision() == "0001"
+    assert current_revision(url) == head_revision() == "0002"
     engine = make_engine(url)
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)

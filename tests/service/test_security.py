@@ -82,7 +82,7 @@ def test_keys_are_hashed_at_rest(shared_server):
         key_id, secret = parsed
         assert len(secret) >= 40 and key_id in dump  # the id is stored (to find the row), the secret is not
         assert secret not in dump and key not in dump
-    assert all(h.startswith("scrypt$") for _, h in rows)
+    assert all(h.startswith("hmac-sha256$") for _, h in rows)
 
 
 def test_tenant_b_cannot_read_or_overwrite_tenant_a(shared_server, svc_recording):

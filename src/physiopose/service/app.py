@@ -16,24 +16,30 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
+import shutil
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, AsyncIterator
+from typing import TYPE_CHECKING, Any, AsyncIterator
 
 import anyio
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response, status
-from fastapi.responses import JSONResponse
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 
 import physiopose
 from physiopose.service import metrics
-from physiopose.service.auth import Authenticator
-from physiopose.service.codec import to_json_list
+from physiopose.service.auth import Authenticator, FailureLimiter
+from physiopose.service.hardening import SecurityHeaders, install_log_redaction
+from physiopose.service.uploads import encode_result, json_parse_estimate
 from physiopose.service.db import Principal, Storage
 from physiopose.service.models import (
     PARTICIPANT_ID_PATTERN,
@@ -55,9 +61,16 @@ from physiopose.service.models import (
     format_validation_error,
 )
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
-from physiopose.service.streams import api_key_from, stream_endpoint
+from physiopose.service.streams import CLOSE_POLICY, api_key_from, stream_endpoint
+
+if TYPE_CHECKING:
+    from physiopose.service.streams import StreamSession
 
 log = logging.getLogger("physiopose.service")
+
+_UPLOAD_CHUNK = 1 << 20
+_WORLD_LIMIT_M = 5.0  # the WebSocket frame limits (physiopose.service.models), applied to uploads too
+_NORMALIZED_LIMIT = 10.0
 
 _SUFFIX_BY_TYPE = {
     "application/json": ".json",
@@ -70,18 +83,50 @@ _SUFFIX_BY_TYPE = {
 }
 
 
+class AuthThrottled(Exception):
+    """Too many failed authentications from one client address."""
+
+    def __init__(self, retry_after: float):
+        super().__init__(f"retry after {retry_after:.0f} s")
+        self.retry_after = retry_after
+
+
 @dataclass
 class ServiceContext:
     settings: ServiceSettings
     storage: Storage
     auth: Authenticator
-    local_streams: set[str] = field(default_factory=set)
+    local_streams: "dict[str, StreamSession]" = field(default_factory=dict)
     refine_slots: asyncio.Semaphore | None = None
+    refine_executor: ThreadPoolExecutor | None = None
+    refines_pending: int = 0
+    failures: FailureLimiter | None = None
 
-    async def authenticate(self, key: str | None) -> Principal | None:
-        if not key:
-            return None
-        return await anyio.to_thread.run_sync(self.auth.verify, key)
+    async def authenticate(self, key: str | None, address: str | None = None) -> Principal | None:
+        """The key's principal, or None; raises :class:`AuthThrottled` for an address with too many failures.
+
+        A key this worker verified recently is accepted even from a throttled address (no lookup, no hash).
+        """
+        hit = self.auth.cached(key)
+        if hit is not None:
+            return hit
+        address = address or "unknown"
+        if self.failures is not None:
+            wait = self.failures.blocked(address)
+            if wait is not None:
+                raise AuthThrottled(wait)
+        principal = await anyio.to_thread.run_sync(self.auth.verify, key) if key else None
+        if principal is None and self.failures is not None:
+            self.failures.failed(address)
+        return principal
+
+
+def _lower_priority() -> None:
+    """Executor thread initializer: batch jobs yield the CPU to the event loop's streams (Linux: per thread)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        pass
 
 
 def warm_up() -> float:
@@ -98,11 +143,20 @@ def warm_up() -> float:
 
 
 async def _heartbeat(ctx: ServiceContext) -> None:
-    """Keep this worker's open streams marked alive (the per-key stream limit spans worker processes)."""
+    """Keep this worker's open streams marked alive (the per-key stream limit spans worker processes), and end
+    the streams (and forget the cached verification) of keys that were revoked or deleted."""
     while True:
         await asyncio.sleep(ctx.settings.stream_heartbeat_s)
         try:
             await anyio.to_thread.run_sync(ctx.storage.heartbeat_streams, sorted(ctx.local_streams))
+            sessions = list(ctx.local_streams.values())
+            key_ids = sorted({s.principal.api_key_id for s in sessions} | ctx.auth.cached_key_ids())
+            invalid = await anyio.to_thread.run_sync(ctx.storage.invalid_key_ids, key_ids)
+            if invalid:
+                ctx.auth.forget(invalid)
+                for session in sessions:
+                    if session.principal.api_key_id in invalid:
+                        session.revoke()
         except Exception:  # noqa: BLE001
             log.exception("stream heartbeat failed")
 
@@ -125,7 +179,12 @@ async def require_principal(
 ) -> Principal:
     ctx: ServiceContext = request.app.state.ctx
     key = (bearer.credentials if bearer is not None else None) or header_key
-    principal = await ctx.authenticate(key)
+    try:
+        principal = await ctx.authenticate(key, request.client.host if request.client else None)
+    except AuthThrottled as exc:
+        metrics.AUTH_FAILURES.inc()
+        raise HTTPException(429, "too many failed authentications from this address; retry later",
+                            headers={"Retry-After": str(math.ceil(exc.retry_after))}) from None
     if principal is None:
         metrics.AUTH_FAILURES.inc()
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or invalid API key",
@@ -174,11 +233,22 @@ def create_app(
 
         upgrade(db_url)
     storage = Storage(db_url)
-    ctx = ServiceContext(settings, storage, Authenticator(storage, settings.auth_cache_s))
+    ctx = ServiceContext(settings, storage, Authenticator(storage, settings.auth_cache_s),
+                         failures=FailureLimiter(settings.auth_failures_per_minute))
+    install_log_redaction()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        install_log_redaction()  # again: uvicorn configured its loggers' handlers after create_app
         ctx.refine_slots = asyncio.Semaphore(max(1, settings.max_concurrent_refines))
+        ctx.refine_executor = ThreadPoolExecutor(max(1, settings.max_concurrent_refines),
+                                                 thread_name_prefix="physiopose-refine", initializer=_lower_priority)
+        try:
+            purged = await anyio.to_thread.run_sync(storage.purge_dead_streams)
+            if purged:
+                log.info("forgot %d open streams of worker processes that are gone", purged)
+        except Exception:  # noqa: BLE001
+            log.exception("purging the streams of dead workers failed")
         if settings.warmup:
             seconds = await anyio.to_thread.run_sync(warm_up)
             log.info("engine warmed up in %.2f s", seconds)
@@ -189,6 +259,7 @@ def create_app(
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            ctx.refine_executor.shutdown(wait=False, cancel_futures=True)
             storage.close()
 
     app = FastAPI(
@@ -201,9 +272,17 @@ def create_app(
             "No endpoint accepts images or video. See docs/SERVICE.md for the WebSocket protocol; its message "
             "schemas are at `GET /v1/stream/schema`."),
         lifespan=lifespan,
+        docs_url="/docs" if settings.docs else None,
+        redoc_url="/redoc" if settings.docs else None,
     )
     app.state.ctx = ctx
     app.state.settings = settings
+    app.add_middleware(SecurityHeaders)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
+        # one line, never the offending input (FastAPI's default echoes it, and cannot serialise a NaN)
+        return _json({"detail": format_validation_error(exc)}, 422)
 
     # --- operations ---------------------------------------------------------------------------------------------
     @app.get("/healthz", response_model=Health, tags=["operations"], summary="Liveness and database check")
@@ -305,104 +384,55 @@ def create_app(
         clen = request.headers.get("content-length")
         if clen is not None and (not clen.isdigit() or int(clen) > cap):
             raise HTTPException(413, f"upload exceeds {cap} bytes")
+        if ctype != "multipart/form-data" and _SUFFIX_BY_TYPE.get(ctype) is None:
+            raise HTTPException(415, f"unsupported content type {ctype or '(none)'!r}: send landmark JSON "
+                                     "(application/json), Parquet (application/vnd.apache.parquet), CSV "
+                                     "(text/csv) or a multipart upload")
+        if ctype == "multipart/form-data" and clen is None:
+            raise HTTPException(411, "multipart uploads need a Content-Length header")
+        if ctx.refines_pending >= max(1, settings.max_concurrent_refines) + settings.max_queued_refines:
+            metrics.REFINES.labels("503").inc()
+            raise HTTPException(503, "too many refine jobs waiting on this server; retry later",
+                                headers={"Retry-After": "5"})
         query_camera = {k: v for k, v in dict(width=width, height=height, hfov_deg=hfov_deg, fx=fx, fy=fy, cx=cx,
                                                 cy=cy).items() if v is not None}
-        options: RefineOptions | None = None
-        if ctype == "multipart/form-data":
-            if clen is None:
-                raise HTTPException(411, "multipart uploads need a Content-Length header")
+        ctx.refines_pending += 1
+        tmpdir = tempfile.mkdtemp(prefix="physiopose-upload-")
+        try:
             try:
-                form = await request.form(max_files=1, max_fields=2, max_part_size=cap)
-            except Exception as exc:  # noqa: BLE001 - starlette raises several kinds for broken multipart
-                raise HTTPException(422, f"malformed multipart body: {exc}") from None
-            upload = form.get("landmarks")
-            if upload is None or isinstance(upload, str):
-                raise HTTPException(422, "multipart body needs a 'landmarks' file part")
-            name = (upload.filename or "").lower()
-            suffix = Path(name).suffix if Path(name).suffix in (".json", ".parquet", ".pq", ".csv") else \
-                _SUFFIX_BY_TYPE.get((upload.content_type or "").split(";")[0].strip().lower())
-            if suffix is None:
-                raise HTTPException(415, "cannot tell the landmark file's format: name it .json, .parquet or .csv")
-            data = await upload.read()
-            raw_options = form.get("options")
-            if raw_options is not None:
-                if not isinstance(raw_options, str):
-                    raw_options = (await raw_options.read()).decode("utf-8", "replace")
-                try:
-                    options = RefineOptions.model_validate_json(raw_options)
-                except ValidationError as exc:
-                    raise HTTPException(422, f"options: {format_validation_error(exc)}") from None
-        else:
-            suffix = _SUFFIX_BY_TYPE.get(ctype)
-            if suffix is None:
-                raise HTTPException(415, f"unsupported content type {ctype or '(none)'!r}: send landmark JSON "
-                                         "(application/json), Parquet (application/vnd.apache.parquet), CSV "
-                                         "(text/csv) or a multipart upload")
-            chunks, size = [], 0
-            async for chunk in request.stream():
-                size += len(chunk)
-                if size > cap:
-                    raise HTTPException(413, f"upload exceeds {cap} bytes")
-                chunks.append(chunk)
-            data = b"".join(chunks)
-        if options is None:
-            options = RefineOptions(fps=fps, height_m=height_m, participant_id=participant_id, reset=reset,
-                                    store=store)
-        elif query_camera or any(v is not None for v in (fps, height_m, participant_id)):
-            raise HTTPException(422, "give the options either in the multipart 'options' part or as query "
-                                     "parameters, not both")
-        if not data:
-            raise HTTPException(422, "empty upload")
+                async with asyncio.timeout(settings.body_timeout_s):
+                    path, suffix, options = await _receive_upload(request, ctype, cap, Path(tmpdir))
+            except TimeoutError:
+                raise HTTPException(408, f"the upload did not arrive within {settings.body_timeout_s:g} s") from None
+            if options is None:
+                options = RefineOptions(fps=fps, height_m=height_m, participant_id=participant_id, reset=reset,
+                                        store=store)
+            elif query_camera or any(v is not None for v in (fps, height_m, participant_id)):
+                raise HTTPException(422, "give the options either in the multipart 'options' part or as query "
+                                         "parameters, not both")
 
-        seq = await anyio.to_thread.run_sync(_read_upload, data, suffix)
-        n_frames = seq.n_frames
-        if n_frames > settings.max_refine_frames:
-            raise HTTPException(413, f"{n_frames} frames exceed this server's limit of {settings.max_refine_frames}")
-        rate = options.fps or seq.fps
-        if rate is None:
-            raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
-        camera = _resolve_camera(options.camera, query_camera, seq)
-        state = None
-        record = None
-        if options.bone_ratios is not None:
-            try:
-                state = options.bone_ratios.to_state()
-            except ValueError as exc:
-                raise HTTPException(422, f"bone_ratios: {exc}") from None
-        if options.participant_id is not None:
-            record = await anyio.to_thread.run_sync(storage.get_participant, principal.tenant_id,
-                                                    options.participant_id)
-            if record is not None and state is None and not options.reset:
-                state = physiopose.BoneRatioState.from_dict(record.state)
+            def job() -> tuple[list[bytes], int]:
+                return _refine_job(settings, storage, principal, path, suffix, options, query_camera)
 
-        def compute() -> physiopose.RefinementResult:
-            return physiopose.refine_sequence(seq.normalized, seq.world, seq.visibility, fps=float(rate),
-                                              camera=camera, bone_ratios=state, height_m=options.height_m)
-
-        assert ctx.refine_slots is not None
-        async with ctx.refine_slots:
-            t_compute = time.perf_counter()
-            try:
-                res = await anyio.to_thread.run_sync(compute)
-            except ValueError as exc:
-                metrics.REFINES.labels("422").inc()
-                raise HTTPException(422, str(exc)) from None
-            metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
-        stored = False
-        if options.participant_id is not None and options.store:
-            base = record.frames_total if (record is not None and not options.reset
-                                           and options.bone_ratios is None) else 0
-            await anyio.to_thread.run_sync(
-                lambda: storage.put_participant(principal.tenant_id, options.participant_id,
-                                                res.bone_ratios.to_dict(), base + n_frames, new_session=True))
-            stored = True
-        body = result_to_json(res, seq.time_s)
-        body["participant_id"] = options.participant_id
-        body["stored"] = stored
+            assert ctx.refine_slots is not None and ctx.refine_executor is not None
+            async with ctx.refine_slots:  # parse, refine and encode one job at a time (memory and CPU)
+                pieces, n_frames = await asyncio.get_running_loop().run_in_executor(ctx.refine_executor, job)
+        except HTTPException as exc:
+            metrics.REFINES.labels(str(exc.status_code)).inc()
+            raise
+        finally:
+            ctx.refines_pending -= 1
+            shutil.rmtree(tmpdir, ignore_errors=True)
         metrics.REFINES.labels("200").inc()
         log.info("refined %d frames for tenant %s in %.2f s", n_frames, principal.tenant,
                  time.perf_counter() - t_start)
-        return _json(body)
+
+        async def body() -> AsyncIterator[bytes]:
+            for piece in pieces:
+                yield piece
+
+        return StreamingResponse(body(), media_type="application/json",
+                                 headers={"content-length": str(sum(len(p) for p in pieces))})
 
     # --- streaming ------------------------------------------------------------------------------------------------
     app.add_api_websocket_route("/v1/stream", stream_endpoint, name="stream")
@@ -436,20 +466,123 @@ def create_app(
     return app
 
 
-def _read_upload(data: bytes, suffix: str) -> Any:
+async def _receive_upload(request: Request, ctype: str, cap: int,
+                          tmpdir: Path) -> tuple[Path, str, RefineOptions | None]:
+    """Write the landmark file of the request to ``tmpdir`` as it arrives; returns (path, suffix, options)."""
+    options: RefineOptions | None = None
+    if ctype == "multipart/form-data":
+        try:  # starlette spools file parts to disk; the options part is small
+            form = await request.form(max_files=1, max_fields=2, max_part_size=1024 * 1024)
+        except Exception as exc:  # noqa: BLE001 - starlette raises several kinds for broken multipart
+            raise HTTPException(422, f"malformed multipart body: {exc}") from None
+        upload = form.get("landmarks")
+        if upload is None or isinstance(upload, str):
+            raise HTTPException(422, "multipart body needs a 'landmarks' file part")
+        name = (upload.filename or "").lower()
+        suffix = Path(name).suffix if Path(name).suffix in (".json", ".parquet", ".pq", ".csv") else \
+            _SUFFIX_BY_TYPE.get((upload.content_type or "").split(";")[0].strip().lower())
+        if suffix is None:
+            raise HTTPException(415, "cannot tell the landmark file's format: name it .json, .parquet or .csv")
+        path = tmpdir / f"upload{suffix}"
+        size = 0
+        with open(path, "wb") as fh:
+            while chunk := await upload.read(_UPLOAD_CHUNK):
+                size += len(chunk)
+                if size > cap:
+                    raise HTTPException(413, f"upload exceeds {cap} bytes")
+                fh.write(chunk)
+        raw_options = form.get("options")
+        if raw_options is not None:
+            if not isinstance(raw_options, str):
+                raw_options = (await raw_options.read(1024 * 1024 + 1)).decode("utf-8", "replace")
+            try:
+                options = RefineOptions.model_validate_json(raw_options)
+            except ValidationError as exc:
+                raise HTTPException(422, f"options: {format_validation_error(exc)}") from None
+    else:
+        suffix = _SUFFIX_BY_TYPE[ctype]
+        path = tmpdir / f"upload{suffix}"
+        size = 0
+        with open(path, "wb") as fh:
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > cap:
+                    raise HTTPException(413, f"upload exceeds {cap} bytes")
+                fh.write(chunk)
+    if size == 0:
+        raise HTTPException(422, "empty upload")
+    return path, suffix, options
+
+
+def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principal, path: Path, suffix: str,
+                options: RefineOptions, query_camera: dict[str, Any]) -> tuple[list[bytes], int]:
+    """Parse, check, refine, store and encode one upload (blocking: runs in the refine executor thread)."""
+    if suffix == ".json":
+        estimate = json_parse_estimate(path)
+        if estimate > settings.max_parse_bytes:
+            raise HTTPException(413, f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
+                                     f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
+                                     "shorter recording")
+    seq = _read_upload(path, suffix, settings.max_refine_frames)
+    _check_ranges(seq)
+    n_frames = seq.n_frames
+    rate = options.fps or seq.fps
+    if rate is None:
+        raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
+    camera = _resolve_camera(options.camera, query_camera, seq)
+    state = None
+    record = None
+    if options.bone_ratios is not None:
+        try:
+            state = options.bone_ratios.to_state()
+        except ValueError as exc:
+            raise HTTPException(422, f"bone_ratios: {exc}") from None
+    if options.participant_id is not None:
+        record = storage.get_participant(principal.tenant_id, options.participant_id)
+        if record is not None and state is None and not options.reset:
+            state = physiopose.BoneRatioState.from_dict(record.state)
+    t_compute = time.perf_counter()
+    try:
+        res = physiopose.refine_sequence(seq.normalized, seq.world, seq.visibility, fps=float(rate), camera=camera,
+                                         bone_ratios=state, height_m=options.height_m)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
+    stored = False
+    if options.participant_id is not None and options.store:
+        base = record.frames_total if (record is not None and not options.reset
+                                       and options.bone_ratios is None) else 0
+        storage.put_participant(principal.tenant_id, options.participant_id, res.bone_ratios.to_dict(),
+                                base + n_frames, new_session=True)
+        stored = True
+    return encode_result(res, seq.time_s, {"participant_id": options.participant_id, "stored": stored}), n_frames
+
+
+def _read_upload(path: Path, suffix: str, max_frames: int) -> Any:
     """Parse an uploaded landmark file with physiopose.io's readers (the same ones the CLI uses)."""
     from physiopose import io
 
-    with tempfile.TemporaryDirectory(prefix="physiopose-upload-") as tmp:
-        path = Path(tmp) / f"upload{suffix}"
-        path.write_bytes(data)
-        try:
-            return io.read_landmarks(path)
-        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-            raise HTTPException(422, str(exc).replace(str(path), "upload")) from None
-        except Exception as exc:  # noqa: BLE001 - pyarrow/pandas parser errors of a corrupt file
-            raise HTTPException(422, f"cannot read the upload as {suffix[1:]}: "
-                                     f"{str(exc).replace(str(path), 'upload')}") from None
+    try:
+        return io.read_landmarks(path, max_frames=max_frames)
+    except io.LandmarkLimitError as exc:
+        raise HTTPException(413, str(exc).replace(str(path), "upload")) from None
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
+        raise HTTPException(422, str(exc).replace(str(path), "upload")) from None
+    except Exception as exc:  # noqa: BLE001 - pyarrow/pandas parser errors of a corrupt file
+        raise HTTPException(422, f"cannot read the upload as {suffix[1:]}: "
+                                 f"{str(exc).replace(str(path), 'upload')}") from None
+
+
+def _check_ranges(seq: Any) -> None:
+    """The WebSocket's limits for uploads too: |world| <= 5 m, |normalized| <= 10, visibility in [0, 1]."""
+    for name, arr, limit, unit in (("world", seq.world, _WORLD_LIMIT_M, " m"),
+                                   ("normalized", seq.normalized, _NORMALIZED_LIMIT, "")):
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(arr) > limit
+        if bad.any():
+            t, i, k = (int(v) for v in np.argwhere(bad)[0])
+            raise HTTPException(422, f"frame {t} landmark {i}: {name} coordinate {arr[t, i, k]:g} outside "
+                                     f"±{limit:g}{unit}")
 
 
 def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) -> Any:
@@ -467,24 +600,6 @@ def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) ->
             msg = format_validation_error(exc) if isinstance(exc, ValidationError) else str(exc)
             raise HTTPException(422, f"camera: {msg}") from None
     return None
-
-
-def result_to_json(res: "physiopose.RefinementResult", time_s: np.ndarray) -> dict[str, Any]:
-    return {
-        "n_frames": int(res.world.shape[0]),
-        "fps": float(res.fps),
-        "camera": res.camera.to_dict(),
-        "time_s": np.asarray(time_s, dtype=float).tolist(),
-        "detected": np.asarray(res.detected, dtype=bool).tolist(),
-        "world": to_json_list(res.world),
-        "camera_frame": to_json_list(res.camera_frame),
-        "angles": {k: to_json_list(v) for k, v in res.angles.items()},
-        "bone_ratios": res.bone_ratios.to_dict(),
-        "ratio_history": to_json_list(res.ratio_history),
-        "swapped": np.asarray(res.swapped, dtype=bool).tolist(),
-        "cost": to_json_list(res.cost),
-        "iterations": np.asarray(res.iterations, dtype=np.int64).tolist(),
-    }
 
 
 def app_from_env() -> FastAPI:

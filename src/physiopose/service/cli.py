@@ -44,6 +44,7 @@ def serve(
     """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
     import uvicorn
 
+    from physiopose.service.hardening import HeaderTimeoutProtocol
     from physiopose.service.migrate import upgrade
     from physiopose.service.settings import ServiceSettings
 
@@ -57,6 +58,8 @@ def serve(
     upgrade(url)  # once, before any worker starts (workers then find the schema at head)
     os.environ[ENV_DB_URL] = url
     ws_max = max(1024 * 1024, settings.max_message_bytes * 2)
+    # httptools with a deadline for request headers (uvicorn has none); connections per worker are capped
+    hardening = {"http": HeaderTimeoutProtocol or "auto", "limit_concurrency": settings.max_connections or None}
     typer.echo(f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}, "
                f"database {_redact(url)})", err=True)
     if n_workers > 1:
@@ -65,12 +68,13 @@ def serve(
         os.environ["PHYSIOPOSE_MIGRATE"] = "0"
         uvicorn.run("physiopose.service.app:app_from_env", factory=True, host=host, port=port, workers=n_workers,
                     log_level=log_level, ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate,
-                    timeout_graceful_shutdown=10)
+                    timeout_graceful_shutdown=10, **hardening)
     else:
         from physiopose.service.app import create_app
 
         uvicorn.run(create_app(url, migrate=False, settings=settings), host=host, port=port, log_level=log_level,
-                    ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate, timeout_graceful_shutdown=10)
+                    ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate, timeout_graceful_shutdown=10,
+                    **hardening)
 
 
 def _redact(url: str) -> str:
@@ -137,7 +141,7 @@ def keys_revoke(
     key_id: str = typer.Argument(..., help="the key id (the 12 hex digits after 'ppk_')"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
-    """Revoke a key (running workers stop accepting it within 30 s)."""
+    """Revoke a key (running workers refuse it and end its open streams within 10 s, their heartbeat)."""
     from physiopose.service.db import Storage
     from physiopose.service.migrate import upgrade
 
@@ -153,7 +157,54 @@ def keys_revoke(
     typer.echo(f"revoked {key_id}")
 
 
+tenants_app = typer.Typer(help="List or delete tenants (a tenant's deletion erases all its keys and participants).",
+                          no_args_is_help=True)
+
+
+@tenants_app.command("list")
+def tenants_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """List tenants with their numbers of keys and participants."""
+    from physiopose.service.db import Storage
+    from physiopose.service.migrate import upgrade
+
+    url = _db(db)
+    upgrade(url)
+    storage = Storage(url)
+    try:
+        for t in storage.list_tenants():
+            typer.echo(f"{t['tenant']}\t{t['keys']} keys\t{t['participants']} participants\t{t['created_at']}")
+    finally:
+        storage.close()
+
+
+@tenants_app.command("delete")
+def tenants_delete(
+    tenant: str = typer.Argument(..., help="the tenant's name"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    yes: bool = typer.Option(False, "--yes", help="do not ask for confirmation"),
+) -> None:
+    """Delete TENANT with all its API keys and participants' data (running workers end its streams and refuse its
+    keys within their heartbeat, 10 s)."""
+    from physiopose.service.db import Storage
+    from physiopose.service.migrate import upgrade
+
+    if not yes and not typer.confirm(f"delete tenant {tenant!r} and all its keys and participants?"):
+        raise typer.Exit(1)
+    url = _db(db)
+    upgrade(url)
+    storage = Storage(url)
+    try:
+        counts = storage.delete_tenant(tenant)
+    finally:
+        storage.close()
+    if counts is None:
+        typer.echo(f"error: no tenant {tenant!r}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"deleted tenant {tenant}: {counts['keys']} keys, {counts['participants']} participants")
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``serve`` and ``keys`` to the main ``physiopose`` command."""
+    """Add ``serve``, ``keys`` and ``tenants`` to the main ``physiopose`` command."""
     app.command("serve")(serve)
     app.add_typer(keys_app, name="keys")
+    app.add_typer(tenants_app, name="tenants")

@@ -8,6 +8,8 @@ tenant: a participant id is a name inside its tenant, so another tenant using th
 from __future__ import annotations
 
 import json
+import os
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -63,7 +65,8 @@ class ApiKey(Base):
     """Public part of the key (``ppk_<key_id>_<secret>``), used to find the row; not secret."""
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), nullable=False, index=True)
     hash: Mapped[str] = mapped_column(String(256), nullable=False)
-    """``scrypt$n$r$p$<salt hex>$<hash hex>`` of the secret part."""
+    """``hmac-sha256$<salt hex>$<digest hex>`` of the secret part (or a legacy ``scrypt$n$r$p$<salt>$<hash>``,
+    re-hashed on the key's first successful use); see :mod:`physiopose.service.auth`."""
     label: Mapped[str | None] = mapped_column(String(256), nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
@@ -91,6 +94,8 @@ class ActiveStream(Base):
     tenant_id: Mapped[int] = mapped_column(Integer, nullable=False)
     participant_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
     worker_pid: Mapped[int] = mapped_column(Integer, nullable=False)
+    host: Mapped[str | None] = mapped_column(String(255), nullable=True)
+    """Host name of the worker (with ``worker_pid``: a row whose process is gone is stale at once)."""
     started_at: Mapped[float] = mapped_column(Float, nullable=False)
     heartbeat_at: Mapped[float] = mapped_column(Float, nullable=False, index=True)
 
@@ -131,10 +136,8 @@ def make_engine(db_url: str) -> Engine:
         from sqlalchemy.engine import make_url
 
         url = make_url(db_url)
-        if url.database and url.database != ":memory:":
-            from pathlib import Path
-
-            Path(url.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+        if url.database and url.database != ":memory:" and not url.database.startswith("file:"):
+            _create_private(url.database)
         engine = create_engine(db_url, connect_args={"timeout": 30, "check_same_thread": False})
 
         @event.listens_for(engine, "connect")
@@ -148,6 +151,35 @@ def make_engine(db_url: str) -> Engine:
 
         return engine
     return create_engine(db_url, pool_pre_ping=True)
+
+
+def _create_private(database: str) -> None:
+    """Create a new SQLite file (and its directory) readable by the owner only: it holds every tenant's data.
+
+    SQLite gives the ``-wal`` and ``-shm`` files the database file's permissions. An existing file is left as it is.
+    """
+    from pathlib import Path
+
+    path = Path(database).expanduser()
+    if not path.parent.exists():
+        path.parent.mkdir(parents=True, mode=0o700, exist_ok=True)
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        pass
+
+
+HOST = socket.gethostname()[:255]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # somebody else's process: alive
+        return True
+    return True
 
 
 class Storage:
@@ -180,6 +212,50 @@ class Storage:
         tenant_id = self.get_or_create_tenant(tenant_name)
         with self.Session.begin() as s:
             s.add(ApiKey(key_id=key_id, tenant_id=tenant_id, hash=hash_text, label=label))
+
+    def update_key_hash(self, key_id: str, old_hash: str, new_hash: str) -> bool:
+        """Replace a key's stored hash if it is still ``old_hash`` (re-hashing a legacy key)."""
+        with self.Session.begin() as s:
+            res = s.execute(update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.hash == old_hash)
+                            .values(hash=new_hash))
+            return res.rowcount > 0
+
+    def invalid_key_ids(self, api_key_ids: list[int]) -> set[int]:
+        """Those of ``api_key_ids`` (``api_keys.id``) that are revoked or no longer exist."""
+        if not api_key_ids:
+            return set()
+        with self.Session() as s:
+            valid = set(s.scalars(select(ApiKey.id).where(ApiKey.id.in_(api_key_ids), ApiKey.revoked_at.is_(None))))
+        return set(api_key_ids) - valid
+
+    def list_tenants(self) -> list[dict[str, Any]]:
+        with self.Session() as s:
+            rows = s.execute(select(Tenant.name, Tenant.created_at).order_by(Tenant.name)).all()
+            out = []
+            for name, created in rows:
+                tid = s.scalar(select(Tenant.id).where(Tenant.name == name))
+                out.append({"tenant": name, "created_at": iso(created),
+                            "keys": s.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.tenant_id == tid)),
+                            "participants": s.scalar(select(func.count()).select_from(Participant)
+                                                     .where(Participant.tenant_id == tid))})
+            return out
+
+    def delete_tenant(self, name: str) -> dict[str, int] | None:
+        """Delete a tenant with all its keys, participants and stream rows; counts deleted, or None if unknown.
+
+        Explicit deletes, not only the foreign keys' ON DELETE CASCADE (SQLite enforces those only with
+        ``PRAGMA foreign_keys=ON``, which another client of the file may not have set).
+        """
+        with self.Session.begin() as s:
+            tid = s.scalar(select(Tenant.id).where(Tenant.name == name))
+            if tid is None:
+                return None
+            key_ids = select(ApiKey.id).where(ApiKey.tenant_id == tid)
+            streams = s.execute(delete(ActiveStream).where(ActiveStream.api_key_id.in_(key_ids))).rowcount
+            participants = s.execute(delete(Participant).where(Participant.tenant_id == tid)).rowcount
+            keys = s.execute(delete(ApiKey).where(ApiKey.tenant_id == tid)).rowcount
+            s.execute(delete(Tenant).where(Tenant.id == tid))
+            return {"keys": keys, "participants": participants, "streams": streams}
 
     def find_key(self, key_id: str) -> tuple[str, Principal] | None:
         """``(stored hash, principal)`` of an unrevoked key, or None."""
@@ -270,15 +346,35 @@ class Storage:
         with self.Session.begin() as s:
             s.execute(delete(ActiveStream).where(ActiveStream.heartbeat_at < now - stale_s))
             s.add(ActiveStream(id=stream_id, api_key_id=principal.api_key_id, tenant_id=principal.tenant_id,
-                               participant_id=participant_id, worker_pid=worker_pid, started_at=now,
+                               participant_id=participant_id, worker_pid=worker_pid, host=HOST, started_at=now,
                                heartbeat_at=now))
             s.flush()
             n = s.scalar(select(func.count()).select_from(ActiveStream)
                          .where(ActiveStream.api_key_id == principal.api_key_id))
+            if n > limit and self._purge_dead(s, principal.api_key_id):
+                n = s.scalar(select(func.count()).select_from(ActiveStream)
+                             .where(ActiveStream.api_key_id == principal.api_key_id))
             if n > limit:
                 s.execute(delete(ActiveStream).where(ActiveStream.id == stream_id))
                 return None
             return int(n)
+
+    @staticmethod
+    def _purge_dead(s: Any, api_key_id: int | None = None) -> int:
+        """Delete stream rows of this host whose worker process no longer exists (a crash); returns how many."""
+        q = select(ActiveStream.worker_pid).where(ActiveStream.host == HOST).distinct()
+        if api_key_id is not None:
+            q = q.where(ActiveStream.api_key_id == api_key_id)
+        dead = [pid for pid in s.scalars(q) if not _pid_alive(pid)]
+        if not dead:
+            return 0
+        return s.execute(delete(ActiveStream).where(ActiveStream.host == HOST,
+                                                    ActiveStream.worker_pid.in_(dead))).rowcount
+
+    def purge_dead_streams(self) -> int:
+        """Forget the open streams of this host's dead worker processes (called when a worker starts)."""
+        with self.Session.begin() as s:
+            return self._purge_dead(s)
 
     def close_stream(self, stream_id: str) -> None:
         with self.Session.begin() as s:

@@ -28,6 +28,9 @@ WorldPoint = Annotated[list[WorldCoord], Field(min_length=3, max_length=3)]
 Point = Annotated[list[float | None], Field(min_length=3, max_length=3)]
 
 _STRICT = ConfigDict(extra="forbid", strict=False)
+MAX_UPDATES = 2**53 - 1
+"""Largest measurement count a state may carry: exact as a JSON number everywhere, and far from int64's wrap
+(2**63), so the engine's counters cannot overflow (2**53 frames at 60 frames/s take 4.7 million years)."""
 
 
 class CameraSpec(BaseModel):
@@ -96,7 +99,8 @@ class BoneRatios(BaseModel):
                       "bone type -> length / summed fixed bone length")
     std: _bone_map(Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)],
                    "bone type -> Kalman standard deviation of the ratio")
-    n_updates: _bone_map(Annotated[int, Field(strict=True, ge=0)], "bone type -> accepted measurements") = {}
+    n_updates: _bone_map(Annotated[int, Field(strict=True, ge=0, le=MAX_UPDATES)],
+                         "bone type -> accepted measurements") = {}
 
     @model_validator(mode="after")
     def _types(self) -> "BoneRatios":
@@ -315,7 +319,10 @@ def format_validation_error(exc: Exception, limit: int = 3) -> str:
     if errors is None:
         return str(exc)
     parts = []
-    items = errors(include_url=False, include_context=False, include_input=False)
+    try:
+        items = errors(include_url=False, include_context=False, include_input=False)
+    except TypeError:  # FastAPI's RequestValidationError: a plain list (its inputs are never printed here)
+        items = errors()
     for e in items[:limit]:
         loc = list(e.get("loc", ()))
         # drop the discriminator tag pydantic puts first for a tagged union ("frame", "start", ...)

@@ -47,14 +47,31 @@ class ServiceSettings:
     """Longest recording ``POST /v1/refine`` accepts (20 minutes at 30 frames/s)."""
     max_concurrent_refines: int = 1
     """``POST /v1/refine`` jobs running at once per worker process (the others wait), so streams keep the CPU."""
+    max_queued_refines: int = 4
+    """``POST /v1/refine`` requests per worker process waiting for a slot; more get 503 (their bodies wait on disk)."""
+    max_parse_bytes: int = 512 * 1024 * 1024
+    """Memory a JSON upload may take once parsed (estimated from its structure before parsing; 413 beyond)."""
+    body_timeout_s: float = 120.0
+    """Time allowed for receiving a ``POST /v1/refine`` body (408 beyond: a slow upload cannot hold a slot)."""
+    header_timeout_s: float = 10.0
+    """Time allowed for a request's headers after the connection opens (slowloris); the connection is then closed."""
+    max_connections: int = 512
+    """Open connections per worker process (uvicorn's ``limit_concurrency``); beyond, requests get 503."""
+    auth_failures_per_minute: int = 30
+    """Failed authentications one client address may make per minute per worker (then 429 / close 1008); 0: no
+    limit."""
     stream_heartbeat_s: float = 10.0
-    """How often a worker marks its open streams alive in the database (for the per-key stream limit)."""
+    """How often a worker marks its open streams alive in the database (for the per-key stream limit) and ends
+    the streams of revoked or deleted keys."""
     stream_stale_s: float = 45.0
     """A stream not marked alive for this long (its worker died) no longer counts against the limit."""
     auth_cache_s: float = 30.0
     """How long a worker trusts a verified API key before hashing it again (also the revocation delay)."""
     warmup: bool = True
     """Compile/load the engine at startup so the first stream does not wait for numba."""
+    docs: bool = True
+    """Serve the interactive API documentation ``/docs`` and ``/redoc`` (their scripts come from a CDN, see
+    docs/SERVICE.md); ``/openapi.json`` is always served."""
 
     @classmethod
     def from_env(cls, **overrides: object) -> "ServiceSettings":

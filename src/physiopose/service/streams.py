@@ -82,6 +82,18 @@ class StreamSession:
         self._store_task: asyncio.Task | None = None
         self._scheduled_frames = 0
         self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
+        self.revoked = False
+        self._receive_timeout: Any = None  # the asyncio.timeout around the current receive
+
+    def revoke(self) -> None:
+        """The stream's API key was revoked or deleted: end the stream (1008) now, or after the current message."""
+        self.revoked = True
+        cm = self._receive_timeout
+        if cm is not None:
+            try:
+                cm.reschedule(asyncio.get_running_loop().time())
+            except RuntimeError:  # the timeout has already expired or been left
+                pass
 
     # --- sending ----------------------------------------------------------------------------------------------
     async def send(self, payload: dict[str, Any]) -> None:
@@ -123,7 +135,7 @@ class StreamSession:
             return
         self.registered = False
         metrics.OPEN_STREAMS.dec()
-        self.ctx.local_streams.discard(self.stream_id)
+        self.ctx.local_streams.pop(self.stream_id, None)
         try:
             await anyio.to_thread.run_sync(self.ctx.storage.close_stream, self.stream_id)
         except Exception:  # noqa: BLE001
@@ -145,14 +157,20 @@ class StreamSession:
         while True:
             timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
             try:
+                if self.revoked:
+                    raise TimeoutError
                 if _HAS_TIMEOUT:  # no task per message (asyncio.wait_for creates one before Python 3.12)
-                    async with asyncio.timeout(timeout):
+                    async with asyncio.timeout(timeout) as self._receive_timeout:
                         msg = await self.ws.receive()
                 else:
                     msg = await asyncio.wait_for(self.ws.receive(), timeout)
             except (asyncio.TimeoutError, TimeoutError):
+                if self.revoked:
+                    await self.fail(CLOSE_POLICY, "key_revoked", "the API key of this stream was revoked")
                 what = "no message" if self.refiner is not None else "no start message"
                 await self.fail(CLOSE_POLICY, "idle_timeout", f"{what} for {timeout:g} s")
+            finally:
+                self._receive_timeout = None
             t0 = time.perf_counter()
             if msg["type"] == "websocket.disconnect":
                 self.close_code = msg.get("code")
@@ -343,12 +361,21 @@ class StreamSession:
 
 
 async def stream_endpoint(websocket: WebSocket) -> None:
+    from physiopose.service.app import AuthThrottled
+
     ctx: ServiceContext = websocket.app.state.ctx
     await websocket.accept()
     stream_id = uuid.uuid4().hex
-    principal = await ctx.authenticate(api_key_from(websocket.headers, websocket.query_params))
     session = None
     try:
+        try:
+            principal = await ctx.authenticate(api_key_from(websocket.headers, websocket.query_params),
+                                               websocket.client.host if websocket.client else None)
+        except AuthThrottled as exc:
+            metrics.AUTH_FAILURES.inc()
+            tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
+            await tmp.fail(CLOSE_POLICY, "too_many_auth_failures", "too many failed authentications from this "
+                           f"address; retry in {exc.retry_after:.0f} s")
         if principal is None:
             metrics.AUTH_FAILURES.inc()
             tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
@@ -362,7 +389,7 @@ async def stream_endpoint(websocket: WebSocket) -> None:
             await session.fail(CLOSE_POLICY, "too_many_streams", f"this API key already has "
                                f"{ctx.settings.max_streams_per_key} open streams")
         session.registered = True
-        ctx.local_streams.add(stream_id)
+        ctx.local_streams[stream_id] = session
         metrics.OPEN_STREAMS.inc()
         try:
             await session.run()

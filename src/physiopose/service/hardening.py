@@ -1,0 +1,140 @@
+"""Protections around the application: security headers, API keys kept out of logs, a deadline for headers.
+
+* :class:`SecurityHeaders`: ASGI middleware adding ``X-Content-Type-Options: nosniff``, ``Referrer-Policy:
+  no-referrer``, ``X-Frame-Options: DENY`` to every HTTP response and ``Cache-Control: no-store`` to the API's
+  (``/v1/...``: tenant data must not sit in a browser's or proxy's cache).
+* :class:`RedactKeys`: a logging filter that replaces API keys (``ppk_<id>_<secret>`` keeps its id) and the value
+  of an ``api_key=`` query parameter in log records; :func:`install_log_redaction` puts it on uvicorn's loggers
+  (the access log and the WebSocket "accepted" lines print the path with its query string).
+* :class:`HeaderTimeoutProtocol`: uvicorn's httptools protocol with a deadline for each request's headers
+  (``PHYSIOPOSE_HEADER_TIMEOUT_S``, default 10 s): uvicorn itself waits forever for a slow client's headers
+  (slowloris).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Any
+
+from physiopose.service.settings import ServiceSettings
+
+_KEY_RE = re.compile(r"(ppk_[0-9a-fA-F]{12}_)[A-Za-z0-9_\-]+")
+_QUERY_RE = re.compile(r"((?:^|[?&;\s])api_key=)[^&\s\"']*", re.IGNORECASE)
+
+
+def redact(text: str) -> str:
+    """``text`` with API key secrets and ``api_key=`` values replaced by ``***``."""
+    return _QUERY_RE.sub(r"\1***", _KEY_RE.sub(r"\1***", text))
+
+
+class RedactKeys(logging.Filter):
+    """Redacts API keys in a record's message and arguments (never drops a record)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str) and ("ppk_" in record.msg or "api_key" in record.msg.lower()):
+            record.msg = redact(record.msg)
+        if record.args:
+            if isinstance(record.args, tuple):
+                record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+            elif isinstance(record.args, dict):
+                record.args = {k: redact(v) if isinstance(v, str) else v for k, v in record.args.items()}
+        return True
+
+
+_FILTER = RedactKeys()
+LOGGERS = ("uvicorn", "uvicorn.access", "uvicorn.error", "physiopose.service")
+
+
+def install_log_redaction() -> None:
+    """Add the filter to uvicorn's and the service's loggers (idempotent; filters survive uvicorn's dictConfig)."""
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        if _FILTER not in logger.filters:
+            logger.addFilter(_FILTER)
+        for handler in logger.handlers:  # records propagated from child loggers pass handlers, not the logger
+            if _FILTER not in handler.filters:
+                handler.addFilter(_FILTER)
+
+
+_API_HEADERS = [(b"cache-control", b"no-store")]
+_COMMON_HEADERS = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer"),
+                   (b"x-frame-options", b"DENY")]
+
+
+class SecurityHeaders:
+    """Pure ASGI middleware (no buffering of streamed responses, WebSockets untouched)."""
+
+    def __init__(self, app: Any):
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        extra = _COMMON_HEADERS + (_API_HEADERS if scope.get("path", "").startswith("/v1/") else [])
+
+        async def send_with_headers(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                present = {name.lower() for name, _ in message.get("headers", [])}
+                message = dict(message)
+                message["headers"] = list(message.get("headers", [])) + [h for h in extra if h[0] not in present]
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+try:
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+except ImportError:  # pragma: no cover - httptools comes with uvicorn[standard]
+    HttpToolsProtocol = None  # type: ignore[assignment,misc]
+
+if HttpToolsProtocol is not None:
+
+    class HeaderTimeoutProtocol(HttpToolsProtocol):  # type: ignore[misc,valid-type]
+        """uvicorn's httptools protocol, closing a connection whose request headers are not complete in time.
+
+        The deadline starts when the connection opens (or, on a kept-alive connection, when the next request's
+        first byte arrives) and ends with the headers; bodies have their own limit in the endpoint that reads them.
+        """
+
+        header_timeout_s: float | None = None
+
+        def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+            self._header_timer = None
+            super().connection_made(transport)
+            self._arm_header_timer()
+
+        def _arm_header_timer(self) -> None:
+            if self._header_timer is None:
+                cls = type(self)
+                if cls.header_timeout_s is None:
+                    cls.header_timeout_s = ServiceSettings.from_env().header_timeout_s
+                if cls.header_timeout_s and cls.header_timeout_s > 0:
+                    self._header_timer = self.loop.call_later(cls.header_timeout_s, self._header_timeout)
+
+        def _disarm_header_timer(self) -> None:
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+                self._header_timer = None
+
+        def _header_timeout(self) -> None:
+            self._header_timer = None
+            if self.transport is not None and not self.transport.is_closing():
+                self.logger.info("closing a connection whose request headers did not arrive in %.0f s",
+                                 type(self).header_timeout_s)
+                self.transport.close()
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._arm_header_timer()
+
+        def on_headers_complete(self) -> None:
+            self._disarm_header_timer()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm_header_timer()
+            super().connection_lost(exc)
+else:  # pragma: no cover
+    HeaderTimeoutProtocol = None  # type: ignore[assignment,misc]

@@ -1,0 +1,91 @@
+"""``POST /v1/refine`` bodies in bounded memory: spooled to disk, sized before parsing, answered in pieces.
+
+* The body goes to a temporary file as it arrives (``max_upload_bytes``, ``body_timeout_s``), so requests waiting
+  for a refine slot hold disk, not memory.
+* A JSON body is parsed by :mod:`json` into Python objects that can take 20× its size (``[[],[],…]``); before
+  parsing, :func:`json_parse_estimate` bounds that from the counts of its structural characters, and a body whose
+  estimate exceeds ``max_parse_bytes`` is refused (413). The landmark readers then refuse more frames than
+  ``max_refine_frames`` before allocating per-frame arrays (:func:`physiopose.io.read_landmarks`).
+* The response (tens of MB for a long recording) is encoded with orjson straight from the NumPy arrays, a block
+  of frames at a time, in a worker thread: no Python list of floats, and no single call that holds the
+  interpreter for long while streams on the same event loop wait.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import orjson
+
+_CHUNK = 1 << 20
+
+# Upper bounds of what json.loads allocates (CPython 3.11, 64-bit), measured on bodies made of one token kind:
+# an empty list or dict (plus its slot in the parent) ~70 B, a float value ~36 B, a short string ~64 B (two quotes
+# and a comma), a one-entry dict ~190 B. Keys of objects are shared (json's memo), so real landmark JSON takes
+# about half of its estimate (tests/service/test_hardening.py checks both directions).
+_BYTES_PER_CONTAINER = 72
+_BYTES_PER_VALUE = 40
+_BYTES_PER_QUOTE = 16
+
+
+def json_parse_estimate(path: Path) -> int:
+    """An upper estimate of the memory ``json.loads`` of the file takes (bytes), from a pass over its bytes."""
+    containers = values = quotes = size = 0
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(_CHUNK)
+            if not block:
+                break
+            size += len(block)
+            containers += block.count(b"[") + block.count(b"{")
+            values += block.count(b",")
+            quotes += block.count(b'"')
+    # the text itself is held twice while parsing (bytes read + decoded str)
+    return 2 * size + _BYTES_PER_CONTAINER * containers + _BYTES_PER_VALUE * (values + 1) + _BYTES_PER_QUOTE * quotes
+
+
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+_BLOCK_FRAMES = 256
+
+
+def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
+    """``arr`` (T, ...) as a JSON array, ``_BLOCK_FRAMES`` frames per piece (NaN/Inf become null)."""
+    arr = np.ascontiguousarray(arr)
+    if arr.shape[0] == 0:
+        yield b"[]"
+        return
+    for start in range(0, arr.shape[0], _BLOCK_FRAMES):
+        piece = orjson.dumps(arr[start:start + _BLOCK_FRAMES], option=_NUMPY)
+        yield (b"[" if start == 0 else b",") + piece[1:-1]
+    yield b"]"
+
+
+def encode_result(res: Any, time_s: np.ndarray, extra: dict[str, Any]) -> list[bytes]:
+    """``RefineResponse`` JSON of a :class:`physiopose.RefinementResult` as a list of byte pieces (join = the body)."""
+    out: list[bytes] = []
+    head = {"n_frames": int(res.world.shape[0]), "fps": float(res.fps), "camera": res.camera.to_dict()}
+    out.append(orjson.dumps(head)[:-1])
+    fields: list[tuple[str, Any]] = [
+        ("time_s", np.asarray(time_s, dtype=float)),
+        ("detected", np.asarray(res.detected, dtype=bool)),
+        ("world", np.asarray(res.world, dtype=float)),
+        ("camera_frame", np.asarray(res.camera_frame, dtype=float)),
+    ]
+    for name, arr in fields:
+        out.append(b',"' + name.encode() + b'":')
+        out.extend(_array_chunks(arr))
+    out.append(b',"angles":{')
+    for i, (name, arr) in enumerate(res.angles.items()):
+        out.append((b"," if i else b"") + orjson.dumps(name) + b":")
+        out.extend(_array_chunks(np.asarray(arr, dtype=float)))
+    out.append(b'},"bone_ratios":' + orjson.dumps(res.bone_ratios.to_dict()))
+    for name, arr in (("ratio_history", np.asarray(res.ratio_history, dtype=float)),
+                      ("swapped", np.asarray(res.swapped, dtype=bool)),
+                      ("cost", np.asarray(res.cost, dtype=float)),
+                      ("iterations", np.asarray(res.iterations, dtype=np.int64))):
+        out.append(b',"' + name.encode() + b'":')
+        out.extend(_array_chunks(arr))
+    out.append(b"," + orjson.dumps(extra)[1:])
+    return out
