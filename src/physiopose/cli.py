@@ -104,6 +104,14 @@ ModelOpt = Annotated[Optional[str], typer.Option(
     "--model", help="BlazePose model: a MediaPipe .task file (Tasks API, e.g. the heavy model); "
                     "default: mediapipe's bundled full model (offline).")]
 QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table.")]
+OpenSimOpt = Annotated[bool, typer.Option(
+    "--opensim", help="Then scale an OpenSim model to the person and run inverse kinematics (as `physiopose "
+                      "opensim OUTDIR`; needs the opensim package).")]
+MassOpt = Annotated[Optional[float], typer.Option(
+    "--mass-kg", help="The person's mass in kg, for the scaled OpenSim model (default: the generic model's).")]
+FacingOpt = Annotated[str, typer.Option(
+    "--facing", help="OpenSim heading: 'median' turns the person's median heading to +X (pelvis rotation about 0); "
+                     "'camera' turns a person facing the camera to +X.")]
 
 
 def _model_arg(model: Optional[str]) -> Optional[str]:
@@ -166,7 +174,7 @@ def _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, partici
 
 
 def _refine_and_write(data, outdir, *, video, intrinsics, camera_name, hfov, height_m, participant, bone_ratios,
-                      overlay, report, quiet):
+                      overlay, report, quiet, opensim=False, mass_kg=None, facing="median"):
     from physiopose import runner
 
     cam, info, state, source = _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant)
@@ -176,7 +184,65 @@ def _refine_and_write(data, outdir, *, video, intrinsics, camera_name, hfov, hei
                                    report=report)
     if not quiet:
         _print_summary(summary, Path(outdir))
+    if opensim:
+        _opensim_step(Path(outdir), height_m=height_m, mass_kg=mass_kg, facing=facing, report=report, quiet=quiet)
     return summary
+
+
+def _check_opensim_options(opensim: bool, mass_kg: Optional[float], facing: str) -> None:
+    """Fail before any work: the opensim package, and options that only make sense with --opensim."""
+    if facing not in ("median", "camera"):
+        raise ValueError(f"--facing must be 'median' or 'camera', got {facing!r}")
+    if not opensim:
+        if mass_kg is not None:
+            raise ValueError("--mass-kg is for the OpenSim model: give it with --opensim")
+        return
+    from physiopose.opensim import import_opensim
+
+    import_opensim()
+
+
+def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool):
+    """Scale + IK on a run folder, then summary.json, report.html and the printed summary."""
+    from physiopose import opensim as pos
+    from physiopose import runner
+
+    with runner.progress_bar("OpenSim IK", None) as bar:
+        res = pos.run_opensim(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, progress=bar.advance,
+                              on_total=bar.set_total)
+    pos.update_run_summary(run_dir, res)
+    if report:
+        pos.update_run_report(run_dir, res)
+    if not quiet:
+        _print_opensim_summary(res)
+    return res
+
+
+def _print_opensim_summary(res) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    i = res.info
+    sc = i["scaling"]
+    t = Table(title=f"OpenSim {i['opensim_version']} — {res.outdir}", title_justify="left")
+    t.add_column("")
+    t.add_column("value", justify="right")
+    h = i.get("height_m")
+    t.add_row("scaled model", f"{'–' if h is None else f'{h:.2f} m'}, {i['mass_kg']:.1f} kg "
+                              f"(summed fixed bones {sc['summed_fixed_bones_m']:.3f} m)")
+    t.add_row("heading turned to +X", f"{i['heading_deg']:.0f}° (facing: {i['facing']})")
+    t.add_row("inverse kinematics", f"{i['frames_solved']} frames in {i['ik_s']:.1f} s: "
+                                    f"{i['ik_ms_per_frame']:.1f} ms/frame")
+    rb, ra, mx = i["marker_error_rms_body_m"], i["marker_error_rms_m"], i["marker_error_max_m"]
+    if ra["mean"] is not None:
+        t.add_row("marker error RMS, mean over frames", f"body {100 * rb['mean']:.1f} cm, all 25 {100 * ra['mean']:.1f} cm")
+        t.add_row("marker error max, median / worst frame", f"{100 * mx['median']:.1f} / {100 * mx['max']:.1f} cm")
+    for name, a in i.get("angle_agreement", {}).items():
+        if "knee" in name or "elbow" in name:
+            t.add_row(f"{a['opensim']} vs {name.replace('_', ' ')}",
+                      f"mean |diff| {a['mean_abs_diff_deg']:.1f}°, r {a['correlation']:.2f}"
+                      if a["correlation"] is not None else f"mean |diff| {a['mean_abs_diff_deg']:.1f}°")
+    Console().print(t)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -200,14 +266,18 @@ def run(
     no_overlay: NoOverlayOpt = False,
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
+    opensim: OpenSimOpt = False,
+    mass_kg: MassOpt = None,
+    facing: FacingOpt = "median",
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
-    summary.json, overlay.mp4 and report.html."""
+    summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
     from physiopose import runner
 
     with _cli_errors():
         if webcam is not None and video is not None:
             raise ValueError("give either a VIDEO or --webcam, not both")
+        _check_opensim_options(opensim, mass_kg, facing)
         model_arg = _model_arg(model)
         if webcam is not None:
             out = outdir or _default_outdir(f"camera{webcam}")
@@ -217,14 +287,15 @@ def run(
                                          overlay_path=None if no_overlay else Path(out) / "overlay.mp4")
             _refine_and_write(data, out, video=None, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
                               height_m=height_m, participant=participant, bone_ratios=bone_ratios, overlay=False,
-                              report=not no_report, quiet=quiet)
+                              report=not no_report, quiet=quiet, opensim=opensim, mass_kg=mass_kg, facing=facing)
             return
         path = video if video is not None else runner.bundled_demo()
         out = outdir or _default_outdir(path.stem)
         data = runner.extract_video(path, model_arg, max_frames=max_frames)
         _refine_and_write(data, out, video=path, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
                           height_m=height_m, participant=participant, bone_ratios=bone_ratios,
-                          overlay=not no_overlay, report=not no_report, quiet=quiet)
+                          overlay=not no_overlay, report=not no_report, quiet=quiet, opensim=opensim,
+                          mass_kg=mass_kg, facing=facing)
 
 
 @app.command()
@@ -241,16 +312,21 @@ def refine(
     bone_ratios: BoneRatiosOpt = None,
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
+    opensim: OpenSimOpt = False,
+    mass_kg: MassOpt = None,
+    facing: FacingOpt = "median",
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
     from physiopose import runner
 
     with _cli_errors():
+        _check_opensim_options(opensim, mass_kg, facing)
         data = runner.load_landmark_file(landmarks)
         out = outdir or _default_outdir(landmarks.stem)
         _refine_and_write(data, out, video=video, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
                           height_m=height_m, participant=participant, bone_ratios=bone_ratios,
-                          overlay=video is not None, report=not no_report, quiet=quiet)
+                          overlay=video is not None, report=not no_report, quiet=quiet, opensim=opensim,
+                          mass_kg=mass_kg, facing=facing)
 
 
 @app.command()
@@ -278,6 +354,22 @@ def extract(
         typer.echo(f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
                    f"({100 * data.detected.mean():.1f} %), model {data.model}, "
                    f"{data.n_frames / data.blazepose_s:.1f} frames/s", err=True)
+
+
+@app.command("opensim")
+def opensim_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder written by `physiopose run` or `refine`.")],
+    height_m: HeightOpt = None,
+    mass_kg: MassOpt = None,
+    facing: FacingOpt = "median",
+    no_report: Annotated[bool, typer.Option("--no-report", help="Leave the run's report.html as it is.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Scale an OpenSim model to the person of a run folder and run inverse kinematics on its refined landmarks:
+    writes RUN_DIR/opensim/ (scaled .osim, IK .mot in degrees, marker errors, setups) for the OpenSim GUI."""
+    with _cli_errors():
+        _check_opensim_options(True, mass_kg, facing)
+        _opensim_step(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, report=not no_report, quiet=quiet)
 
 
 # --- commands from other modules (keep these lines; each module registers its own command) ---

@@ -25,15 +25,16 @@ faces +Z, which would put about −90° into ``pelvis_rotation`` (at the end of 
 the whole recording about the vertical by one angle so that the person's **median heading** (the horizontal
 direction ``up × (right hip − left hip + right shoulder − left shoulder)`` averaged over the recording) points
 along +X: ``pelvis_rotation`` is then about 0° when the person faces their usual direction and shows turns away
-from it. The heading removed (relative to facing the camera; −90° = walking to the image's left … 0° = facing the
-camera) is written as ``heading_deg`` in ``opensim.json``. ``facing="camera"`` instead fixes a person facing the
-camera at +X, so that ``pelvis_rotation`` is the heading relative to the camera.
+from it. The heading removed is ``heading_deg`` in ``opensim.json``, measured in ``refined.trc``'s axes about +Y
+from +X: −90° = facing the camera, 0° = facing the image's right, +90° = facing away, ±180° = facing the image's
+left. ``facing="camera"`` (``--facing camera``) instead turns a person facing the camera to +X, so that
+``pelvis_rotation`` is the heading relative to the camera (0° facing it).
 
-**Position.** The pelvis moves as in the video: the hip mid-point's position in the camera frame (the
-``refined_camera`` landmarks of ``landmarks.parquet``/``.csv``), centred on its median horizontal position, with
-the floor (Y = 0) put :data:`FOOT_MARKER_HEIGHT_M` below the lowest foot markers (5th percentile over the
-recording). Without a landmark table the hip mid-point stays at the origin (``refined.trc`` is hip-centred).
-The vertical is the camera's (its −y axis), as in ``refined.trc``.
+**Position.** ``refined.trc`` is hip-centred (monocular depth makes the camera-frame position of the person
+jitter by tens of centimetres), so the hip mid-point stays above the origin and each frame is lifted so that
+its lowest foot marker (heels, toes) is :data:`FOOT_MARKER_HEIGHT_M` above the floor (Y = 0): standing, squatting
+and walking look right in the GUI; a jump's flight phase is not shown (``pelvis_ty`` stays near standing).
+The vertical is the camera's up (its −y axis), as in ``refined.trc``.
 
 **Scaling** (OpenSim's ScaleTool, manual scale factors, mass distribution preserved). Each segment's target
 length is its learnt bone ratio (``bone_ratios.json``) times the summed fixed-bone length ``S``:
@@ -79,6 +80,7 @@ import math
 import shutil
 import tarfile
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -107,7 +109,7 @@ FIXED_SUM_PER_HEIGHT = 1.775
 
 FOOT_MARKER_HEIGHT_M = 0.05
 """Height of the lowest foot marker above the sole in the generic model standing (toe marker 5.0 cm, heel 6.6 cm
-above the bottom of its foot contact spheres): the floor is put this far below the lowest foot markers."""
+above the bottom of its foot contact spheres): each frame's lowest foot marker is put this high above the floor."""
 
 GENERIC_MODEL = "Model_Pose2Sim_simple.osim"
 MARKER_SET = "Markers_BlazePose.xml"
@@ -145,6 +147,13 @@ MARKERS: tuple[tuple[str, str], ...] = (
 """(model marker, BlazePose landmark) for the 25 markers of Pose2Sim's BlazePose marker set, in its order."""
 
 MARKER_NAMES: tuple[str, ...] = tuple(m for m, _ in MARKERS)
+BODY_MARKERS: tuple[str, ...] = (
+    "LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist", "RWrist", "LHip", "RHip", "LKnee", "RKnee",
+    "LAnkle", "RAnkle", "LBigToe", "RBigToe", "LHeel", "RHeel",
+)
+"""The 16 markers with IK weight 1 or 2 (the joints the engine models, heels and toes); the face and hand markers
+(weights 0.05–0.1, carried rigidly by the engine from the shoulders and wrists) are the other 9. ``body`` marker
+errors are over these 16, OpenSim's own over all 25."""
 _MARKER_LANDMARKS = np.array([LANDMARK_INDEX[lm] for _, lm in MARKERS])
 
 # (measurement, source of the target, marker pairs, {body: axes scaled})
@@ -223,7 +232,7 @@ def opensim_version() -> str | None:
         osim = import_opensim()
     except OpenSimNotInstalled:
         return None
-    return str(osim.GetVersion())
+    return str(getattr(osim, "__version__", osim.GetVersion()))
 
 
 def setup_dir() -> Path:
@@ -275,8 +284,6 @@ class RunFolder:
     """(T,) seconds."""
     landmarks: np.ndarray
     """(T, 33, 3) refined landmarks, metres, hip-centred, OpenSim axes (Y up, Z toward the camera)."""
-    hip_camera: np.ndarray | None
-    """(T, 3) hip mid-point in the camera frame, OpenSim axes, or None without a landmark table."""
     bone_ratios: dict[str, float] | None
     summary: dict[str, Any]
     body_angles: dict[str, np.ndarray]
@@ -350,21 +357,7 @@ def read_run_folder(run_dir: str | Path) -> RunFolder:
             if set(ratios) != set(BONE_TYPES):
                 raise ValueError(f"{d / 'bone_ratios.json'}: bone ratios for {sorted(BONE_TYPES)} expected")
 
-    hip_camera = None
-    for name in ("landmarks.parquet", "landmarks.csv"):
-        p = d / name
-        if not p.is_file():
-            continue
-        try:
-            seq = pio.read_landmarks(p)
-        except ImportError:  # parquet without pyarrow: try the CSV
-            continue
-        if seq.refined_camera is not None and seq.refined_camera.shape[0] == landmarks.shape[0]:
-            cam = seq.refined_camera
-            hip = 0.5 * (cam[:, LANDMARK_INDEX["left_hip"]] + cam[:, LANDMARK_INDEX["right_hip"]])
-            hip_camera = hip @ pio.BLAZEPOSE_TO_OPENSIM.T
-        break
-    return RunFolder(path=d, time_s=trc.time_s, landmarks=landmarks, hip_camera=hip_camera, bone_ratios=ratios,
+    return RunFolder(path=d, time_s=trc.time_s, landmarks=landmarks, bone_ratios=ratios,
                      summary=summary, body_angles=_read_angles_csv(d / "angles.csv"))
 
 
@@ -391,11 +384,14 @@ def heading_angles(landmarks_os: np.ndarray) -> np.ndarray:
 
 
 def median_heading(headings: np.ndarray) -> float:
-    """Circular mean of the finite headings (radians); 0 when there is none."""
+    """Median of the finite headings (radians) on the circle: the median of their differences from the circular
+    mean, added to it (robust to the heading flips of single frames); 0 when there is none."""
     h = headings[np.isfinite(headings)]
     if h.size == 0:
         return 0.0
-    return float(math.atan2(np.sin(h).mean(), np.cos(h).mean()))
+    mean = math.atan2(float(np.sin(h).mean()), float(np.cos(h).mean()))
+    d = np.angle(np.exp(1j * (h - mean)))
+    return float(np.angle(np.exp(1j * (mean + float(np.median(d))))))
 
 
 @dataclass
@@ -405,18 +401,17 @@ class MarkerPlacement:
     markers: np.ndarray
     """(T, 25, 3) metres, in :data:`MARKER_NAMES` order."""
     heading_deg: float
-    """The heading removed, degrees (relative to +X in the TRC's camera-facing axes: −90° = facing the camera)."""
+    """The person's median heading in ``refined.trc``'s axes, degrees (−90° = facing the camera)."""
     rotation_deg: float
     """The rotation applied about +Y, degrees."""
-    floor_offset_m: float
-    translation: str
-    """``camera`` (the hips move as in the video) or ``hips`` (hip mid-point fixed above the origin)."""
+    hip_height_m: np.ndarray
+    """(T,) height of the hip mid-point above the floor (the lift that puts the lowest foot marker on it)."""
     marker_scale: float
     """Factor applied to the landmarks (S_target / S_run; 1 when the run already had this height)."""
 
 
 def place_markers(folder: RunFolder, *, facing: str = "median", marker_scale: float = 1.0) -> MarkerPlacement:
-    """The 25 model markers in OpenSim's ground: scaled, turned by one heading, moved as the hips, on the floor."""
+    """The 25 model markers in OpenSim's ground: scaled, turned by one heading, the lowest foot on the floor."""
     if facing not in ("median", "camera"):
         raise ValueError(f"facing must be 'median' or 'camera', got {facing!r}")
     lm = folder.landmarks * marker_scale
@@ -427,20 +422,15 @@ def place_markers(folder: RunFolder, *, facing: str = "median", marker_scale: fl
         rotation = -heading
     R = rot_y(rotation)
     pts = lm[:, _MARKER_LANDMARKS, :] @ R.T
-    translation = "hips"
-    if folder.hip_camera is not None and np.isfinite(folder.hip_camera).any():
-        hip = folder.hip_camera @ R.T
-        hip = hip - np.array([np.nanmedian(hip[:, 0]), 0.0, np.nanmedian(hip[:, 2])])
-        pts = pts + hip[:, None, :]
-        translation = "camera"
     feet = [MARKER_NAMES.index(n) for n in ("LHeel", "RHeel", "LBigToe", "RBigToe")]
     feet_y = pts[:, feet, 1]
     have = np.isfinite(feet_y).any(axis=1)
-    lowest = np.nanmin(feet_y[have], axis=1) if have.any() else np.zeros(0)
-    floor = float(np.percentile(lowest, 5)) - FOOT_MARKER_HEIGHT_M if lowest.size else 0.0
-    pts = pts - np.array([0.0, floor, 0.0])
+    lift = np.full(pts.shape[0], np.nan)
+    lift[have] = FOOT_MARKER_HEIGHT_M - np.nanmin(feet_y[have], axis=1)
+    lift[~have] = float(np.median(lift[have])) if have.any() else 0.0
+    pts = pts + lift[:, None, None] * np.array([0.0, 1.0, 0.0])
     return MarkerPlacement(markers=pts, heading_deg=math.degrees(heading), rotation_deg=math.degrees(rotation),
-                           floor_offset_m=-floor, translation=translation, marker_scale=marker_scale)
+                           hip_height_m=lift, marker_scale=marker_scale)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -788,7 +778,10 @@ class OpenSimResult:
     coordinates: dict[str, np.ndarray]
     """Coordinate → (T,) values: degrees for rotations, metres for translations; NaN where no person."""
     marker_rms_m: np.ndarray
+    """(T,) OpenSim's marker error RMS over the markers in use (all 25), metres."""
     marker_max_m: np.ndarray
+    marker_rms_body_m: np.ndarray
+    """(T,) RMS over :data:`BODY_MARKERS`, metres."""
     solved: np.ndarray
     ik_s: float
     ik_ms_per_frame: float
@@ -925,13 +918,18 @@ def run_opensim(
         "total_squared_error": np.nansum(ik.marker_errors_m[rows] ** 2, axis=1),
         "marker_error_RMS": ik.marker_rms_m[rows], "marker_error_max": ik.marker_max_m[rows]},
         in_degrees=False, name="Model Marker Errors from IK")
-    _write_marker_errors_csv(out / "marker_errors.csv", t, ik)
+    body = [MARKER_NAMES.index(m) for m in BODY_MARKERS]
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        body_rms = np.sqrt(np.nanmean(ik.marker_errors_m[:, body] ** 2, axis=1))
+    _write_marker_errors_csv(out / "marker_errors.csv", t, ik, body_rms)
 
     n = int(rows.sum())
     ms_per_frame = 1000.0 * ik.ik_s / n if n else float("nan")
     agreement = angle_agreement(folder.body_angles, coords)
     info = pio.to_jsonable({
-        "opensim_version": str(osim.GetVersion()),
+        "opensim_version": str(getattr(osim, "__version__", osim.GetVersion())),
+        "opensim_build": str(osim.GetVersion()),
         "model": f"generic/{GENERIC_MODEL} (Pose2Sim 0.10.49, BSD-3-Clause)",
         "marker_set": f"generic/{MARKER_SET}",
         "run_dir": str(folder.path),
@@ -945,8 +943,7 @@ def run_opensim(
         "facing": facing,
         "heading_deg": placement.heading_deg,
         "rotation_about_vertical_deg": placement.rotation_deg,
-        "translation": placement.translation,
-        "floor_offset_m": placement.floor_offset_m,
+        "hip_height_m": _finite_stats(placement.hip_height_m),
         "scaling": {
             **scale_info,
             "targets_m": targets,
@@ -956,6 +953,7 @@ def run_opensim(
         },
         "marker_error_rms_m": _finite_stats(ik.marker_rms_m),
         "marker_error_max_m": _finite_stats(ik.marker_max_m),
+        "marker_error_rms_body_m": _finite_stats(body_rms),
         "marker_error_rms_per_marker_m": {m: _finite_rms(ik.marker_errors_m[:, j])
                                           for j, m in enumerate(MARKER_NAMES)},
         "ik_s": ik.ik_s,
@@ -972,8 +970,53 @@ def run_opensim(
     })
     (out / "opensim.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return OpenSimResult(outdir=out, time_s=t, coordinates=coords, marker_rms_m=ik.marker_rms_m,
-                         marker_max_m=ik.marker_max_m, solved=ik.solved, ik_s=ik.ik_s, ik_ms_per_frame=ms_per_frame,
+                         marker_max_m=ik.marker_max_m, marker_rms_body_m=body_rms, solved=ik.solved, ik_s=ik.ik_s, ik_ms_per_frame=ms_per_frame,
                          body_angles=folder.body_angles, info=info)
+
+
+def update_run_summary(run_dir: str | Path, res: OpenSimResult) -> dict[str, Any] | None:
+    """Add an ``opensim`` block (figures of ``opensim.json``) to the run's ``summary.json``; None if it has none."""
+    path = Path(run_dir) / "summary.json"
+    if not path.is_file():
+        return None
+    summary = json.loads(path.read_text(encoding="utf-8"))
+    i = res.info
+    summary["opensim"] = pio.to_jsonable({
+        "dir": OUTPUT_DIR,
+        "opensim_version": i["opensim_version"],
+        "height_m": i["height_m"],
+        "mass_kg": i["mass_kg"],
+        "facing": i["facing"],
+        "heading_deg": i["heading_deg"],
+        "frames_solved": i["frames_solved"],
+        "ik_ms_per_frame": i["ik_ms_per_frame"],
+        "marker_error_rms_mean_m": i["marker_error_rms_m"]["mean"],
+        "marker_error_rms_body_mean_m": i["marker_error_rms_body_m"]["mean"],
+        "marker_error_max_median_m": i["marker_error_max_m"]["median"],
+        "angle_agreement": i["angle_agreement"],
+    })
+    timings = summary.setdefault("timings", {})
+    timings["opensim_scaling_s"] = i["timings"]["scaling_s"]
+    timings["opensim_ik_s"] = i["timings"]["ik_s"]
+    files = summary.setdefault("outputs", {}).setdefault("files", [])
+    if OUTPUT_DIR + "/" not in files:
+        files.append(OUTPUT_DIR + "/")
+    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return summary
+
+
+def update_run_report(run_dir: str | Path, res: OpenSimResult) -> Path | None:
+    """Put the OpenSim section (joint angles next to the body angles, marker errors) into the run's
+    ``report.html`` (replacing an earlier one); None when the run has no report."""
+    from physiopose import report
+
+    path = Path(run_dir) / "report.html"
+    if not path.is_file():
+        return None
+    section = report.opensim_section(res.info, report.opensim_figures(res))
+    page = report.splice_opensim_section(path.read_text(encoding="utf-8"), section)
+    path.write_text(page, encoding="utf-8")
+    return path
 
 
 def _finite_rms(v: np.ndarray) -> float | None:
@@ -981,19 +1024,21 @@ def _finite_rms(v: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(v ** 2))) if v.size else None
 
 
-def _write_marker_errors_csv(path: Path, time_s: np.ndarray, ik: IKResult) -> None:
+def _write_marker_errors_csv(path: Path, time_s: np.ndarray, ik: IKResult, body_rms: np.ndarray) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["frame", "time_s", "rms_m", "max_m", "max_marker", *(f"error_{m}_m" for m in MARKER_NAMES)])
+        w.writerow(["frame", "time_s", "rms_m", "max_m", "max_marker", "body_rms_m",
+                    *(f"error_{m}_m" for m in MARKER_NAMES)])
         for i in range(time_s.size):
             def num(x: float) -> str:
                 return repr(float(x)) if np.isfinite(x) else ""
             w.writerow([i, repr(float(time_s[i])), num(ik.marker_rms_m[i]), num(ik.marker_max_m[i]),
-                        ik.worst_marker[i], *(num(x) for x in ik.marker_errors_m[i])])
+                        ik.worst_marker[i], num(body_rms[i]), *(num(x) for x in ik.marker_errors_m[i])])
 
 
 __all__ = [
     "ANGLE_COUNTERPARTS",
+    "BODY_MARKERS",
     "MARKERS",
     "MARKER_NAMES",
     "MIN_FRAMES",
@@ -1009,4 +1054,6 @@ __all__ = [
     "run_opensim",
     "scale_targets",
     "setup_dir",
+    "update_run_report",
+    "update_run_summary",
 ]

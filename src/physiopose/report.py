@@ -6,6 +6,13 @@ Figures (each a function returning a matplotlib ``Figure``; :func:`figure_png` r
 * :func:`bones_figure` — bone lengths over time, BlazePose vs refined (the jitter the bone model removes).
 * :func:`ratios_figure` — the Kalman bone-ratio estimates over time.
 * :func:`skeleton_figure` — a 3D view of a few frames, BlazePose world vs refined (hip-centred, y up).
+
+After ``physiopose opensim`` (:mod:`physiopose.opensim`) the page gains an OpenSim section
+(:func:`opensim_section`, put into an existing report by :func:`splice_opensim_section`):
+
+* :func:`opensim_angles_figure` — OpenSim's joint coordinates next to physiopose's body angles.
+* :func:`opensim_coordinates_figure` — the other OpenSim coordinates (pelvis, lumbar, hip, ankle, shoulder).
+* :func:`marker_error_figure` — inverse kinematics' marker error RMS (and maximum) over time.
 """
 
 from __future__ import annotations
@@ -227,6 +234,191 @@ def skeleton_figure(
         if k == 0:
             ax.legend(fontsize=8, loc="upper left")
     return fig
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# OpenSim
+# ---------------------------------------------------------------------------------------------------------------
+OPENSIM = "#c0392b"
+
+# (row title, physiopose angle (left, right), OpenSim coordinate (left, right), how they relate)
+_OPENSIM_ROWS = (
+    ("elbow flexion", ("left_elbow_flexion", "right_elbow_flexion"), ("elbow_flex_l", "elbow_flex_r"), "same angle"),
+    ("shoulder", ("left_shoulder_elevation", "right_shoulder_elevation"), ("arm_flex_l", "arm_flex_r"),
+     "elevation (any plane) vs flexion"),
+    ("hip flexion", ("left_hip_flexion", "right_hip_flexion"), ("hip_flexion_l", "hip_flexion_r"),
+     "thigh vs trunk / vs pelvis"),
+    ("knee flexion", ("left_knee_flexion", "right_knee_flexion"), ("knee_angle_l", "knee_angle_r"), "same angle"),
+)
+
+
+def opensim_angles_figure(
+    time_s: np.ndarray,
+    body_angles: Mapping[str, np.ndarray],
+    coordinates: Mapping[str, np.ndarray],
+    detected: np.ndarray | None = None,
+) -> Any:
+    """physiopose's refined body angles (blue) next to OpenSim's coordinates (red), 4 rows × left/right."""
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
+    for r, (title, ours, theirs, note) in enumerate(_OPENSIM_ROWS):
+        for c in range(2):
+            ax = axes[r, c]
+            _nan_gaps(ax, t, detected)
+            if ours[c] in body_angles:
+                ax.plot(t, body_angles[ours[c]], color=REFINED, lw=1.6, label="physiopose (refined)")
+            if theirs[c] in coordinates:
+                ax.plot(t, coordinates[theirs[c]], color=OPENSIM, lw=1.6, label="OpenSim IK")
+            ax.set_title(f"{'left' if c == 0 else 'right'} {title}: {_pretty(ours[c].split('_', 1)[1])} / "
+                         f"{theirs[c]} ({note})", fontsize=10)
+            ax.set_ylabel("degrees")
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    handles, labels = axes[-1, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncol=2, fontsize=10, frameon=False)
+    return fig
+
+
+_COORD_PANELS = (
+    ("pelvis (tilt, list, rotation)", ("pelvis_tilt", "pelvis_list", "pelvis_rotation")),
+    ("lumbar L5/S1 (extension, bending, rotation)", ("L5_S1_Flex_Ext", "L5_S1_Lat_Bending", "L5_S1_axial_rotation")),
+    ("hip adduction", ("hip_adduction_l", "hip_adduction_r")),
+    ("hip rotation", ("hip_rotation_l", "hip_rotation_r")),
+    ("ankle angle", ("ankle_angle_l", "ankle_angle_r")),
+    ("arm adduction", ("arm_add_l", "arm_add_r")),
+    ("arm rotation", ("arm_rot_l", "arm_rot_r")),
+    ("forearm pronation/supination", ("pro_sup_l", "pro_sup_r")),
+)
+
+
+def opensim_coordinates_figure(time_s: np.ndarray, coordinates: Mapping[str, np.ndarray],
+                               detected: np.ndarray | None = None) -> Any:
+    """The other OpenSim coordinates over time (degrees): pelvis, lumbar, hip, ankle, shoulder, forearm."""
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
+    colours = ("#1f77b4", "#d62728", "#2ca02c")
+    for ax, (title, names) in zip(axes.ravel(), _COORD_PANELS):
+        _nan_gaps(ax, t, detected)
+        for k, name in enumerate(names):
+            if name in coordinates:
+                style = "--" if name.endswith("_r") else "-"
+                ax.plot(t, coordinates[name], style, color=colours[k], lw=1.4, label=name)
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel("degrees")
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=9)
+        ax.legend(fontsize=8, loc="best", frameon=False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    return fig
+
+
+def marker_error_figure(time_s: np.ndarray, rms_all_m: np.ndarray, rms_body_m: np.ndarray,
+                        max_m: np.ndarray, detected: np.ndarray | None = None) -> Any:
+    """Inverse kinematics' marker errors per frame (cm): RMS over all markers, over the body markers, maximum."""
+    plt = _plt()
+    t = np.asarray(time_s, dtype=float)
+    fig, ax = plt.subplots(figsize=(12, 4), constrained_layout=True)
+    _nan_gaps(ax, t, detected)
+    ax.plot(t, 100 * np.asarray(rms_body_m), color=REFINED, lw=1.8, label="RMS, 16 body markers")
+    ax.plot(t, 100 * np.asarray(rms_all_m), color=OPENSIM, lw=1.4, label="RMS, all 25 markers (OpenSim's)")
+    ax.plot(t, 100 * np.asarray(max_m), color=BLAZE, lw=1.0, ls=":", label="largest marker error")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("marker error (cm)")
+    ax.set_title("OpenSim inverse kinematics: model markers vs refined landmarks", fontsize=11)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
+    return fig
+
+
+def opensim_figures(res: Any) -> dict[str, bytes]:
+    """The OpenSim section's figures for a :class:`physiopose.opensim.OpenSimResult`."""
+    det = res.solved
+    return {
+        "opensim_angles": figure_png(opensim_angles_figure(res.time_s, res.body_angles, res.coordinates, det)),
+        "opensim_coordinates": figure_png(opensim_coordinates_figure(res.time_s, res.coordinates, det)),
+        "marker_errors": figure_png(marker_error_figure(res.time_s, res.marker_rms_m, res.marker_rms_body_m,
+                                                         res.marker_max_m, det)),
+    }
+
+
+OPENSIM_BEGIN = "<!-- physiopose:opensim -->"
+OPENSIM_END = "<!-- /physiopose:opensim -->"
+
+
+def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> str:
+    """The report's OpenSim section (HTML) from ``opensim.json``'s content and :func:`opensim_figures`."""
+    sc = info.get("scaling", {})
+
+    def cm(d: Mapping[str, Any], key: str) -> str:
+        v = d.get(key)
+        return "–" if v is None else f"{100 * v:.1f}"
+
+    rb, ra, mx = (info.get("marker_error_rms_body_m", {}), info.get("marker_error_rms_m", {}),
+                  info.get("marker_error_max_m", {}))
+    height = "–" if info.get("height_m") is None else f"{info['height_m']:.2f} m"
+    overview = [
+        ("OpenSim", _fmt(info.get("opensim_version"))),
+        ("model", _fmt(info.get("model"))),
+        ("height / mass", f"{height} / {_fmt(info.get('mass_kg'))} kg ({_fmt(info.get('mass_source'))})"),
+        ("summed fixed bones", f"{_fmt(sc.get('summed_fixed_bones_m'), 3)} m ({_fmt(sc.get('summed_fixed_bones_source'))})"),
+        ("bone ratios", _fmt(sc.get("bone_ratios_source"))),
+        ("heading turned to +X", f"{_fmt(info.get('heading_deg'), 0)}° (facing: {_fmt(info.get('facing'))})"),
+        ("frames solved", f"{_fmt(info.get('frames_solved'))} of {_fmt(info.get('frames'))}"),
+        ("IK time", f"{_fmt(info.get('ik_ms_per_frame'), 1)} ms/frame ({_fmt(info.get('ik_s'), 1)} s)"),
+        ("marker error RMS (mean / median / 95th pct)",
+         f"body {cm(rb, 'mean')} / {cm(rb, 'median')} / {cm(rb, 'p95')} cm; "
+         f"all 25 {cm(ra, 'mean')} / {cm(ra, 'median')} / {cm(ra, 'p95')} cm"),
+        ("largest marker error (median / worst frame)", f"{cm(mx, 'median')} / {cm(mx, 'max')} cm"),
+    ]
+    seg_rows = [[html.escape(k), _fmt(100 * v, 1), _fmt(100 * sc.get("achieved_m", {}).get(k, float("nan")), 1),
+                 _fmt(sc.get("factors", {}).get(k), 3)] for k, v in sc.get("targets_m", {}).items()]
+    agree = info.get("angle_agreement", {})
+    ang_rows = [[html.escape(_pretty(k)), html.escape(a["opensim"]), _fmt(a["mean_diff_deg"]),
+                 _fmt(a["mean_abs_diff_deg"]), _fmt(a["correlation"], 2)] for k, a in agree.items()]
+    parts = [
+        OPENSIM_BEGIN,
+        "<h2>OpenSim: scaled model and inverse kinematics</h2>",
+        "<p class='note'>Files in <code>opensim/</code>: open <code>model_scaled.osim</code> in the OpenSim GUI, "
+        "then load <code>ik.mot</code> (File → Load Motion) and <code>markers.trc</code> (File → Load Motion, "
+        "as experimental markers) to replay them.</p>",
+        _table(["", ""], [[html.escape(k), v] for k, v in overview]),
+        "<h3>Joint angles: OpenSim next to physiopose</h3>",
+        "<p class='note'>OpenSim's coordinates (red) and physiopose's refined body angles (blue), degrees. Knee and "
+        "elbow flexion are the same angle; OpenSim's hip flexion is measured against the pelvis (physiopose's "
+        "against the trunk) and arm flexion only in the sagittal plane.</p>",
+        _img(figures["opensim_angles"], "OpenSim joint angles") if "opensim_angles" in figures else "",
+        _table(["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation"],
+               ang_rows),
+        "<h3>Other OpenSim coordinates</h3>",
+        _img(figures["opensim_coordinates"], "OpenSim coordinates") if "opensim_coordinates" in figures else "",
+        "<h3>Marker errors over time</h3>",
+        "<p class='note'>Distance between each model marker and its refined landmark after IK. Body markers: "
+        "shoulders, elbows, wrists, hips, knees, ankles, heels, toes; the face and hand markers have IK weights "
+        "0.05–0.1.</p>",
+        _img(figures["marker_errors"], "marker errors") if "marker_errors" in figures else "",
+        "<h3>Segment scaling</h3>",
+        _table(["measurement", "target (cm)", "scaled model (cm)", "scale factor"], seg_rows),
+        OPENSIM_END,
+    ]
+    return "\n".join(parts)
+
+
+def splice_opensim_section(page: str, section: str) -> str:
+    """Put (or replace) the OpenSim section in a report page, before its Parameters section."""
+    if OPENSIM_BEGIN in page and OPENSIM_END in page:
+        a = page.index(OPENSIM_BEGIN)
+        b = page.index(OPENSIM_END) + len(OPENSIM_END)
+        return page[:a] + section + page[b:]
+    for anchor in ("<h2>Parameters</h2>", "</body>"):
+        if anchor in page:
+            k = page.index(anchor)
+            return page[:k] + section + "\n" + page[k:]
+    return page + section
 
 
 # ---------------------------------------------------------------------------------------------------------------
