@@ -375,8 +375,8 @@ class Refiner:
             kw = kw_u * np.linalg.norm(kw, axis=1, keepdims=True)
         limb_w = np.minimum(rho_pts[LIMB_A], rho_pts[LIMB_B])
         world_angles = pairwise_angles(kw)
-        filt_pairs = _pair_angles(w_f[JOINTS])
-        raw_pairs = _pair_angles(w_raw[JOINTS])
+        filt_pairs = _pair_angles(np.ascontiguousarray(wj))
+        raw_pairs = _pair_angles(np.ascontiguousarray(w_raw[JOINTS]))
         if self._prev_pair_angles is not None and self._prev_x is not None:
             rate_targets = self._prev_pair_angles[0] + _agreed_change(filt_pairs - self._prev_pair_angles[1],
                                                                       raw_pairs - self._prev_pair_angles[2])
@@ -410,9 +410,7 @@ class Refiner:
         joints = sol.x.reshape(N_JOINTS, 3)
         joints = joints * (s_target / float(fixed_bone_sum_joints(joints)))
         self._prev_x = joints.reshape(-1).copy()
-        sol_angles = pairwise_angles(limb_vectors(points_from_joints(joints)))
-        self._prev_pair_angles = np.stack([sol_angles[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]], filt_pairs,
-                                           raw_pairs])
+        self._prev_pair_angles = np.stack([_pair_angles(joints), filt_pairs, raw_pairs])
 
         # all 33 landmarks: joints + carried landmarks
         pts = points_from_joints(joints)
@@ -425,11 +423,19 @@ class Refiner:
         return FrameResult(world_out, cam_frame, {}, ratios.copy(), True, swapped, sol.cost, sol.iterations)
 
 
+@numba.njit(cache=True)
 def _pair_angles(joints: np.ndarray) -> np.ndarray:
-    """``(12, 3)`` joints → ``(8,)`` angles (radians) between the limb pairs of the body angles
+    """``(12, 3)`` joints → ``(8,)`` angles ∠(k_i, k_j) (radians) between the limb pairs of the body angles
     (:data:`physiopose.cost.ANGLE_LIMB_PAIRS`)."""
-    a = pairwise_angles(limb_vectors(points_from_joints(joints)))
-    return a[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]]
+    k = _unit_limbs(joints)
+    out = np.empty(ANGLE_LIMB_PAIRS.shape[0])
+    for q in range(ANGLE_LIMB_PAIRS.shape[0]):
+        a, b = k[ANGLE_LIMB_PAIRS[q, 0]], k[ANGLE_LIMB_PAIRS[q, 1]]
+        cx = a[1] * b[2] - a[2] * b[1]
+        cy = a[2] * b[0] - a[0] * b[2]
+        cz = a[0] * b[1] - a[1] * b[0]
+        out[q] = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+    return out
 
 
 def _agreed_change(filtered: np.ndarray, raw: np.ndarray) -> np.ndarray:
