@@ -30,7 +30,10 @@ def shared_server(tmp_path_factory):
     db_url = f"sqlite:///{tmp / 'service.sqlite3'}"
     keys = {"A": make_key(db_url, "tenant-a"), "B": make_key(db_url, "tenant-b"), "A2": make_key(db_url, "tenant-a")}
     srv = ServerProcess(db_url, env={"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_MAX_STREAMS_PER_KEY": "3",
-                                     "PHYSIOPOSE_STORE_EVERY": "20"}, log_path=tmp / "server.log").start()
+                                     "PHYSIOPOSE_STORE_EVERY": "20",
+                                     # the security tests send many bad keys on purpose (the limit has its own test)
+                                     "PHYSIOPOSE_AUTH_FAILURES_PER_MINUTE": "1000"},
+                       log_path=tmp / "server.log").start()
     srv.keys = keys
     try:
         yield srv

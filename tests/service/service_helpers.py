@@ -56,6 +56,10 @@ class ServerProcess:
     port: int = 0
     proc: subprocess.Popen | None = None
     log_path: Path | None = None
+    log_level: str = "warning"
+    memory_limit: int | None = None
+    """Address-space limit (bytes, RLIMIT_AS) of the server process: an allocation beyond fails instead of
+    growing the process until the kernel kills something."""
 
     @property
     def url(self) -> str:
@@ -67,12 +71,28 @@ class ServerProcess:
         env.update(self.env)
         env.pop("PROMETHEUS_MULTIPROC_DIR", None)
         log = open(self.log_path, "a") if self.log_path else subprocess.DEVNULL
+        limit = self.memory_limit
+
+        def set_limit() -> None:
+            if limit is not None:
+                import resource
+
+                resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "physiopose.service", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--db", self.db_url, "--workers", str(self.workers), "--log-level", "warning"],
-            env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+             "--db", self.db_url, "--workers", str(self.workers), "--log-level", self.log_level],
+            env=env, stdout=log, stderr=subprocess.STDOUT, text=True, preexec_fn=set_limit)
         wait_healthy(self.url, proc=self.proc)
         return self
+
+    def peak_rss(self) -> int:
+        """Peak resident memory of the server process so far (bytes; VmHWM, one worker = one process)."""
+        with open(f"/proc/{self.proc.pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+        raise RuntimeError("no VmHWM")
 
     def kill(self) -> None:
         """SIGKILL: no shutdown handler runs."""
@@ -99,8 +119,10 @@ class ThreadServer:
 
         self.port = free_port()
         self.app = create_app(db_url, **limits)
+        from physiopose.service.hardening import HeaderTimeoutProtocol
+
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
-                                                    ws_max_size=4 * 1024 * 1024))
+                                                    ws_max_size=4 * 1024 * 1024, http=HeaderTimeoutProtocol))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     @property
