@@ -2,14 +2,15 @@
 
 The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values). They were first chosen by
 ``scripts/tune.py`` on the pose2sim development views, then revised on motion capture: a coordinate search on the
-TotalCapture *tuning* takes of subject S1 (acting3, freestyle1; ``physiopose evaluate --totalcapture``), confirmed
+TotalCapture *tuning* takes of subject S1 (acting3, freestyle1; ``scripts/tune_totalcapture.py``), confirmed
 on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". What changed there and why:
 
 * ``world_faces_hip_ray`` and ``world_inclination_only`` on: the world landmarks are used for what they are good
   at (each limb's inclination out of the image plane, in axes facing the person's crop) and the 2D for the rest.
 * ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: BlazePose heavy's visibility is low on many correct landmarks;
   down-weighting them let joints drift to the bone model and produced more jumps, not fewer.
-* ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) on.
+* ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) and the
+  angle-rate band ``J_R`` (``w_angle_rate``, ``angle_rate_deg``) on: single-frame spikes 50 → 0 on S1.
 * Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowers the mean angle error by 0.02–0.05°
   but doubles the single-frame spikes), the Kalman noise.
 
