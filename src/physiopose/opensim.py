@@ -219,9 +219,11 @@ def import_opensim() -> Any:
     try:
         import opensim as osim
     except ImportError as exc:
-        raise OpenSimNotInstalled(
-            f"the OpenSim step needs the 'opensim' package ({OPENSIM_REQUIREMENT}), which is not installed "
-            f"({exc.msg if hasattr(exc, 'msg') else exc}); install it with: {INSTALL_HINT}") from None
+        if getattr(exc, "name", None) == "opensim":
+            raise OpenSimNotInstalled(f"the OpenSim step needs the 'opensim' package, which is not installed: "
+                                      f"{INSTALL_HINT} (docs/CLI.md says why --no-deps)") from None
+        raise OpenSimNotInstalled(f"the 'opensim' package cannot be imported ({exc}); reinstall it: "
+                                  f"{INSTALL_HINT}") from None
     osim.Logger.removeFileSink()
     return osim
 
