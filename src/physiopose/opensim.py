@@ -61,10 +61,16 @@ bone ratio          marker pairs                bodies (axes)
 
 Mass: ``mass_kg`` when given, else the generic model's 75.2 kg (it does not affect inverse kinematics).
 
-**Inverse kinematics**: OpenSim's ``InverseKinematicsSolver`` frame by frame with Pose2Sim's BlazePose weights
-(``ik_setup.xml``, which the GUI's IK tool runs as it is), accuracy 1e-5, warm-started from the previous frame;
-frames without a person are skipped (NaN rows in ``coordinates``; absent from ``ik.mot``) and the first frame
-after a gap is assembled afresh. Marker errors per frame are OpenSim's: RMS and maximum over the markers in use.
+**Inverse kinematics**: OpenSim's ``InverseKinematicsSolver`` with Pose2Sim's BlazePose marker weights and
+coordinate task (``ik_setup.xml``), accuracy 1e-5. Each frame is solved (OpenSim's ``assemble``) from a neutral
+pose: standing, arms hanging, the pelvis on the frame's hip markers and turned to the frame's heading
+(:func:`neutral_pose`). Not from the previous frame: on the demo, tracking (the IK tool's way) kept a humerus
+twisted by 150° with the elbow locked straight once a noisy frame had put it there (elbow flexion correlated
+0.2–0.5 with physiopose's instead of 0.66–0.84, marker RMS 4.1 instead of 3.6 cm); the neutral start costs
+about twice the time of tracking (35 instead of 18 ms per frame on one core). ``ik_setup.xml`` still runs as it
+is in the GUI's IK tool (which tracks). Frames without the hips and shoulders are skipped (NaN in
+``coordinates``, absent from ``ik.mot``). Marker errors per frame are OpenSim's: RMS and maximum over the 25
+markers in use, plus the RMS over the 16 :data:`BODY_MARKERS`.
 
 **Errors** (one line each at the CLI): the ``opensim`` package missing (:class:`OpenSimNotInstalled`, an
 ImportError naming the install command), a folder without ``refined.trc`` (FileNotFoundError), fewer than
