@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import types
@@ -236,7 +237,9 @@ def test_bone_ratios_stored_for_participant(run_dir):
 # refine / extract / the bundled demo
 # --------------------------------------------------------------------------------------------------------------
 def test_refine_from_landmark_file_reuses_bone_ratios(run_dir, tmp_path):
-    ratios = run_dir.parent / "ratios.json"
+    # a copy: the shared run's ratios file must stay as the run wrote it (other tests read it, in any order)
+    ratios = tmp_path / "ratios.json"
+    shutil.copyfile(run_dir.parent / "ratios.json", ratios)
     res = invoke("refine", run_dir / "landmarks.csv", "-o", tmp_path / "r", "--participant", "p01",
                  "--bone-ratios", ratios, "--height-m", "1.75", "--no-report", "-q")
     assert res.exit_code == 0, res.output
