@@ -12,7 +12,8 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera
 from physiopose.pipeline import FrameResult, RefinementResult, Refiner, refine_sequence
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+"""The package version (the only place it is written: pyproject.toml reads it from here)."""
 
 __all__ = [
     "ANGLE_NAMES",

@@ -1183,13 +1183,8 @@ def read_mot(path: PathLike) -> MotData:
 
 
 def _load_toml(p: Path) -> dict[str, Any]:
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        try:
-            import tomli as tomllib  # type: ignore[no-redef]
-        except ModuleNotFoundError:
-            raise ImportError("reading TOML on Python 3.10 needs the 'tomli' package") from None
+    import tomllib
+
     try:
         with open(p, "rb") as fh:
             return tomllib.load(fh)
