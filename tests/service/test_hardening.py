@@ -162,6 +162,22 @@ def test_the_json_parse_estimate_bounds_what_parsing_takes(tmp_path, svc_recordi
         assert json_parse_estimate(path) > took, name
 
 
+def test_other_bodies_are_capped_before_they_are_read(hard_server):
+    """FastAPI parses a JSON body before authentication: without a cap anybody could make it parse gigabytes."""
+    big = b'{"bone_ratios": [' + b"[]," * (2 * MiB) + b"[]]}"
+    r = httpx.put(hard_server.url + "/v1/participants/p1", content=big, headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and "exceeds" in r.json()["detail"]
+
+    def chunks():  # no Content-Length: counted as it arrives
+        for i in range(0, len(big), 64 * 1024):
+            yield big[i:i + 64 * 1024]
+
+    r = httpx.put(hard_server.url + "/v1/participants/p1", content=chunks(),
+                  headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"})
+    assert r.status_code == 413, r.text
+    assert httpx.get(hard_server.url + "/healthz").status_code == 200
+
+
 # --- 2. a batch refine must not stall streams ------------------------------------------------------------------
 def test_batch_response_is_encoded_off_the_event_loop_in_small_pieces(tmp_path, svc_recording, monkeypatch):
     """Before: the whole response (41 MB for 30,001 frames) was built and json-encoded on the event loop."""

@@ -38,7 +38,7 @@ from pydantic import ValidationError
 import physiopose
 from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
-from physiopose.service.hardening import SecurityHeaders, install_log_redaction
+from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
 from physiopose.service.uploads import encode_result, json_parse_estimate
 from physiopose.service.db import Principal, Storage
 from physiopose.service.models import (
@@ -277,6 +277,7 @@ def create_app(
     )
     app.state.ctx = ctx
     app.state.settings = settings
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, exempt=("/v1/refine",))
     app.add_middleware(SecurityHeaders)
 
     @app.exception_handler(RequestValidationError)

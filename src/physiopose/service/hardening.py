@@ -1,5 +1,7 @@
 """Protections around the application: security headers, API keys kept out of logs, a deadline for headers.
 
+* :class:`BodyLimit`: ASGI middleware refusing request bodies over ``max_body_bytes`` (1 MiB) before FastAPI reads
+  them (``POST /v1/refine`` has its own limit).
 * :class:`SecurityHeaders`: ASGI middleware adding ``X-Content-Type-Options: nosniff``, ``Referrer-Policy:
   no-referrer``, ``X-Frame-Options: DENY`` to every HTTP response and ``Cache-Control: no-store`` to the API's
   (``/v1/...``: tenant data must not sit in a browser's or proxy's cache).
@@ -82,6 +84,51 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+class BodyLimit:
+    """Pure ASGI middleware capping request bodies at ``max_bytes`` (413), except on the paths in ``exempt``.
+
+    FastAPI reads and parses a route's JSON body *before* its dependencies run, authentication included, and
+    uvicorn sets no size limit: without this, anybody could make a worker parse a body of any size. ``POST
+    /v1/refine`` reads its own body (after authentication, to disk, with its own limit) and is exempt.
+    """
+
+    def __init__(self, app: Any, max_bytes: int, exempt: tuple[str, ...] = ()):
+        self.app = app
+        self.max_bytes = max_bytes
+        self.exempt = exempt
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope.get("path") in self.exempt:
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                if not value.isdigit() or int(value) > self.max_bytes:
+                    await self._too_large(send)
+                    return
+        received = 0
+
+        async def limited_receive() -> dict:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    from fastapi import HTTPException
+
+                    raise HTTPException(413, f"request body exceeds {self.max_bytes} bytes")
+            return message
+
+        await self.app(scope, limited_receive, send)
+
+    async def _too_large(self, send: Any) -> None:
+        body = ('{"detail":"request body exceeds %d bytes"}' % self.max_bytes).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
 
 
 try:

@@ -49,7 +49,9 @@ class ServiceSettings:
     """``POST /v1/refine`` jobs running at once per worker process (the others wait), so streams keep the CPU."""
     max_queued_refines: int = 4
     """``POST /v1/refine`` requests per worker process waiting for a slot; more get 503 (their bodies wait on disk)."""
-    max_parse_bytes: int = 512 * 1024 * 1024
+    max_body_bytes: int = 1024 * 1024
+    """Largest body of every other request (a participant's state is ~1 KiB); read before authentication, so small."""
+    max_parse_bytes: int = 384 * 1024 * 1024
     """Memory a JSON upload may take once parsed (estimated from its structure before parsing; 413 beyond)."""
     body_timeout_s: float = 120.0
     """Time allowed for receiving a ``POST /v1/refine`` body (408 beyond: a slow upload cannot hold a slot)."""
