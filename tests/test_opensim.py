@@ -239,7 +239,7 @@ def test_report_has_the_opensim_section(run_dir):
 
 
 # --------------------------------------------------------------------------------------------------------------
-# `physiopose opensim RUN_DIR` on a run folder (a shorter copy: 30 frames), --facing camera
+# `physiopose opensim RUN_DIR` on a run folder (a shorter copy: 15 frames), --facing camera
 # --------------------------------------------------------------------------------------------------------------
 def _short_copy(run_dir: Path, dst: Path, n: int) -> Path:
     dst.mkdir()
@@ -251,13 +251,13 @@ def _short_copy(run_dir: Path, dst: Path, n: int) -> Path:
 
 
 def test_opensim_command_facing_camera(run_dir, tmp_path, info):
-    short = _short_copy(run_dir, tmp_path / "short", 30)
+    short = _short_copy(run_dir, tmp_path / "short", 15)
     res = invoke("opensim", short, "--facing", "camera", "--height-m", "1.80")
     assert res.exit_code == 0, res.output
     assert "ms/frame" in res.stdout
     got = json.loads((short / "opensim" / "opensim.json").read_text())
     assert got["facing"] == "camera" and got["rotation_about_vertical_deg"] == pytest.approx(90.0)
-    assert got["frames_solved"] == 30 and got["height_m"] == 1.80
+    assert got["frames_solved"] == 15 and got["height_m"] == 1.80
     assert got["scaling"]["summed_fixed_bones_m"] == pytest.approx(1.775 * 1.80)
     # facing the camera is 0°: the pelvis rotation is now the heading relative to the camera (heading + 90°)
     rot = np.median(_coords(short).columns["pelvis_rotation"])
@@ -362,3 +362,39 @@ def test_error_recording_too_short(run_dir, tmp_path):
 def test_error_mass_without_opensim(tmp_path):
     line = _one_line(_cli(tmp_path, "run", "--mass-kg", "70", "-o", tmp_path / "o"))
     assert "--mass-kg" in line
+
+
+# --------------------------------------------------------------------------------------------------------------
+# physiopose evaluate --opensim (the comparison itself; the full pose2sim-single table is in docs/EVALUATION.md)
+# --------------------------------------------------------------------------------------------------------------
+def test_compare_coordinates_wraps_and_averages():
+    from physiopose.evaluation.opensim_angles import compare_coordinates
+
+    ref = {"knee_angle_r": np.array([10.0, 20.0, np.nan]), "arm_rot_r": np.array([170.0, -170.0, 0.0])}
+    est = {"knee_angle_r": np.array([12.0, 16.0, 5.0]), "arm_rot_r": np.array([-170.0, 170.0, 10.0])}
+    got = compare_coordinates(ref, est, ["knee_angle_r", "arm_rot_r", "elbow_flex_r"])
+    assert got["knee_angle_r"] == pytest.approx(3.0)  # NaN frame left out
+    assert got["arm_rot_r"] == pytest.approx(50.0 / 3)  # 170 vs -170 is 20 degrees, not 340
+    assert got["elbow_flex_r"] is None and got["mean"] == pytest.approx((3.0 + 50.0 / 3) / 2)
+
+
+def test_opensim_comparison_on_the_demo_run(run_dir, tmp_path):
+    from physiopose.evaluation.opensim_angles import COORDINATES, markdown_table, opensim_comparison
+
+    seq = pio.read_landmarks(run_dir / "landmarks.parquet")
+    n = 12
+    views = {"demo": {"blazepose": seq.world[:n], "refined_reset": seq.refined[:n]}}
+    res = opensim_comparison(views, {"demo": seq.refined[:n]}, {"demo": seq.time_s[:n]}, tmp_path)
+    d = res["views"]["demo"]
+    assert all(d["mad_deg"]["refined_reset"][c] == 0.0 for c in COORDINATES)  # the reference itself: exact
+    assert d["mad_deg"]["blazepose"]["mean"] > 1.0
+    assert res["mean_of_views"]["blazepose"]["mean"] == pytest.approx(d["mad_deg"]["blazepose"]["mean"])
+    assert not (tmp_path / "demo" / "reference" / "Geometry").exists()
+    table = "\n".join(markdown_table(res))
+    assert "| `knee_angle_r` |" in table and "| demo |" in table and "L5_S1_Flex_Ext`, which" in table
+
+
+def test_evaluate_opensim_needs_multiview(tmp_path):
+    proc = _cli(tmp_path, "evaluate", "--reference", tmp_path / "r.npz", "--landmarks", tmp_path / "l.npz",
+                "-o", tmp_path / "o", "--opensim")
+    assert proc.returncode == 2 and "--opensim goes with --multiview" in proc.stderr

@@ -865,15 +865,47 @@ def run_opensim(
     Raises:
         OpenSimNotInstalled, FileNotFoundError, RecordingTooShort, ValueError: see the module docstring.
     """
-    osim = import_opensim()
+    import_opensim()
     folder = read_run_folder(run_dir)
+    return opensim_on_folder(folder, folder.path / OUTPUT_DIR, height_m=height_m, mass_kg=mass_kg, facing=facing,
+                             progress=progress, on_total=on_total)
+
+
+def folder_from_landmarks(landmarks: np.ndarray, time_s: np.ndarray, *, bone_ratios: Mapping[str, float] | None = None,
+                          body_angles: Mapping[str, np.ndarray] | None = None, name: str = "landmarks") -> RunFolder:
+    """A :class:`RunFolder` from landmarks in BlazePose/camera axes (any origin; hip-centred here), e.g. a
+    reference or BlazePose's world landmarks, for :func:`opensim_on_folder`."""
+    p = np.asarray(landmarks, dtype=float)
+    if p.ndim != 3 or p.shape[1:] != (33, 3):
+        raise ValueError(f"landmarks must be (T, 33, 3), got {p.shape}")
+    hip = 0.5 * (p[:, LANDMARK_INDEX["left_hip"]] + p[:, LANDMARK_INDEX["right_hip"]])
+    lm = (p - hip[:, None, :]) @ pio.BLAZEPOSE_TO_OPENSIM.T
+    return RunFolder(path=Path(name), time_s=np.asarray(time_s, dtype=float), landmarks=lm,
+                     bone_ratios=None if bone_ratios is None else dict(bone_ratios),
+                     summary={}, body_angles=dict(body_angles or {}))
+
+
+def opensim_on_folder(
+    folder: RunFolder,
+    out: str | Path,
+    *,
+    height_m: float | None = None,
+    mass_kg: float | None = None,
+    facing: str = "median",
+    progress: Callable[[int], None] | None = None,
+    on_total: Callable[[int], None] | None = None,
+    geometry: bool = True,
+) -> OpenSimResult:
+    """:func:`run_opensim` on landmarks already read: scale, IK, and every file into ``out`` (replaced).
+    ``geometry=False`` leaves out the 3.6 MB of bone meshes (the GUI then shows the model without bones)."""
+    osim = import_opensim()
     if mass_kg is not None and not (math.isfinite(mass_kg) and 10 <= mass_kg <= 300):
         raise ValueError(f"mass must be between 10 and 300 kg, got {mass_kg}")
     height = height_m if height_m is not None else folder.height_m
     targets, scale_info = scale_targets(folder, height)
     placement = place_markers(folder, facing=facing, marker_scale=scale_info["marker_scale"])
 
-    out = folder.path / OUTPUT_DIR
+    out = Path(out)
     if out.exists():
         shutil.rmtree(out)
     (out / "generic").mkdir(parents=True)
@@ -881,8 +913,9 @@ def run_opensim(
     for name in (GENERIC_MODEL, MARKER_SET):
         shutil.copyfile(src / name, out / "generic" / name)
     shutil.copyfile(src / "LICENSE-Pose2Sim.txt", out / "generic" / "LICENSE-Pose2Sim.txt")
-    _extract_geometry(out)
-    osim.ModelVisualizer.addDirToGeometrySearchPaths(str(out / "Geometry"))
+    if geometry:
+        _extract_geometry(out)
+        osim.ModelVisualizer.addDirToGeometrySearchPaths(str(out / "Geometry"))
 
     t = folder.time_s
     pio.write_trc(out / "markers.trc", t, placement.markers, MARKER_NAMES, units="m",
@@ -974,7 +1007,7 @@ def run_opensim(
                     "direction toward the camera (facing=camera), Z to the right of X",
             "coordinates": "ik.mot: rotations in degrees, translations in metres",
         },
-        "files": list(OUTPUT_FILES),
+        "files": [f for f in OUTPUT_FILES if geometry or f != "Geometry/"],
     })
     (out / "opensim.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return OpenSimResult(outdir=out, time_s=t, coordinates=coords, marker_rms_m=ik.marker_rms_m,
@@ -1055,8 +1088,10 @@ __all__ = [
     "OpenSimResult",
     "RecordingTooShort",
     "angle_agreement",
+    "folder_from_landmarks",
     "heading_angles",
     "import_opensim",
+    "opensim_on_folder",
     "place_markers",
     "read_run_folder",
     "run_opensim",

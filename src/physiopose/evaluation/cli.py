@@ -65,6 +65,17 @@ def _print_summary(results: dict) -> None:
                    + f"{mv['mpjpe_3d_mm']:.1f}/{mv['mpjpe_xy_mm']:.1f}/{mv['angle_error_mean_deg']:.1f}".rjust(20))
 
 
+def _print_opensim(res: dict) -> None:
+    from physiopose.evaluation.opensim_angles import SOURCE_LABELS
+
+    typer.echo("OpenSim coordinates vs the reference's, mean absolute difference (deg), mean of views:")
+    mv = res["mean_of_views"]
+    typer.echo(f"{'':<22}" + "".join(f"{SOURCE_LABELS.get(s, s):>18}" for s in res["sources"]))
+    for c in (*res["coordinates"], "mean"):
+        cells = ["–" if mv[s].get(c) is None else f"{mv[s][c]:.1f}" for s in res["sources"]]
+        typer.echo(f"{c:<22}" + "".join(f"{x:>18}" for x in cells))
+
+
 def evaluate(
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder for results.json, report.md, figures."),
     multiview: Optional[Path] = typer.Option(
@@ -102,6 +113,9 @@ def evaluate(
     split: str = typer.Option("held-out", "--split", help="With --reference: 'tuning' or 'held-out'."),
     height_m: Optional[float] = typer.Option(None, "--height", help="Person's height (m) for the refinement."),
     no_report: bool = typer.Option(False, "--no-report", help="Write results.json only."),
+    opensim: bool = typer.Option(
+        False, "--opensim", help="With --multiview: also OpenSim's joint angles (scaled model, inverse kinematics) "
+                                 "from the reference, BlazePose and the refinement, compared (needs opensim)."),
 ) -> None:
     """Evaluate BlazePose, baselines and the refinement against a reference; write results.json and a report."""
     command = "physiopose evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else None
@@ -131,6 +145,8 @@ def evaluate(
     elif sequences is not None or cameras is not None or no_intrinsics or subjects != "S1":
         raise _fail("--subjects, --sequences, --cameras and --no-intrinsics go with --totalcapture", 2)
 
+    if opensim and multiview is None:
+        raise _fail("--opensim goes with --multiview", 2)
     tv = None if tuning_views is None else [v.strip() for v in tuning_views.split(",") if v.strip()]
     try:
         if totalcapture is not None:
@@ -139,7 +155,7 @@ def evaluate(
                                        command=command, progress=True)
         elif multiview is not None:
             ev = evaluate_multiview(multiview, outdir, landmarks_dir=landmarks, tuning_views=tv, height_m=height_m,
-                                    report=not no_report, command=command, progress=True)
+                                    report=not no_report, command=command, progress=True, opensim=opensim)
         else:
             if landmarks is None:
                 raise _fail("--reference needs --landmarks FILE", 2)
@@ -155,6 +171,8 @@ def evaluate(
     except (FileNotFoundError, ValueError, ImportError) as exc:
         raise _fail(str(exc)) from exc
     _print_summary(ev.results)
+    if ev.results.get("opensim"):
+        _print_opensim(ev.results["opensim"])
     typer.echo(f"wrote {Path(outdir) / 'results.json'}" + ("" if no_report else f" and {Path(outdir) / 'report.md'}"))
 
 

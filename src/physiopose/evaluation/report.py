@@ -499,6 +499,10 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     for k in ("time_offset_s", "time_offset", "frame", "mapping", "intrinsics", "max_reprojection_px", "warning"):
         if k in ref:
             L.append(f"- reference {k}: `{ref[k]}`\n")
+    if res.get("opensim"):
+        from physiopose.evaluation.opensim_angles import markdown_table
+
+        L.append("\n".join(markdown_table(res["opensim"])))
     return "\n".join(L)
 
 

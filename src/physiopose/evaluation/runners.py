@@ -4,6 +4,7 @@ TotalCapture's motion capture with BlazePose landmarks (:func:`evaluate_totalcap
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -78,13 +79,20 @@ def evaluate_multiview(
     report: bool = True,
     command: str | None = None,
     progress: bool = False,
+    opensim: bool = False,
 ) -> Evaluation:
     """Evaluate every view of a calibrated multi-view recording against its leave-one-out reference.
 
     BlazePose landmarks come from ``landmarks_dir`` if given, else from ``OUTDIR/landmarks/`` (extracted from the
     videos on first use and cached there). The reference (:func:`physiopose.multiview.build_reference`) is saved
     as ``OUTDIR/reference.npz``. Each view is refined with its calibrated K and its *video's* image size.
+    With ``opensim``, OpenSim's joint angles from the reference, BlazePose and the refinement are compared
+    (:mod:`physiopose.evaluation.opensim_angles`; ``results["opensim"]``, runs in ``OUTDIR/opensim/``).
     """
+    if opensim:
+        from physiopose.opensim import import_opensim
+
+        import_opensim()  # say it before any work
     from physiopose.multiview import _find_calibration, build_reference
 
     rdir = Path(recording_dir)
@@ -134,6 +142,14 @@ def evaluate_multiview(
         "noise": noise,
     }
     ev = evaluate_sequences(seqs, recording=rdir.name, reference_info=ref_info, height_m=height_m, command=command)
+    if opensim:
+        from physiopose.evaluation.opensim_angles import opensim_comparison
+        from physiopose.io import to_jsonable
+
+        times = {sq.name: np.arange(sq.reference.shape[0]) / sq.fps for sq in seqs}
+        log = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else None
+        ev.results["opensim"] = to_jsonable(opensim_comparison(ev.estimates, ev.references, times, out / "opensim",
+                                                               log=log))
     write_results(ev, out)
     if report:
         from physiopose.evaluation.report import write_report
