@@ -437,6 +437,18 @@ def test_slow_headers_are_cut_off(hard_server):
     assert httpx.get(hard_server.url + "/healthz").status_code == 200
 
 
+def test_a_slow_upload_cannot_hold_a_refine_slot(tmp_path):
+    db_url = f"sqlite:///{tmp_path / 'slow.sqlite3'}"
+    key = make_key(db_url, "t")
+    with ThreadServer(db_url, warmup=False, body_timeout_s=1.0) as srv:
+        with socket.create_connection(("127.0.0.1", srv.port)) as s:
+            s.sendall(f"POST /v1/refine HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\n"
+                      "Content-Type: application/json\r\nContent-Length: 100000\r\n\r\n[{".encode())
+            s.settimeout(30)
+            assert s.recv(4096).startswith(b"HTTP/1.1 408")
+        assert httpx.get(srv.url + "/healthz").status_code == 200
+
+
 def test_security_headers(hard_server):
     r = httpx.get(hard_server.url + "/v1/participants", headers=bearer(hard_server.keys["A"]))
     assert r.headers["x-content-type-options"] == "nosniff" and r.headers["cache-control"] == "no-store"

@@ -401,7 +401,7 @@ def create_app(
         tmpdir = tempfile.mkdtemp(prefix="physiopose-upload-")
         try:
             try:
-                async with asyncio.timeout(settings.body_timeout_s):
+                with anyio.fail_after(settings.body_timeout_s):  # TimeoutError (Python 3.10 has no asyncio.timeout)
                     path, suffix, options = await _receive_upload(request, ctype, cap, Path(tmpdir))
             except TimeoutError:
                 raise HTTPException(408, f"the upload did not arrive within {settings.body_timeout_s:g} s") from None
