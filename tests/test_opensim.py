@@ -307,6 +307,9 @@ def test_median_heading_ignores_single_flips():
 
 
 def test_scale_targets_with_height(run_dir):
+    from physiopose.pipeline import FIXED_SUM_PER_HEIGHT
+
+    assert pos.FIXED_SUM_PER_HEIGHT == FIXED_SUM_PER_HEIGHT  # the engine's gauge, copied to avoid loading numba
     folder = pos.read_run_folder(run_dir)
     targets, meta = pos.scale_targets(folder, 1.9)
     s = 1.775 * 1.9

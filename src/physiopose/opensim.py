@@ -356,10 +356,13 @@ def read_run_folder(run_dir: str | Path) -> RunFolder:
 
     ratios = None
     if (d / "bone_ratios.json").is_file():
-        try:
-            state = pio.read_bone_ratios(d / "bone_ratios.json", participant)
-        except ValueError:
-            state = pio.read_bone_ratios(d / "bone_ratios.json", None) if participant else None
+        state = None
+        for who in dict.fromkeys((participant, None)):  # the run's participant, else the default state
+            try:
+                state = pio.read_bone_ratios(d / "bone_ratios.json", who)
+                break
+            except ValueError:
+                continue
         if state is not None:
             ratios = {k: float(v) for k, v in state.get("ratios", {}).items() if k in BONE_TYPES}
             if set(ratios) != set(BONE_TYPES):
@@ -856,7 +859,7 @@ def run_opensim(
 
     Args:
         run_dir: a folder written by ``physiopose run`` / ``refine`` (needs ``refined.trc``; uses
-            ``bone_ratios.json``, ``summary.json``, ``landmarks.parquet``/``.csv`` and ``angles.csv`` when present).
+            ``bone_ratios.json``, ``summary.json`` and ``angles.csv`` when present).
         height_m: the person's height (default: the run's ``height_m``, else the run's own scale).
         mass_kg: the person's mass (default: the generic model's).
         facing: ``median`` (the person's median heading along +X) or ``camera`` (facing the camera = +X).
