@@ -121,6 +121,15 @@ class ServiceContext:
         return principal
 
 
+def _yield_gil() -> None:
+    """Called by the batch job after every frame (~0.5 ms): hand the interpreter to the event loop if it waits.
+
+    Without it the job thread keeps the GIL for the whole switch interval (5 ms) each time, and a stream's frame,
+    which needs the GIL several times, waits that long at each step.
+    """
+    time.sleep(0)
+
+
 def _lower_priority() -> None:
     """Executor thread initializer: batch jobs yield the CPU to the event loop's streams (Linux: per thread)."""
     try:
@@ -545,7 +554,7 @@ def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principa
     t_compute = time.perf_counter()
     try:
         res = physiopose.refine_sequence(seq.normalized, seq.world, seq.visibility, fps=float(rate), camera=camera,
-                                         bone_ratios=state, height_m=options.height_m)
+                                         bone_ratios=state, height_m=options.height_m, progress=_yield_gil)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -59,6 +60,7 @@ def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
     for start in range(0, arr.shape[0], _BLOCK_FRAMES):
         piece = orjson.dumps(arr[start:start + _BLOCK_FRAMES], option=_NUMPY)
         yield (b"[" if start == 0 else b",") + piece[1:-1]
+        time.sleep(0)  # let the event loop's thread have the interpreter between pieces
     yield b"]"
 
 
