@@ -29,9 +29,19 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_service import encode_frames, free_port, start_server, stop_server, tree_rss_bytes  # noqa: E402
+from load_service import (encode_frames, free_port, start_server, stop_server, tree_cpu_seconds,  # noqa: E402
+                          tree_rss_bytes)
 
 MiB = 1024 * 1024
+
+
+def busy_cpu_seconds() -> float:
+    """CPU time the whole machine has spent busy (all processes), from /proc/stat."""
+    import os
+
+    with open("/proc/stat") as fh:
+        f = [int(v) for v in fh.readline().split()[1:]]
+    return (f[0] + f[1] + f[2] + f[5] + f[6] + f[7]) / os.sysconf("SC_CLK_TCK")
 
 
 class Sampler(threading.Thread):
@@ -237,14 +247,23 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
         await asyncio.sleep(1.0)  # streams running
         async with httpx.AsyncClient(base_url=url, timeout=300) as client:
 
+            def cpu_marks() -> tuple[float, float, float]:
+                import os
+
+                return busy_cpu_seconds(), tree_cpu_seconds(proc.pid), tree_cpu_seconds(os.getpid())
+
             async def attack(name: str, coro, min_s: float = 4.0) -> None:
                 t0 = time.perf_counter()
+                c0 = cpu_marks()
                 status = await coro
                 rest = min_s - (time.perf_counter() - t0)
                 if rest > 0:
                     await asyncio.sleep(rest)
                 t1 = time.perf_counter()
-                rows.append((name, status, sampler.peak(t0, t1) / MiB, t0, t1))
+                c1 = cpu_marks()
+                # cores busy with processes that are neither the server nor this benchmark (other jobs on the host)
+                others = ((c1[0] - c0[0]) - (c1[1] - c0[1]) - (c1[2] - c0[2])) / (t1 - t0)
+                rows.append((name, status, sampler.peak(t0, t1) / MiB, max(0.0, others), t0, t1))
                 print(f"  {name}: {status}", file=sys.stderr, flush=True)
 
             async def post(body: bytes, ctype: str = "application/json", query: str = "?fps=30",
@@ -431,11 +450,11 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
         sampler.stop.set()
         stop_server(proc)
     # the p99 of each window, now that the child has sent its records
-    rows = [(name, status, peak, *legit.p99(t0, t1)) for name, status, peak, t0, t1 in rows]
+    rows = [(name, status, peak, others, *legit.p99(t0, t1)) for name, status, peak, others, t0, t1 in rows]
     t_all = (legit.records[0][0], legit.records[-1][0]) if legit.records else (0, 0)
     p99, n = legit.p99(*t_all)
     rows.append(("whole run", f"legitimate stream errors: {legit.errors or 'none'}",
-                 sampler.peak(0, float("inf")) / MiB, p99, n))
+                 sampler.peak(0, float("inf")) / MiB, float("nan"), p99, n))
     return rows
 
 
@@ -447,9 +466,13 @@ def main() -> None:
     rows = asyncio.run(main_async(args))
     w = max(len(r[0]) for r in rows)
     s = max(len(r[1]) for r in rows)
-    print(f"{'attack':<{w}}  {'status seen':<{s}}  {'peak MiB':>8}  {'legit p99 ms':>12}  {'frames':>6}")
-    for name, status, peak, p99, n in rows:
-        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {p99:12.1f}  {n:6d}")
+    print(f"{'attack':<{w}}  {'status seen':<{s}}  {'peak MiB':>8}  {'legit p99 ms':>12}  {'frames':>6}  "
+          f"{'other load':>10}")
+    for name, status, peak, others, p99, n in rows:
+        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {p99:12.1f}  {n:6d}  {others:10.2f}")
+    print("peak MiB: resident memory of the server's processes; legit p99: round trip of the legitimate streams' "
+          "frames sent during the attack; other load: cores used meanwhile by processes outside the server and this "
+          "benchmark (the host is shared)")
 
 
 if __name__ == "__main__":

@@ -409,8 +409,9 @@ def _validate_table(df: "pandas.DataFrame", where: str) -> None:
 
 
 def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where: str,
-                         max_frames: int | None = None) -> LandmarkSequence:
-    _validate_table(df, where)
+                         max_frames: int | None = None, validated: bool = False) -> LandmarkSequence:
+    if not validated:  # read_landmarks_table has validated it already (seconds for a long recording)
+        _validate_table(df, where)
     frame_col = df["frame"].astype(np.int64).to_numpy()
     frames, inverse = np.unique(frame_col, return_inverse=True)
     T = frames.shape[0]
@@ -661,7 +662,7 @@ def read_landmarks(path: PathLike, *, max_frames: int | None = None) -> Landmark
     if _suffix(p) == ".json":
         return read_landmarks_json(p, max_frames=max_frames)
     df, meta = read_landmarks_table(p, max_frames=max_frames)
-    return _sequence_from_table(df, meta, str(p), max_frames)
+    return _sequence_from_table(df, meta, str(p), max_frames, validated=True)
 
 
 # ----------------------------------------------------------------------------------------------------------
