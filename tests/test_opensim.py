@@ -241,6 +241,16 @@ def test_report_has_the_opensim_section(run_dir):
 # --------------------------------------------------------------------------------------------------------------
 # `physiopose opensim RUN_DIR` on a run folder (a shorter copy: 15 frames), --facing camera
 # --------------------------------------------------------------------------------------------------------------
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
 def _short_copy(run_dir: Path, dst: Path, n: int) -> Path:
     dst.mkdir()
     for name in ("bone_ratios.json", "summary.json", "report.html"):
@@ -250,20 +260,33 @@ def _short_copy(run_dir: Path, dst: Path, n: int) -> Path:
     return dst
 
 
-def test_opensim_command_facing_camera(run_dir, tmp_path, info):
+def test_opensim_command_facing_camera(run_dir, tmp_path):
+    """The same short run with both conventions: the IK is the same problem turned about the vertical, so the
+    joint angles agree and the pelvis is turned by the heading that `median` removes (+ 90°)."""
     short = _short_copy(run_dir, tmp_path / "short", 15)
-    res = invoke("opensim", short, "--facing", "camera", "--height-m", "1.80")
-    assert res.exit_code == 0, res.output
-    assert "ms/frame" in res.stdout
-    got = json.loads((short / "opensim" / "opensim.json").read_text())
-    assert got["facing"] == "camera" and got["rotation_about_vertical_deg"] == pytest.approx(90.0)
-    assert got["frames_solved"] == 15 and got["height_m"] == 1.80
-    assert got["scaling"]["summed_fixed_bones_m"] == pytest.approx(1.775 * 1.80)
-    # facing the camera is 0°: the pelvis rotation is now the heading relative to the camera (heading + 90°)
-    rot = np.median(_coords(short).columns["pelvis_rotation"])
-    expected = np.degrees(pos.median_heading(np.radians(
-        np.degrees(pos.heading_angles(pos.read_run_folder(short).landmarks)) + 90.0)))
-    assert abs(rot - expected) < 15.0
+    coords = {}
+    for facing in ("camera", "median"):
+        res = invoke("opensim", short, "--facing", facing, "--height-m", "1.80")
+        assert res.exit_code == 0, res.output
+        assert "ms/frame" in res.stdout
+        coords[facing] = _coords(short)
+        got = json.loads((short / "opensim" / "opensim.json").read_text())
+        assert got["facing"] == facing and got["frames_solved"] == 15 and got["height_m"] == 1.80
+        assert got["scaling"]["summed_fixed_bones_m"] == pytest.approx(1.775 * 1.80)
+    assert got["rotation_about_vertical_deg"] == pytest.approx(-got["heading_deg"])
+    cam, med = coords["camera"].columns, coords["median"].columns
+    for name in ("knee_angle_r", "knee_angle_l", "hip_flexion_r", "hip_adduction_l", "elbow_flex_l", "pelvis_ty"):
+        np.testing.assert_allclose(cam[name], med[name], atol=1.0, err_msg=name)  # IK accuracy 1e-5
+    # the pelvis orientation (tilt about Z, then list about X, then rotation about Y, body-fixed) turned by the
+    # difference of the two conventions' rotations; tilt and list themselves change: they are about the ground's
+    # axes, so they read as forward tilt and side list only when pelvis_rotation is near 0 (the median convention)
+    def pelvis(c):
+        t, li, r = (np.radians(c[k]) for k in ("pelvis_tilt", "pelvis_list", "pelvis_rotation"))
+        return np.stack([_rz(a) @ _rx(b) @ pos.rot_y(g) for a, b, g in zip(t, li, r)])
+
+    turn = pos.rot_y(np.radians(got["heading_deg"] + 90.0))
+    err = np.linalg.norm(pelvis(cam) - turn @ pelvis(med), axis=(1, 2))
+    assert err.max() < 0.03, err  # about 1 degree
     page = (short / "report.html").read_text()
     assert page.count("<!-- physiopose:opensim -->") == 1  # the section replaced, not added twice
 

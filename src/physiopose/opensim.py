@@ -28,7 +28,10 @@ along +X: ``pelvis_rotation`` is then about 0° when the person faces their usua
 from it. The heading removed is ``heading_deg`` in ``opensim.json``, measured in ``refined.trc``'s axes about +Y
 from +X: −90° = facing the camera, 0° = facing the image's right, +90° = facing away, ±180° = facing the image's
 left. ``facing="camera"`` (``--facing camera``) instead turns a person facing the camera to +X, so that
-``pelvis_rotation`` is the heading relative to the camera (0° facing it).
+``pelvis_rotation`` is the heading relative to the camera (0° facing it). The model turns its pelvis by
+``pelvis_tilt`` about the ground's Z, then ``pelvis_list`` about X, then ``pelvis_rotation`` about Y (body-fixed),
+so tilt and list read as forward tilt and side list only while ``pelvis_rotation`` is near 0°: another reason
+for the median convention (with ``camera`` and a person walking across the image they mix).
 
 **Position.** ``refined.trc`` is hip-centred (monocular depth makes the camera-frame position of the person
 jitter by tens of centimetres), so the hip mid-point stays above the origin and each frame is lifted so that
@@ -266,14 +269,15 @@ def _opensim_log(osim: Any, log_file: Path, level: str = "info") -> Iterator[Non
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, fd)
         os.close(devnull)
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. a test runner's capture)
-        saved = None
+    except (AttributeError, OSError, ValueError):  # no real stdout (a notebook, a test runner's capture):
+        saved = None  # then only warnings and errors, which reach the terminal too
     osim.Logger.addFileSink(str(log_file))
-    osim.Logger.setLevelString(level)
+    osim.Logger.setLevelString(level if saved is not None else "warn")
     try:
         yield
     finally:
-        osim.Logger.setLevelString(previous)
+        if osim.Logger.getLevelString() != previous:
+            osim.Logger.setLevelString(previous)
         osim.Logger.removeFileSink()
         if saved is not None:
             os.dup2(saved, sys.stdout.fileno())
