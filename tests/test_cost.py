@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from physiopose.pipeline import fixed_bone_sum_joints
-from physiopose.cost import FrameProblem, cost_grad, cost_reference, visibility_weight
+from physiopose.cost import S_TARGET, W_GAUGE, FrameProblem, cost_grad, cost_reference, visibility_weight
 
 
 def _grad(x, problem):
@@ -20,11 +20,14 @@ def test_compiled_cost_equals_the_plain_reference(frame_problem):
 
 def _with_weights(problem, **named):
     """The problem with some weights changed by name (FrameProblem.weights order)."""
-    order = ("w_world", "w_sight", "w_bone", "w_multi", "w_gauge", "lambda1", "lambda2", "lambda5", "s_target",
-             "w_angle_trust", "angle_trust", "w_angle_rate", "angle_rate")
+    from physiopose import cost
+
+    index = {"w_world": cost.W_WORLD, "w_gauge": cost.W_GAUGE, "lambda1": cost.LAMBDA1, "s_target": cost.S_TARGET,
+             "w_angle_trust": cost.W_TRUST, "angle_trust": cost.TRUST_MARGIN, "w_angle_rate": cost.W_RATE,
+             "angle_rate": cost.RATE_MARGIN}
     w = problem.weights.copy()
     for k, v in named.items():
-        w[order.index(k)] = v
+        w[index[k]] = v
     return problem._replace(weights=w)
 
 
@@ -57,7 +60,7 @@ def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain
 def test_cost_without_gauge_is_invariant_to_scale_about_the_camera(frame_problem):
     problem, x0 = frame_problem
     weights = problem.weights.copy()
-    weights[4] = 0.0  # w_G
+    weights[W_GAUGE] = 0.0
     p = problem._replace(weights=weights)
     f1, g1 = _grad(x0, p)
     f2, _ = _grad(1.7 * x0, p)
@@ -68,14 +71,14 @@ def test_cost_without_gauge_is_invariant_to_scale_about_the_camera(frame_problem
 
 def test_gauge_penalises_only_the_summed_fixed_bones(frame_problem):
     problem, x0 = frame_problem
-    x = x0 * problem.weights[8] / fixed_bone_sum_joints(x0.reshape(12, 3))  # S = S_target exactly
+    x = x0 * problem.weights[S_TARGET] / fixed_bone_sum_joints(x0.reshape(12, 3))  # S = S_target exactly
     weights = problem.weights.copy()
-    weights[4] = 0.0
+    weights[W_GAUGE] = 0.0
     f_free, _ = _grad(x, problem._replace(weights=weights))
     f_at, _ = _grad(x, problem)
     assert f_at == pytest.approx(f_free, rel=1e-12)
     f_off, _ = _grad(1.1 * x, problem)
-    assert f_off - f_free == pytest.approx(problem.weights[4] * 0.1**2, rel=1e-9)
+    assert f_off - f_free == pytest.approx(problem.weights[W_GAUGE] * 0.1**2, rel=1e-9)
 
 
 def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame_problem):

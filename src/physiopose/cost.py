@@ -52,7 +52,19 @@ import numba
 import numpy as np
 
 from physiopose.bones import N_FIXED_SEGMENTS, SEGMENT_A, SEGMENT_B
-from physiopose.skeleton import LIMB_PAIRS, LIMBS, N_JOINTS, N_LIMBS, TORSO_LIMB
+from physiopose.skeleton import (
+    J_L_HIP,
+    J_L_SHOULDER,
+    J_R_HIP,
+    J_R_SHOULDER,
+    LIMB_PAIRS,
+    LIMBS,
+    N_JOINTS,
+    N_LIMBS,
+    P_HIP_MID,
+    P_SHOULDER_MID,
+    TORSO_LIMB,
+)
 
 TORSO_LIMBS = np.array([l for limbs in TORSO_LIMB.values() for l in limbs], dtype=np.int64)
 FIXED_A = np.ascontiguousarray(SEGMENT_A[:N_FIXED_SEGMENTS])
@@ -70,6 +82,25 @@ ANGLE_LIMB_PAIRS = np.array([
     )], dtype=np.int64)
 """(8, 2) limb indices whose angle defines each body angle (:data:`physiopose.angles.ANGLE_NAMES` order): the
 body angle is that angle or 180° minus it, so both deviate from the world landmarks' by the same amount."""
+
+
+# Positions of the named weights in FrameProblem.weights (a flat array, so that compiled code can take it);
+# :func:`frame_weights` fills it from a RefinementConfig by name.
+(W_WORLD, W_SIGHT, W_BONE, W_MULTI, W_GAUGE, LAMBDA1, LAMBDA2, LAMBDA5, S_TARGET, W_TRUST, TRUST_MARGIN, W_RATE,
+ RATE_MARGIN) = range(13)
+N_WEIGHTS = 13
+
+
+def frame_weights(config, s_target: float = 1.0) -> np.ndarray:
+    """``(13,)`` FrameProblem.weights from a :class:`physiopose.config.RefinementConfig` (margins in radians)."""
+    w = np.empty(N_WEIGHTS)
+    w[W_WORLD], w[W_SIGHT], w[W_BONE], w[W_MULTI], w[W_GAUGE] = (
+        config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge)
+    w[LAMBDA1], w[LAMBDA2], w[LAMBDA5] = config.lambda1, config.lambda2, config.lambda5
+    w[S_TARGET] = s_target
+    w[W_TRUST], w[TRUST_MARGIN] = config.w_angle_trust, np.radians(config.angle_trust_deg)
+    w[W_RATE], w[RATE_MARGIN] = config.w_angle_rate, np.radians(config.angle_rate_deg)
+    return w
 
 
 class FrameProblem(NamedTuple):
@@ -159,17 +190,17 @@ def _angle_band(ku, kn, gk, targets, margin, weight, limb_w):
 @numba.njit(cache=True)
 def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
-    w_w, w_s, w_b, w_m, w_g = p.weights[0], p.weights[1], p.weights[2], p.weights[3], p.weights[4]
-    lam1, lam2, lam5, s_target = p.weights[5], p.weights[6], p.weights[7], p.weights[8]
-    w_h, delta, w_r, eps = p.weights[9], p.weights[10], p.weights[11], p.weights[12]
-    nj = 12
+    w_w, w_s, w_b, w_m, w_g = p.weights[W_WORLD], p.weights[W_SIGHT], p.weights[W_BONE], p.weights[W_MULTI], p.weights[W_GAUGE]
+    lam1, lam2, lam5, s_target = p.weights[LAMBDA1], p.weights[LAMBDA2], p.weights[LAMBDA5], p.weights[S_TARGET]
+    w_h, delta, w_r, eps = p.weights[W_TRUST], p.weights[TRUST_MARGIN], p.weights[W_RATE], p.weights[RATE_MARGIN]
+    nj = N_JOINTS
     pts = np.empty((14, 3))
     for j in range(nj):
         for d in range(3):
             pts[j, d] = x[3 * j + d]
     for d in range(3):
-        pts[12, d] = 0.5 * (pts[0, d] + pts[1, d])
-        pts[13, d] = 0.5 * (pts[6, d] + pts[7, d])
+        pts[P_SHOULDER_MID, d] = 0.5 * (pts[J_L_SHOULDER, d] + pts[J_R_SHOULDER, d])
+        pts[P_HIP_MID, d] = 0.5 * (pts[J_L_HIP, d] + pts[J_R_HIP, d])
     gp = np.zeros((14, 3))
     f = 0.0
 
@@ -185,7 +216,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
             gp[i, d] += c * (p.rays[i, d] - xi * pts[i, d] / xn)
 
     # --- limb vectors ---
-    nl = 13
+    nl = N_LIMBS
     k = np.empty((nl, 3))
     kn = np.empty(nl)
     ku = np.empty((nl, 3))
@@ -284,10 +315,10 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
         for d in range(3):
             grad[3 * j + d] = gp[j, d]
     for d in range(3):
-        grad[0 + d] += 0.5 * gp[12, d]
-        grad[3 + d] += 0.5 * gp[12, d]
-        grad[18 + d] += 0.5 * gp[13, d]
-        grad[21 + d] += 0.5 * gp[13, d]
+        grad[3 * J_L_SHOULDER + d] += 0.5 * gp[P_SHOULDER_MID, d]
+        grad[3 * J_R_SHOULDER + d] += 0.5 * gp[P_SHOULDER_MID, d]
+        grad[3 * J_L_HIP + d] += 0.5 * gp[P_HIP_MID, d]
+        grad[3 * J_R_HIP + d] += 0.5 * gp[P_HIP_MID, d]
     return f
 
 

@@ -48,7 +48,19 @@ from physiopose.angles import ANGLE_NAMES, body_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState, measure_ratios
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import ANGLE_LIMB_PAIRS, FIXED_A, FIXED_B, LIMB_A, LIMB_B, FrameProblem, limb_vectors, pairwise_angles, visibility_weight
+from physiopose.cost import (
+    ANGLE_LIMB_PAIRS,
+    FIXED_A,
+    FIXED_B,
+    LIMB_A,
+    LIMB_B,
+    S_TARGET,
+    FrameProblem,
+    frame_weights,
+    limb_vectors,
+    pairwise_angles,
+    visibility_weight,
+)
 from physiopose.filtering import StreamingLowpass
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import (
@@ -56,10 +68,19 @@ from physiopose.skeleton import (
     CARRIED,
     CARRIED_PARENTS,
     FIXED_BONE_TYPE_INDEX,
+    J_L_HIP,
+    J_L_SHOULDER,
+    J_R_HIP,
+    J_R_SHOULDER,
+    JOINT_OF_LANDMARK,
     JOINTS,
-    N_JOINTS,
+    L_ELBOW,
     LIMBS,
+    N_JOINTS,
     N_LANDMARKS,
+    P_HIP_MID,
+    P_SHOULDER_MID,
+    R_ELBOW,
     points_from_joints,
     swap_labels,
 )
@@ -72,7 +93,8 @@ _SWAP_OPTIONS = ((False, False), (True, False), (False, True), (True, True))
 _SWAP_PERMS = np.stack([swap_labels(np.arange(N_LANDMARKS), up, lo, axis=-1)[JOINTS] for up, lo in _SWAP_OPTIONS])
 """(4, 12): landmark index of each joint under the four labellings."""
 _TORSO_STATE = np.array([BONE_TYPES.index(t) for t in ("shoulder_width", "spine", "lateral_trunk", "lateral_trunk")])
-_L_SH, _R_SH, _L_EL, _R_EL, _L_HIP, _R_HIP = 0, 1, 2, 3, 6, 7  # joint indices (solver order)
+_L_SH, _R_SH, _L_HIP, _R_HIP = J_L_SHOULDER, J_R_SHOULDER, J_L_HIP, J_R_HIP  # joint indices (solver order)
+_L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
 
 
 @dataclass
@@ -239,11 +261,7 @@ class Refiner:
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
         self._world_sum = config.world_scale_prior * config.world_scale_prior_weight
         self._world_w = config.world_scale_prior_weight
-        self._weights_base = np.array(
-            [config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge,
-             config.lambda1, config.lambda2, config.lambda5, 1.0, config.w_angle_trust,
-             np.radians(config.angle_trust_deg), config.w_angle_rate, np.radians(config.angle_rate_deg)]
-        )
+        self._weights_base = frame_weights(config)
 
     @property
     def bone_ratios(self) -> BoneRatioState:
@@ -383,7 +401,7 @@ class Refiner:
         else:
             rate_targets = np.full(len(ANGLE_LIMB_PAIRS), np.nan)
         weights = self._weights_base.copy()
-        weights[8] = s_target
+        weights[S_TARGET] = s_target
         problem = FrameProblem(
             rays=np.ascontiguousarray(rays),
             sight_a=cfg.lambda3 * visibility_weight(vj, cfg.lambda4),
@@ -482,8 +500,8 @@ def _unit_limbs(joints):
     """``(12, 3)`` joints → ``(13, 3)`` unit limb vectors of :data:`physiopose.skeleton.LIMBS`."""
     pts = np.empty((14, 3))
     pts[:12] = joints
-    pts[12] = 0.5 * (joints[0] + joints[1])
-    pts[13] = 0.5 * (joints[6] + joints[7])
+    pts[P_SHOULDER_MID] = 0.5 * (joints[J_L_SHOULDER] + joints[J_R_SHOULDER])
+    pts[P_HIP_MID] = 0.5 * (joints[J_L_HIP] + joints[J_R_HIP])
     out = np.empty((LIMB_A.shape[0], 3))
     for l in range(LIMB_A.shape[0]):
         k = pts[LIMB_B[l]] - pts[LIMB_A[l]]
@@ -511,9 +529,9 @@ def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
     pts = np.empty((14, 3))
     pts[:12] = rays
     for d in range(3):
-        pts[12, d] = 0.5 * (rays[0, d] + rays[1, d])
-        pts[13, d] = 0.5 * (rays[6, d] + rays[7, d])
-    for q in (12, 13):
+        pts[P_SHOULDER_MID, d] = 0.5 * (rays[J_L_SHOULDER, d] + rays[J_R_SHOULDER, d])
+        pts[P_HIP_MID, d] = 0.5 * (rays[J_L_HIP, d] + rays[J_R_HIP, d])
+    for q in (P_SHOULDER_MID, P_HIP_MID):
         n = np.sqrt(pts[q, 0] ** 2 + pts[q, 1] ** 2 + pts[q, 2] ** 2)
         for d in range(3):
             pts[q, d] /= n

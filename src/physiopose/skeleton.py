@@ -73,6 +73,11 @@ def _j(landmark: int) -> int:
     return JOINT_OF_LANDMARK[landmark]
 
 
+# the joints that define the shoulder and hip mid-points, in the solver's joint order
+J_L_SHOULDER, J_R_SHOULDER = JOINT_OF_LANDMARK[L_SHOULDER], JOINT_OF_LANDMARK[R_SHOULDER]
+J_L_HIP, J_R_HIP = JOINT_OF_LANDMARK[L_HIP], JOINT_OF_LANDMARK[R_HIP]
+
+
 # --- bones (pairs of joints, in joint indices) ------------------------------------------------------------
 # Rigid ("fixed") bones: their ratios are constant. Names match the paper's Table 1.
 FIXED_BONES: tuple[tuple[str, str, int, int], ...] = (
