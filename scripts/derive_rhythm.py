@@ -49,5 +49,7 @@ sw, sp, lt = factors(beta)
 for name, y in (("shoulder_width", sw), ("spine", sp), ("lateral_trunk", lt)):
     c = np.polyfit(beta, y, 3)
     fit = np.polyval(c, beta)
-    print(f'"{name}": ({", ".join(f"{v:+.6f}" for v in c)}),  # max fit error {np.abs(fit - y).max():.4f}, '
-          f"factor at 90° {np.polyval(c, np.pi / 2):.4f}, at 180° {np.polyval(c, np.pi):.4f}")
+    print(
+        f'"{name}": ({", ".join(f"{v:+.6f}" for v in c)}),  # max fit error {np.abs(fit - y).max():.4f}, '
+        f"factor at 90° {np.polyval(c, np.pi / 2):.4f}, at 180° {np.polyval(c, np.pi):.4f}"
+    )

@@ -61,8 +61,10 @@ def main(argv: list[str] | None = None) -> int:
             total_frames += res.n_frames
             total_s += res.elapsed_s
     if total_frames:
-        print(f"total: {total_frames} frames in {total_s:.1f} s = {total_frames / total_s:.1f} frames/s "
-              "(decode + BlazePose)")
+        print(
+            f"total: {total_frames} frames in {total_s:.1f} s = {total_frames / total_s:.1f} frames/s "
+            "(decode + BlazePose)"
+        )
     return 0
 
 

@@ -11,8 +11,8 @@ Objective (lower is better), averaged over the tuning recordings, relative to Bl
 Search: coordinate descent over log-spaced grids, three sweeps, from each of the fixed starting points STARTS
 below (our first guesses made before looking at any data; a line-of-sight-dominated guess following the team's
 measurement that BlazePose's 2D is far better than its depth; and the paper's equations with unit weights); the
-best end point wins (coordinate descent is path dependent, the objective has local minima). A change is kept only if it lowers the objective
-by more than 0.002 (smaller gains are within the noise of 4 short recordings).
+best end point wins (coordinate descent is path dependent, the objective has local minima). A change is kept only
+if it lowers the objective by more than 0.002 (smaller gains are within the noise of 4 short recordings).
 
 The grid of ratio_measurement_std stops at 0.3 on purpose: larger values make the Kalman filter trust its prior so
 much that it barely learns a person within a few hundred frames, against the specification ("learns the
@@ -49,8 +49,17 @@ TUNING_SEEDS = (0, 1)
 HELD_OUT_SEEDS = (10, 11)
 
 _FIRST_GUESS = RefinementConfig(
-    w_world=1.0, w_sight=400.0, w_bone=50.0, w_multi=50.0, lambda1=0.05, lambda4=3.0, consistency_gain=2.0,
-    ratio_prior_std=0.06, ratio_measurement_std=0.10, visibility_floor=0.3, world_faces_hip_ray=False,
+    w_world=1.0,
+    w_sight=400.0,
+    w_bone=50.0,
+    w_multi=50.0,
+    lambda1=0.05,
+    lambda4=3.0,
+    consistency_gain=2.0,
+    ratio_prior_std=0.06,
+    ratio_measurement_std=0.10,
+    visibility_floor=0.3,
+    world_faces_hip_ray=False,
 )
 STARTS: dict[str, RefinementConfig] = {
     "first guess": _FIRST_GUESS,
@@ -78,8 +87,12 @@ def load_view(view: str) -> dict:
     camera = pp.Camera.from_matrix(ref[f"K_{view}"], int(lm["width"]), int(lm["height"]))
     return {
         "name": f"pose2sim-single/{view}",
-        "normalized": lm["normalized"], "world": lm["world"], "visibility": lm["visibility"],
-        "fps": float(lm["fps"]), "camera": camera, "reference": ref[f"loo_{view}"].astype(float),
+        "normalized": lm["normalized"],
+        "world": lm["world"],
+        "visibility": lm["visibility"],
+        "fps": float(lm["fps"]),
+        "camera": camera,
+        "reference": ref[f"loo_{view}"].astype(float),
     }
 
 
@@ -87,14 +100,19 @@ def load_synthetic(seed: int) -> dict:
     rec = synthetic_recording(n_frames=240, seed=seed)
     return {
         "name": f"synthetic/seed{seed}",
-        "normalized": rec.normalized, "world": rec.world, "visibility": rec.visibility,
-        "fps": rec.fps, "camera": rec.camera, "reference": rec.true_world,
+        "normalized": rec.normalized,
+        "world": rec.world,
+        "visibility": rec.visibility,
+        "fps": rec.fps,
+        "camera": rec.camera,
+        "reference": rec.true_world,
     }
 
 
 def evaluate(rec: dict, config: RefinementConfig) -> dict:
-    res = pp.refine_sequence(rec["normalized"], rec["world"], rec["visibility"], rec["fps"], rec["camera"],
-                             config=config)
+    res = pp.refine_sequence(
+        rec["normalized"], rec["world"], rec["visibility"], rec["fps"], rec["camera"], config=config
+    )
     ref = rec["reference"]
     out = {}
     for method, x in (("blazepose", rec["world"]), ("refined", res.world)):
@@ -113,8 +131,11 @@ def objective_terms(results: list[dict]) -> np.ndarray:
     terms = []
     for r in results:
         b, o = r["blazepose"], r["refined"]
-        terms.append(o["mpjpe_mm"] / b["mpjpe_mm"] + o["angle_deg"] / b["angle_deg"]
-                     + 0.05 * math.log10(o["bone_var_mm2"] / b["bone_var_mm2"]))
+        terms.append(
+            o["mpjpe_mm"] / b["mpjpe_mm"]
+            + o["angle_deg"] / b["angle_deg"]
+            + 0.05 * math.log10(o["bone_var_mm2"] / b["bone_var_mm2"])
+        )
     return np.array(terms)
 
 
@@ -147,13 +168,17 @@ def search(recs: list[dict], start: RefinementConfig, sweeps: int = 3) -> Refine
 
 def print_table(title: str, recs: list[dict], results: list[dict]) -> None:
     print(f"\n{title}")
-    print(f"{'recording':28s} {'MPJPE3D bp→ref mm':>20s} {'MPJPExy bp→ref mm':>20s} {'angle bp→ref °':>17s} "
-          f"{'bone var bp→ref mm²':>22s} {'iters':>6s}")
-    for rec, r in zip(recs, results):
+    print(
+        f"{'recording':28s} {'MPJPE3D bp→ref mm':>20s} {'MPJPExy bp→ref mm':>20s} {'angle bp→ref °':>17s} "
+        f"{'bone var bp→ref mm²':>22s} {'iters':>6s}"
+    )
+    for rec, r in zip(recs, results, strict=True):
         b, o = r["blazepose"], r["refined"]
-        print(f"{rec['name']:28s} {b['mpjpe_mm']:9.1f} → {o['mpjpe_mm']:7.1f} {b['mpjpe_xy_mm']:9.1f} → "
-              f"{o['mpjpe_xy_mm']:7.1f} {b['angle_deg']:7.2f} → {o['angle_deg']:6.2f} {b['bone_var_mm2']:10.0f} → "
-              f"{o['bone_var_mm2']:8.1f} {r['iterations']:6.1f}")
+        print(
+            f"{rec['name']:28s} {b['mpjpe_mm']:9.1f} → {o['mpjpe_mm']:7.1f} {b['mpjpe_xy_mm']:9.1f} → "
+            f"{o['mpjpe_xy_mm']:7.1f} {b['angle_deg']:7.2f} → {o['angle_deg']:6.2f} {b['bone_var_mm2']:10.0f} → "
+            f"{o['bone_var_mm2']:8.1f} {r['iterations']:6.1f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

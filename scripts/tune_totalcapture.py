@@ -70,8 +70,9 @@ def score(args: tuple[tc.CameraSequence, dict | None]) -> dict[str, np.ndarray]:
     if cfg is None:
         est = s.world
     else:
-        est = pp.refine_sequence(s.normalized, s.world, s.visibility, tc.FPS, s.calibration.camera,
-                                 config=RefinementConfig(**cfg)).world
+        est = pp.refine_sequence(
+            s.normalized, s.world, s.visibility, tc.FPS, s.calibration.camera, config=RefinementConfig(**cfg)
+        ).world
     err = metrics.angle_errors(est, s.reference)
     err["spikes"] = np.array([sum(int(v.sum()) for v in metrics.angle_spikes(est, s.reference).values())])
     return err
@@ -81,9 +82,12 @@ def evaluate(seqs: list[tc.CameraSequence], cfg: dict | None, pool: ProcessPoolE
     out = list(pool.map(score, [(s, cfg) for s in seqs]))
     per = {k: float(np.nanmean(np.concatenate([o[k] for o in out]))) for k in ANGLE_NAMES}
     pooled = {k: np.concatenate([o[k] for o in out]) for k in ANGLE_NAMES}
-    return {**per, "mean": float(np.mean(list(per.values()))),
-            "p95": metrics.angle_error_percentile(pooled, 95.0),
-            "spikes": float(sum(o["spikes"][0] for o in out))}
+    return {
+        **per,
+        "mean": float(np.mean(list(per.values()))),
+        "p95": metrics.angle_error_percentile(pooled, 95.0),
+        "spikes": float(sum(o["spikes"][0] for o in out)),
+    }
 
 
 def objective(r: dict[str, float], bp: dict[str, float]) -> float:
@@ -102,8 +106,10 @@ def main() -> None:
             for split, tuning in (("tuning", True), ("held-out", False)):
                 seqs = load(a.root, tuning)
                 bp, r = evaluate(seqs, None, pool), evaluate(seqs, asdict(DEFAULT_CONFIG), pool)
-                print(f"{split}: BlazePose {bp['mean']:.2f} deg (p95 {bp['p95']:.1f}), physiopose {r['mean']:.2f} deg "
-                      f"(p95 {r['p95']:.1f}, spikes {r['spikes']:.0f})")
+                print(
+                    f"{split}: BlazePose {bp['mean']:.2f} deg (p95 {bp['p95']:.1f}), physiopose {r['mean']:.2f} deg "
+                    f"(p95 {r['p95']:.1f}, spikes {r['spikes']:.0f})"
+                )
             return
         seqs = load(a.root, True)
         bp = evaluate(seqs, None, pool)
@@ -117,8 +123,10 @@ def main() -> None:
                 trial = {**cur, k: v}
                 r = evaluate(seqs, trial, pool)
                 o = objective(r, bp)
-                print(f"  {k}={v}: objective {o:.3f}, mean {r['mean']:.2f}, p95 {r['p95']:.1f}, "
-                      f"spikes {r['spikes']:.0f}", flush=True)
+                print(
+                    f"  {k}={v}: objective {o:.3f}, mean {r['mean']:.2f}, p95 {r['p95']:.1f}, spikes {r['spikes']:.0f}",
+                    flush=True,
+                )
                 if o < best - 0.005:
                     best, cur = o, trial
             print(f"-> {k} = {cur[k]}", flush=True)
