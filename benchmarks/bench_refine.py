@@ -63,8 +63,10 @@ def main() -> None:
     head = slice(0, args.fd_frames)
     pp.refine_sequence(*data[:3], data[3], data[4])  # warm-up: compile (cached on disk afterwards)
     n_frames = data[0].shape[0]
-    print(f"recording {args.recording.relative_to(ROOT) if args.recording.is_relative_to(ROOT) else args.recording}:"
-          f" {n_frames} frames at {data[3]:g} fps; one core; best of {args.repeat}")
+    print(
+        f"recording {args.recording.relative_to(ROOT) if args.recording.is_relative_to(ROOT) else args.recording}:"
+        f" {n_frames} frames at {data[3]:g} fps; one core; best of {args.repeat}"
+    )
     print(f"{'method':10s} {'frames':>7s} {'frames/s':>10s} {'mean cost':>12s} {'iterations':>11s}")
     rows = []
     for label, solver, frames, repeat in (
@@ -78,8 +80,10 @@ def main() -> None:
         rows.append((label, count, fps, cost))
         print(f"{label:10s} {count:7d} {fps:10.1f} {cost:12.6f} {its:11.1f}")
     print(f"\nspeed-up of compiled over scipy (analytic gradient), whole recording: {rows[0][2] / rows[1][2]:.1f}x")
-    print(f"speed-up of compiled over the scipy finite-difference reference, first {args.fd_frames} frames: "
-          f"{rows[2][2] / rows[3][2]:.0f}x (mean cost {rows[2][3]:.6f} vs {rows[3][3]:.6f})")
+    print(
+        f"speed-up of compiled over the scipy finite-difference reference, first {args.fd_frames} frames: "
+        f"{rows[2][2] / rows[3][2]:.0f}x (mean cost {rows[2][3]:.6f} vs {rows[3][3]:.6f})"
+    )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ import asyncio
 import json
 import os
 import random
-import resource
 import signal
 import socket
 import subprocess
@@ -85,9 +84,30 @@ def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: li
     env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     log = open(log_path, "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "physiopose.service", "serve", "--host", "127.0.0.1", "--port", str(port), "--db",
-         db_url, "--workers", str(workers), "--log-level", "warning", "--max-streams-per-key", "10000", *extra],
-        env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        [
+            sys.executable,
+            "-m",
+            "physiopose.service",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--db",
+            db_url,
+            "--workers",
+            str(workers),
+            "--log-level",
+            "warning",
+            "--max-streams-per-key",
+            "10000",
+            *extra,
+        ],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 120
     healthy = 0
     while time.monotonic() < deadline:
@@ -120,21 +140,44 @@ def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict]:
     rec = synthetic_recording(n_frames=n_frames, fps=fps, seed=5)
     msgs = []
     for t in range(n_frames):
-        msgs.append(json.dumps({
-            "type": "frame", "seq": 0, "normalized": rec.normalized[t, :, :2].tolist(),
-            "world": rec.world[t].tolist(), "visibility": rec.visibility[t].tolist()}))
+        msgs.append(
+            json.dumps(
+                {
+                    "type": "frame",
+                    "seq": 0,
+                    "normalized": rec.normalized[t, :, :2].tolist(),
+                    "world": rec.world[t].tolist(),
+                    "visibility": rec.visibility[t].tolist(),
+                }
+            )
+        )
     return msgs, rec.camera.to_dict()
 
 
-async def run_stream(i: int, url: str, key: str, msgs: list[str], camera: dict, fps: float, t_start: float,
-                     t_end: float, t_measure: float, stats: dict) -> None:
+async def run_stream(
+    i: int,
+    url: str,
+    key: str,
+    msgs: list[str],
+    camera: dict,
+    fps: float,
+    t_start: float,
+    t_end: float,
+    t_measure: float,
+    stats: dict,
+) -> None:
     import websockets
 
     sent: dict[int, float] = {}
     lat = stats["latency"]
     try:
-        async with websockets.connect(url, additional_headers={"Authorization": f"Bearer {key}"},
-                                      max_size=2**22, compression=None, open_timeout=60) as ws:
+        async with websockets.connect(
+            url,
+            additional_headers={"Authorization": f"Bearer {key}"},
+            max_size=2**22,
+            compression=None,
+            open_timeout=60,
+        ) as ws:
             await ws.send(json.dumps({"type": "start", "fps": fps, "camera": camera, "participant_id": f"load-{i}"}))
             started = json.loads(await ws.recv())
             if started.get("type") != "started":
@@ -169,7 +212,7 @@ async def run_stream(i: int, url: str, key: str, msgs: list[str], camera: dict, 
                 if delay > 0:
                     await asyncio.sleep(delay)
                 msg = msgs[k % len(msgs)]
-                msg = '{"type": "frame", "seq": %d' % k + msg[prefix_len:]
+                msg = f'{{"type": "frame", "seq": {k:d}' + msg[prefix_len:]
                 sent[k] = time.perf_counter()
                 if sent[k] >= t_measure:
                     stats["sent"] += 1
@@ -180,7 +223,7 @@ async def run_stream(i: int, url: str, key: str, msgs: list[str], camera: dict, 
             await ws.send('{"type": "end"}')
             try:
                 await asyncio.wait_for(rtask, 10)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 stats["errors"].append(f"stream {i}: no 'ended' after end")
     except Exception as exc:  # noqa: BLE001
         stats["errors"].append(f"stream {i}: {type(exc).__name__}: {exc}")
@@ -201,8 +244,19 @@ def streams_per_worker(db_url: str) -> list[int]:
     return sorted((int(c) for _, c in rows), reverse=True)
 
 
-async def run_load(url: str, key: str, n: int, duration: float, fps: float, warmup: float, server_pid: int,
-                   msgs: list[str], camera: dict, connect_interval: float = 0.0, db_url: str | None = None) -> dict:
+async def run_load(
+    url: str,
+    key: str,
+    n: int,
+    duration: float,
+    fps: float,
+    warmup: float,
+    server_pid: int,
+    msgs: list[str],
+    camera: dict,
+    connect_interval: float = 0.0,
+    db_url: str | None = None,
+) -> dict:
     stats = {"latency": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
     t0 = time.perf_counter() + 1.0 + n * connect_interval
     t_measure = t0 + warmup
@@ -210,8 +264,11 @@ async def run_load(url: str, key: str, n: int, duration: float, fps: float, warm
     rng = random.Random(n)
     tasks = []
     for i in range(n):
-        tasks.append(asyncio.create_task(run_stream(i, url, key, msgs, camera, fps, t0 + rng.uniform(0, 1 / fps),
-                                                    t_end, t_measure, stats)))
+        tasks.append(
+            asyncio.create_task(
+                run_stream(i, url, key, msgs, camera, fps, t0 + rng.uniform(0, 1 / fps), t_end, t_measure, stats)
+            )
+        )
         if connect_interval > 0:
             await asyncio.sleep(connect_interval)
     # memory and CPU while every stream is open
@@ -238,8 +295,12 @@ def main() -> None:
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds ignored at the start of a run")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--workers", type=int, default=2, help="server worker processes (default 2)")
-    ap.add_argument("--connect-interval", type=float, default=0.05,
-                    help="seconds between opening two streams (default 0.05; 0 = all at once)")
+    ap.add_argument(
+        "--connect-interval",
+        type=float,
+        default=0.05,
+        help="seconds between opening two streams (default 0.05; 0 = all at once)",
+    )
     ap.add_argument("--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--ws auto'")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
@@ -262,32 +323,63 @@ def main() -> None:
         proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log", args.server_args.split())
         try:
             # a short warm-up load first, so one-time allocations (first frames, imports) are not counted per stream
-            asyncio.run(run_load(f"ws://127.0.0.1:{port}/v1/stream", key, 2, 2.0, args.fps, 0.5, proc.pid, msgs,
-                                 camera))
+            asyncio.run(
+                run_load(f"ws://127.0.0.1:{port}/v1/stream", key, 2, 2.0, args.fps, 0.5, proc.pid, msgs, camera)
+            )
             time.sleep(1.0)
             rss_idle = tree_rss_bytes(proc.pid)
-            print(f"server: {args.workers} worker(s), pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB with no stream open "
-                  f"(all processes, after a warm-up); {os.cpu_count()} CPU cores", flush=True)
-            print(f"{'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
-                  f"{'errors':>6} {'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'load gen CPU':>12}", flush=True)
+            print(
+                f"server: {args.workers} worker(s), pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB with no stream open "
+                f"(all processes, after a warm-up); {os.cpu_count()} CPU cores",
+                flush=True,
+            )
+            print(
+                f"{'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
+                f"{'errors':>6} {'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'load gen CPU':>12}",
+                flush=True,
+            )
             for n in counts:
-                s = asyncio.run(run_load(f"ws://127.0.0.1:{port}/v1/stream", key, n, args.duration, args.fps,
-                                         args.warmup, proc.pid, msgs, camera, args.connect_interval, db_url))
+                s = asyncio.run(
+                    run_load(
+                        f"ws://127.0.0.1:{port}/v1/stream",
+                        key,
+                        n,
+                        args.duration,
+                        args.fps,
+                        args.warmup,
+                        proc.pid,
+                        msgs,
+                        camera,
+                        args.connect_interval,
+                        db_url,
+                    )
+                )
                 lat = np.array(s["latency"]) * 1000 if s["latency"] else np.array([np.nan])
                 row = {
-                    "streams": n, "frames_per_s": s["answered"] / s["duration"], "expected": n * args.fps,
-                    "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-                    "max_ms": float(lat.max()), "errors": len(s["errors"]), "lost": s["lost"],
-                    "rss_idle_mib": rss_idle / 2**20, "rss_open_mib": s["rss_open"] / 2**20,
+                    "streams": n,
+                    "frames_per_s": s["answered"] / s["duration"],
+                    "expected": n * args.fps,
+                    "p50_ms": float(np.percentile(lat, 50)),
+                    "p99_ms": float(np.percentile(lat, 99)),
+                    "max_ms": float(lat.max()),
+                    "errors": len(s["errors"]),
+                    "lost": s["lost"],
+                    "rss_idle_mib": rss_idle / 2**20,
+                    "rss_open_mib": s["rss_open"] / 2**20,
                     "mib_per_stream": (s["rss_open"] - rss_idle) / 2**20 / max(1, n),
-                    "server_cpu_cores": s["server_cpu"], "loadgen_cpu_cores": s["client_cpu"],
-                    "streams_per_worker": s["per_worker"], "error_samples": s["errors"][:5],
+                    "server_cpu_cores": s["server_cpu"],
+                    "loadgen_cpu_cores": s["client_cpu"],
+                    "streams_per_worker": s["per_worker"],
+                    "error_samples": s["errors"][:5],
                 }
                 results.append(row)
-                print(f"{n:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} {row['p50_ms']:>7.1f} "
-                      f"{row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
-                      f"{row['mib_per_stream']:>10.2f} {row['server_cpu_cores']:>7.2f} "
-                      f"{row['loadgen_cpu_cores']:>12.2f}  per worker {row['streams_per_worker']}", flush=True)
+                print(
+                    f"{n:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} {row['p50_ms']:>7.1f} "
+                    f"{row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
+                    f"{row['mib_per_stream']:>10.2f} {row['server_cpu_cores']:>7.2f} "
+                    f"{row['loadgen_cpu_cores']:>12.2f}  per worker {row['streams_per_worker']}",
+                    flush=True,
+                )
                 for e in s["errors"][:3]:
                     print(f"        error: {e}", flush=True)
                 time.sleep(2.0)
@@ -297,8 +389,10 @@ def main() -> None:
         args.json.write_text(json.dumps(results, indent=2))
     ok = [r for r in results if r["errors"] == 0 and r["p99_ms"] < 50 and r["frames_per_s"] >= 0.98 * r["expected"]]
     if ok:
-        print(f"largest load meeting p99 < 50 ms with no errors: {max(r['streams'] for r in ok)} streams "
-              f"at {args.fps:g} frames/s")
+        print(
+            f"largest load meeting p99 < 50 ms with no errors: {max(r['streams'] for r in ok)} streams "
+            f"at {args.fps:g} frames/s"
+        )
     else:
         print("no run met p99 < 50 ms with no errors")
 
