@@ -22,7 +22,7 @@ _ROW = re.compile(r"^\| (cam0\d) \((?:tuning|held-out)\) \| ([^|]+) \| ([^|]+) \
 
 def _readme_rows() -> dict[str, tuple[list[float], list[float]]]:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = text[text.index("### Development views: pose2sim-single"):]
+    section = text[text.index("### Development views: pose2sim-single") :]
     rows = {}
     for line in section.splitlines():
         m = _ROW.match(line)
@@ -40,12 +40,20 @@ def test_the_readme_has_the_four_views():
 
 @pytest.mark.parametrize("view", sorted(ROWS))
 def test_readme_accuracy_table_is_what_the_code_gives(view, tmp_path):
-    ev = evaluate_reference_file(ROOT / "data/reference/pose2sim-single/reference.npz",
-                                 ROOT / f"data/landmarks/pose2sim-single/{view}.npz", tmp_path, view=view,
-                                 report=False)
+    ev = evaluate_reference_file(
+        ROOT / "data/reference/pose2sim-single/reference.npz",
+        ROOT / f"data/landmarks/pose2sim-single/{view}.npz",
+        tmp_path,
+        view=view,
+        report=False,
+    )
     methods = ev.results["views"][view]["methods"]
-    for method, expected in zip(("blazepose", "refined_reset"), ROWS[view]):
+    for method, expected in zip(("blazepose", "refined_reset"), ROWS[view], strict=True):
         d = methods[method]
-        got = [round(d["mpjpe_3d_mm"]["mean"], 1), round(d["mpjpe_xy_mm"]["mean"], 1),
-               round(d["angle_error_deg"]["mean"], 1), round(d["bone_length_variance_mm2"]["mean"])]
+        got = [
+            round(d["mpjpe_3d_mm"]["mean"], 1),
+            round(d["mpjpe_xy_mm"]["mean"], 1),
+            round(d["angle_error_deg"]["mean"], 1),
+            round(d["bone_length_variance_mm2"]["mean"]),
+        ]
         assert got == expected, f"{view} {method}: README says {expected}, the code gives {got}"

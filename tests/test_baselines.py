@@ -40,6 +40,7 @@ def test_butterworth_restarts_after_a_gap(world):
 
 def _scalar_one_euro(x, fps, min_cutoff, beta, d_cutoff):
     """Straightforward scalar 1€ filter with MediaPipe's raw-value derivative, for comparison."""
+
     def alpha(fc):
         tau = 1.0 / (2 * np.pi * fc)
         return 1.0 / (1.0 + tau * fps)
@@ -93,8 +94,17 @@ def test_one_euro_smooths_noise():
 def test_bone_length_only_gives_constant_bones_and_keeps_directions(world):
     out = baselines.bone_length_only(world)
     lengths = bone_lengths(out)
-    for name in ("left_ulna", "right_ulna", "left_humerus", "right_humerus", "left_femur", "right_femur",
-                 "left_tibia", "right_tibia", "pelvis"):
+    for name in (
+        "left_ulna",
+        "right_ulna",
+        "left_humerus",
+        "right_humerus",
+        "left_femur",
+        "right_femur",
+        "left_tibia",
+        "right_tibia",
+        "pelvis",
+    ):
         assert np.ptp(lengths[name]) < 1e-9, name
     # shared left/right lengths
     assert lengths["left_femur"][0] == pytest.approx(lengths["right_femur"][0])

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from physiopose.bones import BoneRatioEstimator, BoneRatioState, INITIAL, measure_ratios
+from physiopose.bones import INITIAL, BoneRatioEstimator, BoneRatioState, measure_ratios
 from physiopose.config import DEFAULT_CONFIG
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import BONE_TYPES, JOINTS
@@ -16,8 +16,10 @@ def _exact_measurement(rec, t, current):
     focal = cam[:, :2] / cam[:, 2:3]
     world = rec.true_world[t, JOINTS]
     down = 0.5 * (world[6] + world[7] - world[0] - world[1])
-    beta = [np.arccos(np.dot(world[el] - world[sh], down) / np.linalg.norm(world[el] - world[sh]) / np.linalg.norm(down))
-            for sh, el in ((0, 2), (1, 3))]
+    beta = [
+        np.arccos(np.dot(world[el] - world[sh], down) / np.linalg.norm(world[el] - world[sh]) / np.linalg.norm(down))
+        for sh, el in ((0, 2), (1, 3))
+    ]
     return measure_ratios(focal, cam[:, 2], world, np.ones(12), torso_factors(*beta), current)
 
 

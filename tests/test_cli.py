@@ -17,8 +17,7 @@ cv2 = pytest.importorskip("cv2")
 pd = pytest.importorskip("pandas")
 typer_testing = pytest.importorskip("typer.testing")
 
-from physiopose import ANGLE_NAMES, Camera, refine_sequence  # noqa: E402
-from physiopose import cli, runner  # noqa: E402
+from physiopose import ANGLE_NAMES, Camera, cli, refine_sequence, runner  # noqa: E402  # noqa: E402
 from physiopose import io as pio  # noqa: E402
 from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths  # noqa: E402
 
@@ -127,15 +126,20 @@ def test_angles_csv(run_dir):
     seq = pio.read_landmarks(run_dir / "landmarks.parquet")
     from physiopose.angles import body_angles
 
-    np.testing.assert_allclose(df["refined_left_knee_flexion"], body_angles(seq.refined)["left_knee_flexion"],
-                               rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(
+        df["refined_left_knee_flexion"], body_angles(seq.refined)["left_knee_flexion"], rtol=1e-9, equal_nan=True
+    )
 
 
 def test_bones_csv(run_dir):
     df = pd.read_csv(run_dir / "bones.csv")
     bones = list(bone_lengths(np.zeros((33, 3))))
-    expected = (["frame", "time_s"] + [f"blazepose_{b}" for b in bones] + [f"refined_{b}" for b in bones]
-                + [f"ratio_{t}" for t in BONE_TYPES])
+    expected = (
+        ["frame", "time_s"]
+        + [f"blazepose_{b}" for b in bones]
+        + [f"refined_{b}" for b in bones]
+        + [f"ratio_{t}" for t in BONE_TYPES]
+    )
     assert list(df.columns) == expected
     assert len(df) == N_FRAMES
     length_cols = [c for c in expected if c.startswith(("blazepose_", "refined_"))]
@@ -146,14 +150,18 @@ def test_bones_csv(run_dir):
     rest = df.loc[~missing]
     assert (rest[length_cols] > 0).all().all()
     # the refined skeleton holds its proportions: refined femur / tibia follows the Kalman ratios
-    np.testing.assert_allclose(rest["refined_left_femur"] / rest["refined_left_tibia"],
-                               rest["ratio_femur"] / rest["ratio_tibia"], rtol=0.05)
+    np.testing.assert_allclose(
+        rest["refined_left_femur"] / rest["refined_left_tibia"], rest["ratio_femur"] / rest["ratio_tibia"], rtol=0.05
+    )
 
 
 def test_trc_header_and_content(run_dir):
     lines = (run_dir / "refined.trc").read_text().split("\n")
     assert lines[0] == "PathFileType\t4\t(X/Y/Z)\trefined.trc"
-    assert lines[1] == "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames"
+    assert (
+        lines[1]
+        == "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames"
+    )
     rate, cam_rate, n_frames, n_markers, units, orig_rate, start, orig_n = lines[2].split("\t")
     assert float(rate) == pytest.approx(30.0, rel=1e-3) and rate == cam_rate == orig_rate
     assert (int(n_frames), int(n_markers), units, start, int(orig_n)) == (N_FRAMES, 33, "m", "1", N_FRAMES)
@@ -174,8 +182,14 @@ def test_trc_header_and_content(run_dir):
 
 def test_mot_header_and_content(run_dir):
     lines = (run_dir / "angles.mot").read_text().split("\n")
-    assert lines[:6] == ["angles", "version=1", f"nRows={N_FRAMES}", f"nColumns={1 + len(ANGLE_NAMES)}",
-                         "inDegrees=yes", "endheader"]
+    assert lines[:6] == [
+        "angles",
+        "version=1",
+        f"nRows={N_FRAMES}",
+        f"nColumns={1 + len(ANGLE_NAMES)}",
+        "inDegrees=yes",
+        "endheader",
+    ]
     assert lines[6].split("\t") == ["time", *ANGLE_NAMES]
     mot = pio.read_mot(run_dir / "angles.mot")
     df = pd.read_csv(run_dir / "angles.csv")
@@ -240,8 +254,20 @@ def test_refine_from_landmark_file_reuses_bone_ratios(run_dir, tmp_path):
     # a copy: the shared run's ratios file must stay as the run wrote it (other tests read it, in any order)
     ratios = tmp_path / "ratios.json"
     shutil.copyfile(run_dir.parent / "ratios.json", ratios)
-    res = invoke("refine", run_dir / "landmarks.csv", "-o", tmp_path / "r", "--participant", "p01",
-                 "--bone-ratios", ratios, "--height-m", "1.75", "--no-report", "-q")
+    res = invoke(
+        "refine",
+        run_dir / "landmarks.csv",
+        "-o",
+        tmp_path / "r",
+        "--participant",
+        "p01",
+        "--bone-ratios",
+        ratios,
+        "--height-m",
+        "1.75",
+        "--no-report",
+        "-q",
+    )
     assert res.exit_code == 0, res.output
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["bone_ratios_source"].startswith("loaded from") and s["height_m"] == 1.75
@@ -258,10 +284,22 @@ def test_refine_json_with_intrinsics_and_video(run_dir, tmp_path):
     seq = pio.read_landmarks(run_dir / "landmarks.parquet")
     pio.write_landmarks_json(tmp_path / "lm.json", seq)
     toml = tmp_path / "calib.toml"  # a 1280x720 calibration: rescaled to the 640x360 video
-    toml.write_text('[cam_01]\nname = "front"\nsize = [1280.0, 720.0]\n'
-                    "matrix = [[1000.0, 0.0, 640.0], [0.0, 1000.0, 360.0], [0.0, 0.0, 1.0]]\n")
-    res = invoke("refine", tmp_path / "lm.json", "-o", tmp_path / "j", "--intrinsics", toml,
-                 "--video", run_dir / "overlay.mp4", "--no-report", "-q")
+    toml.write_text(
+        '[cam_01]\nname = "front"\nsize = [1280.0, 720.0]\n'
+        "matrix = [[1000.0, 0.0, 640.0], [0.0, 1000.0, 360.0], [0.0, 0.0, 1.0]]\n"
+    )
+    res = invoke(
+        "refine",
+        tmp_path / "lm.json",
+        "-o",
+        tmp_path / "j",
+        "--intrinsics",
+        toml,
+        "--video",
+        run_dir / "overlay.mp4",
+        "--no-report",
+        "-q",
+    )
     assert res.exit_code == 0, res.output
     s = json.loads((tmp_path / "j" / "summary.json").read_text())
     assert s["camera"]["source"] == "intrinsics" and s["camera"]["fx"] == pytest.approx(500.0)
@@ -308,8 +346,14 @@ def test_help_lists_commands():
 # --------------------------------------------------------------------------------------------------------------
 def _cli_subprocess(*args, cwd: Path) -> subprocess.CompletedProcess:
     code = "from physiopose.cli import main; main()"
-    return subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          timeout=120, env={**__import__("os").environ, "PHYSIOPOSE_DEBUG": ""})
+    return subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**__import__("os").environ, "PHYSIOPOSE_DEBUG": ""},
+    )
 
 
 def _bad_inputs(tmp: Path) -> dict[str, list]:
@@ -319,8 +363,9 @@ def _bad_inputs(tmp: Path) -> dict[str, list]:
     from physiopose.synthetic import synthetic_recording
 
     rec = synthetic_recording(n_frames=5, fps=30.0, seed=1)
-    df = pio.landmarks_to_frame(np.arange(5) / 30, {"blazepose_normalized": rec.normalized,
-                                                    "blazepose_world": rec.world}, rec.visibility)
+    df = pio.landmarks_to_frame(
+        np.arange(5) / 30, {"blazepose_normalized": rec.normalized, "blazepose_world": rec.world}, rec.visibility
+    )
     df.drop(columns="visibility").to_csv(tmp / "missing_column.csv", index=False)
     df.to_csv(tmp / "valid.csv", index=False)
     (tmp / "bad_ratios.json").write_text('{"hello": 1}')
@@ -338,9 +383,21 @@ def _bad_inputs(tmp: Path) -> dict[str, list]:
     }
 
 
-@pytest.mark.parametrize("case", ["missing file", "not a video", "no person", "wrong columns", "missing column",
-                                  "missing landmarks", "bad bone-ratio file", "no webcam", "bad model",
-                                  "bad output suffix"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing file",
+        "not a video",
+        "no person",
+        "wrong columns",
+        "missing column",
+        "missing landmarks",
+        "bad bone-ratio file",
+        "no webcam",
+        "bad model",
+        "bad output suffix",
+    ],
+)
 def test_bad_input_one_line_error(case, tmp_path):
     args = _bad_inputs(tmp_path)[case]
     proc = _cli_subprocess(*args, cwd=tmp_path)
@@ -366,8 +423,9 @@ def test_refine_landmarks_matches_refine_sequence(short_recording):
     n[20:25] = np.nan
     w[20:25] = np.nan
     t = np.arange(len(v)) / rec.fps
-    data = runner.LandmarkData(t, n, w, v, rec.camera.width, rec.camera.height, rec.fps, "synthetic", "synthetic",
-                               "landmarks")
+    data = runner.LandmarkData(
+        t, n, w, v, rec.camera.width, rec.camera.height, rec.fps, "synthetic", "synthetic", "landmarks"
+    )
     run = runner.refine_landmarks(data, rec.camera, progress=False)
     ref = refine_sequence(n, w, v, fps=run.fps, camera=rec.camera)  # the rate estimated from the time stamps
     np.testing.assert_array_equal(run.result.world, ref.world)

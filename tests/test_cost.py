@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from physiopose.cost import S_TARGET, W_GAUGE, cost_grad, cost_reference, visibility_weight
 from physiopose.pipeline import fixed_bone_sum_joints
-from physiopose.cost import S_TARGET, W_GAUGE, FrameProblem, cost_grad, cost_reference, visibility_weight
 
 
 def _grad(x, problem):
@@ -22,29 +22,42 @@ def _with_weights(problem, **named):
     """The problem with some weights changed by name (FrameProblem.weights order)."""
     from physiopose import cost
 
-    index = {"w_world": cost.W_WORLD, "w_gauge": cost.W_GAUGE, "lambda1": cost.LAMBDA1, "s_target": cost.S_TARGET,
-             "w_angle_trust": cost.W_TRUST, "angle_trust": cost.TRUST_MARGIN, "w_angle_rate": cost.W_RATE,
-             "angle_rate": cost.RATE_MARGIN}
+    index = {
+        "w_world": cost.W_WORLD,
+        "w_gauge": cost.W_GAUGE,
+        "lambda1": cost.LAMBDA1,
+        "s_target": cost.S_TARGET,
+        "w_angle_trust": cost.W_TRUST,
+        "angle_trust": cost.TRUST_MARGIN,
+        "w_angle_rate": cost.W_RATE,
+        "angle_rate": cost.RATE_MARGIN,
+    }
     w = problem.weights.copy()
     for k, v in named.items():
         w[index[k]] = v
     return problem._replace(weights=w)
 
 
-@pytest.mark.parametrize("named", [
-    {},
-    {"lambda1": 0.3},                                  # relative inter-limb angles on
-    {"w_angle_trust": 5.0, "angle_trust": 0.05},       # trust region, most pairs beyond δ
-    {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
-    {"w_angle_rate": 5.0, "angle_rate": 0.02},        # rate band (the problem's rate targets are set below)
-], ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin", "angle-rate"])
+@pytest.mark.parametrize(
+    "named",
+    [
+        {},
+        {"lambda1": 0.3},  # relative inter-limb angles on
+        {"w_angle_trust": 5.0, "angle_trust": 0.05},  # trust region, most pairs beyond δ
+        {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
+        {"w_angle_rate": 5.0, "angle_rate": 0.02},  # rate band (the problem's rate targets are set below)
+    ],
+    ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin", "angle-rate"],
+)
 @pytest.mark.parametrize("gain", [1.0, 2.5], ids=["gain1", "gain2.5"])
 def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain):
     problem, x0 = frame_problem
-    problem = _with_weights(problem, **named)._replace(bone_gain=problem.bone_gain * gain,
-                                                       torso_gain=problem.torso_gain * gain)
+    problem = _with_weights(problem, **named)._replace(
+        bone_gain=problem.bone_gain * gain, torso_gain=problem.torso_gain * gain
+    )
     if "w_angle_rate" in named:  # targets away from x0's angles, one of them missing (NaN: skipped)
         from physiopose.cost import ANGLE_LIMB_PAIRS
+
         targets = problem.world_angles[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]] + 0.3
         targets[3] = np.nan
         problem = problem._replace(rate_targets=targets)
@@ -52,8 +65,9 @@ def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain
     f, g = _grad(x, problem)
     assert f == pytest.approx(cost_reference(x, problem), rel=1e-12)
     h = 1e-6
-    fd = np.array([(cost_reference(x + h * e, problem) - cost_reference(x - h * e, problem)) / (2 * h)
-                   for e in np.eye(x.size)])
+    fd = np.array(
+        [(cost_reference(x + h * e, problem) - cost_reference(x - h * e, problem)) / (2 * h) for e in np.eye(x.size)]
+    )
     assert np.allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
 
 
@@ -83,7 +97,7 @@ def test_gauge_penalises_only_the_summed_fixed_bones(frame_problem):
 
 def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame_problem):
     """J_H = Σ ω_i ω_j max(0, |Δα| − δ)²: nothing within δ; beyond, exactly w_H·(|Δα| − δ)² for the one pair."""
-    from physiopose.cost import ANGLE_LIMB_PAIRS, pairwise_angles, limb_vectors
+    from physiopose.cost import ANGLE_LIMB_PAIRS, limb_vectors, pairwise_angles
     from physiopose.skeleton import points_from_joints
 
     problem, x0 = frame_problem

@@ -5,8 +5,21 @@ from physiopose import datasets
 from physiopose.io import write_trc
 from physiopose.skeleton import JOINTS, LANDMARK_NAMES
 
-OPENPOSE = {11: "LShoulder", 12: "RShoulder", 13: "LElbow", 14: "RElbow", 15: "LWrist", 16: "RWrist",
-            23: "LHip", 24: "RHip", 25: "LKnee", 26: "RKnee", 27: "LAnkle", 28: "RAnkle", 0: "Nose"}
+OPENPOSE = {
+    11: "LShoulder",
+    12: "RShoulder",
+    13: "LElbow",
+    14: "RElbow",
+    15: "LWrist",
+    16: "RWrist",
+    23: "LHip",
+    24: "RHip",
+    25: "LKnee",
+    26: "RKnee",
+    27: "LAnkle",
+    28: "RAnkle",
+    0: "Nose",
+}
 
 
 @pytest.fixture()
@@ -105,8 +118,13 @@ def test_time_offset_recovered_on_a_shifted_signal():
     fps = 60.0
     t = np.arange(300) / fps
     rng = np.random.default_rng(1)
-    sig = lambda tt: np.stack([np.sin(2 * np.pi * 0.7 * tt) + 0.5 * np.sin(2 * np.pi * 1.9 * tt + 1),
-                               np.cos(2 * np.pi * 1.3 * tt)], axis=1)  # noqa: E731
+
+    def sig(tt):
+        return np.stack(
+            [np.sin(2 * np.pi * 0.7 * tt) + 0.5 * np.sin(2 * np.pi * 1.9 * tt + 1), np.cos(2 * np.pi * 1.3 * tt)],
+            axis=1,
+        )
+
     true_offset = 0.4217
     est = sig(t) + rng.normal(0, 0.02, (len(t), 2))
     ref_t = np.arange(-60, 360) / 100.0 + 0.003  # another rate and clock
@@ -146,8 +164,15 @@ def test_extrinsics_from_a_toml_calibration(tmp_path):
     from physiopose.multiview import CalibratedCamera, write_toml_calibration
 
     R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
-    cam = CalibratedCamera("cam07", np.array([[1000.0, 0, 500], [0, 1000, 400], [0, 0, 1]]), np.zeros(4), R,
-                           np.array([0.1, 0.2, 3.0]), 1000, 800)
+    cam = CalibratedCamera(
+        "cam07",
+        np.array([[1000.0, 0, 500], [0, 1000, 400], [0, 0, 1]]),
+        np.zeros(4),
+        R,
+        np.array([0.1, 0.2, 3.0]),
+        1000,
+        800,
+    )
     write_toml_calibration(tmp_path / "c.toml", [cam])
     R2, t2 = datasets.extrinsics_from_calibration(tmp_path / "c.toml", "cam07")
     assert np.allclose(R2, R, atol=1e-6) and np.allclose(t2, [0.1, 0.2, 3.0])

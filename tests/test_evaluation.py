@@ -64,8 +64,9 @@ def test_paired_block_means_on_hand_values():
 
 def test_block_tests_count_blocks_not_frames(short_recording):
     rec = short_recording
-    seq = SequenceInput("v", "held-out", rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera,
-                        rec.true_camera)
+    seq = SequenceInput(
+        "v", "held-out", rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera, rec.true_camera
+    )
     st = evaluate_sequences([seq], block_s=0.5).results["statistics"]  # 60 frames at 30 fps: 4 blocks of 15
     assert st["unit"] == "block" and st["per_angle"]["groups"]["v"]["left_knee_flexion"]["n"] == 4
     assert "block" in st["test"] and "block" in st["caveat"]
@@ -86,8 +87,18 @@ def evaluation(short_recording):
     seqs = []
     for k, name in enumerate(("v1", "v2")):
         sl = slice(0, 40) if k == 0 else slice(20, 60)
-        seqs.append(SequenceInput(name, "tuning" if k == 0 else "held-out", rec.normalized[sl], rec.world[sl],
-                                  rec.visibility[sl], rec.fps, rec.camera, rec.true_camera[sl]))
+        seqs.append(
+            SequenceInput(
+                name,
+                "tuning" if k == 0 else "held-out",
+                rec.normalized[sl],
+                rec.world[sl],
+                rec.visibility[sl],
+                rec.fps,
+                rec.camera,
+                rec.true_camera[sl],
+            )
+        )
     return evaluate_sequences(seqs, recording="synthetic")
 
 
@@ -131,12 +142,22 @@ def test_report_writes_markdown_and_figures(evaluation, tmp_path):
 
     p = write_report(evaluation, tmp_path)
     text = p.read_text()
-    for heading in ("## MPJPE", "## Body-angle errors", "## Bone-length consistency", "## Statistical significance",
-                    "## Ablation"):
+    for heading in (
+        "## MPJPE",
+        "## Body-angle errors",
+        "## Bone-length consistency",
+        "## Statistical significance",
+        "## Ablation",
+    ):
         assert heading in text
     assert "held-out" in text and "Holm" in text
-    for f in ("fig_mpjpe.png", "fig_angles.png", "fig_angles_per_sequence.png", "fig_bone_variance.png",
-              "fig_mpjpe_time.png"):
+    for f in (
+        "fig_mpjpe.png",
+        "fig_angles.png",
+        "fig_angles_per_sequence.png",
+        "fig_bone_variance.png",
+        "fig_mpjpe_time.png",
+    ):
         assert (tmp_path / f).stat().st_size > 10_000
 
 
@@ -147,13 +168,34 @@ def test_cli_reference_mode(tmp_path, short_recording):
 
     rec = short_recording
     T = 40
-    cap = CaptureResult(rec.normalized[:T], rec.world[:T], rec.visibility[:T], np.full((T, 33), np.nan),
-                        np.arange(T) / rec.fps, rec.fps, rec.camera.width, rec.camera.height, "synthetic")
+    cap = CaptureResult(
+        rec.normalized[:T],
+        rec.world[:T],
+        rec.visibility[:T],
+        np.full((T, 33), np.nan),
+        np.arange(T) / rec.fps,
+        rec.fps,
+        rec.camera.width,
+        rec.camera.height,
+        "synthetic",
+    )
     cap.save_npz(tmp_path / "lm.npz")
     np.savez(tmp_path / "ref.npz", joints=rec.true_world[:T], fps=rec.fps)
-    r = typer_testing.CliRunner().invoke(app, ["evaluate", "--reference", str(tmp_path / "ref.npz"), "--landmarks",
-                                               str(tmp_path / "lm.npz"), "--time-offset", "0", "--no-report",
-                                               "-o", str(tmp_path / "out")])
+    r = typer_testing.CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            "--reference",
+            str(tmp_path / "ref.npz"),
+            "--landmarks",
+            str(tmp_path / "lm.npz"),
+            "--time-offset",
+            "0",
+            "--no-report",
+            "-o",
+            str(tmp_path / "out"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "out" / "results.json").read_text())
     assert res["reference"]["time_offset_s"] == 0.0

@@ -24,11 +24,37 @@ FPS = 60.0
 T_BLAZE = 240  # 4 s: two 2 s blocks per camera-sequence
 T_GT = 250
 TAKES = {"acting3": 0.0, "walking2": 1.3}  # take -> start time of its motion (s); acting3 is a tuning take
-LAGS = {("acting3", 1): 3, ("acting3", 2): 1, ("acting3", 3): 2, ("walking2", 1): 0, ("walking2", 2): 4,
-        ("walking2", 3): 2}
-GT_NAMES = ["Hips", "Spine", "Spine1", "Spine2", "Spine3", "Neck", "Head", "RightShoulder", "RightArm",
-            "RightForeArm", "RightHand", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "RightUpLeg",
-            "RightLeg", "RightFoot", "LeftUpLeg", "LeftLeg", "LeftFoot"]
+LAGS = {
+    ("acting3", 1): 3,
+    ("acting3", 2): 1,
+    ("acting3", 3): 2,
+    ("walking2", 1): 0,
+    ("walking2", 2): 4,
+    ("walking2", 3): 2,
+}
+GT_NAMES = [
+    "Hips",
+    "Spine",
+    "Spine1",
+    "Spine2",
+    "Spine3",
+    "Neck",
+    "Head",
+    "RightShoulder",
+    "RightArm",
+    "RightForeArm",
+    "RightHand",
+    "LeftShoulder",
+    "LeftArm",
+    "LeftForeArm",
+    "LeftHand",
+    "RightUpLeg",
+    "RightLeg",
+    "RightFoot",
+    "LeftUpLeg",
+    "LeftLeg",
+    "LeftFoot",
+]
 K = dict(fx=1250.0, fy=1252.0, cx=959.5, cy=539.5)
 
 
@@ -96,14 +122,21 @@ def write_totalcapture(root: Path) -> Path:
     for k, (R, t) in cams.items():
         # camera 3's calibration does not fit its landmarks: its orientation is off by 15° (about its centre)
         R_file, t_file = (_rot_y(15.0) @ R, _rot_y(15.0) @ t) if k == 3 else (R, t)
-        entries.append({"camera_id": k, "image_bounds": {"min_row": 0.0, "max_row": 1079.0, "min_col": 0.0,
-                                                         "max_col": 1919.0},
-                        "intrinsics": K, "distortion": 0.0, "rotation_matrix": R_file.tolist(),
-                        "translation_vector": t_file.tolist()})
+        entries.append(
+            {
+                "camera_id": k,
+                "image_bounds": {"min_row": 0.0, "max_row": 1079.0, "min_col": 0.0, "max_col": 1919.0},
+                "intrinsics": K,
+                "distortion": 0.0,
+                "rotation_matrix": R_file.tolist(),
+                "translation_vector": t_file.tolist(),
+            }
+        )
     ds = root / "totalcapture_dataset"
     ds.mkdir(parents=True)
-    (ds / "calibration_params.json").write_text(json.dumps({"num_cameras": 3, "distortion_order": 1,
-                                                            "cameras": entries}))
+    (ds / "calibration_params.json").write_text(
+        json.dumps({"num_cameras": 3, "distortion_order": 1, "cameras": entries})
+    )
     for take, t0 in TAKES.items():
         gt = _gt_table(_motion(t0 + np.arange(T_GT) / FPS)) / tc.INCH_M
         gdir = ds / "positions" / "S1" / take
@@ -128,7 +161,7 @@ def write_totalcapture(root: Path) -> Path:
             a[..., 3] = a[..., 8] = 0.95
             a[..., 4] = a[..., 9] = 1.0
             a[..., 5:8] = norm
-            a[T_BLAZE - 2:] = 0.0  # the last two frames: no person
+            a[T_BLAZE - 2 :] = 0.0  # the last two frames: no person
             np.save(bdir / f"blaze_S1_{take}_cam{k}.npy", a)
     # an empty placeholder (a file over the snapshot's size limit) is skipped
     (root / "blazeposeall" / "S1" / "walking2" / "blaze_S1_walking2_cam4.npy").write_bytes(b"")
@@ -195,8 +228,12 @@ def test_results_have_the_new_fields(tc_eval):
     ev, out = tc_eval
     res = json.loads((out / "results.json").read_text())
     assert res["dataset"] == "totalcapture"
-    assert res["splits"] == {"S1/acting3/cam1": "tuning", "S1/acting3/cam2": "tuning",
-                             "S1/walking2/cam1": "held-out", "S1/walking2/cam2": "held-out"}
+    assert res["splits"] == {
+        "S1/acting3/cam1": "tuning",
+        "S1/acting3/cam2": "tuning",
+        "S1/walking2/cam1": "held-out",
+        "S1/walking2/cam2": "held-out",
+    }
     assert set(res["summary"]) == {"all", "tuning", "held-out"}
     for n in res["sequences"]:
         v = res["views"][n]
@@ -233,8 +270,7 @@ def test_statistics_run_on_two_second_blocks(tc_eval):
 def test_no_intrinsics_refines_without_a_camera(tc_root, tmp_path):
     from physiopose.evaluation.runners import evaluate_totalcapture
 
-    ev = evaluate_totalcapture(tc_root, tmp_path, sequences=["walking2"], cameras=[1], intrinsics=False,
-                               report=False)
+    ev = evaluate_totalcapture(tc_root, tmp_path, sequences=["walking2"], cameras=[1], intrinsics=False, report=False)
     v = ev.results["views"]["S1/walking2/cam1"]
     assert v["camera"] is None and v["intrinsics"].startswith("none")
     assert v["lag_frames"] == LAGS[("walking2", 1)] and ev.results["rejected"] == []
@@ -246,8 +282,15 @@ def test_compact_report_for_many_sequences(tc_eval, tmp_path, monkeypatch):
 
     monkeypatch.setattr(report, "COMPACT_ABOVE", 2)
     text = report.write_report(tc_eval[0], tmp_path).read_text()
-    for heading in ("## Summary", "## Sequences", "### Rejected", "## MPJPE", "## Body-angle errors",
-                    "## Statistical significance", "## Ablation"):
+    for heading in (
+        "## Summary",
+        "## Sequences",
+        "### Rejected",
+        "## MPJPE",
+        "## Body-angle errors",
+        "## Statistical significance",
+        "## Ablation",
+    ):
         assert heading in text
     assert "S1/walking2/cam3" in text and "p95" in text and "spikes" in text and "2 s block" in text
     assert "| S1/acting3/cam1 | tuning |" in text  # one row per sequence
@@ -267,8 +310,20 @@ def _invoke(args: list[str]):
 def test_cli_totalcapture_writes_report(tc_root, tmp_path):
     pytest.importorskip("matplotlib")
     out = tmp_path / "out"
-    r = _invoke(["--totalcapture", str(tc_root), "--subjects", "S1", "--sequences", "walking2", "--cameras", "1,3",
-                 "-o", str(out)])
+    r = _invoke(
+        [
+            "--totalcapture",
+            str(tc_root),
+            "--subjects",
+            "S1",
+            "--sequences",
+            "walking2",
+            "--cameras",
+            "1,3",
+            "-o",
+            str(out),
+        ]
+    )
     assert r.exit_code == 0, r.output
     assert "held-out (" in r.output or "all (" in r.output
     assert "S1/walking2/cam3" in r.output and "rejected" in r.output
@@ -278,17 +333,24 @@ def test_cli_totalcapture_writes_report(tc_root, tmp_path):
     assert res["sequences"] == ["S1/walking2/cam1"] and res["rejected"][0]["name"] == "S1/walking2/cam3"
 
 
-@pytest.mark.parametrize("args, code, message", [
-    (["--totalcapture", "{empty}"], 1, "blazeposeall/ and totalcapture_dataset/"),
-    (["--totalcapture", "{missing}"], 1, "TotalCapture folder not found"),
-    (["--totalcapture", "{root}", "--subjects", "S9"], 1, "subject 'S9' not found"),
-    (["--totalcapture", "{root}", "--sequences", "rom9"], 1, "rom9 not found"),
-    (["--totalcapture", "{root}", "--cameras", "7"], 1, "camera(s) 7 not found"),
-    (["--totalcapture", "{root}", "--cameras", "x"], 2, "--cameras must be"),
-    (["--totalcapture", "{root}", "--cameras", "3", "--sequences", "acting3"], 1, "every camera-sequence was rejected"),
-    (["--totalcapture", "{root}", "--multiview", "{root}"], 2, "exactly one of"),
-    (["--multiview", "{root}", "--sequences", "acting3"], 2, "go with --totalcapture"),
-])
+@pytest.mark.parametrize(
+    "args, code, message",
+    [
+        (["--totalcapture", "{empty}"], 1, "blazeposeall/ and totalcapture_dataset/"),
+        (["--totalcapture", "{missing}"], 1, "TotalCapture folder not found"),
+        (["--totalcapture", "{root}", "--subjects", "S9"], 1, "subject 'S9' not found"),
+        (["--totalcapture", "{root}", "--sequences", "rom9"], 1, "rom9 not found"),
+        (["--totalcapture", "{root}", "--cameras", "7"], 1, "camera(s) 7 not found"),
+        (["--totalcapture", "{root}", "--cameras", "x"], 2, "--cameras must be"),
+        (
+            ["--totalcapture", "{root}", "--cameras", "3", "--sequences", "acting3"],
+            1,
+            "every camera-sequence was rejected",
+        ),
+        (["--totalcapture", "{root}", "--multiview", "{root}"], 2, "exactly one of"),
+        (["--multiview", "{root}", "--sequences", "acting3"], 2, "go with --totalcapture"),
+    ],
+)
 def test_cli_bad_folders_and_options_give_a_clear_error(tc_root, tmp_path, args, code, message):
     (tmp_path / "empty").mkdir()
     subst = {"{root}": str(tc_root), "{empty}": str(tmp_path / "empty"), "{missing}": str(tmp_path / "nope")}

@@ -52,8 +52,11 @@ def arrays(time_s: np.ndarray) -> dict[str, np.ndarray]:
 def table(arrays: dict[str, np.ndarray]):
     return io.landmarks_to_frame(
         arrays["time_s"],
-        {"blazepose_normalized": arrays["normalized"], "blazepose_world": arrays["world"],
-         "refined": arrays["refined"]},
+        {
+            "blazepose_normalized": arrays["normalized"],
+            "blazepose_world": arrays["world"],
+            "refined": arrays["refined"],
+        },
         arrays["visibility"],
     )
 
@@ -61,17 +64,27 @@ def table(arrays: dict[str, np.ndarray]):
 @pytest.fixture
 def sequence(arrays: dict[str, np.ndarray]) -> io.LandmarkSequence:
     return io.LandmarkSequence(
-        time_s=arrays["time_s"], normalized=arrays["normalized"], world=arrays["world"],
-        visibility=arrays["visibility"], fps=FPS, refined=arrays["refined"],
-        refined_camera=arrays["refined_camera"], width=1280, height=720,
+        time_s=arrays["time_s"],
+        normalized=arrays["normalized"],
+        world=arrays["world"],
+        visibility=arrays["visibility"],
+        fps=FPS,
+        refined=arrays["refined"],
+        refined_camera=arrays["refined_camera"],
+        width=1280,
+        height=720,
     )
 
 
 def _mp_landmarks(rng: np.random.Generator, presence: bool = False) -> list[dict[str, float]]:
     out = []
     for _ in range(33):
-        d = {"x": float(rng.random()), "y": float(rng.random()), "z": float(rng.random()),
-             "visibility": float(rng.random())}
+        d = {
+            "x": float(rng.random()),
+            "y": float(rng.random()),
+            "z": float(rng.random()),
+            "visibility": float(rng.random()),
+        }
         if presence:
             d["presence"] = 0.9
         out.append(d)
@@ -141,12 +154,14 @@ def test_table_rejects_non_increasing_time(arrays) -> None:
 
 def test_table_visibility_per_source(arrays) -> None:
     df = io.landmarks_to_frame(
-        arrays["time_s"], {"blazepose_world": arrays["world"], "refined": arrays["refined"]},
+        arrays["time_s"],
+        {"blazepose_world": arrays["world"], "refined": arrays["refined"]},
         {"blazepose_world": arrays["visibility"]},
     )
     assert df[df.source == "refined"].visibility.isna().all()
     assert df[(df.source == "blazepose_world") & (df.frame == 0)].visibility.tolist() == pytest.approx(
-        arrays["visibility"][0].tolist())
+        arrays["visibility"][0].tolist()
+    )
 
 
 @pytest.mark.parametrize("suffix", [".parquet", ".csv", ".json"])
@@ -174,8 +189,12 @@ def test_round_trip_of_sequence_keeps_refined_camera(tmp_path, sequence, arrays,
 
 
 def test_write_from_arrays_mapping(tmp_path, arrays) -> None:
-    data = {"time_s": arrays["time_s"], "blazepose_normalized": arrays["normalized"],
-            "blazepose_world": arrays["world"], "visibility": arrays["visibility"]}
+    data = {
+        "time_s": arrays["time_s"],
+        "blazepose_normalized": arrays["normalized"],
+        "blazepose_world": arrays["world"],
+        "visibility": arrays["visibility"],
+    }
     seq = io.read_landmarks(io.write_landmarks(tmp_path / "lm.parquet", data))
     np.testing.assert_array_equal(seq.world, arrays["world"])
 
@@ -325,8 +344,14 @@ def test_json_written_is_strict_json(tmp_path, sequence) -> None:
 
     doc = json.loads(p.read_text(), parse_constant=reject)
     assert doc["frames"][GAP]["pose_landmarks"] == []
-    assert set(doc["frames"][0]) == {"frame", "time_s", "pose_landmarks", "pose_world_landmarks",
-                                     "refined_world_landmarks", "refined_camera_landmarks"}
+    assert set(doc["frames"][0]) == {
+        "frame",
+        "time_s",
+        "pose_landmarks",
+        "pose_world_landmarks",
+        "refined_world_landmarks",
+        "refined_camera_landmarks",
+    }
     assert (doc["width"], doc["height"], doc["fps"]) == (1280, 720, FPS)
 
 
@@ -439,14 +464,16 @@ def test_trc_rate_from_jittery_times_is_rounded(tmp_path) -> None:
 
 
 def test_trc_without_axis_conversion(tmp_path) -> None:
-    p = io.write_trc(tmp_path / "a.trc", np.array([0.0]), np.array([[[0.1, 0.9, 0.2]]]), ["m"],
-                     data_rate=30, convert_axes=False)
+    p = io.write_trc(
+        tmp_path / "a.trc", np.array([0.0]), np.array([[[0.1, 0.9, 0.2]]]), ["m"], data_rate=30, convert_axes=False
+    )
     assert p.read_text().split("\n")[6] == "1\t0.0\t0.1\t0.9\t0.2\t"
 
 
 def test_trc_millimetres(tmp_path) -> None:
-    p = io.write_trc(tmp_path / "a.trc", np.array([0.0, 0.01]), np.array([[[0.5, 0.0, 0.0]], [[0.25, 0.0, 0.0]]]),
-                     ["m"], units="mm")
+    p = io.write_trc(
+        tmp_path / "a.trc", np.array([0.0, 0.01]), np.array([[[0.5, 0.0, 0.0]], [[0.25, 0.0, 0.0]]]), ["m"], units="mm"
+    )
     lines = p.read_text().split("\n")
     assert lines[2] == "100\t100\t2\t1\tmm\t100\t1\t2"
     assert lines[6] == "1\t0.0\t500.0\t0.0\t0.0\t"
@@ -615,14 +642,16 @@ def calib_toml(tmp_path) -> Path:
 
 
 def test_intrinsics_json_matrix(tmp_path) -> None:
-    p = _write(tmp_path, "k.json", json.dumps({"K": [[800, 0, 320], [0, 810, 240], [0, 0, 1]],
-                                               "width": 640, "height": 480}))
+    p = _write(
+        tmp_path, "k.json", json.dumps({"K": [[800, 0, 320], [0, 810, 240], [0, 0, 1]], "width": 640, "height": 480})
+    )
     assert io.read_intrinsics(p) == Camera(800.0, 810.0, 320.0, 240.0, 640, 480)
 
 
 def test_intrinsics_json_focal_and_centre(tmp_path) -> None:
-    p = _write(tmp_path, "k.json", json.dumps({"fx": 800, "fy": 800, "cx": 320, "cy": 240,
-                                               "width": 640, "height": 480}))
+    p = _write(
+        tmp_path, "k.json", json.dumps({"fx": 800, "fy": 800, "cx": 320, "cy": 240, "width": 640, "height": 480})
+    )
     assert io.read_intrinsics(p) == Camera(800.0, 800.0, 320.0, 240.0, 640, 480)
 
 

@@ -86,21 +86,24 @@ def test_share_below_on_hand_values():
     assert metrics.share_below(errs) == pytest.approx(0.5)  # 12.0 itself is not below 12
 
 
-@pytest.mark.parametrize("x, expected", [
-    ([10, 10, 60, 10, 10], [2]),  # one frame up by 50 and back
-    ([10, 10, 50, 10, 10], []),  # exactly 40: not more than 40
-    ([100, 100, 40, 100, 100], [2]),  # downwards
-    ([0, 0, 50, 55, 50, 0, 0], [2, 3, 4]),  # a three-frame run
-    ([0, 0, 50, 50, 50, 50, 0, 0], []),  # four frames: a movement, not a spike
-    ([0, 0, 50, 50, 50], []),  # a step that does not come back
-    ([0, 45, 0, 0], [1]),
-    ([0, 45, 30, 0], []),  # as a two-frame run its lower frame is only 30 above the neighbours
-    ([60, 10, 10], []),  # no frame before the first one
-    ([10, 10, 60], []),  # no frame after the last one
-    ([10, np.nan, 60, 10], []),  # a NaN neighbour
-    ([10, 10, 60, 80, 10, 10], [2, 3]),  # nested: the 80 alone is only 20 above the 60, but the pair is a spike
-    ([0, 0, 50, 0, 0, 10, 70, 10], [2, 6]),  # two separate spikes
-])
+@pytest.mark.parametrize(
+    "x, expected",
+    [
+        ([10, 10, 60, 10, 10], [2]),  # one frame up by 50 and back
+        ([10, 10, 50, 10, 10], []),  # exactly 40: not more than 40
+        ([100, 100, 40, 100, 100], [2]),  # downwards
+        ([0, 0, 50, 55, 50, 0, 0], [2, 3, 4]),  # a three-frame run
+        ([0, 0, 50, 50, 50, 50, 0, 0], []),  # four frames: a movement, not a spike
+        ([0, 0, 50, 50, 50], []),  # a step that does not come back
+        ([0, 45, 0, 0], [1]),
+        ([0, 45, 30, 0], []),  # as a two-frame run its lower frame is only 30 above the neighbours
+        ([60, 10, 10], []),  # no frame before the first one
+        ([10, 10, 60], []),  # no frame after the last one
+        ([10, np.nan, 60, 10], []),  # a NaN neighbour
+        ([10, 10, 60, 80, 10, 10], [2, 3]),  # nested: the 80 alone is only 20 above the 60, but the pair is a spike
+        ([0, 0, 50, 0, 0, 10, 70, 10], [2, 6]),  # two separate spikes
+    ],
+)
 def test_spike_frames_on_hand_built_series(x, expected):
     got = metrics.spike_frames(np.array(x, dtype=float))
     assert np.flatnonzero(got).tolist() == expected
@@ -126,7 +129,7 @@ def test_angle_spikes_on_landmarks(gt):
     # fold the left forearm back on the upper arm in one frame: left elbow flexion jumps by far more than 40°
     sh, el, wr = est[t, 11], est[t, 13], est[t, 15]
     est[t, 15] = el + (sh - el) / np.linalg.norm(sh - el) * np.linalg.norm(wr - el) * 0.9 + [0.0, 0.0, 0.02]
-    jump = body_angles(est)["left_elbow_flexion"][t] - body_angles(gt)["left_elbow_flexion"][t - 1: t + 2: 2]
+    jump = body_angles(est)["left_elbow_flexion"][t] - body_angles(gt)["left_elbow_flexion"][t - 1 : t + 2 : 2]
     assert np.all(jump > 40)
     sp = metrics.angle_spikes(est, gt)
     assert set(sp) == set(ANGLE_NAMES)

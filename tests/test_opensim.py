@@ -34,8 +34,7 @@ try:
 except ImportError:  # pragma: no cover - CI installs it (.ci/run); never skip there
     if os.environ.get("CI"):
         raise
-    pytest.skip("the opensim package is not installed (pip install --no-deps 'opensim==4.6')",
-                allow_module_level=True)
+    pytest.skip("the opensim package is not installed (pip install --no-deps 'opensim==4.6')", allow_module_level=True)
 pytest.importorskip("mediapipe")
 typer_testing = pytest.importorskip("typer.testing")
 
@@ -146,10 +145,10 @@ def test_marker_errors_bounded(run_dir, info):
     sto = pio.read_mot(run_dir / "opensim" / "ik_marker_errors.sto")
     assert list(sto.columns) == ["total_squared_error", "marker_error_RMS", "marker_error_max"]
     assert sto.columns["marker_error_RMS"].mean() == pytest.approx(rms_all)
-    np.testing.assert_allclose(sto.columns["total_squared_error"], 25 * sto.columns["marker_error_RMS"] ** 2,
-                               rtol=1e-9)
-    rows = np.genfromtxt(run_dir / "opensim" / "marker_errors.csv", delimiter=",", names=True, dtype=None,
-                         encoding="utf-8")
+    np.testing.assert_allclose(sto.columns["total_squared_error"], 25 * sto.columns["marker_error_RMS"] ** 2, rtol=1e-9)
+    rows = np.genfromtxt(
+        run_dir / "opensim" / "marker_errors.csv", delimiter=",", names=True, dtype=None, encoding="utf-8"
+    )
     np.testing.assert_allclose(rows["rms_m"], sto.columns["marker_error_RMS"])
     assert rows["body_rms_m"].mean() == pytest.approx(rms_body)
     assert (rows["max_m"] >= rows["rms_m"]).all()
@@ -159,8 +158,10 @@ def test_knee_and_elbow_track_physiopose_angles(run_dir):
     mot = _coords(run_dir)
     angles = np.genfromtxt(run_dir / "angles.csv", delimiter=",", names=True)
     for side, s in (("left", "l"), ("right", "r")):
-        for ours, theirs, mad_bound, r_bound in (("knee_flexion", "knee_angle", 9.0, 0.85),
-                                                  ("elbow_flexion", "elbow_flex", 20.0, 0.5)):
+        for ours, theirs, mad_bound, r_bound in (
+            ("knee_flexion", "knee_angle", 9.0, 0.85),
+            ("elbow_flexion", "elbow_flex", 20.0, 0.5),
+        ):
             a, b = angles[f"refined_{side}_{ours}"], mot.columns[f"{theirs}_{s}"]
             assert np.isfinite(a).all()
             mad = np.abs(a - b).mean()
@@ -184,8 +185,9 @@ def test_scaled_segments_follow_the_learnt_bone_ratios(run_dir, info, osim):
             assert target == pytest.approx(ratios[source] * s, rel=1e-12), name
         assert got[name] == pytest.approx(target, rel=5e-3), name
     # segments differ from the generic model's proportions as the person's ratios do
-    generic = pos.pair_distances(osim, pos._load_model(osim, pos.setup_dir() / pos.GENERIC_MODEL,
-                                                     pos.setup_dir() / pos.MARKER_SET))
+    generic = pos.pair_distances(
+        osim, pos._load_model(osim, pos.setup_dir() / pos.GENERIC_MODEL, pos.setup_dir() / pos.MARKER_SET)
+    )
     assert got["thigh"] / got["shank"] == pytest.approx(ratios["femur"] / ratios["tibia"], rel=1e-2)
     assert got["thigh"] / got["shank"] != pytest.approx(generic["thigh"] / generic["shank"], rel=1e-2)
 
@@ -277,12 +279,13 @@ def test_opensim_command_facing_camera(run_dir, tmp_path):
     cam, med = coords["camera"].columns, coords["median"].columns
     for name in ("knee_angle_r", "knee_angle_l", "hip_flexion_r", "hip_adduction_l", "elbow_flex_l", "pelvis_ty"):
         np.testing.assert_allclose(cam[name], med[name], atol=1.0, err_msg=name)  # IK accuracy 1e-5
+
     # the pelvis orientation (tilt about Z, then list about X, then rotation about Y, body-fixed) turned by the
     # difference of the two conventions' rotations; tilt and list themselves change: they are about the ground's
     # axes, so they read as forward tilt and side list only when pelvis_rotation is near 0 (the median convention)
     def pelvis(c):
         t, li, r = (np.radians(c[k]) for k in ("pelvis_tilt", "pelvis_list", "pelvis_rotation"))
-        return np.stack([_rz(a) @ _rx(b) @ pos.rot_y(g) for a, b, g in zip(t, li, r)])
+        return np.stack([_rz(a) @ _rx(b) @ pos.rot_y(g) for a, b, g in zip(t, li, r, strict=True)])
 
     turn = pos.rot_y(np.radians(got["heading_deg"] + 90.0))
     err = np.linalg.norm(pelvis(cam) - turn @ pelvis(med), axis=(1, 2))
@@ -298,9 +301,16 @@ def _person(heading_deg: float, n: int = 12) -> np.ndarray:
     """A standing person (OpenSim axes, hip-centred) whose forward direction has the given heading about +Y."""
     p = np.full((n, 33, 3), np.nan)
     right, up = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])  # facing +X: right is +Z
-    for name, side, h in (("hip", 0.1, 0.0), ("shoulder", 0.2, 0.5), ("knee", 0.1, -0.45), ("ankle", 0.1, -0.85),
-                          ("heel", 0.1, -0.9), ("foot_index", 0.1, -0.92), ("elbow", 0.22, 0.2),
-                          ("wrist", 0.22, -0.05)):
+    for name, side, h in (
+        ("hip", 0.1, 0.0),
+        ("shoulder", 0.2, 0.5),
+        ("knee", 0.1, -0.45),
+        ("ankle", 0.1, -0.85),
+        ("heel", 0.1, -0.9),
+        ("foot_index", 0.1, -0.92),
+        ("elbow", 0.22, 0.2),
+        ("wrist", 0.22, -0.05),
+    ):
         p[:, LANDMARK_INDEX[f"right_{name}"]] = side * right + h * up
         p[:, LANDMARK_INDEX[f"left_{name}"]] = -side * right + h * up
     p[:, LANDMARK_INDEX["right_foot_index"], 0] = p[:, LANDMARK_INDEX["left_foot_index"], 0] = 0.2
@@ -312,8 +322,9 @@ def test_heading_and_facing(heading):
     lm = _person(heading)
     h = np.degrees(pos.heading_angles(lm))
     np.testing.assert_allclose(np.angle(np.exp(1j * np.radians(h - heading))), 0.0, atol=1e-9)
-    folder = pos.RunFolder(path=Path("."), time_s=np.arange(12) / 30, landmarks=lm, bone_ratios=None, summary={},
-                           body_angles={})
+    folder = pos.RunFolder(
+        path=Path("."), time_s=np.arange(12) / 30, landmarks=lm, bone_ratios=None, summary={}, body_angles={}
+    )
     for facing, expected in (("median", 0.0), ("camera", heading + 90.0)):
         placed = pos.place_markers(folder, facing=facing)
         names = pos.MARKER_NAMES
@@ -349,8 +360,14 @@ def test_scale_targets_with_height(run_dir):
 # --------------------------------------------------------------------------------------------------------------
 def _cli(tmp: Path, *args: str, pre: str = "") -> subprocess.CompletedProcess:
     code = f"{pre}from physiopose.cli import main; main()"
-    return subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=tmp, capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "PHYSIOPOSE_DEBUG": ""})
+    return subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)],
+        cwd=tmp,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PHYSIOPOSE_DEBUG": ""},
+    )
 
 
 def _one_line(proc: subprocess.CompletedProcess) -> str:
@@ -421,6 +438,15 @@ def test_opensim_comparison_on_the_demo_run(run_dir, tmp_path):
 
 
 def test_evaluate_opensim_needs_multiview(tmp_path):
-    proc = _cli(tmp_path, "evaluate", "--reference", tmp_path / "r.npz", "--landmarks", tmp_path / "l.npz",
-                "-o", tmp_path / "o", "--opensim")
+    proc = _cli(
+        tmp_path,
+        "evaluate",
+        "--reference",
+        tmp_path / "r.npz",
+        "--landmarks",
+        tmp_path / "l.npz",
+        "-o",
+        tmp_path / "o",
+        "--opensim",
+    )
     assert proc.returncode == 2 and "--opensim goes with --multiview" in proc.stderr

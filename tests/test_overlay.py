@@ -37,8 +37,9 @@ def test_project_refined_matches_blazepose_2d(rec, refined):
     # the refined skeleton reprojects close to the 2D landmarks it was fitted to (joints only)
     from physiopose.skeleton import JOINTS
 
-    err = np.linalg.norm((proj[:, JOINTS] - rec.normalized[:, JOINTS, :2]) * [rec.camera.width, rec.camera.height],
-                         axis=-1)
+    err = np.linalg.norm(
+        (proj[:, JOINTS] - rec.normalized[:, JOINTS, :2]) * [rec.camera.width, rec.camera.height], axis=-1
+    )
     assert np.median(err) < 0.05 * rec.camera.height
     nan = overlay.project_refined(np.full((2, 33, 3), np.nan), rec.camera)
     assert np.isnan(nan).all()
@@ -62,8 +63,9 @@ def test_draw_frame_draws_both_skeletons_and_angles(rec, refined):
 def test_draw_frame_without_person_draws_only_legend():
     img = np.zeros((240, 320, 3), np.uint8)
     nan = np.full((33, 3), np.nan)
-    out = overlay.draw_frame(img.copy(), nan, np.full(33, np.nan), nan[:, :2], {"left_elbow_flexion": np.nan},
-                             legend=False)
+    out = overlay.draw_frame(
+        img.copy(), nan, np.full(33, np.nan), nan[:, :2], {"left_elbow_flexion": np.nan}, legend=False
+    )
     assert not out.any()
     assert overlay.draw_frame(img.copy(), None, None, None, None, 1.0).any()  # the legend
 
@@ -71,9 +73,18 @@ def test_draw_frame_without_person_draws_only_legend():
 def test_write_overlay_frame_count(rec, refined, tmp_path):
     video = _blank_video(tmp_path / "in.mp4", 30, rec.camera.width, rec.camera.height)
     ticks = []
-    n = overlay.write_overlay(video, tmp_path / "overlay.mp4", rec.normalized, rec.visibility, refined.camera_frame,
-                              rec.camera, refined.angles, fps=30.0, time_s=np.arange(30) / 30,
-                              on_frame=lambda: ticks.append(1))
+    n = overlay.write_overlay(
+        video,
+        tmp_path / "overlay.mp4",
+        rec.normalized,
+        rec.visibility,
+        refined.camera_frame,
+        rec.camera,
+        refined.angles,
+        fps=30.0,
+        time_s=np.arange(30) / 30,
+        on_frame=lambda: ticks.append(1),
+    )
     assert n == 30 and len(ticks) == 30
     cap = cv2.VideoCapture(str(tmp_path / "overlay.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 30
@@ -83,16 +94,31 @@ def test_write_overlay_frame_count(rec, refined, tmp_path):
     assert count == 30
     assert cap.get(cv2.CAP_PROP_FRAME_WIDTH) == rec.camera.width
     cap.release()
-    n = overlay.write_overlay(video, tmp_path / "short.mp4", rec.normalized, rec.visibility, refined.camera_frame,
-                              rec.camera, refined.angles, max_frames=12)
+    n = overlay.write_overlay(
+        video,
+        tmp_path / "short.mp4",
+        rec.normalized,
+        rec.visibility,
+        refined.camera_frame,
+        rec.camera,
+        refined.angles,
+        max_frames=12,
+    )
     assert n == 12
 
 
 def test_write_overlay_errors(rec, refined, tmp_path):
     with pytest.raises(FileNotFoundError):
-        overlay.write_overlay(tmp_path / "missing.mp4", tmp_path / "o.mp4", rec.normalized, rec.visibility,
-                              refined.camera_frame, rec.camera)
+        overlay.write_overlay(
+            tmp_path / "missing.mp4",
+            tmp_path / "o.mp4",
+            rec.normalized,
+            rec.visibility,
+            refined.camera_frame,
+            rec.camera,
+        )
     (tmp_path / "bad.mp4").write_bytes(b"nope" * 100)
     with pytest.raises(ValueError):
-        overlay.write_overlay(tmp_path / "bad.mp4", tmp_path / "o.mp4", rec.normalized, rec.visibility,
-                              refined.camera_frame, rec.camera)
+        overlay.write_overlay(
+            tmp_path / "bad.mp4", tmp_path / "o.mp4", rec.normalized, rec.visibility, refined.camera_frame, rec.camera
+        )

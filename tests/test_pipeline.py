@@ -20,7 +20,9 @@ def test_refinement_recovers_the_posture_better_than_blazepose(recording, refine
     before = metrics.mpjpe(rec.world, rec.true_world)
     after = metrics.mpjpe(refined.world, rec.true_world)
     assert after < 0.88 * before, (before, after)
-    assert metrics.mean_angle_error(refined.world, rec.true_world) < 0.85 * metrics.mean_angle_error(rec.world, rec.true_world)
+    assert metrics.mean_angle_error(refined.world, rec.true_world) < 0.85 * metrics.mean_angle_error(
+        rec.world, rec.true_world
+    )
 
 
 def test_refinement_makes_bone_lengths_consistent(recording, refined):
@@ -40,7 +42,9 @@ def test_output_keeps_all_33_landmarks_and_the_line_of_sight(recording, refined)
     proj = rec.camera.project(refined.camera_frame[:, JOINTS])
     truth = rec.camera.project(rec.true_camera[:, JOINTS])
     err_refined = np.linalg.norm((proj - truth) * [rec.camera.width, rec.camera.height], axis=-1).mean()
-    err_input = np.linalg.norm((rec.normalized[:, JOINTS, :2] - truth) * [rec.camera.width, rec.camera.height], axis=-1).mean()
+    err_input = np.linalg.norm(
+        (rec.normalized[:, JOINTS, :2] - truth) * [rec.camera.width, rec.camera.height], axis=-1
+    ).mean()
     assert err_refined < err_input
 
 
@@ -84,8 +88,14 @@ def test_missing_frames_come_out_nan_and_the_stream_continues(short_recording):
 
 def test_learnt_ratios_are_accepted_back(recording, refined):
     rec = recording
-    again = pp.refine_sequence(rec.normalized[:30], rec.world[:30], rec.visibility[:30], rec.fps, rec.camera,
-                               bone_ratios=refined.bone_ratios.to_dict())
+    again = pp.refine_sequence(
+        rec.normalized[:30],
+        rec.world[:30],
+        rec.visibility[:30],
+        rec.fps,
+        rec.camera,
+        bone_ratios=refined.bone_ratios.to_dict(),
+    )
     truth = np.array([rec.ratios[k] for k in pp.skeleton.BONE_TYPES])
     start_err = np.abs(again.ratio_history[0, :5] / truth[:5] - 1).mean()
     initial_err = np.abs(pp.bones.INITIAL[:5] / truth[:5] - 1).mean()
@@ -102,7 +112,9 @@ def test_swapped_frames_do_not_wreck_the_track(recording):
     n[200:225] = swap_labels(n[200:225], False, True)
     w[200:225] = swap_labels(w[200:225], False, True)
     checked = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
-    unchecked = pp.refine_sequence(n, w, v, rec.fps, rec.camera, config=pp.pipeline.DEFAULT_CONFIG.with_(swap_check=False))
+    unchecked = pp.refine_sequence(
+        n, w, v, rec.fps, rec.camera, config=pp.pipeline.DEFAULT_CONFIG.with_(swap_check=False)
+    )
     assert checked.swapped[100:125, 0].mean() > 0.9 and checked.swapped[200:225, 1].mean() > 0.9
     assert checked.swapped[:100].sum() == 0
     e_checked = metrics.mpjpe(checked.world, rec.true_world)
@@ -116,11 +128,15 @@ def test_a_relabelling_that_persists_restarts_on_blazeposes_labels(short_recordi
     rec = short_recording
     n, w, v = rec.normalized.copy(), rec.world.copy(), rec.visibility.copy()
     # the first 5 frames come with swapped labels, the rest right: the track starts on the wrong side
-    n[:5], w[:5], v[:5] = swap_labels(n[:5], True, True), swap_labels(w[:5], True, True), swap_labels(v[:5], True, True, axis=-1)
+    n[:5], w[:5], v[:5] = (
+        swap_labels(n[:5], True, True),
+        swap_labels(w[:5], True, True),
+        swap_labels(v[:5], True, True, axis=-1),
+    )
     res = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
     run = int(pp.pipeline.DEFAULT_CONFIG.max_relabel_s * rec.fps)
-    assert res.swapped[5:5 + run].all()  # consistent with its (wrong) start ...
-    assert not res.swapped[6 + run:].any()  # ... until it restarts on BlazePose's labels
+    assert res.swapped[5 : 5 + run].all()  # consistent with its (wrong) start ...
+    assert not res.swapped[6 + run :].any()  # ... until it restarts on BlazePose's labels
     tail = slice(10 + run, None)
     assert metrics.mpjpe(res.world[tail], rec.true_world[tail]) < metrics.mpjpe(rec.world[tail], rec.true_world[tail])
 
@@ -213,7 +229,7 @@ def test_inclination_dirs_leave_a_direction_that_agrees_with_the_2d_unchanged():
     k = limb_vectors(points_from_joints(joints))
     k /= np.linalg.norm(k, axis=1, keepdims=True)
     out = inclination_dirs(k, cam.rays(cam.project(joints)))
-    exact = [l for l in range(13) if l != 10]  # all but the spine, whose ends are mid-points (see below)
+    exact = [limb for limb in range(13) if limb != 10]  # all but the spine, whose ends are mid-points (see below)
     assert np.allclose(out[exact], k[exact], atol=1e-9)
     # the spine's ends are shoulder and hip mid-points, whose lines of sight are taken as the mean of the two
     # joints' (exact only at equal depths): close, not equal
@@ -235,8 +251,9 @@ def test_rate_band_removes_a_single_frame_elbow_jump_that_the_world_does_not_mak
     rec = short_recording
     n = rec.normalized.copy()
     n[30, 15, :2] += [0.06, -0.06]  # left wrist, one frame
-    off = pp.refine_sequence(n, rec.world, rec.visibility, rec.fps, rec.camera,
-                             config=RefinementConfig(w_angle_rate=0.0))
+    off = pp.refine_sequence(
+        n, rec.world, rec.visibility, rec.fps, rec.camera, config=RefinementConfig(w_angle_rate=0.0)
+    )
     on = pp.refine_sequence(n, rec.world, rec.visibility, rec.fps, rec.camera)
     jump = lambda r: np.abs(np.diff(r.angles["left_elbow_flexion"][27:34])).max()  # noqa: E731
     world = np.abs(np.diff(pp.angles.body_angles(rec.world)["left_elbow_flexion"][27:34])).max()

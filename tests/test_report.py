@@ -23,8 +23,9 @@ def run_data():
     n[10:15] = np.nan  # a gap without a person
     w[10:15] = np.nan
     t = np.arange(45) / 30.0
-    data = runner.LandmarkData(t, n, w, v, rec.camera.width, rec.camera.height, 30.0, "synthetic", "synthetic.mp4",
-                               "landmarks")
+    data = runner.LandmarkData(
+        t, n, w, v, rec.camera.width, rec.camera.height, 30.0, "synthetic", "synthetic.mp4", "landmarks"
+    )
     cam, info = runner.make_camera(rec.camera.width, rec.camera.height)
     return runner.refine_landmarks(data, cam, camera_info=info, progress=False)
 
@@ -76,7 +77,7 @@ def test_write_report_single_file(run_data, tmp_path):
     assert len(images) == 4
     for b64 in images:
         assert base64.b64decode(b64).startswith(PNG)
-    assert "src=\"http" not in text and "<script" not in text  # self-contained
+    assert 'src="http' not in text and "<script" not in text  # self-contained
     for name in ANGLE_NAMES:
         assert name.replace("_", " ") in text
     assert "synthetic.mp4" in text

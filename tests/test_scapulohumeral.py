@@ -24,7 +24,7 @@ def test_coefficients_are_those_the_derivation_script_prints(capsys):
     runpy.run_path("scripts/derive_rhythm.py", run_name="__main__")
     out = capsys.readouterr().out
     for segment, coeffs in RHYTHM_COEFFICIENTS.items():
-        line = next(l for l in out.splitlines() if l.startswith(f'"{segment}"'))
+        line = next(ln for ln in out.splitlines() if ln.startswith(f'"{segment}"'))
         printed = [float(v) for v in line.split("(")[1].split(")")[0].split(",")]
         assert np.allclose(printed, coeffs, atol=1e-6)
 

@@ -1,4 +1,5 @@
 import numpy as np
+
 from physiopose.cost import cost_grad
 from physiopose.solver import solve, solve_scipy
 

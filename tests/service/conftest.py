@@ -8,9 +8,9 @@ pytest.importorskip("fastapi")
 pytest.importorskip("websockets")
 pytest.importorskip("httpx")
 
-from physiopose.synthetic import synthetic_recording  # noqa: E402
-
 from service_helpers import ServerProcess, make_key  # noqa: E402
+
+from physiopose.synthetic import synthetic_recording  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -29,11 +29,17 @@ def shared_server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("svc")
     db_url = f"sqlite:///{tmp / 'service.sqlite3'}"
     keys = {"A": make_key(db_url, "tenant-a"), "B": make_key(db_url, "tenant-b"), "A2": make_key(db_url, "tenant-a")}
-    srv = ServerProcess(db_url, env={"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_MAX_STREAMS_PER_KEY": "3",
-                                     "PHYSIOPOSE_STORE_EVERY": "20",
-                                     # the security tests send many bad keys on purpose (the limit has its own test)
-                                     "PHYSIOPOSE_AUTH_FAILURES_PER_MINUTE": "1000"},
-                       log_path=tmp / "server.log").start()
+    srv = ServerProcess(
+        db_url,
+        env={
+            "PHYSIOPOSE_MAX_FRAME_RATE": "5000",
+            "PHYSIOPOSE_MAX_STREAMS_PER_KEY": "3",
+            "PHYSIOPOSE_STORE_EVERY": "20",
+            # the security tests send many bad keys on purpose (the limit has its own test)
+            "PHYSIOPOSE_AUTH_FAILURES_PER_MINUTE": "1000",
+        },
+        log_path=tmp / "server.log",
+    ).start()
     srv.keys = keys
     try:
         yield srv

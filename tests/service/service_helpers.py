@@ -65,7 +65,7 @@ class ServerProcess:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> "ServerProcess":
+    def start(self) -> ServerProcess:
         self.port = free_port()
         env = dict(os.environ)
         env.update(self.env)
@@ -80,9 +80,28 @@ class ServerProcess:
                 resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "physiopose.service", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--db", self.db_url, "--workers", str(self.workers), "--log-level", self.log_level],
-            env=env, stdout=log, stderr=subprocess.STDOUT, text=True, preexec_fn=set_limit)
+            [
+                sys.executable,
+                "-m",
+                "physiopose.service",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--db",
+                self.db_url,
+                "--workers",
+                str(self.workers),
+                "--log-level",
+                self.log_level,
+            ],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=set_limit,
+        )
         wait_healthy(self.url, proc=self.proc)
         return self
 
@@ -121,15 +140,23 @@ class ThreadServer:
         self.app = create_app(db_url, **limits)
         from physiopose.service.hardening import HeaderTimeoutProtocol
 
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
-                                                    ws_max_size=4 * 1024 * 1024, http=HeaderTimeoutProtocol))
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                self.app,
+                host="127.0.0.1",
+                port=self.port,
+                log_level="warning",
+                ws_max_size=4 * 1024 * 1024,
+                http=HeaderTimeoutProtocol,
+            )
+        )
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def __enter__(self) -> "ThreadServer":
+    def __enter__(self) -> ThreadServer:
         self.thread.start()
         wait_healthy(self.url)
         return self
@@ -146,5 +173,3 @@ def make_key(db_url: str, tenant: str) -> str:
         return create_api_key(storage, tenant)
     finally:
         storage.close()
-
-

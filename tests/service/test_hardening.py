@@ -20,6 +20,7 @@ import threading
 import httpx
 import numpy as np
 import pytest
+from service_helpers import ServerProcess, ThreadServer, make_key
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -29,8 +30,6 @@ from physiopose.client import Client
 from physiopose.service import auth as auth_mod
 from physiopose.service.auth import hash_secret_scrypt, parse_key
 from physiopose.service.db import Storage, make_engine
-
-from service_helpers import ServerProcess, ThreadServer, make_key
 
 MiB = 1024 * 1024
 
@@ -66,8 +65,15 @@ def start_stream(url: str, key: str, rec, **start):
 
 
 def frame_msg(n, w, v, seq=0) -> str:
-    return json.dumps({"type": "frame", "seq": seq, "normalized": np.asarray(n)[:, :2].tolist(),
-                       "world": np.asarray(w).tolist(), "visibility": np.asarray(v).tolist()})
+    return json.dumps(
+        {
+            "type": "frame",
+            "seq": seq,
+            "normalized": np.asarray(n)[:, :2].tolist(),
+            "world": np.asarray(w).tolist(),
+            "visibility": np.asarray(v).tolist(),
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +82,17 @@ def hard_server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hard")
     db_url = f"sqlite:///{tmp / 'service.sqlite3'}"
     keys = {"A": make_key(db_url, "tenant-a"), "B": make_key(db_url, "tenant-b")}
-    srv = ServerProcess(db_url, env={"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_HEADER_TIMEOUT_S": "1",
-                                     "PHYSIOPOSE_AUTH_FAILURES_PER_MINUTE": "1000"},
-                        log_path=tmp / "server.log", log_level="info", memory_limit=3 * 1024 * MiB).start()
+    srv = ServerProcess(
+        db_url,
+        env={
+            "PHYSIOPOSE_MAX_FRAME_RATE": "5000",
+            "PHYSIOPOSE_HEADER_TIMEOUT_S": "1",
+            "PHYSIOPOSE_AUTH_FAILURES_PER_MINUTE": "1000",
+        },
+        log_path=tmp / "server.log",
+        log_level="info",
+        memory_limit=3 * 1024 * MiB,
+    ).start()
     srv.keys = keys
     srv.tmp = tmp
     try:
@@ -93,8 +107,12 @@ def test_a_50_mb_json_body_is_refused_in_bounded_memory(hard_server, unit):
     """Before: (T, 33, 3) arrays for T = len(list) were allocated before the items were checked (anon-rss 23 GB)."""
     body = b"[" + unit * (50 * MiB // len(unit)) + b"0]"
     before = hard_server.peak_rss()
-    r = httpx.post(hard_server.url + "/v1/refine?fps=30", content=body, timeout=120,
-                   headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"})
+    r = httpx.post(
+        hard_server.url + "/v1/refine?fps=30",
+        content=body,
+        timeout=120,
+        headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"},
+    )
     # refused for its size before parsing (under the address-space limit the old code failed its allocation: 422)
     assert r.status_code == 413 and "to parse" in r.json()["detail"], r.text
     grown = hard_server.peak_rss() - before
@@ -106,19 +124,35 @@ def test_a_csv_with_too_many_frames_is_refused_before_its_arrays(tmp_path, svc_r
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'f.sqlite3'}"
     key = make_key(db_url, "t")
-    path = pio.write_landmarks(tmp_path / "long.csv", pio.LandmarkSequence(
-        time_s=np.arange(60) / 30.0, normalized=rec.normalized[:60], world=rec.world[:60],
-        visibility=rec.visibility[:60], fps=30.0))
+    path = pio.write_landmarks(
+        tmp_path / "long.csv",
+        pio.LandmarkSequence(
+            time_s=np.arange(60) / 30.0,
+            normalized=rec.normalized[:60],
+            world=rec.world[:60],
+            visibility=rec.visibility[:60],
+            fps=30.0,
+        ),
+    )
     with ThreadServer(db_url, warmup=False, max_refine_frames=50) as srv:
-        r = httpx.post(srv.url + "/v1/refine", content=path.read_bytes(), timeout=60,
-                       headers={**bearer(key), "Content-Type": "text/csv"})
+        r = httpx.post(
+            srv.url + "/v1/refine",
+            content=path.read_bytes(),
+            timeout=60,
+            headers={**bearer(key), "Content-Type": "text/csv"},
+        )
         assert r.status_code == 413 and "50" in r.json()["detail"], r.text
 
 
 def test_landmark_readers_check_limits_before_allocating(tmp_path, svc_recording):
     rec = svc_recording
-    seq = pio.LandmarkSequence(time_s=np.arange(20) / 30.0, normalized=rec.normalized[:20], world=rec.world[:20],
-                               visibility=rec.visibility[:20], fps=30.0)
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(20) / 30.0,
+        normalized=rec.normalized[:20],
+        world=rec.world[:20],
+        visibility=rec.visibility[:20],
+        fps=30.0,
+    )
     for suffix in (".json", ".csv", ".parquet"):
         path = pio.write_landmarks(tmp_path / f"r{suffix}", seq)
         assert pio.read_landmarks(path, max_frames=20).n_frames == 20
@@ -146,18 +180,35 @@ def test_the_json_parse_estimate_bounds_what_parsing_takes(tmp_path, svc_recordi
     from physiopose.service.uploads import json_parse_estimate
 
     rec = svc_recording
-    real = pio.write_landmarks_json(tmp_path / "real.json", pio.LandmarkSequence(
-        time_s=np.arange(150) / 30.0, normalized=rec.normalized, world=rec.world, visibility=rec.visibility, fps=30.0))
+    real = pio.write_landmarks_json(
+        tmp_path / "real.json",
+        pio.LandmarkSequence(
+            time_s=np.arange(150) / 30.0,
+            normalized=rec.normalized,
+            world=rec.world,
+            visibility=rec.visibility,
+            fps=30.0,
+        ),
+    )
     size = real.stat().st_size
     assert json_parse_estimate(real) < 10 * size
-    script = ("import json,resource,sys; t=open(sys.argv[1]).read(); b=resource.getrusage(0).ru_maxrss; "
-              "d=json.loads(t); print((resource.getrusage(0).ru_maxrss-b)*1024)")
-    for name, unit in (("lists", b"[],"), ("dicts", b"{},"), ("strings", b'"ab",'), ("floats", b"0.5,"),
-                       ("entries", b'{"a":1.5,"b":2.5},'), ("nested", b"[[[]]],")):
+    script = (
+        "import json,resource,sys; t=open(sys.argv[1]).read(); b=resource.getrusage(0).ru_maxrss; "
+        "d=json.loads(t); print((resource.getrusage(0).ru_maxrss-b)*1024)"
+    )
+    for name, unit in (
+        ("lists", b"[],"),
+        ("dicts", b"{},"),
+        ("strings", b'"ab",'),
+        ("floats", b"0.5,"),
+        ("entries", b'{"a":1.5,"b":2.5},'),
+        ("nested", b"[[[]]],"),
+    ):
         path = tmp_path / f"{name}.json"
         path.write_bytes(b"[" + unit * (8 * MiB // len(unit)) + b"0]")
-        took = int(subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True,
-                                  check=True).stdout)
+        took = int(
+            subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, check=True).stdout
+        )
         # the estimate also counts the text twice (bytes + str), which the measurement excludes
         assert json_parse_estimate(path) > took, name
 
@@ -170,10 +221,13 @@ def test_other_bodies_are_capped_before_they_are_read(hard_server):
 
     def chunks():  # no Content-Length: counted as it arrives
         for i in range(0, len(big), 64 * 1024):
-            yield big[i:i + 64 * 1024]
+            yield big[i : i + 64 * 1024]
 
-    r = httpx.put(hard_server.url + "/v1/participants/p1", content=chunks(),
-                  headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"})
+    r = httpx.put(
+        hard_server.url + "/v1/participants/p1",
+        content=chunks(),
+        headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"},
+    )
     assert r.status_code == 413, r.text
     assert httpx.get(hard_server.url + "/healthz").status_code == 200
 
@@ -303,8 +357,12 @@ def test_degenerate_frames_are_rejected_not_crashing(hard_server, svc_recording)
     bone = rec.world[0].copy(), rec.normalized[0].copy()
     bone[0][15], bone[1][15] = bone[0][13], bone[1][13]
     ws = start_stream(hard_server.url, key, rec)
-    for n, w in ((zeros, zeros), (np.full((33, 3), 0.5), np.full((33, 3), 0.1)),
-                 (np.full((33, 3), 1e-300), np.full((33, 3), 1e-300)), (bone[1], bone[0])):
+    for n, w in (
+        (zeros, zeros),
+        (np.full((33, 3), 0.5), np.full((33, 3), 0.1)),
+        (np.full((33, 3), 1e-300), np.full((33, 3), 1e-300)),
+        (bone[1], bone[0]),
+    ):
         ws.send(frame_msg(n, w, np.ones(33)))
         reply = recv(ws)
         assert reply["type"] == "error" and reply["code"] == "invalid_frame" and not reply["fatal"], reply
@@ -312,13 +370,22 @@ def test_degenerate_frames_are_rejected_not_crashing(hard_server, svc_recording)
     ws.send(frame_msg(rec.normalized[0], rec.world[0], rec.visibility[0]))
     assert recv(ws)["type"] == "result"
     ws.close()
-    seq = pio.LandmarkSequence(time_s=np.arange(3) / 30.0, normalized=np.stack([np.zeros((33, 3))] * 3),
-                               world=np.stack([zeros] * 3), visibility=np.ones((3, 33)), fps=30.0)
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(3) / 30.0,
+        normalized=np.stack([np.zeros((33, 3))] * 3),
+        world=np.stack([zeros] * 3),
+        visibility=np.ones((3, 33)),
+        fps=30.0,
+    )
     buf = io.BytesIO()
     path = pio.write_landmarks_json(hard_server.tmp / "zeros.json", seq)
     buf.write(path.read_bytes())
-    r = httpx.post(hard_server.url + "/v1/refine?fps=30&width=640&height=480", content=buf.getvalue(),
-                   headers={**bearer(key), "Content-Type": "application/json"}, timeout=60)
+    r = httpx.post(
+        hard_server.url + "/v1/refine?fps=30&width=640&height=480",
+        content=buf.getvalue(),
+        headers={**bearer(key), "Content-Type": "application/json"},
+        timeout=60,
+    )
     assert r.status_code == 422 and "degenerate" in r.json()["detail"], r.text
 
 
@@ -329,26 +396,37 @@ def _state(**n_updates) -> dict:
     return st
 
 
-@pytest.mark.parametrize("body", [
-    json.dumps({"bone_ratios": physiopose.BoneRatioState.initial().to_dict()}).replace("0.0862", "NaN", 1),
-    json.dumps({"bone_ratios": physiopose.BoneRatioState.initial().to_dict()}).replace("0.0862", "Infinity", 1),
-    json.dumps({"bone_ratios": _state(ulna=2**70)}),
-    json.dumps({"bone_ratios": _state(ulna=2**63 - 5)}),
-    json.dumps({"bone_ratios": "no"}),
-], ids=["nan", "infinity", "n_updates-2**70", "n_updates-near-2**63", "wrong-type"])
+@pytest.mark.parametrize(
+    "body",
+    [
+        json.dumps({"bone_ratios": physiopose.BoneRatioState.initial().to_dict()}).replace("0.0862", "NaN", 1),
+        json.dumps({"bone_ratios": physiopose.BoneRatioState.initial().to_dict()}).replace("0.0862", "Infinity", 1),
+        json.dumps({"bone_ratios": _state(ulna=2**70)}),
+        json.dumps({"bone_ratios": _state(ulna=2**63 - 5)}),
+        json.dumps({"bone_ratios": "no"}),
+    ],
+    ids=["nan", "infinity", "n_updates-2**70", "n_updates-near-2**63", "wrong-type"],
+)
 def test_bad_participant_states_get_a_one_line_422(hard_server, body):
-    r = httpx.put(hard_server.url + "/v1/participants/p-422", content=body,
-                  headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"})
+    r = httpx.put(
+        hard_server.url + "/v1/participants/p-422",
+        content=body,
+        headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"},
+    )
     assert r.status_code == 422, (r.status_code, r.text)
     detail = r.json()["detail"]
     assert isinstance(detail, str) and "\n" not in detail and "bone_ratios" in detail
-    assert httpx.get(hard_server.url + "/v1/participants/p-422", headers=bearer(hard_server.keys["A"])
-                     ).status_code == 404
+    assert (
+        httpx.get(hard_server.url + "/v1/participants/p-422", headers=bearer(hard_server.keys["A"])).status_code == 404
+    )
 
 
 def test_query_errors_are_one_line_too(hard_server):
-    r = httpx.post(hard_server.url + "/v1/refine?fps=-3", content=b"[]",
-                   headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"})
+    r = httpx.post(
+        hard_server.url + "/v1/refine?fps=-3",
+        content=b"[]",
+        headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"},
+    )
     assert r.status_code == 422 and isinstance(r.json()["detail"], str) and "fps" in r.json()["detail"]
 
 
@@ -366,11 +444,20 @@ def test_uploaded_coordinates_have_the_websockets_limits(hard_server, svc_record
     rec = svc_recording
     world = rec.world[:10].copy()
     world[4, 7, 1] = 1e300
-    seq = pio.LandmarkSequence(time_s=np.arange(10) / 30.0, normalized=rec.normalized[:10], world=world,
-                               visibility=rec.visibility[:10], fps=30.0)
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(10) / 30.0,
+        normalized=rec.normalized[:10],
+        world=world,
+        visibility=rec.visibility[:10],
+        fps=30.0,
+    )
     path = pio.write_landmarks_json(hard_server.tmp / "far.json", seq)
-    r = httpx.post(hard_server.url + "/v1/refine", content=path.read_bytes(),
-                   headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"}, timeout=60)
+    r = httpx.post(
+        hard_server.url + "/v1/refine",
+        content=path.read_bytes(),
+        headers={**bearer(hard_server.keys["A"]), "Content-Type": "application/json"},
+        timeout=60,
+    )
     assert r.status_code == 422 and "frame 4 landmark 7" in r.json()["detail"], r.text
 
 
@@ -409,17 +496,27 @@ def test_revoking_or_deleting_ends_open_streams(tmp_path, svc_recording):
         assert code == 1008 and "key_revoked" in reason and messages[-1]["fatal"]
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(key)).status_code == 401  # cache forgotten
         # deleting a tenant: its keys, participants and streams go
-        out = subprocess.run([sys.executable, "-m", "physiopose.service", "tenants", "delete", "doomed", "--yes",
-                              "--db", db_url], capture_output=True, text=True, timeout=60, check=True)
+        out = subprocess.run(
+            [sys.executable, "-m", "physiopose.service", "tenants", "delete", "doomed", "--yes", "--db", db_url],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=True,
+        )
         assert "deleted tenant doomed" in out.stdout
         code, reason, _ = expect_close(ws_other)
         assert code == 1008 and "key_revoked" in reason
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(other)).status_code == 401
-    with sqlite3.connect(db_url[len("sqlite:///"):]) as conn:
+    with sqlite3.connect(db_url[len("sqlite:///") :]) as conn:
         assert conn.execute("SELECT COUNT(*) FROM tenants WHERE name = 'doomed'").fetchone() == (0,)
         assert conn.execute("SELECT COUNT(*) FROM participants").fetchone() == (0,)
-    listed = subprocess.run([sys.executable, "-m", "physiopose.service", "tenants", "list", "--db", db_url],
-                            capture_output=True, text=True, timeout=60, check=True).stdout
+    listed = subprocess.run(
+        [sys.executable, "-m", "physiopose.service", "tenants", "list", "--db", db_url],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
     assert "doomed" not in listed and listed.startswith("t\t")
 
 
@@ -442,8 +539,10 @@ def test_a_slow_upload_cannot_hold_a_refine_slot(tmp_path):
     key = make_key(db_url, "t")
     with ThreadServer(db_url, warmup=False, body_timeout_s=1.0) as srv:
         with socket.create_connection(("127.0.0.1", srv.port)) as s:
-            s.sendall(f"POST /v1/refine HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\n"
-                      "Content-Type: application/json\r\nContent-Length: 100000\r\n\r\n[{".encode())
+            s.sendall(
+                f"POST /v1/refine HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\n"
+                "Content-Type: application/json\r\nContent-Length: 100000\r\n\r\n[{".encode()
+            )
             s.settimeout(30)
             assert s.recv(4096).startswith(b"HTTP/1.1 408")
         assert httpx.get(srv.url + "/healthz").status_code == 200

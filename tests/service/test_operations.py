@@ -31,8 +31,14 @@ def test_healthz_and_metrics(shared_server, svc_recording):
 def test_openapi_documents_the_api_and_has_no_image_endpoint(shared_server):
     spec = httpx.get(shared_server.url + "/openapi.json").json()
     paths = spec["paths"]
-    for p in ("/v1/refine", "/v1/participants/{participant_id}", "/v1/participants", "/healthz", "/metrics",
-              "/v1/stream/schema"):
+    for p in (
+        "/v1/refine",
+        "/v1/participants/{participant_id}",
+        "/v1/participants",
+        "/healthz",
+        "/metrics",
+        "/v1/stream/schema",
+    ):
         assert p in paths, p
     assert set(paths["/v1/participants/{participant_id}"]) == {"get", "put", "delete"}
     schemas = spec["components"]["schemas"]
@@ -47,14 +53,34 @@ def test_openapi_documents_the_api_and_has_no_image_endpoint(shared_server):
 
 
 def test_keys_create_command_prints_a_working_key(shared_server):
-    out = subprocess.run([sys.executable, "-m", "physiopose.service", "keys", "create", "--tenant", "cli-tenant",
-                          "--db", shared_server.db_url], capture_output=True, text=True, timeout=60, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "physiopose.service",
+            "keys",
+            "create",
+            "--tenant",
+            "cli-tenant",
+            "--db",
+            shared_server.db_url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     key = out.stdout.strip()
     assert re.fullmatch(r"ppk_[0-9a-f]{12}_[A-Za-z0-9_-]{43}", key), out.stdout
     with Client(shared_server.url, key) as c:
         assert c.list_participants() == []
-    listed = subprocess.run([sys.executable, "-m", "physiopose.service", "keys", "list", "--db",
-                             shared_server.db_url], capture_output=True, text=True, timeout=60, check=True).stdout
+    listed = subprocess.run(
+        [sys.executable, "-m", "physiopose.service", "keys", "list", "--db", shared_server.db_url],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
     assert key.split("_")[1] in listed and key.split("_")[2] not in listed
 
 

@@ -6,11 +6,10 @@ import time
 
 import numpy as np
 import pytest
+from service_helpers import ServerProcess, make_key
 
 import physiopose
 from physiopose.client import Client
-
-from service_helpers import ServerProcess, make_key
 
 STORE_EVERY = 20
 
@@ -37,8 +36,14 @@ def test_ratios_persist_across_restart(tmp_path, svc_recording):
     srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
     try:
         with Client(srv.url, key) as c:
-            frames = list(c.stream(zip(rec.normalized[:60], rec.world[:60], rec.visibility[:60]), fps=rec.fps,
-                                   camera=rec.camera, participant_id="anna"))
+            frames = list(
+                c.stream(
+                    zip(rec.normalized[:60], rec.world[:60], rec.visibility[:60], strict=True),
+                    fps=rec.fps,
+                    camera=rec.camera,
+                    participant_id="anna",
+                )
+            )
             assert len(frames) == 60
             rec_a = c.get_participant("anna")
         expected = local_state_after(rec, 60)
@@ -61,8 +66,9 @@ def test_ratios_persist_across_restart(tmp_path, svc_recording):
             r = physiopose.Refiner(rec.camera, rec.fps, bone_ratios=start)
             for t in range(60, 90):
                 fr = s.step(rec.normalized[t], rec.world[t], rec.visibility[t])
-                np.testing.assert_allclose(fr.world, r.step(rec.normalized[t], rec.world[t], rec.visibility[t]).world,
-                                           rtol=0, atol=1e-12)
+                np.testing.assert_allclose(
+                    fr.world, r.step(rec.normalized[t], rec.world[t], rec.visibility[t]).world, rtol=0, atol=1e-12
+                )
             ended = s.end()
             assert ended["stored"] and ended["frames"] == 30
             after = c.get_participant("anna")

@@ -8,12 +8,11 @@ import time
 import httpx
 import numpy as np
 import pytest
+from service_helpers import ThreadServer, make_key
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 import physiopose
-
-from service_helpers import ThreadServer, make_key
 
 
 def ws_url(url: str) -> str:
@@ -21,8 +20,13 @@ def ws_url(url: str) -> str:
 
 
 def frame_msg(rec, t: int, **extra) -> dict:
-    msg = {"type": "frame", "seq": t, "normalized": rec.normalized[t, :, :2].tolist(), "world": rec.world[t].tolist(),
-           "visibility": rec.visibility[t].tolist()}
+    msg = {
+        "type": "frame",
+        "seq": t,
+        "normalized": rec.normalized[t, :, :2].tolist(),
+        "world": rec.world[t].tolist(),
+        "visibility": rec.visibility[t].tolist(),
+    }
     msg.update(extra)
     return msg
 
@@ -70,7 +74,7 @@ def test_bad_frames_are_rejected_and_the_stream_continues(shared_server, svc_rec
         ("unknown key", {**good, "image": "base64..."}, "invalid_frame", "image"),
         ("unknown type", {"type": "video", "data": "..."}, "invalid_message", "type"),
         ("not an object", [1, 2, 3], "invalid_message", ""),
-        ("a JSON string", "\"hello\"", "invalid_message", ""),
+        ("a JSON string", '"hello"', "invalid_message", ""),
     ]
     for name, msg, code, fragment in bad_messages:
         ws.send(msg if isinstance(msg, str) else json.dumps(msg))
@@ -103,13 +107,19 @@ def test_bad_frames_are_rejected_and_the_stream_continues(shared_server, svc_rec
     assert messages[-1]["fatal"] is True
 
 
-@pytest.mark.parametrize("payload,code,name", [
-    ('{"type": "frame", "seq": 1, "world": [[0, 0', 1007, "invalid_json"),
-    (b"\x00\x01binary", 1003, "binary_not_supported"),
-    ("x" * (200 * 1024), 1009, "message_too_big"),
-    ('{"type": "start", "fps": 30, "camera": {"width": 1280, "height": 720, "pad": "' + "y" * 100_000 + '"}}',
-     1009, "message_too_big"),
-])
+@pytest.mark.parametrize(
+    "payload,code,name",
+    [
+        ('{"type": "frame", "seq": 1, "world": [[0, 0', 1007, "invalid_json"),
+        (b"\x00\x01binary", 1003, "binary_not_supported"),
+        ("x" * (200 * 1024), 1009, "message_too_big"),
+        (
+            '{"type": "start", "fps": 30, "camera": {"width": 1280, "height": 720, "pad": "' + "y" * 100_000 + '"}}',
+            1009,
+            "message_too_big",
+        ),
+    ],
+)
 def test_fatal_messages_close_with_the_right_code(shared_server, svc_recording, payload, code, name):
     rec = svc_recording
     ws = open_session(shared_server.url, shared_server.keys["A"], rec)
@@ -134,13 +144,14 @@ def test_frames_before_start_and_bad_start(shared_server, svc_recording):
     key = shared_server.keys["A"]
     with connect(ws_url(shared_server.url), additional_headers={"Authorization": f"Bearer {key}"}) as ws:
         # bad starts are answered and may be retried
-        for start, fragment in (({"type": "start", "fps": 10}, "too low"),
-                                ({"type": "start", "fps": "30"}, "fps"),
-                                ({"type": "start", "fps": 30, "participant_id": "a b"}, "participant_id"),
-                                ({"type": "start", "fps": 30, "camera": {"width": 640}}, "height"),
-                                ({"type": "start", "fps": 30, "camera": {"width": 640, "height": 480, "fx": 500}},
-                                 "fx, fy, cx, cy"),
-                                ({"type": "start", "fps": 1000}, "limit")):
+        for start, fragment in (
+            ({"type": "start", "fps": 10}, "too low"),
+            ({"type": "start", "fps": "30"}, "fps"),
+            ({"type": "start", "fps": 30, "participant_id": "a b"}, "participant_id"),
+            ({"type": "start", "fps": 30, "camera": {"width": 640}}, "height"),
+            ({"type": "start", "fps": 30, "camera": {"width": 640, "height": 480, "fx": 500}}, "fx, fy, cx, cy"),
+            ({"type": "start", "fps": 1000}, "limit"),
+        ):
             ws.send(json.dumps(start))
             reply = recv(ws)
             assert reply["type"] == "error" and reply["code"] == "invalid_start", reply
@@ -163,8 +174,16 @@ def test_stream_limits(tmp_path, svc_recording):
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'limits.sqlite3'}"
     key = make_key(db_url, "t")
-    with ThreadServer(db_url, max_frame_rate=20.0, rate_burst_s=1.0, max_streams_per_key=2, max_consecutive_errors=15,
-                      idle_timeout_s=2.5, warmup=False, max_upload_bytes=10_000) as srv:
+    with ThreadServer(
+        db_url,
+        max_frame_rate=20.0,
+        rate_burst_s=1.0,
+        max_streams_per_key=2,
+        max_consecutive_errors=15,
+        idle_timeout_s=2.5,
+        warmup=False,
+        max_upload_bytes=10_000,
+    ) as srv:
         # frame-rate cap: a burst beyond the bucket is rejected frame by frame, the stream continues
         ws = open_session(srv.url, key, rec)
         for t in range(30):
@@ -193,6 +212,9 @@ def test_stream_limits(tmp_path, svc_recording):
         code, reason, _ = expect_close(ws)
         assert code == 1008 and "idle_timeout" in reason
         # upload cap of POST /v1/refine
-        r = httpx.post(srv.url + "/v1/refine", content=b"[" + b" " * 20_000 + b"]",
-                       headers={"Authorization": f"Bearer {key}", "Content-Type": "application/json"})
+        r = httpx.post(
+            srv.url + "/v1/refine",
+            content=b"[" + b" " * 20_000 + b"]",
+            headers={"Authorization": f"Bearer {key}", "Content-Type": "application/json"},
+        )
         assert r.status_code == 413

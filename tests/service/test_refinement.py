@@ -42,7 +42,9 @@ def test_streamed_recording_equals_refine_sequence(shared_server, svc_recording)
     rec = svc_recording
     local = physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
     with Client(shared_server.url, shared_server.keys["A"]) as c:
-        frames = list(c.stream(zip(rec.normalized, rec.world, rec.visibility), fps=rec.fps, camera=rec.camera))
+        frames = list(
+            c.stream(zip(rec.normalized, rec.world, rec.visibility, strict=True), fps=rec.fps, camera=rec.camera)
+        )
     assert len(frames) == len(rec.visibility)
     assert all(isinstance(f, StreamedFrame) for f in frames)
     assert [f.index for f in frames] == list(range(len(frames)))
@@ -61,9 +63,17 @@ def test_stream_step_by_step_and_landmark_file(shared_server, svc_recording, tmp
     rec = svc_recording
     n = 60
     path = tmp_path / "walk.parquet"
-    pio.write_landmarks(path, {"time_s": np.arange(n) / rec.fps, pio.SOURCE_NORMALIZED: rec.normalized[:n],
-                               pio.SOURCE_WORLD: rec.world[:n], "visibility": rec.visibility[:n]},
-                        width=rec.camera.width, height=rec.camera.height)
+    pio.write_landmarks(
+        path,
+        {
+            "time_s": np.arange(n) / rec.fps,
+            pio.SOURCE_NORMALIZED: rec.normalized[:n],
+            pio.SOURCE_WORLD: rec.world[:n],
+            "visibility": rec.visibility[:n],
+        },
+        width=rec.camera.width,
+        height=rec.camera.height,
+    )
     cam = Camera.from_fov(rec.camera.width, rec.camera.height)
     fps = pio.read_landmarks(path).fps  # estimated from the times, as the client does (30.000000000000007)
     local = physiopose.refine_sequence(rec.normalized[:n], rec.world[:n], rec.visibility[:n], fps, cam)
@@ -86,15 +96,21 @@ def test_client_refine_sequence_equals_local(shared_server, svc_recording):
     rec = svc_recording
     with Client(shared_server.url, shared_server.keys["A"]) as c:
         remote = c.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
-        assert_same_result(remote, physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps,
-                                                              rec.camera))
+        assert_same_result(
+            remote, physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+        )
         # unknown camera (estimated from the landmarks), 2-column normalized, height and reused ratios
         state = remote.bone_ratios
         n2 = rec.normalized[:50, :, :2]
         remote = c.refine_sequence(n2, rec.world[:50], rec.visibility[:50], 30.0, bone_ratios=state, height_m=1.8)
-        local = physiopose.refine_sequence(n2, rec.world[:50], rec.visibility[:50], 30.0,
-                                           bone_ratios=physiopose.BoneRatioState.from_dict(state.to_dict()),
-                                           height_m=1.8)
+        local = physiopose.refine_sequence(
+            n2,
+            rec.world[:50],
+            rec.visibility[:50],
+            30.0,
+            bone_ratios=physiopose.BoneRatioState.from_dict(state.to_dict()),
+            height_m=1.8,
+        )
         assert_same_result(remote, local)
         # the engine's own input errors come back as ValueError
         bad = rec.world[:10].copy()
@@ -108,8 +124,13 @@ def test_client_refine_sequence_equals_local(shared_server, svc_recording):
 def test_post_refine_raw_landmark_json_and_parquet(shared_server, svc_recording, tmp_path):
     rec = svc_recording
     n = 40
-    seq = pio.LandmarkSequence(time_s=np.arange(n) / 30.0, normalized=rec.normalized[:n], world=rec.world[:n],
-                               visibility=rec.visibility[:n], fps=30.0)
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(n) / 30.0,
+        normalized=rec.normalized[:n],
+        world=rec.world[:n],
+        visibility=rec.visibility[:n],
+        fps=30.0,
+    )
     jpath = pio.write_landmarks_json(tmp_path / "rec.json", seq)
     ppath = pio.write_landmarks(tmp_path / "rec.parquet", seq)
     local = physiopose.refine_sequence(rec.normalized[:n], rec.world[:n], rec.visibility[:n], 30.0, rec.camera)
@@ -117,8 +138,12 @@ def test_post_refine_raw_landmark_json_and_parquet(shared_server, svc_recording,
     q = f"fps=30.0&width={cam.width}&height={cam.height}&fx={cam.fx!r}&fy={cam.fy!r}&cx={cam.cx!r}&cy={cam.cy!r}"
     headers = {"Authorization": f"Bearer {shared_server.keys['A']}"}
     for path, ctype in ((jpath, "application/json"), (ppath, "application/vnd.apache.parquet")):
-        r = httpx.post(f"{shared_server.url}/v1/refine?{q}", content=path.read_bytes(),
-                       headers={**headers, "Content-Type": ctype}, timeout=60)
+        r = httpx.post(
+            f"{shared_server.url}/v1/refine?{q}",
+            content=path.read_bytes(),
+            headers={**headers, "Content-Type": ctype},
+            timeout=60,
+        )
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["n_frames"] == n and body["stored"] is False
@@ -128,14 +153,18 @@ def test_post_refine_raw_landmark_json_and_parquet(shared_server, svc_recording,
     # malformed bodies: clear 4xx, never a 500
     bad = [
         (b"{not json", "application/json", 422),
-        (json.dumps({"frames": [{"time_s": 0, "pose_landmarks": [{"x": 1, "y": 2, "z": 3}]}]}).encode(),
-         "application/json", 422),
+        (
+            json.dumps({"frames": [{"time_s": 0, "pose_landmarks": [{"x": 1, "y": 2, "z": 3}]}]}).encode(),
+            "application/json",
+            422,
+        ),
         (b"PAR1garbage", "application/vnd.apache.parquet", 422),
         (b"\x89PNG\r\n\x1a\n", "image/png", 415),
         (jpath.read_bytes(), "video/mp4", 415),
     ]
     for content, ctype, expected in bad:
-        r = httpx.post(f"{shared_server.url}/v1/refine", content=content,
-                       headers={**headers, "Content-Type": ctype}, timeout=30)
+        r = httpx.post(
+            f"{shared_server.url}/v1/refine", content=content, headers={**headers, "Content-Type": ctype}, timeout=30
+        )
         assert r.status_code == expected, (ctype, r.status_code, r.text)
         assert isinstance(r.json()["detail"], str)

@@ -30,12 +30,15 @@ def closed_with(ws) -> tuple[int, str, list]:
         return exc.rcvd.code, exc.rcvd.reason, messages
 
 
-@pytest.mark.parametrize("headers,query", [
-    ({}, ""),
-    ({"Authorization": "Bearer nonsense"}, ""),
-    ({"Authorization": "Bearer ppk_000000000000_" + "x" * 43}, ""),
-    ({}, "?api_key=ppk_123456789abc_" + "y" * 43),
-])
+@pytest.mark.parametrize(
+    "headers,query",
+    [
+        ({}, ""),
+        ({"Authorization": "Bearer nonsense"}, ""),
+        ({"Authorization": "Bearer ppk_000000000000_" + "x" * 43}, ""),
+        ({}, "?api_key=ppk_123456789abc_" + "y" * 43),
+    ],
+)
 def test_stream_requires_a_valid_key(shared_server, headers, query):
     with connect(ws_url(shared_server) + query, additional_headers=headers) as ws:
         try:
@@ -52,11 +55,19 @@ def test_stream_requires_a_valid_key(shared_server, headers, query):
 def test_rest_requires_a_valid_key(shared_server):
     key_a = shared_server.keys["A"]
     wrong_secret = key_a[: key_a.rindex("_") + 1] + "A" * 43  # the real key id with a guessed secret
-    for headers in ({}, {"Authorization": "Bearer nope"}, {"X-API-Key": wrong_secret},
-                    {"Authorization": f"Basic {key_a}"}):
-        for method, path in (("GET", "/v1/participants"), ("GET", "/v1/participants/p1"),
-                             ("PUT", "/v1/participants/p1"), ("DELETE", "/v1/participants/p1"),
-                             ("POST", "/v1/refine")):
+    for headers in (
+        {},
+        {"Authorization": "Bearer nope"},
+        {"X-API-Key": wrong_secret},
+        {"Authorization": f"Basic {key_a}"},
+    ):
+        for method, path in (
+            ("GET", "/v1/participants"),
+            ("GET", "/v1/participants/p1"),
+            ("PUT", "/v1/participants/p1"),
+            ("DELETE", "/v1/participants/p1"),
+            ("POST", "/v1/refine"),
+        ):
             r = httpx.request(method, shared_server.url + path, headers=headers, json={})
             assert r.status_code == 401, (method, path, headers, r.status_code)
     # the key works as a bearer token, in X-API-Key and as ?api_key for the stream
@@ -71,7 +82,7 @@ def test_rest_requires_a_valid_key(shared_server):
 
 
 def test_keys_are_hashed_at_rest(shared_server):
-    db_path = shared_server.db_url[len("sqlite:///"):]
+    db_path = shared_server.db_url[len("sqlite:///") :]
     with sqlite3.connect(db_path) as conn:
         rows = conn.execute("SELECT key_id, hash FROM api_keys").fetchall()
         dump = "\n".join(conn.iterdump())
@@ -91,8 +102,9 @@ def test_tenant_b_cannot_read_or_overwrite_tenant_a(shared_server, svc_recording
     a2 = Client(shared_server.url, shared_server.keys["A2"])  # another key of tenant A
     b = Client(shared_server.url, shared_server.keys["B"])
     try:
-        state_a = physiopose.refine_sequence(rec.normalized[:30], rec.world[:30], rec.visibility[:30], rec.fps,
-                                             rec.camera).bone_ratios
+        state_a = physiopose.refine_sequence(
+            rec.normalized[:30], rec.world[:30], rec.visibility[:30], rec.fps, rec.camera
+        ).bone_ratios
         put = a.put_participant("patient-7", state_a)
         assert put["participant_id"] == "patient-7"
         assert a2.get_participant("patient-7")["bone_ratios"] == state_a.to_dict()  # same tenant, other key
@@ -113,8 +125,9 @@ def test_tenant_b_cannot_read_or_overwrite_tenant_a(shared_server, svc_recording
         assert a.get_participant("patient-7")["bone_ratios"] == state_a.to_dict()
         assert b.get_participant("patient-7")["frames_total"] == 25
         # B's refine with A's participant id uses and stores B's state only
-        b.refine_sequence(rec.normalized[:20], rec.world[:20], rec.visibility[:20], rec.fps, rec.camera,
-                          participant_id="patient-7")
+        b.refine_sequence(
+            rec.normalized[:20], rec.world[:20], rec.visibility[:20], rec.fps, rec.camera, participant_id="patient-7"
+        )
         assert a.get_participant("patient-7")["bone_ratios"] == state_a.to_dict()
         # B deletes its own; A's remains
         assert b.delete_participant("patient-7") is True
@@ -123,8 +136,11 @@ def test_tenant_b_cannot_read_or_overwrite_tenant_a(shared_server, svc_recording
         assert "patient-7" in a.list_participants()
         with pytest.raises(ValueError):  # checked by the client already
             a.put_participant("patient-7", {"ratios": {"ulna": 0.1}, "std": {}})
-        r = httpx.put(shared_server.url + "/v1/participants/patient-7", json={"bone_ratios": {"ratios": {"ulna": 0.1},
-                      "std": {}}}, headers={"Authorization": f"Bearer {shared_server.keys['A']}"})
+        r = httpx.put(
+            shared_server.url + "/v1/participants/patient-7",
+            json={"bone_ratios": {"ratios": {"ulna": 0.1}, "std": {}}},
+            headers={"Authorization": f"Bearer {shared_server.keys['A']}"},
+        )
         assert r.status_code == 422
         assert a.get_participant("patient-7")["bone_ratios"] == state_a.to_dict()
         with pytest.raises(ServiceError) as exc:
