@@ -81,20 +81,20 @@ class BoneRatioState:
             raise ValueError("BoneRatioState.variances must be finite and positive")
 
     @classmethod
-    def initial(cls, config: RefinementConfig = DEFAULT_CONFIG) -> "BoneRatioState":
+    def initial(cls, config: RefinementConfig = DEFAULT_CONFIG) -> BoneRatioState:
         """The paper's initial ratios with the configured prior uncertainty."""
         return cls(INITIAL.copy(), (config.ratio_prior_std * INITIAL) ** 2, np.zeros(N_TYPES, dtype=np.int64))
 
     def to_dict(self) -> dict:
         """JSON-serialisable form: ``{"ratios": {type: value}, "std": {type: value}, "n_updates": {type: n}}``."""
         return {
-            "ratios": {t: float(v) for t, v in zip(BONE_TYPES, self.ratios)},
-            "std": {t: float(np.sqrt(v)) for t, v in zip(BONE_TYPES, self.variances)},
-            "n_updates": {t: int(n) for t, n in zip(BONE_TYPES, self.n_updates)},
+            "ratios": {t: float(v) for t, v in zip(BONE_TYPES, self.ratios, strict=True)},
+            "std": {t: float(np.sqrt(v)) for t, v in zip(BONE_TYPES, self.variances, strict=True)},
+            "n_updates": {t: int(n) for t, n in zip(BONE_TYPES, self.n_updates, strict=True)},
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "BoneRatioState":
+    def from_dict(cls, d: dict) -> BoneRatioState:
         """Inverse of :meth:`to_dict`; raises ValueError naming a missing or unknown bone."""
         try:
             ratios, std = d["ratios"], d["std"]
@@ -112,7 +112,7 @@ class BoneRatioState:
             np.array([n.get(t, 0) for t in BONE_TYPES], dtype=np.int64),
         )
 
-    def copy(self) -> "BoneRatioState":
+    def copy(self) -> BoneRatioState:
         return BoneRatioState(self.ratios.copy(), self.variances.copy(), self.n_updates.copy())
 
 
@@ -147,10 +147,15 @@ def measure_ratios(
         The fused per-type measurements.
     """
     ratios, confidence = _measure_ratios(
-        np.ascontiguousarray(focal_xy, dtype=np.float64), np.ascontiguousarray(depth, dtype=np.float64),
-        np.ascontiguousarray(world, dtype=np.float64), np.ascontiguousarray(visibility, dtype=np.float64),
-        np.ascontiguousarray(torso_factors, dtype=np.float64), np.ascontiguousarray(current, dtype=np.float64),
-        np.radians(config.max_inclination_deg), config.min_confidence, config.max_ratio_deviation,
+        np.ascontiguousarray(focal_xy, dtype=np.float64),
+        np.ascontiguousarray(depth, dtype=np.float64),
+        np.ascontiguousarray(world, dtype=np.float64),
+        np.ascontiguousarray(visibility, dtype=np.float64),
+        np.ascontiguousarray(torso_factors, dtype=np.float64),
+        np.ascontiguousarray(current, dtype=np.float64),
+        np.radians(config.max_inclination_deg),
+        config.min_confidence,
+        config.max_ratio_deviation,
     )
     return RatioMeasurement(ratios, confidence)
 
@@ -230,7 +235,7 @@ class BoneRatioEstimator:
 
     def __init__(self, state: BoneRatioState | None = None, config: RefinementConfig = DEFAULT_CONFIG):
         self.config = config
-        self.state = (state.copy() if state is not None else BoneRatioState.initial(config))
+        self.state = state.copy() if state is not None else BoneRatioState.initial(config)
         self._q = (config.ratio_process_std * INITIAL) ** 2
         self._prior_std = config.ratio_prior_std * INITIAL
 

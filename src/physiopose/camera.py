@@ -48,7 +48,7 @@ class Camera:
             raise ValueError(f"Camera image size must be positive, got {self.width}x{self.height}")
 
     @classmethod
-    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> "Camera":
+    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> Camera:
         """Camera from a 3×3 intrinsic matrix ``K`` (pixels) and the image size it belongs to."""
         K = np.asarray(K, dtype=float)
         if K.shape != (3, 3):
@@ -58,7 +58,7 @@ class Camera:
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float | None = None) -> "Camera":
+    def from_fov(cls, width: int, height: int, hfov_deg: float | None = None) -> Camera:
         """Camera with square pixels, the principal point at the image centre and a horizontal field of view.
 
         Args:
@@ -89,7 +89,7 @@ class Camera:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Camera":
+    def from_dict(cls, d: dict) -> Camera:
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
 
     def rays(self, normalized_xy: np.ndarray) -> np.ndarray:

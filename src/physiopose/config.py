@@ -124,14 +124,14 @@ class RefinementConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RefinementConfig":
+    def from_dict(cls, d: dict) -> RefinementConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown refinement parameters: {', '.join(sorted(unknown))}")
         return cls(**d)
 
-    def with_(self, **changes) -> "RefinementConfig":
+    def with_(self, **changes) -> RefinementConfig:
         return replace(self, **changes)
 
 

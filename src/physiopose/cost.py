@@ -35,9 +35,10 @@ does not choose a depth branch by continuity: the branch may still change, at mo
 ratios are consistent (:meth:`physiopose.bones.BoneRatioEstimator.consistency_gains`).
 The constants ``(1 − λ2)²`` and ``(1 − λ3·f(v_i))²`` (each term's value at a perfect fit, ξ = 1) are subtracted, so
 that ``J = 0`` for a perfect fit: this changes no minimiser but makes the solver's relative-decrease stopping test
-meaningful (with the constants, J ≈ 100 at the optimum and the test stopped centimetres early). The elevations ``β`` are taken
-from the world landmarks, so ``u_i`` is a constant of the frame. Every term but ``J_G`` is invariant to a scale
-about the camera centre; ``J_G`` fixes that gauge, and the solution is afterwards rescaled to exactly ``S = S_target``.
+meaningful (with the constants, J ≈ 100 at the optimum and the test stopped centimetres early). The elevations ``β``
+are taken from the world landmarks, so ``u_i`` is a constant of the frame. Every term but ``J_G`` is invariant to a
+scale about the camera centre; ``J_G`` fixes that gauge, and the solution is afterwards rescaled to exactly
+``S = S_target``.
 
 :func:`cost_grad` is the compiled cost with its hand-derived gradient (used by the solver);
 :func:`cost_reference` evaluates the same cost in plain NumPy (the benchmark's finite-difference reference and a
@@ -66,28 +67,50 @@ from physiopose.skeleton import (
     TORSO_LIMB,
 )
 
-TORSO_LIMBS = np.array([l for limbs in TORSO_LIMB.values() for l in limbs], dtype=np.int64)
+TORSO_LIMBS = np.array([li for limbs in TORSO_LIMB.values() for li in limbs], dtype=np.int64)
 FIXED_A = np.ascontiguousarray(SEGMENT_A[:N_FIXED_SEGMENTS])
 FIXED_B = np.ascontiguousarray(SEGMENT_B[:N_FIXED_SEGMENTS])
 LIMB_A = np.ascontiguousarray(LIMB_PAIRS[:, 0])
 LIMB_B = np.ascontiguousarray(LIMB_PAIRS[:, 1])
 
 _LIMB_INDEX = {name: i for i, (name, _, _) in enumerate(LIMBS)}
-ANGLE_LIMB_PAIRS = np.array([
-    (_LIMB_INDEX[a], _LIMB_INDEX[b]) for a, b in (
-        ("left_upper_arm", "left_forearm"), ("right_upper_arm", "right_forearm"),      # elbow flexion
-        ("left_upper_arm", "spine"), ("right_upper_arm", "spine"),                     # shoulder elevation
-        ("left_thigh", "left_shank"), ("right_thigh", "right_shank"),                  # knee flexion
-        ("left_thigh", "spine"), ("right_thigh", "spine"),                             # hip flexion
-    )], dtype=np.int64)
+ANGLE_LIMB_PAIRS = np.array(
+    [
+        (_LIMB_INDEX[a], _LIMB_INDEX[b])
+        for a, b in (
+            ("left_upper_arm", "left_forearm"),
+            ("right_upper_arm", "right_forearm"),  # elbow flexion
+            ("left_upper_arm", "spine"),
+            ("right_upper_arm", "spine"),  # shoulder elevation
+            ("left_thigh", "left_shank"),
+            ("right_thigh", "right_shank"),  # knee flexion
+            ("left_thigh", "spine"),
+            ("right_thigh", "spine"),  # hip flexion
+        )
+    ],
+    dtype=np.int64,
+)
 """(8, 2) limb indices whose angle defines each body angle (:data:`physiopose.angles.ANGLE_NAMES` order): the
 body angle is that angle or 180° minus it, so both deviate from the world landmarks' by the same amount."""
 
 
 # Positions of the named weights in FrameProblem.weights (a flat array, so that compiled code can take it);
 # :func:`frame_weights` fills it from a RefinementConfig by name.
-(W_WORLD, W_SIGHT, W_BONE, W_MULTI, W_GAUGE, LAMBDA1, LAMBDA2, LAMBDA5, S_TARGET, W_TRUST, TRUST_MARGIN, W_RATE,
- RATE_MARGIN) = range(13)
+(
+    W_WORLD,
+    W_SIGHT,
+    W_BONE,
+    W_MULTI,
+    W_GAUGE,
+    LAMBDA1,
+    LAMBDA2,
+    LAMBDA5,
+    S_TARGET,
+    W_TRUST,
+    TRUST_MARGIN,
+    W_RATE,
+    RATE_MARGIN,
+) = range(13)
 N_WEIGHTS = 13
 
 
@@ -95,7 +118,12 @@ def frame_weights(config, s_target: float = 1.0) -> np.ndarray:
     """``(13,)`` FrameProblem.weights from a :class:`physiopose.config.RefinementConfig` (margins in radians)."""
     w = np.empty(N_WEIGHTS)
     w[W_WORLD], w[W_SIGHT], w[W_BONE], w[W_MULTI], w[W_GAUGE] = (
-        config.w_world, config.w_sight, config.w_bone, config.w_multi, config.w_gauge)
+        config.w_world,
+        config.w_sight,
+        config.w_bone,
+        config.w_multi,
+        config.w_gauge,
+    )
     w[LAMBDA1], w[LAMBDA2], w[LAMBDA5] = config.lambda1, config.lambda2, config.lambda5
     w[S_TARGET] = s_target
     w[W_TRUST], w[TRUST_MARGIN] = config.w_angle_trust, np.radians(config.angle_trust_deg)
@@ -188,9 +216,15 @@ def _angle_band(ku, kn, gk, targets, margin, weight, limb_w):
 
 
 @numba.njit(cache=True)
-def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
+def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noqa: C901  (known debt, pyproject.toml)
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
-    w_w, w_s, w_b, w_m, w_g = p.weights[W_WORLD], p.weights[W_SIGHT], p.weights[W_BONE], p.weights[W_MULTI], p.weights[W_GAUGE]
+    w_w, w_s, w_b, w_m, w_g = (
+        p.weights[W_WORLD],
+        p.weights[W_SIGHT],
+        p.weights[W_BONE],
+        p.weights[W_MULTI],
+        p.weights[W_GAUGE],
+    )
     lam1, lam2, lam5, s_target = p.weights[LAMBDA1], p.weights[LAMBDA2], p.weights[LAMBDA5], p.weights[S_TARGET]
     w_h, delta, w_r, eps = p.weights[W_TRUST], p.weights[TRUST_MARGIN], p.weights[W_RATE], p.weights[RATE_MARGIN]
     nj = N_JOINTS
@@ -220,24 +254,24 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
     k = np.empty((nl, 3))
     kn = np.empty(nl)
     ku = np.empty((nl, 3))
-    for l in range(nl):
-        a, b = LIMB_A[l], LIMB_B[l]
+    for li in range(nl):
+        a, b = LIMB_A[li], LIMB_B[li]
         for d in range(3):
-            k[l, d] = pts[b, d] - pts[a, d]
-        kn[l] = np.sqrt(k[l, 0] ** 2 + k[l, 1] ** 2 + k[l, 2] ** 2)
+            k[li, d] = pts[b, d] - pts[a, d]
+        kn[li] = np.sqrt(k[li, 0] ** 2 + k[li, 1] ** 2 + k[li, 2] ** 2)
         for d in range(3):
-            ku[l, d] = k[l, d] / kn[l]
+            ku[li, d] = k[li, d] / kn[li]
     gk = np.zeros((nl, 3))
 
     # --- absolute orientation J_W^abs ---
-    for l in range(nl):
-        xi = p.world_dirs[l, 0] * ku[l, 0] + p.world_dirs[l, 1] * ku[l, 1] + p.world_dirs[l, 2] * ku[l, 2]
+    for li in range(nl):
+        xi = p.world_dirs[li, 0] * ku[li, 0] + p.world_dirs[li, 1] * ku[li, 1] + p.world_dirs[li, 2] * ku[li, 2]
         res = 1.0 - lam2 * xi
-        wt = w_w * p.limb_w[l]
+        wt = w_w * p.limb_w[li]
         f += wt * (res * res - (1.0 - lam2) ** 2)
-        c = wt * 2.0 * res * (-lam2) / kn[l]
+        c = wt * 2.0 * res * (-lam2) / kn[li]
         for d in range(3):
-            gk[l, d] += c * (p.world_dirs[l, d] - xi * ku[l, d])
+            gk[li, d] += c * (p.world_dirs[li, d] - xi * ku[li, d])
 
     # --- relative orientation J_W^rel (Σ_i Σ_{j≠i} = 2 Σ_{i<j}) ---
     for i in range(nl):
@@ -286,13 +320,13 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
         d_s -= c * r / s_sum
     nt = TORSO_LIMBS.shape[0]
     for t in range(nt):
-        l = TORSO_LIMBS[t]
-        m = kn[l] / s_sum
+        li = TORSO_LIMBS[t]
+        m = kn[li] / s_sum
         e = m - p.torso_target[t]
         f += w_m * p.torso_gain[t] * e * e / nt
         c = w_m * p.torso_gain[t] * 2.0 * e / nt
         for d in range(3):
-            gk[l, d] += c / s_sum * ku[l, d]
+            gk[li, d] += c / s_sum * ku[li, d]
         d_s -= c * m / s_sum
     e = s_sum / s_target - 1.0
     f += w_g * e * e
@@ -306,11 +340,11 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:
             gp[a, d] -= v
 
     # --- back to points, then to the joint variables ---
-    for l in range(nl):
-        a, b = LIMB_A[l], LIMB_B[l]
+    for li in range(nl):
+        a, b = LIMB_A[li], LIMB_B[li]
         for d in range(3):
-            gp[b, d] += gk[l, d]
-            gp[a, d] -= gk[l, d]
+            gp[b, d] += gk[li, d]
+            gp[a, d] -= gk[li, d]
     for j in range(nj):
         for d in range(3):
             grad[3 * j + d] = gp[j, d]

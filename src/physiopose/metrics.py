@@ -134,11 +134,11 @@ def _runs_beyond(x: np.ndarray, threshold: float, max_run: int) -> list[tuple[in
             if T < n + 2:
                 break
             m = T - n - 1  # runs start at 1 … T − n − 1
-            run = np.stack([x[1 + k: 1 + k + m] for k in range(n)])  # (n, m)
-            before, after = x[:m], x[n + 1: n + 1 + m]
+            run = np.stack([x[1 + k : 1 + k + m] for k in range(n)])  # (n, m)
+            before, after = x[:m], x[n + 1 : n + 1 + m]
             lo, hi = run.min(axis=0), run.max(axis=0)  # NaN propagates: such runs never qualify
-            up = (lo - np.maximum(before, after) > threshold)
-            down = (np.minimum(before, after) - hi > threshold)
+            up = lo - np.maximum(before, after) > threshold
+            down = np.minimum(before, after) - hi > threshold
             for i in np.flatnonzero(up):
                 out.append((int(i + 1), n, 1))
             for i in np.flatnonzero(down):
@@ -146,8 +146,12 @@ def _runs_beyond(x: np.ndarray, threshold: float, max_run: int) -> list[tuple[in
     return out
 
 
-def spike_frames(angle: np.ndarray, reference: np.ndarray | None = None,
-                 threshold_deg: float = SPIKE_THRESHOLD_DEG, max_frames: int = SPIKE_MAX_FRAMES) -> np.ndarray:
+def spike_frames(
+    angle: np.ndarray,
+    reference: np.ndarray | None = None,
+    threshold_deg: float = SPIKE_THRESHOLD_DEG,
+    max_frames: int = SPIKE_MAX_FRAMES,
+) -> np.ndarray:
     """Frames of an angle series that belong to a spike: ``(T,)`` bool.
 
     A **spike** is a run of ``n`` consecutive frames ``t0 … t0+n−1`` with ``1 ≤ n ≤ max_frames`` (3) such that
@@ -173,14 +177,18 @@ def spike_frames(angle: np.ndarray, reference: np.ndarray | None = None,
     ref_runs = set() if r is None else set(_runs_beyond(r, threshold_deg, max_frames))
     for t0, n, sign in _runs_beyond(x, threshold_deg, max_frames):
         if r is not None:
-            if not np.all(np.isfinite(r[t0 - 1: t0 + n + 1])) or (t0, n, sign) in ref_runs:
+            if not np.all(np.isfinite(r[t0 - 1 : t0 + n + 1])) or (t0, n, sign) in ref_runs:
                 continue
-        out[t0: t0 + n] = True
+        out[t0 : t0 + n] = True
     return out
 
 
-def angle_spikes(est: np.ndarray, gt: np.ndarray | None = None, threshold_deg: float = SPIKE_THRESHOLD_DEG,
-                 max_frames: int = SPIKE_MAX_FRAMES) -> dict[str, np.ndarray]:
+def angle_spikes(
+    est: np.ndarray,
+    gt: np.ndarray | None = None,
+    threshold_deg: float = SPIKE_THRESHOLD_DEG,
+    max_frames: int = SPIKE_MAX_FRAMES,
+) -> dict[str, np.ndarray]:
     """:func:`spike_frames` of each of the eight body angles of ``est`` (against ``gt``'s angles when given).
 
     Returns:

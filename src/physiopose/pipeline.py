@@ -145,21 +145,32 @@ def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | Non
         return bone_ratios
     if isinstance(bone_ratios, dict):
         return BoneRatioState.from_dict(bone_ratios)
-    raise TypeError(f"bone_ratios must be a BoneRatioState, its to_dict() form or None, not {type(bone_ratios).__name__}")
+    raise TypeError(
+        f"bone_ratios must be a BoneRatioState, its to_dict() form or None, not {type(bone_ratios).__name__}"
+    )
 
 
 def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, where: str) -> np.ndarray:
     """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
     lead = visibility.shape[:-1]
     if (  # fast path for the common case (one frame, everything finite and in range)
-        normalized.ndim == 2 and normalized.shape[0] == N_LANDMARKS and normalized.shape[1] in (2, 3)
-        and world.shape == (N_LANDMARKS, 3) and visibility.shape == (N_LANDMARKS,)
-        and np.isfinite(normalized).all() and np.isfinite(world).all()
-        and 0.0 <= visibility.min() and visibility.max() <= 1.0
+        normalized.ndim == 2
+        and normalized.shape[0] == N_LANDMARKS
+        and normalized.shape[1] in (2, 3)
+        and world.shape == (N_LANDMARKS, 3)
+        and visibility.shape == (N_LANDMARKS,)
+        and np.isfinite(normalized).all()
+        and np.isfinite(world).all()
+        and 0.0 <= visibility.min()
+        and visibility.max() <= 1.0
         and _degenerate(normalized[None], world[None])[0] is None
     ):
         return np.array(True)
-    if normalized.ndim != len(lead) + 2 or normalized.shape[-2:-1] != (N_LANDMARKS,) or normalized.shape[-1] not in (2, 3):
+    if (
+        normalized.ndim != len(lead) + 2
+        or normalized.shape[-2:-1] != (N_LANDMARKS,)
+        or normalized.shape[-1] not in (2, 3)
+    ):
         raise ValueError(f"{where}normalized landmarks must have shape {(*lead, 33)} x 2 or 3, got {normalized.shape}")
     if world.shape != (*lead, N_LANDMARKS, 3):
         raise ValueError(f"{where}world landmarks must have shape {(*lead, 33, 3)}, got {world.shape}")
@@ -183,8 +194,9 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
     if vis.size and ((vis < 0).any() or (vis > 1).any()):
         raise ValueError(f"{where}visibility must lie in [0, 1], got values in [{vis.min():g}, {vis.max():g}]")
     detected = np.atleast_1d(~missing)
-    bad, problem = _degenerate(normalized.reshape(-1, *normalized.shape[-2:])[detected],
-                               world.reshape(-1, N_LANDMARKS, 3)[detected])
+    bad, problem = _degenerate(
+        normalized.reshape(-1, *normalized.shape[-2:])[detected], world.reshape(-1, N_LANDMARKS, 3)[detected]
+    )
     if bad is not None:
         idx = np.flatnonzero(detected)[bad][:5].tolist()
         raise ValueError(f"{where}frame(s) {idx}: {problem}")
@@ -204,17 +216,22 @@ def _degenerate(normalized: np.ndarray, world: np.ndarray) -> tuple[np.ndarray |
     if normalized.shape[0] == 0:
         return None, ""
     big = (np.abs(normalized[..., :2]).max(axis=(1, 2)) > MAX_ABS_COORDINATE) | (
-        np.abs(world).max(axis=(1, 2)) > MAX_ABS_COORDINATE)
+        np.abs(world).max(axis=(1, 2)) > MAX_ABS_COORDINATE
+    )
     if big.any():
-        return np.flatnonzero(big), (f"landmarks beyond ±{MAX_ABS_COORDINATE:g} (normalized: image sizes, world: "
-                                     "metres) are not BlazePose output")
+        return np.flatnonzero(big), (
+            f"landmarks beyond ±{MAX_ABS_COORDINATE:g} (normalized: image sizes, world: "
+            "metres) are not BlazePose output"
+        )
     k = limb_vectors(points_from_joints(world[:, JOINTS]))
-    short = np.einsum("kld,kld->kl", k, k) < MIN_LIMB_M ** 2
+    short = np.einsum("kld,kld->kl", k, k) < MIN_LIMB_M**2
     if short.any():
         frames = np.flatnonzero(short.any(axis=1))
         limb = int(np.argmax(short[frames[0]]))
-        return frames, (f"the world landmarks give the {LIMBS[limb][0]} a length under {MIN_LIMB_M * 1e3:g} mm "
-                        "(coinciding landmarks: a degenerate skeleton; world landmarks are metres)")
+        return frames, (
+            f"the world landmarks give the {LIMBS[limb][0]} a length under {MIN_LIMB_M * 1e3:g} mm "
+            "(coinciding landmarks: a degenerate skeleton; world landmarks are metres)"
+        )
     return None, ""
 
 
@@ -269,8 +286,9 @@ class Refiner:
         return self.estimator.state.copy()
 
     # ----------------------------------------------------------------------------------------------------------
-    def step(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
-             visibility: np.ndarray | None = None) -> FrameResult:
+    def step(
+        self, normalized: np.ndarray | None, world: np.ndarray | None = None, visibility: np.ndarray | None = None
+    ) -> FrameResult:
         """Refine one frame.
 
         Args:
@@ -295,8 +313,7 @@ class Refiner:
         self._prev_x = None
         self._relabel_run = [0, 0]
         nan = np.full((N_LANDMARKS, 3), np.nan)
-        return FrameResult(nan, nan.copy(), {k: float("nan") for k in ANGLE_NAMES},
-                           self.estimator.ratios.copy(), False)
+        return FrameResult(nan, nan.copy(), {k: float("nan") for k in ANGLE_NAMES}, self.estimator.ratios.copy(), False)
 
     def _ensure_camera(self, n: np.ndarray, w: np.ndarray) -> Camera:
         if self.camera is None:
@@ -313,6 +330,8 @@ class Refiner:
         the reference (relative to the skeleton's image size), plus 0.1 × the mean (1 − cos) between its world limb
         directions and the reference's (:func:`_label_scores`).
         """
+        # only called with a previous frame (_prev_x), and every frame's _step sets _prev_labels with _prev_x
+        assert self._prev_labels is not None
         ref_2d, ref_dirs = self._prev_labels
         scores = _label_scores(np.ascontiguousarray(n), np.ascontiguousarray(w), v, ref_2d, ref_dirs, _SWAP_PERMS)
         best = int(np.argmin(scores))
@@ -341,7 +360,7 @@ class Refiner:
             swapped = self._choose_labels(n_raw, w_raw, v)
             # BlazePose's own swaps are short-lived: a relabelling that persists means that the track itself
             # took the wrong side (e.g. while the person turned sideways); restart it on BlazePose's labels.
-            self._relabel_run = [r + 1 if sw else 0 for r, sw in zip(self._relabel_run, swapped)]
+            self._relabel_run = [r + 1 if sw else 0 for r, sw in zip(self._relabel_run, swapped, strict=True)]
             if max(self._relabel_run) > cfg.max_relabel_s * self.fps:
                 swapped = (False, False)
                 self._relabel_run = [0, 0]
@@ -355,7 +374,7 @@ class Refiner:
         self._prev_labels = (n_raw[JOINTS], _unit_limbs(w_raw[JOINTS]))
         filtered = self._filter.step(np.concatenate([n_raw.reshape(-1), w_raw.reshape(-1)]))
         n_f = filtered[: N_LANDMARKS * 2].reshape(N_LANDMARKS, 2)
-        w_f = filtered[N_LANDMARKS * 2:].reshape(N_LANDMARKS, 3)
+        w_f = filtered[N_LANDMARKS * 2 :].reshape(N_LANDMARKS, 3)
         rays = cam.rays(n_f[JOINTS])
         if cfg.world_faces_hip_ray:
             w_f = w_f @ _look_at(0.5 * (rays[_L_HIP] + rays[_R_HIP])).T
@@ -396,8 +415,9 @@ class Refiner:
         filt_pairs = _pair_angles(np.ascontiguousarray(wj))
         raw_pairs = _pair_angles(np.ascontiguousarray(w_raw[JOINTS]))
         if self._prev_pair_angles is not None and self._prev_x is not None:
-            rate_targets = self._prev_pair_angles[0] + _agreed_change(filt_pairs - self._prev_pair_angles[1],
-                                                                      raw_pairs - self._prev_pair_angles[2])
+            rate_targets = self._prev_pair_angles[0] + _agreed_change(
+                filt_pairs - self._prev_pair_angles[1], raw_pairs - self._prev_pair_angles[2]
+            )
         else:
             rate_targets = np.full(len(ANGLE_LIMB_PAIRS), np.nan)
         weights = self._weights_base.copy()
@@ -489,8 +509,8 @@ def _label_scores(n, w, v, ref_2d, ref_dirs, perms):
         d2 = num / (den + 1e-9) / size2
         dirs = _unit_limbs(joints)
         dw = 0.0
-        for l in range(dirs.shape[0]):
-            dw += 1.0 - (dirs[l, 0] * ref_dirs[l, 0] + dirs[l, 1] * ref_dirs[l, 1] + dirs[l, 2] * ref_dirs[l, 2])
+        for li in range(dirs.shape[0]):
+            dw += 1.0 - (dirs[li, 0] * ref_dirs[li, 0] + dirs[li, 1] * ref_dirs[li, 1] + dirs[li, 2] * ref_dirs[li, 2])
         scores[o] = d2 + 0.1 * dw / dirs.shape[0]
     return scores
 
@@ -503,9 +523,9 @@ def _unit_limbs(joints):
     pts[P_SHOULDER_MID] = 0.5 * (joints[J_L_SHOULDER] + joints[J_R_SHOULDER])
     pts[P_HIP_MID] = 0.5 * (joints[J_L_HIP] + joints[J_R_HIP])
     out = np.empty((LIMB_A.shape[0], 3))
-    for l in range(LIMB_A.shape[0]):
-        k = pts[LIMB_B[l]] - pts[LIMB_A[l]]
-        out[l] = k / (np.sqrt(k[0] ** 2 + k[1] ** 2 + k[2] ** 2) + 1e-12)
+    for li in range(LIMB_A.shape[0]):
+        k = pts[LIMB_B[li]] - pts[LIMB_A[li]]
+        out[li] = k / (np.sqrt(k[0] ** 2 + k[1] ** 2 + k[2] ** 2) + 1e-12)
     return out
 
 
@@ -536,20 +556,20 @@ def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
         for d in range(3):
             pts[q, d] /= n
     out = np.empty((LIMB_A.shape[0], 3))
-    for l in range(LIMB_A.shape[0]):
-        ra = pts[LIMB_A[l]]
-        rb = pts[LIMB_B[l]]
+    for li in range(LIMB_A.shape[0]):
+        ra = pts[LIMB_A[li]]
+        rb = pts[LIMB_B[li]]
         rab = rb[0] * ra[0] + rb[1] * ra[1] + rb[2] * ra[2]
         dv = rb / rab - ra
         dv -= (dv[0] * ra[0] + dv[1] * ra[1] + dv[2] * ra[2]) * ra
-        wz = world_dirs[l, 0] * ra[0] + world_dirs[l, 1] * ra[1] + world_dirs[l, 2] * ra[2]
+        wz = world_dirs[li, 0] * ra[0] + world_dirs[li, 1] * ra[1] + world_dirs[li, 2] * ra[2]
         n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2)
         if n2 <= 1e-9:  # the 2D limb is (nearly) a point: keep the world's own perpendicular direction
-            dv = world_dirs[l] - wz * ra
+            dv = world_dirs[li] - wz * ra
             n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) + 1e-300
         perp = np.sqrt(max(0.0, 1.0 - wz * wz))
         v = perp * dv / n2 + wz * ra
-        out[l] = v / np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+        out[li] = v / np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
     return out
 
 

@@ -158,10 +158,16 @@ TORSO_LIMB: dict[str, tuple[int, ...]] = {
 # --- landmarks carried along with a parent joint (not modelled by the cost) --------------------------------
 CARRIED_PARENT: dict[int, int] = {
     **{i: P_SHOULDER_MID for i in range(0, 11)},  # face follows the shoulder mid-point (neck)
-    17: _j(L_WRIST), 19: _j(L_WRIST), 21: _j(L_WRIST),
-    18: _j(R_WRIST), 20: _j(R_WRIST), 22: _j(R_WRIST),
-    29: _j(L_ANKLE), 31: _j(L_ANKLE),
-    30: _j(R_ANKLE), 32: _j(R_ANKLE),
+    17: _j(L_WRIST),
+    19: _j(L_WRIST),
+    21: _j(L_WRIST),
+    18: _j(R_WRIST),
+    20: _j(R_WRIST),
+    22: _j(R_WRIST),
+    29: _j(L_ANKLE),
+    31: _j(L_ANKLE),
+    30: _j(R_ANKLE),
+    32: _j(R_ANKLE),
 }
 """Each non-modelled landmark → the solver point (joint or shoulder mid-point) it is rigidly attached to."""
 CARRIED: np.ndarray = np.array(sorted(CARRIED_PARENT), dtype=np.int64)

@@ -62,7 +62,7 @@ def _eval(z, g, p, basis, xbuf, gbuf):
 
 
 @numba.njit(cache=True)
-def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):
+def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901  (known debt, pyproject.toml)
     n = z0.shape[0]
     xbuf = np.empty(n)
     gbuf = np.empty(n)
@@ -213,8 +213,15 @@ def _to_z(x, basis):
 _IDENTITY = np.tile(np.eye(3), (12, 1, 1))
 
 
-def solve(x0: np.ndarray, problem: FrameProblem, history: int = 10, max_iterations: int = 200,
-          gtol: float = 1e-5, ftol: float = 2.220446049250313e-09, basis: np.ndarray | None = None) -> SolveResult:
+def solve(
+    x0: np.ndarray,
+    problem: FrameProblem,
+    history: int = 10,
+    max_iterations: int = 200,
+    gtol: float = 1e-5,
+    ftol: float = 2.220446049250313e-09,
+    basis: np.ndarray | None = None,
+) -> SolveResult:
     """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS.
 
     Args:
@@ -228,17 +235,25 @@ def solve(x0: np.ndarray, problem: FrameProblem, history: int = 10, max_iteratio
     return SolveResult(x, float(f), int(it), int(nfev), int(status))
 
 
-def solve_scipy(x0: np.ndarray, problem: FrameProblem, analytic_gradient: bool = True, history: int = 10,
-                max_iterations: int = 200, gtol: float = 1e-5,
-                ftol: float = 2.220446049250313e-09) -> SolveResult:
+def solve_scipy(
+    x0: np.ndarray,
+    problem: FrameProblem,
+    analytic_gradient: bool = True,
+    history: int = 10,
+    max_iterations: int = 200,
+    gtol: float = 1e-5,
+    ftol: float = 2.220446049250313e-09,
+) -> SolveResult:
     """Minimise the frame cost with SciPy's L-BFGS-B (analytic gradient, or finite differences on the
     plain-NumPy reference cost when ``analytic_gradient`` is False)."""
     options = {"maxcor": history, "maxiter": max_iterations, "gtol": gtol, "ftol": ftol}
     if analytic_gradient:
+
         def fun(x):
             g = np.empty_like(x)
             f = cost_grad(x, g, problem)
             return f, g
+
         r = minimize(fun, x0, jac=True, method="L-BFGS-B", options=options)
     else:
         r = minimize(cost_reference, x0, args=(problem,), jac=None, method="L-BFGS-B", options=options)
