@@ -157,8 +157,22 @@ MARKERS: tuple[tuple[str, str], ...] = (
 
 MARKER_NAMES: tuple[str, ...] = tuple(m for m, _ in MARKERS)
 BODY_MARKERS: tuple[str, ...] = (
-    "LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist", "RWrist", "LHip", "RHip", "LKnee", "RKnee",
-    "LAnkle", "RAnkle", "LBigToe", "RBigToe", "LHeel", "RHeel",
+    "LShoulder",
+    "RShoulder",
+    "LElbow",
+    "RElbow",
+    "LWrist",
+    "RWrist",
+    "LHip",
+    "RHip",
+    "LKnee",
+    "RKnee",
+    "LAnkle",
+    "RAnkle",
+    "LBigToe",
+    "RBigToe",
+    "LHeel",
+    "RHeel",
 )
 """The 16 markers with IK weight 1 or 2 (the joints the engine models, heels and toes); the face and hand markers
 (weights 0.05–0.1, carried rigidly by the engine from the shoulders and wrists) are the other 9. ``body`` marker
@@ -171,11 +185,19 @@ MEASUREMENTS: tuple[tuple[str, str, tuple[tuple[str, str], ...], dict[str, tuple
     ("pelvis", "pelvis", (("LHip", "RHip"),), {"pelvis": _XYZ, "sacrum": _XYZ}),
     ("thigh", "femur", (("LHip", "LKnee"), ("RHip", "RKnee")), {"femur_l": _XYZ, "femur_r": _XYZ}),
     ("shank", "tibia", (("LKnee", "LAnkle"), ("RKnee", "RAnkle")), {"tibia_l": _XYZ, "tibia_r": _XYZ}),
-    ("foot", "foot", (("LHeel", "LBigToe"), ("RHeel", "RBigToe")),
-     {b: _XYZ for b in ("talus_l", "calcn_l", "toes_l", "talus_r", "calcn_r", "toes_r")}),
+    (
+        "foot",
+        "foot",
+        (("LHeel", "LBigToe"), ("RHeel", "RBigToe")),
+        {b: _XYZ for b in ("talus_l", "calcn_l", "toes_l", "talus_r", "calcn_r", "toes_r")},
+    ),
     ("arm", "humerus", (("LShoulder", "LElbow"), ("RShoulder", "RElbow")), {"humerus_l": _XYZ, "humerus_r": _XYZ}),
-    ("forearm", "ulna", (("LElbow", "LWrist"), ("RElbow", "RWrist")),
-     {b: _XYZ for b in ("ulna_l", "radius_l", "hand_l", "ulna_r", "radius_r", "hand_r")}),
+    (
+        "forearm",
+        "ulna",
+        (("LElbow", "LWrist"), ("RElbow", "RWrist")),
+        {b: _XYZ for b in ("ulna_l", "radius_l", "hand_l", "ulna_r", "radius_r", "hand_r")},
+    ),
     ("trunk", "lateral_trunk", (("LShoulder", "LHip"), ("RShoulder", "RHip")), {"torso": (0, 1), "head": _XYZ}),
     ("shoulders", "shoulder_width", (("LShoulder", "RShoulder"),), {"torso": (2,)}),
 )
@@ -201,9 +223,19 @@ differ by pelvis tilt and lumbar extension) and ``arm_flex`` is shoulder flexion
 
 OUTPUT_DIR = "opensim"
 OUTPUT_FILES: tuple[str, ...] = (
-    "markers.trc", "model_scaled.osim", "ik.mot", "marker_errors.csv", "ik_marker_errors.sto",
-    "scaling_setup.xml", "ik_setup.xml", "scale_factors.xml", "generic/" + GENERIC_MODEL, "generic/" + MARKER_SET,
-    "Geometry/", "opensim.json", "opensim.log",
+    "markers.trc",
+    "model_scaled.osim",
+    "ik.mot",
+    "marker_errors.csv",
+    "ik_marker_errors.sto",
+    "scaling_setup.xml",
+    "ik_setup.xml",
+    "scale_factors.xml",
+    "generic/" + GENERIC_MODEL,
+    "generic/" + MARKER_SET,
+    "Geometry/",
+    "opensim.json",
+    "opensim.log",
 )
 """What :func:`run_opensim` writes into ``RUN_DIR/opensim/`` (docs/FILES.md §7)."""
 
@@ -229,10 +261,13 @@ def import_opensim() -> Any:
         import opensim as osim
     except ImportError as exc:
         if getattr(exc, "name", None) == "opensim":
-            raise OpenSimNotInstalled(f"the OpenSim step needs the 'opensim' package, which is not installed: "
-                                      f"{INSTALL_HINT} (docs/CLI.md says why --no-deps)") from None
-        raise OpenSimNotInstalled(f"the 'opensim' package cannot be imported ({exc}); reinstall it: "
-                                  f"{INSTALL_HINT}") from None
+            raise OpenSimNotInstalled(
+                f"the OpenSim step needs the 'opensim' package, which is not installed: "
+                f"{INSTALL_HINT} (docs/CLI.md says why --no-deps)"
+            ) from None
+        raise OpenSimNotInstalled(
+            f"the 'opensim' package cannot be imported ({exc}); reinstall it: {INSTALL_HINT}"
+        ) from None
     osim.Logger.removeFileSink()
     return osim
 
@@ -323,8 +358,9 @@ def _read_angles_csv(path: Path) -> dict[str, np.ndarray]:
     out = {}
     for k, name in enumerate(header):
         if name.startswith("refined_"):
-            out[name[len("refined_"):]] = np.array([float(r[k]) if r[k] not in ("", "nan", "NaN") else np.nan
-                                                    for r in rows[1:]])
+            out[name[len("refined_") :]] = np.array(
+                [float(r[k]) if r[k] not in ("", "nan", "NaN") else np.nan for r in rows[1:]]
+            )
     return out
 
 
@@ -340,13 +376,17 @@ def read_run_folder(run_dir: str | Path) -> RunFolder:
         raise FileNotFoundError(f"run folder not found: {d}")
     trc_path = d / "refined.trc"
     if not trc_path.is_file():
-        raise FileNotFoundError(f"{d} has no refined.trc: not a physiopose run folder (write one with "
-                                f"`physiopose run VIDEO -o {d}` or `physiopose refine LANDMARKS -o {d}`)")
+        raise FileNotFoundError(
+            f"{d} has no refined.trc: not a physiopose run folder (write one with "
+            f"`physiopose run VIDEO -o {d}` or `physiopose refine LANDMARKS -o {d}`)"
+        )
     trc = pio.read_trc(trc_path, convert_axes=False)
     missing = [n for n in LANDMARK_NAMES if n not in trc.marker_names]
     if missing:
-        raise ValueError(f"{trc_path} lacks the landmarks {', '.join(missing[:5])}"
-                         f"{' …' if len(missing) > 5 else ''}: not a physiopose refined.trc")
+        raise ValueError(
+            f"{trc_path} lacks the landmarks {', '.join(missing[:5])}"
+            f"{' …' if len(missing) > 5 else ''}: not a physiopose refined.trc"
+        )
     order = [trc.marker_names.index(n) for n in LANDMARK_NAMES]
     landmarks = trc.markers[:, order, :]
 
@@ -372,8 +412,14 @@ def read_run_folder(run_dir: str | Path) -> RunFolder:
             if set(ratios) != set(BONE_TYPES):
                 raise ValueError(f"{d / 'bone_ratios.json'}: bone ratios for {sorted(BONE_TYPES)} expected")
 
-    return RunFolder(path=d, time_s=trc.time_s, landmarks=landmarks, bone_ratios=ratios,
-                     summary=summary, body_angles=_read_angles_csv(d / "angles.csv"))
+    return RunFolder(
+        path=d,
+        time_s=trc.time_s,
+        landmarks=landmarks,
+        bone_ratios=ratios,
+        summary=summary,
+        body_angles=_read_angles_csv(d / "angles.csv"),
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -444,8 +490,13 @@ def place_markers(folder: RunFolder, *, facing: str = "median", marker_scale: fl
     lift[have] = FOOT_MARKER_HEIGHT_M - np.nanmin(feet_y[have], axis=1)
     lift[~have] = float(np.median(lift[have])) if have.any() else 0.0
     pts = pts + lift[:, None, None] * np.array([0.0, 1.0, 0.0])
-    return MarkerPlacement(markers=pts, heading_deg=math.degrees(heading), rotation_deg=math.degrees(rotation),
-                           hip_height_m=lift, marker_scale=marker_scale)
+    return MarkerPlacement(
+        markers=pts,
+        heading_deg=math.degrees(heading),
+        rotation_deg=math.degrees(rotation),
+        hip_height_m=lift,
+        marker_scale=marker_scale,
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -473,7 +524,8 @@ def scale_targets(folder: RunFolder, height_m: float | None) -> tuple[dict[str, 
     if n < MIN_FRAMES:
         raise RecordingTooShort(
             f"recording too short to scale a model: {n} frame{'s' if n != 1 else ''} with the person's shoulders, "
-            f"elbows, wrists, hips, knees, ankles, heels and toes, at least {MIN_FRAMES} needed")
+            f"elbows, wrists, hips, knees, ankles, heels and toes, at least {MIN_FRAMES} needed"
+        )
     lm = folder.landmarks[ok]
     s_run = float(np.median(fixed_bone_sum(lm)))
     if height_m is not None:
@@ -496,14 +548,22 @@ def scale_targets(folder: RunFolder, height_m: float | None) -> tuple[dict[str, 
             ratios[t] = float(np.median(np.mean([bl[key] / s for key in keys], axis=0))) if keys else INITIAL_RATIOS[t]
         r_source = "medians of the refined landmarks (no bone_ratios.json)"
     markers = lm[:, _MARKER_LANDMARKS, :] * k
-    foot = float(np.median(np.concatenate([_pair_lengths(markers, p) for p in (("LHeel", "LBigToe"),
-                                                                                ("RHeel", "RBigToe"))])))
+    foot = float(
+        np.median(np.concatenate([_pair_lengths(markers, p) for p in (("LHeel", "LBigToe"), ("RHeel", "RBigToe"))]))
+    )
     targets = {}
     for name, source, _pairs, _bodies in MEASUREMENTS:
         targets[name] = foot if source == "foot" else ratios[source] * s_target
-    info = {"frames_used": n, "summed_fixed_bones_m": s_target, "summed_fixed_bones_source": s_source,
-            "run_summed_fixed_bones_m": s_run, "marker_scale": k, "bone_ratios": ratios,
-            "bone_ratios_source": r_source, "foot_length_source": "median heel-toe distance of the refined landmarks"}
+    info = {
+        "frames_used": n,
+        "summed_fixed_bones_m": s_target,
+        "summed_fixed_bones_source": s_source,
+        "run_summed_fixed_bones_m": s_run,
+        "marker_scale": k,
+        "bone_ratios": ratios,
+        "bone_ratios_source": r_source,
+        "foot_length_source": "median heel-toe distance of the refined landmarks",
+    }
     return targets, info
 
 
@@ -527,8 +587,10 @@ def pair_distances(osim: Any, model: Any, state: Any | None = None) -> dict[str,
         state = model.initSystem()
     ms = model.getMarkerSet()
     pos = {n: _vec(ms.get(n).getLocationInGround(state)) for n in SCALING_MARKERS}
-    return {name: float(np.mean([np.linalg.norm(pos[a] - pos[b]) for a, b in pairs]))
-            for name, _s, pairs, _b in MEASUREMENTS}
+    return {
+        name: float(np.mean([np.linalg.norm(pos[a] - pos[b]) for a, b in pairs]))
+        for name, _s, pairs, _b in MEASUREMENTS
+    }
 
 
 def _body_factors(factors: Mapping[str, float]) -> dict[str, list[float]]:
@@ -552,8 +614,9 @@ def _scale_set(osim: Any, body_factors: Mapping[str, list[float]]) -> Any:
     return ss
 
 
-def solve_scale_factors(osim: Any, model_file: Path, marker_file: Path, targets: Mapping[str, float],
-                        passes: int = 4) -> tuple[dict[str, float], dict[str, float]]:
+def solve_scale_factors(
+    osim: Any, model_file: Path, marker_file: Path, targets: Mapping[str, float], passes: int = 4
+) -> tuple[dict[str, float], dict[str, float]]:
     """Scale factor per measurement such that the scaled model's marker pairs have the target lengths.
 
     Starts from target / generic distance and corrects multiplicatively (a pair spanning two bodies moves with
@@ -594,8 +657,16 @@ def generic_mass(osim: Any, model_file: Path) -> float:
     return float(sum(m.getBodySet().get(i).getMass() for i in range(m.getBodySet().getSize())))
 
 
-def write_scaling_setup(osim: Any, out: Path, body_factors: Mapping[str, list[float]], *, mass_kg: float,
-                        height_m: float | None, time_range: tuple[float, float], name: str) -> Path:
+def write_scaling_setup(
+    osim: Any,
+    out: Path,
+    body_factors: Mapping[str, list[float]],
+    *,
+    mass_kg: float,
+    height_m: float | None,
+    time_range: tuple[float, float],
+    name: str,
+) -> Path:
     """``scaling_setup.xml`` from Pose2Sim's, with our manual scale factors; all paths relative to ``out``."""
     tool = osim.ScaleTool(str(setup_dir() / SCALING_TEMPLATE))
     tool.setName(name)
@@ -687,8 +758,14 @@ class IKResult:
     """(T,) wall time per solved frame (NaN otherwise)."""
 
 
-def run_ik(osim: Any, model_file: Path, markers: np.ndarray, time_s: np.ndarray, ik_setup: Path,
-           progress: Callable[[int], None] | None = None) -> IKResult:
+def run_ik(
+    osim: Any,
+    model_file: Path,
+    markers: np.ndarray,
+    time_s: np.ndarray,
+    ik_setup: Path,
+    progress: Callable[[int], None] | None = None,
+) -> IKResult:
     """OpenSim's InverseKinematicsSolver over the recording (see the module docstring)."""
     model = osim.Model(str(model_file))
     state = model.initSystem()
@@ -698,8 +775,9 @@ def run_ik(osim: Any, model_file: Path, markers: np.ndarray, time_s: np.ndarray,
     table.setColumnLabels(_string_vector(osim, list(MARKER_NAMES)))
     T = markers.shape[0]
     solved = np.isfinite(markers).all(axis=2).sum(axis=1) >= 4  # a pose needs a few markers
-    solved &= np.isfinite(markers[:, [MARKER_NAMES.index(n) for n in ("LHip", "RHip", "LShoulder", "RShoulder")]]
-                          ).all(axis=(1, 2))
+    solved &= np.isfinite(markers[:, [MARKER_NAMES.index(n) for n in ("LHip", "RHip", "LShoulder", "RShoulder")]]).all(
+        axis=(1, 2)
+    )
     rows = np.flatnonzero(solved)
     for t in rows:
         row = osim.RowVectorVec3(len(MARKER_NAMES))
@@ -735,7 +813,7 @@ def run_ik(osim: Any, model_file: Path, markers: np.ndarray, time_s: np.ndarray,
     for t in rows:
         t0 = time.perf_counter()
         state.setTime(float(time_s[t]))
-        for c, v in zip(coords, defaults):
+        for c, v in zip(coords, defaults, strict=True):
             c.setValue(state, v, False)
         for name, v in neutral_pose(markers[t]).items():
             if name in names:
@@ -757,8 +835,18 @@ def run_ik(osim: Any, model_file: Path, markers: np.ndarray, time_s: np.ndarray,
         if progress is not None:
             progress(1)
     ik_s = time.perf_counter() - t_start
-    return IKResult(coordinate_names=names, coordinates=q, rotational=rotational, marker_rms_m=rms, marker_max_m=mx,
-                    marker_errors_m=per, worst_marker=worst, solved=solved, ik_s=ik_s, frame_s=frame_s)
+    return IKResult(
+        coordinate_names=names,
+        coordinates=q,
+        rotational=rotational,
+        marker_rms_m=rms,
+        marker_max_m=mx,
+        marker_errors_m=per,
+        worst_marker=worst,
+        solved=solved,
+        ik_s=ik_s,
+        frame_s=frame_s,
+    )
 
 
 def neutral_pose(markers: np.ndarray) -> dict[str, float]:
@@ -767,10 +855,18 @@ def neutral_pose(markers: np.ndarray) -> dict[str, float]:
     n = MARKER_NAMES.index
     hip = 0.5 * (markers[n("LHip")] + markers[n("RHip")])
     right = markers[n("RHip")] - markers[n("LHip")] + markers[n("RShoulder")] - markers[n("LShoulder")]
-    pose = {"pelvis_rotation": math.atan2(right[0], right[2]),  # heading of up × right about +Y
-            "pelvis_tx": hip[0], "pelvis_ty": hip[1] + 0.08, "pelvis_tz": hip[2],  # hip markers 8 cm below origin
-            "arm_add_l": 0.0, "arm_add_r": 0.0, "elbow_flex_l": 0.3, "elbow_flex_r": 0.3,
-            "knee_angle_l": 0.2, "knee_angle_r": 0.2}
+    pose = {
+        "pelvis_rotation": math.atan2(right[0], right[2]),  # heading of up × right about +Y
+        "pelvis_tx": hip[0],
+        "pelvis_ty": hip[1] + 0.08,
+        "pelvis_tz": hip[2],  # hip markers 8 cm below origin
+        "arm_add_l": 0.0,
+        "arm_add_r": 0.0,
+        "elbow_flex_l": 0.3,
+        "elbow_flex_r": 0.3,
+        "knee_angle_l": 0.2,
+        "knee_angle_r": 0.2,
+    }
     return {k: float(v) for k, v in pose.items() if math.isfinite(v)}
 
 
@@ -815,12 +911,17 @@ def _finite_stats(v: np.ndarray) -> dict[str, float | None]:
     v = v[np.isfinite(v)]
     if not v.size:
         return {"mean": None, "median": None, "p95": None, "max": None}
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
-            "max": float(v.max())}
+    return {
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(v.max()),
+    }
 
 
-def angle_agreement(body_angles: Mapping[str, np.ndarray], coordinates: Mapping[str, np.ndarray]
-                    ) -> dict[str, dict[str, float | None]]:
+def angle_agreement(
+    body_angles: Mapping[str, np.ndarray], coordinates: Mapping[str, np.ndarray]
+) -> dict[str, dict[str, float | None]]:
     """Per physiopose angle: mean absolute difference (degrees), mean difference and correlation with its OpenSim
     counterpart (:data:`ANGLE_COUNTERPARTS`) over the frames where both exist."""
     out: dict[str, dict[str, float | None]] = {}
@@ -833,8 +934,13 @@ def angle_agreement(body_angles: Mapping[str, np.ndarray], coordinates: Mapping[
             continue
         d = b[ok] - a[ok]
         r = float(np.corrcoef(a[ok], b[ok])[0, 1]) if np.std(a[ok]) > 0 and np.std(b[ok]) > 0 else None
-        out[name] = {"opensim": coord, "frames": int(ok.sum()), "mean_abs_diff_deg": float(np.abs(d).mean()),
-                     "mean_diff_deg": float(d.mean()), "correlation": r}
+        out[name] = {
+            "opensim": coord,
+            "frames": int(ok.sum()),
+            "mean_abs_diff_deg": float(np.abs(d).mean()),
+            "mean_diff_deg": float(d.mean()),
+            "correlation": r,
+        }
     return out
 
 
@@ -874,12 +980,25 @@ def run_opensim(
     """
     import_opensim()
     folder = read_run_folder(run_dir)
-    return opensim_on_folder(folder, folder.path / OUTPUT_DIR, height_m=height_m, mass_kg=mass_kg, facing=facing,
-                             progress=progress, on_total=on_total)
+    return opensim_on_folder(
+        folder,
+        folder.path / OUTPUT_DIR,
+        height_m=height_m,
+        mass_kg=mass_kg,
+        facing=facing,
+        progress=progress,
+        on_total=on_total,
+    )
 
 
-def folder_from_landmarks(landmarks: np.ndarray, time_s: np.ndarray, *, bone_ratios: Mapping[str, float] | None = None,
-                          body_angles: Mapping[str, np.ndarray] | None = None, name: str = "landmarks") -> RunFolder:
+def folder_from_landmarks(
+    landmarks: np.ndarray,
+    time_s: np.ndarray,
+    *,
+    bone_ratios: Mapping[str, float] | None = None,
+    body_angles: Mapping[str, np.ndarray] | None = None,
+    name: str = "landmarks",
+) -> RunFolder:
     """A :class:`RunFolder` from landmarks in BlazePose/camera axes (any origin; hip-centred here), e.g. a
     reference or BlazePose's world landmarks, for :func:`opensim_on_folder`."""
     p = np.asarray(landmarks, dtype=float)
@@ -887,9 +1006,14 @@ def folder_from_landmarks(landmarks: np.ndarray, time_s: np.ndarray, *, bone_rat
         raise ValueError(f"landmarks must be (T, 33, 3), got {p.shape}")
     hip = 0.5 * (p[:, LANDMARK_INDEX["left_hip"]] + p[:, LANDMARK_INDEX["right_hip"]])
     lm = (p - hip[:, None, :]) @ pio.BLAZEPOSE_TO_OPENSIM.T
-    return RunFolder(path=Path(name), time_s=np.asarray(time_s, dtype=float), landmarks=lm,
-                     bone_ratios=None if bone_ratios is None else dict(bone_ratios),
-                     summary={}, body_angles=dict(body_angles or {}))
+    return RunFolder(
+        path=Path(name),
+        time_s=np.asarray(time_s, dtype=float),
+        landmarks=lm,
+        bone_ratios=None if bone_ratios is None else dict(bone_ratios),
+        summary={},
+        body_angles=dict(body_angles or {}),
+    )
 
 
 def opensim_on_folder(
@@ -925,8 +1049,15 @@ def opensim_on_folder(
         osim.ModelVisualizer.addDirToGeometrySearchPaths(str(out / "Geometry"))
 
     t = folder.time_s
-    pio.write_trc(out / "markers.trc", t, placement.markers, MARKER_NAMES, units="m",
-                  data_rate=pio.estimate_fps(t), convert_axes=False)
+    pio.write_trc(
+        out / "markers.trc",
+        t,
+        placement.markers,
+        MARKER_NAMES,
+        units="m",
+        data_rate=pio.estimate_fps(t),
+        convert_axes=False,
+    )
     ok = scaling_frames(folder.landmarks)
     time_range = (float(t[ok][0]), float(t[ok][-1]))
     stem = folder.participant or folder.path.name
@@ -937,8 +1068,9 @@ def opensim_on_folder(
         mass = float(mass_kg) if mass_kg is not None else generic_mass(osim, src / GENERIC_MODEL)
         factors, achieved = solve_scale_factors(osim, src / GENERIC_MODEL, src / MARKER_SET, targets)
         body_factors = _body_factors(factors)
-        setup = write_scaling_setup(osim, out, body_factors, mass_kg=mass, height_m=height, time_range=time_range,
-                                    name=f"{stem}_scaled")
+        setup = write_scaling_setup(
+            osim, out, body_factors, mass_kg=mass, height_m=height, time_range=time_range, name=f"{stem}_scaled"
+        )
         tool = osim.ScaleTool(str(setup))
         tool.run()  # its return value is False whenever the marker placer is off; the model file tells
         scaled_file = out / "model_scaled.osim"
@@ -960,12 +1092,18 @@ def opensim_on_folder(
         v = ik.coordinates[:, k]
         coords[name] = np.degrees(v) if ik.rotational[k] else v.copy()
     rows = ik.solved
-    pio.write_mot(out / "ik.mot", t[rows], {n: c[rows] for n, c in coords.items()}, in_degrees=True,
-                  name="Coordinates")
-    pio.write_mot(out / "ik_marker_errors.sto", t[rows], {
-        "total_squared_error": np.nansum(ik.marker_errors_m[rows] ** 2, axis=1),
-        "marker_error_RMS": ik.marker_rms_m[rows], "marker_error_max": ik.marker_max_m[rows]},
-        in_degrees=False, name="Model Marker Errors from IK")
+    pio.write_mot(out / "ik.mot", t[rows], {n: c[rows] for n, c in coords.items()}, in_degrees=True, name="Coordinates")
+    pio.write_mot(
+        out / "ik_marker_errors.sto",
+        t[rows],
+        {
+            "total_squared_error": np.nansum(ik.marker_errors_m[rows] ** 2, axis=1),
+            "marker_error_RMS": ik.marker_rms_m[rows],
+            "marker_error_max": ik.marker_max_m[rows],
+        },
+        in_degrees=False,
+        name="Model Marker Errors from IK",
+    )
     body = [MARKER_NAMES.index(m) for m in BODY_MARKERS]
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -975,51 +1113,64 @@ def opensim_on_folder(
     n = int(rows.sum())
     ms_per_frame = 1000.0 * ik.ik_s / n if n else float("nan")
     agreement = angle_agreement(folder.body_angles, coords)
-    info = pio.to_jsonable({
-        "opensim_version": str(getattr(osim, "__version__", osim.GetVersion())),
-        "opensim_build": str(osim.GetVersion()),
-        "model": f"generic/{GENERIC_MODEL} (Pose2Sim 0.10.49, BSD-3-Clause)",
-        "marker_set": f"generic/{MARKER_SET}",
-        "run_dir": str(folder.path),
-        "frames": int(t.size),
-        "frames_solved": n,
-        "time_range_s": list(time_range),
-        "height_m": height,
-        "mass_kg": mass,
-        "mass_source": "--mass-kg" if mass_kg is not None else "the generic model's",
-        "scaled_model_mass_kg": scaled_mass,
-        "facing": facing,
-        "heading_deg": placement.heading_deg,
-        "rotation_about_vertical_deg": placement.rotation_deg,
-        "hip_height_m": _finite_stats(placement.hip_height_m),
-        "scaling": {
-            **scale_info,
-            "targets_m": targets,
-            "achieved_m": final,
-            "factors": factors,
-            "body_factors": body_factors,
-        },
-        "marker_error_rms_m": _finite_stats(ik.marker_rms_m),
-        "marker_error_max_m": _finite_stats(ik.marker_max_m),
-        "marker_error_rms_body_m": _finite_stats(body_rms),
-        "marker_error_rms_per_marker_m": {m: _finite_rms(ik.marker_errors_m[:, j])
-                                          for j, m in enumerate(MARKER_NAMES)},
-        "ik_s": ik.ik_s,
-        "ik_ms_per_frame": ms_per_frame,
-        "ik_ms_per_frame_median": float(np.nanmedian(ik.frame_s) * 1000.0) if n else None,
-        "timings": timings,
-        "angle_agreement": agreement,
-        "conventions": {
-            "axes": "OpenSim ground: Y up (the camera's up), X the person's median heading (facing=median) or the "
-                    "direction toward the camera (facing=camera), Z to the right of X",
-            "coordinates": "ik.mot: rotations in degrees, translations in metres",
-        },
-        "files": [f for f in OUTPUT_FILES if geometry or f != "Geometry/"],
-    })
+    info = pio.to_jsonable(
+        {
+            "opensim_version": str(getattr(osim, "__version__", osim.GetVersion())),
+            "opensim_build": str(osim.GetVersion()),
+            "model": f"generic/{GENERIC_MODEL} (Pose2Sim 0.10.49, BSD-3-Clause)",
+            "marker_set": f"generic/{MARKER_SET}",
+            "run_dir": str(folder.path),
+            "frames": int(t.size),
+            "frames_solved": n,
+            "time_range_s": list(time_range),
+            "height_m": height,
+            "mass_kg": mass,
+            "mass_source": "--mass-kg" if mass_kg is not None else "the generic model's",
+            "scaled_model_mass_kg": scaled_mass,
+            "facing": facing,
+            "heading_deg": placement.heading_deg,
+            "rotation_about_vertical_deg": placement.rotation_deg,
+            "hip_height_m": _finite_stats(placement.hip_height_m),
+            "scaling": {
+                **scale_info,
+                "targets_m": targets,
+                "achieved_m": final,
+                "factors": factors,
+                "body_factors": body_factors,
+            },
+            "marker_error_rms_m": _finite_stats(ik.marker_rms_m),
+            "marker_error_max_m": _finite_stats(ik.marker_max_m),
+            "marker_error_rms_body_m": _finite_stats(body_rms),
+            "marker_error_rms_per_marker_m": {
+                m: _finite_rms(ik.marker_errors_m[:, j]) for j, m in enumerate(MARKER_NAMES)
+            },
+            "ik_s": ik.ik_s,
+            "ik_ms_per_frame": ms_per_frame,
+            "ik_ms_per_frame_median": float(np.nanmedian(ik.frame_s) * 1000.0) if n else None,
+            "timings": timings,
+            "angle_agreement": agreement,
+            "conventions": {
+                "axes": "OpenSim ground: Y up (the camera's up), X the person's median heading (facing=median) or the "
+                "direction toward the camera (facing=camera), Z to the right of X",
+                "coordinates": "ik.mot: rotations in degrees, translations in metres",
+            },
+            "files": [f for f in OUTPUT_FILES if geometry or f != "Geometry/"],
+        }
+    )
     (out / "opensim.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    return OpenSimResult(outdir=out, time_s=t, coordinates=coords, marker_rms_m=ik.marker_rms_m,
-                         marker_max_m=ik.marker_max_m, marker_rms_body_m=body_rms, solved=ik.solved, ik_s=ik.ik_s, ik_ms_per_frame=ms_per_frame,
-                         body_angles=folder.body_angles, info=info)
+    return OpenSimResult(
+        outdir=out,
+        time_s=t,
+        coordinates=coords,
+        marker_rms_m=ik.marker_rms_m,
+        marker_max_m=ik.marker_max_m,
+        marker_rms_body_m=body_rms,
+        solved=ik.solved,
+        ik_s=ik.ik_s,
+        ik_ms_per_frame=ms_per_frame,
+        body_angles=folder.body_angles,
+        info=info,
+    )
 
 
 def update_run_summary(run_dir: str | Path, res: OpenSimResult) -> dict[str, Any] | None:
@@ -1029,20 +1180,22 @@ def update_run_summary(run_dir: str | Path, res: OpenSimResult) -> dict[str, Any
         return None
     summary = json.loads(path.read_text(encoding="utf-8"))
     i = res.info
-    summary["opensim"] = pio.to_jsonable({
-        "dir": OUTPUT_DIR,
-        "opensim_version": i["opensim_version"],
-        "height_m": i["height_m"],
-        "mass_kg": i["mass_kg"],
-        "facing": i["facing"],
-        "heading_deg": i["heading_deg"],
-        "frames_solved": i["frames_solved"],
-        "ik_ms_per_frame": i["ik_ms_per_frame"],
-        "marker_error_rms_mean_m": i["marker_error_rms_m"]["mean"],
-        "marker_error_rms_body_mean_m": i["marker_error_rms_body_m"]["mean"],
-        "marker_error_max_median_m": i["marker_error_max_m"]["median"],
-        "angle_agreement": i["angle_agreement"],
-    })
+    summary["opensim"] = pio.to_jsonable(
+        {
+            "dir": OUTPUT_DIR,
+            "opensim_version": i["opensim_version"],
+            "height_m": i["height_m"],
+            "mass_kg": i["mass_kg"],
+            "facing": i["facing"],
+            "heading_deg": i["heading_deg"],
+            "frames_solved": i["frames_solved"],
+            "ik_ms_per_frame": i["ik_ms_per_frame"],
+            "marker_error_rms_mean_m": i["marker_error_rms_m"]["mean"],
+            "marker_error_rms_body_mean_m": i["marker_error_rms_body_m"]["mean"],
+            "marker_error_max_median_m": i["marker_error_max_m"]["median"],
+            "angle_agreement": i["angle_agreement"],
+        }
+    )
     timings = summary.setdefault("timings", {})
     timings["opensim_scaling_s"] = i["timings"]["scaling_s"]
     timings["opensim_ik_s"] = i["timings"]["ik_s"]
@@ -1069,19 +1222,31 @@ def update_run_report(run_dir: str | Path, res: OpenSimResult) -> Path | None:
 
 def _finite_rms(v: np.ndarray) -> float | None:
     v = v[np.isfinite(v)]
-    return float(np.sqrt(np.mean(v ** 2))) if v.size else None
+    return float(np.sqrt(np.mean(v**2))) if v.size else None
 
 
 def _write_marker_errors_csv(path: Path, time_s: np.ndarray, ik: IKResult, body_rms: np.ndarray) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["frame", "time_s", "rms_m", "max_m", "max_marker", "body_rms_m",
-                    *(f"error_{m}_m" for m in MARKER_NAMES)])
+        w.writerow(
+            ["frame", "time_s", "rms_m", "max_m", "max_marker", "body_rms_m", *(f"error_{m}_m" for m in MARKER_NAMES)]
+        )
         for i in range(time_s.size):
+
             def num(x: float) -> str:
                 return repr(float(x)) if np.isfinite(x) else ""
-            w.writerow([i, repr(float(time_s[i])), num(ik.marker_rms_m[i]), num(ik.marker_max_m[i]),
-                        ik.worst_marker[i], num(body_rms[i]), *(num(x) for x in ik.marker_errors_m[i])])
+
+            w.writerow(
+                [
+                    i,
+                    repr(float(time_s[i])),
+                    num(ik.marker_rms_m[i]),
+                    num(ik.marker_max_m[i]),
+                    ik.worst_marker[i],
+                    num(body_rms[i]),
+                    *(num(x) for x in ik.marker_errors_m[i]),
+                ]
+            )
 
 
 __all__ = [

@@ -30,14 +30,32 @@ NOTE = (
     "the pelvis translations, and `L5_S1_Flex_Ext`, which Pose2Sim's IK setup holds near 0° (with only the two "
     "hip markers on the pelvis, pelvis tilt and lumbar extension cannot be told apart: trunk lean shows as "
     "`pelvis_tilt`). Bone meshes are not written (`opensim/<view>/<set>/`). The reference is itself BlazePose-"
-    "based (see the reference noise above).")
+    "based (see the reference noise above)."
+)
 
 COORDINATES: tuple[str, ...] = (
-    "pelvis_tilt", "pelvis_list", "L5_S1_Lat_Bending", "L5_S1_axial_rotation",
-    "hip_flexion_l", "hip_flexion_r", "hip_adduction_l", "hip_adduction_r", "hip_rotation_l", "hip_rotation_r",
-    "knee_angle_l", "knee_angle_r", "ankle_angle_l", "ankle_angle_r",
-    "arm_flex_l", "arm_flex_r", "arm_add_l", "arm_add_r", "arm_rot_l", "arm_rot_r",
-    "elbow_flex_l", "elbow_flex_r",
+    "pelvis_tilt",
+    "pelvis_list",
+    "L5_S1_Lat_Bending",
+    "L5_S1_axial_rotation",
+    "hip_flexion_l",
+    "hip_flexion_r",
+    "hip_adduction_l",
+    "hip_adduction_r",
+    "hip_rotation_l",
+    "hip_rotation_r",
+    "knee_angle_l",
+    "knee_angle_r",
+    "ankle_angle_l",
+    "ankle_angle_r",
+    "arm_flex_l",
+    "arm_flex_r",
+    "arm_add_l",
+    "arm_add_r",
+    "arm_rot_l",
+    "arm_rot_r",
+    "elbow_flex_l",
+    "elbow_flex_r",
 )
 """The OpenSim coordinates compared (degrees)."""
 
@@ -48,8 +66,9 @@ def _wrapped_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs((a - b + 180.0) % 360.0 - 180.0)
 
 
-def compare_coordinates(reference: Mapping[str, np.ndarray], estimate: Mapping[str, np.ndarray],
-                        names: Sequence[str] = COORDINATES) -> dict[str, float | None]:
+def compare_coordinates(
+    reference: Mapping[str, np.ndarray], estimate: Mapping[str, np.ndarray], names: Sequence[str] = COORDINATES
+) -> dict[str, float | None]:
     """Mean absolute difference (degrees) per coordinate over the frames where both are finite, and ``mean``."""
     out: dict[str, float | None] = {}
     for n in names:
@@ -105,19 +124,26 @@ def opensim_comparison(
     res["mean_of_views"] = {}
     for s in sources:
         per = [res["views"][v]["mad_deg"][s] for v in res["views"]]
-        res["mean_of_views"][s] = {c: (float(np.mean(vals)) if (vals := [p[c] for p in per if p[c] is not None])
-                                       else None) for c in (*COORDINATES, "mean")}
+        res["mean_of_views"][s] = {
+            c: (float(np.mean(vals)) if (vals := [p[c] for p in per if p[c] is not None]) else None)
+            for c in (*COORDINATES, "mean")
+        }
     return res
 
 
 def markdown_table(res: Mapping[str, Any]) -> list[str]:
     """The report's section: mean of views per coordinate, then per view the mean and the marker RMS."""
     sources = res["sources"]
-    lines = ["## OpenSim joint angles against the reference's", "",
-             res.get("note", ""), "",
-             "Mean absolute difference from the reference's OpenSim coordinate (degrees), mean of views:", "",
-             "| coordinate | " + " | ".join(SOURCE_LABELS.get(s, s) for s in sources) + " |",
-             "|---|" + "---|" * len(sources)]
+    lines = [
+        "## OpenSim joint angles against the reference's",
+        "",
+        res.get("note", ""),
+        "",
+        "Mean absolute difference from the reference's OpenSim coordinate (degrees), mean of views:",
+        "",
+        "| coordinate | " + " | ".join(SOURCE_LABELS.get(s, s) for s in sources) + " |",
+        "|---|" + "---|" * len(sources),
+    ]
     mv = res["mean_of_views"]
 
     def f(v: Any) -> str:
@@ -127,12 +153,24 @@ def markdown_table(res: Mapping[str, Any]) -> list[str]:
         cells = [f(mv[s].get(c)) for s in sources]
         name = "**mean**" if c == "mean" else f"`{c}`"
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Per view: mean over the coordinates (degrees) and marker error RMS of the body markers (cm):", "",
-              "| view | " + " | ".join(f"{SOURCE_LABELS.get(s, s)} (°)" for s in sources)
-              + " | marker RMS reference | " + " | ".join(f"marker RMS {SOURCE_LABELS.get(s, s)}" for s in sources)
-              + " |", "|---|" + "---|" * (2 * len(sources) + 1)]
+    lines += [
+        "",
+        "Per view: mean over the coordinates (degrees) and marker error RMS of the body markers (cm):",
+        "",
+        "| view | "
+        + " | ".join(f"{SOURCE_LABELS.get(s, s)} (°)" for s in sources)
+        + " | marker RMS reference | "
+        + " | ".join(f"marker RMS {SOURCE_LABELS.get(s, s)}" for s in sources)
+        + " |",
+        "|---|" + "---|" * (2 * len(sources) + 1),
+    ]
     for v, d in res["views"].items():
         rms = {k: (None if x is None else 100 * x) for k, x in d["marker_error_rms_body_m"].items()}
-        lines.append(f"| {v} | " + " | ".join(f(d["mad_deg"][s]["mean"]) for s in sources)
-                     + f" | {f(rms['reference'])} | " + " | ".join(f(rms[s]) for s in sources) + " |")
+        lines.append(
+            f"| {v} | "
+            + " | ".join(f(d["mad_deg"][s]["mean"]) for s in sources)
+            + f" | {f(rms['reference'])} | "
+            + " | ".join(f(rms[s]) for s in sources)
+            + " |"
+        )
     return lines + [""]
