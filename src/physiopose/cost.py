@@ -216,7 +216,7 @@ def _angle_band(ku, kn, gk, targets, margin, weight, limb_w):
 
 
 @numba.njit(cache=True)
-def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noqa: C901  (known debt, pyproject.toml)
+def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noqa: C901
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
     w_w, w_s, w_b, w_m, w_g = (
         p.weights[W_WORLD],

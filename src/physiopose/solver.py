@@ -62,7 +62,7 @@ def _eval(z, g, p, basis, xbuf, gbuf):
 
 
 @numba.njit(cache=True)
-def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901  (known debt, pyproject.toml)
+def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901
     n = z0.shape[0]
     xbuf = np.empty(n)
     gbuf = np.empty(n)
