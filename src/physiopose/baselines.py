@@ -28,9 +28,19 @@ import numpy as np
 
 from physiopose.filtering import DEFAULT_CUTOFF_HZ, DEFAULT_ORDER, StreamingLowpass
 from physiopose.skeleton import (
-    L_ANKLE, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, L_WRIST,
+    L_ANKLE,
+    L_ELBOW,
+    L_HIP,
+    L_KNEE,
+    L_SHOULDER,
+    L_WRIST,
     N_LANDMARKS,
-    R_ANKLE, R_ELBOW, R_HIP, R_KNEE, R_SHOULDER, R_WRIST,
+    R_ANKLE,
+    R_ELBOW,
+    R_HIP,
+    R_KNEE,
+    R_SHOULDER,
+    R_WRIST,
 )
 
 MEDIAPIPE_WORLD_ONE_EURO = {"min_cutoff": 0.1, "beta": 40.0, "d_cutoff": 1.0}
@@ -38,14 +48,28 @@ MEDIAPIPE_WORLD_ONE_EURO = {"min_cutoff": 0.1, "beta": 40.0, "d_cutoff": 1.0}
 
 # (parent, child, bone type) along the kinematic tree, hips outwards; shoulders are roots of the arms
 LIMB_CHAINS: tuple[tuple[int, int, str], ...] = (
-    (L_HIP, L_KNEE, "femur"), (L_KNEE, L_ANKLE, "tibia"),
-    (R_HIP, R_KNEE, "femur"), (R_KNEE, R_ANKLE, "tibia"),
-    (L_SHOULDER, L_ELBOW, "humerus"), (L_ELBOW, L_WRIST, "ulna"),
-    (R_SHOULDER, R_ELBOW, "humerus"), (R_ELBOW, R_WRIST, "ulna"),
+    (L_HIP, L_KNEE, "femur"),
+    (L_KNEE, L_ANKLE, "tibia"),
+    (R_HIP, R_KNEE, "femur"),
+    (R_KNEE, R_ANKLE, "tibia"),
+    (L_SHOULDER, L_ELBOW, "humerus"),
+    (L_ELBOW, L_WRIST, "ulna"),
+    (R_SHOULDER, R_ELBOW, "humerus"),
+    (R_ELBOW, R_WRIST, "ulna"),
 )
 # carried landmarks → the joint they follow (face follows the shoulder mid-point: handled separately)
-_CARRIED = {17: L_WRIST, 19: L_WRIST, 21: L_WRIST, 18: R_WRIST, 20: R_WRIST, 22: R_WRIST,
-            29: L_ANKLE, 31: L_ANKLE, 30: R_ANKLE, 32: R_ANKLE}
+_CARRIED = {
+    17: L_WRIST,
+    19: L_WRIST,
+    21: L_WRIST,
+    18: R_WRIST,
+    20: R_WRIST,
+    22: R_WRIST,
+    29: L_ANKLE,
+    31: L_ANKLE,
+    30: R_ANKLE,
+    32: R_ANKLE,
+}
 
 
 def _detected(x: np.ndarray) -> np.ndarray:
@@ -64,8 +88,9 @@ def blazepose_world(world: np.ndarray) -> np.ndarray:
     return _check(world).copy()
 
 
-def butterworth(world: np.ndarray, fps: float, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
-                order: int = DEFAULT_ORDER) -> np.ndarray:
+def butterworth(
+    world: np.ndarray, fps: float, cutoff_hz: float = DEFAULT_CUTOFF_HZ, order: int = DEFAULT_ORDER
+) -> np.ndarray:
     """Causal Butterworth low-pass of every coordinate (the pipeline's filter), restarted after gaps.
 
     A frame with any non-finite value counts as a gap (NaN out).
@@ -169,8 +194,9 @@ def sequence_bone_lengths(world: np.ndarray, symmetric: bool = True) -> dict[tup
     return lengths
 
 
-def bone_length_only(world: np.ndarray, lengths: dict[tuple[int, int], float] | None = None,
-                     symmetric: bool = True) -> np.ndarray:
+def bone_length_only(
+    world: np.ndarray, lengths: dict[tuple[int, int], float] | None = None, symmetric: bool = True
+) -> np.ndarray:
     """World landmarks with constant fixed bone lengths (see the module docstring).
 
     Args:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,7 +166,7 @@ class CaptureResult:
         )
 
     @classmethod
-    def load_npz(cls, path: str | Path) -> "CaptureResult":
+    def load_npz(cls, path: str | Path) -> CaptureResult:
         """Read a file written by :meth:`save_npz` (arrays come back as float64)."""
         path = Path(path)
         if not path.is_file():
@@ -252,8 +252,7 @@ class _TasksPose:
 
     def __init__(self, task_path: Path, min_detection_confidence: float, min_tracking_confidence: float):
         mp = _import_mediapipe()
-        from mediapipe.tasks.python import BaseOptions
-        from mediapipe.tasks.python import vision
+        from mediapipe.tasks.python import BaseOptions, vision
 
         options = vision.PoseLandmarkerOptions(
             base_options=BaseOptions(model_asset_path=str(task_path)),
@@ -284,8 +283,10 @@ class _TasksPose:
 def _make_backend(
     model: str | Path | None, min_detection_confidence: float, min_tracking_confidence: float
 ) -> _LegacyPose | _TasksPose:
-    for name, v in (("min_detection_confidence", min_detection_confidence),
-                    ("min_tracking_confidence", min_tracking_confidence)):
+    for name, v in (
+        ("min_detection_confidence", min_detection_confidence),
+        ("min_tracking_confidence", min_tracking_confidence),
+    ):
         if not (0.0 <= v <= 1.0):
             raise ValueError(f"{name} must be in [0, 1], got {v}")
     if model is None:
@@ -295,7 +296,8 @@ def _make_backend(
     path = Path(model)
     if path.suffix.lower() != ".task":
         raise ValueError(
-            f"model must be None, one of {sorted(LEGACY_COMPLEXITY)} or a path to a MediaPipe '.task' file, got {model!r}"
+            f"model must be None, one of {sorted(LEGACY_COMPLEXITY)} or a path to a MediaPipe '.task' file, "
+            f"got {model!r}"
         )
     if not path.is_file():
         raise FileNotFoundError(f"pose model file not found: {path}")
@@ -388,7 +390,7 @@ class LandmarkStream:
         self.elapsed_s: float = 0.0
         """Wall-clock seconds spent decoding and running the model (for throughput figures)."""
 
-    def __enter__(self) -> "LandmarkStream":
+    def __enter__(self) -> LandmarkStream:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -440,9 +442,7 @@ class LandmarkStream:
                     total = f"/{self.frame_count_hint}" if self.frame_count_hint else ""
                     rate = (index + 1) / self.elapsed_s if self.elapsed_s > 0 else float("nan")
                     print(f"\r{self.source}: frame {index + 1}{total} ({rate:.1f} fps)", end="", file=sys.stderr)
-                yield FrameLandmarks(
-                    index, t, normalized, world, vis, pres, frame if self.return_images else None
-                )
+                yield FrameLandmarks(index, t, normalized, world, vis, pres, frame if self.return_images else None)
                 index += 1
         finally:
             if self.progress:
@@ -458,7 +458,7 @@ def iter_landmarks(
     return_images: bool = False,
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
-) -> Iterator[FrameLandmarks]:
+) -> Generator[FrameLandmarks, None, None]:
     """Yield BlazePose results frame by frame from a video file or a camera (e.g. a webcam, index 0).
 
     Frames without a person are yielded with NaN arrays (``fr.detected`` is False). The capture and the model are

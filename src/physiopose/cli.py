@@ -12,7 +12,7 @@ import os
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import numpy as np
 import typer
@@ -48,7 +48,7 @@ def _root(
         runner.VERBOSE_NATIVE_LOGS = True
 
 
-def _fail(message: str, code: int = 1) -> "typer.Exit":
+def _fail(message: str, code: int = 1) -> typer.Exit:
     """Print a one-line error on stderr and return an Exit to raise."""
     typer.echo(f"physiopose: error: {' '.join(str(message).split())}", err=True)
     return typer.Exit(code)
@@ -56,7 +56,13 @@ def _fail(message: str, code: int = 1) -> "typer.Exit":
 
 # errors that are the user's input (or environment), reported as one line at the CLI boundary
 USER_ERRORS: tuple[type[BaseException], ...] = (
-    FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError, RuntimeError, ImportError,
+    FileNotFoundError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+    ValueError,
+    RuntimeError,
+    ImportError,
 )
 
 
@@ -84,37 +90,72 @@ def _cli_errors() -> Iterator[None]:
 # ---------------------------------------------------------------------------------------------------------------
 # shared options
 # ---------------------------------------------------------------------------------------------------------------
-OutdirOpt = Annotated[Optional[Path], typer.Option("-o", "--outdir", help="Output folder (default: runs/<input-stem>).",
-                                                     file_okay=False)]
-IntrinsicsOpt = Annotated[Optional[Path], typer.Option(
-    "--intrinsics", help="Camera intrinsics: JSON {K, width, height} or an OpenCV/Pose2Sim calibration TOML.")]
-CameraNameOpt = Annotated[Optional[str], typer.Option(
-    "--camera-name", help="Which camera of a multi-camera TOML file (default: the first).")]
-HfovOpt = Annotated[Optional[float], typer.Option(
-    "--hfov", help="Horizontal field of view in degrees (default without --intrinsics: 65° across the long side).")]
-HeightOpt = Annotated[Optional[float], typer.Option("--height-m", help="The person's height in metres (metric output).")]
-ParticipantOpt = Annotated[Optional[str], typer.Option(
-    "--participant", help="Participant id: bone ratios are read from and stored under this id.")]
-BoneRatiosOpt = Annotated[Optional[Path], typer.Option(
-    "--bone-ratios", help="Bone-ratio file (JSON): read at start if present, updated at the end.", dir_okay=False)]
+OutdirOpt = Annotated[
+    Path | None, typer.Option("-o", "--outdir", help="Output folder (default: runs/<input-stem>).", file_okay=False)
+]
+IntrinsicsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--intrinsics", help="Camera intrinsics: JSON {K, width, height} or an OpenCV/Pose2Sim calibration TOML."
+    ),
+]
+CameraNameOpt = Annotated[
+    str | None, typer.Option("--camera-name", help="Which camera of a multi-camera TOML file (default: the first).")
+]
+HfovOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--hfov", help="Horizontal field of view in degrees (default without --intrinsics: 65° across the long side)."
+    ),
+]
+HeightOpt = Annotated[float | None, typer.Option("--height-m", help="The person's height in metres (metric output).")]
+ParticipantOpt = Annotated[
+    str | None,
+    typer.Option("--participant", help="Participant id: bone ratios are read from and stored under this id."),
+]
+BoneRatiosOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--bone-ratios", help="Bone-ratio file (JSON): read at start if present, updated at the end.", dir_okay=False
+    ),
+]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
-MaxFramesOpt = Annotated[Optional[int], typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
-ModelOpt = Annotated[Optional[str], typer.Option(
-    "--model", help="BlazePose model: a MediaPipe .task file (Tasks API, e.g. the heavy model); "
-                    "default: mediapipe's bundled full model (offline).")]
+MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
+ModelOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--model",
+        help="BlazePose model: a MediaPipe .task file (Tasks API, e.g. the heavy model); "
+        "default: mediapipe's bundled full model (offline).",
+    ),
+]
 QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table.")]
-OpenSimOpt = Annotated[bool, typer.Option(
-    "--opensim", help="Then scale an OpenSim model to the person and run inverse kinematics (as `physiopose "
-                      "opensim OUTDIR`; needs the opensim package).")]
-MassOpt = Annotated[Optional[float], typer.Option(
-    "--mass-kg", help="The person's mass in kg, for the scaled OpenSim model (default: the generic model's).")]
-FacingOpt = Annotated[str, typer.Option(
-    "--facing", help="OpenSim heading: 'median' turns the person's median heading to +X (pelvis rotation about 0); "
-                     "'camera' turns a person facing the camera to +X.")]
+OpenSimOpt = Annotated[
+    bool,
+    typer.Option(
+        "--opensim",
+        help="Then scale an OpenSim model to the person and run inverse kinematics (as `physiopose "
+        "opensim OUTDIR`; needs the opensim package).",
+    ),
+]
+MassOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--mass-kg", help="The person's mass in kg, for the scaled OpenSim model (default: the generic model's)."
+    ),
+]
+FacingOpt = Annotated[
+    str,
+    typer.Option(
+        "--facing",
+        help="OpenSim heading: 'median' turns the person's median heading to +X (pelvis rotation about 0); "
+        "'camera' turns a person facing the camera to +X.",
+    ),
+]
 
 
-def _model_arg(model: Optional[str]) -> Optional[str]:
+def _model_arg(model: str | None) -> str | None:
     if model is None:
         return None
     if model.lower() in ("lite", "full", "heavy"):
@@ -146,8 +187,10 @@ def _print_summary(summary: dict, outdir: Path) -> None:
     t.add_row("frame rate used", f"{summary['input']['fps_used']:.3f} /s ({summary['input']['fps_source']})")
     t.add_row("camera", f"{summary['camera']['source']}, hfov {summary['camera']['hfov_deg']:.1f}°")
     v = s["bone_length_variance_mm2"]
-    t.add_row("bone-length variance (mean, mm²)",
-              f"BlazePose {v['blazepose']['mean']:.0f} → refined {v['refined']['mean']:.0f}")
+    t.add_row(
+        "bone-length variance (mean, mm²)",
+        f"BlazePose {v['blazepose']['mean']:.0f} → refined {v['refined']['mean']:.0f}",
+    )
     for key, label in (("blazepose_fps", "BlazePose speed"), ("refinement_fps", "refinement speed")):
         if tim.get(key):
             t.add_row(label, f"{tim[key]:.1f} frames/s")
@@ -167,21 +210,52 @@ def _print_summary(summary: dict, outdir: Path) -> None:
 def _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant):
     from physiopose import runner
 
-    cam, info = runner.make_camera(data.width, data.height, intrinsics=intrinsics, camera_name=camera_name,
-                                   hfov_deg=hfov, normalized=data.normalized, world=data.world)
+    cam, info = runner.make_camera(
+        data.width,
+        data.height,
+        intrinsics=intrinsics,
+        camera_name=camera_name,
+        hfov_deg=hfov,
+        normalized=data.normalized,
+        world=data.world,
+    )
     state, source = runner.load_bone_ratios(bone_ratios, participant)
     return cam, info, state, source
 
 
-def _refine_and_write(data, outdir, *, video, intrinsics, camera_name, hfov, height_m, participant, bone_ratios,
-                      overlay, report, quiet, opensim=False, mass_kg=None, facing="median"):
+def _refine_and_write(
+    data,
+    outdir,
+    *,
+    video,
+    intrinsics,
+    camera_name,
+    hfov,
+    height_m,
+    participant,
+    bone_ratios,
+    overlay,
+    report,
+    quiet,
+    opensim=False,
+    mass_kg=None,
+    facing="median",
+):
     from physiopose import runner
 
     cam, info, state, source = _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant)
-    run_data = runner.refine_landmarks(data, cam, camera_info=info, bone_ratios=state, bone_ratios_source=source,
-                                       height_m=height_m, participant=participant)
-    summary = runner.write_outputs(outdir, run_data, video=video, bone_ratios_file=bone_ratios, overlay=overlay,
-                                   report=report)
+    run_data = runner.refine_landmarks(
+        data,
+        cam,
+        camera_info=info,
+        bone_ratios=state,
+        bone_ratios_source=source,
+        height_m=height_m,
+        participant=participant,
+    )
+    summary = runner.write_outputs(
+        outdir, run_data, video=video, bone_ratios_file=bone_ratios, overlay=overlay, report=report
+    )
     if not quiet:
         _print_summary(summary, Path(outdir))
     if opensim:
@@ -189,7 +263,7 @@ def _refine_and_write(data, outdir, *, video, intrinsics, camera_name, hfov, hei
     return summary
 
 
-def _check_opensim_options(opensim: bool, mass_kg: Optional[float], facing: str) -> None:
+def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) -> None:
     """Fail before any work: the opensim package, and options that only make sense with --opensim."""
     if facing not in ("median", "camera"):
         raise ValueError(f"--facing must be 'median' or 'camera', got {facing!r}")
@@ -208,8 +282,9 @@ def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, qui
     from physiopose import runner
 
     with runner.progress_bar("OpenSim IK", None) as bar:
-        res = pos.run_opensim(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, progress=bar.advance,
-                              on_total=bar.set_total)
+        res = pos.run_opensim(
+            run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, progress=bar.advance, on_total=bar.set_total
+        )
     pos.update_run_summary(run_dir, res)
     if report:
         pos.update_run_report(run_dir, res)
@@ -228,20 +303,29 @@ def _print_opensim_summary(res) -> None:
     t.add_column("")
     t.add_column("value", justify="right")
     h = i.get("height_m")
-    t.add_row("scaled model", f"{'–' if h is None else f'{h:.2f} m'}, {i['mass_kg']:.1f} kg "
-                              f"(summed fixed bones {sc['summed_fixed_bones_m']:.3f} m)")
+    t.add_row(
+        "scaled model",
+        f"{'–' if h is None else f'{h:.2f} m'}, {i['mass_kg']:.1f} kg "
+        f"(summed fixed bones {sc['summed_fixed_bones_m']:.3f} m)",
+    )
     t.add_row("heading turned to +X", f"{i['heading_deg']:.0f}° (facing: {i['facing']})")
-    t.add_row("inverse kinematics", f"{i['frames_solved']} frames in {i['ik_s']:.1f} s: "
-                                    f"{i['ik_ms_per_frame']:.1f} ms/frame")
+    t.add_row(
+        "inverse kinematics", f"{i['frames_solved']} frames in {i['ik_s']:.1f} s: {i['ik_ms_per_frame']:.1f} ms/frame"
+    )
     rb, ra, mx = i["marker_error_rms_body_m"], i["marker_error_rms_m"], i["marker_error_max_m"]
     if ra["mean"] is not None:
-        t.add_row("marker error RMS, mean over frames", f"body {100 * rb['mean']:.1f} cm, all 25 {100 * ra['mean']:.1f} cm")
+        t.add_row(
+            "marker error RMS, mean over frames", f"body {100 * rb['mean']:.1f} cm, all 25 {100 * ra['mean']:.1f} cm"
+        )
         t.add_row("marker error max, median / worst frame", f"{100 * mx['median']:.1f} / {100 * mx['max']:.1f} cm")
     for name, a in i.get("angle_agreement", {}).items():
         if "knee" in name or "elbow" in name:
-            t.add_row(f"{a['opensim']} vs {name.replace('_', ' ')}",
-                      f"mean |diff| {a['mean_abs_diff_deg']:.1f}°, r {a['correlation']:.2f}"
-                      if a["correlation"] is not None else f"mean |diff| {a['mean_abs_diff_deg']:.1f}°")
+            t.add_row(
+                f"{a['opensim']} vs {name.replace('_', ' ')}",
+                f"mean |diff| {a['mean_abs_diff_deg']:.1f}°, r {a['correlation']:.2f}"
+                if a["correlation"] is not None
+                else f"mean |diff| {a['mean_abs_diff_deg']:.1f}°",
+            )
     Console().print(t)
 
 
@@ -250,7 +334,7 @@ def _print_opensim_summary(res) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 @app.command()
 def run(
-    video: Annotated[Optional[Path], typer.Argument(help="Video file (default: the bundled demo clip).")] = None,
+    video: Annotated[Path | None, typer.Argument(help="Video file (default: the bundled demo clip).")] = None,
     outdir: OutdirOpt = None,
     intrinsics: IntrinsicsOpt = None,
     camera_name: CameraNameOpt = None,
@@ -259,9 +343,15 @@ def run(
     participant: ParticipantOpt = None,
     bone_ratios: BoneRatiosOpt = None,
     model: ModelOpt = None,
-    webcam: Annotated[Optional[int], typer.Option(
-        "--webcam", min=0, help="Camera index: live BlazePose + refinement (window when a display exists; "
-                                "q or Ctrl-C stops), then the files as for a video.")] = None,
+    webcam: Annotated[
+        int | None,
+        typer.Option(
+            "--webcam",
+            min=0,
+            help="Camera index: live BlazePose + refinement (window when a display exists; "
+            "q or Ctrl-C stops), then the files as for a video.",
+        ),
+    ] = None,
     max_frames: MaxFramesOpt = None,
     no_overlay: NoOverlayOpt = False,
     no_report: NoReportOpt = False,
@@ -282,28 +372,66 @@ def run(
         if webcam is not None:
             out = outdir or _default_outdir(f"camera{webcam}")
             state, _ = runner.load_bone_ratios(bone_ratios, participant)
-            data = runner.capture_webcam(webcam, model=model_arg, max_frames=max_frames, intrinsics=intrinsics,
-                                         camera_name=camera_name, hfov_deg=hfov, bone_ratios=state, height_m=height_m,
-                                         overlay_path=None if no_overlay else Path(out) / "overlay.mp4")
-            _refine_and_write(data, out, video=None, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
-                              height_m=height_m, participant=participant, bone_ratios=bone_ratios, overlay=False,
-                              report=not no_report, quiet=quiet, opensim=opensim, mass_kg=mass_kg, facing=facing)
+            data = runner.capture_webcam(
+                webcam,
+                model=model_arg,
+                max_frames=max_frames,
+                intrinsics=intrinsics,
+                camera_name=camera_name,
+                hfov_deg=hfov,
+                bone_ratios=state,
+                height_m=height_m,
+                overlay_path=None if no_overlay else Path(out) / "overlay.mp4",
+            )
+            _refine_and_write(
+                data,
+                out,
+                video=None,
+                intrinsics=intrinsics,
+                camera_name=camera_name,
+                hfov=hfov,
+                height_m=height_m,
+                participant=participant,
+                bone_ratios=bone_ratios,
+                overlay=False,
+                report=not no_report,
+                quiet=quiet,
+                opensim=opensim,
+                mass_kg=mass_kg,
+                facing=facing,
+            )
             return
         path = video if video is not None else runner.bundled_demo()
         out = outdir or _default_outdir(path.stem)
         data = runner.extract_video(path, model_arg, max_frames=max_frames)
-        _refine_and_write(data, out, video=path, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
-                          height_m=height_m, participant=participant, bone_ratios=bone_ratios,
-                          overlay=not no_overlay, report=not no_report, quiet=quiet, opensim=opensim,
-                          mass_kg=mass_kg, facing=facing)
+        _refine_and_write(
+            data,
+            out,
+            video=path,
+            intrinsics=intrinsics,
+            camera_name=camera_name,
+            hfov=hfov,
+            height_m=height_m,
+            participant=participant,
+            bone_ratios=bone_ratios,
+            overlay=not no_overlay,
+            report=not no_report,
+            quiet=quiet,
+            opensim=opensim,
+            mass_kg=mass_kg,
+            facing=facing,
+        )
 
 
 @app.command()
 def refine(
-    landmarks: Annotated[Path, typer.Argument(help="Landmark file: .parquet/.csv long table or MediaPipe-style .json.")],
+    landmarks: Annotated[
+        Path, typer.Argument(help="Landmark file: .parquet/.csv long table or MediaPipe-style .json.")
+    ],
     outdir: OutdirOpt = None,
-    video: Annotated[Optional[Path], typer.Option(
-        "--video", help="The video the landmarks come from, to draw overlay.mp4.")] = None,
+    video: Annotated[
+        Path | None, typer.Option("--video", help="The video the landmarks come from, to draw overlay.mp4.")
+    ] = None,
     intrinsics: IntrinsicsOpt = None,
     camera_name: CameraNameOpt = None,
     hfov: HfovOpt = None,
@@ -323,17 +451,31 @@ def refine(
         _check_opensim_options(opensim, mass_kg, facing)
         data = runner.load_landmark_file(landmarks)
         out = outdir or _default_outdir(landmarks.stem)
-        _refine_and_write(data, out, video=video, intrinsics=intrinsics, camera_name=camera_name, hfov=hfov,
-                          height_m=height_m, participant=participant, bone_ratios=bone_ratios,
-                          overlay=video is not None, report=not no_report, quiet=quiet, opensim=opensim,
-                          mass_kg=mass_kg, facing=facing)
+        _refine_and_write(
+            data,
+            out,
+            video=video,
+            intrinsics=intrinsics,
+            camera_name=camera_name,
+            hfov=hfov,
+            height_m=height_m,
+            participant=participant,
+            bone_ratios=bone_ratios,
+            overlay=video is not None,
+            report=not no_report,
+            quiet=quiet,
+            opensim=opensim,
+            mass_kg=mass_kg,
+            facing=facing,
+        )
 
 
 @app.command()
 def extract(
     video: Annotated[Path, typer.Argument(help="Video file.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Landmark file to write (.parquet, .csv or .json).",
-                                         dir_okay=False)],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Landmark file to write (.parquet, .csv or .json).", dir_okay=False)
+    ],
     model: ModelOpt = None,
     max_frames: MaxFramesOpt = None,
 ) -> None:
@@ -348,12 +490,22 @@ def extract(
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
         fps, _ = runner.choose_fps(data.time_s, data.nominal_fps)
-        seq = pio.LandmarkSequence(time_s=data.time_s, normalized=data.normalized, world=data.world,
-                                   visibility=data.visibility, fps=fps, width=data.width, height=data.height)
+        seq = pio.LandmarkSequence(
+            time_s=data.time_s,
+            normalized=data.normalized,
+            world=data.world,
+            visibility=data.visibility,
+            fps=fps,
+            width=data.width,
+            height=data.height,
+        )
         pio.write_landmarks(output, seq, width=data.width, height=data.height, fps=fps)
-        typer.echo(f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
-                   f"({100 * data.detected.mean():.1f} %), model {data.model}, "
-                   f"{data.n_frames / data.blazepose_s:.1f} frames/s", err=True)
+        typer.echo(
+            f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
+            f"({100 * data.detected.mean():.1f} %), model {data.model}, "
+            f"{data.n_frames / data.blazepose_s:.1f} frames/s",
+            err=True,
+        )
 
 
 @app.command("opensim")

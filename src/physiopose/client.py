@@ -7,7 +7,7 @@
         res = c.refine_sequence(normalized, world, visibility, fps=30.0, camera=cam)   # a physiopose.RefinementResult
         for fr in c.stream("walk.parquet", participant_id="p01"):                     # frame by frame
             fr.world, fr.angles, fr.bone_ratios, fr.latency_s
-        for fr in c.stream(0, participant_id="p01", fps=30):                          # webcam 0 (BlazePose on this machine)
+        for fr in c.stream(0, participant_id="p01", fps=30):                          # webcam 0 (BlazePose runs here)
             ...
 
 Only landmarks leave this machine; a webcam's images are processed locally by :mod:`physiopose.capture`.
@@ -21,9 +21,10 @@ import io as _stdio
 import json
 import math
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -34,8 +35,7 @@ from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.pipeline import FrameResult, RefinementResult
 from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
 
-__all__ = ["Client", "StreamSession", "StreamedFrame", "ServiceError", "InvalidInput", "FrameRejected",
-           "StreamClosed"]
+__all__ = ["Client", "StreamSession", "StreamedFrame", "ServiceError", "InvalidInput", "FrameRejected", "StreamClosed"]
 
 _LANDMARK_SUFFIXES = (".json", ".parquet", ".pq", ".csv")
 
@@ -147,8 +147,11 @@ def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
         text = ws.recv(timeout=timeout)
     except ConnectionClosed as exc:
         rcvd = exc.rcvd
-        raise StreamClosed(f"stream closed by the server: {rcvd.code if rcvd else 'no close frame'} "
-                           f"{rcvd.reason if rcvd else ''}".strip(), rcvd.code if rcvd else None) from None
+        raise StreamClosed(
+            f"stream closed by the server: {rcvd.code if rcvd else 'no close frame'} "
+            f"{rcvd.reason if rcvd else ''}".strip(),
+            rcvd.code if rcvd else None,
+        ) from None
     return json.loads(text)
 
 
@@ -192,14 +195,22 @@ class StreamSession:
             self.closed = True
             raise
 
-    def send(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
-             visibility: np.ndarray | None = None, timestamp_s: float | None = None) -> int:
+    def send(
+        self,
+        normalized: np.ndarray | None,
+        world: np.ndarray | None = None,
+        visibility: np.ndarray | None = None,
+        timestamp_s: float | None = None,
+    ) -> int:
         """Send one frame (None or NaN arrays = no person); returns its sequence number."""
         seq = self._seq
         self._seq += 1
         msg: dict[str, Any] = {"type": "frame", "seq": seq}
-        if timestamp_s is not None and math.isfinite(timestamp_s) and (
-                self._last_ts is None or timestamp_s > self._last_ts):
+        if (
+            timestamp_s is not None
+            and math.isfinite(timestamp_s)
+            and (self._last_ts is None or timestamp_s > self._last_ts)
+        ):
             msg["timestamp_s"] = float(timestamp_s)
             self._last_ts = float(timestamp_s)
         detected = normalized is not None and world is not None and visibility is not None
@@ -225,16 +236,16 @@ class StreamSession:
             d = self.recv_raw(timeout)
             kind = d.get("type")
             if kind == "result":
-                t_sent = self._sent.pop(d.get("seq"), None)
+                t_sent = self._sent.pop(d["seq"], None) if "seq" in d else None
                 return _frame_from_json(d, time.perf_counter() - t_sent if t_sent is not None else math.nan)
             if kind == "error":
-                self._sent.pop(d.get("seq"), None)
+                if "seq" in d:
+                    self._sent.pop(d["seq"], None)
                 if d.get("fatal"):
                     try:
                         self.recv_raw(5.0)
                     except StreamClosed as exc:
-                        raise StreamClosed(f"{d.get('code')}: {d.get('message')}", exc.status, d.get("code")) \
-                            from None
+                        raise StreamClosed(f"{d.get('code')}: {d.get('message')}", exc.status, d.get("code")) from None
                     raise StreamClosed(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
                 raise FrameRejected(f"{d.get('code')}: {d.get('message')}", d.get("code", "error"), d.get("seq"))
             if kind == "ended":
@@ -246,8 +257,13 @@ class StreamSession:
         return len(self._sent)
 
     # --- convenience ------------------------------------------------------------------------------------------
-    def step(self, normalized: np.ndarray | None, world: np.ndarray | None = None,
-             visibility: np.ndarray | None = None, timestamp_s: float | None = None) -> StreamedFrame:
+    def step(
+        self,
+        normalized: np.ndarray | None,
+        world: np.ndarray | None = None,
+        visibility: np.ndarray | None = None,
+        timestamp_s: float | None = None,
+    ) -> StreamedFrame:
         """Send a frame and return its result (like :meth:`physiopose.Refiner.step`)."""
         self.send(normalized, world, visibility, timestamp_s)
         return self.recv()
@@ -280,7 +296,7 @@ class StreamSession:
             except Exception:  # noqa: BLE001
                 pass
 
-    def __enter__(self) -> "StreamSession":
+    def __enter__(self) -> StreamSession:
         return self
 
     def __exit__(self, exc_type: Any, *exc: Any) -> None:
@@ -304,19 +320,18 @@ class Client:
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.timeout = timeout
-        self._http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {api_key}"},
-                                  timeout=timeout)
+        self._http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {api_key}"}, timeout=timeout)
         if self.url.startswith("https://"):
-            self.ws_url = "wss://" + self.url[len("https://"):] + "/v1/stream"
+            self.ws_url = "wss://" + self.url[len("https://") :] + "/v1/stream"
         elif self.url.startswith("http://"):
-            self.ws_url = "ws://" + self.url[len("http://"):] + "/v1/stream"
+            self.ws_url = "ws://" + self.url[len("http://") :] + "/v1/stream"
         else:
             raise ValueError(f"url must start with http:// or https://, got {url!r}")
 
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -353,8 +368,9 @@ class Client:
         return None if rec is None else BoneRatioState.from_dict(rec["bone_ratios"])
 
     def put_participant(self, participant_id: str, bone_ratios: BoneRatioState | dict) -> dict[str, Any]:
-        return self._check(self._http.put(f"/v1/participants/{participant_id}",
-                                          json={"bone_ratios": _state_dict(bone_ratios)})).json()
+        return self._check(
+            self._http.put(f"/v1/participants/{participant_id}", json={"bone_ratios": _state_dict(bone_ratios)})
+        ).json()
 
     def delete_participant(self, participant_id: str) -> bool:
         r = self._http.delete(f"/v1/participants/{participant_id}")
@@ -412,25 +428,44 @@ class Client:
         if participant_id is not None:
             options["participant_id"] = participant_id
         name, payload, ctype = _encode_recording(np.arange(t) / float(fps), n3, world, visibility)
-        r = self._http.post("/v1/refine", files={"landmarks": (name, payload, ctype)},
-                            data={"options": json.dumps(options, allow_nan=False)})
+        r = self._http.post(
+            "/v1/refine",
+            files={"landmarks": (name, payload, ctype)},
+            data={"options": json.dumps(options, allow_nan=False)},
+        )
         return result_from_json(self._check(r).json())
 
-    def refine_file(self, path: str | Path, *, fps: float | None = None, camera: Camera | None = None,
-                    bone_ratios: BoneRatioState | dict | None = None, height_m: float | None = None,
-                    participant_id: str | None = None, store: bool = True) -> RefinementResult:
+    def refine_file(
+        self,
+        path: str | Path,
+        *,
+        fps: float | None = None,
+        camera: Camera | None = None,
+        bone_ratios: BoneRatioState | dict | None = None,
+        height_m: float | None = None,
+        participant_id: str | None = None,
+        store: bool = True,
+    ) -> RefinementResult:
         """Upload a landmark file (``.json``/``.parquet``/``.csv``, as ``physiopose.io`` writes them) and refine it."""
         p = Path(path)
         if p.suffix.lower() not in _LANDMARK_SUFFIXES:
             raise ValueError(f"{p}: not a landmark file ({', '.join(_LANDMARK_SUFFIXES)})")
         options: dict[str, Any] = {"store": bool(store)}
-        for k, v in (("fps", fps), ("camera", _camera_spec(camera)), ("bone_ratios", _state_dict(bone_ratios)),
-                     ("height_m", height_m), ("participant_id", participant_id)):
+        for k, v in (
+            ("fps", fps),
+            ("camera", _camera_spec(camera)),
+            ("bone_ratios", _state_dict(bone_ratios)),
+            ("height_m", height_m),
+            ("participant_id", participant_id),
+        ):
             if v is not None:
                 options[k] = v
         with open(p, "rb") as fh:
-            r = self._http.post("/v1/refine", files={"landmarks": (p.name, fh, "application/octet-stream")},
-                                data={"options": json.dumps(options)})
+            r = self._http.post(
+                "/v1/refine",
+                files={"landmarks": (p.name, fh, "application/octet-stream")},
+                data={"options": json.dumps(options)},
+            )
         return result_from_json(self._check(r).json())
 
     # --- streaming ----------------------------------------------------------------------------------------------
@@ -450,8 +485,13 @@ class Client:
         from websockets.sync.client import connect
 
         # __enter__ marks the connection as managed here (websockets >= 17.1 warns otherwise); closed by the session
-        ws = connect(self.ws_url, additional_headers={"Authorization": f"Bearer {self.api_key}"},
-                     open_timeout=open_timeout, max_size=16 * 1024 * 1024, compression=None).__enter__()
+        ws = connect(
+            self.ws_url,
+            additional_headers={"Authorization": f"Bearer {self.api_key}"},
+            open_timeout=open_timeout,
+            max_size=16 * 1024 * 1024,
+            compression=None,
+        ).__enter__()
         start: dict[str, Any] = {"type": "start", "fps": float(fps), "reset": reset, "store": store}
         if participant_id is not None:
             start["participant_id"] = participant_id
@@ -472,7 +512,7 @@ class Client:
                 raise cls(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
         return StreamSession(ws, d)
 
-    def stream(
+    def stream(  # noqa: C901
         self,
         source: Any,
         *,
@@ -534,7 +574,7 @@ class Client:
                 except TimeoutError:
                     return
                 except FrameRejected as exc:
-                    if exc.seq in pending:
+                    if exc.seq is not None and exc.seq in pending:
                         pending.remove(exc.seq)
                     elif pending:
                         pending.popleft()
@@ -543,7 +583,7 @@ class Client:
                     if deadline is None:
                         return
                     continue
-                if fr.seq in pending:
+                if fr.seq is not None and fr.seq in pending:
                     pending.remove(fr.seq)
                 yield fr
                 if deadline is None:
@@ -598,8 +638,9 @@ def _chain(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
     yield from rest
 
 
-def _frames_from_source(source: Any, model: Any = None, max_frames: int | None = None
-                        ) -> tuple[Iterator[tuple], dict[str, Any]]:
+def _frames_from_source(  # noqa: C901
+    source: Any, model: Any = None, max_frames: int | None = None
+) -> tuple[Iterator[tuple], dict[str, Any]]:
     """``(iterator of (normalized, world, visibility, time_s), metadata)`` for :meth:`Client.stream`."""
     from physiopose import io as pio
 
@@ -659,8 +700,9 @@ def _frames_from_source(source: Any, model: Any = None, max_frames: int | None =
     return gen_iter(), {}
 
 
-def _encode_recording(time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray
-                      ) -> tuple[str, bytes, str]:
+def _encode_recording(
+    time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray
+) -> tuple[str, bytes, str]:
     """The recording as a Parquet landmark table (compact, exact floats), or landmark JSON without pyarrow."""
     try:
         import pandas  # noqa: F401
@@ -673,8 +715,10 @@ def _encode_recording(time_s: np.ndarray, normalized: np.ndarray, world: np.ndar
 
     with tempfile.TemporaryDirectory(prefix="physiopose-client-") as tmp:
         path = Path(tmp) / "recording.parquet"
-        pio.write_landmarks(path, {"time_s": time_s, pio.SOURCE_NORMALIZED: normalized, pio.SOURCE_WORLD: world,
-                                   "visibility": visibility})
+        pio.write_landmarks(
+            path,
+            {"time_s": time_s, pio.SOURCE_NORMALIZED: normalized, pio.SOURCE_WORLD: world, "visibility": visibility},
+        )
         return "recording.parquet", path.read_bytes(), "application/vnd.apache.parquet"
 
 
@@ -682,10 +726,20 @@ def _encode_json(time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, 
     def lms(xyz: np.ndarray, vis: np.ndarray) -> list:
         if np.isnan(xyz).all():
             return []
-        return [{"x": _num(p[0]), "y": _num(p[1]), "z": _num(p[2]), "visibility": _num(v)} for p, v in zip(xyz, vis)]
+        return [
+            {"x": _num(p[0]), "y": _num(p[1]), "z": _num(p[2]), "visibility": _num(v)}
+            for p, v in zip(xyz, vis, strict=False)
+        ]
 
-    frames = [{"frame": i, "time_s": float(time_s[i]), "pose_landmarks": lms(normalized[i], visibility[i]),
-               "pose_world_landmarks": lms(world[i], visibility[i])} for i in range(len(time_s))]
+    frames = [
+        {
+            "frame": i,
+            "time_s": float(time_s[i]),
+            "pose_landmarks": lms(normalized[i], visibility[i]),
+            "pose_world_landmarks": lms(world[i], visibility[i]),
+        }
+        for i in range(len(time_s))
+    ]
     buf = _stdio.StringIO()
     json.dump({"format_version": 1, "frames": frames}, buf, allow_nan=False)
     return buf.getvalue().encode("utf-8")

@@ -54,9 +54,22 @@ def _norm(name: str) -> str:
 
 
 _PARTS = {
-    "shoulder": "shoulder", "elbow": "elbow", "wrist": "wrist", "hip": "hip", "knee": "knee", "ankle": "ankle",
-    "heel": "heel", "eye": "eye", "ear": "ear", "pinky": "pinky", "index": "index", "thumb": "thumb",
-    "bigtoe": "foot_index", "foot_index": "foot_index", "footindex": "foot_index", "toe": "foot_index",
+    "shoulder": "shoulder",
+    "elbow": "elbow",
+    "wrist": "wrist",
+    "hip": "hip",
+    "knee": "knee",
+    "ankle": "ankle",
+    "heel": "heel",
+    "eye": "eye",
+    "ear": "ear",
+    "pinky": "pinky",
+    "index": "index",
+    "thumb": "thumb",
+    "bigtoe": "foot_index",
+    "foot_index": "foot_index",
+    "footindex": "foot_index",
+    "toe": "foot_index",
 }
 
 
@@ -109,11 +122,13 @@ def _parse_mapping(mapping: Mapping[Any, Any], names: Sequence[str]) -> dict[int
         ki = bp_index(k)
         if ki is not None and (isinstance(v, (list, tuple)) or (isinstance(v, str) and v in known)):
             refs = [v] if isinstance(v, str) else list(v)
-        elif isinstance(k, str) and k in known and bp_index(v) is not None:
-            ki, refs = bp_index(v), [k]
+        elif isinstance(k, str) and k in known and (vi := bp_index(v)) is not None:
+            ki, refs = vi, [k]
         else:
-            raise ValueError(f"joint mapping entry {k!r}: {v!r} names neither a BlazePose landmark and reference "
-                             f"joint(s) nor a reference joint and a BlazePose landmark")
+            raise ValueError(
+                f"joint mapping entry {k!r}: {v!r} names neither a BlazePose landmark and reference "
+                f"joint(s) nor a reference joint and a BlazePose landmark"
+            )
         missing = [r for r in refs if r not in known]
         if missing:
             raise ValueError(f"joint mapping refers to {missing}, not in the reference (it has {list(names)})")
@@ -143,8 +158,9 @@ def map_to_blazepose(
         raise ValueError(f"points must be (T, {len(names)}, 3) for {len(names)} names, got {points.shape}")
     m = default_mapping(names) if mapping is None else _parse_mapping(mapping, names)
     if not m:
-        raise ValueError(f"no reference joint maps to a BlazePose landmark (names: {list(names)[:20]}…); "
-                         "pass a joint mapping")
+        raise ValueError(
+            f"no reference joint maps to a BlazePose landmark (names: {list(names)[:20]}…); pass a joint mapping"
+        )
     points = points.copy()
     points[~np.all(np.isfinite(points), axis=2)] = np.nan  # a point with a missing coordinate is missing
     col = {n: i for i, n in enumerate(names)}
@@ -258,8 +274,9 @@ def _time_from(time_s: np.ndarray | None, fps: float | None, T: int, where: str)
     raise ValueError(f"{where}: needs a time column/array or an fps")
 
 
-def load_npz(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: str | None = None,
-             fps: float | None = None) -> JointReference:
+def load_npz(
+    path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: str | None = None, fps: float | None = None
+) -> JointReference:
     """An NPZ joint array, or a :class:`physiopose.multiview.MultiviewReference` file.
 
     Joint arrays: key ``joints`` (or ``points``/``markers``) ``(T, N, 3)``; ``names`` ``(N,)`` (optional when
@@ -280,10 +297,20 @@ def load_npz(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: 
                 raise ValueError(f"{p} is a multi-view reference; choose a view from {views}")
             if f"loo_{view}" not in files:
                 raise ValueError(f"{p}: no leave-one-out reference for view {view!r}; views: {views}")
-            t, f = _time_from(z["time_s"] if "time_s" in files else None,
-                              float(z["fps"]) if "fps" in files else fps, len(z[f"loo_{view}"]), str(p))
-            return JointReference(t, z[f"loo_{view}"].astype(float), f, "camera", f"{p}:{view}",
-                                  {i: [LANDMARK_NAMES[i]] for i in range(N_LANDMARKS)})
+            t, f = _time_from(
+                z["time_s"] if "time_s" in files else None,
+                float(z["fps"]) if "fps" in files else fps,
+                len(z[f"loo_{view}"]),
+                str(p),
+            )
+            return JointReference(
+                t,
+                z[f"loo_{view}"].astype(float),
+                f,
+                "camera",
+                f"{p}:{view}",
+                {i: [LANDMARK_NAMES[i]] for i in range(N_LANDMARKS)},
+            )
         key = next((k for k in ("joints", "points", "markers") if k in files), None)
         if key is None:
             raise ValueError(f"{p}: no 'joints', 'points' or 'markers' array")
@@ -295,8 +322,9 @@ def load_npz(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: 
             raise ValueError(f"{p}: unsupported units {units!r}")
         pts = pts * _UNIT_TO_M[units]
         names = [str(n) for n in z["names"]] if "names" in files else None
-        t, f = _time_from(z["time_s"] if "time_s" in files else None,
-                          float(z["fps"]) if "fps" in files else fps, pts.shape[0], str(p))
+        t, f = _time_from(
+            z["time_s"] if "time_s" in files else None, float(z["fps"]) if "fps" in files else fps, pts.shape[0], str(p)
+        )
         frame = str(z["frame"]) if "frame" in files else "lab"
     if names is None:
         if pts.shape[1] != N_LANDMARKS:
@@ -309,8 +337,14 @@ def load_npz(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: 
 _CSV_SUFFIX = re.compile(r"^(?P<name>.+?)[_.: ]?(?P<axis>[xyzXYZ])$")
 
 
-def load_csv(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, fps: float | None = None,
-             units: str = "m", frame: str = "lab") -> JointReference:
+def load_csv(
+    path: PathLike,
+    mapping: Mapping[Any, Any] | None = None,
+    *,
+    fps: float | None = None,
+    units: str = "m",
+    frame: str = "lab",
+) -> JointReference:
     """A wide CSV joint table: a ``time_s`` (or ``time``) column, then ``<name>_x, <name>_y, <name>_z`` columns.
 
     Empty fields are NaN. Without a time column ``fps`` is required.
@@ -350,8 +384,15 @@ def load_csv(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, fps: f
     return JointReference(t, joints, f, frame, str(p), m)
 
 
-def load_reference(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, view: str | None = None,
-                   fps: float | None = None, convert_axes: bool = True, units: str = "m") -> JointReference:
+def load_reference(
+    path: PathLike,
+    mapping: Mapping[Any, Any] | None = None,
+    *,
+    view: str | None = None,
+    fps: float | None = None,
+    convert_axes: bool = True,
+    units: str = "m",
+) -> JointReference:
     """Load a reference by suffix: ``.trc``, ``.c3d``, ``.npz``, ``.csv`` (see the specific loaders)."""
     p = Path(path)
     s = p.suffix.lower()
@@ -482,11 +523,13 @@ def estimate_time_offset(
     return best
 
 
-def estimate_reference_offset(est_time: np.ndarray, est_landmarks: np.ndarray, reference: JointReference,
-                              max_offset_s: float | None = None) -> float:
+def estimate_reference_offset(
+    est_time: np.ndarray, est_landmarks: np.ndarray, reference: JointReference, max_offset_s: float | None = None
+) -> float:
     """:func:`estimate_time_offset` on the eight body angles of an estimate and a reference."""
-    return estimate_time_offset(est_time, _angle_signals(est_landmarks), reference.time_s,
-                                _angle_signals(reference.joints), max_offset_s)
+    return estimate_time_offset(
+        est_time, _angle_signals(est_landmarks), reference.time_s, _angle_signals(reference.joints), max_offset_s
+    )
 
 
 def align_reference(

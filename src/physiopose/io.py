@@ -225,7 +225,8 @@ class LandmarkSequence:
     refined_camera: np.ndarray | None = None
     width: int | None = None
     height: int | None = None
-    frame: np.ndarray = field(default=None)  # type: ignore[assignment]
+    # None (the default) becomes 0..T-1 in __post_init__, so after construction it is always an array
+    frame: np.ndarray = field(default=None)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         self.time_s = np.asarray(self.time_s, dtype=float)
@@ -260,7 +261,7 @@ class LandmarkSequence:
             out[SOURCE_REFINED_CAMERA] = self.refined_camera
         return out
 
-    def to_frame(self) -> "pandas.DataFrame":
+    def to_frame(self) -> pandas.DataFrame:
         """This sequence as a long landmark table (see :func:`landmarks_to_frame`)."""
         vis: dict[str, np.ndarray] = {SOURCE_NORMALIZED: self.visibility, SOURCE_WORLD: self.visibility}
         return landmarks_to_frame(self.time_s, self.sources(), vis, frame=self.frame)
@@ -277,7 +278,7 @@ def landmarks_to_frame(
     visibility: np.ndarray | Mapping[str, np.ndarray] | None = None,
     *,
     frame: np.ndarray | None = None,
-) -> "pandas.DataFrame":
+) -> pandas.DataFrame:
     """Build a long-format landmark table.
 
     Args:
@@ -347,7 +348,7 @@ def landmarks_to_frame(
     return df
 
 
-def _validate_table(df: "pandas.DataFrame", where: str) -> None:
+def _validate_table(df: pandas.DataFrame, where: str) -> None:  # noqa: C901
     """Raise a one-line ValueError if ``df`` is not a valid long landmark table."""
     pd = _import_pandas()
     cols = list(df.columns)
@@ -408,8 +409,9 @@ def _validate_table(df: "pandas.DataFrame", where: str) -> None:
         raise ValueError(f"{where}: frame {f} has more than one time_s value")
 
 
-def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where: str,
-                         max_frames: int | None = None, validated: bool = False) -> LandmarkSequence:
+def _sequence_from_table(
+    df: pandas.DataFrame, meta: Mapping[str, Any], where: str, max_frames: int | None = None, validated: bool = False
+) -> LandmarkSequence:
     if not validated:  # read_landmarks_table has validated it already (seconds for a long recording)
         _validate_table(df, where)
     frame_col = df["frame"].astype(np.int64).to_numpy()
@@ -438,8 +440,10 @@ def _sequence_from_table(df: "pandas.DataFrame", meta: Mapping[str, Any], where:
         visib[s] = v
     for s in (SOURCE_NORMALIZED, SOURCE_WORLD):
         if s not in arrays:
-            raise ValueError(f"{where}: no rows with source {s!r}; a landmark file needs both "
-                             f"{SOURCE_NORMALIZED!r} and {SOURCE_WORLD!r}")
+            raise ValueError(
+                f"{where}: no rows with source {s!r}; a landmark file needs both "
+                f"{SOURCE_NORMALIZED!r} and {SOURCE_WORLD!r}"
+            )
     visibility = np.where(np.isnan(visib[SOURCE_NORMALIZED]), visib[SOURCE_WORLD], visib[SOURCE_NORMALIZED])
     fps = _frame_rate(time_s, meta.get("fps"))
     return LandmarkSequence(
@@ -469,11 +473,11 @@ def _opt_int(value: Any, where: str, what: str) -> int | None:
 
 
 def _table_and_meta(
-    data: "pandas.DataFrame | LandmarkSequence | Mapping[str, Any]",
+    data: pandas.DataFrame | LandmarkSequence | Mapping[str, Any],
     width: int | None,
     height: int | None,
     fps: float | None,
-) -> tuple["pandas.DataFrame", dict[str, Any]]:
+) -> tuple[pandas.DataFrame, dict[str, Any]]:
     pd = _import_pandas()
     if isinstance(data, LandmarkSequence):
         df = data.to_frame()
@@ -511,14 +515,15 @@ def _table_and_meta(
 def _suffix(path: Path) -> str:
     s = path.suffix.lower()
     if s not in _TABLE_SUFFIXES:
-        raise ValueError(f"unsupported landmark file suffix {path.suffix!r} for {path}; use one of "
-                         f"{', '.join(_TABLE_SUFFIXES)}")
+        raise ValueError(
+            f"unsupported landmark file suffix {path.suffix!r} for {path}; use one of {', '.join(_TABLE_SUFFIXES)}"
+        )
     return s
 
 
 def write_landmarks(
     path: PathLike,
-    data: "pandas.DataFrame | LandmarkSequence | Mapping[str, Any]",
+    data: pandas.DataFrame | LandmarkSequence | Mapping[str, Any],
     *,
     width: int | None = None,
     height: int | None = None,
@@ -540,8 +545,11 @@ def write_landmarks(
     kind = _suffix(p)
     if kind == ".json":
         if not isinstance(data, LandmarkSequence):
-            data = _sequence_from_table(_table_and_meta(data, width, height, fps)[0],
-                                        {"width": width, "height": height, "fps": fps}, "landmark table to write")
+            data = _sequence_from_table(
+                _table_and_meta(data, width, height, fps)[0],
+                {"width": width, "height": height, "fps": fps},
+                "landmark table to write",
+            )
         return write_landmarks_json(p, data, width=width, height=height, fps=fps)
     df, meta = _table_and_meta(data, width, height, fps)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -560,7 +568,7 @@ def write_landmarks(
     return p
 
 
-def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tuple["pandas.DataFrame", dict[str, Any]]:
+def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tuple[pandas.DataFrame, dict[str, Any]]:
     """Read a ``.parquet``/``.pq``/``.csv`` landmark table without converting it.
 
     With ``max_frames``, a table with more rows than that many frames can have (one per source and landmark) is
@@ -597,12 +605,15 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         with open(p, encoding="utf-8") as fh:
             first = fh.readline()
             if first.startswith(_CSV_META_PREFIX):
-                meta = _parse_meta(first[len(_CSV_META_PREFIX):], p)
+                meta = _parse_meta(first[len(_CSV_META_PREFIX) :], p)
             else:
                 fh.seek(0)
             try:
                 df = pd.read_csv(
-                    fh, keep_default_na=False, na_values=["", "NaN", "nan"], float_precision="round_trip",
+                    fh,
+                    keep_default_na=False,
+                    na_values=["", "NaN", "nan"],
+                    float_precision="round_trip",
                     nrows=None if max_rows is None else max_rows + 1,
                 )
             except pd.errors.ParserError as exc:
@@ -624,8 +635,9 @@ def _check_parquet_size(metadata: Any, max_rows: int, p: Path) -> None:
         raise LandmarkLimitError(f"{p}: {metadata.num_rows} rows, more than {max_rows} (the frame limit)")
     size = sum(metadata.row_group(i).total_byte_size for i in range(metadata.num_row_groups))
     if size > _PARQUET_BYTES_PER_ROW * max(metadata.num_rows, 1):
-        raise LandmarkLimitError(f"{p}: {size} bytes of uncompressed data for {metadata.num_rows} rows; "
-                                 "not a landmark table")
+        raise LandmarkLimitError(
+            f"{p}: {size} bytes of uncompressed data for {metadata.num_rows} rows; not a landmark table"
+        )
 
 
 def _parse_meta(text: str, p: Path) -> dict[str, Any]:
@@ -705,7 +717,7 @@ def _json_float(value: Any, where: str) -> float:
     return float(value)
 
 
-def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:
+def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:  # noqa: C901
     """Read a MediaPipe-style JSON dump (schema in ``docs/FILES.md``).
 
     Accepts a list of frames or ``{"fps": .., "width": .., "height": .., "frames": [...]}``. Each frame is an
@@ -732,8 +744,9 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
     if len(frames) == 0:
         raise ValueError(f"{p}: no frames")
     fps_meta = meta.get("fps")
-    if fps_meta is not None and (isinstance(fps_meta, bool) or not isinstance(fps_meta, (int, float))
-                                 or not fps_meta > 0):
+    if fps_meta is not None and (
+        isinstance(fps_meta, bool) or not isinstance(fps_meta, (int, float)) or not fps_meta > 0
+    ):
         raise ValueError(f"{p}: 'fps' must be a positive number, got {fps_meta!r}")
     T = len(frames)
     if max_frames is not None and T > max_frames:
@@ -867,7 +880,13 @@ class TrcData:
 
 
 _TRC_KEYS: tuple[str, ...] = (
-    "DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units", "OrigDataRate", "OrigDataStartFrame",
+    "DataRate",
+    "CameraRate",
+    "NumFrames",
+    "NumMarkers",
+    "Units",
+    "OrigDataRate",
+    "OrigDataStartFrame",
     "OrigNumFrames",
 )
 
@@ -967,7 +986,7 @@ def write_trc(
     return p
 
 
-def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
+def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: C901
     """Read a TRC file (as written by :func:`write_trc`, OpenSim or Pose2Sim).
 
     Args:
@@ -987,7 +1006,7 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
         raise ValueError(f"{p}: TRC line 2 must be {' '.join(_TRC_KEYS)}, got {' '.join(keys)!r}")
     if len(values) != len(keys):
         raise ValueError(f"{p}: TRC line 3 has {len(values)} values for {len(keys)} keys")
-    header = dict(zip(keys, values))
+    header = dict(zip(keys, values, strict=True))
     try:
         n_markers = int(header["NumMarkers"])
         data_rate = float(header["DataRate"])
@@ -1009,7 +1028,7 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
                 break  # OpenSim: a blank line after data ends the data
             continue
         fields = line.rstrip("\r\n").split("\t")
-        if len(fields) > 2 + 3 * n_markers and all(not f.strip() for f in fields[2 + 3 * n_markers:]):
+        if len(fields) > 2 + 3 * n_markers and all(not f.strip() for f in fields[2 + 3 * n_markers :]):
             fields = fields[: 2 + 3 * n_markers]
         if len(fields) > 2 + 3 * n_markers:
             raise ValueError(f"{p}: TRC line {ln} has {len(fields)} fields, expected {2 + 3 * n_markers}")
@@ -1033,8 +1052,15 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
     markers = markers / _UNIT_SCALE[units]
     if convert_axes:
         markers = markers @ BLAZEPOSE_TO_OPENSIM  # inverse of the write rotation (orthogonal, symmetric)
-    return TrcData(time_s=time_s, markers=markers, marker_names=names, data_rate=data_rate, units=units,
-                   frame_numbers=frames, header=header)
+    return TrcData(
+        time_s=time_s,
+        markers=markers,
+        marker_names=names,
+        data_rate=data_rate,
+        units=units,
+        frame_numbers=frames,
+        header=header,
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1145,7 +1171,7 @@ def read_mot(path: PathLike) -> MotData:
             header[k.strip()] = v.strip()
         elif i == 0:
             name = ln.strip()
-    body = [ln for ln in lines[end + 1:] if ln.strip()]
+    body = [ln for ln in lines[end + 1 :] if ln.strip()]
     if not body:
         raise ValueError(f"{p}: no column labels after 'endheader'")
 
@@ -1224,11 +1250,11 @@ def _camera_from_mapping(d: Mapping[str, Any], where: str) -> Camera:
     if missing:
         raise ValueError(f"{where}: intrinsics need 'K' (3x3) or 'fx', 'fy', 'cx', 'cy'; missing {missing}")
     try:
-        vals = [float(d[k]) for k in ("fx", "fy", "cx", "cy")]
+        fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
     except (TypeError, ValueError):
         raise ValueError(f"{where}: fx, fy, cx, cy must be numbers") from None
     try:
-        return Camera(*vals, width, height)
+        return Camera(fx, fy, cx, cy, width, height)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -1273,8 +1299,9 @@ def read_intrinsics(path: PathLike, name: str | None = None) -> Camera:
     else:
         matches = [k for k, v in cams.items() if k == name or v.get("name") == name]
         if not matches:
-            listed = ", ".join(f"{k}" + (f" (name={v['name']!r})" if "name" in v and v["name"] != k else "")
-                               for k, v in cams.items())
+            listed = ", ".join(
+                f"{k}" + (f" (name={v['name']!r})" if "name" in v and v["name"] != k else "") for k, v in cams.items()
+            )
             raise ValueError(f"{p}: no camera named {name!r}; cameras: {listed}")
         if len(matches) > 1:
             raise ValueError(f"{p}: camera name {name!r} is ambiguous; it matches tables {matches}")
@@ -1299,8 +1326,7 @@ BONE_RATIOS_FORMAT = "physiopose.bone_ratios"
 def _read_bone_doc(p: Path) -> dict[str, Any]:
     doc = _load_json(p, "bone-ratio")
     if not isinstance(doc, dict) or doc.get("format") != BONE_RATIOS_FORMAT:
-        raise ValueError(f"{p}: not a bone-ratio file (expected a JSON object with \"format\": "
-                         f"\"{BONE_RATIOS_FORMAT}\")")
+        raise ValueError(f'{p}: not a bone-ratio file (expected a JSON object with "format": "{BONE_RATIOS_FORMAT}")')
     if "participants" in doc and not isinstance(doc["participants"], dict):
         raise ValueError(f"{p}: 'participants' must be an object mapping participant id to state")
     if "state" in doc and not isinstance(doc["state"], dict):
@@ -1361,8 +1387,9 @@ def read_bone_ratios(path: PathLike, participant: str | None = None) -> dict[str
             raise ValueError(f"{p}: no default bone-ratio state; participants: {sorted(people) or 'none'}")
         return dict(doc["state"])
     if participant not in people:
-        raise ValueError(f"{p}: no bone-ratio state for participant {participant!r}; "
-                         f"participants: {sorted(people) or 'none'}")
+        raise ValueError(
+            f"{p}: no bone-ratio state for participant {participant!r}; participants: {sorted(people) or 'none'}"
+        )
     return dict(people[participant])
 
 

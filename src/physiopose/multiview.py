@@ -96,7 +96,9 @@ class CalibratedCamera:
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
             raise ValueError(f"camera {self.name!r}: R must be a rotation matrix (orthonormal, det +1)")
         if dist.size not in (0, 4, 5, 8, 12, 14):
-            raise ValueError(f"camera {self.name!r}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {dist.size}")
+            raise ValueError(
+                f"camera {self.name!r}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {dist.size}"
+            )
         if self.fisheye and dist.size not in (0, 4):
             raise ValueError(f"camera {self.name!r}: fisheye distortion needs 4 coefficients, got {dist.size}")
         if int(self.width) <= 0 or int(self.height) <= 0:
@@ -113,7 +115,7 @@ class CalibratedCamera:
         """The intrinsics as a :class:`physiopose.camera.Camera` (distortion is not modelled there)."""
         return Camera.from_matrix(self.K, self.width, self.height)
 
-    def with_image_size(self, width: int, height: int) -> "CalibratedCamera":
+    def with_image_size(self, width: int, height: int) -> CalibratedCamera:
         """Same intrinsics for an image of another size whose pixel grid starts at the same origin.
 
         Used when a video was cropped at its right/bottom edge relative to the calibrated sensor window
@@ -168,8 +170,9 @@ class CalibratedCamera:
                 cv2 = _import_cv2()
                 rvec = self.rvec.reshape(3, 1)
                 if self.fisheye:
-                    uv, _ = cv2.fisheye.projectPoints(flat[ok].reshape(-1, 1, 3), rvec, self.t.reshape(3, 1),
-                                                      self.K, self.dist)
+                    uv, _ = cv2.fisheye.projectPoints(
+                        flat[ok].reshape(-1, 1, 3), rvec, self.t.reshape(3, 1), self.K, self.dist
+                    )
                 else:
                     uv, _ = cv2.projectPoints(flat[ok], rvec, self.t, self.K, self.dist)
                 out[ok] = uv.reshape(-1, 2)
@@ -256,9 +259,16 @@ def read_qualisys_calibration(path: str | Path) -> dict[str, CalibratedCamera]:
         cy = _attr_float(intrinsic, "centerPointV", where) / QUALISYS_SUBPIXEL - top
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         dist = np.array(
-            [_attr_float(intrinsic, k, where) for k in
-             ("radialDistortion1", "radialDistortion2", "tangentalDistortion1", "tangentalDistortion2",
-              "radialDistortion3")]
+            [
+                _attr_float(intrinsic, k, where)
+                for k in (
+                    "radialDistortion1",
+                    "radialDistortion2",
+                    "tangentalDistortion1",
+                    "tangentalDistortion2",
+                    "radialDistortion3",
+                )
+            ]
         )
         cameras[name] = CalibratedCamera(name, K, dist, R, t, width, height)
     if not cameras:
@@ -310,7 +320,9 @@ def read_toml_calibration(path: str | Path) -> dict[str, CalibratedCamera]:
     return cameras
 
 
-def write_toml_calibration(path: str | Path, cameras: Mapping[str, CalibratedCamera] | Sequence[CalibratedCamera]) -> None:
+def write_toml_calibration(
+    path: str | Path, cameras: Mapping[str, CalibratedCamera] | Sequence[CalibratedCamera]
+) -> None:
     """Write cameras in Pose2Sim's TOML calibration format (readable by :func:`read_toml_calibration`)."""
     cams = list(cameras.values()) if isinstance(cameras, Mapping) else list(cameras)
     if not cams:
@@ -391,8 +403,9 @@ def _dlt(xn: np.ndarray, w: np.ndarray, Rt: np.ndarray) -> np.ndarray:
     return out
 
 
-def _refine_points(X: np.ndarray, xn: np.ndarray, w: np.ndarray, Rt: np.ndarray, f: np.ndarray,
-                   iterations: int = 8) -> np.ndarray:
+def _refine_points(
+    X: np.ndarray, xn: np.ndarray, w: np.ndarray, Rt: np.ndarray, f: np.ndarray, iterations: int = 8
+) -> np.ndarray:
     """Batched Gauss–Newton on the weighted reprojection error (in approx. pixels: normalized error × focal).
 
     Args:
@@ -489,7 +502,7 @@ def _resolve_swaps(xn: np.ndarray, w: np.ndarray, Rt: np.ndarray, f: np.ndarray,
     return swaps
 
 
-def triangulate(
+def triangulate(  # noqa: C901
     points2d_per_view: np.ndarray | Sequence[np.ndarray],
     visibility_per_view: np.ndarray | Sequence[np.ndarray] | None,
     cameras: Sequence[CalibratedCamera],
@@ -707,8 +720,13 @@ class MultiviewReference:
             ``world_all`` over frames.
         """
         sel = JOINTS if joints_only else np.arange(N_LANDMARKS)
-        out: dict[str, Any] = {"median_reproj_px": {}, "mean_reproj_px": {}, "median_loo_reproj_px": {},
-                               "swaps": {}, "outliers": {}}
+        out: dict[str, Any] = {
+            "median_reproj_px": {},
+            "mean_reproj_px": {},
+            "median_loo_reproj_px": {},
+            "swaps": {},
+            "outliers": {},
+        }
         for v, n in enumerate(self.names):
             e = self.reproj_px[v][:, sel]
             u = self.used[v][:, sel]
@@ -725,7 +743,7 @@ class MultiviewReference:
         """Write a compressed ``.npz`` (see :meth:`load`)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, np.ndarray] = {
+        arrays: dict[str, np.ndarray | np.generic] = {
             "names": np.array(self.names),
             "time_s": self.time_s.astype(np.float64),
             "fps": np.float64(self.fps),
@@ -751,7 +769,7 @@ class MultiviewReference:
         np.savez_compressed(path, **arrays)
 
     @classmethod
-    def load(cls, path: str | Path) -> "MultiviewReference":
+    def load(cls, path: str | Path) -> MultiviewReference:
         """Read a file written by :meth:`save`."""
         path = Path(path)
         if not path.is_file():
@@ -761,8 +779,15 @@ class MultiviewReference:
                 raise ValueError(f"{path} is not a multi-view reference file")
             names = [str(n) for n in z["names"]]
             cameras = {
-                n: CalibratedCamera(n, z[f"K_{n}"], z[f"dist_{n}"], z[f"R_{n}"], z[f"t_{n}"],
-                                    int(z[f"width_{n}"]), int(z[f"height_{n}"]))
+                n: CalibratedCamera(
+                    n,
+                    z[f"K_{n}"],
+                    z[f"dist_{n}"],
+                    z[f"R_{n}"],
+                    z[f"t_{n}"],
+                    int(z[f"width_{n}"]),
+                    int(z[f"height_{n}"]),
+                )
                 for n in names
             }
             return cls(
@@ -848,8 +873,9 @@ def build_reference(
         raise ValueError(f"views have different frame rates {sorted(fps)}: not synchronized")
     T = min(c.n_frames for c in captures.values())
     cams = [calib[n].with_image_size(captures[n].width, captures[n].height) for n in names]
-    pix = np.stack([captures[n].normalized[:T, :, :2] * np.array([captures[n].width, captures[n].height])
-                    for n in names])
+    pix = np.stack(
+        [captures[n].normalized[:T, :, :2] * np.array([captures[n].width, captures[n].height]) for n in names]
+    )
     vis = np.stack([captures[n].visibility[:T] for n in names])
 
     tri = triangulate(pix, vis, cams, **triangulate_kwargs)
@@ -865,7 +891,7 @@ def build_reference(
         loo_reproj[k] = np.linalg.norm(cams[k].project(sub.points) - tri.points2d[k], axis=-1)
     return MultiviewReference(
         names=names,
-        cameras={n: c for n, c in zip(names, cams)},
+        cameras={n: c for n, c in zip(names, cams, strict=True)},
         time_s=captures[names[0]].time_s[:T].copy(),
         fps=float(captures[names[0]].fps),
         world_all=tri.points,
@@ -885,8 +911,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description="Build a multi-view BlazePose reference (see build_reference).")
     ap.add_argument("recording_dir", type=Path)
-    ap.add_argument("out", type=Path, nargs="?", default=None,
-                    help="output .npz (default data/reference/<recording>/reference.npz in the repository)")
+    ap.add_argument(
+        "out",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="output .npz (default data/reference/<recording>/reference.npz in the repository)",
+    )
     ap.add_argument("--landmarks", type=Path, default=None, help="directory of <cam>.npz landmark files")
     args = ap.parse_args(argv)
     ref = build_reference(args.recording_dir, args.landmarks)

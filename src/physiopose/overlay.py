@@ -19,18 +19,50 @@ import numpy as np
 
 from physiopose.camera import Camera
 from physiopose.skeleton import (
-    L_ANKLE, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, L_WRIST,
-    R_ANKLE, R_ELBOW, R_HIP, R_KNEE, R_SHOULDER, R_WRIST,
+    L_ANKLE,
+    L_ELBOW,
+    L_HIP,
+    L_KNEE,
+    L_SHOULDER,
+    L_WRIST,
+    R_ANKLE,
+    R_ELBOW,
+    R_HIP,
+    R_KNEE,
+    R_SHOULDER,
+    R_WRIST,
 )
 
 # landmark pairs drawn (BlazePose indices)
 CONNECTIONS: tuple[tuple[int, int], ...] = (
-    (11, 12), (11, 23), (12, 24), (23, 24),  # torso
-    (11, 13), (13, 15), (15, 17), (15, 19), (15, 21), (17, 19),  # left arm, hand
-    (12, 14), (14, 16), (16, 18), (16, 20), (16, 22), (18, 20),  # right arm, hand
-    (23, 25), (25, 27), (27, 29), (27, 31), (29, 31),  # left leg, foot
-    (24, 26), (26, 28), (28, 30), (28, 32), (30, 32),  # right leg, foot
-    (0, 7), (0, 8),  # nose - ears
+    (11, 12),
+    (11, 23),
+    (12, 24),
+    (23, 24),  # torso
+    (11, 13),
+    (13, 15),
+    (15, 17),
+    (15, 19),
+    (15, 21),
+    (17, 19),  # left arm, hand
+    (12, 14),
+    (14, 16),
+    (16, 18),
+    (16, 20),
+    (16, 22),
+    (18, 20),  # right arm, hand
+    (23, 25),
+    (25, 27),
+    (27, 29),
+    (27, 31),
+    (29, 31),  # left leg, foot
+    (24, 26),
+    (26, 28),
+    (28, 30),
+    (28, 32),
+    (30, 32),  # right leg, foot
+    (0, 7),
+    (0, 8),  # nose - ears
 )
 _LEFT = {11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31, 7}
 
@@ -109,7 +141,7 @@ def _draw_angle_labels(image: np.ndarray, pts: np.ndarray, angles: Mapping[str, 
                 continue
             items.append((p[1], p, f"{_ANGLE_LETTER[name.split('_')[1]]} {v:.0f}"))
         items.sort()
-        last_y = -10**9
+        last_y = -(10**9)
         colour = REFINED_LEFT if side == "left" else REFINED_RIGHT
         for y, p, label in items:
             y = max(y + th // 2, last_y + spacing)
@@ -167,13 +199,16 @@ def draw_frame(
             _draw_angle_labels(image, refined_2d, angles, unit)
     if legend:  # bottom-left corner, on a dark band
         s = 0.4 * unit
-        lines = [("BlazePose 2D", BLAZE_COLOUR), ("refined (reprojected)", REFINED_RIGHT),
-                 ("E elbow flex., S shoulder elev., H hip flex., K knee flex. (deg)", TEXT_COLOUR)]
+        lines = [
+            ("BlazePose 2D", BLAZE_COLOUR),
+            ("refined (reprojected)", REFINED_RIGHT),
+            ("E elbow flex., S shoulder elev., H hip flex., K knee flex. (deg)", TEXT_COLOUR),
+        ]
         if time_s is not None:
             lines.append((f"t = {time_s:.2f} s", TEXT_COLOUR))
         step = int(14 * unit)
         y = h - int(8 * unit) - step * (len(lines) - 1)
-        band = image[max(0, y - step):h, : int(330 * unit)]
+        band = image[max(0, y - step) : h, : int(330 * unit)]
         band[:] = (0.45 * band).astype(image.dtype)
         for text, colour in lines:
             _text(image, text, (int(8 * unit), y), s, colour)
@@ -244,8 +279,14 @@ def write_overlay(
                 if not writer.isOpened():
                     raise RuntimeError(f"could not open {out} for writing (OpenCV mp4v)")
             a = {k: float(v[n]) for k, v in angles.items()} if angles else None
-            draw_frame(frame, normalized[n], None if visibility is None else visibility[n], refined_2d[n], a,
-                       None if time_s is None else float(time_s[n]))
+            draw_frame(
+                frame,
+                normalized[n],
+                None if visibility is None else visibility[n],
+                refined_2d[n],
+                a,
+                None if time_s is None else float(time_s[n]),
+            )
             writer.write(frame)
             n += 1
             if on_frame is not None:

@@ -141,7 +141,7 @@ def bones_figure(
     t = np.asarray(time_s, dtype=float)
     before, after = bone_lengths(np.asarray(blazepose_world)), bone_lengths(np.asarray(refined_world))
     fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
-    for ax, (title, keys) in zip(axes.ravel(), _BONE_PANELS):
+    for ax, (title, keys) in zip(axes.ravel(), _BONE_PANELS, strict=True):
         _nan_gaps(ax, t, detected)
         for k in keys:
             style = "--" if k.startswith("right") else "-"
@@ -179,8 +179,22 @@ def ratios_figure(time_s: np.ndarray, ratio_history: np.ndarray) -> Any:
 
 
 _BONES_3D = (
-    (11, 12), (11, 23), (12, 24), (23, 24), (11, 13), (13, 15), (12, 14), (14, 16),
-    (23, 25), (25, 27), (24, 26), (26, 28), (27, 31), (28, 32), (0, 11), (0, 12),
+    (11, 12),
+    (11, 23),
+    (12, 24),
+    (23, 24),
+    (11, 13),
+    (13, 15),
+    (12, 14),
+    (14, 16),
+    (23, 25),
+    (25, 27),
+    (24, 26),
+    (26, 28),
+    (27, 31),
+    (28, 32),
+    (0, 11),
+    (0, 12),
 )
 
 
@@ -216,8 +230,11 @@ def skeleton_figure(
                 if np.isfinite(p[[a, b]]).all():
                     ax.plot(*p[[a, b]].T, color=colour, lw=lw, label=label if first else None)
                     first = False
-        allp = np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts]) if any(
-            np.isfinite(q).any() for q in pts) else np.zeros((1, 3))
+        allp = (
+            np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts])
+            if any(np.isfinite(q).any() for q in pts)
+            else np.zeros((1, 3))
+        )
         centre = 0.5 * (allp.max(0) + allp.min(0))
         half = max(0.5 * float((allp.max(0) - allp.min(0)).max()), 0.3)
         ax.set_xlim(centre[0] - half, centre[0] + half)
@@ -244,10 +261,18 @@ OPENSIM = "#c0392b"
 # (row title, physiopose angle (left, right), OpenSim coordinate (left, right), how they relate)
 _OPENSIM_ROWS = (
     ("elbow flexion", ("left_elbow_flexion", "right_elbow_flexion"), ("elbow_flex_l", "elbow_flex_r"), "same angle"),
-    ("shoulder", ("left_shoulder_elevation", "right_shoulder_elevation"), ("arm_flex_l", "arm_flex_r"),
-     "elevation (any plane) vs flexion"),
-    ("hip flexion", ("left_hip_flexion", "right_hip_flexion"), ("hip_flexion_l", "hip_flexion_r"),
-     "thigh vs trunk / vs pelvis"),
+    (
+        "shoulder",
+        ("left_shoulder_elevation", "right_shoulder_elevation"),
+        ("arm_flex_l", "arm_flex_r"),
+        "elevation (any plane) vs flexion",
+    ),
+    (
+        "hip flexion",
+        ("left_hip_flexion", "right_hip_flexion"),
+        ("hip_flexion_l", "hip_flexion_r"),
+        "thigh vs trunk / vs pelvis",
+    ),
     ("knee flexion", ("left_knee_flexion", "right_knee_flexion"), ("knee_angle_l", "knee_angle_r"), "same angle"),
 )
 
@@ -270,8 +295,10 @@ def opensim_angles_figure(
                 ax.plot(t, body_angles[ours[c]], color=REFINED, lw=1.6, label="physiopose (refined)")
             if theirs[c] in coordinates:
                 ax.plot(t, coordinates[theirs[c]], color=OPENSIM, lw=1.6, label="OpenSim IK")
-            ax.set_title(f"{'left' if c == 0 else 'right'} {title}: {_pretty(ours[c].split('_', 1)[1])} / "
-                         f"{theirs[c]} ({note})", fontsize=10)
+            ax.set_title(
+                f"{'left' if c == 0 else 'right'} {title}: {_pretty(ours[c].split('_', 1)[1])} / {theirs[c]} ({note})",
+                fontsize=10,
+            )
             ax.set_ylabel("degrees")
             ax.grid(alpha=0.3)
             ax.tick_params(labelsize=9)
@@ -294,14 +321,15 @@ _COORD_PANELS = (
 )
 
 
-def opensim_coordinates_figure(time_s: np.ndarray, coordinates: Mapping[str, np.ndarray],
-                               detected: np.ndarray | None = None) -> Any:
+def opensim_coordinates_figure(
+    time_s: np.ndarray, coordinates: Mapping[str, np.ndarray], detected: np.ndarray | None = None
+) -> Any:
     """The other OpenSim coordinates over time (degrees): pelvis, lumbar, hip, ankle, shoulder, forearm."""
     plt = _plt()
     t = np.asarray(time_s, dtype=float)
     fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
     colours = ("#1f77b4", "#d62728", "#2ca02c")
-    for ax, (title, names) in zip(axes.ravel(), _COORD_PANELS):
+    for ax, (title, names) in zip(axes.ravel(), _COORD_PANELS, strict=True):
         _nan_gaps(ax, t, detected)
         for k, name in enumerate(names):
             if name in coordinates:
@@ -317,8 +345,13 @@ def opensim_coordinates_figure(time_s: np.ndarray, coordinates: Mapping[str, np.
     return fig
 
 
-def marker_error_figure(time_s: np.ndarray, rms_all_m: np.ndarray, rms_body_m: np.ndarray,
-                        max_m: np.ndarray, detected: np.ndarray | None = None) -> Any:
+def marker_error_figure(
+    time_s: np.ndarray,
+    rms_all_m: np.ndarray,
+    rms_body_m: np.ndarray,
+    max_m: np.ndarray,
+    detected: np.ndarray | None = None,
+) -> Any:
     """Inverse kinematics' marker errors per frame (cm): RMS over all markers, over the body markers, maximum."""
     plt = _plt()
     t = np.asarray(time_s, dtype=float)
@@ -341,8 +374,9 @@ def opensim_figures(res: Any) -> dict[str, bytes]:
     return {
         "opensim_angles": figure_png(opensim_angles_figure(res.time_s, res.body_angles, res.coordinates, det)),
         "opensim_coordinates": figure_png(opensim_coordinates_figure(res.time_s, res.coordinates, det)),
-        "marker_errors": figure_png(marker_error_figure(res.time_s, res.marker_rms_m, res.marker_rms_body_m,
-                                                         res.marker_max_m, det)),
+        "marker_errors": figure_png(
+            marker_error_figure(res.time_s, res.marker_rms_m, res.marker_rms_body_m, res.marker_max_m, det)
+        ),
     }
 
 
@@ -358,28 +392,51 @@ def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
         v = d.get(key)
         return "–" if v is None else f"{100 * v:.1f}"
 
-    rb, ra, mx = (info.get("marker_error_rms_body_m", {}), info.get("marker_error_rms_m", {}),
-                  info.get("marker_error_max_m", {}))
+    rb, ra, mx = (
+        info.get("marker_error_rms_body_m", {}),
+        info.get("marker_error_rms_m", {}),
+        info.get("marker_error_max_m", {}),
+    )
     height = "–" if info.get("height_m") is None else f"{info['height_m']:.2f} m"
     overview = [
         ("OpenSim", _fmt(info.get("opensim_version"))),
         ("model", _fmt(info.get("model"))),
         ("height / mass", f"{height} / {_fmt(info.get('mass_kg'))} kg ({_fmt(info.get('mass_source'))})"),
-        ("summed fixed bones", f"{_fmt(sc.get('summed_fixed_bones_m'), 3)} m ({_fmt(sc.get('summed_fixed_bones_source'))})"),
+        (
+            "summed fixed bones",
+            f"{_fmt(sc.get('summed_fixed_bones_m'), 3)} m ({_fmt(sc.get('summed_fixed_bones_source'))})",
+        ),
         ("bone ratios", _fmt(sc.get("bone_ratios_source"))),
         ("heading turned to +X", f"{_fmt(info.get('heading_deg'), 0)}° (facing: {_fmt(info.get('facing'))})"),
         ("frames solved", f"{_fmt(info.get('frames_solved'))} of {_fmt(info.get('frames'))}"),
         ("IK time", f"{_fmt(info.get('ik_ms_per_frame'), 1)} ms/frame ({_fmt(info.get('ik_s'), 1)} s)"),
-        ("marker error RMS (mean / median / 95th pct)",
-         f"body {cm(rb, 'mean')} / {cm(rb, 'median')} / {cm(rb, 'p95')} cm; "
-         f"all 25 {cm(ra, 'mean')} / {cm(ra, 'median')} / {cm(ra, 'p95')} cm"),
+        (
+            "marker error RMS (mean / median / 95th pct)",
+            f"body {cm(rb, 'mean')} / {cm(rb, 'median')} / {cm(rb, 'p95')} cm; "
+            f"all 25 {cm(ra, 'mean')} / {cm(ra, 'median')} / {cm(ra, 'p95')} cm",
+        ),
         ("largest marker error (median / worst frame)", f"{cm(mx, 'median')} / {cm(mx, 'max')} cm"),
     ]
-    seg_rows = [[html.escape(k), _fmt(100 * v, 1), _fmt(100 * sc.get("achieved_m", {}).get(k, float("nan")), 1),
-                 _fmt(sc.get("factors", {}).get(k), 3)] for k, v in sc.get("targets_m", {}).items()]
+    seg_rows = [
+        [
+            html.escape(k),
+            _fmt(100 * v, 1),
+            _fmt(100 * sc.get("achieved_m", {}).get(k, float("nan")), 1),
+            _fmt(sc.get("factors", {}).get(k), 3),
+        ]
+        for k, v in sc.get("targets_m", {}).items()
+    ]
     agree = info.get("angle_agreement", {})
-    ang_rows = [[html.escape(_pretty(k)), html.escape(a["opensim"]), _fmt(a["mean_diff_deg"]),
-                 _fmt(a["mean_abs_diff_deg"]), _fmt(a["correlation"], 2)] for k, a in agree.items()]
+    ang_rows = [
+        [
+            html.escape(_pretty(k)),
+            html.escape(a["opensim"]),
+            _fmt(a["mean_diff_deg"]),
+            _fmt(a["mean_abs_diff_deg"]),
+            _fmt(a["correlation"], 2),
+        ]
+        for k, a in agree.items()
+    ]
     parts = [
         OPENSIM_BEGIN,
         "<h2>OpenSim: scaled model and inverse kinematics</h2>",
@@ -392,8 +449,7 @@ def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
         "elbow flexion are the same angle; OpenSim's hip flexion is measured against the pelvis (physiopose's "
         "against the trunk) and arm flexion only in the sagittal plane.</p>",
         _img(figures["opensim_angles"], "OpenSim joint angles") if "opensim_angles" in figures else "",
-        _table(["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation"],
-               ang_rows),
+        _table(["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation"], ang_rows),
         "<h3>Other OpenSim coordinates</h3>",
         _img(figures["opensim_coordinates"], "OpenSim coordinates") if "opensim_coordinates" in figures else "",
         "<h3>Marker errors over time</h3>",
@@ -480,8 +536,11 @@ def render_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str
         ("frame rate used", f"{_fmt(inp.get('fps_used'), 3)} frames/s ({_fmt(inp.get('fps_source'))})"),
         ("image size", f"{_fmt(inp.get('width'))} × {_fmt(inp.get('height'))}"),
         ("model", _fmt(summary.get("model"))),
-        ("camera", f"{_fmt(cam.get('source'))}: f = {_fmt(cam.get('fx'), 1)} px, "
-                   f"horizontal FOV {_fmt(cam.get('hfov_deg'), 1)}°"),
+        (
+            "camera",
+            f"{_fmt(cam.get('source'))}: f = {_fmt(cam.get('fx'), 1)} px, "
+            f"horizontal FOV {_fmt(cam.get('hfov_deg'), 1)}°",
+        ),
         ("participant", _fmt(summary.get("participant"))),
         ("height", "–" if summary.get("height_m") is None else f"{summary['height_m']:.2f} m"),
         ("bone ratios", _fmt(summary.get("bone_ratios_source"))),
@@ -498,8 +557,10 @@ def render_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str
         sd_a = np.sqrt(a) if a is not None else None
         var_rows.append([html.escape(_pretty(k)), _fmt(b, 0), _fmt(a, 0), _fmt(sd_b, 1), _fmt(sd_a, 1)])
     ma = s.get("mean_angles_deg", {})
-    ang_rows = [[html.escape(_pretty(k)), _fmt(ma.get("blazepose", {}).get(k)), _fmt(ma.get("refined", {}).get(k))]
-                for k in ANGLE_NAMES]
+    ang_rows = [
+        [html.escape(_pretty(k)), _fmt(ma.get("blazepose", {}).get(k)), _fmt(ma.get("refined", {}).get(k))]
+        for k in ANGLE_NAMES
+    ]
     parts = [
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>physiopose report</title>",
         f"<style>{_CSS}</style></head><body>",
@@ -514,8 +575,10 @@ def render_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str
         "<p class='note'>Each bone's length per frame; the refined skeleton keeps the Kalman-estimated "
         "proportions, so its lengths stay nearly constant.</p>",
         _img(figures["bones"], "bone lengths") if "bones" in figures else "",
-        _table(["bone", "variance BlazePose (mm²)", "variance refined (mm²)", "SD BlazePose (mm)", "SD refined (mm)"],
-               var_rows),
+        _table(
+            ["bone", "variance BlazePose (mm²)", "variance refined (mm²)", "SD BlazePose (mm)", "SD refined (mm)"],
+            var_rows,
+        ),
         f"<p class='note'>{html.escape(str(var.get('note', '')))}</p>",
         "<h2>Bone-ratio estimates</h2>",
         _img(figures["ratios"], "bone ratios") if "ratios" in figures else "",

@@ -39,7 +39,7 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.metrics import bone_length_variance
-from physiopose.pipeline import Refiner, RefinementResult, refine_sequence
+from physiopose.pipeline import RefinementResult, Refiner, refine_sequence
 from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
 
 DEMO_VIDEO_NAME = "demo.mp4"
@@ -104,8 +104,14 @@ def progress_bar(description: str, total: int | None, enabled: bool | None = Non
         return
     try:
         from rich.console import Console
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
-                                   TimeRemainingColumn)
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TaskProgressColumn,
+            TextColumn,
+            TimeRemainingColumn,
+        )
     except ImportError:  # pragma: no cover - rich is in the cli extra
         yield _NullProgress()
         return
@@ -121,8 +127,14 @@ def progress_bar(description: str, total: int | None, enabled: bool | None = Non
             return Text(f"{speed:6.1f} fps" if speed else "     - fps", style="progress.data.speed")
 
     progress = Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
-        _Rate(), TimeRemainingColumn(), console=Console(file=console_stderr()), transient=False,
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        _Rate(),
+        TimeRemainingColumn(),
+        console=Console(file=console_stderr()),
+        transient=False,
     )
     with progress:
         task = progress.add_task(description, total=total)
@@ -186,8 +198,9 @@ def console_stderr() -> Any:
     if _console_stderr is None:
         try:
             sys.stderr.flush()
-            _console_stderr = os.fdopen(os.dup(sys.stderr.fileno()), "w", buffering=1,
-                                        encoding=getattr(sys.stderr, "encoding", None) or "utf-8")
+            _console_stderr = os.fdopen(
+                os.dup(sys.stderr.fileno()), "w", buffering=1, encoding=getattr(sys.stderr, "encoding", None) or "utf-8"
+            )
         except (AttributeError, OSError, ValueError):  # stderr replaced (e.g. by a test runner): no cache
             return sys.stderr
     return _console_stderr
@@ -451,19 +464,35 @@ def refine_landmarks(
     config = config_for_fps(fps, config)
     t0 = time.perf_counter()
     with progress_bar("Refinement", data.n_frames, progress) as bar:
-        result = refine_sequence(data.normalized, data.world, data.visibility, fps, camera, bone_ratios, height_m,
-                                 config, progress=bar.advance)
+        result = refine_sequence(
+            data.normalized,
+            data.world,
+            data.visibility,
+            fps,
+            camera,
+            bone_ratios,
+            height_m,
+            config,
+            progress=bar.advance,
+        )
     refine_s = time.perf_counter() - t0
     return RunData(
-        data=data, result=result, camera_info=camera_info or camera.to_dict(), fps=fps, fps_source=fps_source,
-        bone_ratios_source=bone_ratios_source, participant=participant, height_m=height_m, refine_s=refine_s,
+        data=data,
+        result=result,
+        camera_info=camera_info or camera.to_dict(),
+        fps=fps,
+        fps_source=fps_source,
+        bone_ratios_source=bone_ratios_source,
+        participant=participant,
+        height_m=height_m,
+        refine_s=refine_s,
     )
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # tables
 # ---------------------------------------------------------------------------------------------------------------
-def angles_table(run: RunData) -> "Any":
+def angles_table(run: RunData) -> Any:
     """``frame, time_s, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined)."""
     import pandas as pd
 
@@ -476,7 +505,7 @@ def angles_table(run: RunData) -> "Any":
     return pd.DataFrame(cols)
 
 
-def bones_table(run: RunData) -> "Any":
+def bones_table(run: RunData) -> Any:
     """``frame, time_s, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
     import pandas as pd
 
@@ -532,32 +561,34 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
         s = timings.get(f"{key}_s")
         if s and s > 0:
             timings[f"{key}_fps"] = d.n_frames / s
-    return pio.to_jsonable({
-        "physiopose_version": physiopose.__version__,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "python": platform.python_version(),
-        "input": {
-            "kind": d.kind,
-            "path": d.source,
-            "width": d.width,
-            "height": d.height,
-            "frames": d.n_frames,
-            "nominal_fps": d.nominal_fps,
-            "fps_used": run.fps,
-            "fps_source": run.fps_source,
-            "time_s_first": float(d.time_s[0]),
-            "time_s_last": float(d.time_s[-1]),
-        },
-        "model": d.model,
-        "camera": run.camera_info,
-        "participant": run.participant,
-        "height_m": run.height_m,
-        "bone_ratios_source": run.bone_ratios_source,
-        "parameters": run.result.config.to_dict(),
-        "summary": summary_figures(run),
-        "timings": timings,
-        "outputs": {"dir": str(outdir), "files": files},
-    })
+    return pio.to_jsonable(
+        {
+            "physiopose_version": physiopose.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "python": platform.python_version(),
+            "input": {
+                "kind": d.kind,
+                "path": d.source,
+                "width": d.width,
+                "height": d.height,
+                "frames": d.n_frames,
+                "nominal_fps": d.nominal_fps,
+                "fps_used": run.fps,
+                "fps_source": run.fps_source,
+                "time_s_first": float(d.time_s[0]),
+                "time_s_last": float(d.time_s[-1]),
+            },
+            "model": d.model,
+            "camera": run.camera_info,
+            "participant": run.participant,
+            "height_m": run.height_m,
+            "bone_ratios_source": run.bone_ratios_source,
+            "parameters": run.result.config.to_dict(),
+            "summary": summary_figures(run),
+            "timings": timings,
+            "outputs": {"dir": str(outdir), "files": files},
+        }
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -566,8 +597,15 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
 def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
     d, r = run.data, run.result
     seq = pio.LandmarkSequence(
-        time_s=d.time_s, normalized=d.normalized, world=d.world, visibility=d.visibility, fps=run.fps,
-        refined=r.world, refined_camera=r.camera_frame, width=d.width, height=d.height,
+        time_s=d.time_s,
+        normalized=d.normalized,
+        world=d.world,
+        visibility=d.visibility,
+        fps=run.fps,
+        refined=r.world,
+        refined_camera=r.camera_frame,
+        width=d.width,
+        height=d.height,
     )
     names = []
     for name in ("landmarks.parquet", "landmarks.csv"):
@@ -611,9 +649,19 @@ def write_outputs(
 
         t0 = time.perf_counter()
         with progress_bar("Overlay", d.n_frames, progress) as bar:
-            write_overlay(video, out / "overlay.mp4", d.normalized, d.visibility, r.camera_frame, r.camera,
-                          r.angles, fps=d.nominal_fps or run.fps, time_s=d.time_s, max_frames=d.n_frames,
-                          on_frame=bar.advance)
+            write_overlay(
+                video,
+                out / "overlay.mp4",
+                d.normalized,
+                d.visibility,
+                r.camera_frame,
+                r.camera,
+                r.angles,
+                fps=d.nominal_fps or run.fps,
+                time_s=d.time_s,
+                max_frames=d.n_frames,
+                on_frame=bar.advance,
+            )
         files.append("overlay.mp4")
         run.timings["overlay_s"] = time.perf_counter() - t0
 
@@ -682,6 +730,7 @@ def capture_webcam(
                 frames.append(fr)
                 bar.advance()
                 img = fr.image
+                assert img is not None  # the stream was opened with return_images=True
                 if refiner is None:
                     h, w = img.shape[:2]
                     cam, _ = make_camera(w, h, intrinsics=intrinsics, camera_name=camera_name, hfov_deg=hfov_deg)
@@ -689,9 +738,9 @@ def capture_webcam(
                     refiner = Refiner(cam, fps, bone_ratios, height_m, config_for_fps(fps))
                     if overlay_path is not None:
                         Path(overlay_path).parent.mkdir(parents=True, exist_ok=True)
-                        writer = cv2.VideoWriter(str(overlay_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                        writer = cv2.VideoWriter(str(overlay_path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
                 res = refiner.step(fr.normalized, fr.world, fr.visibility) if fr.detected else refiner.step(None)
-                proj = project_refined(res.camera_frame[None], refiner.camera)[0] if res.detected else None
+                proj = project_refined(res.camera_frame[None], cam)[0] if res.detected else None
                 draw_frame(img, fr.normalized, fr.visibility, proj, res.angles if res.detected else None, fr.time_s)
                 if writer is not None:
                     writer.write(img)

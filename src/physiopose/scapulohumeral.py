@@ -45,6 +45,7 @@ def torso_factors(beta_left: float, beta_right: float) -> np.ndarray:
     Returns:
         ``(4,)`` factors for (shoulder width, spine, left lateral trunk, right lateral trunk).
     """
+
     def u(segment: str, b: float) -> float:  # Horner on floats: this runs once per frame
         c3, c2, c1, c0 = RHYTHM_COEFFICIENTS[segment]
         return ((c3 * b + c2) * b + c1) * b + c0

@@ -83,7 +83,7 @@ def synthetic_pose(t: np.ndarray, ratios: dict[str, float], height_m: float) -> 
     # legs: hip flexion / knee flexion in the sagittal plane
     hip_flex = np.radians(80.0) * squat
     knee_flex = np.radians(110.0) * squat
-    for side, (h, k, a, heel, toe) in enumerate(((23, 25, 27, 29, 31), (24, 26, 28, 30, 32))):
+    for h, k, a, heel, toe in ((23, 25, 27, 29, 31), (24, 26, 28, 30, 32)):
         thigh = np.stack([np.zeros(T), np.cos(hip_flex), -np.sin(hip_flex)], -1)
         P[:, k] = P[:, h] + L["femur"] * thigh
         shank_a = hip_flex - knee_flex
@@ -103,11 +103,21 @@ def synthetic_pose(t: np.ndarray, ratios: dict[str, float], height_m: float) -> 
             P[:, j] = P[:, wr] + off * s / 3.1 * fore
     # face: above the shoulder mid-point
     head = sh_c + 0.25 * s / 3.1 * trunk
-    face = {0: (0, 0, -0.09), 1: (0.015, -0.03, -0.08), 2: (0.03, -0.03, -0.08), 3: (0.045, -0.03, -0.07),
-            4: (-0.015, -0.03, -0.08), 5: (-0.03, -0.03, -0.08), 6: (-0.045, -0.03, -0.07),
-            7: (0.075, -0.01, 0.0), 8: (-0.075, -0.01, 0.0), 9: (0.02, 0.03, -0.08), 10: (-0.02, 0.03, -0.08)}
-    for j, off in face.items():
-        P[:, j] = head + np.array(off) * s / 3.1
+    face = {
+        0: (0, 0, -0.09),
+        1: (0.015, -0.03, -0.08),
+        2: (0.03, -0.03, -0.08),
+        3: (0.045, -0.03, -0.07),
+        4: (-0.015, -0.03, -0.08),
+        5: (-0.03, -0.03, -0.08),
+        6: (-0.045, -0.03, -0.07),
+        7: (0.075, -0.01, 0.0),
+        8: (-0.075, -0.01, 0.0),
+        9: (0.02, 0.03, -0.08),
+        10: (-0.02, 0.03, -0.08),
+    }
+    for j, face_off in face.items():
+        P[:, j] = head + np.array(face_off) * s / 3.1
     # the whole body turns slowly about the vertical axis
     yaw = np.radians(25.0) * np.sin(phase / 2)
     P = np.einsum("tij,tkj->tki", _rot_y(yaw), P)

@@ -6,7 +6,6 @@ import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,21 +19,29 @@ def _print_pooled(results: dict) -> None:
     """One block per pooled group (all / tuning / held-out), one line per method: readable with 30 sequences."""
     from physiopose.evaluation.core import METHOD_LABELS
 
-    n_by = {g: sum(1 for v in results["sequences"] if g == "all" or results["splits"][v] == g)
-            for g in results["summary"]}
+    n_by = {
+        g: sum(1 for v in results["sequences"] if g == "all" or results["splits"][v] == g) for g in results["summary"]
+    }
     cols = ("MPJPE 3D", "XY", "angle", "p95", "<12°", "spikes", "bone var")
-    typer.echo("frames pooled per group; MPJPE mm, angle errors deg (mean, 95th percentile, share < 12 deg), "
-               "spikes = frames, bone-length variance mm^2")
+    typer.echo(
+        "frames pooled per group; MPJPE mm, angle errors deg (mean, 95th percentile, share < 12 deg), "
+        "spikes = frames, bone-length variance mm^2"
+    )
     for g, per in results["summary"].items():
         frames = per["blazepose"]["n_frames"]
         typer.echo(f"{g} ({n_by[g]} sequences, {frames} frames)")
         typer.echo(f"  {'method':<18}" + "".join(f"{c:>10}" for c in cols))
         for m in results["methods"]:
             d = per[m]
-            vals = (f"{d['mpjpe_3d_mm']['mean']:.1f}", f"{d['mpjpe_xy_mm']['mean']:.1f}",
-                    f"{d['angle_error_deg']['mean']:.2f}", f"{d['angle_error_p95_deg']:.1f}",
-                    f"{100 * d['share_below_12deg']:.1f}%", f"{d['spikes']['total']}",
-                    f"{d['bone_length_variance_mm2']['mean']:.0f}")
+            vals = (
+                f"{d['mpjpe_3d_mm']['mean']:.1f}",
+                f"{d['mpjpe_xy_mm']['mean']:.1f}",
+                f"{d['angle_error_deg']['mean']:.2f}",
+                f"{d['angle_error_p95_deg']:.1f}",
+                f"{100 * d['share_below_12deg']:.1f}%",
+                f"{d['spikes']['total']}",
+                f"{d['bone_length_variance_mm2']['mean']:.0f}",
+            )
             typer.echo(f"  {METHOD_LABELS[m]:<18}" + "".join(f"{v:>10}" for v in vals))
     rej = results.get("rejected") or []
     if rej:
@@ -58,11 +65,15 @@ def _print_summary(results: dict) -> None:
         cells = []
         for v in views:
             d = results["views"][v]["methods"][m]
-            cells.append(f"{d['mpjpe_3d_mm']['mean']:.1f}/{d['mpjpe_xy_mm']['mean']:.1f}/"
-                         f"{d['angle_error_deg']['mean']:.1f}")
+            cells.append(
+                f"{d['mpjpe_3d_mm']['mean']:.1f}/{d['mpjpe_xy_mm']['mean']:.1f}/{d['angle_error_deg']['mean']:.1f}"
+            )
         mv = results["mean_of_views"]["all"][m]
-        typer.echo(f"{METHOD_LABELS[m]:<18}" + "".join(f"{c:>24}" for c in cells)
-                   + f"{mv['mpjpe_3d_mm']:.1f}/{mv['mpjpe_xy_mm']:.1f}/{mv['angle_error_mean_deg']:.1f}".rjust(20))
+        typer.echo(
+            f"{METHOD_LABELS[m]:<18}"
+            + "".join(f"{c:>24}" for c in cells)
+            + f"{mv['mpjpe_3d_mm']:.1f}/{mv['mpjpe_xy_mm']:.1f}/{mv['angle_error_mean_deg']:.1f}".rjust(20)
+        )
 
 
 def _print_opensim(res: dict) -> None:
@@ -76,57 +87,84 @@ def _print_opensim(res: dict) -> None:
         typer.echo(f"{c:<22}" + "".join(f"{x:>18}" for x in cells))
 
 
-def evaluate(
+def evaluate(  # noqa: C901
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder for results.json, report.md, figures."),
-    multiview: Optional[Path] = typer.Option(
-        None, "--multiview", help="Calibrated multi-view recording: <view>.mp4 videos + *.qca.txt or *.toml."),
-    reference: Optional[Path] = typer.Option(
-        None, "--reference", help="Reference file: .trc, .c3d, .csv, .npz (joint arrays or a multi-view reference)."),
-    totalcapture: Optional[Path] = typer.Option(
-        None, "--totalcapture", help="TotalCapture with BlazePose landmarks: the folder holding blazeposeall/ and "
-                                     "totalcapture_dataset/ (the Blaze2Cap layout)."),
+    multiview: Path | None = typer.Option(
+        None, "--multiview", help="Calibrated multi-view recording: <view>.mp4 videos + *.qca.txt or *.toml."
+    ),
+    reference: Path | None = typer.Option(
+        None, "--reference", help="Reference file: .trc, .c3d, .csv, .npz (joint arrays or a multi-view reference)."
+    ),
+    totalcapture: Path | None = typer.Option(
+        None,
+        "--totalcapture",
+        help="TotalCapture with BlazePose landmarks: the folder holding blazeposeall/ and "
+        "totalcapture_dataset/ (the Blaze2Cap layout).",
+    ),
     subjects: str = typer.Option("S1", "--subjects", help="With --totalcapture: comma-separated subjects."),
-    sequences: Optional[str] = typer.Option(
-        None, "--sequences", help="With --totalcapture: comma-separated takes (e.g. acting3,freestyle1); default all."),
-    cameras: Optional[str] = typer.Option(
-        None, "--cameras", help="With --totalcapture: comma-separated camera numbers (e.g. 1,2); default all."),
+    sequences: str | None = typer.Option(
+        None, "--sequences", help="With --totalcapture: comma-separated takes (e.g. acting3,freestyle1); default all."
+    ),
+    cameras: str | None = typer.Option(
+        None, "--cameras", help="With --totalcapture: comma-separated camera numbers (e.g. 1,2); default all."
+    ),
     no_intrinsics: bool = typer.Option(
-        False, "--no-intrinsics", help="With --totalcapture: refine without the calibrated intrinsics (camera=None, "
-                                       "the engine's default field of view)."),
-    landmarks: Optional[Path] = typer.Option(
-        None, "--landmarks", help="With --reference: the video's BlazePose landmarks (.npz, .parquet, .csv, .json). "
-                                  "With --multiview: folder of <view>.npz files to use instead of extracting."),
-    mapping: Optional[Path] = typer.Option(
-        None, "--mapping", help="JSON joint mapping {BlazePose name: reference name or [names]}."),
-    view: Optional[str] = typer.Option(
-        None, "--view", help="View name in a multi-view reference / camera name in --extrinsics."),
-    time_offset: Optional[float] = typer.Option(
-        None, "--time-offset", help="t_reference = t_landmarks + OFFSET (s); default: estimated by cross-correlation "
-                                    "(0 for a multi-view reference)."),
-    extrinsics: Optional[Path] = typer.Option(
-        None, "--extrinsics", help="Calibration (.qca.txt / .toml) with the camera's pose: lab -> camera frame."),
-    intrinsics: Optional[Path] = typer.Option(
-        None, "--intrinsics", help="Camera intrinsics (.json / .toml) for the refinement."),
-    tuning_views: Optional[str] = typer.Option(
-        None, "--tuning-views", help="Comma-separated views the engine was tuned on (labelled 'tuning'); default: "
-                                     "cam01,cam03 for pose2sim recordings, none otherwise."),
+        False,
+        "--no-intrinsics",
+        help="With --totalcapture: refine without the calibrated intrinsics (camera=None, "
+        "the engine's default field of view).",
+    ),
+    landmarks: Path | None = typer.Option(
+        None,
+        "--landmarks",
+        help="With --reference: the video's BlazePose landmarks (.npz, .parquet, .csv, .json). "
+        "With --multiview: folder of <view>.npz files to use instead of extracting.",
+    ),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", help="JSON joint mapping {BlazePose name: reference name or [names]}."
+    ),
+    view: str | None = typer.Option(
+        None, "--view", help="View name in a multi-view reference / camera name in --extrinsics."
+    ),
+    time_offset: float | None = typer.Option(
+        None,
+        "--time-offset",
+        help="t_reference = t_landmarks + OFFSET (s); default: estimated by cross-correlation "
+        "(0 for a multi-view reference).",
+    ),
+    extrinsics: Path | None = typer.Option(
+        None, "--extrinsics", help="Calibration (.qca.txt / .toml) with the camera's pose: lab -> camera frame."
+    ),
+    intrinsics: Path | None = typer.Option(
+        None, "--intrinsics", help="Camera intrinsics (.json / .toml) for the refinement."
+    ),
+    tuning_views: str | None = typer.Option(
+        None,
+        "--tuning-views",
+        help="Comma-separated views the engine was tuned on (labelled 'tuning'); default: "
+        "cam01,cam03 for pose2sim recordings, none otherwise.",
+    ),
     split: str = typer.Option("held-out", "--split", help="With --reference: 'tuning' or 'held-out'."),
-    height_m: Optional[float] = typer.Option(None, "--height", help="Person's height (m) for the refinement."),
+    height_m: float | None = typer.Option(None, "--height", help="Person's height (m) for the refinement."),
     no_report: bool = typer.Option(False, "--no-report", help="Write results.json only."),
     opensim: bool = typer.Option(
-        False, "--opensim", help="With --multiview: also OpenSim's joint angles (scaled model, inverse kinematics) "
-                                 "from the reference, BlazePose and the refinement, compared (needs opensim)."),
+        False,
+        "--opensim",
+        help="With --multiview: also OpenSim's joint angles (scaled model, inverse kinematics) "
+        "from the reference, BlazePose and the refinement, compared (needs opensim).",
+    ),
 ) -> None:
     """Evaluate BlazePose, baselines and the refinement against a reference; write results.json and a report."""
     command = "physiopose evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else None
     if sum(x is not None for x in (multiview, reference, totalcapture)) != 1:
-        raise _fail("give exactly one of --multiview DIR, --reference FILE (with --landmarks FILE) or "
-                    "--totalcapture DIR", 2)
+        raise _fail(
+            "give exactly one of --multiview DIR, --reference FILE (with --landmarks FILE) or --totalcapture DIR", 2
+        )
     if split not in ("tuning", "held-out"):
         raise _fail(f"--split must be 'tuning' or 'held-out', got {split!r}", 2)
     from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
 
-    def items(text: Optional[str]) -> Optional[list[str]]:
+    def items(text: str | None) -> list[str] | None:
         return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
 
     tc_subjects, tc_sequences, tc_cameras = items(subjects) or [], items(sequences), None
@@ -137,7 +175,9 @@ def evaluate(
             try:
                 tc_cameras = [int(c.removeprefix("cam")) for c in items(cameras) or []]
             except ValueError:
-                raise _fail(f"--cameras must be comma-separated camera numbers such as 1,2, got {cameras!r}", 2) from None
+                raise _fail(
+                    f"--cameras must be comma-separated camera numbers such as 1,2, got {cameras!r}", 2
+                ) from None
             if not tc_cameras:
                 raise _fail("--cameras is empty", 2)
         if tc_sequences is not None and not tc_sequences:
@@ -150,13 +190,31 @@ def evaluate(
     tv = None if tuning_views is None else [v.strip() for v in tuning_views.split(",") if v.strip()]
     try:
         if totalcapture is not None:
-            ev = evaluate_totalcapture(totalcapture, outdir, subjects=tc_subjects, sequences=tc_sequences,
-                                       cameras=tc_cameras, intrinsics=not no_intrinsics, report=not no_report,
-                                       command=command, progress=True)
+            ev = evaluate_totalcapture(
+                totalcapture,
+                outdir,
+                subjects=tc_subjects,
+                sequences=tc_sequences,
+                cameras=tc_cameras,
+                intrinsics=not no_intrinsics,
+                report=not no_report,
+                command=command,
+                progress=True,
+            )
         elif multiview is not None:
-            ev = evaluate_multiview(multiview, outdir, landmarks_dir=landmarks, tuning_views=tv, height_m=height_m,
-                                    report=not no_report, command=command, progress=True, opensim=opensim)
+            ev = evaluate_multiview(
+                multiview,
+                outdir,
+                landmarks_dir=landmarks,
+                tuning_views=tv,
+                height_m=height_m,
+                report=not no_report,
+                command=command,
+                progress=True,
+                opensim=opensim,
+            )
         else:
+            assert reference is not None  # exactly one of --multiview, --reference, --totalcapture (checked above)
             if landmarks is None:
                 raise _fail("--reference needs --landmarks FILE", 2)
             mp = None
@@ -164,10 +222,21 @@ def evaluate(
                 mp = json.loads(mapping.read_text(encoding="utf-8"))
                 if not isinstance(mp, dict):
                     raise _fail(f"{mapping}: the joint mapping must be a JSON object", 2)
-            ev = evaluate_reference_file(reference, landmarks, outdir, mapping=mp, view=view,
-                                         time_offset_s=time_offset, extrinsics=extrinsics, camera_name=view,
-                                         intrinsics=intrinsics, split=split, height_m=height_m,
-                                         report=not no_report, command=command)
+            ev = evaluate_reference_file(
+                reference,
+                landmarks,
+                outdir,
+                mapping=mp,
+                view=view,
+                time_offset_s=time_offset,
+                extrinsics=extrinsics,
+                camera_name=view,
+                intrinsics=intrinsics,
+                split=split,
+                height_m=height_m,
+                report=not no_report,
+                command=command,
+            )
     except (FileNotFoundError, ValueError, ImportError) as exc:
         raise _fail(str(exc)) from exc
     _print_summary(ev.results)

@@ -39,15 +39,19 @@ METHODS: dict[str, str] = {
     "blazepose": "BlazePose world landmarks as they come",
     "butterworth": "BlazePose world through the causal 4th-order 10 Hz Butterworth (the pipeline's filter)",
     "one_euro": "BlazePose world through a one-euro filter, MediaPipe's world parameters "
-                "(min_cutoff 0.1 Hz, beta 40, d_cutoff 1 Hz)",
+    "(min_cutoff 0.1 Hz, beta 40, d_cutoff 1 Hz)",
     "bone_length_only": "BlazePose world projected onto constant bone lengths (per-sequence medians, shared "
-                        "left/right, hips outwards), no 2D fusion",
+    "left/right, hips outwards), no 2D fusion",
     "refined_reset": "physiopose refinement, bone ratios reset at each video",
     "refined_reused": "physiopose refinement, bone ratios reused from the previous video of the same person",
 }
 METHOD_LABELS: dict[str, str] = {
-    "blazepose": "BlazePose", "butterworth": "Butterworth", "one_euro": "One-euro",
-    "bone_length_only": "Bone-length only", "refined_reset": "Refined (reset)", "refined_reused": "Refined (reused)",
+    "blazepose": "BlazePose",
+    "butterworth": "Butterworth",
+    "one_euro": "One-euro",
+    "bone_length_only": "Bone-length only",
+    "refined_reset": "Refined (reset)",
+    "refined_reused": "Refined (reused)",
 }
 PRIMARY = ("refined_reset", "blazepose")
 JOINT_LABELS: tuple[str, ...] = tuple(LANDMARK_NAMES[i] for i in JOINTS)
@@ -168,8 +172,13 @@ def _stat(v: np.ndarray) -> dict[str, float]:
     v = v[np.isfinite(v)]
     if not v.size:
         return {"mean": float("nan"), "std": float("nan"), "median": float("nan"), "p95": float("nan"), "n": 0}
-    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v)),
-            "p95": float(np.percentile(v, 95)), "n": int(v.size)}
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "median": float(np.median(v)),
+        "p95": float(np.percentile(v, 95)),
+        "n": int(v.size),
+    }
 
 
 def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
@@ -206,8 +215,9 @@ def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------------------
 # methods
 # ---------------------------------------------------------------------------------------------------------------
-def run_methods(seq: SequenceInput, previous_ratios: Any = None, height_m: float | None = None
-                ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def run_methods(
+    seq: SequenceInput, previous_ratios: Any = None, height_m: float | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """All :data:`METHODS` on one sequence.
 
     Returns:
@@ -230,18 +240,24 @@ def run_methods(seq: SequenceInput, previous_ratios: Any = None, height_m: float
     out["butterworth"] = timed("butterworth", lambda: baselines.butterworth(w, seq.fps))
     out["one_euro"] = timed("one_euro", lambda: baselines.one_euro(w, seq.fps))
     out["bone_length_only"] = timed("bone_length_only", lambda: baselines.bone_length_only(w))
-    kw = dict(fps=seq.fps, camera=seq.camera, height_m=height_m)
+    kw: dict[str, Any] = dict(fps=seq.fps, camera=seq.camera, height_m=height_m)
     res = timed("refined_reset", lambda: refine_sequence(seq.normalized, w, seq.visibility, **kw))
     out["refined_reset"] = res.world
     if previous_ratios is None:
         res2 = res
         timing["refined_reused"] = 0.0
     else:
-        res2 = timed("refined_reused", lambda: refine_sequence(seq.normalized, w, seq.visibility,
-                                                               bone_ratios=previous_ratios, **kw))
+        res2 = timed(
+            "refined_reused",
+            lambda: refine_sequence(seq.normalized, w, seq.visibility, bone_ratios=previous_ratios, **kw),
+        )
     out["refined_reused"] = res2.world
-    info = {"ratios_reset": res.bone_ratios, "ratios_reused": res2.bone_ratios, "seconds": timing,
-            "swapped_frames": {"upper": int(res.swapped[:, 0].sum()), "lower": int(res.swapped[:, 1].sum())}}
+    info = {
+        "ratios_reset": res.bone_ratios,
+        "ratios_reused": res2.bone_ratios,
+        "seconds": timing,
+        "swapped_frames": {"upper": int(res.swapped[:, 0].sum()), "lower": int(res.swapped[:, 1].sum())},
+    }
     return out, info
 
 
@@ -252,9 +268,14 @@ def _p_table(pairs: dict[str, tuple[np.ndarray, np.ndarray]], alpha: float) -> d
     return stats.significance_family({k: stats.paired_wilcoxon(a, b) for k, (a, b) in pairs.items()}, alpha)
 
 
-def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str, list[str]],
-                 methods: Sequence[str], alpha: float = 0.05, block_frames: dict[str, int] | None = None,
-                 block_s: float | None = None) -> dict[str, Any]:
+def significance(
+    scores: dict[str, dict[str, SequenceScores]],
+    groups: dict[str, list[str]],
+    methods: Sequence[str],
+    alpha: float = 0.05,
+    block_frames: dict[str, int] | None = None,
+    block_s: float | None = None,
+) -> dict[str, Any]:
     """p-value tables (Wilcoxon signed-rank, Holm–Bonferroni within each table).
 
     * ``per_landmark`` / ``per_angle``: refined (reset) vs BlazePose, per joint / per angle, for every group
@@ -268,8 +289,9 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
     """
     a_m, b_m = PRIMARY
 
-    def pair(views: Sequence[str], f: Callable[[SequenceScores], np.ndarray], a: str, b: str
-             ) -> tuple[np.ndarray, np.ndarray]:
+    def pair(
+        views: Sequence[str], f: Callable[[SequenceScores], np.ndarray], a: str, b: str
+    ) -> tuple[np.ndarray, np.ndarray]:
         xs, ys = [], []
         for v in views:
             x, y = f(scores[v][a]), f(scores[v][b])
@@ -279,12 +301,18 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
             ys.append(y)
         return np.concatenate(xs), np.concatenate(ys)
 
+    def joint_of(i: int) -> Callable[[SequenceScores], np.ndarray]:
+        return lambda s: s.joint_3d[:, i]
+
+    def angle_of(k: str) -> Callable[[SequenceScores], np.ndarray]:
+        return lambda s: s.angles[k]
+
     lm_pairs, an_pairs = {}, {}
     for g, views in groups.items():
         for i, j in enumerate(JOINT_LABELS):
-            lm_pairs[f"{g}|{j}"] = pair(views, lambda s, i=i: s.joint_3d[:, i], a_m, b_m)
+            lm_pairs[f"{g}|{j}"] = pair(views, joint_of(i), a_m, b_m)
         for k in ANGLE_NAMES:
-            an_pairs[f"{g}|{k}"] = pair(views, lambda s, k=k: s.angles[k], a_m, b_m)
+            an_pairs[f"{g}|{k}"] = pair(views, angle_of(k), a_m, b_m)
     lm, an = _p_table(lm_pairs, alpha), _p_table(an_pairs, alpha)
 
     def nest(t: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -301,8 +329,11 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
     comps += [("refined_reused", "refined_reset")]
     sm_pairs = {}
     for a, b in comps:
-        for metric, f in (("mpjpe_3d", lambda s: s.frame_3d), ("mpjpe_xy", lambda s: s.frame_xy),
-                          ("angle_mean", lambda s: s.frame_angle)):
+        for metric, f in (
+            ("mpjpe_3d", lambda s: s.frame_3d),
+            ("mpjpe_xy", lambda s: s.frame_xy),
+            ("angle_mean", lambda s: s.frame_angle),
+        ):
             sm_pairs[f"{a} vs {b}|{metric}"] = pair(allv, f, a, b)
     sm = _p_table(sm_pairs, alpha)
     blocks = block_frames is not None
@@ -324,7 +355,8 @@ def significance(scores: dict[str, dict[str, SequenceScores]], groups: dict[str,
 # the whole evaluation
 # ---------------------------------------------------------------------------------------------------------------
 def split_of(recording: str, view: str, tuning_views: Sequence[str] | None = None) -> str:
-    """``"tuning"`` if the engine was tuned on this view (:data:`TUNING_VIEWS` or ``tuning_views``), else ``"held-out"``."""
+    """``"tuning"`` if the engine was tuned on this view (:data:`TUNING_VIEWS` or ``tuning_views``), else
+    ``"held-out"``."""
     tv = TUNING_VIEWS.get(recording, ()) if tuning_views is None else tuple(tuning_views)
     return "tuning" if view in tv else "held-out"
 
@@ -398,17 +430,26 @@ def evaluate_sequences(
         ablation_rows[seq.name] = {
             "split": seq.split,
             "reused_from_previous_video": prev is not None,
-            **{f"{k}": {"reset": views[seq.name]["methods"]["refined_reset"][k2],
-                        "reused": views[seq.name]["methods"]["refined_reused"][k2]}
-               for k, k2 in (("mpjpe_3d_mm", "mpjpe_3d_mm"), ("mpjpe_xy_mm", "mpjpe_xy_mm"))},
-            "angle_error_mean_deg": {"reset": views[seq.name]["methods"]["refined_reset"]["angle_error_deg"]["mean"],
-                                     "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_deg"]["mean"]},
-            "share_below_12deg": {"reset": views[seq.name]["methods"]["refined_reset"]["share_below_12deg"],
-                                  "reused": views[seq.name]["methods"]["refined_reused"]["share_below_12deg"]},
-            "angle_error_p95_deg": {"reset": views[seq.name]["methods"]["refined_reset"]["angle_error_p95_deg"],
-                                    "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_p95_deg"]},
-            "bone_length_variance_mean_mm2": {
-                "reset": a.bone_var["mean"], "reused": b.bone_var["mean"]},
+            **{
+                f"{k}": {
+                    "reset": views[seq.name]["methods"]["refined_reset"][k2],
+                    "reused": views[seq.name]["methods"]["refined_reused"][k2],
+                }
+                for k, k2 in (("mpjpe_3d_mm", "mpjpe_3d_mm"), ("mpjpe_xy_mm", "mpjpe_xy_mm"))
+            },
+            "angle_error_mean_deg": {
+                "reset": views[seq.name]["methods"]["refined_reset"]["angle_error_deg"]["mean"],
+                "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_deg"]["mean"],
+            },
+            "share_below_12deg": {
+                "reset": views[seq.name]["methods"]["refined_reset"]["share_below_12deg"],
+                "reused": views[seq.name]["methods"]["refined_reused"]["share_below_12deg"],
+            },
+            "angle_error_p95_deg": {
+                "reset": views[seq.name]["methods"]["refined_reset"]["angle_error_p95_deg"],
+                "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_p95_deg"],
+            },
+            "bone_length_variance_mean_mm2": {"reset": a.bone_var["mean"], "reused": b.bone_var["mean"]},
         }
     names = [s.name for s in sequences]
     splits = {s.name: s.split for s in sequences}
@@ -419,20 +460,29 @@ def evaluate_sequences(
         if members and len(members) < len(names):
             summary_groups[sp] = members
     methods = list(METHODS)
-    summary = {g: {m: summarize([scores[v][m] for v in members]) for m in methods}
-               for g, members in summary_groups.items()}
+    summary = {
+        g: {m: summarize([scores[v][m] for v in members]) for m in methods} for g, members in summary_groups.items()
+    }
     mean_of_views = {
-        g: {m: {
-            "mpjpe_3d_mm": float(np.mean([views[v]["methods"][m]["mpjpe_3d_mm"]["mean"] for v in members])),
-            "mpjpe_xy_mm": float(np.mean([views[v]["methods"][m]["mpjpe_xy_mm"]["mean"] for v in members])),
-            "pa_mpjpe_mm": float(np.mean([views[v]["methods"][m]["pa_mpjpe_mm"]["mean"] for v in members])),
-            "angle_error_mean_deg": float(np.mean([views[v]["methods"][m]["angle_error_deg"]["mean"] for v in members])),
-            "share_below_12deg": float(np.mean([views[v]["methods"][m]["share_below_12deg"] for v in members])),
-            "angle_error_p95_deg": float(np.mean([views[v]["methods"][m]["angle_error_p95_deg"] for v in members])),
-            "spikes_total": float(np.mean([views[v]["methods"][m]["spikes"]["total"] for v in members])),
-            "bone_length_variance_mean_mm2": float(np.mean(
-                [views[v]["methods"][m]["bone_length_variance_mm2"]["mean"] for v in members])),
-        } for m in methods} for g, members in summary_groups.items()}
+        g: {
+            m: {
+                "mpjpe_3d_mm": float(np.mean([views[v]["methods"][m]["mpjpe_3d_mm"]["mean"] for v in members])),
+                "mpjpe_xy_mm": float(np.mean([views[v]["methods"][m]["mpjpe_xy_mm"]["mean"] for v in members])),
+                "pa_mpjpe_mm": float(np.mean([views[v]["methods"][m]["pa_mpjpe_mm"]["mean"] for v in members])),
+                "angle_error_mean_deg": float(
+                    np.mean([views[v]["methods"][m]["angle_error_deg"]["mean"] for v in members])
+                ),
+                "share_below_12deg": float(np.mean([views[v]["methods"][m]["share_below_12deg"] for v in members])),
+                "angle_error_p95_deg": float(np.mean([views[v]["methods"][m]["angle_error_p95_deg"] for v in members])),
+                "spikes_total": float(np.mean([views[v]["methods"][m]["spikes"]["total"] for v in members])),
+                "bone_length_variance_mean_mm2": float(
+                    np.mean([views[v]["methods"][m]["bone_length_variance_mm2"]["mean"] for v in members])
+                ),
+            }
+            for m in methods
+        }
+        for g, members in summary_groups.items()
+    }
     block_frames = None
     if block_s is not None:
         if not block_s > 0:
@@ -450,17 +500,17 @@ def evaluate_sequences(
         "units": {"mpjpe": "mm", "angles": "degrees", "bone_length_variance": "mm^2", "bone_length_bias": "mm"},
         "conventions": {
             "mpjpe": "12 joints; both skeletons hip-centred, estimate scaled per frame by the least-squares factor; "
-                     "mean/std over all (frame, joint) errors; XY = x, y components of the same aligned error",
+            "mean/std over all (frame, joint) errors; XY = x, y components of the same aligned error",
             "pa_mpjpe": "per-frame similarity Procrustes (rotation, scale, translation); the field's second convention",
             "angle_error": "|theta - theta_ref| of the eight body angles; 'mean' = average of the eight angle means",
             "share_below_12deg": "share of (frame, angle) errors below the 12 degree clinical threshold",
             "angle_error_p95_deg": "95th percentile of all (frame, angle) errors, the eight angles pooled",
             "spikes": f"frames of an angle that belong to a run of 1-{metrics.SPIKE_MAX_FRAMES} frames differing by "
-                      f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
-                      "before and the frame after the run, where the reference angle does not do the same "
-                      "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
+            f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
+            "before and the frame after the run, where the reference angle does not do the same "
+            "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
             "bone_length_variance": "per bone, variance over frames after one scale per sequence matching the "
-                                    "reference's mean summed fixed bone length",
+            "reference's mean summed fixed bone length",
             "bone_length_bias": "mean bone length (after that scale) minus the reference's mean bone length",
             "summary": "frames pooled over the sequences of a group; bone-length variance averaged over sequences",
             "splits": "'tuning': the engine's weights were tuned on this view (scripts/tune.py); 'held-out': not",
@@ -476,10 +526,12 @@ def evaluate_sequences(
         "statistics": sig,
         "ablation": {
             "description": "bone ratios reset at each video vs reused from the previous video of the same person, "
-                           "videos processed in the order " + " -> ".join(names),
+            "videos processed in the order " + " -> ".join(names),
             "views": ablation_rows,
-            "summary": {g: {"reset": mean_of_views[g]["refined_reset"], "reused": mean_of_views[g]["refined_reused"]}
-                        for g in summary_groups},
+            "summary": {
+                g: {"reset": mean_of_views[g]["refined_reset"], "reused": mean_of_views[g]["refined_reused"]}
+                for g in summary_groups
+            },
         },
     }
     return Evaluation(to_jsonable(results), scores, estimates, refs, splits)

@@ -8,6 +8,7 @@ are pooled (no figure or panel per sequence).
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +18,17 @@ from physiopose.angles import ANGLE_NAMES
 from physiopose.evaluation.core import JOINT_LABELS, METHOD_LABELS, METHODS, Evaluation
 
 COLORS = {
-    "blazepose": "#4d4d4d", "butterworth": "#1f77b4", "one_euro": "#17becf",
-    "bone_length_only": "#ff7f0e", "refined_reset": "#2ca02c", "refined_reused": "#98df8a",
+    "blazepose": "#4d4d4d",
+    "butterworth": "#1f77b4",
+    "one_euro": "#17becf",
+    "bone_length_only": "#ff7f0e",
+    "refined_reset": "#2ca02c",
+    "refined_reused": "#98df8a",
 }
-_ANGLE_SHORT = {k: k.replace("_flexion", " flex.").replace("_elevation", " elev.").replace("left_", "L ")
-                .replace("right_", "R ") for k in ANGLE_NAMES}
+_ANGLE_SHORT = {
+    k: k.replace("_flexion", " flex.").replace("_elevation", " elev.").replace("left_", "L ").replace("right_", "R ")
+    for k in ANGLE_NAMES
+}
 _ANGLE_FIG = {k: v.replace(" flex.", "\nflex.").replace(" elev.", "\nelev.") for k, v in _ANGLE_SHORT.items()}
 _JOINT_SHORT = {j: j.replace("left_", "L ").replace("right_", "R ") for j in JOINT_LABELS}
 COMPACT_ABOVE = 6
@@ -81,21 +88,44 @@ def _plt() -> Any:
     return plt
 
 
-def _bars(ax: Any, cats: list[str], series: dict[str, list[float]], errs: dict[str, list[float]] | None = None,
-          ylabel: str = "", annotate: str | None = None) -> None:
+def _bars(
+    ax: Any,
+    cats: list[str],
+    series: dict[str, list[float]],
+    errs: dict[str, list[float]] | None = None,
+    ylabel: str = "",
+    annotate: str | None = None,
+) -> None:
     n = len(series)
     width = 0.8 / n
     x = np.arange(len(cats))
     for i, (m, vals) in enumerate(series.items()):
         e = None if errs is None else errs[m]
-        bars = ax.bar(x + (i - (n - 1) / 2) * width, vals, width, yerr=e, capsize=2, label=METHOD_LABELS[m],
-                      color=COLORS[m], edgecolor="white", linewidth=0.5, error_kw={"elinewidth": 0.8, "alpha": 0.7})
+        bars = ax.bar(
+            x + (i - (n - 1) / 2) * width,
+            vals,
+            width,
+            yerr=e,
+            capsize=2,
+            label=METHOD_LABELS[m],
+            color=COLORS[m],
+            edgecolor="white",
+            linewidth=0.5,
+            error_kw={"elinewidth": 0.8, "alpha": 0.7},
+        )
         if annotate:
-            for b, v in zip(bars, vals):
+            for b, v in zip(bars, vals, strict=True):
                 if np.isfinite(v):
-                    ax.annotate(format(v, annotate), (b.get_x() + b.get_width() / 2, b.get_height()),
-                                xytext=(0, 2), textcoords="offset points", ha="center", va="bottom",
-                                rotation=90, fontsize=6.5)
+                    ax.annotate(
+                        format(v, annotate),
+                        (b.get_x() + b.get_width() / 2, b.get_height()),
+                        xytext=(0, 2),
+                        textcoords="offset points",
+                        ha="center",
+                        va="bottom",
+                        rotation=90,
+                        fontsize=6.5,
+                    )
     ax.set_xticks(x)
     ax.set_xticklabels(cats)
     ax.set_ylabel(ylabel)
@@ -109,8 +139,10 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     res = ev.results
     views = res["sequences"]
     groups = _columns(res)
-    cats = [_col(res, g).replace(" (", "\n(").replace(" views", "\nviews").replace(" sequences", "\nsequences")
-            for g in groups]
+    cats = [
+        _col(res, g).replace(" (", "\n(").replace(" views", "\nviews").replace(" sequences", "\nsequences")
+        for g in groups
+    ]
     methods = list(METHODS)
 
     def val(g: str, m: str, *keys: str) -> float:
@@ -123,8 +155,9 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     # 1. MPJPE 3D / XY
     fig, axes = plt.subplots(2, 1, figsize=(11, 7.5), sharex=True)
     for ax, key, title in ((axes[0], "mpjpe_3d_mm", "MPJPE 3D"), (axes[1], "mpjpe_xy_mm", "MPJPE XY (image plane)")):
-        _bars(ax, cats, {m: [val(g, m, key, "mean") for g in groups] for m in methods}, None, "mean (mm)",
-              annotate=".0f")
+        _bars(
+            ax, cats, {m: [val(g, m, key, "mean") for g in groups] for m in methods}, None, "mean (mm)", annotate=".0f"
+        )
         ax.set_title(f"{title}: hip-centred, least-squares scaled, 12 joints (std in the tables)")
         ax.set_ylim(0, ax.get_ylim()[1] * 1.3)
     axes[0].legend(ncol=3, fontsize=9, loc="upper left")
@@ -135,12 +168,21 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
 
     # 2. angle errors per angle (all views pooled)
     fig, ax = plt.subplots(figsize=(11, 4.2))
-    _bars(ax, [_ANGLE_FIG[k] for k in ANGLE_NAMES] + ["mean"],
-          {m: [val("all", m, "angle_error_deg", k, "mean") for k in ANGLE_NAMES]
-           + [val("all", m, "angle_error_deg", "mean")] for m in methods}, None, "mean absolute error (°)",
-          annotate=".1f")
-    ax.set_title("Body-angle errors, all " + ("sequences" if res.get("dataset") == "totalcapture" else "views")
-                 + " pooled")
+    _bars(
+        ax,
+        [_ANGLE_FIG[k] for k in ANGLE_NAMES] + ["mean"],
+        {
+            m: [val("all", m, "angle_error_deg", k, "mean") for k in ANGLE_NAMES]
+            + [val("all", m, "angle_error_deg", "mean")]
+            for m in methods
+        },
+        None,
+        "mean absolute error (°)",
+        annotate=".1f",
+    )
+    ax.set_title(
+        "Body-angle errors, all " + ("sequences" if res.get("dataset") == "totalcapture" else "views") + " pooled"
+    )
     ax.legend(ncol=3, fontsize=9, loc="upper left")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.3)
     fig.tight_layout()
@@ -151,16 +193,34 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     # 3. angle error, 95th percentile and share < 12° per sequence (compact: per pooled group)
     fig, axes = plt.subplots(3, 1, figsize=(11, 10.5), sharex=True)
     per = "pooled group" if _compact(res) else "sequence"
-    _bars(axes[0], cats, {m: [val(g, m, "angle_error_deg", "mean") for g in groups] for m in methods}, None,
-          "mean of the 8 angle errors (°)", annotate=".1f")
+    _bars(
+        axes[0],
+        cats,
+        {m: [val(g, m, "angle_error_deg", "mean") for g in groups] for m in methods},
+        None,
+        "mean of the 8 angle errors (°)",
+        annotate=".1f",
+    )
     axes[0].set_title(f"Mean body-angle error per {per}")
     axes[0].set_ylim(0, axes[0].get_ylim()[1] * 1.35)
-    _bars(axes[1], cats, {m: [val(g, m, "angle_error_p95_deg") for g in groups] for m in methods}, None,
-          "95th percentile (°)", annotate=".0f")
+    _bars(
+        axes[1],
+        cats,
+        {m: [val(g, m, "angle_error_p95_deg") for g in groups] for m in methods},
+        None,
+        "95th percentile (°)",
+        annotate=".0f",
+    )
     axes[1].set_title("95th percentile of the (frame, angle) errors")
     axes[1].set_ylim(0, axes[1].get_ylim()[1] * 1.35)
-    _bars(axes[2], cats, {m: [100 * val(g, m, "share_below_12deg") for g in groups] for m in methods}, None,
-          "% of (frame, angle) errors < 12°", annotate=".0f")
+    _bars(
+        axes[2],
+        cats,
+        {m: [100 * val(g, m, "share_below_12deg") for g in groups] for m in methods},
+        None,
+        "% of (frame, angle) errors < 12°",
+        annotate=".0f",
+    )
     axes[2].set_title("Share of angle errors under the 12° clinical threshold")
     axes[2].set_ylim(0, 100)
     axes[0].legend(ncol=3, fontsize=9, loc="upper left")
@@ -175,18 +235,32 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     floor = 1.0
     raw = {m: [val("all", m, "bone_length_variance_mm2", b) for b in bones + ["mean"]] for m in methods}
     ser = {m: [max(v, floor) for v in vals] for m, vals in raw.items()}
-    _bars(ax, [b.replace("left_", "L ").replace("right_", "R ").replace("_", " ") for b in bones] + ["mean"], ser,
-          None, "variance over frames (mm², log)")
+    _bars(
+        ax,
+        [b.replace("left_", "L ").replace("right_", "R ").replace("_", " ") for b in bones] + ["mean"],
+        ser,
+        None,
+        "variance over frames (mm², log)",
+    )
     n_m = len(methods)
     for i, m in enumerate(methods):  # mark bars that are (numerically) zero
         for k, v in enumerate(raw[m]):
             if v < floor:
-                ax.text(k + (i - (n_m - 1) / 2) * 0.8 / n_m, floor * 1.15, "0", ha="center", va="bottom",
-                        fontsize=7, color=COLORS[m])
-    ref_var = [np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b] for v in views])
-               for b in bones + ["mean"]]
-    ax.scatter(np.arange(len(bones) + 1), ref_var, marker="_", s=300, color="crimson", zorder=5,
-               label="reference's own")
+                ax.text(
+                    k + (i - (n_m - 1) / 2) * 0.8 / n_m,
+                    floor * 1.15,
+                    "0",
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                    color=COLORS[m],
+                )
+    ref_var = [
+        np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b] for v in views]) for b in bones + ["mean"]
+    ]
+    ax.scatter(
+        np.arange(len(bones) + 1), ref_var, marker="_", s=300, color="crimson", zorder=5, label="reference's own"
+    )
     ax.set_yscale("log")
     ax.set_title("Bone-length variance per bone (mean over sequences; one scale per sequence)")
     ax.legend(ncol=4, fontsize=8, loc="upper left")
@@ -204,12 +278,17 @@ def figures(ev: Evaluation, outdir: Path) -> dict[str, str]:
     # 5. per-frame MPJPE over time
     n = len(views)
     fig, axes = plt.subplots(n, 1, figsize=(11, 2.3 * n + 0.6), sharex=False, squeeze=False)
-    for ax, v in zip(axes[:, 0], views):
+    for ax, v in zip(axes[:, 0], views, strict=True):
         fps = res["views"][v]["fps"]
         for m in ("blazepose", "butterworth", "bone_length_only", "refined_reset"):
             y = ev.scores[v][m].frame_3d
-            ax.plot(np.arange(len(y)) / fps, y, color=COLORS[m], lw=1.4 if m == "refined_reset" else 1.0,
-                    label=METHOD_LABELS[m])
+            ax.plot(
+                np.arange(len(y)) / fps,
+                y,
+                color=COLORS[m],
+                lw=1.4 if m == "refined_reset" else 1.0,
+                label=METHOD_LABELS[m],
+            )
         ax.set_ylabel("MPJPE 3D (mm)")
         ax.set_title(f"{v} ({res['views'][v]['split']}): per-frame MPJPE 3D", loc="left")
         ax.grid(alpha=0.3)
@@ -231,8 +310,10 @@ def _per_sequence_figure(plt: Any, ev: Evaluation, outdir: Path) -> dict[str, st
     ms = ("blazepose", "refined_reset")
     fig, axes = plt.subplots(2, 1, figsize=(max(11, 0.42 * len(views) + 2), 7.5), sharex=True)
     labels = [v + (" *" if res["views"][v]["split"] == "tuning" else "") for v in views]
-    for ax, keys, ylabel in ((axes[0], ("mpjpe_3d_mm", "mean"), "MPJPE 3D (mm)"),
-                             (axes[1], ("angle_error_deg", "mean"), "mean angle error (°)")):
+    for ax, keys, ylabel in (
+        (axes[0], ("mpjpe_3d_mm", "mean"), "MPJPE 3D (mm)"),
+        (axes[1], ("angle_error_deg", "mean"), "mean angle error (°)"),
+    ):
         ser = {}
         for m in ms:
             vals = []
@@ -268,13 +349,47 @@ def _pooled_tables(res: dict[str, Any], methods: list[str]) -> list[str]:
         rows = []
         for m in methods:
             d = per[m]
-            rows.append([METHOD_LABELS[m], _f(d["mpjpe_3d_mm"]["mean"]), _f(d["mpjpe_xy_mm"]["mean"]),
-                         _f(d["pa_mpjpe_mm"]["mean"]), _f(d["angle_error_deg"]["mean"], 2),
-                         _f(d["angle_error_p95_deg"]), _f(100 * d["share_below_12deg"], 1) + " %",
-                         str(d["spikes"]["total"]), _f(d["bone_length_variance_mm2"]["mean"], 0)])
-        L.append(_table(["method", "MPJPE 3D (mm)", "MPJPE XY (mm)", "PA-MPJPE (mm)", "mean angle (°)",
-                         "p95 angle (°)", "angles < 12°", "spikes (frames)", "bone var. (mm²)"], rows))
+            rows.append(
+                [
+                    METHOD_LABELS[m],
+                    _f(d["mpjpe_3d_mm"]["mean"]),
+                    _f(d["mpjpe_xy_mm"]["mean"]),
+                    _f(d["pa_mpjpe_mm"]["mean"]),
+                    _f(d["angle_error_deg"]["mean"], 2),
+                    _f(d["angle_error_p95_deg"]),
+                    _f(100 * d["share_below_12deg"], 1) + " %",
+                    str(d["spikes"]["total"]),
+                    _f(d["bone_length_variance_mm2"]["mean"], 0),
+                ]
+            )
+        L.append(
+            _table(
+                [
+                    "method",
+                    "MPJPE 3D (mm)",
+                    "MPJPE XY (mm)",
+                    "PA-MPJPE (mm)",
+                    "mean angle (°)",
+                    "p95 angle (°)",
+                    "angles < 12°",
+                    "spikes (frames)",
+                    "bone var. (mm²)",
+                ],
+                rows,
+            )
+        )
     return L
+
+
+def _before_after(a: dict[str, Any], b: dict[str, Any], key: tuple[str, ...], nd: int = 1, scale: float = 1.0) -> str:
+    """``"a → b"`` of the metric at ``key`` in two methods' results (scaled, ``nd`` decimals)."""
+    x: Any = a
+    y: Any = b
+    for k in key:
+        x, y = x[k], y[k]
+    fx = None if x is None else scale * x
+    fy = None if y is None else scale * y
+    return f"{_f(fx, nd)} → {_f(fy, nd)}"
 
 
 def _per_sequence_table(res: dict[str, Any]) -> str:
@@ -282,26 +397,44 @@ def _per_sequence_table(res: dict[str, Any]) -> str:
     rows = []
     for v in res["sequences"]:
         d = res["views"][v]
-        a, b = d["methods"]["blazepose"], d["methods"]["refined_reset"]
+        ab = functools.partial(_before_after, d["methods"]["blazepose"], d["methods"]["refined_reset"])
 
-        def ab(key: tuple[str, ...], nd: int = 1, scale: float = 1.0) -> str:
-            x, y = a, b
-            for k in key:
-                x, y = x[k], y[k]
-            fx = None if x is None else scale * x
-            fy = None if y is None else scale * y
-            return f"{_f(fx, nd)} → {_f(fy, nd)}"
+        rows.append(
+            [
+                v,
+                d["split"],
+                f"{d['methods']['blazepose']['n_frames']} / {d['n_frames']}",
+                str(d.get("lag_frames", "–")),
+                _f(d.get("reprojection_px")),
+                ab(("mpjpe_3d_mm", "mean")),
+                ab(("mpjpe_xy_mm", "mean")),
+                ab(("angle_error_deg", "mean")),
+                ab(("angle_error_p95_deg",), 0),
+                ab(("share_below_12deg",), 0, 100.0),
+                ab(("spikes", "total"), 0),
+                ab(("bone_length_variance_mm2", "mean"), 0),
+            ]
+        )
+    return _table(
+        [
+            "sequence",
+            "split",
+            "frames scored / total",
+            "lag (frames)",
+            "reproj. (px)",
+            "MPJPE 3D (mm)",
+            "MPJPE XY (mm)",
+            "mean angle (°)",
+            "p95 angle (°)",
+            "< 12° (%)",
+            "spikes",
+            "bone var. (mm²)",
+        ],
+        rows,
+    )
 
-        rows.append([v, d["split"], f"{d['methods']['blazepose']['n_frames']} / {d['n_frames']}",
-                     str(d.get("lag_frames", "–")), _f(d.get("reprojection_px")),
-                     ab(("mpjpe_3d_mm", "mean")), ab(("mpjpe_xy_mm", "mean")), ab(("angle_error_deg", "mean")),
-                     ab(("angle_error_p95_deg",), 0), ab(("share_below_12deg",), 0, 100.0),
-                     ab(("spikes", "total"), 0), ab(("bone_length_variance_mm2", "mean"), 0)])
-    return _table(["sequence", "split", "frames scored / total", "lag (frames)", "reproj. (px)", "MPJPE 3D (mm)", "MPJPE XY (mm)",
-                   "mean angle (°)", "p95 angle (°)", "< 12° (%)", "spikes", "bone var. (mm²)"], rows)
 
-
-def markdown(ev: Evaluation, files: dict[str, str]) -> str:
+def markdown(ev: Evaluation, files: dict[str, str]) -> str:  # noqa: C901
     res = ev.results
     views = res["sequences"]
     groups = _columns(res)
@@ -325,19 +458,25 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     else:
         split_txt = ", ".join(f"{v}: **{res['views'][v]['split']}**" for v in views)
     if tc:
-        L.append(f"**Tuning discipline**: {split_txt}. {res['conventions'].get('splits', '')}; only 'held-out' "
-                 "sequences measure generalisation.\n")
+        L.append(
+            f"**Tuning discipline**: {split_txt}. {res['conventions'].get('splits', '')}; only 'held-out' "
+            "sequences measure generalisation.\n"
+        )
     else:
-        L.append(f"**Tuning discipline**: {split_txt}. 'tuning' views were used to tune the engine's weights "
-                 "(`scripts/tune.py`); only 'held-out' views measure generalisation.\n")
+        L.append(
+            f"**Tuning discipline**: {split_txt}. 'tuning' views were used to tune the engine's weights "
+            "(`scripts/tune.py`); only 'held-out' views measure generalisation.\n"
+        )
     L.append("Methods: " + "; ".join(f"**{METHOD_LABELS[m]}**: {d}" for m, d in METHODS.items()) + ".\n")
     L.append("Conventions: " + " ".join(f"*{k}*: {v}." for k, v in res["conventions"].items()) + "\n")
 
     # pooled summary
     L.append("## Summary (frames pooled per group)\n")
-    L.append("Mean angle = mean of the eight angles' mean absolute errors; p95 = 95th percentile of all (frame, "
-             "angle) errors; spikes = frames of an angle in a 1–3-frame jump of more than 40° and back that the "
-             "reference does not make (summed over angles and sequences); bone variance averaged over sequences.\n")
+    L.append(
+        "Mean angle = mean of the eight angles' mean absolute errors; p95 = 95th percentile of all (frame, "
+        "angle) errors; spikes = frames of an angle in a 1–3-frame jump of more than 40° and back that the "
+        "reference does not make (summed over angles and sequences); bone variance averaged over sequences.\n"
+    )
     L.extend(_pooled_tables(res, methods))
     rejected = res.get("rejected")
     if tc or rejected:
@@ -346,14 +485,18 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
         lags = [x for x in lags if x is not None]
         if lags:
             hist = ", ".join(f"{k} frames: {lags.count(k)}" for k in sorted(set(lags)))
-            L.append(f"**Lag** of BlazePose behind the reference, per scored camera-sequence ({hist}); every method "
-                     "is scored with its sequence's lag. BlazePose → Refined (reset) per sequence:\n")
+            L.append(
+                f"**Lag** of BlazePose behind the reference, per scored camera-sequence ({hist}); every method "
+                "is scored with its sequence's lag. BlazePose → Refined (reset) per sequence:\n"
+            )
         L.append(_per_sequence_table(res))
         L.append(f"![per sequence]({files['per_sequence']})\n" if "per_sequence" in files else "")
         L.append("### Rejected (not scored)\n")
         if rejected:
-            rows = [[d["name"], _f(d.get("median_reprojection_px")), str(d.get("lag_frames", "–")), d["reason"]]
-                    for d in rejected]
+            rows = [
+                [d["name"], _f(d.get("median_reprojection_px")), str(d.get("lag_frames", "–")), d["reason"]]
+                for d in rejected
+            ]
             L.append(_table(["sequence", "median reprojection (px)", "lag (frames)", "reason"], rows))
         else:
             L.append("None.\n")
@@ -361,15 +504,21 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     # MPJPE
     L.append("## MPJPE\n")
     L.append(f"![MPJPE]({files['mpjpe']})\n")
-    for key, title in (("mpjpe_3d_mm", "MPJPE 3D (mm, mean ± std)"), ("mpjpe_xy_mm", "MPJPE XY (mm, mean ± std)"),
-                       ("pa_mpjpe_mm", "PA-MPJPE (mm, mean ± std; Procrustes-aligned, the field's second convention)")):
+    for key, title in (
+        ("mpjpe_3d_mm", "MPJPE 3D (mm, mean ± std)"),
+        ("mpjpe_xy_mm", "MPJPE XY (mm, mean ± std)"),
+        ("pa_mpjpe_mm", "PA-MPJPE (mm, mean ± std; Procrustes-aligned, the field's second convention)"),
+    ):
         L.append(f"**{title}**\n")
-        rows = [[METHOD_LABELS[m]] + [f"{_f(M(g, m)[key]['mean'])} ± {_f(M(g, m)[key]['std'])}" for g in groups]
-                for m in methods]
+        rows = [
+            [METHOD_LABELS[m]] + [f"{_f(M(g, m)[key]['mean'])} ± {_f(M(g, m)[key]['std'])}" for g in groups]
+            for m in methods
+        ]
         L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
     L.append(f"**MPJPE 3D per joint (mm, all {unit} pooled)**\n")
-    rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["mpjpe_3d_mm"]["per_joint"][j]) for j in JOINT_LABELS]
-            for m in methods]
+    rows = [
+        [METHOD_LABELS[m]] + [_f(M("all", m)["mpjpe_3d_mm"]["per_joint"][j]) for j in JOINT_LABELS] for m in methods
+    ]
     L.append(_table(["method"] + [_JOINT_SHORT[j] for j in JOINT_LABELS], rows))
     if "timeline" in files:
         L.append(f"![MPJPE over time]({files['timeline']})\n")
@@ -378,45 +527,76 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     L.append("## Body-angle errors\n")
     L.append(f"![angles]({files['angles']})\n")
     for g in pooled:
-        L.append(f"**Mean absolute angle error per angle (°, {_col(res, g)} pooled)**; p95 and < 12° over all "
-                 "(frame, angle) errors of the group\n")
-        rows = [[METHOD_LABELS[m]] + [_f(M(g, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
-                + [_f(M(g, m)["angle_error_deg"]["mean"]), _f(M(g, m)["angle_error_p95_deg"]),
-                   _f(100 * M(g, m)["share_below_12deg"], 0) + " %"]
-                for m in methods]
+        L.append(
+            f"**Mean absolute angle error per angle (°, {_col(res, g)} pooled)**; p95 and < 12° over all "
+            "(frame, angle) errors of the group\n"
+        )
+        rows = [
+            [METHOD_LABELS[m]]
+            + [_f(M(g, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
+            + [
+                _f(M(g, m)["angle_error_deg"]["mean"]),
+                _f(M(g, m)["angle_error_p95_deg"]),
+                _f(100 * M(g, m)["share_below_12deg"], 0) + " %",
+            ]
+            for m in methods
+        ]
         L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["mean", "p95", "< 12°"], rows))
-    L.append(f"**Spikes per angle (frames, all {unit})**: a run of 1–3 frames more than 40° away (same sign) from "
-             "the frames on both sides, where the reference does not do the same (`physiopose.metrics.spike_frames`)\n")
-    rows = [[METHOD_LABELS[m]] + [str(M("all", m)["spikes"][k]) for k in ANGLE_NAMES] + [str(M("all", m)["spikes"]["total"])]
-            for m in methods]
+    L.append(
+        f"**Spikes per angle (frames, all {unit})**: a run of 1–3 frames more than 40° away (same sign) from "
+        "the frames on both sides, where the reference does not do the same (`physiopose.metrics.spike_frames`)\n"
+    )
+    rows = [
+        [METHOD_LABELS[m]]
+        + [str(M("all", m)["spikes"][k]) for k in ANGLE_NAMES]
+        + [str(M("all", m)["spikes"]["total"])]
+        for m in methods
+    ]
     L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["total"], rows))
     L.append(f"![angles per sequence]({files['angles_per_sequence']})\n")
     if not compact:
-        L.append("**Mean angle error per sequence (°) / 95th percentile (°) / share of (frame, angle) errors under "
-                 "12°**\n")
-        rows = [[METHOD_LABELS[m]] + [f"{_f(M(g, m)['angle_error_deg']['mean'])} / "
-                                      f"{_f(M(g, m)['angle_error_p95_deg'])} / "
-                                      f"{_f(100 * M(g, m)['share_below_12deg'], 0)} %" for g in groups]
-                for m in methods]
+        L.append(
+            "**Mean angle error per sequence (°) / 95th percentile (°) / share of (frame, angle) errors under 12°**\n"
+        )
+        rows = [
+            [METHOD_LABELS[m]]
+            + [
+                f"{_f(M(g, m)['angle_error_deg']['mean'])} / "
+                f"{_f(M(g, m)['angle_error_p95_deg'])} / "
+                f"{_f(100 * M(g, m)['share_below_12deg'], 0)} %"
+                for g in groups
+            ]
+            for m in methods
+        ]
         L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
         for v in views:
             L.append(f"<details><summary>{v}: per-angle errors (°)</summary>\n")
-            rows = [[METHOD_LABELS[m]] + [_f(M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
-                    for m in methods]
+            rows = [
+                [METHOD_LABELS[m]] + [_f(M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES] for m in methods
+            ]
             L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES], rows))
             L.append("</details>\n")
     else:
-        L.append("Per-sequence, per-angle errors: `results.json` → `views.<sequence>.methods.<method>.angle_error_deg`.\n")
+        L.append(
+            "Per-sequence, per-angle errors: `results.json` → `views.<sequence>.methods.<method>.angle_error_deg`.\n"
+        )
 
     # bones
     L.append("## Bone-length consistency\n")
     L.append(f"![bone variance]({files['bones']})\n")
     bones = [b for b in M("all", "blazepose")["bone_length_variance_mm2"] if b != "mean"]
     L.append(f"**Bone-length variance (mm², mean over {unit})**; last row: the reference's own variance\n")
-    rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_variance_mm2"][b], 0) for b in bones + ["mean"]]
-            for m in methods]
-    rows.append(["reference"] + [_f(np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b]
-                                             for v in views]), 0) for b in bones + ["mean"]])
+    rows = [
+        [METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_variance_mm2"][b], 0) for b in bones + ["mean"]]
+        for m in methods
+    ]
+    rows.append(
+        ["reference"]
+        + [
+            _f(np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b] for v in views]), 0)
+            for b in bones + ["mean"]
+        ]
+    )
     L.append(_table(["method"] + [b.replace("left_", "L ").replace("right_", "R ") for b in bones] + ["mean"], rows))
     L.append("**Bone-length bias (mm, mean length after one scale per sequence minus the reference's)**\n")
     rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_bias_mm"][b], 0) for b in bones] for m in methods]
@@ -426,12 +606,16 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     st = res["statistics"]
     per = "block" if st.get("unit") == "block" else "frame"
     L.append("## Statistical significance\n")
-    L.append(f"Test: {st['test']}. Correction: {st['correction']} (α = {st['alpha']}). "
-             f"Caveat: {st['caveat']}. Primary comparison: {st['primary_comparison']}. "
-             f"Cells: Holm-adjusted p (median per-{per} difference, mm or °; n = {per}s); **bold** = significant.\n")
+    L.append(
+        f"Test: {st['test']}. Correction: {st['correction']} (α = {st['alpha']}). "
+        f"Caveat: {st['caveat']}. Primary comparison: {st['primary_comparison']}. "
+        f"Cells: Holm-adjusted p (median per-{per} difference, mm or °; n = {per}s); **bold** = significant.\n"
+    )
     if compact:
-        L.append("Tables show the pooled groups; the per-sequence tests (in the same Holm families) are in "
-                 "`results.json` → `statistics`.\n")
+        L.append(
+            "Tables show the pooled groups; the per-sequence tests (in the same Holm families) are in "
+            "`results.json` → `statistics`.\n"
+        )
 
     def cell(c: dict[str, Any]) -> str:
         if c["median_diff"] is None:
@@ -439,8 +623,10 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
         s_ = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f}; n = {c['n']})"
         return f"**{s_}**" if c["significant"] else s_
 
-    for key, title, lab in (("per_landmark", "per landmark (MPJPE 3D)", _JOINT_SHORT),
-                            ("per_angle", "per angle", _ANGLE_SHORT)):
+    for key, title, lab in (
+        ("per_landmark", "per landmark (MPJPE 3D)", _JOINT_SHORT),
+        ("per_angle", "per angle", _ANGLE_SHORT),
+    ):
         tab = st[key]
         gs = [g for g in tab["groups"] if not compact or g not in res["views"]]
         names = list(tab["groups"][gs[0]])
@@ -448,13 +634,17 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
         rows = [[lab.get(n, n)] + [cell(tab["groups"][g][n]) for g in gs] for n in names]
         L.append(_table([""] + [_col(res, g) for g in gs], rows))
     sm = st["summary"]
-    L.append(f"**Summary tests over all {unit}** (Holm family of {sm['family_size']} tests; cells: Holm p "
-             f"(median per-{per} difference))\n")
+    L.append(
+        f"**Summary tests over all {unit}** (Holm family of {sm['family_size']} tests; cells: Holm p "
+        f"(median per-{per} difference))\n"
+    )
     rows = []
     for comp, d in sm["groups"].items():
         a, b = comp.split(" vs ")
-        rows.append([f"{METHOD_LABELS[a]} vs {METHOD_LABELS[b]}"]
-                    + [cell(d[metric]) for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean")])
+        rows.append(
+            [f"{METHOD_LABELS[a]} vs {METHOD_LABELS[b]}"]
+            + [cell(d[metric]) for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean")]
+        )
     L.append(_table(["comparison", "MPJPE 3D (mm)", "MPJPE XY (mm)", "mean angle (°)"], rows))
 
     # ablation
@@ -463,36 +653,76 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:
     L.append(f"{ab['description']}. The first video has nothing to reuse (identical results).\n")
     rows = []
     for v, d in ab["views"].items():
-        rows.append([f"{v} ({d['split']})", "yes" if d["reused_from_previous_video"] else "no (first)",
-                     f"{_f(d['mpjpe_3d_mm']['reset']['mean'])} → {_f(d['mpjpe_3d_mm']['reused']['mean'])}",
-                     f"{_f(d['mpjpe_xy_mm']['reset']['mean'])} → {_f(d['mpjpe_xy_mm']['reused']['mean'])}",
-                     f"{_f(d['angle_error_mean_deg']['reset'])} → {_f(d['angle_error_mean_deg']['reused'])}",
-                     f"{_f(100 * d['share_below_12deg']['reset'], 0)} → "
-                     f"{_f(100 * d['share_below_12deg']['reused'], 0)} %",
-                     f"{_f(d['bone_length_variance_mean_mm2']['reset'], 0)} → "
-                     f"{_f(d['bone_length_variance_mean_mm2']['reused'], 0)}"])
+        rows.append(
+            [
+                f"{v} ({d['split']})",
+                "yes" if d["reused_from_previous_video"] else "no (first)",
+                f"{_f(d['mpjpe_3d_mm']['reset']['mean'])} → {_f(d['mpjpe_3d_mm']['reused']['mean'])}",
+                f"{_f(d['mpjpe_xy_mm']['reset']['mean'])} → {_f(d['mpjpe_xy_mm']['reused']['mean'])}",
+                f"{_f(d['angle_error_mean_deg']['reset'])} → {_f(d['angle_error_mean_deg']['reused'])}",
+                f"{_f(100 * d['share_below_12deg']['reset'], 0)} → {_f(100 * d['share_below_12deg']['reused'], 0)} %",
+                f"{_f(d['bone_length_variance_mean_mm2']['reset'], 0)} → "
+                f"{_f(d['bone_length_variance_mean_mm2']['reused'], 0)}",
+            ]
+        )
     for g, d in ab["summary"].items():
         if g in res["views"]:
             continue
-        rows.append([_col(res, g), f"mean of {unit}"]
-                    + [f"{_f(d['reset'][k], nd)} → {_f(d['reused'][k], nd)}" for k, nd in
-                       (("mpjpe_3d_mm", 1), ("mpjpe_xy_mm", 1), ("angle_error_mean_deg", 1))]
-                    + [f"{_f(100 * d['reset']['share_below_12deg'], 0)} → {_f(100 * d['reused']['share_below_12deg'], 0)} %",
-                       f"{_f(d['reset']['bone_length_variance_mean_mm2'], 0)} → "
-                       f"{_f(d['reused']['bone_length_variance_mean_mm2'], 0)}"])
-    L.append(_table(["sequence", "ratios reused", "MPJPE 3D (mm)", "MPJPE XY (mm)", "mean angle (°)", "< 12°",
-                     "bone var. (mm²)"], rows))
+        rows.append(
+            [_col(res, g), f"mean of {unit}"]
+            + [
+                f"{_f(d['reset'][k], nd)} → {_f(d['reused'][k], nd)}"
+                for k, nd in (("mpjpe_3d_mm", 1), ("mpjpe_xy_mm", 1), ("angle_error_mean_deg", 1))
+            ]
+            + [
+                f"{_f(100 * d['reset']['share_below_12deg'], 0)} → {_f(100 * d['reused']['share_below_12deg'], 0)} %",
+                f"{_f(d['reset']['bone_length_variance_mean_mm2'], 0)} → "
+                f"{_f(d['reused']['bone_length_variance_mean_mm2'], 0)}",
+            ]
+        )
+    L.append(
+        _table(
+            [
+                "sequence",
+                "ratios reused",
+                "MPJPE 3D (mm)",
+                "MPJPE XY (mm)",
+                "mean angle (°)",
+                "< 12°",
+                "bone var. (mm²)",
+            ],
+            rows,
+        )
+    )
 
     # reference noise
     noise = ref.get("noise")
     if noise:
         L.append("## Reference noise\n")
-        rows = [[v, _f(noise["median_reproj_px"].get(v)), _f(noise["median_loo_reproj_px"].get(v)),
-                 str(noise["swaps"][v]["upper"]), str(noise["swaps"][v]["lower"]), str(noise["outliers"][v])]
-                for v in noise["median_reproj_px"]]
-        L.append(_table(["view", "median reprojection (px, all-view triangulation)",
-                         "median distance to leave-one-out reprojection (px)", "upper-body swaps (frames)",
-                         "lower-body swaps (frames)", "outlier observations"], rows))
+        rows = [
+            [
+                v,
+                _f(noise["median_reproj_px"].get(v)),
+                _f(noise["median_loo_reproj_px"].get(v)),
+                str(noise["swaps"][v]["upper"]),
+                str(noise["swaps"][v]["lower"]),
+                str(noise["outliers"][v]),
+            ]
+            for v in noise["median_reproj_px"]
+        ]
+        L.append(
+            _table(
+                [
+                    "view",
+                    "median reprojection (px, all-view triangulation)",
+                    "median distance to leave-one-out reprojection (px)",
+                    "upper-body swaps (frames)",
+                    "lower-body swaps (frames)",
+                    "outlier observations",
+                ],
+                rows,
+            )
+        )
         rows = [[b, _f(1000 * m, 0), _f(1000 * s, 1)] for b, (m, s) in noise["bones"].items()]
         L.append("**Bone lengths of the all-view triangulation (mm, mean / std over frames)**\n")
         L.append(_table(["bone", "mean", "std"], rows))

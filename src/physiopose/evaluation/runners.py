@@ -3,8 +3,8 @@ TotalCapture's motion capture with BlazePose landmarks (:func:`evaluate_totalcap
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,19 +34,38 @@ def _load_landmarks(path: Path) -> Any:
         from physiopose.capture import CaptureResult
 
         c = CaptureResult.load_npz(path)
-        return SimpleNamespace(normalized=c.normalized, world=c.world, visibility=c.visibility, time_s=c.time_s,
-                               fps=c.fps, width=c.width, height=c.height)
+        return SimpleNamespace(
+            normalized=c.normalized,
+            world=c.world,
+            visibility=c.visibility,
+            time_s=c.time_s,
+            fps=c.fps,
+            width=c.width,
+            height=c.height,
+        )
     from physiopose.io import read_landmarks, read_landmarks_json
 
     s = read_landmarks_json(path) if path.suffix.lower() == ".json" else read_landmarks(path)
     if s.fps is None:
         raise ValueError(f"{path}: frame rate unknown (fewer than two frames)")
-    return SimpleNamespace(normalized=s.normalized, world=s.world, visibility=s.visibility, time_s=s.time_s,
-                           fps=float(s.fps), width=s.width, height=s.height)
+    return SimpleNamespace(
+        normalized=s.normalized,
+        world=s.world,
+        visibility=s.visibility,
+        time_s=s.time_s,
+        fps=float(s.fps),
+        width=s.width,
+        height=s.height,
+    )
 
 
-def landmarks_for_recording(recording_dir: Path, cache_dir: Path, names: Sequence[str],
-                            landmarks_dir: Path | None = None, progress: bool = False) -> dict[str, Path]:
+def landmarks_for_recording(
+    recording_dir: Path,
+    cache_dir: Path,
+    names: Sequence[str],
+    landmarks_dir: Path | None = None,
+    progress: bool = False,
+) -> dict[str, Path]:
     """BlazePose landmark files for each view: ``landmarks_dir/<view>.npz`` if given, else the cache
     ``cache_dir/<view>.npz``, extracting (and caching) the ones missing from ``<recording_dir>/<view>.mp4``."""
     from physiopose.capture import extract_landmarks
@@ -101,8 +120,9 @@ def evaluate_multiview(
         raise FileNotFoundError(f"recording directory not found: {rdir}")
     calib = _find_calibration(rdir)
     names = [n for n in calib if views is None or n in views]
-    lm_files = landmarks_for_recording(rdir, out / "landmarks", names,
-                                       None if landmarks_dir is None else Path(landmarks_dir), progress)
+    lm_files = landmarks_for_recording(
+        rdir, out / "landmarks", names, None if landmarks_dir is None else Path(landmarks_dir), progress
+    )
     if len(lm_files) < 3:
         raise ValueError(f"a leave-one-out reference needs at least 3 views with landmarks, got {sorted(lm_files)}")
     # build_reference reads <landmarks_dir>/<view>.npz: gather the chosen files in one folder when they differ
@@ -112,7 +132,7 @@ def evaluate_multiview(
     else:
         lm_dir = out / "landmarks"
         lm_dir.mkdir(parents=True, exist_ok=True)
-        for n, p in lm_files.items():
+        for p in lm_files.values():
             if p.parent != lm_dir:
                 (lm_dir / p.name).write_bytes(p.read_bytes())
     ref = build_reference(rdir, lm_dir, {n: calib[n] for n in lm_files}, extract_missing=False)
@@ -123,22 +143,29 @@ def evaluate_multiview(
         cap = ref.landmarks[n]
         T = len(ref.time_s)
         cam = ref.cameras[n]  # K with the video's image size (build_reference applied with_image_size)
-        seqs.append(SequenceInput(
-            name=n,
-            split=split_of(rdir.name, n, tuning_views),
-            normalized=cap.normalized[:T], world=cap.world[:T], visibility=cap.visibility[:T],
-            fps=float(cap.fps),
-            camera=Camera.from_matrix(cam.K, cap.width, cap.height),
-            reference=ref.loo[n],
-            info={"landmarks": str(lm_files[n]), "video_size": [int(cap.width), int(cap.height)],
-                  "calibrated_size": [int(calib[n].width), int(calib[n].height)]},
-        ))
+        seqs.append(
+            SequenceInput(
+                name=n,
+                split=split_of(rdir.name, n, tuning_views),
+                normalized=cap.normalized[:T],
+                world=cap.world[:T],
+                visibility=cap.visibility[:T],
+                fps=float(cap.fps),
+                camera=Camera.from_matrix(cam.K, cap.width, cap.height),
+                reference=ref.loo[n],
+                info={
+                    "landmarks": str(lm_files[n]),
+                    "video_size": [int(cap.width), int(cap.height)],
+                    "calibrated_size": [int(calib[n].width), int(calib[n].height)],
+                },
+            )
+        )
     ref_info = {
         "kind": "multi-view leave-one-out triangulation of BlazePose 2D landmarks (physiopose.multiview)",
         "file": str(out / "reference.npz"),
         "recording_dir": str(rdir),
         "note": "the reference of view k is triangulated from the other views only, in view k's camera frame; it "
-                "is itself BlazePose-based, so errors common to all views are not measured",
+        "is itself BlazePose-based, so errors common to all views are not measured",
         "noise": noise,
     }
     ev = evaluate_sequences(seqs, recording=rdir.name, reference_info=ref_info, height_m=height_m, command=command)
@@ -148,8 +175,9 @@ def evaluate_multiview(
 
         times = {sq.name: np.arange(sq.reference.shape[0]) / sq.fps for sq in seqs}
         log = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else None
-        ev.results["opensim"] = to_jsonable(opensim_comparison(ev.estimates, ev.references, times, out / "opensim",
-                                                               log=log))
+        ev.results["opensim"] = to_jsonable(
+            opensim_comparison(ev.estimates, ev.references, times, out / "opensim", log=log)
+        )
     write_results(ev, out)
     if report:
         from physiopose.evaluation.report import write_report
@@ -215,24 +243,34 @@ def evaluate_reference_file(
             if f"K_{view}" in z.files and lm.width and lm.height:
                 camera = Camera.from_matrix(z[f"K_{view}"], int(lm.width), int(lm.height))
     name = view or lpath.stem
-    seq = SequenceInput(name=name, split=split, normalized=lm.normalized, world=lm.world,
-                        visibility=lm.visibility, fps=float(lm.fps), camera=camera, reference=aligned,
-                        info={"landmarks": str(lpath)})
+    seq = SequenceInput(
+        name=name,
+        split=split,
+        normalized=lm.normalized,
+        world=lm.world,
+        visibility=lm.visibility,
+        fps=float(lm.fps),
+        camera=camera,
+        reference=aligned,
+        info={"landmarks": str(lpath)},
+    )
     ref_info = {
         "kind": f"reference file ({rpath.suffix.lstrip('.').upper()})",
         "file": str(rpath),
         "frame": "camera (extrinsics applied)" if R is not None else ref.frame,
         "time_offset_s": used_offset,
-        "time_offset": "given" if time_offset_s is not None else ("same clock" if is_multiview else
-                                                                  "estimated by cross-correlation of body angles"),
+        "time_offset": "given"
+        if time_offset_s is not None
+        else ("same clock" if is_multiview else "estimated by cross-correlation of body angles"),
         "mapping": {str(k): v for k, v in ref.mapping.items()},
         "extrinsics": None if extrinsics is None else {"file": str(extrinsics), "camera": camera_name or view},
     }
     if R is None and ref.frame == "lab":
-        ref_info["warning"] = ("the reference is in lab axes and no extrinsics were given: MPJPE 3D/XY assume its "
-                               "axes coincide with the camera's; PA-MPJPE and body angles do not depend on the axes")
-    ev = evaluate_sequences([seq], recording=lpath.stem, reference_info=ref_info, height_m=height_m,
-                            command=command)
+        ref_info["warning"] = (
+            "the reference is in lab axes and no extrinsics were given: MPJPE 3D/XY assume its "
+            "axes coincide with the camera's; PA-MPJPE and body angles do not depend on the axes"
+        )
+    ev = evaluate_sequences([seq], recording=lpath.stem, reference_info=ref_info, height_m=height_m, command=command)
     out = Path(outdir)
     write_results(ev, out)
     if report:
@@ -306,16 +344,20 @@ def evaluate_totalcapture(
     if sequences is not None:
         missing = sorted(set(sequences) - {f[1] for f in found})
         if missing:
-            raise ValueError(f"take(s) {', '.join(missing)} not found with landmarks and ground truth for "
-                             f"{', '.join(subjects)} in {r}")
+            raise ValueError(
+                f"take(s) {', '.join(missing)} not found with landmarks and ground truth for "
+                f"{', '.join(subjects)} in {r}"
+            )
     if cameras is not None:
         missing_c = sorted(set(int(c) for c in cameras) - {f[2] for f in found})
         if missing_c:
             raise ValueError(f"camera(s) {', '.join(map(str, missing_c))} not found for {', '.join(subjects)} in {r}")
     if not found:
-        raise ValueError(f"{r}: no camera-sequence with both BlazePose landmarks (blazeposeall/<S>/<take>/"
-                         f"blaze_<S>_<take>_cam<k>.npy) and ground truth (totalcapture_dataset/positions/<S>/<take>/"
-                         f"gt_skel_gbl_pos.txt) for {', '.join(subjects)}")
+        raise ValueError(
+            f"{r}: no camera-sequence with both BlazePose landmarks (blazeposeall/<S>/<take>/"
+            f"blaze_<S>_<take>_cam<k>.npy) and ground truth (totalcapture_dataset/positions/<S>/<take>/"
+            f"gt_skel_gbl_pos.txt) for {', '.join(subjects)}"
+        )
     calib_file = r / "totalcapture_dataset" / "calibration_params.json"
     if not calib_file.is_file():
         raise FileNotFoundError(f"calibration file not found: {calib_file}")
@@ -327,64 +369,100 @@ def evaluate_totalcapture(
     for subject, take, cam_id, lm_file, gt_file in found:
         name = f"{subject}/{take}/cam{cam_id}"
         if cam_id not in calib:
-            rejected.append({"name": name, "subject": subject, "sequence": take, "camera": cam_id,
-                             "median_reprojection_px": None, "lag_frames": None,
-                             "reason": f"camera {cam_id} is not in {calib_file.name}"})
+            rejected.append(
+                {
+                    "name": name,
+                    "subject": subject,
+                    "sequence": take,
+                    "camera": cam_id,
+                    "median_reprojection_px": None,
+                    "lag_frames": None,
+                    "reason": f"camera {cam_id} is not in {calib_file.name}",
+                }
+            )
             continue
         cs = tc.load_camera_sequence(lm_file, gt_file, calib[cam_id], subject, take, cam_id)
         info = {
-            "subject": subject, "sequence": take, "camera_id": cam_id,
-            "landmarks": str(lm_file), "ground_truth": str(gt_file),
-            "lag_frames": cs.lag, "lag_s": cs.lag / tc.FPS,
+            "subject": subject,
+            "sequence": take,
+            "camera_id": cam_id,
+            "landmarks": str(lm_file),
+            "ground_truth": str(gt_file),
+            "lag_frames": cs.lag,
+            "lag_s": cs.lag / tc.FPS,
             "reprojection_px": cs.reprojection_px,
             "lag_errors_px": {str(k): v for k, v in cs.lag_errors_px.items()},
             "intrinsics": "calibrated" if intrinsics else "none (engine's default field of view)",
         }
         if not np.isfinite(cs.reprojection_px) or cs.reprojection_px > max_reprojection_px:
-            rejected.append({"name": name, "subject": subject, "sequence": take, "camera": cam_id,
-                             "median_reprojection_px": cs.reprojection_px, "lag_frames": cs.lag,
-                             "reason": f"the calibration does not fit the landmarks: the ground truth reprojects "
-                                       f"{cs.reprojection_px:.0f} px (median) from BlazePose's 2D, above the "
-                                       f"{max_reprojection_px:g} px bound"})
+            rejected.append(
+                {
+                    "name": name,
+                    "subject": subject,
+                    "sequence": take,
+                    "camera": cam_id,
+                    "median_reprojection_px": cs.reprojection_px,
+                    "lag_frames": cs.lag,
+                    "reason": f"the calibration does not fit the landmarks: the ground truth reprojects "
+                    f"{cs.reprojection_px:.0f} px (median) from BlazePose's 2D, above the "
+                    f"{max_reprojection_px:g} px bound",
+                }
+            )
             continue
         lags[name] = cs.lag
-        seqs.append(SequenceInput(
-            name=name,
-            split="tuning" if take in TOTALCAPTURE_TUNING_SEQUENCES else "held-out",
-            normalized=cs.normalized, world=cs.world, visibility=cs.visibility, fps=tc.FPS,
-            camera=cs.calibration.camera if intrinsics else None,
-            reference=cs.reference, person=subject, info=info,
-        ))
+        seqs.append(
+            SequenceInput(
+                name=name,
+                split="tuning" if take in TOTALCAPTURE_TUNING_SEQUENCES else "held-out",
+                normalized=cs.normalized,
+                world=cs.world,
+                visibility=cs.visibility,
+                fps=tc.FPS,
+                camera=cs.calibration.camera if intrinsics else None,
+                reference=cs.reference,
+                person=subject,
+                info=info,
+            )
+        )
     if not seqs:
-        raise ValueError(f"every camera-sequence was rejected ({len(rejected)}): "
-                         + "; ".join(f"{d['name']}: {d['reason']}" for d in rejected[:3]))
+        raise ValueError(
+            f"every camera-sequence was rejected ({len(rejected)}): "
+            + "; ".join(f"{d['name']}: {d['reason']}" for d in rejected[:3])
+        )
     ref_info = {
         "kind": "TotalCapture Vicon joint positions (gt_skel_gbl_pos.txt), inches -> metres, lab frame -> each "
-                "camera's frame with its calibration (physiopose.evaluation.totalcapture)",
+        "camera's frame with its calibration (physiopose.evaluation.totalcapture)",
         "recording_dir": str(r),
         "note": "12 joints (TotalCapture's skeleton joint centres, not BlazePose's landmark definitions: part of "
-                "every method's error is that definition gap); BlazePose lags the ground truth by a few frames, "
-                "estimated per camera-sequence on BlazePose's raw 2D and applied to every method",
+        "every method's error is that definition gap); BlazePose lags the ground truth by a few frames, "
+        "estimated per camera-sequence on BlazePose's raw 2D and applied to every method",
         "lag_frames": lags,  # scored camera-sequences; the rejected ones carry theirs in results["rejected"]
         "max_reprojection_px": max_reprojection_px,
-        "intrinsics": "calibrated K per camera" if intrinsics else "none: camera=None (the engine's default "
-                                                                   "field of view)",
+        "intrinsics": "calibrated K per camera"
+        if intrinsics
+        else "none: camera=None (the engine's default field of view)",
     }
     conventions = {
         "splits": f"'tuning': TotalCapture takes {', '.join(TOTALCAPTURE_TUNING_SEQUENCES)} (every camera; "
-                  "physiopose.evaluation.core.TOTALCAPTURE_TUNING_SEQUENCES) that the engine may be tuned on; "
-                  "'held-out': every other take (confirmation)",
+        "physiopose.evaluation.core.TOTALCAPTURE_TUNING_SEQUENCES) that the engine may be tuned on; "
+        "'held-out': every other take (confirmation)",
         "lag": f"reference[t] = ground truth[t - lag]; lag in 0..{tc.MAX_LAG} frames minimising the median "
-               "distance between the projected ground truth and BlazePose's raw 2D landmarks over the 12 joints "
-               "(per camera-sequence, the same lag for every method)",
+        "distance between the projected ground truth and BlazePose's raw 2D landmarks over the 12 joints "
+        "(per camera-sequence, the same lag for every method)",
         "rejected": f"camera-sequences whose median reprojection distance exceeds {max_reprojection_px:g} px are not "
-                    "scored (results.rejected)",
+        "scored (results.rejected)",
         "statistics": f"Wilcoxon tests on {TOTALCAPTURE_BLOCK_S:g} s block means, not single frames",
     }
-    ev = evaluate_sequences(seqs, recording="TotalCapture " + ",".join(subjects), reference_info=ref_info,
-                            command=command, block_s=TOTALCAPTURE_BLOCK_S, conventions=conventions,
-                            extra={"dataset": "totalcapture", "rejected": rejected},
-                            on_sequence=_progress_printer(progress))
+    ev = evaluate_sequences(
+        seqs,
+        recording="TotalCapture " + ",".join(subjects),
+        reference_info=ref_info,
+        command=command,
+        block_s=TOTALCAPTURE_BLOCK_S,
+        conventions=conventions,
+        extra={"dataset": "totalcapture", "rejected": rejected},
+        on_sequence=_progress_printer(progress),
+    )
     out = Path(outdir)
     write_results(ev, out)
     if report:

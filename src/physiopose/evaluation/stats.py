@@ -23,30 +23,39 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import stats
 
-TEST_NAME = "two-sided Wilcoxon signed-rank test on paired per-frame absolute errors (scipy.stats.wilcoxon, zero differences dropped)"
+TEST_NAME = (
+    "two-sided Wilcoxon signed-rank test on paired per-frame absolute errors (scipy.stats.wilcoxon, zero differences "
+    "dropped)"
+)
 CORRECTION_NAME = "Holm–Bonferroni step-down over all tests of one table (family-wise error rate)"
-INDEPENDENCE_CAVEAT = ("frames of a video are autocorrelated, so per-frame tests over-state the evidence; "
-                       "p-values are descriptive")
+INDEPENDENCE_CAVEAT = (
+    "frames of a video are autocorrelated, so per-frame tests over-state the evidence; p-values are descriptive"
+)
 BLOCK_MIN_SHARE = 0.5
 """A block enters a test only when at least this share of its frames has a value for both methods."""
 
 
 def block_test_name(block_s: float) -> str:
-    return (f"two-sided Wilcoxon signed-rank test on paired block means: mean absolute error of each method over "
-            f"non-overlapping {block_s:g} s blocks of frames within each sequence (frames where either method has "
-            f"no value dropped; blocks with fewer than {BLOCK_MIN_SHARE:.0%} of their frames dropped); "
-            "scipy.stats.wilcoxon, zero differences dropped")
+    return (
+        f"two-sided Wilcoxon signed-rank test on paired block means: mean absolute error of each method over "
+        f"non-overlapping {block_s:g} s blocks of frames within each sequence (frames where either method has "
+        f"no value dropped; blocks with fewer than {BLOCK_MIN_SHARE:.0%} of their frames dropped); "
+        "scipy.stats.wilcoxon, zero differences dropped"
+    )
 
 
 def block_caveat(block_s: float) -> str:
-    return (f"the unit of each test is a {block_s:g} s block of frames, not a frame (frames are strongly "
-            "autocorrelated); neighbouring blocks still share slow errors and the camera views of one take share "
-            "its motion, so the blocks are not independent either: p-values are descriptive, if less "
-            "over-confident than per-frame ones")
+    return (
+        f"the unit of each test is a {block_s:g} s block of frames, not a frame (frames are strongly "
+        "autocorrelated); neighbouring blocks still share slow errors and the camera views of one take share "
+        "its motion, so the blocks are not independent either: p-values are descriptive, if less "
+        "over-confident than per-frame ones"
+    )
 
 
-def paired_block_means(a: np.ndarray, b: np.ndarray, block: int,
-                       min_frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def paired_block_means(
+    a: np.ndarray, b: np.ndarray, block: int, min_frames: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Paired per-frame values of one sequence → paired block means.
 
     Frames ``k·block … (k+1)·block − 1`` form block ``k`` (the last block may be shorter). Frames where ``a`` or
@@ -88,8 +97,11 @@ def paired_wilcoxon(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     ok = np.isfinite(a) & np.isfinite(b)
     d = a[ok] - b[ok]
     n = int(d.size)
-    out = {"n": n, "median_diff": float(np.median(d)) if n else float("nan"),
-           "mean_diff": float(np.mean(d)) if n else float("nan")}
+    out = {
+        "n": n,
+        "median_diff": float(np.median(d)) if n else float("nan"),
+        "mean_diff": float(np.mean(d)) if n else float("nan"),
+    }
     if n < 2:
         return {**out, "p": float("nan"), "statistic": float("nan")}
     if np.all(d == 0):
@@ -121,6 +133,6 @@ def significance_family(tests: dict[str, dict[str, float]], alpha: float = 0.05)
     names = list(tests)
     adj = holm([tests[n]["p"] for n in names])
     out = {}
-    for n, pa in zip(names, adj):
+    for n, pa in zip(names, adj, strict=True):
         out[n] = {**tests[n], "p_holm": float(pa), "significant": bool(np.isfinite(pa) and pa < alpha)}
     return out

@@ -44,9 +44,19 @@ import numpy as np
 from physiopose.camera import Camera
 from physiopose.skeleton import (
     JOINTS,
-    L_ANKLE, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, L_WRIST,
+    L_ANKLE,
+    L_ELBOW,
+    L_HIP,
+    L_KNEE,
+    L_SHOULDER,
+    L_WRIST,
     N_LANDMARKS,
-    R_ANKLE, R_ELBOW, R_HIP, R_KNEE, R_SHOULDER, R_WRIST,
+    R_ANKLE,
+    R_ELBOW,
+    R_HIP,
+    R_KNEE,
+    R_SHOULDER,
+    R_WRIST,
 )
 
 INCH_M = 0.0254
@@ -56,12 +66,18 @@ MAX_LAG = 10
 MAX_REPROJECTION_PX = 40.0
 
 JOINT_MAP: dict[int, str] = {
-    L_SHOULDER: "LeftArm", R_SHOULDER: "RightArm",
-    L_ELBOW: "LeftForeArm", R_ELBOW: "RightForeArm",
-    L_WRIST: "LeftHand", R_WRIST: "RightHand",
-    L_HIP: "LeftUpLeg", R_HIP: "RightUpLeg",
-    L_KNEE: "LeftLeg", R_KNEE: "RightLeg",
-    L_ANKLE: "LeftFoot", R_ANKLE: "RightFoot",
+    L_SHOULDER: "LeftArm",
+    R_SHOULDER: "RightArm",
+    L_ELBOW: "LeftForeArm",
+    R_ELBOW: "RightForeArm",
+    L_WRIST: "LeftHand",
+    R_WRIST: "RightHand",
+    L_HIP: "LeftUpLeg",
+    R_HIP: "RightUpLeg",
+    L_KNEE: "LeftLeg",
+    R_KNEE: "RightLeg",
+    L_ANKLE: "LeftFoot",
+    R_ANKLE: "RightFoot",
 }
 """BlazePose landmark index → TotalCapture joint name (the twelve modelled joints)."""
 
@@ -147,8 +163,10 @@ def read_calibration(path: str | Path) -> dict[int, CalibratedCamera]:
             t = np.asarray(c["translation_vector"], dtype=float).reshape(3)
             cid = int(c["camera_id"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{p}: camera entry {c.get('camera_id', '?') if isinstance(c, dict) else c!r} is "
-                             f"incomplete or malformed ({exc})") from exc
+            raise ValueError(
+                f"{p}: camera entry {c.get('camera_id', '?') if isinstance(c, dict) else c!r} is "
+                f"incomplete or malformed ({exc})"
+            ) from exc
         if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3):
             raise ValueError(f"{p}: camera {cid}: rotation_matrix is not a 3×3 rotation")
         out[cid] = CalibratedCamera(cam, R, t)
@@ -175,8 +193,12 @@ def read_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return normalized, world, visibility
 
 
-def find_sequences(root: str | Path, subjects: Sequence[str] = ("S1",), sequences: Sequence[str] | None = None,
-                   cameras: Sequence[int] | None = None) -> list[tuple[str, str, int, Path, Path]]:
+def find_sequences(
+    root: str | Path,
+    subjects: Sequence[str] = ("S1",),
+    sequences: Sequence[str] | None = None,
+    cameras: Sequence[int] | None = None,
+) -> list[tuple[str, str, int, Path, Path]]:
     """Camera-sequences present in ``root``: ``[(subject, sequence, camera, landmark file, ground-truth file)]``.
 
     Only files that exist and are not empty placeholders are listed; a landmark file without a ground-truth file
@@ -184,8 +206,10 @@ def find_sequences(root: str | Path, subjects: Sequence[str] = ("S1",), sequence
     """
     r = Path(root)
     if not (r / "blazeposeall").is_dir() or not (r / "totalcapture_dataset").is_dir():
-        raise FileNotFoundError(f"{r}: expected the folders blazeposeall/ and totalcapture_dataset/ (the layout of "
-                                "the BlazeWild/Blaze2Cap repository)")
+        raise FileNotFoundError(
+            f"{r}: expected the folders blazeposeall/ and totalcapture_dataset/ (the layout of "
+            "the BlazeWild/Blaze2Cap repository)"
+        )
     out = []
     for subject in subjects:
         sdir = r / "blazeposeall" / subject
@@ -229,8 +253,13 @@ def reprojection_errors(reference_cam: np.ndarray, normalized: np.ndarray, camer
         return np.sqrt((d**2).sum(-1))
 
 
-def align(gt_lab: np.ndarray, names: Sequence[str], normalized: np.ndarray, calibration: CalibratedCamera,
-          max_lag: int = MAX_LAG) -> tuple[np.ndarray, int, dict[int, float]]:
+def align(
+    gt_lab: np.ndarray,
+    names: Sequence[str],
+    normalized: np.ndarray,
+    calibration: CalibratedCamera,
+    max_lag: int = MAX_LAG,
+) -> tuple[np.ndarray, int, dict[int, float]]:
     """Ground truth on BlazePose's frames, in the camera frame.
 
     Args:
@@ -257,11 +286,19 @@ def align(gt_lab: np.ndarray, names: Sequence[str], normalized: np.ndarray, cali
     return shifted(gt33, best, T), best, errors
 
 
-def load_camera_sequence(landmark_file: str | Path, gt_file: str | Path, calibration: CalibratedCamera,
-                         subject: str, sequence: str, camera_id: int, max_lag: int = MAX_LAG) -> CameraSequence:
+def load_camera_sequence(
+    landmark_file: str | Path,
+    gt_file: str | Path,
+    calibration: CalibratedCamera,
+    subject: str,
+    sequence: str,
+    camera_id: int,
+    max_lag: int = MAX_LAG,
+) -> CameraSequence:
     """Read one camera-sequence and align its ground truth (:func:`align`)."""
     normalized, world, visibility = read_landmarks(landmark_file)
     gt, names = read_positions(gt_file)
     ref, lag, errs = align(gt, names, normalized, calibration, max_lag)
-    return CameraSequence(subject, sequence, camera_id, normalized, world, visibility, ref, calibration, lag,
-                          errs[lag], errs)
+    return CameraSequence(
+        subject, sequence, camera_id, normalized, world, visibility, ref, calibration, lag, errs[lag], errs
+    )
