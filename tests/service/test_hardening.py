@@ -175,6 +175,31 @@ def test_landmark_readers_check_limits_before_allocating(tmp_path, svc_recording
         pio.read_landmarks(tmp_path / "bomb.parquet", max_frames=1000)
 
 
+def test_large_uploads_are_parsed_in_a_child_process(tmp_path, svc_recording):
+    """The parsers hold the interpreter for seconds on large files: they run in a child, with the same results."""
+    from fastapi import HTTPException
+
+    from physiopose.service.app import _read_upload
+
+    rec = svc_recording
+    seq = pio.LandmarkSequence(time_s=np.arange(150) / 30.0, normalized=rec.normalized, world=rec.world,
+                               visibility=rec.visibility, fps=30.0)
+    for suffix in (".json", ".parquet"):
+        path = pio.write_landmarks(tmp_path / f"up{suffix}", seq)
+        child = _read_upload(path, suffix, 1000, in_child=True)
+        direct = _read_upload(path, suffix, 1000)
+        np.testing.assert_array_equal(child.world, direct.world)
+        assert child.fps == direct.fps
+        with pytest.raises(HTTPException) as exc:
+            _read_upload(path, suffix, 100, in_child=True)
+        assert exc.value.status_code == 413 and "100" in exc.value.detail
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"time_s": 0, "pose_landmarks": "x"}]')
+    with pytest.raises(HTTPException) as exc:
+        _read_upload(bad, ".json", 100, in_child=True)
+    assert exc.value.status_code == 422 and "list of 33 landmarks" in exc.value.detail
+
+
 def test_the_json_parse_estimate_bounds_what_parsing_takes(tmp_path, svc_recording):
     """The estimate is above what json.loads allocates for the worst token mixes, and within 10x for real files."""
     from physiopose.service.uploads import json_parse_estimate

@@ -533,7 +533,8 @@ def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principa
             raise HTTPException(413, f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
                                      f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
                                      "shorter recording")
-    seq = _read_upload(path, suffix, settings.max_refine_frames)
+    in_child = 0 < settings.parse_in_child_bytes <= path.stat().st_size
+    seq = _read_upload(path, suffix, settings.max_refine_frames, in_child)
     _check_ranges(seq)
     n_frames = seq.n_frames
     rate = options.fps or seq.fps
@@ -568,12 +569,49 @@ def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principa
     return encode_result(res, seq.time_s, {"participant_id": options.participant_id, "stored": stored}), n_frames
 
 
-def _read_upload(path: Path, suffix: str, max_frames: int) -> Any:
+def _load_landmarks(path: str, max_frames: int) -> Any:
+    """``physiopose.io.read_landmarks`` (a top-level function: it also runs in a child process)."""
+    from physiopose import io
+
+    return io.read_landmarks(path, max_frames=max_frames)
+
+
+class _ChildFailed(Exception):
+    pass
+
+
+def _load_in_child(path: Path, max_frames: int) -> Any:
+    """Parse in a fresh child process (:mod:`physiopose.service.parse_child`); it inherits this thread's lower
+    scheduling priority and gives its memory back when it exits."""
+    import pickle
+    import subprocess
+    import sys
+
+    out = path.with_name(path.name + ".parsed")
+    proc = subprocess.run([sys.executable, "-m", "physiopose.service.parse_child", str(path), str(out),
+                           str(max_frames)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, timeout=600)
+    if proc.returncode != 0 or not out.exists():
+        raise _ChildFailed(proc.stderr.decode("utf-8", "replace")[-500:])
+    with open(out, "rb") as fh:
+        kind, value = pickle.load(fh)  # written by our own child into this upload's private directory
+    out.unlink()
+    if kind == "error":
+        raise value
+    return value
+
+
+def _read_upload(path: Path, suffix: str, max_frames: int, in_child: bool = False) -> Any:
     """Parse an uploaded landmark file with physiopose.io's readers (the same ones the CLI uses)."""
     from physiopose import io
 
     try:
-        return io.read_landmarks(path, max_frames=max_frames)
+        if in_child:
+            return _load_in_child(path, max_frames)
+        return _load_landmarks(str(path), max_frames)
+    except _ChildFailed as exc:
+        log.error("parsing an upload in a child process failed: %s", exc)
+        raise HTTPException(413, "the upload could not be parsed within this server's limits") from None
     except io.LandmarkLimitError as exc:
         raise HTTPException(413, str(exc).replace(str(path), "upload")) from None
     except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
