@@ -333,6 +333,75 @@ def _open_capture(source: str | Path | int) -> tuple[Any, str, bool]:
     return cap, str(path), False
 
 
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".heic"})
+"""File names refused as still images before OpenCV is asked (it opens them as 1-frame "videos")."""
+
+
+@dataclass
+class VideoInfo:
+    """What :func:`probe_video` read from a video file without running BlazePose."""
+
+    path: str
+    width: int
+    """Decoded width in pixels, after the rotation tag was applied."""
+    height: int
+    fps: float
+    """Container's nominal rate (NaN if none)."""
+    frame_count: int | None
+    """Container's declared frame count (None if it gives none)."""
+    rotation_deg: int
+    """The track's rotation tag (``CAP_PROP_ORIENTATION_META``: 0, 90, 180, 270), applied to the frames."""
+    stored_size: tuple[int, int]
+    """Frame size as stored in the file (before rotation)."""
+
+    @property
+    def rotation_note(self) -> str | None:
+        """One line saying what was done about the rotation tag (None without a tag)."""
+        if not self.rotation_deg:
+            return None
+        w, h = self.stored_size
+        return (
+            f"{self.path}: rotation tag {self.rotation_deg}° applied "
+            f"({w}x{h} stored, frames turned to {self.width}x{self.height})"
+        )
+
+
+def probe_video(path: str | Path) -> VideoInfo:
+    """Open a video file and decode its first two frames: size (rotation applied), rate, declared frame count.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a still image (by name, or a file with a single frame), or not a video OpenCV can decode.
+    """
+    p = Path(path)
+    if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file():
+        raise ValueError(f"{p} is a still image, not a video: physiopose needs a video (several frames)")
+    cv2 = _import_cv2()
+    cap, label, _ = _open_capture(p)
+    try:
+        rotation = int(round(float(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0.0))) % 360
+        stored = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        ok, first = cap.read()
+        if not ok or first is None:
+            raise ValueError(f"no frame could be decoded from {p} (not a video, or an unsupported codec)")
+        ok2, _ = cap.read()
+        if not ok2:
+            raise ValueError(f"{p} has a single frame (a still image?): physiopose needs a video (several frames)")
+    finally:
+        cap.release()
+    return VideoInfo(
+        path=label,
+        width=int(first.shape[1]),
+        height=int(first.shape[0]),
+        fps=fps if math.isfinite(fps) and fps > 0 else float("nan"),
+        frame_count=int(n) if math.isfinite(n) and 0 < n < 2**40 else None,
+        rotation_deg=rotation if rotation in (90, 180, 270) else 0,
+        stored_size=stored,
+    )
+
+
 class LandmarkStream:
     """Iterate BlazePose over the frames of a video file or a camera.
 

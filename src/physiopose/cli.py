@@ -60,6 +60,7 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
     IsADirectoryError,
     NotADirectoryError,
     PermissionError,
+    OSError,  # full disk, I/O error: the environment, not a bug
     ValueError,
     RuntimeError,
     ImportError,
@@ -96,11 +97,16 @@ OutdirOpt = Annotated[
 IntrinsicsOpt = Annotated[
     Path | None,
     typer.Option(
-        "--intrinsics", help="Camera intrinsics: JSON {K, width, height} or an OpenCV/Pose2Sim calibration TOML."
+        "--intrinsics",
+        help="Camera intrinsics: JSON {K, width, height}, an OpenCV/Pose2Sim calibration TOML or a Qualisys .qca.txt.",
     ),
 ]
 CameraNameOpt = Annotated[
-    str | None, typer.Option("--camera-name", help="Which camera of a multi-camera TOML file (default: the first).")
+    str | None,
+    typer.Option(
+        "--camera-name",
+        help="Which camera of a multi-camera TOML or Qualisys .qca.txt file, e.g. cam01 (default: the first).",
+    ),
 ]
 HfovOpt = Annotated[
     float | None,
@@ -119,6 +125,10 @@ BoneRatiosOpt = Annotated[
         "--bone-ratios", help="Bone-ratio file (JSON): read at start if present, updated at the end.", dir_okay=False
     ),
 ]
+OverwriteOpt = Annotated[
+    bool,
+    typer.Option("--overwrite", help="Replace the files of an earlier run in the output folder (refused without it)."),
+]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
@@ -130,7 +140,7 @@ ModelOpt = Annotated[
         "default: mediapipe's bundled full model (offline).",
     ),
 ]
-QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table.")]
+QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table (the output folder is still printed).")]
 OpenSimOpt = Annotated[
     bool,
     typer.Option(
@@ -207,60 +217,73 @@ def _print_summary(summary: dict, outdir: Path) -> None:
     console.print(f"outputs in {outdir}/: " + ", ".join(summary["outputs"]["files"]))
 
 
-def _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant):
+def _note(message: str | None) -> None:
+    """One line on stderr about something the run decided for the user (printed with -q too)."""
+    if message:
+        typer.echo(f"physiopose: note: {' '.join(str(message).split())}", err=True)
+
+
+def _camera(width, height, intrinsics, camera_name, hfov, normalized=None, world=None):
+    """The camera (validated before any work) and its summary entry; a note when a calibration was fitted."""
     from physiopose import runner
 
     cam, info = runner.make_camera(
-        data.width,
-        data.height,
+        width,
+        height,
         intrinsics=intrinsics,
         camera_name=camera_name,
         hfov_deg=hfov,
-        normalized=data.normalized,
-        world=data.world,
+        normalized=normalized,
+        world=world,
     )
-    state, source = runner.load_bone_ratios(bone_ratios, participant)
-    return cam, info, state, source
+    return cam, info
 
 
 def _refine_and_write(
     data,
-    outdir,
+    stage: Path,
+    out: Path,
     *,
+    camera,
+    bone_state,
+    bone_source,
     video,
-    intrinsics,
-    camera_name,
-    hfov,
     height_m,
     participant,
-    bone_ratios,
     overlay,
     report,
-    quiet,
-    opensim=False,
-    mass_kg=None,
-    facing="median",
 ):
+    """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
 
-    cam, info, state, source = _camera_and_ratios(data, intrinsics, camera_name, hfov, bone_ratios, participant)
+    cam, info = camera
     run_data = runner.refine_landmarks(
         data,
         cam,
         camera_info=info,
-        bone_ratios=state,
-        bone_ratios_source=source,
+        bone_ratios=bone_state,
+        bone_ratios_source=bone_source,
         height_m=height_m,
         participant=participant,
     )
-    summary = runner.write_outputs(
-        outdir, run_data, video=video, bone_ratios_file=bone_ratios, overlay=overlay, report=report
-    )
-    if not quiet:
-        _print_summary(summary, Path(outdir))
+    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out)
+    return run_data, summary
+
+
+def _finish(
+    run_data, summary, out: Path, *, bone_ratios, participant, quiet, opensim, height_m, mass_kg, facing, report
+):
+    """After the run folder is in place: the bone-ratio file, the printed summary, the OpenSim step."""
+    from physiopose import io as pio
+
+    if bone_ratios is not None:
+        pio.write_bone_ratios(bone_ratios, run_data.result.bone_ratios.to_dict(), participant)
+    if quiet:
+        typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
+    else:
+        _print_summary(summary, out)
     if opensim:
-        _opensim_step(Path(outdir), height_m=height_m, mass_kg=mass_kg, facing=facing, report=report, quiet=quiet)
-    return summary
+        _opensim_step(out, height_m=height_m, mass_kg=mass_kg, facing=facing, report=report, quiet=quiet)
 
 
 def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) -> None:
@@ -356,6 +379,7 @@ def run(
     no_overlay: NoOverlayOpt = False,
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
+    overwrite: OverwriteOpt = False,
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
@@ -369,58 +393,59 @@ def run(
             raise ValueError("give either a VIDEO or --webcam, not both")
         _check_opensim_options(opensim, mass_kg, facing)
         model_arg = _model_arg(model)
-        if webcam is not None:
-            out = outdir or _default_outdir(f"camera{webcam}")
-            state, _ = runner.load_bone_ratios(bone_ratios, participant)
-            data = runner.capture_webcam(
-                webcam,
-                model=model_arg,
-                max_frames=max_frames,
-                intrinsics=intrinsics,
-                camera_name=camera_name,
-                hfov_deg=hfov,
-                bone_ratios=state,
-                height_m=height_m,
-                overlay_path=None if no_overlay else Path(out) / "overlay.mp4",
-            )
-            _refine_and_write(
-                data,
-                out,
-                video=None,
-                intrinsics=intrinsics,
-                camera_name=camera_name,
-                hfov=hfov,
-                height_m=height_m,
-                participant=participant,
-                bone_ratios=bone_ratios,
-                overlay=False,
-                report=not no_report,
-                quiet=quiet,
-                opensim=opensim,
-                mass_kg=mass_kg,
-                facing=facing,
-            )
-            return
-        path = video if video is not None else runner.bundled_demo()
-        out = outdir or _default_outdir(path.stem)
-        data = runner.extract_video(path, model_arg, max_frames=max_frames)
-        _refine_and_write(
-            data,
-            out,
-            video=path,
-            intrinsics=intrinsics,
-            camera_name=camera_name,
-            hfov=hfov,
-            height_m=height_m,
-            participant=participant,
+        path = None if webcam is not None else (video if video is not None else runner.bundled_demo())
+        out = Path(outdir or _default_outdir(f"camera{webcam}" if path is None else path.stem))
+        runner.check_outdir(out, overwrite)
+        bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
+        camera = None
+        if path is not None:
+            probe = runner.probe_video(path)
+            camera = _camera(probe.width, probe.height, intrinsics, camera_name, hfov)
+            _note(probe.rotation_note)
+            _note(camera[1].get("note"))
+        elif intrinsics is not None:
+            runner.read_intrinsics(intrinsics, camera_name)  # a bad file fails before the camera opens
+        finish = dict(
             bone_ratios=bone_ratios,
-            overlay=not no_overlay,
-            report=not no_report,
+            participant=participant,
             quiet=quiet,
             opensim=opensim,
+            height_m=height_m,
             mass_kg=mass_kg,
             facing=facing,
+            report=not no_report,
         )
+        with runner.staged_outdir(out, overwrite) as stage:
+            if path is None:
+                data = runner.capture_webcam(
+                    webcam,
+                    model=model_arg,
+                    max_frames=max_frames,
+                    intrinsics=intrinsics,
+                    camera_name=camera_name,
+                    hfov_deg=hfov,
+                    bone_ratios=bone_state,
+                    height_m=height_m,
+                    overlay_path=None if no_overlay else stage / "overlay.mp4",
+                )
+                camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
+                _note(camera[1].get("note"))
+            else:
+                data = runner.extract_video(path, model_arg, max_frames=max_frames)
+            run_data, summary = _refine_and_write(
+                data,
+                stage,
+                out,
+                camera=camera,
+                bone_state=bone_state,
+                bone_source=bone_source,
+                video=path,
+                height_m=height_m,
+                participant=participant,
+                overlay=path is not None and not no_overlay,
+                report=not no_report,
+            )
+        _finish(run_data, summary, out, **finish)
 
 
 @app.command()
@@ -440,6 +465,7 @@ def refine(
     bone_ratios: BoneRatiosOpt = None,
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
+    overwrite: OverwriteOpt = False,
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
@@ -449,24 +475,38 @@ def refine(
 
     with _cli_errors():
         _check_opensim_options(opensim, mass_kg, facing)
+        out = Path(outdir or _default_outdir(landmarks.stem))
+        runner.check_outdir(out, overwrite)
+        bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
         data = runner.load_landmark_file(landmarks)
-        out = outdir or _default_outdir(landmarks.stem)
-        _refine_and_write(
-            data,
+        camera = _camera(data.width, data.height, intrinsics, camera_name, hfov, data.normalized, data.world)
+        _note(camera[1].get("note"))
+        with runner.staged_outdir(out, overwrite) as stage:
+            run_data, summary = _refine_and_write(
+                data,
+                stage,
+                out,
+                camera=camera,
+                bone_state=bone_state,
+                bone_source=bone_source,
+                video=video,
+                height_m=height_m,
+                participant=participant,
+                overlay=video is not None,
+                report=not no_report,
+            )
+        _finish(
+            run_data,
+            summary,
             out,
-            video=video,
-            intrinsics=intrinsics,
-            camera_name=camera_name,
-            hfov=hfov,
-            height_m=height_m,
-            participant=participant,
             bone_ratios=bone_ratios,
-            overlay=video is not None,
-            report=not no_report,
+            participant=participant,
             quiet=quiet,
             opensim=opensim,
+            height_m=height_m,
             mass_kg=mass_kg,
             facing=facing,
+            report=not no_report,
         )
 
 

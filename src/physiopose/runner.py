@@ -22,7 +22,9 @@ import json
 import math
 import os
 import platform
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -248,6 +250,16 @@ def strictly_increasing(time_s: np.ndarray, fps: float | None) -> np.ndarray:
     return t
 
 
+def probe_video(video: str | Path) -> Any:
+    """:func:`physiopose.capture.probe_video` with the native log lines kept off the terminal: size after the
+    rotation tag, declared frame count; refuses still images and files that are not videos (ValueError)."""
+    quiet_native_logs()
+    from physiopose.capture import probe_video as _probe
+
+    with silenced_native_stderr():
+        return _probe(video)
+
+
 def extract_video(
     video: str | Path,
     model: str | Path | None = None,
@@ -345,6 +357,66 @@ def config_for_fps(fps: float, config: RefinementConfig = DEFAULT_CONFIG) -> Ref
 # ---------------------------------------------------------------------------------------------------------------
 # camera
 # ---------------------------------------------------------------------------------------------------------------
+QUALISYS_SUFFIX = ".qca.txt"
+
+
+def read_intrinsics(path: str | Path, camera_name: str | None = None) -> Camera:
+    """Intrinsics from a calibration file: JSON or OpenCV/Pose2Sim TOML (:func:`physiopose.io.read_intrinsics`)
+    or a Qualisys ``.qca.txt`` (as ``evaluate --multiview`` reads it; ``camera_name`` = a camera's serial or its
+    1-based position, default the first). Lens distortion is not modelled."""
+    p = Path(path)
+    if not p.name.lower().endswith(QUALISYS_SUFFIX):
+        return pio.read_intrinsics(p, camera_name)
+    from physiopose.multiview import read_qualisys_calibration
+
+    cams = read_qualisys_calibration(p)
+    if camera_name is None:
+        key = next(iter(cams))
+    elif camera_name in cams:
+        key = camera_name
+    elif camera_name.isdigit() and 1 <= int(camera_name) <= len(cams):
+        key = list(cams)[int(camera_name) - 1]
+    else:
+        raise ValueError(f"{p}: no camera named {camera_name!r}; cameras: {', '.join(cams)}")
+    return cams[key].to_camera()
+
+
+CROP_TOLERANCE = 0.01
+"""A video at most this fraction narrower/shorter than its calibration is taken as cropped at the right/bottom
+edge (codec padding: Pose2Sim's 1080-px videos of a 1088-px calibration), with the intrinsics kept."""
+
+
+def fit_intrinsics(cam: Camera, width: int, height: int, where: str) -> tuple[Camera, str, str]:
+    """Intrinsics calibrated for another image size, fitted to the video's: ``(camera, how, one-line note)``.
+
+    Same aspect ratio (within 0.1 %): rescaled. A few pixels fewer at the right/bottom edge (at most
+    :data:`CROP_TOLERANCE`): taken as cropped, intrinsics kept (what ``evaluate --multiview`` measured best).
+    Anything else is refused (ValueError)."""
+    w0, h0 = int(cam.width), int(cam.height)
+    sx, sy = width / w0, height / h0
+    if abs(sx / sy - 1) <= 1e-3:
+        scaled = Camera(cam.fx * sx, cam.fy * sy, cam.cx * sx, cam.cy * sy, width, height)
+        return (
+            scaled,
+            "rescaled",
+            f"intrinsics {where} are for {w0}x{h0} images: rescaled x{sx:.4g} to the video's {width}x{height}",
+        )
+    if 1 - CROP_TOLERANCE <= sx <= 1 and 1 - CROP_TOLERANCE <= sy <= 1:
+        kept = Camera(cam.fx, cam.fy, cam.cx, cam.cy, width, height)
+        return (
+            kept,
+            "cropped",
+            (
+                f"intrinsics {where} are for {w0}x{h0} images, the video is {width}x{height}: taken as cropped at "
+                "the right/bottom edge, intrinsics kept"
+            ),
+        )
+    raise ValueError(
+        f"intrinsics {where} are for {w0}x{h0} images, the video is {width}x{height} (a different aspect "
+        "ratio): give the calibration of this camera at this resolution"
+    )
+
+
 def make_camera(
     width: int | None,
     height: int | None,
@@ -364,17 +436,17 @@ def make_camera(
     if intrinsics is not None and hfov_deg is not None:
         raise ValueError("give either --intrinsics or --hfov, not both")
     if intrinsics is not None:
-        cam = pio.read_intrinsics(intrinsics, camera_name)
+        cam = read_intrinsics(intrinsics, camera_name)
         info: dict[str, Any] = {"source": "intrinsics", "file": str(intrinsics)}
+        if camera_name is not None:
+            info["camera_name"] = camera_name
         if width and height and (cam.width, cam.height) != (width, height):
-            sx, sy = width / cam.width, height / cam.height
-            if abs(sx / sy - 1) > 0.01:
-                raise ValueError(
-                    f"intrinsics {intrinsics} are for {cam.width}x{cam.height} images, the video is "
-                    f"{width}x{height} (a different aspect ratio)"
-                )
-            cam = Camera(cam.fx * sx, cam.fy * sy, cam.cx * sx, cam.cy * sy, int(width), int(height))
-            info["rescaled_from"] = [int(round(width / sx)), int(round(height / sy))]
+            calibrated = [int(cam.width), int(cam.height)]
+            cam, how, info["note"] = fit_intrinsics(cam, int(width), int(height), str(intrinsics))
+            info["size_fit"] = how
+            info["calibrated_size"] = calibrated
+            if how == "rescaled":
+                info["rescaled_from"] = calibrated
     else:
         if not (width and height):
             if normalized is None or world is None:
@@ -592,6 +664,63 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# output folder: checked before any work, written beside it, moved into place at the end
+# ---------------------------------------------------------------------------------------------------------------
+STAGING_PREFIX = ".physiopose-partial-"
+"""Name prefix of the temporary folder a run is written into, beside its output folder."""
+
+
+def check_outdir(outdir: str | Path, overwrite: bool = False) -> Path:
+    """Refuse an output folder before any work: under a file, not writable, or holding files (without
+    ``overwrite``). Returns the folder as a :class:`Path` (not created)."""
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} is an existing file, not a folder")
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path("."))
+    if not existing.is_dir():
+        raise ValueError(f"output folder {out} cannot be created: {existing} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise ValueError(f"output folder {out} already holds files (an earlier run?); give --overwrite to replace them")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(f"output folder {out} cannot be written: {existing} is not writable")
+    return out
+
+
+@contextlib.contextmanager
+def staged_outdir(outdir: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """A temporary folder beside ``outdir`` to write a run into; moved into place when the block ends without an
+    error (the previous folder's files are then removed, so no stale file remains). On an error or Ctrl-C the
+    temporary folder is removed and the previous folder is left as it was."""
+    out = check_outdir(outdir, overwrite)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{out.name}-", dir=out.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)
+    except OSError as exc:
+        raise PermissionError(f"output folder {out} cannot be written: {exc.strerror or exc}") from None
+    try:
+        yield tmp
+        out = check_outdir(out, overwrite)  # someone else may have written there meanwhile
+        old = None
+        if out.exists():
+            old = out.parent / f"{STAGING_PREFIX}{out.name}-old-{os.getpid()}"
+            os.replace(out, old)
+        try:
+            os.replace(tmp, out)
+        except OSError:
+            if old is not None:
+                os.replace(old, out)
+            raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------------------------
 def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
@@ -623,8 +752,11 @@ def write_outputs(
     overlay: bool = True,
     report: bool = True,
     progress: bool | None = None,
+    final_dir: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json)."""
+    """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json).
+
+    ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary."""
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     d, r = run.data, run.result
@@ -665,7 +797,11 @@ def write_outputs(
         files.append("overlay.mp4")
         run.timings["overlay_s"] = time.perf_counter() - t0
 
-    summary = summary_dict(run, out, files + ["summary.json"] + (["report.html"] if report else []))
+    summary = summary_dict(
+        run,
+        Path(final_dir) if final_dir is not None else out,
+        files + ["summary.json"] + (["report.html"] if report else []),
+    )
     if report:
         from physiopose.report import write_report
 
