@@ -182,8 +182,9 @@ def test_large_uploads_are_parsed_in_a_child_process(tmp_path, svc_recording):
     from physiopose.service.app import _read_upload
 
     rec = svc_recording
-    seq = pio.LandmarkSequence(time_s=np.arange(150) / 30.0, normalized=rec.normalized, world=rec.world,
-                               visibility=rec.visibility, fps=30.0)
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(150) / 30.0, normalized=rec.normalized, world=rec.world, visibility=rec.visibility, fps=30.0
+    )
     for suffix in (".json", ".parquet"):
         path = pio.write_landmarks(tmp_path / f"up{suffix}", seq)
         child = _read_upload(path, suffix, 1000, in_child=True)

@@ -73,6 +73,7 @@ def test_bad_frames_are_rejected_and_the_stream_continues(shared_server, svc_rec
         ("world without normalized", {**good, "normalized": None}, "invalid_frame", "none of them"),
         ("unknown key", {**good, "image": "base64..."}, "invalid_frame", "image"),
         ("unknown type", {"type": "video", "data": "..."}, "invalid_message", "type"),
+        ("type not a string", {"type": ["frame"], "seq": 3}, "invalid_message", "type"),
         ("not an object", [1, 2, 3], "invalid_message", ""),
         ("a JSON string", '"hello"', "invalid_message", ""),
     ]

@@ -22,29 +22,30 @@ import shutil
 import tempfile
 import threading
 import time
+from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, AsyncIterator
+from typing import TYPE_CHECKING, Any
 
 import anyio
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import StreamingResponse
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 
 import physiopose
 from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
-from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
-from physiopose.service.uploads import encode_result, json_parse_estimate
 from physiopose.service.db import Principal, Storage
+from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
 from physiopose.service.models import (
     PARTICIPANT_ID_PATTERN,
-    BoneRatios,
     CameraSpec,
+    EndedMessage,
+    EndMessage,
     ErrorMessage,
     FrameMessage,
     Health,
@@ -56,12 +57,11 @@ from physiopose.service.models import (
     ResultMessage,
     StartedMessage,
     StartMessage,
-    EndMessage,
-    EndedMessage,
     format_validation_error,
 )
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
-from physiopose.service.streams import CLOSE_POLICY, api_key_from, stream_endpoint
+from physiopose.service.streams import stream_endpoint
+from physiopose.service.uploads import encode_result, json_parse_estimate
 
 if TYPE_CHECKING:
     from physiopose.service.streams import StreamSession
@@ -96,7 +96,7 @@ class ServiceContext:
     settings: ServiceSettings
     storage: Storage
     auth: Authenticator
-    local_streams: "dict[str, StreamSession]" = field(default_factory=dict)
+    local_streams: dict[str, StreamSession] = field(default_factory=dict)
     refine_slots: asyncio.Semaphore | None = None
     refine_executor: ThreadPoolExecutor | None = None
     refines_pending: int = 0
@@ -192,12 +192,16 @@ async def require_principal(
         principal = await ctx.authenticate(key, request.client.host if request.client else None)
     except AuthThrottled as exc:
         metrics.AUTH_FAILURES.inc()
-        raise HTTPException(429, "too many failed authentications from this address; retry later",
-                            headers={"Retry-After": str(math.ceil(exc.retry_after))}) from None
+        raise HTTPException(
+            429,
+            "too many failed authentications from this address; retry later",
+            headers={"Retry-After": str(math.ceil(exc.retry_after))},
+        ) from None
     if principal is None:
         metrics.AUTH_FAILURES.inc()
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or invalid API key",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED, "missing or invalid API key", headers={"WWW-Authenticate": "Bearer"}
+        )
     return principal
 
 
@@ -205,16 +209,21 @@ def _check_participant_id(participant_id: str) -> None:
     import re
 
     if not re.match(PARTICIPANT_ID_PATTERN, participant_id):
-        raise HTTPException(422, "participant id must be 1-128 characters: letters, digits and . _ : @ - "
-                                 "(starting with a letter or digit)")
+        raise HTTPException(
+            422,
+            "participant id must be 1-128 characters: letters, digits and . _ : @ - (starting with a letter or digit)",
+        )
 
 
 def _json(content: Any, status_code: int = 200) -> Response:
-    return Response(json.dumps(content, allow_nan=False, separators=(",", ":")), status_code=status_code,
-                    media_type="application/json")
+    return Response(
+        json.dumps(content, allow_nan=False, separators=(",", ":")),
+        status_code=status_code,
+        media_type="application/json",
+    )
 
 
-def create_app(
+def create_app(  # noqa: C901
     db_url: str | None = None,
     *,
     settings: ServiceSettings | None = None,
@@ -242,16 +251,21 @@ def create_app(
 
         upgrade(db_url)
     storage = Storage(db_url)
-    ctx = ServiceContext(settings, storage, Authenticator(storage, settings.auth_cache_s),
-                         failures=FailureLimiter(settings.auth_failures_per_minute))
+    ctx = ServiceContext(
+        settings,
+        storage,
+        Authenticator(storage, settings.auth_cache_s),
+        failures=FailureLimiter(settings.auth_failures_per_minute),
+    )
     install_log_redaction()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         install_log_redaction()  # again: uvicorn configured its loggers' handlers after create_app
         ctx.refine_slots = asyncio.Semaphore(max(1, settings.max_concurrent_refines))
-        ctx.refine_executor = ThreadPoolExecutor(max(1, settings.max_concurrent_refines),
-                                                 thread_name_prefix="physiopose-refine", initializer=_lower_priority)
+        ctx.refine_executor = ThreadPoolExecutor(
+            max(1, settings.max_concurrent_refines), thread_name_prefix="physiopose-refine", initializer=_lower_priority
+        )
         try:
             purged = await anyio.to_thread.run_sync(storage.purge_dead_streams)
             if purged:
@@ -279,7 +293,8 @@ def create_app(
             "Streaming (WebSocket `/v1/stream`) and batch (`POST /v1/refine`) refinement of MediaPipe BlazePose "
             "landmarks into anatomically consistent 3D posture, with per-participant bone-ratio memory. "
             "No endpoint accepts images or video. See docs/SERVICE.md for the WebSocket protocol; its message "
-            "schemas are at `GET /v1/stream/schema`."),
+            "schemas are at `GET /v1/stream/schema`."
+        ),
         lifespan=lifespan,
         docs_url="/docs" if settings.docs else None,
         redoc_url="/redoc" if settings.docs else None,
@@ -302,27 +317,47 @@ def create_app(
         try:
             await anyio.to_thread.run_sync(storage.ping)
             rev = await anyio.to_thread.run_sync(current_revision, db_url)
-            return _json({"status": "ok", "version": physiopose.__version__, "database": "ok",
-                          "schema_revision": rev})
+            return _json({"status": "ok", "version": physiopose.__version__, "database": "ok", "schema_revision": rev})
         except Exception as exc:  # noqa: BLE001
-            return _json({"status": "degraded", "version": physiopose.__version__,
-                          "database": f"error: {type(exc).__name__}", "schema_revision": None}, 503)
+            return _json(
+                {
+                    "status": "degraded",
+                    "version": physiopose.__version__,
+                    "database": f"error: {type(exc).__name__}",
+                    "schema_revision": None,
+                },
+                503,
+            )
 
-    @app.get("/metrics", tags=["operations"], summary="Prometheus metrics (text exposition format)",
-             response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+    @app.get(
+        "/metrics",
+        tags=["operations"],
+        summary="Prometheus metrics (text exposition format)",
+        response_class=Response,
+        responses={200: {"content": {"text/plain": {}}}},
+    )
     async def get_metrics() -> Response:
         body, ctype = metrics.render()
         return Response(body, media_type=ctype)
 
     # --- participants ---------------------------------------------------------------------------------------------
-    @app.get("/v1/participants", response_model=ParticipantList, tags=["participants"],
-             summary="Participant ids of your tenant")
+    @app.get(
+        "/v1/participants",
+        response_model=ParticipantList,
+        tags=["participants"],
+        summary="Participant ids of your tenant",
+    )
     async def list_participants(principal: Principal = Depends(require_principal)) -> Response:
         ids = await anyio.to_thread.run_sync(storage.list_participants, principal.tenant_id)
         return _json({"participants": ids})
 
-    @app.get("/v1/participants/{participant_id}", response_model=ParticipantOut, tags=["participants"],
-             summary="A participant's learnt bone ratios", responses={404: {"description": "no such participant"}})
+    @app.get(
+        "/v1/participants/{participant_id}",
+        response_model=ParticipantOut,
+        tags=["participants"],
+        summary="A participant's learnt bone ratios",
+        responses={404: {"description": "no such participant"}},
+    )
     async def get_participant(participant_id: str, principal: Principal = Depends(require_principal)) -> Response:
         _check_participant_id(participant_id)
         rec = await anyio.to_thread.run_sync(storage.get_participant, principal.tenant_id, participant_id)
@@ -330,22 +365,33 @@ def create_app(
             raise HTTPException(404, f"no participant {participant_id!r}")
         return _json(rec.to_json())
 
-    @app.put("/v1/participants/{participant_id}", response_model=ParticipantOut, tags=["participants"],
-             summary="Set a participant's bone ratios (creates the participant)",
-             responses={201: {"model": ParticipantOut, "description": "created"}})
-    async def put_participant(participant_id: str, body: ParticipantPut,
-                              principal: Principal = Depends(require_principal)) -> Response:
+    @app.put(
+        "/v1/participants/{participant_id}",
+        response_model=ParticipantOut,
+        tags=["participants"],
+        summary="Set a participant's bone ratios (creates the participant)",
+        responses={201: {"model": ParticipantOut, "description": "created"}},
+    )
+    async def put_participant(
+        participant_id: str, body: ParticipantPut, principal: Principal = Depends(require_principal)
+    ) -> Response:
         _check_participant_id(participant_id)
         try:
             state = body.bone_ratios.to_state().to_dict()
         except ValueError as exc:
             raise HTTPException(422, f"bone_ratios: {exc}") from None
-        rec, created = await anyio.to_thread.run_sync(storage.put_participant, principal.tenant_id, participant_id,
-                                                      state)
+        rec, created = await anyio.to_thread.run_sync(
+            storage.put_participant, principal.tenant_id, participant_id, state
+        )
         return _json(rec.to_json(), 201 if created else 200)
 
-    @app.delete("/v1/participants/{participant_id}", status_code=204, tags=["participants"],
-                summary="Forget a participant", responses={404: {"description": "no such participant"}})
+    @app.delete(
+        "/v1/participants/{participant_id}",
+        status_code=204,
+        tags=["participants"],
+        summary="Forget a participant",
+        responses={404: {"description": "no such participant"}},
+    )
     async def delete_participant(participant_id: str, principal: Principal = Depends(require_principal)) -> Response:
         _check_participant_id(participant_id)
         ok = await anyio.to_thread.run_sync(storage.delete_participant, principal.tenant_id, participant_id)
@@ -359,20 +405,43 @@ def create_app(
         tags=["refinement"],
         summary="Refine a whole recording",
         response_model=RefineResponse,
-        responses={413: {"description": "upload too large or too many frames"},
-                   415: {"description": "unsupported content type"},
-                   422: {"description": "malformed landmarks or options"}},
-        openapi_extra={"requestBody": {"required": True, "content": {
-            "application/json": {"schema": {"type": "object", "description":
-                                            "landmark JSON (docs/FILES.md section 2)"}},
-            "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary", "description":
-                                                          "landmark table (docs/FILES.md section 1)"}},
-            "text/csv": {"schema": {"type": "string", "description": "landmark table as CSV"}},
-            "multipart/form-data": {"schema": {"type": "object", "required": ["landmarks"], "properties": {
-                "landmarks": {"type": "string", "format": "binary",
-                              "description": "a .json, .parquet or .csv landmark file"},
-                "options": {"$ref": "#/components/schemas/RefineOptions"}}}},
-        }}},
+        responses={
+            413: {"description": "upload too large or too many frames"},
+            415: {"description": "unsupported content type"},
+            422: {"description": "malformed landmarks or options"},
+        },
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "application/json": {
+                        "schema": {"type": "object", "description": "landmark JSON (docs/FILES.md section 2)"}
+                    },
+                    "application/vnd.apache.parquet": {
+                        "schema": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "landmark table (docs/FILES.md section 1)",
+                        }
+                    },
+                    "text/csv": {"schema": {"type": "string", "description": "landmark table as CSV"}},
+                    "multipart/form-data": {
+                        "schema": {
+                            "type": "object",
+                            "required": ["landmarks"],
+                            "properties": {
+                                "landmarks": {
+                                    "type": "string",
+                                    "format": "binary",
+                                    "description": "a .json, .parquet or .csv landmark file",
+                                },
+                                "options": {"$ref": "#/components/schemas/RefineOptions"},
+                            },
+                        }
+                    },
+                },
+            }
+        },
     )
     async def refine(
         request: Request,
@@ -383,8 +452,10 @@ def create_app(
         width: int | None = Query(None, ge=16, le=20000, description="image width (default: the file's)"),
         height: int | None = Query(None, ge=16, le=20000, description="image height (default: the file's)"),
         hfov_deg: float | None = Query(None, gt=1, lt=179),
-        fx: float | None = Query(None, gt=0), fy: float | None = Query(None, gt=0),
-        cx: float | None = Query(None), cy: float | None = Query(None),
+        fx: float | None = Query(None, gt=0),
+        fy: float | None = Query(None, gt=0),
+        cx: float | None = Query(None),
+        cy: float | None = Query(None),
         reset: bool = Query(False, description="ignore the participant's stored ratios"),
         store: bool = Query(True, description="store the participant's ratios afterwards"),
     ) -> Response:
@@ -395,17 +466,24 @@ def create_app(
         if clen is not None and (not clen.isdigit() or int(clen) > cap):
             raise HTTPException(413, f"upload exceeds {cap} bytes")
         if ctype != "multipart/form-data" and _SUFFIX_BY_TYPE.get(ctype) is None:
-            raise HTTPException(415, f"unsupported content type {ctype or '(none)'!r}: send landmark JSON "
-                                     "(application/json), Parquet (application/vnd.apache.parquet), CSV "
-                                     "(text/csv) or a multipart upload")
+            raise HTTPException(
+                415,
+                f"unsupported content type {ctype or '(none)'!r}: send landmark JSON "
+                "(application/json), Parquet (application/vnd.apache.parquet), CSV "
+                "(text/csv) or a multipart upload",
+            )
         if ctype == "multipart/form-data" and clen is None:
             raise HTTPException(411, "multipart uploads need a Content-Length header")
         if ctx.refines_pending >= max(1, settings.max_concurrent_refines) + settings.max_queued_refines:
             metrics.REFINES.labels("503").inc()
-            raise HTTPException(503, "too many refine jobs waiting on this server; retry later",
-                                headers={"Retry-After": "5"})
-        query_camera = {k: v for k, v in dict(width=width, height=height, hfov_deg=hfov_deg, fx=fx, fy=fy, cx=cx,
-                                                cy=cy).items() if v is not None}
+            raise HTTPException(
+                503, "too many refine jobs waiting on this server; retry later", headers={"Retry-After": "5"}
+            )
+        query_camera = {
+            k: v
+            for k, v in dict(width=width, height=height, hfov_deg=hfov_deg, fx=fx, fy=fy, cx=cx, cy=cy).items()
+            if v is not None
+        }
         ctx.refines_pending += 1
         tmpdir = tempfile.mkdtemp(prefix="physiopose-upload-")
         try:
@@ -415,11 +493,13 @@ def create_app(
             except TimeoutError:
                 raise HTTPException(408, f"the upload did not arrive within {settings.body_timeout_s:g} s") from None
             if options is None:
-                options = RefineOptions(fps=fps, height_m=height_m, participant_id=participant_id, reset=reset,
-                                        store=store)
+                options = RefineOptions(
+                    fps=fps, height_m=height_m, participant_id=participant_id, reset=reset, store=store
+                )
             elif query_camera or any(v is not None for v in (fps, height_m, participant_id)):
-                raise HTTPException(422, "give the options either in the multipart 'options' part or as query "
-                                         "parameters, not both")
+                raise HTTPException(
+                    422, "give the options either in the multipart 'options' part or as query parameters, not both"
+                )
 
             def job() -> tuple[list[bytes], int]:
                 return _refine_job(settings, storage, principal, path, suffix, options, query_camera)
@@ -434,38 +514,61 @@ def create_app(
             ctx.refines_pending -= 1
             shutil.rmtree(tmpdir, ignore_errors=True)
         metrics.REFINES.labels("200").inc()
-        log.info("refined %d frames for tenant %s in %.2f s", n_frames, principal.tenant,
-                 time.perf_counter() - t_start)
+        log.info("refined %d frames for tenant %s in %.2f s", n_frames, principal.tenant, time.perf_counter() - t_start)
 
         async def body() -> AsyncIterator[bytes]:
             for piece in pieces:
                 yield piece
 
-        return StreamingResponse(body(), media_type="application/json",
-                                 headers={"content-length": str(sum(len(p) for p in pieces))})
+        return StreamingResponse(
+            body(), media_type="application/json", headers={"content-length": str(sum(len(p) for p in pieces))}
+        )
 
     # --- streaming ------------------------------------------------------------------------------------------------
     app.add_api_websocket_route("/v1/stream", stream_endpoint, name="stream")
 
-    @app.get("/v1/stream/schema", tags=["refinement"],
-             summary="JSON Schemas of the WebSocket /v1/stream messages (for client generators)")
+    @app.get(
+        "/v1/stream/schema",
+        tags=["refinement"],
+        summary="JSON Schemas of the WebSocket /v1/stream messages (for client generators)",
+    )
     async def stream_schema() -> Response:
         client = {m.__name__: m.model_json_schema() for m in (StartMessage, FrameMessage, EndMessage)}
-        server = {m.__name__: m.model_json_schema() for m in (StartedMessage, ResultMessage, ErrorMessage,
-                                                              EndedMessage)}
-        return _json({"url": "/v1/stream", "client_to_server": client, "server_to_client": server,
-                      "close_codes": {"1000": "session ended", "1003": "binary message",
-                                      "1007": "message is not JSON", "1008": "policy: authentication, stream "
-                                      "limit, protocol order, idle timeout or too many rejected messages",
-                                      "1009": "message too big", "1011": "internal error"}})
+        server = {
+            m.__name__: m.model_json_schema() for m in (StartedMessage, ResultMessage, ErrorMessage, EndedMessage)
+        }
+        return _json(
+            {
+                "url": "/v1/stream",
+                "client_to_server": client,
+                "server_to_client": server,
+                "close_codes": {
+                    "1000": "session ended",
+                    "1003": "binary message",
+                    "1007": "message is not JSON",
+                    "1008": "policy: authentication, stream "
+                    "limit, protocol order, idle timeout or too many rejected messages",
+                    "1009": "message too big",
+                    "1011": "internal error",
+                },
+            }
+        )
 
     def openapi() -> dict[str, Any]:
         """FastAPI's schema plus the models that no route references directly (multipart options, WebSocket)."""
         if app.openapi_schema is None:
             spec = FastAPI.openapi(app)
             comps = spec.setdefault("components", {}).setdefault("schemas", {})
-            for model in (RefineOptions, StartMessage, FrameMessage, EndMessage, StartedMessage, ResultMessage,
-                          ErrorMessage, EndedMessage):
+            for model in (
+                RefineOptions,
+                StartMessage,
+                FrameMessage,
+                EndMessage,
+                StartedMessage,
+                ResultMessage,
+                ErrorMessage,
+                EndedMessage,
+            ):
                 js = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 comps.update(js.pop("$defs", {}))
                 comps.setdefault(model.__name__, js)
@@ -476,8 +579,9 @@ def create_app(
     return app
 
 
-async def _receive_upload(request: Request, ctype: str, cap: int,
-                          tmpdir: Path) -> tuple[Path, str, RefineOptions | None]:
+async def _receive_upload(
+    request: Request, ctype: str, cap: int, tmpdir: Path
+) -> tuple[Path, str, RefineOptions | None]:
     """Write the landmark file of the request to ``tmpdir`` as it arrives; returns (path, suffix, options)."""
     options: RefineOptions | None = None
     if ctype == "multipart/form-data":
@@ -489,8 +593,11 @@ async def _receive_upload(request: Request, ctype: str, cap: int,
         if upload is None or isinstance(upload, str):
             raise HTTPException(422, "multipart body needs a 'landmarks' file part")
         name = (upload.filename or "").lower()
-        suffix = Path(name).suffix if Path(name).suffix in (".json", ".parquet", ".pq", ".csv") else \
-            _SUFFIX_BY_TYPE.get((upload.content_type or "").split(";")[0].strip().lower())
+        suffix = (
+            Path(name).suffix
+            if Path(name).suffix in (".json", ".parquet", ".pq", ".csv")
+            else _SUFFIX_BY_TYPE.get((upload.content_type or "").split(";")[0].strip().lower())
+        )
         if suffix is None:
             raise HTTPException(415, "cannot tell the landmark file's format: name it .json, .parquet or .csv")
         path = tmpdir / f"upload{suffix}"
@@ -524,15 +631,25 @@ async def _receive_upload(request: Request, ctype: str, cap: int,
     return path, suffix, options
 
 
-def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principal, path: Path, suffix: str,
-                options: RefineOptions, query_camera: dict[str, Any]) -> tuple[list[bytes], int]:
+def _refine_job(
+    settings: ServiceSettings,
+    storage: Storage,
+    principal: Principal,
+    path: Path,
+    suffix: str,
+    options: RefineOptions,
+    query_camera: dict[str, Any],
+) -> tuple[list[bytes], int]:
     """Parse, check, refine, store and encode one upload (blocking: runs in the refine executor thread)."""
     if suffix == ".json":
         estimate = json_parse_estimate(path)
         if estimate > settings.max_parse_bytes:
-            raise HTTPException(413, f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
-                                     f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
-                                     "shorter recording")
+            raise HTTPException(
+                413,
+                f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
+                f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
+                "shorter recording",
+            )
     in_child = 0 < settings.parse_in_child_bytes <= path.stat().st_size
     seq = _read_upload(path, suffix, settings.max_refine_frames, in_child)
     _check_ranges(seq)
@@ -554,17 +671,25 @@ def _refine_job(settings: ServiceSettings, storage: Storage, principal: Principa
             state = physiopose.BoneRatioState.from_dict(record.state)
     t_compute = time.perf_counter()
     try:
-        res = physiopose.refine_sequence(seq.normalized, seq.world, seq.visibility, fps=float(rate), camera=camera,
-                                         bone_ratios=state, height_m=options.height_m, progress=_yield_gil)
+        res = physiopose.refine_sequence(
+            seq.normalized,
+            seq.world,
+            seq.visibility,
+            fps=float(rate),
+            camera=camera,
+            bone_ratios=state,
+            height_m=options.height_m,
+            progress=_yield_gil,
+        )
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
     stored = False
     if options.participant_id is not None and options.store:
-        base = record.frames_total if (record is not None and not options.reset
-                                       and options.bone_ratios is None) else 0
-        storage.put_participant(principal.tenant_id, options.participant_id, res.bone_ratios.to_dict(),
-                                base + n_frames, new_session=True)
+        base = record.frames_total if (record is not None and not options.reset and options.bone_ratios is None) else 0
+        storage.put_participant(
+            principal.tenant_id, options.participant_id, res.bone_ratios.to_dict(), base + n_frames, new_session=True
+        )
         stored = True
     return encode_result(res, seq.time_s, {"participant_id": options.participant_id, "stored": stored}), n_frames
 
@@ -588,9 +713,13 @@ def _load_in_child(path: Path, max_frames: int) -> Any:
     import sys
 
     out = path.with_name(path.name + ".parsed")
-    proc = subprocess.run([sys.executable, "-m", "physiopose.service.parse_child", str(path), str(out),
-                           str(max_frames)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                          stderr=subprocess.PIPE, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "physiopose.service.parse_child", str(path), str(out), str(max_frames)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        timeout=600,
+    )
     if proc.returncode != 0 or not out.exists():
         raise _ChildFailed(proc.stderr.decode("utf-8", "replace")[-500:])
     with open(out, "rb") as fh:
@@ -617,20 +746,24 @@ def _read_upload(path: Path, suffix: str, max_frames: int, in_child: bool = Fals
     except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
         raise HTTPException(422, str(exc).replace(str(path), "upload")) from None
     except Exception as exc:  # noqa: BLE001 - pyarrow/pandas parser errors of a corrupt file
-        raise HTTPException(422, f"cannot read the upload as {suffix[1:]}: "
-                                 f"{str(exc).replace(str(path), 'upload')}") from None
+        raise HTTPException(
+            422, f"cannot read the upload as {suffix[1:]}: {str(exc).replace(str(path), 'upload')}"
+        ) from None
 
 
 def _check_ranges(seq: Any) -> None:
     """The WebSocket's limits for uploads too: |world| <= 5 m, |normalized| <= 10, visibility in [0, 1]."""
-    for name, arr, limit, unit in (("world", seq.world, _WORLD_LIMIT_M, " m"),
-                                   ("normalized", seq.normalized, _NORMALIZED_LIMIT, "")):
+    for name, arr, limit, unit in (
+        ("world", seq.world, _WORLD_LIMIT_M, " m"),
+        ("normalized", seq.normalized, _NORMALIZED_LIMIT, ""),
+    ):
         with np.errstate(invalid="ignore"):
             bad = np.abs(arr) > limit
         if bad.any():
             t, i, k = (int(v) for v in np.argwhere(bad)[0])
-            raise HTTPException(422, f"frame {t} landmark {i}: {name} coordinate {arr[t, i, k]:g} outside "
-                                     f"±{limit:g}{unit}")
+            raise HTTPException(
+                422, f"frame {t} landmark {i}: {name} coordinate {arr[t, i, k]:g} outside ±{limit:g}{unit}"
+            )
 
 
 def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) -> Any:

@@ -40,12 +40,14 @@ def hash_secret(secret: str, salt: bytes | None = None) -> str:
     return f"{HASH_SCHEME}${salt.hex()}${digest}"
 
 
-def hash_secret_scrypt(secret: str, salt: bytes | None = None, n: int = SCRYPT_N, r: int = SCRYPT_R,
-                       p: int = SCRYPT_P) -> str:
+def hash_secret_scrypt(
+    secret: str, salt: bytes | None = None, n: int = SCRYPT_N, r: int = SCRYPT_R, p: int = SCRYPT_P
+) -> str:
     """The legacy form (``scrypt$n$r$p$salt$hash``); kept to test that old keys still verify."""
     salt = secrets.token_bytes(16) if salt is None else salt
-    digest = hashlib.scrypt(secret.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=SCRYPT_DKLEN,
-                            maxmem=64 * 1024 * 1024)
+    digest = hashlib.scrypt(
+        secret.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=SCRYPT_DKLEN, maxmem=64 * 1024 * 1024
+    )
     return f"scrypt${n}${r}${p}${salt.hex()}${digest.hex()}"
 
 
@@ -63,8 +65,15 @@ def verify_secret(secret: str, stored: str) -> bool:
         elif stored.startswith("scrypt$"):
             _algo, n, r, p, salt_hex, digest_hex = stored.split("$")
             expected = bytes.fromhex(digest_hex)
-            digest = hashlib.scrypt(secret.encode("utf-8"), salt=bytes.fromhex(salt_hex), n=int(n), r=int(r),
-                                    p=int(p), dklen=len(expected), maxmem=64 * 1024 * 1024)
+            digest = hashlib.scrypt(
+                secret.encode("utf-8"),
+                salt=bytes.fromhex(salt_hex),
+                n=int(n),
+                r=int(r),
+                p=int(p),
+                dklen=len(expected),
+                maxmem=64 * 1024 * 1024,
+            )
         else:
             return False
     except (ValueError, TypeError):
@@ -82,7 +91,7 @@ def generate_key() -> tuple[str, str, str]:
     return f"{KEY_PREFIX}_{key_id}_{secret}", key_id, secret
 
 
-def create_api_key(storage: "Storage", tenant: str, label: str | None = None) -> str:
+def create_api_key(storage: Storage, tenant: str, label: str | None = None) -> str:
     """Create a key for ``tenant`` (the tenant is created if new); returns the full key (shown once)."""
     tenant = tenant.strip()
     if not tenant or len(tenant) > 128:
@@ -100,14 +109,14 @@ def parse_key(key: str) -> tuple[str, str] | None:
 class Authenticator:
     """Verifies API keys against the database, with a short per-process cache."""
 
-    def __init__(self, storage: "Storage", cache_s: float = 30.0):
+    def __init__(self, storage: Storage, cache_s: float = 30.0):
         self.storage = storage
         self.cache_s = cache_s
         self._pepper = secrets.token_bytes(32)
-        self._cache: dict[bytes, tuple["Principal", float]] = {}
+        self._cache: dict[bytes, tuple[Principal, float]] = {}
         self._lock = threading.Lock()
 
-    def cached(self, key: str | None) -> "Principal | None":
+    def cached(self, key: str | None) -> Principal | None:
         """The principal of a key verified within the last ``cache_s`` seconds, else None (no database, no hash)."""
         if not key:
             return None
@@ -117,7 +126,7 @@ class Authenticator:
     def _tag(self, key: str) -> bytes:
         return hmac.new(self._pepper, key.encode("utf-8", "surrogatepass"), hashlib.sha256).digest()
 
-    def verify(self, key: str | None) -> "Principal | None":
+    def verify(self, key: str | None) -> Principal | None:
         """The principal of a valid, unrevoked key, else None (blocking: call it from a worker thread)."""
         if not key:
             return None

@@ -8,17 +8,19 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
-from typing import Optional
+from typing import Any
 
 import typer
 
 from physiopose.service.settings import ENV_DB_URL
 
-DB_HELP = ("SQLAlchemy database URL, e.g. sqlite:///service.sqlite3 or postgresql+psycopg://user@host/db "
-           "(default: $PHYSIOPOSE_DB_URL, else ~/.local/share/physiopose/service.sqlite3)")
+DB_HELP = (
+    "SQLAlchemy database URL, e.g. sqlite:///service.sqlite3 or postgresql+psycopg://user@host/db "
+    "(default: $PHYSIOPOSE_DB_URL, else ~/.local/share/physiopose/service.sqlite3)"
+)
 
 
-def _db(url: Optional[str]) -> str:
+def _db(url: str | None) -> str:
     from physiopose.service.settings import default_db_url
 
     return url or default_db_url()
@@ -27,19 +29,26 @@ def _db(url: Optional[str]) -> str:
 def serve(
     host: str = typer.Option("127.0.0.1", "--host", help="interface to listen on (0.0.0.0 for all)"),
     port: int = typer.Option(8000, "--port", help="TCP port"),
-    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
     workers: int = typer.Option(0, "--workers", help="worker processes (0: one per CPU core)"),
     log_level: str = typer.Option("info", "--log-level", help="uvicorn log level"),
-    max_streams_per_key: Optional[int] = typer.Option(None, "--max-streams-per-key",
-                                                      help="concurrent streams per API key (default 32)"),
-    max_frame_rate: Optional[float] = typer.Option(None, "--max-frame-rate",
-                                                   help="frames/s a stream may send (default 60)"),
-    store_every: Optional[int] = typer.Option(None, "--store-every",
-                                              help="store a participant's state every N frames (default 30)"),
-    ws_impl: str = typer.Option("auto", "--ws", help="uvicorn WebSocket implementation (auto, websockets, "
-                                "websockets-sansio, wsproto)"),
-    ws_deflate: bool = typer.Option(True, "--ws-deflate/--no-ws-deflate",
-                                    help="offer permessage-deflate compression (smaller messages, a little more CPU)"),
+    max_streams_per_key: int | None = typer.Option(
+        None, "--max-streams-per-key", help="concurrent streams per API key (default 32)"
+    ),
+    max_frame_rate: float | None = typer.Option(
+        None, "--max-frame-rate", help="frames/s a stream may send (default 60)"
+    ),
+    store_every: int | None = typer.Option(
+        None, "--store-every", help="store a participant's state every N frames (default 30)"
+    ),
+    ws_impl: str = typer.Option(
+        "auto", "--ws", help="uvicorn WebSocket implementation (auto, websockets, websockets-sansio, wsproto)"
+    ),
+    ws_deflate: bool = typer.Option(
+        True,
+        "--ws-deflate/--no-ws-deflate",
+        help="offer permessage-deflate compression (smaller messages, a little more CPU)",
+    ),
 ) -> None:
     """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
     import uvicorn
@@ -50,8 +59,11 @@ def serve(
 
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
-    for name, value in (("MAX_STREAMS_PER_KEY", max_streams_per_key), ("MAX_FRAME_RATE", max_frame_rate),
-                        ("STORE_EVERY", store_every)):
+    for name, value in (
+        ("MAX_STREAMS_PER_KEY", max_streams_per_key),
+        ("MAX_FRAME_RATE", max_frame_rate),
+        ("STORE_EVERY", store_every),
+    ):
         if value is not None:
             os.environ["PHYSIOPOSE_" + name] = str(value)
     settings = ServiceSettings.from_env()  # validates the environment before workers start
@@ -59,22 +71,47 @@ def serve(
     os.environ[ENV_DB_URL] = url
     ws_max = max(1024 * 1024, settings.max_message_bytes * 2)
     # httptools with a deadline for request headers (uvicorn has none); connections per worker are capped
-    hardening = {"http": HeaderTimeoutProtocol or "auto", "limit_concurrency": settings.max_connections or None}
-    typer.echo(f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}, "
-               f"database {_redact(url)})", err=True)
+    # (HeaderTimeoutProtocol is None without httptools)
+    hardening: dict[str, Any] = {
+        "http": "auto" if HeaderTimeoutProtocol is None else HeaderTimeoutProtocol,
+        "limit_concurrency": settings.max_connections or None,
+    }
+    typer.echo(
+        f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}, "
+        f"database {_redact(url)})",
+        err=True,
+    )
     if n_workers > 1:
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="physiopose-metrics-")
         os.environ["PHYSIOPOSE_MIGRATE"] = "0"
-        uvicorn.run("physiopose.service.app:app_from_env", factory=True, host=host, port=port, workers=n_workers,
-                    log_level=log_level, ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate,
-                    timeout_graceful_shutdown=10, **hardening)
+        uvicorn.run(
+            "physiopose.service.app:app_from_env",
+            factory=True,
+            host=host,
+            port=port,
+            workers=n_workers,
+            log_level=log_level,
+            ws=ws_impl,
+            ws_max_size=ws_max,
+            ws_per_message_deflate=ws_deflate,
+            timeout_graceful_shutdown=10,
+            **hardening,
+        )
     else:
         from physiopose.service.app import create_app
 
-        uvicorn.run(create_app(url, migrate=False, settings=settings), host=host, port=port, log_level=log_level,
-                    ws=ws_impl, ws_max_size=ws_max, ws_per_message_deflate=ws_deflate, timeout_graceful_shutdown=10,
-                    **hardening)
+        uvicorn.run(
+            create_app(url, migrate=False, settings=settings),
+            host=host,
+            port=port,
+            log_level=log_level,
+            ws=ws_impl,
+            ws_max_size=ws_max,
+            ws_per_message_deflate=ws_deflate,
+            timeout_graceful_shutdown=10,
+            **hardening,
+        )
 
 
 def _redact(url: str) -> str:
@@ -86,15 +123,14 @@ def _redact(url: str) -> str:
         return url
 
 
-keys_app = typer.Typer(help="Manage API keys (hashed at rest; a key is shown only when created).",
-                       no_args_is_help=True)
+keys_app = typer.Typer(help="Manage API keys (hashed at rest; a key is shown only when created).", no_args_is_help=True)
 
 
 @keys_app.command("create")
 def keys_create(
     tenant: str = typer.Option(..., "--tenant", help="tenant the key belongs to (created if new)"),
-    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
-    label: Optional[str] = typer.Option(None, "--label", help="a note stored with the key"),
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
+    label: str | None = typer.Option(None, "--label", help="a note stored with the key"),
 ) -> None:
     """Create an API key for TENANT and print it (it cannot be shown again)."""
     from physiopose.service.auth import create_api_key
@@ -118,8 +154,8 @@ def keys_create(
 
 @keys_app.command("list")
 def keys_list(
-    tenant: Optional[str] = typer.Option(None, "--tenant", help="only this tenant's keys"),
-    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    tenant: str | None = typer.Option(None, "--tenant", help="only this tenant's keys"),
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """List key ids (never the keys themselves)."""
     from physiopose.service.db import Storage
@@ -139,7 +175,7 @@ def keys_list(
 @keys_app.command("revoke")
 def keys_revoke(
     key_id: str = typer.Argument(..., help="the key id (the 12 hex digits after 'ppk_')"),
-    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Revoke a key (running workers refuse it and end its open streams within 10 s, their heartbeat)."""
     from physiopose.service.db import Storage
@@ -157,12 +193,13 @@ def keys_revoke(
     typer.echo(f"revoked {key_id}")
 
 
-tenants_app = typer.Typer(help="List or delete tenants (a tenant's deletion erases all its keys and participants).",
-                          no_args_is_help=True)
+tenants_app = typer.Typer(
+    help="List or delete tenants (a tenant's deletion erases all its keys and participants).", no_args_is_help=True
+)
 
 
 @tenants_app.command("list")
-def tenants_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+def tenants_list(db: str | None = typer.Option(None, "--db", help=DB_HELP)) -> None:
     """List tenants with their numbers of keys and participants."""
     from physiopose.service.db import Storage
     from physiopose.service.migrate import upgrade
@@ -180,7 +217,7 @@ def tenants_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -
 @tenants_app.command("delete")
 def tenants_delete(
     tenant: str = typer.Argument(..., help="the tenant's name"),
-    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
     yes: bool = typer.Option(False, "--yes", help="do not ask for confirmation"),
 ) -> None:
     """Delete TENANT with all its API keys and participants' data (running workers end its streams and refuse its

@@ -13,8 +13,8 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
-from typing import Any
+from datetime import UTC, datetime
+from typing import Any, cast
 
 from sqlalchemy import (
     BigInteger,
@@ -33,14 +33,14 @@ from sqlalchemy import (
     text,
     update,
 )
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
 
 def utcnow() -> datetime:
     """Naive UTC (stored as such on every backend)."""
-    return datetime.now(timezone.utc).replace(tzinfo=None)
+    return datetime.now(UTC).replace(tzinfo=None)
 
 
 def iso(dt: datetime | None) -> str | None:
@@ -182,6 +182,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _rowcount(res: Result[Any]) -> int:
+    """Rows an UPDATE or DELETE matched (Session.execute is typed to return a Result; for DML it is a CursorResult)."""
+    return cast("CursorResult[Any]", res).rowcount
+
+
 class Storage:
     """All database access of the service (synchronous; the app calls it from a worker thread)."""
 
@@ -216,9 +221,10 @@ class Storage:
     def update_key_hash(self, key_id: str, old_hash: str, new_hash: str) -> bool:
         """Replace a key's stored hash if it is still ``old_hash`` (re-hashing a legacy key)."""
         with self.Session.begin() as s:
-            res = s.execute(update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.hash == old_hash)
-                            .values(hash=new_hash))
-            return res.rowcount > 0
+            res = s.execute(
+                update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.hash == old_hash).values(hash=new_hash)
+            )
+            return _rowcount(res) > 0
 
     def invalid_key_ids(self, api_key_ids: list[int]) -> set[int]:
         """Those of ``api_key_ids`` (``api_keys.id``) that are revoked or no longer exist."""
@@ -234,10 +240,16 @@ class Storage:
             out = []
             for name, created in rows:
                 tid = s.scalar(select(Tenant.id).where(Tenant.name == name))
-                out.append({"tenant": name, "created_at": iso(created),
-                            "keys": s.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.tenant_id == tid)),
-                            "participants": s.scalar(select(func.count()).select_from(Participant)
-                                                     .where(Participant.tenant_id == tid))})
+                out.append(
+                    {
+                        "tenant": name,
+                        "created_at": iso(created),
+                        "keys": s.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.tenant_id == tid)),
+                        "participants": s.scalar(
+                            select(func.count()).select_from(Participant).where(Participant.tenant_id == tid)
+                        ),
+                    }
+                )
             return out
 
     def delete_tenant(self, name: str) -> dict[str, int] | None:
@@ -251,9 +263,9 @@ class Storage:
             if tid is None:
                 return None
             key_ids = select(ApiKey.id).where(ApiKey.tenant_id == tid)
-            streams = s.execute(delete(ActiveStream).where(ActiveStream.api_key_id.in_(key_ids))).rowcount
-            participants = s.execute(delete(Participant).where(Participant.tenant_id == tid)).rowcount
-            keys = s.execute(delete(ApiKey).where(ApiKey.tenant_id == tid)).rowcount
+            streams = _rowcount(s.execute(delete(ActiveStream).where(ActiveStream.api_key_id.in_(key_ids))))
+            participants = _rowcount(s.execute(delete(Participant).where(Participant.tenant_id == tid)))
+            keys = _rowcount(s.execute(delete(ApiKey).where(ApiKey.tenant_id == tid)))
             s.execute(delete(Tenant).where(Tenant.id == tid))
             return {"keys": keys, "participants": participants, "streams": streams}
 
@@ -261,8 +273,9 @@ class Storage:
         """``(stored hash, principal)`` of an unrevoked key, or None."""
         with self.Session() as s:
             row = s.execute(
-                select(ApiKey, Tenant).join(Tenant, Tenant.id == ApiKey.tenant_id).where(
-                    ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None))
+                select(ApiKey, Tenant)
+                .join(Tenant, Tenant.id == ApiKey.tenant_id)
+                .where(ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None))
             ).first()
             if row is None:
                 return None
@@ -275,49 +288,79 @@ class Storage:
             if tenant_name is not None:
                 q = q.where(Tenant.name == tenant_name)
             return [
-                {"key_id": k.key_id, "tenant": t.name, "label": k.label, "created_at": iso(k.created_at),
-                 "revoked_at": iso(k.revoked_at)}
+                {
+                    "key_id": k.key_id,
+                    "tenant": t.name,
+                    "label": k.label,
+                    "created_at": iso(k.created_at),
+                    "revoked_at": iso(k.revoked_at),
+                }
                 for k, t in s.execute(q).all()
             ]
 
     def revoke_key(self, key_id: str) -> bool:
         with self.Session.begin() as s:
-            res = s.execute(update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None))
-                            .values(revoked_at=utcnow()))
-            return res.rowcount > 0
+            res = s.execute(
+                update(ApiKey).where(ApiKey.key_id == key_id, ApiKey.revoked_at.is_(None)).values(revoked_at=utcnow())
+            )
+            return _rowcount(res) > 0
 
     # --- participants ----------------------------------------------------------------------------------------
     @staticmethod
     def _record(p: Participant) -> ParticipantRecord:
-        return ParticipantRecord(p.participant_id, json.loads(p.state), int(p.frames_total), int(p.sessions),
-                                 p.created_at, p.updated_at)
+        return ParticipantRecord(
+            p.participant_id, json.loads(p.state), int(p.frames_total), int(p.sessions), p.created_at, p.updated_at
+        )
 
     def get_participant(self, tenant_id: int, participant_id: str) -> ParticipantRecord | None:
         with self.Session() as s:
-            p = s.scalar(select(Participant).where(Participant.tenant_id == tenant_id,
-                                                   Participant.participant_id == participant_id))
+            p = s.scalar(
+                select(Participant).where(
+                    Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
+                )
+            )
             return None if p is None else self._record(p)
 
     def list_participants(self, tenant_id: int) -> list[str]:
         with self.Session() as s:
-            return list(s.scalars(select(Participant.participant_id).where(Participant.tenant_id == tenant_id)
-                                  .order_by(Participant.participant_id)))
+            return list(
+                s.scalars(
+                    select(Participant.participant_id)
+                    .where(Participant.tenant_id == tenant_id)
+                    .order_by(Participant.participant_id)
+                )
+            )
 
-    def put_participant(self, tenant_id: int, participant_id: str, state: dict[str, Any],
-                        frames_total: int | None = None, new_session: bool = False) -> tuple[ParticipantRecord, bool]:
+    def put_participant(
+        self,
+        tenant_id: int,
+        participant_id: str,
+        state: dict[str, Any],
+        frames_total: int | None = None,
+        new_session: bool = False,
+    ) -> tuple[ParticipantRecord, bool]:
         """Insert or replace a participant's state (within the tenant). Returns ``(record, created)``."""
         payload = json.dumps(state, allow_nan=False)
         now = utcnow()
         for _attempt in range(3):
             try:
                 with self.Session.begin() as s:
-                    p = s.scalar(select(Participant).where(Participant.tenant_id == tenant_id,
-                                                           Participant.participant_id == participant_id))
+                    p = s.scalar(
+                        select(Participant).where(
+                            Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
+                        )
+                    )
                     created = p is None
-                    if created:
-                        p = Participant(tenant_id=tenant_id, participant_id=participant_id, state=payload,
-                                        frames_total=frames_total or 0, sessions=1 if new_session else 0,
-                                        created_at=now, updated_at=now)
+                    if p is None:
+                        p = Participant(
+                            tenant_id=tenant_id,
+                            participant_id=participant_id,
+                            state=payload,
+                            frames_total=frames_total or 0,
+                            sessions=1 if new_session else 0,
+                            created_at=now,
+                            updated_at=now,
+                        )
                         s.add(p)
                     else:
                         p.state = payload
@@ -334,26 +377,49 @@ class Storage:
 
     def delete_participant(self, tenant_id: int, participant_id: str) -> bool:
         with self.Session.begin() as s:
-            res = s.execute(delete(Participant).where(Participant.tenant_id == tenant_id,
-                                                      Participant.participant_id == participant_id))
-            return res.rowcount > 0
+            res = s.execute(
+                delete(Participant).where(
+                    Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
+                )
+            )
+            return _rowcount(res) > 0
 
     # --- open streams (the per-key limit across worker processes) ---------------------------------------------
-    def open_stream(self, stream_id: str, principal: Principal, participant_id: str | None, worker_pid: int,
-                    limit: int, stale_s: float) -> int | None:
+    def open_stream(
+        self,
+        stream_id: str,
+        principal: Principal,
+        participant_id: str | None,
+        worker_pid: int,
+        limit: int,
+        stale_s: float,
+    ) -> int | None:
         """Register an open stream; returns the key's number of open streams, or None if that exceeds ``limit``."""
         now = time.time()
         with self.Session.begin() as s:
             s.execute(delete(ActiveStream).where(ActiveStream.heartbeat_at < now - stale_s))
-            s.add(ActiveStream(id=stream_id, api_key_id=principal.api_key_id, tenant_id=principal.tenant_id,
-                               participant_id=participant_id, worker_pid=worker_pid, host=HOST, started_at=now,
-                               heartbeat_at=now))
+            s.add(
+                ActiveStream(
+                    id=stream_id,
+                    api_key_id=principal.api_key_id,
+                    tenant_id=principal.tenant_id,
+                    participant_id=participant_id,
+                    worker_pid=worker_pid,
+                    host=HOST,
+                    started_at=now,
+                    heartbeat_at=now,
+                )
+            )
             s.flush()
-            n = s.scalar(select(func.count()).select_from(ActiveStream)
-                         .where(ActiveStream.api_key_id == principal.api_key_id))
+            n = s.execute(
+                select(func.count()).select_from(ActiveStream).where(ActiveStream.api_key_id == principal.api_key_id)
+            ).scalar_one()
             if n > limit and self._purge_dead(s, principal.api_key_id):
-                n = s.scalar(select(func.count()).select_from(ActiveStream)
-                             .where(ActiveStream.api_key_id == principal.api_key_id))
+                n = s.execute(
+                    select(func.count())
+                    .select_from(ActiveStream)
+                    .where(ActiveStream.api_key_id == principal.api_key_id)
+                ).scalar_one()
             if n > limit:
                 s.execute(delete(ActiveStream).where(ActiveStream.id == stream_id))
                 return None
@@ -368,8 +434,9 @@ class Storage:
         dead = [pid for pid in s.scalars(q) if not _pid_alive(pid)]
         if not dead:
             return 0
-        return s.execute(delete(ActiveStream).where(ActiveStream.host == HOST,
-                                                    ActiveStream.worker_pid.in_(dead))).rowcount
+        return _rowcount(
+            s.execute(delete(ActiveStream).where(ActiveStream.host == HOST, ActiveStream.worker_pid.in_(dead)))
+        )
 
     def purge_dead_streams(self) -> int:
         """Forget the open streams of this host's dead worker processes (called when a worker starts)."""

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 from typing import Any
@@ -60,8 +61,11 @@ def install_log_redaction() -> None:
 
 
 _API_HEADERS = [(b"cache-control", b"no-store")]
-_COMMON_HEADERS = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer"),
-                   (b"x-frame-options", b"DENY")]
+_COMMON_HEADERS = [
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"x-frame-options", b"DENY"),
+]
 
 
 class SecurityHeaders:
@@ -124,10 +128,18 @@ class BodyLimit:
         await self.app(scope, limited_receive, send)
 
     async def _too_large(self, send: Any) -> None:
-        body = ('{"detail":"request body exceeds %d bytes"}' % self.max_bytes).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = f'{{"detail":"request body exceeds {int(self.max_bytes)} bytes"}}'.encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -148,7 +160,7 @@ if HttpToolsProtocol is not None:
         header_timeout_s: float | None = None
 
         def connection_made(self, transport: Any) -> None:  # type: ignore[override]
-            self._header_timer = None
+            self._header_timer: asyncio.TimerHandle | None = None
             super().connection_made(transport)
             self._arm_header_timer()
 
@@ -168,8 +180,9 @@ if HttpToolsProtocol is not None:
         def _header_timeout(self) -> None:
             self._header_timer = None
             if self.transport is not None and not self.transport.is_closing():
-                self.logger.info("closing a connection whose request headers did not arrive in %.0f s",
-                                 type(self).header_timeout_s)
+                self.logger.info(
+                    "closing a connection whose request headers did not arrive in %.0f s", type(self).header_timeout_s
+                )
                 self.transport.close()
 
         def on_message_begin(self) -> None:

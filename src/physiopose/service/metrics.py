@@ -18,17 +18,23 @@ LATENCY_BUCKETS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 
 
 OPEN_STREAMS = Gauge("physiopose_open_streams", "WebSocket refinement streams open now", multiprocess_mode="livesum")
 FRAMES = Counter("physiopose_frames_total", "Frames refined by streams", ["detected"])
-FRAMES_PER_SECOND = Gauge("physiopose_frames_per_second", "Frames refined per second over the last 10 s",
-                          multiprocess_mode="livesum")
-FRAME_LATENCY = Histogram("physiopose_frame_latency_seconds",
-                          "Server time per streamed frame, from receiving the message to sending the result",
-                          buckets=LATENCY_BUCKETS)
+FRAMES_PER_SECOND = Gauge(
+    "physiopose_frames_per_second", "Frames refined per second over the last 10 s", multiprocess_mode="livesum"
+)
+FRAME_LATENCY = Histogram(
+    "physiopose_frame_latency_seconds",
+    "Server time per streamed frame, from receiving the message to sending the result",
+    buckets=LATENCY_BUCKETS,
+)
 REJECTED = Counter("physiopose_rejected_messages_total", "Stream messages rejected", ["reason"])
 STREAM_CLOSES = Counter("physiopose_stream_closes_total", "Streams closed, by WebSocket close code", ["code"])
 STATE_STORES = Counter("physiopose_state_stores_total", "Participant bone-ratio states stored", ["result"])
 REFINES = Counter("physiopose_refine_requests_total", "POST /v1/refine requests", ["status"])
-REFINE_SECONDS = Histogram("physiopose_refine_seconds", "POST /v1/refine compute time",
-                           buckets=(0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120))
+REFINE_SECONDS = Histogram(
+    "physiopose_refine_seconds",
+    "POST /v1/refine compute time",
+    buckets=(0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120),
+)
 AUTH_FAILURES = Counter("physiopose_auth_failures_total", "Requests with a missing or invalid API key")
 
 

@@ -6,7 +6,7 @@ inside a landmark), lists have exact lengths, values lie in physical ranges, and
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
@@ -16,9 +16,17 @@ from physiopose.skeleton import BONE_TYPES
 N = 33
 PARTICIPANT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:@-]{0,127}$"
 
-ParticipantId = Annotated[str, Field(pattern=PARTICIPANT_ID_PATTERN, description=(
-    "The client's name for the person (1-128 characters: letters, digits and . _ : @ -). It is scoped to the "
-    "tenant: another tenant's participant with the same id is a different person."), examples=["p01"])]
+ParticipantId = Annotated[
+    str,
+    Field(
+        pattern=PARTICIPANT_ID_PATTERN,
+        description=(
+            "The client's name for the person (1-128 characters: letters, digits and . _ : @ -). It is scoped to the "
+            "tenant: another tenant's participant with the same id is a different person."
+        ),
+        examples=["p01"],
+    ),
+]
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 NormCoord = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-10.0, le=10.0)]
 WorldCoord = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-5.0, le=5.0)]
@@ -40,10 +48,15 @@ class CameraSpec(BaseModel):
     view across the width; square pixels, centred principal point), or neither (65° across the longer side).
     """
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"width": 1280, "height": 720, "fx": 1108.5, "fy": 1108.5, "cx": 640.0, "cy": 360.0},
-        {"width": 1920, "height": 1080, "hfov_deg": 66.0},
-    ]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"width": 1280, "height": 720, "fx": 1108.5, "fy": 1108.5, "cx": 640.0, "cy": 360.0},
+                {"width": 1920, "height": 1080, "hfov_deg": 66.0},
+            ]
+        },
+    )
     width: Annotated[int, Field(strict=True, ge=16, le=20000)]
     height: Annotated[int, Field(strict=True, ge=16, le=20000)]
     fx: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)] | None = None
@@ -53,7 +66,7 @@ class CameraSpec(BaseModel):
     hfov_deg: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=1.0, lt=179.0)] | None = None
 
     @model_validator(mode="after")
-    def _one_form(self) -> "CameraSpec":
+    def _one_form(self) -> CameraSpec:
         k = [self.fx, self.fy, self.cx, self.cy]
         if any(v is not None for v in k) and not all(v is not None for v in k):
             raise ValueError("give all of fx, fy, cx, cy (pixels) or none of them")
@@ -78,8 +91,9 @@ class CameraOut(BaseModel):
     height: int
 
 
-def _bone_map(kind: Any, description: str) -> Any:
-    return Annotated[dict[str, kind], Field(description=description)]
+# the values of a bone-ratio state's three mappings (bone type -> value)
+_Ratio = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)]
+_Updates = Annotated[int, Field(strict=True, ge=0, le=MAX_UPDATES)]
 
 
 class BoneRatios(BaseModel):
@@ -88,28 +102,50 @@ class BoneRatios(BaseModel):
     Keys of each mapping: ``ulna, humerus, femur, tibia, pelvis, shoulder_width, spine, lateral_trunk``.
     """
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "ratios": {"ulna": 0.0871, "humerus": 0.1003, "femur": 0.1478, "tibia": 0.1281, "pelvis": 0.0734,
-                   "shoulder_width": 0.1244, "spine": 0.1873, "lateral_trunk": 0.1869},
-        "std": {"ulna": 0.0011, "humerus": 0.0012, "femur": 0.0016, "tibia": 0.0015, "pelvis": 0.0010,
-                "shoulder_width": 0.0017, "spine": 0.0024, "lateral_trunk": 0.0025},
-        "n_updates": {t: 288 for t in BONE_TYPES},
-    }]})
-    ratios: _bone_map(Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)],
-                      "bone type -> length / summed fixed bone length")
-    std: _bone_map(Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)],
-                   "bone type -> Kalman standard deviation of the ratio")
-    n_updates: _bone_map(Annotated[int, Field(strict=True, ge=0, le=MAX_UPDATES)],
-                         "bone type -> accepted measurements") = {}
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "ratios": {
+                        "ulna": 0.0871,
+                        "humerus": 0.1003,
+                        "femur": 0.1478,
+                        "tibia": 0.1281,
+                        "pelvis": 0.0734,
+                        "shoulder_width": 0.1244,
+                        "spine": 0.1873,
+                        "lateral_trunk": 0.1869,
+                    },
+                    "std": {
+                        "ulna": 0.0011,
+                        "humerus": 0.0012,
+                        "femur": 0.0016,
+                        "tibia": 0.0015,
+                        "pelvis": 0.0010,
+                        "shoulder_width": 0.0017,
+                        "spine": 0.0024,
+                        "lateral_trunk": 0.0025,
+                    },
+                    "n_updates": {t: 288 for t in BONE_TYPES},
+                }
+            ]
+        },
+    )
+    ratios: Annotated[dict[str, _Ratio], Field(description="bone type -> length / summed fixed bone length")]
+    std: Annotated[dict[str, _Ratio], Field(description="bone type -> Kalman standard deviation of the ratio")]
+    n_updates: Annotated[dict[str, _Updates], Field(description="bone type -> accepted measurements")] = {}
 
     @model_validator(mode="after")
-    def _types(self) -> "BoneRatios":
+    def _types(self) -> BoneRatios:
         for part in ("ratios", "std"):
             keys = set(getattr(self, part))
             if keys != set(BONE_TYPES):
-                raise ValueError(f"{part} must have exactly the bone types {', '.join(BONE_TYPES)}; "
-                                 f"missing {sorted(set(BONE_TYPES) - keys) or 'none'}, "
-                                 f"unknown {sorted(keys - set(BONE_TYPES)) or 'none'}")
+                raise ValueError(
+                    f"{part} must have exactly the bone types {', '.join(BONE_TYPES)}; "
+                    f"missing {sorted(set(BONE_TYPES) - keys) or 'none'}, "
+                    f"unknown {sorted(keys - set(BONE_TYPES)) or 'none'}"
+                )
         unknown = set(self.n_updates) - set(BONE_TYPES)
         if unknown:
             raise ValueError(f"n_updates has unknown bone types {sorted(unknown)}")
@@ -125,22 +161,49 @@ class BoneRatios(BaseModel):
 class StartMessage(BaseModel):
     """First message of a stream: opens a refinement session."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "type": "start", "participant_id": "p01", "fps": 30.0,
-        "camera": {"width": 1280, "height": 720, "hfov_deg": 60.0}, "height_m": 1.75,
-    }]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "type": "start",
+                    "participant_id": "p01",
+                    "fps": 30.0,
+                    "camera": {"width": 1280, "height": 720, "hfov_deg": 60.0},
+                    "height_m": 1.75,
+                }
+            ]
+        },
+    )
     type: Literal["start"]
-    participant_id: ParticipantId | None = Field(None, description=(
-        "Whose bone ratios to start from and to store (every store_every frames and at the end). None: an "
-        "anonymous session that starts from the paper's initial ratios and stores nothing."))
-    fps: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, description=(
-        "Frame rate of the stream (frames/s); the filter needs more than 20."))]
-    camera: CameraSpec | None = Field(None, description=(
-        "The camera; None estimates the image aspect ratio from the first frame and assumes a 65° field of view."))
+    participant_id: ParticipantId | None = Field(
+        None,
+        description=(
+            "Whose bone ratios to start from and to store (every store_every frames and at the end). None: an "
+            "anonymous session that starts from the paper's initial ratios and stores nothing."
+        ),
+    )
+    fps: Annotated[
+        float,
+        Field(
+            strict=True,
+            allow_inf_nan=False,
+            gt=0,
+            description=("Frame rate of the stream (frames/s); the filter needs more than 20."),
+        ),
+    ]
+    camera: CameraSpec | None = Field(
+        None,
+        description=(
+            "The camera; None estimates the image aspect ratio from the first frame and assumes a 65° field of view."
+        ),
+    )
     height_m: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.5, le=2.8)] | None = Field(
-        None, description="The person's height in metres (metric output); None keeps BlazePose's scale.")
-    bone_ratios: BoneRatios | None = Field(None, description=(
-        "Start from this state instead of the participant's stored one."))
+        None, description="The person's height in metres (metric output); None keeps BlazePose's scale."
+    )
+    bone_ratios: BoneRatios | None = Field(
+        None, description=("Start from this state instead of the participant's stored one.")
+    )
     reset: bool = Field(False, description="Ignore the participant's stored state (start from the initial ratios).")
     store: bool = Field(True, description="Store the participant's state during and after the session.")
 
@@ -148,26 +211,48 @@ class StartMessage(BaseModel):
 class FrameMessage(BaseModel):
     """One frame of BlazePose output. ``normalized``, ``world`` and ``visibility`` all null (or absent) = no person."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "type": "frame", "seq": 0, "timestamp_s": 0.0,
-        "normalized": [[0.512, 0.221, -0.31], "... 33 points [x, y] or [x, y, z]"],
-        "world": [[0.021, -0.612, -0.118], "... 33 points [x, y, z]"],
-        "visibility": [0.998, "... 33 values"],
-    }, {"type": "frame", "seq": 1, "timestamp_s": 0.033, "normalized": None, "world": None, "visibility": None}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "type": "frame",
+                    "seq": 0,
+                    "timestamp_s": 0.0,
+                    "normalized": [[0.512, 0.221, -0.31], "... 33 points [x, y] or [x, y, z]"],
+                    "world": [[0.021, -0.612, -0.118], "... 33 points [x, y, z]"],
+                    "visibility": [0.998, "... 33 values"],
+                },
+                {
+                    "type": "frame",
+                    "seq": 1,
+                    "timestamp_s": 0.033,
+                    "normalized": None,
+                    "world": None,
+                    "visibility": None,
+                },
+            ]
+        },
+    )
     type: Literal["frame"]
     seq: Annotated[int, Field(strict=True, ge=0, le=2**53)] | None = Field(
-        None, description="Client's frame number, echoed in the result.")
+        None, description="Client's frame number, echoed in the result."
+    )
     timestamp_s: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)] | None = Field(
-        None, description="Time of the frame in seconds; must increase from frame to frame. Echoed.")
+        None, description="Time of the frame in seconds; must increase from frame to frame. Echoed."
+    )
     normalized: Annotated[list[NormPoint], Field(min_length=N, max_length=N)] | None = Field(
-        None, description="33 BlazePose normalized landmarks [x, y(, z)]: fractions of the image width/height.")
+        None, description="33 BlazePose normalized landmarks [x, y(, z)]: fractions of the image width/height."
+    )
     world: Annotated[list[WorldPoint], Field(min_length=N, max_length=N)] | None = Field(
-        None, description="33 BlazePose world landmarks [x, y, z]: metres, hip-centred, x right, y down, z away.")
+        None, description="33 BlazePose world landmarks [x, y, z]: metres, hip-centred, x right, y down, z away."
+    )
     visibility: Annotated[list[Visibility], Field(min_length=N, max_length=N)] | None = Field(
-        None, description="33 visibilities in [0, 1].")
+        None, description="33 visibilities in [0, 1]."
+    )
 
     @model_validator(mode="after")
-    def _all_or_none(self) -> "FrameMessage":
+    def _all_or_none(self) -> FrameMessage:
         given = [v is not None for v in (self.normalized, self.world, self.visibility)]
         if any(given) and not all(given):
             raise ValueError("give all of normalized, world and visibility, or none of them (no person)")
@@ -181,7 +266,7 @@ class EndMessage(BaseModel):
     type: Literal["end"]
 
 
-ClientMessage = Annotated[Union[StartMessage, FrameMessage, EndMessage], Field(discriminator="type")]
+ClientMessage = Annotated[StartMessage | FrameMessage | EndMessage, Field(discriminator="type")]
 CLIENT_MESSAGE = TypeAdapter(ClientMessage)
 
 
@@ -209,13 +294,27 @@ class StartedMessage(BaseModel):
 class ResultMessage(BaseModel):
     """The refined frame, one per accepted frame message, in order."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "type": "result", "frame": 0, "seq": 0, "timestamp_s": 0.0, "detected": True,
-        "world": [[0.031, -0.634, -0.101], "... 33"], "camera_frame": [[0.131, -0.484, 3.399], "... 33"],
-        "angles": {"left_elbow_flexion": 12.3, "...": 0.0},
-        "bone_ratios": {"ulna": 0.0818, "...": 0.0}, "swapped": [False, False], "cost": 0.0123, "iterations": 14,
-        "server_ms": 2.6,
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "type": "result",
+                    "frame": 0,
+                    "seq": 0,
+                    "timestamp_s": 0.0,
+                    "detected": True,
+                    "world": [[0.031, -0.634, -0.101], "... 33"],
+                    "camera_frame": [[0.131, -0.484, 3.399], "... 33"],
+                    "angles": {"left_elbow_flexion": 12.3, "...": 0.0},
+                    "bone_ratios": {"ulna": 0.0818, "...": 0.0},
+                    "swapped": [False, False],
+                    "cost": 0.0123,
+                    "iterations": 14,
+                    "server_ms": 2.6,
+                }
+            ]
+        }
+    )
     type: Literal["result"] = "result"
     frame: int = Field(description="Index of this frame in the session (0, 1, ...).")
     seq: int | None
@@ -234,9 +333,19 @@ class ResultMessage(BaseModel):
 class ErrorMessage(BaseModel):
     """A rejected message. The stream continues unless a close frame follows (see ``docs/SERVICE.md``)."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "type": "error", "code": "invalid_frame", "seq": 12,
-        "message": "world[5][2]: Input should be a finite number", "fatal": False}]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "type": "error",
+                    "code": "invalid_frame",
+                    "seq": 12,
+                    "message": "world[5][2]: Input should be a finite number",
+                    "fatal": False,
+                }
+            ]
+        }
+    )
     type: Literal["error"] = "error"
     code: str
     message: str
@@ -273,12 +382,21 @@ class ParticipantList(BaseModel):
 class RefineOptions(BaseModel):
     """Options of ``POST /v1/refine`` (the ``options`` part of a multipart upload, or query parameters)."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"fps": 30.0, "camera": {"width": 1920, "height": 1080, "hfov_deg": 66.0}, "participant_id": "p01"}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"fps": 30.0, "camera": {"width": 1920, "height": 1080, "hfov_deg": 66.0}, "participant_id": "p01"}
+            ]
+        },
+    )
     fps: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=1000)] | None = Field(
-        None, description="Frame rate; default: estimated from the file's times.")
-    camera: CameraSpec | None = Field(None, description=(
-        "Default: the file's width/height with a 65° field of view if it records them, else estimated."))
+        None, description="Frame rate; default: estimated from the file's times."
+    )
+    camera: CameraSpec | None = Field(
+        None,
+        description=("Default: the file's width/height with a 65° field of view if it records them, else estimated."),
+    )
     height_m: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.5, le=2.8)] | None = None
     participant_id: ParticipantId | None = None
     bone_ratios: BoneRatios | None = None
@@ -333,7 +451,7 @@ def format_validation_error(exc: Exception, limit: int = 3) -> str:
             text += f"[{p}]" if isinstance(p, int) else (f".{p}" if text else str(p))
         msg = e.get("msg", "invalid")
         if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
+            msg = msg[len("Value error, ") :]
         parts.append(f"{text}: {msg}" if text else msg)
     more = len(items) - limit
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")

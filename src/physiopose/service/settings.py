@@ -1,10 +1,12 @@
-"""Service limits and defaults, overridable by keyword (``create_app(db_url, **limits)``) or ``PHYSIOPOSE_*`` env vars."""
+"""Service limits and defaults, overridable by keyword (``create_app(db_url, **limits)``) or ``PHYSIOPOSE_*``
+environment variables."""
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 ENV_DB_URL = "PHYSIOPOSE_DB_URL"
 """Environment variable holding the database URL (``physiopose serve --db`` sets it for the worker processes)."""
@@ -79,8 +81,8 @@ class ServiceSettings:
     docs/SERVICE.md); ``/openapi.json`` is always served."""
 
     @classmethod
-    def from_env(cls, **overrides: object) -> "ServiceSettings":
-        values: dict[str, object] = {}
+    def from_env(cls, **overrides: object) -> ServiceSettings:
+        values: dict[str, Any] = {}  # field name -> value of that field's type
         for f in fields(cls):
             raw = os.environ.get("PHYSIOPOSE_" + f.name.upper())
             if raw is None:

@@ -13,7 +13,7 @@ import logging
 import os
 import time
 import uuid
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import anyio
 import numpy as np
@@ -27,6 +27,7 @@ from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, 
 from physiopose.skeleton import BONE_TYPES
 
 if TYPE_CHECKING:
+    from physiopose.pipeline import Refiner
     from physiopose.service.app import ServiceContext
     from physiopose.service.db import Principal
 
@@ -60,13 +61,13 @@ def api_key_from(headers: Any, query: Any) -> str | None:
 
 
 class StreamSession:
-    def __init__(self, ctx: "ServiceContext", ws: WebSocket, principal: "Principal", stream_id: str):
+    def __init__(self, ctx: ServiceContext, ws: WebSocket, principal: Principal, stream_id: str):
         self.ctx = ctx
         self.settings = ctx.settings
         self.ws = ws
         self.principal = principal
         self.stream_id = stream_id
-        self.refiner = None
+        self.refiner: Refiner | None = None
         self.start: StartMessage | None = None
         self.participant_id: str | None = None
         self.store = False
@@ -108,11 +109,14 @@ class StreamSession:
         self.consecutive_errors += 1
         await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": False})
         if self.consecutive_errors >= self.settings.max_consecutive_errors:
-            await self.fail(CLOSE_POLICY, "too_many_errors",
-                            f"closing after {self.consecutive_errors} consecutive rejected messages")
+            await self.fail(
+                CLOSE_POLICY,
+                "too_many_errors",
+                f"closing after {self.consecutive_errors} consecutive rejected messages",
+            )
 
-    async def fail(self, close_code: int, code: str, message: str, seq: int | None = None) -> None:
-        """Send a fatal error and close the stream with ``close_code``."""
+    async def fail(self, close_code: int, code: str, message: str, seq: int | None = None) -> NoReturn:
+        """Send a fatal error and close the stream with ``close_code`` (raises ``_Closed``)."""
         metrics.REJECTED.labels(code).inc()
         try:
             await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": True})
@@ -164,7 +168,7 @@ class StreamSession:
                         msg = await self.ws.receive()
                 else:
                     msg = await asyncio.wait_for(self.ws.receive(), timeout)
-            except (asyncio.TimeoutError, TimeoutError):
+            except TimeoutError:
                 if self.revoked:
                     await self.fail(CLOSE_POLICY, "key_revoked", "the API key of this stream was revoked")
                 what = "no message" if self.refiner is not None else "no start message"
@@ -177,12 +181,18 @@ class StreamSession:
                 return
             text = msg.get("text")
             if text is None:
-                await self.fail(CLOSE_UNSUPPORTED, "binary_not_supported",
-                                "binary messages are not accepted: send JSON text messages")
+                await self.fail(
+                    CLOSE_UNSUPPORTED,
+                    "binary_not_supported",
+                    "binary messages are not accepted: send JSON text messages",
+                )
             n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
             if n_bytes > s.max_message_bytes:
-                await self.fail(CLOSE_TOO_BIG, "message_too_big",
-                                f"message of {n_bytes} bytes exceeds the limit of {s.max_message_bytes} bytes")
+                await self.fail(
+                    CLOSE_TOO_BIG,
+                    "message_too_big",
+                    f"message of {n_bytes} bytes exceeds the limit of {s.max_message_bytes} bytes",
+                )
             try:
                 m = CLIENT_MESSAGE.validate_json(text)
             except ValidationError as exc:
@@ -201,19 +211,21 @@ class StreamSession:
         if "json_invalid" in kinds:
             await self.fail(CLOSE_INVALID_PAYLOAD, "invalid_json", "message is not valid JSON")
         seq = None
-        kind = None
+        kind: str | None = None
         try:
             raw = json.loads(text)
             if isinstance(raw, dict):
-                kind = raw.get("type")
+                # only a string names a message type ({"type": [1]} used to raise TypeError: unhashable list)
+                if isinstance(raw.get("type"), str):
+                    kind = raw["type"]
                 if isinstance(raw.get("seq"), int) and not isinstance(raw.get("seq"), bool):
                     seq = raw["seq"]
         except ValueError:
             pass
-        code = {"frame": "invalid_frame", "start": "invalid_start"}.get(kind, "invalid_message")
+        code = {"frame": "invalid_frame", "start": "invalid_start"}.get(kind or "", "invalid_message")
         message = format_validation_error(exc)
         if kind not in ("frame", "start", "end"):
-            message = ('messages are JSON objects with "type": "start", "frame" or "end"; ' + message)
+            message = 'messages are JSON objects with "type": "start", "frame" or "end"; ' + message
         await self.error(code, message, seq)
 
     # --- start --------------------------------------------------------------------------------------------------
@@ -235,8 +247,9 @@ class StreamSession:
                 return
         record = None
         if m.participant_id is not None:
-            record = await anyio.to_thread.run_sync(self.ctx.storage.get_participant, self.principal.tenant_id,
-                                                    m.participant_id)
+            record = await anyio.to_thread.run_sync(
+                self.ctx.storage.get_participant, self.principal.tenant_id, m.participant_id
+            )
             if record is not None and state is None and not m.reset:
                 from physiopose.bones import BoneRatioState
 
@@ -258,15 +271,24 @@ class StreamSession:
         if self.store:
             await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True)
         cam = refiner.camera.to_dict() if refiner.camera is not None else None
-        await self.send({
-            "type": "started", "session_id": self.stream_id, "participant_id": self.participant_id,
-            "resumed": resumed, "bone_ratios": initial, "camera": cam, "fps": refiner.fps,
-            "limits": self.settings.limits(),
-        })
+        await self.send(
+            {
+                "type": "started",
+                "session_id": self.stream_id,
+                "participant_id": self.participant_id,
+                "resumed": resumed,
+                "bone_ratios": initial,
+                "camera": cam,
+                "fps": refiner.fps,
+                "limits": self.settings.limits(),
+            }
+        )
 
     def _put(self, state: dict, frames_total: int, new_session: bool = False) -> None:
-        self.ctx.storage.put_participant(self.principal.tenant_id, self.participant_id, state, frames_total,
-                                         new_session=new_session)
+        assert self.participant_id is not None  # only called when self.store, which needs a participant
+        self.ctx.storage.put_participant(
+            self.principal.tenant_id, self.participant_id, state, frames_total, new_session=new_session
+        )
 
     # --- frames -------------------------------------------------------------------------------------------------
     def _take_token(self) -> bool:
@@ -283,13 +305,17 @@ class StreamSession:
         if self.refiner is None:
             await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', m.seq)
         if not self._take_token():
-            await self.error("rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped",
-                             m.seq)
+            await self.error(
+                "rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped", m.seq
+            )
             return
         if m.timestamp_s is not None:
             if self.last_timestamp is not None and not m.timestamp_s > self.last_timestamp:
-                await self.error("invalid_frame", f"timestamp_s={m.timestamp_s!r} does not increase (previous "
-                                 f"{self.last_timestamp!r})", m.seq)
+                await self.error(
+                    "invalid_frame",
+                    f"timestamp_s={m.timestamp_s!r} does not increase (previous {self.last_timestamp!r})",
+                    m.seq,
+                )
                 return
         try:
             if m.normalized is None:
@@ -307,13 +333,18 @@ class StreamSession:
         self.consecutive_errors = 0
         detected = bool(fr.detected)
         payload = {
-            "type": "result", "frame": index, "seq": m.seq, "timestamp_s": m.timestamp_s, "detected": detected,
+            "type": "result",
+            "frame": index,
+            "seq": m.seq,
+            "timestamp_s": m.timestamp_s,
+            "detected": detected,
             "world": to_json_list(fr.world) if detected else None,
             "camera_frame": to_json_list(fr.camera_frame) if detected else None,
             "angles": {k: to_json_scalar(v) for k, v in fr.angles.items()},
-            "bone_ratios": dict(zip(BONE_TYPES, np.asarray(fr.bone_ratios, dtype=float).tolist())),
+            "bone_ratios": dict(zip(BONE_TYPES, np.asarray(fr.bone_ratios, dtype=float).tolist(), strict=True)),
             "swapped": [bool(fr.swapped[0]), bool(fr.swapped[1])],
-            "cost": to_json_scalar(fr.cost), "iterations": int(fr.iterations),
+            "cost": to_json_scalar(fr.cost),
+            "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
         await self.send(payload)
@@ -325,6 +356,7 @@ class StreamSession:
 
     # --- storing the participant's state ------------------------------------------------------------------------
     def _schedule_store(self) -> asyncio.Task:
+        assert self.refiner is not None  # both callers store only a started session's state
         snapshot = self.refiner.bone_ratios.to_dict()
         frames = self.frames
         self._scheduled_frames = frames
@@ -355,8 +387,14 @@ class StreamSession:
         if self.refiner is None:
             await self.fail(CLOSE_POLICY, "protocol_error", 'nothing to end: send a "start" message first')
         stored = await self.flush()
-        await self.send({"type": "ended", "frames": self.frames, "stored": stored,
-                         "bone_ratios": self.refiner.bone_ratios.to_dict()})
+        await self.send(
+            {
+                "type": "ended",
+                "frames": self.frames,
+                "stored": stored,
+                "bone_ratios": self.refiner.bone_ratios.to_dict(),
+            }
+        )
         await self.close(CLOSE_NORMAL, "session ended")
 
 
@@ -369,25 +407,42 @@ async def stream_endpoint(websocket: WebSocket) -> None:
     session = None
     try:
         try:
-            principal = await ctx.authenticate(api_key_from(websocket.headers, websocket.query_params),
-                                               websocket.client.host if websocket.client else None)
+            principal = await ctx.authenticate(
+                api_key_from(websocket.headers, websocket.query_params),
+                websocket.client.host if websocket.client else None,
+            )
         except AuthThrottled as exc:
             metrics.AUTH_FAILURES.inc()
             tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
-            await tmp.fail(CLOSE_POLICY, "too_many_auth_failures", "too many failed authentications from this "
-                           f"address; retry in {exc.retry_after:.0f} s")
+            await tmp.fail(
+                CLOSE_POLICY,
+                "too_many_auth_failures",
+                f"too many failed authentications from this address; retry in {exc.retry_after:.0f} s",
+            )
         if principal is None:
             metrics.AUTH_FAILURES.inc()
             tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
-            await tmp.fail(CLOSE_POLICY, "unauthorized", "missing or invalid API key (send 'Authorization: Bearer "
-                           "<key>', 'X-API-Key: <key>' or ?api_key=<key>)")
+            await tmp.fail(
+                CLOSE_POLICY,
+                "unauthorized",
+                "missing or invalid API key (send 'Authorization: Bearer <key>', 'X-API-Key: <key>' or ?api_key=<key>)",
+            )
         n_open = await anyio.to_thread.run_sync(
-            ctx.storage.open_stream, stream_id, principal, None, os.getpid(), ctx.settings.max_streams_per_key,
-            ctx.settings.stream_stale_s)
+            ctx.storage.open_stream,
+            stream_id,
+            principal,
+            None,
+            os.getpid(),
+            ctx.settings.max_streams_per_key,
+            ctx.settings.stream_stale_s,
+        )
         session = StreamSession(ctx, websocket, principal, stream_id)
         if n_open is None:
-            await session.fail(CLOSE_POLICY, "too_many_streams", f"this API key already has "
-                               f"{ctx.settings.max_streams_per_key} open streams")
+            await session.fail(
+                CLOSE_POLICY,
+                "too_many_streams",
+                f"this API key already has {ctx.settings.max_streams_per_key} open streams",
+            )
         session.registered = True
         ctx.local_streams[stream_id] = session
         metrics.OPEN_STREAMS.inc()
@@ -398,8 +453,11 @@ async def stream_endpoint(websocket: WebSocket) -> None:
         except Exception:  # noqa: BLE001 - never let one stream take the worker down
             log.exception("stream %s failed", stream_id)
             try:
-                await session.fail(CLOSE_INTERNAL, "internal_error", "internal server error; the stream was closed "
-                                   "and the participant's state stored")
+                await session.fail(
+                    CLOSE_INTERNAL,
+                    "internal_error",
+                    "internal server error; the stream was closed and the participant's state stored",
+                )
             except _Closed:
                 pass
     except _Closed:

@@ -14,8 +14,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import orjson
@@ -58,7 +59,7 @@ def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
         yield b"[]"
         return
     for start in range(0, arr.shape[0], _BLOCK_FRAMES):
-        piece = orjson.dumps(arr[start:start + _BLOCK_FRAMES], option=_NUMPY)
+        piece = orjson.dumps(arr[start : start + _BLOCK_FRAMES], option=_NUMPY)
         yield (b"[" if start == 0 else b",") + piece[1:-1]
         time.sleep(0)  # let the event loop's thread have the interpreter between pieces
     yield b"]"
@@ -83,10 +84,12 @@ def encode_result(res: Any, time_s: np.ndarray, extra: dict[str, Any]) -> list[b
         out.append((b"," if i else b"") + orjson.dumps(name) + b":")
         out.extend(_array_chunks(np.asarray(arr, dtype=float)))
     out.append(b'},"bone_ratios":' + orjson.dumps(res.bone_ratios.to_dict()))
-    for name, arr in (("ratio_history", np.asarray(res.ratio_history, dtype=float)),
-                      ("swapped", np.asarray(res.swapped, dtype=bool)),
-                      ("cost", np.asarray(res.cost, dtype=float)),
-                      ("iterations", np.asarray(res.iterations, dtype=np.int64))):
+    for name, arr in (
+        ("ratio_history", np.asarray(res.ratio_history, dtype=float)),
+        ("swapped", np.asarray(res.swapped, dtype=bool)),
+        ("cost", np.asarray(res.cost, dtype=float)),
+        ("iterations", np.asarray(res.iterations, dtype=np.int64)),
+    ):
         out.append(b',"' + name.encode() + b'":')
         out.extend(_array_chunks(arr))
     out.append(b"," + orjson.dumps(extra)[1:])
