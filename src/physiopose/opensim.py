@@ -921,10 +921,10 @@ def _finite_stats(v: np.ndarray) -> dict[str, float | None]:
 
 def angle_agreement(
     body_angles: Mapping[str, np.ndarray], coordinates: Mapping[str, np.ndarray]
-) -> dict[str, dict[str, float | None]]:
+) -> dict[str, dict[str, str | float | None]]:
     """Per physiopose angle: mean absolute difference (degrees), mean difference and correlation with its OpenSim
     counterpart (:data:`ANGLE_COUNTERPARTS`) over the frames where both exist."""
-    out: dict[str, dict[str, float | None]] = {}
+    out: dict[str, dict[str, str | float | None]] = {}  # the coordinate's name, frame count, figures
     for name, coord in ANGLE_COUNTERPARTS.items():
         a, b = body_angles.get(name), coordinates.get(coord)
         if a is None or b is None or a.shape != b.shape:
