@@ -417,6 +417,7 @@ def run(
         )
         with runner.staged_outdir(out, overwrite) as stage:
             if path is None:
+                assert webcam is not None  # no video path only with --webcam
                 data = runner.capture_webcam(
                     webcam,
                     model=model_arg,
