@@ -29,8 +29,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_service import (encode_frames, free_port, start_server, stop_server, tree_cpu_seconds,  # noqa: E402
-                          tree_rss_bytes)
+from load_service import (
+    encode_frames,
+    free_port,
+    start_server,
+    stop_server,
+    tree_cpu_seconds,  # noqa: E402
+    tree_rss_bytes,
+)
 
 MiB = 1024 * 1024
 
@@ -81,10 +87,16 @@ class Legit:
         import websockets
 
         sent: dict[int, float] = {}
-        async with websockets.connect(self.url, additional_headers={"Authorization": f"Bearer {self.key}"},
-                                      max_size=2**22, compression=None, open_timeout=60) as ws:
-            await ws.send(json.dumps({"type": "start", "fps": self.fps, "camera": self.camera,
-                                      "participant_id": f"legit-{i}"}))
+        async with websockets.connect(
+            self.url,
+            additional_headers={"Authorization": f"Bearer {self.key}"},
+            max_size=2**22,
+            compression=None,
+            open_timeout=60,
+        ) as ws:
+            await ws.send(
+                json.dumps({"type": "start", "fps": self.fps, "camera": self.camera, "participant_id": f"legit-{i}"})
+            )
             assert json.loads(await ws.recv())["type"] == "started"
 
             async def receiver() -> None:
@@ -110,7 +122,7 @@ class Legit:
                     await asyncio.sleep(delay)
                 msg = self.msgs[k % len(self.msgs)]
                 sent[k] = time.perf_counter()
-                await ws.send('{"type": "frame", "seq": %d' % k + msg[prefix:])
+                await ws.send(f'{{"type": "frame", "seq": {k:d}' + msg[prefix:])
                 k += 1
             await asyncio.sleep(0.5)
             self.errors["lost"] += len(sent)
@@ -190,12 +202,16 @@ def tiled_recording(n: int):
 
     rec = synthetic_recording(n_frames=300, fps=30.0, seed=9)
     reps = -(-n // 300)
-    return rec, pio.LandmarkSequence(time_s=np.arange(n) / 30.0, normalized=np.tile(rec.normalized, (reps, 1, 1))[:n],
-                                     world=np.tile(rec.world, (reps, 1, 1))[:n],
-                                     visibility=np.tile(rec.visibility, (reps, 1))[:n], fps=30.0)
+    return rec, pio.LandmarkSequence(
+        time_s=np.arange(n) / 30.0,
+        normalized=np.tile(rec.normalized, (reps, 1, 1))[:n],
+        world=np.tile(rec.world, (reps, 1, 1))[:n],
+        visibility=np.tile(rec.visibility, (reps, 1))[:n],
+        fps=30.0,
+    )
 
 
-async def main_async(args: argparse.Namespace) -> list[tuple]:
+async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     import httpx
     import websockets
 
@@ -222,14 +238,28 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
     zeros_body = b"[" + b"0," * (25 * MiB) + b"0]"
     lists_body = b"[" + b"[]," * (50 * MiB // 3) + b"[]]"
     big_body = b" " * (100 * MiB)
-    zero_frames = pio.write_landmarks_json(tmp / "z.json", pio.LandmarkSequence(
-        time_s=np.arange(3) / 30.0, normalized=np.zeros((3, 33, 3)), world=np.zeros((3, 33, 3)),
-        visibility=np.ones((3, 33)), fps=30.0)).read_bytes()
+    zero_frames = pio.write_landmarks_json(
+        tmp / "z.json",
+        pio.LandmarkSequence(
+            time_s=np.arange(3) / 30.0,
+            normalized=np.zeros((3, 33, 3)),
+            world=np.zeros((3, 33, 3)),
+            visibility=np.ones((3, 33)),
+            fps=30.0,
+        ),
+    ).read_bytes()
     far = long_seq.world[:30].copy()
     far[5, 3, 0] = 1e300
-    far_frames = pio.write_landmarks_json(tmp / "far.json", pio.LandmarkSequence(
-        time_s=np.arange(30) / 30.0, normalized=long_seq.normalized[:30], world=far,
-        visibility=long_seq.visibility[:30], fps=30.0)).read_bytes()
+    far_frames = pio.write_landmarks_json(
+        tmp / "far.json",
+        pio.LandmarkSequence(
+            time_s=np.arange(30) / 30.0,
+            normalized=long_seq.normalized[:30],
+            world=far,
+            visibility=long_seq.visibility[:30],
+            fps=30.0,
+        ),
+    ).read_bytes()
     key_id = parse_key(attacker_key)[0]
     bogus = [f"ppk_{key_id}_" + f"{i:043d}" for i in range(2000)]
 
@@ -266,10 +296,12 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
                 rows.append((name, status, sampler.peak(t0, t1) / MiB, max(0.0, others), t0, t1))
                 print(f"  {name}: {status}", file=sys.stderr, flush=True)
 
-            async def post(body: bytes, ctype: str = "application/json", query: str = "?fps=30",
-                           key: str = attacker_key) -> int:
-                r = await client.post("/v1/refine" + query, content=body,
-                                      headers={**bearer(key), "Content-Type": ctype})
+            async def post(
+                body: bytes, ctype: str = "application/json", query: str = "?fps=30", key: str = attacker_key
+            ) -> int:
+                r = await client.post(
+                    "/v1/refine" + query, content=body, headers={**bearer(key), "Content-Type": ctype}
+                )
                 await r.aread()
                 return r.status_code
 
@@ -287,25 +319,33 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
             async def chunked() -> str:
                 async def gen():
                     for i in range(0, len(big_body), MiB):
-                        yield big_body[i:i + MiB]
-                r = await client.post("/v1/refine?fps=30", content=gen(),
-                                      headers={**bearer(attacker_key), "Content-Type": "application/json"})
+                        yield big_body[i : i + MiB]
+
+                r = await client.post(
+                    "/v1/refine?fps=30",
+                    content=gen(),
+                    headers={**bearer(attacker_key), "Content-Type": "application/json"},
+                )
                 return str(r.status_code)
 
             await attack("100 MB body without Content-Length", chunked())
 
             async def batch() -> str:
                 t = time.perf_counter()
-                r = await client.post("/v1/refine", content=long_parquet, headers={
-                    **bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"})
+                r = await client.post(
+                    "/v1/refine",
+                    content=long_parquet,
+                    headers={**bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"},
+                )
                 body = await r.aread()
                 return f"{r.status_code}, {len(body) / 1e6:.0f} MB in {time.perf_counter() - t:.0f} s"
 
             await attack("batch refine of 30,001 frames (Parquet)", batch())
 
             async def many() -> str:
-                res = await asyncio.gather(*[post(mid_parquet, "application/vnd.apache.parquet", "")
-                                             for _ in range(12)])
+                res = await asyncio.gather(
+                    *[post(mid_parquet, "application/vnd.apache.parquet", "") for _ in range(12)]
+                )
                 return counts(res)
 
             await attack("12 concurrent refines of 3,000 frames", many())
@@ -330,10 +370,22 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
                     await ws.recv()
                     n0, w0 = rec.normalized[0].copy(), rec.world[0].copy()
                     n0[15], w0[15] = n0[13], w0[13]
-                    for n, w in ((np.zeros((33, 2)), np.zeros((33, 3))), (np.full((33, 2), .5), np.full((33, 3), .1)),
-                                 (np.full((33, 2), 1e-300), np.full((33, 3), 1e-300)), (n0[:, :2], w0)):
-                        await ws.send(json.dumps({"type": "frame", "normalized": n.tolist(), "world": w.tolist(),
-                                                  "visibility": [1.0] * 33}))
+                    for n, w in (
+                        (np.zeros((33, 2)), np.zeros((33, 3))),
+                        (np.full((33, 2), 0.5), np.full((33, 3), 0.1)),
+                        (np.full((33, 2), 1e-300), np.full((33, 3), 1e-300)),
+                        (n0[:, :2], w0),
+                    ):
+                        await ws.send(
+                            json.dumps(
+                                {
+                                    "type": "frame",
+                                    "normalized": n.tolist(),
+                                    "world": w.tolist(),
+                                    "visibility": [1.0] * 33,
+                                }
+                            )
+                        )
                         out.append(json.loads(await ws.recv()).get("code", "result"))
                 out.append(f"REST {await post(zero_frames, query='?fps=30&width=640&height=480')}")
                 return counts(out)
@@ -346,13 +398,19 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
                 huge["n_updates"]["ulna"] = 2**70
                 near = json.loads(json.dumps(good))
                 near["n_updates"]["ulna"] = 2**63 - 5
-                bodies = [json.dumps({"bone_ratios": good}).replace("0.0862", "NaN", 1),
-                          json.dumps({"bone_ratios": good}).replace("0.0862", "Infinity", 1),
-                          json.dumps({"bone_ratios": huge}), json.dumps({"bone_ratios": near})]
+                bodies = [
+                    json.dumps({"bone_ratios": good}).replace("0.0862", "NaN", 1),
+                    json.dumps({"bone_ratios": good}).replace("0.0862", "Infinity", 1),
+                    json.dumps({"bone_ratios": huge}),
+                    json.dumps({"bone_ratios": near}),
+                ]
                 out = []
                 for b in bodies:
-                    r = await client.put("/v1/participants/x", content=b,
-                                         headers={**bearer(attacker_key), "Content-Type": "application/json"})
+                    r = await client.put(
+                        "/v1/participants/x",
+                        content=b,
+                        headers={**bearer(attacker_key), "Content-Type": "application/json"},
+                    )
                     out.append(r.status_code)
                 async with websockets.connect(ws_url, additional_headers=bearer(attacker_key)) as ws:
                     await ws.send(json.dumps({"type": "start", "fps": 30, "bone_ratios": huge}))
@@ -370,8 +428,9 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
                     await writer.drain()
                     conns.append((reader, writer))
                 t = time.perf_counter()
-                closed = await asyncio.gather(*[asyncio.wait_for(r.read(), 60) for r, _ in conns],
-                                              return_exceptions=True)
+                closed = await asyncio.gather(
+                    *[asyncio.wait_for(r.read(), 60) for r, _ in conns], return_exceptions=True
+                )
                 took = time.perf_counter() - t
                 for _, w in conns:
                     w.close()
@@ -383,7 +442,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
             async def idle_streams() -> str:
                 before = tree_rss_bytes(proc.pid)
                 socks = []
-                for i in range(50):
+                for _ in range(50):
                     ws = await websockets.connect(ws_url, additional_headers=bearer(attacker_key))
                     await ws.send(json.dumps({"type": "start", "fps": 30, "camera": camera}))
                     await ws.recv()
@@ -411,8 +470,10 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
                         while True:
                             await ws.recv()
                     except websockets.ConnectionClosed as exc:
-                        return f"stream closed {exc.rcvd.code} {exc.rcvd.reason.split(':')[0]} after " \
-                               f"{time.perf_counter() - t:.0f} s"
+                        return (
+                            f"stream closed {exc.rcvd.code} {exc.rcvd.reason.split(':')[0]} after "
+                            f"{time.perf_counter() - t:.0f} s"
+                        )
 
             await attack("revoke the key of an open stream", revoked())
 
@@ -453,8 +514,16 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:
     rows = [(name, status, peak, others, *legit.p99(t0, t1)) for name, status, peak, others, t0, t1 in rows]
     t_all = (legit.records[0][0], legit.records[-1][0]) if legit.records else (0, 0)
     p99, n = legit.p99(*t_all)
-    rows.append(("whole run", f"legitimate stream errors: {legit.errors or 'none'}",
-                 sampler.peak(0, float("inf")) / MiB, float("nan"), p99, n))
+    rows.append(
+        (
+            "whole run",
+            f"legitimate stream errors: {legit.errors or 'none'}",
+            sampler.peak(0, float("inf")) / MiB,
+            float("nan"),
+            p99,
+            n,
+        )
+    )
     return rows
 
 
@@ -466,13 +535,17 @@ def main() -> None:
     rows = asyncio.run(main_async(args))
     w = max(len(r[0]) for r in rows)
     s = max(len(r[1]) for r in rows)
-    print(f"{'attack':<{w}}  {'status seen':<{s}}  {'peak MiB':>8}  {'legit p99 ms':>12}  {'frames':>6}  "
-          f"{'other load':>10}")
+    print(
+        f"{'attack':<{w}}  {'status seen':<{s}}  {'peak MiB':>8}  {'legit p99 ms':>12}  {'frames':>6}  "
+        f"{'other load':>10}"
+    )
     for name, status, peak, others, p99, n in rows:
         print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {p99:12.1f}  {n:6d}  {others:10.2f}")
-    print("peak MiB: resident memory of the server's processes; legit p99: round trip of the legitimate streams' "
-          "frames sent during the attack; other load: cores used meanwhile by processes outside the server and this "
-          "benchmark (the host is shared)")
+    print(
+        "peak MiB: resident memory of the server's processes; legit p99: round trip of the legitimate streams' "
+        "frames sent during the attack; other load: cores used meanwhile by processes outside the server and this "
+        "benchmark (the host is shared)"
+    )
 
 
 if __name__ == "__main__":
