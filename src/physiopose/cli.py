@@ -129,6 +129,18 @@ OverwriteOpt = Annotated[
     bool,
     typer.Option("--overwrite", help="Replace the files of an earlier run in the output folder (refused without it)."),
 ]
+PersonOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--person",
+        help="Whom to measure when the tracked person changes: an id from the warning/summary.json (0, 1, …), "
+        "largest, longest, center, or X,Y (image fractions: the person whose hip is nearest).",
+    ),
+]
+FramesOpt = Annotated[
+    str | None,
+    typer.Option("--frames", help="Only frames A:B (0-based, B exclusive; the other rows stay, without a person)."),
+]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
@@ -204,6 +216,15 @@ def _print_summary(summary: dict, outdir: Path) -> None:
     for key, label in (("blazepose_fps", "BlazePose speed"), ("refinement_fps", "refinement speed")):
         if tim.get(key):
             t.add_row(label, f"{tim[key]:.1f} frames/s")
+    if tim.get("compile_s"):
+        t.add_row("one-time compilation (numba)", f"{tim['compile_s']:.1f} s (not in the speed)")
+    people = summary.get("people", {})
+    if len(people.get("segments", [])) > 1:
+        chosen = people.get("selection", {}).get("person_id")
+        t.add_row(
+            "people in turn",
+            f"{len(people['segments'])}" + (f", person {chosen} measured" if chosen is not None else ", each apart"),
+        )
     console.print(t)
     a = Table(title="mean body angles (degrees)", title_justify="left")
     a.add_column("angle")
@@ -239,6 +260,37 @@ def _camera(width, height, intrinsics, camera_name, hfov, normalized=None, world
     return cam, info
 
 
+def _warn(message: str) -> None:
+    """One warning line on stderr (printed with -q too)."""
+    typer.echo(f"physiopose: warning: {' '.join(str(message).split())}", err=True)
+
+
+def _select_people(data, person: str | None, frames: str | None):
+    """Apply --frames, then --person; warn in one line when the tracked person changes and nobody was chosen."""
+    from physiopose import people, runner
+
+    selection: dict = {}
+    if frames is not None:
+        a, b = people.parse_frames(frames, data.n_frames)
+        data = runner.keep_frames(data, a, b)
+        selection["frames"] = [a, b]
+    segs = people.person_segments(data.normalized, data.width, data.height)
+    if person is not None:
+        seg = people.choose_segment(segs, person)
+        data = runner.keep_frames(data, seg.start, seg.stop)
+        selection.update(
+            person=person, person_id=seg.id, people_seen=[s.to_dict() for s in segs], person_frames=seg.frames_text
+        )
+        if len(segs) > 1:
+            _note(f"--person {person}: person {seg.id}, frames {seg.frames_text} (of: {people.changes_text(segs)})")
+    elif len(segs) > 1:
+        _warn(
+            f"the tracked person changes: {people.changes_text(segs)}. Each is refined separately (bone ratios "
+            "restart); choose one with --person ID or --frames A:B"
+        )
+    return data, selection
+
+
 def _refine_and_write(
     data,
     stage: Path,
@@ -252,11 +304,14 @@ def _refine_and_write(
     participant,
     overlay,
     report,
+    person=None,
+    frames=None,
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
 
     cam, info = camera
+    data, selection = _select_people(data, person, frames)
     run_data = runner.refine_landmarks(
         data,
         cam,
@@ -266,6 +321,7 @@ def _refine_and_write(
         height_m=height_m,
         participant=participant,
     )
+    run_data.selection = selection
     summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out)
     return run_data, summary
 
@@ -284,6 +340,15 @@ def _finish(
         _print_summary(summary, out)
     if opensim:
         _opensim_step(out, height_m=height_m, mass_kg=mass_kg, facing=facing, report=report, quiet=quiet)
+
+
+def _check_people_options(person: str | None, frames: str | None) -> None:
+    from physiopose import people
+
+    if person is not None:
+        people.check_person_arg(person)
+    if frames is not None:
+        people.parse_frames(frames, 2**62)
 
 
 def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) -> None:
@@ -380,6 +445,8 @@ def run(
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
     overwrite: OverwriteOpt = False,
+    person: PersonOpt = None,
+    frames: FramesOpt = None,
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
@@ -396,6 +463,7 @@ def run(
         path = None if webcam is not None else (video if video is not None else runner.bundled_demo())
         out = Path(outdir or _default_outdir(f"camera{webcam}" if path is None else path.stem))
         runner.check_outdir(out, overwrite)
+        _check_people_options(person, frames)
         bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
         camera = None
         if path is not None:
@@ -445,6 +513,8 @@ def run(
                 participant=participant,
                 overlay=path is not None and not no_overlay,
                 report=not no_report,
+                person=person,
+                frames=frames,
             )
         _finish(run_data, summary, out, **finish)
 
@@ -467,6 +537,8 @@ def refine(
     no_report: NoReportOpt = False,
     quiet: QuietOpt = False,
     overwrite: OverwriteOpt = False,
+    person: PersonOpt = None,
+    frames: FramesOpt = None,
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
@@ -478,6 +550,7 @@ def refine(
         _check_opensim_options(opensim, mass_kg, facing)
         out = Path(outdir or _default_outdir(landmarks.stem))
         runner.check_outdir(out, overwrite)
+        _check_people_options(person, frames)
         bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
         data = runner.load_landmark_file(landmarks)
         camera = _camera(data.width, data.height, intrinsics, camera_name, hfov, data.normalized, data.world)
@@ -495,6 +568,8 @@ def refine(
                 participant=participant,
                 overlay=video is not None,
                 report=not no_report,
+                person=person,
+                frames=frames,
             )
         _finish(
             run_data,

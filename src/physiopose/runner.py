@@ -18,6 +18,7 @@ keep the container's own time stamps (``time_s``). Below 20 frames/s the 10 Hz l
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -41,6 +42,7 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.metrics import bone_length_variance
+from physiopose.people import Segment, person_segments
 from physiopose.pipeline import RefinementResult, Refiner, refine_sequence
 from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
 
@@ -334,6 +336,18 @@ def load_landmark_file(path: str | Path) -> LandmarkData:
     )
 
 
+def keep_frames(data: LandmarkData, start: int, stop: int) -> LandmarkData:
+    """The recording with no person outside rows ``start``..``stop - 1`` (same length: the files keep every
+    frame and its time stamp)."""
+    keep = np.zeros(data.n_frames, dtype=bool)
+    keep[start:stop] = True
+    normalized, world, visibility = data.normalized.copy(), data.world.copy(), data.visibility.copy()
+    normalized[~keep] = np.nan
+    world[~keep] = np.nan
+    visibility[~keep] = np.nan
+    return dataclasses.replace(data, normalized=normalized, world=world, visibility=visibility)
+
+
 def choose_fps(time_s: np.ndarray, nominal_fps: float | None) -> tuple[float, str]:
     """The one frame rate the engine filters with, and where it came from."""
     if time_s.size >= 2:
@@ -505,6 +519,12 @@ class RunData:
     height_m: float | None = None
     refine_s: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
+    segments: list[Segment] = field(default_factory=list)
+    """The people seen in turn (:func:`physiopose.people.person_segments`); one entry or more."""
+    bone_ratios_person: int | None = None
+    """With several people: whose final bone ratios ``result.bone_ratios`` are."""
+    selection: dict[str, Any] = field(default_factory=dict)
+    """What ``--frames`` / ``--person`` kept (recorded in summary.json → ``people.selection``)."""
 
     @property
     def blazepose_angles(self) -> dict[str, np.ndarray]:
@@ -522,8 +542,14 @@ def refine_landmarks(
     participant: str | None = None,
     config: RefinementConfig = DEFAULT_CONFIG,
     progress: bool | None = None,
+    split_people: bool = True,
 ) -> RunData:
     """Refine a recording with :func:`physiopose.refine_sequence`, with a progress bar.
+
+    Where the tracked person changes (:func:`physiopose.people.person_segments`; ``split_people``), each
+    person's frames are refined separately, from the same starting bone ratios; the final state is that of the
+    person with the most frames (``RunData.bone_ratios_person``). numba's first-call compilation is done before
+    the timing (:func:`warm_up`, ``timings.compile_s``).
 
     Raises:
         NoPersonError: no frame has a person.
@@ -534,20 +560,31 @@ def refine_landmarks(
         raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {data.source}")
     fps, fps_source = choose_fps(data.time_s, data.nominal_fps)
     config = config_for_fps(fps, config)
+    segments = person_segments(data.normalized, data.width, data.height) if split_people else []
+    pieces = [(s.start, s.stop) for s in segments] if len(segments) > 1 else [(0, data.n_frames)]
+    compile_s = warm_up(data, camera, fps, config)
     t0 = time.perf_counter()
+    results = []
     with progress_bar("Refinement", data.n_frames, progress) as bar:
-        result = refine_sequence(
-            data.normalized,
-            data.world,
-            data.visibility,
-            fps,
-            camera,
-            bone_ratios,
-            height_m,
-            config,
-            progress=bar.advance,
-        )
+        for start, stop in pieces:  # one Refiner per person: bone ratios are never learnt across two people
+            results.append(
+                refine_sequence(
+                    data.normalized[start:stop],
+                    data.world[start:stop],
+                    data.visibility[start:stop],
+                    fps,
+                    camera,
+                    bone_ratios,
+                    height_m,
+                    config,
+                    progress=bar.advance,
+                )
+            )
     refine_s = time.perf_counter() - t0
+    ratios_from = None
+    if len(results) > 1:
+        ratios_from = max(range(len(segments)), key=lambda k: segments[k].frames_with_person)
+    result = _join_results(results, ratios_from or 0)
     return RunData(
         data=data,
         result=result,
@@ -558,7 +595,49 @@ def refine_landmarks(
         participant=participant,
         height_m=height_m,
         refine_s=refine_s,
+        timings={"compile_s": compile_s} if compile_s is not None else {},
+        segments=segments,
+        bone_ratios_person=None if ratios_from is None else segments[ratios_from].id,
     )
+
+
+def _join_results(results: list[RefinementResult], ratios_from: int) -> RefinementResult:
+    """The per-person refinements of consecutive frame ranges as one result; the final bone-ratio state is the
+    ``ratios_from``-th one's (one person's, never a mix)."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    return dataclasses.replace(
+        first,
+        world=np.concatenate([r.world for r in results]),
+        camera_frame=np.concatenate([r.camera_frame for r in results]),
+        angles={k: np.concatenate([r.angles[k] for r in results]) for k in first.angles},
+        bone_ratios=results[ratios_from].bone_ratios,
+        ratio_history=np.concatenate([r.ratio_history for r in results]),
+        detected=np.concatenate([r.detected for r in results]),
+        swapped=np.concatenate([r.swapped for r in results]),
+        cost=np.concatenate([r.cost for r in results]),
+        iterations=np.concatenate([r.iterations for r in results]),
+    )
+
+
+_WARM = False
+
+
+def warm_up(data: LandmarkData, camera: Camera, fps: float, config: RefinementConfig) -> float | None:
+    """Refine a few frames once per process so that numba's one-time compilation is not counted in the
+    refinement speed; returns the seconds it took (the compilation, mostly), None when already done."""
+    global _WARM
+    if _WARM:
+        return None
+    rows = np.flatnonzero(data.detected)[:WARM_UP_FRAMES]
+    t0 = time.perf_counter()
+    refine_sequence(data.normalized[rows], data.world[rows], data.visibility[rows], fps, camera, None, None, config)
+    _WARM = True
+    return time.perf_counter() - t0
+
+
+WARM_UP_FRAMES = 4
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -657,6 +736,14 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
             "bone_ratios_source": run.bone_ratios_source,
             "parameters": run.result.config.to_dict(),
             "summary": summary_figures(run),
+            "people": {
+                "segments": run.selection.get("people_seen") or [seg.to_dict() for seg in run.segments],
+                "refined_separately": len(run.segments) > 1,
+                "bone_ratios_person": run.bone_ratios_person,
+                "selection": {k: v for k, v in run.selection.items() if k != "people_seen"},
+                "note": "segments follow one person each (a change: a jump of the hip mid-point or of the body size "
+                "in the image); frames are 0-based rows of the tables",
+            },
             "timings": timings,
             "outputs": {"dir": str(outdir), "files": files},
         }

@@ -1,0 +1,140 @@
+"""Changes of the tracked person (issue 9): found, reported, refined apart, and chosen with --person/--frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mediapipe")
+pytest.importorskip("cv2")
+pd = pytest.importorskip("pandas")
+typer_testing = pytest.importorskip("typer.testing")
+
+from physiopose import cli, people, runner  # noqa: E402
+from physiopose import io as pio  # noqa: E402
+
+SPORTS2D = Path("/work/shared/data/sports2d-demo/demo.mp4")
+CliRunner = typer_testing.CliRunner
+# what a viewer sees in the Sports2D demo (issue 9): the man on the box, a woman leaving at the left edge, a man
+# crouching on the right
+EXPECTED = [(3, 168), (170, 200), (202, 226)]
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli.app, [str(a) for a in args], catch_exceptions=False)
+
+
+def _lines(text: str, prefix: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.startswith(prefix)]
+
+
+@pytest.fixture(scope="module")
+def sports2d(tmp_path_factory) -> Path:
+    """BlazePose landmarks of the whole Sports2D demo (230 frames, 1768x994)."""
+    if not SPORTS2D.is_file():
+        pytest.skip(f"shared recording missing: {SPORTS2D}")
+    lm = tmp_path_factory.mktemp("lm") / "sports2d.parquet"
+    res = invoke("extract", SPORTS2D, "-o", lm)
+    assert res.exit_code == 0, res.output
+    return lm
+
+
+@pytest.fixture(scope="module")
+def sports2d_run(sports2d, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "all"
+    res = invoke("refine", sports2d, "-o", out, "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    return out, res
+
+
+def _frames_with_person(run_dir: Path) -> np.ndarray:
+    seq = pio.read_landmarks(run_dir / "landmarks.parquet")
+    return np.flatnonzero(np.isfinite(seq.refined[:, 0, 0]))
+
+
+def test_person_segments_of_sports2d_demo(sports2d):
+    seq = pio.read_landmarks(sports2d)
+    segs = people.person_segments(seq.normalized, seq.width, seq.height)
+    assert len(segs) == 3
+    for seg, (first, last) in zip(segs, EXPECTED, strict=True):
+        assert abs(seg.first_frame - first) <= 3 and abs(seg.last_frame - last) <= 3
+    assert segs[1].hip[0] < 0.2 < 0.6 < segs[2].hip[0]  # the woman at the left edge, the crouching man right
+
+
+def test_person_change_warned_in_one_line(sports2d_run):
+    _, res = sports2d_run
+    warnings = _lines(res.stderr, "physiopose: warning: ")
+    assert len(warnings) == 1
+    assert "person 1 frames 170-200" in warnings[0] and "--person" in warnings[0]
+
+
+def test_person_segments_in_summary(sports2d_run):
+    out, _ = sports2d_run
+    s = json.loads((out / "summary.json").read_text())["people"]
+    assert [tuple(seg["frames"]) for seg in s["segments"]] == EXPECTED
+    assert s["refined_separately"] is True
+    assert s["bone_ratios_person"] == 0  # the person with the most frames
+
+
+def test_each_person_refined_apart(sports2d_run, sports2d, tmp_path):
+    """Bone ratios restart at a person change: person 1 refined within the whole run equals person 1 alone."""
+    out, _ = sports2d_run
+    res = invoke("refine", sports2d, "-o", tmp_path / "one", "--frames", "170:202", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    whole = pd.read_csv(out / "bones.csv").iloc[170:202]
+    alone = pd.read_csv(tmp_path / "one" / "bones.csv").iloc[170:202]
+    ratio_cols = [c for c in whole.columns if c.startswith("ratio_")]
+    np.testing.assert_allclose(whole[ratio_cols].to_numpy(), alone[ratio_cols].to_numpy(), rtol=0, atol=1e-9)
+
+
+def test_person_chosen_by_position(sports2d, tmp_path):
+    res = invoke("refine", sports2d, "-o", tmp_path / "p", "--person", "0.1,0.75", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    kept = _frames_with_person(tmp_path / "p")
+    assert kept.min() >= EXPECTED[1][0] - 3 and kept.max() <= EXPECTED[1][1] + 3
+    seq = pio.read_landmarks(tmp_path / "p" / "landmarks.parquet")
+    hip_x = 0.5 * (seq.normalized[kept, 23, 0] + seq.normalized[kept, 24, 0])
+    assert np.median(hip_x) < 0.2  # where the woman walks (left edge)
+    sel = json.loads((tmp_path / "p" / "summary.json").read_text())["people"]["selection"]
+    assert sel["person_id"] == 1 and len(_lines(res.stderr, "physiopose: warning: ")) == 0
+
+
+def test_person_chosen_by_id(sports2d, tmp_path):
+    res = invoke("refine", sports2d, "-o", tmp_path / "p", "--person", "2", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    kept = _frames_with_person(tmp_path / "p")
+    assert kept.min() >= EXPECTED[2][0] - 3 and kept.max() <= EXPECTED[2][1] + 3
+
+
+def test_unknown_person_lists_people(sports2d, tmp_path):
+    res = invoke("refine", sports2d, "-o", tmp_path / "p", "--person", "7")
+    assert res.exit_code == 1
+    (line,) = _lines(res.stderr, "physiopose: error: ")
+    assert "0: frames 3-168" in line
+    assert not (tmp_path / "p").exists()
+
+
+def test_bad_person_refused_before_blazepose(tmp_path, monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("BlazePose ran before the options were checked")
+
+    monkeypatch.setattr(runner, "extract_video", fail)
+    res = invoke("run", runner.bundled_demo(), "-o", tmp_path / "out", "--person", "tallest")
+    assert res.exit_code == 1
+    assert "--person" in _lines(res.stderr, "physiopose: error: ")[0]
+
+
+def test_one_person_is_one_segment():
+    """A person walking steadily (no jump, no size change) is one segment."""
+    T = 50
+    norm = np.zeros((T, 33, 3))
+    x = np.linspace(0.3, 0.7, T)[:, None]
+    norm[:, :, 0] = x
+    norm[:, :, 1] = 0.5
+    norm[:, [11, 12], 1] = 0.3  # shoulders above the hips: torso 0.2 of the height
+    norm[20:23] = np.nan  # a short loss of detection
+    segs = people.person_segments(norm, 640, 360)
+    assert len(segs) == 1 and (segs[0].first_frame, segs[0].last_frame) == (0, T - 1)
