@@ -310,6 +310,26 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
 
             await attack(f"none ({args.streams} legitimate streams at 30 frames/s)", nothing(), 6.0)
 
+            # before the big jobs: afterwards freed memory is reused and the growth would read low
+            async def idle_streams() -> str:
+                before = tree_rss_bytes(proc.pid)
+                socks = []
+                for _ in range(100):
+                    ws = await websockets.connect(ws_url, additional_headers=bearer(attacker_key))
+                    await ws.send(json.dumps({"type": "start", "fps": 30, "camera": camera}))
+                    await ws.recv()
+                    for k in range(3):  # a few frames (compression contexts, solver state), then silence
+                        await ws.send(msgs[k])
+                        await ws.recv()
+                    socks.append(ws)
+                await asyncio.sleep(1.0)
+                grown = tree_rss_bytes(proc.pid) - before
+                for ws in socks:
+                    await ws.close()
+                return f"{grown / MiB / 100:.2f} MiB per idle stream"
+
+            await attack("100 idle streams (3 frames each, then silent)", idle_streams())
+
             async def one(body: bytes) -> str:
                 return str(await post(body))
 
@@ -438,25 +458,6 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
                 return f"{n}/100 closed by the server after {took:.0f} s"
 
             await attack("slowloris: 100 sockets, headers never end", slowloris())
-
-            async def idle_streams() -> str:
-                before = tree_rss_bytes(proc.pid)
-                socks = []
-                for _ in range(50):
-                    ws = await websockets.connect(ws_url, additional_headers=bearer(attacker_key))
-                    await ws.send(json.dumps({"type": "start", "fps": 30, "camera": camera}))
-                    await ws.recv()
-                    for k in range(3):  # a few frames (compression contexts, solver state), then silence
-                        await ws.send(msgs[k])
-                        await ws.recv()
-                    socks.append(ws)
-                await asyncio.sleep(1.0)
-                grown = tree_rss_bytes(proc.pid) - before
-                for ws in socks:
-                    await ws.close()
-                return f"{grown / MiB / 50:.2f} MiB per idle stream"
-
-            await attack("50 idle streams (3 frames each, then silent)", idle_streams())
 
             async def revoked() -> str:
                 async with websockets.connect(ws_url, additional_headers=bearer(doomed_key)) as ws:

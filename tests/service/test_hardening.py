@@ -15,7 +15,9 @@ import sqlite3
 import stat
 import subprocess
 import sys
+import tempfile
 import threading
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -175,30 +177,56 @@ def test_landmark_readers_check_limits_before_allocating(tmp_path, svc_recording
         pio.read_landmarks(tmp_path / "bomb.parquet", max_frames=1000)
 
 
-def test_large_uploads_are_parsed_in_a_child_process(tmp_path, svc_recording):
-    """The parsers hold the interpreter for seconds on large files: they run in a child, with the same results."""
-    from fastapi import HTTPException
-
-    from physiopose.service.app import _read_upload
-
+def test_large_uploads_are_refined_in_a_child_process(tmp_path, svc_recording):
+    """In the worker, the parsers and a long refinement hold the interpreter lock its streams need: large jobs run
+    in a child process, with the same results and the same errors."""
     rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'child.sqlite3'}"
+    key = make_key(db_url, "t")
     seq = pio.LandmarkSequence(
         time_s=np.arange(150) / 30.0, normalized=rec.normalized, world=rec.world, visibility=rec.visibility, fps=30.0
     )
-    for suffix in (".json", ".parquet"):
-        path = pio.write_landmarks(tmp_path / f"up{suffix}", seq)
-        child = _read_upload(path, suffix, 1000, in_child=True)
-        direct = _read_upload(path, suffix, 1000)
-        np.testing.assert_array_equal(child.world, direct.world)
-        assert child.fps == direct.fps
-        with pytest.raises(HTTPException) as exc:
-            _read_upload(path, suffix, 100, in_child=True)
-        assert exc.value.status_code == 413 and "100" in exc.value.detail
-    bad = tmp_path / "bad.json"
-    bad.write_text('[{"time_s": 0, "pose_landmarks": "x"}]')
-    with pytest.raises(HTTPException) as exc:
-        _read_upload(bad, ".json", 100, in_child=True)
-    assert exc.value.status_code == 422 and "list of 33 landmarks" in exc.value.detail
+    cam = rec.camera
+    q = f"fps=30.0&width={cam.width}&height={cam.height}&fx={cam.fx!r}&fy={cam.fy!r}&cx={cam.cx!r}&cy={cam.cy!r}"
+    local = physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, 30.0, rec.camera)
+    with ThreadServer(db_url, warmup=False, refine_in_child_bytes=1, max_refine_frames=200) as srv:
+        for suffix, ctype in ((".json", "application/json"), (".parquet", "application/vnd.apache.parquet")):
+            path = pio.write_landmarks(tmp_path / f"up{suffix}", seq)
+            r = httpx.post(
+                f"{srv.url}/v1/refine?{q}&participant_id=kid{suffix}",
+                content=path.read_bytes(),
+                headers={**bearer(key), "Content-Type": ctype},
+                timeout=120,
+            )
+            assert r.status_code == 200, r.text
+            body = r.json()
+            np.testing.assert_allclose(np.array(body["world"], dtype=float), local.world, rtol=0, atol=1e-12)
+            assert body["stored"] is True and body["bone_ratios"] == local.bone_ratios.to_dict()
+        # the child's errors are the worker's: too many frames, a degenerate frame
+        with ThreadServer(db_url, warmup=False, refine_in_child_bytes=1, max_refine_frames=100) as small:
+            r = httpx.post(
+                small.url + "/v1/refine",
+                content=path.read_bytes(),
+                timeout=120,
+                headers={**bearer(key), "Content-Type": "application/vnd.apache.parquet"},
+            )
+            assert r.status_code == 413, r.text
+        world = rec.world.copy()
+        world[3] = 0.0
+        bad = pio.write_landmarks(
+            tmp_path / "bad.parquet",
+            pio.LandmarkSequence(
+                time_s=seq.time_s, normalized=rec.normalized, world=world, visibility=rec.visibility, fps=30.0
+            ),
+        )
+        r = httpx.post(
+            srv.url + "/v1/refine",
+            content=bad.read_bytes(),
+            timeout=120,
+            headers={**bearer(key), "Content-Type": "application/vnd.apache.parquet"},
+        )
+        assert r.status_code == 422 and "degenerate" in r.json()["detail"], r.text
+    assert not list(Path(tempfile.gettempdir()).glob("physiopose-upload-*/job.pickle"))
 
 
 def test_the_json_parse_estimate_bounds_what_parsing_takes(tmp_path, svc_recording):
@@ -261,7 +289,6 @@ def test_other_bodies_are_capped_before_they_are_read(hard_server):
 # --- 2. a batch refine must not stall streams ------------------------------------------------------------------
 def test_batch_response_is_encoded_off_the_event_loop_in_small_pieces(tmp_path, svc_recording, monkeypatch):
     """Before: the whole response (41 MB for 30,001 frames) was built and json-encoded on the event loop."""
-    from physiopose.service import app as app_mod
     from physiopose.service import uploads
 
     rec = svc_recording
@@ -276,12 +303,12 @@ def test_batch_response_is_encoded_off_the_event_loop_in_small_pieces(tmp_path, 
         pieces.extend(len(p) for p in out)
         return out
 
-    monkeypatch.setattr(app_mod, "encode_result", spy)
+    monkeypatch.setattr(uploads, "encode_result", spy)
     n = 600
     normalized = np.concatenate([rec.normalized] * 4)[:n]
     world = np.concatenate([rec.world] * 4)[:n]
     visibility = np.concatenate([rec.visibility] * 4)[:n]
-    with ThreadServer(db_url, warmup=False) as srv, Client(srv.url, key) as c:
+    with ThreadServer(db_url, warmup=False, refine_in_child_bytes=0) as srv, Client(srv.url, key) as c:
         remote = c.refine_sequence(normalized, world, visibility, rec.fps, rec.camera)
     local = physiopose.refine_sequence(normalized, world, visibility, rec.fps, rec.camera)
     np.testing.assert_allclose(remote.world, local.world, rtol=0, atol=1e-12, equal_nan=True)

@@ -35,6 +35,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
+from starlette.background import BackgroundTask
 
 import physiopose
 from physiopose.service import metrics
@@ -61,7 +62,7 @@ from physiopose.service.models import (
 )
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
 from physiopose.service.streams import stream_endpoint
-from physiopose.service.uploads import encode_result, json_parse_estimate
+from physiopose.service.uploads import json_parse_estimate
 
 if TYPE_CHECKING:
     from physiopose.service.streams import StreamSession
@@ -501,27 +502,41 @@ def create_app(  # noqa: C901
                     422, "give the options either in the multipart 'options' part or as query parameters, not both"
                 )
 
-            def job() -> tuple[list[bytes], int]:
+            def job() -> tuple[list[bytes] | Path, bytes, int]:
                 return _refine_job(settings, storage, principal, path, suffix, options, query_camera)
 
             assert ctx.refine_slots is not None and ctx.refine_executor is not None
             async with ctx.refine_slots:  # parse, refine and encode one job at a time (memory and CPU)
-                pieces, n_frames = await asyncio.get_running_loop().run_in_executor(ctx.refine_executor, job)
-        except HTTPException as exc:
-            metrics.REFINES.labels(str(exc.status_code)).inc()
+                body, tail, n_frames = await asyncio.get_running_loop().run_in_executor(ctx.refine_executor, job)
+        except BaseException as exc:
+            if isinstance(exc, HTTPException):
+                metrics.REFINES.labels(str(exc.status_code)).inc()
+            shutil.rmtree(tmpdir, ignore_errors=True)
             raise
         finally:
             ctx.refines_pending -= 1
-            shutil.rmtree(tmpdir, ignore_errors=True)
         metrics.REFINES.labels("200").inc()
         log.info("refined %d frames for tenant %s in %.2f s", n_frames, principal.tenant, time.perf_counter() - t_start)
+        size = (body.stat().st_size if isinstance(body, Path) else sum(len(p) for p in body)) + len(tail)
 
-        async def body() -> AsyncIterator[bytes]:
-            for piece in pieces:
-                yield piece
+        async def content() -> AsyncIterator[bytes]:
+            try:
+                if isinstance(body, Path):  # a child's output file, read a piece at a time off the event loop
+                    with open(body, "rb") as fh:
+                        while piece := await anyio.to_thread.run_sync(fh.read, _UPLOAD_CHUNK):
+                            yield piece
+                else:
+                    for piece in body:
+                        yield piece
+                yield tail
+            finally:
+                shutil.rmtree(tmpdir, ignore_errors=True)
 
         return StreamingResponse(
-            body(), media_type="application/json", headers={"content-length": str(sum(len(p) for p in pieces))}
+            content(),
+            media_type="application/json",
+            headers={"content-length": str(size)},
+            background=BackgroundTask(shutil.rmtree, tmpdir, ignore_errors=True),
         )
 
     # --- streaming ------------------------------------------------------------------------------------------------
@@ -639,8 +654,16 @@ def _refine_job(
     suffix: str,
     options: RefineOptions,
     query_camera: dict[str, Any],
-) -> tuple[list[bytes], int]:
-    """Parse, check, refine, store and encode one upload (blocking: runs in the refine executor thread)."""
+) -> tuple[list[bytes] | Path, bytes, int]:
+    """Check, refine, store and encode one upload (blocking: runs in the refine executor thread).
+
+    Returns ``(body, tail, frames)``: ``body`` is a list of byte pieces, or the path of a file holding them (a job
+    run in a child process, :mod:`physiopose.service.job`); ``tail`` is the closing part of the JSON object.
+    """
+    import orjson
+
+    from physiopose.service import job
+
     if suffix == ".json":
         estimate = json_parse_estimate(path)
         if estimate > settings.max_parse_bytes:
@@ -650,97 +673,49 @@ def _refine_job(
                 f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
                 "shorter recording",
             )
-    in_child = 0 < settings.parse_in_child_bytes <= path.stat().st_size
-    seq = _read_upload(path, suffix, settings.max_refine_frames, in_child)
-    _check_ranges(seq)
-    n_frames = seq.n_frames
-    rate = options.fps or seq.fps
-    if rate is None:
-        raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
-    camera = _resolve_camera(options.camera, query_camera, seq)
-    state = None
+    state: dict[str, Any] | None = None
     record = None
     if options.bone_ratios is not None:
         try:
-            state = options.bone_ratios.to_state()
+            state = options.bone_ratios.to_state().to_dict()
         except ValueError as exc:
             raise HTTPException(422, f"bone_ratios: {exc}") from None
     if options.participant_id is not None:
         record = storage.get_participant(principal.tenant_id, options.participant_id)
         if record is not None and state is None and not options.reset:
-            state = physiopose.BoneRatioState.from_dict(record.state)
+            state = record.state
+    spec = {
+        "max_frames": settings.max_refine_frames,
+        "fps": options.fps,
+        "height_m": options.height_m,
+        "camera": options.camera.model_dump() if options.camera is not None else None,
+        "query_camera": query_camera,
+        "state": state,
+    }
     t_compute = time.perf_counter()
-    try:
-        res = physiopose.refine_sequence(
-            seq.normalized,
-            seq.world,
-            seq.visibility,
-            fps=float(rate),
-            camera=camera,
-            bone_ratios=state,
-            height_m=options.height_m,
-            progress=_yield_gil,
-        )
-    except ValueError as exc:
-        raise HTTPException(422, str(exc)) from None
+    body: list[bytes] | Path
+    if 0 < settings.refine_in_child_bytes <= path.stat().st_size:
+        body, n_frames, new_state = job.run_in_child(path, suffix, spec)
+    else:
+        body, n_frames, new_state = job.compute(path, suffix, spec)
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
     stored = False
     if options.participant_id is not None and options.store:
         base = record.frames_total if (record is not None and not options.reset and options.bone_ratios is None) else 0
         storage.put_participant(
-            principal.tenant_id, options.participant_id, res.bone_ratios.to_dict(), base + n_frames, new_session=True
+            principal.tenant_id, options.participant_id, new_state, base + n_frames, new_session=True
         )
         stored = True
-    return encode_result(res, seq.time_s, {"participant_id": options.participant_id, "stored": stored}), n_frames
+    tail = b"," + orjson.dumps({"participant_id": options.participant_id, "stored": stored})[1:]
+    return body, tail, n_frames
 
 
-def _load_landmarks(path: str, max_frames: int) -> Any:
-    """``physiopose.io.read_landmarks`` (a top-level function: it also runs in a child process)."""
-    from physiopose import io
-
-    return io.read_landmarks(path, max_frames=max_frames)
-
-
-class _ChildFailed(Exception):
-    pass
-
-
-def _load_in_child(path: Path, max_frames: int) -> Any:
-    """Parse in a fresh child process (:mod:`physiopose.service.parse_child`); it inherits this thread's lower
-    scheduling priority and gives its memory back when it exits."""
-    import pickle
-    import subprocess
-    import sys
-
-    out = path.with_name(path.name + ".parsed")
-    proc = subprocess.run(
-        [sys.executable, "-m", "physiopose.service.parse_child", str(path), str(out), str(max_frames)],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        timeout=600,
-    )
-    if proc.returncode != 0 or not out.exists():
-        raise _ChildFailed(proc.stderr.decode("utf-8", "replace")[-500:])
-    with open(out, "rb") as fh:
-        kind, value = pickle.load(fh)  # written by our own child into this upload's private directory
-    out.unlink()
-    if kind == "error":
-        raise value
-    return value
-
-
-def _read_upload(path: Path, suffix: str, max_frames: int, in_child: bool = False) -> Any:
+def _read_upload(path: Path, suffix: str, max_frames: int) -> Any:
     """Parse an uploaded landmark file with physiopose.io's readers (the same ones the CLI uses)."""
     from physiopose import io
 
     try:
-        if in_child:
-            return _load_in_child(path, max_frames)
-        return _load_landmarks(str(path), max_frames)
-    except _ChildFailed as exc:
-        log.error("parsing an upload in a child process failed: %s", exc)
-        raise HTTPException(413, "the upload could not be parsed within this server's limits") from None
+        return io.read_landmarks(path, max_frames=max_frames)
     except io.LandmarkLimitError as exc:
         raise HTTPException(413, str(exc).replace(str(path), "upload")) from None
     except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:

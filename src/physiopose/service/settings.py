@@ -55,9 +55,9 @@ class ServiceSettings:
     """Largest body of every other request (a participant's state is ~1 KiB); read before authentication, so small."""
     max_parse_bytes: int = 384 * 1024 * 1024
     """Memory a JSON upload may take once parsed (estimated from its structure before parsing; 413 beyond)."""
-    parse_in_child_bytes: int = 4 * 1024 * 1024
-    """Uploads at least this large are parsed in a child process (the parsers hold the interpreter for seconds on
-    large files, which would stall the worker's streams); 0: never."""
+    refine_in_child_bytes: int = 1024 * 1024
+    """Uploads at least this large are parsed and refined in a child process (in the worker, the parsers and a
+    long refinement would hold the interpreter lock its streams need; see physiopose.service.job); 0: never."""
     body_timeout_s: float = 120.0
     """Time allowed for receiving a ``POST /v1/refine`` body (408 beyond: a slow upload cannot hold a slot)."""
     header_timeout_s: float = 10.0

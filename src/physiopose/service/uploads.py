@@ -65,8 +65,9 @@ def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
     yield b"]"
 
 
-def encode_result(res: Any, time_s: np.ndarray, extra: dict[str, Any]) -> list[bytes]:
-    """``RefineResponse`` JSON of a :class:`physiopose.RefinementResult` as a list of byte pieces (join = the body)."""
+def encode_result(res: Any, time_s: np.ndarray) -> list[bytes]:
+    """``RefineResponse`` JSON of a :class:`physiopose.RefinementResult` as byte pieces, all but its last fields:
+    the caller appends ``,"participant_id": …, "stored": …}``."""
     out: list[bytes] = []
     head = {"n_frames": int(res.world.shape[0]), "fps": float(res.fps), "camera": res.camera.to_dict()}
     out.append(orjson.dumps(head)[:-1])
@@ -92,5 +93,4 @@ def encode_result(res: Any, time_s: np.ndarray, extra: dict[str, Any]) -> list[b
     ):
         out.append(b',"' + name.encode() + b'":')
         out.extend(_array_chunks(arr))
-    out.append(b"," + orjson.dumps(extra)[1:])
     return out

@@ -1,0 +1,100 @@
+"""The computing part of a ``POST /v1/refine`` job: parse, check, refine, encode.
+
+Small uploads are computed in the worker's refine thread (:func:`compute`). Uploads of ``refine_in_child_bytes``
+and more run in a child process, ``python -m physiopose.service.job SPEC OUTDIR`` (:func:`run_in_child`): in the
+worker, ``json.loads`` and pandas hold Python's interpreter lock for up to seconds per call on a large file, and
+every frame of a long refinement takes it again, so the worker's streams would wait on it; worse, a batch thread of
+lower CPU priority that is preempted while it holds the lock makes the streams wait for the CPU it does not get
+(priority inversion). A child shares no interpreter lock with the worker, runs at the refine thread's lower
+priority (it inherits it), and returns all its memory when it exits. The database stays with the worker: the
+child gets the starting state in its spec and hands back the learnt one.
+"""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from fastapi import HTTPException
+
+
+def compute(path: Path, suffix: str, spec: dict[str, Any]) -> tuple[list[bytes], int, dict[str, Any]]:
+    """Parse, check and refine the upload; returns (response pieces without the closing part, frames, new state)."""
+    import physiopose
+    from physiopose.service.app import _check_ranges, _read_upload, _resolve_camera, _yield_gil
+    from physiopose.service.models import CameraSpec
+    from physiopose.service.uploads import encode_result
+
+    seq = _read_upload(path, suffix, spec["max_frames"])
+    _check_ranges(seq)
+    rate = spec["fps"] or seq.fps
+    if rate is None:
+        raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
+    camera = _resolve_camera(CameraSpec(**spec["camera"]) if spec["camera"] else None, spec["query_camera"], seq)
+    state = physiopose.BoneRatioState.from_dict(spec["state"]) if spec["state"] is not None else None
+    try:
+        res = physiopose.refine_sequence(
+            seq.normalized,
+            seq.world,
+            seq.visibility,
+            fps=float(rate),
+            camera=camera,
+            bone_ratios=state,
+            height_m=spec["height_m"],
+            progress=_yield_gil,
+        )
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    return encode_result(res, seq.time_s), seq.n_frames, res.bone_ratios.to_dict()
+
+
+def run_in_child(path: Path, suffix: str, spec: dict[str, Any], timeout_s: float = 3600.0) -> tuple[Path, int, dict]:
+    """:func:`compute` in a child process; returns (file holding the response pieces, frames, new state)."""
+    workdir = path.parent
+    spec_path = workdir / "job.pickle"
+    spec_path.write_bytes(pickle.dumps({"path": str(path), "suffix": suffix, "spec": spec}, protocol=5))
+    proc = subprocess.run(
+        [sys.executable, "-m", "physiopose.service.job", str(spec_path), str(workdir)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        timeout=timeout_s,
+    )
+    result_path = workdir / "result.pickle"
+    if proc.returncode != 0 or not result_path.exists():
+        raise RuntimeError(
+            f"refine child exited with {proc.returncode}: {proc.stderr.decode('utf-8', 'replace')[-2000:]}"
+        )
+    # written by our own child into this upload's private directory
+    outcome = pickle.loads(result_path.read_bytes())
+    if outcome[0] == "error":
+        raise HTTPException(outcome[1], outcome[2])
+    if outcome[0] != "ok":
+        raise RuntimeError(f"refine child failed: {outcome[1]}")
+    return workdir / "body.json", outcome[1], outcome[2]
+
+
+def main(argv: list[str]) -> int:
+    job = pickle.loads(Path(argv[1]).read_bytes())
+    workdir = Path(argv[2])
+    try:
+        pieces, n_frames, state = compute(Path(job["path"]), job["suffix"], job["spec"])
+        with open(workdir / "body.json", "wb") as fh:
+            for piece in pieces:
+                fh.write(piece)
+        outcome: tuple = ("ok", n_frames, state)
+    except HTTPException as exc:
+        outcome = ("error", exc.status_code, str(exc.detail))
+    except Exception as exc:  # noqa: BLE001 - a bug: the worker answers 500 and logs this
+        import traceback
+
+        outcome = ("crash", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()[-2000:]}")
+    (workdir / "result.pickle").write_bytes(pickle.dumps(outcome, protocol=5))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
