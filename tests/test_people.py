@@ -138,3 +138,39 @@ def test_one_person_is_one_segment():
     norm[20:23] = np.nan  # a short loss of detection
     segs = people.person_segments(norm, 640, 360)
     assert len(segs) == 1 and (segs[0].first_frame, segs[0].last_frame) == (0, T - 1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# two people in view at once (Pose2Sim's two-person recording: the man in front, the woman behind on the left)
+# --------------------------------------------------------------------------------------------------------------
+TWO = Path("/work/shared/data/pose2sim-multi/cam01.mp4")
+MAN, WOMAN = (0.67, 0.69), (0.42, 0.41)  # where each one's hip mid-point is in the image (fractions)
+
+
+def _median_hip(run_dir: Path) -> np.ndarray:
+    seq = pio.read_landmarks(run_dir / "landmarks.parquet")
+    hip = 0.5 * (seq.normalized[:, 23, :2] + seq.normalized[:, 24, :2])
+    return np.nanmedian(hip, axis=0)
+
+
+@pytest.mark.skipif(not TWO.is_file(), reason="shared two-person recording missing")
+def test_several_people_in_view_warned(tmp_path):
+    res = invoke("run", TWO, "-o", tmp_path / "out", "--no-overlay", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    (line,) = _lines(res.stderr, "physiopose: warning: ")
+    assert "several people in view" in line and "--person" in line
+    in_view = json.loads((tmp_path / "out" / "summary.json").read_text())["people"]["in_view"]
+    assert len(in_view["tracks"]) == 2
+    (a, b) = in_view["several_in_view_frames"][0]
+    assert a < 20 and b > 75  # the woman is in view from about frame 8 to 85
+
+
+@pytest.mark.skipif(not TWO.is_file(), reason="shared two-person recording missing")
+@pytest.mark.parametrize("who", ["woman", "man"])
+def test_person_choice_measures_that_person(who, tmp_path):
+    where = WOMAN if who == "woman" else MAN
+    res = invoke("run", TWO, "-o", tmp_path / who, "--person", f"{where[0]},{where[1]}", "--no-overlay", "--no-report")
+    assert res.exit_code == 0, res.output
+    np.testing.assert_allclose(_median_hip(tmp_path / who), where, atol=0.05)
+    sel = json.loads((tmp_path / who / "summary.json").read_text())["people"]["selection"]
+    assert sel["person_id"] == (1 if who == "woman" else 0)

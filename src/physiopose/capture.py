@@ -518,6 +518,160 @@ class LandmarkStream:
                 print(file=sys.stderr)
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# several people: the Tasks API pose landmarker with num_poses, from the models bundled with mediapipe
+# ---------------------------------------------------------------------------------------------------------------
+MAX_PEOPLE = 4
+"""``num_poses`` of the multi-person landmarker."""
+
+_BUNDLED_TASK: Path | None = None
+
+
+def bundled_pose_task() -> Path:
+    """A PoseLandmarker ``.task`` bundle (a zip of a detector and a landmark model with their metadata) built
+    from the two models that ship with the mediapipe 0.10.21 wheel (pose detector + full landmark model), once per
+    process in a temporary folder: the Tasks API, and so ``num_poses``, without a download."""
+    global _BUNDLED_TASK
+    if _BUNDLED_TASK is not None and _BUNDLED_TASK.is_file():
+        return _BUNDLED_TASK
+    import tempfile
+    import zipfile
+
+    mp = _import_mediapipe()
+    try:
+        from mediapipe.tasks.python.metadata.metadata_writers import metadata_writer as mw
+    except ImportError as exc:  # pragma: no cover - part of the mediapipe wheel
+        raise ImportError(f"mediapipe's metadata writer is missing, cannot build a pose task: {exc}") from exc
+    modules = Path(mp.__file__).parent / "modules"
+    specs = (
+        (modules / "pose_detection" / "pose_detection.tflite", "pose_detector.tflite", 127.5, 127.5, 2),
+        (modules / "pose_landmark" / "pose_landmark_full.tflite", "pose_landmarks_detector.tflite", 0.0, 255.0, 5),
+    )
+    path = Path(tempfile.mkdtemp(prefix="physiopose-task-")) / "pose_landmarker_full_bundled.task"
+    with zipfile.ZipFile(path, "w") as z:
+        for src, name, mean, std, n_out in specs:
+            if not src.is_file():
+                raise ImportError(f"mediapipe's bundled model is missing: {src}")
+            writer = mw.MetadataWriter.create(bytearray(src.read_bytes())).add_general_info(name)
+            writer.add_image_input([mean], [std])
+            for k in range(n_out):
+                writer.add_feature_output(name=f"output_{k}")
+            model, _ = writer.populate()
+            z.writestr(name, bytes(model))
+    _BUNDLED_TASK = path
+    return path
+
+
+@dataclass
+class PeopleFrame:
+    """Every person the multi-person landmarker found in one frame (each a (normalized, world, vis, presence))."""
+
+    index: int
+    time_s: float
+    poses: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+class PeopleStream:
+    """Iterate the Tasks API pose landmarker with ``num_poses`` over a video (VIDEO mode, container time stamps):
+    every person in view, in no particular order (identities are kept by :func:`physiopose.people.track_people`).
+
+    ``step``: look at every ``step``-th frame only (the others are skipped undecoded). ``image_mode=True`` runs
+    the detector on every frame looked at, without tracking (IMAGE mode).
+    """
+
+    def __init__(
+        self,
+        source: str | Path,
+        task: str | Path | None = None,
+        *,
+        num_poses: int = MAX_PEOPLE,
+        max_frames: int | None = None,
+        step: int = 1,
+        image_mode: bool = False,
+        min_detection_confidence: float = 0.5,
+    ):
+        self._cv2 = _import_cv2()
+        self._cap, self.source, _ = _open_capture(source)
+        try:
+            mp = _import_mediapipe()
+            from mediapipe.tasks.python import BaseOptions, vision
+
+            task_path = Path(task) if task is not None else bundled_pose_task()
+            mode = vision.RunningMode.IMAGE if image_mode else vision.RunningMode.VIDEO
+            options = vision.PoseLandmarkerOptions(
+                base_options=BaseOptions(model_asset_path=str(task_path)),
+                running_mode=mode,
+                num_poses=int(num_poses),
+                min_pose_detection_confidence=min_detection_confidence,
+                output_segmentation_masks=False,
+            )
+            self._mp = mp
+            self._landmarker = vision.PoseLandmarker.create_from_options(options)
+        except BaseException:
+            self._cap.release()
+            raise
+        self.model = (
+            f"mediapipe-{getattr(mp, '__version__', '?')}:tasks.PoseLandmarker:{task_path.name}:num_poses={num_poses}"
+        )
+        self.image_mode = image_mode
+        fps = float(self._cap.get(self._cv2.CAP_PROP_FPS) or 0.0)
+        self.fps: float = fps if math.isfinite(fps) and fps > 0 else float("nan")
+        n = int(self._cap.get(self._cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.frame_count_hint: int | None = n if n > 0 else None
+        self.max_frames, self.step = max_frames, max(1, int(step))
+        self.width: int | None = None
+        self.height: int | None = None
+        self.elapsed_s = 0.0
+        self._last_ts = -1
+
+    def __enter__(self) -> PeopleStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._cap.release()
+        self._landmarker.close()
+
+    def __iter__(self) -> Iterator[PeopleFrame]:
+        cv2 = self._cv2
+        index, last_t = 0, 0.0
+        while self.max_frames is None or index < self.max_frames:
+            t0 = time.perf_counter()
+            if index % self.step:
+                if not self._cap.grab():
+                    break
+                index += 1
+                continue
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                break
+            if self.width is None:
+                self.height, self.width = int(frame.shape[0]), int(frame.shape[1])
+            ms = float(self._cap.get(cv2.CAP_PROP_POS_MSEC))
+            if not math.isfinite(ms) or ms < 0 or (index > 0 and ms == 0.0):
+                ms = 1000.0 * index / (self.fps if math.isfinite(self.fps) else 30.0)
+            last_t = max(ms / 1000.0, last_t)
+            image = self._mp.Image(
+                image_format=self._mp.ImageFormat.SRGB,
+                data=np.ascontiguousarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)),
+            )
+            if self.image_mode:
+                res = self._landmarker.detect(image)
+            else:
+                ts = max(int(round(last_t * 1000.0)), self._last_ts + 1)
+                self._last_ts = ts
+                res = self._landmarker.detect_for_video(image, ts)
+            poses = [
+                _landmarks_to_arrays(n, w, has_presence=True)
+                for n, w in zip(res.pose_landmarks or [], res.pose_world_landmarks or [], strict=False)
+            ]
+            self.elapsed_s += time.perf_counter() - t0
+            yield PeopleFrame(index, last_t, poses)
+            index += 1
+
+
 def iter_landmarks(
     video_or_camera_index: str | Path | int,
     model: str | Path | None = None,

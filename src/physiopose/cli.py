@@ -141,6 +141,13 @@ FramesOpt = Annotated[
     str | None,
     typer.Option("--frames", help="Only frames A:B (0-based, B exclusive; the other rows stay, without a person)."),
 ]
+NoPeopleScanOpt = Annotated[
+    bool,
+    typer.Option(
+        "--no-people-scan",
+        help="Do not look for several people in view (the multi-person landmarker on every 3rd frame or so).",
+    ),
+]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
@@ -291,6 +298,44 @@ def _select_people(data, person: str | None, frames: str | None):
     return data, selection
 
 
+def _scan_people(path, n_frames, max_frames):
+    """Several people in view at once? One warning line with the frame ranges and where each one is."""
+    from physiopose import runner
+
+    scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames)
+    if scan.together:
+        ranges = ", ".join(f"{a}-{b}" for a, b in scan.together)
+        where = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in scan.tracks)
+        _warn(
+            f"several people in view at once (frames {ranges}; one frame in {scan.step} looked at): BlazePose "
+            f"follows one of them. People: {where}. Measure one with --person X,Y (or largest, center)"
+        )
+    return {"scan": scan.to_dict()}
+
+
+def _one_of_several(path, person, max_frames, model_arg):
+    """--person on a video: the multi-person landmarker on every frame, identities kept, one person's landmarks."""
+    from physiopose import people, runner
+
+    if model_arg is not None:
+        raise ValueError(
+            "--person on a video uses the multi-person landmarker built from mediapipe's models; "
+            "it cannot be combined with --model"
+        )
+    tracks, pick = runner.extract_people(path, max_frames=max_frames)
+    track = people.choose_segment(tracks, person)
+    listed = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in tracks)
+    _note(f"--person {person}: person {track.id} of {len(tracks)} in view ({listed})")
+    chosen = {"person": person, "person_id": track.id, "person_frames": track.frames_text, "people_seen": None}
+    scan = {
+        "tracks": [t.to_dict() for t in tracks],
+        "several_in_view_frames": [list(r) for r in people.overlapping(tracks)],
+        "frame_step": 1,
+    }
+    chosen.pop("people_seen")
+    return pick(track), {"scan": scan, "chosen": chosen}
+
+
 def _refine_and_write(
     data,
     stage: Path,
@@ -306,6 +351,7 @@ def _refine_and_write(
     report,
     person=None,
     frames=None,
+    in_view=None,
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
@@ -322,6 +368,10 @@ def _refine_and_write(
         participant=participant,
     )
     run_data.selection = selection
+    if in_view is not None:
+        run_data.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
+        if chosen is not None:
+            run_data.selection.update(chosen)
     summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out)
     return run_data, summary
 
@@ -443,6 +493,7 @@ def run(
     max_frames: MaxFramesOpt = None,
     no_overlay: NoOverlayOpt = False,
     no_report: NoReportOpt = False,
+    no_people_scan: NoPeopleScanOpt = False,
     quiet: QuietOpt = False,
     overwrite: OverwriteOpt = False,
     person: PersonOpt = None,
@@ -499,8 +550,11 @@ def run(
                 )
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
+            elif person is not None:
+                data, in_view = _one_of_several(path, person, max_frames, model_arg)
             else:
                 data = runner.extract_video(path, model_arg, max_frames=max_frames)
+                in_view = None if no_people_scan else _scan_people(path, data.n_frames, max_frames)
             run_data, summary = _refine_and_write(
                 data,
                 stage,
@@ -513,8 +567,9 @@ def run(
                 participant=participant,
                 overlay=path is not None and not no_overlay,
                 report=not no_report,
-                person=person,
+                person=person if path is None else None,  # a video's person was chosen among those in view
                 frames=frames,
+                in_view=in_view if path is not None else None,
             )
         _finish(run_data, summary, out, **finish)
 

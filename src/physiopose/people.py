@@ -192,3 +192,128 @@ def changes_text(segments: list[Segment]) -> str:
     return "; ".join(
         f"person {s.id} frames {s.frames_text}" + ("" if s.reason == "start" else f" ({s.reason})") for s in segments
     )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# several people in view (the multi-person landmarker, physiopose.capture.PeopleStream)
+# ---------------------------------------------------------------------------------------------------------------
+TRACK_MAX_GAP = 15
+"""Frames a person may be missed and still keep their identity."""
+MIN_TRACK_FRAMES = 5
+"""Tracks seen in fewer frames are dropped as spurious detections."""
+
+
+def _pose_geometry(normalized: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, float]:
+    xy = normalized[:, :2] * scale
+    hip = 0.5 * (xy[_L_HIP] + xy[_R_HIP])
+    torso = float(np.linalg.norm(0.5 * (xy[_L_SHOULDER] + xy[_R_SHOULDER]) - hip))
+    return hip, max(torso, 1e-6)
+
+
+DUPLICATE_TORSO = 0.5
+"""Two poses of one frame whose hip mid-points are closer than this (torso lengths) are one person found twice;
+the one with the higher mean visibility is kept."""
+
+
+def _distinct(geo: list[tuple[np.ndarray, float]], vis: list[float]) -> list[int]:
+    order = sorted(range(len(geo)), key=lambda i: -vis[i] if np.isfinite(vis[i]) else 0.0)
+    keep: list[int] = []
+    for i in order:
+        hip, torso = geo[i]
+        if all(np.linalg.norm(hip - geo[j][0]) > DUPLICATE_TORSO * max(torso, geo[j][1]) for j in keep):
+            keep.append(i)
+    return sorted(keep)
+
+
+def track_people(
+    frames: list[Any], n_frames: int, width: int | None, height: int | None, step: int = 1
+) -> tuple[list[Segment], dict[int, dict[int, int]]]:
+    """Keep identities across frames: each pose joins the track whose last hip mid-point is nearest (greedy, in
+    torso lengths, within the same limits as :func:`person_segments`); the others start new tracks.
+
+    Args:
+        frames: :class:`physiopose.capture.PeopleFrame` items (``index``, ``poses``).
+
+    Returns:
+        ``(tracks, members)`` (``step``: only every ``step``-th frame was looked at): tracks
+        as :class:`Segment` (ids 0, 1… by first appearance, ``start``/``stop`` the
+        rows from first to last frame seen), and for each track id ``{frame index: pose index}``.
+    """
+    scale = np.array([float(width or 1), float(height or 1)])
+    active: list[dict[str, Any]] = []
+    done: list[dict[str, Any]] = []
+    for fr in frames:
+        geo = [_pose_geometry(p[0], scale) for p in fr.poses]
+        keep = _distinct(geo, [float(np.nanmean(p[2])) for p in fr.poses])
+        geo = [geo[pi] for pi in keep]
+        live = [t for t in active if fr.index - t["last"] <= TRACK_MAX_GAP + step]
+        done += [t for t in active if t not in live]
+        active = live
+        pairs = []
+        for ti, t in enumerate(active):
+            gap = fr.index - t["last"] - 1  # frames not seen (or not looked at, with step > 1)
+            for pi, (hip, torso) in enumerate(geo):
+                size = max(torso, t["torso"])
+                jump = float(np.linalg.norm(hip - t["hip"]) / size)
+                ratio = size / min(torso, t["torso"])
+                if jump <= JUMP_TORSO + JUMP_PER_GAP_FRAME * gap and ratio <= SIZE_RATIO_NO_GAP:
+                    pairs.append((jump, ti, pi))
+        used_t, used_p = set(), set()
+        for _, ti, pi in sorted(pairs):
+            if ti in used_t or pi in used_p:
+                continue
+            used_t.add(ti)
+            used_p.add(pi)
+            t = active[ti]
+            t["members"][fr.index] = keep[pi]
+            t["last"], (t["hip"], t["torso"]) = fr.index, geo[pi]
+        for pi, (hip, torso) in enumerate(geo):
+            if pi not in used_p:
+                active.append({"members": {fr.index: keep[pi]}, "last": fr.index, "hip": hip, "torso": torso})
+    kept = [t for t in done + active if len(t["members"]) >= max(2, MIN_TRACK_FRAMES // step)]
+    kept.sort(key=lambda t: min(t["members"]))
+    by_index = {fr.index: fr for fr in frames}
+    tracks, members = [], {}
+    for k, t in enumerate(kept):
+        rows = sorted(t["members"])
+        norms = np.stack([by_index[i].poses[t["members"][i]][0] for i in rows])
+        hip = 0.5 * (norms[:, _L_HIP, :2] + norms[:, _R_HIP, :2])
+        torso = [_pose_geometry(n, scale)[1] for n in norms]
+        tracks.append(
+            Segment(
+                id=k,
+                start=rows[0],
+                stop=rows[-1] + 1,
+                first_frame=rows[0],
+                last_frame=rows[-1],
+                frames_with_person=len(rows),
+                box=(
+                    float(norms[:, :, 0].min(axis=1).mean()),
+                    float(norms[:, :, 1].min(axis=1).mean()),
+                    float(norms[:, :, 0].max(axis=1).mean()),
+                    float(norms[:, :, 1].max(axis=1).mean()),
+                ),
+                hip=(float(hip[:, 0].mean()), float(hip[:, 1].mean())),
+                torso_px=float(np.median(torso)),
+                reason="in view",
+            )
+        )
+        members[k] = t["members"]
+    return tracks, members
+
+
+def overlapping(tracks: list[Segment]) -> list[tuple[int, int]]:
+    """Frame ranges in which two or more tracks are in view at once (merged)."""
+    if len(tracks) < 2:
+        return []
+    n = max(t.stop for t in tracks)
+    count = np.zeros(n + 1, dtype=int)
+    for t in tracks:
+        count[t.start : t.stop] += 1
+    many = np.flatnonzero(count >= 2)
+    if many.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(many) > 1)
+    starts = np.r_[many[0], many[breaks + 1]]
+    ends = np.r_[many[breaks], many[-1]]
+    return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]

@@ -301,6 +301,104 @@ def extract_video(
         return _stream_data(frames, stream, source=str(video), kind="video")
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# several people in view: the multi-person landmarker (Tasks API, num_poses), tracks, one person's landmarks
+# ---------------------------------------------------------------------------------------------------------------
+SCAN_FRAMES = 100
+"""At most about this many frames are looked at by :func:`scan_people` (at least every 3rd)."""
+
+
+@dataclass
+class PeopleScan:
+    """People the multi-person landmarker found: tracks, the frames where several are in view, what ran."""
+
+    tracks: list[Segment]
+    together: list[tuple[int, int]]
+    step: int
+    model: str
+    elapsed_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "tracks": [t.to_dict() for t in self.tracks],
+            "several_in_view_frames": [list(r) for r in self.together],
+            "frame_step": self.step,
+            "model": self.model,
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+def scan_people(video: str | Path, *, n_frames: int | None = None, max_frames: int | None = None) -> PeopleScan:
+    """Look for several people in view with the multi-person landmarker (VIDEO mode) on every ``step``-th frame
+    (at least every 3rd, about :data:`SCAN_FRAMES` frames): the single-person pose follows only one of them.
+    Track frame counts are of the frames looked at."""
+    quiet_native_logs()
+    from physiopose.capture import PeopleStream
+    from physiopose.people import overlapping, track_people
+
+    total = min(n for n in (n_frames, max_frames) if n) if (n_frames or max_frames) else SCAN_FRAMES * 3
+    step = max(3, math.ceil(total / SCAN_FRAMES))
+    with silenced_native_stderr():
+        stream = PeopleStream(video, step=step, max_frames=max_frames)
+        with stream:
+            frames = list(stream)
+    # identities over the sampled frames: gaps and movement are `step` times larger
+    tracks, _ = track_people(frames, (frames[-1].index + 1) if frames else 0, stream.width, stream.height, step=step)
+    return PeopleScan(tracks, overlapping(tracks), step, stream.model, stream.elapsed_s)
+
+
+def extract_people(
+    video: str | Path, *, max_frames: int | None = None, progress: bool | None = None
+) -> tuple[list[Segment], Any]:
+    """Every person in view on every frame (multi-person landmarker, VIDEO mode), with identities kept
+    (:func:`physiopose.people.track_people`). Returns ``(tracks, pick)``: ``pick(track)`` is that person's
+    :class:`LandmarkData` (rows where the person is not seen are NaN)."""
+    quiet_native_logs()
+    from physiopose.capture import PeopleStream
+    from physiopose.people import track_people
+
+    with silenced_native_stderr():
+        stream = PeopleStream(video, max_frames=max_frames)
+    with stream:
+        total = stream.frame_count_hint
+        if total is not None and max_frames is not None:
+            total = min(total, max_frames)
+        frames = []
+        with progress_bar("BlazePose (people)", total, progress) as bar:
+            with silenced_native_stderr():
+                for fr in stream:
+                    frames.append(fr)
+                    bar.advance()
+    if not frames:
+        raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
+    T = len(frames)
+    tracks, members = track_people(frames, T, stream.width, stream.height)
+    nominal = stream.fps if math.isfinite(stream.fps) else None
+    time_s = strictly_increasing(np.array([f.time_s for f in frames]), nominal)
+
+    def pick(track: Segment) -> LandmarkData:
+        normalized = np.full((T, 33, 3), np.nan)
+        world = np.full((T, 33, 3), np.nan)
+        visibility = np.full((T, 33), np.nan)
+        for i, k in members[track.id].items():
+            normalized[i], world[i], visibility[i] = frames[i].poses[k][:3]
+        return LandmarkData(
+            time_s=time_s,
+            normalized=normalized,
+            world=world,
+            visibility=visibility,
+            width=stream.width,
+            height=stream.height,
+            nominal_fps=nominal,
+            model=stream.model,
+            source=str(video),
+            kind="video",
+            blazepose_s=stream.elapsed_s,
+        )
+
+    return tracks, pick
+
+
 def _stream_data(frames: list[Any], stream: Any, source: str, kind: str) -> LandmarkData:
     """Stack the per-frame results of a :class:`physiopose.capture.LandmarkStream` into a recording."""
     nominal = stream.fps if math.isfinite(stream.fps) else None
@@ -525,6 +623,8 @@ class RunData:
     """With several people: whose final bone ratios ``result.bone_ratios`` are."""
     selection: dict[str, Any] = field(default_factory=dict)
     """What ``--frames`` / ``--person`` kept (recorded in summary.json → ``people.selection``)."""
+    in_view: dict[str, Any] | None = None
+    """:meth:`PeopleScan.to_dict` or the tracks of the multi-person pass (summary.json → ``people.in_view``)."""
 
     @property
     def blazepose_angles(self) -> dict[str, np.ndarray]:
@@ -741,6 +841,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "refined_separately": len(run.segments) > 1,
                 "bone_ratios_person": run.bone_ratios_person,
                 "selection": {k: v for k, v in run.selection.items() if k != "people_seen"},
+                "in_view": run.in_view,
                 "note": "segments follow one person each (a change: a jump of the hip mid-point or of the body size "
                 "in the image); frames are 0-based rows of the tables",
             },
