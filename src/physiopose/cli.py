@@ -555,6 +555,8 @@ def run(
             else:
                 data = runner.extract_video(path, model_arg, max_frames=max_frames)
                 in_view = None if no_people_scan else _scan_people(path, data.n_frames, max_frames)
+            if path is not None:
+                data.rotation_deg = probe.rotation_deg
             run_data, summary = _refine_and_write(
                 data,
                 stage,

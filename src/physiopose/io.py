@@ -509,6 +509,8 @@ def _table_and_meta(
         meta["height"] = _opt_int(height, "write_landmarks", "height")
     if fps is not None:
         meta["fps"] = float(fps)
+    meta["frames"] = int(df["frame"].nunique())
+    meta["rows"] = int(len(df))
     return df, meta
 
 
@@ -562,9 +564,9 @@ def write_landmarks(
         schema_meta[_PARQUET_META_KEY] = json.dumps(meta).encode("utf-8")
         pq.write_table(table.replace_schema_metadata(schema_meta), p)
     else:
-        with open(p, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(_CSV_META_PREFIX + json.dumps(meta) + "\n")
+        with open(p, "w", encoding="utf-8", newline="\n") as fh:  # a plain CSV: pandas/spreadsheets read it as is
             df.to_csv(fh, index=False, lineterminator="\n")
+        _write_text_atomic(csv_meta_path(p), json.dumps({"format": CSV_META_FORMAT, **meta}, indent=2) + "\n")
     return p
 
 
@@ -604,10 +606,11 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
     else:
         with open(p, encoding="utf-8") as fh:
             first = fh.readline()
-            if first.startswith(_CSV_META_PREFIX):
+            if first.startswith(_CSV_META_PREFIX):  # files of physiopose <= 0.2.0: the metadata as a first line
                 meta = _parse_meta(first[len(_CSV_META_PREFIX) :], p)
             else:
                 fh.seek(0)
+                meta = _read_csv_sidecar(p)
             try:
                 df = pd.read_csv(
                     fh,
@@ -623,7 +626,49 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
     if max_rows is not None and len(df) > max_rows:
         raise LandmarkLimitError(f"{p}: more than {max_rows} rows, more than {max_frames} frames can have")
     _validate_table(df, str(p))
+    _check_complete(df, meta, p)
     return df, meta
+
+
+CSV_META_FORMAT = "physiopose.landmarks_meta"
+"""``format`` of a CSV landmark table's sidecar JSON (:func:`csv_meta_path`)."""
+
+
+def csv_meta_path(path: PathLike) -> Path:
+    """The sidecar JSON of a CSV landmark table: ``landmarks.csv`` → ``landmarks.csv.meta.json``."""
+    p = Path(path)
+    return p.with_name(p.name + ".meta.json")
+
+
+def _read_csv_sidecar(p: Path) -> dict[str, Any]:
+    side = csv_meta_path(p)
+    if not side.is_file():
+        return {}
+    meta = _parse_meta(side.read_text(encoding="utf-8"), side)
+    if meta.pop("format", CSV_META_FORMAT) != CSV_META_FORMAT:
+        raise ValueError(f"{side}: not a physiopose landmark-table sidecar (format {CSV_META_FORMAT!r})")
+    return meta
+
+
+def _check_complete(df: pandas.DataFrame, meta: Mapping[str, Any], p: Path) -> None:
+    """A table cut short (a copy or a download stopped mid-way) is an error, not fewer frames: fewer frames or
+    rows than the metadata declares, or (physiopose's files have the same rows in every frame) a last frame
+    with fewer rows than the others."""
+    if not meta or df.empty:
+        return
+    frames = int(df["frame"].nunique())
+    declared = meta.get("frames")
+    if isinstance(declared, int) and frames < declared:
+        raise ValueError(f"{p} is truncated: {frames} of the {declared} frames its metadata declares")
+    rows = meta.get("rows")
+    if isinstance(rows, int) and len(df) < rows:
+        raise ValueError(f"{p} is truncated: {len(df)} of the {rows} rows its metadata declares")
+    counts = df.groupby("frame").size()
+    if len(counts) >= 2 and counts.iloc[-1] < counts.iloc[:-1].min():
+        raise ValueError(
+            f"{p} is truncated: its last frame ({counts.index[-1]}) has {int(counts.iloc[-1])} rows, the others "
+            f"{int(counts.iloc[:-1].min())}"
+        )
 
 
 _PARQUET_BYTES_PER_ROW = 400

@@ -52,6 +52,7 @@ DEFAULT_FPS = 30.0
 OUTPUT_FILES: tuple[str, ...] = (
     "landmarks.parquet",
     "landmarks.csv",
+    "landmarks.csv.meta.json",
     "angles.csv",
     "bones.csv",
     "refined.trc",
@@ -164,6 +165,8 @@ class LandmarkData:
     kind: str  # "video", "landmarks", "webcam"
     blazepose_s: float = float("nan")
     """Wall-clock seconds spent decoding and running BlazePose (NaN for landmark files)."""
+    rotation_deg: int = 0
+    """The video's rotation tag, applied to the frames before BlazePose (:func:`probe_video`)."""
 
     @property
     def n_frames(self) -> int:
@@ -828,6 +831,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "fps_source": run.fps_source,
                 "time_s_first": float(d.time_s[0]),
                 "time_s_last": float(d.time_s[-1]),
+                "rotation_deg_applied": d.rotation_deg,
             },
             "model": d.model,
             "camera": run.camera_info,
@@ -928,6 +932,7 @@ def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
     for name in ("landmarks.parquet", "landmarks.csv"):
         pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps)
         names.append(name)
+    names.append(pio.csv_meta_path(outdir / "landmarks.csv").name)  # the CSV's metadata (a plain CSV)
     return names
 
 
