@@ -174,3 +174,13 @@ def test_person_choice_measures_that_person(who, tmp_path):
     np.testing.assert_allclose(_median_hip(tmp_path / who), where, atol=0.05)
     sel = json.loads((tmp_path / who / "summary.json").read_text())["people"]["selection"]
     assert sel["person_id"] == (1 if who == "woman" else 0)
+
+
+@pytest.mark.skipif(not TWO.is_file(), reason="shared two-person recording missing")
+def test_people_command_lists_both(tmp_path):
+    res = invoke("people", TWO, "--max-frames", "40", "-o", tmp_path / "people.json")
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.stdout.splitlines() if ln.startswith("person ")]
+    assert len(lines) == 2 and "hip at x,y 0.6" in lines[0] and "hip at x,y 0.4" in lines[1]
+    doc = json.loads((tmp_path / "people.json").read_text())
+    assert [t["id"] for t in doc["tracks"]] == [0, 1]

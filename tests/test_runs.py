@@ -219,3 +219,9 @@ def test_png_renamed_mp4_refused(tmp_path, no_blazepose):
     res = invoke("run", _still_png(tmp_path, "photo.mp4"), "-o", tmp_path / "out")
     assert res.exit_code == 1
     assert "single frame" in _error_line(res)
+
+
+def test_extract_refuses_png(tmp_path, no_blazepose):
+    res = invoke("extract", _still_png(tmp_path, "photo.png"), "-o", tmp_path / "lm.parquet")
+    assert res.exit_code == 1
+    assert "still image" in _error_line(res)

@@ -659,6 +659,10 @@ def extract(
     with _cli_errors():
         if output.suffix.lower() not in (".parquet", ".pq", ".csv", ".json"):
             raise ValueError(f"output must end in .parquet, .csv or .json, got {output.name!r}")
+        if output.parent != Path(""):
+            runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
+        probe = runner.probe_video(video)  # still images refused, rotation tag said
+        _note(probe.rotation_note)
         data = runner.extract_video(video, _model_arg(model), max_frames=max_frames)
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
@@ -679,6 +683,37 @@ def extract(
             f"{data.n_frames / data.blazepose_s:.1f} frames/s",
             err=True,
         )
+
+
+@app.command("people")
+def people_command(
+    video: Annotated[Path, typer.Argument(help="Video file.")],
+    max_frames: MaxFramesOpt = None,
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="Also write the tracks as JSON.", dir_okay=False)
+    ] = None,
+) -> None:
+    """Every person in view (MediaPipe's multi-person pose landmarker, identities kept from frame to frame): one
+    line per person with id, frame range, frames seen, mean hip position and box, for `run --person`."""
+    import json
+
+    from physiopose import people, runner
+
+    with _cli_errors():
+        runner.probe_video(video)
+        tracks, _ = runner.extract_people(video, max_frames=max_frames)
+        together = people.overlapping(tracks)
+        for t in tracks:
+            x0, y0, x1, y1 = t.box
+            typer.echo(
+                f"person {t.id}: frames {t.frames_text} ({t.frames_with_person} seen), hip at x,y "
+                f"{t.hip[0]:.2f},{t.hip[1]:.2f}, box {x0:.2f},{y0:.2f}-{x1:.2f},{y1:.2f}"
+            )
+        if together:
+            typer.echo("several in view at once: frames " + ", ".join(f"{a}-{b}" for a, b in together))
+        if output is not None:
+            doc = {"video": str(video), "tracks": [t.to_dict() for t in tracks], "several_in_view_frames": together}
+            output.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
 
 
 @app.command("opensim")

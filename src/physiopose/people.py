@@ -278,7 +278,7 @@ def track_people(
         rows = sorted(t["members"])
         norms = np.stack([by_index[i].poses[t["members"][i]][0] for i in rows])
         hip = 0.5 * (norms[:, _L_HIP, :2] + norms[:, _R_HIP, :2])
-        torso = [_pose_geometry(n, scale)[1] for n in norms]
+        torso_lengths = [_pose_geometry(n, scale)[1] for n in norms]
         tracks.append(
             Segment(
                 id=k,
@@ -294,7 +294,7 @@ def track_people(
                     float(norms[:, :, 1].max(axis=1).mean()),
                 ),
                 hip=(float(hip[:, 0].mean()), float(hip[:, 1].mean())),
-                torso_px=float(np.median(torso)),
+                torso_px=float(np.median(torso_lengths)),
                 reason="in view",
             )
         )
