@@ -35,6 +35,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _children(pid: int) -> list[int]:
+    """Child processes of ``pid``, of all its threads (a child started from a worker thread is listed under that
+    thread's task only)."""
+    out: list[int] = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/children") as fh:
+                out.extend(int(c) for c in fh.read().split())
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return out
+
+
 def tree_rss_bytes(pid: int) -> int:
     """Resident memory of a process and all its descendants (Linux /proc)."""
     total = 0
@@ -50,8 +63,7 @@ def tree_rss_bytes(pid: int) -> int:
                 for line in fh:
                     if line.startswith("VmRSS:"):
                         total += int(line.split()[1]) * 1024
-            with open(f"/proc/{p}/task/{p}/children") as fh:
-                todo.extend(int(c) for c in fh.read().split())
+            todo.extend(_children(p))
         except (FileNotFoundError, ProcessLookupError):
             continue
     return total
@@ -70,8 +82,7 @@ def tree_cpu_seconds(pid: int) -> float:
             with open(f"/proc/{p}/stat") as fh:
                 fields = fh.read().rsplit(")", 1)[1].split()
             total += (int(fields[11]) + int(fields[12])) / tick
-            with open(f"/proc/{p}/task/{p}/children") as fh:
-                todo.extend(int(c) for c in fh.read().split())
+            todo.extend(_children(p))
         except (FileNotFoundError, ProcessLookupError):
             continue
     return total
