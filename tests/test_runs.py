@@ -225,3 +225,11 @@ def test_extract_refuses_png(tmp_path, no_blazepose):
     res = invoke("extract", _still_png(tmp_path, "photo.png"), "-o", tmp_path / "lm.parquet")
     assert res.exit_code == 1
     assert "still image" in _error_line(res)
+
+
+def test_unwritable_outdir_is_refused_first(tmp_path, no_blazepose, monkeypatch):
+    """As root every folder is writable, so the permission check is made to fail here."""
+    monkeypatch.setattr(runner.os, "access", lambda path, mode: False)
+    res = invoke("run", DEMO, "-o", tmp_path / "out")
+    assert res.exit_code == 1
+    assert "not writable" in _error_line(res)

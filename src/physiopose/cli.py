@@ -302,7 +302,11 @@ def _scan_people(path, n_frames, max_frames):
     """Several people in view at once? One warning line with the frame ranges and where each one is."""
     from physiopose import runner
 
-    scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames)
+    try:
+        scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames)
+    except (ImportError, RuntimeError, ValueError, OSError) as exc:  # best effort: the single-person run stands
+        _note(f"could not look for several people in view ({exc}); --no-people-scan skips this")
+        return None
     if scan.together:
         ranges = ", ".join(f"{a}-{b}" for a, b in scan.together)
         where = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in scan.tracks)
