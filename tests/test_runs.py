@@ -229,7 +229,12 @@ def test_extract_refuses_png(tmp_path, no_blazepose):
 
 def test_unwritable_outdir_is_refused_first(tmp_path, no_blazepose, monkeypatch):
     """As root every folder is writable, so the permission check is made to fail here."""
-    monkeypatch.setattr(runner.os, "access", lambda path, mode: False)
+    real_access = os.access
+
+    def no_write(path, mode, **kwargs):
+        return False if mode & os.W_OK else real_access(path, mode, **kwargs)
+
+    monkeypatch.setattr(runner.os, "access", no_write)
     res = invoke("run", DEMO, "-o", tmp_path / "out")
     assert res.exit_code == 1
     assert "not writable" in _error_line(res)
