@@ -21,12 +21,16 @@ from typing import Any
 from fastapi import HTTPException
 
 
-def compute(path: Path, suffix: str, spec: dict[str, Any]) -> tuple[list[bytes], int, dict[str, Any]]:
-    """Parse, check and refine the upload; returns (response pieces without the closing part, frames, new state)."""
+def compute(path: Path, suffix: str, spec: dict[str, Any], out: Path | None = None) -> tuple[Any, int, dict[str, Any]]:
+    """Parse, check and refine the upload; returns (response pieces without the closing part, frames, new state).
+
+    With ``out``, the pieces are written to that file as they are encoded (a child process; never all in memory)
+    and the first element returned is ``out``.
+    """
     import physiopose
     from physiopose.service.app import _check_ranges, _read_upload, _resolve_camera, _yield_gil
     from physiopose.service.models import CameraSpec
-    from physiopose.service.uploads import encode_result
+    from physiopose.service.uploads import encode_result, iter_result
 
     seq = _read_upload(path, suffix, spec["max_frames"])
     _check_ranges(seq)
@@ -48,7 +52,14 @@ def compute(path: Path, suffix: str, spec: dict[str, Any]) -> tuple[list[bytes],
         )
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
-    return encode_result(res, seq.time_s), seq.n_frames, res.bone_ratios.to_dict()
+    n_frames, learnt, time_s = seq.n_frames, res.bone_ratios.to_dict(), seq.time_s
+    del seq  # the parsed upload is not needed for the encoding
+    if out is None:
+        return encode_result(res, time_s), n_frames, learnt
+    with open(out, "wb") as fh:
+        for piece in iter_result(res, time_s):
+            fh.write(piece)
+    return out, n_frames, learnt
 
 
 def run_in_child(path: Path, suffix: str, spec: dict[str, Any], timeout_s: float = 3600.0) -> tuple[Path, int, dict]:
@@ -81,10 +92,7 @@ def main(argv: list[str]) -> int:
     job = pickle.loads(Path(argv[1]).read_bytes())
     workdir = Path(argv[2])
     try:
-        pieces, n_frames, state = compute(Path(job["path"]), job["suffix"], job["spec"])
-        with open(workdir / "body.json", "wb") as fh:
-            for piece in pieces:
-                fh.write(piece)
+        _, n_frames, state = compute(Path(job["path"]), job["suffix"], job["spec"], workdir / "body.json")
         outcome: tuple = ("ok", n_frames, state)
     except HTTPException as exc:
         outcome = ("error", exc.status_code, str(exc.detail))

@@ -68,9 +68,13 @@ def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
 def encode_result(res: Any, time_s: np.ndarray) -> list[bytes]:
     """``RefineResponse`` JSON of a :class:`physiopose.RefinementResult` as byte pieces, all but its last fields:
     the caller appends ``,"participant_id": …, "stored": …}``."""
-    out: list[bytes] = []
+    return list(iter_result(res, time_s))
+
+
+def iter_result(res: Any, time_s: np.ndarray) -> Iterator[bytes]:
+    """The pieces of :func:`encode_result`, one at a time (a child process writes them to a file as they come)."""
     head = {"n_frames": int(res.world.shape[0]), "fps": float(res.fps), "camera": res.camera.to_dict()}
-    out.append(orjson.dumps(head)[:-1])
+    yield orjson.dumps(head)[:-1]
     fields: list[tuple[str, Any]] = [
         ("time_s", np.asarray(time_s, dtype=float)),
         ("detected", np.asarray(res.detected, dtype=bool)),
@@ -78,19 +82,18 @@ def encode_result(res: Any, time_s: np.ndarray) -> list[bytes]:
         ("camera_frame", np.asarray(res.camera_frame, dtype=float)),
     ]
     for name, arr in fields:
-        out.append(b',"' + name.encode() + b'":')
-        out.extend(_array_chunks(arr))
-    out.append(b',"angles":{')
+        yield b',"' + name.encode() + b'":'
+        yield from _array_chunks(arr)
+    yield b',"angles":{'
     for i, (name, arr) in enumerate(res.angles.items()):
-        out.append((b"," if i else b"") + orjson.dumps(name) + b":")
-        out.extend(_array_chunks(np.asarray(arr, dtype=float)))
-    out.append(b'},"bone_ratios":' + orjson.dumps(res.bone_ratios.to_dict()))
+        yield (b"," if i else b"") + orjson.dumps(name) + b":"
+        yield from _array_chunks(np.asarray(arr, dtype=float))
+    yield b'},"bone_ratios":' + orjson.dumps(res.bone_ratios.to_dict())
     for name, arr in (
         ("ratio_history", np.asarray(res.ratio_history, dtype=float)),
         ("swapped", np.asarray(res.swapped, dtype=bool)),
         ("cost", np.asarray(res.cost, dtype=float)),
         ("iterations", np.asarray(res.iterations, dtype=np.int64)),
     ):
-        out.append(b',"' + name.encode() + b'":')
-        out.extend(_array_chunks(arr))
-    return out
+        yield b',"' + name.encode() + b'":'
+        yield from _array_chunks(arr)
