@@ -180,6 +180,9 @@ def test_landmark_readers_check_limits_before_allocating(tmp_path, svc_recording
 def test_large_uploads_are_refined_in_a_child_process(tmp_path, svc_recording):
     """In the worker, the parsers and a long refinement hold the interpreter lock its streams need: large jobs run
     in a child process, with the same results and the same errors."""
+    # job files this test's jobs might leave behind (not those of earlier, interrupted runs on this machine)
+    leftovers = lambda: set(Path(tempfile.gettempdir()).glob("physiopose-upload-*/job.pickle"))  # noqa: E731
+    before = leftovers()
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'child.sqlite3'}"
     key = make_key(db_url, "t")
@@ -226,7 +229,7 @@ def test_large_uploads_are_refined_in_a_child_process(tmp_path, svc_recording):
             headers={**bearer(key), "Content-Type": "application/vnd.apache.parquet"},
         )
         assert r.status_code == 422 and "degenerate" in r.json()["detail"], r.text
-    assert not list(Path(tempfile.gettempdir()).glob("physiopose-upload-*/job.pickle"))
+    assert not leftovers() - before
 
 
 def test_the_json_parse_estimate_bounds_what_parsing_takes(tmp_path, svc_recording):
