@@ -7,12 +7,13 @@ on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". W
 
 * ``world_faces_hip_ray`` and ``world_inclination_only`` on: the world landmarks are used for what they are good
   at (each limb's inclination out of the image plane, in axes facing the person's crop) and the 2D for the rest.
-* ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: BlazePose heavy's visibility is low on many correct landmarks;
-  down-weighting them let joints drift to the bone model and produced more jumps, not fewer.
+* ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: down-weighting low-visibility landmarks made the angles worse on
+  the tuning takes (mean angle error 11.26° without the floor against 11.37° with it) and gave more single-frame
+  spikes (28 against 42), not fewer.
 * ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) and the
   angle-rate band ``J_R`` (``w_angle_rate``, ``angle_rate_deg``) on: single-frame spikes 50 → 0 on S1.
-* Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowers the mean angle error by 0.02–0.05°
-  but doubles the single-frame spikes), the Kalman noise.
+* Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowered the mean angle error by 0.02–0.05°
+  but raised the single-frame spikes from 35 to 50–80, measured before ``J_R`` existed), the Kalman noise.
 
 Notes on the choices that the paper's equations force:
 
@@ -58,8 +59,8 @@ class RefinementConfig:
     w_angle_rate: float = 10.0
     """w_R: weight of the angle-rate band J_R (beyond the paper; see :mod:`physiopose.cost`)."""
     angle_rate_deg: float = 10.0
-    """ε: J_R is zero while each body angle changes from the previous frame by at most the world landmarks' change
-    plus this many degrees."""
+    """ε: J_R is zero while each body angle changes from the previous frame by at most the change that the filtered
+    and the raw world landmarks agree on (:func:`physiopose.pipeline._agreed_change`) plus this many degrees."""
     consistency_gain: float = 0.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""

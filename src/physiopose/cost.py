@@ -15,7 +15,7 @@ With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖
     J_M   = 1/M Σ_i g_i·(m_i − m_i*·u_i(β_L, β_R))²,  m_i = L_i / S                    (M = 4 torso segments)
     J_G   = (S / S_target − 1)²                                                       (scale gauge)
     J_H   = Σ_(i,j)∈A ω_i·ω_j·max(0, |^W α_ij − α_ij| − δ)²                            (clinical-angle trust region)
-    J_R   = Σ_(i,j)∈A ω_i·ω_j·max(0, |α'_ij + (^W α_ij − ^W α'_ij) − α_ij| − ε)²            (angle-rate band)
+    J_R   = Σ_(i,j)∈A ω_i·ω_j·max(0, |α'_ij + Δ^W α_ij − α_ij| − ε)²                        (angle-rate band)
 
 ``J_H`` goes beyond the paper: ``A`` are the limb pairs of the eight body angles (:data:`ANGLE_LIMB_PAIRS`: upper
 arm–forearm, thigh–shank, upper arm–spine, thigh–spine). Within ``δ`` of the world landmarks' own angle it is zero,
@@ -26,9 +26,11 @@ other on different frames, and a 40–100° single-frame spike of an elbow or kn
 BlazePose nor the person made (measured on TotalCapture, see the README).
 
 ``J_R`` (also beyond the paper; weights ``w_R = w_angle_rate``, ``ε``) limits the same thing from frame to frame:
-``α'`` is the previous frame's solution and ``^W α'`` the previous frame's world angle, so a body angle may change
-by as much as the world landmarks' angle changed, plus ``ε``, for free. It is causal (only the previous frame) and
-does not choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
+``α'`` is the previous frame's solution and ``Δ^W α`` the change since the previous frame that the filtered and the
+raw world landmarks agree on (the smaller of their two changes when both have the same sign, else 0:
+:func:`physiopose.pipeline._agreed_change`), so a body angle may change by that much, plus ``ε``, for free. The
+targets ``α' + Δ^W α`` come in ``FrameProblem.rate_targets``. It is causal (only the previous frame) and does not
+choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
 
 ``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
 ``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone

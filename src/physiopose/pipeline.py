@@ -21,7 +21,8 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    Low-visibility joints (below ``visibility_floor``, off by default) lose line-of-sight and world-direction
    weight ∝ (v/floor)² and follow the bone model and the previous frame instead of their noise. The clinical-angle
    trust region (:mod:`physiopose.cost`, ``J_H``) keeps each body angle within ``angle_trust_deg`` of the world
-   landmarks' own unless the rest of the evidence pays for more.
+   landmarks' own unless the rest of the evidence pays for more, and the angle-rate band (``J_R``) lets it change
+   from the previous frame only by what the filtered and the raw world landmarks agree on, plus ``angle_rate_deg``.
 6. **Gauge and units**: the cost is invariant to a scale about the camera centre. A penalty
    ``w_G (S/S_target − 1)²`` on the summed fixed bone length ``S`` fixes it during the solve, and the solution is
    then scaled exactly to ``S = S_target`` about the camera centre (which leaves every other term unchanged).
