@@ -67,6 +67,20 @@ def test_bone_length_variance_in_mm2_after_one_scale(gt):
     assert v["left_femur"] < 1e-6
 
 
+def test_bone_length_stats_mean_and_spread_of_a_known_bone(gt):
+    est = gt[:4].copy()
+    # left tibia (knee 25 → ankle 27) stretched to 0.3, 0.4, 0.5, 0.4 m along its own direction
+    d = est[:, 27] - est[:, 25]
+    lengths = np.array([0.3, 0.4, 0.5, 0.4])
+    est[:, 27] = est[:, 25] + d / np.linalg.norm(d, axis=1, keepdims=True) * lengths[:, None]
+    est[2] = np.nan  # a missing frame is ignored
+    stats = metrics.bone_length_stats(est)
+    mean, std = stats["left_tibia"]
+    assert mean == pytest.approx((0.3 + 0.4 + 0.4) / 3)
+    assert std == pytest.approx(np.sqrt(((0.3 - 11 / 30) ** 2 + 2 * (0.4 - 11 / 30) ** 2) / 3))
+    assert stats["right_tibia"][1] == pytest.approx(0.0, abs=1e-12)  # a rigid synthetic bone
+
+
 def test_mismatched_shapes_are_rejected(gt):
     with pytest.raises(ValueError, match="T, 33, 3"):
         metrics.mpjpe(gt[:, :20], gt)

@@ -16,7 +16,6 @@ from physiopose.multiview import (  # noqa: E402
     build_reference,
     read_qualisys_calibration,
     read_toml_calibration,
-    scaled_mpjpe,
     triangulate,
     write_toml_calibration,
 )
@@ -266,16 +265,6 @@ def test_calibrated_camera_validation_and_projection() -> None:
         CalibratedCamera("x", cam.K, cam.dist, 2 * cam.R, cam.t, 10, 10)
     with pytest.raises(ValueError, match="3x3"):
         CalibratedCamera("x", np.eye(2), cam.dist, cam.R, cam.t, 10, 10)
-
-
-def test_scaled_mpjpe() -> None:
-    X = _synthetic_people(5)
-    est = 0.4 * X + np.array([1.0, 2.0, 3.0])
-    np.testing.assert_allclose(scaled_mpjpe(est, X), 0.0, atol=1e-12)
-    noisy = X.copy()
-    noisy[:, JOINTS[0]] += [0.12, 0.0, 0.0]
-    assert np.all(scaled_mpjpe(noisy, X) > 0.0)
-    assert np.all(scaled_mpjpe(noisy, X, axes=(0, 1)) > 0.0)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -202,6 +202,15 @@ def angle_spikes(
     return {k: spike_frames(a[k], None if b is None else b[k], threshold_deg, max_frames) for k in ANGLE_NAMES}
 
 
+def bone_length_stats(x: np.ndarray) -> dict[str, tuple[float, float]]:
+    """Per-bone ``(mean, standard deviation)`` of the length over frames, in the input unit (no scaling).
+
+    ``x``: ``(T, 33, 3)``; NaN frames are ignored. The bones are :func:`physiopose.skeleton.bone_lengths`'s.
+    """
+    lengths = bone_lengths(np.asarray(x, dtype=float))
+    return {k: (float(np.nanmean(v)), float(np.nanstd(v))) for k, v in lengths.items()}
+
+
 def bone_length_variance(x: np.ndarray, reference: np.ndarray | None = None, to_mm: float = 1000.0) -> dict[str, float]:
     """Per-bone variance of bone length over frames, in mm² (inputs in metres by default).
 

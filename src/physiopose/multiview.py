@@ -30,17 +30,8 @@ from typing import Any
 import numpy as np
 
 from physiopose.camera import Camera
-from physiopose.skeleton import (
-    JOINTS,
-    L_HIP,
-    LOWER_BODY,
-    MIRROR,
-    N_LANDMARKS,
-    R_HIP,
-    UPPER_BODY,
-    bone_lengths,
-    swap_labels,
-)
+from physiopose.metrics import bone_length_stats, mpjpe
+from physiopose.skeleton import JOINTS, LOWER_BODY, MIRROR, N_LANDMARKS, UPPER_BODY, swap_labels
 
 QUALISYS_SUBPIXEL = 64.0
 """Qualisys stores focal lengths and principal points in 1/64 pixel."""
@@ -616,54 +607,6 @@ def triangulate(  # noqa: C901
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# evaluation helpers
-# ---------------------------------------------------------------------------------------------------------------
-def hip_centred(landmarks: np.ndarray) -> np.ndarray:
-    """Subtract the hip mid-point (landmarks 23, 24): ``(..., 33, 3)`` → ``(..., 33, 3)``."""
-    p = np.asarray(landmarks, dtype=float)
-    if p.shape[-2:] != (N_LANDMARKS, 3):
-        raise ValueError(f"landmarks must be (..., {N_LANDMARKS}, 3), got {p.shape}")
-    return p - 0.5 * (p[..., L_HIP : L_HIP + 1, :] + p[..., R_HIP : R_HIP + 1, :])
-
-
-def scaled_mpjpe(
-    estimate: np.ndarray,
-    reference: np.ndarray,
-    joints: np.ndarray = JOINTS,
-    axes: Sequence[int] = (0, 1, 2),
-) -> np.ndarray:
-    """Per-frame mean joint position error after hip-centring both skeletons and scaling the estimate.
-
-    Both skeletons are centred on their hip mid-point; the estimate is multiplied by the per-frame least-squares
-    factor ``s = <e, r> / <e, e>`` over the selected joints and axes; the error is the mean Euclidean distance
-    over ``joints`` in the selected ``axes`` (``(0, 1)`` = image-plane XY only, scale fitted on XY).
-
-    Args:
-        estimate, reference: ``(T, 33, 3)`` in the same axes (e.g. BlazePose world vs a camera-frame reference).
-        joints: landmark indices to evaluate (default: the 12 modelled joints).
-        axes: coordinate axes used.
-
-    Returns:
-        ``(T,)`` errors in the reference's unit; NaN where either skeleton is missing.
-    """
-    e = hip_centred(estimate)[..., joints, :][..., list(axes)]
-    r = hip_centred(reference)[..., joints, :][..., list(axes)]
-    if e.shape != r.shape:
-        raise ValueError(f"estimate and reference shapes differ: {e.shape} vs {r.shape}")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = (e * r).sum(axis=(-2, -1)) / (e * e).sum(axis=(-2, -1))
-        return np.linalg.norm(s[..., None, None] * e - r, axis=-1).mean(axis=-1)
-
-
-def bone_length_stats(landmarks: np.ndarray) -> dict[str, tuple[float, float]]:
-    """``(T, 33, 3)`` → ``{bone: (mean, std over frames)}`` for the fixed bones and torso segments."""
-    out: dict[str, tuple[float, float]] = {}
-    for name, lengths in bone_lengths(np.asarray(landmarks, dtype=float)).items():
-        out[name] = (float(np.nanmean(lengths)), float(np.nanstd(lengths)))
-    return out
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # multi-view reference
 # ---------------------------------------------------------------------------------------------------------------
 _REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -705,10 +648,6 @@ class MultiviewReference:
     def camera(self, name: str) -> Camera:
         """The view's intrinsics as a :class:`physiopose.camera.Camera` (video image size)."""
         return self.cameras[name].to_camera()
-
-    def loo_hip_centred(self, name: str) -> np.ndarray:
-        """``(T, 33, 3)`` leave-one-out reference of view ``name``, camera axes, hip mid-point at the origin."""
-        return hip_centred(self.loo[name])
 
     def stats(self, joints_only: bool = True) -> dict[str, Any]:
         """Noise figures of the reference.
@@ -927,8 +866,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for n in ref.names:
         w = ref.landmarks[n].world[: len(ref.time_s)]
         stats.setdefault("blazepose_world_mpjpe_mm", {})[n] = {
-            "3d": float(np.nanmean(scaled_mpjpe(w, ref.loo[n])) * 1000),
-            "xy": float(np.nanmean(scaled_mpjpe(w, ref.loo[n], axes=(0, 1))) * 1000),
+            "3d": mpjpe(w, ref.loo[n]) * 1000,
+            "xy": mpjpe(w, ref.loo[n], plane="xy") * 1000,
         }
     print(json.dumps(stats, indent=1, default=lambda x: round(float(x), 4)))
     print(f"wrote {out}")
