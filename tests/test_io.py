@@ -758,3 +758,60 @@ def test_declared_frame_rate_wins_when_the_time_stamps_agree():
     assert _frame_rate(t, 30.0) == 30.0
     assert _frame_rate(t, 25.0) == pytest.approx(30.0)  # a declared rate the stamps contradict is ignored
     assert _frame_rate(t[:1], 30.0) == 30.0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the one recording type and the one JSON codec
+# ----------------------------------------------------------------------------------------------------------
+def test_json_codec_turns_non_finite_values_into_null() -> None:
+    a = np.array([[1.5, np.nan], [np.inf, -2.0]])
+    assert io.to_json_list(a) == [[1.5, None], [None, -2.0]]
+    assert io.to_json_list(np.array([0.25, 3.0])) == [0.25, 3.0]
+    assert io.to_json_scalar(np.float32(0.5)) == 0.5 and io.to_json_scalar(float("-inf")) is None
+    doc = io.to_jsonable({"a": np.array([1, 2]), "b": np.array([np.nan]), 3: (np.float64(2.0), np.bool_(True))})
+    assert doc == {"a": [1, 2], "b": [None], "3": [2.0, True]}
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc
+    from physiopose.service import codec
+
+    assert codec.to_json_list is io.to_json_list and codec.to_json_scalar is io.to_json_scalar
+
+
+def test_encoded_landmark_json_is_what_the_writer_writes(tmp_path, sequence) -> None:
+    path = io.write_landmarks_json(tmp_path / "s.json", sequence)
+    assert io.encode_landmarks_json(sequence) == path.read_text()
+    back = io.read_landmarks_json(path)
+    np.testing.assert_array_equal(back.world, sequence.world)
+    with pytest.raises(ValueError, match="needs a LandmarkSequence"):
+        io.encode_landmarks_json({"time_s": sequence.time_s})  # type: ignore[arg-type]
+
+
+def test_synthetic_recording_is_a_landmark_sequence(tmp_path) -> None:
+    from physiopose.synthetic import synthetic_recording
+
+    rec = synthetic_recording(n_frames=5, fps=25.0)
+    assert isinstance(rec, io.LandmarkSequence)
+    np.testing.assert_allclose(rec.time_s, [0.0, 0.04, 0.08, 0.12, 0.16])
+    assert (rec.width, rec.height) == (rec.camera.width, rec.camera.height) and rec.detected.all()
+    back = io.read_landmarks_json(io.write_landmarks_json(tmp_path / "syn.json", rec))
+    np.testing.assert_array_equal(back.normalized, rec.normalized)
+    assert back.fps == pytest.approx(25.0)
+
+
+def test_landmark_sequence_checks_presence_shape(sequence) -> None:
+    T = sequence.n_frames
+    with pytest.raises(ValueError, match=r"presence must have shape"):
+        io.LandmarkSequence(
+            sequence.time_s, sequence.normalized, sequence.world, sequence.visibility, presence=np.ones((T, 2))
+        )
+
+
+def test_read_toml_is_the_one_toml_reader(tmp_path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("[cam_a]\nmatrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n[metadata]\nadjusted = false\n[b]\nfx = 2.0\n")
+    doc = io.read_toml(p)
+    assert list(io.camera_tables(doc)) == ["cam_a", "b"]
+    with pytest.raises(FileNotFoundError, match="calibration file not found"):
+        io.read_toml(tmp_path / "missing.toml")
+    p.write_text("[broken")
+    with pytest.raises(ValueError, match="is not valid TOML"):
+        io.read_toml(p)

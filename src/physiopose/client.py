@@ -17,7 +17,6 @@ Needs ``httpx`` and ``websockets`` (the ``service`` extra).
 from __future__ import annotations
 
 import collections
-import io as _stdio
 import json
 import math
 import time
@@ -32,6 +31,7 @@ from physiopose.angles import ANGLE_NAMES
 from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.io import to_json_list
 from physiopose.pipeline import FrameResult, RefinementResult
 from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
 
@@ -155,10 +155,6 @@ def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
     return json.loads(text)
 
 
-def _lists(a: np.ndarray) -> list:
-    return a.tolist()
-
-
 class StreamSession:
     """One open ``/v1/stream`` session (from :meth:`Client.open_stream`). Not thread-safe.
 
@@ -221,9 +217,9 @@ class StreamSession:
             if np.isnan(n[..., :2]).all() and np.isnan(w).all():
                 detected = False
         if detected:
-            msg["normalized"] = _lists(n[:, :2])
-            msg["world"] = _lists(w)
-            msg["visibility"] = _lists(v)
+            msg["normalized"] = to_json_list(n[:, :2])
+            msg["world"] = to_json_list(w)
+            msg["visibility"] = to_json_list(v)
         else:
             msg.update(normalized=None, world=None, visibility=None)
         self._sent[seq] = time.perf_counter()
@@ -704,14 +700,15 @@ def _encode_recording(
     time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray
 ) -> tuple[str, bytes, str]:
     """The recording as a Parquet landmark table (compact, exact floats), or landmark JSON without pyarrow."""
+    from physiopose import io as pio
+
     try:
         import pandas  # noqa: F401
         import pyarrow  # noqa: F401
     except ImportError:
-        return "recording.json", _encode_json(time_s, normalized, world, visibility), "application/json"
+        seq = pio.LandmarkSequence(time_s, normalized, world, visibility)
+        return "recording.json", pio.encode_landmarks_json(seq).encode("utf-8"), "application/json"
     import tempfile
-
-    from physiopose import io as pio
 
     with tempfile.TemporaryDirectory(prefix="physiopose-client-") as tmp:
         path = Path(tmp) / "recording.parquet"
@@ -720,30 +717,3 @@ def _encode_recording(
             {"time_s": time_s, pio.SOURCE_NORMALIZED: normalized, pio.SOURCE_WORLD: world, "visibility": visibility},
         )
         return "recording.parquet", path.read_bytes(), "application/vnd.apache.parquet"
-
-
-def _encode_json(time_s: np.ndarray, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> bytes:
-    def lms(xyz: np.ndarray, vis: np.ndarray) -> list:
-        if np.isnan(xyz).all():
-            return []
-        return [
-            {"x": _num(p[0]), "y": _num(p[1]), "z": _num(p[2]), "visibility": _num(v)}
-            for p, v in zip(xyz, vis, strict=False)
-        ]
-
-    frames = [
-        {
-            "frame": i,
-            "time_s": float(time_s[i]),
-            "pose_landmarks": lms(normalized[i], visibility[i]),
-            "pose_world_landmarks": lms(world[i], visibility[i]),
-        }
-        for i in range(len(time_s))
-    ]
-    buf = _stdio.StringIO()
-    json.dump({"format_version": 1, "frames": frames}, buf, allow_nan=False)
-    return buf.getvalue().encode("utf-8")
-
-
-def _num(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None

@@ -38,11 +38,8 @@ from typing import Any
 import numpy as np
 
 from physiopose.angles import ANGLE_NAMES, body_angles
+from physiopose.io import UNITS_PER_M, PathLike
 from physiopose.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, N_LANDMARKS
-
-PathLike = str | Path
-
-_UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -241,7 +238,7 @@ def read_c3d(path: PathLike) -> tuple[np.ndarray, np.ndarray, list[str], float]:
                 units = u.string_value.strip().lower() or "mm"
         except Exception:  # pragma: no cover - malformed parameter section
             pass
-        if units not in _UNIT_TO_M:
+        if units not in UNITS_PER_M:
             raise ValueError(f"{p}: unsupported C3D POINT:UNITS {units!r}")
         frames, pts = [], []
         for frame_no, points, _analog in reader.read_frames(copy=True):
@@ -253,7 +250,7 @@ def read_c3d(path: PathLike) -> tuple[np.ndarray, np.ndarray, list[str], float]:
         raise ValueError(f"{p}: no frames")
     frames_a = np.asarray(frames, dtype=float)
     time_s = (frames_a - frames_a[0]) / rate
-    return time_s, np.stack(pts) * _UNIT_TO_M[units], labels, rate
+    return time_s, np.stack(pts) / UNITS_PER_M[units], labels, rate
 
 
 def load_c3d(path: PathLike, mapping: Mapping[Any, Any] | None = None) -> JointReference:
@@ -318,9 +315,9 @@ def load_npz(
         if pts.ndim != 3 or pts.shape[2] != 3:
             raise ValueError(f"{p}: {key} must be (T, N, 3), got {pts.shape}")
         units = str(z["units"]) if "units" in files else "m"
-        if units not in _UNIT_TO_M:
+        if units not in UNITS_PER_M:
             raise ValueError(f"{p}: unsupported units {units!r}")
-        pts = pts * _UNIT_TO_M[units]
+        pts = pts / UNITS_PER_M[units]
         names = [str(n) for n in z["names"]] if "names" in files else None
         t, f = _time_from(
             z["time_s"] if "time_s" in files else None, float(z["fps"]) if "fps" in files else fps, pts.shape[0], str(p)
@@ -352,7 +349,7 @@ def load_csv(
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"reference file not found: {p}")
-    if units not in _UNIT_TO_M:
+    if units not in UNITS_PER_M:
         raise ValueError(f"unsupported units {units!r}")
     with p.open(newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
@@ -378,7 +375,7 @@ def load_csv(
     if bad:
         raise ValueError(f"{p}: joints without all of x, y, z columns: {bad}")
     pts = np.stack([data[:, [groups[n]["x"], groups[n]["y"], groups[n]["z"]]] for n in order], axis=1)
-    pts = pts * _UNIT_TO_M[units]
+    pts = pts / UNITS_PER_M[units]
     t, f = _time_from(data[:, time_col] if time_col is not None else None, fps, pts.shape[0], str(p))
     joints, m = map_to_blazepose(pts, order, mapping)
     return JointReference(t, joints, f, frame, str(p), m)

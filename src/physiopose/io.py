@@ -71,8 +71,8 @@ BLAZEPOSE_TO_OPENSIM: np.ndarray = np.diag([1.0, -1.0, -1.0])
 """Rotation taking BlazePose/camera axes (x right, y down, z away from the camera) to OpenSim axes
 (X right in the image, Y up, Z toward the camera): ``p_os = BLAZEPOSE_TO_OPENSIM @ p``. It is its own inverse."""
 
-_UNIT_SCALE: dict[str, float] = {"m": 1.0, "mm": 1000.0, "cm": 100.0}
-"""TRC units → number of file units per metre."""
+UNITS_PER_M: dict[str, float] = {"m": 1.0, "mm": 1000.0, "cm": 100.0}
+"""Length unit → units per metre: the one unit table (TRC files here, references in :mod:`physiopose.datasets`)."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -142,17 +142,36 @@ def _frame_rate(time_s: np.ndarray, declared: float | None) -> float | None:
     return est
 
 
+def to_json_list(a: Any) -> Any:
+    """An array as nested lists of floats with every non-finite value as None (strict JSON has no NaN)."""
+    arr = np.asarray(a, dtype=float)
+    finite = np.isfinite(arr)
+    if finite.all():
+        return arr.tolist()
+    obj = arr.astype(object)
+    obj[~finite] = None
+    return obj.tolist()
+
+
+def to_json_scalar(x: float) -> float | None:
+    """``float(x)``, or None for NaN and ±inf."""
+    f = float(x)
+    return f if math.isfinite(f) else None
+
+
 def to_jsonable(value: Any) -> Any:
-    """Nested dicts/lists/NumPy values as plain JSON types; NaN and ±inf become None (strict JSON has neither)."""
+    """Nested dicts/lists/NumPy values as plain JSON types; NaN and ±inf become None (strict JSON has neither).
+
+    The one NumPy → JSON codec of physiopose (the service's :mod:`physiopose.service.codec` and the client use it).
+    """
     if isinstance(value, dict):
         return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [to_jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
+        return to_json_list(value) if value.dtype.kind == "f" else to_jsonable(value.tolist())
     if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if math.isfinite(f) else None
+        return to_json_scalar(float(value))
     if isinstance(value, np.integer):
         return int(value)
     if isinstance(value, np.bool_):
@@ -212,8 +231,12 @@ class LandmarkSequence:
         refined_camera: ``(T, 33, 3)`` refined camera-frame landmarks (metres), or ``None``.
         width, height: image size in pixels if the file records it, else ``None``.
         frame: ``(T,)`` frame numbers as stored (``0..T-1`` for files physiopose writes).
+        presence: ``(T, 33)`` BlazePose presence in [0, 1], or ``None`` where the source does not report it.
+        model, source: which pose model produced the landmarks and from what (a video path, ``camera:<index>``, a
+            file); empty when unknown.
 
-    Rows of NaN (all 33 landmarks) mark frames with no person.
+    Rows of NaN (all 33 landmarks) mark frames with no person. This is the one recording type of physiopose:
+    :class:`physiopose.synthetic.SyntheticRecording` is one with its ground truth added.
     """
 
     time_s: np.ndarray
@@ -227,6 +250,9 @@ class LandmarkSequence:
     height: int | None = None
     # None (the default) becomes 0..T-1 in __post_init__, so after construction it is always an array
     frame: np.ndarray = field(default=None)  # type: ignore[arg-type]
+    presence: np.ndarray | None = None
+    model: str = ""
+    source: str = ""
 
     def __post_init__(self) -> None:
         self.time_s = np.asarray(self.time_s, dtype=float)
@@ -247,10 +273,19 @@ class LandmarkSequence:
             raise ValueError(f"LandmarkSequence.visibility must have shape ({T}, 33), got {self.visibility.shape}")
         if self.frame.shape != (T,):
             raise ValueError(f"LandmarkSequence.frame must have shape ({T},), got {self.frame.shape}")
+        if self.presence is not None:
+            self.presence = np.asarray(self.presence, dtype=float)
+            if self.presence.shape != (T, N_LANDMARKS):
+                raise ValueError(f"LandmarkSequence.presence must have shape ({T}, 33), got {self.presence.shape}")
 
     @property
     def n_frames(self) -> int:
         return int(self.time_s.shape[0])
+
+    @property
+    def detected(self) -> np.ndarray:
+        """``(T,)`` bool: a person was found in the frame (finite normalized x, y and world landmarks)."""
+        return np.isfinite(self.normalized[:, :, :2]).all(axis=(1, 2)) & np.isfinite(self.world).all(axis=(1, 2))
 
     def sources(self) -> dict[str, np.ndarray]:
         """The landmark arrays present, keyed by table source name; each ``(T, 33, 3)``."""
@@ -844,35 +879,23 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
 def _json_landmark_list(xyz: np.ndarray, vis: np.ndarray | None) -> list[dict[str, float | None]]:
     if np.all(np.isnan(xyz)):
         return []
+    pts = to_json_list(xyz)
+    v = None if vis is None else to_json_list(vis)
     out: list[dict[str, float | None]] = []
     for i in range(N_LANDMARKS):
-        d: dict[str, float | None] = {
-            axis: (None if math.isnan(xyz[i, k]) else float(xyz[i, k])) for k, axis in enumerate("xyz")
-        }
-        if vis is not None:
-            d["visibility"] = None if math.isnan(vis[i]) else float(vis[i])
+        d: dict[str, float | None] = dict(zip("xyz", pts[i], strict=True))
+        if v is not None:
+            d["visibility"] = v[i]
         out.append(d)
     return out
 
 
-def write_landmarks_json(
-    path: PathLike,
-    seq: LandmarkSequence,
-    *,
-    width: int | None = None,
-    height: int | None = None,
-    fps: float | None = None,
-) -> Path:
-    """Write a :class:`LandmarkSequence` as MediaPipe-style JSON (schema in ``docs/FILES.md``).
-
-    Writes ``{"format_version": 1, "fps", "width", "height", "frames": [{"frame", "time_s", "pose_landmarks",
-    "pose_world_landmarks"[, "refined_world_landmarks"][, "refined_camera_landmarks"]}, ...]}``. A source whose
-    33 landmarks are all NaN in a frame is written as ``[]`` (no person); isolated NaN coordinates as ``null``.
-    The output is strict JSON (no NaN literals).
-    """
+def encode_landmarks_json(
+    seq: LandmarkSequence, *, width: int | None = None, height: int | None = None, fps: float | None = None
+) -> str:
+    """The text :func:`write_landmarks_json` writes (``width``, ``height``, ``fps`` default to the sequence's)."""
     if not isinstance(seq, LandmarkSequence):
-        raise ValueError(f"write_landmarks_json needs a LandmarkSequence, got {type(seq).__name__}")
-    p = Path(path)
+        raise ValueError(f"landmark JSON needs a LandmarkSequence, got {type(seq).__name__}")
     width = seq.width if width is None else width
     height = seq.height if height is None else height
     fps = seq.fps if fps is None else fps
@@ -891,7 +914,26 @@ def write_landmarks_json(
         "height": _opt_int(height, "write_landmarks_json", "height"),
         "frames": frames,
     }
-    _write_text_atomic(p, json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n")
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n"
+
+
+def write_landmarks_json(
+    path: PathLike,
+    seq: LandmarkSequence,
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    fps: float | None = None,
+) -> Path:
+    """Write a :class:`LandmarkSequence` as MediaPipe-style JSON (schema in ``docs/FILES.md``).
+
+    Writes ``{"format_version": 1, "fps", "width", "height", "frames": [{"frame", "time_s", "pose_landmarks",
+    "pose_world_landmarks"[, "refined_world_landmarks"][, "refined_camera_landmarks"]}, ...]}``. A source whose
+    33 landmarks are all NaN in a frame is written as ``[]`` (no person); isolated NaN coordinates as ``null``.
+    The output is strict JSON (no NaN literals).
+    """
+    p = Path(path)
+    _write_text_atomic(p, encode_landmarks_json(seq, width=width, height=height, fps=fps))
     return p
 
 
@@ -998,8 +1040,8 @@ def write_trc(
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise ValueError(f"duplicated marker names: {dup}")
-    if units not in _UNIT_SCALE:
-        raise ValueError(f"units must be one of {', '.join(_UNIT_SCALE)}, got {units!r}")
+    if units not in UNITS_PER_M:
+        raise ValueError(f"units must be one of {', '.join(UNITS_PER_M)}, got {units!r}")
     if data_rate is None:
         data_rate = estimate_fps(t)
         if data_rate is None:
@@ -1008,7 +1050,7 @@ def write_trc(
         raise ValueError(f"data_rate must be a positive number, got {data_rate!r}")
     if convert_axes:
         m = m @ BLAZEPOSE_TO_OPENSIM.T
-    m = m * _UNIT_SCALE[units]
+    m = m * UNITS_PER_M[units]
     rate = _rate_text(data_rate)
     lines = [
         f"PathFileType\t4\t(X/Y/Z)\t{p.name}",
@@ -1058,8 +1100,8 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: 
     except ValueError:
         raise ValueError(f"{p}: TRC NumMarkers/DataRate are not numbers: {header}") from None
     units = header["Units"]
-    if units not in _UNIT_SCALE:
-        raise ValueError(f"{p}: unsupported TRC units {units!r}; expected one of {', '.join(_UNIT_SCALE)}")
+    if units not in UNITS_PER_M:
+        raise ValueError(f"{p}: unsupported TRC units {units!r}; expected one of {', '.join(UNITS_PER_M)}")
     labels = [s.strip() for s in lines[3].split("\t") if s.strip()]
     if labels[:2] != ["Frame#", "Time"]:
         raise ValueError(f"{p}: TRC line 4 must start with 'Frame#' and 'Time', got {labels[:2]}")
@@ -1094,7 +1136,7 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: 
     markers = data.reshape(T, n_markers, 3)
     # a marker with any missing coordinate is missing, as in OpenSim
     markers[~np.all(np.isfinite(markers), axis=2)] = np.nan
-    markers = markers / _UNIT_SCALE[units]
+    markers = markers / UNITS_PER_M[units]
     if convert_axes:
         markers = markers @ BLAZEPOSE_TO_OPENSIM  # inverse of the write rotation (orthogonal, symmetric)
     return TrcData(
@@ -1254,14 +1296,26 @@ def read_mot(path: PathLike) -> MotData:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _load_toml(p: Path) -> dict[str, Any]:
+def read_toml(path: PathLike, what: str = "calibration") -> dict[str, Any]:
+    """Parse a TOML file (physiopose's one TOML reader: intrinsics, and multiview's calibrations).
+
+    Raises:
+        FileNotFoundError: no such file (``"<what> file not found"``); ValueError: not a file, or invalid TOML.
+    """
     import tomllib
 
+    p = _require_file(path, what)
     try:
         with open(p, "rb") as fh:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{p} is not valid TOML: {exc}") from None
+
+
+def camera_tables(doc: Mapping[str, Any]) -> dict[str, Mapping[str, Any]]:
+    """The camera tables of an OpenCV/Pose2Sim calibration document (tables with ``matrix``, ``K`` or ``fx``), in
+    file order; other tables (e.g. ``[metadata]``) are left out."""
+    return {k: v for k, v in doc.items() if isinstance(v, Mapping) and ("matrix" in v or "K" in v or "fx" in v)}
 
 
 def _camera_from_mapping(d: Mapping[str, Any], where: str) -> Camera:
@@ -1333,10 +1387,10 @@ def read_intrinsics(path: PathLike, name: str | None = None) -> Camera:
         return _camera_from_mapping(d, str(p))
     if suffix != ".toml":
         raise ValueError(f"unsupported intrinsics file suffix {p.suffix!r} for {p}; use .json or .toml")
-    doc = _load_toml(p)
+    doc = read_toml(p, "intrinsics")
     if "matrix" in doc or "K" in doc or "fx" in doc:  # a single camera at the top level
         return _camera_from_mapping(doc, str(p))
-    cams = {k: v for k, v in doc.items() if isinstance(v, Mapping) and ("matrix" in v or "K" in v or "fx" in v)}
+    cams = camera_tables(doc)
     if not cams:
         raise ValueError(f"{p}: no camera table (a table with 'size' and 'matrix') found")
     if name is None:
@@ -1356,9 +1410,7 @@ def read_intrinsics(path: PathLike, name: str | None = None) -> Camera:
 
 def list_cameras(path: PathLike) -> list[str]:
     """Names (table keys) of the cameras in a TOML calibration file, in file order."""
-    p = _require_file(path, "intrinsics")
-    doc = _load_toml(p)
-    return [k for k, v in doc.items() if isinstance(v, Mapping) and ("matrix" in v or "K" in v or "fx" in v)]
+    return list(camera_tables(read_toml(path, "intrinsics")))
 
 
 # ----------------------------------------------------------------------------------------------------------

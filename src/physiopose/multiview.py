@@ -20,7 +20,6 @@ Pose2Sim's own converter (``calib_qca_to_toml.py``) divides the translation by 1
 from __future__ import annotations
 
 import itertools
-import tomllib
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from physiopose.camera import Camera
+from physiopose.io import camera_tables, read_toml
 from physiopose.metrics import bone_length_stats, mpjpe
 from physiopose.skeleton import JOINTS, LOWER_BODY, MIRROR, N_LANDMARKS, UPPER_BODY, swap_labels
 
@@ -279,15 +279,9 @@ def read_toml_calibration(path: str | Path) -> dict[str, CalibratedCamera]:
     """
     cv2 = _import_cv2()
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"calibration file not found: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path} is not valid TOML: {exc}") from exc
     cameras: dict[str, CalibratedCamera] = {}
-    for key, sec in data.items():
-        if not isinstance(sec, dict) or "matrix" not in sec:
+    for key, sec in camera_tables(read_toml(path, "calibration")).items():
+        if "matrix" not in sec:
             continue
         where = f"{path.name} [{key}]"
         missing = {"size", "matrix", "rotation", "translation"} - set(sec)

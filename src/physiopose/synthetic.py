@@ -17,20 +17,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from physiopose.camera import Camera
+from physiopose.io import LandmarkSequence
 from physiopose.skeleton import INITIAL_RATIOS, N_LANDMARKS
 
 
-@dataclass
-class SyntheticRecording:
-    normalized: np.ndarray  # (T,33,3) noisy input
-    world: np.ndarray  # (T,33,3) noisy input, hip-centred
-    visibility: np.ndarray  # (T,33)
-    true_camera: np.ndarray  # (T,33,3) ground truth, camera frame, metres
-    true_world: np.ndarray  # (T,33,3) ground truth, hip-centred
+@dataclass(kw_only=True)
+class SyntheticRecording(LandmarkSequence):
+    """A :class:`physiopose.io.LandmarkSequence` (the noisy BlazePose-like input, ``time_s = arange(T) / fps``)
+    with the ground truth it was made from.
+
+    Attributes (beyond the sequence's):
+        true_camera: ``(T, 33, 3)`` ground truth in the camera frame, metres.
+        true_world: ``(T, 33, 3)`` ground truth, hip-centred, metres.
+        camera: the pinhole camera the person was projected with (``width``/``height`` are its image size).
+        height_m: the person's stature.
+        ratios: the person's true bone ratios.
+    """
+
+    fps: float = 30.0
+    true_camera: np.ndarray
+    true_world: np.ndarray
     camera: Camera
-    fps: float
     height_m: float
-    ratios: dict[str, float]  # the person's true ratios
+    ratios: dict[str, float]
 
 
 def _rot_y(a: np.ndarray) -> np.ndarray:
@@ -174,4 +183,19 @@ def synthetic_recording(
     # visibility: high, a little lower for landmarks farther from the camera than the hip mid-point
     depth_rel = true_cam[..., 2] - true_cam[:, 23:25, 2].mean(axis=1, keepdims=True)
     visibility = np.clip(0.97 - 0.8 * np.maximum(depth_rel, 0) + rng.normal(0, 0.02, (T, N_LANDMARKS)), 0.3, 1.0)
-    return SyntheticRecording(normalized, world, visibility, true_cam, true_world, camera, fps, height_m, ratios)
+    return SyntheticRecording(
+        time_s=t,
+        normalized=normalized,
+        world=world,
+        visibility=visibility,
+        fps=fps,
+        width=camera.width,
+        height=camera.height,
+        model="synthetic",
+        source=f"synthetic_recording(seed={seed})",
+        true_camera=true_cam,
+        true_world=true_world,
+        camera=camera,
+        height_m=height_m,
+        ratios=ratios,
+    )
