@@ -98,6 +98,28 @@ def _state_dict(bone_ratios: BoneRatioState | dict | None) -> dict | None:
     raise TypeError("bone_ratios must be a BoneRatioState, its to_dict() form or None")
 
 
+def _refine_options(
+    fps: float | None,
+    camera: Camera | None,
+    bone_ratios: BoneRatioState | dict | None,
+    height_m: float | None,
+    participant_id: str | None,
+    store: bool,
+) -> dict[str, Any]:
+    """The ``options`` of ``POST /v1/refine`` (unset ones left out: the server's defaults apply)."""
+    options: dict[str, Any] = {"store": bool(store)}
+    for k, v in (
+        ("fps", None if fps is None else float(fps)),
+        ("camera", _camera_spec(camera)),
+        ("bone_ratios", _state_dict(bone_ratios)),
+        ("height_m", None if height_m is None else float(height_m)),
+        ("participant_id", participant_id),
+    ):
+        if v is not None:
+            options[k] = v
+    return options
+
+
 def _arr(value: Any, dtype: Any = float) -> np.ndarray:
     return np.array(value, dtype=dtype)
 
@@ -177,12 +199,6 @@ class StreamSession:
         self.closed = False
 
     # --- low level --------------------------------------------------------------------------------------------
-    def send_raw(self, message: str | bytes | dict) -> None:
-        """Send any message as is (a dict is JSON-encoded). For tests of the server's validation."""
-        if isinstance(message, dict):
-            message = json.dumps(message)
-        self._ws.send(message)
-
     def recv_raw(self, timeout: float | None = 30.0) -> dict[str, Any]:
         """The next server message as a dict; raises :class:`StreamClosed` when the server has closed."""
         try:
@@ -250,6 +266,7 @@ class StreamSession:
 
     @property
     def in_flight(self) -> int:
+        """Frames sent whose result (or rejection) has not been received yet."""
         return len(self._sent)
 
     # --- convenience ------------------------------------------------------------------------------------------
@@ -360,6 +377,7 @@ class Client:
         return self._check(r).json()
 
     def get_bone_ratios(self, participant_id: str) -> BoneRatioState | None:
+        """The participant's stored bone-ratio state, or None if unknown to your tenant."""
         rec = self.get_participant(participant_id)
         return None if rec is None else BoneRatioState.from_dict(rec["bone_ratios"])
 
@@ -414,22 +432,8 @@ class Client:
         n3[..., : normalized.shape[-1]] = normalized
         if normalized.shape[-1] == 2:
             n3[..., 2] = np.where(np.isnan(normalized[..., 0]), np.nan, 0.0)
-        options: dict[str, Any] = {"fps": float(fps), "store": bool(store)}
-        if camera is not None:
-            options["camera"] = _camera_spec(camera)
-        if bone_ratios is not None:
-            options["bone_ratios"] = _state_dict(bone_ratios)
-        if height_m is not None:
-            options["height_m"] = float(height_m)
-        if participant_id is not None:
-            options["participant_id"] = participant_id
-        name, payload, ctype = _encode_recording(np.arange(t) / float(fps), n3, world, visibility)
-        r = self._http.post(
-            "/v1/refine",
-            files={"landmarks": (name, payload, ctype)},
-            data={"options": json.dumps(options, allow_nan=False)},
-        )
-        return result_from_json(self._check(r).json())
+        options = _refine_options(float(fps), camera, bone_ratios, height_m, participant_id, store)
+        return self._post_refine(_encode_recording(np.arange(t) / float(fps), n3, world, visibility), options)
 
     def refine_file(
         self,
@@ -446,22 +450,15 @@ class Client:
         p = Path(path)
         if p.suffix.lower() not in _LANDMARK_SUFFIXES:
             raise ValueError(f"{p}: not a landmark file ({', '.join(_LANDMARK_SUFFIXES)})")
-        options: dict[str, Any] = {"store": bool(store)}
-        for k, v in (
-            ("fps", fps),
-            ("camera", _camera_spec(camera)),
-            ("bone_ratios", _state_dict(bone_ratios)),
-            ("height_m", height_m),
-            ("participant_id", participant_id),
-        ):
-            if v is not None:
-                options[k] = v
+        options = _refine_options(fps, camera, bone_ratios, height_m, participant_id, store)
         with open(p, "rb") as fh:
-            r = self._http.post(
-                "/v1/refine",
-                files={"landmarks": (p.name, fh, "application/octet-stream")},
-                data={"options": json.dumps(options)},
-            )
+            return self._post_refine((p.name, fh, "application/octet-stream"), options)
+
+    def _post_refine(self, upload: tuple[str, Any, str], options: dict[str, Any]) -> RefinementResult:
+        """``POST /v1/refine`` of ``(file name, bytes or file, content type)`` with the ``options`` form field."""
+        r = self._http.post(
+            "/v1/refine", files={"landmarks": upload}, data={"options": json.dumps(options, allow_nan=False)}
+        )
         return result_from_json(self._check(r).json())
 
     # --- streaming ----------------------------------------------------------------------------------------------

@@ -104,8 +104,6 @@ BONE_TYPES: tuple[str, ...] = (
     "lateral_trunk",
 )
 """The eight bone ratios the Kalman filter tracks (paper, Table 1), in state order."""
-FIXED_TYPES: tuple[str, ...] = BONE_TYPES[:5]
-TORSO_TYPES: tuple[str, ...] = BONE_TYPES[5:]
 
 INITIAL_RATIOS: dict[str, float] = {
     "ulna": 0.0862,
@@ -130,6 +128,7 @@ FIXED_BONE_PAIRS: np.ndarray = np.array([(a, b) for _, _, a, b in FIXED_BONES], 
 P_SHOULDER_MID = N_JOINTS
 P_HIP_MID = N_JOINTS + 1
 N_POINTS = N_JOINTS + 2
+"""Number of points (joints and the two mid-points) the limbs are drawn between."""
 LIMBS: tuple[tuple[str, int, int], ...] = (
     ("left_forearm", _j(L_ELBOW), _j(L_WRIST)),
     ("right_forearm", _j(R_ELBOW), _j(R_WRIST)),
