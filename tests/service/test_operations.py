@@ -22,8 +22,10 @@ def test_healthz_and_metrics(shared_server, svc_recording):
         text = httpx.get(shared_server.url + "/metrics").text
         s.end()
     assert re.search(r"^physiopose_open_streams(\{[^}]*\})? [1-9]", text, re.M), text[:2000]
-    assert re.search(r'^physiopose_frames_total\{detected="true"\} \d+', text, re.M)
-    assert "physiopose_frames_per_second" in text
+    # the counter Prometheus's rate() turns into frames per second (the server publishes no rate of its own)
+    frames = re.search(r'^physiopose_frames_total\{detected="true"\} ([0-9.e+]+)$', text, re.M)
+    assert frames is not None and float(frames.group(1)) >= 5, text[:2000]
+    assert "physiopose_frames_per_second" not in text
     assert re.search(r'^physiopose_frame_latency_seconds_bucket\{le="0.05"\} \d+', text, re.M)
     assert "physiopose_frame_latency_seconds_count" in text
 

@@ -163,13 +163,10 @@ class Authenticator:
         with self._lock:
             return {v[0].api_key_id for v in self._cache.values()}
 
-    def forget(self, api_key_ids: set[int] | None = None) -> None:
-        """Drop cached verifications: all, or those of the given ``api_keys.id`` values (revoked or deleted keys)."""
+    def forget(self, api_key_ids: set[int]) -> None:
+        """Drop the cached verifications of these ``api_keys.id`` values (revoked or deleted keys; the heartbeat)."""
         with self._lock:
-            if api_key_ids is None:
-                self._cache.clear()
-            else:
-                self._cache = {k: v for k, v in self._cache.items() if v[0].api_key_id not in api_key_ids}
+            self._cache = {k: v for k, v in self._cache.items() if v[0].api_key_id not in api_key_ids}
 
 
 class FailureLimiter:

@@ -15,10 +15,75 @@ from __future__ import annotations
 import pickle
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from fastapi import HTTPException
+from pydantic import ValidationError
+
+from physiopose.service.models import CameraSpec, format_validation_error
+
+_WORLD_LIMIT_M = 5.0  # the WebSocket frame limits (physiopose.service.models), applied to uploads too
+_NORMALIZED_LIMIT = 10.0
+
+
+def _yield_gil() -> None:
+    """Called after every frame (~0.5 ms): hand the interpreter to the event loop if it waits.
+
+    Without it a job in the worker's refine thread keeps the GIL for the whole switch interval (5 ms) each time,
+    and a stream's frame, which needs the GIL several times, waits that long at each step.
+    """
+    time.sleep(0)
+
+
+def _read_upload(path: Path, suffix: str, max_frames: int) -> Any:
+    """Parse an uploaded landmark file with physiopose.io's readers (the same ones the CLI uses)."""
+    from physiopose import io
+
+    try:
+        return io.read_landmarks(path, max_frames=max_frames)
+    except io.LandmarkLimitError as exc:
+        raise HTTPException(413, str(exc).replace(str(path), "upload")) from None
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
+        raise HTTPException(422, str(exc).replace(str(path), "upload")) from None
+    except Exception as exc:  # noqa: BLE001 - pyarrow/pandas parser errors of a corrupt file
+        raise HTTPException(
+            422, f"cannot read the upload as {suffix[1:]}: {str(exc).replace(str(path), 'upload')}"
+        ) from None
+
+
+def _check_ranges(seq: Any) -> None:
+    """The WebSocket's limits for uploads too: |world| <= 5 m, |normalized| <= 10, visibility in [0, 1]."""
+    for name, arr, limit, unit in (
+        ("world", seq.world, _WORLD_LIMIT_M, " m"),
+        ("normalized", seq.normalized, _NORMALIZED_LIMIT, ""),
+    ):
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(arr) > limit
+        if bad.any():
+            t, i, k = (int(v) for v in np.argwhere(bad)[0])
+            raise HTTPException(
+                422, f"frame {t} landmark {i}: {name} coordinate {arr[t, i, k]:g} outside ±{limit:g}{unit}"
+            )
+
+
+def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) -> Any:
+    if spec is not None:
+        return spec.to_camera()
+    if query or (seq.width and seq.height):
+        merged = dict(query)
+        merged.setdefault("width", seq.width)
+        merged.setdefault("height", seq.height)
+        if merged.get("width") is None or merged.get("height") is None:
+            raise HTTPException(422, "camera: give width and height (the file does not record the image size)")
+        try:
+            return CameraSpec(**merged).to_camera()
+        except (ValidationError, ValueError) as exc:
+            msg = format_validation_error(exc) if isinstance(exc, ValidationError) else str(exc)
+            raise HTTPException(422, f"camera: {msg}") from None
+    return None
 
 
 def compute(path: Path, suffix: str, spec: dict[str, Any], out: Path | None = None) -> tuple[Any, int, dict[str, Any]]:
@@ -28,8 +93,6 @@ def compute(path: Path, suffix: str, spec: dict[str, Any], out: Path | None = No
     and the first element returned is ``out``.
     """
     import physiopose
-    from physiopose.service.app import _check_ranges, _read_upload, _resolve_camera, _yield_gil
-    from physiopose.service.models import CameraSpec
     from physiopose.service.uploads import encode_result, iter_result
 
     seq = _read_upload(path, suffix, spec["max_frames"])

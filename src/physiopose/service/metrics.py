@@ -3,14 +3,14 @@
 With several uvicorn worker processes, ``physiopose serve`` sets ``PROMETHEUS_MULTIPROC_DIR`` before the workers
 start, every worker writes its values there, and whichever worker answers ``/metrics`` aggregates all of them
 (``prometheus_client.multiprocess``). Gauges are summed over live processes.
+
+Rates are the monitoring system's to compute from the counters, e.g. frames per second over the last minute:
+``sum(rate(physiopose_frames_total[1m]))``.
 """
 
 from __future__ import annotations
 
-import collections
 import os
-import threading
-import time
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
@@ -18,9 +18,6 @@ LATENCY_BUCKETS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 
 
 OPEN_STREAMS = Gauge("physiopose_open_streams", "WebSocket refinement streams open now", multiprocess_mode="livesum")
 FRAMES = Counter("physiopose_frames_total", "Frames refined by streams", ["detected"])
-FRAMES_PER_SECOND = Gauge(
-    "physiopose_frames_per_second", "Frames refined per second over the last 10 s", multiprocess_mode="livesum"
-)
 FRAME_LATENCY = Histogram(
     "physiopose_frame_latency_seconds",
     "Server time per streamed frame, from receiving the message to sending the result",
@@ -36,36 +33,6 @@ REFINE_SECONDS = Histogram(
     buckets=(0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120),
 )
 AUTH_FAILURES = Counter("physiopose_auth_failures_total", "Requests with a missing or invalid API key")
-
-
-class RateWindow:
-    """Frames per second over a sliding window, published to :data:`FRAMES_PER_SECOND`."""
-
-    def __init__(self, window_s: float = 10.0):
-        self.window_s = window_s
-        self._events: collections.deque[tuple[float, int]] = collections.deque()
-        self._lock = threading.Lock()
-        self._count = 0
-        self._started = time.monotonic()
-
-    def add(self, n: int = 1) -> None:
-        self._count += n
-
-    def tick(self) -> float:
-        """Close the current bucket (call about once a second) and publish the rate."""
-        now = time.monotonic()
-        with self._lock:
-            self._events.append((now, self._count))
-            self._count = 0
-            while self._events and self._events[0][0] < now - self.window_s:
-                self._events.popleft()
-            span = min(self.window_s, now - self._started)
-            rate = sum(c for _, c in self._events) / span if span > 0 else 0.0
-        FRAMES_PER_SECOND.set(rate)
-        return rate
-
-
-RATE = RateWindow()
 
 
 def render() -> tuple[bytes, str]:

@@ -35,7 +35,6 @@ NormPoint = Annotated[list[NormCoord], Field(min_length=2, max_length=3)]
 WorldPoint = Annotated[list[WorldCoord], Field(min_length=3, max_length=3)]
 Point = Annotated[list[float | None], Field(min_length=3, max_length=3)]
 
-_STRICT = ConfigDict(extra="forbid", strict=False)
 MAX_UPDATES = 2**53 - 1
 """Largest measurement count a state may carry: exact as a JSON number everywhere, and far from int64's wrap
 (2**63), so the engine's counters cannot overflow (2**53 frames at 60 frames/s take 4.7 million years)."""

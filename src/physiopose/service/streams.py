@@ -23,12 +23,13 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from physiopose.service import metrics
 from physiopose.service.codec import to_json_list, to_json_scalar
+from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
 from physiopose.skeleton import BONE_TYPES
 
 if TYPE_CHECKING:
     from physiopose.pipeline import Refiner
-    from physiopose.service.app import ServiceContext
+    from physiopose.service.context import ServiceContext
     from physiopose.service.db import Principal
 
 log = logging.getLogger("physiopose.service")
@@ -237,27 +238,17 @@ class StreamSession:
             return
         from physiopose.pipeline import Refiner
 
-        state = None
-        resumed = False
-        if m.bone_ratios is not None:
-            try:
-                state = m.bone_ratios.to_state()
-            except ValueError as exc:
-                await self.error("invalid_start", f"bone_ratios: {exc}")
-                return
-        record = None
-        if m.participant_id is not None:
-            record = await anyio.to_thread.run_sync(
-                self.ctx.storage.get_participant, self.principal.tenant_id, m.participant_id
+        try:
+            start = await anyio.to_thread.run_sync(
+                starting_state, self.ctx.storage, self.principal.tenant_id, m.participant_id, m.bone_ratios, m.reset
             )
-            if record is not None and state is None and not m.reset:
-                from physiopose.bones import BoneRatioState
-
-                state = BoneRatioState.from_dict(record.state)
-                resumed = True
+        except ValueError as exc:
+            await self.error("invalid_start", f"bone_ratios: {exc}")
+            return
+        resumed = start.resumed
         try:
             camera = m.camera.to_camera() if m.camera is not None else None
-            refiner = Refiner(camera=camera, fps=m.fps, bone_ratios=state, height_m=m.height_m)
+            refiner = Refiner(camera=camera, fps=m.fps, bone_ratios=start.state, height_m=m.height_m)
         except ValueError as exc:
             await self.error("invalid_start", str(exc))
             return
@@ -265,7 +256,7 @@ class StreamSession:
         self.start = m
         self.participant_id = m.participant_id
         self.store = m.participant_id is not None and m.store
-        self.base_frames = record.frames_total if (record is not None and resumed) else 0
+        self.base_frames = start.base_frames
         self.consecutive_errors = 0
         initial = refiner.bone_ratios.to_dict()
         if self.store:
@@ -349,7 +340,6 @@ class StreamSession:
         }
         await self.send(payload)
         metrics.FRAMES.labels("true" if detected else "false").inc()
-        metrics.RATE.add()
         metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
         if self.store and self.frames % self.settings.store_every == 0:
             self._schedule_store()
@@ -399,8 +389,6 @@ class StreamSession:
 
 
 async def stream_endpoint(websocket: WebSocket) -> None:
-    from physiopose.service.app import AuthThrottled
-
     ctx: ServiceContext = websocket.app.state.ctx
     await websocket.accept()
     stream_id = uuid.uuid4().hex

@@ -1,0 +1,161 @@
+"""What every request handler and stream shares: :class:`ServiceContext`, the authentication dependency, and the
+one rule for the bone-ratio state a session starts from.
+
+The routers (:mod:`physiopose.service.routers`) and the WebSocket sessions (:mod:`physiopose.service.streams`)
+import this module, and :mod:`physiopose.service.app` puts them together; nothing here imports the app.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import anyio
+from fastapi import Depends, HTTPException, Request, Response, status
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+
+from physiopose.service import metrics
+from physiopose.service.auth import Authenticator, FailureLimiter
+from physiopose.service.db import ParticipantRecord, Principal, Storage
+from physiopose.service.settings import ServiceSettings
+
+if TYPE_CHECKING:
+    from physiopose.bones import BoneRatioState
+    from physiopose.service.models import BoneRatios
+    from physiopose.service.streams import StreamSession
+
+
+class AuthThrottled(Exception):
+    """Too many failed authentications from one client address."""
+
+    def __init__(self, retry_after: float):
+        super().__init__(f"retry after {retry_after:.0f} s")
+        self.retry_after = retry_after
+
+
+@dataclass
+class ServiceContext:
+    """The state of one worker process's application (``app.state.ctx``)."""
+
+    settings: ServiceSettings
+    storage: Storage
+    auth: Authenticator
+    db_url: str = ""
+    local_streams: dict[str, StreamSession] = field(default_factory=dict)
+    refine_slots: asyncio.Semaphore | None = None
+    refine_executor: ThreadPoolExecutor | None = None
+    refines_pending: int = 0
+    failures: FailureLimiter | None = None
+
+    async def authenticate(self, key: str | None, address: str | None = None) -> Principal | None:
+        """The key's principal, or None; raises :class:`AuthThrottled` for an address with too many failures.
+
+        A key this worker verified recently is accepted even from a throttled address (no lookup, no hash).
+        """
+        hit = self.auth.cached(key)
+        if hit is not None:
+            return hit
+        address = address or "unknown"
+        if self.failures is not None:
+            wait = self.failures.blocked(address)
+            if wait is not None:
+                raise AuthThrottled(wait)
+        principal = await anyio.to_thread.run_sync(self.auth.verify, key) if key else None
+        if principal is None and self.failures is not None:
+            self.failures.failed(address)
+        return principal
+
+
+@dataclass(frozen=True)
+class StartingState:
+    """The bone-ratio state a stream or a ``POST /v1/refine`` job starts from (:func:`starting_state`)."""
+
+    state: BoneRatioState | None
+    """None: the engine's initial ratios."""
+    record: ParticipantRecord | None
+    """The participant's stored record (None: no participant id, or not stored yet)."""
+    resumed: bool
+    """The state is the participant's stored one."""
+
+    @property
+    def base_frames(self) -> int:
+        """Frames the stored state had learnt from, if the session continues it; else 0."""
+        return self.record.frames_total if (self.record is not None and self.resumed) else 0
+
+    def state_dict(self) -> dict[str, Any] | None:
+        """:attr:`state` as ``BoneRatioState.to_dict()`` (a resumed state exactly as stored)."""
+        if self.resumed and self.record is not None:
+            return self.record.state
+        return None if self.state is None else self.state.to_dict()
+
+
+def starting_state(
+    storage: Storage,
+    tenant_id: int,
+    participant_id: str | None,
+    bone_ratios: BoneRatios | None,
+    reset: bool,
+) -> StartingState:
+    """Which bone-ratio state a session starts from: the ratios the request gives, else the participant's stored
+    state unless ``reset``, else the engine's initial ones (blocking: call it from a worker thread).
+
+    Raises ``ValueError`` for given ratios that are no valid state (the caller words the error).
+    """
+    from physiopose.bones import BoneRatioState
+
+    state = bone_ratios.to_state() if bone_ratios is not None else None
+    record = storage.get_participant(tenant_id, participant_id) if participant_id is not None else None
+    resumed = record is not None and state is None and not reset
+    if resumed:
+        assert record is not None
+        state = BoneRatioState.from_dict(record.state)
+    return StartingState(state, record, resumed)
+
+
+# --- dependencies -------------------------------------------------------------------------------------------------
+_bearer = HTTPBearer(auto_error=False, description="API key as a bearer token: 'Authorization: Bearer ppk_...'")
+_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key in the X-API-Key header")
+
+
+def get_context(request: Request) -> ServiceContext:
+    """The application's :class:`ServiceContext` (a FastAPI dependency)."""
+    ctx: ServiceContext = request.app.state.ctx
+    return ctx
+
+
+async def require_principal(
+    request: Request,
+    bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
+    header_key: str | None = Depends(_header),
+    ctx: ServiceContext = Depends(get_context),
+) -> Principal:
+    """The tenant and key of the request's API key (bearer token or ``X-API-Key``); 401 or 429 otherwise."""
+    key = (bearer.credentials if bearer is not None else None) or header_key
+    try:
+        principal = await ctx.authenticate(key, request.client.host if request.client else None)
+    except AuthThrottled as exc:
+        metrics.AUTH_FAILURES.inc()
+        raise HTTPException(
+            429,
+            "too many failed authentications from this address; retry later",
+            headers={"Retry-After": str(math.ceil(exc.retry_after))},
+        ) from None
+    if principal is None:
+        metrics.AUTH_FAILURES.inc()
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED, "missing or invalid API key", headers={"WWW-Authenticate": "Bearer"}
+        )
+    return principal
+
+
+def json_response(content: Any, status_code: int = 200) -> Response:
+    """A compact JSON response; NaN is refused (standard JSON)."""
+    return Response(
+        json.dumps(content, allow_nan=False, separators=(",", ":")),
+        status_code=status_code,
+        media_type="application/json",
+    )

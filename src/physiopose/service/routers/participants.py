@@ -1,0 +1,88 @@
+"""``/v1/participants``: the learnt bone ratios of a tenant's participants (every query filtered by tenant)."""
+
+from __future__ import annotations
+
+import re
+
+import anyio
+from fastapi import APIRouter, Depends, HTTPException, Response
+
+from physiopose.service.context import ServiceContext, get_context, json_response, require_principal
+from physiopose.service.db import Principal
+from physiopose.service.models import PARTICIPANT_ID_PATTERN, ParticipantList, ParticipantOut, ParticipantPut
+
+router = APIRouter(prefix="/v1/participants", tags=["participants"])
+
+
+def participant_id_path(participant_id: str) -> str:
+    """The path's participant id, checked (a dependency: one 422 message for every route)."""
+    if not re.match(PARTICIPANT_ID_PATTERN, participant_id):
+        raise HTTPException(
+            422,
+            "participant id must be 1-128 characters: letters, digits and . _ : @ - (starting with a letter or digit)",
+        )
+    return participant_id
+
+
+@router.get("", response_model=ParticipantList, summary="Participant ids of your tenant")
+async def list_participants(
+    principal: Principal = Depends(require_principal), ctx: ServiceContext = Depends(get_context)
+) -> Response:
+    ids = await anyio.to_thread.run_sync(ctx.storage.list_participants, principal.tenant_id)
+    return json_response({"participants": ids})
+
+
+@router.get(
+    "/{participant_id}",
+    response_model=ParticipantOut,
+    summary="A participant's learnt bone ratios",
+    responses={404: {"description": "no such participant"}},
+)
+async def get_participant(
+    principal: Principal = Depends(require_principal),
+    participant_id: str = Depends(participant_id_path),
+    ctx: ServiceContext = Depends(get_context),
+) -> Response:
+    rec = await anyio.to_thread.run_sync(ctx.storage.get_participant, principal.tenant_id, participant_id)
+    if rec is None:
+        raise HTTPException(404, f"no participant {participant_id!r}")
+    return json_response(rec.to_json())
+
+
+@router.put(
+    "/{participant_id}",
+    response_model=ParticipantOut,
+    summary="Set a participant's bone ratios (creates the participant)",
+    responses={201: {"model": ParticipantOut, "description": "created"}},
+)
+async def put_participant(
+    body: ParticipantPut,
+    principal: Principal = Depends(require_principal),
+    participant_id: str = Depends(participant_id_path),
+    ctx: ServiceContext = Depends(get_context),
+) -> Response:
+    try:
+        state = body.bone_ratios.to_state().to_dict()
+    except ValueError as exc:
+        raise HTTPException(422, f"bone_ratios: {exc}") from None
+    rec, created = await anyio.to_thread.run_sync(
+        ctx.storage.put_participant, principal.tenant_id, participant_id, state
+    )
+    return json_response(rec.to_json(), 201 if created else 200)
+
+
+@router.delete(
+    "/{participant_id}",
+    status_code=204,
+    summary="Forget a participant",
+    responses={404: {"description": "no such participant"}},
+)
+async def delete_participant(
+    principal: Principal = Depends(require_principal),
+    participant_id: str = Depends(participant_id_path),
+    ctx: ServiceContext = Depends(get_context),
+) -> Response:
+    ok = await anyio.to_thread.run_sync(ctx.storage.delete_participant, principal.tenant_id, participant_id)
+    if not ok:
+        raise HTTPException(404, f"no participant {participant_id!r}")
+    return Response(status_code=204)
