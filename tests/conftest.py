@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from physiopose import pipeline
@@ -21,18 +20,10 @@ def short_recording() -> SyntheticRecording:
 
 
 @pytest.fixture()
-def frame_problem(short_recording, monkeypatch):
+def frame_problem(short_recording):
     """The cost problem the pipeline builds for the 10th frame, and the previous frame's solution."""
-    captured = {}
-    original = pipeline.solve
-
-    def spy(x0, problem, *args):
-        captured["problem"], captured["x0"] = problem, np.array(x0)
-        return original(x0, problem, *args)
-
-    monkeypatch.setattr(pipeline, "solve", spy)
     rec = short_recording
     refiner = pipeline.Refiner(rec.camera, rec.fps)
-    for t in range(10):
+    for t in range(9):
         refiner.step(rec.normalized[t], rec.world[t], rec.visibility[t])
-    return captured["problem"], captured["x0"]
+    return refiner.setup(rec.normalized[9], rec.world[9], rec.visibility[9])

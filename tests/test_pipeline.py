@@ -237,7 +237,7 @@ def test_inclination_dirs_leave_a_direction_that_agrees_with_the_2d_unchanged():
 
 
 def test_agreed_change_is_the_smaller_change_of_the_same_sign():
-    from physiopose.pipeline import _agreed_change
+    from physiopose.step import agreed_change as _agreed_change
 
     filtered = np.array([0.3, -0.2, 0.5, 0.1, 0.0, -0.4])
     raw = np.array([0.1, -0.6, -0.5, 0.1, 0.2, -0.1])

@@ -146,7 +146,7 @@ def measure_ratios(
     Returns:
         The fused per-type measurements.
     """
-    ratios, confidence = _measure_ratios(
+    ratios, confidence = measure_ratio_arrays(
         np.ascontiguousarray(focal_xy, dtype=np.float64),
         np.ascontiguousarray(depth, dtype=np.float64),
         np.ascontiguousarray(world, dtype=np.float64),
@@ -161,7 +161,9 @@ def measure_ratios(
 
 
 @numba.njit(cache=True)
-def _measure_ratios(focal_xy, depth, world, visibility, torso_factors, current, max_incl, min_conf, max_dev):
+def measure_ratio_arrays(focal_xy, depth, world, visibility, torso_factors, current, max_incl, min_conf, max_dev):
+    """:func:`measure_ratios` on plain arrays (compiled): returns ``(8,)`` ratios (NaN: not measured) and
+    ``(8,)`` confidences; ``max_incl`` in radians."""
     n_seg = SEGMENT_A.shape[0]
     # points: 12 joints, shoulder mid-point (12), hip mid-point (13)
     img = np.empty((14, 2))
@@ -236,8 +238,10 @@ class BoneRatioEstimator:
     def __init__(self, state: BoneRatioState | None = None, config: RefinementConfig = DEFAULT_CONFIG):
         self.config = config
         self.state = state.copy() if state is not None else BoneRatioState.initial(config)
-        self._q = (config.ratio_process_std * INITIAL) ** 2
-        self._prior_std = config.ratio_prior_std * INITIAL
+        self.process_variance = (config.ratio_process_std * INITIAL) ** 2
+        """(8,) the random walk's variance per frame, Q."""
+        self.prior_std = config.ratio_prior_std * INITIAL
+        """(8,) σ0 of the consistency gains."""
 
     @property
     def ratios(self) -> np.ndarray:
@@ -250,21 +254,61 @@ class BoneRatioEstimator:
             ``(8,)`` bool: which ratios were updated.
         """
         s = self.state
-        s.variances = s.variances + self._q
-        use = np.isfinite(measurement.ratios) & (measurement.confidence >= self.config.min_confidence)
-        if use.any():
-            r = (self.config.ratio_measurement_std * INITIAL[use] / measurement.confidence[use]) ** 2
-            gain = s.variances[use] / (s.variances[use] + r)
-            s.ratios[use] = s.ratios[use] + gain * (measurement.ratios[use] - s.ratios[use])
-            s.variances[use] = (1.0 - gain) * s.variances[use]
-            s.n_updates[use] += 1
-            # ratios are relative to S, so the fixed ratios must keep summing to 1 (pelvis + 2·limbs)
-            total = s.ratios[_PELVIS] + 2.0 * s.ratios[_LIMB_TYPES].sum()
-            s.ratios /= total
-            s.variances /= total * total
-        return use
+        return kalman_update(
+            s.ratios,
+            s.variances,
+            s.n_updates,
+            self.process_variance,
+            np.ascontiguousarray(measurement.ratios, dtype=np.float64),
+            np.ascontiguousarray(measurement.confidence, dtype=np.float64),
+            self.config.min_confidence,
+            self.config.ratio_measurement_std,
+        )
 
     def consistency_gains(self) -> np.ndarray:
         """``(8,)`` weight multipliers ``1 + g·(1 − σ/σ0)`` (≥ 1): ratio terms grow as the ratios become certain."""
-        frac = 1.0 - np.sqrt(self.state.variances) / self._prior_std
-        return 1.0 + self.config.consistency_gain * np.clip(frac, 0.0, 1.0)
+        return ratio_consistency_gains(self.state.variances, self.prior_std, self.config.consistency_gain)
+
+
+@numba.njit(cache=True)
+def kalman_update(
+    ratios, variances, n_updates, process_variance, measured, confidence, min_confidence, measurement_std
+):
+    """One predict-and-correct step of the per-ratio Kalman filters (module docstring), in place on the state's
+    ``(8,)`` ``ratios``, ``variances`` and ``n_updates``: ``P ← P + Q``; for each measured ratio with confidence
+    ``c ≥ c_min``: ``σ = σ_m·b₀/c``, ``K = P / (P + σ²)``, ``b ← b + K (z − b)``, ``P ← (1 − K) P``; then the
+    state is divided by the fixed ratios' sum (pelvis + 2·limbs, which must stay 1; variances by its square).
+
+    Returns:
+        ``(8,)`` bool: which ratios were updated.
+    """
+    n = ratios.shape[0]
+    use = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        variances[k] += process_variance[k]
+        if np.isfinite(measured[k]) and confidence[k] >= min_confidence:
+            use[k] = True
+            r = (measurement_std * INITIAL[k] / confidence[k]) ** 2
+            gain = variances[k] / (variances[k] + r)
+            ratios[k] = ratios[k] + gain * (measured[k] - ratios[k])
+            variances[k] = (1.0 - gain) * variances[k]
+            n_updates[k] += 1
+    if use.any():
+        limbs = 0.0
+        for k in _LIMB_TYPES:
+            limbs += ratios[k]
+        total = ratios[_PELVIS] + 2.0 * limbs
+        for k in range(n):
+            ratios[k] /= total
+            variances[k] /= total * total
+    return use
+
+
+@numba.njit(cache=True)
+def ratio_consistency_gains(variances, prior_std, consistency_gain):
+    """``(8,)`` weight multipliers ``1 + g·clip(1 − σ/σ0, 0, 1)`` from the posterior ``variances`` and prior stds."""
+    out = np.empty(variances.shape[0])
+    for k in range(variances.shape[0]):
+        frac = 1.0 - np.sqrt(variances[k]) / prior_std[k]
+        out[k] = 1.0 + consistency_gain * min(max(frac, 0.0), 1.0)
+    return out

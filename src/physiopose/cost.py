@@ -275,8 +275,8 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
         for d in range(3):
             gk[li, d] += c * (p.world_dirs[li, d] - xi * ku[li, d])
 
-    # --- relative orientation J_W^rel (Σ_i Σ_{j≠i} = 2 Σ_{i<j}) ---
-    for i in range(nl):
+    # --- relative orientation J_W^rel (Σ_i Σ_{j≠i} = 2 Σ_{i<j}); off by default (λ1 = 0): skipped, not summed ---
+    for i in range(nl if lam1 != 0.0 else 0):
         for j in range(i + 1, nl):
             cij = ku[i, 0] * ku[j, 0] + ku[i, 1] * ku[j, 1] + ku[i, 2] * ku[j, 2]
             cx = ku[i, 1] * ku[j, 2] - ku[i, 2] * ku[j, 1]

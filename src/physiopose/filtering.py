@@ -44,8 +44,9 @@ def design_lowpass(fps: float, cutoff_hz: float = DEFAULT_CUTOFF_HZ, order: int 
 
 
 @numba.njit(cache=True)
-def _sos_step(sos: np.ndarray, state: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
-    # sos: (S, 6); state: (S, 2, C); x, y: (C,)
+def sos_step(sos: np.ndarray, state: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+    """One sample of the recursion in the module docstring: ``sos`` (S, 6), ``state`` (S, 2, C) updated in place,
+    ``x`` → ``y`` (C,)."""
     n_sections = sos.shape[0]
     for c in range(x.shape[0]):
         v = x[c]
@@ -69,9 +70,11 @@ class StreamingLowpass:
 
     def __init__(self, fps: float, n_channels: int, cutoff_hz: float = DEFAULT_CUTOFF_HZ, order: int = DEFAULT_ORDER):
         self.sos = np.ascontiguousarray(design_lowpass(fps, cutoff_hz, order))
-        self._zi = signal.sosfilt_zi(self.sos)  # (S, 2): steady state for a unit input
+        self.zi = signal.sosfilt_zi(self.sos)
+        """(S, 2) steady state of each section for a unit input."""
         self.n_channels = int(n_channels)
-        self._state = np.zeros((self.sos.shape[0], 2, self.n_channels))
+        self.state = np.zeros((self.sos.shape[0], 2, self.n_channels))
+        """(S, 2, n_channels) the sections' delay values (updated in place)."""
         self._started = False
 
     def reset(self) -> None:
@@ -91,8 +94,8 @@ class StreamingLowpass:
         if x.shape[0] != self.n_channels:
             raise ValueError(f"expected {self.n_channels} channels, got {x.shape[0]}")
         if not self._started:
-            self._state[:] = self._zi[:, :, None] * x[None, None, :]
+            self.state[:] = self.zi[:, :, None] * x[None, None, :]
             self._started = True
         y = np.empty_like(x)
-        _sos_step(self.sos, self._state, x, y)
+        sos_step(self.sos, self.state, x, y)
         return y

@@ -20,6 +20,7 @@ Replace :data:`RHYTHM_COEFFICIENTS` (one place) to use coefficients measured on 
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 RHYTHM_COEFFICIENTS: dict[str, tuple[float, float, float, float]] = {
@@ -39,23 +40,27 @@ def rhythm_factor(segment: str, beta: np.ndarray | float) -> np.ndarray:
     return np.polyval(c, np.asarray(beta, dtype=float))
 
 
+_COEFFICIENTS = np.array([RHYTHM_COEFFICIENTS[k] for k in ("shoulder_width", "spine", "lateral_trunk")])
+"""(3, 4) :data:`RHYTHM_COEFFICIENTS` of shoulder width, spine and lateral trunk, for compiled code."""
+
+
+@numba.njit(cache=True)
+def _u(segment: int, b: float) -> float:
+    c = _COEFFICIENTS[segment]
+    return ((c[0] * b + c[1]) * b + c[2]) * b + c[3]  # Horner
+
+
+@numba.njit(cache=True)
 def torso_factors(beta_left: float, beta_right: float) -> np.ndarray:
-    """Expected-ratio factors of the four torso terms of J_M for the current arm elevations (radians).
+    """Expected-ratio factors of the four torso terms of J_M for the current arm elevations (radians); compiled,
+    as it runs in every frame's step (:mod:`physiopose.step`).
 
     Returns:
         ``(4,)`` factors for (shoulder width, spine, left lateral trunk, right lateral trunk).
     """
-
-    def u(segment: str, b: float) -> float:  # Horner on floats: this runs once per frame
-        c3, c2, c1, c0 = RHYTHM_COEFFICIENTS[segment]
-        return ((c3 * b + c2) * b + c1) * b + c0
-
-    bl, br = float(beta_left), float(beta_right)
-    return np.array(
-        [
-            0.5 * (u("shoulder_width", bl) + u("shoulder_width", br)),
-            0.5 * (u("spine", bl) + u("spine", br)),
-            u("lateral_trunk", bl),
-            u("lateral_trunk", br),
-        ]
-    )
+    out = np.empty(4)
+    out[0] = 0.5 * (_u(0, beta_left) + _u(0, beta_right))
+    out[1] = 0.5 * (_u(1, beta_left) + _u(1, beta_right))
+    out[2] = _u(2, beta_left)
+    out[3] = _u(2, beta_right)
+    return out
