@@ -752,7 +752,7 @@ def test_bone_ratios_rejects_nan(tmp_path, state) -> None:
 
 
 def test_declared_frame_rate_wins_when_the_time_stamps_agree():
-    from physiopose.io import _frame_rate
+    from physiopose.io._common import _frame_rate
 
     t = np.arange(60) / 30.0  # 1/median(diff) is 30.000000000000007 in floating point
     assert _frame_rate(t, 30.0) == 30.0

@@ -1,0 +1,478 @@
+"""Long-format landmark tables (``.parquet``, ``.csv`` with its metadata side file; ``docs/FILES.md`` §1) and the
+readers/writers that pick a format by suffix."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from physiopose.skeleton import LANDMARK_NAMES, N_LANDMARKS
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import pandas
+
+from physiopose.io._common import (
+    _CSV_META_PREFIX,
+    _PARQUET_META_KEY,
+    _TABLE_SUFFIXES,
+    FORMAT_VERSION,
+    LANDMARK_COLUMNS,
+    SOURCE_NORMALIZED,
+    SOURCE_REFINED,
+    SOURCE_REFINED_CAMERA,
+    SOURCE_WORLD,
+    SOURCES,
+    LandmarkLimitError,
+    PathLike,
+    _check_time,
+    _frame_rate,
+    _import_pandas,
+    _opt_int,
+    _require_file,
+    _write_text_atomic,
+)
+from physiopose.io.landmark_json import read_landmarks_json, write_landmarks_json
+from physiopose.io.sequence import LandmarkSequence
+
+
+def _check_source_name(source: str) -> None:
+    if source not in SOURCES:
+        raise ValueError(f"unknown landmark source {source!r}; expected one of {', '.join(SOURCES)}")
+
+
+def landmarks_to_frame(
+    time_s: np.ndarray,
+    sources: Mapping[str, np.ndarray],
+    visibility: np.ndarray | Mapping[str, np.ndarray] | None = None,
+    *,
+    frame: np.ndarray | None = None,
+) -> pandas.DataFrame:
+    """Build a long-format landmark table.
+
+    Args:
+        time_s: ``(T,)`` seconds, finite and strictly increasing.
+        sources: source name (one of :data:`SOURCES`) → ``(T, 33, 3)`` landmarks. NaN rows (no person) are kept.
+        visibility: ``(T, 33)`` used for every source, or a mapping source → ``(T, 33)``; sources missing from
+            the mapping (or ``None``) get NaN visibility.
+        frame: ``(T,)`` frame numbers; default ``0..T-1``.
+
+    Returns:
+        DataFrame with the columns :data:`LANDMARK_COLUMNS` and ``T × 33 × len(sources)`` rows, ordered by frame,
+        then source (in :data:`SOURCES` order), then landmark.
+    """
+    pd = _import_pandas()
+    t = _check_time(time_s)
+    T = t.shape[0]
+    if not sources:
+        raise ValueError("sources is empty: give at least one of " + ", ".join(SOURCES))
+    frames = np.arange(T, dtype=np.int64) if frame is None else np.asarray(frame, dtype=np.int64)
+    if frames.shape != (T,):
+        raise ValueError(f"frame must have shape ({T},), got {frames.shape}")
+    names = [s for s in SOURCES if s in sources]
+    for s in sources:
+        _check_source_name(s)
+
+    def vis_for(source: str) -> np.ndarray:
+        if visibility is None:
+            v = None
+        elif isinstance(visibility, Mapping):
+            for key in visibility:
+                _check_source_name(key)
+            v = visibility.get(source)
+        else:
+            v = visibility
+        if v is None:
+            return np.full((T, N_LANDMARKS), np.nan)
+        v = np.asarray(v, dtype=float)
+        if v.shape != (T, N_LANDMARKS):
+            raise ValueError(f"visibility for source {source!r} must have shape ({T}, 33), got {v.shape}")
+        return v
+
+    S = len(names)
+    xyz = np.empty((T, S, N_LANDMARKS, 3))
+    vis = np.empty((T, S, N_LANDMARKS))
+    for k, s in enumerate(names):
+        arr = np.asarray(sources[s], dtype=float)
+        if arr.shape != (T, N_LANDMARKS, 3):
+            raise ValueError(f"landmarks for source {s!r} must have shape ({T}, 33, 3), got {arr.shape}")
+        xyz[:, k] = arr
+        vis[:, k] = vis_for(s)
+    n = T * S * N_LANDMARKS
+    lm = np.tile(np.arange(N_LANDMARKS, dtype=np.int64), T * S)
+    df = pd.DataFrame(
+        {
+            "frame": np.repeat(frames, S * N_LANDMARKS),
+            "time_s": np.repeat(t, S * N_LANDMARKS),
+            "landmark": lm,
+            "name": np.asarray(LANDMARK_NAMES, dtype=object)[lm],
+            "source": np.tile(np.repeat(np.asarray(names, dtype=object), N_LANDMARKS), T),
+            "x": xyz[..., 0].reshape(n),
+            "y": xyz[..., 1].reshape(n),
+            "z": xyz[..., 2].reshape(n),
+            "visibility": vis.reshape(n),
+        },
+        columns=list(LANDMARK_COLUMNS),
+    )
+    return df
+
+
+def _validate_table(df: pandas.DataFrame, where: str) -> None:  # noqa: C901
+    """Raise a one-line ValueError if ``df`` is not a valid long landmark table."""
+    pd = _import_pandas()
+    cols = list(df.columns)
+    if set(cols) != set(LANDMARK_COLUMNS) or len(cols) != len(LANDMARK_COLUMNS):
+        missing = [c for c in LANDMARK_COLUMNS if c not in cols]
+        extra = [c for c in cols if c not in LANDMARK_COLUMNS]
+        dup = sorted({c for c in cols if cols.count(c) > 1})
+        parts = []
+        if missing:
+            parts.append(f"missing {missing}")
+        if extra:
+            parts.append(f"unexpected {extra}")
+        if dup:
+            parts.append(f"duplicated {dup}")
+        raise ValueError(f"{where}: wrong columns ({'; '.join(parts)}); expected exactly {list(LANDMARK_COLUMNS)}")
+    if len(df) == 0:
+        raise ValueError(f"{where}: landmark table has no rows")
+    for c in ("frame", "landmark"):
+        if not pd.api.types.is_integer_dtype(df[c]):
+            vals = pd.to_numeric(df[c], errors="coerce")
+            if vals.isna().any() or not np.all(np.asarray(vals) == np.round(np.asarray(vals))):
+                raise ValueError(f"{where}: column {c!r} must hold integers")
+    for c in ("time_s", "x", "y", "z", "visibility"):
+        if not pd.api.types.is_numeric_dtype(df[c]):
+            bad = pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()
+            example = df[c][bad].iloc[0] if bad.any() else df[c].iloc[0]
+            raise ValueError(f"{where}: column {c!r} must be numeric, found {example!r}")
+    lm = df["landmark"].astype(np.int64)
+    out = (lm < 0) | (lm >= N_LANDMARKS)
+    if out.any():
+        raise ValueError(f"{where}: landmark index {int(lm[out].iloc[0])} out of range 0..32")
+    srcs = df["source"].astype(str)
+    unknown = sorted(set(srcs) - set(SOURCES))
+    if unknown:
+        raise ValueError(f"{where}: unknown source {unknown[0]!r}; expected one of {', '.join(SOURCES)}")
+    expected_names = np.asarray(LANDMARK_NAMES, dtype=object)[lm.to_numpy()]
+    bad_name = df["name"].astype(str).to_numpy() != expected_names
+    if bad_name.any():
+        i = int(np.argmax(bad_name))
+        raise ValueError(
+            f"{where}: landmark {int(lm.iloc[i])} is named {df['name'].iloc[i]!r}, expected {expected_names[i]!r}"
+        )
+    key = pd.DataFrame({"frame": df["frame"].astype(np.int64), "landmark": lm, "source": srcs})
+    dup = key.duplicated()
+    if dup.any():
+        r = key[dup].iloc[0]
+        raise ValueError(
+            f"{where}: duplicated row for frame {int(r['frame'])}, landmark {int(r['landmark'])}, "
+            f"source {r['source']!r}"
+        )
+    t = df["time_s"].astype(float)
+    if not np.all(np.isfinite(t.to_numpy())):
+        raise ValueError(f"{where}: column 'time_s' must be finite (a frame with no person still has a time)")
+    per_frame = t.groupby(key["frame"]).agg(["min", "max"])
+    incons = per_frame["min"] != per_frame["max"]
+    if incons.any():
+        f = int(per_frame.index[incons.to_numpy()][0])
+        raise ValueError(f"{where}: frame {f} has more than one time_s value")
+
+
+def _sequence_from_table(
+    df: pandas.DataFrame, meta: Mapping[str, Any], where: str, max_frames: int | None = None, validated: bool = False
+) -> LandmarkSequence:
+    if not validated:  # read_landmarks_table has validated it already (seconds for a long recording)
+        _validate_table(df, where)
+    frame_col = df["frame"].astype(np.int64).to_numpy()
+    frames, inverse = np.unique(frame_col, return_inverse=True)
+    T = frames.shape[0]
+    if max_frames is not None and T > max_frames:
+        raise LandmarkLimitError(f"{where}: {T} frames, more than the limit of {max_frames}")
+    time_s = np.empty(T)
+    time_s[inverse] = df["time_s"].astype(float).to_numpy()
+    _check_time(time_s, f"{where}: time_s (ordered by frame)")
+    lm = df["landmark"].astype(np.int64).to_numpy()
+    srcs = df["source"].astype(str).to_numpy()
+    xyz = df[["x", "y", "z"]].astype(float).to_numpy()
+    vis = df["visibility"].astype(float).to_numpy()
+    arrays: dict[str, np.ndarray] = {}
+    visib: dict[str, np.ndarray] = {}
+    for s in SOURCES:
+        sel = srcs == s
+        if not sel.any():
+            continue
+        a = np.full((T, N_LANDMARKS, 3), np.nan)
+        v = np.full((T, N_LANDMARKS), np.nan)
+        a[inverse[sel], lm[sel]] = xyz[sel]
+        v[inverse[sel], lm[sel]] = vis[sel]
+        arrays[s] = a
+        visib[s] = v
+    for s in (SOURCE_NORMALIZED, SOURCE_WORLD):
+        if s not in arrays:
+            raise ValueError(
+                f"{where}: no rows with source {s!r}; a landmark file needs both "
+                f"{SOURCE_NORMALIZED!r} and {SOURCE_WORLD!r}"
+            )
+    visibility = np.where(np.isnan(visib[SOURCE_NORMALIZED]), visib[SOURCE_WORLD], visib[SOURCE_NORMALIZED])
+    fps = _frame_rate(time_s, meta.get("fps"))
+    return LandmarkSequence(
+        time_s=time_s,
+        normalized=arrays[SOURCE_NORMALIZED],
+        world=arrays[SOURCE_WORLD],
+        visibility=visibility,
+        fps=fps,
+        refined=arrays.get(SOURCE_REFINED),
+        refined_camera=arrays.get(SOURCE_REFINED_CAMERA),
+        width=_opt_int(meta.get("width"), where, "width"),
+        height=_opt_int(meta.get("height"), where, "height"),
+        frame=frames,
+    )
+
+
+def _table_and_meta(
+    data: pandas.DataFrame | LandmarkSequence | Mapping[str, Any],
+    width: int | None,
+    height: int | None,
+    fps: float | None,
+) -> tuple[pandas.DataFrame, dict[str, Any]]:
+    pd = _import_pandas()
+    if isinstance(data, LandmarkSequence):
+        df = data.to_frame()
+        width = data.width if width is None else width
+        height = data.height if height is None else height
+        fps = data.fps if fps is None else fps
+    elif isinstance(data, pd.DataFrame):
+        df = data
+    elif isinstance(data, Mapping):
+        if "time_s" not in data:
+            raise ValueError("landmark arrays mapping needs a 'time_s' entry")
+        src = {k: v for k, v in data.items() if k not in ("time_s", "visibility")}
+        df = landmarks_to_frame(data["time_s"], src, data.get("visibility"))
+    else:
+        raise ValueError(
+            f"cannot write landmarks from {type(data).__name__}: give a DataFrame, a LandmarkSequence or a mapping "
+            "{'time_s': (T,), '<source>': (T,33,3), 'visibility': (T,33)}"
+        )
+    _validate_table(df, "landmark table to write")
+    df = df[list(LANDMARK_COLUMNS)].copy()
+    df["frame"] = df["frame"].astype(np.int64)
+    df["landmark"] = df["landmark"].astype(np.int64)
+    for c in ("time_s", "x", "y", "z", "visibility"):
+        df[c] = df[c].astype(np.float64)
+    meta: dict[str, Any] = {"format_version": FORMAT_VERSION}
+    if width is not None:
+        meta["width"] = _opt_int(width, "write_landmarks", "width")
+    if height is not None:
+        meta["height"] = _opt_int(height, "write_landmarks", "height")
+    if fps is not None:
+        meta["fps"] = float(fps)
+    meta["frames"] = int(df["frame"].nunique())
+    meta["rows"] = int(len(df))
+    return df, meta
+
+
+def _suffix(path: Path) -> str:
+    s = path.suffix.lower()
+    if s not in _TABLE_SUFFIXES:
+        raise ValueError(
+            f"unsupported landmark file suffix {path.suffix!r} for {path}; use one of {', '.join(_TABLE_SUFFIXES)}"
+        )
+    return s
+
+
+def write_landmarks(
+    path: PathLike,
+    data: pandas.DataFrame | LandmarkSequence | Mapping[str, Any],
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    fps: float | None = None,
+) -> Path:
+    """Write landmarks as a long table (``.parquet``/``.pq`` via pyarrow, ``.csv``) or JSON (``.json``).
+
+    Args:
+        path: destination; the suffix picks the format.
+        data: a long table (validated as :func:`read_landmarks` would), a :class:`LandmarkSequence`, or a mapping
+            ``{"time_s": (T,), "<source>": (T, 33, 3), ..., "visibility": (T, 33) or {source: (T, 33)}}``.
+        width, height: image size in pixels, stored as file metadata (default: the sequence's, if any).
+        fps: nominal frame rate stored as metadata (readers estimate fps from ``time_s`` anyway).
+
+    Returns:
+        The path written.
+    """
+    p = Path(path)
+    kind = _suffix(p)
+    if kind == ".json":
+        if not isinstance(data, LandmarkSequence):
+            data = _sequence_from_table(
+                _table_and_meta(data, width, height, fps)[0],
+                {"width": width, "height": height, "fps": fps},
+                "landmark table to write",
+            )
+        return write_landmarks_json(p, data, width=width, height=height, fps=fps)
+    df, meta = _table_and_meta(data, width, height, fps)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if kind in (".parquet", ".pq"):
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_pandas(df, preserve_index=False)
+        schema_meta = dict(table.schema.metadata or {})
+        schema_meta[_PARQUET_META_KEY] = json.dumps(meta).encode("utf-8")
+        pq.write_table(table.replace_schema_metadata(schema_meta), p)
+    else:
+        with open(p, "w", encoding="utf-8", newline="\n") as fh:  # a plain CSV: pandas/spreadsheets read it as is
+            df.to_csv(fh, index=False, lineterminator="\n")
+        _write_text_atomic(csv_meta_path(p), json.dumps({"format": CSV_META_FORMAT, **meta}, indent=2) + "\n")
+    return p
+
+
+def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tuple[pandas.DataFrame, dict[str, Any]]:
+    """Read a ``.parquet``/``.pq``/``.csv`` landmark table without converting it.
+
+    With ``max_frames``, a table with more rows than that many frames can have (one per source and landmark) is
+    refused before it is loaded (:class:`LandmarkLimitError`); for Parquet also one whose uncompressed data
+    exceed 400 bytes a row (a compression bomb).
+
+    Returns:
+        ``(df, metadata)``: the validated long table and the file's metadata dict (``width``, ``height``, ``fps``
+        when recorded; empty for files without metadata).
+    """
+    pd = _import_pandas()
+    p = _require_file(path, "landmark")
+    kind = _suffix(p)
+    if kind == ".json":
+        raise ValueError(f"{p} is a JSON dump, not a table; use read_landmarks or read_landmarks_json")
+    meta: dict[str, Any] = {}
+    max_rows = None if max_frames is None else max_frames * len(SOURCES) * N_LANDMARKS
+    if kind in (".parquet", ".pq"):
+        import pyarrow.parquet as pq
+
+        try:
+            if max_rows is not None:
+                _check_parquet_size(pq.ParquetFile(p).metadata, max_rows, p)
+            table = pq.read_table(p)
+        except (OSError, ValueError) as exc:
+            if isinstance(exc, LandmarkLimitError):
+                raise
+            raise ValueError(f"{p} is not a readable parquet file: {exc}") from None
+        raw = (table.schema.metadata or {}).get(_PARQUET_META_KEY)
+        if raw is not None:
+            meta = _parse_meta(raw.decode("utf-8"), p)
+        df = table.to_pandas()
+    else:
+        with open(p, encoding="utf-8") as fh:
+            first = fh.readline()
+            if first.startswith(_CSV_META_PREFIX):  # files of physiopose <= 0.2.0: the metadata as a first line
+                meta = _parse_meta(first[len(_CSV_META_PREFIX) :], p)
+            else:
+                fh.seek(0)
+                meta = _read_csv_sidecar(p)
+            try:
+                df = pd.read_csv(
+                    fh,
+                    keep_default_na=False,
+                    na_values=["", "NaN", "nan"],
+                    float_precision="round_trip",
+                    nrows=None if max_rows is None else max_rows + 1,
+                )
+            except pd.errors.ParserError as exc:
+                raise ValueError(f"{p} is not a readable CSV landmark table: {exc}") from None
+            except pd.errors.EmptyDataError:
+                raise ValueError(f"{p}: landmark table is empty") from None
+    if max_rows is not None and len(df) > max_rows:
+        raise LandmarkLimitError(f"{p}: more than {max_rows} rows, more than {max_frames} frames can have")
+    _validate_table(df, str(p))
+    _check_complete(df, meta, p)
+    return df, meta
+
+
+CSV_META_FORMAT = "physiopose.landmarks_meta"
+"""``format`` of a CSV landmark table's sidecar JSON (:func:`csv_meta_path`)."""
+
+
+def csv_meta_path(path: PathLike) -> Path:
+    """The sidecar JSON of a CSV landmark table: ``landmarks.csv`` → ``landmarks.csv.meta.json``."""
+    p = Path(path)
+    return p.with_name(p.name + ".meta.json")
+
+
+def _read_csv_sidecar(p: Path) -> dict[str, Any]:
+    side = csv_meta_path(p)
+    if not side.is_file():
+        return {}
+    meta = _parse_meta(side.read_text(encoding="utf-8"), side)
+    if meta.pop("format", CSV_META_FORMAT) != CSV_META_FORMAT:
+        raise ValueError(f"{side}: not a physiopose landmark-table sidecar (format {CSV_META_FORMAT!r})")
+    return meta
+
+
+def _check_complete(df: pandas.DataFrame, meta: Mapping[str, Any], p: Path) -> None:
+    """A table cut short (a copy or a download stopped mid-way) is an error, not fewer frames: fewer frames or
+    rows than the metadata declares, or (physiopose's files have the same rows in every frame) a last frame
+    with fewer rows than the others."""
+    if not meta or df.empty:
+        return
+    frames = int(df["frame"].nunique())
+    declared = meta.get("frames")
+    if isinstance(declared, int) and frames < declared:
+        raise ValueError(f"{p} is truncated: {frames} of the {declared} frames its metadata declares")
+    rows = meta.get("rows")
+    if isinstance(rows, int) and len(df) < rows:
+        raise ValueError(f"{p} is truncated: {len(df)} of the {rows} rows its metadata declares")
+    counts = df.groupby("frame").size()
+    if len(counts) >= 2 and counts.iloc[-1] < counts.iloc[:-1].min():
+        raise ValueError(
+            f"{p} is truncated: its last frame ({counts.index[-1]}) has {int(counts.iloc[-1])} rows, the others "
+            f"{int(counts.iloc[:-1].min())}"
+        )
+
+
+_PARQUET_BYTES_PER_ROW = 400
+"""Uncompressed bytes a landmark-table row may take (9 columns: a few numbers and two short names)."""
+
+
+def _check_parquet_size(metadata: Any, max_rows: int, p: Path) -> None:
+    if metadata.num_rows > max_rows:
+        raise LandmarkLimitError(f"{p}: {metadata.num_rows} rows, more than {max_rows} (the frame limit)")
+    size = sum(metadata.row_group(i).total_byte_size for i in range(metadata.num_row_groups))
+    if size > _PARQUET_BYTES_PER_ROW * max(metadata.num_rows, 1):
+        raise LandmarkLimitError(
+            f"{p}: {size} bytes of uncompressed data for {metadata.num_rows} rows; not a landmark table"
+        )
+
+
+def _parse_meta(text: str, p: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: physiopose metadata is not valid JSON: {exc}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{p}: physiopose metadata must be a JSON object")
+    return meta
+
+
+def read_landmarks(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:
+    """Read landmarks from a ``.parquet``/``.pq``/``.csv`` long table or a MediaPipe-style ``.json`` dump.
+
+    Missing (frame, source, landmark) rows read as NaN; the table must contain ``blazepose_normalized`` and
+    ``blazepose_world`` rows.
+
+    Args:
+        max_frames: refuse files with more frames, before allocating anything per frame (a server reading
+            uploads); None: no limit.
+
+    Raises:
+        FileNotFoundError: no such file.
+        LandmarkLimitError: more than ``max_frames`` frames (a ValueError).
+        ValueError: one line naming the problem (wrong columns, unknown source, landmark index out of 0..32,
+            duplicated rows, inconsistent time, unsupported suffix, bad JSON structure).
+    """
+    p = Path(path)
+    if _suffix(p) == ".json":
+        return read_landmarks_json(p, max_frames=max_frames)
+    df, meta = read_landmarks_table(p, max_frames=max_frames)
+    return _sequence_from_table(df, meta, str(p), max_frames, validated=True)
