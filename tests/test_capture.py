@@ -224,3 +224,85 @@ def test_mediapipe_missing_message(clip: Path, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setitem(sys.modules, "mediapipe", None)  # makes `import mediapipe` raise ImportError
     with pytest.raises(ImportError, match=r"pip install physiopose\[video\]"):
         extract_landmarks(clip)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# --rotate: a further clockwise turn after the rotation tag
+# --------------------------------------------------------------------------------------------------------------
+def test_rotate_frame_turns_clockwise() -> None:
+    pytest.importorskip("cv2")
+    from physiopose.capture import rotate_frame
+
+    img = np.array([[1, 2, 3], [4, 5, 6]])  # 2 rows, 3 columns
+    # clockwise by a quarter: the left column (1, 4) becomes the top row, read from the bottom up
+    np.testing.assert_array_equal(rotate_frame(img, 90), [[4, 1], [5, 2], [6, 3]])
+    np.testing.assert_array_equal(rotate_frame(img, 180), [[6, 5, 4], [3, 2, 1]])
+    np.testing.assert_array_equal(rotate_frame(img, 270), [[3, 6], [2, 5], [1, 4]])
+    assert rotate_frame(img, 0) is img
+
+
+@pytest.mark.parametrize("bad", [45, -90, 360, True])
+def test_rotate_other_angles_refused(bad) -> None:
+    from physiopose.capture import check_rotation
+
+    with pytest.raises(ValueError, match="--rotate must be 0, 90, 180 or 270"):
+        check_rotation(bad)
+
+
+def _tagged_clip(tmp_path: Path) -> tuple[Path, Path]:
+    """A 160x96 clip with a white block in its top-left corner, plain and with a 90° rotation tag."""
+    plain = tmp_path / "plain.mp4"
+    vw = _writer(plain, 30.0, (160, 96))
+    for _ in range(3):
+        f = np.zeros((96, 160, 3), np.uint8)
+        f[:32, :32] = 255
+        vw.write(f)
+    vw.release()
+    data = bytearray(plain.read_bytes())
+    i = data.find(b"tkhd")
+    off = i + 8 + (20 if data[i + 4] == 0 else 32) + 16
+    struct.pack_into(">9i", data, off, 0, 65536, 0, -65536, 0, 0, 0, 0, 1 << 30)
+    tagged = tmp_path / "tagged.mp4"
+    tagged.write_bytes(bytes(data))
+    return plain, tagged
+
+
+def _bright_corner(img: np.ndarray) -> str:
+    h, w = img.shape[:2]
+    q = {
+        "top-left": img[: h // 2, : w // 2],
+        "top-right": img[: h // 2, w // 2 :],
+        "bottom-left": img[h // 2 :, : w // 2],
+        "bottom-right": img[h // 2 :, w // 2 :],
+    }
+    return max(q, key=lambda k: float(q[k].mean()))
+
+
+def test_rotate_is_applied_after_the_tag(tmp_path: Path) -> None:
+    """The tag turns the stored frame a quarter clockwise (top-left → top-right); --rotate 90 turns that picture
+    a further quarter (→ bottom-right, 180° from the stored frame); probe_video and read_frames agree."""
+    pytest.importorskip("cv2")
+    from physiopose.capture import probe_video, read_frames
+
+    plain, tagged = _tagged_clip(tmp_path)
+    assert _bright_corner(read_frames(plain, {0})[0]) == "top-left"
+    assert _bright_corner(read_frames(plain, {0}, rotate=90)[0]) == "top-right"
+    shown = read_frames(tagged, {0, 2})
+    assert sorted(shown) == [0, 2] and shown[0].shape[:2] == (160, 96)
+    assert _bright_corner(shown[0]) == "top-right"
+    both = read_frames(tagged, {1}, rotate=90)[1]
+    assert both.shape[:2] == (96, 160) and _bright_corner(both) == "bottom-right"
+    info = probe_video(tagged, rotate=90)
+    assert (info.width, info.height, info.rotation_deg, info.rotate_deg) == (160, 96, 90, 90)
+    assert info.rotation_note is not None
+    assert "rotation tag 90° applied, --rotate 90° clockwise after it" in info.rotation_note
+    assert "160x96 stored, frames turned to 160x96" in info.rotation_note
+
+
+def test_stream_rotate_gives_turned_size(tmp_path: Path) -> None:
+    pytest.importorskip("mediapipe")
+    plain, _ = _tagged_clip(tmp_path)
+    res = extract_landmarks(plain, rotate=270)
+    assert (res.width, res.height, res.n_frames) == (96, 160, 3)
+    with pytest.raises(ValueError, match="--rotate"):
+        LandmarkStream(plain, rotate=30)

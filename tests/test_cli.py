@@ -112,14 +112,18 @@ def test_landmark_tables(run_dir):
 
 def test_angles_csv(run_dir):
     df = pd.read_csv(run_dir / "angles.csv")
-    expected = ["frame", "time_s"] + [f"blazepose_{a}" for a in ANGLE_NAMES] + [f"refined_{a}" for a in ANGLE_NAMES]
+    expected = (
+        ["frame", "time_s", "person"] + [f"blazepose_{a}" for a in ANGLE_NAMES] + [f"refined_{a}" for a in ANGLE_NAMES]
+    )
     assert list(df.columns) == expected
     assert len(df) == N_FRAMES
     assert df["frame"].tolist() == list(range(N_FRAMES))
-    angle_cols = expected[2:]
+    angle_cols = expected[3:]
     missing = _missing(run_dir)
     assert missing[GAP].all()
     assert df.loc[missing, angle_cols].isna().all().all()
+    # one person in the clip: person 0 wherever someone is seen, empty where nobody is
+    assert df.loc[missing, "person"].isna().all() and (df.loc[~missing, "person"] == 0).all()
     rest = df.loc[~missing]
     assert rest[angle_cols].notna().all().all()
     assert ((rest[angle_cols] >= 0) & (rest[angle_cols] <= 180)).all().all()
@@ -135,7 +139,7 @@ def test_bones_csv(run_dir):
     df = pd.read_csv(run_dir / "bones.csv")
     bones = list(bone_lengths(np.zeros((33, 3))))
     expected = (
-        ["frame", "time_s"]
+        ["frame", "time_s", "person"]
         + [f"blazepose_{b}" for b in bones]
         + [f"refined_{b}" for b in bones]
         + [f"ratio_{t}" for t in BONE_TYPES]

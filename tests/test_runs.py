@@ -238,3 +238,141 @@ def test_unwritable_outdir_is_refused_first(tmp_path, no_blazepose, monkeypatch)
     res = invoke("run", DEMO, "-o", tmp_path / "out")
     assert res.exit_code == 1
     assert "not writable" in _error_line(res)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# --rotate: a sideways recording turned upright
+# --------------------------------------------------------------------------------------------------------------
+N_ROT = 12
+
+
+@pytest.fixture(scope="module")
+def upright_and_sideways(tmp_path_factory) -> tuple[Path, Path]:
+    """The bundled clip's first frames, losslessly (FFV1): as recorded, and turned a quarter counter-clockwise
+    (a phone held sideways without a rotation tag: the person lies along the long side)."""
+    folder = tmp_path_factory.mktemp("rot")
+    cap = cv2.VideoCapture(str(DEMO))
+    writers: dict[str, cv2.VideoWriter] = {}
+    for _ in range(N_ROT):
+        ok, frame = cap.read()
+        assert ok
+        for name, img in (("upright", frame), ("sideways", cv2.rotate(frame, cv2.ROTATE_90_COUNTERCLOCKWISE))):
+            if name not in writers:
+                h, w = img.shape[:2]
+                writers[name] = cv2.VideoWriter(
+                    str(folder / f"{name}.mkv"), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (w, h)
+                )
+                assert writers[name].isOpened(), "OpenCV cannot write FFV1 here"
+            writers[name].write(img)
+    cap.release()
+    for vw in writers.values():
+        vw.release()
+    return folder / "upright.mkv", folder / "sideways.mkv"
+
+
+def test_rotate_gives_the_upright_result(upright_and_sideways, tmp_path):
+    """The sideways copy turned back with --rotate 90 is the upright recording pixel for pixel, so BlazePose and
+    the refinement give the same person and angles (measured: identical to the last digit)."""
+    pd = pytest.importorskip("pandas")
+    upright, sideways = upright_and_sideways
+    common = ("--no-report", "--no-people-scan", "-q")
+    res = invoke("run", upright, "-o", tmp_path / "up", "--no-overlay", *common)
+    assert res.exit_code == 0, res.output
+    res = invoke("run", sideways, "-o", tmp_path / "turned", "--rotate", "90", *common)
+    assert res.exit_code == 0, res.output
+    notes = [ln for ln in res.stderr.splitlines() if ln.startswith("physiopose: note: ")]
+    assert len(notes) == 1 and "--rotate 90° clockwise" in notes[0] and "frames turned to 640x360" in notes[0]
+    a, b = pd.read_csv(tmp_path / "up" / "angles.csv"), pd.read_csv(tmp_path / "turned" / "angles.csv")
+    assert a["refined_left_knee_flexion"].notna().sum() >= N_ROT // 2
+    np.testing.assert_allclose(b.drop(columns="person"), a.drop(columns="person"), rtol=0, atol=1e-9)
+    s = json.loads((tmp_path / "turned" / "summary.json").read_text())["input"]
+    assert (s["width"], s["height"], s["rotate_deg"], s["rotation_deg_applied"]) == (640, 360, 90, 0)
+    ov = cv2.VideoCapture(str(tmp_path / "turned" / "overlay.mp4"))  # drawn on the turned frames
+    size = (int(ov.get(cv2.CAP_PROP_FRAME_WIDTH)), int(ov.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    ov.release()
+    assert size == (640, 360)
+
+
+def test_bad_rotate_refused_first(tmp_path, no_blazepose):
+    res = invoke("run", DEMO, "-o", tmp_path / "out", "--rotate", "45")
+    assert res.exit_code == 1
+    assert "--rotate must be 0, 90, 180 or 270" in _error_line(res)
+    assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the default output folder: one per input
+# --------------------------------------------------------------------------------------------------------------
+def test_default_outdir_is_unique_per_input(landmarks, tmp_path, monkeypatch):
+    """`refine a/demo30.parquet` then `refine b/demo30.parquet`: runs/demo30 and runs/demo30-<8 hex>, with a note;
+    each input keeps its folder (a second run of the same input is refused without --overwrite)."""
+    monkeypatch.chdir(tmp_path)
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        (tmp_path / sub / "demo30.parquet").write_bytes(landmarks.read_bytes())
+    res = invoke("refine", "a/demo30.parquet", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    first = json.loads((tmp_path / "runs" / "demo30" / "summary.json").read_text())["input"]
+    assert first["path_resolved"] == str((tmp_path / "a" / "demo30.parquet").resolve())
+    res = invoke("refine", "b/demo30.parquet", "--no-report", "-q")
+    assert res.exit_code == 0, res.output
+    folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(folders) == 2 and folders[0] == "demo30" and folders[1].startswith("demo30-")
+    assert len(folders[1]) == len("demo30-") + 8
+    (note,) = [ln for ln in res.stderr.splitlines() if ln.startswith("physiopose: note: ")]
+    assert "runs/demo30 holds the run of" in note and f"goes to runs/{folders[1]}" in note and "-o" in note
+    second = json.loads((tmp_path / "runs" / folders[1] / "summary.json").read_text())["input"]
+    assert second["path_resolved"] == str((tmp_path / "b" / "demo30.parquet").resolve())
+    # the same inputs again: their own folders, refused without --overwrite, replaced with it
+    res = invoke("refine", "a/demo30.parquet", "--no-report", "-q")
+    assert res.exit_code == 1 and "runs/demo30 already holds files" in _error_line(res)
+    res = invoke("refine", "b/demo30.parquet", "--no-report", "-q", "--overwrite")
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == folders
+    again = json.loads((tmp_path / "runs" / "demo30" / "summary.json").read_text())["input"]
+    assert again["path_resolved"] == first["path_resolved"]  # b --overwrite never replaced a's run
+
+
+def test_default_outdir_rules(tmp_path):
+    video = tmp_path / "clips" / "walk.mp4"
+    root = tmp_path / "runs"
+    assert runner.default_outdir(video, root=root) == (root / "walk", None)  # nothing there yet
+    (root / "walk").mkdir(parents=True)
+    assert runner.default_outdir(video, root=root) == (root / "walk", None)  # an empty folder
+    (root / "walk" / "notes.txt").write_text("mine")
+    out, note = runner.default_outdir(video, root=root)  # files of no run: never mixed in
+    assert out.parent == root and out.name.startswith("walk-") and note is not None and "other files" in note
+    assert runner.default_outdir(video, root=root)[0] == out  # the same name every time for this input
+    assert runner.default_outdir(tmp_path / "other" / "walk.mp4", root=root)[0] != out
+    assert runner.default_outdir("camera:0", "webcam", root=root) == (root / "camera0", None)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# a calibration for a slightly larger image: codec padding (kept) or not (refused)
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("calibrated", "video", "fit"),
+    [
+        ((1088, 1920), (1080, 1920), "cropped"),  # Pose2Sim cam01/02: 1088-px calibration, 1080-px video
+        ((1920, 1088), (1920, 1080), "cropped"),
+        ((368, 640), (360, 640), "cropped"),  # the same padding on a small video (2.2 %)
+        ((1280, 720), (640, 360), "rescaled"),
+        ((1920, 1088), (1920, 1072), None),  # 16 px: more than a codec's padding
+        ((1080, 1920), (1088, 1920), None),  # a larger video is no crop
+        ((1088, 1920), (1000, 1900), None),
+    ],
+)
+def test_calibration_size_fit(calibrated, video, fit):
+    from physiopose.camera import Camera
+
+    cam = Camera(1500.0, 1500.0, calibrated[0] / 2, calibrated[1] / 2, *calibrated)
+    if fit is None:
+        with pytest.raises(ValueError, match=r"different aspect ratio, and not a crop of at most 15 px"):
+            runner.fit_intrinsics(cam, *video, "cal.toml")
+        return
+    fitted, how, note = runner.fit_intrinsics(cam, *video, "cal.toml")
+    assert how == fit and (fitted.width, fitted.height) == video
+    if fit == "cropped":  # focal length and principal point kept, and the note says so and by how much
+        assert (fitted.fx, fitted.cx, fitted.cy) == (cam.fx, cam.cx, cam.cy)
+        dx, dy = calibrated[0] - video[0], calibrated[1] - video[1]
+        assert f"cropped at the right/bottom edge by {dx}x{dy} px" in note and "resized" in note

@@ -19,6 +19,9 @@ Rotation metadata: the OpenCV 4.11 wheels used here (opencv-python(-headless) 4.
 and ``height`` from the first decoded (rotated) frame, not from ``CAP_PROP_FRAME_WIDTH/HEIGHT`` (which keep the
 stored, unrotated size).
 
+``rotate`` (``physiopose run --rotate``): a further turn of 90/180/270° clockwise, applied after the tag, for a
+recording that a player also shows sideways (:func:`rotate_frame`).
+
 mediapipe and OpenCV are imported lazily, so ``import physiopose.capture`` works without them; install them with
 ``pip install physiopose[video]``.
 """
@@ -333,6 +336,28 @@ def _open_capture(source: str | Path | int) -> tuple[Any, str, bool]:
     return cap, str(path), False
 
 
+ROTATIONS = (0, 90, 180, 270)
+"""Angles ``--rotate`` accepts (degrees, clockwise)."""
+
+
+def check_rotation(rotate: int) -> int:
+    """``rotate`` as one of :data:`ROTATIONS` (ValueError otherwise)."""
+    if isinstance(rotate, bool) or rotate not in ROTATIONS:
+        raise ValueError(f"--rotate must be 0, 90, 180 or 270 (degrees clockwise), got {rotate!r}")
+    return int(rotate)
+
+
+def rotate_frame(frame: np.ndarray, rotate: int) -> np.ndarray:
+    """A decoded frame turned ``rotate`` degrees clockwise (0: the frame itself). Applied after the video's
+    rotation tag, i.e. to the picture as a player shows it: ``--rotate`` fixes a recording that a player also
+    shows sideways (a phone held sideways without a tag, or a wrong tag)."""
+    if not rotate:
+        return frame
+    cv2 = _import_cv2()
+    code = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}[rotate]
+    return np.ascontiguousarray(cv2.rotate(frame, code))
+
+
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".heic"})
 """File names refused as still images before OpenCV is asked (it opens them as 1-frame "videos")."""
 
@@ -353,34 +378,39 @@ class VideoInfo:
     """The track's rotation tag (``CAP_PROP_ORIENTATION_META``: 0, 90, 180, 270), applied to the frames."""
     stored_size: tuple[int, int]
     """Frame size as stored in the file (before rotation)."""
+    rotate_deg: int = 0
+    """The extra turn asked for (``--rotate``, clockwise, after the tag); ``width``/``height`` include it."""
 
     @property
     def rotation_note(self) -> str | None:
-        """One line saying what was done about the rotation tag (None without a tag)."""
-        if not self.rotation_deg:
+        """One line saying what was done about the rotation tag and ``--rotate`` (None when neither applies)."""
+        if not self.rotation_deg and not self.rotate_deg:
             return None
         w, h = self.stored_size
-        return (
-            f"{self.path}: rotation tag {self.rotation_deg}° applied "
-            f"({w}x{h} stored, frames turned to {self.width}x{self.height})"
-        )
+        done = []
+        if self.rotation_deg:
+            done.append(f"rotation tag {self.rotation_deg}° applied")
+        if self.rotate_deg:
+            done.append(f"--rotate {self.rotate_deg}° clockwise" + (" after it" if self.rotation_deg else ""))
+        return f"{self.path}: {', '.join(done)} ({w}x{h} stored, frames turned to {self.width}x{self.height})"
 
 
-def probe_video(path: str | Path) -> VideoInfo:
-    """Open a video file and decode its first two frames: size (rotation applied), rate, declared frame count.
+def probe_video(path: str | Path, rotate: int = 0) -> VideoInfo:
+    """Open a video file and decode its first two frames: size (rotation tag and ``rotate`` applied), rate,
+    declared frame count.
 
     Raises:
         FileNotFoundError: no such file.
         ValueError: a still image (by name, or a file with a single frame), or not a video OpenCV can decode.
     """
     p = Path(path)
+    rotate = check_rotation(rotate)
     if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file():
         raise ValueError(f"{p} is a still image, not a video: physiopose needs a video (several frames)")
     cv2 = _import_cv2()
     cap, label, _ = _open_capture(p)
     try:
         rotation = int(round(float(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0.0))) % 360
-        stored = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
         n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
         ok, first = cap.read()
@@ -391,14 +421,20 @@ def probe_video(path: str | Path) -> VideoInfo:
             raise ValueError(f"{p} has a single frame (a still image?): physiopose needs a video (several frames)")
     finally:
         cap.release()
+    rotation = rotation if rotation in (90, 180, 270) else 0
+    # the decoded frame has the tag applied (CAP_PROP_FRAME_WIDTH/HEIGHT then report that size too)
+    h0, w0 = first.shape[:2]
+    stored = (h0, w0) if rotation in (90, 270) else (w0, h0)
+    first = rotate_frame(first, rotate)
     return VideoInfo(
         path=label,
         width=int(first.shape[1]),
         height=int(first.shape[0]),
         fps=fps if math.isfinite(fps) and fps > 0 else float("nan"),
         frame_count=int(n) if math.isfinite(n) and 0 < n < 2**40 else None,
-        rotation_deg=rotation if rotation in (90, 180, 270) else 0,
+        rotation_deg=rotation,
         stored_size=stored,
+        rotate_deg=rotate,
     )
 
 
@@ -422,6 +458,7 @@ class LandmarkStream:
         progress: print a progress line to stderr.
         return_images: attach each decoded BGR frame to its :class:`FrameLandmarks`.
         min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
+        rotate: turn every frame this many degrees clockwise after the rotation tag (:func:`rotate_frame`).
     """
 
     def __init__(
@@ -434,9 +471,11 @@ class LandmarkStream:
         return_images: bool = False,
         min_detection_confidence: float = 0.5,
         min_tracking_confidence: float = 0.5,
+        rotate: int = 0,
     ):
         if max_frames is not None and max_frames < 0:
             raise ValueError(f"max_frames must be >= 0 or None, got {max_frames}")
+        self.rotate = check_rotation(rotate)
         self._cv2 = _import_cv2()
         # open the source first so that a bad path fails before mediapipe is loaded
         self._cap, self.source, self.is_camera = _open_capture(source)
@@ -495,6 +534,7 @@ class LandmarkStream:
                     break
                 if frame.ndim == 2:
                     frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                frame = rotate_frame(frame, self.rotate)
                 if self.width is None:
                     self.height, self.width = int(frame.shape[0]), int(frame.shape[1])
                 elif (frame.shape[1], frame.shape[0]) != (self.width, self.height):
@@ -569,6 +609,8 @@ class PeopleFrame:
     index: int
     time_s: float
     poses: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+    image: np.ndarray | None = None
+    """The decoded BGR frame, with ``return_images=True``."""
 
 
 class PeopleStream:
@@ -576,7 +618,8 @@ class PeopleStream:
     every person in view, in no particular order (identities are kept by :func:`physiopose.people.track_people`).
 
     ``step``: look at every ``step``-th frame only (the others are skipped undecoded). ``image_mode=True`` runs
-    the detector on every frame looked at, without tracking (IMAGE mode).
+    the detector on every frame looked at, without tracking (IMAGE mode). ``rotate``: as in
+    :class:`LandmarkStream`. ``return_images``: keep each decoded (rotated) BGR frame in ``PeopleFrame.image``.
     """
 
     def __init__(
@@ -589,7 +632,11 @@ class PeopleStream:
         step: int = 1,
         image_mode: bool = False,
         min_detection_confidence: float = 0.5,
+        rotate: int = 0,
+        return_images: bool = False,
     ):
+        self.rotate = check_rotation(rotate)
+        self.return_images = return_images
         self._cv2 = _import_cv2()
         self._cap, self.source, _ = _open_capture(source)
         try:
@@ -647,6 +694,9 @@ class PeopleStream:
             ok, frame = self._cap.read()
             if not ok or frame is None:
                 break
+            if frame.ndim == 2:
+                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+            frame = rotate_frame(frame, self.rotate)
             if self.width is None:
                 self.height, self.width = int(frame.shape[0]), int(frame.shape[1])
             ms = float(self._cap.get(cv2.CAP_PROP_POS_MSEC))
@@ -668,8 +718,35 @@ class PeopleStream:
                 for n, w in zip(res.pose_landmarks or [], res.pose_world_landmarks or [], strict=False)
             ]
             self.elapsed_s += time.perf_counter() - t0
-            yield PeopleFrame(index, last_t, poses)
+            yield PeopleFrame(index, last_t, poses, frame if self.return_images else None)
             index += 1
+
+
+def read_frames(path: str | Path, indices: set[int] | frozenset[int], rotate: int = 0) -> dict[int, np.ndarray]:
+    """Decode the frames of a video file with these indices (0-based, reading on from the start: exact for every
+    codec, unlike seeking), rotation tag and ``rotate`` applied; ``{index: BGR image}`` (missing past the end)."""
+    rotate = check_rotation(rotate)
+    cv2 = _import_cv2()
+    cap, _, _ = _open_capture(path)
+    out: dict[int, np.ndarray] = {}
+    last = max(indices) if indices else -1
+    try:
+        index = 0
+        while index <= last:
+            if index not in indices:
+                if not cap.grab():
+                    break
+            else:
+                ok, frame = cap.read()
+                if not ok or frame is None:
+                    break
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                out[index] = rotate_frame(frame, rotate)
+            index += 1
+    finally:
+        cap.release()
+    return out
 
 
 def iter_landmarks(
@@ -681,6 +758,7 @@ def iter_landmarks(
     return_images: bool = False,
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
+    rotate: int = 0,
 ) -> Generator[FrameLandmarks, None, None]:
     """Yield BlazePose results frame by frame from a video file or a camera (e.g. a webcam, index 0).
 
@@ -699,6 +777,7 @@ def iter_landmarks(
         return_images=return_images,
         min_detection_confidence=min_detection_confidence,
         min_tracking_confidence=min_tracking_confidence,
+        rotate=rotate,
     ) as stream:
         yield from stream
 
@@ -711,6 +790,7 @@ def extract_landmarks(
     max_frames: int | None = None,
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
+    rotate: int = 0,
 ) -> CaptureResult:
     """Run BlazePose on every frame of a video file.
 
@@ -721,6 +801,7 @@ def extract_landmarks(
         progress: print progress to stderr.
         max_frames: process only the first ``max_frames`` frames.
         min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
+        rotate: turn the frames this many degrees clockwise after the rotation tag (:func:`rotate_frame`).
 
     Returns:
         :class:`CaptureResult` with ``T`` = number of decoded frames; frames without a person are NaN rows.
@@ -739,6 +820,7 @@ def extract_landmarks(
         progress=progress,
         min_detection_confidence=min_detection_confidence,
         min_tracking_confidence=min_tracking_confidence,
+        rotate=rotate,
     ) as stream:
         frames = list(stream)
         if not frames and max_frames != 0:

@@ -92,7 +92,30 @@ def _cli_errors() -> Iterator[None]:
 # shared options
 # ---------------------------------------------------------------------------------------------------------------
 OutdirOpt = Annotated[
-    Path | None, typer.Option("-o", "--outdir", help="Output folder (default: runs/<input-stem>).", file_okay=False)
+    Path | None,
+    typer.Option(
+        "-o",
+        "--outdir",
+        help="Output folder (default: runs/<input-stem>, or runs/<input-stem>-<8 hex> when that folder holds "
+        "another input's run).",
+        file_okay=False,
+    ),
+]
+RotateOpt = Annotated[
+    int,
+    typer.Option(
+        "--rotate",
+        help="Turn the frames 0, 90, 180 or 270 degrees clockwise after the video's rotation tag (for a recording "
+        "that a player also shows sideways).",
+    ),
+]
+AllPeopleOpt = Annotated[
+    bool,
+    typer.Option(
+        "--all-people",
+        help="Refine every person separately into OUTDIR/person-<id>/ (own bone ratios, full outputs), with a "
+        "top-level summary.json listing them.",
+    ),
 ]
 IntrinsicsOpt = Annotated[
     Path | None,
@@ -197,8 +220,13 @@ def _model_arg(model: str | None) -> str | None:
     return str(p)
 
 
-def _default_outdir(stem: str) -> Path:
-    return Path("runs") / stem
+def _default_outdir(source, kind: str = "video") -> Path:
+    """runs/<stem>, unique per input (:func:`physiopose.runner.default_outdir`); a note when the name is derived."""
+    from physiopose import runner
+
+    out, note = runner.default_outdir(source, kind)
+    _note(note)
+    return out
 
 
 def _print_summary(summary: dict, outdir: Path) -> None:
@@ -298,12 +326,12 @@ def _select_people(data, person: str | None, frames: str | None):
     return data, selection
 
 
-def _scan_people(path, n_frames, max_frames):
+def _scan_people(path, n_frames, max_frames, rotate=0):
     """Several people in view at once? One warning line with the frame ranges and where each one is."""
     from physiopose import runner
 
     try:
-        scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames)
+        scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames, rotate=rotate)
     except (ImportError, RuntimeError, ValueError, OSError) as exc:  # best effort: the single-person run stands
         _note(f"could not look for several people in view ({exc}); --no-people-scan skips this")
         return None
@@ -317,7 +345,7 @@ def _scan_people(path, n_frames, max_frames):
     return {"scan": scan.to_dict()}
 
 
-def _one_of_several(path, person, max_frames, model_arg):
+def _one_of_several(path, person, max_frames, model_arg, rotate=0):
     """--person on a video: the multi-person landmarker on every frame, identities kept, one person's landmarks."""
     from physiopose import people, runner
 
@@ -326,18 +354,51 @@ def _one_of_several(path, person, max_frames, model_arg):
             "--person on a video uses the multi-person landmarker built from mediapipe's models; "
             "it cannot be combined with --model"
         )
-    tracks, pick = runner.extract_people(path, max_frames=max_frames)
-    track = people.choose_segment(tracks, person)
-    listed = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in tracks)
-    _note(f"--person {person}: person {track.id} of {len(tracks)} in view ({listed})")
-    chosen = {"person": person, "person_id": track.id, "person_frames": track.frames_text, "people_seen": None}
-    scan = {
-        "tracks": [t.to_dict() for t in tracks],
-        "several_in_view_frames": [list(r) for r in people.overlapping(tracks)],
-        "frame_step": 1,
-    }
-    chosen.pop("people_seen")
-    return pick(track), {"scan": scan, "chosen": chosen}
+    found = runner.extract_people(path, max_frames=max_frames, rotate=rotate)
+    track = people.choose_segment(found.tracks, person)
+    listed = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in found.tracks)
+    _note(f"--person {person}: person {track.id} of {len(found.tracks)} in view ({listed})")
+    chosen = {"person": person, "person_id": track.id, "person_frames": track.frames_text}
+    return found.pick(track), {"scan": found.to_dict(), "chosen": chosen}
+
+
+def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan):
+    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people."""
+    from physiopose import runner
+
+    if person is not None:
+        return _one_of_several(path, person, max_frames, model_arg, rotate)
+    data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
+    return data, None if no_people_scan else _scan_people(path, data.n_frames, max_frames, rotate)
+
+
+def _check_all_people_options(all_people: bool, person, bone_ratios, participant, opensim) -> None:
+    """--all-people measures everyone: options naming one person conflict with it (refused before any work)."""
+    if not all_people:
+        return
+    for given, name in ((person, "--person"), (bone_ratios, "--bone-ratios"), (participant, "--participant")):
+        if given is not None:
+            raise ValueError(f"--all-people refines everyone separately; {name} names one person: give either")
+    if opensim:
+        raise ValueError("--all-people cannot be combined with --opensim: run `physiopose opensim OUTDIR/person-<id>`")
+
+
+def _all_people(people_list, stage: Path, out: Path, *, source: str, in_view, quiet, **kw):
+    """--all-people: each person ``(segment, their LandmarkData)`` refined and written into person-<id>/, then
+    the top-level summary.json listing them; returns that summary."""
+    from physiopose import runner
+
+    if not people_list:
+        raise runner.NoPersonError(f"no person detected in any frame of {source}")
+    runs = []
+    for seg, pdata in people_list:
+        sub = runner.PERSON_FOLDER.format(id=seg.id)
+        chosen = {"person_id": seg.id, "person_frames": seg.frames_text, "all_people": True}
+        _, summary = _refine_and_write(pdata, stage / sub, out / sub, in_view={"scan": in_view, "chosen": chosen}, **kw)
+        if not quiet:
+            _print_summary(summary, out / sub)
+        runs.append((seg, summary))
+    return runner.write_people_summary(stage, out, people_list[0][1], runs, in_view)
 
 
 def _refine_and_write(
@@ -505,24 +566,34 @@ def run(
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
+    rotate: RotateOpt = 0,
+    all_people: AllPeopleOpt = False,
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
     summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
     from physiopose import runner
+    from physiopose.capture import check_rotation
 
     with _cli_errors():
-        if webcam is not None and video is not None:
-            raise ValueError("give either a VIDEO or --webcam, not both")
+        if webcam is not None and (video is not None or all_people):
+            raise ValueError(f"give either {'--all-people' if all_people else 'a VIDEO'} or --webcam, not both")
         _check_opensim_options(opensim, mass_kg, facing)
+        _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
+        check_rotation(rotate)
         model_arg = _model_arg(model)
+        if all_people and model_arg is not None:
+            raise ValueError("--all-people uses the multi-person landmarker; it cannot be combined with --model")
         path = None if webcam is not None else (video if video is not None else runner.bundled_demo())
-        out = Path(outdir or _default_outdir(f"camera{webcam}" if path is None else path.stem))
+        if outdir is not None:
+            out = Path(outdir)
+        else:
+            out = _default_outdir(f"camera:{webcam}", "webcam") if path is None else _default_outdir(path)
         runner.check_outdir(out, overwrite)
         _check_people_options(person, frames)
         bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
         camera = None
         if path is not None:
-            probe = runner.probe_video(path)
+            probe = runner.probe_video(path, rotate)
             camera = _camera(probe.width, probe.height, intrinsics, camera_name, hfov)
             _note(probe.rotation_note)
             _note(camera[1].get("note"))
@@ -539,7 +610,30 @@ def run(
             report=not no_report,
         )
         with runner.staged_outdir(out, overwrite) as stage:
-            if path is None:
+            if all_people:
+                assert path is not None  # --all-people is refused with --webcam
+                found = runner.extract_people(path, max_frames=max_frames, rotate=rotate)
+                everyone = [(t, found.pick(t)) for t in found.tracks]
+                for _, d in everyone:
+                    d.rotation_deg = probe.rotation_deg
+                summary = _all_people(
+                    everyone,
+                    stage,
+                    out,
+                    source=str(path),
+                    in_view=found.to_dict(),
+                    quiet=quiet,
+                    camera=camera,
+                    bone_state=None,
+                    bone_source="initial (--all-people: each person starts from the initial ratios)",
+                    video=path,
+                    height_m=height_m,
+                    participant=None,
+                    overlay=not no_overlay,
+                    report=not no_report,
+                    frames=frames,
+                )
+            elif path is None:
                 assert webcam is not None  # no video path only with --webcam
                 data = runner.capture_webcam(
                     webcam,
@@ -551,32 +645,33 @@ def run(
                     bone_ratios=bone_state,
                     height_m=height_m,
                     overlay_path=None if no_overlay else stage / "overlay.mp4",
+                    rotate=rotate,
                 )
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
-            elif person is not None:
-                data, in_view = _one_of_several(path, person, max_frames, model_arg)
             else:
-                data = runner.extract_video(path, model_arg, max_frames=max_frames)
-                in_view = None if no_people_scan else _scan_people(path, data.n_frames, max_frames)
-            if path is not None:
+                data, in_view = _video_data(path, person, max_frames, model_arg, rotate, no_people_scan)
                 data.rotation_deg = probe.rotation_deg
-            run_data, summary = _refine_and_write(
-                data,
-                stage,
-                out,
-                camera=camera,
-                bone_state=bone_state,
-                bone_source=bone_source,
-                video=path,
-                height_m=height_m,
-                participant=participant,
-                overlay=path is not None and not no_overlay,
-                report=not no_report,
-                person=person if path is None else None,  # a video's person was chosen among those in view
-                frames=frames,
-                in_view=in_view if path is not None else None,
-            )
+            if not all_people:
+                run_data, summary = _refine_and_write(
+                    data,
+                    stage,
+                    out,
+                    camera=camera,
+                    bone_state=bone_state,
+                    bone_source=bone_source,
+                    video=path,
+                    height_m=height_m,
+                    participant=participant,
+                    overlay=path is not None and not no_overlay,
+                    report=not no_report,
+                    person=person if path is None else None,  # a video's person was chosen among those in view
+                    frames=frames,
+                    in_view=in_view if path is not None else None,
+                )
+        if all_people:
+            typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
+            return
         _finish(run_data, summary, out, **finish)
 
 
@@ -603,19 +698,43 @@ def refine(
     opensim: OpenSimOpt = False,
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
+    all_people: AllPeopleOpt = False,
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
-    from physiopose import runner
+    from physiopose import people, runner
 
     with _cli_errors():
         _check_opensim_options(opensim, mass_kg, facing)
-        out = Path(outdir or _default_outdir(landmarks.stem))
+        _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
+        out = Path(outdir) if outdir is not None else _default_outdir(landmarks)
         runner.check_outdir(out, overwrite)
         _check_people_options(person, frames)
         bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
         data = runner.load_landmark_file(landmarks)
         camera = _camera(data.width, data.height, intrinsics, camera_name, hfov, data.normalized, data.world)
         _note(camera[1].get("note"))
+        if all_people:  # the people seen in turn (person_segments), each into person-<id>/
+            segs = people.person_segments(data.normalized, data.width, data.height)
+            with runner.staged_outdir(out, overwrite) as stage:
+                summary = _all_people(
+                    [(seg, runner.keep_frames(data, seg.start, seg.stop)) for seg in segs],
+                    stage,
+                    out,
+                    source=str(landmarks),
+                    in_view={"tracks": [seg.to_dict() for seg in segs], "frame_step": 1, "model": data.model},
+                    quiet=quiet,
+                    camera=camera,
+                    bone_state=None,
+                    bone_source="initial (--all-people: each person starts from the initial ratios)",
+                    video=video,
+                    height_m=height_m,
+                    participant=None,
+                    overlay=video is not None,
+                    report=not no_report,
+                    frames=frames,
+                )
+            typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
+            return
         with runner.staged_outdir(out, overwrite) as stage:
             run_data, summary = _refine_and_write(
                 data,
@@ -655,6 +774,7 @@ def extract(
     ],
     model: ModelOpt = None,
     max_frames: MaxFramesOpt = None,
+    rotate: RotateOpt = 0,
 ) -> None:
     """BlazePose only: write the video's landmarks (normalized and world) to a landmark file."""
     from physiopose import io as pio
@@ -665,9 +785,9 @@ def extract(
             raise ValueError(f"output must end in .parquet, .csv or .json, got {output.name!r}")
         if output.parent != Path(""):
             runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
-        probe = runner.probe_video(video)  # still images refused, rotation tag said
+        probe = runner.probe_video(video, rotate)  # still images refused, rotation tag / --rotate said
         _note(probe.rotation_note)
-        data = runner.extract_video(video, _model_arg(model), max_frames=max_frames)
+        data = runner.extract_video(video, _model_arg(model), max_frames=max_frames, rotate=rotate)
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
         fps, _ = runner.choose_fps(data.time_s, data.nominal_fps)
@@ -694,18 +814,32 @@ def people_command(
     video: Annotated[Path, typer.Argument(help="Video file.")],
     max_frames: MaxFramesOpt = None,
     output: Annotated[
-        Path | None, typer.Option("-o", "--output", help="Also write the tracks as JSON.", dir_okay=False)
+        Path | None,
+        typer.Option(
+            "-o",
+            "--output",
+            help="Also write the tracks: FILE.json (data) or FILE.html (a page with a thumbnail of each person).",
+            dir_okay=False,
+        ),
     ] = None,
+    rotate: RotateOpt = 0,
 ) -> None:
     """Every person in view (MediaPipe's multi-person pose landmarker, identities kept from frame to frame): one
     line per person with id, frame range, frames seen, mean hip position and box, for `run --person`."""
     import json
 
     from physiopose import people, runner
+    from physiopose.report import write_people_html
 
     with _cli_errors():
-        runner.probe_video(video)
-        tracks, _ = runner.extract_people(video, max_frames=max_frames)
+        if output is not None:
+            if output.suffix.lower() not in (".json", ".html", ".htm"):
+                raise ValueError(f"-o must end in .json or .html, got {output.name!r}")
+            if output.parent != Path(""):
+                runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
+        _note(runner.probe_video(video, rotate).rotation_note)
+        found = runner.extract_people(video, max_frames=max_frames, rotate=rotate)
+        tracks = found.tracks
         together = people.overlapping(tracks)
         for t in tracks:
             x0, y0, x1, y1 = t.box
@@ -715,9 +849,12 @@ def people_command(
             )
         if together:
             typer.echo("several in view at once: frames " + ", ".join(f"{a}-{b}" for a, b in together))
-        if output is not None:
+        if output is not None and output.suffix.lower() == ".json":
             doc = {"video": str(video), "tracks": [t.to_dict() for t in tracks], "several_in_view_frames": together}
             output.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        elif output is not None:
+            thumbs = runner.track_thumbnails(video, found)
+            write_people_html(output, str(video), [t.to_dict() for t in tracks], thumbs, together)
 
 
 @app.command("opensim")

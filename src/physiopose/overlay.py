@@ -251,12 +251,17 @@ def write_overlay(
     time_s: np.ndarray | None = None,
     max_frames: int | None = None,
     on_frame: Callable[[], None] | None = None,
+    rotate: int = 0,
 ) -> int:
     """Write ``overlay.mp4``: every frame of ``video`` (up to ``max_frames``) with both skeletons drawn.
 
     Frame ``t`` of the video gets row ``t`` of the landmark arrays; frames beyond the arrays are written
-    without skeleton. Returns the number of frames written.
+    without skeleton. ``rotate``: the frames are turned as BlazePose saw them (``--rotate``,
+    :func:`physiopose.capture.rotate_frame`). Returns the number of frames written.
     """
+    from physiopose.capture import check_rotation, rotate_frame
+
+    rotate = check_rotation(rotate)
     cv2 = _import_cv2()
     cap = open_video(video)
     refined_2d = project_refined(camera_frame, camera)
@@ -273,6 +278,7 @@ def write_overlay(
                 break
             if frame.ndim == 2:
                 frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+            frame = rotate_frame(frame, rotate)
             if writer is None:
                 h, w = frame.shape[:2]
                 writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))

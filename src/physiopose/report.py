@@ -598,3 +598,61 @@ def write_report(path: str | Path, run: Any, summary: Mapping[str, Any]) -> Path
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(render_html(summary, report_figures(run)), encoding="utf-8")
     return p
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# people in view (`physiopose people VIDEO -o people.html`)
+# ---------------------------------------------------------------------------------------------------------------
+def render_people_html(
+    video: str, tracks: Sequence[Mapping[str, Any]], thumbnails: Mapping[int, bytes], together: Sequence[Any]
+) -> str:
+    """The page of ``physiopose people``: one row per track (``Segment.to_dict()``) with a JPEG thumbnail (a crop
+    of the frame that shows the person best), id, frame range, frames seen, mean hip and mean box."""
+    rows = []
+    for t in tracks:
+        jpg = thumbnails.get(int(t["id"]))
+        thumb = (
+            f'<img alt="person {t["id"]}" src="data:image/jpeg;base64,{base64.b64encode(jpg).decode("ascii")}">'
+            if jpg
+            else "–"
+        )
+        x0, y0, x1, y1 = t["mean_box"]
+        hx, hy = t["mean_hip"]
+        rows.append(
+            [
+                thumb,
+                _fmt(t["id"]),
+                f"{t['frames'][0]}–{t['frames'][1]}",
+                _fmt(t["frames_with_person"]),
+                f"{hx:.2f}, {hy:.2f}",
+                f"{x0:.2f}, {y0:.2f} – {x1:.2f}, {y1:.2f}",
+                f"<code>--person {t['id']}</code> or <code>--person {hx:.2f},{hy:.2f}</code>",
+            ]
+        )
+    several = ", ".join(f"{a}–{b}" for a, b in together) or "none"
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'><title>physiopose people</title>",
+        f"<style>{_CSS} td:first-child img {{ height: 160px; }}</style></head><body>",
+        f"<h1>People in view — {html.escape(Path(video).name)}</h1>",
+        f"<p class='note'>{html.escape(video)}: {len(tracks)} people; several in view at once in frames "
+        f"{html.escape(several)}. Frames are 0-based; positions are image fractions (x of the width, y of the "
+        "height, from the top left).</p>",
+        _table(
+            ["thumbnail", "id", "frames", "frames seen", "mean hip x, y", "mean box x0, y0 – x1, y1", "choose"], rows
+        ),
+        "</body></html>",
+    ]
+    return "\n".join(parts)
+
+
+def write_people_html(
+    path: str | Path,
+    video: str,
+    tracks: Sequence[Mapping[str, Any]],
+    thumbnails: Mapping[int, bytes],
+    together: Sequence[Any],
+) -> Path:
+    """Write :func:`render_people_html` to ``path``."""
+    p = Path(path)
+    p.write_text(render_people_html(video, tracks, thumbnails, together), encoding="utf-8")
+    return p

@@ -167,6 +167,8 @@ class LandmarkData:
     """Wall-clock seconds spent decoding and running BlazePose (NaN for landmark files)."""
     rotation_deg: int = 0
     """The video's rotation tag, applied to the frames before BlazePose (:func:`probe_video`)."""
+    rotate_deg: int = 0
+    """The extra clockwise turn asked for (``--rotate``), applied after the tag, before BlazePose."""
 
     @property
     def n_frames(self) -> int:
@@ -255,14 +257,15 @@ def strictly_increasing(time_s: np.ndarray, fps: float | None) -> np.ndarray:
     return t
 
 
-def probe_video(video: str | Path) -> Any:
+def probe_video(video: str | Path, rotate: int = 0) -> Any:
     """:func:`physiopose.capture.probe_video` with the native log lines kept off the terminal: size after the
-    rotation tag, declared frame count; refuses still images and files that are not videos (ValueError)."""
+    rotation tag and ``rotate``, declared frame count; refuses still images and files that are not videos
+    (ValueError)."""
     quiet_native_logs()
     from physiopose.capture import probe_video as _probe
 
     with silenced_native_stderr():
-        return _probe(video)
+        return _probe(video, rotate)
 
 
 def extract_video(
@@ -271,8 +274,10 @@ def extract_video(
     *,
     max_frames: int | None = None,
     progress: bool | None = None,
+    rotate: int = 0,
 ) -> LandmarkData:
-    """Run BlazePose on every frame of a video file (frames without a person are NaN rows).
+    """Run BlazePose on every frame of a video file (frames without a person are NaN rows); ``rotate``: the
+    frames are turned that many degrees clockwise first (after the rotation tag).
 
     Raises:
         FileNotFoundError, ValueError: missing file, not a video, no decodable frame.
@@ -282,7 +287,7 @@ def extract_video(
     from physiopose.capture import LandmarkStream
 
     with silenced_native_stderr():
-        stream = LandmarkStream(video, model, max_frames=max_frames)
+        stream = LandmarkStream(video, model, max_frames=max_frames, rotate=rotate)
     with stream:
         total = stream.frame_count_hint
         if total is not None and max_frames is not None:
@@ -301,7 +306,9 @@ def extract_video(
                 bar.advance()
         if not frames:
             raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
-        return _stream_data(frames, stream, source=str(video), kind="video")
+        data = _stream_data(frames, stream, source=str(video), kind="video")
+        data.rotate_deg = stream.rotate
+        return data
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -331,7 +338,9 @@ class PeopleScan:
         }
 
 
-def scan_people(video: str | Path, *, n_frames: int | None = None, max_frames: int | None = None) -> PeopleScan:
+def scan_people(
+    video: str | Path, *, n_frames: int | None = None, max_frames: int | None = None, rotate: int = 0
+) -> PeopleScan:
     """Look for several people in view with the multi-person landmarker (VIDEO mode) on every ``step``-th frame
     (at least every 3rd, about :data:`SCAN_FRAMES` frames): the single-person pose follows only one of them.
     Track frame counts are of the frames looked at."""
@@ -342,7 +351,7 @@ def scan_people(video: str | Path, *, n_frames: int | None = None, max_frames: i
     total = min(n for n in (n_frames, max_frames) if n) if (n_frames or max_frames) else SCAN_FRAMES * 3
     step = max(3, math.ceil(total / SCAN_FRAMES))
     with silenced_native_stderr():
-        stream = PeopleStream(video, step=step, max_frames=max_frames)
+        stream = PeopleStream(video, step=step, max_frames=max_frames, rotate=rotate)
         with stream:
             frames = list(stream)
     # identities over the sampled frames: gaps and movement are `step` times larger
@@ -350,18 +359,85 @@ def scan_people(video: str | Path, *, n_frames: int | None = None, max_frames: i
     return PeopleScan(tracks, overlapping(tracks), step, stream.model, stream.elapsed_s)
 
 
+@dataclass
+class PeoplePass:
+    """Every person in view on every frame of a video (the multi-person landmarker, VIDEO mode), identities kept
+    by :func:`physiopose.people.track_people`."""
+
+    tracks: list[Segment]
+    frames: list[Any]
+    """:class:`physiopose.capture.PeopleFrame` per decoded frame."""
+    members: dict[int, dict[int, int]]
+    """For each track id, ``{frame index: pose index in that frame}``."""
+    time_s: np.ndarray
+    width: int | None
+    height: int | None
+    nominal_fps: float | None
+    model: str
+    source: str
+    elapsed_s: float
+    rotate_deg: int = 0
+
+    def pick(self, track: Segment) -> LandmarkData:
+        """That person's landmarks as a recording (rows where the person is not seen are NaN)."""
+        T = len(self.frames)
+        normalized = np.full((T, 33, 3), np.nan)
+        world = np.full((T, 33, 3), np.nan)
+        visibility = np.full((T, 33), np.nan)
+        for i, k in self.members[track.id].items():
+            normalized[i], world[i], visibility[i] = self.frames[i].poses[k][:3]
+        return LandmarkData(
+            time_s=self.time_s,
+            normalized=normalized,
+            world=world,
+            visibility=visibility,
+            width=self.width,
+            height=self.height,
+            nominal_fps=self.nominal_fps,
+            model=self.model,
+            source=self.source,
+            kind="video",
+            blazepose_s=self.elapsed_s,
+            rotate_deg=self.rotate_deg,
+        )
+
+    def representative(self, track: Segment) -> tuple[int, tuple[float, float, float, float]]:
+        """The frame that shows the person best (the highest mean landmark visibility of their frames; the
+        earliest on a tie) and their landmarks' box in it (image fractions, clipped to the image)."""
+        best, best_vis = -1, -1.0
+        for i, k in sorted(self.members[track.id].items()):
+            v = float(np.nanmean(self.frames[i].poses[k][2]))
+            if np.isfinite(v) and v > best_vis:
+                best, best_vis = i, v
+        if best < 0:
+            best = min(self.members[track.id])
+        xy = self.frames[best].poses[self.members[track.id][best]][0][:, :2]
+        lo, hi = np.clip(np.nanmin(xy, axis=0), 0, 1), np.clip(np.nanmax(xy, axis=0), 0, 1)
+        return best, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+    def to_dict(self) -> dict[str, Any]:
+        """``summary.json`` → ``people.in_view``: the tracks, the frames with several in view, every frame seen."""
+        from physiopose.people import overlapping
+
+        return {
+            "tracks": [t.to_dict() for t in self.tracks],
+            "several_in_view_frames": [list(r) for r in overlapping(self.tracks)],
+            "frame_step": 1,
+            "model": self.model,
+        }
+
+
 def extract_people(
-    video: str | Path, *, max_frames: int | None = None, progress: bool | None = None
-) -> tuple[list[Segment], Any]:
+    video: str | Path, *, max_frames: int | None = None, progress: bool | None = None, rotate: int = 0
+) -> PeoplePass:
     """Every person in view on every frame (multi-person landmarker, VIDEO mode), with identities kept
-    (:func:`physiopose.people.track_people`). Returns ``(tracks, pick)``: ``pick(track)`` is that person's
-    :class:`LandmarkData` (rows where the person is not seen are NaN)."""
+    (:func:`physiopose.people.track_people`); ``rotate`` as in :func:`extract_video`."""
     quiet_native_logs()
     from physiopose.capture import PeopleStream
     from physiopose.people import track_people
 
     with silenced_native_stderr():
-        stream = PeopleStream(video, max_frames=max_frames)
+        stream = PeopleStream(video, max_frames=max_frames, rotate=rotate)
     with stream:
         total = stream.frame_count_hint
         if total is not None and max_frames is not None:
@@ -374,32 +450,55 @@ def extract_people(
                     bar.advance()
     if not frames:
         raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
-    T = len(frames)
-    tracks, members = track_people(frames, T, stream.width, stream.height)
+    tracks, members = track_people(frames, len(frames), stream.width, stream.height)
     nominal = stream.fps if math.isfinite(stream.fps) else None
-    time_s = strictly_increasing(np.array([f.time_s for f in frames]), nominal)
+    return PeoplePass(
+        tracks=tracks,
+        frames=frames,
+        members=members,
+        time_s=strictly_increasing(np.array([f.time_s for f in frames]), nominal),
+        width=stream.width,
+        height=stream.height,
+        nominal_fps=nominal,
+        model=stream.model,
+        source=str(video),
+        elapsed_s=stream.elapsed_s,
+        rotate_deg=stream.rotate,
+    )
 
-    def pick(track: Segment) -> LandmarkData:
-        normalized = np.full((T, 33, 3), np.nan)
-        world = np.full((T, 33, 3), np.nan)
-        visibility = np.full((T, 33), np.nan)
-        for i, k in members[track.id].items():
-            normalized[i], world[i], visibility[i] = frames[i].poses[k][:3]
-        return LandmarkData(
-            time_s=time_s,
-            normalized=normalized,
-            world=world,
-            visibility=visibility,
-            width=stream.width,
-            height=stream.height,
-            nominal_fps=nominal,
-            model=stream.model,
-            source=str(video),
-            kind="video",
-            blazepose_s=stream.elapsed_s,
-        )
 
-    return tracks, pick
+THUMBNAIL_HEIGHT = 160
+"""Height in pixels of the thumbnails of :func:`track_thumbnails`."""
+
+
+def track_thumbnails(video: str | Path, people_pass: PeoplePass, height: int = THUMBNAIL_HEIGHT) -> dict[int, bytes]:
+    """A JPEG crop of each track's representative frame (:meth:`PeoplePass.representative`: the person's box
+    with a 15 % margin), ``height`` pixels high; ``{track id: JPEG bytes}``."""
+    import cv2
+
+    from physiopose.capture import read_frames
+
+    wanted = {t.id: people_pass.representative(t) for t in people_pass.tracks}
+    with silenced_native_stderr():
+        images = read_frames(video, {i for i, _ in wanted.values()}, rotate=people_pass.rotate_deg)
+    out = {}
+    for tid, (i, (x0, y0, x1, y1)) in wanted.items():
+        img = images.get(i)
+        if img is None:
+            continue
+        h, w = img.shape[:2]
+        mx, my = 0.15 * (x1 - x0), 0.15 * (y1 - y0)
+        c0, c1 = max(0, int((x0 - mx) * w)), min(w, int(math.ceil((x1 + mx) * w)))
+        r0, r1 = max(0, int((y0 - my) * h)), min(h, int(math.ceil((y1 + my) * h)))
+        if c1 - c0 < 2 or r1 - r0 < 2:
+            continue
+        crop = img[r0:r1, c0:c1]
+        scale = height / crop.shape[0]
+        crop = cv2.resize(crop, (max(1, round(crop.shape[1] * scale)), height), interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        if ok:
+            out[tid] = buf.tobytes()
+    return out
 
 
 def _stream_data(frames: list[Any], stream: Any, source: str, kind: str) -> LandmarkData:
@@ -496,17 +595,21 @@ def read_intrinsics(path: str | Path, camera_name: str | None = None) -> Camera:
     return cams[key].to_camera()
 
 
-CROP_TOLERANCE = 0.01
-"""A video at most this fraction narrower/shorter than its calibration is taken as cropped at the right/bottom
-edge (codec padding: Pose2Sim's 1080-px videos of a 1088-px calibration), with the intrinsics kept."""
+CROP_MAX_PX = 15
+"""A video at most this many pixels narrower/shorter than its calibration (and not of the same aspect ratio) is
+taken as cropped at the right/bottom edge, with the intrinsics kept. The cause is codec padding: encoders work on
+16-pixel macroblocks, so a camera's 1088-px frame is stored as 1080 px (Pose2Sim's cam01/02 of a 1088×1920
+Qualisys calibration; ``evaluate --multiview`` measured the kept intrinsics best there). This replaced a 1 % rule,
+which refused the same padding on small videos (368 → 360 px is 2.2 %) and allowed 19 px of a 1920-px side, more
+than any padding."""
 
 
 def fit_intrinsics(cam: Camera, width: int, height: int, where: str) -> tuple[Camera, str, str]:
     """Intrinsics calibrated for another image size, fitted to the video's: ``(camera, how, one-line note)``.
 
-    Same aspect ratio (within 0.1 %): rescaled. A few pixels fewer at the right/bottom edge (at most
-    :data:`CROP_TOLERANCE`): taken as cropped, intrinsics kept (what ``evaluate --multiview`` measured best).
-    Anything else is refused (ValueError)."""
+    Same aspect ratio (within 0.1 %): rescaled. At most :data:`CROP_MAX_PX` pixels fewer at the right/bottom edge
+    (codec padding): taken as cropped, intrinsics kept (what ``evaluate --multiview`` measured best). Anything else
+    is refused (ValueError)."""
     w0, h0 = int(cam.width), int(cam.height)
     sx, sy = width / w0, height / h0
     if abs(sx / sy - 1) <= 1e-3:
@@ -516,19 +619,21 @@ def fit_intrinsics(cam: Camera, width: int, height: int, where: str) -> tuple[Ca
             "rescaled",
             f"intrinsics {where} are for {w0}x{h0} images: rescaled x{sx:.4g} to the video's {width}x{height}",
         )
-    if 1 - CROP_TOLERANCE <= sx <= 1 and 1 - CROP_TOLERANCE <= sy <= 1:
+    if 0 <= w0 - width <= CROP_MAX_PX and 0 <= h0 - height <= CROP_MAX_PX:
         kept = Camera(cam.fx, cam.fy, cam.cx, cam.cy, width, height)
         return (
             kept,
             "cropped",
             (
                 f"intrinsics {where} are for {w0}x{h0} images, the video is {width}x{height}: taken as cropped at "
-                "the right/bottom edge, intrinsics kept"
+                f"the right/bottom edge by {w0 - width}x{h0 - height} px (codec padding to 16-px blocks), focal "
+                "length and principal point kept; if the video was resized instead, give its own calibration"
             ),
         )
     raise ValueError(
         f"intrinsics {where} are for {w0}x{h0} images, the video is {width}x{height} (a different aspect "
-        "ratio): give the calibration of this camera at this resolution"
+        f"ratio, and not a crop of at most {CROP_MAX_PX} px at the right/bottom edge): give the calibration of this "
+        "camera at this resolution"
     )
 
 
@@ -746,11 +851,40 @@ WARM_UP_FRAMES = 4
 # ---------------------------------------------------------------------------------------------------------------
 # tables
 # ---------------------------------------------------------------------------------------------------------------
-def angles_table(run: RunData) -> Any:
-    """``frame, time_s, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined)."""
+def person_ids(run: RunData) -> np.ndarray:
+    """``(T,)`` the id of the person each row describes (float, NaN where nobody is seen): the chosen person's
+    (``--person``, ``--all-people``: the id of ``physiopose people`` / summary.json), else the id of the person
+    seen in turn (:func:`physiopose.people.person_segments`; 0 when only one)."""
+    det = run.data.detected
+    ids = np.full(run.data.n_frames, np.nan)
+    chosen = run.selection.get("person_id")
+    if chosen is not None:
+        ids[det] = float(chosen)
+        return ids
+    if not run.segments:
+        ids[det] = 0.0
+    for seg in run.segments:
+        rows = np.arange(seg.start, seg.stop)
+        ids[rows[det[seg.start : seg.stop]]] = float(seg.id)
+    return ids
+
+
+def _person_column(run: RunData) -> Any:
     import pandas as pd
 
-    cols: dict[str, Any] = {"frame": np.arange(run.data.n_frames), "time_s": run.data.time_s}
+    return pd.array([None if not np.isfinite(v) else int(v) for v in person_ids(run)], dtype="Int64")
+
+
+def angles_table(run: RunData) -> Any:
+    """``frame, time_s, person, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined;
+    ``person``: :func:`person_ids`, empty where nobody is seen)."""
+    import pandas as pd
+
+    cols: dict[str, Any] = {
+        "frame": np.arange(run.data.n_frames),
+        "time_s": run.data.time_s,
+        "person": _person_column(run),
+    }
     before = run.blazepose_angles
     for name in ANGLE_NAMES:
         cols[f"blazepose_{name}"] = before[name]
@@ -760,10 +894,14 @@ def angles_table(run: RunData) -> Any:
 
 
 def bones_table(run: RunData) -> Any:
-    """``frame, time_s, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
+    """``frame, time_s, person, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
     import pandas as pd
 
-    cols: dict[str, Any] = {"frame": np.arange(run.data.n_frames), "time_s": run.data.time_s}
+    cols: dict[str, Any] = {
+        "frame": np.arange(run.data.n_frames),
+        "time_s": run.data.time_s,
+        "person": _person_column(run),
+    }
     for prefix, pts in (("blazepose", run.data.world), ("refined", run.result.world)):
         for name, v in bone_lengths(pts).items():
             cols[f"{prefix}_{name}"] = v
@@ -823,6 +961,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
             "input": {
                 "kind": d.kind,
                 "path": d.source,
+                "path_resolved": input_identity(d.source, d.kind),
                 "width": d.width,
                 "height": d.height,
                 "frames": d.n_frames,
@@ -832,6 +971,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "time_s_first": float(d.time_s[0]),
                 "time_s_last": float(d.time_s[-1]),
                 "rotation_deg_applied": d.rotation_deg,
+                "rotate_deg": d.rotate_deg,
             },
             "model": d.model,
             "camera": run.camera_info,
@@ -860,6 +1000,41 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
 # ---------------------------------------------------------------------------------------------------------------
 STAGING_PREFIX = ".physiopose-partial-"
 """Name prefix of the temporary folder a run is written into, beside its output folder."""
+
+
+def input_identity(source: str | Path, kind: str = "video") -> str:
+    """What names an input for :func:`default_outdir`: a file's absolute resolved path, ``camera:N`` as is."""
+    if kind == "webcam" or str(source).startswith("camera:"):
+        return str(source)
+    return str(Path(source).expanduser().resolve())
+
+
+def _run_input(folder: Path) -> str | None:
+    """The input of the run in ``folder`` (its summary.json), None when there is no readable summary."""
+    try:
+        doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+        inp = doc["input"]
+        return str(inp.get("path_resolved") or input_identity(inp["path"], inp.get("kind", "video")))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def default_outdir(source: str | Path, kind: str = "video", root: str | Path = "runs") -> tuple[Path, str | None]:
+    """The default output folder of an input, never shared by two inputs: ``runs/<stem>``, or, when that folder
+    holds anything else than a run of this same input (another ``demo.mp4``, or files without a summary.json),
+    ``runs/<stem>-<8 hex digits of the input's path>`` (the same name every time for that input). Returns
+    ``(folder, note)``; the note (one line) says why the name was derived, None when it was not."""
+    ident = input_identity(source, kind)
+    stem = ident.replace(":", "") if ident.startswith("camera:") else Path(ident).stem
+    plain = Path(root) / stem
+    if not plain.exists() or (plain.is_dir() and not any(plain.iterdir())) or _run_input(plain) == ident:
+        return plain, None
+    import hashlib
+
+    derived = Path(root) / f"{stem}-{hashlib.sha1(ident.encode('utf-8')).hexdigest()[:8]}"
+    other = _run_input(plain)
+    what = f"the run of {other}" if other else "other files"
+    return derived, f"{plain} holds {what}: this run of {ident} goes to {derived} (-o names the folder)"
 
 
 def check_outdir(outdir: str | Path, overwrite: bool = False) -> Path:
@@ -910,6 +1085,26 @@ def staged_outdir(outdir: str | Path, overwrite: bool = False) -> Iterator[Path]
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+COMPLETE_MARKER = "summary.json"
+"""The file that marks a finished run folder (see :func:`completed_run_summary`)."""
+
+
+def completed_run_summary(outdir: str | Path) -> dict[str, Any] | None:
+    """The ``summary.json`` of a finished run folder, or None when ``outdir`` is not one (``physiopose batch``
+    skips the finished ones). :func:`write_outputs` writes :data:`COMPLETE_MARKER` last, into the staging folder,
+    and :func:`staged_outdir` moves the folder to its name only after that: a folder at its final name whose
+    summary reads and whose listed output files are all there is complete."""
+    path = Path(outdir) / COMPLETE_MARKER
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+        files = summary["outputs"]["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(files, list) or not all((path.parent / str(f)).is_file() for f in files):
+        return None
+    return summary
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -986,6 +1181,7 @@ def write_outputs(
                 time_s=d.time_s,
                 max_frames=d.n_frames,
                 on_frame=bar.advance,
+                rotate=d.rotate_deg,
             )
         files.append("overlay.mp4")
         run.timings["overlay_s"] = time.perf_counter() - t0
@@ -1004,6 +1200,59 @@ def write_outputs(
         summary["timings"]["report_s"] = run.timings["report_s"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary
+
+
+PERSON_FOLDER = "person-{id}"
+"""Sub-folder of each person's run with ``--all-people``."""
+
+
+def write_people_summary(
+    outdir: str | Path, final_dir: str | Path, data: LandmarkData, runs: list[tuple[Segment, dict[str, Any]]], in_view
+) -> dict[str, Any]:
+    """The top-level ``summary.json`` of an ``--all-people`` run: the input, the people (tracks with their frame
+    ranges) and, for each, its folder and a few figures of its own ``summary.json``."""
+    people = []
+    for seg, summary in runs:
+        s = summary["summary"]
+        people.append(
+            {
+                "id": seg.id,
+                "folder": PERSON_FOLDER.format(id=seg.id),
+                "frames": [seg.first_frame, seg.last_frame],
+                "frames_with_person": s["frames_with_person"],
+                "mean_box": [round(v, 4) for v in seg.box],
+                "mean_hip": [round(v, 4) for v in seg.hip],
+                "bone_ratios_final": s["bone_ratios_final"],
+                "mean_angles_deg": s["mean_angles_deg"]["refined"],
+            }
+        )
+    files = [p["folder"] + "/" for p in people] + ["summary.json"]
+    doc = pio.to_jsonable(
+        {
+            "physiopose_version": physiopose.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "input": {
+                "kind": data.kind,
+                "path": data.source,
+                "path_resolved": input_identity(data.source, data.kind),
+                "width": data.width,
+                "height": data.height,
+                "frames": data.n_frames,
+                "rotation_deg_applied": data.rotation_deg,
+                "rotate_deg": data.rotate_deg,
+            },
+            "people": {
+                "all_people": True,
+                "runs": people,
+                "in_view": in_view,
+                "note": "each person refined separately into its own folder (own bone ratios, full outputs); frames "
+                "are 0-based rows of the tables",
+            },
+            "outputs": {"dir": str(final_dir), "files": files},
+        }
+    )
+    Path(outdir, "summary.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return doc
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1029,12 +1278,13 @@ def capture_webcam(
     height_m: float | None = None,
     overlay_path: str | Path | None = None,
     show: bool | None = None,
+    rotate: int = 0,
 ) -> LandmarkData:
     """BlazePose + live refinement on a camera until ``q``/Esc in the window, Ctrl-C, or a frame/time limit.
 
     With a display, a window shows the refined skeleton (:class:`physiopose.Refiner`, causal, as the frames
-    arrive). ``overlay_path`` records the annotated frames. Returns the landmarks for the offline pass
-    (:func:`refine_landmarks`) that writes the files.
+    arrive). ``overlay_path`` records the annotated frames; ``rotate`` turns the frames clockwise first. Returns
+    the landmarks for the offline pass (:func:`refine_landmarks`) that writes the files.
 
     Raises:
         RuntimeError: the camera cannot be opened.
@@ -1047,7 +1297,7 @@ def capture_webcam(
 
     show = display_available() if show is None else show
     with silenced_native_stderr():
-        stream = LandmarkStream(int(index), model, max_frames=max_frames, return_images=True)
+        stream = LandmarkStream(int(index), model, max_frames=max_frames, return_images=True, rotate=rotate)
     frames = []
     refiner = None
     writer = None
@@ -1095,4 +1345,6 @@ def capture_webcam(
                 cv2.destroyWindow(window)
     if not frames:
         raise RuntimeError(f"camera {index} delivered no frame")
-    return _stream_data(frames, stream, source=f"camera:{int(index)}", kind="webcam")
+    data = _stream_data(frames, stream, source=f"camera:{int(index)}", kind="webcam")
+    data.rotate_deg = stream.rotate
+    return data
