@@ -4,6 +4,7 @@ Methods, all minimising the same per-frame cost from the same inputs:
 * compiled  — the default: numba-compiled cost, analytic gradient and L-BFGS loop;
 * scipy     — SciPy's L-BFGS-B driving the compiled cost and analytic gradient;
 * scipy-fd  — the plain reference: SciPy's L-BFGS-B with its finite-difference gradient on the NumPy cost.
+Also prints the per-frame latency of ``Refiner.step`` (median, p99), the streaming path the service uses.
 Each method refines the whole recording (warm-started frame to frame, as in use); the finite-difference
 reference is run on the first --fd-frames frames only (it is slow), and the compiled solver's figures are also
 given on those frames. Speeds are the best of --repeat runs. Mean converged costs are printed per method.
@@ -50,6 +51,19 @@ def timed(solver: str, data, frames: slice, repeat: int):
     return det.sum() / best, float(np.mean(res.cost[det])), float(np.mean(res.iterations[det])), res
 
 
+def stream_latencies(data, repeat: int) -> np.ndarray:
+    """Per-frame wall time (ms) of :meth:`physiopose.Refiner.step` over the recording, ``repeat`` times."""
+    n, w, v, fps, cam = data
+    out = []
+    for _ in range(repeat):
+        refiner = pp.Refiner(cam, fps)
+        for t in range(n.shape[0]):
+            t0 = time.perf_counter()
+            refiner.step(n[t], w[t], v[t])
+            out.append(time.perf_counter() - t0)
+    return np.array(out) * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--recording", type=Path, default=ROOT / "data/landmarks/pose2sim-single/cam01.npz")
@@ -79,7 +93,12 @@ def main() -> None:
         count = len(range(*frames.indices(n_frames)))
         rows.append((label, count, fps, cost))
         print(f"{label:10s} {count:7d} {fps:10.1f} {cost:12.6f} {its:11.1f}")
-    print(f"\nspeed-up of compiled over scipy (analytic gradient), whole recording: {rows[0][2] / rows[1][2]:.1f}x")
+    step_ms = stream_latencies(data, args.repeat)
+    print(
+        f"\nRefiner.step (one frame at a time, as the service streams; {step_ms.size} frames): "
+        f"median {np.median(step_ms):.3f} ms, p99 {np.percentile(step_ms, 99):.3f} ms, max {step_ms.max():.3f} ms"
+    )
+    print(f"speed-up of compiled over scipy (analytic gradient), whole recording: {rows[0][2] / rows[1][2]:.1f}x")
     print(
         f"speed-up of compiled over the scipy finite-difference reference, first {args.fd_frames} frames: "
         f"{rows[2][2] / rows[3][2]:.0f}x (mean cost {rows[2][3]:.6f} vs {rows[3][3]:.6f})"
