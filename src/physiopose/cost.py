@@ -64,9 +64,11 @@ from physiopose.skeleton import (
     LIMBS,
     N_JOINTS,
     N_LIMBS,
+    N_POINTS,
     P_HIP_MID,
     P_SHOULDER_MID,
     TORSO_LIMB,
+    points_from_joints,
 )
 
 TORSO_LIMBS = np.array([li for limbs in TORSO_LIMB.values() for li in limbs], dtype=np.int64)
@@ -230,14 +232,14 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
     lam1, lam2, lam5, s_target = p.weights[LAMBDA1], p.weights[LAMBDA2], p.weights[LAMBDA5], p.weights[S_TARGET]
     w_h, delta, w_r, eps = p.weights[W_TRUST], p.weights[TRUST_MARGIN], p.weights[W_RATE], p.weights[RATE_MARGIN]
     nj = N_JOINTS
-    pts = np.empty((14, 3))
+    pts = np.empty((N_POINTS, 3))
     for j in range(nj):
         for d in range(3):
             pts[j, d] = x[3 * j + d]
     for d in range(3):
         pts[P_SHOULDER_MID, d] = 0.5 * (pts[J_L_SHOULDER, d] + pts[J_R_SHOULDER, d])
         pts[P_HIP_MID, d] = 0.5 * (pts[J_L_HIP, d] + pts[J_R_HIP, d])
-    gp = np.zeros((14, 3))
+    gp = np.zeros((N_POINTS, 3))
     f = 0.0
 
     # --- line of sight J_S ---
@@ -362,9 +364,7 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
     w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta, w_r, eps = p.weights
     joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
-    sh = 0.5 * (joints[0] + joints[1])
-    hip = 0.5 * (joints[6] + joints[7])
-    pts = np.vstack([joints, sh, hip])
+    pts = points_from_joints(joints)
     # J_S
     xi_s = np.sum(pts[:N_JOINTS] * p.rays, axis=1) / np.linalg.norm(pts[:N_JOINTS], axis=1)
     j_s = np.mean(p.sight_rho * ((1.0 - p.sight_a * xi_s) ** 2 - (1.0 - p.sight_a) ** 2))

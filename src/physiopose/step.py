@@ -46,6 +46,7 @@ from physiopose.skeleton import (
     L_ELBOW,
     N_JOINTS,
     N_LANDMARKS,
+    N_POINTS,
     P_HIP_MID,
     P_SHOULDER_MID,
     R_ELBOW,
@@ -316,7 +317,7 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
     if opts[O_VISIBILITY_FLOOR] > 0.0:
         for j in range(N_JOINTS):
             rho[j] = min(1.0, (vj[j] / opts[O_VISIBILITY_FLOOR]) ** 2)
-    rho_pts = np.empty(N_JOINTS + 2)
+    rho_pts = np.empty(N_POINTS)
     rho_pts[:N_JOINTS] = rho
     rho_pts[P_SHOULDER_MID] = min(rho[J_L_SHOULDER], rho[J_R_SHOULDER])
     rho_pts[P_HIP_MID] = min(rho[J_L_HIP], rho[J_R_HIP])
@@ -456,7 +457,7 @@ def swapped_of(option: int) -> tuple[bool, bool]:
 def _points(joints: np.ndarray) -> np.ndarray:
     """``(12, 3)`` joints → ``(14, 3)`` with the shoulder and hip mid-points
     (:func:`physiopose.skeleton.points_from_joints`)."""
-    pts = np.empty((N_JOINTS + 2, 3))
+    pts = np.empty((N_POINTS, 3))
     pts[:N_JOINTS] = joints
     pts[P_SHOULDER_MID] = 0.5 * (joints[J_L_SHOULDER] + joints[J_R_SHOULDER])
     pts[P_HIP_MID] = 0.5 * (joints[J_L_HIP] + joints[J_R_HIP])
