@@ -14,6 +14,7 @@ from physiopose.multiview import (  # noqa: E402
     CalibratedCamera,
     MultiviewReference,
     build_reference,
+    read_calibration,
     read_qualisys_calibration,
     read_toml_calibration,
     triangulate,
@@ -275,7 +276,7 @@ def test_calibrated_camera_validation_and_projection() -> None:
     reason="development data or landmark files missing",
 )
 def test_build_reference_pose2sim_single(tmp_path: Path) -> None:
-    ref = build_reference(DATA / "pose2sim-single", extract_missing=False)
+    ref = build_reference(DATA / "pose2sim-single", REPO / "data/landmarks/pose2sim-single", extract_missing=False)
     assert ref.names == ["cam01", "cam02", "cam03", "cam04"]
     T = len(ref.time_s)
     assert T == 100 and ref.world_all.shape == (T, 33, 3)
@@ -296,3 +297,26 @@ def test_build_reference_pose2sim_single(tmp_path: Path) -> None:
     np.testing.assert_allclose(back.loo["cam02"], ref.loo["cam02"], atol=1e-5, equal_nan=True)
     np.testing.assert_array_equal(back.swaps, ref.swaps)
     assert back.camera("cam02").width == 1080
+
+
+def test_build_reference_looks_nothing_up_in_the_source_tree(tmp_path: Path) -> None:
+    """Without ``landmarks_dir`` and with extraction off, the error says what to pass (no repository path used)."""
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    cams = _rig(2)
+    write_toml_calibration(rec / "calib.toml", cams)
+    for c in cams:
+        (rec / f"{c.name}.mp4").write_bytes(b"")
+    with pytest.raises(ValueError, match="no landmarks_dir given and extract_missing=False"):
+        build_reference(rec, extract_missing=False)
+    with pytest.raises(FileNotFoundError, match="landmark file missing"):
+        build_reference(rec, tmp_path / "empty", extract_missing=False)
+    assert list(read_calibration(rec / "calib.toml")) == [c.name for c in cams]
+
+
+def test_module_entry_point_needs_an_output_path(capsys) -> None:
+    from physiopose.multiview.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["some-recording"])
+    assert "out" in capsys.readouterr().err

@@ -418,10 +418,10 @@ def apply_extrinsics(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.nda
 
 def extrinsics_from_calibration(path: PathLike, camera: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(R, t)`` world → camera of one camera of a ``.qca.txt`` (Qualisys) or ``.toml`` (OpenCV/Pose2Sim) file."""
-    from physiopose.multiview import read_qualisys_calibration, read_toml_calibration
+    from physiopose.multiview import read_calibration
 
     p = Path(path)
-    cams = read_toml_calibration(p) if p.suffix.lower() == ".toml" else read_qualisys_calibration(p)
+    cams = read_calibration(p)
     if camera is None:
         if len(cams) != 1:
             raise ValueError(f"{p} has cameras {list(cams)}: name one")

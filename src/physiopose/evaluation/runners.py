@@ -20,8 +20,6 @@ from physiopose.evaluation.core import (
     write_results,
 )
 
-_REPO_ROOT = Path(__file__).resolve().parents[3]
-
 
 def _load_landmarks(path: Path) -> Any:
     """A :class:`physiopose.capture.CaptureResult` npz, or a landmark table/JSON (:func:`physiopose.io.read_landmarks`).
@@ -112,13 +110,13 @@ def evaluate_multiview(
         from physiopose.opensim import import_opensim
 
         import_opensim()  # say it before any work
-    from physiopose.multiview import _find_calibration, build_reference
+    from physiopose.multiview import build_reference, find_calibration
 
     rdir = Path(recording_dir)
     out = Path(outdir)
     if not rdir.is_dir():
         raise FileNotFoundError(f"recording directory not found: {rdir}")
-    calib = _find_calibration(rdir)
+    calib = find_calibration(rdir)
     names = [n for n in calib if views is None or n in views]
     lm_files = landmarks_for_recording(
         rdir, out / "landmarks", names, None if landmarks_dir is None else Path(landmarks_dir), progress
