@@ -282,7 +282,8 @@ class Refiner:
             return self.missing()
         out_world = np.empty((N_LANDMARKS, 3))
         out_cam = np.empty((N_LANDMARKS, 3))
-        option, cost, iterations = self._detected(np.ascontiguousarray(n[:, :2]), w, v, out_world, out_cam)
+        c = np.ascontiguousarray  # one compiled specialisation: C-contiguous float64 arrays
+        option, cost, iterations = self._detected(c(n[:, :2]), c(w), c(v), out_world, out_cam)
         angles = {k: float(a) for k, a in body_angles(out_world).items()}
         return FrameResult(
             out_world,
