@@ -877,6 +877,7 @@ def opensim_command(
 _OPTIONAL_COMMAND_MODULES = (
     "physiopose.evaluation.cli",  # issue 4: `physiopose evaluate`
     "physiopose.service.cli",  # issue 5: `physiopose serve`, `physiopose keys`
+    "physiopose.batch",  # issue 11: `physiopose batch` (Dask)
 )
 
 
