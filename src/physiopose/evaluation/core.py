@@ -361,6 +361,118 @@ def split_of(recording: str, view: str, tuning_views: Sequence[str] | None = Non
     return "tuning" if view in tv else "held-out"
 
 
+_CONVENTIONS = {
+    "mpjpe": "12 joints; both skeletons hip-centred, estimate scaled per frame by the least-squares factor; "
+    "mean/std over all (frame, joint) errors; XY = x, y components of the same aligned error",
+    "pa_mpjpe": "per-frame similarity Procrustes (rotation, scale, translation); the field's second convention",
+    "angle_error": "|theta - theta_ref| of the eight body angles; 'mean' = average of the eight angle means",
+    "share_below_12deg": "share of (frame, angle) errors below the 12 degree clinical threshold",
+    "angle_error_p95_deg": "95th percentile of all (frame, angle) errors, the eight angles pooled",
+    "spikes": f"frames of an angle that belong to a run of 1-{metrics.SPIKE_MAX_FRAMES} frames differing by "
+    f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
+    "before and the frame after the run, where the reference angle does not do the same "
+    "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
+    "bone_length_variance": "per bone, variance over frames after one scale per sequence matching the "
+    "reference's mean summed fixed bone length",
+    "bone_length_bias": "mean bone length (after that scale) minus the reference's mean bone length",
+    "summary": "frames pooled over the sequences of a group; bone-length variance averaged over sequences",
+    "splits": "'tuning': the engine's weights were tuned on this view (scripts/tune.py); 'held-out': not",
+}
+"""``results["conventions"]``: how each figure is computed (``evaluate_sequences(conventions=...)`` adds to it)."""
+
+_UNITS = {"mpjpe": "mm", "angles": "degrees", "bone_length_variance": "mm^2", "bone_length_bias": "mm"}
+
+_MEAN_OF_VIEWS = {
+    "mpjpe_3d_mm": ("mpjpe_3d_mm", "mean"),
+    "mpjpe_xy_mm": ("mpjpe_xy_mm", "mean"),
+    "pa_mpjpe_mm": ("pa_mpjpe_mm", "mean"),
+    "angle_error_mean_deg": ("angle_error_deg", "mean"),
+    "share_below_12deg": ("share_below_12deg",),
+    "angle_error_p95_deg": ("angle_error_p95_deg",),
+    "spikes_total": ("spikes", "total"),
+    "bone_length_variance_mean_mm2": ("bone_length_variance_mm2", "mean"),
+}
+"""``mean_of_views`` entries: name → path of the per-view summary figure averaged over a group's views."""
+
+
+def _dig(d: Any, path: tuple[str, ...]) -> Any:
+    for k in path:
+        d = d[k]
+    return d
+
+
+def _view_record(
+    seq: SequenceInput, ref: np.ndarray, info: dict[str, Any], reused: bool, scores: dict[str, SequenceScores]
+) -> dict[str, Any]:
+    """``results["views"][name]``: the sequence's facts, the refinement's and each method's summary."""
+    _, rr = _mask_common(ref, ref)
+    return {
+        "split": seq.split,
+        "person": seq.person,
+        "n_frames": int(ref.shape[0]),
+        "fps": float(seq.fps),
+        "camera": None if seq.camera is None else seq.camera.to_dict(),
+        "reference_bone_length_variance_mm2": metrics.bone_length_variance(rr),
+        "refinement": {
+            "seconds": info["seconds"],
+            "swapped_frames": info["swapped_frames"],
+            "bone_ratios_reset": info["ratios_reset"].to_dict(),
+            "bone_ratios_reused": info["ratios_reused"].to_dict(),
+            "reused_from_previous_video": reused,
+        },
+        **seq.info,
+        "methods": {m: summarize([s]) for m, s in scores.items()},
+    }
+
+
+def _ablation_row(view: dict[str, Any], scores: dict[str, SequenceScores]) -> dict[str, Any]:
+    """``results["ablation"]["views"][name]``: refined with reset vs reused bone ratios on one sequence."""
+    a, b = view["methods"]["refined_reset"], view["methods"]["refined_reused"]
+    row: dict[str, Any] = {
+        "split": view["split"],
+        "reused_from_previous_video": view["refinement"]["reused_from_previous_video"],
+    }
+    for key, path in (
+        ("mpjpe_3d_mm", ("mpjpe_3d_mm",)),
+        ("mpjpe_xy_mm", ("mpjpe_xy_mm",)),
+        ("angle_error_mean_deg", ("angle_error_deg", "mean")),
+        ("share_below_12deg", ("share_below_12deg",)),
+        ("angle_error_p95_deg", ("angle_error_p95_deg",)),
+    ):
+        row[key] = {"reset": _dig(a, path), "reused": _dig(b, path)}
+    row["bone_length_variance_mean_mm2"] = {
+        "reset": scores["refined_reset"].bone_var["mean"],
+        "reused": scores["refined_reused"].bone_var["mean"],
+    }
+    return row
+
+
+def _summary_groups(names: list[str], splits: dict[str, str]) -> dict[str, list[str]]:
+    """``{"all": names}`` plus one group per split that holds some but not all of the sequences."""
+    groups = {"all": names}
+    for sp in SPLITS:
+        members = [n for n in names if splits[n] == sp]
+        if members and len(members) < len(names):
+            groups[sp] = members
+    return groups
+
+
+def _mean_of_views(
+    views: dict[str, Any], summary_groups: dict[str, list[str]], methods: list[str]
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Per group and method, the per-view summary figures of :data:`_MEAN_OF_VIEWS` averaged over the views."""
+    return {
+        g: {
+            m: {
+                key: float(np.mean([_dig(views[v]["methods"][m], path) for v in members]))
+                for key, path in _MEAN_OF_VIEWS.items()
+            }
+            for m in methods
+        }
+        for g, members in summary_groups.items()
+    }
+
+
 def evaluate_sequences(
     sequences: Sequence[SequenceInput],
     *,
@@ -390,12 +502,13 @@ def evaluate_sequences(
 
     if not sequences:
         raise ValueError("nothing to evaluate")
+    if block_s is not None and not block_s > 0:
+        raise ValueError(f"block_s must be > 0, got {block_s}")
     scores: dict[str, dict[str, SequenceScores]] = {}
     estimates: dict[str, dict[str, np.ndarray]] = {}
     refs: dict[str, np.ndarray] = {}
     views: dict[str, Any] = {}
     previous: dict[str, Any] = {}
-    ablation_rows: dict[str, Any] = {}
     for k_seq, seq in enumerate(sequences):
         if on_sequence is not None:
             on_sequence(k_seq, len(sequences), seq.name)
@@ -408,87 +521,18 @@ def evaluate_sequences(
         estimates[seq.name] = est
         refs[seq.name] = ref
         scores[seq.name] = {m: score_sequence(e, ref) for m, e in est.items()}
-        _, rr = _mask_common(ref, ref)
-        views[seq.name] = {
-            "split": seq.split,
-            "person": seq.person,
-            "n_frames": int(ref.shape[0]),
-            "fps": float(seq.fps),
-            "camera": None if seq.camera is None else seq.camera.to_dict(),
-            "reference_bone_length_variance_mm2": metrics.bone_length_variance(rr),
-            "refinement": {
-                "seconds": info["seconds"],
-                "swapped_frames": info["swapped_frames"],
-                "bone_ratios_reset": info["ratios_reset"].to_dict(),
-                "bone_ratios_reused": info["ratios_reused"].to_dict(),
-                "reused_from_previous_video": prev is not None,
-            },
-            **seq.info,
-            "methods": {m: summarize([s]) for m, s in scores[seq.name].items()},
-        }
-        a, b = scores[seq.name]["refined_reset"], scores[seq.name]["refined_reused"]
-        ablation_rows[seq.name] = {
-            "split": seq.split,
-            "reused_from_previous_video": prev is not None,
-            **{
-                f"{k}": {
-                    "reset": views[seq.name]["methods"]["refined_reset"][k2],
-                    "reused": views[seq.name]["methods"]["refined_reused"][k2],
-                }
-                for k, k2 in (("mpjpe_3d_mm", "mpjpe_3d_mm"), ("mpjpe_xy_mm", "mpjpe_xy_mm"))
-            },
-            "angle_error_mean_deg": {
-                "reset": views[seq.name]["methods"]["refined_reset"]["angle_error_deg"]["mean"],
-                "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_deg"]["mean"],
-            },
-            "share_below_12deg": {
-                "reset": views[seq.name]["methods"]["refined_reset"]["share_below_12deg"],
-                "reused": views[seq.name]["methods"]["refined_reused"]["share_below_12deg"],
-            },
-            "angle_error_p95_deg": {
-                "reset": views[seq.name]["methods"]["refined_reset"]["angle_error_p95_deg"],
-                "reused": views[seq.name]["methods"]["refined_reused"]["angle_error_p95_deg"],
-            },
-            "bone_length_variance_mean_mm2": {"reset": a.bone_var["mean"], "reused": b.bone_var["mean"]},
-        }
+        views[seq.name] = _view_record(seq, ref, info, prev is not None, scores[seq.name])
     names = [s.name for s in sequences]
     splits = {s.name: s.split for s in sequences}
-    groups: dict[str, list[str]] = {n: [n] for n in names}
-    summary_groups = {"all": names}
-    for sp in SPLITS:
-        members = [n for n in names if splits[n] == sp]
-        if members and len(members) < len(names):
-            summary_groups[sp] = members
+    summary_groups = _summary_groups(names, splits)
     methods = list(METHODS)
     summary = {
         g: {m: summarize([scores[v][m] for v in members]) for m in methods} for g, members in summary_groups.items()
     }
-    mean_of_views = {
-        g: {
-            m: {
-                "mpjpe_3d_mm": float(np.mean([views[v]["methods"][m]["mpjpe_3d_mm"]["mean"] for v in members])),
-                "mpjpe_xy_mm": float(np.mean([views[v]["methods"][m]["mpjpe_xy_mm"]["mean"] for v in members])),
-                "pa_mpjpe_mm": float(np.mean([views[v]["methods"][m]["pa_mpjpe_mm"]["mean"] for v in members])),
-                "angle_error_mean_deg": float(
-                    np.mean([views[v]["methods"][m]["angle_error_deg"]["mean"] for v in members])
-                ),
-                "share_below_12deg": float(np.mean([views[v]["methods"][m]["share_below_12deg"] for v in members])),
-                "angle_error_p95_deg": float(np.mean([views[v]["methods"][m]["angle_error_p95_deg"] for v in members])),
-                "spikes_total": float(np.mean([views[v]["methods"][m]["spikes"]["total"] for v in members])),
-                "bone_length_variance_mean_mm2": float(
-                    np.mean([views[v]["methods"][m]["bone_length_variance_mm2"]["mean"] for v in members])
-                ),
-            }
-            for m in methods
-        }
-        for g, members in summary_groups.items()
-    }
-    block_frames = None
-    if block_s is not None:
-        if not block_s > 0:
-            raise ValueError(f"block_s must be > 0, got {block_s}")
-        block_frames = {s.name: max(1, int(round(block_s * s.fps))) for s in sequences}
-    sig = significance(scores, {**groups, **summary_groups}, methods, alpha, block_frames, block_s)
+    mean_of_views = _mean_of_views(views, summary_groups, methods)
+    block_frames = None if block_s is None else {s.name: max(1, int(round(block_s * s.fps))) for s in sequences}
+    groups = {**{n: [n] for n in names}, **summary_groups}
+    sig = significance(scores, groups, methods, alpha, block_frames, block_s)
     results = {
         "schema": SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -497,25 +541,8 @@ def evaluate_sequences(
         "command": command,
         "recording": recording,
         "reference": reference_info or {},
-        "units": {"mpjpe": "mm", "angles": "degrees", "bone_length_variance": "mm^2", "bone_length_bias": "mm"},
-        "conventions": {
-            "mpjpe": "12 joints; both skeletons hip-centred, estimate scaled per frame by the least-squares factor; "
-            "mean/std over all (frame, joint) errors; XY = x, y components of the same aligned error",
-            "pa_mpjpe": "per-frame similarity Procrustes (rotation, scale, translation); the field's second convention",
-            "angle_error": "|theta - theta_ref| of the eight body angles; 'mean' = average of the eight angle means",
-            "share_below_12deg": "share of (frame, angle) errors below the 12 degree clinical threshold",
-            "angle_error_p95_deg": "95th percentile of all (frame, angle) errors, the eight angles pooled",
-            "spikes": f"frames of an angle that belong to a run of 1-{metrics.SPIKE_MAX_FRAMES} frames differing by "
-            f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
-            "before and the frame after the run, where the reference angle does not do the same "
-            "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
-            "bone_length_variance": "per bone, variance over frames after one scale per sequence matching the "
-            "reference's mean summed fixed bone length",
-            "bone_length_bias": "mean bone length (after that scale) minus the reference's mean bone length",
-            "summary": "frames pooled over the sequences of a group; bone-length variance averaged over sequences",
-            "splits": "'tuning': the engine's weights were tuned on this view (scripts/tune.py); 'held-out': not",
-            **(conventions or {}),
-        },
+        "units": dict(_UNITS),
+        "conventions": {**_CONVENTIONS, **(conventions or {})},
         "methods": METHODS,
         "sequences": names,
         "splits": splits,
@@ -527,7 +554,7 @@ def evaluate_sequences(
         "ablation": {
             "description": "bone ratios reset at each video vs reused from the previous video of the same person, "
             "videos processed in the order " + " -> ".join(names),
-            "views": ablation_rows,
+            "views": {n: _ablation_row(views[n], scores[n]) for n in names},
             "summary": {
                 g: {"reset": mean_of_views[g]["refined_reset"], "reused": mean_of_views[g]["refined_reused"]}
                 for g in summary_groups

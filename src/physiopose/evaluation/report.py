@@ -9,6 +9,7 @@ are pooled (no figure or panel per sequence).
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -434,30 +435,60 @@ def _per_sequence_table(res: dict[str, Any]) -> str:
     )
 
 
-def markdown(ev: Evaluation, files: dict[str, str]) -> str:  # noqa: C901
-    res = ev.results
-    views = res["sequences"]
-    groups = _columns(res)
-    pooled = [g for g in _groups(res) if g not in views]
-    compact = _compact(res)
-    tc = res.get("dataset") == "totalcapture"
-    methods = list(METHODS)
-    unit = "sequences" if tc else "views"
+@dataclass
+class _Doc:
+    """What every section of :func:`markdown` reads: the results, the figure files and derived choices."""
 
-    def M(g: str, m: str) -> dict[str, Any]:
-        return res["views"][g]["methods"][m] if g in res["views"] else res["summary"][g][m]
+    res: dict[str, Any]
+    files: dict[str, str]
+    views: list[str]
+    groups: list[str]
+    pooled: list[str]
+    compact: bool
+    tc: bool
+    methods: list[str]
+    unit: str
 
-    L: list[str] = []
-    L.append(f"# Evaluation: {res['recording'] or 'recording'}\n")
-    L.append(f"physiopose {res['physiopose_version']}, {res['created']}. Command: `{res['command'] or '(API)'}`\n")
+    @classmethod
+    def of(cls, ev: Evaluation, files: dict[str, str]) -> _Doc:
+        res = ev.results
+        views = res["sequences"]
+        tc = res.get("dataset") == "totalcapture"
+        return cls(
+            res=res,
+            files=files,
+            views=views,
+            groups=_columns(res),
+            pooled=[g for g in _groups(res) if g not in views],
+            compact=_compact(res),
+            tc=tc,
+            methods=list(METHODS),
+            unit="sequences" if tc else "views",
+        )
+
+    def M(self, g: str, m: str) -> dict[str, Any]:
+        """Method ``m``'s figures for a sequence or a pooled group ``g``."""
+        return self.res["views"][g]["methods"][m] if g in self.res["views"] else self.res["summary"][g][m]
+
+    def label_rows(self, cells: Any) -> list[list[str]]:
+        """One row per method: its label, then ``cells(method)``."""
+        return [[METHOD_LABELS[m]] + cells(m) for m in self.methods]
+
+
+def _md_header(d: _Doc) -> list[str]:
+    res = d.res
+    L = [
+        f"# Evaluation: {res['recording'] or 'recording'}\n",
+        f"physiopose {res['physiopose_version']}, {res['created']}. Command: `{res['command'] or '(API)'}`\n",
+    ]
     ref = res["reference"]
     L.append(f"**Reference**: {ref.get('kind', '?')}. {ref.get('note', '')}\n")
-    if compact:
-        n_t = sum(1 for v in views if res["views"][v]["split"] == "tuning")
-        split_txt = f"{n_t} tuning and {len(views) - n_t} held-out {unit} (listed below)"
+    if d.compact:
+        n_t = sum(1 for v in d.views if res["views"][v]["split"] == "tuning")
+        split_txt = f"{n_t} tuning and {len(d.views) - n_t} held-out {d.unit} (listed below)"
     else:
-        split_txt = ", ".join(f"{v}: **{res['views'][v]['split']}**" for v in views)
-    if tc:
+        split_txt = ", ".join(f"{v}: **{res['views'][v]['split']}**" for v in d.views)
+    if d.tc:
         L.append(
             f"**Tuning discipline**: {split_txt}. {res['conventions'].get('splits', '')}; only 'held-out' "
             "sequences measure generalisation.\n"
@@ -467,236 +498,224 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:  # noqa: C901
             f"**Tuning discipline**: {split_txt}. 'tuning' views were used to tune the engine's weights "
             "(`scripts/tune.py`); only 'held-out' views measure generalisation.\n"
         )
-    L.append("Methods: " + "; ".join(f"**{METHOD_LABELS[m]}**: {d}" for m, d in METHODS.items()) + ".\n")
+    L.append("Methods: " + "; ".join(f"**{METHOD_LABELS[m]}**: {t}" for m, t in METHODS.items()) + ".\n")
     L.append("Conventions: " + " ".join(f"*{k}*: {v}." for k, v in res["conventions"].items()) + "\n")
-
-    # pooled summary
     L.append("## Summary (frames pooled per group)\n")
     L.append(
         "Mean angle = mean of the eight angles' mean absolute errors; p95 = 95th percentile of all (frame, "
         "angle) errors; spikes = frames of an angle in a 1–3-frame jump of more than 40° and back that the "
         "reference does not make (summed over angles and sequences); bone variance averaged over sequences.\n"
     )
-    L.extend(_pooled_tables(res, methods))
-    rejected = res.get("rejected")
-    if tc or rejected:
-        L.append("## Sequences\n")
-        lags = [res["views"][v].get("lag_frames") for v in views]
-        lags = [x for x in lags if x is not None]
-        if lags:
-            hist = ", ".join(f"{k} frames: {lags.count(k)}" for k in sorted(set(lags)))
-            L.append(
-                f"**Lag** of BlazePose behind the reference, per scored camera-sequence ({hist}); every method "
-                "is scored with its sequence's lag. BlazePose → Refined (reset) per sequence:\n"
-            )
-        L.append(_per_sequence_table(res))
-        L.append(f"![per sequence]({files['per_sequence']})\n" if "per_sequence" in files else "")
-        L.append("### Rejected (not scored)\n")
-        if rejected:
-            rows = [
-                [d["name"], _f(d.get("median_reprojection_px")), str(d.get("lag_frames", "–")), d["reason"]]
-                for d in rejected
-            ]
-            L.append(_table(["sequence", "median reprojection (px)", "lag (frames)", "reason"], rows))
-        else:
-            L.append("None.\n")
+    L.extend(_pooled_tables(res, d.methods))
+    return L
 
-    # MPJPE
-    L.append("## MPJPE\n")
-    L.append(f"![MPJPE]({files['mpjpe']})\n")
+
+def _md_sequences(d: _Doc) -> list[str]:
+    res = d.res
+    rejected = res.get("rejected")
+    if not (d.tc or rejected):
+        return []
+    L = ["## Sequences\n"]
+    lags = [res["views"][v].get("lag_frames") for v in d.views]
+    lags = [x for x in lags if x is not None]
+    if lags:
+        hist = ", ".join(f"{k} frames: {lags.count(k)}" for k in sorted(set(lags)))
+        L.append(
+            f"**Lag** of BlazePose behind the reference, per scored camera-sequence ({hist}); every method "
+            "is scored with its sequence's lag. BlazePose → Refined (reset) per sequence:\n"
+        )
+    L.append(_per_sequence_table(res))
+    L.append(f"![per sequence]({d.files['per_sequence']})\n" if "per_sequence" in d.files else "")
+    L.append("### Rejected (not scored)\n")
+    if rejected:
+        rows = [
+            [r["name"], _f(r.get("median_reprojection_px")), str(r.get("lag_frames", "–")), r["reason"]]
+            for r in rejected
+        ]
+        L.append(_table(["sequence", "median reprojection (px)", "lag (frames)", "reason"], rows))
+    else:
+        L.append("None.\n")
+    return L
+
+
+def _md_mpjpe(d: _Doc) -> list[str]:
+    L = ["## MPJPE\n", f"![MPJPE]({d.files['mpjpe']})\n"]
     for key, title in (
         ("mpjpe_3d_mm", "MPJPE 3D (mm, mean ± std)"),
         ("mpjpe_xy_mm", "MPJPE XY (mm, mean ± std)"),
         ("pa_mpjpe_mm", "PA-MPJPE (mm, mean ± std; Procrustes-aligned, the field's second convention)"),
     ):
         L.append(f"**{title}**\n")
-        rows = [
-            [METHOD_LABELS[m]] + [f"{_f(M(g, m)[key]['mean'])} ± {_f(M(g, m)[key]['std'])}" for g in groups]
-            for m in methods
-        ]
-        L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
-    L.append(f"**MPJPE 3D per joint (mm, all {unit} pooled)**\n")
-    rows = [
-        [METHOD_LABELS[m]] + [_f(M("all", m)["mpjpe_3d_mm"]["per_joint"][j]) for j in JOINT_LABELS] for m in methods
-    ]
+        rows = d.label_rows(
+            lambda m, key=key: [f"{_f(d.M(g, m)[key]['mean'])} ± {_f(d.M(g, m)[key]['std'])}" for g in d.groups]
+        )
+        L.append(_table(["method"] + [_col(d.res, g) for g in d.groups], rows))
+    L.append(f"**MPJPE 3D per joint (mm, all {d.unit} pooled)**\n")
+    rows = d.label_rows(lambda m: [_f(d.M("all", m)["mpjpe_3d_mm"]["per_joint"][j]) for j in JOINT_LABELS])
     L.append(_table(["method"] + [_JOINT_SHORT[j] for j in JOINT_LABELS], rows))
-    if "timeline" in files:
-        L.append(f"![MPJPE over time]({files['timeline']})\n")
+    if "timeline" in d.files:
+        L.append(f"![MPJPE over time]({d.files['timeline']})\n")
+    return L
 
-    # angles
-    L.append("## Body-angle errors\n")
-    L.append(f"![angles]({files['angles']})\n")
-    for g in pooled:
+
+def _md_angles(d: _Doc) -> list[str]:
+    L = ["## Body-angle errors\n", f"![angles]({d.files['angles']})\n"]
+    for g in d.pooled:
         L.append(
-            f"**Mean absolute angle error per angle (°, {_col(res, g)} pooled)**; p95 and < 12° over all "
+            f"**Mean absolute angle error per angle (°, {_col(d.res, g)} pooled)**; p95 and < 12° over all "
             "(frame, angle) errors of the group\n"
         )
-        rows = [
-            [METHOD_LABELS[m]]
-            + [_f(M(g, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
-            + [
-                _f(M(g, m)["angle_error_deg"]["mean"]),
-                _f(M(g, m)["angle_error_p95_deg"]),
-                _f(100 * M(g, m)["share_below_12deg"], 0) + " %",
-            ]
-            for m in methods
-        ]
+        rows = d.label_rows(
+            lambda m, g=g: (
+                [_f(d.M(g, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES]
+                + [
+                    _f(d.M(g, m)["angle_error_deg"]["mean"]),
+                    _f(d.M(g, m)["angle_error_p95_deg"]),
+                    _f(100 * d.M(g, m)["share_below_12deg"], 0) + " %",
+                ]
+            )
+        )
         L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["mean", "p95", "< 12°"], rows))
     L.append(
-        f"**Spikes per angle (frames, all {unit})**: a run of 1–3 frames more than 40° away (same sign) from "
+        f"**Spikes per angle (frames, all {d.unit})**: a run of 1–3 frames more than 40° away (same sign) from "
         "the frames on both sides, where the reference does not do the same (`physiopose.metrics.spike_frames`)\n"
     )
-    rows = [
-        [METHOD_LABELS[m]]
-        + [str(M("all", m)["spikes"][k]) for k in ANGLE_NAMES]
-        + [str(M("all", m)["spikes"]["total"])]
-        for m in methods
-    ]
+    rows = d.label_rows(
+        lambda m: [str(d.M("all", m)["spikes"][k]) for k in ANGLE_NAMES] + [str(d.M("all", m)["spikes"]["total"])]
+    )
     L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["total"], rows))
-    L.append(f"![angles per sequence]({files['angles_per_sequence']})\n")
-    if not compact:
-        L.append(
-            "**Mean angle error per sequence (°) / 95th percentile (°) / share of (frame, angle) errors under 12°**\n"
-        )
-        rows = [
-            [METHOD_LABELS[m]]
-            + [
-                f"{_f(M(g, m)['angle_error_deg']['mean'])} / "
-                f"{_f(M(g, m)['angle_error_p95_deg'])} / "
-                f"{_f(100 * M(g, m)['share_below_12deg'], 0)} %"
-                for g in groups
-            ]
-            for m in methods
-        ]
-        L.append(_table(["method"] + [_col(res, g) for g in groups], rows))
-        for v in views:
-            L.append(f"<details><summary>{v}: per-angle errors (°)</summary>\n")
-            rows = [
-                [METHOD_LABELS[m]] + [_f(M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES] for m in methods
-            ]
-            L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES], rows))
-            L.append("</details>\n")
-    else:
+    L.append(f"![angles per sequence]({d.files['angles_per_sequence']})\n")
+    if d.compact:
         L.append(
             "Per-sequence, per-angle errors: `results.json` → `views.<sequence>.methods.<method>.angle_error_deg`.\n"
         )
-
-    # bones
-    L.append("## Bone-length consistency\n")
-    L.append(f"![bone variance]({files['bones']})\n")
-    bones = [b for b in M("all", "blazepose")["bone_length_variance_mm2"] if b != "mean"]
-    L.append(f"**Bone-length variance (mm², mean over {unit})**; last row: the reference's own variance\n")
-    rows = [
-        [METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_variance_mm2"][b], 0) for b in bones + ["mean"]]
-        for m in methods
-    ]
-    rows.append(
-        ["reference"]
-        + [
-            _f(np.mean([res["views"][v]["reference_bone_length_variance_mm2"][b] for v in views]), 0)
-            for b in bones + ["mean"]
+        return L
+    L.append("**Mean angle error per sequence (°) / 95th percentile (°) / share of (frame, angle) errors under 12°**\n")
+    rows = d.label_rows(
+        lambda m: [
+            f"{_f(d.M(g, m)['angle_error_deg']['mean'])} / "
+            f"{_f(d.M(g, m)['angle_error_p95_deg'])} / "
+            f"{_f(100 * d.M(g, m)['share_below_12deg'], 0)} %"
+            for g in d.groups
         ]
     )
-    L.append(_table(["method"] + [b.replace("left_", "L ").replace("right_", "R ") for b in bones] + ["mean"], rows))
-    L.append("**Bone-length bias (mm, mean length after one scale per sequence minus the reference's)**\n")
-    rows = [[METHOD_LABELS[m]] + [_f(M("all", m)["bone_length_bias_mm"][b], 0) for b in bones] for m in methods]
-    L.append(_table(["method"] + [b.replace("left_", "L ").replace("right_", "R ") for b in bones], rows))
+    L.append(_table(["method"] + [_col(d.res, g) for g in d.groups], rows))
+    for v in d.views:
+        L.append(f"<details><summary>{v}: per-angle errors (°)</summary>\n")
+        rows = d.label_rows(lambda m, v=v: [_f(d.M(v, m)["angle_error_deg"][k]["mean"]) for k in ANGLE_NAMES])
+        L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES], rows))
+        L.append("</details>\n")
+    return L
 
-    # statistics
+
+def _md_bones(d: _Doc) -> list[str]:
+    L = ["## Bone-length consistency\n", f"![bone variance]({d.files['bones']})\n"]
+    bones = [b for b in d.M("all", "blazepose")["bone_length_variance_mm2"] if b != "mean"]
+    short = [b.replace("left_", "L ").replace("right_", "R ") for b in bones]
+    L.append(f"**Bone-length variance (mm², mean over {d.unit})**; last row: the reference's own variance\n")
+    rows = d.label_rows(lambda m: [_f(d.M("all", m)["bone_length_variance_mm2"][b], 0) for b in bones + ["mean"]])
+    ref_var = [d.res["views"][v]["reference_bone_length_variance_mm2"] for v in d.views]
+    rows.append(["reference"] + [_f(np.mean([r[b] for r in ref_var]), 0) for b in bones + ["mean"]])
+    L.append(_table(["method"] + short + ["mean"], rows))
+    L.append("**Bone-length bias (mm, mean length after one scale per sequence minus the reference's)**\n")
+    rows = d.label_rows(lambda m: [_f(d.M("all", m)["bone_length_bias_mm"][b], 0) for b in bones])
+    L.append(_table(["method"] + short, rows))
+    return L
+
+
+def _p_cell(c: dict[str, Any]) -> str:
+    """A significance-table cell: Holm p (median difference; n), bold when significant."""
+    if c["median_diff"] is None:
+        return "–"
+    s_ = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f}; n = {c['n']})"
+    return f"**{s_}**" if c["significant"] else s_
+
+
+def _md_statistics(d: _Doc) -> list[str]:
+    res = d.res
     st = res["statistics"]
     per = "block" if st.get("unit") == "block" else "frame"
-    L.append("## Statistical significance\n")
-    L.append(
+    L = [
+        "## Statistical significance\n",
         f"Test: {st['test']}. Correction: {st['correction']} (α = {st['alpha']}). "
         f"Caveat: {st['caveat']}. Primary comparison: {st['primary_comparison']}. "
-        f"Cells: Holm-adjusted p (median per-{per} difference, mm or °; n = {per}s); **bold** = significant.\n"
-    )
-    if compact:
+        f"Cells: Holm-adjusted p (median per-{per} difference, mm or °; n = {per}s); **bold** = significant.\n",
+    ]
+    if d.compact:
         L.append(
             "Tables show the pooled groups; the per-sequence tests (in the same Holm families) are in "
             "`results.json` → `statistics`.\n"
         )
-
-    def cell(c: dict[str, Any]) -> str:
-        if c["median_diff"] is None:
-            return "–"
-        s_ = f"{_p(c['p_holm'])} ({c['median_diff']:+.1f}; n = {c['n']})"
-        return f"**{s_}**" if c["significant"] else s_
-
     for key, title, lab in (
         ("per_landmark", "per landmark (MPJPE 3D)", _JOINT_SHORT),
         ("per_angle", "per angle", _ANGLE_SHORT),
     ):
         tab = st[key]
-        gs = [g for g in tab["groups"] if not compact or g not in res["views"]]
+        gs = [g for g in tab["groups"] if not d.compact or g not in res["views"]]
         names = list(tab["groups"][gs[0]])
         L.append(f"**p-values {title}, refined (reset) vs BlazePose** (Holm family of {tab['family_size']} tests)\n")
-        rows = [[lab.get(n, n)] + [cell(tab["groups"][g][n]) for g in gs] for n in names]
+        rows = [[lab.get(n, n)] + [_p_cell(tab["groups"][g][n]) for g in gs] for n in names]
         L.append(_table([""] + [_col(res, g) for g in gs], rows))
     sm = st["summary"]
     L.append(
-        f"**Summary tests over all {unit}** (Holm family of {sm['family_size']} tests; cells: Holm p "
+        f"**Summary tests over all {d.unit}** (Holm family of {sm['family_size']} tests; cells: Holm p "
         f"(median per-{per} difference))\n"
     )
     rows = []
-    for comp, d in sm["groups"].items():
+    for comp, c in sm["groups"].items():
         a, b = comp.split(" vs ")
         rows.append(
             [f"{METHOD_LABELS[a]} vs {METHOD_LABELS[b]}"]
-            + [cell(d[metric]) for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean")]
+            + [_p_cell(c[metric]) for metric in ("mpjpe_3d", "mpjpe_xy", "angle_mean")]
         )
     L.append(_table(["comparison", "MPJPE 3D (mm)", "MPJPE XY (mm)", "mean angle (°)"], rows))
+    return L
 
-    # ablation
-    ab = res["ablation"]
-    L.append("## Ablation: bone ratios reset per video vs reused\n")
-    L.append(f"{ab['description']}. The first video has nothing to reuse (identical results).\n")
+
+def _arrow(a: Any, b: Any, nd: int = 1, suffix: str = "") -> str:
+    """``a → b`` with ``nd`` decimals (the ablation table's cells)."""
+    return f"{_f(a, nd)} → {_f(b, nd)}{suffix}"
+
+
+def _md_ablation(d: _Doc) -> list[str]:
+    ab = d.res["ablation"]
+    L = [
+        "## Ablation: bone ratios reset per video vs reused\n",
+        f"{ab['description']}. The first video has nothing to reuse (identical results).\n",
+    ]
     rows = []
-    for v, d in ab["views"].items():
+    for v, a in ab["views"].items():
         rows.append(
             [
-                f"{v} ({d['split']})",
-                "yes" if d["reused_from_previous_video"] else "no (first)",
-                f"{_f(d['mpjpe_3d_mm']['reset']['mean'])} → {_f(d['mpjpe_3d_mm']['reused']['mean'])}",
-                f"{_f(d['mpjpe_xy_mm']['reset']['mean'])} → {_f(d['mpjpe_xy_mm']['reused']['mean'])}",
-                f"{_f(d['angle_error_mean_deg']['reset'])} → {_f(d['angle_error_mean_deg']['reused'])}",
-                f"{_f(100 * d['share_below_12deg']['reset'], 0)} → {_f(100 * d['share_below_12deg']['reused'], 0)} %",
-                f"{_f(d['bone_length_variance_mean_mm2']['reset'], 0)} → "
-                f"{_f(d['bone_length_variance_mean_mm2']['reused'], 0)}",
+                f"{v} ({a['split']})",
+                "yes" if a["reused_from_previous_video"] else "no (first)",
+                _arrow(a["mpjpe_3d_mm"]["reset"]["mean"], a["mpjpe_3d_mm"]["reused"]["mean"]),
+                _arrow(a["mpjpe_xy_mm"]["reset"]["mean"], a["mpjpe_xy_mm"]["reused"]["mean"]),
+                _arrow(a["angle_error_mean_deg"]["reset"], a["angle_error_mean_deg"]["reused"]),
+                _arrow(100 * a["share_below_12deg"]["reset"], 100 * a["share_below_12deg"]["reused"], 0, " %"),
+                _arrow(a["bone_length_variance_mean_mm2"]["reset"], a["bone_length_variance_mean_mm2"]["reused"], 0),
             ]
         )
-    for g, d in ab["summary"].items():
-        if g in res["views"]:
+    for g, a in ab["summary"].items():
+        if g in d.res["views"]:
             continue
         rows.append(
-            [_col(res, g), f"mean of {unit}"]
+            [_col(d.res, g), f"mean of {d.unit}"]
+            + [_arrow(a["reset"][k], a["reused"][k]) for k in ("mpjpe_3d_mm", "mpjpe_xy_mm", "angle_error_mean_deg")]
             + [
-                f"{_f(d['reset'][k], nd)} → {_f(d['reused'][k], nd)}"
-                for k, nd in (("mpjpe_3d_mm", 1), ("mpjpe_xy_mm", 1), ("angle_error_mean_deg", 1))
-            ]
-            + [
-                f"{_f(100 * d['reset']['share_below_12deg'], 0)} → {_f(100 * d['reused']['share_below_12deg'], 0)} %",
-                f"{_f(d['reset']['bone_length_variance_mean_mm2'], 0)} → "
-                f"{_f(d['reused']['bone_length_variance_mean_mm2'], 0)}",
+                _arrow(100 * a["reset"]["share_below_12deg"], 100 * a["reused"]["share_below_12deg"], 0, " %"),
+                _arrow(a["reset"]["bone_length_variance_mean_mm2"], a["reused"]["bone_length_variance_mean_mm2"], 0),
             ]
         )
-    L.append(
-        _table(
-            [
-                "sequence",
-                "ratios reused",
-                "MPJPE 3D (mm)",
-                "MPJPE XY (mm)",
-                "mean angle (°)",
-                "< 12°",
-                "bone var. (mm²)",
-            ],
-            rows,
-        )
-    )
+    header = ["sequence", "ratios reused", "MPJPE 3D (mm)", "MPJPE XY (mm)", "mean angle (°)", "< 12°"]
+    L.append(_table(header + ["bone var. (mm²)"], rows))
+    return L
 
-    # reference noise
+
+def _md_reference(d: _Doc) -> list[str]:
+    ref = d.res["reference"]
     noise = ref.get("noise")
+    L: list[str] = []
     if noise:
         L.append("## Reference noise\n")
         rows = [
@@ -710,30 +729,35 @@ def markdown(ev: Evaluation, files: dict[str, str]) -> str:  # noqa: C901
             ]
             for v in noise["median_reproj_px"]
         ]
-        L.append(
-            _table(
-                [
-                    "view",
-                    "median reprojection (px, all-view triangulation)",
-                    "median distance to leave-one-out reprojection (px)",
-                    "upper-body swaps (frames)",
-                    "lower-body swaps (frames)",
-                    "outlier observations",
-                ],
-                rows,
-            )
-        )
+        header = [
+            "view",
+            "median reprojection (px, all-view triangulation)",
+            "median distance to leave-one-out reprojection (px)",
+            "upper-body swaps (frames)",
+            "lower-body swaps (frames)",
+            "outlier observations",
+        ]
+        L.append(_table(header, rows))
         rows = [[b, _f(1000 * m, 0), _f(1000 * s, 1)] for b, (m, s) in noise["bones"].items()]
         L.append("**Bone lengths of the all-view triangulation (mm, mean / std over frames)**\n")
         L.append(_table(["bone", "mean", "std"], rows))
     for k in ("time_offset_s", "time_offset", "frame", "mapping", "intrinsics", "max_reprojection_px", "warning"):
         if k in ref:
             L.append(f"- reference {k}: `{ref[k]}`\n")
-    if res.get("opensim"):
+    if d.res.get("opensim"):
         from physiopose.evaluation.opensim_angles import markdown_table
 
-        L.append("\n".join(markdown_table(res["opensim"])))
-    return "\n".join(L)
+        L.append("\n".join(markdown_table(d.res["opensim"])))
+    return L
+
+
+_SECTIONS = (_md_header, _md_sequences, _md_mpjpe, _md_angles, _md_bones, _md_statistics, _md_ablation, _md_reference)
+
+
+def markdown(ev: Evaluation, files: dict[str, str]) -> str:
+    """The report's Markdown: its sections in order (:data:`_SECTIONS`), from ``ev.results`` and the figures."""
+    d = _Doc.of(ev, files)
+    return "\n".join(line for section in _SECTIONS for line in section(d))
 
 
 def write_report(ev: Evaluation, outdir: str | Path) -> Path:
