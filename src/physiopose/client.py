@@ -17,6 +17,7 @@ Needs ``httpx`` and ``websockets`` (the ``service`` extra).
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import math
 import time
@@ -505,7 +506,7 @@ class Client:
                 raise cls(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
         return StreamSession(ws, d)
 
-    def stream(  # noqa: C901
+    def stream(
         self,
         source: Any,
         *,
@@ -550,70 +551,20 @@ class Client:
                 camera["hfov_deg"] = float(hfov_deg)
         rate = float(fps or meta.get("fps") or 30.0)
         session = self.open_stream(rate, camera, participant_id, height_m, bone_ratios, reset=reset, store=store)
-        limit = float(session.limits.get("max_frame_rate", rate)) * 0.95
-        pending: collections.deque[int] = collections.deque()
-        t0 = time.perf_counter()
-        first_ts: float | None = None
-        tokens = max(1.0, limit * 0.5)
-        last = time.perf_counter()
-
-        def receive(timeout: float | None) -> Iterator[StreamedFrame]:
-            """Yield results until none is pending or none arrives within ``timeout`` (None: wait for one)."""
-            deadline = None if timeout is None else time.perf_counter() + timeout
-            while pending:
-                wait = None if deadline is None else max(0.0, deadline - time.perf_counter())
-                try:
-                    fr = session.recv(timeout=wait)
-                except TimeoutError:
-                    return
-                except FrameRejected as exc:
-                    if exc.seq is not None and exc.seq in pending:
-                        pending.remove(exc.seq)
-                    elif pending:
-                        pending.popleft()
-                    if on_error != "skip":
-                        raise
-                    if deadline is None:
-                        return
-                    continue
-                if fr.seq is not None and fr.seq in pending:
-                    pending.remove(fr.seq)
-                yield fr
-                if deadline is None:
-                    return
-
+        pacer = _Pacer(float(session.limits.get("max_frame_rate", rate)) * 0.95, realtime and not meta.get("live"))
+        results = _Results(session, skip_rejected=on_error == "skip")
         ok = False
         try:
-            for item in _chain(first, frames):
-                n, w, v, ts = item
-                while len(pending) >= max(1, window):
-                    yield from receive(None)
-                send_at = time.perf_counter()
-                if realtime and ts is not None and not meta.get("live"):
-                    if first_ts is None:
-                        first_ts = ts
-                    send_at = max(send_at, t0 + (ts - first_ts))
-                now = time.perf_counter()
-                tokens = min(limit, tokens + (now - last) * limit)
-                last = now
-                if tokens < 1.0:
-                    send_at = max(send_at, now + (1.0 - tokens) / limit)
+            for n, w, v, ts in _chain(first, frames):
+                while len(results.pending) >= max(1, window):
+                    yield from results.receive(None)
                 # wait for the send time while collecting results (so their latencies are measured promptly)
-                while True:
-                    remaining = send_at - time.perf_counter()
-                    if remaining <= 0:
-                        break
-                    if pending:
-                        yield from receive(remaining)
-                    else:
-                        time.sleep(remaining)
-                now = time.perf_counter()
-                tokens = min(limit, tokens + (now - last) * limit) - 1.0
-                last = now
-                pending.append(session.send(n, w, v, ts))
-                yield from receive(0.0)
-            while pending:
-                yield from receive(None)
+                yield from results.receive_until(pacer.send_time(ts))
+                pacer.sent()
+                results.pending.append(session.send(n, w, v, ts))
+                yield from results.receive(0.0)
+            while results.pending:
+                yield from results.receive(None)
             ok = True
         finally:
             if ok or not session.closed:
@@ -626,71 +577,157 @@ class Client:
                 close()
 
 
+class _Pacer:
+    """When :meth:`Client.stream` may send its next frame: at the recording's pace (``realtime``: the frames'
+    times from the first one) and within the server's per-stream frame-rate limit (a token bucket of ``limit``
+    frames/s that starts half full)."""
+
+    def __init__(self, limit: float, realtime: bool):
+        self.limit = limit
+        self.realtime = realtime
+        self.t0 = time.perf_counter()
+        self.first_ts: float | None = None
+        self.tokens = max(1.0, limit * 0.5)
+        self.last = time.perf_counter()
+
+    def _refill(self) -> float:
+        now = time.perf_counter()
+        self.tokens = min(self.limit, self.tokens + (now - self.last) * self.limit)
+        self.last = now
+        return now
+
+    def send_time(self, ts: float | None) -> float:
+        """The ``time.perf_counter()`` at which the frame of time ``ts`` (None: unknown) may be sent."""
+        send_at = time.perf_counter()
+        if self.realtime and ts is not None:
+            if self.first_ts is None:
+                self.first_ts = ts
+            send_at = max(send_at, self.t0 + (ts - self.first_ts))
+        now = self._refill()
+        if self.tokens < 1.0:
+            send_at = max(send_at, now + (1.0 - self.tokens) / self.limit)
+        return send_at
+
+    def sent(self) -> None:
+        """A frame was sent: it takes a token."""
+        self._refill()
+        self.tokens -= 1.0
+
+
+class _Results:
+    """The results of the frames :meth:`Client.stream` has in flight (``pending``: their sequence numbers)."""
+
+    def __init__(self, session: StreamSession, *, skip_rejected: bool):
+        self.session = session
+        self.skip_rejected = skip_rejected
+        self.pending: collections.deque[int] = collections.deque()
+
+    def _settle(self, seq: int | None) -> None:
+        """Frame ``seq`` is answered (an unnumbered rejection settles the oldest pending frame)."""
+        if seq is not None and seq in self.pending:
+            self.pending.remove(seq)
+        elif seq is None and self.pending:
+            self.pending.popleft()
+
+    def receive(self, timeout: float | None) -> Iterator[StreamedFrame]:
+        """Yield results until none is pending or none arrives within ``timeout`` (None: wait for one)."""
+        deadline = None if timeout is None else time.perf_counter() + timeout
+        while self.pending:
+            wait = None if deadline is None else max(0.0, deadline - time.perf_counter())
+            try:
+                fr = self.session.recv(timeout=wait)
+            except TimeoutError:
+                return
+            except FrameRejected as exc:
+                self._settle(exc.seq if exc.seq in self.pending else None)
+                if not self.skip_rejected:
+                    raise
+                if deadline is None:
+                    return
+                continue
+            if fr.seq is not None:
+                self._settle(fr.seq)
+            yield fr
+            if deadline is None:
+                return
+
+    def receive_until(self, send_at: float) -> Iterator[StreamedFrame]:
+        """Collect results (or sleep, with none pending) until ``time.perf_counter()`` reaches ``send_at``."""
+        while (remaining := send_at - time.perf_counter()) > 0:
+            if self.pending:
+                yield from self.receive(remaining)
+            else:
+                time.sleep(remaining)
+
+
 def _chain(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
     yield first
     yield from rest
 
 
-def _frames_from_source(  # noqa: C901
+def _sequence_frames(seq: Any, max_frames: int | None) -> tuple[Iterator[tuple], dict[str, Any]]:
+    n_total = seq.n_frames if max_frames is None else min(seq.n_frames, max_frames)
+
+    def gen() -> Iterator[tuple]:
+        for i in range(n_total):
+            yield seq.normalized[i], seq.world[i], seq.visibility[i], float(seq.time_s[i])
+
+    return gen(), {"fps": seq.fps, "width": seq.width, "height": seq.height}
+
+
+def _capture_frames(source: int | str | Path, model: Any, max_frames: int | None) -> tuple[Iterator[tuple], dict]:
+    """BlazePose run here on a camera or a video; the image size is taken from the first frame."""
+    from physiopose.capture import iter_landmarks
+
+    meta: dict[str, Any] = {"live": isinstance(source, int)}
+    it = iter_landmarks(source, model, max_frames=max_frames, return_images=True)
+
+    def gen() -> Iterator[tuple]:
+        try:
+            for fr in it:
+                if fr.image is not None:
+                    meta.setdefault("height", int(fr.image.shape[0]))
+                    meta.setdefault("width", int(fr.image.shape[1]))
+                    fr.image = None  # only the landmarks leave this machine
+                yield fr.normalized, fr.world, fr.visibility, float(fr.time_s)
+        finally:
+            it.close()
+
+    g = gen()
+    first = next(g, None)  # runs the first frame, so that meta has the image size
+    if first is None:
+        return iter(()), meta
+    return _chain(first, g), meta
+
+
+def _item_frame(item: Any) -> tuple:
+    """One item of an iterable source as ``(normalized, world, visibility, time_s or None)``."""
+    if hasattr(item, "normalized") and hasattr(item, "world"):
+        return item.normalized, item.world, item.visibility, getattr(item, "time_s", None)
+    item = tuple(item)
+    if len(item) == 3:
+        return (*item, None)
+    if len(item) == 4:
+        return item
+    raise ValueError("stream items must be (normalized, world, visibility[, time_s]) tuples")
+
+
+def _frames_from_source(
     source: Any, model: Any = None, max_frames: int | None = None
 ) -> tuple[Iterator[tuple], dict[str, Any]]:
     """``(iterator of (normalized, world, visibility, time_s), metadata)`` for :meth:`Client.stream`."""
     from physiopose import io as pio
 
-    seq = None
     if isinstance(source, (str, Path)) and Path(source).suffix.lower() in _LANDMARK_SUFFIXES:
-        seq = pio.read_landmarks(source)
-    elif isinstance(source, pio.LandmarkSequence):
-        seq = source
-    if seq is not None:
-        n_total = seq.n_frames if max_frames is None else min(seq.n_frames, max_frames)
-
-        def gen_seq() -> Iterator[tuple]:
-            for i in range(n_total):
-                yield seq.normalized[i], seq.world[i], seq.visibility[i], float(seq.time_s[i])
-
-        return gen_seq(), {"fps": seq.fps, "width": seq.width, "height": seq.height}
+        return _sequence_frames(pio.read_landmarks(source), max_frames)
+    if isinstance(source, pio.LandmarkSequence):
+        return _sequence_frames(source, max_frames)
     if isinstance(source, (int, str, Path)) and not isinstance(source, bool):
-        from physiopose.capture import iter_landmarks
-
-        meta: dict[str, Any] = {"live": isinstance(source, int)}
-        it = iter_landmarks(source, model, max_frames=max_frames, return_images=True)
-
-        def gen_capture() -> Iterator[tuple]:
-            try:
-                for fr in it:
-                    if fr.image is not None:
-                        meta.setdefault("height", int(fr.image.shape[0]))
-                        meta.setdefault("width", int(fr.image.shape[1]))
-                        fr.image = None  # only the landmarks leave this machine
-                    yield fr.normalized, fr.world, fr.visibility, float(fr.time_s)
-            finally:
-                it.close()
-
-        g = gen_capture()
-        first = next(g, None)
-        if first is None:
-            return iter(()), meta
-        return _chain(first, g), meta
-
-    def gen_iter() -> Iterator[tuple]:
-        for k, item in enumerate(source):
-            if max_frames is not None and k >= max_frames:
-                return
-            if hasattr(item, "normalized") and hasattr(item, "world"):
-                yield item.normalized, item.world, item.visibility, getattr(item, "time_s", None)
-            else:
-                item = tuple(item)
-                if len(item) == 3:
-                    yield (*item, None)
-                elif len(item) == 4:
-                    yield item
-                else:
-                    raise ValueError("stream items must be (normalized, world, visibility[, time_s]) tuples")
-
+        return _capture_frames(source, model, max_frames)
     if not isinstance(source, Iterable):
         raise TypeError(f"cannot stream from {type(source).__name__}")
-    return gen_iter(), {}
+    items = source if max_frames is None else itertools.islice(source, max_frames)
+    return (_item_frame(item) for item in items), {}
 
 
 def _encode_recording(

@@ -6,6 +6,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -87,7 +88,39 @@ def _print_opensim(res: dict) -> None:
         typer.echo(f"{c:<22}" + "".join(f"{x:>18}" for x in cells))
 
 
-def evaluate(  # noqa: C901
+def _items(text: str | None) -> list[str] | None:
+    """A comma-separated option as its non-empty items (None stays None)."""
+    return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _totalcapture_selection(
+    subjects: str, sequences: str | None, cameras: str | None
+) -> tuple[list[str], list[str] | None, list[int] | None]:
+    """``--subjects``, ``--sequences`` and ``--cameras`` of ``--totalcapture`` checked and parsed."""
+    tc_subjects, tc_sequences, tc_cameras = _items(subjects) or [], _items(sequences), None
+    if not tc_subjects:
+        raise _fail("--subjects needs at least one subject, e.g. --subjects S1", 2)
+    if cameras is not None:
+        try:
+            tc_cameras = [int(c.removeprefix("cam")) for c in _items(cameras) or []]
+        except ValueError:
+            raise _fail(f"--cameras must be comma-separated camera numbers such as 1,2, got {cameras!r}", 2) from None
+        if not tc_cameras:
+            raise _fail("--cameras is empty", 2)
+    if tc_sequences is not None and not tc_sequences:
+        raise _fail("--sequences is empty", 2)
+    return tc_subjects, tc_sequences, tc_cameras
+
+
+def _read_mapping(path: Path) -> dict[str, Any]:
+    """``--mapping``: a JSON object {BlazePose name: reference name or [names]}."""
+    mp = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(mp, dict):
+        raise _fail(f"{path}: the joint mapping must be a JSON object", 2)
+    return mp
+
+
+def evaluate(
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder for results.json, report.md, figures."),
     multiview: Path | None = typer.Option(
         None, "--multiview", help="Calibrated multi-view recording: <view>.mp4 videos + *.qca.txt or *.toml."
@@ -164,30 +197,14 @@ def evaluate(  # noqa: C901
         raise _fail(f"--split must be 'tuning' or 'held-out', got {split!r}", 2)
     from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
 
-    def items(text: str | None) -> list[str] | None:
-        return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
-
-    tc_subjects, tc_sequences, tc_cameras = items(subjects) or [], items(sequences), None
     if totalcapture is not None:
-        if not tc_subjects:
-            raise _fail("--subjects needs at least one subject, e.g. --subjects S1", 2)
-        if cameras is not None:
-            try:
-                tc_cameras = [int(c.removeprefix("cam")) for c in items(cameras) or []]
-            except ValueError:
-                raise _fail(
-                    f"--cameras must be comma-separated camera numbers such as 1,2, got {cameras!r}", 2
-                ) from None
-            if not tc_cameras:
-                raise _fail("--cameras is empty", 2)
-        if tc_sequences is not None and not tc_sequences:
-            raise _fail("--sequences is empty", 2)
+        tc_subjects, tc_sequences, tc_cameras = _totalcapture_selection(subjects, sequences, cameras)
     elif sequences is not None or cameras is not None or no_intrinsics or subjects != "S1":
         raise _fail("--subjects, --sequences, --cameras and --no-intrinsics go with --totalcapture", 2)
 
     if opensim and multiview is None:
         raise _fail("--opensim goes with --multiview", 2)
-    tv = None if tuning_views is None else [v.strip() for v in tuning_views.split(",") if v.strip()]
+    tv = _items(tuning_views)
     try:
         if totalcapture is not None:
             ev = evaluate_totalcapture(
@@ -217,16 +234,11 @@ def evaluate(  # noqa: C901
             assert reference is not None  # exactly one of --multiview, --reference, --totalcapture (checked above)
             if landmarks is None:
                 raise _fail("--reference needs --landmarks FILE", 2)
-            mp = None
-            if mapping is not None:
-                mp = json.loads(mapping.read_text(encoding="utf-8"))
-                if not isinstance(mp, dict):
-                    raise _fail(f"{mapping}: the joint mapping must be a JSON object", 2)
             ev = evaluate_reference_file(
                 reference,
                 landmarks,
                 outdir,
-                mapping=mp,
+                mapping=None if mapping is None else _read_mapping(mapping),
                 view=view,
                 time_offset_s=time_offset,
                 extrinsics=extrinsics,
