@@ -34,9 +34,11 @@ def test_kalman_learns_a_known_person():
     err_after = np.abs(est.ratios[fixed] / truth[fixed] - 1)
     assert err_after.max() < 0.01, (err_before, err_after)
     assert err_after.mean() < 0.25 * err_before.mean()
-    assert est.ratios[0] + est.ratios[1] + est.ratios[2] + est.ratios[3] > 0  # sanity
     r = est.ratios
     assert r[4] + 2 * (r[0] + r[1] + r[2] + r[3]) == pytest.approx(1.0)
+    # one side's ulna + humerus + femur + tibia: by the normalisation pelvis + 2·(one side) = 1, so the person's
+    # (1 − pelvis)/2 (its ratios are renormalised the same way by synthetic_recording)
+    assert r[0] + r[1] + r[2] + r[3] == pytest.approx((1 - rec.ratios["pelvis"]) / 2, rel=2e-3)
 
 
 def test_inclined_limbs_are_not_measured():
@@ -54,7 +56,8 @@ def test_inclined_limbs_are_not_measured():
     assert np.isnan(m.ratios[BONE_TYPES.index("femur")])
 
 
-def test_outlier_ratios_are_rejected():
+def test_filter_gates_by_confidence_not_by_deviation():
+    """The Kalman update takes a 20 % deviation (the ±15 % gate is measure_ratios') but not a low confidence."""
     est = BoneRatioEstimator()
     from physiopose.bones import RatioMeasurement
 
@@ -88,3 +91,45 @@ def test_confidence_gains_grow_as_ratios_become_certain():
     assert np.allclose(est.consistency_gains(), 1.0)
     est.state.variances = est.state.variances * 0.01  # σ = σ0 / 10
     assert np.allclose(est.consistency_gains(), 1 + 2.0 * 0.9)
+
+
+def _stretched_forearms(rec, f_left: float, f_right: float, config=DEFAULT_CONFIG):
+    """measure_ratios on the noiseless person with the left/right forearm (elbow → wrist) scaled by f."""
+    cam = rec.true_camera[0, JOINTS].copy()
+    world = rec.true_world[0, JOINTS].copy()
+    for elbow, wrist, f in ((2, 4, f_left), (3, 5, f_right)):
+        cam[wrist] = cam[elbow] + f * (cam[wrist] - cam[elbow])
+        world[wrist] = world[elbow] + f * (world[wrist] - world[elbow])
+    return measure_ratios(cam[:, :2] / cam[:, 2:3], cam[:, 2], world, np.ones(12), np.ones(4), INITIAL, config)
+
+
+@pytest.mark.parametrize(
+    ("f_left", "f_right", "expected"),
+    [
+        (1.0, 1.0, 1.0),  # the person's own ulna
+        (1.10, 1.10, 1.10),  # 10 % off the initial ratio: measured
+        (1.14, 1.14, 1.14),
+        (1.16, 1.16, None),  # 16 % off: both sides rejected, no ulna measurement this frame
+        (1.20, 1.20, None),
+        (0.84, 0.84, None),  # also below: |z / initial − 1| > 15 %
+        (1.20, 1.0, 1.0),  # one side rejected: the other side alone is the measurement
+    ],
+)
+def test_ratio_gate_rejects_measurements_beyond_15_percent(f_left, f_right, expected):
+    """The paper's gate: a ratio more than 15 % from its initial value is an outlier and not used."""
+    rec = synthetic_recording(n_frames=1, seed=3, ratio_deviation=0.0)  # the person has the initial ratios
+    ulna = BONE_TYPES.index("ulna")
+    assert rec.ratios["ulna"] == pytest.approx(INITIAL[ulna], rel=1e-12)
+    m = _stretched_forearms(rec, f_left, f_right)
+    if expected is None:
+        assert np.isnan(m.ratios[ulna]) and m.confidence[ulna] == 0.0
+    else:
+        assert m.ratios[ulna] == pytest.approx(expected * INITIAL[ulna], rel=1e-9)
+
+
+def test_ratio_gate_is_the_configured_deviation():
+    rec = synthetic_recording(n_frames=1, seed=3, ratio_deviation=0.0)
+    ulna = BONE_TYPES.index("ulna")
+    assert np.isnan(_stretched_forearms(rec, 1.2, 1.2).ratios[ulna])
+    wide = DEFAULT_CONFIG.with_(max_ratio_deviation=0.25)
+    assert _stretched_forearms(rec, 1.2, 1.2, wide).ratios[ulna] == pytest.approx(1.2 * INITIAL[ulna], rel=1e-9)

@@ -113,14 +113,33 @@ def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame
     assert beyond - base == pytest.approx(7.0 * 0.3**2, rel=1e-9)
 
 
-def test_line_of_sight_term_is_quadratic_not_quartic_at_lambda_half():
-    """(1 − λ cos θ)² ≈ (1−λ)² + λ(1−λ)θ²: λ = 1/2 keeps a real quadratic minimum at θ = 0."""
-    theta = 1e-3
-    lam = 0.5
-    excess = (1 - lam * np.cos(theta)) ** 2 - (1 - lam) ** 2
-    assert excess == pytest.approx(lam * (1 - lam) * theta**2, rel=1e-3)
-    quartic = (1 - np.cos(theta)) ** 2
-    assert quartic < 1e-5 * excess
+@pytest.mark.parametrize("theta", [1e-3, 1e-2])
+def test_line_of_sight_term_is_quadratic_not_quartic_at_lambda_half(frame_problem, theta):
+    """J_S with λ3·f(v) = 1/2 and one joint θ off its line of sight (same distance): (1/K)·((1 − ½cos θ)² − ¼),
+    i.e. ≈ θ²/48 for K = 12 joints, a real quadratic minimum (at λ3·f = 1 it would be (1 − cos θ)²/12, quartic)."""
+    from physiopose import cost
+
+    problem, x0 = frame_problem
+    weights = np.zeros(cost.N_WEIGHTS)
+    weights[cost.W_SIGHT] = 1.0
+    weights[cost.S_TARGET] = 1.0
+    joints = x0.reshape(12, 3)
+    dist = np.linalg.norm(joints, axis=1)
+    rays = joints / dist[:, None]  # every joint on its line of sight: J_S = 0
+    p = problem._replace(rays=rays, sight_a=np.full(12, 0.5), sight_rho=np.ones(12), weights=weights)
+    assert cost_reference(joints.ravel(), p) == pytest.approx(0.0, abs=1e-15)
+    # turn joint 0 by θ about an axis perpendicular to its ray
+    r = rays[0]
+    u = np.cross(r, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    moved = joints.copy()
+    moved[0] = dist[0] * (np.cos(theta) * r + np.sin(theta) * u)
+    expected = ((1 - 0.5 * np.cos(theta)) ** 2 - 0.25) / 12
+    f, g = _grad(moved.ravel(), p)
+    assert f == pytest.approx(expected, rel=1e-9)
+    assert cost_reference(moved.ravel(), p) == pytest.approx(expected, rel=1e-9)
+    assert f == pytest.approx(theta**2 / 48, rel=theta)  # quadratic in θ
+    assert np.abs(g[3:]).max() < 1e-12 * np.abs(g[:3]).max()  # only the moved joint's term changed
 
 
 def test_visibility_weight_is_the_papers_f():
