@@ -293,6 +293,24 @@ def test_rotate_gives_the_upright_result(upright_and_sideways, tmp_path):
     assert size == (640, 360)
 
 
+def test_extract_and_people_rotate(upright_and_sideways, tmp_path):
+    """`extract --rotate` writes the turned frames' landmarks (the upright ones) and image size; `people --rotate`
+    finds the person standing where the upright clip has them."""
+    upright, sideways = upright_and_sideways
+    for name, video, extra in (("up", upright, ()), ("turned", sideways, ("--rotate", "90"))):
+        res = invoke("extract", video, "-o", tmp_path / f"{name}.parquet", *extra)
+        assert res.exit_code == 0, res.output
+    up, turned = pio.read_landmarks(tmp_path / "up.parquet"), pio.read_landmarks(tmp_path / "turned.parquet")
+    assert (turned.width, turned.height) == (640, 360)
+    np.testing.assert_array_equal(turned.normalized, up.normalized)
+    res = invoke("people", sideways, "--rotate", "90", "-o", tmp_path / "people.json")
+    assert res.exit_code == 0, res.output
+    tracks = json.loads((tmp_path / "people.json").read_text())["tracks"]
+    hip = np.nanmedian(0.5 * (up.normalized[:, 23, :2] + up.normalized[:, 24, :2]), axis=0)
+    assert len(tracks) == 1
+    np.testing.assert_allclose(tracks[0]["mean_hip"], hip, atol=0.05)
+
+
 def test_bad_rotate_refused_first(tmp_path, no_blazepose):
     res = invoke("run", DEMO, "-o", tmp_path / "out", "--rotate", "45")
     assert res.exit_code == 1
