@@ -519,16 +519,6 @@ def test_trc_rejects_bad_units(tmp_path, trc_time, trc_markers) -> None:
         io.write_trc(tmp_path / "w.trc", trc_time, trc_markers, ["a", "b"], units="in")
 
 
-def test_read_trc_rejects_non_trc(tmp_path) -> None:
-    with pytest.raises(ValueError, match="not a TRC file"):
-        io.read_trc(_write(tmp_path, "x.trc", "hello\n"))
-
-
-def test_read_trc_missing_file(tmp_path) -> None:
-    with pytest.raises(FileNotFoundError, match="TRC file not found"):
-        io.read_trc(tmp_path / "none.trc")
-
-
 # ------------------------------------------------------------------------------------------------ MOT
 
 
@@ -688,22 +678,6 @@ def test_intrinsics_missing_size(tmp_path) -> None:
         io.read_intrinsics(p)
 
 
-def test_intrinsics_bad_matrix_shape(tmp_path) -> None:
-    p = _write(tmp_path, "k.json", json.dumps({"K": [[800, 0], [0, 800]], "width": 640, "height": 480}))
-    with pytest.raises(ValueError, match=r"intrinsic matrix must be 3x3, got shape \(2, 2\)"):
-        io.read_intrinsics(p)
-
-
-def test_intrinsics_invalid_toml(tmp_path) -> None:
-    with pytest.raises(ValueError, match="is not valid TOML"):
-        io.read_intrinsics(_write(tmp_path, "c.toml", "[cam\nsize = 3"))
-
-
-def test_intrinsics_missing_file(tmp_path) -> None:
-    with pytest.raises(FileNotFoundError, match="intrinsics file not found"):
-        io.read_intrinsics(tmp_path / "none.toml")
-
-
 # ------------------------------------------------------------------------------------------------ bone ratios
 
 
@@ -815,3 +789,26 @@ def test_read_toml_is_the_one_toml_reader(tmp_path) -> None:
     p.write_text("[broken")
     with pytest.raises(ValueError, match="is not valid TOML"):
         io.read_toml(p)
+
+
+@pytest.mark.parametrize(
+    ("reader", "name", "text", "error", "message"),
+    [
+        (io.read_trc, "x.trc", "hello\n", ValueError, "not a TRC file"),
+        (io.read_trc, "none.trc", None, FileNotFoundError, "TRC file not found"),
+        (
+            io.read_intrinsics,
+            "k.json",
+            json.dumps({"K": [[800, 0], [0, 800]], "width": 640, "height": 480}),
+            ValueError,
+            r"intrinsic matrix must be 3x3, got shape \(2, 2\)",
+        ),
+        (io.read_intrinsics, "c.toml", "[cam\nsize = 3", ValueError, "is not valid TOML"),
+        (io.read_intrinsics, "none.toml", None, FileNotFoundError, "intrinsics file not found"),
+    ],
+    ids=["trc-not-trc", "trc-missing", "intrinsics-matrix-shape", "intrinsics-bad-toml", "intrinsics-missing"],
+)
+def test_readers_reject_bad_files_with_one_clear_line(tmp_path, reader, name, text, error, message) -> None:
+    path = tmp_path / name if text is None else _write(tmp_path, name, text)
+    with pytest.raises(error, match=message):
+        reader(path)

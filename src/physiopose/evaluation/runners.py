@@ -22,39 +22,31 @@ from physiopose.evaluation.core import (
 
 
 def _load_landmarks(path: Path) -> Any:
-    """A :class:`physiopose.capture.CaptureResult` npz, or a landmark table/JSON (:func:`physiopose.io.read_landmarks`).
-
-    Returns an object with normalized, world, visibility, time_s, fps, width, height.
-    """
-    from types import SimpleNamespace
+    """A :class:`physiopose.capture.CaptureResult` npz, or a landmark table/JSON (:func:`physiopose.io.read_landmarks`),
+    as a :class:`physiopose.io.LandmarkSequence` with a known frame rate."""
+    from physiopose.io import LandmarkSequence, read_landmarks
 
     if path.suffix.lower() == ".npz":
         from physiopose.capture import CaptureResult
 
         c = CaptureResult.load_npz(path)
-        return SimpleNamespace(
-            normalized=c.normalized,
-            world=c.world,
-            visibility=c.visibility,
-            time_s=c.time_s,
+        return LandmarkSequence(
+            c.time_s,
+            c.normalized,
+            c.world,
+            c.visibility,
             fps=c.fps,
             width=c.width,
             height=c.height,
+            presence=c.presence,
+            model=c.model,
+            source=c.source,
         )
-    from physiopose.io import read_landmarks, read_landmarks_json
-
-    s = read_landmarks_json(path) if path.suffix.lower() == ".json" else read_landmarks(path)
+    s = read_landmarks(path)
     if s.fps is None:
         raise ValueError(f"{path}: frame rate unknown (fewer than two frames)")
-    return SimpleNamespace(
-        normalized=s.normalized,
-        world=s.world,
-        visibility=s.visibility,
-        time_s=s.time_s,
-        fps=float(s.fps),
-        width=s.width,
-        height=s.height,
-    )
+    s.fps = float(s.fps)
+    return s
 
 
 def landmarks_for_recording(

@@ -1,37 +1,23 @@
-"""physiopose.client against a real service (a uvicorn subprocess, as tests/service runs it)."""
+"""physiopose.client's own methods against a real service (the uvicorn subprocess of tests/service/conftest.py)."""
 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("fastapi")
-pytest.importorskip("websockets")
-pytest.importorskip("httpx")
-
-sys.path.insert(0, str(Path(__file__).parent / "service"))
-from service_helpers import ServerProcess, make_key  # noqa: E402
-
-from physiopose import io as pio  # noqa: E402
-from physiopose.bones import BoneRatioState  # noqa: E402
-from physiopose.client import Client, InvalidInput, _encode_recording  # noqa: E402
-from physiopose.synthetic import synthetic_recording  # noqa: E402
+from physiopose import io as pio
+from physiopose.bones import BoneRatioState
+from physiopose.client import Client, InvalidInput, _encode_recording
+from physiopose.synthetic import synthetic_recording
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("client")
-    db_url = f"sqlite:///{tmp / 'service.sqlite3'}"
-    key = make_key(db_url, "tenant-client")
-    srv = ServerProcess(db_url, env={"PHYSIOPOSE_MAX_FRAME_RATE": "5000"}, log_path=tmp / "server.log").start()
-    srv.key = key
-    try:
-        yield srv
-    finally:
-        srv.stop()
+def server(shared_server):
+    """The module's server (tests/service/conftest.py) and tenant A's key."""
+    shared_server.key = shared_server.keys["A"]
+    return shared_server
 
 
 @pytest.fixture(scope="module")
