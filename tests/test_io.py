@@ -217,53 +217,40 @@ def test_read_csv_without_metadata_line(tmp_path, table) -> None:
     assert seq.width is None and seq.n_frames == T
 
 
-def test_read_rejects_wrong_columns(tmp_path, table) -> None:
-    p = tmp_path / "bad.csv"
-    table.rename(columns={"visibility": "vis"}).to_csv(p, index=False)
-    with pytest.raises(ValueError, match=r"wrong columns \(missing \['visibility'\]; unexpected \['vis'\]\)"):
-        io.read_landmarks(p)
+def _set(column: str, row: int, value):
+    def corrupt(df):
+        df = df.copy()
+        df.loc[df.index[row], column] = value
+        return df
+
+    return corrupt
 
 
-def test_read_rejects_unknown_source(tmp_path, table) -> None:
-    df = table.copy()
-    df.loc[df.index[0], "source"] = "openpose"
-    p = tmp_path / "bad.csv"
-    df.to_csv(p, index=False)
-    with pytest.raises(ValueError, match="unknown source 'openpose'"):
-        io.read_landmarks(p)
-
-
-def test_read_rejects_landmark_index_out_of_range(tmp_path, table) -> None:
-    df = table.copy()
-    df.loc[df.index[0], "landmark"] = 33
-    p = tmp_path / "bad.csv"
-    df.to_csv(p, index=False)
-    with pytest.raises(ValueError, match="landmark index 33 out of range 0..32"):
-        io.read_landmarks(p)
-
-
-def test_read_rejects_duplicated_rows(tmp_path, table) -> None:
+def _duplicate_row(df):
     import pandas as pd
 
+    return pd.concat([df, df.iloc[[5]]])
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "message"),
+    [
+        (
+            lambda df: df.rename(columns={"visibility": "vis"}),
+            r"wrong columns \(missing \['visibility'\]; unexpected \['vis'\]\)",
+        ),
+        (_set("source", 0, "openpose"), "unknown source 'openpose'"),
+        (_set("landmark", 0, 33), "landmark index 33 out of range 0..32"),
+        (_duplicate_row, "duplicated row for frame 0, landmark 5, source 'blazepose_normalized'"),
+        (_set("name", 11, "right_shoulder"), "landmark 11 is named 'right_shoulder', expected 'left_shoulder'"),
+        (lambda df: df[df.source != "blazepose_world"], "no rows with source 'blazepose_world'"),
+    ],
+    ids=["wrong-columns", "unknown-source", "index-out-of-range", "duplicated-row", "wrong-name", "no-world-rows"],
+)
+def test_read_rejects_a_bad_table_naming_the_problem(tmp_path, table, corrupt, message) -> None:
     p = tmp_path / "bad.csv"
-    pd.concat([table, table.iloc[[5]]]).to_csv(p, index=False)
-    with pytest.raises(ValueError, match="duplicated row for frame 0, landmark 5, source 'blazepose_normalized'"):
-        io.read_landmarks(p)
-
-
-def test_read_rejects_name_not_matching_index(tmp_path, table) -> None:
-    df = table.copy()
-    df.loc[df.index[11], "name"] = "right_shoulder"
-    p = tmp_path / "bad.csv"
-    df.to_csv(p, index=False)
-    with pytest.raises(ValueError, match="landmark 11 is named 'right_shoulder', expected 'left_shoulder'"):
-        io.read_landmarks(p)
-
-
-def test_read_rejects_table_without_world_rows(tmp_path, table) -> None:
-    p = tmp_path / "bad.csv"
-    table[table.source != "blazepose_world"].to_csv(p, index=False)
-    with pytest.raises(ValueError, match="no rows with source 'blazepose_world'"):
+    corrupt(table).to_csv(p, index=False)
+    with pytest.raises(ValueError, match=message):
         io.read_landmarks(p)
 
 
