@@ -74,20 +74,8 @@ def _json_float(value: Any, where: str) -> float:
     return float(value)
 
 
-def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:  # noqa: C901
-    """Read a MediaPipe-style JSON dump (schema in ``docs/FILES.md``).
-
-    Accepts a list of frames or ``{"fps": .., "width": .., "height": .., "frames": [...]}``. Each frame is an
-    object with ``"time_s"`` (seconds) or ``"timestamp_ms"`` (milliseconds) — or neither when the wrapper gives
-    ``fps`` (then ``time_s = i / fps``) — and ``"pose_landmarks"``/``"landmarks"``,
-    ``"pose_world_landmarks"``/``"world_landmarks"`` (optionally ``"refined_world_landmarks"``,
-    ``"refined_camera_landmarks"``): 33 × ``{x, y, z[, visibility][, presence]}``. Empty or missing landmark
-    lists mean no person (NaN rows). ``presence`` is ignored; a missing ``visibility`` reads as 1.0; ``null``
-    coordinates read as NaN. With ``max_frames``, more frames raise :class:`LandmarkLimitError`. Nothing is
-    allocated per frame before every item has been checked to be a frame object.
-    """
-    p = Path(path)
-    doc = _load_json(p, "landmark JSON")
+def _json_frames(doc: Any, p: Path, max_frames: int | None) -> tuple[list[Mapping[str, Any]], dict[str, Any]]:
+    """The frame objects of a landmark JSON document and its wrapper's ``fps``/``width``/``height`` (checked)."""
     meta: dict[str, Any] = {}
     if isinstance(doc, Mapping):
         if "frames" not in doc:
@@ -105,28 +93,48 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
         isinstance(fps_meta, bool) or not isinstance(fps_meta, (int, float)) or not fps_meta > 0
     ):
         raise ValueError(f"{p}: 'fps' must be a positive number, got {fps_meta!r}")
-    T = len(frames)
-    if max_frames is not None and T > max_frames:
-        raise LandmarkLimitError(f"{p}: {T} frames, more than the limit of {max_frames}")
+    if max_frames is not None and len(frames) > max_frames:
+        raise LandmarkLimitError(f"{p}: {len(frames)} frames, more than the limit of {max_frames}")
     for i, fr in enumerate(frames):  # before allocating (T, 33, 3) arrays for whatever the list holds
         if not isinstance(fr, Mapping):
             raise ValueError(f"{p}: frame {i} must be an object, got {type(fr).__name__}")
+    return frames, meta
+
+
+def _frame_time(fr: Mapping[str, Any], i: int, fps_meta: float | None, where: str) -> float:
+    """Frame ``i``'s time: ``time_s``, else ``timestamp_ms`` / 1000, else ``i / fps`` of the wrapper."""
+    if "time_s" in fr:
+        return _json_float(fr["time_s"], f"{where} time_s")
+    if "timestamp_ms" in fr:
+        return _json_float(fr["timestamp_ms"], f"{where} timestamp_ms") / 1000.0
+    if fps_meta is not None:
+        return i / float(fps_meta)
+    raise ValueError(f"{where} has neither 'time_s' nor 'timestamp_ms' (and the file gives no 'fps')")
+
+
+def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> LandmarkSequence:
+    """Read a MediaPipe-style JSON dump (schema in ``docs/FILES.md``).
+
+    Accepts a list of frames or ``{"fps": .., "width": .., "height": .., "frames": [...]}``. Each frame is an
+    object with ``"time_s"`` (seconds) or ``"timestamp_ms"`` (milliseconds) — or neither when the wrapper gives
+    ``fps`` (then ``time_s = i / fps``) — and ``"pose_landmarks"``/``"landmarks"``,
+    ``"pose_world_landmarks"``/``"world_landmarks"`` (optionally ``"refined_world_landmarks"``,
+    ``"refined_camera_landmarks"``): 33 × ``{x, y, z[, visibility][, presence]}``. Empty or missing landmark
+    lists mean no person (NaN rows). ``presence`` is ignored; a missing ``visibility`` reads as 1.0; ``null``
+    coordinates read as NaN. With ``max_frames``, more frames raise :class:`LandmarkLimitError`. Nothing is
+    allocated per frame before every item has been checked to be a frame object.
+    """
+    p = Path(path)
+    frames, meta = _json_frames(_load_json(p, "landmark JSON"), p, max_frames)
+    fps_meta = meta.get("fps")
+    T = len(frames)
     time_s = np.empty(T)
     arrays = {s: np.full((T, N_LANDMARKS, 3), np.nan) for s in SOURCES}
     vis = {s: np.full((T, N_LANDMARKS), np.nan) for s in SOURCES}
     seen = {s: False for s in SOURCES}
     for i, fr in enumerate(frames):
         where = f"{p}: frame {i}"
-        if not isinstance(fr, Mapping):
-            raise ValueError(f"{where} must be an object, got {type(fr).__name__}")
-        if "time_s" in fr:
-            time_s[i] = _json_float(fr["time_s"], f"{where} time_s")
-        elif "timestamp_ms" in fr:
-            time_s[i] = _json_float(fr["timestamp_ms"], f"{where} timestamp_ms") / 1000.0
-        elif fps_meta is not None:
-            time_s[i] = i / float(fps_meta)
-        else:
-            raise ValueError(f"{where} has neither 'time_s' nor 'timestamp_ms' (and the file gives no 'fps')")
+        time_s[i] = _frame_time(fr, i, fps_meta, where)
         for s, (key, alts) in _JSON_KEYS.items():
             present = [k for k in (key, *alts) if k in fr]
             if not present:

@@ -161,18 +161,9 @@ def write_trc(
     return p
 
 
-def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: C901
-    """Read a TRC file (as written by :func:`write_trc`, OpenSim or Pose2Sim).
-
-    Args:
-        path: the ``.trc`` file.
-        convert_axes: rotate from OpenSim axes back to BlazePose axes (the inverse of :func:`write_trc`'s).
-
-    Returns:
-        :class:`TrcData`, coordinates in metres; empty fields and ``NaN`` read as NaN.
-    """
-    p = _require_file(path, "TRC")
-    lines = p.read_text(encoding="utf-8").splitlines()
+def _trc_header(lines: list[str], p: Path) -> tuple[dict[str, str], list[str]]:
+    """The TRC header (lines 1–4): its key/value line as a dict (NumMarkers, DataRate, Units checked) and the
+    marker names."""
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise ValueError(f"{p}: not a TRC file (first line must start with 'PathFileType' and 5 header lines follow)")
     keys = [k for k in lines[1].split("\t") if k.strip()]
@@ -184,18 +175,23 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: 
     header = dict(zip(keys, values, strict=True))
     try:
         n_markers = int(header["NumMarkers"])
-        data_rate = float(header["DataRate"])
+        float(header["DataRate"])
     except ValueError:
         raise ValueError(f"{p}: TRC NumMarkers/DataRate are not numbers: {header}") from None
-    units = header["Units"]
-    if units not in UNITS_PER_M:
-        raise ValueError(f"{p}: unsupported TRC units {units!r}; expected one of {', '.join(UNITS_PER_M)}")
+    if header["Units"] not in UNITS_PER_M:
+        raise ValueError(f"{p}: unsupported TRC units {header['Units']!r}; expected one of {', '.join(UNITS_PER_M)}")
     labels = [s.strip() for s in lines[3].split("\t") if s.strip()]
     if labels[:2] != ["Frame#", "Time"]:
         raise ValueError(f"{p}: TRC line 4 must start with 'Frame#' and 'Time', got {labels[:2]}")
     names = labels[2:]
     if len(names) != n_markers:
         raise ValueError(f"{p}: TRC header says NumMarkers={n_markers} but line 4 names {len(names)} markers")
+    return header, names
+
+
+def _trc_rows(lines: list[str], n_markers: int, p: Path) -> list[tuple[int, list[str]]]:
+    """``[(line number, fields)]`` of the data lines, padded to ``2 + 3·n_markers`` fields (trailing empty ones cut)."""
+    n_fields = 2 + 3 * n_markers
     rows: list[tuple[int, list[str]]] = []
     for ln, line in enumerate(lines[5:], start=6):
         if not line.strip():
@@ -203,11 +199,29 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:  # noqa: 
                 break  # OpenSim: a blank line after data ends the data
             continue
         fields = line.rstrip("\r\n").split("\t")
-        if len(fields) > 2 + 3 * n_markers and all(not f.strip() for f in fields[2 + 3 * n_markers :]):
-            fields = fields[: 2 + 3 * n_markers]
-        if len(fields) > 2 + 3 * n_markers:
-            raise ValueError(f"{p}: TRC line {ln} has {len(fields)} fields, expected {2 + 3 * n_markers}")
-        rows.append((ln, fields + [""] * (2 + 3 * n_markers - len(fields))))
+        if len(fields) > n_fields and all(not f.strip() for f in fields[n_fields:]):
+            fields = fields[:n_fields]
+        if len(fields) > n_fields:
+            raise ValueError(f"{p}: TRC line {ln} has {len(fields)} fields, expected {n_fields}")
+        rows.append((ln, fields + [""] * (n_fields - len(fields))))
+    return rows
+
+
+def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
+    """Read a TRC file (as written by :func:`write_trc`, OpenSim or Pose2Sim).
+
+    Args:
+        path: the ``.trc`` file.
+        convert_axes: rotate from OpenSim axes back to BlazePose axes (the inverse of :func:`write_trc`'s).
+
+    Returns:
+        :class:`TrcData`, coordinates in metres; empty fields and ``NaN`` read as NaN.
+    """
+    p = _require_file(path, "TRC")
+    lines = p.read_text(encoding="utf-8").splitlines()
+    header, names = _trc_header(lines, p)
+    n_markers, data_rate, units = len(names), float(header["DataRate"]), header["Units"]
+    rows = _trc_rows(lines, n_markers, p)
     T = len(rows)
     frames = np.empty(T, dtype=np.int64)
     time_s = np.empty(T)

@@ -120,21 +120,19 @@ def landmarks_to_frame(
     return df
 
 
-def _validate_table(df: pandas.DataFrame, where: str) -> None:  # noqa: C901
-    """Raise a one-line ValueError if ``df`` is not a valid long landmark table."""
+def _check_columns(df: pandas.DataFrame, where: str) -> None:
+    """Exactly :data:`LANDMARK_COLUMNS`, each once, with integer and numeric types where due."""
     pd = _import_pandas()
     cols = list(df.columns)
     if set(cols) != set(LANDMARK_COLUMNS) or len(cols) != len(LANDMARK_COLUMNS):
         missing = [c for c in LANDMARK_COLUMNS if c not in cols]
         extra = [c for c in cols if c not in LANDMARK_COLUMNS]
         dup = sorted({c for c in cols if cols.count(c) > 1})
-        parts = []
-        if missing:
-            parts.append(f"missing {missing}")
-        if extra:
-            parts.append(f"unexpected {extra}")
-        if dup:
-            parts.append(f"duplicated {dup}")
+        parts = [
+            f"{what} {names}"
+            for what, names in (("missing", missing), ("unexpected", extra), ("duplicated", dup))
+            if names
+        ]
         raise ValueError(f"{where}: wrong columns ({'; '.join(parts)}); expected exactly {list(LANDMARK_COLUMNS)}")
     if len(df) == 0:
         raise ValueError(f"{where}: landmark table has no rows")
@@ -148,6 +146,11 @@ def _validate_table(df: pandas.DataFrame, where: str) -> None:  # noqa: C901
             bad = pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()
             example = df[c][bad].iloc[0] if bad.any() else df[c].iloc[0]
             raise ValueError(f"{where}: column {c!r} must be numeric, found {example!r}")
+
+
+def _check_rows(df: pandas.DataFrame, where: str) -> None:
+    """Landmark indices, sources and names valid; no (frame, landmark, source) twice; one finite time a frame."""
+    pd = _import_pandas()
     lm = df["landmark"].astype(np.int64)
     out = (lm < 0) | (lm >= N_LANDMARKS)
     if out.any():
@@ -179,6 +182,12 @@ def _validate_table(df: pandas.DataFrame, where: str) -> None:  # noqa: C901
     if incons.any():
         f = int(per_frame.index[incons.to_numpy()][0])
         raise ValueError(f"{where}: frame {f} has more than one time_s value")
+
+
+def _validate_table(df: pandas.DataFrame, where: str) -> None:
+    """Raise a one-line ValueError if ``df`` is not a valid long landmark table."""
+    _check_columns(df, where)
+    _check_rows(df, where)
 
 
 def _sequence_from_table(

@@ -163,7 +163,48 @@ def _resolve_swaps(xn: np.ndarray, w: np.ndarray, Rt: np.ndarray, f: np.ndarray,
     return swaps
 
 
-def triangulate(  # noqa: C901
+def _apply_swaps(swaps: np.ndarray, pts: np.ndarray, xn: np.ndarray, w: np.ndarray, vis: np.ndarray) -> None:
+    """Relabel, in place, each view's frames by its ``(V, T, 2)`` upper/lower swaps (all four inputs)."""
+    for v in range(swaps.shape[0]):
+        for up, lo in ((True, False), (False, True), (True, True)):
+            m = (swaps[v, :, 0] == up) & (swaps[v, :, 1] == lo)
+            if m.any():
+                pts[v, m] = swap_labels(pts[v, m], up, lo)
+                xn[v, m] = swap_labels(xn[v, m], up, lo)
+                w[v, m] = swap_labels(w[v, m], up, lo, axis=-1)
+                vis[v, m] = swap_labels(vis[v, m], up, lo, axis=-1)
+
+
+def _drop_outliers(
+    X: np.ndarray,
+    xn_f: np.ndarray,
+    w_f: np.ndarray,
+    Rt: np.ndarray,
+    f: np.ndarray,
+    outlier_factor: float,
+    outlier_min_px: float,
+) -> np.ndarray:
+    """Drop (weight 0, in ``w_f``) the worst view of a point while its error exceeds ``max(outlier_min_px,
+    outlier_factor × median)`` and three views remain, re-triangulating the points changed; returns the points."""
+    N, V = w_f.shape
+    for _ in range(V - 2):
+        e = _normalized_reproj(np.nan_to_num(X), xn_f, Rt, f)
+        e = np.where(w_f > 0, e, np.nan)
+        if not np.isfinite(e).any():
+            break
+        thresh = max(outlier_min_px, outlier_factor * float(np.nanmedian(e)))
+        n_used = (w_f > 0).sum(axis=1)
+        worst = np.nanargmax(np.where(np.isfinite(e), e, -1.0), axis=1)
+        worst_e = e[np.arange(N), worst]
+        drop = np.isfinite(X[:, 0]) & (n_used >= 3) & (worst_e > thresh)
+        if not drop.any():
+            break
+        w_f[np.where(drop)[0], worst[drop]] = 0.0
+        X[drop] = _dlt(xn_f[drop], w_f[drop], Rt)
+    return X
+
+
+def triangulate(
     points2d_per_view: np.ndarray | Sequence[np.ndarray],
     visibility_per_view: np.ndarray | Sequence[np.ndarray] | None,
     cameras: Sequence[CalibratedCamera],
@@ -228,14 +269,7 @@ def triangulate(  # noqa: C901
 
     if resolve_swaps:
         swaps = _resolve_swaps(xn.transpose(1, 2, 0, 3), w.transpose(1, 2, 0), Rt, f, swap_cap_px)
-        for v in range(V):
-            for up, lo in ((True, False), (False, True), (True, True)):
-                m = (swaps[v, :, 0] == up) & (swaps[v, :, 1] == lo)
-                if m.any():
-                    pts[v, m] = swap_labels(pts[v, m], up, lo)
-                    xn[v, m] = swap_labels(xn[v, m], up, lo)
-                    w[v, m] = swap_labels(w[v, m], up, lo, axis=-1)
-                    vis[v, m] = swap_labels(vis[v, m], up, lo, axis=-1)
+        _apply_swaps(swaps, pts, xn, w, vis)
     else:
         swaps = np.zeros((V, T, 2), dtype=bool)
 
@@ -244,20 +278,7 @@ def triangulate(  # noqa: C901
     w_f = w.transpose(1, 2, 0).reshape(N, V).copy()
     X = _dlt(xn_f, w_f, Rt)
     if outlier_factor > 0:
-        for _ in range(V - 2):
-            e = _normalized_reproj(np.nan_to_num(X), xn_f, Rt, f)
-            e = np.where(w_f > 0, e, np.nan)
-            if not np.isfinite(e).any():
-                break
-            thresh = max(outlier_min_px, outlier_factor * float(np.nanmedian(e)))
-            n_used = (w_f > 0).sum(axis=1)
-            worst = np.nanargmax(np.where(np.isfinite(e), e, -1.0), axis=1)
-            worst_e = e[np.arange(N), worst]
-            drop = np.isfinite(X[:, 0]) & (n_used >= 3) & (worst_e > thresh)
-            if not drop.any():
-                break
-            w_f[np.where(drop)[0], worst[drop]] = 0.0
-            X[drop] = _dlt(xn_f[drop], w_f[drop], Rt)
+        X = _drop_outliers(X, xn_f, w_f, Rt, f, outlier_factor, outlier_min_px)
     if refine:
         X = _refine_points(X, xn_f, w_f, Rt, f)
     n_used = (w_f > 0).sum(axis=1)
