@@ -42,3 +42,15 @@ def test_bone_lengths_of_a_hand_built_skeleton():
     assert b["shoulder_width"] == pytest.approx(0.4)
     assert b["spine"] == pytest.approx(0.5)
     assert b["left_lateral_trunk"] == pytest.approx(np.hypot(0.1, 0.5))
+
+
+def test_hip_mid_and_hip_centred_on_hand_values():
+    from physiopose.skeleton import L_HIP, R_HIP, hip_centred, hip_mid
+
+    p = np.zeros((2, 33, 3))
+    p[:, L_HIP] = [[0.2, 1.0, 3.0], [1.0, 1.0, 1.0]]
+    p[:, R_HIP] = [[-0.4, 1.0, 5.0], [3.0, -1.0, 1.0]]
+    np.testing.assert_allclose(hip_mid(p), [[-0.1, 1.0, 4.0], [2.0, 0.0, 1.0]])
+    c = hip_centred(p)
+    np.testing.assert_allclose(c[:, 0], [[0.1, -1.0, -4.0], [-2.0, 0.0, -1.0]])  # the nose was at the origin
+    np.testing.assert_allclose(hip_mid(c), 0.0, atol=1e-15)

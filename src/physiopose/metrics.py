@@ -22,16 +22,12 @@ from __future__ import annotations
 import numpy as np
 
 from physiopose.angles import ANGLE_NAMES, body_angles
-from physiopose.skeleton import JOINTS, L_HIP, R_HIP, bone_lengths, fixed_bone_sum
+from physiopose.skeleton import JOINTS, bone_lengths, fixed_bone_sum, hip_centred
 
 EVAL_JOINTS = JOINTS
 CLINICAL_THRESHOLD_DEG = 12.0
 SPIKE_THRESHOLD_DEG = 40.0
 SPIKE_MAX_FRAMES = 3
-
-
-def _centre(x: np.ndarray) -> np.ndarray:
-    return x - 0.5 * (x[..., L_HIP : L_HIP + 1, :] + x[..., R_HIP : R_HIP + 1, :])
 
 
 def _check_pair(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,8 +51,8 @@ def joint_errors(est: np.ndarray, gt: np.ndarray, plane: str = "3d") -> np.ndarr
     est, gt = _check_pair(est, gt)
     if plane not in ("3d", "xy"):
         raise ValueError(f"plane must be '3d' or 'xy', got {plane!r}")
-    e = _centre(est)[:, EVAL_JOINTS]
-    g = _centre(gt)[:, EVAL_JOINTS]
+    e = hip_centred(est)[:, EVAL_JOINTS]
+    g = hip_centred(gt)[:, EVAL_JOINTS]
     with np.errstate(invalid="ignore", divide="ignore"):
         s = np.sum(e * g, axis=(1, 2)) / np.sum(e * e, axis=(1, 2))
     d = s[:, None, None] * e - g

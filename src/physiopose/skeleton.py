@@ -203,6 +203,16 @@ def swap_labels(landmarks: np.ndarray, upper: bool, lower: bool, axis: int = -2)
     return np.take(landmarks, perm, axis=axis)
 
 
+def hip_mid(landmarks: np.ndarray) -> np.ndarray:
+    """``(..., 33, 3)`` landmarks → ``(..., 3)`` their hip mid-point (the origin of BlazePose's world landmarks)."""
+    return 0.5 * (landmarks[..., L_HIP, :] + landmarks[..., R_HIP, :])
+
+
+def hip_centred(landmarks: np.ndarray) -> np.ndarray:
+    """``(..., 33, 3)`` landmarks moved so that their hip mid-point is at the origin (frame by frame)."""
+    return landmarks - hip_mid(landmarks)[..., None, :]
+
+
 def points_from_joints(joints: np.ndarray) -> np.ndarray:
     """Append the shoulder and hip mid-points to joint positions.
 

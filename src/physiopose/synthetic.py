@@ -18,7 +18,17 @@ import numpy as np
 
 from physiopose.camera import Camera
 from physiopose.io import LandmarkSequence
-from physiopose.skeleton import INITIAL_RATIOS, N_LANDMARKS
+from physiopose.skeleton import (
+    INITIAL_RATIOS,
+    L_HIP,
+    L_SHOULDER,
+    LANDMARK_INDEX,
+    N_LANDMARKS,
+    R_HIP,
+    R_SHOULDER,
+    hip_centred,
+    hip_mid,
+)
 
 
 @dataclass(kw_only=True)
@@ -84,15 +94,16 @@ def synthetic_pose(t: np.ndarray, ratios: dict[str, float], height_m: float) -> 
     lean = np.radians(35.0) * squat
     trunk = np.stack([np.zeros(T), -np.cos(lean), np.sin(lean)], -1)
     hip_c = np.zeros((T, 3))
-    P[:, 23] = hip_c + [half_pelvis, 0, 0]
-    P[:, 24] = hip_c + [-half_pelvis, 0, 0]
+    P[:, L_HIP] = hip_c + [half_pelvis, 0, 0]
+    P[:, R_HIP] = hip_c + [-half_pelvis, 0, 0]
     sh_c = hip_c + L["spine"] * trunk
-    P[:, 11] = sh_c + [half_sw, 0, 0]
-    P[:, 12] = sh_c + [-half_sw, 0, 0]
+    P[:, L_SHOULDER] = sh_c + [half_sw, 0, 0]
+    P[:, R_SHOULDER] = sh_c + [-half_sw, 0, 0]
     # legs: hip flexion / knee flexion in the sagittal plane
     hip_flex = np.radians(80.0) * squat
     knee_flex = np.radians(110.0) * squat
-    for h, k, a, heel, toe in ((23, 25, 27, 29, 31), (24, 26, 28, 30, 32)):
+    for side in ("left", "right"):
+        h, k, a, heel, toe = (LANDMARK_INDEX[f"{side}_{n}"] for n in ("hip", "knee", "ankle", "heel", "foot_index"))
         thigh = np.stack([np.zeros(T), np.cos(hip_flex), -np.sin(hip_flex)], -1)
         P[:, k] = P[:, h] + L["femur"] * thigh
         shank_a = hip_flex - knee_flex
@@ -101,7 +112,9 @@ def synthetic_pose(t: np.ndarray, ratios: dict[str, float], height_m: float) -> 
         P[:, heel] = P[:, a] + [0, 0.05 * s / 3.1, 0.05 * s / 3.1]
         P[:, toe] = P[:, a] + [0, 0.07 * s / 3.1, -0.15 * s / 3.1]
     # arms: abduction in the frontal plane, elbow flexion forward
-    for sign, (sh, el, wr, pk, ix, th) in ((1, (11, 13, 15, 17, 19, 21)), (-1, (12, 14, 16, 18, 20, 22))):
+    for sign, side in ((1, "left"), (-1, "right")):
+        names = ("shoulder", "elbow", "wrist", "pinky", "index", "thumb")
+        sh, el, wr, pk, ix, th = (LANDMARK_INDEX[f"{side}_{n}"] for n in names)
         ab = np.radians(10.0 + 120.0 * abduct)
         upper = np.stack([sign * np.sin(ab), np.cos(ab), np.zeros(T)], -1)
         P[:, el] = P[:, sh] + L["humerus"] * upper
@@ -165,7 +178,7 @@ def synthetic_recording(
     # place the person: hips at distance_m, slightly below the optical axis; true camera frame
     offset = np.array([0.1, 0.15, distance_m])
     true_cam = body + offset
-    true_world = body - 0.5 * (body[:, 23:24] + body[:, 24:25])
+    true_world = hip_centred(body)
     T = n_frames
     # normalized: projection + correlated 2D noise
     proj = camera.project(true_cam)
@@ -173,15 +186,15 @@ def synthetic_recording(
     normalized = np.empty((T, N_LANDMARKS, 3))
     normalized[..., 0] = proj[..., 0] + noise_px[..., 0] / camera.width
     normalized[..., 1] = proj[..., 1] + noise_px[..., 1] / camera.height
-    normalized[..., 2] = (true_cam[..., 2] - true_cam[:, 23:24, 2]) / camera.width * camera.fx * 0.001
+    normalized[..., 2] = (true_cam[..., 2] - true_cam[:, L_HIP, None, 2]) / camera.width * camera.fx * 0.001
     # world: scale error, per-limb length jitter (radial from hip mid), depth error >> xy error
     scale = 0.95
     jitter = 1.0 + _ar1(rng, (T, N_LANDMARKS, 1), world_length_jitter, 0.8)
     world = true_world * scale * jitter
     world += _ar1(rng, (T, N_LANDMARKS, 3), 1.0, 0.85) * np.array([world_xy_std, world_xy_std, world_depth_std])
-    world -= 0.5 * (world[:, 23:24] + world[:, 24:25])
+    world = hip_centred(world)
     # visibility: high, a little lower for landmarks farther from the camera than the hip mid-point
-    depth_rel = true_cam[..., 2] - true_cam[:, 23:25, 2].mean(axis=1, keepdims=True)
+    depth_rel = true_cam[..., 2] - hip_mid(true_cam)[:, None, 2]
     visibility = np.clip(0.97 - 0.8 * np.maximum(depth_rel, 0) + rng.normal(0, 0.02, (T, N_LANDMARKS)), 0.3, 1.0)
     return SyntheticRecording(
         time_s=t,
