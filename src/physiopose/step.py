@@ -201,21 +201,46 @@ def frame_missing(scalars: np.ndarray) -> None:
 
 
 @numba.njit(cache=True)
-def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the steps of one frame, in order)
+def frame_setup(n_raw, w_raw, v, opts, weights_base, state):
     """Steps 1–5 of :mod:`physiopose.pipeline` up to the solve: ``(33, 2)`` normalized, ``(33, 3)`` world and
     ``(33,)`` visibility of a detected frame → (problem, x0 (36,), basis (12, 3, 3), carry) with carry =
     (option index of the relabelling, s_target, s_world_mean, filtered world (33, 3), its points (14, 3),
     filtered and raw pair angles (8,) each). Updates the state arrays in place."""
     sos, zi, fstate, ratios, variances, n_updates, q, prior_std, scalars, prev_x, prev_pairs, ref_2d, ref_dirs = state
-    # 1. left/right relabelling against the previous frame's input as relabelled
+    option, n, w, vis = _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs)
+    n_f, w_f = _lowpass(n, w, sos, zi, fstate, scalars)
+    rays, w_f = _lines_of_sight(n_f, w_f, opts)
+    wj = np.empty((N_JOINTS, 3))
+    w_raw_j = np.empty((N_JOINTS, 3))
+    vj = np.empty(N_JOINTS)
+    for j in range(N_JOINTS):
+        wj[j] = w_f[JOINTS[j]]
+        w_raw_j[j] = w[JOINTS[j]]
+        vj[j] = vis[JOINTS[j]]
+    factors, gains = _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n_updates, q, prior_std)
+    s_target, s_world_mean = _scale_target(wj, vj, scalars, opts)
+    problem, wpts, filt_pairs, raw_pairs = _problem(
+        rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs
+    )
+    x0 = prev_x.copy() if scalars[S_HAS_PREV] != 0.0 else initial_guess(rays, wj)
+    basis = _preconditioner(x0, problem, opts)
+    return problem, x0, basis, (option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs)
+
+
+@numba.njit(cache=True)
+def _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs):
+    """Step 1: the left/right labelling of the raw input that agrees best with the previous frame's input as
+    relabelled (:func:`_label_scores`), adopted only if its disagreement is below ``swap_margin`` × the given
+    labels'. BlazePose's own swaps are short-lived: a relabelling that persists beyond ``max_relabel_s`` means that
+    the track itself took the wrong side (e.g. while the person turned sideways), so the track restarts on
+    BlazePose's labels. Returns (option, relabelled (33, 2), (33, 3), (33,)); ``ref_2d``/``ref_dirs`` become this
+    frame's."""
     option = 0
     if opts[O_SWAP_CHECK] != 0.0 and scalars[S_HAS_PREV] != 0.0:
         scores = _label_scores(n_raw, w_raw, v, ref_2d, ref_dirs, SWAP_PERMS)
         best = int(np.argmin(scores))
         if best != 0 and scores[best] < opts[O_SWAP_MARGIN] * scores[0]:
             option = best
-        # BlazePose's own swaps are short-lived: a relabelling that persists means that the track itself took the
-        # wrong side (e.g. while the person turned sideways); restart it on BlazePose's labels.
         scalars[S_RUN_UPPER] = scalars[S_RUN_UPPER] + 1.0 if option & 1 else 0.0
         scalars[S_RUN_LOWER] = scalars[S_RUN_LOWER] + 1.0 if option & 2 else 0.0
         if max(scalars[S_RUN_UPPER], scalars[S_RUN_LOWER]) > opts[O_MAX_RELABEL_FRAMES]:
@@ -232,13 +257,18 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
         n[i] = n_raw[perm[i]]
         w[i] = w_raw[perm[i]]
         vis[i] = v[perm[i]]
-    w_raw_j = np.empty((N_JOINTS, 3))
+    w_j = np.empty((N_JOINTS, 3))
     for j in range(N_JOINTS):
         ref_2d[j] = n[JOINTS[j]]
-        w_raw_j[j] = w[JOINTS[j]]
-    ref_dirs[:] = _unit_limbs(w_raw_j)
+        w_j[j] = w[JOINTS[j]]
+    ref_dirs[:] = _unit_limbs(w_j)
+    return option, n, w, vis
 
-    # 2. causal low-pass of normalized x, y and world x, y, z
+
+@numba.njit(cache=True)
+def _lowpass(n, w, sos, zi, fstate, scalars):
+    """Step 2: one sample of the causal low-pass (:mod:`physiopose.filtering`) on normalized x, y and world x, y, z;
+    the first sample of a stream or after a gap starts it at steady state. Returns filtered (33, 2), (33, 3)."""
     x = np.empty(N_LANDMARKS * 5)
     x[: 2 * N_LANDMARKS] = n.reshape(-1)
     x[2 * N_LANDMARKS :] = w.reshape(-1)
@@ -256,28 +286,36 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
         n_f[i, 0], n_f[i, 1] = y[2 * i], y[2 * i + 1]
         for d in range(3):
             w_f[i, d] = y[2 * N_LANDMARKS + 3 * i + d]
+    return n_f, w_f
 
-    # 3. lines of sight; world landmarks turned to face the hip mid-point's line of sight
+
+@numba.njit(cache=True)
+def _lines_of_sight(n_f, w_f, opts):
+    """Step 3: unit lines of sight of the 12 joints, ``r ∝ ((x·W − cx)/fx, (y·H − cy)/fy, 1)``
+    (:meth:`physiopose.camera.Camera.rays`), and the world landmarks turned by the rotation that takes the optical
+    axis to the hip mid-point's line of sight (``world_faces_hip_ray``). Returns rays (12, 3), world (33, 3)."""
     rays = np.empty((N_JOINTS, 3))
     for j in range(N_JOINTS):
         rx = (n_f[JOINTS[j], 0] * opts[O_WIDTH] - opts[O_CX]) / opts[O_FX]
         ry = (n_f[JOINTS[j], 1] * opts[O_HEIGHT] - opts[O_CY]) / opts[O_FY]
         rn = np.sqrt(rx * rx + ry * ry + 1.0)
         rays[j, 0], rays[j, 1], rays[j, 2] = rx / rn, ry / rn, 1.0 / rn
-    if opts[O_FACES_HIP_RAY] != 0.0:
-        rot = _look_at(0.5 * (rays[J_L_HIP] + rays[J_R_HIP]))
-        turned = np.empty((N_LANDMARKS, 3))
-        for i in range(N_LANDMARKS):
-            for r in range(3):
-                turned[i, r] = rot[r, 0] * w_f[i, 0] + rot[r, 1] * w_f[i, 1] + rot[r, 2] * w_f[i, 2]
-        w_f = turned
-    wj = np.empty((N_JOINTS, 3))
-    vj = np.empty(N_JOINTS)
-    for j in range(N_JOINTS):
-        wj[j] = w_f[JOINTS[j]]
-        vj[j] = vis[JOINTS[j]]
+    if opts[O_FACES_HIP_RAY] == 0.0:
+        return rays, w_f
+    rot = _look_at(0.5 * (rays[J_L_HIP] + rays[J_R_HIP]))
+    turned = np.empty((N_LANDMARKS, 3))
+    for i in range(N_LANDMARKS):
+        for r in range(3):
+            turned[i, r] = rot[r, 0] * w_f[i, 0] + rot[r, 1] * w_f[i, 1] + rot[r, 2] * w_f[i, 2]
+    return rays, turned
 
-    # 4. bone ratios: arm elevations → u(β), one Kalman update
+
+@numba.njit(cache=True)
+def _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n_updates, q, prior_std):
+    """Step 4: arm elevations from the world joints (humerothoracic, as :mod:`physiopose.angles` defines them) →
+    torso factors u(β) (:mod:`physiopose.scapulohumeral`); this frame's ratio measurements at the previous
+    solution's depths (ones before there is one) and one Kalman update (:mod:`physiopose.bones`).
+    Returns factors (4,), consistency gains (8,)."""
     down = 0.5 * (wj[J_L_HIP] + wj[J_R_HIP] - wj[J_L_SHOULDER] - wj[J_R_SHOULDER])
     factors = torso_factors(_angle(wj[_L_EL] - wj[J_L_SHOULDER], down), _angle(wj[_R_EL] - wj[J_R_SHOULDER], down))
     depth = np.ones(N_JOINTS)
@@ -289,30 +327,34 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
         focal[j, 0] = rays[j, 0] / rays[j, 2]
         focal[j, 1] = rays[j, 1] / rays[j, 2]
     m_ratios, m_conf = measure_ratio_arrays(
-        focal,
-        depth,
-        wj,
-        vj,
-        factors,
-        ratios,
-        opts[O_MAX_INCLINATION],
-        opts[O_MIN_CONFIDENCE],
+        focal, depth, wj, vj, factors, ratios, opts[O_MAX_INCLINATION], opts[O_MIN_CONFIDENCE],
         opts[O_MAX_RATIO_DEVIATION],
-    )
+    )  # fmt: skip
     kalman_update(
         ratios, variances, n_updates, q, m_ratios, m_conf, opts[O_MIN_CONFIDENCE], opts[O_RATIO_MEASUREMENT_STD]
     )
-    gains = ratio_consistency_gains(variances, prior_std, opts[O_CONSISTENCY_GAIN])
+    return factors, ratio_consistency_gains(variances, prior_std, opts[O_CONSISTENCY_GAIN])
 
-    # 6. (scale gauge target) visibility-weighted running mean of the world skeleton's summed fixed bones
-    s_world = fixed_bone_sum_joints(wj)
-    weight = (vj.sum() / N_JOINTS) ** 4  # BlazePose shrinks the skeleton it is unsure of (low visibility)
-    scalars[S_WORLD_SUM] += weight * s_world
+
+@numba.njit(cache=True)
+def _scale_target(wj, vj, scalars, opts):
+    """Step 6's target: ``S_target = 1.775·height`` if the height is given, else the running mean of the world
+    joints' summed fixed bones weighted by (mean joint visibility)⁴ (BlazePose shrinks the skeleton it is unsure
+    of), started from a prior. Returns (S_target, running mean)."""
+    weight = (vj.sum() / N_JOINTS) ** 4
+    scalars[S_WORLD_SUM] += weight * fixed_bone_sum_joints(wj)
     scalars[S_WORLD_W] += weight
     s_world_mean = scalars[S_WORLD_SUM] / scalars[S_WORLD_W]
-    s_target = opts[O_S_HEIGHT] if opts[O_S_HEIGHT] > 0.0 else s_world_mean
+    return (opts[O_S_HEIGHT] if opts[O_S_HEIGHT] > 0.0 else s_world_mean), s_world_mean
 
-    # 5. the frame problem
+
+@numba.njit(cache=True)
+def _problem(rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs):
+    """Step 5: the frame's :class:`physiopose.cost.FrameProblem` — line-of-sight weights ``λ3·f(v)`` and ``ρ``,
+    world limb directions (their inclinations only, with ``world_inclination_only``) and weights, the world
+    limbs' pairwise angles (the trust region's targets), the angle-rate band's targets ``α' + agreed change``
+    (NaN without a previous solution), bone and torso targets and gains, and the weights with ``S_target``.
+    Returns (problem, world points (14, 3), filtered and raw pair angles (8,))."""
     rho = np.ones(N_JOINTS)
     if opts[O_VISIBILITY_FLOOR] > 0.0:
         for j in range(N_JOINTS):
@@ -336,7 +378,6 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
         kw_u = inclination_dirs(kw_u, rays)
         for li in range(n_limbs):
             kw[li] = kw_u[li] * kw_n[li]
-    world_angles = pairwise_angles(kw)
     filt_pairs = _pair_angles(wj)
     raw_pairs = _pair_angles(w_raw_j)
     n_pairs = ANGLE_LIMB_PAIRS.shape[0]
@@ -351,9 +392,10 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
     sight_a = np.empty(N_JOINTS)
     for j in range(N_JOINTS):
         sight_a[j] = opts[O_LAMBDA3] * (0.5 + 0.5 * np.exp(-opts[O_LAMBDA4] * (1.0 - vj[j])))
-    bone_target = np.empty(FIXED_BONE_TYPE_INDEX.shape[0])
-    bone_gain = np.empty(FIXED_BONE_TYPE_INDEX.shape[0])
-    for b in range(FIXED_BONE_TYPE_INDEX.shape[0]):
+    n_fixed = FIXED_BONE_TYPE_INDEX.shape[0]
+    bone_target = np.empty(n_fixed)
+    bone_gain = np.empty(n_fixed)
+    for b in range(n_fixed):
         bone_target[b] = ratios[FIXED_BONE_TYPE_INDEX[b]]
         bone_gain[b] = gains[FIXED_BONE_TYPE_INDEX[b]]
     torso_target = np.empty(_TORSO_STATE.shape[0])
@@ -362,31 +404,26 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):  # noqa: C901  (the
         torso_target[t] = ratios[_TORSO_STATE[t]] * factors[t]
         torso_gain[t] = gains[_TORSO_STATE[t]]
     problem = FrameProblem(
-        rays,
-        sight_a,
-        rho,
-        kw_u,
-        limb_w,
-        world_angles,
-        bone_target,
-        bone_gain,
-        torso_target,
-        torso_gain,
-        weights,
-        rate_targets,
-    )
-    if scalars[S_HAS_PREV] != 0.0:
-        x0 = prev_x.copy()
-    else:
-        x0 = initial_guess(rays, wj)
-    # preconditioning: the line-of-sight term's curvature across each ray, a nominal one along it
+        rays, sight_a, rho, kw_u, limb_w, pairwise_angles(kw), bone_target, bone_gain, torso_target, torso_gain,
+        weights, rate_targets,
+    )  # fmt: skip
+    return problem, wpts, filt_pairs, raw_pairs
+
+
+@numba.njit(cache=True)
+def _preconditioner(x0, problem, opts):
+    """The solver's per-joint bases (:func:`physiopose.solver.ray_basis`): the line-of-sight term's curvature
+    across each ray, ``2·w_S·ρ·max(a(1 − a), 0.05) / (K·‖x0‖²)`` plus the nominal ``precondition_depth``, and the
+    nominal one along it."""
     h_lat = np.empty(N_JOINTS)
     for j in range(N_JOINTS):
         d2 = x0[3 * j] ** 2 + x0[3 * j + 1] ** 2 + x0[3 * j + 2] ** 2
-        a = sight_a[j]
-        h_lat[j] = 2 * opts[O_W_SIGHT] * rho[j] * max(a * (1 - a), 0.05) / (N_JOINTS * d2) + opts[O_PRECONDITION_DEPTH]
-    basis = ray_basis(rays, h_lat, opts[O_PRECONDITION_DEPTH])
-    return problem, x0, basis, (option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs)
+        a = problem.sight_a[j]
+        h_lat[j] = (
+            2 * opts[O_W_SIGHT] * problem.sight_rho[j] * max(a * (1 - a), 0.05) / (N_JOINTS * d2)
+            + opts[O_PRECONDITION_DEPTH]
+        )
+    return ray_basis(problem.rays, h_lat, opts[O_PRECONDITION_DEPTH])
 
 
 @numba.njit(cache=True)
