@@ -14,7 +14,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
     import json
 
-    ap = argparse.ArgumentParser(description="Build a multi-view BlazePose reference (see build_reference).")
+    ap = argparse.ArgumentParser(
+        prog="python -m physiopose.multiview",
+        description="Build a multi-view BlazePose reference (see build_reference).",
+    )
     ap.add_argument("recording_dir", type=Path)
     ap.add_argument("out", type=Path, help="output .npz (e.g. data/reference/<recording>/reference.npz)")
     ap.add_argument(
