@@ -1102,7 +1102,7 @@ def completed_run_summary(outdir: str | Path) -> dict[str, Any] | None:
         files = summary["outputs"]["files"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    if not isinstance(files, list) or not all((path.parent / str(f)).is_file() for f in files):
+    if not isinstance(files, list) or not all((path.parent / str(f)).exists() for f in files):  # person-<id>/
         return None
     return summary
 
