@@ -1,0 +1,719 @@
+// physiopose device page: BlazePose (@mediapipe/pose) in this browser, landmarks to the service's /v1/stream,
+// the refined 3D skeleton, body angles and bone ratios back. No image or video frame ever leaves the page: the
+// only things sent are the JSON messages of docs/SERVICE.md (start / frame / end) and GET requests.
+import * as THREE from "three";
+import { OrbitControls } from "/vendor/three/examples/jsm/controls/OrbitControls.js";
+
+const ANGLES = [
+  "left_elbow_flexion", "right_elbow_flexion", "left_shoulder_elevation", "right_shoulder_elevation",
+  "left_knee_flexion", "right_knee_flexion", "left_hip_flexion", "right_hip_flexion",
+];
+const BONES = ["ulna", "humerus", "femur", "tibia", "pelvis", "shoulder_width", "spine", "lateral_trunk"];
+// BlazePose's 33-landmark skeleton (the pairs of mediapipe's POSE_CONNECTIONS)
+const EDGES = [
+  [0, 1], [1, 2], [2, 3], [3, 7], [0, 4], [4, 5], [5, 6], [6, 8], [9, 10], [11, 12], [11, 13], [13, 15], [15, 17],
+  [15, 19], [15, 21], [17, 19], [12, 14], [14, 16], [16, 18], [16, 20], [16, 22], [18, 20], [11, 23], [12, 24],
+  [23, 24], [23, 25], [24, 26], [25, 27], [26, 28], [27, 29], [28, 30], [29, 31], [30, 32], [27, 31], [28, 32],
+];
+const PLOT_SECONDS = 10;
+const NO_PERSON_FRAMES = 3; // frames without a person before the page says so
+const $ = (id) => document.getElementById(id);
+
+// Everything the page counts, readable by tests and benchmarks (window.physiopose).
+const stats = {
+  captured: 0, // frames given to BlazePose
+  detected: 0, // frames in which BlazePose found a person
+  sent: 0, // frame messages sent to the service
+  unsent: 0, // frames not sent because the service was unreachable (never silently lost: counted here)
+  results: 0, // results received
+  refined: 0, // results with a refined skeleton
+  rateLimited: 0, // frames the service dropped (rate_limited)
+  errors: 0, // other error messages
+  reconnects: 0,
+  sessions: [], // session ids of this run (a reconnect starts a new session)
+  fps: null, rttMs: null, e2eMs: null, blazeposeMs: null,
+  rttSamples: [], e2eSamples: [], blazeposeSamples: [],
+  lastResult: null, // the last result message as received
+  shownFrame: null, // the service frame number whose angles are on screen
+  page2d: [], // file mode: per source frame, the 33 [x, y] BlazePose gave (for comparisons with Python)
+  state: "idle", finished: false, summary: null,
+};
+window.physiopose = stats;
+
+// --- state banner ---------------------------------------------------------------------------------------------
+function setState(state, text, level) {
+  const el = $("state");
+  el.className = "state " + (level || "idle");
+  el.dataset.state = state;
+  el.textContent = text;
+  stats.state = state;
+}
+
+// --- the API key: this browser only ---------------------------------------------------------------------------
+const KEY_ITEM = "physiopose.api_key";
+function loadKey() {
+  const k = localStorage.getItem(KEY_ITEM);
+  if (k) { $("remember").checked = true; return k; }
+  return sessionStorage.getItem(KEY_ITEM) || "";
+}
+function saveKey(k) {
+  sessionStorage.setItem(KEY_ITEM, k);
+  if ($("remember").checked) localStorage.setItem(KEY_ITEM, k); else localStorage.removeItem(KEY_ITEM);
+}
+function apiKey() { return $("key").value.trim(); }
+
+class HttpError extends Error {
+  constructor(status, detail) { super(detail); this.status = status; }
+}
+
+async function api(path) {
+  let r;
+  try {
+    r = await fetch(path, { headers: { "X-API-Key": apiKey() }, cache: "no-store" });
+  } catch (e) {
+    throw new HttpError(0, "the service is unreachable");
+  }
+  if (!r.ok) {
+    let detail = r.statusText;
+    try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
+    throw new HttpError(r.status, detail);
+  }
+  return r;
+}
+
+function httpState(e) {
+  if (e.status === 401) setState("key_rejected", "Key rejected: the service does not accept this API key.", "error");
+  else if (e.status === 429) setState("rate_limited", "Rate limited: too many failed attempts from this address; wait a minute.", "error");
+  else if (e.status === 0) setState("unreachable", "Server unreachable: is `physiopose serve` running?", "error");
+  else setState("error", `Service error ${e.status}: ${e.message}`, "error");
+}
+
+// --- participants ---------------------------------------------------------------------------------------------
+async function connect() {
+  saveKey(apiKey());
+  if (!apiKey()) { setState("no_key", "Enter an API key first.", "warn"); return false; }
+  try {
+    const ids = (await (await api("/v1/participants")).json()).participants;
+    const sel = $("participant");
+    const keep = sel.value;
+    sel.length = 1;
+    for (const id of ids) sel.add(new Option(id, id));
+    if (ids.includes(keep)) sel.value = keep;
+    setState("ready", `Connected: ${ids.length} participant(s). Pick a source and press Start.`, "idle");
+    $("start").disabled = false;
+    await showStoredRatios();
+    return true;
+  } catch (e) {
+    httpState(e);
+    $("start").disabled = true;
+    return false;
+  }
+}
+
+async function showStoredRatios() {
+  const id = $("participant").value;
+  const el = $("stored-ratios");
+  if (!id) { el.textContent = "Anonymous: starts from the paper's initial ratios, nothing is stored."; return; }
+  try {
+    const p = await (await api(`/v1/participants/${encodeURIComponent(id)}`)).json();
+    const r = p.bone_ratios.ratios;
+    el.textContent = `Learnt over ${p.frames_total} frames in ${p.sessions} session(s), reused: ` +
+      BONES.map((b) => `${b} ${r[b].toFixed(3)}`).join(", ");
+  } catch (e) {
+    el.textContent = e.status === 404 ? "New participant: created by the first session." : `(${e.message})`;
+  }
+}
+
+function addParticipant() {
+  const id = $("new-participant").value.trim();
+  if (!/^[A-Za-z0-9][A-Za-z0-9._:@-]{0,127}$/.test(id)) {
+    setState("bad_participant", "Participant ids are 1-128 letters, digits and . _ : @ - (use a pseudonym).", "warn");
+    return;
+  }
+  const sel = $("participant");
+  if (![...sel.options].some((o) => o.value === id)) sel.add(new Option(id, id));
+  sel.value = id;
+  $("new-participant").value = "";
+  showStoredRatios();
+}
+
+// --- cameras --------------------------------------------------------------------------------------------------
+async function listCameras() {
+  if (!navigator.mediaDevices || !navigator.mediaDevices.enumerateDevices) return;
+  const sel = $("camera");
+  const keep = sel.value;
+  const devices = (await navigator.mediaDevices.enumerateDevices()).filter((d) => d.kind === "videoinput");
+  sel.length = 1;
+  devices.forEach((d, i) => sel.add(new Option(d.label || `camera ${i + 1}`, d.deviceId)));
+  if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+}
+
+async function openCamera(video) {
+  const deviceId = $("camera").value;
+  const constraints = { video: deviceId ? { deviceId: { exact: deviceId } } : { width: 1280, height: 720 }, audio: false };
+  let stream;
+  try {
+    stream = await navigator.mediaDevices.getUserMedia(constraints);
+  } catch (e) {
+    if (e.name === "NotAllowedError" || e.name === "SecurityError") {
+      setState("no_camera_permission", "No camera permission: allow the camera for this site in the browser's settings, or choose a video file.", "error");
+    } else if (e.name === "NotFoundError" || e.name === "OverconstrainedError") {
+      setState("no_camera", "No camera found: connect one, pick another, or choose a video file.", "error");
+    } else {
+      setState("camera_error", `The camera could not be opened: ${e.name} ${e.message}`, "error");
+    }
+    return null;
+  }
+  video.srcObject = stream;
+  await video.play();
+  listCameras();
+  const rate = stream.getVideoTracks()[0].getSettings().frameRate;
+  return { stream, fps: rate && rate > 20 ? rate : 30 };
+}
+
+// --- BlazePose ------------------------------------------------------------------------------------------------
+let software = null;
+function softwareWebGL() {
+  if (software === null) software = detectSoftwareWebGL();
+  return software;
+}
+function detectSoftwareWebGL() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    const info = gl && gl.getExtension("WEBGL_debug_renderer_info");
+    const name = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : "";
+    return !gl || /swiftshader|llvmpipe|software/i.test(name);
+  } catch (e) { return true; }
+}
+
+let pose = null;
+let poseKey = "";
+let onPose = null;
+function getPose() {
+  const complexity = Number($("model").value);
+  const inference = $("inference").value;
+  // without a GPU (WebGL in software), the CPU (WebAssembly, XNNPACK) runs BlazePose ~10x faster
+  const cpu = inference === "cpu" || (inference === "auto" && softwareWebGL());
+  const key = `${complexity}/${cpu}`;
+  if (pose && poseKey === key) return pose;
+  if (pose) pose.close();
+  // eslint-disable-next-line no-undef
+  pose = new Pose({ locateFile: (f) => `/vendor/pose/${f}` });
+  pose.setOptions({ modelComplexity: complexity, smoothLandmarks: true, enableSegmentation: false, useCpuInference: cpu });
+  pose.onResults((r) => onPose && onPose(r));
+  poseKey = key;
+  return pose;
+}
+
+// --- the stream -----------------------------------------------------------------------------------------------
+class Stream {
+  constructor(startMessage) {
+    this.startMessage = startMessage;
+    this.ws = null;
+    this.open = false; // started and accepting frames
+    this.stopping = false;
+    this.retry = 0;
+    this.timer = null;
+    this.sentAt = new Map(); // seq -> [performance.now() at capture, at send]
+    this.endResolve = null;
+    this.connect();
+  }
+
+  url() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    // browsers cannot set headers on a WebSocket: the key goes in the query (the service redacts it in logs)
+    return `${proto}//${location.host}/v1/stream?record=1&api_key=${encodeURIComponent(apiKey())}`;
+  }
+
+  connect() {
+    this.timer = null;
+    let ws;
+    try { ws = new WebSocket(this.url()); } catch (e) { this.reconnect(); return; }
+    this.ws = ws;
+    ws.onopen = () => ws.send(JSON.stringify(this.startMessage));
+    ws.onmessage = (ev) => this.message(JSON.parse(ev.data));
+    ws.onclose = (ev) => this.closed(ev);
+  }
+
+  message(m) {
+    if (m.type === "started") {
+      this.open = true;
+      this.retry = 0;
+      stats.sessions.push(m.session_id);
+      showRatios(m.bone_ratios.ratios);
+      setState("running", `Streaming (session ${m.session_id.slice(0, 8)}${m.resumed ? ", learnt ratios reused" : ""}).`, "running");
+    } else if (m.type === "result") {
+      const t = this.sentAt.get(m.seq);
+      this.sentAt.delete(m.seq);
+      onResult(m, t);
+    } else if (m.type === "error") {
+      if (m.code === "rate_limited") {
+        stats.rateLimited += 1;
+        setState("rate_limited", `Rate limited: the service dropped ${stats.rateLimited} frame(s) (more frames/s than it allows).`, "warn");
+      } else {
+        stats.errors += 1;
+        if (m.fatal) this.fatal = m;
+        else console.warn("service error", m.code, m.message);
+      }
+    } else if (m.type === "ended") {
+      stats.endedFrames = (stats.endedFrames || 0) + m.frames;
+    }
+  }
+
+  closed(ev) {
+    this.open = false;
+    this.ws = null;
+    const reason = ev.reason || "";
+    if (this.stopping) { if (this.endResolve) this.endResolve(); return; }
+    if (reason.startsWith("unauthorized") || reason.startsWith("key_revoked")) {
+      setState("key_rejected", `Key rejected by the service (${reason.split(":")[0]}). Enter a valid key and start again.`, "error");
+      stopRun(false);
+      return;
+    }
+    if (reason.startsWith("too_many_auth_failures")) {
+      setState("rate_limited", "Rate limited: too many failed authentications from this address; retrying in a minute.", "error");
+      this.reconnect(60000);
+      return;
+    }
+    if (reason.startsWith("too_many_streams")) {
+      setState("rate_limited", "Rate limited: this key has too many open streams; retrying.", "error");
+    }
+    this.reconnect();
+  }
+
+  reconnect(delay) {
+    stats.reconnects += 1;
+    const wait = delay || Math.min(10000, 500 * 2 ** this.retry);
+    this.retry += 1;
+    if (stats.state !== "rate_limited" || !delay) {
+      setState("unreachable", `Server unreachable: reconnecting in ${(wait / 1000).toFixed(1)} s; ${stats.unsent} frame(s) not sent so far.`, "error");
+    }
+    this.timer = setTimeout(() => this.connect(), wait);
+  }
+
+  send(frame, tCapture) {
+    if (!this.open || this.ws.readyState !== WebSocket.OPEN) {
+      stats.unsent += 1;
+      if (stats.state === "unreachable") {
+        setState("unreachable", `Server unreachable: reconnecting; ${stats.unsent} frame(s) not sent so far.`, "error");
+      }
+      return false;
+    }
+    this.sentAt.set(frame.seq, [tCapture, performance.now()]);
+    this.ws.send(JSON.stringify(frame));
+    stats.sent += 1;
+    return true;
+  }
+
+  async end() {
+    this.stopping = true;
+    if (this.timer) clearTimeout(this.timer);
+    if (!this.ws) return;
+    const closed = new Promise((resolve) => { this.endResolve = resolve; });
+    if (this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify({ type: "end" }));
+    else this.ws.close();
+    // the service stores the state and the session's record, then closes (1000)
+    await Promise.race([closed, new Promise((r) => setTimeout(r, 10000))]);
+  }
+}
+
+// --- drawing --------------------------------------------------------------------------------------------------
+function drawOverlay(image, landmarks) {
+  const c = $("overlay");
+  if (c.width !== image.width || c.height !== image.height) { c.width = image.width; c.height = image.height; }
+  const g = c.getContext("2d");
+  g.drawImage(image, 0, 0, c.width, c.height);
+  if (!landmarks) return;
+  g.lineWidth = Math.max(2, c.width / 320);
+  g.strokeStyle = "#3cf";
+  g.beginPath();
+  for (const [a, b] of EDGES) {
+    g.moveTo(landmarks[a].x * c.width, landmarks[a].y * c.height);
+    g.lineTo(landmarks[b].x * c.width, landmarks[b].y * c.height);
+  }
+  g.stroke();
+  g.fillStyle = "#fc3";
+  for (const p of landmarks) {
+    if (p.visibility < 0.5) continue;
+    g.fillRect(p.x * c.width - 2, p.y * c.height - 2, 4, 4);
+  }
+}
+
+const view3d = { ok: false };
+function init3d() {
+  const el = $("three");
+  try {
+    const renderer = new THREE.WebGLRenderer({ antialias: true });
+    renderer.setSize(el.clientWidth, el.clientHeight);
+    el.appendChild(renderer.domElement);
+    const scene = new THREE.Scene();
+    scene.background = new THREE.Color(0x111111);
+    const camera = new THREE.PerspectiveCamera(45, el.clientWidth / el.clientHeight, 0.05, 50);
+    camera.position.set(1.6, 0.6, 2.6);
+    const controls = new OrbitControls(camera, renderer.domElement);
+    controls.target.set(0, 0, 0);
+    controls.update();
+    const grid = new THREE.GridHelper(2, 10, 0x444444, 0x333333);
+    grid.position.y = -0.95;
+    scene.add(grid);
+    const positions = new Float32Array(EDGES.length * 2 * 3);
+    const geom = new THREE.BufferGeometry();
+    geom.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+    const lines = new THREE.LineSegments(geom, new THREE.LineBasicMaterial({ color: 0x66ddff }));
+    lines.visible = false;
+    scene.add(lines);
+    Object.assign(view3d, { ok: true, renderer, scene, camera, controls, geom, positions, lines });
+    controls.addEventListener("change", () => renderer.render(scene, camera));
+    renderer.render(scene, camera);
+  } catch (e) {
+    $("three-msg").textContent = `3D view unavailable (WebGL: ${e.message})`;
+  }
+}
+
+function draw3d(world) {
+  if (!view3d.ok) return;
+  if (world) {
+    const p = view3d.positions;
+    let k = 0;
+    for (const [a, b] of EDGES) {
+      for (const i of [a, b]) {
+        // BlazePose world axes (x right, y down, z away from the camera) -> three.js (y up, z towards the viewer)
+        p[k++] = world[i][0]; p[k++] = -world[i][1]; p[k++] = -world[i][2];
+      }
+    }
+    view3d.geom.attributes.position.needsUpdate = true;
+    view3d.lines.visible = true;
+  } else {
+    view3d.lines.visible = false;
+  }
+  view3d.renderer.render(view3d.scene, view3d.camera);
+}
+
+// angle rows, plots and bone ratios
+const history = Object.fromEntries(ANGLES.map((a) => [a, []]));
+function initTables() {
+  const tb = $("angles").tBodies[0];
+  for (const a of ANGLES) {
+    const tr = tb.insertRow();
+    tr.insertCell().textContent = a.replaceAll("_", " ");
+    const v = tr.insertCell();
+    v.className = "value";
+    v.id = `angle-${a}`;
+    v.textContent = "–";
+    const c = document.createElement("canvas");
+    c.width = 200; c.height = 28;
+    c.id = `plot-${a}`;
+    tr.insertCell().appendChild(c);
+  }
+  const rb = $("ratios").tBodies[0];
+  for (const b of BONES) {
+    const tr = rb.insertRow();
+    tr.insertCell().textContent = b.replaceAll("_", " ");
+    const v = tr.insertCell();
+    v.className = "num";
+    v.id = `ratio-${b}`;
+    v.textContent = "–";
+  }
+}
+
+function showRatios(r) {
+  for (const b of BONES) if (r[b] !== undefined && r[b] !== null) $(`ratio-${b}`).textContent = r[b].toFixed(4);
+}
+
+let plotsDirty = false;
+function drawPlots() {
+  plotsDirty = false;
+  for (const a of ANGLES) {
+    const c = $(`plot-${a}`);
+    const g = c.getContext("2d");
+    g.clearRect(0, 0, c.width, c.height);
+    const h = history[a];
+    if (h.length < 2) continue;
+    const t1 = h[h.length - 1][0];
+    g.strokeStyle = "#2a7";
+    g.beginPath();
+    let pen = false;
+    for (const [t, v] of h) {
+      if (v === null) { pen = false; continue; }
+      const x = c.width * (1 - (t1 - t) / PLOT_SECONDS);
+      const y = c.height * (1 - Math.max(0, Math.min(180, v)) / 180);
+      if (pen) g.lineTo(x, y); else g.moveTo(x, y);
+      pen = true;
+    }
+    g.stroke();
+  }
+}
+
+function median(xs) {
+  if (!xs.length) return null;
+  const s = [...xs].sort((a, b) => a - b);
+  return s[Math.floor(s.length / 2)];
+}
+function pushSample(list, v) { list.push(v); if (list.length > 300) list.shift(); }
+
+function onResult(m, times) {
+  stats.results += 1;
+  stats.lastResult = m;
+  if (m.detected) stats.refined += 1;
+  draw3d(m.world);
+  const now = performance.now();
+  if (times) {
+    pushSample(stats.rttSamples, now - times[1]);
+    if (m.detected) pushSample(stats.e2eSamples, now - times[0]); // frame taken -> refined skeleton drawn
+    stats.rttMs = median(stats.rttSamples);
+    stats.e2eMs = median(stats.e2eSamples);
+  }
+  const t = m.timestamp_s ?? m.frame / 30;
+  for (const a of ANGLES) {
+    const v = m.angles[a];
+    const el = $(`angle-${a}`);
+    el.textContent = v === null || v === undefined ? "–" : v.toFixed(1);
+    el.dataset.value = v === null || v === undefined ? "" : String(v);
+    el.dataset.frame = String(m.frame);
+    const h = history[a];
+    h.push([t, v ?? null]);
+    while (h.length && h[0][0] < t - PLOT_SECONDS) h.shift();
+  }
+  stats.shownFrame = m.frame;
+  stats.shownSession = stats.sessions[stats.sessions.length - 1];
+  showRatios(m.bone_ratios);
+  if (!plotsDirty) { plotsDirty = true; requestAnimationFrame(drawPlots); }
+  $("rtt").textContent = stats.rttMs === null ? "–" : stats.rttMs.toFixed(0);
+  $("e2e").textContent = stats.e2eMs === null ? "–" : stats.e2eMs.toFixed(0);
+  showCounts();
+}
+
+function showCounts() {
+  $("counts").textContent = `${stats.captured} taken, ${stats.detected} with a person, ${stats.sent} sent, ` +
+    `${stats.refined} refined, ${stats.unsent} not sent (server unreachable), ${stats.rateLimited} rate-limited`;
+}
+
+// --- a run ----------------------------------------------------------------------------------------------------
+let run = null;
+
+function frameMessage(r, seq, timestamp) {
+  const lm = r.poseLandmarks;
+  const wl = r.poseWorldLandmarks;
+  if (!lm || !wl) return { type: "frame", seq, timestamp_s: timestamp, normalized: null, world: null, visibility: null };
+  const r6 = (v) => Math.round(v * 1e6) / 1e6;
+  return {
+    type: "frame",
+    seq,
+    timestamp_s: timestamp,
+    normalized: lm.map((p) => [r6(p.x), r6(p.y)]),
+    world: wl.map((p) => [r6(p.x), r6(p.y), r6(p.z)]),
+    visibility: lm.map((p) => r6(Math.min(1, Math.max(0, p.visibility ?? 0)))),
+  };
+}
+
+function handlePose(r, info) {
+  stats.captured += 1;
+  const found = !!(r.poseLandmarks && r.poseWorldLandmarks);
+  if (found) { stats.detected += 1; run.missing = 0; } else run.missing += 1;
+  drawOverlay(r.image, r.poseLandmarks);
+  if (info.index !== undefined) {
+    stats.page2d[info.index] = found ? r.poseLandmarks.map((p) => [p.x, p.y]) : null;
+  }
+  const msg = frameMessage(r, run.seq++, info.timestamp);
+  run.stream.send(msg, info.tCapture);
+  if (run.missing >= NO_PERSON_FRAMES && run.stream.open) {
+    setState("no_person", "No person in view: step into the camera's view (whole body if possible).", "warn");
+  } else if (found && stats.state === "no_person") {
+    setState("running", "Streaming.", "running");
+  }
+  showCounts();
+}
+
+function nextFrame(video) {
+  // a new camera frame (requestVideoFrameCallback), or 100 ms at most; never a busy loop
+  return new Promise((resolve) => {
+    let done = false;
+    const finish = () => { if (!done) { done = true; resolve(); } };
+    if (video.requestVideoFrameCallback) video.requestVideoFrameCallback(finish);
+    setTimeout(finish, 100);
+  });
+}
+
+async function cameraLoop(video) {
+  while (run && run.active) {
+    await nextFrame(video);
+    if (!run || !run.active) break;
+    if (video.readyState < 2) continue;
+    const tCapture = performance.now();
+    run.pending = { tCapture, timestamp: (tCapture - run.t0) / 1000 };
+    await getPose().send({ image: video });
+    const now = performance.now();
+    pushSample(stats.blazeposeSamples, now - tCapture);
+    stats.blazeposeMs = median(stats.blazeposeSamples);
+    run.frameTimes.push(now);
+    while (run.frameTimes.length > 30) run.frameTimes.shift();
+    if (run.frameTimes.length > 1) {
+      stats.fps = (run.frameTimes.length - 1) / ((now - run.frameTimes[0]) / 1000);
+      $("fps").textContent = stats.fps.toFixed(1);
+    }
+  }
+}
+
+function seek(video, t) {
+  return new Promise((resolve) => {
+    video.addEventListener("seeked", () => resolve(), { once: true });
+    video.currentTime = t;
+  });
+}
+
+async function fileLoop(video, fps) {
+  const n = Math.floor(video.duration * fps + 1e-6);
+  stats.fileFrames = n;
+  const t0 = performance.now();
+  for (let i = 0; i < n && run && run.active; i++) {
+    await seek(video, (i + 0.5) / fps); // the middle of frame i's display interval: exactly frame i
+    const tCapture = performance.now();
+    run.pending = { tCapture, timestamp: i / fps, index: i };
+    await getPose().send({ image: video }, (i * 1000) / fps);
+    stats.fps = (i + 1) / ((performance.now() - t0) / 1000);
+    $("fps").textContent = stats.fps.toFixed(1);
+  }
+}
+
+async function startRun() {
+  if (run) return;
+  saveKey(apiKey());
+  $("summary").hidden = true;
+  const video = $("video");
+  const source = document.querySelector("input[name=source]:checked").value;
+  let fps = 30;
+  let width;
+  let height;
+  let media = null;
+  if (source === "file") {
+    const f = $("file").files[0];
+    if (!f) { setState("no_file", "Choose a video file first.", "warn"); return; }
+    video.srcObject = null;
+    video.src = URL.createObjectURL(f); // a local object URL: the file is read by this browser only
+    await new Promise((resolve, reject) => {
+      video.onloadeddata = resolve;
+      video.onerror = () => reject(new Error("this browser cannot decode the file"));
+    }).catch((e) => {
+      setState("bad_file", `Cannot play the file: ${e.message} (browsers play H.264 MP4 and VP8/VP9 WebM, not OpenCV's mp4v).`, "error");
+    });
+    if (!video.videoWidth) return;
+    fps = Number($("file-fps").value) || 30;
+  } else {
+    media = await openCamera(video);
+    if (!media) return;
+    fps = media.fps;
+  }
+  width = video.videoWidth;
+  height = video.videoHeight;
+  const participant = $("participant").value || undefined;
+  const start = { type: "start", fps, camera: { width, height } };
+  if (participant) start.participant_id = participant;
+  Object.assign(stats, {
+    captured: 0, detected: 0, sent: 0, unsent: 0, results: 0, refined: 0, rateLimited: 0, errors: 0,
+    reconnects: 0, sessions: [], page2d: [], finished: false, summary: null, rttSamples: [], e2eSamples: [],
+    blazeposeSamples: [],
+  });
+  for (const a of ANGLES) history[a].length = 0;
+  run = { active: true, seq: 0, t0: performance.now(), missing: 0, frameTimes: [], media, source, video };
+  run.stream = new Stream(start);
+  setState("connecting", "Connecting to the service…", "idle");
+  onPose = (r) => handlePose(r, run.pending);
+  $("start").disabled = true;
+  $("stop").disabled = false;
+  try {
+    if (source === "file") {
+      await fileLoop(video, fps);
+      if (run && run.active) await stopRun(true);
+    } else {
+      await cameraLoop(video);
+    }
+  } catch (e) {
+    setState("error", `BlazePose failed: ${e.message || e}`, "error");
+    await stopRun(false);
+  }
+}
+
+async function stopRun(summary = true) {
+  if (!run) return;
+  const r = run;
+  r.active = false;
+  await r.stream.end();
+  if (r.media) for (const t of r.media.stream.getTracks()) t.stop();
+  run = null;
+  onPose = null;
+  $("start").disabled = false;
+  $("stop").disabled = true;
+  if (summary && stats.sessions.length) await showSummary();
+  stats.finished = true;
+  if (stats.state !== "key_rejected" && stats.state !== "error") {
+    setState("stopped", `Stopped. ${stats.sent} frame(s) sent, ${stats.refined} refined, ${stats.unsent} not sent.`, "idle");
+  }
+}
+
+async function showSummary() {
+  // the summary and the files come from the service, from what it refined
+  const id = stats.sessions[stats.sessions.length - 1];
+  let s;
+  try {
+    s = await (await api(`/v1/sessions/${id}`)).json();
+  } catch (e) {
+    $("summary").hidden = false;
+    $("summary-text").textContent = `No summary from the service: ${e.message}`;
+    return;
+  }
+  stats.summary = s;
+  $("summary").hidden = false;
+  $("summary-text").textContent = `${s.frames} frames refined (${s.frames_detected} with a person) over ` +
+    `${s.duration_s.toFixed(1)} s` + (stats.sessions.length > 1 ? `, last of ${stats.sessions.length} sessions (reconnects)` : "") +
+    (s.truncated ? "; the record was truncated at the service's limit" : "") + ".";
+  const tb = $("rom").tBodies[0];
+  tb.innerHTML = "";
+  for (const a of ANGLES) {
+    const v = s.range_of_motion_deg[a];
+    const tr = tb.insertRow();
+    tr.insertCell().textContent = a.replaceAll("_", " ");
+    for (const k of ["min", "max", "range"]) {
+      const td = tr.insertCell();
+      td.className = "num";
+      td.textContent = v ? v[k].toFixed(1) : "–";
+    }
+  }
+  const d = $("downloads");
+  d.innerHTML = "Download: ";
+  for (const name of ["landmarks.csv", "landmarks.csv.meta.json", "refined.trc", "angles.mot"]) {
+    const b = document.createElement("button");
+    b.className = "secondary";
+    b.textContent = name;
+    b.dataset.name = name;
+    b.onclick = () => download(id, name);
+    d.appendChild(b);
+  }
+}
+
+async function download(id, name) {
+  try {
+    const blob = await (await api(`/v1/sessions/${id}/${name}`)).blob(); // received from the service
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(blob);
+    a.download = `${id.slice(0, 8)}-${name}`;
+    a.click();
+    setTimeout(() => URL.revokeObjectURL(a.href), 10000);
+  } catch (e) { httpState(e); }
+}
+
+// --- wiring ---------------------------------------------------------------------------------------------------
+initTables();
+init3d();
+$("key").value = loadKey();
+$("connect").onclick = connect;
+$("forget").onclick = () => {
+  sessionStorage.removeItem(KEY_ITEM); localStorage.removeItem(KEY_ITEM); $("key").value = "";
+  $("start").disabled = true; setState("idle", "Key forgotten. Enter an API key to start.", "idle");
+};
+$("participant").onchange = showStoredRatios;
+$("add-participant").onclick = addParticipant;
+$("start").onclick = startRun;
+$("stop").onclick = () => stopRun(true);
+if (navigator.mediaDevices) listCameras().catch(() => {});
+if ($("key").value) connect();
+window.physiopose.api = { connect, startRun, stopRun };

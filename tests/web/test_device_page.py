@@ -1,0 +1,348 @@
+"""The device page in a real browser (headless Chromium + Playwright) against a real ``physiopose serve``.
+
+Every request and WebSocket message the page sends is recorded and checked: only landmark JSON leaves the page,
+and only to the service's own address.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+import pytest
+
+from physiopose.angles import ANGLE_NAMES
+
+pytestmark = pytest.mark.usefixtures("web_requirements")
+
+CLIENT_KEYS = {
+    "start": {"type", "participant_id", "fps", "camera"},
+    "frame": {"type", "seq", "timestamp_s", "normalized", "world", "visibility"},
+    "end": {"type"},
+}
+# a run of base64/hex characters this long is no landmark number: an image or blob would show as one
+_ENCODED_RUN = re.compile(r"[A-Za-z0-9+/=_-]{48,}")
+
+
+@dataclass
+class Monitor:
+    """Everything one browser context sends (HTTP requests, WebSocket messages) and the messages it receives."""
+
+    requests: list[Any] = field(default_factory=list)
+    sockets: list[str] = field(default_factory=list)
+    sent: list[Any] = field(default_factory=list)
+    received: list[dict] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+    def attach(self, ctx: Any, page: Any) -> None:
+        ctx.on("request", self.requests.append)
+        page.on("pageerror", lambda e: self.errors.append(str(e)))
+        page.on("websocket", self._socket)
+
+    def _socket(self, ws: Any) -> None:
+        self.sockets.append(ws.url)
+        ws.on("framesent", self.sent.append)
+        ws.on("framereceived", lambda p: self.received.append(json.loads(p)))
+
+    def frames_sent(self) -> list[dict]:
+        return [m for m in map(json.loads, self.sent) if m.get("type") == "frame"]
+
+    def results(self) -> list[dict]:
+        return [m for m in self.received if m.get("type") == "result"]
+
+    def check_only_landmarks_left(self, base_url: str) -> None:
+        """No image, blob or encoded frame in anything the page sent; nothing sent to another host."""
+        host = urlsplit(base_url).netloc
+        assert self.requests, "no request recorded"
+        for r in self.requests:
+            u = urlsplit(r.url)
+            assert u.scheme in ("http", "ws", "data", "blob"), r.url
+            if u.scheme in ("http", "ws"):
+                assert u.netloc == host, f"request to another host: {r.url}"
+            assert r.method == "GET", f"{r.method} {r.url}"
+            assert r.post_data_buffer is None, f"{r.url} carried a body"
+        for url in self.sockets:
+            assert urlsplit(url).netloc == host and urlsplit(url).path == "/v1/stream", url
+        assert self.sent, "nothing sent on the WebSocket"
+        for payload in self.sent:
+            assert isinstance(payload, str), "a binary WebSocket message"
+            assert len(payload) < 8192, f"a {len(payload)}-character message"
+            assert not _ENCODED_RUN.search(payload), f"encoded data in {payload[:120]}"
+            m = json.loads(payload)
+            assert set(m) <= CLIENT_KEYS[m["type"]], sorted(m)
+            if m["type"] == "frame" and m["normalized"] is not None:
+                assert len(m["normalized"]) == len(m["world"]) == len(m["visibility"]) == 33
+                assert all(len(p) == 2 for p in m["normalized"]) and all(len(p) == 3 for p in m["world"])
+                assert all(isinstance(v, (int, float)) for p in m["world"] for v in p)
+
+
+def open_page(launch: Any, server: Any, camera: Path | None = None, key: str | None = None, **kw: Any) -> Any:
+    ctx = launch(camera=camera, **kw)
+    page = ctx.new_page()
+    mon = Monitor()
+    mon.attach(ctx, page)
+    page.goto(server.url + "/")
+    page.fill("#key", key if key is not None else server.keys["A"])
+    page.click("#connect")
+    return page, mon
+
+
+def state(page: Any) -> str:
+    return page.evaluate("window.physiopose.state")
+
+
+def wait_state(page: Any, name: str, timeout_s: float = 20.0) -> None:
+    page.wait_for_function(f"window.physiopose.state === {json.dumps(name)}", timeout=timeout_s * 1000)
+
+
+def shown_angles(page: Any) -> dict[str, Any]:
+    """The angle cells as one snapshot: the frame they show, the number, and the text."""
+    return page.evaluate(
+        """() => Object.fromEntries([...document.querySelectorAll('#angles td.value')].map(td =>
+             [td.id.slice(6), {frame: Number(td.dataset.frame), value: td.dataset.value, text: td.textContent}]))"""
+    )
+
+
+def check_shown_equal_returned(shown: dict[str, Any], results: list[dict]) -> None:
+    frames = {shown[a]["frame"] for a in ANGLE_NAMES}
+    assert len(frames) == 1, f"the angle cells show different frames: {frames}"
+    frame = frames.pop()
+    result = next(r for r in results if r["frame"] == frame)
+    for a in ANGLE_NAMES:
+        v = result["angles"][a]
+        if v is None:
+            assert shown[a]["value"] == "" and shown[a]["text"] == "–"
+            continue
+        assert float(shown[a]["value"]) == v, a  # the very number the service returned
+        assert abs(float(shown[a]["text"]) - v) <= 0.05 + 1e-9, (a, shown[a]["text"], v)
+
+
+def test_camera_session_refined_downloads_and_privacy(device_server, demo_y4m, launch, artefact_dir, tmp_path):
+    page, mon = open_page(launch, device_server, camera=demo_y4m)
+    wait_state(page, "ready")
+    page.fill("#new-participant", "web-p1")
+    page.click("#add-participant")
+    page.click("#start")
+    page.wait_for_function("window.physiopose.refined >= 40", timeout=60000)
+    live = shown_angles(page)
+    page.screenshot(path=str(artefact_dir / "device_page_live.png"))
+    page.click("#stop")
+    page.wait_for_function("window.physiopose.finished", timeout=20000)
+    page.screenshot(path=str(artefact_dir / "device_page_summary.png"), full_page=True)
+    stats = page.evaluate(
+        "(({page2d, lastResult, rttSamples, e2eSamples, blazeposeSamples, ...s}) => s)(window.physiopose)"
+    )
+    assert not mon.errors, mon.errors
+
+    # the person was detected, every frame taken was sent, and the service refined >= 90 % of those
+    sent = mon.frames_sent()
+    with_person = [m for m in sent if m["normalized"] is not None]
+    results = mon.results()
+    assert stats["detected"] >= 0.8 * stats["captured"] > 0, stats
+    assert stats["captured"] == stats["sent"] == len(sent) and stats["unsent"] == 0, stats
+    refined = [r for r in results if r["detected"]]
+    assert len(refined) >= 0.9 * len(with_person) and len(with_person) >= 40, (len(refined), len(with_person))
+    assert stats["refined"] == len(refined)
+
+    # the angles shown are the ones the service returned (live, and the last frame after stopping)
+    check_shown_equal_returned(live, results)
+    final = shown_angles(page)
+    check_shown_equal_returned(final, results)
+    assert final[ANGLE_NAMES[0]]["frame"] == results[-1]["frame"]
+    ratios = page.evaluate("document.getElementById('ratio-femur').textContent")
+    assert ratios == f"{results[-1]['bone_ratios']['femur']:.4f}"
+
+    mon.check_only_landmarks_left(device_server.url)
+
+    # the summary and the files are the service's, from what it refined
+    summary = stats["summary"]
+    assert summary["frames"] == len(results) and summary["frames_detected"] == len(refined)
+    knee = np.array([r["angles"]["left_knee_flexion"] for r in refined], dtype=float)
+    rom = summary["range_of_motion_deg"]["left_knee_flexion"]
+    assert rom["range"] == pytest.approx(np.nanmax(knee) - np.nanmin(knee), abs=1e-9)
+    assert page.locator("#rom tbody tr").count() == len(ANGLE_NAMES)
+    files = {}
+    for name in ("landmarks.csv", "landmarks.csv.meta.json", "refined.trc", "angles.mot"):
+        with page.expect_download() as dl:
+            page.click(f"#downloads button[data-name='{name}']")
+        files[name] = tmp_path / name
+        dl.value.save_as(files[name])
+    check_downloads(files, results)
+
+
+def check_downloads(files: dict[str, Path], results: list[dict]) -> None:
+    from physiopose import io as pio
+
+    seq = pio.read_landmarks(files["landmarks.csv"])
+    trc = pio.read_trc(files["refined.trc"])
+    mot = pio.read_mot(files["angles.mot"])
+    assert len(seq.time_s) == len(trc.time_s) == len(mot.time_s) == len(results)
+    for k, r in enumerate(results):
+        if not r["detected"]:
+            assert np.isnan(seq.refined[k]).all()
+            continue
+        world = np.array(r["world"], dtype=float)
+        np.testing.assert_array_equal(seq.refined[k], world)
+        np.testing.assert_array_equal(seq.refined_camera[k], np.array(r["camera_frame"], dtype=float))
+        np.testing.assert_allclose(trc.markers[k], world, rtol=0, atol=1e-12)
+        for a in ANGLE_NAMES:
+            if r["angles"][a] is not None:
+                assert mot.columns[a][k] == r["angles"][a]
+
+
+def test_video_file_landmarks_agree_with_python_capture(device_server, demo_webm, launch):
+    """The page's BlazePose (WebAssembly, full model) on the demo clip, frame by frame, against physiopose.capture
+    (mediapipe's Python solution, full model) on the same frames: median distance in pixels."""
+    from physiopose.capture import extract_landmarks
+
+    page, mon = open_page(launch, device_server)
+    wait_state(page, "ready")
+    page.check("input[name=source][value=file]")
+    page.set_input_files("#file", str(demo_webm))
+    page.select_option("#model", "1")
+    page.click("#start")
+    page.wait_for_function("window.physiopose.finished || window.physiopose.state === 'bad_file'", timeout=120000)
+    assert state(page) == "stopped", page.text_content("#state")
+    stats = page.evaluate(
+        "({n: window.physiopose.fileFrames, page2d: window.physiopose.page2d, sent: window.physiopose.sent})"
+    )
+    results = mon.results()
+    n = 60
+    assert stats["n"] == n and stats["sent"] == n and len(results) == n, (stats["n"], stats["sent"], len(results))
+    mon.check_only_landmarks_left(device_server.url)
+
+    cap = extract_landmarks(demo_webm, model="full")
+    assert cap.normalized.shape[0] == n
+    page2d = np.full((n, 33, 2), np.nan)
+    for i, pts in enumerate(stats["page2d"]):
+        if pts is not None:
+            page2d[i] = pts
+    px = np.array([cap.width, cap.height], dtype=float)
+
+    def median_px(offset: int) -> float:
+        """Median distance (pixels) between the page's frame i + offset and the capture's frame i."""
+        a = page2d[max(0, offset) : n + min(0, offset)]
+        b = cap.normalized[max(0, -offset) : n - max(0, offset), :, :2]
+        return float(np.nanmedian(np.linalg.norm((a - b) * px, axis=-1)))
+
+    both = ~np.isnan(page2d[:, 0, 0]) & ~np.isnan(cap.normalized[:, 0, 0])
+    d0, before, after = median_px(0), median_px(-1), median_px(1)
+    print(
+        f"page vs Python capture: person in {both.sum()}/{n} frames by both, median {d0:.2f} px "
+        f"(the neighbouring frames: {before:.2f} / {after:.2f} px)"
+    )
+    assert both.sum() >= 0.9 * n
+    assert d0 < 2.0  # measured 0.4-0.6 px: the same model, WebAssembly vs Python
+    assert d0 < 0.5 * min(before, after), "the page's frame i is not the capture's frame i"
+
+
+def test_key_rejected(device_server, launch):
+    page, mon = open_page(launch, device_server, key="ppk_000000000000_" + "x" * 43)
+    wait_state(page, "key_rejected")
+    assert "Key rejected" in page.text_content("#state")
+    assert page.is_disabled("#start")
+
+
+def test_no_person_in_view(device_server, empty_y4m, launch):
+    page, mon = open_page(launch, device_server, camera=empty_y4m)
+    wait_state(page, "ready")
+    page.click("#start")
+    wait_state(page, "no_person", 40)
+    assert "No person in view" in page.text_content("#state")
+    page.click("#stop")
+    page.wait_for_function("window.physiopose.finished", timeout=20000)
+    frames = mon.frames_sent()
+    assert frames and all(m["normalized"] is None for m in frames)
+    assert all(not r["detected"] for r in mon.results())
+
+
+def test_no_camera_permission(device_server, demo_y4m, launch):
+    page, mon = open_page(launch, device_server, camera=demo_y4m, fake_ui=False)
+    page.context.clear_permissions()
+    wait_state(page, "ready")
+    page.click("#start")
+    page.wait_for_function("['no_camera_permission', 'no_camera'].includes(window.physiopose.state)", timeout=20000)
+    assert state(page) == "no_camera_permission", page.text_content("#state")
+    assert not mon.sockets, "no stream without a camera"
+
+
+def test_server_unreachable_reconnects_and_counts_unsent(device_server, demo_y4m, launch):
+    """The first two connections fail (closed as an unreachable server's would be); the page keeps running
+    BlazePose, counts the frames it could not send, reconnects with back-off and streams."""
+    attempts = []
+
+    def route(ws: Any) -> None:
+        attempts.append(ws.url)
+        if len(attempts) <= 2:
+            ws.close()
+        else:
+            ws.connect_to_server()
+
+    ctx = launch(camera=demo_y4m)
+    page = ctx.new_page()
+    page.route_web_socket(re.compile(r".*/v1/stream.*"), route)
+    page.goto(device_server.url + "/")
+    page.fill("#key", device_server.keys["A"])
+    page.click("#connect")
+    wait_state(page, "ready")
+    page.click("#start")
+    wait_state(page, "unreachable")
+    page.wait_for_function("window.physiopose.refined >= 5", timeout=60000)
+    page.click("#stop")
+    page.wait_for_function("window.physiopose.finished", timeout=20000)
+    s = page.evaluate("(({captured: c, sent: s, unsent: u, reconnects: r}) => ({c, s, u, r}))(window.physiopose)")
+    assert len(attempts) == 3 and s["r"] == 2, (attempts, s)
+    assert s["u"] > 0 and s["c"] == s["s"] + s["u"], s  # every frame taken was either sent or counted
+
+
+def test_rate_limited_state(device_server, demo_y4m, launch):
+    """The service's ``rate_limited`` answers (here: every third frame's answer replaced by one) are shown and
+    counted."""
+    n = {"frames": 0}
+
+    def route(ws: Any) -> None:
+        server = ws.connect_to_server()
+
+        def to_server(message: Any) -> None:
+            m = json.loads(message)
+            if m.get("type") == "frame":
+                n["frames"] += 1
+                if n["frames"] % 3 == 0:
+                    ws.send(
+                        json.dumps(
+                            {
+                                "type": "error",
+                                "code": "rate_limited",
+                                "seq": m.get("seq"),
+                                "fatal": False,
+                                "message": "more than 60 frames/s; frame dropped",
+                            }
+                        )
+                    )
+                    return
+            server.send(message)
+
+        ws.on_message(to_server)
+        server.on_message(ws.send)
+
+    ctx = launch(camera=demo_y4m)
+    page = ctx.new_page()
+    page.route_web_socket(re.compile(r".*/v1/stream.*"), route)
+    page.goto(device_server.url + "/")
+    page.fill("#key", device_server.keys["A"])
+    page.click("#connect")
+    wait_state(page, "ready")
+    page.click("#start")
+    page.wait_for_function("window.physiopose.rateLimited >= 2", timeout=60000)
+    assert "Rate limited" in page.text_content("#state")
+    page.click("#stop")
+    page.wait_for_function("window.physiopose.finished", timeout=20000)
+    shown = page.evaluate("window.physiopose.rateLimited")
+    assert n["frames"] // 3 - 1 <= shown <= n["frames"] // 3, (shown, n)
+    assert math.isfinite(page.evaluate("window.physiopose.fps"))
