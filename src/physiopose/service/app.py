@@ -44,6 +44,7 @@ from physiopose.service.models import (
     format_validation_error,
 )
 from physiopose.service.routers import operations, participants, refine, stream
+from physiopose.web import router as device_page_router
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
 
 __all__ = ["AuthThrottled", "ServiceContext", "app_from_env", "create_app", "warm_up"]
@@ -208,6 +209,7 @@ def create_app(
     app.include_router(participants.router)
     app.include_router(refine.router)
     app.include_router(stream.router)
+    app.include_router(device_page_router)  # GET / (the device page), its assets, /v1/sessions/...
     app.openapi = _openapi_with_all_models(app)  # type: ignore[method-assign]
     return app
 

@@ -26,6 +26,7 @@ from physiopose.service.codec import to_json_list, to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
 from physiopose.skeleton import BONE_TYPES
+from physiopose.web import records as session_records
 
 if TYPE_CHECKING:
     from physiopose.pipeline import Refiner
@@ -132,6 +133,7 @@ class StreamSession:
         Runs *before* the close frame is sent, so that a client which reconnects as soon as it sees the close
         finds its slot free and its participant's state stored.
         """
+        await session_records.on_release(self)  # the record (if any) to the spool, downloadable once closed
         try:
             await asyncio.shield(self.flush())
         except Exception:  # noqa: BLE001 - a failed store must not keep the slot
@@ -338,6 +340,7 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
+        session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         metrics.FRAMES.labels("true" if detected else "false").inc()
         metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
