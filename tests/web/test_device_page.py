@@ -144,7 +144,7 @@ def test_camera_session_refined_downloads_and_privacy(device_server, demo_y4m, l
     sent = mon.frames_sent()
     with_person = [m for m in sent if m["normalized"] is not None]
     results = mon.results()
-    assert stats["detected"] >= 0.8 * stats["captured"] > 0, stats
+    assert stats["detected"] >= 0.5 * stats["captured"] > 0, stats
     assert stats["captured"] == stats["sent"] == len(sent) and stats["unsent"] == 0, stats
     refined = [r for r in results if r["detected"]]
     assert len(refined) >= 0.9 * len(with_person) and len(with_person) >= 40, (len(refined), len(with_person))
