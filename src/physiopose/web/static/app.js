@@ -247,6 +247,7 @@ class Stream {
       this.sentAt.delete(m.seq);
       onResult(m, t);
     } else if (m.type === "error") {
+      if (m.seq !== null && m.seq !== undefined) this.sentAt.delete(m.seq); // nothing will come back for it
       if (m.code === "rate_limited") {
         stats.rateLimited += 1;
         setState("rate_limited", `Rate limited: the service dropped ${stats.rateLimited} frame(s) (more frames/s than it allows).`, "warn");
@@ -263,6 +264,7 @@ class Stream {
   closed(ev) {
     this.open = false;
     this.ws = null;
+    this.sentAt.clear(); // frames in flight on a closed stream get no result
     const reason = ev.reason || "";
     if (this.stopping) { if (this.endResolve) this.endResolve(); return; }
     if (reason.startsWith("unauthorized") || reason.startsWith("key_revoked")) {
