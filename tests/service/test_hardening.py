@@ -11,7 +11,6 @@ import io
 import json
 import os
 import socket
-import sqlite3
 import stat
 import subprocess
 import sys
@@ -23,6 +22,7 @@ import httpx
 import numpy as np
 import pytest
 from service_helpers import ServerProcess, ThreadServer, make_key
+from sqlalchemy import text
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -518,10 +518,9 @@ def test_uploaded_coordinates_have_the_websockets_limits(hard_server, svc_record
 
 
 # --- 7. the smaller ones ---------------------------------------------------------------------------------------
-def test_a_crashed_servers_streams_do_not_lock_the_key_out(tmp_path, svc_recording):
+def test_a_crashed_servers_streams_do_not_lock_the_key_out(tmp_path, db_url, svc_recording):
     """Before: the dead worker's stream rows counted against the key for stream_stale_s (45 s)."""
     rec = svc_recording
-    db_url = f"sqlite:///{tmp_path / 'crash.sqlite3'}"
     key = make_key(db_url, "t")
     env = {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "1"}
     srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
@@ -535,9 +534,8 @@ def test_a_crashed_servers_streams_do_not_lock_the_key_out(tmp_path, svc_recordi
         srv.stop()
 
 
-def test_revoking_or_deleting_ends_open_streams(tmp_path, svc_recording):
+def test_revoking_or_deleting_ends_open_streams(db_url, svc_recording):
     rec = svc_recording
-    db_url = f"sqlite:///{tmp_path / 'revoke.sqlite3'}"
     key = make_key(db_url, "t")
     other = make_key(db_url, "doomed")
     with ThreadServer(db_url, warmup=False, stream_heartbeat_s=0.2) as srv:
@@ -563,9 +561,13 @@ def test_revoking_or_deleting_ends_open_streams(tmp_path, svc_recording):
         code, reason, _ = expect_close(ws_other)
         assert code == 1008 and "key_revoked" in reason
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(other)).status_code == 401
-    with sqlite3.connect(db_url[len("sqlite:///") :]) as conn:
-        assert conn.execute("SELECT COUNT(*) FROM tenants WHERE name = 'doomed'").fetchone() == (0,)
-        assert conn.execute("SELECT COUNT(*) FROM participants").fetchone() == (0,)
+    engine = make_engine(db_url)
+    try:
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT COUNT(*) FROM tenants WHERE name = 'doomed'")).scalar_one() == 0
+            assert conn.execute(text("SELECT COUNT(*) FROM participants")).scalar_one() == 0
+    finally:
+        engine.dispose()
     listed = subprocess.run(
         [sys.executable, "-m", "physiopose.service", "tenants", "list", "--db", db_url],
         capture_output=True,

@@ -1,4 +1,4 @@
-"""Health, metrics, OpenAPI, the keys command and the bundled migrations."""
+"""Health, metrics, OpenAPI and the keys command (the migrations: test_db.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from physiopose.client import Client
 def test_healthz_and_metrics(shared_server, svc_recording):
     rec = svc_recording
     h = httpx.get(shared_server.url + "/healthz").json()
-    assert h["status"] == "ok" and h["database"] == "ok" and h["schema_revision"] == "0002"
+    assert h["status"] == "ok" and h["database"] == "ok" and h["schema_revision"] == "0003"
     with Client(shared_server.url, shared_server.keys["A"]) as c:
         s = c.open_stream(rec.fps, rec.camera)
         for t in range(5):
@@ -84,21 +84,3 @@ def test_keys_create_command_prints_a_working_key(shared_server):
         check=True,
     ).stdout
     assert key.split("_")[1] in listed and key.split("_")[2] not in listed
-
-
-def test_migrations_match_the_orm_models(tmp_path):
-    from alembic.autogenerate import compare_metadata
-    from alembic.migration import MigrationContext
-
-    from physiopose.service.db import Base, make_engine
-    from physiopose.service.migrate import current_revision, head_revision, upgrade
-
-    url = f"sqlite:///{tmp_path / 'm.sqlite3'}"
-    upgrade(url)
-    upgrade(url)  # idempotent
-    assert current_revision(url) == head_revision() == "0002"
-    engine = make_engine(url)
-    with engine.connect() as conn:
-        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-    engine.dispose()
-    assert diff == []

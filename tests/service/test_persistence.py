@@ -28,9 +28,8 @@ def assert_state_equal(stored: dict, expected: dict) -> None:
             assert stored[part][k] == pytest.approx(v, rel=1e-12, abs=0), (part, k)
 
 
-def test_ratios_persist_across_restart(tmp_path, svc_recording):
+def test_ratios_persist_across_restart(tmp_path, db_url, svc_recording):
     rec = svc_recording
-    db_url = f"sqlite:///{tmp_path / 'persist.sqlite3'}"
     key = make_key(db_url, "clinic")
     env = {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": str(STORE_EVERY)}
     srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
@@ -84,9 +83,8 @@ def test_ratios_persist_across_restart(tmp_path, svc_recording):
         srv.stop()
 
 
-def test_sigkill_mid_stream_loses_at_most_store_every_frames(tmp_path, svc_recording):
+def test_sigkill_mid_stream_loses_at_most_store_every_frames(tmp_path, db_url, svc_recording):
     rec = svc_recording
-    db_url = f"sqlite:///{tmp_path / 'crash.sqlite3'}"
     key = make_key(db_url, "clinic")
     env = {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": str(STORE_EVERY)}
     srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
@@ -120,3 +118,49 @@ def test_sigkill_mid_stream_loses_at_most_store_every_frames(tmp_path, svc_recor
             s.end()
     finally:
         srv.stop()
+
+
+def test_two_servers_streaming_one_participant_both_keep_what_they_learnt(tmp_path, db_url, svc_recording):
+    """Two streams of one participant, one on each of two server processes sharing the database, storing in turn:
+    neither overwrites the other; the stored state is both sessions' learning added (physiopose.service.sharing)."""
+    from physiopose.service.sharing import merge_learnt
+
+    rec = svc_recording
+    key = make_key(db_url, "clinic")
+    env = {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": str(STORE_EVERY)}
+    initial = physiopose.BoneRatioState.initial()
+    servers = [ServerProcess(db_url, env=env, log_path=tmp_path / f"server{i}.log").start() for i in range(2)]
+    try:
+        c1, c2 = Client(servers[0].url, key), Client(servers[1].url, key)
+        c1.put_participant("anna", initial)
+        s1 = c1.open_stream(rec.fps, rec.camera, participant_id="anna")
+        s2 = c2.open_stream(rec.fps, rec.camera, participant_id="anna")
+        assert s1.resumed and s2.resumed
+        for t in range(60):  # interleaved: the two sessions' stores alternate
+            s1.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+            s2.step(rec.normalized[60 + t], rec.world[60 + t], rec.visibility[60 + t])
+        assert s1.end()["stored"] and s2.end()["stored"]
+        stored = c2.get_participant("anna")
+        c1.close()
+        c2.close()
+    finally:
+        for srv in servers:
+            srv.stop()
+    a = physiopose.Refiner(rec.camera, rec.fps, bone_ratios=initial)
+    b = physiopose.Refiner(rec.camera, rec.fps, bone_ratios=initial)
+    for t in range(60):
+        a.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+        b.step(rec.normalized[60 + t], rec.world[60 + t], rec.visibility[60 + t])
+    sa, sb = a.bone_ratios, b.bone_ratios
+    assert stored["frames_total"] == 120 and stored["sessions"] == 2
+    got = physiopose.BoneRatioState.from_dict(stored["bone_ratios"])
+    assert got.n_updates.tolist() == (sa.n_updates + sb.n_updates).tolist()  # every measurement of both
+    expected = physiopose.BoneRatioState.from_dict(merge_learnt(sa.to_dict(), sb.to_dict(), initial.to_dict()))
+    # storing in turns merges in steps, which matches one merge of the final states to about 0.1 % (the random
+    # walk's noise is not additive); A and B alone differ from that merge by 2-3 %
+    np.testing.assert_allclose(got.ratios, expected.ratios, rtol=3e-3)
+    off = np.abs(got.ratios / expected.ratios - 1).max()
+    assert off < 0.2 * min(np.abs(sa.ratios / expected.ratios - 1).max(), np.abs(sb.ratios / expected.ratios - 1).max())
+    both = (sa.n_updates > 0) & (sb.n_updates > 0)
+    assert both.any()
+    assert np.all(got.variances[both] < np.minimum(sa.variances, sb.variances)[both])  # more than either alone

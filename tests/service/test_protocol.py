@@ -170,10 +170,9 @@ def test_frames_before_start_and_bad_start(shared_server, svc_recording):
         assert code == 1008 and "start" in reason
 
 
-def test_stream_limits(tmp_path, svc_recording):
+def test_stream_limits(db_url, svc_recording):
     """Per-stream frame-rate cap, streams per key, consecutive errors and idle timeout (in-process server)."""
     rec = svc_recording
-    db_url = f"sqlite:///{tmp_path / 'limits.sqlite3'}"
     key = make_key(db_url, "t")
     with ThreadServer(
         db_url,

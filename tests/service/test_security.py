@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
-
 import httpx
 import pytest
 from websockets.exceptions import ConnectionClosed
@@ -12,6 +10,13 @@ from websockets.sync.client import connect
 import physiopose
 from physiopose.client import Client, ServiceError
 from physiopose.service.auth import parse_key
+from physiopose.service.db import make_engine
+
+
+@pytest.fixture(scope="module")
+def shared_server(shared_server_each_db):
+    """Authentication and tenant isolation are the database's business: these tests run on SQLite and PostgreSQL."""
+    return shared_server_each_db
 
 
 def ws_url(srv) -> str:
@@ -82,10 +87,18 @@ def test_rest_requires_a_valid_key(shared_server):
 
 
 def test_keys_are_hashed_at_rest(shared_server):
-    db_path = shared_server.db_url[len("sqlite:///") :]
-    with sqlite3.connect(db_path) as conn:
-        rows = conn.execute("SELECT key_id, hash FROM api_keys").fetchall()
-        dump = "\n".join(conn.iterdump())
+    from sqlalchemy import MetaData, select
+
+    engine = make_engine(shared_server.db_url)
+    try:
+        meta = MetaData()
+        meta.reflect(engine)
+        with engine.connect() as conn:
+            rows = conn.execute(select(meta.tables["api_keys"].c.key_id, meta.tables["api_keys"].c.hash)).all()
+            # every value of every row of every table
+            dump = "\n".join(repr(tuple(r)) for t in meta.sorted_tables for r in conn.execute(select(t)).all())
+    finally:
+        engine.dispose()
     assert len(rows) >= 3
     for key in shared_server.keys.values():
         parsed = parse_key(key)  # the secret itself may contain "_": split with the key format, not on "_"

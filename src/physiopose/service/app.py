@@ -30,7 +30,7 @@ from fastapi.exceptions import RequestValidationError
 import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.context import AuthThrottled, ServiceContext, json_response
-from physiopose.service.db import Storage
+from physiopose.service.db import Storage, make_engine
 from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
 from physiopose.service.models import (
     EndedMessage,
@@ -44,8 +44,8 @@ from physiopose.service.models import (
     format_validation_error,
 )
 from physiopose.service.routers import operations, participants, refine, stream
-from physiopose.web import router as device_page_router
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
+from physiopose.web import router as device_page_router
 
 __all__ = ["AuthThrottled", "ServiceContext", "app_from_env", "create_app", "warm_up"]
 
@@ -177,7 +177,7 @@ def create_app(
         from physiopose.service.migrate import upgrade
 
         upgrade(db_url)
-    storage = Storage(db_url)
+    storage = Storage(db_url, make_engine(db_url, settings.db_pool_size, settings.db_max_overflow))
     ctx = ServiceContext(
         settings,
         storage,

@@ -240,8 +240,42 @@ def tenants_delete(
     typer.echo(f"deleted tenant {tenant}: {counts['keys']} keys, {counts['participants']} participants")
 
 
+db_app = typer.Typer(
+    help="The service's database schema (Alembic migrations bundled with physiopose).", no_args_is_help=True
+)
+
+
+@db_app.command("upgrade")
+def db_upgrade(
+    db: str | None = typer.Option(None, "--db", help=DB_HELP),
+    revision: str = typer.Option("head", "--revision", help="schema revision to migrate to"),
+) -> None:
+    """Create or upgrade the schema (run it once per release, before starting the new servers; safe to repeat,
+    and on PostgreSQL servers migrating at once wait for each other)."""
+    from physiopose.service.migrate import current_revision, upgrade
+
+    url = _db(db)
+    before = current_revision(url)
+    upgrade(url, revision)
+    after = current_revision(url)
+    typer.echo(f"schema {before or 'empty'} -> {after}" if before != after else f"schema at {after}, nothing to do")
+
+
+@db_app.command("current")
+def db_current(db: str | None = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Print the database's schema revision and the newest one this physiopose knows (exit 1 if behind)."""
+    from physiopose.service.migrate import current_revision, head_revision
+
+    url = _db(db)
+    rev, head = current_revision(url), head_revision()
+    typer.echo(f"{rev or 'empty'} (head {head})")
+    if rev != head:
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``serve``, ``keys`` and ``tenants`` to the main ``physiopose`` command."""
+    """Add ``serve``, ``keys``, ``tenants`` and ``db`` to the main ``physiopose`` command."""
     app.command("serve")(serve)
     app.add_typer(keys_app, name="keys")
     app.add_typer(tenants_app, name="tenants")
+    app.add_typer(db_app, name="db")

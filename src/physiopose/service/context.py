@@ -26,6 +26,7 @@ from physiopose.service.settings import ServiceSettings
 if TYPE_CHECKING:
     from physiopose.bones import BoneRatioState
     from physiopose.service.models import BoneRatios
+    from physiopose.service.sharing import Snapshot
     from physiopose.service.streams import StreamSession
 
 
@@ -85,6 +86,10 @@ class StartingState:
     def base_frames(self) -> int:
         """Frames the stored state had learnt from, if the session continues it; else 0."""
         return self.record.frames_total if (self.record is not None and self.resumed) else 0
+
+    def snapshot(self) -> Snapshot | None:
+        """What the session read, for its first store (None: it does not resume, its first store replaces)."""
+        return self.record.snapshot() if (self.record is not None and self.resumed) else None
 
     def state_dict(self) -> dict[str, Any] | None:
         """:attr:`state` as ``BoneRatioState.to_dict()`` (a resumed state exactly as stored)."""

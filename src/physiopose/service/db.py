@@ -3,15 +3,22 @@
 The schema itself is created and upgraded by the Alembic migrations in ``physiopose/service/migrations``
 (:func:`physiopose.service.migrate.upgrade`); the ORM classes here mirror it. Every participant query is filtered by
 tenant: a participant id is a name inside its tenant, so another tenant using the same id gets a different row.
+
+Backends: SQLite (the embedded default, WAL mode) and PostgreSQL (``postgresql+psycopg://``, several servers). The
+code is the same on both: participants are written by compare-and-set on their ``version``
+(:mod:`physiopose.service.sharing`), and opening a stream locks its key's row, so that nothing depends on one
+backend's locking.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, cast
@@ -34,8 +41,10 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.engine import CursorResult, Engine, Result
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+
+from physiopose.service.sharing import Snapshot, merge_learnt
 
 
 def utcnow() -> datetime:
@@ -85,6 +94,8 @@ class Participant(Base):
     sessions: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
     created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime, nullable=False, default=utcnow)
+    version: Mapped[int] = mapped_column(Integer, nullable=False, default=1, server_default="1")
+    """Incremented by every write: the compare-and-set of :meth:`Storage.store_learnt` (physiopose.service.sharing)."""
 
 
 class ActiveStream(Base):
@@ -118,6 +129,11 @@ class ParticipantRecord:
     sessions: int
     created_at: datetime
     updated_at: datetime
+    version: int = 1
+
+    def snapshot(self) -> Snapshot:
+        """What a session that resumes this state has read (:class:`physiopose.service.sharing.Snapshot`)."""
+        return Snapshot(self.version, self.state, self.frames_total)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -130,8 +146,16 @@ class ParticipantRecord:
         }
 
 
-def make_engine(db_url: str) -> Engine:
-    """An engine for ``db_url``; SQLite files get WAL journalling and a busy timeout (several worker processes)."""
+def is_postgres(db_url: str) -> bool:
+    return db_url.startswith(("postgresql", "postgres"))
+
+
+def make_engine(db_url: str, pool_size: int = 5, max_overflow: int = 5) -> Engine:
+    """An engine for ``db_url``; SQLite files get WAL journalling and a busy timeout (several worker processes).
+
+    Other databases (PostgreSQL: ``postgresql+psycopg://``) get a pool of ``pool_size`` connections (plus
+    ``max_overflow`` at peaks) per process, checked before use (a database restart or failover costs no request).
+    """
     if db_url.startswith("sqlite"):
         from sqlalchemy.engine import make_url
 
@@ -150,7 +174,16 @@ def make_engine(db_url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(db_url, pool_pre_ping=True)
+    if is_postgres(db_url):
+        return create_engine(
+            db_url,
+            pool_pre_ping=True,
+            pool_size=pool_size,
+            max_overflow=max_overflow,
+            pool_recycle=1800,
+            connect_args={"connect_timeout": 10, "application_name": "physiopose"},
+        )
+    return create_engine(db_url, pool_pre_ping=True, pool_size=pool_size, max_overflow=max_overflow)
 
 
 def _create_private(database: str) -> None:
@@ -309,7 +342,13 @@ class Storage:
     @staticmethod
     def _record(p: Participant) -> ParticipantRecord:
         return ParticipantRecord(
-            p.participant_id, json.loads(p.state), int(p.frames_total), int(p.sessions), p.created_at, p.updated_at
+            p.participant_id,
+            json.loads(p.state),
+            int(p.frames_total),
+            int(p.sessions),
+            p.created_at,
+            p.updated_at,
+            int(p.version),
         )
 
     def get_participant(self, tenant_id: int, participant_id: str) -> ParticipantRecord | None:
@@ -339,10 +378,56 @@ class Storage:
         frames_total: int | None = None,
         new_session: bool = False,
     ) -> tuple[ParticipantRecord, bool]:
-        """Insert or replace a participant's state (within the tenant). Returns ``(record, created)``."""
-        payload = json.dumps(state, allow_nan=False)
-        now = utcnow()
-        for _attempt in range(3):
+        """Set a participant's state, inserting it or replacing the stored one (``PUT /v1/participants``).
+
+        ``frames_total`` None keeps the stored count. Returns ``(record, created)``.
+        """
+
+        def replace(row: ParticipantRecord | None) -> tuple[dict[str, Any], int]:
+            return state, frames_total if frames_total is not None else (row.frames_total if row else 0)
+
+        record, created = self._compare_and_set(tenant_id, participant_id, replace, new_session)
+        return record, created
+
+    def store_learnt(
+        self,
+        tenant_id: int,
+        participant_id: str,
+        state: dict[str, Any],
+        frames_total: int,
+        since: Snapshot | None,
+        new_session: bool = False,
+    ) -> Snapshot:
+        """Store what a session has learnt (a stream's periodic store, a refine job's result).
+
+        ``since``: what this session last wrote or, resuming, read (None: it starts afresh and replaces the row).
+        If the row changed since, the session's learning since ``since`` is added to it instead of replacing it
+        (:mod:`physiopose.service.sharing`). Returns the session's next ``since``.
+        """
+        merged = False
+
+        def learn(row: ParticipantRecord | None) -> tuple[dict[str, Any], int]:
+            nonlocal merged
+            merged = row is not None and since is not None and row.version != since.version
+            if not merged:
+                return state, frames_total
+            assert row is not None and since is not None
+            return merge_learnt(row.state, state, since.state), row.frames_total + frames_total - since.frames_total
+
+        record, _created = self._compare_and_set(tenant_id, participant_id, learn, new_session)
+        return Snapshot(None if merged else record.version, state, frames_total)
+
+    def _compare_and_set(
+        self,
+        tenant_id: int,
+        participant_id: str,
+        compute: Callable[[ParticipantRecord | None], tuple[dict[str, Any], int]],
+        new_session: bool,
+    ) -> tuple[ParticipantRecord, bool]:
+        """Write ``compute(current row)`` if the row is still the one read (its version), else read and compute
+        again: atomic on every backend, so concurrent writers from any process lose no update."""
+        for attempt in range(200):
+            now = utcnow()
             try:
                 with self.Session.begin() as s:
                     p = s.scalar(
@@ -350,30 +435,49 @@ class Storage:
                             Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
                         )
                     )
-                    created = p is None
-                    if p is None:
-                        p = Participant(
-                            tenant_id=tenant_id,
-                            participant_id=participant_id,
-                            state=payload,
-                            frames_total=frames_total or 0,
-                            sessions=1 if new_session else 0,
-                            created_at=now,
-                            updated_at=now,
+                    row = None if p is None else self._record(p)
+                    state, frames = compute(row)
+                    payload = json.dumps(state, allow_nan=False)
+                    sessions = (row.sessions if row else 0) + (1 if new_session else 0)
+                    if p is None or row is None:
+                        s.add(
+                            Participant(
+                                tenant_id=tenant_id,
+                                participant_id=participant_id,
+                                state=payload,
+                                frames_total=frames,
+                                sessions=sessions,
+                                created_at=now,
+                                updated_at=now,
+                                version=1,
+                            )
                         )
-                        s.add(p)
-                    else:
-                        p.state = payload
-                        if frames_total is not None:
-                            p.frames_total = frames_total
-                        if new_session:
-                            p.sessions = p.sessions + 1
-                        p.updated_at = now
-                    s.flush()
-                    return self._record(p), created
-            except IntegrityError:  # a concurrent insert of the same participant: retry as an update
-                continue
-        raise RuntimeError(f"could not store participant {participant_id!r}")
+                        s.flush()
+                        return ParticipantRecord(participant_id, state, frames, sessions, now, now, 1), True
+                    res = s.execute(
+                        update(Participant)
+                        .where(Participant.id == p.id, Participant.version == row.version)
+                        .values(
+                            state=payload,
+                            frames_total=frames,
+                            sessions=sessions,
+                            updated_at=now,
+                            version=row.version + 1,
+                        )
+                        .execution_options(synchronize_session=False)
+                    )
+                    if _rowcount(res) == 1:
+                        rec = ParticipantRecord(
+                            participant_id, state, frames, sessions, row.created_at, now, row.version + 1
+                        )
+                        return rec, False
+            except IntegrityError:  # a concurrent insert of the same participant: read it and write again
+                pass
+            except OperationalError as exc:  # SQLite: another process holds the write lock past the busy timeout
+                if not self.db_url.startswith("sqlite") or "locked" not in str(exc):
+                    raise
+            time.sleep(random.uniform(0, 0.002 * min(attempt + 1, 20)))  # another writer won: back off, retry
+        raise RuntimeError(f"could not store participant {participant_id!r}: too many concurrent writers")
 
     def delete_participant(self, tenant_id: int, participant_id: str) -> bool:
         with self.Session.begin() as s:
@@ -394,10 +498,19 @@ class Storage:
         limit: int,
         stale_s: float,
     ) -> int | None:
-        """Register an open stream; returns the key's number of open streams, or None if that exceeds ``limit``."""
+        """Register an open stream; returns the key's number of open streams, or None if that exceeds ``limit``.
+
+        The key's row is locked first (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite has one writer at a time), so
+        that streams of one key opening at once on several servers are counted one after the other.
+        """
         now = time.time()
         with self.Session.begin() as s:
-            s.execute(delete(ActiveStream).where(ActiveStream.heartbeat_at < now - stale_s))
+            s.execute(select(ApiKey.id).where(ApiKey.id == principal.api_key_id).with_for_update())
+            s.execute(
+                delete(ActiveStream).where(
+                    ActiveStream.api_key_id == principal.api_key_id, ActiveStream.heartbeat_at < now - stale_s
+                )
+            )
             s.add(
                 ActiveStream(
                     id=stream_id,

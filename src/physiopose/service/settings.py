@@ -74,6 +74,11 @@ class ServiceSettings:
     """A stream not marked alive for this long (its worker died) no longer counts against the limit."""
     auth_cache_s: float = 30.0
     """How long a worker trusts a verified API key before hashing it again (also the revocation delay)."""
+    db_pool_size: int = 5
+    """Database connections each worker process keeps open (PostgreSQL; SQLAlchemy's ``pool_size``). Servers ×
+    workers × (``db_pool_size`` + ``db_max_overflow``) must stay below the database's ``max_connections``."""
+    db_max_overflow: int = 5
+    """Connections a worker may open beyond ``db_pool_size`` at a peak (closed again when returned)."""
     warmup: bool = True
     """Compile/load the engine at startup so the first stream does not wait for numba."""
     docs: bool = True

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from physiopose.pipeline import Refiner
     from physiopose.service.context import ServiceContext
     from physiopose.service.db import Principal
+    from physiopose.service.sharing import Snapshot
 
 log = logging.getLogger("physiopose.service")
 
@@ -83,6 +84,7 @@ class StreamSession:
         self.last_token_time = time.monotonic()
         self.close_code: int | None = None
         self._store_task: asyncio.Task | None = None
+        self._since: Snapshot | None = None  # what this session last stored (physiopose.service.sharing)
         self._scheduled_frames = 0
         self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
         self.revoked = False
@@ -259,6 +261,7 @@ class StreamSession:
         self.participant_id = m.participant_id
         self.store = m.participant_id is not None and m.store
         self.base_frames = start.base_frames
+        self._since = start.snapshot()
         self.consecutive_errors = 0
         initial = refiner.bone_ratios.to_dict()
         if self.store:
@@ -279,8 +282,8 @@ class StreamSession:
 
     def _put(self, state: dict, frames_total: int, new_session: bool = False) -> None:
         assert self.participant_id is not None  # only called when self.store, which needs a participant
-        self.ctx.storage.put_participant(
-            self.principal.tenant_id, self.participant_id, state, frames_total, new_session=new_session
+        self._since = self.ctx.storage.store_learnt(
+            self.principal.tenant_id, self.participant_id, state, frames_total, self._since, new_session=new_session
         )
 
     # --- frames -------------------------------------------------------------------------------------------------

@@ -347,8 +347,13 @@ def refine_job(
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
     stored = False
     if options.participant_id is not None and options.store:
-        storage.put_participant(
-            principal.tenant_id, options.participant_id, new_state, start.base_frames + n_frames, new_session=True
+        storage.store_learnt(
+            principal.tenant_id,
+            options.participant_id,
+            new_state,
+            start.base_frames + n_frames,
+            start.snapshot(),
+            new_session=True,
         )
         stored = True
     tail = b"," + orjson.dumps({"participant_id": options.participant_id, "stored": stored})[1:]
