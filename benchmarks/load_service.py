@@ -3,21 +3,33 @@
 Starts ``python -m physiopose.service serve --workers W`` (the same as ``physiopose serve``) on a free port with a
 fresh SQLite file, opens N streams (each a different participant, staggered start, frames sent on a fixed 30 Hz
 schedule), and reports per run: frames/s answered, round-trip latency p50/p99/max (send -> result received),
-errors, and the server's resident memory (all its processes) before and with the streams open.
+errors, frames lost (sent but never answered), the server's resident memory growth per stream, the CPU (cores) used
+by the server, by this load generator and by every other process on the machine meanwhile, the server CPU per frame,
+the 1-minute load average, and how the streams were split between the worker processes (each stream's handshake
+names its worker, header ``x-physiopose-worker``).
 
-The load generator runs on the same machine and takes CPU from the server: its own CPU use is reported too.
+The load generator runs on the same machine and takes CPU from the server: its own CPU use is reported too (it
+parses results with orjson and freezes its start-up objects out of the garbage collector's sight, so that neither
+its parsing nor a collection of its own adds to the latencies it measures).
 
     python benchmarks/load_service.py                       # 20 streams, 20 s, 2 workers
-    python benchmarks/load_service.py --sweep 10,20,25,30,40 --duration 15
+    python benchmarks/load_service.py --sweep 20,40,60,80 --duration 15
+    python benchmarks/load_service.py --idle 100            # memory of 100 idle streams (start, 3 frames, silence)
+    python benchmarks/load_service.py --streams 60 --profile /tmp/prof   # py-spy profile of each worker meanwhile
+    python benchmarks/load_service.py --server-args "--balance shared"   # the old single shared socket
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
+import gc
 import json
 import os
 import random
+import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -27,6 +39,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orjson
+
+WORKER_HEADER = "x-physiopose-worker"
 
 
 def free_port() -> int:
@@ -39,7 +54,11 @@ def _children(pid: int) -> list[int]:
     """Child processes of ``pid``, of all its threads (a child started from a worker thread is listed under that
     thread's task only)."""
     out: list[int] = []
-    for task in os.listdir(f"/proc/{pid}/task"):
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except (FileNotFoundError, ProcessLookupError):
+        return out
+    for task in tasks:
         try:
             with open(f"/proc/{pid}/task/{task}/children") as fh:
                 out.extend(int(c) for c in fh.read().split())
@@ -48,49 +67,56 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def tree_rss_bytes(pid: int) -> int:
-    """Resident memory of a process and all its descendants (Linux /proc)."""
-    total = 0
-    todo = [pid]
-    seen = set()
+def tree_pids(pid: int) -> list[int]:
+    """``pid`` and all its descendants."""
+    todo, seen = [pid], []
     while todo:
         p = todo.pop()
         if p in seen:
             continue
-        seen.add(p)
-        try:
-            with open(f"/proc/{p}/status") as fh:
-                for line in fh:
-                    if line.startswith("VmRSS:"):
-                        total += int(line.split()[1]) * 1024
-            todo.extend(_children(p))
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-    return total
+        seen.append(p)
+        todo.extend(_children(p))
+    return seen
+
+
+def rss_bytes(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except (FileNotFoundError, ProcessLookupError):
+        pass
+    return 0
+
+
+def cpu_seconds(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def tree_rss_bytes(pid: int) -> int:
+    """Resident memory of a process and all its descendants (Linux /proc)."""
+    return sum(rss_bytes(p) for p in tree_pids(pid))
 
 
 def tree_cpu_seconds(pid: int) -> float:
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0.0
-    todo, seen = [pid], set()
-    while todo:
-        p = todo.pop()
-        if p in seen:
-            continue
-        seen.add(p)
-        try:
-            with open(f"/proc/{p}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / tick
-            todo.extend(_children(p))
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-    return total
+    return sum(cpu_seconds(p) for p in tree_pids(pid))
+
+
+def busy_cpu_seconds() -> float:
+    """CPU time the whole machine has spent busy (all processes), from /proc/stat."""
+    with open("/proc/stat") as fh:
+        f = [int(v) for v in fh.readline().split()[1:]]
+    return (f[0] + f[1] + f[2] + f[5] + f[6] + f[7]) / os.sysconf("SC_CLK_TCK")
 
 
 def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: list[str] = ()) -> subprocess.Popen:
-    import httpx
-
+    """The server, once it answers and all its workers listen (stopped again if it does not get there)."""
     env = dict(os.environ)
     env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     log = open(log_path, "w")
@@ -119,7 +145,29 @@ def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: li
         stderr=subprocess.STDOUT,
         start_new_session=True,
     )
-    deadline = time.monotonic() + 120
+    try:
+        _wait_ready(proc, port, workers, log_path, "--balance shared" not in " ".join(extra))
+    except BaseException:
+        stop_server(proc)
+        raise
+    return proc
+
+
+def _listening(port: int) -> int:
+    """TCP sockets listening on ``port`` (IPv4; with ``--balance reuseport``, one per worker that is ready)."""
+    n = 0
+    with open("/proc/net/tcp") as fh:
+        next(fh)
+        for line in fh:
+            fields = line.split()
+            n += int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == "0A"
+    return n
+
+
+def _wait_ready(proc: subprocess.Popen, port: int, workers: int, log_path: Path, per_worker_sockets: bool) -> None:
+    import httpx
+
+    deadline = time.monotonic() + 300
     healthy = 0
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -127,11 +175,13 @@ def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: li
         try:
             if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
                 healthy += 1
-                if healthy >= 3:  # give every worker time to finish its startup warm-up
-                    time.sleep(2.0 if workers > 1 else 0.2)
-                    return proc
         except httpx.HTTPError:
             pass
+        # with one SO_REUSEPORT socket per worker, every worker listens once its warm-up is done
+        ready = _listening(port) >= workers if per_worker_sockets and workers > 1 else healthy >= 3
+        if healthy and ready:
+            time.sleep(0.5 if per_worker_sockets else 2.0)
+            return
         time.sleep(0.2)
     raise RuntimeError("server did not start")
 
@@ -165,6 +215,18 @@ def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict]:
     return msgs, rec.camera.to_dict()
 
 
+async def _connect(url: str, key: str):
+    import websockets
+
+    return await websockets.connect(
+        url,
+        additional_headers={"Authorization": f"Bearer {key}"},
+        max_size=2**22,
+        compression=None,
+        open_timeout=120,
+    )
+
+
 async def run_stream(
     i: int,
     url: str,
@@ -177,20 +239,14 @@ async def run_stream(
     t_measure: float,
     stats: dict,
 ) -> None:
-    import websockets
-
     sent: dict[int, float] = {}
     lat = stats["latency"]
     try:
-        async with websockets.connect(
-            url,
-            additional_headers={"Authorization": f"Bearer {key}"},
-            max_size=2**22,
-            compression=None,
-            open_timeout=60,
-        ) as ws:
+        ws = await _connect(url, key)
+        async with ws:
+            stats["workers"][ws.response.headers.get(WORKER_HEADER, "?")] += 1
             await ws.send(json.dumps({"type": "start", "fps": fps, "camera": camera, "participant_id": f"load-{i}"}))
-            started = json.loads(await ws.recv())
+            started = orjson.loads(await ws.recv())
             if started.get("type") != "started":
                 stats["errors"].append(f"stream {i}: {started}")
                 return
@@ -199,7 +255,7 @@ async def run_stream(
             async def receiver() -> None:
                 async for raw in ws:
                     now = time.perf_counter()
-                    d = json.loads(raw)
+                    d = orjson.loads(raw)
                     kind = d.get("type")
                     if kind == "result":
                         t0 = sent.pop(d["seq"], None)
@@ -240,19 +296,57 @@ async def run_stream(
         stats["errors"].append(f"stream {i}: {type(exc).__name__}: {exc}")
 
 
-def streams_per_worker(db_url: str) -> list[int]:
-    """Open streams per worker process, from the service's own bookkeeping table."""
-    from sqlalchemy import text
-
-    from physiopose.service.db import make_engine
-
-    engine = make_engine(db_url)
+def _is_worker(pid: int) -> bool:
+    """A uvicorn worker process (not multiprocessing's resource tracker, not a refine child)."""
     try:
-        with engine.connect() as conn:
-            rows = conn.execute(text("SELECT worker_pid, COUNT(*) FROM active_streams GROUP BY worker_pid")).all()
-    finally:
-        engine.dispose()
-    return sorted((int(c) for _, c in rows), reverse=True)
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return b"spawn_main" in fh.read()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+class CpuWindow:
+    """CPU seconds of the server's processes, of this process and of the whole machine over a window."""
+
+    def __init__(self, server_pid: int):
+        self.server_pid = server_pid
+        self.workers = [p for p in tree_pids(server_pid) if p != server_pid and _is_worker(p)]
+        self.t0 = time.perf_counter()
+        self.server0 = tree_cpu_seconds(server_pid)
+        self.per_worker0 = {p: cpu_seconds(p) for p in self.workers}
+        self.client0 = time.process_time()
+        self.busy0 = busy_cpu_seconds()
+
+    def close(self) -> dict:
+        wall = time.perf_counter() - self.t0
+        server = (tree_cpu_seconds(self.server_pid) - self.server0) / wall
+        client = (time.process_time() - self.client0) / wall
+        busy = (busy_cpu_seconds() - self.busy0) / wall
+        return {
+            "server_cpu": server,
+            "worker_cpu": sorted(((cpu_seconds(p) - c) / wall for p, c in self.per_worker0.items()), reverse=True),
+            "client_cpu": client,
+            "other_cpu": max(0.0, busy - server - client),
+            "load_avg": os.getloadavg()[0],
+            "wall": wall,
+        }
+
+
+def _profile(pids: list[int], seconds: float, out_dir: Path | None) -> list[subprocess.Popen]:
+    """py-spy on each worker for ``seconds`` (non-blocking sampling: the workers are never paused)."""
+    spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    if out_dir is None or not Path(spy).exists():
+        return []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return [
+        subprocess.Popen(
+            [spy, "record", "--nonblocking", "-r", "200", "-d", str(int(seconds)), "-f", "raw"]
+            + ["-p", str(pid), "-o", str(out_dir / f"worker-{pid}.txt")],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for pid in pids
+    ]
 
 
 async def run_load(
@@ -266,9 +360,10 @@ async def run_load(
     msgs: list[str],
     camera: dict,
     connect_interval: float = 0.0,
-    db_url: str | None = None,
+    profile_dir: Path | None = None,
 ) -> dict:
-    stats = {"latency": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
+    stats: dict = {"latency": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
+    stats["workers"] = collections.Counter()
     t0 = time.perf_counter() + 1.0 + n * connect_interval
     t_measure = t0 + warmup
     t_end = t_measure + duration
@@ -284,21 +379,133 @@ async def run_load(
             await asyncio.sleep(connect_interval)
     # memory and CPU while every stream is open
     await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
-    cpu_srv0, cpu_cli0 = tree_cpu_seconds(server_pid), time.process_time()
-    w0 = time.perf_counter()
+    window = CpuWindow(server_pid)
+    spies = _profile(window.workers, duration * 0.8, profile_dir)
     await asyncio.sleep(duration / 2)
     stats["rss_open"] = tree_rss_bytes(server_pid)
-    stats["per_worker"] = streams_per_worker(db_url) if db_url else []
     await asyncio.sleep(max(0.0, t_end - time.perf_counter()))
-    wall = time.perf_counter() - w0
-    stats["server_cpu"] = (tree_cpu_seconds(server_pid) - cpu_srv0) / wall
-    stats["client_cpu"] = (time.process_time() - cpu_cli0) / wall
+    stats.update(window.close())
     await asyncio.gather(*tasks)
+    for spy in spies:
+        spy.wait()
     stats["duration"] = duration
     return stats
 
 
-def main() -> None:
+async def idle_streams(url: str, key: str, n: int, msgs: list[str], camera: dict, server_pid: int) -> dict:
+    """Server memory held by ``n`` idle streams: each started, three frames answered, then silent."""
+
+    async def one(i: int) -> object:
+        ws = await _connect(url, key)
+        await ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": camera, "participant_id": f"idle-{i}"}))
+        await ws.recv()
+        for t in range(3):
+            await ws.send(msgs[t])
+            await ws.recv()
+        return ws
+
+    gc.collect()
+    before = tree_rss_bytes(server_pid)
+    conns = []
+    for i in range(n):  # one after the other: the memory of idle streams, not of a burst of handshakes
+        conns.append(await one(i))
+    await asyncio.sleep(2.0)
+    after = tree_rss_bytes(server_pid)
+    for ws in conns:
+        await ws.close()
+    return {
+        "streams": n,
+        "rss_before_mib": before / 2**20,
+        "rss_after_mib": after / 2**20,
+        "mib_per_idle_stream": (after - before) / 2**20 / n,
+    }
+
+
+_SPY_GROUPS = (
+    ("engine (Refiner.step)", ("Refiner.step",)),
+    ("JSON parse + validation", ("validate_json", "StreamSession._invalid")),
+    ("arrays from the parsed lists, result dict", ("StreamSession._frame",)),
+    ("JSON encode", ("to_json_list", "to_json_scalar", "_frame.<locals>", "orjson")),
+    ("WebSocket send (framing, socket write)", ("StreamSession.send", "send_text", "SansIOProtocol.send")),
+    ("WebSocket receive", ("data_received", "WebSocket.receive", "SansIOProtocol.receive")),
+    ("other threads (database stores, heartbeat)", ("Thread._bootstrap",)),
+)
+_REST = "event loop, timeouts, the rest"
+
+
+def _spy_group(frames: list[str]) -> str:
+    """The group of the innermost frame of a stack that belongs to one (a stack is listed from its root)."""
+    for f in reversed(frames):
+        for name, marks in _SPY_GROUPS:
+            if any(m in f for m in marks):
+                return name
+    return _REST
+
+
+def summarize_profile(path: Path) -> list[tuple[str, float]]:
+    """Shares of a worker's py-spy samples: the engine, JSON, WebSocket I/O, the database, the rest."""
+    total = 0
+    shares: collections.Counter = collections.Counter()
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        stack, n_text = line.rsplit(" ", 1)
+        n = int(n_text)
+        total += n
+        shares[_spy_group([re.sub(r"\s*\(.*\)$", "", f) for f in stack.split(";")])] += n
+    names = [name for name, _ in _SPY_GROUPS] + [_REST]
+    return [(name, 100.0 * shares[name] / max(1, total)) for name in names]
+
+
+def _row(n: int, s: dict, fps: float, rss_idle: int) -> dict:
+    lat = np.array(s["latency"]) * 1000 if s["latency"] else np.array([np.nan])
+    frames_per_s = s["answered"] / s["duration"]
+    return {
+        "streams": n,
+        "frames_per_s": frames_per_s,
+        "expected": n * fps,
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "max_ms": float(lat.max()),
+        "errors": len(s["errors"]),
+        "lost": s["lost"],
+        "rss_idle_mib": rss_idle / 2**20,
+        "rss_open_mib": s["rss_open"] / 2**20,
+        "mib_per_stream": (s["rss_open"] - rss_idle) / 2**20 / max(1, n),
+        "server_cpu_cores": s["server_cpu"],
+        "worker_cpu_cores": s["worker_cpu"],
+        "server_ms_cpu_per_frame": 1000.0 * s["server_cpu"] / frames_per_s if frames_per_s else float("nan"),
+        "loadgen_cpu_cores": s["client_cpu"],
+        "other_cpu_cores": s["other_cpu"],
+        "load_avg_1min": s["load_avg"],
+        "streams_per_worker": sorted(s["workers"].values(), reverse=True),
+        "error_samples": s["errors"][:5],
+    }
+
+
+HEADER = (
+    f"{'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'errors':>6} "
+    f"{'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'ms CPU/frame':>12} {'load gen':>8} {'others':>6} "
+    f"{'load avg':>8}  split (workers' CPU)"
+)
+
+
+def _print_row(row: dict) -> None:
+    cpu = "/".join(f"{c:.2f}" for c in row["worker_cpu_cores"])
+    split = "/".join(str(c) for c in row["streams_per_worker"])
+    print(
+        f"{row['streams']:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} {row['p50_ms']:>7.1f} "
+        f"{row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
+        f"{row['mib_per_stream']:>10.2f} {row['server_cpu_cores']:>7.2f} {row['server_ms_cpu_per_frame']:>12.2f} "
+        f"{row['loadgen_cpu_cores']:>8.2f} {row['other_cpu_cores']:>6.2f} {row['load_avg_1min']:>8.2f}  "
+        f"{split} ({cpu})",
+        flush=True,
+    )
+    for e in row["error_samples"][:3]:
+        print(f"        error: {e}", flush=True)
+
+
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--streams", type=int, default=20, help="concurrent streams (default 20)")
     ap.add_argument("--sweep", type=str, default=None, help="comma-separated stream counts, e.g. 10,20,30")
@@ -312,9 +519,17 @@ def main() -> None:
         default=0.05,
         help="seconds between opening two streams (default 0.05; 0 = all at once)",
     )
-    ap.add_argument("--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--ws auto'")
+    ap.add_argument("--idle", type=int, default=0, help="also measure the memory of this many idle streams")
+    ap.add_argument("--profile", type=Path, default=None, help="py-spy each worker during each run, into this folder")
+    ap.add_argument(
+        "--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--balance shared'"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = _args()
     counts = [int(x) for x in args.sweep.split(",")] if args.sweep else [args.streams]
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -323,36 +538,46 @@ def main() -> None:
     from physiopose.service.migrate import upgrade
 
     msgs, camera = encode_frames(300, args.fps)
-    results = []
+    results: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="physiopose-load-") as tmp:
         db_url = f"sqlite:///{Path(tmp) / 'load.sqlite3'}"
         upgrade(db_url)
         storage = Storage(db_url)
         key = create_api_key(storage, "load")
         storage.close()
+        gc.collect()
+        gc.freeze()  # this process's imports out of the collector's sight: no full collection mid-measurement
         port = free_port()
+        url = f"ws://127.0.0.1:{port}/v1/stream"
         proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log", args.server_args.split())
         try:
             # a short warm-up load first, so one-time allocations (first frames, imports) are not counted per stream
-            asyncio.run(
-                run_load(f"ws://127.0.0.1:{port}/v1/stream", key, 2, 2.0, args.fps, 0.5, proc.pid, msgs, camera)
-            )
+            asyncio.run(run_load(url, key, 2 * args.workers, 2.0, args.fps, 0.5, proc.pid, msgs, camera))
             time.sleep(1.0)
             rss_idle = tree_rss_bytes(proc.pid)
             print(
-                f"server: {args.workers} worker(s), pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB with no stream open "
-                f"(all processes, after a warm-up); {os.cpu_count()} CPU cores",
+                f"server: {args.workers} worker(s) {args.server_args}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
+                f"with no stream open (all processes, after a warm-up); {os.cpu_count()} CPU cores; "
+                f"load average {os.getloadavg()[0]:.2f}",
                 flush=True,
             )
-            print(
-                f"{'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
-                f"{'errors':>6} {'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'load gen CPU':>12}",
-                flush=True,
-            )
+            if args.idle:
+                idle = asyncio.run(idle_streams(url, key, args.idle, msgs, camera, proc.pid))
+                print(
+                    f"{args.idle} idle streams (started, 3 frames, silent): server RSS {idle['rss_before_mib']:.1f} -> "
+                    f"{idle['rss_after_mib']:.1f} MiB, {idle['mib_per_idle_stream']:.3f} MiB per idle stream "
+                    f"(load average {os.getloadavg()[0]:.2f})",
+                    flush=True,
+                )
+                results.append({"idle": idle})
+                time.sleep(2.0)
+                rss_idle = tree_rss_bytes(proc.pid)
+            print(HEADER, flush=True)
             for n in counts:
+                prof = args.profile / f"{n}-streams" if args.profile else None
                 s = asyncio.run(
                     run_load(
-                        f"ws://127.0.0.1:{port}/v1/stream",
+                        url,
                         key,
                         n,
                         args.duration,
@@ -362,50 +587,34 @@ def main() -> None:
                         msgs,
                         camera,
                         args.connect_interval,
-                        db_url,
+                        prof,
                     )
                 )
-                lat = np.array(s["latency"]) * 1000 if s["latency"] else np.array([np.nan])
-                row = {
-                    "streams": n,
-                    "frames_per_s": s["answered"] / s["duration"],
-                    "expected": n * args.fps,
-                    "p50_ms": float(np.percentile(lat, 50)),
-                    "p99_ms": float(np.percentile(lat, 99)),
-                    "max_ms": float(lat.max()),
-                    "errors": len(s["errors"]),
-                    "lost": s["lost"],
-                    "rss_idle_mib": rss_idle / 2**20,
-                    "rss_open_mib": s["rss_open"] / 2**20,
-                    "mib_per_stream": (s["rss_open"] - rss_idle) / 2**20 / max(1, n),
-                    "server_cpu_cores": s["server_cpu"],
-                    "loadgen_cpu_cores": s["client_cpu"],
-                    "streams_per_worker": s["per_worker"],
-                    "error_samples": s["errors"][:5],
-                }
+                row = _row(n, s, args.fps, rss_idle)
                 results.append(row)
-                print(
-                    f"{n:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} {row['p50_ms']:>7.1f} "
-                    f"{row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
-                    f"{row['mib_per_stream']:>10.2f} {row['server_cpu_cores']:>7.2f} "
-                    f"{row['loadgen_cpu_cores']:>12.2f}  per worker {row['streams_per_worker']}",
-                    flush=True,
-                )
-                for e in s["errors"][:3]:
-                    print(f"        error: {e}", flush=True)
+                _print_row(row)
+                if prof is not None:
+                    for f in sorted(prof.glob("worker-*.txt")):
+                        shares = ", ".join(f"{name} {pct:.0f} %" for name, pct in summarize_profile(f))
+                        print(f"        py-spy {f.stem}: {shares}", flush=True)
                 time.sleep(2.0)
         finally:
             stop_server(proc)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
-    ok = [r for r in results if r["errors"] == 0 and r["p99_ms"] < 50 and r["frames_per_s"] >= 0.98 * r["expected"]]
+    runs = [r for r in results if "streams" in r]
+    ok = [
+        r
+        for r in runs
+        if r["errors"] == 0 and r["lost"] == 0 and r["p99_ms"] < 50 and r["frames_per_s"] >= 0.98 * r["expected"]
+    ]
     if ok:
         print(
-            f"largest load meeting p99 < 50 ms with no errors: {max(r['streams'] for r in ok)} streams "
-            f"at {args.fps:g} frames/s"
+            f"largest load meeting p99 < 50 ms with no errors and nothing lost: {max(r['streams'] for r in ok)} "
+            f"streams at {args.fps:g} frames/s"
         )
-    else:
-        print("no run met p99 < 50 ms with no errors")
+    elif runs:
+        print("no run met p99 < 50 ms with no errors and nothing lost")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import time
@@ -106,6 +107,9 @@ def _lifespan(ctx: ServiceContext) -> Callable[[FastAPI], contextlib.AbstractAsy
         if settings.warmup:
             seconds = await anyio.to_thread.run_sync(warm_up)
             log.info("engine warmed up in %.2f s", seconds)
+        # the ~240,000 objects of the imports and the warm-up never die: out of the collector's sight, a full
+        # collection no longer walks them (100-400 ms each on this VM, stalling every stream of the worker)
+        gc.freeze()
         heartbeat = asyncio.create_task(_heartbeat(ctx))
         try:
             yield

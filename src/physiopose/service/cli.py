@@ -5,7 +5,10 @@ Nothing heavy is imported at module level: the main CLI imports this module for 
 
 from __future__ import annotations
 
+import logging
+import operator
 import os
+import socket
 import sys
 import tempfile
 from typing import Any
@@ -49,6 +52,15 @@ def serve(
         "--ws-deflate/--no-ws-deflate",
         help="offer permessage-deflate compression (smaller messages, a little more CPU)",
     ),
+    balance: str = typer.Option(
+        "auto",
+        "--balance",
+        help=(
+            "how connections reach the workers: 'reuseport' (each worker listens on its own SO_REUSEPORT socket and "
+            "the kernel spreads connections evenly by a hash of their addresses), 'shared' (one socket; whichever "
+            "worker accepts first takes the connection, unevenly); 'auto': reuseport on Linux, else shared"
+        ),
+    ),
 ) -> None:
     """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
     import uvicorn
@@ -59,6 +71,7 @@ def serve(
 
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
+    mode = _balance_mode(balance)
     for name, value in (
         ("MAX_STREAMS_PER_KEY", max_streams_per_key),
         ("MAX_FRAME_RATE", max_frame_rate),
@@ -77,15 +90,19 @@ def serve(
         "limit_concurrency": settings.max_connections or None,
     }
     typer.echo(
-        f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}, "
-        f"database {_redact(url)})",
+        f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}"
+        f"{f', connections spread by {mode}' if n_workers > 1 else ''}, database {_redact(url)})",
         err=True,
     )
     if n_workers > 1:
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="physiopose-metrics-")
         os.environ["PHYSIOPOSE_MIGRATE"] = "0"
-        uvicorn.run(
+        if HeaderTimeoutProtocol is not None:
+            # by name: a worker unpickles its config before it answers the supervisor's health checks, and a class
+            # would make it import physiopose first (seconds on a loaded machine; uvicorn kills a silent worker)
+            hardening["http"] = "physiopose.service.hardening:HeaderTimeoutProtocol"
+        config = uvicorn.Config(
             "physiopose.service.app:app_from_env",
             factory=True,
             host=host,
@@ -96,8 +113,10 @@ def serve(
             ws_max_size=ws_max,
             ws_per_message_deflate=ws_deflate,
             timeout_graceful_shutdown=10,
+            timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
             **hardening,
         )
+        _run_workers(config, mode)
     else:
         from physiopose.service.app import create_app
 
@@ -112,6 +131,126 @@ def serve(
             timeout_graceful_shutdown=10,
             **hardening,
         )
+
+
+BALANCE_MODES = ("auto", "reuseport", "shared")
+WORKER_HEALTHCHECK_S = 30
+"""Seconds a worker may take to answer the supervisor's ping before it is killed and replaced (uvicorn's default,
+5 s, killed workers still importing on a machine whose other jobs took the CPU, over and over)."""
+
+
+def _balance_mode(balance: str) -> str:
+    """``reuseport`` or ``shared`` for ``--balance`` (``auto``: reuseport where the kernel balances it, Linux)."""
+    if balance not in BALANCE_MODES:
+        typer.echo(f"error: --balance must be one of {', '.join(BALANCE_MODES)}, not {balance!r}", err=True)
+        raise typer.Exit(2)
+    if balance == "auto":
+        return "reuseport" if sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT") else "shared"
+    if balance == "reuseport" and not hasattr(socket, "SO_REUSEPORT"):
+        typer.echo("error: --balance reuseport: this system has no SO_REUSEPORT", err=True)
+        raise typer.Exit(2)
+    return balance
+
+
+def reuseport_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``(host, port)`` with ``SO_REUSEPORT`` (and ``SO_REUSEADDR``), not yet listening.
+
+    Every process that binds the same address this way gets a listening socket of its own, and Linux hands each new
+    connection to one of the group's listening sockets by a hash of its addresses and ports: an even split across
+    worker processes, whichever of them is busy (with one shared socket, the worker that happens to wait in
+    ``accept`` gets it, and one worker typically took 80 % of the streams). Sockets bound without
+    ``SO_REUSEPORT``, or by another user, cannot join the group (``EADDRINUSE``).
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+class _Call:
+    """Pickles as the call ``func(*args)``: unpickling runs it (``func`` and ``args`` must pickle by themselves)."""
+
+    def __init__(self, func: Any, *args: Any):
+        self.func, self.args = func, args
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return (self.func, self.args)
+
+
+class ReusePortListener:
+    """What uvicorn's supervisor hands every worker process it starts (at start-up, on SIGHUP, SIGTTIN, or to
+    replace a dead one) in place of its one shared socket: unpickled in the new process, it becomes a socket of that
+    process's own, bound with ``SO_REUSEPORT`` to the same address and not yet listening. uvicorn listens on it once
+    the worker's start-up (the engine's warm-up included) is done, and closes it on shutdown.
+
+    It pickles as a recipe of standard-library calls only (``socket.socket``, then ``setsockopt`` and ``bind`` on
+    that same socket through ``operator.methodcaller``), so that the worker imports nothing heavy before it answers
+    the supervisor's first health check: importing physiopose takes several seconds on a loaded machine, and uvicorn
+    kills a worker that has not answered within 5 s.
+
+    The supervisor keeps :attr:`sock`, bound the same way but never listening: it reserves the port (a port in use
+    fails here, before any worker starts), turns port 0 into a real one, and receives no connection.
+    """
+
+    def __init__(self, host: str, port: int):
+        self.sock = reuseport_socket(host, port)
+        self.host = host
+        self.family = self.sock.family
+        self.port: int = self.sock.getsockname()[1]
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        sock = _Call(socket.socket, self.family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+        steps = (
+            sock,  # the same object below: pickle's memo makes the calls act on the socket just created
+            _Call(operator.methodcaller("setsockopt", socket.SOL_SOCKET, socket.SO_REUSEADDR, 1), sock),
+            _Call(operator.methodcaller("setsockopt", socket.SOL_SOCKET, socket.SO_REUSEPORT, 1), sock),
+            _Call(operator.methodcaller("bind", (self.host, self.port)), sock),
+        )
+        return (operator.itemgetter(0), (steps,))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _run_workers(config: Any, mode: str) -> None:
+    """uvicorn's multi-worker supervisor (graceful SIGINT/SIGTERM, SIGHUP restarts, SIGTTIN/SIGTTOU, dead workers
+    replaced), with each worker on its own ``SO_REUSEPORT`` socket (``reuseport``) or all on one (``shared``)."""
+    from uvicorn.supervisors import Multiprocess
+
+    log = logging.getLogger("uvicorn.error")
+    if mode == "shared":
+        sockets = [config.bind_socket()]
+        listener = None
+    else:
+        try:
+            listener = ReusePortListener(config.host, config.port)
+        except OSError as exc:
+            from uvicorn.config import STARTUP_FAILURE
+
+            log.error("cannot bind %s:%d: %s", config.host, config.port, exc)
+            raise SystemExit(STARTUP_FAILURE) from exc
+        sockets = [listener]  # type: ignore[list-item]  # each worker unpickles it into a socket of its own
+        log.info(
+            "Uvicorn running on http://%s:%d, one SO_REUSEPORT socket per worker (Press CTRL+C to quit)",
+            config.host,
+            listener.port,
+        )
+    try:
+        Multiprocess(config, sockets=sockets).run()
+    except KeyboardInterrupt:  # pragma: no cover - the supervisor handles SIGINT itself
+        pass
+    finally:
+        if listener is not None:
+            listener.close()
+        for s in sockets:
+            if isinstance(s, socket.socket):
+                s.close()
 
 
 def _redact(url: str) -> str:

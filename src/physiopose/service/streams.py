@@ -46,6 +46,13 @@ CLOSE_TOO_BIG = 1009
 CLOSE_INTERNAL = 1011
 
 
+WORKER_HEADER = "x-physiopose-worker"
+"""Response header of the WebSocket handshake naming the worker process (its pid) that serves the stream."""
+
+_FRAMES_DETECTED = metrics.FRAMES.labels("true")  # labelled children resolved once, not per frame
+_FRAMES_EMPTY = metrics.FRAMES.labels("false")
+
+
 class _Closed(Exception):
     """The session is over (the close has been sent or the client is gone)."""
 
@@ -345,7 +352,7 @@ class StreamSession:
         }
         session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
-        metrics.FRAMES.labels("true" if detected else "false").inc()
+        (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
         metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
         if self.store and self.frames % self.settings.store_every == 0:
             self._schedule_store()
@@ -396,7 +403,7 @@ class StreamSession:
 
 async def stream_endpoint(websocket: WebSocket) -> None:
     ctx: ServiceContext = websocket.app.state.ctx
-    await websocket.accept()
+    await websocket.accept(headers=[(WORKER_HEADER.encode(), str(os.getpid()).encode())])
     stream_id = uuid.uuid4().hex
     session = None
     try:

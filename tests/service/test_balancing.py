@@ -1,0 +1,177 @@
+"""Connections spread over the worker processes: ``physiopose serve --workers 2`` gives each worker a listening
+socket of its own (``SO_REUSEPORT``), and the kernel hands every new connection to one of them by a hash."""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import json
+import math
+import pickle
+import signal
+import socket
+import sys
+from collections import Counter
+
+import pytest
+import websockets
+from serve_helpers import listening_sockets, start_server
+from service_helpers import make_key
+
+from physiopose.service.cli import ReusePortListener, _balance_mode, reuseport_socket
+from physiopose.service.db import Storage
+from physiopose.service.streams import WORKER_HEADER
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT balancing is Linux's")
+
+N_STREAMS = 40
+MIN_SHARE = 5
+"""With a uniform hash, a worker's count of 40 connections is Binomial(40, 1/2): one worker gets 4 or fewer with
+probability 2 * (1 + 40 + 780 + 9880 + 91390) / 2**40 = 1.9e-7, so the bound never fails by chance in practice."""
+
+
+def test_the_bound_is_statistically_safe():
+    p_low = 2 * sum(math.comb(N_STREAMS, k) for k in range(MIN_SHARE)) / 2**N_STREAMS
+    assert p_low == pytest.approx(1.857e-7, rel=1e-3)
+
+
+def parent_pid(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as fh:
+        return int(fh.read().rsplit(")", 1)[1].split()[1])
+
+
+async def open_streams(url: str, key: str, n: int) -> list[int]:
+    """Open ``n`` streams at once (each started, one frame-less result), keep all open, then end them; the worker
+    pid of each from its handshake's response header."""
+    conns = []
+    try:
+        for i in range(n):
+            ws = await websockets.connect(
+                url, additional_headers={"Authorization": f"Bearer {key}"}, compression=None, open_timeout=60
+            )
+            conns.append(ws)
+            await ws.send(json.dumps({"type": "start", "fps": 30.0, "participant_id": f"p{i}"}))
+        for ws in conns:
+            assert json.loads(await ws.recv())["type"] == "started"
+            await ws.send('{"type": "frame", "seq": 0}')
+            result = json.loads(await ws.recv())
+            assert result["type"] == "result" and result["detected"] is False
+        return [int(ws.response.headers[WORKER_HEADER]) for ws in conns]
+    finally:
+        for ws in conns:
+            await ws.close()
+
+
+@pytest.fixture(scope="module")
+def two_workers(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("balance")
+    key = make_key(f"sqlite:///{tmp / 'service.sqlite3'}", "clinic")
+    srv = start_server(tmp, 2, {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "100"})
+    srv.key = key
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+def test_streams_of_one_run_spread_over_both_workers(two_workers):
+    srv = two_workers
+    assert listening_sockets(srv.port) == 2  # one SO_REUSEPORT socket per worker (a shared socket would be 1)
+    pids = asyncio.run(open_streams(srv.url.replace("http", "ws") + "/v1/stream", srv.key, N_STREAMS))
+    counts = Counter(pids)
+    assert len(counts) == 2, counts
+    assert all(parent_pid(pid) == srv.proc.pid for pid in counts)  # the supervisor's two worker processes
+    assert min(counts.values()) >= MIN_SHARE, counts
+
+
+async def stream_until_closed(url: str, key: str, rec, n_frames: int, on_sent) -> int:
+    """Stream ``n_frames`` frames as participant "anna", call ``on_sent()``, and return the close code seen."""
+    async with websockets.connect(url, additional_headers={"Authorization": f"Bearer {key}"}) as ws:
+        await ws.send(json.dumps({"type": "start", "fps": rec.fps, "participant_id": "anna"}))
+        assert json.loads(await ws.recv())["type"] == "started"
+        for t in range(n_frames):
+            frame = {
+                "type": "frame",
+                "seq": t,
+                "normalized": rec.normalized[t, :, :2].tolist(),
+                "world": rec.world[t].tolist(),
+                "visibility": rec.visibility[t].tolist(),
+            }
+            await ws.send(json.dumps(frame))
+            assert json.loads(await ws.recv())["type"] == "result"
+        on_sent()
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 60)
+        return closed.value.rcvd.code if closed.value.rcvd is not None else -1
+
+
+def test_sigterm_stops_the_workers_gracefully_and_stores_the_streams(tmp_path, svc_recording):
+    db_url = f"sqlite:///{tmp_path / 'service.sqlite3'}"
+    key = make_key(db_url, "clinic")
+    srv = start_server(tmp_path, 2, {"PHYSIOPOSE_MAX_FRAME_RATE": "5000", "PHYSIOPOSE_STORE_EVERY": "1000"})
+    try:
+        url = srv.url.replace("http", "ws") + "/v1/stream"
+        code = asyncio.run(
+            stream_until_closed(url, key, svc_recording, 25, lambda: srv.proc.send_signal(signal.SIGTERM))
+        )
+        assert srv.proc.wait(60) == 0
+    finally:
+        srv.stop()
+    assert code == 1012  # "service restart": the worker closed the stream as it shut down
+    assert listening_sockets(srv.port) == 0
+    storage = Storage(db_url)
+    try:  # the 25 frames were stored when the stream closed (store_every 1000 never came)
+        record = storage.get_participant(storage.get_or_create_tenant("clinic"), "anna")
+    finally:
+        storage.close()
+    assert record is not None and record.frames_total == 25
+
+
+def test_a_reuseport_listener_becomes_a_socket_of_its_own_in_each_process():
+    listener = ReusePortListener("127.0.0.1", 0)
+    try:
+        assert listener.port > 0  # port 0 became a real port in the supervisor
+        # what a worker gets when it unpickles its arguments: a new socket on the same port, made by standard-library
+        # calls only (a worker must not import physiopose before it answers uvicorn's first health check)
+        assert b"physiopose" not in pickle.dumps(listener)
+        a = pickle.loads(pickle.dumps(listener))
+        b = pickle.loads(pickle.dumps(listener))
+        try:
+            assert isinstance(a, socket.socket) and a.fileno() != b.fileno()
+            assert a.getsockname() == b.getsockname() == ("127.0.0.1", listener.port)
+            assert a.getsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT) == 1
+            a.listen()
+            b.listen()
+            assert listening_sockets(listener.port) == 2
+        finally:
+            a.close()
+            b.close()
+        # a socket without SO_REUSEPORT cannot take the port
+        plain = socket.socket()
+        try:
+            with pytest.raises(OSError) as exc:
+                plain.bind(("127.0.0.1", listener.port))
+            assert exc.value.errno == errno.EADDRINUSE
+        finally:
+            plain.close()
+    finally:
+        listener.close()
+
+
+def test_a_port_in_use_fails_before_any_worker_starts():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(OSError) as exc:
+            reuseport_socket("127.0.0.1", taken.getsockname()[1])
+        assert exc.value.errno == errno.EADDRINUSE
+
+
+def test_balance_modes():
+    assert _balance_mode("auto") == "reuseport"
+    assert _balance_mode("shared") == "shared"
+    assert _balance_mode("reuseport") == "reuseport"
+    import typer
+
+    with pytest.raises(typer.Exit):
+        _balance_mode("round-robin")
