@@ -175,6 +175,14 @@ def test_camera_session_refined_downloads_and_privacy(device_server, demo_y4m, l
         dl.value.save_as(files[name])
     check_downloads(files, results)
 
+    # the participant now has learnt ratios, shown for reuse by the next session
+    page.click("#connect")
+    wait_state(page, "ready")
+    page.select_option("#participant", "web-p1")
+    page.wait_for_function("document.getElementById('stored-ratios').textContent.startsWith('Learnt over')")
+    stored = page.text_content("#stored-ratios")
+    assert f"femur {results[-1]['bone_ratios']['femur']:.3f}" in stored, stored
+
 
 def check_downloads(files: dict[str, Path], results: list[dict]) -> None:
     from physiopose import io as pio
