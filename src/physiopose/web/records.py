@@ -21,7 +21,6 @@ import logging
 import os
 import re
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -177,10 +176,9 @@ class FinishedRecord:
         }
 
 
-# --- the worker's live records --------------------------------------------------------------------------------
+# --- the worker's live records (touched by the event loop only) -----------------------------------------------
 _live: dict[str, SessionRecord] = {}
-_declined: set[str] = set()
-_lock = threading.Lock()
+_declined: set[str] = set()  # streams already found not to ask for a record
 
 
 def _live_frames() -> int:
