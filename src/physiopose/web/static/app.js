@@ -527,10 +527,16 @@ function handlePose(r, info) {
 }
 
 function nextFrame(video) {
-  // a new camera frame (requestVideoFrameCallback), or 100 ms at most; never a busy loop
+  // a new camera frame (requestVideoFrameCallback), or 100 ms at most; never a busy loop. Resolves with the time
+  // the camera captured the frame when the browser says (metadata.captureTime), else null.
   return new Promise((resolve) => {
     let done = false;
-    const finish = () => { if (!done) { done = true; resolve(); } };
+    const finish = (now, meta) => {
+      if (done) return;
+      done = true;
+      const t = meta && meta.captureTime;
+      resolve(t && t <= performance.now() && performance.now() - t < 1000 ? t : null);
+    };
     if (video.requestVideoFrameCallback) video.requestVideoFrameCallback(finish);
     setTimeout(finish, 100);
   });
@@ -538,14 +544,16 @@ function nextFrame(video) {
 
 async function cameraLoop(video) {
   while (run && run.active) {
-    await nextFrame(video);
+    const captured = await nextFrame(video);
     if (!run || !run.active) break;
     if (video.readyState < 2) continue;
-    const tCapture = performance.now();
-    run.pending = { tCapture, timestamp: (tCapture - run.t0) / 1000 };
+    const tSend = performance.now();
+    const tCapture = captured ?? tSend; // end to end counts from the camera's capture time when known
+    run.pending = { tCapture, timestamp: (tSend - run.t0) / 1000 };
     await getPose().send({ image: video });
     const now = performance.now();
-    pushSample(stats.blazeposeSamples, now - tCapture);
+    pushSample(stats.blazeposeSamples, now - tSend);
+    if (captured !== null) stats.captureTimes = (stats.captureTimes || 0) + 1;
     stats.blazeposeMs = median(stats.blazeposeSamples);
     run.frameTimes.push(now);
     while (run.frameTimes.length > 30) run.frameTimes.shift();
