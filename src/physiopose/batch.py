@@ -542,7 +542,7 @@ def _progress(total: int, done: int, enabled: bool | None) -> Iterator[Any]:
         task = progress.add_task("batch", total=total, completed=done)
 
         def echo(line: str) -> None:
-            progress.console.print(line, markup=False, highlight=False)
+            progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
 
         yield (lambda: progress.advance(task)), echo
 
