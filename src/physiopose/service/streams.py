@@ -19,6 +19,7 @@ import anyio
 import numpy as np
 import orjson
 from pydantic import ValidationError
+from starlette.types import Message
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from physiopose.service import metrics
@@ -169,54 +170,63 @@ class StreamSession:
 
     # --- main loop --------------------------------------------------------------------------------------------
     async def run(self) -> None:
+        # the message is only an argument of _handle: while the stream waits for the next one, nothing holds the
+        # last (its text, parsed lists and validated model were a quarter of an idle stream's memory)
+        while not await self._handle(await self._receive()):
+            pass
+
+    async def _receive(self) -> Message:
+        """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
+        revoked key."""
         s = self.settings
-        while True:
-            timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
-            try:
-                if self.revoked:
-                    raise TimeoutError
-                if _HAS_TIMEOUT:  # no task per message (asyncio.wait_for creates one before Python 3.12)
-                    async with asyncio.timeout(timeout) as self._receive_timeout:
-                        msg = await self.ws.receive()
-                else:
-                    msg = await asyncio.wait_for(self.ws.receive(), timeout)
-            except TimeoutError:
-                if self.revoked:
-                    await self.fail(CLOSE_POLICY, "key_revoked", "the API key of this stream was revoked")
-                what = "no message" if self.refiner is not None else "no start message"
-                await self.fail(CLOSE_POLICY, "idle_timeout", f"{what} for {timeout:g} s")
-            finally:
-                self._receive_timeout = None
-            t0 = time.perf_counter()
-            if msg["type"] == "websocket.disconnect":
-                self.close_code = msg.get("code")
-                return
-            text = msg.get("text")
-            if text is None:
-                await self.fail(
-                    CLOSE_UNSUPPORTED,
-                    "binary_not_supported",
-                    "binary messages are not accepted: send JSON text messages",
-                )
-            n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
-            if n_bytes > s.max_message_bytes:
-                await self.fail(
-                    CLOSE_TOO_BIG,
-                    "message_too_big",
-                    f"message of {n_bytes} bytes exceeds the limit of {s.max_message_bytes} bytes",
-                )
-            try:
-                m = CLIENT_MESSAGE.validate_json(text)
-            except ValidationError as exc:
-                await self._invalid(exc, text)
-                continue
-            if isinstance(m, FrameMessage):
-                await self._frame(m, t0)
-            elif isinstance(m, StartMessage):
-                await self._start(m)
-            elif isinstance(m, EndMessage):
-                await self._end()
-                return
+        timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
+        try:
+            if self.revoked:
+                raise TimeoutError
+            if _HAS_TIMEOUT:  # no task per message (asyncio.wait_for creates one before Python 3.12)
+                async with asyncio.timeout(timeout) as self._receive_timeout:
+                    return await self.ws.receive()
+            return await asyncio.wait_for(self.ws.receive(), timeout)
+        except TimeoutError:
+            if self.revoked:
+                await self.fail(CLOSE_POLICY, "key_revoked", "the API key of this stream was revoked")
+            what = "no message" if self.refiner is not None else "no start message"
+            await self.fail(CLOSE_POLICY, "idle_timeout", f"{what} for {timeout:g} s")
+        finally:
+            self._receive_timeout = None
+
+    async def _handle(self, msg: Message) -> bool:
+        """Answer one client message; True when the session is over (disconnect or ``end``)."""
+        t0 = time.perf_counter()
+        if msg["type"] == "websocket.disconnect":
+            self.close_code = msg.get("code")
+            return True
+        text = msg.get("text")
+        if text is None:
+            await self.fail(
+                CLOSE_UNSUPPORTED,
+                "binary_not_supported",
+                "binary messages are not accepted: send JSON text messages",
+            )
+        limit = self.settings.max_message_bytes
+        n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
+        if n_bytes > limit:
+            await self.fail(
+                CLOSE_TOO_BIG, "message_too_big", f"message of {n_bytes} bytes exceeds the limit of {limit} bytes"
+            )
+        try:
+            m = CLIENT_MESSAGE.validate_json(text)
+        except ValidationError as exc:
+            await self._invalid(exc, text)
+            return False
+        if isinstance(m, FrameMessage):
+            await self._frame(m, t0)
+        elif isinstance(m, StartMessage):
+            await self._start(m)
+        elif isinstance(m, EndMessage):
+            await self._end()
+            return True
+        return False
 
     async def _invalid(self, exc: ValidationError, text: str) -> None:
         kinds = {e.get("type") for e in exc.errors(include_url=False)}
