@@ -281,16 +281,30 @@ def test_no_camera_permission(device_server, demo_y4m, launch):
 
 
 def test_server_unreachable_reconnects_and_counts_unsent(device_server, demo_y4m, launch):
-    """The first two connections fail (closed as an unreachable server's would be); the page keeps running
-    BlazePose, counts the frames it could not send, reconnects with back-off and streams."""
+    """The stream is cut after 10 frames and the next two connections fail (closed as an unreachable server's
+    would be); the page keeps running BlazePose, counts the frames it could not send, reconnects with back-off and
+    streams again."""
     attempts = []
 
     def route(ws: Any) -> None:
         attempts.append(ws.url)
-        if len(attempts) <= 2:
+        if len(attempts) in (2, 3):
             ws.close()
-        else:
-            ws.connect_to_server()
+            return
+        server = ws.connect_to_server()
+        frames = {"n": 0}
+
+        def to_server(message: Any) -> None:
+            if len(attempts) == 1 and json.loads(message).get("type") == "frame":
+                frames["n"] += 1
+                if frames["n"] > 10:
+                    server.close()
+                    ws.close()
+                    return
+            server.send(message)
+
+        ws.on_message(to_server)
+        server.on_message(ws.send)
 
     ctx = launch(camera=demo_y4m)
     page = ctx.new_page()
@@ -300,12 +314,13 @@ def test_server_unreachable_reconnects_and_counts_unsent(device_server, demo_y4m
     page.click("#connect")
     wait_state(page, "ready")
     page.click("#start")
-    wait_state(page, "unreachable")
-    page.wait_for_function("window.physiopose.refined >= 5", timeout=60000)
+    wait_state(page, "unreachable", 60)
+    assert "not sent" in page.text_content("#state")
+    page.wait_for_function("window.physiopose.sessions.length === 2 && window.physiopose.refined >= 15", timeout=60000)
     page.click("#stop")
     page.wait_for_function("window.physiopose.finished", timeout=20000)
     s = page.evaluate("(({captured: c, sent: s, unsent: u, reconnects: r}) => ({c, s, u, r}))(window.physiopose)")
-    assert len(attempts) == 3 and s["r"] == 2, (attempts, s)
+    assert len(attempts) == 4 and s["r"] == 3, (attempts, s)
     assert s["u"] > 0 and s["c"] == s["s"] + s["u"], s  # every frame taken was either sent or counted
 
 

@@ -216,6 +216,7 @@ class Stream {
     this.timer = null;
     this.sentAt = new Map(); // seq -> [performance.now() at capture, at send]
     this.endResolve = null;
+    this.ready = new Promise((resolve) => { this.readyResolve = resolve; }); // the first "started"
     this.connect();
   }
 
@@ -240,6 +241,7 @@ class Stream {
       this.open = true;
       this.retry = 0;
       stats.sessions.push(m.session_id);
+      this.readyResolve();
       showRatios(m.bone_ratios.ratios);
       setState("running", `Streaming (session ${m.session_id.slice(0, 8)}${m.resumed ? ", learnt ratios reused" : ""}).`, "running");
     } else if (m.type === "result") {
@@ -630,6 +632,8 @@ async function startRun() {
   onPose = (r) => handlePose(r, run.pending);
   $("start").disabled = true;
   $("stop").disabled = false;
+  // BlazePose starts once the service has started the session (or after 15 s: then frames are counted as not sent)
+  await Promise.race([run.stream.ready, new Promise((r) => setTimeout(r, 15000))]);
   try {
     if (source === "file") {
       await fileLoop(video, fps);
