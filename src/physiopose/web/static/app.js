@@ -677,7 +677,7 @@ async function showSummary() {
   }
   stats.summary = s;
   $("summary").hidden = false;
-  $("summary-text").textContent = `${s.frames} frames refined (${s.frames_detected} with a person) over ` +
+  $("summary-text").textContent = `${s.frames} frames answered by the service, ${s.frames_detected} refined (a person in view), over ` +
     `${s.duration_s.toFixed(1)} s` + (stats.sessions.length > 1 ? `, last of ${stats.sessions.length} sessions (reconnects)` : "") +
     (s.truncated ? "; the record was truncated at the service's limit" : "") + ".";
   const tb = $("rom").tBodies[0];
