@@ -37,11 +37,23 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import orjson
 
 WORKER_HEADER = "x-physiopose-worker"
+
+
+def run_async(coro: Any) -> Any:
+    """``asyncio.run`` on uvloop when it is installed (it comes with uvicorn[standard]): the load generator's own
+    event loop overhead is part of the round trip it measures."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        return runner.run(coro)
 
 
 def free_port() -> int:
@@ -552,7 +564,7 @@ def main() -> None:
         proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log", args.server_args.split())
         try:
             # a short warm-up load first, so one-time allocations (first frames, imports) are not counted per stream
-            asyncio.run(run_load(url, key, 2 * args.workers, 2.0, args.fps, 0.5, proc.pid, msgs, camera))
+            run_async(run_load(url, key, 2 * args.workers, 2.0, args.fps, 0.5, proc.pid, msgs, camera))
             time.sleep(1.0)
             rss_idle = tree_rss_bytes(proc.pid)
             print(
@@ -562,7 +574,7 @@ def main() -> None:
                 flush=True,
             )
             if args.idle:
-                idle = asyncio.run(idle_streams(url, key, args.idle, msgs, camera, proc.pid))
+                idle = run_async(idle_streams(url, key, args.idle, msgs, camera, proc.pid))
                 print(
                     f"{args.idle} idle streams (started, 3 frames, silent): server RSS {idle['rss_before_mib']:.1f} -> "
                     f"{idle['rss_after_mib']:.1f} MiB, {idle['mib_per_idle_stream']:.3f} MiB per idle stream "
@@ -575,7 +587,7 @@ def main() -> None:
             print(HEADER, flush=True)
             for n in counts:
                 prof = args.profile / f"{n}-streams" if args.profile else None
-                s = asyncio.run(
+                s = run_async(
                     run_load(
                         url,
                         key,
