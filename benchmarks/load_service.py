@@ -43,6 +43,8 @@ import numpy as np
 import orjson
 
 WORKER_HEADER = "x-physiopose-worker"
+COMPRESSION: str | None = None
+"""permessage-deflate on the load's connections (``--deflate``, as browsers negotiate it) or None."""
 
 
 def run_async(coro: Any) -> Any:
@@ -234,7 +236,7 @@ async def _connect(url: str, key: str):
         url,
         additional_headers={"Authorization": f"Bearer {key}"},
         max_size=2**22,
-        compression=None,
+        compression=COMPRESSION,
         open_timeout=120,
     )
 
@@ -532,6 +534,9 @@ def _args() -> argparse.Namespace:
         help="seconds between opening two streams (default 0.05; 0 = all at once)",
     )
     ap.add_argument("--idle", type=int, default=0, help="also measure the memory of this many idle streams")
+    ap.add_argument(
+        "--deflate", action="store_true", help="negotiate permessage-deflate, as browsers do (default: none)"
+    )
     ap.add_argument("--profile", type=Path, default=None, help="py-spy each worker during each run, into this folder")
     ap.add_argument(
         "--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--balance shared'"
@@ -541,7 +546,9 @@ def _args() -> argparse.Namespace:
 
 
 def main() -> None:
+    global COMPRESSION
     args = _args()
+    COMPRESSION = "deflate" if args.deflate else None
     counts = [int(x) for x in args.sweep.split(",")] if args.sweep else [args.streams]
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -568,7 +575,8 @@ def main() -> None:
             time.sleep(1.0)
             rss_idle = tree_rss_bytes(proc.pid)
             print(
-                f"server: {args.workers} worker(s) {args.server_args}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
+                f"server: {args.workers} worker(s) {args.server_args}"
+                f"{' (permessage-deflate)' if args.deflate else ''}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
                 f"with no stream open (all processes, after a warm-up); {os.cpu_count()} CPU cores; "
                 f"load average {os.getloadavg()[0]:.2f}",
                 flush=True,
