@@ -34,6 +34,8 @@ from physiopose.skeleton import (
     R_KNEE,
     R_SHOULDER,
     R_WRIST,
+    hip_mid,
+    shoulder_mid,
 )
 
 ANGLE_NAMES: tuple[str, ...] = (
@@ -83,8 +85,7 @@ def body_angle(landmarks: np.ndarray, name: str) -> np.ndarray:
 
 def trunk_axis_down(landmarks: np.ndarray) -> np.ndarray:
     """Trunk long axis pointing down: hip mid-point − shoulder mid-point, ``(..., 33, 3)`` → ``(..., 3)``."""
-    p = landmarks
-    return 0.5 * (p[..., L_HIP, :] + p[..., R_HIP, :]) - 0.5 * (p[..., L_SHOULDER, :] + p[..., R_SHOULDER, :])
+    return hip_mid(landmarks) - shoulder_mid(landmarks)
 
 
 _A = np.array([_DEFINITIONS[k][0] for k in ANGLE_NAMES])

@@ -42,6 +42,7 @@ from physiopose.skeleton import (
     R_SHOULDER,
     R_WRIST,
 )
+from physiopose.skeleton import hip_mid as skeleton_hip_mid
 
 MEDIAPIPE_WORLD_ONE_EURO = {"min_cutoff": 0.1, "beta": 40.0, "d_cutoff": 1.0}
 """MediaPipe Pose's one-euro parameters for world landmarks (``pose_landmark_filtering.pbtxt``)."""
@@ -212,7 +213,7 @@ def bone_length_only(
     if lengths is None:
         lengths = sequence_bone_lengths(w, symmetric)
     out = w.copy()
-    hip_mid = 0.5 * (w[:, L_HIP] + w[:, R_HIP])
+    hip_mid = skeleton_hip_mid(w)
     with np.errstate(invalid="ignore", divide="ignore"):
         d = w[:, L_HIP] - w[:, R_HIP]
         u = d / np.linalg.norm(d, axis=-1, keepdims=True)

@@ -34,8 +34,17 @@ from physiopose.skeleton import (
     BONE_TYPES,
     FIXED_BONES,
     INITIAL_RATIOS,
+    J_L_HIP,
+    J_L_SHOULDER,
+    J_R_HIP,
+    J_R_SHOULDER,
     LIMB_PAIRS,
+    N_JOINTS,
+    N_POINTS,
+    P_HIP_MID,
+    P_SHOULDER_MID,
     TORSO_LIMB,
+    fill_mid_points,
 )
 
 INITIAL: np.ndarray = np.array([INITIAL_RATIOS[t] for t in BONE_TYPES])
@@ -165,21 +174,19 @@ def measure_ratio_arrays(focal_xy, depth, world, visibility, torso_factors, curr
     """:func:`measure_ratios` on plain arrays (compiled): returns ``(8,)`` ratios (NaN: not measured) and
     ``(8,)`` confidences; ``max_incl`` in radians."""
     n_seg = SEGMENT_A.shape[0]
-    # points: 12 joints, shoulder mid-point (12), hip mid-point (13)
-    img = np.empty((14, 2))
-    wpt = np.empty((14, 3))
-    vis = np.empty(14)
-    for j in range(12):
+    # the 14 points of physiopose.skeleton.points_from_joints; a mid-point is as visible as the less visible joint
+    img = np.empty((N_POINTS, 2))
+    wpt = np.empty((N_POINTS, 3))
+    vis = np.empty(N_POINTS)
+    for j in range(N_JOINTS):
         img[j, 0] = focal_xy[j, 0] * depth[j]
         img[j, 1] = focal_xy[j, 1] * depth[j]
         wpt[j] = world[j]
         vis[j] = visibility[j]
-    img[12] = 0.5 * (img[0] + img[1])
-    img[13] = 0.5 * (img[6] + img[7])
-    wpt[12] = 0.5 * (wpt[0] + wpt[1])
-    wpt[13] = 0.5 * (wpt[6] + wpt[7])
-    vis[12] = min(vis[0], vis[1])
-    vis[13] = min(vis[6], vis[7])
+    fill_mid_points(img)
+    fill_mid_points(wpt)
+    vis[P_SHOULDER_MID] = min(vis[J_L_SHOULDER], vis[J_R_SHOULDER])
+    vis[P_HIP_MID] = min(vis[J_L_HIP], vis[J_R_HIP])
 
     length = np.zeros(n_seg)
     conf = np.zeros(n_seg)

@@ -68,6 +68,7 @@ from physiopose.skeleton import (
     P_HIP_MID,
     P_SHOULDER_MID,
     TORSO_LIMB,
+    fill_mid_points,
     points_from_joints,
 )
 
@@ -236,9 +237,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
     for j in range(nj):
         for d in range(3):
             pts[j, d] = x[3 * j + d]
-    for d in range(3):
-        pts[P_SHOULDER_MID, d] = 0.5 * (pts[J_L_SHOULDER, d] + pts[J_R_SHOULDER, d])
-        pts[P_HIP_MID, d] = 0.5 * (pts[J_L_HIP, d] + pts[J_R_HIP, d])
+    fill_mid_points(pts)
     gp = np.zeros((N_POINTS, 3))
     f = 0.0
 

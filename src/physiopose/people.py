@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from physiopose.skeleton import hip_mid, shoulder_mid
+
 JUMP_TORSO = 1.5
 """Hip mid-point jump between consecutive frames with a person, in torso lengths, that means another person."""
 JUMP_PER_GAP_FRAME = 0.25
@@ -29,8 +31,6 @@ SIZE_RATIO = 1.6
 """Change of the torso length in the image across a detection gap that means another person."""
 SIZE_RATIO_NO_GAP = 2.0
 """The same between two consecutive frames."""
-
-_L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP = 11, 12, 23, 24
 
 
 @dataclass
@@ -74,9 +74,8 @@ def _geometry(normalized: np.ndarray, width: int | None, height: int | None) -> 
     """Hip mid-point (T, 2) and torso length (T,) in pixels (or square image fractions without a size)."""
     scale = np.array([float(width or 1), float(height or 1)])
     xy = normalized[:, :, :2] * scale
-    hip = 0.5 * (xy[:, _L_HIP] + xy[:, _R_HIP])
-    shoulder = 0.5 * (xy[:, _L_SHOULDER] + xy[:, _R_SHOULDER])
-    return hip, np.linalg.norm(shoulder - hip, axis=1)
+    hip = hip_mid(xy)
+    return hip, np.linalg.norm(shoulder_mid(xy) - hip, axis=1)
 
 
 def person_segments(normalized: np.ndarray, width: int | None = None, height: int | None = None) -> list[Segment]:
@@ -112,7 +111,7 @@ def person_segments(normalized: np.ndarray, width: int | None = None, height: in
             float(np.nanmax(pts[..., 0], axis=1).mean()),
             float(np.nanmax(pts[..., 1], axis=1).mean()),
         )
-        hip_f = 0.5 * (normalized[rows, _L_HIP, :2] + normalized[rows, _R_HIP, :2]).mean(axis=0)
+        hip_f = hip_mid(normalized[rows, :, :2]).mean(axis=0)
         segments.append(
             Segment(
                 id=k,
@@ -205,8 +204,8 @@ MIN_TRACK_FRAMES = 5
 
 def _pose_geometry(normalized: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, float]:
     xy = normalized[:, :2] * scale
-    hip = 0.5 * (xy[_L_HIP] + xy[_R_HIP])
-    torso = float(np.linalg.norm(0.5 * (xy[_L_SHOULDER] + xy[_R_SHOULDER]) - hip))
+    hip = hip_mid(xy)
+    torso = float(np.linalg.norm(shoulder_mid(xy) - hip))
     return hip, max(torso, 1e-6)
 
 
@@ -277,7 +276,7 @@ def track_people(
     for k, t in enumerate(kept):
         rows = sorted(t["members"])
         norms = np.stack([by_index[i].poses[t["members"][i]][0] for i in rows])
-        hip = 0.5 * (norms[:, _L_HIP, :2] + norms[:, _R_HIP, :2])
+        hip = hip_mid(norms[:, :, :2])
         torso_lengths = [_pose_geometry(n, scale)[1] for n in norms]
         tracks.append(
             Segment(

@@ -132,7 +132,7 @@ def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | Non
     )
 
 
-def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, where: str) -> np.ndarray:
+def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> np.ndarray:
     """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
     lead = visibility.shape[:-1]
     if (  # fast path for the common case (one frame, everything finite and in range)
@@ -153,14 +153,14 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
         or normalized.shape[-2:-1] != (N_LANDMARKS,)
         or normalized.shape[-1] not in (2, 3)
     ):
-        raise ValueError(f"{where}normalized landmarks must have shape {(*lead, 33)} x 2 or 3, got {normalized.shape}")
+        raise ValueError(f"normalized landmarks must have shape {(*lead, 33)} x 2 or 3, got {normalized.shape}")
     if world.shape != (*lead, N_LANDMARKS, 3):
-        raise ValueError(f"{where}world landmarks must have shape {(*lead, 33, 3)}, got {world.shape}")
+        raise ValueError(f"world landmarks must have shape {(*lead, 33, 3)}, got {world.shape}")
     if visibility.shape[-1] != N_LANDMARKS:
-        raise ValueError(f"{where}visibility must have shape {(*lead, 33)}, got {visibility.shape}")
+        raise ValueError(f"visibility must have shape {(*lead, 33)}, got {visibility.shape}")
     for name, arr in (("normalized", normalized), ("world", world), ("visibility", visibility)):
         if np.isinf(arr).any():
-            raise ValueError(f"{where}{name} landmarks contain infinite values")
+            raise ValueError(f"{name} landmarks contain infinite values")
     nan_n = np.isnan(normalized[..., :2]).reshape(*lead, -1)
     nan_w = np.isnan(world).reshape(*lead, -1)
     nan_v = np.isnan(visibility)
@@ -169,19 +169,19 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
     if partial.any():
         idx = np.argwhere(np.atleast_1d(partial))[:5].ravel().tolist()
         raise ValueError(
-            f"{where}frame(s) {idx} have NaN in some landmarks but not all: mark a frame without a person by "
+            f"frame(s) {idx} have NaN in some landmarks but not all: mark a frame without a person by "
             "setting all its normalized and world landmarks to NaN"
         )
     vis = visibility[~missing]
     if vis.size and ((vis < 0).any() or (vis > 1).any()):
-        raise ValueError(f"{where}visibility must lie in [0, 1], got values in [{vis.min():g}, {vis.max():g}]")
+        raise ValueError(f"visibility must lie in [0, 1], got values in [{vis.min():g}, {vis.max():g}]")
     detected = np.atleast_1d(~missing)
     bad, problem = _degenerate(
         normalized.reshape(-1, *normalized.shape[-2:])[detected], world.reshape(-1, N_LANDMARKS, 3)[detected]
     )
     if bad is not None:
         idx = np.flatnonzero(detected)[bad][:5].tolist()
-        raise ValueError(f"{where}frame(s) {idx}: {problem}")
+        raise ValueError(f"frame(s) {idx}: {problem}")
     return ~missing
 
 
@@ -277,7 +277,7 @@ class Refiner:
         n = np.asarray(normalized, dtype=float)
         w = np.asarray(world, dtype=float)
         v = np.asarray(visibility, dtype=float)
-        detected = _check_frame_arrays(n, w, v, "")
+        detected = _check_frame_arrays(n, w, v)
         if not bool(detected):
             return self.missing()
         out_world = np.empty((N_LANDMARKS, 3))
@@ -396,7 +396,7 @@ def refine_sequence(
     visibility = np.asarray(visibility, dtype=float)
     if visibility.ndim != 2:
         raise ValueError(f"visibility must have shape (T, 33), got {visibility.shape}")
-    detected = _check_frame_arrays(normalized, world, visibility, "")
+    detected = _check_frame_arrays(normalized, world, visibility)
     if not detected.any():
         raise ValueError("no frame has a person (every frame is NaN): nothing to refine")
     if camera is None:

@@ -11,6 +11,7 @@ The refinement models twelve *joints* (shoulders, elbows, wrists, hips, knees, a
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 N_LANDMARKS = 33
@@ -204,8 +205,13 @@ def swap_labels(landmarks: np.ndarray, upper: bool, lower: bool, axis: int = -2)
 
 
 def hip_mid(landmarks: np.ndarray) -> np.ndarray:
-    """``(..., 33, 3)`` landmarks → ``(..., 3)`` their hip mid-point (the origin of BlazePose's world landmarks)."""
+    """``(..., 33, C)`` landmarks → ``(..., C)`` their hip mid-point (the origin of BlazePose's world landmarks)."""
     return 0.5 * (landmarks[..., L_HIP, :] + landmarks[..., R_HIP, :])
+
+
+def shoulder_mid(landmarks: np.ndarray) -> np.ndarray:
+    """``(..., 33, C)`` landmarks → ``(..., C)`` their shoulder mid-point."""
+    return 0.5 * (landmarks[..., L_SHOULDER, :] + landmarks[..., R_SHOULDER, :])
 
 
 def hip_centred(landmarks: np.ndarray) -> np.ndarray:
@@ -225,6 +231,15 @@ def points_from_joints(joints: np.ndarray) -> np.ndarray:
     sh = 0.5 * (joints[..., _j(L_SHOULDER), :] + joints[..., _j(R_SHOULDER), :])
     hip = 0.5 * (joints[..., _j(L_HIP), :] + joints[..., _j(R_HIP), :])
     return np.concatenate([joints, sh[..., None, :], hip[..., None, :]], axis=-2)
+
+
+@numba.njit(cache=True, inline="always")
+def fill_mid_points(points: np.ndarray) -> None:
+    """Compiled code's :func:`points_from_joints`: rows ``P_SHOULDER_MID`` and ``P_HIP_MID`` of ``(14, C)`` points
+    set, in place, to the mid-points of their joints' rows."""
+    for d in range(points.shape[1]):
+        points[P_SHOULDER_MID, d] = 0.5 * (points[J_L_SHOULDER, d] + points[J_R_SHOULDER, d])
+        points[P_HIP_MID, d] = 0.5 * (points[J_L_HIP, d] + points[J_R_HIP, d])
 
 
 def bone_lengths(landmarks: np.ndarray) -> dict[str, np.ndarray]:

@@ -50,6 +50,7 @@ from physiopose.skeleton import (
     P_HIP_MID,
     P_SHOULDER_MID,
     R_ELBOW,
+    fill_mid_points,
     swap_labels,
 )
 from physiopose.solver import _lbfgs, _to_z, ray_basis
@@ -496,8 +497,7 @@ def _points(joints: np.ndarray) -> np.ndarray:
     (:func:`physiopose.skeleton.points_from_joints`)."""
     pts = np.empty((N_POINTS, 3))
     pts[:N_JOINTS] = joints
-    pts[P_SHOULDER_MID] = 0.5 * (joints[J_L_SHOULDER] + joints[J_R_SHOULDER])
-    pts[P_HIP_MID] = 0.5 * (joints[J_L_HIP] + joints[J_R_HIP])
+    fill_mid_points(pts)
     return pts
 
 
