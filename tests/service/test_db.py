@@ -187,5 +187,5 @@ def test_the_db_commands_migrate_and_report_the_schema(db_url):
     assert behind.returncode == 1 and behind.stdout.strip() == f"0001 (head {head_revision()})"
     out = run("upgrade")
     assert out.returncode == 0 and out.stdout.strip() == f"schema 0001 -> {head_revision()}", out.stderr
-    assert run("upgrade").stdout.strip() == f"schema at {head_revision()}, nothing to do"
-    assert run("current").returncode == 0
+    again = run("current")  # (a repeated upgrade is test_migrations_run_on_both_databases_and_match_the_orm_models')
+    assert again.returncode == 0 and again.stdout.strip() == f"{head_revision()} (head {head_revision()})"
