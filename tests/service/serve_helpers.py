@@ -33,7 +33,7 @@ def wait_listening(port: int, n: int, proc: subprocess.Popen, timeout: float = 3
         time.sleep(0.2)
 
 
-def start_server(tmp: Path, workers: int, env: dict | None = None) -> ServerProcess:
+def start_server(tmp: Path, workers: int, env: dict | None = None, args: tuple[str, ...] = ()) -> ServerProcess:
     """``physiopose serve --workers N`` on ``tmp/service.sqlite3``, returned once every worker listens (with two or
     more, each on its own ``SO_REUSEPORT`` socket; a worker listens after its warm-up).
 
@@ -47,13 +47,13 @@ def start_server(tmp: Path, workers: int, env: dict | None = None) -> ServerProc
     with open(tmp / "server.log", "a") as log:
         srv.proc = subprocess.Popen(
             [sys.executable, "-m", "physiopose.service", "serve", "--port", str(srv.port), "--db", srv.db_url]
-            + ["--workers", str(workers), "--log-level", "warning"],
+            + ["--workers", str(workers), "--log-level", "warning", *args],
             env=environ,
             stdout=log,
             stderr=subprocess.STDOUT,
         )
     try:
-        wait_listening(srv.port, workers, proc=srv.proc)
+        wait_listening(srv.port, 1 if "shared" in args else workers, proc=srv.proc)
     except BaseException:
         srv.stop()
         raise

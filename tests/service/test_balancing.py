@@ -11,6 +11,7 @@ import pickle
 import signal
 import socket
 import sys
+import time
 from collections import Counter
 
 import pytest
@@ -125,6 +126,47 @@ def test_sigterm_stops_the_workers_gracefully_and_stores_the_streams(tmp_path, s
     finally:
         storage.close()
     assert record is not None and record.frames_total == 25
+
+
+def worker_pids(supervisor: int) -> set[int]:
+    """The supervisor's uvicorn worker processes (not multiprocessing's resource tracker)."""
+    pids = set()
+    with open(f"/proc/{supervisor}/task/{supervisor}/children") as fh:
+        for pid in fh.read().split():
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as cmd:
+                    if b"spawn_main" in cmd.read():
+                        pids.add(int(pid))
+            except FileNotFoundError:
+                continue
+    return pids
+
+
+def served_by(url: str, key: str) -> int:
+    return asyncio.run(open_streams(url, key, 1))[0]
+
+
+def test_sighup_replaces_each_worker_with_one_on_a_socket_of_its_own(two_workers):
+    srv = two_workers
+    url = srv.url.replace("http", "ws") + "/v1/stream"
+    old = worker_pids(srv.proc.pid)
+    assert len(old) == 2
+    srv.proc.send_signal(signal.SIGHUP)  # uvicorn's rolling restart: a new worker ready before an old one stops
+    deadline = time.monotonic() + 300
+    while not (len(new := worker_pids(srv.proc.pid)) == 2 and not new & old and listening_sockets(srv.port) == 2):
+        assert time.monotonic() < deadline, "the workers were not replaced"
+        time.sleep(0.2)
+    assert served_by(url, srv.key) in new
+
+
+def test_the_shared_socket_of_uvicorn_is_still_there(tmp_path):
+    key = make_key(f"sqlite:///{tmp_path / 'service.sqlite3'}", "clinic")
+    srv = start_server(tmp_path, 2, args=("--balance", "shared"))
+    try:
+        assert listening_sockets(srv.port) == 1  # one socket, shared by both workers
+        assert served_by(srv.url.replace("http", "ws") + "/v1/stream", key) in worker_pids(srv.proc.pid)
+    finally:
+        srv.stop()
 
 
 def test_a_reuseport_listener_becomes_a_socket_of_its_own_in_each_process():
