@@ -16,18 +16,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from physiopose.capture import CaptureResult, extract_landmarks
+from physiopose.capture import extract_landmarks
+from physiopose.io import LandmarkSequence
 
 RECORDINGS: tuple[str, ...] = ("pose2sim-single", "sports2d-demo")
 REPO = Path(__file__).resolve().parents[1]
 
 
-def extract_recording(recording_dir: Path, out_dir: Path, force: bool = False) -> list[tuple[str, CaptureResult]]:
+def extract_recording(recording_dir: Path, out_dir: Path, force: bool = False) -> list[tuple[str, LandmarkSequence]]:
     """Extract every ``*.mp4`` of ``recording_dir`` into ``out_dir/<stem>.npz``; returns (name, result) pairs."""
     videos = sorted(recording_dir.glob("*.mp4"))
     if not videos:
         raise ValueError(f"no .mp4 video in {recording_dir}")
-    done: list[tuple[str, CaptureResult]] = []
+    done: list[tuple[str, LandmarkSequence]] = []
     for video in videos:
         target = out_dir / f"{video.stem}.npz"
         if target.exists() and not force:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import struct
 import subprocess
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from physiopose.capture import CaptureResult, FrameLandmarks, LandmarkStream, extract_landmarks, iter_landmarks
+from physiopose.io import LandmarkSequence, read_landmarks, write_landmarks
 
 DATA = Path("/work/shared/data")
 DEMO = DATA / "sports2d-demo" / "demo.mp4"
@@ -50,7 +52,7 @@ def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def result(clip: Path) -> CaptureResult:
+def result(clip: Path) -> LandmarkSequence:
     pytest.importorskip("mediapipe")
     return extract_landmarks(clip)
 
@@ -62,7 +64,7 @@ def test_import_is_lazy() -> None:
     assert out.stdout.split() == ["False", "False"]
 
 
-def test_shapes_and_ranges(result: CaptureResult) -> None:
+def test_shapes_and_ranges(result: LandmarkSequence) -> None:
     T = N_BLACK + N_PERSON
     assert result.normalized.shape == (T, 33, 3)
     assert result.world.shape == (T, 33, 3)
@@ -88,14 +90,14 @@ def test_shapes_and_ranges(result: CaptureResult) -> None:
     assert np.all(np.isnan(result.presence))  # the legacy solution does not report presence
 
 
-def test_time_monotone(result: CaptureResult) -> None:
+def test_time_monotone(result: LandmarkSequence) -> None:
     t = result.time_s
     assert t[0] == pytest.approx(0.0, abs=1e-9)
     assert np.all(np.diff(t) > 0)
     np.testing.assert_allclose(t, np.arange(len(t)) / 30.0, atol=2e-3)
 
 
-def test_no_person_rows_are_nan_and_kept(result: CaptureResult) -> None:
+def test_no_person_rows_are_nan_and_kept(result: LandmarkSequence) -> None:
     assert not result.detected[:N_BLACK].any()
     for arr in (result.normalized[:N_BLACK], result.world[:N_BLACK], result.visibility[:N_BLACK]):
         assert np.all(np.isnan(arr))
@@ -150,14 +152,53 @@ def test_iter_landmarks_and_stream(clip: Path) -> None:
     assert got[0].image is not None and got[0].image.shape == (SIZE[1], SIZE[0], 3)
 
 
-def test_npz_round_trip(result: CaptureResult, tmp_path: Path) -> None:
+def test_npz_round_trip(result: LandmarkSequence, tmp_path: Path) -> None:
     path = tmp_path / "lm" / "clip.npz"
     result.save_npz(path)
-    back = CaptureResult.load_npz(path)
+    back = LandmarkSequence.load_npz(path)
     assert back.n_frames == result.n_frames and back.model == result.model
     assert (back.width, back.height, back.fps) == (result.width, result.height, result.fps)
     np.testing.assert_allclose(back.normalized, result.normalized, atol=1e-6, equal_nan=True)
     np.testing.assert_array_equal(back.detected, result.detected)
+
+
+def _assert_same_sequence(a: LandmarkSequence, b: LandmarkSequence) -> None:
+    """Every compared field of the two sequences equal (arrays bit for bit, NaN where NaN)."""
+    for f in dataclasses.fields(LandmarkSequence):
+        if not f.compare:
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            assert x is not None and y is not None, f.name
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        else:
+            assert x == y, f.name
+
+
+def test_capture_is_a_landmark_sequence(clip: Path, result: LandmarkSequence) -> None:
+    assert CaptureResult is LandmarkSequence  # the old name, kept for users
+    assert type(result) is LandmarkSequence
+    assert result.presence is not None and np.isnan(result.presence).all()  # the legacy back end has none
+    assert result.fps == pytest.approx(30.0) and result.source == str(clip)
+    assert result.model.endswith("solutions.pose:full")
+    assert np.isfinite(result.elapsed_s) and result.elapsed_s > 0
+    np.testing.assert_array_equal(result.frame, np.arange(N_BLACK + N_PERSON))
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv", ".json"])
+def test_capture_round_trips_through_landmark_files(result: LandmarkSequence, tmp_path: Path, suffix: str) -> None:
+    """A capture written by io's writer reads back as the same LandmarkSequence: everything a landmark file
+    stores (times, frames, the three arrays, frame rate, image size) bit for bit; presence, model and source are
+    not stored in a landmark file (docs/FILES.md), so they come back as None and empty."""
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    path = write_landmarks(tmp_path / f"lm{suffix}", result)
+    back = read_landmarks(path)
+    assert type(back) is LandmarkSequence
+    expected = dataclasses.replace(result, presence=None, model="", source="")
+    _assert_same_sequence(back, expected)
+    np.testing.assert_array_equal(back.detected, result.detected)
+    assert back.n_frames == N_BLACK + N_PERSON and not back.detected[:N_BLACK].any()
 
 
 def _make_task_bundle(path: Path) -> Path:
@@ -183,7 +224,7 @@ def _make_task_bundle(path: Path) -> Path:
     return path
 
 
-def test_tasks_api_backend(clip: Path, result: CaptureResult, tmp_path: Path) -> None:
+def test_tasks_api_backend(clip: Path, result: LandmarkSequence, tmp_path: Path) -> None:
     task = _make_task_bundle(tmp_path / "pose_landmarker_full.task")
     res = extract_landmarks(clip, model=task)
     assert "PoseLandmarker" in res.model

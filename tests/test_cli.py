@@ -428,8 +428,9 @@ def test_refine_landmarks_matches_refine_sequence(short_recording):
     w[20:25] = np.nan
     t = np.arange(len(v)) / rec.fps
     data = runner.LandmarkData(
-        t, n, w, v, rec.camera.width, rec.camera.height, rec.fps, "synthetic", "synthetic", "landmarks"
-    )
+        t, n, w, v, fps=rec.fps, width=rec.camera.width, height=rec.camera.height, model="synthetic",
+        source="synthetic", kind="landmarks",
+    )  # fmt: skip
     run = runner.refine_landmarks(data, rec.camera, progress=False)
     ref = refine_sequence(n, w, v, fps=run.fps, camera=rec.camera)  # the rate estimated from the time stamps
     np.testing.assert_array_equal(run.result.world, ref.world)

@@ -163,21 +163,21 @@ def test_report_writes_markdown_and_figures(evaluation, tmp_path):
 
 def test_cli_reference_mode(tmp_path, short_recording):
     typer_testing = pytest.importorskip("typer.testing")
-    from physiopose.capture import CaptureResult
     from physiopose.cli import app
+    from physiopose.io import LandmarkSequence
 
     rec = short_recording
     T = 40
-    cap = CaptureResult(
-        rec.normalized[:T],
-        rec.world[:T],
-        rec.visibility[:T],
-        np.full((T, 33), np.nan),
-        np.arange(T) / rec.fps,
-        rec.fps,
-        rec.camera.width,
-        rec.camera.height,
-        "synthetic",
+    cap = LandmarkSequence(
+        time_s=np.arange(T) / rec.fps,
+        normalized=rec.normalized[:T],
+        world=rec.world[:T],
+        visibility=rec.visibility[:T],
+        presence=np.full((T, 33), np.nan),
+        fps=rec.fps,
+        width=rec.camera.width,
+        height=rec.camera.height,
+        model="synthetic",
     )
     cap.save_npz(tmp_path / "lm.npz")
     np.savez(tmp_path / "ref.npz", joints=rec.true_world[:T], fps=rec.fps)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 import subprocess
@@ -145,8 +146,27 @@ def test_refinement_speed_excludes_compilation(run_dir, monkeypatch):
 def test_warm_up_runs_once():
     data = runner.LandmarkData(
         time_s=np.arange(3) / 30.0, normalized=np.full((3, 33, 3), np.nan), world=np.full((3, 33, 3), np.nan),
-        visibility=np.full((3, 33), np.nan), width=640, height=360, nominal_fps=30.0, model="-", source="-",
+        visibility=np.full((3, 33), np.nan), width=640, height=360, fps=30.0, model="-", source="-",
         kind="landmarks",
     )  # fmt: skip
     runner._WARM = True
     assert runner.warm_up(data, None, 30.0, runner.DEFAULT_CONFIG) is None
+
+
+def test_landmark_data_is_a_landmark_sequence(run_dir):
+    """The runner's recording is a LandmarkSequence (the file's arrays, frame rate, size) plus how it got it."""
+    path = run_dir / "landmarks.parquet"
+    data = runner.load_landmark_file(path)
+    seq = pio.read_landmarks(path)
+    assert isinstance(data, pio.LandmarkSequence) and type(data) is runner.LandmarkData
+    for name in ("time_s", "normalized", "world", "visibility", "frame"):
+        np.testing.assert_array_equal(getattr(data, name), getattr(seq, name), err_msg=name)
+    assert (data.fps, data.width, data.height) == (seq.fps, 640, 360)
+    assert (data.kind, data.source, data.model, data.rotation_deg, data.rotate_deg) == (
+        "landmarks", str(path), "(from landmark file)", 0, 0,
+    )  # fmt: skip
+    assert np.isnan(data.elapsed_s)
+    np.testing.assert_array_equal(data.detected, seq.detected)
+    cut = runner.keep_frames(dataclasses.replace(data, rotate_deg=90), 5, 10)
+    assert type(cut) is runner.LandmarkData and cut.rotate_deg == 90 and cut.kind == "landmarks"
+    assert cut.detected.sum() == data.detected[5:10].sum() and not cut.detected[:5].any()

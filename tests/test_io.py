@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -799,3 +800,38 @@ def test_readers_reject_bad_files_with_one_clear_line(tmp_path, reader, name, te
     path = tmp_path / name if text is None else _write(tmp_path, name, text)
     with pytest.raises(error, match=message):
         reader(path)
+
+
+# ------------------------------------------------------------------------------------------------ landmark .npz
+def test_npz_round_trip_is_the_same_sequence(tmp_path, sequence) -> None:
+    seq = io.LandmarkSequence(
+        sequence.time_s, sequence.normalized, sequence.world, sequence.visibility, fps=30.0, width=640,
+        height=360, presence=np.linspace(0, 1, sequence.n_frames * 33).reshape(-1, 33), model="m", source="v.mp4",
+        elapsed_s=1.5,
+    )  # fmt: skip
+    seq.save_npz(tmp_path / "sub" / "v.npz")
+    back = io.LandmarkSequence.load_npz(tmp_path / "sub" / "v.npz")
+    # float32 on disk: the arrays come back to float32 precision; the scalars exactly
+    for name in ("normalized", "world", "visibility", "presence"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(seq, name).astype(np.float32), err_msg=name)
+    np.testing.assert_array_equal(back.time_s, seq.time_s)
+    np.testing.assert_array_equal(back.detected, seq.detected)
+    assert (back.fps, back.width, back.height, back.model, back.source) == (30.0, 640, 360, "m", "v.mp4")
+    assert np.isnan(back.elapsed_s)  # the time BlazePose took is not stored
+
+
+def test_npz_defaults_and_refusals(tmp_path, sequence) -> None:
+    T = sequence.n_frames
+    np.savez(tmp_path / "old.npz", normalized=sequence.normalized, world=sequence.world,
+             visibility=sequence.visibility, time_s=sequence.time_s, fps=30.0, width=64, height=48)  # fmt: skip
+    old = io.LandmarkSequence.load_npz(tmp_path / "old.npz")
+    assert old.presence is not None and old.presence.shape == (T, 33) and np.isnan(old.presence).all()
+    assert (old.model, old.source) == ("", str(tmp_path / "old.npz"))
+    np.savez(tmp_path / "bad.npz", world=sequence.world, time_s=sequence.time_s)
+    with pytest.raises(ValueError, match=r"is not a landmark file: missing keys \['fps', 'height', 'normalized'"):
+        io.LandmarkSequence.load_npz(tmp_path / "bad.npz")
+    with pytest.raises(FileNotFoundError, match="landmark file not found"):
+        io.LandmarkSequence.load_npz(tmp_path / "none.npz")
+    no_size = dataclasses.replace(sequence, width=None)
+    with pytest.raises(ValueError, match="needs the frame rate and the image size"):
+        no_size.save_npz(tmp_path / "no_size.npz")

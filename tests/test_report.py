@@ -24,8 +24,9 @@ def run_data():
     w[10:15] = np.nan
     t = np.arange(45) / 30.0
     data = runner.LandmarkData(
-        t, n, w, v, rec.camera.width, rec.camera.height, 30.0, "synthetic", "synthetic.mp4", "landmarks"
-    )
+        t, n, w, v, fps=30.0, width=rec.camera.width, height=rec.camera.height, model="synthetic",
+        source="synthetic.mp4", kind="landmarks",
+    )  # fmt: skip
     cam, info = runner.make_camera(rec.camera.width, rec.camera.height)
     return runner.refine_landmarks(data, cam, camera_info=info, progress=False)
 

@@ -32,12 +32,13 @@ import math
 import sys
 import time
 from collections.abc import Generator, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from physiopose.io.sequence import LandmarkSequence
 from physiopose.skeleton import N_LANDMARKS
 
 LEGACY_COMPLEXITY: dict[str, int] = {"lite": 0, "full": 1, "heavy": 2}
@@ -94,104 +95,11 @@ class FrameLandmarks:
         return bool(np.isfinite(self.normalized[0, 0]))
 
 
-@dataclass
-class CaptureResult:
-    """BlazePose landmarks of a whole video, one row per decoded frame (frames without a person are NaN rows).
-
-    Attributes:
-        normalized: ``(T, 33, 3)`` image fractions (x of width, y of height) and BlazePose's relative z.
-        world: ``(T, 33, 3)`` metres, hip-centred, x right, y down, z away from the camera.
-        visibility: ``(T, 33)`` in [0, 1].
-        presence: ``(T, 33)`` in [0, 1], NaN where the back end does not report it.
-        time_s: ``(T,)`` container timestamps in seconds (non-decreasing).
-        fps: nominal frame rate reported by the container.
-        width, height: decoded image size in pixels, after applying rotation metadata.
-        model: which model ran, e.g. ``"mediapipe-0.10.21:solutions.pose:full"``.
-        source: the video path (or ``"camera:<index>"``).
-    """
-
-    normalized: np.ndarray
-    world: np.ndarray
-    visibility: np.ndarray
-    presence: np.ndarray
-    time_s: np.ndarray
-    fps: float
-    width: int
-    height: int
-    model: str
-    source: str = ""
-    elapsed_s: float = field(default=float("nan"), compare=False)
-    """Wall-clock seconds spent decoding and running the model (NaN when loaded from a file)."""
-
-    def __post_init__(self) -> None:
-        T = len(self.time_s)
-        for name, shape in (
-            ("normalized", (T, N_LANDMARKS, 3)),
-            ("world", (T, N_LANDMARKS, 3)),
-            ("visibility", (T, N_LANDMARKS)),
-            ("presence", (T, N_LANDMARKS)),
-        ):
-            arr = getattr(self, name)
-            if arr.shape != shape:
-                raise ValueError(f"CaptureResult.{name} must have shape {shape}, got {arr.shape}")
-
-    @property
-    def n_frames(self) -> int:
-        return int(len(self.time_s))
-
-    @property
-    def detected(self) -> np.ndarray:
-        """``(T,)`` bool: a person was found in the frame."""
-        return np.isfinite(self.normalized[:, 0, 0])
-
-    def camera(self, hfov_deg: float | None = None) -> Any:
-        """A :class:`physiopose.camera.Camera` for this video's size with an assumed field of view."""
-        from physiopose.camera import Camera
-
-        return Camera.from_fov(self.width, self.height, hfov_deg)
-
-    def save_npz(self, path: str | Path) -> None:
-        """Write the result as a compressed ``.npz`` (float32 arrays; keys as the attribute names)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(
-            path,
-            normalized=self.normalized.astype(np.float32),
-            world=self.world.astype(np.float32),
-            visibility=self.visibility.astype(np.float32),
-            presence=self.presence.astype(np.float32),
-            time_s=self.time_s.astype(np.float64),
-            fps=np.float64(self.fps),
-            width=np.int64(self.width),
-            height=np.int64(self.height),
-            model=np.str_(self.model),
-            source=np.str_(self.source),
-        )
-
-    @classmethod
-    def load_npz(cls, path: str | Path) -> CaptureResult:
-        """Read a file written by :meth:`save_npz` (arrays come back as float64)."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"landmark file not found: {path}")
-        with np.load(path, allow_pickle=False) as z:
-            missing = {"normalized", "world", "visibility", "time_s", "fps", "width", "height"} - set(z.files)
-            if missing:
-                raise ValueError(f"{path} is not a landmark file: missing keys {sorted(missing)}")
-            T = len(z["time_s"])
-            presence = z["presence"] if "presence" in z.files else np.full((T, N_LANDMARKS), np.nan)
-            return cls(
-                normalized=z["normalized"].astype(float),
-                world=z["world"].astype(float),
-                visibility=z["visibility"].astype(float),
-                presence=presence.astype(float),
-                time_s=z["time_s"].astype(float),
-                fps=float(z["fps"]),
-                width=int(z["width"]),
-                height=int(z["height"]),
-                model=str(z["model"]) if "model" in z.files else "",
-                source=str(z["source"]) if "source" in z.files else str(path),
-            )
+CaptureResult = LandmarkSequence
+"""The name this module's results had: a video's BlazePose output is a :class:`physiopose.io.LandmarkSequence`
+(``presence`` NaN where the back end does not report it, ``fps`` the container's nominal rate, ``elapsed_s`` the
+time spent; :meth:`~physiopose.io.LandmarkSequence.save_npz`/``load_npz`` its cache file). Kept as an alias so that
+``from physiopose.capture import CaptureResult`` still works."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -791,7 +699,7 @@ def extract_landmarks(
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
     rotate: int = 0,
-) -> CaptureResult:
+) -> LandmarkSequence:
     """Run BlazePose on every frame of a video file.
 
     Args:
@@ -804,7 +712,8 @@ def extract_landmarks(
         rotate: turn the frames this many degrees clockwise after the rotation tag (:func:`rotate_frame`).
 
     Returns:
-        :class:`CaptureResult` with ``T`` = number of decoded frames; frames without a person are NaN rows.
+        :class:`~physiopose.io.LandmarkSequence` with ``T`` = number of decoded frames (frames without a person
+        are NaN rows), ``presence``, ``model``, ``source``, the container's ``fps`` and ``elapsed_s`` set.
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -826,7 +735,7 @@ def extract_landmarks(
         if not frames and max_frames != 0:
             raise ValueError(f"no frame could be decoded from {video_path} (not a video, or empty)")
         width, height = stream.width or 0, stream.height or 0
-        res = CaptureResult(
+        res = LandmarkSequence(
             normalized=np.array([f.normalized for f in frames]).reshape(-1, N_LANDMARKS, 3),
             world=np.array([f.world for f in frames]).reshape(-1, N_LANDMARKS, 3),
             visibility=np.array([f.visibility for f in frames]).reshape(-1, N_LANDMARKS),

@@ -790,7 +790,7 @@ def extract(
         data = runner.extract_video(video, _model_arg(model), max_frames=max_frames, rotate=rotate)
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
-        fps, _ = runner.choose_fps(data.time_s, data.nominal_fps)
+        fps, _ = runner.choose_fps(data.time_s, data.fps)
         seq = pio.LandmarkSequence(
             time_s=data.time_s,
             normalized=data.normalized,
@@ -804,7 +804,7 @@ def extract(
         typer.echo(
             f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
             f"({100 * data.detected.mean():.1f} %), model {data.model}, "
-            f"{data.n_frames / data.blazepose_s:.1f} frames/s",
+            f"{data.n_frames / data.elapsed_s:.1f} frames/s",
             err=True,
         )
 

@@ -150,33 +150,22 @@ def progress_bar(description: str, total: int | None, enabled: bool | None = Non
 # inputs
 # ---------------------------------------------------------------------------------------------------------------
 @dataclass
-class LandmarkData:
-    """BlazePose landmarks of a recording, from a video or a landmark file."""
+class LandmarkData(pio.LandmarkSequence):
+    """BlazePose landmarks of a recording, from a video, a camera or a landmark file: a
+    :class:`physiopose.io.LandmarkSequence` (``fps``: the container's nominal rate, or the file's; ``elapsed_s``:
+    the time BlazePose took, NaN for a file) with the three things the runner records about how it got them and
+    that a sequence does not carry.
+    """
 
-    time_s: np.ndarray
-    normalized: np.ndarray
-    world: np.ndarray
-    visibility: np.ndarray
-    width: int | None
-    height: int | None
-    nominal_fps: float | None
-    model: str
-    source: str
-    kind: str  # "video", "landmarks", "webcam"
-    blazepose_s: float = float("nan")
-    """Wall-clock seconds spent decoding and running BlazePose (NaN for landmark files)."""
+    kind: str = "landmarks"
+    """Which input it was: ``"video"``, ``"landmarks"`` or ``"webcam"`` (summary.json's ``input.kind``; it picks
+    how :func:`input_identity` resolves ``source``)."""
     rotation_deg: int = 0
-    """The video's rotation tag, applied to the frames before BlazePose (:func:`probe_video`)."""
+    """The video's rotation tag, applied to the frames before BlazePose (:func:`probe_video`); the overlay and
+    summary.json need it, and a landmark file cannot record it."""
     rotate_deg: int = 0
-    """The extra clockwise turn asked for (``--rotate``), applied after the tag, before BlazePose."""
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.time_s.shape[0])
-
-    @property
-    def detected(self) -> np.ndarray:
-        return np.isfinite(self.normalized[:, :, :2]).all(axis=(1, 2)) & np.isfinite(self.world).all(axis=(1, 2))
+    """The extra clockwise turn asked for (``--rotate``), applied after the tag, before BlazePose; the overlay
+    re-reads the frames with it."""
 
 
 def bundled_demo() -> Path:
@@ -393,11 +382,11 @@ class PeoplePass:
             visibility=visibility,
             width=self.width,
             height=self.height,
-            nominal_fps=self.nominal_fps,
+            fps=self.nominal_fps,
             model=self.model,
             source=self.source,
             kind="video",
-            blazepose_s=self.elapsed_s,
+            elapsed_s=self.elapsed_s,
             rotate_deg=self.rotate_deg,
         )
 
@@ -511,11 +500,11 @@ def _stream_data(frames: list[Any], stream: Any, source: str, kind: str) -> Land
         visibility=np.stack([f.visibility for f in frames]),
         width=stream.width,
         height=stream.height,
-        nominal_fps=nominal,
+        fps=nominal,
         model=stream.model,
         source=source,
         kind=kind,
-        blazepose_s=stream.elapsed_s,
+        elapsed_s=stream.elapsed_s,
     )
 
 
@@ -529,7 +518,7 @@ def load_landmark_file(path: str | Path) -> LandmarkData:
         visibility=seq.visibility,
         width=seq.width,
         height=seq.height,
-        nominal_fps=seq.fps,
+        fps=seq.fps,
         model="(from landmark file)",
         source=str(path),
         kind="landmarks",
@@ -766,7 +755,7 @@ def refine_landmarks(
     det = data.detected
     if not det.any():
         raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {data.source}")
-    fps, fps_source = choose_fps(data.time_s, data.nominal_fps)
+    fps, fps_source = choose_fps(data.time_s, data.fps)
     config = config_for_fps(fps, config)
     segments = person_segments(data.normalized, data.width, data.height) if split_people else []
     pieces = [(s.start, s.stop) for s in segments] if len(segments) > 1 else [(0, data.n_frames)]
@@ -947,8 +936,8 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
     d = run.data
     timings = dict(run.timings)
     timings.setdefault("refinement_s", run.refine_s)
-    if math.isfinite(d.blazepose_s):
-        timings.setdefault("blazepose_s", d.blazepose_s)
+    if math.isfinite(d.elapsed_s):
+        timings.setdefault("blazepose_s", d.elapsed_s)
     for key in ("blazepose", "refinement"):
         s = timings.get(f"{key}_s")
         if s and s > 0:
@@ -965,7 +954,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "width": d.width,
                 "height": d.height,
                 "frames": d.n_frames,
-                "nominal_fps": d.nominal_fps,
+                "nominal_fps": d.fps,
                 "fps_used": run.fps,
                 "fps_source": run.fps_source,
                 "time_s_first": float(d.time_s[0]),
@@ -1177,7 +1166,7 @@ def write_outputs(
                 r.camera_frame,
                 r.camera,
                 r.angles,
-                fps=d.nominal_fps or run.fps,
+                fps=d.fps or run.fps,
                 time_s=d.time_s,
                 max_frames=d.n_frames,
                 on_frame=bar.advance,

@@ -22,26 +22,12 @@ from physiopose.evaluation.core import (
 
 
 def _load_landmarks(path: Path) -> Any:
-    """A :class:`physiopose.capture.CaptureResult` npz, or a landmark table/JSON (:func:`physiopose.io.read_landmarks`),
-    as a :class:`physiopose.io.LandmarkSequence` with a known frame rate."""
+    """A BlazePose landmark ``.npz`` (:meth:`physiopose.io.LandmarkSequence.load_npz`), or a landmark table/JSON
+    (:func:`physiopose.io.read_landmarks`), as a :class:`physiopose.io.LandmarkSequence` with a known frame rate."""
     from physiopose.io import LandmarkSequence, read_landmarks
 
     if path.suffix.lower() == ".npz":
-        from physiopose.capture import CaptureResult
-
-        c = CaptureResult.load_npz(path)
-        return LandmarkSequence(
-            c.time_s,
-            c.normalized,
-            c.world,
-            c.visibility,
-            fps=c.fps,
-            width=c.width,
-            height=c.height,
-            presence=c.presence,
-            model=c.model,
-            source=c.source,
-        )
+        return LandmarkSequence.load_npz(path)
     s = read_landmarks(path)
     if s.fps is None:
         raise ValueError(f"{path}: frame rate unknown (fewer than two frames)")
@@ -196,7 +182,7 @@ def evaluate_reference_file(
     """Evaluate one video's BlazePose landmarks against a reference file (TRC, C3D, CSV, NPZ).
 
     Args:
-        reference, landmarks: the files (landmarks: CaptureResult ``.npz``, landmark table or JSON).
+        reference, landmarks: the files (landmarks: BlazePose ``.npz``, landmark table or JSON).
         mapping: reference joint names → BlazePose (see :func:`physiopose.datasets.map_to_blazepose`).
         view: view of a multi-view reference ``.npz`` (default: the landmarks file's stem).
         time_offset_s: ``t_reference = t_landmarks + offset``; None: 0 for a multi-view reference, else estimated

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
@@ -65,6 +67,25 @@ def _require_file(path: PathLike, what: str) -> Path:
     if not p.is_file():
         raise ValueError(f"{what} path is not a file: {p}")
     return p
+
+
+@contextlib.contextmanager
+def open_npz(path: PathLike, required: Iterable[str], name: str, kind: str | None = None) -> Iterator[Any]:
+    """``np.load(path)`` (no pickles) after checking that the file exists and holds the ``required`` keys: the one
+    key check of physiopose's ``.npz`` files (landmarks, multi-view references).
+
+    Raises:
+        FileNotFoundError: ``"<name> not found: <path>"``.
+        ValueError: ``"<path> is not a <kind or name>: missing keys [...]"``.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{name} not found: {p}")
+    with np.load(p, allow_pickle=False) as z:
+        missing = set(required) - set(z.files)
+        if missing:
+            raise ValueError(f"{p} is not a {kind or name}: missing keys {sorted(missing)}")
+        yield z
 
 
 def _num(value: float) -> str:

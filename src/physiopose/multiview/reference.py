@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from physiopose.camera import Camera
+from physiopose.io._common import open_npz
 from physiopose.metrics import bone_length_stats
 from physiopose.multiview.calibration import CalibratedCamera, read_calibration
 from physiopose.multiview.triangulation import triangulate
@@ -36,7 +37,7 @@ class MultiviewReference:
         swaps: ``(V, T, 2)`` detected upper/lower-body left-right swaps of BlazePose in each view.
         loo_reproj_px: ``(V, T, 33)`` distance between view k's relabelled 2D landmarks and the reprojection of
             its leave-one-out reference (how far BlazePose in view k is from the others' consensus).
-        landmarks: view name → the BlazePose :class:`physiopose.capture.CaptureResult` used (not saved).
+        landmarks: view name → the BlazePose :class:`physiopose.io.LandmarkSequence` used (not saved).
     """
 
     names: list[str]
@@ -116,12 +117,7 @@ class MultiviewReference:
     @classmethod
     def load(cls, path: str | Path) -> MultiviewReference:
         """Read a file written by :meth:`save`."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"reference file not found: {path}")
-        with np.load(path, allow_pickle=False) as z:
-            if "names" not in z.files or "world_all" not in z.files:
-                raise ValueError(f"{path} is not a multi-view reference file")
+        with open_npz(path, ("names", "world_all"), "reference file", "multi-view reference file") as z:
             names = [str(n) for n in z["names"]]
             cameras = {
                 n: CalibratedCamera(
@@ -162,14 +158,15 @@ def find_calibration(recording_dir: str | Path) -> dict[str, CalibratedCamera]:
 def _load_views(
     names: Sequence[str], recording_dir: Path, landmarks_dir: Path | None, extract_missing: bool
 ) -> dict[str, Any]:
-    """``{view: CaptureResult}`` from ``<landmarks_dir>/<view>.npz``, else BlazePose on the view's video."""
-    from physiopose.capture import CaptureResult, extract_landmarks
+    """``{view: LandmarkSequence}`` from ``<landmarks_dir>/<view>.npz``, else BlazePose on the view's video."""
+    from physiopose.capture import extract_landmarks
+    from physiopose.io import LandmarkSequence
 
     captures: dict[str, Any] = {}
     for n in names:
         f = None if landmarks_dir is None else landmarks_dir / f"{n}.npz"
         if f is not None and f.is_file():
-            captures[n] = CaptureResult.load_npz(f)
+            captures[n] = LandmarkSequence.load_npz(f)
         elif extract_missing:
             captures[n] = extract_landmarks(recording_dir / f"{n}.mp4")
         elif f is None:
@@ -195,7 +192,7 @@ def build_reference(
     Args:
         recording_dir: directory with ``<camera name>.mp4`` videos and a calibration file.
         landmarks_dir: directory with ``<camera name>.npz`` BlazePose files (see
-            :meth:`physiopose.capture.CaptureResult.save_npz`); None: none (nothing is looked up in the source
+            :meth:`physiopose.io.LandmarkSequence.save_npz`); None: none (nothing is looked up in the source
             tree, so this works the same from an installed package). Missing files are extracted from the videos
             if ``extract_missing`` (not saved); otherwise a missing file (or no ``landmarks_dir``) is an error.
         calibration: calibration file or ``{name: CalibratedCamera}``; default: the ``*.qca.txt`` / ``*.toml``
