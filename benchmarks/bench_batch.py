@@ -8,8 +8,9 @@ recordings of data/landmarks/ (sports2d-demo, pose2sim-single cam01) as landmark
 and report included), into a fresh folder each time (nothing skipped). The wall time is the whole command's
 (cluster start, worker imports, the inputs, the summary table), as a user sees it; the rounds alternate 1, 2, 1,
 2 … workers so that a change of machine load hits both alike. The load average is printed before and after each
-batch, and the seconds the workers spent compiling numba's code (a batch where it was compiled again, because
-another process changed a source file meanwhile, is flagged): the figures mean something only next to them.
+batch, the CPU seconds it used (this process and its worker processes), and the seconds the workers spent
+compiling numba's code (a batch where it was compiled again, because another process changed a source file
+meanwhile, is flagged): the figures mean something only next to them.
 """
 
 from __future__ import annotations
@@ -81,6 +82,15 @@ def _compile_s(row: dict) -> float:
     return float(summary.get("timings", {}).get("compile_s") or 0.0)
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its finished children (the worker processes, once their
+    cluster is closed)."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def load() -> str:
     return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
@@ -102,9 +112,11 @@ def main() -> None:
         for r in range(args.rounds):
             for workers in (1, 2):
                 before = load()
+                cpu0 = _cpu_s()
                 t0 = time.perf_counter()
                 res = batch.run_batch(inputs, Path(tmp) / f"out-{r}-{workers}", workers=workers, progress=False)
                 wall = time.perf_counter() - t0
+                cpu = _cpu_s() - cpu0
                 assert not res.failed, res.failed
                 times[workers].append(wall)
                 busy = sum(float(row["wall_s"]) for row in res.rows)
@@ -113,8 +125,8 @@ def main() -> None:
                     recompiled[workers].append(r)
                 print(
                     f"round {r + 1}, {workers} worker(s): {wall:6.1f} s wall ({len(res.rows)} inputs, "
-                    f"{busy:.1f} s in the inputs' tasks, numba compilation {compiled:.1f} s); load before "
-                    f"{before}, after {load()}"
+                    f"{busy:.1f} s in the inputs' tasks, numba compilation {compiled:.1f} s, CPU {cpu:.1f} s); load "
+                    f"before {before}, after {load()}"
                 )
     m1, m2 = statistics.median(times[1]), statistics.median(times[2])
     print(f"median wall: 1 worker {m1:.1f} s, 2 workers {m2:.1f} s; speed-up x{m1 / m2:.2f}")

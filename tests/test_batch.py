@@ -333,3 +333,17 @@ def test_output_names_are_unique():
     assert names == ["clip@s1+cam", "clip@s2+cam_mp4", "clip@s2+cam_csv", "walk_mp4", "Walk_json", "squat"]
     assert batch.output_names([Path("/a/x/clip.mp4"), Path("/b/x/clip.mp4")]) == ["clip@a+x", "clip@b+x"]
     assert batch.output_names([Path("/a/clip.mp4"), Path("/b/clip.mp4")]) == ["clip@a", "clip@b"]
+
+
+def test_only_a_finished_run_folder_counts_as_done(first_batch, tmp_path):
+    """completed_run_summary: summary.json reads and every file it lists is there (a folder cut short is not)."""
+    _, out = first_batch
+    folder = tmp_path / "walk"
+    shutil.copytree(out / "walk@b", folder)
+    summary = runner.completed_run_summary(folder)
+    assert summary is not None and summary["summary"]["frames"] == LANDMARK_FRAMES
+    (folder / "bones.csv").unlink()
+    assert runner.completed_run_summary(folder) is None
+    (folder / "summary.json").write_text("{not json", encoding="utf-8")
+    assert runner.completed_run_summary(folder) is None
+    assert runner.completed_run_summary(tmp_path / "nothing") is None
