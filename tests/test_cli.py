@@ -82,7 +82,7 @@ def test_run_writes_every_file(run_dir):
 
 def test_landmark_tables(run_dir):
     df, meta = pio.read_landmarks_table(run_dir / "landmarks.parquet")
-    assert list(df.columns) == list(pio.LANDMARK_COLUMNS)
+    assert list(df.columns) == [*pio.LANDMARK_COLUMNS, pio.PERSON_COLUMN]
     assert set(df["source"]) == set(pio.SOURCES)
     assert len(df) == N_FRAMES * 33 * 4
     assert (meta["width"], meta["height"]) == (640, 360)
@@ -108,6 +108,15 @@ def test_landmark_tables(run_dir):
     hip_mid = 0.5 * (seq.refined[ok, 23] + seq.refined[ok, 24])
     np.testing.assert_allclose(hip_mid, 0.0, atol=1e-9)
     assert (seq.refined_camera[ok][..., 2] > 0).all()
+
+
+def test_landmark_tables_name_the_person_of_each_frame_as_angles_csv_does(run_dir):
+    angles = pd.read_csv(run_dir / "angles.csv")
+    for name in ("landmarks.csv", "landmarks.parquet"):
+        df = pd.read_csv(run_dir / name) if name.endswith(".csv") else pd.read_parquet(run_dir / name)
+        per_frame = df.groupby("frame")[pio.PERSON_COLUMN].agg(["first", "nunique"])
+        assert (per_frame["nunique"] <= 1).all(), name  # one id for all of a frame's rows
+        np.testing.assert_array_equal(per_frame["first"].to_numpy(dtype=float), angles["person"].to_numpy(dtype=float))
 
 
 def test_angles_csv(run_dir):

@@ -45,7 +45,7 @@ def _cut(src: Path, dst: Path, keep: float) -> Path:
 
 def test_landmarks_csv_is_plain(run_dir):
     df = pd.read_csv(run_dir / "landmarks.csv")
-    assert list(df.columns) == list(pio.LANDMARK_COLUMNS)
+    assert list(df.columns) == [*pio.LANDMARK_COLUMNS, pio.PERSON_COLUMN]
     assert df["frame"].max() == 29
 
 

@@ -835,3 +835,39 @@ def test_npz_defaults_and_refusals(tmp_path, sequence) -> None:
     no_size = dataclasses.replace(sequence, width=None)
     with pytest.raises(ValueError, match="needs the frame rate and the image size"):
         no_size.save_npz(tmp_path / "no_size.npz")
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_person_column_round_trips_and_is_ignored_by_the_reader(tmp_path, sequence, suffix):
+    """write_landmarks(person=...) adds a nullable integer 'person' column (one id per frame, empty where nobody is
+    seen); pandas reads it back as written and read_landmarks gives the same sequence as without it."""
+    import pandas as pd
+
+    ids = np.where(np.arange(T) < T // 2, 0.0, 1.0)
+    ids[GAP] = np.nan
+    with_person = io.write_landmarks(tmp_path / f"a{suffix}", sequence, person=ids)
+    without = io.write_landmarks(tmp_path / f"b{suffix}", sequence)
+    df = pd.read_csv(with_person) if suffix == ".csv" else pd.read_parquet(with_person)
+    assert list(df.columns) == [*io.LANDMARK_COLUMNS, io.PERSON_COLUMN]
+    per_frame = df.groupby("frame")[io.PERSON_COLUMN].first()
+    np.testing.assert_array_equal(per_frame.to_numpy(dtype=float), ids)
+    a, b = io.read_landmarks(with_person), io.read_landmarks(without)
+    np.testing.assert_array_equal(a.normalized, b.normalized)
+    np.testing.assert_array_equal(a.world, b.world)
+
+
+def test_person_column_with_a_non_id_is_rejected(tmp_path, sequence):
+    import pandas as pd
+
+    path = io.write_landmarks(tmp_path / "a.csv", sequence, person=np.zeros(T))
+    df = pd.read_csv(path)
+    df[io.PERSON_COLUMN] = df[io.PERSON_COLUMN].astype(object)
+    df.loc[0, io.PERSON_COLUMN] = "anna"
+    df.to_csv(path, index=False)
+    with pytest.raises(ValueError, match="column 'person' must hold person ids"):
+        io.read_landmarks(path)
+
+
+def test_person_ids_are_not_written_to_json(tmp_path, sequence):
+    with pytest.raises(ValueError, match="not in JSON"):
+        io.write_landmarks(tmp_path / "a.json", sequence, person=np.zeros(T))

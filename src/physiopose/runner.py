@@ -1114,7 +1114,7 @@ def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
     )
     names = []
     for name in ("landmarks.parquet", "landmarks.csv"):
-        pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps)
+        pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps, person=person_ids(run))
         names.append(name)
     names.append(pio.csv_meta_path(outdir / "landmarks.csv").name)  # the CSV's metadata (a plain CSV)
     return names

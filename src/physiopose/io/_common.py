@@ -24,6 +24,9 @@ PathLike = Union[str, "os.PathLike[str]"]
 
 LANDMARK_COLUMNS: tuple[str, ...] = ("frame", "time_s", "landmark", "name", "source", "x", "y", "z", "visibility")
 """The columns of a long-format landmark table, in file order."""
+PERSON_COLUMN = "person"
+"""An optional last column of a landmark table: the id of the person the frame's landmarks belong to (empty where
+nobody is seen; ``physiopose run`` writes it, readers do not need it)."""
 
 SOURCE_NORMALIZED = "blazepose_normalized"
 SOURCE_WORLD = "blazepose_world"

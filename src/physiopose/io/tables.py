@@ -21,6 +21,7 @@ from physiopose.io._common import (
     _TABLE_SUFFIXES,
     FORMAT_VERSION,
     LANDMARK_COLUMNS,
+    PERSON_COLUMN,
     SOURCE_NORMALIZED,
     SOURCE_REFINED,
     SOURCE_REFINED_CAMERA,
@@ -120,20 +121,39 @@ def landmarks_to_frame(
     return df
 
 
+def _columns_of(df: pandas.DataFrame) -> list[str]:
+    """The table's columns in file order: :data:`LANDMARK_COLUMNS`, then :data:`PERSON_COLUMN` if it has one."""
+    return list(LANDMARK_COLUMNS) + ([PERSON_COLUMN] if PERSON_COLUMN in df.columns else [])
+
+
 def _check_columns(df: pandas.DataFrame, where: str) -> None:
-    """Exactly :data:`LANDMARK_COLUMNS`, each once, with integer and numeric types where due."""
+    """Exactly :data:`LANDMARK_COLUMNS` (and optionally :data:`PERSON_COLUMN`), each once, with integer and numeric
+    types where due."""
     pd = _import_pandas()
     cols = list(df.columns)
-    if set(cols) != set(LANDMARK_COLUMNS) or len(cols) != len(LANDMARK_COLUMNS):
+    expected = _columns_of(df)
+    if set(cols) != set(expected) or len(cols) != len(expected):
         missing = [c for c in LANDMARK_COLUMNS if c not in cols]
-        extra = [c for c in cols if c not in LANDMARK_COLUMNS]
+        extra = [c for c in cols if c not in expected]
         dup = sorted({c for c in cols if cols.count(c) > 1})
         parts = [
             f"{what} {names}"
             for what, names in (("missing", missing), ("unexpected", extra), ("duplicated", dup))
             if names
         ]
-        raise ValueError(f"{where}: wrong columns ({'; '.join(parts)}); expected exactly {list(LANDMARK_COLUMNS)}")
+        raise ValueError(
+            f"{where}: wrong columns ({'; '.join(parts)}); expected exactly {list(LANDMARK_COLUMNS)} "
+            f"(and optionally {PERSON_COLUMN!r})"
+        )
+    if PERSON_COLUMN in cols:
+        ids = pd.to_numeric(df[PERSON_COLUMN], errors="coerce")
+        given = df[PERSON_COLUMN].notna()
+        bad = given & ~(ids.notna() & (ids >= 0) & (ids == ids.round()))
+        if bad.any():
+            raise ValueError(
+                f"{where}: column {PERSON_COLUMN!r} must hold person ids (integers >= 0) or be empty, "
+                f"got {df[PERSON_COLUMN][bad].iloc[0]!r}"
+            )
     if len(df) == 0:
         raise ValueError(f"{where}: landmark table has no rows")
     for c in ("frame", "landmark"):
@@ -241,11 +261,25 @@ def _sequence_from_table(
     )
 
 
+def _with_person(df: pandas.DataFrame, person: np.ndarray) -> pandas.DataFrame:
+    """``df`` with :data:`PERSON_COLUMN` from ``person`` (T,) per frame (NaN: nobody), frames in table order."""
+    pd = _import_pandas()
+    frames = np.unique(df["frame"].to_numpy())
+    ids = np.asarray(person, dtype=float)
+    if ids.shape != frames.shape:
+        raise ValueError(f"person must have one id per frame ({frames.shape[0]}), got shape {ids.shape}")
+    per_row = ids[np.searchsorted(frames, df["frame"].to_numpy())]
+    out = df.copy()
+    out[PERSON_COLUMN] = pd.array([None if np.isnan(v) else int(v) for v in per_row], dtype="Int64")
+    return out
+
+
 def _table_and_meta(
     data: pandas.DataFrame | LandmarkSequence | Mapping[str, Any],
     width: int | None,
     height: int | None,
     fps: float | None,
+    person: np.ndarray | None = None,
 ) -> tuple[pandas.DataFrame, dict[str, Any]]:
     pd = _import_pandas()
     if isinstance(data, LandmarkSequence):
@@ -265,8 +299,12 @@ def _table_and_meta(
             f"cannot write landmarks from {type(data).__name__}: give a DataFrame, a LandmarkSequence or a mapping "
             "{'time_s': (T,), '<source>': (T,33,3), 'visibility': (T,33)}"
         )
+    if person is not None:
+        df = _with_person(df, person)
     _validate_table(df, "landmark table to write")
-    df = df[list(LANDMARK_COLUMNS)].copy()
+    df = df[_columns_of(df)].copy()
+    if PERSON_COLUMN in df.columns:
+        df[PERSON_COLUMN] = pd.to_numeric(df[PERSON_COLUMN]).astype("Int64")
     df["frame"] = df["frame"].astype(np.int64)
     df["landmark"] = df["landmark"].astype(np.int64)
     for c in ("time_s", "x", "y", "z", "visibility"):
@@ -299,6 +337,7 @@ def write_landmarks(
     width: int | None = None,
     height: int | None = None,
     fps: float | None = None,
+    person: np.ndarray | None = None,
 ) -> Path:
     """Write landmarks as a long table (``.parquet``/``.pq`` via pyarrow, ``.csv``) or JSON (``.json``).
 
@@ -308,6 +347,8 @@ def write_landmarks(
             ``{"time_s": (T,), "<source>": (T, 33, 3), ..., "visibility": (T, 33) or {source: (T, 33)}}``.
         width, height: image size in pixels, stored as file metadata (default: the sequence's, if any).
         fps: nominal frame rate stored as metadata (readers estimate fps from ``time_s`` anyway).
+        person: ``(T,)`` the id of the person each frame shows (NaN: nobody), written as the tables' last column
+            :data:`PERSON_COLUMN`; not stored in JSON.
 
     Returns:
         The path written.
@@ -315,6 +356,8 @@ def write_landmarks(
     p = Path(path)
     kind = _suffix(p)
     if kind == ".json":
+        if person is not None:
+            raise ValueError(f"person ids are stored in landmark tables (.parquet, .csv), not in JSON: {p}")
         if not isinstance(data, LandmarkSequence):
             data = _sequence_from_table(
                 _table_and_meta(data, width, height, fps)[0],
@@ -322,7 +365,7 @@ def write_landmarks(
                 "landmark table to write",
             )
         return write_landmarks_json(p, data, width=width, height=height, fps=fps)
-    df, meta = _table_and_meta(data, width, height, fps)
+    df, meta = _table_and_meta(data, width, height, fps, person)
     p.parent.mkdir(parents=True, exist_ok=True)
     if kind in (".parquet", ".pq"):
         import pyarrow as pa
