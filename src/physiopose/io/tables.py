@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from physiopose.skeleton import LANDMARK_NAMES, N_LANDMARKS
+from physiopose.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, N_LANDMARKS
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas
@@ -168,39 +168,57 @@ def _check_columns(df: pandas.DataFrame, where: str) -> None:
             raise ValueError(f"{where}: column {c!r} must be numeric, found {example!r}")
 
 
-def _check_rows(df: pandas.DataFrame, where: str) -> None:
-    """Landmark indices, sources and names valid; no (frame, landmark, source) twice; one finite time a frame."""
+def _source_index(df: pandas.DataFrame, where: str) -> np.ndarray:
+    """``(N,)`` position of each row's ``source`` in :data:`SOURCES` (by factorising the column: no per-row
+    strings); an unknown source is a one-line ValueError."""
     pd = _import_pandas()
-    lm = df["landmark"].astype(np.int64)
+    codes, uniques = pd.factorize(df["source"])
+    names = [str(u) for u in uniques]
+    unknown = sorted(set(names) - set(SOURCES))
+    if unknown or (codes < 0).any():
+        raise ValueError(
+            f"{where}: unknown source {unknown[0] if unknown else None!r}; expected one of {', '.join(SOURCES)}"
+        )
+    return np.array([SOURCES.index(n) for n in names], dtype=np.int64)[codes]
+
+
+def _check_rows(df: pandas.DataFrame, where: str) -> None:
+    """Landmark indices, sources and names valid; no (frame, landmark, source) twice; one finite time a frame.
+
+    Works on integer codes of the string columns (a 30,000-frame table has two million rows)."""
+    pd = _import_pandas()
+    lm = df["landmark"].astype(np.int64).to_numpy()
     out = (lm < 0) | (lm >= N_LANDMARKS)
     if out.any():
-        raise ValueError(f"{where}: landmark index {int(lm[out].iloc[0])} out of range 0..32")
-    srcs = df["source"].astype(str)
-    unknown = sorted(set(srcs) - set(SOURCES))
-    if unknown:
-        raise ValueError(f"{where}: unknown source {unknown[0]!r}; expected one of {', '.join(SOURCES)}")
-    expected_names = np.asarray(LANDMARK_NAMES, dtype=object)[lm.to_numpy()]
-    bad_name = df["name"].astype(str).to_numpy() != expected_names
+        raise ValueError(f"{where}: landmark index {int(lm[out][0])} out of range 0..32")
+    src = _source_index(df, where)
+    name_codes, name_uniques = pd.factorize(df["name"])
+    index_of_name = np.array([LANDMARK_INDEX.get(str(u), -1) for u in name_uniques] + [-1], dtype=np.int64)
+    bad_name = index_of_name[name_codes] != lm  # a missing name (code -1) takes the appended -1
     if bad_name.any():
         i = int(np.argmax(bad_name))
         raise ValueError(
-            f"{where}: landmark {int(lm.iloc[i])} is named {df['name'].iloc[i]!r}, expected {expected_names[i]!r}"
+            f"{where}: landmark {int(lm[i])} is named {df['name'].iloc[i]!r}, expected {LANDMARK_NAMES[lm[i]]!r}"
         )
-    key = pd.DataFrame({"frame": df["frame"].astype(np.int64), "landmark": lm, "source": srcs})
-    dup = key.duplicated()
-    if dup.any():
-        r = key[dup].iloc[0]
+    frame = df["frame"].astype(np.int64).to_numpy()
+    key = (frame * len(SOURCES) + src) * N_LANDMARKS + lm
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    dup = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    if dup.size:
+        r = int(order[dup[0] + 1])
         raise ValueError(
-            f"{where}: duplicated row for frame {int(r['frame'])}, landmark {int(r['landmark'])}, "
-            f"source {r['source']!r}"
+            f"{where}: duplicated row for frame {int(frame[r])}, landmark {int(lm[r])}, source {SOURCES[src[r]]!r}"
         )
-    t = df["time_s"].astype(float)
-    if not np.all(np.isfinite(t.to_numpy())):
+    t = df["time_s"].astype(float).to_numpy()
+    if not np.all(np.isfinite(t)):
         raise ValueError(f"{where}: column 'time_s' must be finite (a frame with no person still has a time)")
-    per_frame = t.groupby(key["frame"]).agg(["min", "max"])
-    incons = per_frame["min"] != per_frame["max"]
+    by_frame = np.argsort(frame, kind="stable")
+    f_sorted, t_sorted = frame[by_frame], t[by_frame]
+    same_frame = f_sorted[1:] == f_sorted[:-1]
+    incons = same_frame & (t_sorted[1:] != t_sorted[:-1])
     if incons.any():
-        f = int(per_frame.index[incons.to_numpy()][0])
+        f = int(f_sorted[1:][incons].min())
         raise ValueError(f"{where}: frame {f} has more than one time_s value")
 
 
@@ -224,13 +242,13 @@ def _sequence_from_table(
     time_s[inverse] = df["time_s"].astype(float).to_numpy()
     _check_time(time_s, f"{where}: time_s (ordered by frame)")
     lm = df["landmark"].astype(np.int64).to_numpy()
-    srcs = df["source"].astype(str).to_numpy()
+    src = _source_index(df, where)
     xyz = df[["x", "y", "z"]].astype(float).to_numpy()
     vis = df["visibility"].astype(float).to_numpy()
     arrays: dict[str, np.ndarray] = {}
     visib: dict[str, np.ndarray] = {}
-    for s in SOURCES:
-        sel = srcs == s
+    for k, s in enumerate(SOURCES):
+        sel = src == k
         if not sel.any():
             continue
         a = np.full((T, N_LANDMARKS, 3), np.nan)
@@ -406,7 +424,7 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         try:
             if max_rows is not None:
                 _check_parquet_size(pq.ParquetFile(p).metadata, max_rows, p)
-            table = pq.read_table(p)
+            table = pq.read_table(p, read_dictionary=["name", "source"])  # categoricals, not 2 M strings
         except (OSError, ValueError) as exc:
             if isinstance(exc, LandmarkLimitError):
                 raise
@@ -414,7 +432,8 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         raw = (table.schema.metadata or {}).get(_PARQUET_META_KEY)
         if raw is not None:
             meta = _parse_meta(raw.decode("utf-8"), p)
-        df = table.to_pandas()
+        df = table.to_pandas(self_destruct=True, split_blocks=True)  # frees the Arrow buffers as it converts
+        del table
     else:
         with open(p, encoding="utf-8") as fh:
             first = fh.readline()
@@ -429,6 +448,7 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
                     keep_default_na=False,
                     na_values=["", "NaN", "nan"],
                     float_precision="round_trip",
+                    dtype={"name": "category", "source": "category"},  # not one string object per row
                     nrows=None if max_rows is None else max_rows + 1,
                 )
             except pd.errors.ParserError as exc:
