@@ -59,6 +59,16 @@ def sos_step(sos: np.ndarray, state: np.ndarray, x: np.ndarray, y: np.ndarray) -
         y[c] = v
 
 
+@numba.njit(cache=True)
+def sos_restart(zi: np.ndarray, state: np.ndarray, x: np.ndarray) -> None:
+    """Set ``state`` (S, 2, C) to the steady state for the constant input ``x`` (C,): ``zi`` (S, 2) times the sample
+    (the start of a stream and the first sample after a gap, see the module docstring)."""
+    for s in range(state.shape[0]):
+        for c in range(x.shape[0]):
+            state[s, 0, c] = zi[s, 0] * x[c]
+            state[s, 1, c] = zi[s, 1] * x[c]
+
+
 class StreamingLowpass:
     """Causal Butterworth low-pass over a vector of channels, one sample per :meth:`step`.
 
@@ -70,7 +80,7 @@ class StreamingLowpass:
 
     def __init__(self, fps: float, n_channels: int, cutoff_hz: float = DEFAULT_CUTOFF_HZ, order: int = DEFAULT_ORDER):
         self.sos = np.ascontiguousarray(design_lowpass(fps, cutoff_hz, order))
-        self.zi = signal.sosfilt_zi(self.sos)
+        self.zi = np.ascontiguousarray(signal.sosfilt_zi(self.sos))
         """(S, 2) steady state of each section for a unit input."""
         self.n_channels = int(n_channels)
         self.state = np.zeros((self.sos.shape[0], 2, self.n_channels))
@@ -94,7 +104,7 @@ class StreamingLowpass:
         if x.shape[0] != self.n_channels:
             raise ValueError(f"expected {self.n_channels} channels, got {x.shape[0]}")
         if not self._started:
-            self.state[:] = self.zi[:, :, None] * x[None, None, :]
+            sos_restart(self.zi, self.state, x)
             self._started = True
         y = np.empty_like(x)
         sos_step(self.sos, self.state, x, y)

@@ -30,7 +30,7 @@ from physiopose.cost import (
     FrameProblem,
     pairwise_angles,
 )
-from physiopose.filtering import StreamingLowpass, sos_step
+from physiopose.filtering import StreamingLowpass, sos_restart, sos_step
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import (
     BONE_TYPES,
@@ -274,10 +274,7 @@ def _lowpass(n, w, sos, zi, fstate, scalars):
     x[: 2 * N_LANDMARKS] = n.reshape(-1)
     x[2 * N_LANDMARKS :] = w.reshape(-1)
     if scalars[S_FILTER_STARTED] == 0.0:
-        for s in range(sos.shape[0]):
-            for c in range(x.shape[0]):
-                fstate[s, 0, c] = zi[s, 0] * x[c]
-                fstate[s, 1, c] = zi[s, 1] * x[c]
+        sos_restart(zi, fstate, x)
         scalars[S_FILTER_STARTED] = 1.0
     y = np.empty_like(x)
     sos_step(sos, fstate, x, y)
