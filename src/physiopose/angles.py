@@ -19,6 +19,7 @@ leans inwards because the shoulders are wider than the hips.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from physiopose.skeleton import (
@@ -94,14 +95,49 @@ _B = np.array([max(_DEFINITIONS[k][2], 0) for k in ANGLE_NAMES])
 _JOINT = np.array([_DEFINITIONS[k][3] == "joint" for k in ANGLE_NAMES])
 
 
+@numba.njit(cache=True)
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Unsigned angle between two 3-vectors in **radians**, ``atan2(‖a × b‖, a · b)`` (compiled; also used by the
+    per-frame step for the scapulohumeral rhythm)."""
+    cx = a[1] * b[2] - a[2] * b[1]
+    cy = a[2] * b[0] - a[0] * b[2]
+    cz = a[0] * b[1] - a[1] * b[0]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+
+
+@numba.njit(cache=True)
+def _angles_kernel(p: np.ndarray) -> np.ndarray:
+    """``(K, 33, 3)`` landmarks → ``(K, 8)`` degrees in :data:`ANGLE_NAMES` order (the definitions of the module
+    docstring, one frame at a time: no temporaries of the recording's size)."""
+    k = p.shape[0]
+    out = np.empty((k, _A.shape[0]))
+    down = np.empty(3)
+    for t in range(k):
+        for d in range(3):
+            down[d] = 0.5 * (p[t, L_HIP, d] + p[t, R_HIP, d]) - 0.5 * (p[t, L_SHOULDER, d] + p[t, R_SHOULDER, d])
+        for i in range(_A.shape[0]):
+            u = p[t, _A[i]] - p[t, _V[i]]
+            if _JOINT[i]:
+                out[t, i] = 180.0 - np.degrees(angle_between(u, p[t, _B[i]] - p[t, _V[i]]))
+            else:
+                out[t, i] = np.degrees(angle_between(u, down))
+    return out
+
+
+def frame_angles(landmarks: np.ndarray) -> np.ndarray:
+    """The eight body angles of one frame, ``(33, 3)`` → ``(8,)`` degrees in :data:`ANGLE_NAMES` order (what
+    :func:`body_angles` gives, as one array: a live stream's per-frame call)."""
+    return _angles_kernel(np.ascontiguousarray(landmarks, dtype=float).reshape(1, 33, 3))[0]
+
+
 def body_angles(landmarks: np.ndarray) -> dict[str, np.ndarray]:
     """All eight body angles, ``(..., 33, 3)`` → ``{name: (...) degrees}`` in :data:`ANGLE_NAMES` order.
 
-    The same values as :func:`body_angle` for each name, computed in one vectorised pass.
+    The same values as :func:`body_angle` for each name, computed in one compiled pass.
     """
     p = np.asarray(landmarks, dtype=float)
-    u = p[..., _A, :] - p[..., _V, :]
-    w = np.where(_JOINT[:, None], p[..., _B, :] - p[..., _V, :], trunk_axis_down(p)[..., None, :])
-    ang = vector_angle(u, w)
-    ang = np.where(_JOINT, 180.0 - ang, ang)
-    return {name: ang[..., i] for i, name in enumerate(ANGLE_NAMES)}
+    if p.ndim < 2 or p.shape[-2:] != (33, 3):
+        raise ValueError(f"landmarks must have shape (..., 33, 3), got {p.shape}")
+    lead = p.shape[:-2]
+    ang = _angles_kernel(np.ascontiguousarray(p.reshape(-1, 33, 3)))
+    return {name: ang[:, i].reshape(lead) for i, name in enumerate(ANGLE_NAMES)}

@@ -42,14 +42,24 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
-from physiopose.angles import ANGLE_NAMES, body_angles
+from physiopose.angles import ANGLE_NAMES, body_angles, frame_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import FrameProblem, frame_weights, limb_vectors
-from physiopose.skeleton import BONE_TYPES, JOINTS, LIMBS, N_LANDMARKS, points_from_joints
+from physiopose.cost import LIMB_A, LIMB_B, FrameProblem, frame_weights, limb_vectors
+from physiopose.skeleton import (
+    BONE_TYPES,
+    JOINTS,
+    LIMBS,
+    N_JOINTS,
+    N_LANDMARKS,
+    N_POINTS,
+    fill_mid_points,
+    points_from_joints,
+)
 from physiopose.solver import solve_scipy
 from physiopose.step import (
     FIXED_SUM_PER_HEIGHT,
@@ -135,17 +145,13 @@ def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | Non
 def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> np.ndarray:
     """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
     lead = visibility.shape[:-1]
-    if (  # fast path for the common case (one frame, everything finite and in range)
+    if (  # fast path for the common case (one frame, everything finite and in range), compiled
         normalized.ndim == 2
         and normalized.shape[0] == N_LANDMARKS
         and normalized.shape[1] in (2, 3)
         and world.shape == (N_LANDMARKS, 3)
         and visibility.shape == (N_LANDMARKS,)
-        and np.isfinite(normalized).all()
-        and np.isfinite(world).all()
-        and 0.0 <= visibility.min()
-        and visibility.max() <= 1.0
-        and _degenerate(normalized[None], world[None])[0] is None
+        and _refinable_frame(normalized, world, visibility)
     ):
         return np.array(True)
     if (
@@ -191,6 +197,37 @@ MAX_ABS_COORDINATE = 1e3
 MIN_LIMB_M = 1e-4
 """Shortest world limb of a detected frame (0.1 mm): a modelled limb without length has no direction, and the
 cost (which divides by limb lengths) is undefined at the initial guess built from it."""
+
+
+@numba.njit(cache=True)
+def _refinable_frame(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> bool:
+    """One frame ``(33, 2|3)``, ``(33, 3)``, ``(33,)`` that :func:`_check_frame_arrays` accepts as detected: every
+    value finite, visibility in [0, 1], no coordinate beyond :data:`MAX_ABS_COORDINATE` (normalized x, y and world)
+    and every modelled world limb at least :data:`MIN_LIMB_M` long. False sends the frame to the full check, which
+    says what is wrong (or that it is a frame without a person)."""
+    for i in range(normalized.shape[0]):
+        if not (0.0 <= visibility[i] <= 1.0):
+            return False
+        for d in range(normalized.shape[1]):
+            x = normalized[i, d]
+            if not np.isfinite(x) or (d < 2 and abs(x) > MAX_ABS_COORDINATE):
+                return False
+        for d in range(3):
+            x = world[i, d]
+            if not np.isfinite(x) or abs(x) > MAX_ABS_COORDINATE:
+                return False
+    pts = np.empty((N_POINTS, 3))
+    for j in range(N_JOINTS):
+        pts[j] = world[JOINTS[j]]
+    fill_mid_points(pts)
+    for k in range(LIMB_A.shape[0]):
+        d2 = 0.0
+        for d in range(3):
+            e = pts[LIMB_B[k], d] - pts[LIMB_A[k], d]
+            d2 += e * e
+        if d2 < MIN_LIMB_M**2:
+            return False
+    return True
 
 
 def _degenerate(normalized: np.ndarray, world: np.ndarray) -> tuple[np.ndarray | None, str]:
@@ -284,7 +321,7 @@ class Refiner:
         out_cam = np.empty((N_LANDMARKS, 3))
         c = np.ascontiguousarray  # one compiled specialisation: C-contiguous float64 arrays
         option, cost, iterations = self._detected(c(n[:, :2]), c(w), c(v), out_world, out_cam)
-        angles = {k: float(a) for k, a in body_angles(out_world).items()}
+        angles = dict(zip(ANGLE_NAMES, frame_angles(out_world).tolist(), strict=True))
         return FrameResult(
             out_world,
             out_cam,

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from physiopose.angles import angle_between
 from physiopose.bones import BoneRatioEstimator, kalman_update, measure_ratio_arrays, ratio_consistency_gains
 from physiopose.cost import (
     ANGLE_LIMB_PAIRS,
@@ -315,7 +316,9 @@ def _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n
     solution's depths (ones before there is one) and one Kalman update (:mod:`physiopose.bones`).
     Returns factors (4,), consistency gains (8,)."""
     down = 0.5 * (wj[J_L_HIP] + wj[J_R_HIP] - wj[J_L_SHOULDER] - wj[J_R_SHOULDER])
-    factors = torso_factors(_angle(wj[_L_EL] - wj[J_L_SHOULDER], down), _angle(wj[_R_EL] - wj[J_R_SHOULDER], down))
+    factors = torso_factors(
+        angle_between(wj[_L_EL] - wj[J_L_SHOULDER], down), angle_between(wj[_R_EL] - wj[J_R_SHOULDER], down)
+    )
     depth = np.ones(N_JOINTS)
     if scalars[S_HAS_PREV] != 0.0:
         for j in range(N_JOINTS):
@@ -677,12 +680,3 @@ def _look_at(direction: np.ndarray) -> np.ndarray:
     kx[2, 0] = -k1
     kx[2, 1] = k0
     return out + s * kx + (1 - c) * (kx @ kx)
-
-
-@numba.njit(cache=True)
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle between two 3-vectors (radians), atan2(‖a × b‖, a · b)."""
-    cx = a[1] * b[2] - a[2] * b[1]
-    cy = a[2] * b[0] - a[0] * b[2]
-    cz = a[0] * b[1] - a[1] * b[0]
-    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[0] * b[0] + a[1] * b[1] + a[2] * b[2])

@@ -30,12 +30,15 @@ from sqlalchemy import (
     ForeignKey,
     Integer,
     String,
+    Table,
     Text,
     UniqueConstraint,
+    bindparam,
     create_engine,
     delete,
     event,
     func,
+    insert,
     select,
     text,
     update,
@@ -220,6 +223,41 @@ def _rowcount(res: Result[Any]) -> int:
     return cast("CursorResult[Any]", res).rowcount
 
 
+_PARTICIPANTS = cast("Table", Participant.__table__)
+_P = _PARTICIPANTS.c
+_SELECT_PARTICIPANT = select(
+    _P.id, _P.participant_id, _P.state, _P.frames_total, _P.sessions, _P.created_at, _P.updated_at, _P.version
+).where(_P.tenant_id == bindparam("tenant"), _P.participant_id == bindparam("participant"))
+"""One participant's row by tenant and name (Core statements built once: a live stream stores its participant
+every ``store_every`` frames, and building ORM statements per store cost 0.9 ms of CPU, SQLite's work 0.1)."""
+_INSERT_PARTICIPANT = insert(_PARTICIPANTS)
+_UPDATE_PARTICIPANT = (
+    update(_PARTICIPANTS)
+    .where(_P.id == bindparam("row_id"), _P.version == bindparam("old_version"))
+    .values(
+        state=bindparam("new_state"),
+        frames_total=bindparam("new_frames"),
+        sessions=bindparam("new_sessions"),
+        updated_at=bindparam("now"),
+        version=bindparam("new_version"),
+    )
+)
+"""The compare-and-set write: matches no row when another writer changed the version since it was read."""
+
+
+def _participant_record(row: Any) -> ParticipantRecord:
+    """A participants row (Core row or ORM object) as a record."""
+    return ParticipantRecord(
+        row.participant_id,
+        json.loads(row.state),
+        int(row.frames_total),
+        int(row.sessions),
+        row.created_at,
+        row.updated_at,
+        int(row.version),
+    )
+
+
 class Storage:
     """All database access of the service (synchronous; the app calls it from a worker thread)."""
 
@@ -339,18 +377,6 @@ class Storage:
             return _rowcount(res) > 0
 
     # --- participants ----------------------------------------------------------------------------------------
-    @staticmethod
-    def _record(p: Participant) -> ParticipantRecord:
-        return ParticipantRecord(
-            p.participant_id,
-            json.loads(p.state),
-            int(p.frames_total),
-            int(p.sessions),
-            p.created_at,
-            p.updated_at,
-            int(p.version),
-        )
-
     def get_participant(self, tenant_id: int, participant_id: str) -> ParticipantRecord | None:
         with self.Session() as s:
             p = s.scalar(
@@ -358,7 +384,7 @@ class Storage:
                     Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
                 )
             )
-            return None if p is None else self._record(p)
+            return None if p is None else _participant_record(p)
 
     def list_participants(self, tenant_id: int) -> list[str]:
         with self.Session() as s:
@@ -429,44 +455,42 @@ class Storage:
         for attempt in range(200):
             now = utcnow()
             try:
-                with self.Session.begin() as s:
-                    p = s.scalar(
-                        select(Participant).where(
-                            Participant.tenant_id == tenant_id, Participant.participant_id == participant_id
-                        )
-                    )
-                    row = None if p is None else self._record(p)
+                with self.engine.begin() as conn:
+                    found = conn.execute(
+                        _SELECT_PARTICIPANT, {"tenant": tenant_id, "participant": participant_id}
+                    ).first()
+                    row = None if found is None else _participant_record(found)
                     state, frames = compute(row)
                     payload = json.dumps(state, allow_nan=False)
                     sessions = (row.sessions if row else 0) + (1 if new_session else 0)
-                    if p is None or row is None:
-                        s.add(
-                            Participant(
-                                tenant_id=tenant_id,
-                                participant_id=participant_id,
-                                state=payload,
-                                frames_total=frames,
-                                sessions=sessions,
-                                created_at=now,
-                                updated_at=now,
-                                version=1,
-                            )
+                    if found is None or row is None:
+                        conn.execute(
+                            _INSERT_PARTICIPANT,
+                            {
+                                "tenant_id": tenant_id,
+                                "participant_id": participant_id,
+                                "state": payload,
+                                "frames_total": frames,
+                                "sessions": sessions,
+                                "created_at": now,
+                                "updated_at": now,
+                                "version": 1,
+                            },
                         )
-                        s.flush()
                         return ParticipantRecord(participant_id, state, frames, sessions, now, now, 1), True
-                    res = s.execute(
-                        update(Participant)
-                        .where(Participant.id == p.id, Participant.version == row.version)
-                        .values(
-                            state=payload,
-                            frames_total=frames,
-                            sessions=sessions,
-                            updated_at=now,
-                            version=row.version + 1,
-                        )
-                        .execution_options(synchronize_session=False)
+                    res = conn.execute(
+                        _UPDATE_PARTICIPANT,
+                        {
+                            "row_id": found.id,
+                            "old_version": row.version,
+                            "new_state": payload,
+                            "new_frames": frames,
+                            "new_sessions": sessions,
+                            "now": now,
+                            "new_version": row.version + 1,
+                        },
                     )
-                    if _rowcount(res) == 1:
+                    if res.rowcount == 1:
                         rec = ParticipantRecord(
                             participant_id, state, frames, sessions, row.created_at, now, row.version + 1
                         )

@@ -23,7 +23,7 @@ from starlette.types import Message
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from physiopose.service import metrics
-from physiopose.service.codec import to_json_list, to_json_scalar
+from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
 from physiopose.skeleton import BONE_TYPES
@@ -111,8 +111,8 @@ class StreamSession:
     # --- sending ----------------------------------------------------------------------------------------------
     async def send(self, payload: dict[str, Any]) -> None:
         try:
-            # orjson: ~15x faster than json.dumps on a result (33×3 floats twice); payloads hold no NaN (None instead)
-            await self.ws.send_text(orjson.dumps(payload).decode())
+            # orjson: ~15x faster than json.dumps on a result (33×3 floats twice); NaN goes out as null
+            await self.ws.send_text(orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY).decode())
         except (WebSocketDisconnect, RuntimeError, OSError) as exc:
             raise _Closed() from exc
 
@@ -351,8 +351,10 @@ class StreamSession:
             "seq": m.seq,
             "timestamp_s": m.timestamp_s,
             "detected": detected,
-            "world": to_json_list(fr.world) if detected else None,
-            "camera_frame": to_json_list(fr.camera_frame) if detected else None,
+            # arrays as they are: orjson writes float64 arrays itself (the same digits as lists of floats, NaN as
+            # null) without a list of 99 Python floats per array
+            "world": fr.world if detected else None,
+            "camera_frame": fr.camera_frame if detected else None,
             "angles": {k: to_json_scalar(v) for k, v in fr.angles.items()},
             "bone_ratios": dict(zip(BONE_TYPES, np.asarray(fr.bone_ratios, dtype=float).tolist(), strict=True)),
             "swapped": [bool(fr.swapped[0]), bool(fr.swapped[1])],
