@@ -51,6 +51,18 @@ class ServiceContext:
     refine_executor: ThreadPoolExecutor | None = None
     refines_pending: int = 0
     failures: FailureLimiter | None = None
+    _store_limiter: anyio.CapacityLimiter | None = None
+
+    @property
+    def store_limiter(self) -> anyio.CapacityLimiter:
+        """Participant stores of this worker's streams run one at a time (SQLite, which has one writer anyway) or
+        four at a time (other databases), not one thread each: every stream stores every ``store_every`` frames,
+        and streams that started together store together. 30 stores in 30 threads fought the event loop for the
+        GIL for 20-40 ms every second (the streams' round trips with them); one store thread holds it for ~0.3 ms
+        at a time."""
+        if self._store_limiter is None:
+            self._store_limiter = anyio.CapacityLimiter(1 if self.db_url.startswith("sqlite") else 4)
+        return self._store_limiter
 
     async def authenticate(self, key: str | None, address: str | None = None) -> Principal | None:
         """The key's principal, or None; raises :class:`AuthThrottled` for an address with too many failures.

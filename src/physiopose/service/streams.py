@@ -282,7 +282,7 @@ class StreamSession:
         self.consecutive_errors = 0
         initial = refiner.bone_ratios.to_dict()
         if self.store:
-            await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True)
+            await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True, limiter=self.ctx.store_limiter)
         cam = refiner.camera.to_dict() if refiner.camera is not None else None
         await self.send(
             {
@@ -383,7 +383,7 @@ class StreamSession:
         if prev is not None:
             await asyncio.gather(prev, return_exceptions=True)
         try:
-            await anyio.to_thread.run_sync(self._put, state, self.base_frames + frames)
+            await anyio.to_thread.run_sync(self._put, state, self.base_frames + frames, limiter=self.ctx.store_limiter)
             self.stored_frames = max(self.stored_frames, frames)
             metrics.STATE_STORES.labels("ok").inc()
         except Exception:  # noqa: BLE001 - a failed store must not end the stream; the next one retries
