@@ -7,10 +7,44 @@ Public API::
     result.world, result.camera_frame, result.angles, result.bone_ratios
 """
 
-from physiopose.angles import ANGLE_NAMES, body_angles
-from physiopose.bones import BoneRatioState
-from physiopose.camera import Camera
-from physiopose.pipeline import FrameResult, RefinementResult, Refiner, refine_sequence
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from physiopose.angles import ANGLE_NAMES, body_angles
+    from physiopose.bones import BoneRatioState
+    from physiopose.camera import Camera
+    from physiopose.pipeline import FrameResult, RefinementResult, Refiner, refine_sequence
+
+_PUBLIC = {
+    "ANGLE_NAMES": "physiopose.angles",
+    "body_angles": "physiopose.angles",
+    "BoneRatioState": "physiopose.bones",
+    "Camera": "physiopose.camera",
+    "FrameResult": "physiopose.pipeline",
+    "RefinementResult": "physiopose.pipeline",
+    "Refiner": "physiopose.pipeline",
+    "refine_sequence": "physiopose.pipeline",
+}
+"""The public API, imported on first use (PEP 562): importing a submodule (``physiopose.service.cli``, which the
+service's supervisor process runs) then does not load the engine (numba, SciPy: ~120 MiB per process)."""
+
+
+def __getattr__(name: str) -> Any:
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'physiopose' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
 
 __version__ = "0.2.0"
 """The package version (the only place it is written: pyproject.toml reads it from here)."""

@@ -10,17 +10,42 @@
 See ``docs/EVALUATION.md``.
 """
 
-from physiopose.evaluation.core import (
-    METHODS,
-    Evaluation,
-    SequenceInput,
-    SequenceScores,
-    evaluate_sequences,
-    score_sequence,
-    summarize,
-    write_results,
-)
-from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from physiopose.evaluation.core import (
+        METHODS,
+        Evaluation,
+        SequenceInput,
+        SequenceScores,
+        evaluate_sequences,
+        score_sequence,
+        summarize,
+        write_results,
+    )
+    from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
+
+_CORE = ("METHODS", "Evaluation", "SequenceInput", "SequenceScores", "evaluate_sequences", "score_sequence")
+_PUBLIC = {name: "physiopose.evaluation.core" for name in (*_CORE, "summarize", "write_results")} | {
+    name: "physiopose.evaluation.runners"
+    for name in ("evaluate_multiview", "evaluate_reference_file", "evaluate_totalcapture")
+}
+"""Imported on first use (PEP 562): the main CLI imports :mod:`physiopose.evaluation.cli` to register
+``physiopose evaluate`` for every command, and the evaluation's SciPy imports took 1.2 s and ~60 MiB there."""
+
+
+def __getattr__(name: str) -> Any:
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'physiopose.evaluation' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "METHODS",

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy import (
     BigInteger,
@@ -47,7 +47,8 @@ from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
-from physiopose.service.sharing import Snapshot, merge_learnt
+if TYPE_CHECKING:  # imported where used: the migrations (run by the server's supervisor) need no NumPy or numba
+    from physiopose.service.sharing import Snapshot
 
 
 def utcnow() -> datetime:
@@ -136,6 +137,8 @@ class ParticipantRecord:
 
     def snapshot(self) -> Snapshot:
         """What a session that resumes this state has read (:class:`physiopose.service.sharing.Snapshot`)."""
+        from physiopose.service.sharing import Snapshot
+
         return Snapshot(self.version, self.state, self.frames_total)
 
     def to_json(self) -> dict[str, Any]:
@@ -430,6 +433,8 @@ class Storage:
         If the row changed since, the session's learning since ``since`` is added to it instead of replacing it
         (:mod:`physiopose.service.sharing`). Returns the session's next ``since``.
         """
+        from physiopose.service.sharing import Snapshot, merge_learnt
+
         merged = False
 
         def learn(row: ParticipantRecord | None) -> tuple[dict[str, Any], int]:
