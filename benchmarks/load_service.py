@@ -17,6 +17,7 @@ its parsing nor a collection of its own adds to the latencies it measures).
     python benchmarks/load_service.py --idle 100            # memory of 100 idle streams (start, 3 frames, silence)
     python benchmarks/load_service.py --streams 60 --profile /tmp/prof   # py-spy profile of each worker meanwhile
     python benchmarks/load_service.py --server-args "--balance shared"   # the old single shared socket
+    python benchmarks/load_service.py --streams 60 --timeline           # p99 per half second: stalls or load?
 """
 
 from __future__ import annotations
@@ -255,6 +256,7 @@ async def run_stream(
 ) -> None:
     sent: dict[int, float] = {}
     lat = stats["latency"]
+    sent_at = stats["sent_at"]
     try:
         ws = await _connect(url, key)
         async with ws:
@@ -275,6 +277,7 @@ async def run_stream(
                         t0 = sent.pop(d["seq"], None)
                         if t0 is not None and t0 >= t_measure:
                             lat.append(now - t0)
+                            sent_at.append(t0)
                             stats["answered"] += 1
                     elif kind == "error":
                         stats["errors"].append(f"stream {i}: {d.get('code')}: {d.get('message')}")
@@ -376,7 +379,7 @@ async def run_load(
     connect_interval: float = 0.0,
     profile_dir: Path | None = None,
 ) -> dict:
-    stats: dict = {"latency": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
+    stats: dict = {"latency": [], "sent_at": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
     stats["workers"] = collections.Counter()
     t0 = time.perf_counter() + 1.0 + n * connect_interval
     t_measure = t0 + warmup
@@ -504,6 +507,22 @@ HEADER = (
 )
 
 
+def timeline(s: dict, window_s: float = 0.5) -> str:
+    """Round-trip p99 (ms) per ``window_s`` of send time, and how many frames took over 50 ms in it: whether a run's
+    p99 comes from load spread over the run or from stalls (a periodic one found the stores' GIL contention)."""
+    if not s["latency"]:
+        return ""
+    sent = np.array(s["sent_at"])
+    lat = np.array(s["latency"]) * 1000
+    bins = ((sent - sent.min()) / window_s).astype(int)
+    parts = []
+    for b in np.unique(bins):
+        m = bins == b
+        slow = int((lat[m] > 50).sum())
+        parts.append(f"{b * window_s:g}s:{np.percentile(lat[m], 99):.0f}" + (f"({slow}>50)" if slow else ""))
+    return f"        p99 ms per {window_s:g} s (frames over 50 ms): " + " ".join(parts)
+
+
 def _print_row(row: dict) -> None:
     cpu = "/".join(f"{c:.2f}" for c in row["worker_cpu_cores"])
     split = "/".join(str(c) for c in row["streams_per_worker"])
@@ -540,6 +559,9 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--profile", type=Path, default=None, help="py-spy each worker during each run, into this folder")
     ap.add_argument(
         "--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--balance shared'"
+    )
+    ap.add_argument(
+        "--timeline", action="store_true", help="also print each run's p99 per half second (stalls vs load)"
     )
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     return ap.parse_args()
@@ -613,6 +635,8 @@ def main() -> None:
                 row = _row(n, s, args.fps, rss_idle)
                 results.append(row)
                 _print_row(row)
+                if args.timeline:
+                    print(timeline(s), flush=True)
                 if prof is not None:
                     for f in sorted(prof.glob("worker-*.txt")):
                         shares = ", ".join(f"{name} {pct:.0f} %" for name, pct in summarize_profile(f))
