@@ -8,6 +8,7 @@ by the server, by this load generator and by every other process on the machine 
 the 1-minute load average, and how the streams were split between the worker processes (each stream's handshake
 names its worker, header ``x-physiopose-worker``).
 
+Stream ``i`` plays the recording from frame ``97·i`` on (``--lockstep``: all from frame 0, as before 2026-12-22).
 The load generator runs on the same machine and takes CPU from the server: its own CPU use is reported too (it
 parses results with orjson and freezes its start-up objects out of the garbage collector's sight, so that neither
 its parsing nor a collection of its own adds to the latencies it measures).
@@ -18,6 +19,7 @@ its parsing nor a collection of its own adds to the latencies it measures).
     python benchmarks/load_service.py --streams 60 --profile /tmp/prof   # py-spy profile of each worker meanwhile
     python benchmarks/load_service.py --server-args "--balance shared"   # the old single shared socket
     python benchmarks/load_service.py --streams 60 --timeline           # p99 per half second: stalls or load?
+    python benchmarks/load_service.py --streams 60 --lockstep           # all streams play the same frame at once
 """
 
 from __future__ import annotations
@@ -46,6 +48,14 @@ import orjson
 WORKER_HEADER = "x-physiopose-worker"
 COMPRESSION: str | None = None
 """permessage-deflate on the load's connections (``--deflate``, as browsers negotiate it) or None."""
+LOCKSTEP = False
+"""Every stream plays the same frame of the recording at the same moment (``--lockstep``; before 2026-12-22 the only
+way). By default stream ``i`` starts ``STREAM_OFFSET·i`` frames into it: 60 people do not make the same movement in
+the same instant, and in lockstep the frames that need the most solver iterations (up to 3x the mean) hit every
+stream of a worker together."""
+STREAM_OFFSET = 97
+"""Frames between the starting points of consecutive streams in the 300-frame recording (prime to 300: all
+starting points differ)."""
 
 
 def run_async(coro: Any) -> Any:
@@ -295,7 +305,7 @@ async def run_stream(
                 delay = target - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
-                msg = msgs[k % len(msgs)]
+                msg = msgs[(k + (0 if LOCKSTEP else STREAM_OFFSET * i)) % len(msgs)]
                 msg = f'{{"type": "frame", "seq": {k:d}' + msg[prefix_len:]
                 sent[k] = time.perf_counter()
                 if sent[k] >= t_measure:
@@ -561,6 +571,9 @@ def _args() -> argparse.Namespace:
         "--server-args", type=str, default="", help="extra 'physiopose serve' arguments, e.g. '--balance shared'"
     )
     ap.add_argument(
+        "--lockstep", action="store_true", help="every stream plays the same frame at the same moment (the old load)"
+    )
+    ap.add_argument(
         "--timeline", action="store_true", help="also print each run's p99 per half second (stalls vs load)"
     )
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -568,9 +581,10 @@ def _args() -> argparse.Namespace:
 
 
 def main() -> None:
-    global COMPRESSION
+    global COMPRESSION, LOCKSTEP
     args = _args()
     COMPRESSION = "deflate" if args.deflate else None
+    LOCKSTEP = args.lockstep
     counts = [int(x) for x in args.sweep.split(",")] if args.sweep else [args.streams]
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -598,7 +612,8 @@ def main() -> None:
             rss_idle = tree_rss_bytes(proc.pid)
             print(
                 f"server: {args.workers} worker(s) {args.server_args}"
-                f"{' (permessage-deflate)' if args.deflate else ''}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
+                f"{' (permessage-deflate)' if args.deflate else ''}"
+                f"{' (lockstep: every stream plays the same frame at once)' if args.lockstep else ''}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
                 f"with no stream open (all processes, after a warm-up); {os.cpu_count()} CPU cores; "
                 f"load average {os.getloadavg()[0]:.2f}",
                 flush=True,
