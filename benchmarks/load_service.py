@@ -613,7 +613,8 @@ def main() -> None:
             print(
                 f"server: {args.workers} worker(s) {args.server_args}"
                 f"{' (permessage-deflate)' if args.deflate else ''}"
-                f"{' (lockstep: every stream plays the same frame at once)' if args.lockstep else ''}, pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
+                f"{' (lockstep: every stream plays the same frame at once)' if args.lockstep else ''}"
+                f", pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
                 f"with no stream open (all processes, after a warm-up); {os.cpu_count()} CPU cores; "
                 f"load average {os.getloadavg()[0]:.2f}",
                 flush=True,
