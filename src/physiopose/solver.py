@@ -79,6 +79,8 @@ def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901
     gamma = 1.0
     xn = np.empty(n)
     gn = np.empty(n)
+    q = np.empty(n)
+    d = np.empty(n)
     status = 3
     it = 0
     while it < max_iter:
@@ -89,25 +91,33 @@ def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901
         if gmax <= gtol:
             status = 0
             break
-        # two-loop recursion: d = -H g
-        q = g.copy()
+        # two-loop recursion: d = -H g (element loops into preallocated vectors: the array expressions allocated
+        # two temporaries per stored pair, ~20 per iteration, a third of the solver's time)
+        for k in range(n):
+            q[k] = g[k]
         for i in range(count):
             idx = (head - 1 - i) % m
             a = rho[idx] * np.dot(s_hist[idx], q)
             alpha[i] = a
-            q -= a * y_hist[idx]
+            for k in range(n):
+                q[k] -= a * y_hist[idx, k]
         if count == 0:
             gamma = 1.0 / max(1.0, np.sqrt(np.dot(g, g)))
-        q *= gamma
+        for k in range(n):
+            q[k] *= gamma
         for i in range(count - 1, -1, -1):
             idx = (head - 1 - i) % m
-            b = rho[idx] * np.dot(y_hist[idx], q)
-            q += (alpha[i] - b) * s_hist[idx]
-        d = -q
+            c = alpha[i] - rho[idx] * np.dot(y_hist[idx], q)
+            for k in range(n):
+                q[k] += c * s_hist[idx, k]
+        for k in range(n):
+            d[k] = -q[k]
         gd = np.dot(g, d)
         if gd >= 0.0:  # not a descent direction: restart from steepest descent
             count = 0
-            d = -g / max(1.0, np.sqrt(np.dot(g, g)))
+            g_norm = max(1.0, np.sqrt(np.dot(g, g)))
+            for k in range(n):
+                d[k] = -g[k] / g_norm
             gd = np.dot(g, d)
         # backtracking Armijo line search with quadratic interpolation
         t = 1.0
