@@ -347,3 +347,18 @@ def test_only_a_finished_run_folder_counts_as_done(first_batch, tmp_path):
     (folder / "summary.json").write_text("{not json", encoding="utf-8")
     assert runner.completed_run_summary(folder) is None
     assert runner.completed_run_summary(tmp_path / "nothing") is None
+
+
+def test_rotate_reaches_run_but_not_refine():
+    from physiopose import cli
+
+    options = batch.BatchOptions(rotate=90, no_overlay=True)
+    assert options.for_command(cli.run)["rotate"] == 90  # the videos' command turns their frames
+    assert "rotate" not in options.for_command(cli.refine)  # landmark files have no frames to turn
+
+
+def test_bad_rotation_refused_before_any_work(inputs, tmp_path):
+    res = _invoke(str(inputs), "-o", str(tmp_path / "out"), "--rotate", "45")
+    assert res.exit_code == 1
+    assert "--rotate must be 0, 90, 180 or 270" in res.output
+    assert not (tmp_path / "out").exists()

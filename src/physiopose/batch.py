@@ -207,8 +207,8 @@ def batch_inputs(specs: Sequence[str | Path], outdir: Path) -> list[BatchInput]:
 @dataclass(frozen=True)
 class BatchOptions:
     """The options of ``run``/``refine`` that apply to every input of a batch (same names as their parameters;
-    each command gets those it has: ``model``, ``max_frames``, ``no_overlay``, ``no_people_scan`` are for
-    videos only)."""
+    each command gets those it has: ``model``, ``max_frames``, ``no_overlay``, ``no_people_scan``, ``rotate`` are
+    for videos only)."""
 
     intrinsics: str | None = None
     camera_name: str | None = None
@@ -220,6 +220,7 @@ class BatchOptions:
     no_overlay: bool = False
     no_report: bool = False
     no_people_scan: bool = False
+    rotate: int = 0
     overwrite: bool = False
 
     def for_command(self, command: Callable[..., Any]) -> dict[str, Any]:
@@ -761,6 +762,9 @@ def batch(
     no_overlay: bool = typer.Option(False, "--no-overlay", help="Do not write overlay.mp4."),
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
     no_people_scan: bool = typer.Option(False, "--no-people-scan", help="Videos: no scan for several people."),
+    rotate: int = typer.Option(
+        0, "--rotate", help="Videos: turn the frames 0, 90, 180 or 270 degrees clockwise after their rotation tag."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the inputs finished earlier (replace them)."),
 ) -> None:
     """Run many videos and landmark files on a Dask cluster: each gets the outputs of `run`/`refine` in its own
@@ -779,9 +783,13 @@ def batch(
         no_overlay=no_overlay,
         no_report=no_report,
         no_people_scan=no_people_scan,
+        rotate=rotate,
         overwrite=overwrite,
     )
     with cli._cli_errors():
+        from physiopose.capture import check_rotation
+
+        check_rotation(rotate)  # before any worker starts
         result = run_batch(inputs, outdir, options=options, workers=workers, scheduler=scheduler, timeout_s=timeout)
     c = result.counts
     where = f"{result.workers} worker{'s' if result.workers != 1 else ''}" if result.workers else "no work to do"
