@@ -278,23 +278,8 @@ def extract_video(
     with silenced_native_stderr():
         stream = LandmarkStream(video, model, max_frames=max_frames, rotate=rotate)
     with stream:
-        total = stream.frame_count_hint
-        if total is not None and max_frames is not None:
-            total = min(total, max_frames)
-        frames = []
-        with progress_bar("BlazePose", total, progress) as bar:
-            it = iter(stream)
-            with silenced_native_stderr():  # MediaPipe logs its graph set-up on the first frames
-                for fr in it:
-                    frames.append(fr)
-                    bar.advance()
-                    if len(frames) >= 2:
-                        break
-            for fr in it:
-                frames.append(fr)
-                bar.advance()
-        if not frames:
-            raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
+        # MediaPipe logs its graph set-up on the first frames
+        frames = _read_stream(stream, "BlazePose", max_frames, progress, video, quiet_frames=2)
         data = _stream_data(frames, stream, source=str(video), kind="video")
         data.rotate_deg = stream.rotate
         return data
@@ -428,17 +413,7 @@ def extract_people(
     with silenced_native_stderr():
         stream = PeopleStream(video, max_frames=max_frames, rotate=rotate)
     with stream:
-        total = stream.frame_count_hint
-        if total is not None and max_frames is not None:
-            total = min(total, max_frames)
-        frames = []
-        with progress_bar("BlazePose (people)", total, progress) as bar:
-            with silenced_native_stderr():
-                for fr in stream:
-                    frames.append(fr)
-                    bar.advance()
-    if not frames:
-        raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
+        frames = _read_stream(stream, "BlazePose (people)", max_frames, progress, video, quiet_frames=None)
     tracks, members = track_people(frames, len(frames), stream.width, stream.height)
     nominal = stream.fps if math.isfinite(stream.fps) else None
     return PeoplePass(
@@ -488,6 +463,32 @@ def track_thumbnails(video: str | Path, people_pass: PeoplePass, height: int = T
         if ok:
             out[tid] = buf.tobytes()
     return out
+
+
+def _read_stream(
+    stream: Any, label: str, max_frames: int | None, progress: bool | None, video: str | Path, quiet_frames: int | None
+) -> list[Any]:
+    """Every frame of an open landmark ``stream`` (:class:`physiopose.capture.LandmarkStream` or ``PeopleStream``)
+    under a progress bar ``label``, with the native libraries' logs silenced for the first ``quiet_frames`` frames
+    (None: for all). ValueError when no frame could be decoded."""
+    total = stream.frame_count_hint
+    if total is not None and max_frames is not None:
+        total = min(total, max_frames)
+    frames: list[Any] = []
+    with progress_bar(label, total, progress) as bar:
+        it = iter(stream)
+        with silenced_native_stderr():
+            for fr in it:
+                frames.append(fr)
+                bar.advance()
+                if quiet_frames is not None and len(frames) >= quiet_frames:
+                    break
+        for fr in it:
+            frames.append(fr)
+            bar.advance()
+    if not frames:
+        raise ValueError(f"no frame could be decoded from {video} (not a video, or empty)")
+    return frames
 
 
 def _stream_data(frames: list[Any], stream: Any, source: str, kind: str) -> LandmarkData:
