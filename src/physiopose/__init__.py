@@ -9,7 +9,9 @@ Public API::
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from physiopose._exports import lazy_exports
 
 if TYPE_CHECKING:
     from physiopose.angles import ANGLE_NAMES, body_angles
@@ -31,19 +33,7 @@ _PUBLIC = {
 service's supervisor process runs) then does not load the engine (numba, SciPy: ~120 MiB per process)."""
 
 
-def __getattr__(name: str) -> Any:
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module 'physiopose' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_PUBLIC))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _PUBLIC)
 
 
 __version__ = "0.2.0"

@@ -12,7 +12,9 @@ See ``docs/EVALUATION.md``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from physiopose._exports import lazy_exports
 
 if TYPE_CHECKING:
     from physiopose.evaluation.core import (
@@ -36,15 +38,7 @@ _PUBLIC = {name: "physiopose.evaluation.core" for name in (*_CORE, "summarize", 
 ``physiopose evaluate`` for every command, and the evaluation's SciPy imports took 1.2 s and ~60 MiB there."""
 
 
-def __getattr__(name: str) -> Any:
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module 'physiopose.evaluation' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _PUBLIC)
 
 
 __all__ = [
