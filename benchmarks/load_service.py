@@ -267,10 +267,12 @@ async def run_stream(
     sent: dict[int, float] = {}
     lat = stats["latency"]
     sent_at = stats["sent_at"]
+    served_by = stats["served_by"]
     try:
         ws = await _connect(url, key)
         async with ws:
-            stats["workers"][ws.response.headers.get(WORKER_HEADER, "?")] += 1
+            worker = ws.response.headers.get(WORKER_HEADER, "?")
+            stats["workers"][worker] += 1
             await ws.send(json.dumps({"type": "start", "fps": fps, "camera": camera, "participant_id": f"load-{i}"}))
             started = orjson.loads(await ws.recv())
             if started.get("type") != "started":
@@ -288,6 +290,7 @@ async def run_stream(
                         if t0 is not None and t0 >= t_measure:
                             lat.append(now - t0)
                             sent_at.append(t0)
+                            served_by.append(worker)
                             stats["answered"] += 1
                     elif kind == "error":
                         stats["errors"].append(f"stream {i}: {d.get('code')}: {d.get('message')}")
@@ -389,7 +392,16 @@ async def run_load(
     connect_interval: float = 0.0,
     profile_dir: Path | None = None,
 ) -> dict:
-    stats: dict = {"latency": [], "sent_at": [], "errors": [], "sent": 0, "answered": 0, "lost": 0, "open": 0}
+    stats: dict = {
+        "latency": [],
+        "sent_at": [],
+        "served_by": [],
+        "errors": [],
+        "sent": 0,
+        "answered": 0,
+        "lost": 0,
+        "open": 0,
+    }
     stats["workers"] = collections.Counter()
     t0 = time.perf_counter() + 1.0 + n * connect_interval
     t_measure = t0 + warmup
@@ -519,18 +531,28 @@ HEADER = (
 
 def timeline(s: dict, window_s: float = 0.5) -> str:
     """Round-trip p99 (ms) per ``window_s`` of send time, and how many frames took over 50 ms in it: whether a run's
-    p99 comes from load spread over the run or from stalls (a periodic one found the stores' GIL contention)."""
+    p99 comes from load spread over the run or from stalls (a periodic one found the stores' GIL contention). A
+    second line per worker process tells a stall of one worker (its own queue) from one of the whole machine (all
+    workers and this load generator at once)."""
     if not s["latency"]:
         return ""
     sent = np.array(s["sent_at"])
     lat = np.array(s["latency"]) * 1000
+    by = np.array(s["served_by"])
     bins = ((sent - sent.min()) / window_s).astype(int)
-    parts = []
-    for b in np.unique(bins):
-        m = bins == b
-        slow = int((lat[m] > 50).sum())
-        parts.append(f"{b * window_s:g}s:{np.percentile(lat[m], 99):.0f}" + (f"({slow}>50)" if slow else ""))
-    return f"        p99 ms per {window_s:g} s (frames over 50 ms): " + " ".join(parts)
+
+    def line(mask: np.ndarray) -> str:
+        parts = []
+        for b in np.unique(bins[mask]):
+            m = mask & (bins == b)
+            slow = int((lat[m] > 50).sum())
+            parts.append(f"{b * window_s:g}s:{np.percentile(lat[m], 99):.0f}" + (f"({slow}>50)" if slow else ""))
+        return " ".join(parts)
+
+    lines = [f"        p99 ms per {window_s:g} s (frames over 50 ms): " + line(np.ones(len(lat), dtype=bool))]
+    for worker in sorted(set(by.tolist())):
+        lines.append(f"        worker {worker}: " + line(by == worker))
+    return "\n".join(lines)
 
 
 def _print_row(row: dict) -> None:
