@@ -115,7 +115,7 @@ class RefinementConfig:
     ftol: float = 1e-6
     """Stop when an iteration lowers J by less than ftol·max(|J|, 1) (J ≈ 0.1 at the optimum). On TotalCapture S1
     (30 camera-sequences, 63,887 frames) 1e-6 against 1e-7 changed the mean body-angle error by +0.0002° (11.6758°
-    → 11.6760°; held-out takes 12.330° both; without intrinsics 11.7099° → 11.7093°) and MPJPE by −0.004 mm, with
+    → 11.6760°; held-out takes 12.330° both; without intrinsics 11.7102° → 11.7091°) and MPJPE by −0.004 mm, with
     no spike either way, and took 25–40 % fewer iterations (synthetic load 69.6 → 41.6 per frame, Sports2D 70.5 →
     47.4, pose2sim views 31–50 → 23–33); 3e-6 and 1e-5 began to cost accuracy (+0.003°, +0.005°). 1e-7 in turn was
     within 0.01 mm of SciPy's default 2.2e-9 on the development recordings and saved a third of its iterations.
