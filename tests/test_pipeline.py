@@ -182,7 +182,7 @@ def test_default_camera_when_none_is_given(short_recording):
 def test_default_camera_refinement_beats_blazepose_over_recordings():
     """Without intrinsics (the default 65° field of view; the recordings' camera has 60°) the refinement is closer
     to the truth than BlazePose, pooled over 16 synthetic recordings. Not per recording: with the default field of
-    view a few of them lock into a wrong depth branch for the rest of the recording (seeds 1 and 7 with the solver's
+    view a few of them lock into a wrong depth branch and end worse than BlazePose (seeds 1 and 7 with the solver's
     ftol at 1e-7; also 4 and 12 at 1e-6, from frame ~30 on; which ones depends on where the solver stops), which is
     why this test pools. Pooled: BlazePose 97.3 mm, the refinement 84.5 mm (ftol 1e-7), 88.4 mm (1e-6)."""
     blazepose, refined = [], []
