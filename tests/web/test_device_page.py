@@ -362,8 +362,18 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
     page.click("#connect")
     wait_state(page, "ready")
     page.click("#start")
-    page.wait_for_function("window.physiopose.rateLimited >= 2", timeout=60000)
-    assert "Rate limited" in page.text_content("#state")
+    # the state line shows the latest event: three frames without a person in the clip replace "Rate limited" by
+    # "No person in view" until the next rate-limited answer, so the line is read when it says rate_limited (in the
+    # page, at once), not at an arbitrary moment after the second one
+    shown_text = page.wait_for_function(
+        """() => {
+            const el = document.getElementById("state");
+            return window.physiopose.rateLimited >= 2 && el.dataset.state === "rate_limited" ? el.textContent : false;
+        }""",
+        timeout=60000,
+    ).json_value()
+    m = re.search(r"Rate limited: the service dropped (\d+) frame", shown_text)
+    assert m and int(m[1]) >= 2, shown_text
     page.click("#stop")
     page.wait_for_function("window.physiopose.finished", timeout=20000)
     shown = page.evaluate("window.physiopose.rateLimited")
