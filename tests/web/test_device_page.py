@@ -97,8 +97,13 @@ def state(page: Any) -> str:
     return page.evaluate("window.physiopose.state")
 
 
-def wait_state(page: Any, name: str, timeout_s: float = 20.0) -> None:
-    page.wait_for_function(f"window.physiopose.state === {json.dumps(name)}", timeout=timeout_s * 1000)
+def wait_state(page: Any, name: str, timeout_s: float = 20.0) -> str:
+    """Wait until the page's state is ``name``; its state line's text at that moment (read in the page at once: the
+    line shows the latest event and may have moved on by a later read)."""
+    text = 'document.getElementById("state").textContent'
+    return page.wait_for_function(
+        f"() => window.physiopose.state === {json.dumps(name)} ? {text} : false", timeout=timeout_s * 1000
+    ).json_value()
 
 
 def shown_angles(page: Any) -> dict[str, Any]:
@@ -252,8 +257,7 @@ def test_video_file_landmarks_agree_with_python_capture(device_server, demo_webm
 
 def test_key_rejected(device_server, launch):
     page, mon = open_page(launch, device_server, key="ppk_000000000000_" + "x" * 43)
-    wait_state(page, "key_rejected")
-    assert "Key rejected" in page.text_content("#state")
+    assert "Key rejected" in wait_state(page, "key_rejected")
     assert page.is_disabled("#start")
 
 
@@ -261,8 +265,7 @@ def test_no_person_in_view(device_server, empty_y4m, launch):
     page, mon = open_page(launch, device_server, camera=empty_y4m)
     wait_state(page, "ready")
     page.click("#start")
-    wait_state(page, "no_person", 40)
-    assert "No person in view" in page.text_content("#state")
+    assert "No person in view" in wait_state(page, "no_person", 40)
     page.click("#stop")
     page.wait_for_function("window.physiopose.finished", timeout=20000)
     frames = mon.frames_sent()
@@ -314,8 +317,7 @@ def test_server_unreachable_reconnects_and_counts_unsent(device_server, demo_y4m
     page.click("#connect")
     wait_state(page, "ready")
     page.click("#start")
-    wait_state(page, "unreachable", 60)
-    assert "not sent" in page.text_content("#state")
+    assert "not sent" in wait_state(page, "unreachable", 60)
     page.wait_for_function("window.physiopose.sessions.length === 2 && window.physiopose.refined >= 15", timeout=60000)
     page.click("#stop")
     page.wait_for_function("window.physiopose.finished", timeout=20000)
