@@ -97,12 +97,13 @@ def state(page: Any) -> str:
     return page.evaluate("window.physiopose.state")
 
 
-def wait_state(page: Any, name: str, timeout_s: float = 20.0) -> str:
-    """Wait until the page's state is ``name``; its state line's text at that moment (read in the page at once: the
-    line shows the latest event and may have moved on by a later read)."""
+def wait_state(page: Any, name: str, timeout_s: float = 20.0, also: str = "true") -> str:
+    """Wait until the page's state is ``name`` (and the JavaScript condition ``also`` holds); its state line's text
+    at that moment (read in the page at once: the line shows the latest event and may have moved on by a later
+    read)."""
     text = 'document.getElementById("state").textContent'
     return page.wait_for_function(
-        f"() => window.physiopose.state === {json.dumps(name)} ? {text} : false", timeout=timeout_s * 1000
+        f"() => window.physiopose.state === {json.dumps(name)} && ({also}) ? {text} : false", timeout=timeout_s * 1000
     ).json_value()
 
 
@@ -365,15 +366,8 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
     wait_state(page, "ready")
     page.click("#start")
     # the state line shows the latest event: three frames without a person in the clip replace "Rate limited" by
-    # "No person in view" until the next rate-limited answer, so the line is read when it says rate_limited (in the
-    # page, at once), not at an arbitrary moment after the second one
-    shown_text = page.wait_for_function(
-        """() => {
-            const el = document.getElementById("state");
-            return window.physiopose.rateLimited >= 2 && el.dataset.state === "rate_limited" ? el.textContent : false;
-        }""",
-        timeout=60000,
-    ).json_value()
+    # "No person in view" until the next rate-limited answer, so it is read when it says rate_limited
+    shown_text = wait_state(page, "rate_limited", 60, also="window.physiopose.rateLimited >= 2")
     m = re.search(r"Rate limited: the service dropped (\d+) frame", shown_text)
     assert m and int(m[1]) >= 2, shown_text
     page.click("#stop")
