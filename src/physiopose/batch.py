@@ -222,6 +222,7 @@ class BatchOptions:
     no_people_scan: bool = False
     rotate: int = 0
     overwrite: bool = False
+    prior: str = "default"
 
     def for_command(self, command: Callable[..., Any]) -> dict[str, Any]:
         """Keyword arguments for ``command`` (:func:`physiopose.cli.run` or ``refine``): those it accepts."""
@@ -766,6 +767,9 @@ def batch(
         0, "--rotate", help="Videos: turn the frames 0, 90, 180 or 270 degrees clockwise after their rotation tag."
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the inputs finished earlier (replace them)."),
+    prior: str = typer.Option(
+        "default", "--prior", help="Posture prior for every input (as run): default, none, or a .npz file."
+    ),
 ) -> None:
     """Run many videos and landmark files on a Dask cluster: each gets the outputs of `run`/`refine` in its own
     folder under OUT; finished ones are skipped; a table OUT/batch.csv and OUT/batch.html. Exit code 1 if any
@@ -785,11 +789,13 @@ def batch(
         no_people_scan=no_people_scan,
         rotate=rotate,
         overwrite=overwrite,
+        prior=prior if prior.lower() in ("default", "none") else str(Path(prior).expanduser().resolve()),
     )
     with cli._cli_errors():
         from physiopose.capture import check_rotation
 
         check_rotation(rotate)  # before any worker starts
+        cli.prior_config(prior)  # a bad prior file fails here, not once per input
         result = run_batch(inputs, outdir, options=options, workers=workers, scheduler=scheduler, timeout_s=timeout)
     c = result.counts
     where = f"{result.workers} worker{'s' if result.workers != 1 else ''}" if result.workers else "no work to do"

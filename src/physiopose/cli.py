@@ -171,6 +171,14 @@ NoPeopleScanOpt = Annotated[
         help="Do not look for several people in view (the multi-person landmarker on every 3rd frame or so).",
     ),
 ]
+PriorOpt = Annotated[
+    str,
+    typer.Option(
+        "--prior",
+        help="Posture prior: 'default' (the shipped one, trained on research-only motion capture), 'none' (the "
+        "engine without it), or a .npz of `physiopose prior train`.",
+    ),
+]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
@@ -401,6 +409,20 @@ def _all_people(people_list, stage: Path, out: Path, *, source: str, in_view, qu
     return runner.write_people_summary(stage, out, people_list[0][1], runs, in_view)
 
 
+def prior_config(prior: str):
+    """``--prior`` → the refinement configuration using it; a file is loaded (and checked) here, before any
+    video is read, so that a bad file fails with a one-line reason."""
+    from physiopose.config import DEFAULT_CONFIG
+    from physiopose.pipeline import resolve_prior
+
+    value = str(prior).strip()
+    if value.lower() in ("none", "default"):
+        return DEFAULT_CONFIG.with_(prior=value.lower())
+    path = Path(value).expanduser().resolve()
+    resolve_prior(str(path))
+    return DEFAULT_CONFIG.with_(prior=str(path))
+
+
 def _refine_and_write(
     data,
     stage: Path,
@@ -417,9 +439,11 @@ def _refine_and_write(
     person=None,
     frames=None,
     in_view=None,
+    config=None,
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
+    from physiopose.config import DEFAULT_CONFIG
 
     cam, info = camera
     data, selection = _select_people(data, person, frames)
@@ -431,6 +455,7 @@ def _refine_and_write(
         bone_ratios_source=bone_source,
         height_m=height_m,
         participant=participant,
+        config=config if config is not None else DEFAULT_CONFIG,
     )
     run_data.selection = selection
     if in_view is not None:
@@ -568,6 +593,7 @@ def run(
     facing: FacingOpt = "median",
     rotate: RotateOpt = 0,
     all_people: AllPeopleOpt = False,
+    prior: PriorOpt = "default",
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
     summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
@@ -580,6 +606,7 @@ def run(
         _check_opensim_options(opensim, mass_kg, facing)
         _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
         check_rotation(rotate)
+        config = prior_config(prior)
         model_arg = _model_arg(model)
         if all_people and model_arg is not None:
             raise ValueError("--all-people uses the multi-person landmarker; it cannot be combined with --model")
@@ -632,6 +659,7 @@ def run(
                     overlay=not no_overlay,
                     report=not no_report,
                     frames=frames,
+                    config=config,
                 )
             elif path is None:
                 assert webcam is not None  # no video path only with --webcam
@@ -646,6 +674,7 @@ def run(
                     height_m=height_m,
                     overlay_path=None if no_overlay else stage / "overlay.mp4",
                     rotate=rotate,
+                    config=config,
                 )
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
@@ -668,6 +697,7 @@ def run(
                     person=person if path is None else None,  # a video's person was chosen among those in view
                     frames=frames,
                     in_view=in_view if path is not None else None,
+                    config=config,
                 )
         if all_people:
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
@@ -699,11 +729,13 @@ def refine(
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
     all_people: AllPeopleOpt = False,
+    prior: PriorOpt = "default",
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
     from physiopose import people, runner
 
     with _cli_errors():
+        config = prior_config(prior)
         _check_opensim_options(opensim, mass_kg, facing)
         _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
         out = Path(outdir) if outdir is not None else _default_outdir(landmarks)
@@ -732,6 +764,7 @@ def refine(
                     overlay=video is not None,
                     report=not no_report,
                     frames=frames,
+                    config=config,
                 )
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
             return
@@ -750,6 +783,7 @@ def refine(
                 report=not no_report,
                 person=person,
                 frames=frames,
+                config=config,
             )
         _finish(
             run_data,
@@ -878,6 +912,7 @@ _OPTIONAL_COMMAND_MODULES = (
     "physiopose.evaluation.cli",  # issue 4: `physiopose evaluate`
     "physiopose.service.cli",  # issue 5: `physiopose serve`, `physiopose keys`
     "physiopose.batch",  # issue 11: `physiopose batch` (Dask)
+    "physiopose.prior.cli",  # issue 20: `physiopose prior train|info`
 )
 
 

@@ -61,6 +61,16 @@ class RefinementConfig:
     angle_rate_deg: float = 10.0
     """ε: J_R is zero while each body angle changes from the previous frame by at most the change that the filtered
     and the raw world landmarks agree on (:func:`physiopose.pipeline._agreed_change`) plus this many degrees."""
+    prior: str = "default"
+    """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
+    ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without
+    it, bit for bit as before the prior existed; ``--prior none`` on the command line)."""
+    w_prior: float = 1.0
+    """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.cost`). 0 switches it off,
+    like ``prior="none"``."""
+    prior_sigma: float = 0.2
+    """σ_P: the prior's limb inclinations count with weight 1 / (1 + σ²/σ_P²), σ the network's own uncertainty of
+    the inclination w_z ∈ [−1, 1]."""
     consistency_gain: float = 0.0
     """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
     multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""

@@ -5,7 +5,7 @@ metres, flattened to ``(36,)``. Derived points: shoulder and hip mid-points. Lim
 segments of :data:`physiopose.skeleton.LIMBS`; ``^W k_i`` the same from the (filtered) BlazePose world landmarks.
 With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖, y·z)``::
 
-    J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M + w_G·J_G + w_H·J_H
+    J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M + w_G·J_G + w_H·J_H + w_R·J_R + w_P·J_P
 
     J_W   = Σ_i [ J_W,i^rel + J_W,i^abs ]                                          (world likeness)
     J_W,i^rel = Σ_{j≠i} λ1·ω_i·ω_j·(^W α_ij − α_ij)²,   α_ij = ∠(k_i, k_j)           (inter-limb angles)
@@ -16,6 +16,7 @@ With ``ξ(y, z) = y·z / (‖y‖‖z‖)`` and ``∠(y, z) = atan2(‖y × z‖
     J_G   = (S / S_target − 1)²                                                       (scale gauge)
     J_H   = Σ_(i,j)∈A ω_i·ω_j·max(0, |^W α_ij − α_ij| − δ)²                            (clinical-angle trust region)
     J_R   = Σ_(i,j)∈A ω_i·ω_j·max(0, |α'_ij + Δ^W α_ij − α_ij| − ε)²                        (angle-rate band)
+    J_P   = Σ_i c_i·[(1 − λ2·ξ(^P k_i, k_i))² − (1 − λ2)²],  c_i = ω_i / (1 + σ_i²/σ_P²)          (posture prior)
 
 ``J_H`` goes beyond the paper: ``A`` are the limb pairs of the eight body angles (:data:`ANGLE_LIMB_PAIRS`: upper
 arm–forearm, thigh–shank, upper arm–spine, thigh–spine). Within ``δ`` of the world landmarks' own angle it is zero,
@@ -31,6 +32,13 @@ raw world landmarks agree on (the smaller of their two changes when both have th
 :func:`physiopose.pipeline._agreed_change`), so a body angle may change by that much, plus ``ε``, for free. The
 targets ``α' + Δ^W α`` come in ``FrameProblem.rate_targets``. It is causal (only the previous frame) and does not
 choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
+
+``J_P`` (beyond the paper; weight ``w_P = w_prior``) is the learnt posture prior (:mod:`physiopose.prior`): from the
+2D of the last 0.4 s, a network trained on motion capture predicts each limb's inclination out of the image plane
+``μ_i`` with its uncertainty ``σ_i``; ``^P k_i`` is the direction with that inclination whose image is the 2D limb
+(:func:`physiopose.step.directions_with_inclinations`, as the world limbs' are made), and ``c_i`` weights it by
+the network's confidence (``σ_P = prior_sigma``) and the limb's visibility weight. Its gradient has the form of
+``J_W^abs``'s. With ``w_P = 0`` the term is skipped, and the cost is the one without a prior, bit for bit.
 
 ``r_i`` is joint i's unit line of sight. The paper's terms are recovered with ``ω = ρ = 1`` and gains ``g = 1``;
 ``ω, ρ`` ∈ [0, 1] down-weight landmarks below the visibility floor, and ``g ≥ 1`` is the weight increase once bone
@@ -115,12 +123,13 @@ body angle is that angle or 180° minus it, so both deviate from the world landm
     TRUST_MARGIN,
     W_RATE,
     RATE_MARGIN,
-) = range(13)
-N_WEIGHTS = 13
+    W_PRIOR,
+) = range(14)
+N_WEIGHTS = 14
 
 
 def frame_weights(config, s_target: float = 1.0) -> np.ndarray:
-    """``(13,)`` FrameProblem.weights from a :class:`physiopose.config.RefinementConfig` (margins in radians)."""
+    """``(14,)`` FrameProblem.weights from a :class:`physiopose.config.RefinementConfig` (margins in radians)."""
     w = np.empty(N_WEIGHTS)
     w[W_WORLD], w[W_SIGHT], w[W_BONE], w[W_MULTI], w[W_GAUGE] = (
         config.w_world,
@@ -133,6 +142,7 @@ def frame_weights(config, s_target: float = 1.0) -> np.ndarray:
     w[S_TARGET] = s_target
     w[W_TRUST], w[TRUST_MARGIN] = config.w_angle_trust, np.radians(config.angle_trust_deg)
     w[W_RATE], w[RATE_MARGIN] = config.w_angle_rate, np.radians(config.angle_rate_deg)
+    w[W_PRIOR] = config.w_prior
     return w
 
 
@@ -142,7 +152,9 @@ class FrameProblem(NamedTuple):
     Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
     limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
     torso_gain (4,); rate_targets (8,) radians, α' + (^Wα − ^Wα') per body angle (NaN: none, e.g. a first frame);
-    weights (13,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ, w_R, ε) with δ, ε in radians.
+    weights (14,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ, w_R, ε, w_P) with δ, ε in radians;
+    prior_dirs (13,3) unit, the posture prior's limb directions ^P k; prior_w (13,) their weights c_i (zeros
+    without a prior).
     """
 
     rays: np.ndarray
@@ -157,6 +169,8 @@ class FrameProblem(NamedTuple):
     torso_gain: np.ndarray
     weights: np.ndarray
     rate_targets: np.ndarray
+    prior_dirs: np.ndarray
+    prior_w: np.ndarray
 
 
 def visibility_weight(v: np.ndarray, lambda4: float) -> np.ndarray:
@@ -276,6 +290,17 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
         for d in range(3):
             gk[li, d] += c * (p.world_dirs[li, d] - xi * ku[li, d])
 
+    # --- posture prior J_P (skipped without a prior: w_P = 0) ---
+    w_p = p.weights[W_PRIOR]
+    for li in range(nl if w_p > 0.0 else 0):
+        xi = p.prior_dirs[li, 0] * ku[li, 0] + p.prior_dirs[li, 1] * ku[li, 1] + p.prior_dirs[li, 2] * ku[li, 2]
+        res = 1.0 - lam2 * xi
+        wt = w_p * p.prior_w[li]
+        f += wt * (res * res - (1.0 - lam2) ** 2)
+        c = wt * 2.0 * res * (-lam2) / kn[li]
+        for d in range(3):
+            gk[li, d] += c * (p.prior_dirs[li, d] - xi * ku[li, d])
+
     # --- relative orientation J_W^rel (Σ_i Σ_{j≠i} = 2 Σ_{i<j}); off by default (λ1 = 0): skipped, not summed ---
     for i in range(nl if lam1 != 0.0 else 0):
         for j in range(i + 1, nl):
@@ -361,7 +386,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
 
 def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
-    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta, w_r, eps = p.weights
+    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta, w_r, eps, w_p = p.weights
     joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
     pts = points_from_joints(joints)
     # J_S
@@ -372,6 +397,8 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     kn = np.linalg.norm(k, axis=1)
     xi_w = np.sum(k * p.world_dirs, axis=1) / kn
     j_abs = np.sum(p.limb_w * ((1.0 - lam2 * xi_w) ** 2 - (1.0 - lam2) ** 2))
+    xi_p = np.sum(k * p.prior_dirs, axis=1) / kn
+    j_p = np.sum(p.prior_w * ((1.0 - lam2 * xi_p) ** 2 - (1.0 - lam2) ** 2))
     alpha = pairwise_angles(k)
     off = ~np.eye(N_LIMBS, dtype=bool)
     ww = np.outer(p.limb_w, p.limb_w)
@@ -388,4 +415,5 @@ def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     j_b = np.mean(p.bone_gain * (lam5 * (seg / s - p.bone_target)) ** 2)
     j_m = np.mean(p.torso_gain * (kn[TORSO_LIMBS] / s - p.torso_target) ** 2)
     j_g = (s / s_target - 1.0) ** 2
-    return float(w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g + w_h * j_h + w_r * j_r)
+    j = w_w * (j_rel + j_abs) + w_s * j_s + w_b * j_b + w_m * j_m + w_g * j_g + w_h * j_h + w_r * j_r
+    return float(j + w_p * j_p)

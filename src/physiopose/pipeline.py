@@ -41,6 +41,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -49,7 +51,9 @@ from physiopose.angles import ANGLE_NAMES, body_angles, frame_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import LIMB_A, LIMB_B, FrameProblem, frame_weights, limb_vectors
+from physiopose.cost import LIMB_A, LIMB_B, W_PRIOR, FrameProblem, frame_weights, limb_vectors
+from physiopose.prior import PosturePrior, load_prior
+from physiopose.prior.features import tap_offsets
 from physiopose.skeleton import (
     BONE_TYPES,
     JOINTS,
@@ -84,6 +88,10 @@ __all__ = [
     "inclination_dirs",
     "refine_sequence",
 ]
+
+PriorSpec = PosturePrior | str | Path | None
+"""A posture prior: a loaded :class:`physiopose.prior.PosturePrior`, a file, ``"default"`` (the shipped one),
+``"none"`` (no prior: the engine of the paper's terms alone), or None (the configuration's ``prior``)."""
 
 _PROGRESS_CHUNK = 32
 """Frames per compiled call in :func:`refine_sequence` when a progress callback is given."""
@@ -254,6 +262,41 @@ def _degenerate(normalized: np.ndarray, world: np.ndarray) -> tuple[np.ndarray |
     return None, ""
 
 
+@lru_cache(maxsize=8)
+def _load_prior_cached(path: str) -> PosturePrior:
+    return load_prior(path)
+
+
+def resolve_prior(prior: PriorSpec, config: RefinementConfig = DEFAULT_CONFIG) -> PosturePrior | None:
+    """A :data:`PriorSpec` → the loaded prior, or None for no prior (files are read once per process)."""
+    if config.w_prior <= 0:
+        return None
+    if prior is None:
+        prior = config.prior
+    if isinstance(prior, str) and prior.lower() == "none":
+        return None
+    if isinstance(prior, PosturePrior):
+        return prior
+    if isinstance(prior, str | Path):
+        return _load_prior_cached(str(prior))
+    raise TypeError(f"prior must be a PosturePrior, a file, 'default' or None, not {type(prior).__name__}")
+
+
+def _disabled_prior(n_layers: int) -> tuple:
+    """Placeholder arrays of the compiled step's prior argument when there is no prior (same numba types as a
+    prior with ``n_layers`` layers, so no second compilation)."""
+    w = tuple(np.zeros((1, 1), dtype=np.float32) for _ in range(n_layers))
+    b = tuple(np.zeros(1, dtype=np.float32) for _ in range(n_layers))
+    return w, b, np.zeros(1), np.ones(1), np.zeros(1, dtype=np.int64)
+
+
+def prior_arrays(prior: PosturePrior | None, fps: float) -> tuple:
+    """The compiled step's ``prior`` argument: (weights, biases, mean, std, tap offsets in frames at ``fps``)."""
+    if prior is None:
+        return _disabled_prior(4)
+    return prior.weights, prior.biases, prior.mean, prior.std, tap_offsets(prior.taps_s, fps)
+
+
 class Refiner:
     """Streaming refinement of one person's landmark stream; constant memory, one :meth:`step` per frame.
 
@@ -266,6 +309,9 @@ class Refiner:
         config: refinement parameters.
         solver: ``"lbfgs"`` (compiled, default), ``"scipy"`` (SciPy's L-BFGS-B on the same cost and gradient) or
             ``"scipy-fd"`` (SciPy's L-BFGS-B with finite differences on the plain NumPy cost: the reference).
+        prior: the learnt posture prior (:data:`PriorSpec`); None takes ``config.prior`` (by default the shipped
+            one). ``"none"``, ``config.prior = "none"`` or ``config.w_prior = 0`` refine without it, exactly as the
+            engine did before it existed.
     """
 
     def __init__(
@@ -276,6 +322,7 @@ class Refiner:
         height_m: float | None = None,
         config: RefinementConfig = DEFAULT_CONFIG,
         solver: str = "lbfgs",
+        prior: PriorSpec = None,
     ):
         if camera is not None and not isinstance(camera, Camera):
             raise TypeError(f"camera must be a physiopose.Camera or None, not {type(camera).__name__}")
@@ -289,8 +336,12 @@ class Refiner:
         self.height_m = height_m
         self.solver = solver
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
-        self._state = StepState.new(config, self.fps, self.estimator)
+        self.prior = resolve_prior(prior, config)
+        self._prior = prior_arrays(self.prior, self.fps)
+        self._state = StepState.new(config, self.fps, self.estimator, int(self._prior[4].max()) + 1)
         self._weights_base = frame_weights(config)
+        if self.prior is None:
+            self._weights_base[W_PRIOR] = 0.0
         self._options: np.ndarray | None = None  # set once the camera is known
 
     @property
@@ -361,7 +412,9 @@ class Refiner:
         n = np.ascontiguousarray(np.asarray(normalized, dtype=float)[:, :2])
         w = np.asarray(world, dtype=float)
         v = np.asarray(visibility, dtype=float)
-        problem, x0, _, _ = frame_setup(n, w, v, self.options(n, w), self._weights_base, self._state.arrays())
+        problem, x0, _, _ = frame_setup(
+            n, w, v, self.options(n, w), self._weights_base, self._state.arrays(), self._prior
+        )
         return problem, x0
 
     def _detected(self, n: np.ndarray, w: np.ndarray, v: np.ndarray, out_world, out_cam) -> tuple[int, float, int]:
@@ -369,9 +422,9 @@ class Refiner:
         opts = self.options(n, w)
         state = self._state.arrays()
         if self.solver == "lbfgs":
-            return frame_step(n, w, v, opts, self._weights_base, state, out_world, out_cam)
+            return frame_step(n, w, v, opts, self._weights_base, state, self._prior, out_world, out_cam)
         cfg = self.config
-        problem, x0, _, carry = frame_setup(n, w, v, opts, self._weights_base, state)
+        problem, x0, _, carry = frame_setup(n, w, v, opts, self._weights_base, state, self._prior)
         sol = solve_scipy(x0, problem, self.solver == "scipy", cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
         frame_finish(np.ascontiguousarray(sol.x), carry, state, out_world, out_cam)
         return carry[0], sol.cost, sol.iterations
@@ -384,7 +437,8 @@ class Refiner:
         first = int(np.argmax(detected))
         opts = self.options(normalized[first], world[first])
         if self.solver == "lbfgs":
-            sequence_steps(normalized, world, visibility, detected, opts, self._weights_base, self._state.arrays(), out)
+            state = self._state.arrays()
+            sequence_steps(normalized, world, visibility, detected, opts, self._weights_base, state, self._prior, out)
             return
         for t in range(normalized.shape[0]):
             if detected[t]:
@@ -407,6 +461,7 @@ def refine_sequence(
     config: RefinementConfig = DEFAULT_CONFIG,
     solver: str = "lbfgs",
     progress: Callable[[], object] | None = None,
+    prior: PriorSpec = None,
 ) -> RefinementResult:
     """Refine a recording of BlazePose landmarks (one person).
 
@@ -419,7 +474,7 @@ def refine_sequence(
             view (:data:`physiopose.camera.DEFAULT_LONG_SIDE_FOV_DEG`).
         bone_ratios: a person's stored ratios to start from (``result.bone_ratios`` of an earlier video).
         height_m: the person's height for metric output; None keeps BlazePose's metric scale.
-        config, solver: see :class:`Refiner`.
+        config, solver, prior: see :class:`Refiner`.
         progress: called once after each frame (e.g. a progress bar's ``advance``).
 
     Rows of NaN (all normalized and world values of a frame) mean "no person": they come out as NaN rows and the
@@ -439,7 +494,7 @@ def refine_sequence(
     if camera is None:
         aspect = estimate_aspect_ratio(normalized[detected], world[detected])
         camera = Camera.from_fov(1000, max(1, int(round(1000 / aspect))))
-    refiner = Refiner(camera, fps, bone_ratios, height_m, config, solver)
+    refiner = Refiner(camera, fps, bone_ratios, height_m, config, solver, prior)
     t_total = visibility.shape[0]
     out_world = np.full((t_total, N_LANDMARKS, 3), np.nan)
     out_cam = np.full((t_total, N_LANDMARKS, 3), np.nan)

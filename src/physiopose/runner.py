@@ -1269,6 +1269,7 @@ def capture_webcam(
     overlay_path: str | Path | None = None,
     show: bool | None = None,
     rotate: int = 0,
+    config: RefinementConfig = DEFAULT_CONFIG,
 ) -> LandmarkData:
     """BlazePose + live refinement on a camera until ``q``/Esc in the window, Ctrl-C, or a frame/time limit.
 
@@ -1304,7 +1305,7 @@ def capture_webcam(
                     h, w = img.shape[:2]
                     cam, _ = make_camera(w, h, intrinsics=intrinsics, camera_name=camera_name, hfov_deg=hfov_deg)
                     fps = stream.fps if math.isfinite(stream.fps) and stream.fps > 0 else DEFAULT_FPS
-                    refiner = Refiner(cam, fps, bone_ratios, height_m, config_for_fps(fps))
+                    refiner = Refiner(cam, fps, bone_ratios, height_m, config_for_fps(fps, config))
                     if overlay_path is not None:
                         Path(overlay_path).parent.mkdir(parents=True, exist_ok=True)
                         writer = cv2.VideoWriter(str(overlay_path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))

@@ -28,10 +28,12 @@ from physiopose.cost import (
     LIMB_A,
     LIMB_B,
     S_TARGET,
+    W_PRIOR,
     FrameProblem,
     pairwise_angles,
 )
 from physiopose.filtering import StreamingLowpass, sos_restart, sos_step
+from physiopose.prior.features import mlp_forward, prior_features
 from physiopose.scapulohumeral import torso_factors
 from physiopose.skeleton import (
     BONE_TYPES,
@@ -96,16 +98,27 @@ _L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
     O_CY,
     O_WIDTH,
     O_HEIGHT,
-) = range(26)
-N_OPTIONS = 26
+    O_PRIOR_SIGMA,
+) = range(27)
+N_OPTIONS = 27
 
 # Named entries of StepState.scalars.
-S_HAS_PREV, S_FILTER_STARTED, S_RUN_UPPER, S_RUN_LOWER, S_WORLD_SUM, S_WORLD_W, S_HAS_PAIRS = range(7)
-N_SCALARS = 7
+(
+    S_HAS_PREV,
+    S_FILTER_STARTED,
+    S_RUN_UPPER,
+    S_RUN_LOWER,
+    S_WORLD_SUM,
+    S_WORLD_W,
+    S_HAS_PAIRS,
+    S_PRIOR_COUNT,
+    S_PRIOR_HEAD,
+) = range(9)
+N_SCALARS = 9
 
 
 def step_options(config, fps: float, camera, height_m: float | None) -> np.ndarray:
-    """``(26,)`` options vector of :func:`frame_step` from a :class:`physiopose.config.RefinementConfig`, the
+    """``(27,)`` options vector of :func:`frame_step` from a :class:`physiopose.config.RefinementConfig`, the
     stream's frame rate, its :class:`physiopose.camera.Camera` and the person's height (None: BlazePose's scale)."""
     o = np.zeros(N_OPTIONS)
     o[O_SWAP_CHECK] = float(config.swap_check)
@@ -127,6 +140,7 @@ def step_options(config, fps: float, camera, height_m: float | None) -> np.ndarr
     o[O_S_HEIGHT] = FIXED_SUM_PER_HEIGHT * height_m if height_m else 0.0
     o[O_FX], o[O_FY], o[O_CX], o[O_CY] = camera.fx, camera.fy, camera.cx, camera.cy
     o[O_WIDTH], o[O_HEIGHT] = camera.width, camera.height
+    o[O_PRIOR_SIGMA] = config.prior_sigma
     return o
 
 
@@ -140,8 +154,8 @@ class StepState:
     filter: StreamingLowpass
     estimator: BoneRatioEstimator
     scalars: np.ndarray
-    """(7,) the S_* entries: previous solution valid, filter started, relabelled-run lengths, scale running sums,
-    previous pair angles valid."""
+    """(9,) the S_* entries: previous solution valid, filter started, relabelled-run lengths, scale running sums,
+    previous pair angles valid, frames in the prior's buffer since the last gap and the buffer's newest slot."""
     prev_x: np.ndarray
     """(36,) previous frame's solution (camera frame, metres)."""
     prev_pairs: np.ndarray
@@ -150,9 +164,12 @@ class StepState:
     """(12, 2) previous frame's input joints as relabelled (normalized)."""
     ref_dirs: np.ndarray
     """(13, 3) previous frame's input world limb directions as relabelled."""
+    prior_buf: np.ndarray
+    """(L, 12, 2) ring buffer of the last L frames' relabelled joints in focal-plane coordinates (the posture
+    prior's input taps; L = the longest tap + 1)."""
 
     @classmethod
-    def new(cls, config, fps: float, estimator: BoneRatioEstimator) -> StepState:
+    def new(cls, config, fps: float, estimator: BoneRatioEstimator, prior_len: int = 1) -> StepState:
         lowpass = StreamingLowpass(fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
         scalars = np.zeros(N_SCALARS)
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
@@ -166,12 +183,13 @@ class StepState:
             np.zeros((3, ANGLE_LIMB_PAIRS.shape[0])),
             np.zeros((N_JOINTS, 2)),
             np.zeros((LIMB_A.shape[0], 3)),
+            np.zeros((max(1, int(prior_len)), N_JOINTS, 2)),
         )
 
     def arrays(self) -> tuple:
         """The ``state`` tuple of :func:`frame_setup` and :func:`frame_step`: (filter sections, steady state,
         delays, ratios, variances, n_updates, process variance, prior std, scalars, prev_x, prev_pairs, ref_2d,
-        ref_dirs)."""
+        ref_dirs, prior buffer)."""
         s = self.estimator.state
         e = self.estimator
         return (
@@ -188,6 +206,7 @@ class StepState:
             self.prev_pairs,
             self.ref_2d,
             self.ref_dirs,
+            self.prior_buf,
         )
 
 
@@ -200,16 +219,22 @@ def frame_missing(scalars: np.ndarray) -> None:
     scalars[S_HAS_PREV] = 0.0
     scalars[S_RUN_UPPER] = 0.0
     scalars[S_RUN_LOWER] = 0.0
+    scalars[S_PRIOR_COUNT] = 0.0
 
 
 @numba.njit(cache=True)
-def frame_setup(n_raw, w_raw, v, opts, weights_base, state):
+def frame_setup(n_raw, w_raw, v, opts, weights_base, state, prior):
     """Steps 1–5 of :mod:`physiopose.pipeline` up to the solve: ``(33, 2)`` normalized, ``(33, 3)`` world and
     ``(33,)`` visibility of a detected frame → (problem, x0 (36,), basis (12, 3, 3), carry) with carry =
     (option index of the relabelling, s_target, s_world_mean, filtered world (33, 3), its points (14, 3),
-    filtered and raw pair angles (8,) each). Updates the state arrays in place."""
-    sos, zi, fstate, ratios, variances, n_updates, q, prior_std, scalars, prev_x, prev_pairs, ref_2d, ref_dirs = state
+    filtered and raw pair angles (8,) each). Updates the state arrays in place. ``prior`` is the posture prior's
+    (weights, biases, mean, std, tap offsets in frames) (:func:`physiopose.pipeline.prior_arrays`)."""
+    sos, zi, fstate, ratios, variances, n_updates, q, prior_std, scalars, prev_x, prev_pairs, ref_2d, ref_dirs = state[
+        :13
+    ]
+    prior_buf = state[13]
     option, n, w, vis = _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs)
+    prior_mu, prior_sigma = _posture_prior(n, opts, scalars, prior_buf, prior, weights_base[W_PRIOR] > 0.0)
     n_f, w_f = _lowpass(n, w, sos, zi, fstate, scalars)
     rays, w_f = _lines_of_sight(n_f, w_f, opts)
     wj = np.empty((N_JOINTS, 3))
@@ -222,8 +247,9 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state):
     factors, gains = _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n_updates, q, prior_std)
     s_target, s_world_mean = _scale_target(wj, vj, scalars, opts)
     problem, wpts, filt_pairs, raw_pairs = _problem(
-        rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs
-    )
+        rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs, prior_mu,
+        prior_sigma,
+    )  # fmt: skip
     x0 = prev_x.copy() if scalars[S_HAS_PREV] != 0.0 else initial_guess(rays, wj)
     basis = _preconditioner(x0, problem, opts)
     return problem, x0, basis, (option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs)
@@ -265,6 +291,32 @@ def _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs):
         w_j[j] = w[JOINTS[j]]
     ref_dirs[:] = _unit_limbs(w_j)
     return option, n, w, vis
+
+
+@numba.njit(cache=True)
+def _posture_prior(n, opts, scalars, buf, prior, active):
+    """Step 1b: this frame's relabelled joints, in focal-plane coordinates ``((x·W − c_x)/f_x, (y·H − c_y)/f_y)``,
+    into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
+    since the last gap) through the network (:mod:`physiopose.prior.features`). Returns the limbs' predicted
+    inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive)."""
+    weights, biases, mean, std, offsets = prior
+    size = buf.shape[0]
+    head = (int(scalars[S_PRIOR_HEAD]) + 1) % size
+    for j in range(N_JOINTS):
+        buf[head, j, 0] = (n[JOINTS[j], 0] * opts[O_WIDTH] - opts[O_CX]) / opts[O_FX]
+        buf[head, j, 1] = (n[JOINTS[j], 1] * opts[O_HEIGHT] - opts[O_CY]) / opts[O_FY]
+    scalars[S_PRIOR_HEAD] = head
+    count = min(scalars[S_PRIOR_COUNT] + 1.0, size)
+    scalars[S_PRIOR_COUNT] = count
+    n_limbs = LIMB_A.shape[0]
+    if not active:
+        return np.zeros(n_limbs), np.full(n_limbs, np.inf)
+    taps = np.empty((1, offsets.shape[0], N_JOINTS, 2))
+    for k in range(offsets.shape[0]):
+        back = min(offsets[k], int(count) - 1)
+        taps[0, k] = buf[(head - back) % size]
+    mu, sigma = mlp_forward(prior_features(taps), weights, biases, mean, std)
+    return mu[0], sigma[0]
 
 
 @numba.njit(cache=True)
@@ -350,11 +402,16 @@ def _scale_target(wj, vj, scalars, opts):
 
 
 @numba.njit(cache=True)
-def _problem(rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs):
+def _problem(
+    rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs, prior_mu,
+    prior_sigma,
+):  # fmt: skip
     """Step 5: the frame's :class:`physiopose.cost.FrameProblem` — line-of-sight weights ``λ3·f(v)`` and ``ρ``,
     world limb directions (their inclinations only, with ``world_inclination_only``) and weights, the world
     limbs' pairwise angles (the trust region's targets), the angle-rate band's targets ``α' + agreed change``
-    (NaN without a previous solution), bone and torso targets and gains, and the weights with ``S_target``.
+    (NaN without a previous solution), bone and torso targets and gains, the weights with ``S_target``, and the
+    posture prior's limb directions (inclinations μ, 2D directions from the rays) with weights
+    ``c = ω / (1 + σ²/σ_P²)`` (zeros without a prior).
     Returns (problem, world points (14, 3), filtered and raw pair angles (8,))."""
     rho = np.ones(N_JOINTS)
     if opts[O_VISIBILITY_FLOOR] > 0.0:
@@ -404,9 +461,17 @@ def _problem(rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weig
     for t in range(_TORSO_STATE.shape[0]):
         torso_target[t] = ratios[_TORSO_STATE[t]] * factors[t]
         torso_gain[t] = gains[_TORSO_STATE[t]]
+    prior_w = np.zeros(n_limbs)
+    if weights_base[W_PRIOR] > 0.0:
+        prior_dirs = directions_with_inclinations(prior_mu, rays, kw_u)
+        s2 = opts[O_PRIOR_SIGMA] ** 2
+        for li in range(n_limbs):
+            prior_w[li] = limb_w[li] / (1.0 + prior_sigma[li] ** 2 / s2)
+    else:
+        prior_dirs = np.zeros((n_limbs, 3))
     problem = FrameProblem(
         rays, sight_a, rho, kw_u, limb_w, pairwise_angles(kw), bone_target, bone_gain, torso_target, torso_gain,
-        weights, rate_targets,
+        weights, rate_targets, prior_dirs, prior_w,
     )  # fmt: skip
     return problem, wpts, filt_pairs, raw_pairs
 
@@ -453,13 +518,13 @@ def frame_finish(x, carry, state, out_world, out_cam):
 
 
 @numba.njit(cache=True)
-def frame_step(n_raw, w_raw, v, opts, weights_base, state, out_world, out_cam):
+def frame_step(n_raw, w_raw, v, opts, weights_base, state, prior, out_world, out_cam):
     """One detected frame with the compiled L-BFGS: :func:`frame_setup`, solve, :func:`frame_finish`.
 
     Returns:
         (relabelling option: 0 none, bit 0 upper, bit 1 lower body; converged cost; iterations).
     """
-    problem, x0, basis, carry = frame_setup(n_raw, w_raw, v, opts, weights_base, state)
+    problem, x0, basis, carry = frame_setup(n_raw, w_raw, v, opts, weights_base, state, prior)
     z0 = _to_z(x0, basis)
     x, f, it, _, _ = _lbfgs(
         z0, problem, basis, int(opts[O_HISTORY]), int(opts[O_MAX_ITERATIONS]), opts[O_GTOL], opts[O_FTOL]
@@ -469,7 +534,7 @@ def frame_step(n_raw, w_raw, v, opts, weights_base, state, out_world, out_cam):
 
 
 @numba.njit(cache=True)
-def sequence_steps(normalized, world, visibility, detected, opts, weights_base, state, out):
+def sequence_steps(normalized, world, visibility, detected, opts, weights_base, state, prior, out):
     """:func:`frame_step` over frames ``(T, 33, 2)``, ``(T, 33, 3)``, ``(T, 33)`` with ``detected`` (T,) bool;
     writes ``out`` = (world, camera frame (T, 33, 3), ratio history (T, 8), relabelling option (T,), cost (T,),
     iterations (T,)) of each frame (undetected frames' landmarks, cost and iterations are left as they are)."""
@@ -478,7 +543,7 @@ def sequence_steps(normalized, world, visibility, detected, opts, weights_base, 
     for t in range(normalized.shape[0]):
         if detected[t]:
             option[t], cost[t], iterations[t] = frame_step(
-                normalized[t], world[t], visibility[t], opts, weights_base, state, out_world[t], out_cam[t]
+                normalized[t], world[t], visibility[t], opts, weights_base, state, prior, out_world[t], out_cam[t]
             )
         else:
             frame_missing(scalars)
@@ -629,23 +694,46 @@ def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """World limb directions with their image-plane part replaced by the 2D landmarks' (13, 3).
 
     For limb a → b with unit line of sight r_a at its start: keep the world direction's component along r_a,
-    ``w_z = ŵ · r_a`` (its inclination out of the image plane: the depth evidence), and point its perpendicular part
-    along the 2D limb ``d = r_b / (r_b · r_a) − r_a`` (the limb's image, made perpendicular to r_a)::
-
-        out = √(1 − w_z²) · d / ‖d‖ + w_z · r_a
-
-    The shoulder and hip mid-points' lines of sight are the normalised means of the two joints' (exact when both
-    joints are at the same depth). Where the 2D limb is a point, the world's own perpendicular part is kept.
+    ``w_z = ŵ · r_a`` (its inclination out of the image plane: the depth evidence), and give it the 2D limb's
+    direction (:func:`directions_with_inclinations`).
 
     Args:
         world_dirs: ``(13, 3)`` unit world limb directions (:data:`physiopose.skeleton.LIMBS`).
         rays: ``(12, 3)`` unit lines of sight of the joints.
     """
+    pts = _ray_points(rays)
+    wz = np.empty(LIMB_A.shape[0])
+    for li in range(LIMB_A.shape[0]):
+        ra = pts[LIMB_A[li]]
+        wz[li] = world_dirs[li, 0] * ra[0] + world_dirs[li, 1] * ra[1] + world_dirs[li, 2] * ra[2]
+    return directions_with_inclinations(wz, rays, world_dirs)
+
+
+@numba.njit(cache=True)
+def _ray_points(rays: np.ndarray) -> np.ndarray:
+    """``(12, 3)`` unit rays → ``(14, 3)`` with the shoulder and hip mid-points' lines of sight, the normalised
+    means of the two joints' (exact when both joints are at the same depth)."""
     pts = _points(rays)
     for q in (P_SHOULDER_MID, P_HIP_MID):
         n = np.sqrt(pts[q, 0] ** 2 + pts[q, 1] ** 2 + pts[q, 2] ** 2)
         for d in range(3):
             pts[q, d] /= n
+    return pts
+
+
+@numba.njit(cache=True)
+def directions_with_inclinations(wz: np.ndarray, rays: np.ndarray, fallback_dirs: np.ndarray) -> np.ndarray:
+    """Unit limb directions (13, 3) with inclinations ``wz`` (13,) whose image is the 2D limb.
+
+    For limb a → b with unit line of sight r_a at its start, point the part perpendicular to r_a along the 2D limb
+    ``d = r_b / (r_b · r_a) − r_a`` (the limb's image, made perpendicular to r_a)::
+
+        out = √(1 − w_z²) · d / ‖d‖ + w_z · r_a
+
+    Where the 2D limb is a point, ``fallback_dirs``' own perpendicular part is kept. Used for the world limbs
+    (:func:`inclination_dirs`) and the posture prior's (:mod:`physiopose.cost`, ``J_P``).
+    """
+    pts = _ray_points(rays)
     out = np.empty((LIMB_A.shape[0], 3))
     for li in range(LIMB_A.shape[0]):
         ra = pts[LIMB_A[li]]
@@ -653,13 +741,14 @@ def inclination_dirs(world_dirs: np.ndarray, rays: np.ndarray) -> np.ndarray:
         rab = rb[0] * ra[0] + rb[1] * ra[1] + rb[2] * ra[2]
         dv = rb / rab - ra
         dv -= (dv[0] * ra[0] + dv[1] * ra[1] + dv[2] * ra[2]) * ra
-        wz = world_dirs[li, 0] * ra[0] + world_dirs[li, 1] * ra[1] + world_dirs[li, 2] * ra[2]
+        w_z = wz[li]
         n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2)
-        if n2 <= 1e-9:  # the 2D limb is (nearly) a point: keep the world's own perpendicular direction
-            dv = world_dirs[li] - wz * ra
+        if n2 <= 1e-9:  # the 2D limb is (nearly) a point: keep the fallback's own perpendicular direction
+            fz = fallback_dirs[li, 0] * ra[0] + fallback_dirs[li, 1] * ra[1] + fallback_dirs[li, 2] * ra[2]
+            dv = fallback_dirs[li] - fz * ra
             n2 = np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) + 1e-300
-        perp = np.sqrt(max(0.0, 1.0 - wz * wz))
-        vv = perp * dv / n2 + wz * ra
+        perp = np.sqrt(max(0.0, 1.0 - w_z * w_z))
+        vv = perp * dv / n2 + w_z * ra
         out[li] = vv / np.sqrt(vv[0] ** 2 + vv[1] ** 2 + vv[2] ** 2)
     return out
 

@@ -1,0 +1,104 @@
+"""Train the shipped posture prior, reproducibly, and write its provenance next to the weights.
+
+    python scripts/train_prior.py /work/cache/Blaze2Cap -o src/physiopose/data/prior/default.npz
+
+Data (a local copy of the BlazeWild/Blaze2Cap layout; nothing of it is committed):
+
+* **training**: TotalCapture ground-truth joint centres of subjects S3, S4, S5 (``--subjects``), seen through
+  random virtual cameras (:mod:`physiopose.prior.synthesis`);
+* **BlazePose's error model**: S1's *tuning* takes (acting3, freestyle1), BlazePose heavy against the ground
+  truth, the same split as ``scripts/tune_totalcapture.py``;
+* **validation** (printed and stored in the metadata): S1's *held-out* takes (freestyle2, freestyle3), the prior
+  applied to BlazePose's own 2D, its limb inclinations against the ground truth's, beside the world landmarks'.
+
+Subject S2 is never read (the team's independent check). TotalCapture is licensed for research use only, so the
+shipped model is too: the metadata and the README say so.
+
+Needs PyTorch (``pip install torch==2.13.0``, the CPU build); the runtime does not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from physiopose.evaluation.totalcapture import find_sequences, load_camera_sequence, read_calibration
+from physiopose.prior.features import TAPS_S
+from physiopose.prior.mocap import read_totalcapture
+from physiopose.prior.synthesis import fit_error_model
+from physiopose.prior.training import TrainingOptions, train
+from physiopose.prior.validation import blazepose_pairs, validate
+
+TUNING = ("acting3", "freestyle1")
+HELD_OUT = ("freestyle2", "freestyle3")
+LICENCE = (
+    "Trained on TotalCapture (University of Surrey) ground truth of subjects S3, S4, S5; TotalCapture is licensed "
+    "for non-commercial research use only, so this model is for research use only."
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root", type=Path, help="local copy of the Blaze2Cap layout")
+    ap.add_argument("-o", "--output", type=Path, default=Path("src/physiopose/data/prior/default.npz"))
+    ap.add_argument("--subjects", default="S3,S4,S5", help="training subjects (never S2)")
+    ap.add_argument("--hidden", default="256,256,256")
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--samples-per-round", type=int, default=200_000)
+    ap.add_argument("--epochs-per-round", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    subjects = [s for s in args.subjects.split(",") if s]
+    if "S2" in subjects or "S1" in subjects:
+        ap.error("S2 is the team's held-out check and S1 the development set: train on other subjects")
+    t0 = time.perf_counter()
+    mocap = read_totalcapture(args.root, subjects)
+    cal = read_calibration(args.root / "totalcapture_dataset" / "calibration_params.json")
+
+    def s1(takes):
+        seqs = []
+        for s, q, c, lf, gf in find_sequences(args.root, ("S1",), sequences=takes):
+            cs = load_camera_sequence(lf, gf, cal[c], s, q, c)
+            if cs.reprojection_px <= 40.0:
+                seqs.append(cs)
+        return seqs
+
+    tuning, held_out = s1(TUNING), s1(HELD_OUT)
+    error_model = fit_error_model(blazepose_pairs(tuning))
+    print(f"error model from {len(tuning)} S1 tuning camera-sequences: p_gross {error_model.p_gross:.3f}")
+    options = TrainingOptions(
+        hidden=tuple(int(h) for h in args.hidden.split(",")),
+        rounds=args.rounds,
+        samples_per_round=args.samples_per_round,
+        epochs_per_round=args.epochs_per_round,
+        seed=args.seed,
+        taps_s=TAPS_S,
+    )
+    meta = {
+        "licence": LICENCE,
+        "training_data": [
+            {"name": f"TotalCapture/{m.name}", "frames": len(m.joints), "sha256": m.sha256} for m in mocap
+        ],  # fmt: skip
+        "error_model_data": [f"TotalCapture/{c.name} (BlazePose heavy, Blaze2Cap)" for c in tuning],
+        "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
+    prior = train([m.joints for m in mocap], [m.fps for m in mocap], error_model, options, meta)
+    figures = {"held_out": validate(prior, held_out), "tuning": validate(prior, tuning)}
+    prior.meta["validation"] = figures
+    print(json.dumps(figures, indent=1))
+    out = prior.save(args.output)
+    out.with_suffix(".json").write_text(json.dumps(prior.meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,293 @@
+r"""Training samples for the posture prior: motion capture seen through random virtual cameras, with 2D errors
+like BlazePose's.
+
+**Virtual cameras** (:func:`random_cameras`). Around each sample's person (lab frame, +Y up, metres): yaw uniform
+all round, horizontal distance 1.8–7 m, camera height 0.3–2.3 m, aimed at a point on the body's axis with the person
+anywhere in the middle of the view, roll ±4°, and a field of view of 45–80° across the long side of a 16:9 image in
+landscape or portrait (phones and webcams) — so that the model does not learn one studio's eight cameras.
+
+**BlazePose's error model** (:class:`ErrorModel`, fitted by :func:`fit_error_model` on BlazePose/ground-truth pairs).
+BlazePose's landmarks are not motion capture's joint centres, and its errors are smooth in time. Per joint ``j``:
+
+* an offset ``o_j`` (metres) in the frame of its segment ``B_j`` (axis along the segment, lateral from the
+  pelvis or shoulder line): ``X̃_j = X_j + B_j·o_j`` — e.g. BlazePose's hip landmarks sit above and outside the
+  Vicon hip joint centres. Fitted by least squares on the linearised projection ``Δp ≈ ∂π/∂X · B_j·o_j`` of
+  hip-centred 2D residuals (so a calibration's translation error drops out);
+* a residual 2D noise, per joint, in units of the 2D size ``s`` (:mod:`physiopose.prior.features`): standard
+  deviation ``σ_j`` and a first-order autoregression with lag-one correlation ``ρ_j`` at 60 frames/s, so that the
+  taps of one sample share most of their error as BlazePose's frames do;
+* gross errors: with probability ``p_gross`` a joint of a sample is off by ``N(0, σ_gross²)`` (units of ``s``) on all
+  its taps.
+
+The fitted values are stored in the prior's metadata.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from physiopose.skeleton import (
+    J_L_HIP,
+    J_L_SHOULDER,
+    J_R_HIP,
+    J_R_SHOULDER,
+    JOINT_OF_LANDMARK,
+    L_ANKLE,
+    L_ELBOW,
+    L_KNEE,
+    L_WRIST,
+    N_JOINTS,
+    R_ANKLE,
+    R_ELBOW,
+    R_KNEE,
+    R_WRIST,
+    points_from_joints,
+)
+
+from .features import limb_inclinations, prior_features
+
+_J = JOINT_OF_LANDMARK
+SEGMENT_OF_JOINT: tuple[tuple[int, int, str], ...] = (
+    # (proximal point, distal point, lateral reference) of the segment frame of each joint, in JOINTS order;
+    # -1 / -2 stand for the hip / shoulder mid-points.
+    (-1, -2, "shoulders"),  # left shoulder: thorax
+    (-1, -2, "shoulders"),  # right shoulder
+    (J_L_SHOULDER, _J[L_ELBOW], "shoulders"),  # left elbow: upper arm
+    (J_R_SHOULDER, _J[R_ELBOW], "shoulders"),
+    (_J[L_ELBOW], _J[L_WRIST], "shoulders"),  # left wrist: forearm
+    (_J[R_ELBOW], _J[R_WRIST], "shoulders"),
+    (-1, -2, "hips"),  # left hip: pelvis
+    (-1, -2, "hips"),
+    (J_L_HIP, _J[L_KNEE], "hips"),  # left knee: thigh
+    (J_R_HIP, _J[R_KNEE], "hips"),
+    (_J[L_KNEE], _J[L_ANKLE], "hips"),  # left ankle: shank
+    (_J[R_KNEE], _J[R_ANKLE], "hips"),
+)
+
+
+def segment_frames(joints: np.ndarray) -> np.ndarray:
+    """``(..., 12, 3)`` joints → ``(..., 12, 3, 3)`` orthonormal frames ``B_j`` (columns: lateral towards the
+    person's left, along the segment (proximal → distal; hip → shoulder mid-point for the torso joints), their
+    cross product)."""
+    pts = points_from_joints(joints)
+    hip_mid, sh_mid = pts[..., -1, :], pts[..., -2, :]
+    lat = {
+        "hips": joints[..., J_L_HIP, :] - joints[..., J_R_HIP, :],
+        "shoulders": joints[..., J_L_SHOULDER, :] - joints[..., J_R_SHOULDER, :],
+    }
+    out = np.empty(joints.shape[:-1] + (3, 3))
+    for j, (a, b, ref) in enumerate(SEGMENT_OF_JOINT):
+        pa = hip_mid if a == -1 else joints[..., a, :]
+        pb = sh_mid if b == -2 else joints[..., b, :]
+        ax = pb - pa
+        ax = ax / (np.linalg.norm(ax, axis=-1, keepdims=True) + 1e-12)
+        lx = lat[ref] - np.sum(lat[ref] * ax, axis=-1, keepdims=True) * ax
+        lx = lx / (np.linalg.norm(lx, axis=-1, keepdims=True) + 1e-12)
+        out[..., j, :, 0] = lx
+        out[..., j, :, 1] = ax
+        out[..., j, :, 2] = np.cross(lx, ax)
+    return out
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """BlazePose's 2D errors against motion-capture joint centres (module docstring). Lists are per joint."""
+
+    offsets_m: tuple[tuple[float, float, float], ...]
+    """o_j: (lateral, along the segment, forward) metres in the segment frame."""
+    noise_std: tuple[float, ...]
+    """σ_j, units of the 2D size s."""
+    noise_rho: tuple[float, ...]
+    """ρ_j, lag-one correlation at 60 frames/s."""
+    p_gross: float = 0.02
+    gross_std: float = 0.5
+    fps: float = 60.0
+
+    @classmethod
+    def none(cls) -> ErrorModel:
+        """No offsets, a small white noise (for tests and for mocap without BlazePose pairs)."""
+        return cls(((0.0, 0.0, 0.0),) * N_JOINTS, (0.03,) * N_JOINTS, (0.9,) * N_JOINTS, 0.0, 0.0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ErrorModel:
+        return cls(
+            tuple(tuple(float(v) for v in o) for o in d["offsets_m"]),  # type: ignore[misc]
+            tuple(float(v) for v in d["noise_std"]),
+            tuple(float(v) for v in d["noise_rho"]),
+            float(d.get("p_gross", 0.02)),
+            float(d.get("gross_std", 0.5)),
+            float(d.get("fps", 60.0)),
+        )
+
+
+def focal(points_cam: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` camera frame → ``(..., 2)`` focal-plane coordinates ``(x/z, y/z)``."""
+    return points_cam[..., :2] / points_cam[..., 2:3]
+
+
+def _two_d_size(p: np.ndarray) -> np.ndarray:
+    h = 0.5 * (p[..., J_L_HIP, :] + p[..., J_R_HIP, :])
+    return np.sqrt(np.mean(np.sum((p - h[..., None, :]) ** 2, axis=-1), axis=-1))
+
+
+def fit_error_model(pairs: list[tuple[np.ndarray, np.ndarray]], fps: float = 60.0) -> ErrorModel:
+    """Fit :class:`ErrorModel` to BlazePose/ground-truth pairs.
+
+    Args:
+        pairs: per camera-sequence ``(blaze_focal (T, 12, 2), gt_cam (T, 12, 3))``: BlazePose's 2D as focal-plane
+            coordinates and the time-aligned ground-truth joint centres in that camera's frame (NaN rows skipped).
+        fps: their frame rate.
+    """
+    ata = np.zeros((N_JOINTS, 3, 3))
+    atb = np.zeros((N_JOINTS, 3))
+    kept = []
+    for pb, xg in pairs:
+        ok = np.isfinite(pb).all(axis=(1, 2)) & np.isfinite(xg).all(axis=(1, 2))
+        pb, xg = pb[ok], xg[ok]
+        if len(pb) < 10:
+            continue
+        pg = focal(xg)
+        hb = 0.5 * (pb[:, J_L_HIP] + pb[:, J_R_HIP])
+        hg = 0.5 * (pg[:, J_L_HIP] + pg[:, J_R_HIP])
+        r = (pb - hb[:, None]) - (pg - hg[:, None])  # hip-centred residual (T, 12, 2)
+        z = xg[..., 2]
+        jac = np.zeros(xg.shape[:2] + (2, 3))
+        jac[..., 0, 0] = 1 / z
+        jac[..., 1, 1] = 1 / z
+        jac[..., 0, 2] = -xg[..., 0] / z**2
+        jac[..., 1, 2] = -xg[..., 1] / z**2
+        a = jac @ segment_frames(xg)  # (T, 12, 2, 3)
+        big = np.linalg.norm(r, axis=-1) > 3 * _two_d_size(pg)[:, None]
+        w = (~big).astype(float)
+        ata += np.einsum("tj,tjki,tjkl->jil", w, a, a)
+        atb += np.einsum("tj,tjki,tjk->ji", w, a, r)
+        kept.append((pb, xg, a, r))
+    if not kept:
+        raise ValueError("no BlazePose/ground-truth pair with at least 10 valid frames")
+    offsets = np.stack([np.linalg.solve(ata[j] + 1e-6 * np.eye(3), atb[j]) for j in range(N_JOINTS)])
+    res_all, ac_num, ac_den = [], np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+    for _, xg, a, r in kept:
+        pred = np.einsum("tjki,ji->tjk", a, offsets)
+        e = (r - pred) / _two_d_size(focal(xg))[:, None, None]
+        e = e - np.median(e, axis=0)  # a camera's own constant bias is not BlazePose's
+        res_all.append(e)
+        ac_num += np.sum(e[1:] * e[:-1], axis=(0, 2))
+        ac_den += np.sum(e * e, axis=(0, 2))
+    e_all = np.concatenate(res_all)
+    mag = np.linalg.norm(e_all, axis=-1)
+    gross = mag > 0.5
+    p_gross = float(gross.mean())
+    # robust σ per coordinate: 1.4826 · MAD of the non-gross errors
+    std = np.array([1.4826 * np.median(np.abs(e_all[~gross[:, j], j])) for j in range(N_JOINTS)])
+    rho = np.clip(ac_num / ac_den, 0.0, 0.999)
+    gross_std = float(np.sqrt(np.mean(mag[gross] ** 2) / 2)) if gross.any() else 0.5
+    return ErrorModel(
+        tuple(tuple(float(v) for v in o) for o in offsets),  # type: ignore[arg-type]
+        tuple(float(v) for v in std),
+        tuple(float(v) for v in rho),
+        p_gross,
+        gross_std,
+        float(fps),
+    )
+
+
+def random_cameras(rng: np.random.Generator, root_lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Random virtual cameras around people at ``root_lab`` ``(N, 3)`` (lab frame, +Y up, floor at Y≈0):
+    rotations ``(N, 3, 3)`` and translations ``(N, 3)`` with ``p_cam = R·p_lab + t`` (x right, y down, z forward)."""
+    n = len(root_lab)
+    yaw = rng.uniform(0, 2 * np.pi, n)
+    dist = rng.uniform(1.8, 7.0, n)
+    height = rng.uniform(0.3, 2.3, n)
+    pos = root_lab + np.stack([dist * np.cos(yaw), np.zeros(n), dist * np.sin(yaw)], axis=1)
+    pos[:, 1] = height
+    target = root_lab + np.stack([np.zeros(n), rng.uniform(-0.35, 0.45, n), np.zeros(n)], axis=1)
+    fwd = target - pos
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    up = np.array([0.0, 1.0, 0.0])
+    x = np.cross(fwd, up)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(fwd, x)
+    rot = np.stack([x, y, fwd], axis=1)  # rows
+    # off-centre the person (yaw/pitch of the view by up to a third of a ~60° field), roll ±4°
+    off_yaw = rng.uniform(-0.35, 0.35, n)
+    off_pitch = rng.uniform(-0.25, 0.25, n)
+    roll = rng.normal(0.0, np.radians(4.0), n)
+    rot = _rot_z(roll) @ _rot_x(off_pitch) @ _rot_y(off_yaw) @ rot
+    t = -np.einsum("nij,nj->ni", rot, pos)
+    return rot, t
+
+
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    z, o = np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def _rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    z, o = np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def _rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    z, o = np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def synthesize(
+    rng: np.random.Generator,
+    sequences: list[np.ndarray],
+    fps: list[float],
+    n: int,
+    error_model: ErrorModel,
+    taps_s: tuple[float, ...],
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
+    frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
+    camera with BlazePose-like 2D, and the true limb inclinations ``(n, 13)`` at that frame.
+
+    Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
+    lengths = np.array([len(s) for s in sequences])
+    seq = rng.choice(len(sequences), size=n, p=lengths / lengths.sum())
+    k_taps = len(taps_s)
+    joints = np.empty((n, k_taps, N_JOINTS, 3))
+    for i in range(len(sequences)):
+        sel = np.flatnonzero(seq == i)
+        if not len(sel):
+            continue
+        t0 = rng.integers(0, lengths[i], len(sel))
+        for k, tau in enumerate(taps_s):
+            idx = np.maximum(t0 - int(round(tau * fps[i])), 0)
+            joints[sel, k] = sequences[i][idx]
+    root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])
+    rot, t = random_cameras(rng, root)
+    cam = np.einsum("nij,nkmj->nkmi", rot, joints) + t[:, None, None, :]
+    target = limb_inclinations(np.ascontiguousarray(points_from_joints(cam[:, 0])))
+    # BlazePose's landmark definitions: offsets in the segment frames
+    off = np.asarray(error_model.offsets_m)
+    shifted = cam + np.einsum("nkjab,jb->nkja", segment_frames(cam), off)
+    ok = shifted[..., 2].min(axis=(1, 2)) > 0.2
+    p = focal(shifted)
+    s = _two_d_size(p[:, 0])[:, None, None]
+    # AR(1) noise over the taps at the error model's frame rate, per joint
+    std = np.asarray(error_model.noise_std)[None, :, None]
+    rho = np.asarray(error_model.noise_rho)[None, :, None]
+    e = rng.normal(size=(n, N_JOINTS, 2)) * std
+    noise = np.empty_like(p)
+    noise[:, 0] = e
+    for k in range(1, k_taps):
+        gap = (taps_s[k] - taps_s[k - 1]) * error_model.fps
+        r = rho**gap
+        e = r * e + np.sqrt(1 - r * r) * std * rng.normal(size=e.shape)
+        noise[:, k] = e
+    gross = rng.random((n, 1, N_JOINTS, 1)) < error_model.p_gross
+    noise = noise + gross * rng.normal(size=(n, 1, N_JOINTS, 2)) * error_model.gross_std
+    p = p + noise * s[:, :, None, :]
+    feats = prior_features(np.ascontiguousarray(p))
+    return feats[ok], target[ok]

@@ -1,0 +1,149 @@
+"""Training the posture prior (PyTorch; only here: the runtime reads the exported ``.npz`` with NumPy/numba).
+
+``pip install torch`` (the CPU build is enough) is needed for this module alone. :func:`train` draws fresh
+synthetic samples (:func:`physiopose.prior.synthesis.synthesize`) for every round, fits an MLP with the Gaussian
+negative log-likelihood ``½·(log σ² + (w_z − μ)²/σ²)`` per limb, and returns a
+:class:`physiopose.prior.model.PosturePrior` whose file also stores fixed test inputs with PyTorch's outputs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from physiopose.skeleton import N_LIMBS
+
+from .features import LOGVAR_MAX, LOGVAR_MIN, TAPS_S, n_features
+from .model import PosturePrior
+from .synthesis import ErrorModel, synthesize
+
+
+@dataclass(frozen=True)
+class TrainingOptions:
+    hidden: tuple[int, ...] = (256, 256, 256)
+    rounds: int = 10
+    samples_per_round: int = 200_000
+    epochs_per_round: int = 2
+    batch: int = 1024
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    seed: int = 0
+    taps_s: tuple[float, ...] = TAPS_S
+    threads: int = 2
+
+
+def _import_torch():
+    try:
+        import torch
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise RuntimeError(
+            "training a posture prior needs PyTorch (pip install torch; the CPU build is enough); running one does not"
+        ) from exc
+    return torch
+
+
+def train(
+    sequences: Sequence[np.ndarray],
+    fps: Sequence[float],
+    error_model: ErrorModel,
+    options: TrainingOptions = TrainingOptions(),
+    meta: dict | None = None,
+    log: Callable[[str], object] = print,
+) -> PosturePrior:
+    """Train a prior on motion capture ``sequences`` (each ``(T, 12, 3)`` lab-frame joint centres, +Y up, metres).
+
+    Deterministic for a given seed, data and thread count (PyTorch's CPU kernels, one process).
+    """
+    torch = _import_torch()
+    if not sequences:
+        raise ValueError("no motion-capture sequence to train on")
+    torch.manual_seed(options.seed)
+    torch.set_num_threads(options.threads)
+    rng = np.random.default_rng(options.seed)
+    nf = n_features(len(options.taps_s))
+    # standardisation from a first draw
+    x0, _ = synthesize(rng, list(sequences), list(fps), 50_000, error_model, options.taps_s)
+    mean = x0.mean(axis=0)
+    std = np.maximum(x0.std(axis=0), 1e-3)
+    layers: list = []
+    prev = nf
+    for h in options.hidden:
+        layers += [torch.nn.Linear(prev, h), torch.nn.ReLU()]
+        prev = h
+    layers.append(torch.nn.Linear(prev, 2 * N_LIMBS))
+    net = torch.nn.Sequential(*layers).float()
+    opt = torch.optim.AdamW(net.parameters(), lr=options.lr, weight_decay=options.weight_decay)
+    total_steps = options.rounds * options.epochs_per_round * (options.samples_per_round // options.batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=options.lr, total_steps=total_steps, pct_start=0.1)
+    mean_t = torch.tensor(mean, dtype=torch.float64)
+    std_t = torch.tensor(std, dtype=torch.float64)
+
+    def heads(z):
+        mu = torch.tanh(z[:, :N_LIMBS])
+        logvar = torch.clamp(z[:, N_LIMBS:], LOGVAR_MIN, LOGVAR_MAX)
+        return mu, logvar
+
+    t_start = time.perf_counter()
+    step = 0
+    for r in range(options.rounds):
+        x, y = synthesize(rng, list(sequences), list(fps), options.samples_per_round, error_model, options.taps_s)
+        xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
+        yt = torch.tensor(y, dtype=torch.float32)
+        n = len(xt)
+        losses = []
+        for _ in range(options.epochs_per_round):
+            perm = torch.randperm(n)
+            for b in range(n // options.batch):
+                if step >= total_steps:
+                    break
+                idx = perm[b * options.batch : (b + 1) * options.batch]
+                mu, logvar = heads(net(xt[idx]))
+                loss = 0.5 * (logvar + (yt[idx] - mu) ** 2 * torch.exp(-logvar)).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                sched.step()
+                step += 1
+                losses.append(float(loss.detach()))
+        log(f"round {r + 1}/{options.rounds}: NLL {np.mean(losses):.4f} ({time.perf_counter() - t_start:.0f} s)")
+    net.eval()
+    weights, biases = [], []
+    for m in net:
+        if isinstance(m, torch.nn.Linear):
+            weights.append(np.ascontiguousarray(m.weight.detach().numpy().T.astype(np.float32)))
+            biases.append(np.ascontiguousarray(m.bias.detach().numpy().astype(np.float32)))
+    test_x, _ = synthesize(np.random.default_rng(options.seed + 1), list(sequences), list(fps), 64, error_model,
+                           options.taps_s)  # fmt: skip
+    with torch.no_grad():
+        xt = ((torch.tensor(test_x, dtype=torch.float64) - mean_t) / std_t).float()
+        mu, logvar = heads(net(xt))
+        sigma = torch.exp(0.5 * logvar)
+    info = dict(meta or {})
+    info.update(
+        {
+            "hidden": list(options.hidden),
+            "rounds": options.rounds,
+            "samples_per_round": options.samples_per_round,
+            "epochs_per_round": options.epochs_per_round,
+            "batch": options.batch,
+            "lr": options.lr,
+            "seed": options.seed,
+            "error_model": error_model.to_dict(),
+            "training_seconds": round(time.perf_counter() - t_start, 1),
+            "torch": str(torch.__version__),
+        }
+    )
+    return PosturePrior(
+        tuple(weights),
+        tuple(biases),
+        mean.astype(np.float64),
+        std.astype(np.float64),
+        tuple(options.taps_s),
+        info,
+        test_x.astype(np.float64),
+        mu.numpy().astype(np.float64),
+        sigma.numpy().astype(np.float64),
+    )
