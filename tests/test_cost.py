@@ -31,6 +31,7 @@ def _with_weights(problem, **named):
         "angle_trust": cost.TRUST_MARGIN,
         "w_angle_rate": cost.W_RATE,
         "angle_rate": cost.RATE_MARGIN,
+        "w_prior": cost.W_PRIOR,
     }
     w = problem.weights.copy()
     for k, v in named.items():
@@ -46,8 +47,10 @@ def _with_weights(problem, **named):
         {"w_angle_trust": 5.0, "angle_trust": 0.05},  # trust region, most pairs beyond δ
         {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
         {"w_angle_rate": 5.0, "angle_rate": 0.02},  # rate band (the problem's rate targets are set below)
+        {"w_prior": 3.0},  # posture prior J_P (its directions are turned away from x0's limbs below)
+        {"w_prior": 0.0},  # … and without it
     ],
-    ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin", "angle-rate"],
+    ids=["default", "relative-angles", "angle-trust", "angle-trust-zero-margin", "angle-rate", "prior", "no-prior"],
 )
 @pytest.mark.parametrize("gain", [1.0, 2.5], ids=["gain1", "gain2.5"])
 def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain):
@@ -61,6 +64,11 @@ def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain
         targets = problem.world_angles[ANGLE_LIMB_PAIRS[:, 0], ANGLE_LIMB_PAIRS[:, 1]] + 0.3
         targets[3] = np.nan
         problem = problem._replace(rate_targets=targets)
+    if named.get("w_prior"):  # prior directions 0.3 rad off the world's, unequal weights
+        rng = np.random.default_rng(5)
+        dirs = problem.world_dirs + rng.normal(0, 0.3, problem.world_dirs.shape)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        problem = problem._replace(prior_dirs=dirs, prior_w=rng.uniform(0.1, 1.0, len(dirs)))
     x = x0 + np.random.default_rng(1).normal(0, 0.05, x0.shape)
     f, g = _grad(x, problem)
     assert f == pytest.approx(cost_reference(x, problem), rel=1e-12)
@@ -145,3 +153,27 @@ def test_line_of_sight_term_is_quadratic_not_quartic_at_lambda_half(frame_proble
 def test_visibility_weight_is_the_papers_f():
     assert visibility_weight(1.0, 3.0) == pytest.approx(1.0)
     assert visibility_weight(0.0, 3.0) == pytest.approx(0.5 + 0.5 * np.exp(-3.0))
+
+
+def test_prior_term_by_hand(frame_problem):
+    """J_P alone at a solution whose limbs all point along the prior's directions is 0; turning one limb's prior
+    direction by θ gives w_P·c·[(1 − λ2 cos θ)² − (1 − λ2)²]."""
+    from physiopose import cost
+    from physiopose.skeleton import points_from_joints
+
+    problem, x0 = frame_problem
+    k = cost.limb_vectors(points_from_joints(x0.reshape(12, 3)))
+    dirs = k / np.linalg.norm(k, axis=1, keepdims=True)
+    w = np.zeros_like(problem.weights)
+    w[cost.W_PRIOR], w[cost.LAMBDA2], w[cost.S_TARGET] = 2.0, 0.5, 1.0
+    c = np.zeros(len(dirs))
+    c[3] = 0.7
+    p = problem._replace(weights=w, prior_dirs=dirs, prior_w=c)
+    assert _grad(x0, p)[0] == pytest.approx(0.0, abs=1e-12)
+    theta = 0.4
+    axis = np.cross(dirs[3], [0.0, 0.0, 1.0])
+    axis /= np.linalg.norm(axis)
+    turned = dirs.copy()
+    turned[3] = np.cos(theta) * dirs[3] + np.sin(theta) * np.cross(axis, dirs[3])
+    expected = 2.0 * 0.7 * ((1 - 0.5 * np.cos(theta)) ** 2 - 0.25)
+    assert _grad(x0, p._replace(prior_dirs=turned))[0] == pytest.approx(expected, rel=1e-9)

@@ -274,3 +274,50 @@ def test_rate_band_removes_a_single_frame_elbow_jump_that_the_world_does_not_mak
     world = np.abs(np.diff(pp.angles.body_angles(rec.world)["left_elbow_flexion"][27:34])).max()
     assert jump(on) < jump(off)
     assert jump(on) <= world + pp.config.DEFAULT_CONFIG.angle_rate_deg + 5.0, (jump(on), world)
+
+
+def test_no_prior_is_the_engine_without_the_prior_term(short_recording):
+    """``prior="none"`` and ``w_prior = 0`` give the same results bit for bit; the shipped prior changes them."""
+    rec = short_recording
+    args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    none = pp.refine_sequence(*args, config=pp.RefinementConfig(prior="none"))
+    zero = pp.refine_sequence(*args, config=pp.RefinementConfig(w_prior=0.0))
+    with_prior = pp.refine_sequence(*args)
+    assert np.array_equal(none.camera_frame, zero.camera_frame)
+    assert not np.allclose(none.camera_frame, with_prior.camera_frame, atol=1e-4)
+
+
+@pytest.mark.parametrize("t", [3, 17, 27], ids=["warm-up", "steady", "after-gap"])
+def test_streamed_prior_sees_the_causal_taps_of_the_recording(short_recording, t):
+    """The compiled step's ring buffer feeds the network the same taps as the offline
+    :func:`physiopose.prior.features.sequence_taps` (held at the first frame after a gap)."""
+    from physiopose.prior import load_prior
+    from physiopose.prior.features import sequence_taps, tap_offsets
+    from physiopose.prior.validation import focal_of
+    from physiopose.step import directions_with_inclinations
+
+    rec = short_recording
+    normalized = rec.normalized.copy()
+    world = rec.world.copy()
+    normalized[20:23] = np.nan
+    world[20:23] = np.nan
+    refiner = pp.Refiner(rec.camera, rec.fps)
+    for k in range(t):
+        refiner.step(normalized[k], world[k], rec.visibility[k])
+    problem, _ = refiner.setup(normalized[t], world[t], rec.visibility[t])
+    prior = load_prior()
+    focal = focal_of(rec.camera, normalized[:, JOINTS, :2])
+    valid = np.isfinite(focal).all(axis=(1, 2))
+    taps = sequence_taps(focal, valid, tap_offsets(prior.taps_s, rec.fps))[t : t + 1]
+    mu, sigma = prior.predict(taps)
+    expected = directions_with_inclinations(mu[0], problem.rays, problem.world_dirs)
+    np.testing.assert_allclose(problem.prior_dirs, expected, atol=1e-9)
+    c = pp.RefinementConfig().prior_sigma
+    np.testing.assert_allclose(problem.prior_w, problem.limb_w / (1 + sigma[0] ** 2 / c**2), rtol=1e-9)
+
+
+def test_an_unreadable_prior_fails_when_the_refiner_is_made(tmp_path, short_recording):
+    bad = tmp_path / "p.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a posture-prior file"):
+        pp.Refiner(short_recording.camera, 30.0, config=pp.RefinementConfig(prior=str(bad)))

@@ -17,13 +17,18 @@ if TYPE_CHECKING:
     from physiopose.angles import ANGLE_NAMES, body_angles
     from physiopose.bones import BoneRatioState
     from physiopose.camera import Camera
+    from physiopose.config import RefinementConfig
     from physiopose.pipeline import FrameResult, RefinementResult, Refiner, refine_sequence
+    from physiopose.prior import PosturePrior, load_prior
 
 _PUBLIC = {
     "ANGLE_NAMES": "physiopose.angles",
     "body_angles": "physiopose.angles",
     "BoneRatioState": "physiopose.bones",
     "Camera": "physiopose.camera",
+    "RefinementConfig": "physiopose.config",
+    "PosturePrior": "physiopose.prior",
+    "load_prior": "physiopose.prior",
     "FrameResult": "physiopose.pipeline",
     "RefinementResult": "physiopose.pipeline",
     "Refiner": "physiopose.pipeline",
@@ -44,9 +49,12 @@ __all__ = [
     "BoneRatioState",
     "Camera",
     "FrameResult",
+    "PosturePrior",
+    "RefinementConfig",
     "RefinementResult",
     "Refiner",
     "body_angles",
+    "load_prior",
     "refine_sequence",
     "__version__",
 ]

@@ -65,7 +65,7 @@ class RefinementConfig:
     """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
     ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without
     it, bit for bit as before the prior existed; ``--prior none`` on the command line)."""
-    w_prior: float = 1.0
+    w_prior: float = 3.0
     """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.cost`). 0 switches it off,
     like ``prior="none"``."""
     prior_sigma: float = 0.2

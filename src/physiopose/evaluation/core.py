@@ -29,6 +29,7 @@ import numpy as np
 from physiopose import baselines, metrics
 from physiopose.angles import ANGLE_NAMES
 from physiopose.camera import Camera
+from physiopose.config import DEFAULT_CONFIG
 from physiopose.evaluation import stats
 from physiopose.io import to_jsonable
 from physiopose.skeleton import JOINTS, LANDMARK_NAMES, bone_lengths, fixed_bone_sum
@@ -44,6 +45,7 @@ METHODS: dict[str, str] = {
     "left/right, hips outwards), no 2D fusion",
     "refined_reset": "physiopose refinement, bone ratios reset at each video",
     "refined_reused": "physiopose refinement, bone ratios reused from the previous video of the same person",
+    "refined_no_prior": "physiopose refinement without the learnt posture prior (--prior none), bone ratios reset",
 }
 METHOD_LABELS: dict[str, str] = {
     "blazepose": "BlazePose",
@@ -52,6 +54,7 @@ METHOD_LABELS: dict[str, str] = {
     "bone_length_only": "Bone-length only",
     "refined_reset": "Refined (reset)",
     "refined_reused": "Refined (reused)",
+    "refined_no_prior": "Refined, no prior",
 }
 PRIMARY = ("refined_reset", "blazepose")
 JOINT_LABELS: tuple[str, ...] = tuple(LANDMARK_NAMES[i] for i in JOINTS)
@@ -216,7 +219,7 @@ def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
 # methods
 # ---------------------------------------------------------------------------------------------------------------
 def run_methods(
-    seq: SequenceInput, previous_ratios: Any = None, height_m: float | None = None
+    seq: SequenceInput, previous_ratios: Any = None, height_m: float | None = None, config: Any = None
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """All :data:`METHODS` on one sequence.
 
@@ -241,6 +244,8 @@ def run_methods(
     out["one_euro"] = timed("one_euro", lambda: baselines.one_euro(w, seq.fps))
     out["bone_length_only"] = timed("bone_length_only", lambda: baselines.bone_length_only(w))
     kw: dict[str, Any] = dict(fps=seq.fps, camera=seq.camera, height_m=height_m)
+    if config is not None:
+        kw["config"] = config
     res = timed("refined_reset", lambda: refine_sequence(seq.normalized, w, seq.visibility, **kw))
     out["refined_reset"] = res.world
     if previous_ratios is None:
@@ -252,6 +257,10 @@ def run_methods(
             lambda: refine_sequence(seq.normalized, w, seq.visibility, bone_ratios=previous_ratios, **kw),
         )
     out["refined_reused"] = res2.world
+    no_prior = (config or DEFAULT_CONFIG).with_(prior="none")
+    out["refined_no_prior"] = timed(
+        "refined_no_prior", lambda: refine_sequence(seq.normalized, w, seq.visibility, config=no_prior, **kw)
+    ).world
     info = {
         "ratios_reset": res.bone_ratios,
         "ratios_reused": res2.bone_ratios,

@@ -25,6 +25,7 @@ COLORS = {
     "bone_length_only": "#ff7f0e",
     "refined_reset": "#2ca02c",
     "refined_reused": "#98df8a",
+    "refined_no_prior": "#8c564b",
 }
 _ANGLE_SHORT = {
     k: k.replace("_flexion", " flex.").replace("_elevation", " elev.").replace("left_", "L ").replace("right_", "R ")

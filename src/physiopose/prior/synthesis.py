@@ -6,13 +6,18 @@ all round, horizontal distance 1.8–7 m, camera height 0.3–2.3 m, aimed at a 
 anywhere in the middle of the view, roll ±4°, and a field of view of 45–80° across the long side of a 16:9 image in
 landscape or portrait (phones and webcams) — so that the model does not learn one studio's eight cameras.
 
+**Other bodies** (:func:`augment_bodies`): each sample's skeleton is mirrored left/right with probability ½ and
+its segments are rescaled by independent factors (pelvis, trunk, each humerus, forearm, femur and tibia: ±6 %
+standard deviation, Winter's anthropometric spread), so that three subjects' motion does not teach three bodies.
+
 **BlazePose's error model** (:class:`ErrorModel`, fitted by :func:`fit_error_model` on BlazePose/ground-truth pairs).
 BlazePose's landmarks are not motion capture's joint centres, and its errors are smooth in time. Per joint ``j``:
 
 * an offset ``o_j`` (metres) in the frame of its segment ``B_j`` (axis along the segment, lateral from the
   pelvis or shoulder line): ``X̃_j = X_j + B_j·o_j`` — e.g. BlazePose's hip landmarks sit above and outside the
   Vicon hip joint centres. Fitted by least squares on the linearised projection ``Δp ≈ ∂π/∂X · B_j·o_j`` of
-  hip-centred 2D residuals (so a calibration's translation error drops out);
+  hip-centred 2D residuals (so a calibration's translation error drops out), all joints at once since the hips'
+  offsets move the centre;
 * a residual 2D noise, per joint, in units of the 2D size ``s`` (:mod:`physiopose.prior.features`): standard
   deviation ``σ_j`` and a first-order autoregression with lag-one correlation ``ρ_j`` at 60 frames/s, so that the
   taps of one sample share most of their error as BlazePose's frames do;
@@ -135,6 +140,25 @@ def _two_d_size(p: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(np.sum((p - h[..., None, :]) ** 2, axis=-1), axis=-1))
 
 
+def _hip_centred_design(xg: np.ndarray) -> np.ndarray:
+    """``(T, 12, 3)`` camera-frame joints → ``(T, 24, 36)``: the linearised hip-centred 2D residual of offsets
+    ``o`` (36,) in the segment frames, ``r_j = A_j·o_j − ½(A_LH·o_LH + A_RH·o_RH)`` with ``A_j = ∂π/∂X · B_j``."""
+    z = xg[..., 2]
+    jac = np.zeros(xg.shape[:2] + (2, 3))
+    jac[..., 0, 0] = 1 / z
+    jac[..., 1, 1] = 1 / z
+    jac[..., 0, 2] = -xg[..., 0] / z**2
+    jac[..., 1, 2] = -xg[..., 1] / z**2
+    a = jac @ segment_frames(xg)  # (T, 12, 2, 3)
+    t = len(xg)
+    m = np.zeros((t, N_JOINTS, 2, N_JOINTS, 3))
+    for j in range(N_JOINTS):
+        m[:, j, :, j, :] += a[:, j]
+        m[:, j, :, J_L_HIP, :] -= 0.5 * a[:, J_L_HIP]
+        m[:, j, :, J_R_HIP, :] -= 0.5 * a[:, J_R_HIP]
+    return m.reshape(t, 2 * N_JOINTS, 3 * N_JOINTS)
+
+
 def fit_error_model(pairs: list[tuple[np.ndarray, np.ndarray]], fps: float = 60.0) -> ErrorModel:
     """Fit :class:`ErrorModel` to BlazePose/ground-truth pairs.
 
@@ -143,8 +167,9 @@ def fit_error_model(pairs: list[tuple[np.ndarray, np.ndarray]], fps: float = 60.
             coordinates and the time-aligned ground-truth joint centres in that camera's frame (NaN rows skipped).
         fps: their frame rate.
     """
-    ata = np.zeros((N_JOINTS, 3, 3))
-    atb = np.zeros((N_JOINTS, 3))
+    n_u = 3 * N_JOINTS
+    ata = np.zeros((n_u, n_u))
+    atb = np.zeros(n_u)
     kept = []
     for pb, xg in pairs:
         ok = np.isfinite(pb).all(axis=(1, 2)) & np.isfinite(xg).all(axis=(1, 2))
@@ -155,24 +180,19 @@ def fit_error_model(pairs: list[tuple[np.ndarray, np.ndarray]], fps: float = 60.
         hb = 0.5 * (pb[:, J_L_HIP] + pb[:, J_R_HIP])
         hg = 0.5 * (pg[:, J_L_HIP] + pg[:, J_R_HIP])
         r = (pb - hb[:, None]) - (pg - hg[:, None])  # hip-centred residual (T, 12, 2)
-        z = xg[..., 2]
-        jac = np.zeros(xg.shape[:2] + (2, 3))
-        jac[..., 0, 0] = 1 / z
-        jac[..., 1, 1] = 1 / z
-        jac[..., 0, 2] = -xg[..., 0] / z**2
-        jac[..., 1, 2] = -xg[..., 1] / z**2
-        a = jac @ segment_frames(xg)  # (T, 12, 2, 3)
+        m = _hip_centred_design(xg)  # (T, 24, 36): r ≈ m · o
         big = np.linalg.norm(r, axis=-1) > 3 * _two_d_size(pg)[:, None]
-        w = (~big).astype(float)
-        ata += np.einsum("tj,tjki,tjkl->jil", w, a, a)
-        atb += np.einsum("tj,tjki,tjk->ji", w, a, r)
-        kept.append((pb, xg, a, r))
+        w = np.repeat((~big).astype(float), 2, axis=1)
+        ata += np.einsum("tr,tri,trk->ik", w, m, m)
+        atb += np.einsum("tr,tri,tr->i", w, m, r.reshape(len(r), -1))
+        kept.append((xg, m, r))
     if not kept:
         raise ValueError("no BlazePose/ground-truth pair with at least 10 valid frames")
-    offsets = np.stack([np.linalg.solve(ata[j] + 1e-6 * np.eye(3), atb[j]) for j in range(N_JOINTS)])
+    ridge = 1e-6 * np.trace(ata) / n_u
+    offsets = np.linalg.solve(ata + ridge * np.eye(n_u), atb).reshape(N_JOINTS, 3)
     res_all, ac_num, ac_den = [], np.zeros(N_JOINTS), np.zeros(N_JOINTS)
-    for _, xg, a, r in kept:
-        pred = np.einsum("tjki,ji->tjk", a, offsets)
+    for xg, m, r in kept:
+        pred = (m @ offsets.reshape(-1)).reshape(r.shape)
         e = (r - pred) / _two_d_size(focal(xg))[:, None, None]
         e = e - np.median(e, axis=0)  # a camera's own constant bias is not BlazePose's
         res_all.append(e)
@@ -240,6 +260,38 @@ def _rot_z(a):
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
+_MIRROR = np.array(
+    [J_R_SHOULDER, J_L_SHOULDER, _J[R_ELBOW], _J[L_ELBOW], _J[R_WRIST], _J[L_WRIST], J_R_HIP, J_L_HIP, _J[R_KNEE],
+     _J[L_KNEE], _J[R_ANKLE], _J[L_ANKLE]]
+)  # fmt: skip
+"""Joint index of each joint's mirror image (left ↔ right)."""
+_CHAINS = (
+    # (parent, child, scale group) in the order the chain is rebuilt; -1 is the hip mid-point
+    (-1, J_L_HIP, 0), (-1, J_R_HIP, 0), (-1, J_L_SHOULDER, 1), (-1, J_R_SHOULDER, 1),
+    (J_L_SHOULDER, _J[L_ELBOW], 2), (J_R_SHOULDER, _J[R_ELBOW], 3), (_J[L_ELBOW], _J[L_WRIST], 4),
+    (_J[R_ELBOW], _J[R_WRIST], 5), (J_L_HIP, _J[L_KNEE], 6), (J_R_HIP, _J[R_KNEE], 7), (_J[L_KNEE], _J[L_ANKLE], 8),
+    (_J[R_KNEE], _J[R_ANKLE], 9),
+)  # fmt: skip
+
+
+def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: float = 0.06) -> np.ndarray:
+    """``(N, K, 12, 3)`` lab-frame samples (K taps of one body each) → other bodies doing the same: mirrored
+    (lab x → −x with left and right exchanged) with probability ½, segments rescaled by ``N(1, scale_std²)``
+    factors (one per segment group and sample, the same on every tap), rebuilt from the hip mid-point outwards."""
+    n = joints.shape[0]
+    out = joints.copy()
+    flip = rng.random(n) < 0.5
+    out[flip] = out[flip][:, :, _MIRROR] * np.array([-1.0, 1.0, 1.0])
+    scale = np.clip(rng.normal(1.0, scale_std, (n, 10)), 0.8, 1.2)
+    src = out.copy()
+    hip_mid = 0.5 * (src[:, :, J_L_HIP] + src[:, :, J_R_HIP])
+    for parent, child, group in _CHAINS:
+        p_src = hip_mid if parent == -1 else src[:, :, parent]
+        p_new = hip_mid if parent == -1 else out[:, :, parent]
+        out[:, :, child] = p_new + scale[:, None, group, None] * (src[:, :, child] - p_src)
+    return out
+
+
 def synthesize(
     rng: np.random.Generator,
     sequences: list[np.ndarray],
@@ -250,7 +302,8 @@ def synthesize(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
     frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
-    camera with BlazePose-like 2D, and the true limb inclinations ``(n, 13)`` at that frame.
+    camera with BlazePose-like 2D (another body: :func:`augment_bodies`), and the true limb inclinations
+    ``(n, 13)`` at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     lengths = np.array([len(s) for s in sequences])
@@ -265,6 +318,7 @@ def synthesize(
         for k, tau in enumerate(taps_s):
             idx = np.maximum(t0 - int(round(tau * fps[i])), 0)
             joints[sel, k] = sequences[i][idx]
+    joints = augment_bodies(rng, joints)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])
     rot, t = random_cameras(rng, root)
     cam = np.einsum("nij,nkmj->nkmi", rot, joints) + t[:, None, None, :]

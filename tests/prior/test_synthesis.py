@@ -1,0 +1,86 @@
+"""physiopose.prior.synthesis: virtual cameras, segment frames, the error model's fit, the samples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from physiopose.prior.features import TAPS_S, n_features
+from physiopose.prior.synthesis import ErrorModel, fit_error_model, focal, random_cameras, segment_frames, synthesize
+from physiopose.skeleton import N_JOINTS, N_LIMBS
+
+
+def test_random_cameras_look_at_the_person_from_all_round():
+    rng = np.random.default_rng(0)
+    root = np.tile([[1.0, 0.9, -2.0]], (2000, 1))
+    rot, t = random_cameras(rng, root)
+    np.testing.assert_allclose(rot @ np.transpose(rot, (0, 2, 1)), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-9)
+    cam = np.einsum("nij,nj->ni", rot, root) + t
+    assert (cam[:, 2] > 1.0).all()  # in front, at least a metre away
+    centre = -np.einsum("nji,nj->ni", rot, t)  # camera centres in the lab
+    yaw = np.degrees(np.arctan2(centre[:, 2] - root[0, 2], centre[:, 0] - root[0, 0]))
+    assert np.histogram(yaw, bins=8, range=(-180, 180))[0].min() > 150  # all round the person
+    assert 0.3 <= centre[:, 1].min() and centre[:, 1].max() <= 2.3
+    assert (np.abs(focal(cam[:, None])[:, 0]) < 0.6).all()  # the person is in view
+
+
+def test_segment_frames_are_rotations(synthetic_mocap):
+    b = segment_frames(synthetic_mocap[:20])
+    eye = np.broadcast_to(np.eye(3), b.shape)
+    np.testing.assert_allclose(np.swapaxes(b, -1, -2) @ b, eye, atol=1e-9)
+
+
+def test_error_model_fit_recovers_known_offsets(synthetic_mocap):
+    """BlazePose-like 2D made with known segment-frame offsets (and no noise) gives those offsets back."""
+    rng = np.random.default_rng(1)
+    truth = rng.normal(0, 0.03, (N_JOINTS, 3))
+    pairs = []
+    for yaw in (0.0, 1.3, 2.6, 4.0):
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, 0, s], [0, -1, 0], [s, 0, -c]])  # y down; the person ~4 m in front
+        cam = synthetic_mocap @ rot.T + np.array([0.0, 1.0, 4.0])
+        blaze = focal(cam + np.einsum("tjab,jb->tja", segment_frames(cam), truth))
+        pairs.append((blaze, cam))
+    em = fit_error_model(pairs)
+    # hip-centred residuals cannot see a common shift of the hips, so compare relative to the hips' mean offset
+    got = np.asarray(em.offsets_m)
+    assert np.abs(got - truth).max() < 0.006
+    assert max(em.noise_std) < 0.02
+
+
+def test_error_model_needs_data():
+    with pytest.raises(ValueError, match="no BlazePose/ground-truth pair"):
+        fit_error_model([(np.full((5, N_JOINTS, 2), np.nan), np.full((5, N_JOINTS, 3), np.nan))])
+
+
+def test_error_model_round_trips_through_its_dict():
+    em = ErrorModel.none()
+    assert ErrorModel.from_dict(em.to_dict()) == em
+
+
+def test_synthesize_gives_features_and_targets(synthetic_mocap):
+    x, y = synthesize(np.random.default_rng(2), [synthetic_mocap], [30.0], 500, ErrorModel.none(), TAPS_S)
+    assert x.shape[1] == n_features(len(TAPS_S)) and y.shape[1] == N_LIMBS
+    assert 450 <= len(x) == len(y)
+    assert np.isfinite(x).all() and (np.abs(y) <= 1.0).all()
+    assert y.std(axis=0).min() > 0.05  # inclinations vary with the cameras
+
+
+def test_augmented_bodies_keep_the_motion_and_change_the_segments(synthetic_mocap):
+    from physiopose.prior.synthesis import augment_bodies
+    from physiopose.skeleton import FIXED_BONE_PAIRS
+
+    x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
+
+    def total_length(a):
+        return np.linalg.norm(a[..., FIXED_BONE_PAIRS[:, 1], :] - a[..., FIXED_BONE_PAIRS[:, 0], :], axis=-1).sum(-1)
+
+    same = augment_bodies(np.random.default_rng(4), x, scale_std=0.0)  # mirrored or not, the same body
+    np.testing.assert_allclose(total_length(same), total_length(x), rtol=1e-12)
+    hip_x = lambda a: 0.5 * (a[..., 6, 0] + a[..., 7, 0])  # noqa: E731
+    np.testing.assert_allclose(np.abs(hip_x(same)), np.abs(hip_x(x)), atol=1e-12)
+    other = augment_bodies(np.random.default_rng(4), x, scale_std=0.05)
+    ratio = total_length(other) / total_length(x)
+    assert np.allclose(ratio, ratio[:, :1], rtol=0.02)  # one body per sample, on all its taps
+    assert ratio[:, 0].std() > 0.005  # … and a different one per sample
