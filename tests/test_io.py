@@ -871,3 +871,62 @@ def test_person_column_with_a_non_id_is_rejected(tmp_path, sequence):
 def test_person_ids_are_not_written_to_json(tmp_path, sequence):
     with pytest.raises(ValueError, match="not in JSON"):
         io.write_landmarks(tmp_path / "a.json", sequence, person=np.zeros(T))
+
+
+# ------------------------------------------------------------------------------------------------ hostile tables
+# (issue 22: a 690 kB CSV of 100,000 column names held a service worker for ~5 minutes; the reply echoed them all)
+
+
+def _wide_header(n: int) -> str:
+    return ",".join(f"c{i}" for i in range(n))
+
+
+@pytest.mark.parametrize("n_columns", [100, 100_000])
+def test_a_csv_with_too_many_columns_is_refused_before_pandas_parses_it(tmp_path, monkeypatch, n_columns) -> None:
+    import pandas as pd
+
+    p = tmp_path / "wide.csv"
+    p.write_text(_wide_header(n_columns) + "\n" + ",".join("1" * n_columns) + "\n")
+
+    def parse(*args, **kwargs):
+        raise AssertionError("pandas was asked to parse the table")
+
+    monkeypatch.setattr(pd, "read_csv", parse)
+    with pytest.raises(ValueError, match="a landmark table") as err:
+        io.read_landmarks(p, max_frames=100)
+    assert len(str(err.value)) < 400
+
+
+def test_a_parquet_with_too_many_columns_is_refused_before_it_is_read(tmp_path, monkeypatch) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    p = tmp_path / "wide.parquet"
+    pq.write_table(pa.table({f"c{i}": [1.0] for i in range(100)}), p)
+
+    def read(*args, **kwargs):
+        raise AssertionError("the table was read")
+
+    monkeypatch.setattr(pq, "read_table", read)
+    with pytest.raises(ValueError, match="100 columns, more than the 64 a landmark table may have"):
+        io.read_landmarks(p, max_frames=100)
+
+
+def test_a_wrong_columns_message_names_at_most_five_columns(tmp_path, table) -> None:
+    """Before: every unexpected column was listed (a 26 kB reply to a 17 kB upload of 3,000 columns)."""
+    extra = {f"unexpected_column_with_a_long_name_{i:02d}_" + "x" * 30: 0.0 for i in range(50)}
+    p = tmp_path / "extra.csv"
+    table.assign(**extra).to_csv(p, index=False)
+    with pytest.raises(ValueError, match=r"unexpected \[.*\] and 45 more\)") as err:
+        io.read_landmarks(p)
+    assert len(str(err.value)) < 600 and "\n" not in str(err.value)
+
+
+def test_a_long_cell_is_cut_in_the_message(tmp_path, table) -> None:
+    p = tmp_path / "cell.csv"
+    bad = table.astype({"x": object})
+    bad.loc[3, "x"] = "y" * 10_000
+    bad.to_csv(p, index=False)
+    with pytest.raises(ValueError, match="column 'x' must be numeric") as err:
+        io.read_landmarks(p)
+    assert len(str(err.value)) < 300

@@ -126,18 +126,54 @@ def _columns_of(df: pandas.DataFrame) -> list[str]:
     return list(LANDMARK_COLUMNS) + ([PERSON_COLUMN] if PERSON_COLUMN in df.columns else [])
 
 
+MAX_TABLE_COLUMNS = 64
+"""Most columns a landmark table's header may name (it needs 9, or 10 with ``person``). Checked before a table is
+parsed: pandas makes an object per column, and a CSV header of 100,000 names in a 690 kB upload held a service
+worker for minutes."""
+
+_NAMES_SHOWN = 5
+_NAME_CHARS = 40
+
+
+def _names(names: list[str]) -> str:
+    """At most :data:`_NAMES_SHOWN` column names, each cut to :data:`_NAME_CHARS` characters, and how many more:
+    an error message stays one short line whatever the file's header holds (a reply must not echo an upload)."""
+    shown = [n if len(n) <= _NAME_CHARS else n[:_NAME_CHARS] + "…" for n in names[:_NAMES_SHOWN]]
+    more = len(names) - len(shown)
+    return repr(shown) + (f" and {more} more" if more > 0 else "")
+
+
+def _short(value: Any) -> str:
+    """``repr(value)`` cut to :data:`_NAME_CHARS` characters (a cell of a file can be megabytes long)."""
+    text = repr(value)
+    return text if len(text) <= _NAME_CHARS else text[:_NAME_CHARS] + "…"
+
+
+def _check_column_count(n: int, where: str) -> None:
+    if n > MAX_TABLE_COLUMNS:
+        raise ValueError(
+            f"{where}: {n} columns, more than the {MAX_TABLE_COLUMNS} a landmark table may have "
+            f"(expected exactly {list(LANDMARK_COLUMNS)} and optionally {PERSON_COLUMN!r})"
+        )
+
+
 def _check_columns(df: pandas.DataFrame, where: str) -> None:
     """Exactly :data:`LANDMARK_COLUMNS` (and optionally :data:`PERSON_COLUMN`), each once, with integer and numeric
-    types where due."""
+    types where due. Linear in the number of columns (a ``Counter``, not ``list.count`` per column)."""
+    from collections import Counter
+
     pd = _import_pandas()
-    cols = list(df.columns)
+    cols = [str(c) for c in df.columns]
+    _check_column_count(len(cols), where)
     expected = _columns_of(df)
     if set(cols) != set(expected) or len(cols) != len(expected):
-        missing = [c for c in LANDMARK_COLUMNS if c not in cols]
-        extra = [c for c in cols if c not in expected]
-        dup = sorted({c for c in cols if cols.count(c) > 1})
+        counts = Counter(cols)
+        missing = [c for c in LANDMARK_COLUMNS if c not in counts]
+        wanted = set(expected)
+        extra = [c for c in cols if c not in wanted]
+        dup = sorted(c for c, k in counts.items() if k > 1)
         parts = [
-            f"{what} {names}"
+            f"{what} {_names(names)}"
             for what, names in (("missing", missing), ("unexpected", extra), ("duplicated", dup))
             if names
         ]
@@ -152,7 +188,7 @@ def _check_columns(df: pandas.DataFrame, where: str) -> None:
         if bad.any():
             raise ValueError(
                 f"{where}: column {PERSON_COLUMN!r} must hold person ids (integers >= 0) or be empty, "
-                f"got {df[PERSON_COLUMN][bad].iloc[0]!r}"
+                f"got {_short(df[PERSON_COLUMN][bad].iloc[0])}"
             )
     if len(df) == 0:
         raise ValueError(f"{where}: landmark table has no rows")
@@ -165,7 +201,7 @@ def _check_columns(df: pandas.DataFrame, where: str) -> None:
         if not pd.api.types.is_numeric_dtype(df[c]):
             bad = pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()
             example = df[c][bad].iloc[0] if bad.any() else df[c].iloc[0]
-            raise ValueError(f"{where}: column {c!r} must be numeric, found {example!r}")
+            raise ValueError(f"{where}: column {c!r} must be numeric, found {_short(example)}")
 
 
 def _source_index(df: pandas.DataFrame, where: str) -> np.ndarray:
@@ -422,8 +458,10 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         import pyarrow.parquet as pq
 
         try:
+            metadata = pq.ParquetFile(p).metadata
+            _check_column_count(metadata.num_columns, str(p))
             if max_rows is not None:
-                _check_parquet_size(pq.ParquetFile(p).metadata, max_rows, p)
+                _check_parquet_size(metadata, max_rows, p)
             table = pq.read_table(p, read_dictionary=["name", "source"])  # categoricals, not 2 M strings
         except (OSError, ValueError) as exc:
             if isinstance(exc, LandmarkLimitError):
@@ -436,12 +474,13 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         del table
     else:
         with open(p, encoding="utf-8") as fh:
-            first = fh.readline()
+            first = fh.readline(1 << 20)  # bounded: a file of one 60 MB line is no landmark table either
             if first.startswith(_CSV_META_PREFIX):  # files of physiopose <= 0.2.0: the metadata as a first line
                 meta = _parse_meta(first[len(_CSV_META_PREFIX) :], p)
             else:
                 fh.seek(0)
                 meta = _read_csv_sidecar(p)
+            _check_csv_header(fh, p)
             try:
                 df = pd.read_csv(
                     fh,
@@ -460,6 +499,24 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
     _validate_table(df, str(p))
     _check_complete(df, meta, p)
     return df, meta
+
+
+_CSV_HEADER_CHARS = 4096
+"""Longest CSV header line read (the ten column names take 70 characters)."""
+
+
+def _check_csv_header(fh: Any, p: Path) -> None:
+    """Refuse a CSV whose header names more than :data:`MAX_TABLE_COLUMNS` columns, before pandas parses it
+    (reading at most :data:`_CSV_HEADER_CHARS` characters); ``fh`` is left where it was."""
+    pos = fh.tell()
+    line = fh.readline(_CSV_HEADER_CHARS + 1)
+    fh.seek(pos)
+    if len(line) > _CSV_HEADER_CHARS and not line.endswith("\n"):
+        raise ValueError(
+            f"{p}: the CSV header line is longer than {_CSV_HEADER_CHARS} characters; a landmark table has "
+            f"the columns {list(LANDMARK_COLUMNS)}"
+        )
+    _check_column_count(line.count(",") + 1, str(p))
 
 
 CSV_META_FORMAT = "physiopose.landmarks_meta"
