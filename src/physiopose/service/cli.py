@@ -88,6 +88,9 @@ def serve(
     hardening: dict[str, Any] = {
         "http": "auto" if HeaderTimeoutProtocol is None else HeaderTimeoutProtocol,
         "limit_concurrency": settings.max_connections or None,
+        # the same bound on request heads for uvicorn's h11 protocol (used without httptools); HeaderTimeoutProtocol
+        # applies max_header_bytes itself
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
     }
     typer.echo(
         f"physiopose service on http://{host}:{port} ({n_workers} worker{'s' if n_workers > 1 else ''}"

@@ -10,7 +10,8 @@
   (the access log and the WebSocket "accepted" lines print the path with its query string).
 * :class:`HeaderTimeoutProtocol`: uvicorn's httptools protocol with a deadline for each request's headers
   (``PHYSIOPOSE_HEADER_TIMEOUT_S``, default 10 s): uvicorn itself waits forever for a slow client's headers
-  (slowloris).
+  (slowloris); and a bound on their size (``PHYSIOPOSE_MAX_HEADER_BYTES``, 32 KiB; 431 beyond): httptools
+  buffers header lines without any limit.
 """
 
 from __future__ import annotations
@@ -158,11 +159,44 @@ if HttpToolsProtocol is not None:
         """
 
         header_timeout_s: float | None = None
+        max_header_bytes: int | None = None
 
         def connection_made(self, transport: Any) -> None:  # type: ignore[override]
             self._header_timer: asyncio.TimerHandle | None = None
+            self._head_bytes = 0  # bytes received since the current request head began
+            self._in_head = True  # no request's headers are complete yet (a new connection, or after a body)
+            if type(self).max_header_bytes is None:
+                type(self).max_header_bytes = ServiceSettings.from_env().max_header_bytes
             super().connection_made(transport)
             self._arm_header_timer()
+
+        def data_received(self, data: bytes) -> None:
+            """Feed the parser, then refuse a request head that has grown past ``max_header_bytes`` (431).
+
+            Counted after feeding, so that a chunk holding the end of the headers and the start of a body is not
+            charged to the head; what the parser buffers stays under the bound plus one chunk (at most 256 KiB).
+            """
+            if self._in_head:
+                self._head_bytes += len(data)
+            super().data_received(data)
+            limit = type(self).max_header_bytes
+            if self._in_head and limit and self._head_bytes > limit and not self.transport.is_closing():
+                self._refuse_head(limit)
+
+        def _refuse_head(self, limit: int) -> None:
+            self._disarm_header_timer()
+            body = b'{"detail":"request headers exceed %d bytes"}' % limit
+            head = [b"HTTP/1.1 431 Request Header Fields Too Large"]
+            head += [name + b": " + value for name, value in _COMMON_HEADERS]
+            head += [
+                b"content-type: application/json",
+                b"content-length: %d" % len(body),
+                b"connection: close",
+            ]
+            self.logger.info("closing a connection whose request headers exceeded %d bytes", limit)
+            self.transport.write(b"\r\n".join(head) + b"\r\n\r\n" + body)
+            self.transport.close()
+            self.parser = None  # what it buffered goes now, not when the peer goes
 
         def _arm_header_timer(self) -> None:
             if self._header_timer is None:
@@ -191,7 +225,13 @@ if HttpToolsProtocol is not None:
 
         def on_headers_complete(self) -> None:
             self._disarm_header_timer()
+            self._in_head = False
+            self._head_bytes = 0
             super().on_headers_complete()
+
+        def on_message_complete(self) -> None:
+            super().on_message_complete()
+            self._in_head = True  # the next bytes on this connection are the next request's head
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm_header_timer()

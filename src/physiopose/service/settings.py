@@ -62,6 +62,9 @@ class ServiceSettings:
     """Time allowed for receiving a ``POST /v1/refine`` body (408 beyond: a slow upload cannot hold a slot)."""
     header_timeout_s: float = 10.0
     """Time allowed for a request's headers after the connection opens (slowloris); the connection is then closed."""
+    max_header_bytes: int = 32 * 1024
+    """Largest request head (request line and headers) a connection may send; beyond, 431 and the connection is
+    closed. uvicorn's httptools parser has no bound: 16 connections sending endless header lines took 1 GiB."""
     max_connections: int = 512
     """Open connections per worker process (uvicorn's ``limit_concurrency``); beyond, requests get 503."""
     auth_failures_per_minute: int = 30
