@@ -51,3 +51,23 @@ def test_bad_camera_values_are_rejected():
 def test_aspect_ratio_is_estimated_from_landmarks(short_recording):
     rec = short_recording
     assert estimate_aspect_ratio(rec.normalized, rec.world) == pytest.approx(1280 / 720)
+
+
+@pytest.mark.parametrize(
+    "intrinsics",
+    [(1e-300, 1e-300, 640.0, 360.0), (1108.0, 1e-3, 640.0, 360.0), (1108.0, 1108.0, 1e308, 360.0)],
+    ids=["tiny-focal", "tiny-fy", "huge-cx"],
+)
+def test_finite_but_absurd_intrinsics_are_rejected(intrinsics):
+    """Issue 22: they overflowed the lines of sight and the engine divided by zero (a ZeroDivisionError)."""
+    with pytest.raises(ValueError, match="Camera intrinsics out of range for a 1280x720 image"):
+        Camera(*intrinsics, 1280, 720)
+
+
+def test_extreme_but_computable_intrinsics_are_kept(short_recording):
+    import physiopose
+
+    rec = short_recording
+    for cam in (Camera(1.28, 1.28, 640.0, 360.0, 1280, 720), Camera(1108.0, 1108.0, -1.28e6, 1.28e6, 1280, 720)):
+        res = physiopose.refine_sequence(rec.normalized[:3], rec.world[:3], rec.visibility[:3], rec.fps, cam)
+        assert np.isfinite(res.world).all()

@@ -46,6 +46,15 @@ class Camera:
             raise ValueError(f"Camera focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"Camera image size must be positive, got {self.width}x{self.height}")
+        # finite but absurd intrinsics (fx = 1e-300, cx = 1e308) overflow the lines of sight and made the engine
+        # divide by zero; a focal length of 1e-3 image sizes is a field of view of 179.9°
+        size = max(int(self.width), int(self.height))
+        if min(self.fx, self.fy) < 1e-3 * size or max(abs(self.cx), abs(self.cy)) > 1e3 * size:
+            raise ValueError(
+                f"Camera intrinsics out of range for a {self.width}x{self.height} image: focal lengths must be at "
+                f"least {1e-3 * size:g} px and the principal point within {1e3 * size:g} px of the origin, got "
+                f"fx={self.fx:g}, fy={self.fy:g}, cx={self.cx:g}, cy={self.cy:g}"
+            )
 
     @classmethod
     def from_matrix(cls, K: np.ndarray, width: int, height: int) -> Camera:

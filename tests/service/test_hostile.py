@@ -11,8 +11,10 @@ from __future__ import annotations
 import json
 import socket
 import threading
+import urllib.parse
 
 import httpx
+import numpy as np
 import pytest
 from service_helpers import ServerProcess, make_key
 from websockets.exceptions import ConnectionClosed
@@ -124,3 +126,201 @@ def test_ordinary_requests_and_bodies_pass_the_header_bound(hostile_server):
     with httpx.Client() as c:  # a kept-alive connection: every request's head is counted from zero
         for _ in range(5):
             assert c.get(hostile_server.url + "/healthz", headers={"X-Long": "v" * 20_000}).status_code == 200
+
+
+# --- 4. numbers at the edge: 4xx / an error message, never a 500 or a 1011 --------------------------------------
+@pytest.fixture(scope="module")
+def small_json(svc_recording) -> bytes:
+    """Ten frames of landmark JSON (``physiopose.io``'s format), for ``POST /v1/refine``."""
+    from physiopose import io as pio
+
+    rec = svc_recording
+    seq = pio.LandmarkSequence(
+        time_s=np.arange(10) / 30.0,
+        normalized=rec.normalized[:10],
+        world=rec.world[:10],
+        visibility=rec.visibility[:10],
+        fps=30.0,
+    )
+    return pio.encode_landmarks_json(seq).encode()
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [
+        "fx=1e-300&fy=1e-300&cx=640&cy=360",
+        "fx=1108&fy=1108&cx=1e308&cy=360",
+        "fx=1108&fy=1e-300&cx=640&cy=360",
+        "fx=1e300&fy=1108&cx=640&cy=360",
+    ],
+    ids=["tiny-focal", "huge-cx", "tiny-fy", "huge-fx"],
+)
+def test_absurd_intrinsics_in_a_refine_query_are_a_422(hostile_server, small_json, camera):
+    """Before: 500, ZeroDivisionError in pipeline.sequence_steps (and a 500 without the security headers)."""
+    r = httpx.post(
+        f"{hostile_server.url}/v1/refine?fps=30&width=1280&height=720&{camera}",
+        content=small_json,
+        headers={**bearer(hostile_server.keys["A"]), "Content-Type": "application/json"},
+        timeout=120,
+    )
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert detail.startswith("camera: ") and ("focal length" in detail or "outside the image" in detail), detail
+    assert "\n" not in detail and len(detail) <= 300
+
+
+def test_absurd_intrinsics_in_a_stream_start_are_an_invalid_start(hostile_server, svc_recording):
+    """Before: the start was accepted and the first frame closed the stream with 1011."""
+    rec = svc_recording
+    with connect(ws_url(hostile_server.url), additional_headers=bearer(hostile_server.keys["A"])) as ws:
+        ws.send(
+            json.dumps(
+                {
+                    "type": "start",
+                    "fps": 30.0,
+                    "camera": {"width": 1280, "height": 720, "fx": 1e-300, "fy": 1e-300, "cx": 640.0, "cy": 360.0},
+                }
+            )
+        )
+        err = recv(ws)
+        assert err["type"] == "error" and err["code"] == "invalid_start" and not err["fatal"], err
+        assert err["message"].startswith("camera: fx=1e-300 px is no focal length"), err
+        ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": rec.camera.to_dict()}))  # the stream goes on
+        assert recv(ws)["type"] == "started"
+
+
+def _frame(rec, t: int, **extra) -> str:
+    return json.dumps(
+        {
+            "type": "frame",
+            "normalized": rec.normalized[t][:, :2].tolist(),
+            "world": rec.world[t].tolist(),
+            "visibility": rec.visibility[t].tolist(),
+            **extra,
+        }
+    )
+
+
+@pytest.mark.parametrize("seq", [2**64, 2**53 + 1, -1, 10**400], ids=["2**64", "2**53+1", "negative", "10**400"])
+def test_an_out_of_range_seq_is_rejected_and_not_echoed(hostile_server, svc_recording, seq):
+    """Before: ``"seq": 18446744073709551616`` closed the stream with 1011 (the error reply echoing it could not be
+    encoded: Integer exceeds 64-bit range)."""
+    rec = svc_recording
+    with connect(ws_url(hostile_server.url), additional_headers=bearer(hostile_server.keys["A"])) as ws:
+        ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": rec.camera.to_dict()}))
+        assert recv(ws)["type"] == "started"
+        ws.send(_frame(rec, 0).replace('"type": "frame"', f'"type": "frame", "seq": {seq}'))
+        err = recv(ws)
+        assert err["type"] == "error" and err["code"] == "invalid_frame" and err["seq"] is None, err
+        assert err["message"].startswith("seq: "), err
+        ws.send(_frame(rec, 0, seq=2**53))  # the largest accepted seq is echoed
+        res = recv(ws)
+        assert res["type"] == "result" and res["seq"] == 2**53, res
+
+
+def _state(**ratios) -> dict:
+    import physiopose
+
+    d = physiopose.BoneRatioState.initial().to_dict()
+    d["ratios"].update(ratios)
+    return d
+
+
+@pytest.mark.parametrize(
+    ("state", "message"),
+    [
+        (
+            {**_state(), "ratios": dict.fromkeys(_state()["ratios"], 1e-300)},
+            "ratios.ulna=1e-300 is not a human proportion",
+        ),
+        (
+            _state(femur=0.2, tibia=0.18),
+            "the fixed bones' ratios (pelvis + both sides' ulna, humerus, femur, tibia) sum",
+        ),
+        (
+            {**_state(), "std": dict.fromkeys(_state()["std"], 1e-300)},
+            "std.ulna: Input should be greater than or equal",
+        ),
+    ],
+    ids=["all-1e-300", "sum-not-1", "std-1e-300"],
+)
+def test_bone_ratios_must_be_a_human_state(hostile_server, svc_recording, state, message):
+    """Before: ratios all 1e-300 were stored (200) and streams then reported ratios of about 0."""
+    key = hostile_server.keys["A"]
+    r = httpx.put(hostile_server.url + "/v1/participants/p-ratio", json={"bone_ratios": state}, headers=bearer(key))
+    assert r.status_code == 422 and message in r.json()["detail"], r.text
+    assert httpx.get(hostile_server.url + "/v1/participants/p-ratio", headers=bearer(key)).status_code == 404
+    with connect(ws_url(hostile_server.url), additional_headers=bearer(key)) as ws:
+        ws.send(
+            json.dumps({"type": "start", "fps": 30.0, "camera": svc_recording.camera.to_dict(), "bone_ratios": state})
+        )
+        err = recv(ws)
+        assert err["code"] == "invalid_start" and message in err["message"], err
+
+
+def test_a_stored_state_passes_the_ratio_checks(hostile_server, svc_recording):
+    """What the engine learns (ratios renormalised to sum 1) and what a client rounds to 4 digits are accepted."""
+    import physiopose
+
+    rec = svc_recording
+    learnt = physiopose.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera).bone_ratios
+    rounded = learnt.to_dict()
+    rounded["ratios"] = {k: round(v, 4) for k, v in rounded["ratios"].items()}
+    for i, state in enumerate((learnt.to_dict(), rounded)):
+        r = httpx.put(
+            f"{hostile_server.url}/v1/participants/p-learnt-{i}",
+            json={"bone_ratios": state},
+            headers=bearer(hostile_server.keys["A"]),
+        )
+        assert r.status_code == 201, r.text
+
+
+@pytest.mark.parametrize("path", ["p01%0A", "p01%0D", "p01%00"])
+def test_a_participant_id_with_a_control_character_is_refused(hostile_server, path):
+    """Before: ``PUT /v1/participants/p01%0A`` stored ``"p01\\n"`` (``re.match`` lets "$" match before a newline)."""
+    key = hostile_server.keys["A"]
+    r = httpx.put(f"{hostile_server.url}/v1/participants/{path}", json={"bone_ratios": _state()}, headers=bearer(key))
+    assert r.status_code == 422 and r.json()["detail"].startswith("participant id must be"), r.text
+    listed = httpx.get(hostile_server.url + "/v1/participants", headers=bearer(key)).json()["participants"]
+    assert urllib.parse.unquote(path) not in listed
+
+
+def test_error_texts_are_one_bounded_line(hostile_server, svc_recording):
+    """Keys and values of the input never come back whole: REST details and stream errors are one line of at most
+    300 characters (a 60 kB unknown key used to be echoed in the location of the error)."""
+    key = hostile_server.keys["A"]
+    long_key = "k\n" * 20_000
+    r = httpx.put(
+        hostile_server.url + "/v1/participants/p02",
+        json={"bone_ratios": {**_state(), long_key: 1}},
+        headers=bearer(key),
+    )
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert "\n" not in detail and len(detail) <= 300, detail[:500]
+    with connect(ws_url(hostile_server.url), additional_headers=bearer(key)) as ws:
+        ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": svc_recording.camera.to_dict()}))
+        assert recv(ws)["type"] == "started"
+        ws.send(
+            _frame(svc_recording, 0).replace('"type": "frame"', json.dumps(long_key[:30_000]) + ': 1, "type": "frame"')
+        )
+        err = recv(ws)
+        assert err["code"] == "invalid_frame" and "\n" not in err["message"] and len(err["message"]) <= 300, err
+
+
+def test_an_unhandled_error_is_a_one_line_json_500_with_the_security_headers(tmp_path):
+    """Before: Starlette's plain-text 500 went out without ``X-Content-Type-Options`` and the other headers."""
+    from service_helpers import ThreadServer
+
+    db_url = f"sqlite:///{tmp_path / 'boom.sqlite3'}"
+    srv = ThreadServer(db_url, warmup=False)
+
+    def boom() -> None:
+        raise ZeroDivisionError("a bug")
+
+    srv.app.add_api_route("/v1/boom", boom)
+    with srv:
+        r = httpx.get(srv.url + "/v1/boom")
+    assert r.status_code == 500 and r.json() == {"detail": "internal server error"}
+    assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY"
+    assert r.headers["cache-control"] == "no-store"

@@ -27,6 +27,7 @@ from typing import Any
 import anyio
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
@@ -43,6 +44,7 @@ from physiopose.service.models import (
     StartedMessage,
     StartMessage,
     format_validation_error,
+    one_line,
 )
 from physiopose.service.routers import operations, participants, refine, stream
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
@@ -128,6 +130,16 @@ async def _validation_error(request: Request, exc: Exception) -> Response:
     return json_response({"detail": format_validation_error(exc)}, 422)
 
 
+async def _http_error(request: Request, exc: Exception) -> Response:
+    # every error detail is one bounded line (some quote what a file or a library said about the input)
+    assert isinstance(exc, StarletteHTTPException)
+    detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    response = json_response({"detail": one_line(detail)}, exc.status_code)
+    if exc.headers:
+        response.headers.update(exc.headers)
+    return response
+
+
 _UNREFERENCED_MODELS = (
     RefineOptions,
     StartMessage,
@@ -209,6 +221,7 @@ def create_app(
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, exempt=("/v1/refine",))
     app.add_middleware(SecurityHeaders)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.include_router(operations.router)
     app.include_router(participants.router)
     app.include_router(refine.router)

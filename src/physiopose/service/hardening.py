@@ -69,8 +69,15 @@ _COMMON_HEADERS = [
 ]
 
 
+_INTERNAL_ERROR = b'{"detail":"internal server error"}'
+
+
 class SecurityHeaders:
-    """Pure ASGI middleware (no buffering of streamed responses, WebSockets untouched)."""
+    """Pure ASGI middleware (no buffering of streamed responses, WebSockets untouched).
+
+    It also answers a request whose handler raised (a bug) with a one-line JSON 500 carrying these headers:
+    Starlette's own 500 is sent by its outermost middleware, outside this one, without them.
+    """
 
     def __init__(self, app: Any):
         self.app = app
@@ -80,15 +87,37 @@ class SecurityHeaders:
             await self.app(scope, receive, send)
             return
         extra = _COMMON_HEADERS + (_API_HEADERS if scope.get("path", "").startswith("/v1/") else [])
+        started = False
 
         async def send_with_headers(message: dict) -> None:
+            nonlocal started
             if message["type"] == "http.response.start":
+                started = True
                 present = {name.lower() for name, _ in message.get("headers", [])}
                 message = dict(message)
                 message["headers"] = list(message.get("headers", [])) + [h for h in extra if h[0] not in present]
             await send(message)
 
-        await self.app(scope, receive, send_with_headers)
+        try:
+            await self.app(scope, receive, send_with_headers)
+        except Exception:
+            if started:  # too late for a status: uvicorn drops the connection
+                raise
+            logging.getLogger("physiopose.service").exception(
+                "unhandled error in %s %s", scope.get("method"), scope.get("path")
+            )
+            await send_with_headers(
+                {
+                    "type": "http.response.start",
+                    "status": 500,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"content-length", str(len(_INTERNAL_ERROR)).encode()),
+                        (b"connection", b"close"),
+                    ],
+                }
+            )
+            await send({"type": "http.response.body", "body": _INTERNAL_ERROR})
 
 
 class BodyLimit:
@@ -196,7 +225,7 @@ if HttpToolsProtocol is not None:
             self.logger.info("closing a connection whose request headers exceeded %d bytes", limit)
             self.transport.write(b"\r\n".join(head) + b"\r\n\r\n" + body)
             self.transport.close()
-            self.parser = None  # what it buffered goes now, not when the peer goes
+            self.parser = None  # type: ignore[assignment]  # what it buffered goes now, not when the peer goes
 
         def _arm_header_timer(self) -> None:
             if self._header_timer is None:

@@ -6,12 +6,13 @@ inside a landmark), lists have exact lengths, values lie in physical ranges, and
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
 from physiopose.angles import ANGLE_NAMES
-from physiopose.skeleton import BONE_TYPES
+from physiopose.skeleton import BONE_TYPES, FIXED_BONES, INITIAL_RATIOS
 
 N = 33
 PARTICIPANT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:@-]{0,127}$"
@@ -35,9 +36,19 @@ NormPoint = Annotated[list[NormCoord], Field(min_length=2, max_length=3)]
 WorldPoint = Annotated[list[WorldCoord], Field(min_length=3, max_length=3)]
 Point = Annotated[list[float | None], Field(min_length=3, max_length=3)]
 
+MAX_SEQ = 2**53
+"""Largest ``seq`` of a frame (exact as a JSON number everywhere); a larger one is rejected and not echoed."""
 MAX_UPDATES = 2**53 - 1
 """Largest measurement count a state may carry: exact as a JSON number everywhere, and far from int64's wrap
 (2**63), so the engine's counters cannot overflow (2**53 frames at 60 frames/s take 4.7 million years)."""
+
+
+MIN_FOV_DEG, MAX_FOV_DEG = 1.0, 179.0
+"""Fields of view a camera may have (``hfov_deg``, and what ``fx``/``fy`` give across the image's width/height)."""
+FOCAL_PER_PIXEL_MIN = 0.5 / math.tan(math.radians(MAX_FOV_DEG) / 2)
+"""Smallest focal length per pixel of image size (0.0044: a 179° field of view)."""
+FOCAL_PER_PIXEL_MAX = 0.5 / math.tan(math.radians(MIN_FOV_DEG) / 2)
+"""Largest focal length per pixel of image size (57.3: a 1° field of view)."""
 
 
 class CameraSpec(BaseModel):
@@ -62,7 +73,7 @@ class CameraSpec(BaseModel):
     fy: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)] | None = None
     cx: Finite | None = None
     cy: Finite | None = None
-    hfov_deg: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=1.0, lt=179.0)] | None = None
+    hfov_deg: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=MIN_FOV_DEG, lt=MAX_FOV_DEG)] | None = None
 
     @model_validator(mode="after")
     def _one_form(self) -> CameraSpec:
@@ -71,7 +82,27 @@ class CameraSpec(BaseModel):
             raise ValueError("give all of fx, fy, cx, cy (pixels) or none of them")
         if self.fx is not None and self.hfov_deg is not None:
             raise ValueError("give either the intrinsics fx, fy, cx, cy or hfov_deg, not both")
+        if self.fx is not None:
+            self._check_intrinsics()
         return self
+
+    def _check_intrinsics(self) -> None:
+        """Intrinsics a real camera can have: the field of view each focal length gives across its image side lies
+        in ``hfov_deg``'s range (1°-179°), and the principal point within one image size of the image.
+
+        Every number is finite and positive already; these bounds keep the engine's lines of sight computable
+        (``fx = 1e-300`` or ``cx = 1e308`` made it divide by zero: a 500 / 1011 before issue 22)."""
+        assert self.fx is not None and self.fy is not None and self.cx is not None and self.cy is not None
+        for name, f, size in (("fx", self.fx, self.width), ("fy", self.fy, self.height)):
+            lo, hi = size * FOCAL_PER_PIXEL_MIN, size * FOCAL_PER_PIXEL_MAX
+            if not lo <= f <= hi:
+                raise ValueError(
+                    f"{name}={f:.6g} px is no focal length for {size} px (a field of view of "
+                    f"{MIN_FOV_DEG:g}°-{MAX_FOV_DEG:g}° needs {lo:.4g}-{hi:.4g} px)"
+                )
+        for name, c, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            if not -size <= c <= 2 * size:
+                raise ValueError(f"{name}={c:.6g} px lies more than an image size ({size} px) outside the image")
 
     def to_camera(self):  # -> physiopose.Camera
         from physiopose.camera import Camera
@@ -92,6 +123,15 @@ class CameraOut(BaseModel):
 
 # the values of a bone-ratio state's three mappings (bone type -> value)
 _Ratio = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)]
+_Std = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=1e-9, lt=1)]
+
+RATIO_BAND = (0.5, 2.0)
+"""A bone's ratio must lie within these factors of the paper's initial ratio (``physiopose.skeleton.INITIAL_RATIOS``):
+the engine rejects measurements more than 15 % away from it, so its own estimates stay well inside; ratios all
+``1e-300`` used to be accepted and streams then reported ratios of 0."""
+FIXED_SUM_TOLERANCE = 0.01
+"""The fixed bones' ratios (pelvis + both sides' ulna, humerus, femur and tibia) sum to 1 (the engine renormalises
+them after every update); a given state may be off by this much (values rounded to a few digits)."""
 _Updates = Annotated[int, Field(strict=True, ge=0, le=MAX_UPDATES)]
 
 
@@ -132,7 +172,7 @@ class BoneRatios(BaseModel):
         },
     )
     ratios: Annotated[dict[str, _Ratio], Field(description="bone type -> length / summed fixed bone length")]
-    std: Annotated[dict[str, _Ratio], Field(description="bone type -> Kalman standard deviation of the ratio")]
+    std: Annotated[dict[str, _Std], Field(description="bone type -> Kalman standard deviation of the ratio")]
     n_updates: Annotated[dict[str, _Updates], Field(description="bone type -> accepted measurements")] = {}
 
     @model_validator(mode="after")
@@ -148,6 +188,20 @@ class BoneRatios(BaseModel):
         unknown = set(self.n_updates) - set(BONE_TYPES)
         if unknown:
             raise ValueError(f"n_updates has unknown bone types {sorted(unknown)}")
+        lo, hi = RATIO_BAND
+        for t in BONE_TYPES:
+            r, r0 = self.ratios[t], INITIAL_RATIOS[t]
+            if not lo * r0 <= r <= hi * r0:
+                raise ValueError(
+                    f"ratios.{t}={r:.6g} is not a human proportion (allowed {lo * r0:.4g}-{hi * r0:.4g}, "
+                    f"{lo:g}-{hi:g} times the initial {r0:g})"
+                )
+        total = sum(self.ratios[t] for t, _side, _a, _b in FIXED_BONES)  # one row per side
+        if abs(total - 1.0) > FIXED_SUM_TOLERANCE:
+            raise ValueError(
+                f"the fixed bones' ratios (pelvis + both sides' ulna, humerus, femur, tibia) sum to {total:.6g}, "
+                f"not 1 (± {FIXED_SUM_TOLERANCE:g})"
+            )
         return self
 
     def to_state(self):  # -> physiopose.BoneRatioState
@@ -234,7 +288,7 @@ class FrameMessage(BaseModel):
         },
     )
     type: Literal["frame"]
-    seq: Annotated[int, Field(strict=True, ge=0, le=2**53)] | None = Field(
+    seq: Annotated[int, Field(strict=True, ge=0, le=MAX_SEQ)] | None = Field(
         None, description="Client's frame number, echoed in the result."
     )
     timestamp_s: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)] | None = Field(
@@ -430,11 +484,29 @@ class Health(BaseModel):
     schema_revision: str | None
 
 
+MAX_DETAIL_CHARS = 300
+"""Longest error text the service sends (a REST ``detail``, a WebSocket error ``message``): one line that names
+the problem, never a copy of the input."""
+
+
+def one_line(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
+    """``text`` on one line (control characters as spaces) and at most ``limit`` characters."""
+    flat = "".join(c if c.isprintable() else " " for c in text)
+    return flat if len(flat) <= limit else flat[: limit - 1] + "…"
+
+
+def _loc_part(p: object) -> str:
+    """One step of an error's location; a key from the input is cut short (keys can be as long as a message)."""
+    text = str(p)
+    return text if len(text) <= 40 else text[:40] + "…"
+
+
 def format_validation_error(exc: Exception, limit: int = 3) -> str:
-    """A short one-line text of a pydantic ValidationError: ``world[5][2]: Input should be a finite number``."""
+    """A short one-line text of a pydantic ValidationError: ``world[5][2]: Input should be a finite number``
+    (at most :data:`MAX_DETAIL_CHARS` characters, keys from the input cut short)."""
     errors = getattr(exc, "errors", None)
     if errors is None:
-        return str(exc)
+        return one_line(str(exc))
     parts = []
     try:
         items = errors(include_url=False, include_context=False, include_input=False)
@@ -447,10 +519,10 @@ def format_validation_error(exc: Exception, limit: int = 3) -> str:
             loc = loc[1:]
         text = ""
         for p in loc:
-            text += f"[{p}]" if isinstance(p, int) else (f".{p}" if text else str(p))
+            text += f"[{p}]" if isinstance(p, int) else (f".{_loc_part(p)}" if text else _loc_part(p))
         msg = e.get("msg", "invalid")
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
         parts.append(f"{text}: {msg}" if text else msg)
     more = len(items) - limit
-    return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
+    return one_line("; ".join(parts) + (f" (and {more} more)" if more > 0 else ""))

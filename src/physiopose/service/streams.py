@@ -25,7 +25,15 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from physiopose.service import metrics
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
-from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
+from physiopose.service.models import (
+    CLIENT_MESSAGE,
+    MAX_SEQ,
+    EndMessage,
+    FrameMessage,
+    StartMessage,
+    format_validation_error,
+    one_line,
+)
 from physiopose.skeleton import BONE_TYPES
 from physiopose.web import records as session_records
 
@@ -119,7 +127,7 @@ class StreamSession:
     async def error(self, code: str, message: str, seq: int | None = None) -> None:
         metrics.REJECTED.labels(code).inc()
         self.consecutive_errors += 1
-        await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": False})
+        await self.send({"type": "error", "code": code, "message": one_line(message), "seq": seq, "fatal": False})
         if self.consecutive_errors >= self.settings.max_consecutive_errors:
             await self.fail(
                 CLOSE_POLICY,
@@ -131,7 +139,7 @@ class StreamSession:
         """Send a fatal error and close the stream with ``close_code`` (raises ``_Closed``)."""
         metrics.REJECTED.labels(code).inc()
         try:
-            await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": True})
+            await self.send({"type": "error", "code": code, "message": one_line(message), "seq": seq, "fatal": True})
         except _Closed:
             pass
         await self.close(close_code, f"{code}: {message}")
@@ -240,8 +248,10 @@ class StreamSession:
                 # only a string names a message type ({"type": [1]} used to raise TypeError: unhashable list)
                 if isinstance(raw.get("type"), str):
                     kind = raw["type"]
-                if isinstance(raw.get("seq"), int) and not isinstance(raw.get("seq"), bool):
-                    seq = raw["seq"]
+                # echoed only if it is one the schema accepts (an integer of 2**64 made the reply fail: 1011)
+                given = raw.get("seq")
+                if isinstance(given, int) and not isinstance(given, bool) and 0 <= given <= MAX_SEQ:
+                    seq = given
         except ValueError:
             pass
         code = {"frame": "invalid_frame", "start": "invalid_start"}.get(kind or "", "invalid_message")

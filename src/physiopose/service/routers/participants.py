@@ -16,7 +16,8 @@ router = APIRouter(prefix="/v1/participants", tags=["participants"])
 
 def participant_id_path(participant_id: str) -> str:
     """The path's participant id, checked (a dependency: one 422 message for every route)."""
-    if not re.match(PARTICIPANT_ID_PATTERN, participant_id):
+    # fullmatch: with re.match the pattern's "$" also matched before a final newline ("p01\n" was stored)
+    if not re.fullmatch(PARTICIPANT_ID_PATTERN, participant_id):
         raise HTTPException(
             422,
             "participant id must be 1-128 characters: letters, digits and . _ : @ - (starting with a letter or digit)",
