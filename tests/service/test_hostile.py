@@ -324,3 +324,89 @@ def test_an_unhandled_error_is_a_one_line_json_500_with_the_security_headers(tmp
     assert r.status_code == 500 and r.json() == {"detail": "internal server error"}
     assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY"
     assert r.headers["cache-control"] == "no-store"
+
+
+# --- 6. the failed-authentication limit cannot be raced ----------------------------------------------------------
+class _SlowAuth:
+    """An authenticator whose every verification fails, and waits until ``release`` is set (a slow database)."""
+
+    def __init__(self):
+        self.release = threading.Event()
+        self.entered = 0
+        self._lock = threading.Lock()
+
+    def cached(self, key):
+        return None
+
+    def verify(self, key):
+        with self._lock:
+            self.entered += 1
+        assert self.release.wait(60)
+        return None
+
+
+def test_concurrent_bogus_keys_cannot_pass_the_limit_together():
+    """Before: the limit was checked, then the key verified, then the failure recorded: every attempt in flight
+    passed the check (300 concurrent requests got 91 / 269 401s against a limit of 60)."""
+    import asyncio
+
+    from physiopose.service.auth import FailureLimiter
+    from physiopose.service.context import AuthThrottled, ServiceContext
+    from physiopose.service.settings import ServiceSettings
+
+    auth = _SlowAuth()
+    ctx = ServiceContext(ServiceSettings(), None, auth, failures=FailureLimiter(3))  # type: ignore[arg-type]
+
+    async def attempt():
+        try:
+            return await ctx.authenticate("ppk_000000000000_" + "Z" * 43, "203.0.113.9")
+        except AuthThrottled:
+            return "throttled"
+
+    async def main():
+        tasks = [asyncio.create_task(attempt()) for _ in range(10)]
+        while auth.entered + sum(t.done() for t in tasks) < 10:  # every attempt verifying or answered
+            await asyncio.sleep(0.01)
+        auth.release.set()
+        return await asyncio.gather(*tasks)
+
+    outcomes = asyncio.run(main())
+    assert auth.entered == 3
+    assert outcomes.count(None) == 3 and outcomes.count("throttled") == 7, outcomes
+
+
+def test_failures_leave_the_window_and_successes_give_their_place_back():
+    from physiopose.service.auth import FailureLimiter
+
+    now = [1000.0]
+    limiter = FailureLimiter(2, window_s=60.0, clock=lambda: now[0])
+    assert limiter.reserve("a") is None
+    limiter.release("a", failed=False)  # a success: not counted
+    for _ in range(2):
+        assert limiter.reserve("a") is None
+        limiter.release("a", failed=True)
+    now[0] += 10.0
+    assert limiter.reserve("a") == pytest.approx(50.0)  # the first failure leaves the window in 50 s
+    assert limiter.reserve("b") is None  # per address
+    now[0] += 50.0
+    assert limiter.reserve("a") is None
+
+
+def test_a_burst_of_bogus_keys_on_a_real_server_gets_at_most_the_limit_of_401s(tmp_path):
+    import asyncio
+
+    from service_helpers import ThreadServer
+
+    db_url = f"sqlite:///{tmp_path / 'race.sqlite3'}"
+    key = make_key(db_url, "t")
+    bogus = key[: key.rindex("_") + 1] + "Z" * 43
+
+    async def burst(url: str) -> list[int]:
+        limits = httpx.Limits(max_connections=200, max_keepalive_connections=0)
+        async with httpx.AsyncClient(limits=limits, timeout=60) as c:
+            rs = await asyncio.gather(*(c.get(url + "/v1/participants", headers=bearer(bogus)) for _ in range(200)))
+        return [r.status_code for r in rs]
+
+    with ThreadServer(db_url, warmup=False, auth_failures_per_minute=30) as srv:
+        codes = asyncio.run(burst(srv.url))
+    assert codes.count(401) == 30 and codes.count(429) == 170, sorted(set(codes))

@@ -12,6 +12,7 @@ keyed hash of the whole key, never the key itself).
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import hmac
 import logging
@@ -19,6 +20,7 @@ import re
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -170,28 +172,79 @@ class Authenticator:
 
 
 class FailureLimiter:
-    """Failed authentications per client address (moving window, ``limits``); per worker process.
+    """Failed authentications per client address in a moving window of ``window_s`` (60 s); per worker process.
 
     An address over the limit is refused (429 / close 1008) before its key is even looked up, unless the key is one
     this worker verified recently (a legitimate client behind the same address keeps working).
+
+    Checking the limit and counting the attempt are one step (:meth:`reserve`): an attempt being verified holds a
+    place under the limit until its outcome is known (:meth:`release`), a failure then keeps it for the window, a
+    success gives it back. Checking first and recording the failure after the verification, as before issue 22, let
+    300 concurrent requests with bogus keys from one address all pass the check: 91 (SQLite) / 269 (PostgreSQL)
+    401s against a limit of 60. The counting is done here rather than with ``limits``' moving window, which has no
+    way to give a place back, so a success would have counted as a failure. ``reserve`` and ``release`` run on the
+    worker's event loop (no await between the check and the count); a lock makes them safe from threads too.
     """
 
-    def __init__(self, per_minute: int):
-        from limits import RateLimitItemPerMinute
-        from limits.storage import MemoryStorage
-        from limits.strategies import MovingWindowRateLimiter
+    MAX_ADDRESSES = 100_000
+    """Addresses remembered at most; beyond, those without a failure inside the window are forgotten."""
 
+    def __init__(self, per_minute: int, window_s: float = 60.0, clock: Callable[[], float] = time.monotonic):
         self.per_minute = per_minute
-        self._item = RateLimitItemPerMinute(max(1, per_minute))
-        self._limiter = MovingWindowRateLimiter(MemoryStorage())
+        self.window_s = window_s
+        self._clock = clock
+        self._failures: dict[str, collections.deque[float]] = {}
+        self._pending: collections.Counter[str] = collections.Counter()
+        self._lock = threading.Lock()
+
+    def _recent(self, address: str, now: float) -> collections.deque[float]:
+        times = self._failures.get(address)
+        if times is None:
+            return collections.deque()
+        while times and times[0] <= now - self.window_s:
+            times.popleft()
+        if not times:
+            del self._failures[address]
+        return times
+
+    def reserve(self, address: str) -> float | None:
+        """Count an attempt of ``address``: None if it may try now (call :meth:`release` with its outcome), else the
+        seconds until it may try again (nothing counted)."""
+        if self.per_minute <= 0:
+            return None
+        with self._lock:
+            now = self._clock()
+            times = self._recent(address, now)
+            if len(times) + self._pending[address] >= self.per_minute:
+                # the oldest failure leaves the window first; attempts in flight resolve within a second
+                return max(1.0, times[0] + self.window_s - now) if len(times) >= self.per_minute else 1.0
+            self._pending[address] += 1
+            return None
+
+    def release(self, address: str, failed: bool) -> None:
+        """The outcome of a :meth:`reserve`\ d attempt: a failure stays counted for the window, a success does not."""
+        if self.per_minute <= 0:
+            return
+        with self._lock:
+            self._pending[address] -= 1
+            if self._pending[address] <= 0:
+                del self._pending[address]
+            if failed:
+                if address not in self._failures and len(self._failures) >= self.MAX_ADDRESSES:
+                    self._forget_old(self._clock())
+                self._failures.setdefault(address, collections.deque()).append(self._clock())
+
+    def _forget_old(self, now: float) -> None:
+        for address in list(self._failures):
+            self._recent(address, now)
 
     def blocked(self, address: str) -> float | None:
-        """Seconds until ``address`` may try again, or None if it may try now."""
-        if self.per_minute <= 0 or self._limiter.test(self._item, address):
+        """Seconds until ``address`` may try again, or None if it may try now (counts nothing)."""
+        if self.per_minute <= 0:
             return None
-        reset = self._limiter.get_window_stats(self._item, address).reset_time
-        return max(1.0, reset - time.time())
-
-    def failed(self, address: str) -> None:
-        if self.per_minute > 0:
-            self._limiter.hit(self._item, address)
+        with self._lock:
+            now = self._clock()
+            times = self._recent(address, now)
+            if len(times) + self._pending[address] < self.per_minute:
+                return None
+            return max(1.0, times[0] + self.window_s - now) if len(times) >= self.per_minute else 1.0

@@ -73,13 +73,17 @@ class ServiceContext:
         if hit is not None:
             return hit
         address = address or "unknown"
-        if self.failures is not None:
-            wait = self.failures.blocked(address)
-            if wait is not None:
-                raise AuthThrottled(wait)
-        principal = await anyio.to_thread.run_sync(self.auth.verify, key) if key else None
-        if principal is None and self.failures is not None:
-            self.failures.failed(address)
+        if self.failures is None:
+            return await anyio.to_thread.run_sync(self.auth.verify, key) if key else None
+        wait = self.failures.reserve(address)  # the check and the count in one step (concurrent attempts race)
+        if wait is not None:
+            raise AuthThrottled(wait)
+        failed = False  # an error while verifying (the database down) is no failed authentication
+        try:
+            principal = await anyio.to_thread.run_sync(self.auth.verify, key) if key else None
+            failed = principal is None
+        finally:
+            self.failures.release(address, failed=failed)
         return principal
 
 
