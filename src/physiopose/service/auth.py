@@ -222,7 +222,8 @@ class FailureLimiter:
             return None
 
     def release(self, address: str, failed: bool) -> None:
-        """The outcome of a :meth:`reserve`\ d attempt: a failure stays counted for the window, a success does not."""
+        """The outcome of an attempt :meth:`reserve` let through: a failure stays counted for the window, a success
+        does not."""
         if self.per_minute <= 0:
             return
         with self._lock:
