@@ -410,3 +410,78 @@ def test_a_burst_of_bogus_keys_on_a_real_server_gets_at_most_the_limit_of_401s(t
     with ThreadServer(db_url, warmup=False, auth_failures_per_minute=30) as srv:
         codes = asyncio.run(burst(srv.url))
     assert codes.count(401) == 30 and codes.count(429) == 170, sorted(set(codes))
+
+
+# --- 7. clean-ups ------------------------------------------------------------------------------------------------
+def test_a_store_for_a_deleted_tenant_fails_at_once(db_url):
+    """Before: every store of a deleted tenant's stream retried 200 times on the IntegrityError (``too many
+    concurrent writers``), holding the worker's store thread for seconds while other tenants' stores waited."""
+    from sqlalchemy import event
+
+    import physiopose
+    from physiopose.service.db import Storage
+
+    make_key(db_url, "doomed")
+    storage = Storage(db_url)
+    try:
+        tenant_id = storage.find_key(storage.list_keys("doomed")[0]["key_id"])[1].tenant_id
+        state = physiopose.BoneRatioState.initial().to_dict()
+        storage.store_learnt(tenant_id, "p01", state, 10, None, new_session=True)
+        storage.delete_tenant("doomed")
+        inserts = []
+        event.listen(
+            storage.engine,
+            "before_cursor_execute",
+            lambda conn, cursor, statement, *a: inserts.append(statement) if statement.startswith("INSERT") else None,
+        )
+        with pytest.raises(Exception) as err:
+            storage.store_learnt(tenant_id, "p01", state, 20, None)
+        assert type(err.value).__name__ == "TenantGone", repr(err.value)
+        assert len(inserts) == 1, f"{len(inserts)} attempts"
+    finally:
+        storage.close()
+
+
+def test_deleting_a_tenant_ends_its_streams_at_their_next_store(tmp_path, svc_recording):
+    """The deleted tenant's stream closes with key_revoked at its next store (not after its heartbeat, set to
+    10 minutes here), and another tenant's stream on the worker keeps storing."""
+    from service_helpers import ThreadServer
+
+    from physiopose.service.db import Storage
+
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'gone.sqlite3'}"
+    keys = {"A": make_key(db_url, "doomed"), "B": make_key(db_url, "other")}
+    with ThreadServer(db_url, warmup=False, store_every=5, stream_heartbeat_s=600.0, max_frame_rate=5000.0) as srv:
+        streams = {}
+        for name in ("A", "B"):
+            ws = connect(ws_url(srv.url), additional_headers=bearer(keys[name])).__enter__()
+            ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": rec.camera.to_dict(), "participant_id": "p"}))
+            assert recv(ws)["type"] == "started"
+            streams[name] = ws
+        storage = Storage(db_url)
+        try:
+            assert storage.delete_tenant("doomed") is not None
+        finally:
+            storage.close()
+        a = streams["A"]
+        code = None
+        for t in range(40):
+            try:
+                a.send(_frame(rec, t))
+                reply = recv(a)
+            except ConnectionClosed as exc:
+                code, reason = exc.rcvd.code, exc.rcvd.reason
+                break
+            if reply["type"] == "error" and reply.get("fatal"):
+                code, reason, _ = expect_close(a)
+                break
+        assert code == 1008 and reason.startswith("key_revoked"), (code, t)
+        b = streams["B"]
+        for t in range(10):
+            b.send(_frame(rec, t))
+            assert recv(b)["type"] == "result"
+        b.send(json.dumps({"type": "end"}))
+        ended = recv(b)
+        assert ended["type"] == "ended" and ended["stored"], ended
+        b.close()

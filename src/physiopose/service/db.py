@@ -60,6 +60,10 @@ def iso(dt: datetime | None) -> str | None:
     return None if dt is None else dt.isoformat(timespec="milliseconds") + "Z"
 
 
+class TenantGone(LookupError):
+    """The tenant a write is for was deleted (``physiopose tenants delete``) while its session ran."""
+
+
 class Base(DeclarativeBase):
     pass
 
@@ -234,6 +238,8 @@ _SELECT_PARTICIPANT = select(
 """One participant's row by tenant and name (Core statements built once: a live stream stores its participant
 every ``store_every`` frames, and building ORM statements per store cost 0.9 ms of CPU, SQLite's work 0.1)."""
 _INSERT_PARTICIPANT = insert(_PARTICIPANTS)
+_TENANTS = cast("Table", Tenant.__table__)
+_TENANT_EXISTS = select(_TENANTS.c.id).where(_TENANTS.c.id == bindparam("tenant"))
 _UPDATE_PARTICIPANT = (
     update(_PARTICIPANTS)
     .where(_P.id == bindparam("row_id"), _P.version == bindparam("old_version"))
@@ -500,8 +506,12 @@ class Storage:
                             participant_id, state, frames, sessions, row.created_at, now, row.version + 1
                         )
                         return rec, False
-            except IntegrityError:  # a concurrent insert of the same participant: read it and write again
-                pass
+            except IntegrityError:  # a concurrent insert of the same participant: read it and write again ...
+                # ... unless the tenant is gone (deleted while its streams ran): no retry can succeed, and 200 of
+                # them held this worker's store thread for seconds (other tenants' stores waited)
+                with self.engine.connect() as conn:
+                    if conn.execute(_TENANT_EXISTS, {"tenant": tenant_id}).first() is None:
+                        raise TenantGone(f"tenant {tenant_id} no longer exists") from None
             except OperationalError as exc:  # SQLite: another process holds the write lock past the busy timeout
                 if not self.db_url.startswith("sqlite") or "locked" not in str(exc):
                     raise

@@ -25,6 +25,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from physiopose.service import metrics
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
+from physiopose.service.db import TenantGone
 from physiopose.service.models import (
     CLIENT_MESSAGE,
     MAX_SEQ,
@@ -292,7 +293,13 @@ class StreamSession:
         self.consecutive_errors = 0
         initial = refiner.bone_ratios.to_dict()
         if self.store:
-            await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True, limiter=self.ctx.store_limiter)
+            try:
+                await anyio.to_thread.run_sync(
+                    self._put, initial, self.base_frames, True, limiter=self.ctx.store_limiter
+                )
+            except TenantGone:
+                self.store = False
+                await self.fail(CLOSE_POLICY, "key_revoked", "the tenant of this stream's API key was deleted")
         cam = refiner.camera.to_dict() if refiner.camera is not None else None
         await self.send(
             {
@@ -396,6 +403,11 @@ class StreamSession:
             await anyio.to_thread.run_sync(self._put, state, self.base_frames + frames, limiter=self.ctx.store_limiter)
             self.stored_frames = max(self.stored_frames, frames)
             metrics.STATE_STORES.labels("ok").inc()
+        except TenantGone:  # deleted while the stream ran: nothing more to store, the stream ends (1008)
+            metrics.STATE_STORES.labels("tenant_gone").inc()
+            self.store = False
+            log.info("tenant %s was deleted: ending stream %s", self.principal.tenant, self.stream_id)
+            self.revoke()
         except Exception:  # noqa: BLE001 - a failed store must not end the stream; the next one retries
             metrics.STATE_STORES.labels("error").inc()
             log.exception("storing participant %s (tenant %s) failed", self.participant_id, self.principal.tenant)

@@ -8,7 +8,7 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Response
 
 from physiopose.service.context import ServiceContext, get_context, json_response, require_principal
-from physiopose.service.db import Principal
+from physiopose.service.db import Principal, TenantGone
 from physiopose.service.models import PARTICIPANT_ID_PATTERN, ParticipantList, ParticipantOut, ParticipantPut
 
 router = APIRouter(prefix="/v1/participants", tags=["participants"])
@@ -66,9 +66,12 @@ async def put_participant(
         state = body.bone_ratios.to_state().to_dict()
     except ValueError as exc:
         raise HTTPException(422, f"bone_ratios: {exc}") from None
-    rec, created = await anyio.to_thread.run_sync(
-        ctx.storage.put_participant, principal.tenant_id, participant_id, state
-    )
+    try:
+        rec, created = await anyio.to_thread.run_sync(
+            ctx.storage.put_participant, principal.tenant_id, participant_id, state
+        )
+    except TenantGone:  # deleted since this worker verified the key (its cache, at most auth_cache_s)
+        raise HTTPException(401, "the tenant of this API key was deleted") from None
     return json_response(rec.to_json(), 201 if created else 200)
 
 

@@ -27,7 +27,7 @@ from starlette.background import BackgroundTask
 
 from physiopose.service import metrics
 from physiopose.service.context import ServiceContext, get_context, require_principal, starting_state
-from physiopose.service.db import Principal, Storage
+from physiopose.service.db import Principal, Storage, TenantGone
 from physiopose.service.models import PARTICIPANT_ID_PATTERN, RefineOptions, RefineResponse, format_validation_error
 from physiopose.service.settings import ServiceSettings
 from physiopose.service.uploads import json_parse_estimate
@@ -347,14 +347,17 @@ def refine_job(
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
     stored = False
     if options.participant_id is not None and options.store:
-        storage.store_learnt(
-            principal.tenant_id,
-            options.participant_id,
-            new_state,
-            start.base_frames + n_frames,
-            start.snapshot(),
-            new_session=True,
-        )
+        try:
+            storage.store_learnt(
+                principal.tenant_id,
+                options.participant_id,
+                new_state,
+                start.base_frames + n_frames,
+                start.snapshot(),
+                new_session=True,
+            )
+        except TenantGone:
+            raise HTTPException(401, "the tenant of this API key was deleted during the job") from None
         stored = True
     tail = b"," + orjson.dumps({"participant_id": options.participant_id, "stored": stored})[1:]
     return body, tail, n_frames
