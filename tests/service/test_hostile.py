@@ -485,3 +485,65 @@ def test_deleting_a_tenant_ends_its_streams_at_their_next_store(tmp_path, svc_re
         ended = recv(b)
         assert ended["type"] == "ended" and ended["stored"], ended
         b.close()
+
+
+def test_upload_folders_of_dead_workers_are_purged(tmp_path):
+    """Folders named after a dead process, this process (a reused pid: it has no upload yet), or of the old naming
+    and older than two hours go; a live worker's and a recent old-style one stay."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from physiopose.service.uploads import purge_stale_uploads
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        names = {
+            "dead": f"physiopose-upload-{dead.pid}-abc",
+            "mine": f"physiopose-upload-{os.getpid()}-def",
+            "live": f"physiopose-upload-{live.pid}-ghi",
+            "legacy-old": "physiopose-upload-k2j3h4",
+            "legacy-new": "physiopose-upload-q8w7e6",
+            "unrelated": "something-else",
+        }
+        for name in names.values():
+            (tmp_path / name).mkdir()
+            (tmp_path / name / "upload.json").write_text("[]")
+        old = time.time() - 3 * 3600
+        os.utime(tmp_path / names["legacy-old"], (old, old))
+        assert purge_stale_uploads(str(tmp_path)) == 3
+        left = {p.name for p in tmp_path.iterdir()}
+        assert left == {names["live"], names["legacy-new"], names["unrelated"]}
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_killed_workers_upload_spool_is_removed_when_the_server_restarts(tmp_path):
+    """Before: ``physiopose-upload-*`` folders of a crashed worker stayed in the temporary folder for good."""
+    spool = tmp_path / "tmp"
+    spool.mkdir()
+    db_url = f"sqlite:///{tmp_path / 'crash.sqlite3'}"
+    key = make_key(db_url, "t")
+    srv = ServerProcess(db_url, env={"TMPDIR": str(spool), "PHYSIOPOSE_WARMUP": "0"}).start()
+    try:
+        with socket.create_connection(("127.0.0.1", srv.port)) as s:
+            s.sendall(
+                f"POST /v1/refine HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\n"
+                "Content-Type: application/json\r\nContent-Length: 100000\r\n\r\n[{".encode()
+            )
+            for _ in range(300):  # until the worker has made the upload's folder
+                if list(spool.glob("physiopose-upload-*")):
+                    break
+                threading.Event().wait(0.1)
+            folders = list(spool.glob("physiopose-upload-*"))
+            assert len(folders) == 1, folders
+            srv.kill()
+        assert folders[0].exists()  # SIGKILL: nothing cleaned up
+        srv.start()
+        assert not folders[0].exists()
+    finally:
+        srv.stop()

@@ -48,6 +48,7 @@ from physiopose.service.models import (
 )
 from physiopose.service.routers import operations, participants, refine, stream
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
+from physiopose.service.uploads import purge_stale_uploads
 from physiopose.web import router as device_page_router
 
 __all__ = ["AuthThrottled", "ServiceContext", "app_from_env", "create_app", "warm_up"]
@@ -100,6 +101,12 @@ def _lifespan(ctx: ServiceContext) -> Callable[[FastAPI], contextlib.AbstractAsy
             thread_name_prefix="physiopose-refine",
             initializer=refine.lower_priority,
         )
+        try:
+            spools = await anyio.to_thread.run_sync(purge_stale_uploads)
+            if spools:
+                log.info("removed %d upload folders of worker processes that are gone", spools)
+        except Exception:  # noqa: BLE001
+            log.exception("removing stale upload folders failed")
         try:
             purged = await anyio.to_thread.run_sync(ctx.storage.purge_dead_streams)
             if purged:

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +23,65 @@ import numpy as np
 import orjson
 
 _CHUNK = 1 << 20
+
+UPLOAD_PREFIX = "physiopose-upload-"
+"""Prefix of an upload's private temporary folder, ``physiopose-upload-<worker pid>-<random>``."""
+LEGACY_SPOOL_AGE_S = 2 * 3600.0
+"""Folders of releases before issue 22 (``physiopose-upload-<random>``, no pid) are removed once this old: longer
+than any job runs (the child's one-hour timeout plus the body's two minutes)."""
+
+
+def new_upload_dir() -> str:
+    """A private (0700) temporary folder for one upload, named after this worker process."""
+    import tempfile
+
+    return tempfile.mkdtemp(prefix=f"{UPLOAD_PREFIX}{os.getpid()}-")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process of that pid: not ours, but alive
+        return True
+    return True
+
+
+def purge_stale_uploads(folder: str | None = None, now: float | None = None) -> int:
+    """Remove the upload folders of worker processes that are gone (a crash or SIGKILL leaves them behind: nothing
+    else deletes them); returns how many. Called by every worker when it starts: folders named after a live
+    process other than this one are another worker's running jobs and stay; this worker has none yet, so folders
+    bearing its own pid (a dead process's, reused) go too."""
+    import shutil
+    import tempfile
+
+    folder = folder or tempfile.gettempdir()
+    now = time.time() if now is None else now
+    me = os.getpid()
+    removed = 0
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return 0
+    for entry in entries:
+        if not entry.name.startswith(UPLOAD_PREFIX) or not entry.is_dir(follow_symlinks=False):
+            continue
+        owner, sep, _rest = entry.name[len(UPLOAD_PREFIX) :].partition("-")
+        try:
+            if entry.stat(follow_symlinks=False).st_uid != os.getuid():
+                continue  # another user's (another service on the host)
+            if sep and owner.isdigit():
+                stale = int(owner) == me or not _alive(int(owner))
+            else:  # a folder of an older release: no owner in its name
+                stale = now - entry.stat(follow_symlinks=False).st_mtime > LEGACY_SPOOL_AGE_S
+        except OSError:
+            continue
+        if stale:
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed += 1
+    return removed
+
 
 # Upper bounds of what json.loads allocates (CPython 3.11, 64-bit), measured on bodies made of one token kind:
 # an empty list or dict (plus its slot in the parent) ~70 B, a float value ~36 B, a short string ~64 B (two quotes

@@ -11,7 +11,6 @@ import asyncio
 import logging
 import os
 import shutil
-import tempfile
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -30,7 +29,7 @@ from physiopose.service.context import ServiceContext, get_context, require_prin
 from physiopose.service.db import Principal, Storage, TenantGone
 from physiopose.service.models import PARTICIPANT_ID_PATTERN, RefineOptions, RefineResponse, format_validation_error
 from physiopose.service.settings import ServiceSettings
-from physiopose.service.uploads import json_parse_estimate
+from physiopose.service.uploads import json_parse_estimate, new_upload_dir
 
 log = logging.getLogger("physiopose.service")
 
@@ -175,7 +174,7 @@ async def refine(
     t_start = time.perf_counter()
     ctype = _check_request(request, ctx)
     ctx.refines_pending += 1
-    tmpdir = tempfile.mkdtemp(prefix="physiopose-upload-")
+    tmpdir = new_upload_dir()  # named after this worker: a restart removes what a crash left (purge_stale_uploads)
     try:
         body, tail, n_frames = await _receive_and_run(request, ctx, principal, query, ctype, Path(tmpdir))
     except BaseException as exc:
