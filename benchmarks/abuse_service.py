@@ -6,9 +6,14 @@ the whole benchmark, then replays one attack after the other. Per attack it prin
 the server's peak resident memory (supervisor + workers, sampled every 20 ms) during the attack, and the p99
 round-trip latency (send -> result) of the legitimate streams' frames sent during the attack.
 
-Target (issue 10): under every attack the legitimate streams keep p99 < 50 ms and the server stays under 1.5 GiB.
+Target (issues 10 and 22): under every attack the legitimate streams keep p99 < 50 ms and lose nothing, and the
+server stays under 1.5 GiB (summed PSS: pages shared between the supervisor and its workers counted once). Issue 22
+added the attacks of a hostile tenant: endless request headers, a CSV of 100,000 columns, a tenant flooding 30
+streams as fast as it can, and maximum-size jobs (36,000 frames, one and three at once).
 
     python benchmarks/abuse_service.py                 # 10 legitimate streams, 2 workers
+    python benchmarks/abuse_service.py --streams 20    # issue 22's loads: 20 and 60 legitimate streams
+    python benchmarks/abuse_service.py --streams 60 --only header,wide,flood,maxjob
     python benchmarks/abuse_service.py --streams 5 --workers 1
 
 Every request goes to 127.0.0.1 only; each attack is bounded in count and time, and the server is stopped at the end.
@@ -29,12 +34,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_service import (
+from load_service import (  # noqa: E402
     encode_frames,
     free_port,
     start_server,
     stop_server,
-    tree_cpu_seconds,  # noqa: E402
+    tree_cpu_seconds,
+    tree_pids,
     tree_rss_bytes,
 )
 
@@ -50,29 +56,49 @@ def busy_cpu_seconds() -> float:
     return (f[0] + f[1] + f[2] + f[5] + f[6] + f[7]) / os.sysconf("SC_CLK_TCK")
 
 
+def pss_bytes(pid: int) -> int:
+    """Proportional set size of a process (Linux /proc/<pid>/smaps_rollup): its private pages plus its share of
+    the pages it shares (the workers share the supervisor's imports copy-on-write)."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def tree_pss_bytes(pid: int) -> int:
+    return sum(pss_bytes(p) for p in tree_pids(pid))
+
+
 class Sampler(threading.Thread):
-    """Samples the server's resident memory (all its processes) every 20 ms."""
+    """Samples the server's resident memory and PSS (all its processes) every 50 ms."""
 
     def __init__(self, pid: int):
         super().__init__(daemon=True)
         self.pid = pid
-        self.samples: list[tuple[float, int]] = []
+        self.samples: list[tuple[float, int, int]] = []
         self.stop = threading.Event()
 
     def run(self) -> None:
         while not self.stop.is_set():
-            self.samples.append((time.perf_counter(), tree_rss_bytes(self.pid)))
-            time.sleep(0.02)
+            self.samples.append((time.perf_counter(), tree_rss_bytes(self.pid), tree_pss_bytes(self.pid)))
+            time.sleep(0.05)
 
     def peak(self, t0: float, t1: float) -> int:
-        return max((r for t, r in self.samples if t0 <= t <= t1), default=0)
+        return max((r for t, r, _ in self.samples if t0 <= t <= t1), default=0)
+
+    def peak_pss(self, t0: float, t1: float) -> int:
+        return max((p for t, _, p in self.samples if t0 <= t <= t1), default=0)
 
 
 class Legit:
     """N streams sending frames on a fixed 30 Hz schedule; records (send time, round trip) of every result."""
 
-    def __init__(self, url: str, key: str, n: int, msgs: list[str], camera: dict, fps: float = 30.0):
-        self.url, self.key, self.n, self.msgs, self.camera, self.fps = url, key, n, msgs, camera, fps
+    def __init__(self, url: str, keys: list[str], n: int, msgs: list[str], camera: dict, fps: float = 30.0):
+        self.url, self.keys, self.n, self.msgs, self.camera, self.fps = url, keys, n, msgs, camera, fps
         self.records: list[tuple[float, float]] = []
         self.errors: collections.Counter = collections.Counter()
         self.stopping = False
@@ -89,7 +115,7 @@ class Legit:
         sent: dict[int, float] = {}
         async with websockets.connect(
             self.url,
-            additional_headers={"Authorization": f"Bearer {self.key}"},
+            additional_headers={"Authorization": f"Bearer {self.keys[i % len(self.keys)]}"},  # 32 streams a key
             max_size=2**22,
             compression=None,
             open_timeout=60,
@@ -120,7 +146,7 @@ class Legit:
                 delay = t_start + k / self.fps - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
-                msg = self.msgs[k % len(self.msgs)]
+                msg = self.msgs[(k + 97 * i) % len(self.msgs)]  # independent people (load_service.py's offsets)
                 sent[k] = time.perf_counter()
                 await ws.send(f'{{"type": "frame", "seq": {k:d}' + msg[prefix:])
                 k += 1
@@ -138,7 +164,7 @@ class Legit:
         await asyncio.gather(*self.tasks, return_exceptions=True)
 
 
-def _legit_process(url: str, key: str, n: int, conn) -> None:
+def _legit_process(url: str, keys: list[str], n: int, conn) -> None:
     """Child process: runs the legitimate streams until told to stop, then sends back their records.
 
     A process of its own, so that the attackers' client work (this benchmark's other process) does not delay the
@@ -147,7 +173,7 @@ def _legit_process(url: str, key: str, n: int, conn) -> None:
 
     async def run() -> None:
         msgs, camera = encode_frames(300, 30.0)
-        legit = Legit(url, key, n, msgs, camera)
+        legit = Legit(url, keys, n, msgs, camera)
         await legit.start()
         await asyncio.sleep(2.0)
         conn.send("ready")
@@ -162,12 +188,12 @@ def _legit_process(url: str, key: str, n: int, conn) -> None:
 class LegitRemote:
     """The legitimate streams in a child process (see :func:`_legit_process`)."""
 
-    def __init__(self, url: str, key: str, n: int):
+    def __init__(self, url: str, keys: list[str], n: int):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_legit_process, args=(url, key, n, child), daemon=True)
+        self.proc = ctx.Process(target=_legit_process, args=(url, keys, n, child), daemon=True)
         self.records: list[tuple[float, float]] = []
         self.errors: dict = {}
 
@@ -225,7 +251,9 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     db_url = f"sqlite:///{tmp / 'service.sqlite3'}"
     upgrade(db_url)
     storage = Storage(db_url)
-    legit_key = create_api_key(storage, "clinic")
+    legit_keys = [create_api_key(storage, "clinic") for _ in range(-(-args.streams // 30))]
+    legit_key = legit_keys[0]
+    flood_keys = [create_api_key(storage, "flooder") for _ in range(2)]
     attacker_key = create_api_key(storage, "attacker")
     doomed_key = create_api_key(storage, "attacker")
     storage.close()
@@ -260,6 +288,9 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             fps=30.0,
         ),
     ).read_bytes()
+    wide_csv = (",".join(f"c{i}" for i in range(100_000)) + "\n" + ",".join(["1"] * 100_000) + "\n").encode()
+    wide_csv_3000 = (",".join(f"c{i}" for i in range(3_000)) + "\n" + ",".join(["1"] * 3_000) + "\n").encode()
+    max_parquet = pio.write_landmarks(tmp / "max.parquet", tiled_recording(36_000)[1]).read_bytes()
     key_id = parse_key(attacker_key)[0]
     bogus = [f"ppk_{key_id}_" + f"{i:043d}" for i in range(2000)]
 
@@ -271,7 +302,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     sampler = Sampler(proc.pid)
     sampler.start()
     rows: list[tuple[str, str, float, float, int]] = []
-    legit = LegitRemote(ws_url, legit_key, args.streams)
+    legit = LegitRemote(ws_url, legit_keys, args.streams)
     try:
         await legit.start()
         await asyncio.sleep(1.0)  # streams running
@@ -282,7 +313,10 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
 
                 return busy_cpu_seconds(), tree_cpu_seconds(proc.pid), tree_cpu_seconds(os.getpid())
 
-            async def attack(name: str, coro, min_s: float = 4.0) -> None:
+            async def attack(name: str, coro, min_s: float = 4.0, tag: str = "issue10") -> None:
+                if args.only and tag not in args.only:
+                    coro.close()
+                    return
                 t0 = time.perf_counter()
                 c0 = cpu_marks()
                 status = await coro
@@ -293,7 +327,8 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
                 c1 = cpu_marks()
                 # cores busy with processes that are neither the server nor this benchmark (other jobs on the host)
                 others = ((c1[0] - c0[0]) - (c1[1] - c0[1]) - (c1[2] - c0[2])) / (t1 - t0)
-                rows.append((name, status, sampler.peak(t0, t1) / MiB, max(0.0, others), t0, t1))
+                peaks = sampler.peak(t0, t1) / MiB, sampler.peak_pss(t0, t1) / MiB
+                rows.append((name, status, *peaks, max(0.0, others), t0, t1))
                 print(f"  {name}: {status}", file=sys.stderr, flush=True)
 
             async def post(
@@ -308,7 +343,114 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             async def nothing() -> str:
                 return "-"
 
-            await attack(f"none ({args.streams} legitimate streams at 30 frames/s)", nothing(), 6.0)
+            await attack(f"none ({args.streams} legitimate streams at 30 frames/s)", nothing(), 6.0, tag="none")
+
+            # --- issue 22: a hostile tenant (and a hostile stranger) ---------------------------------------------
+            async def endless_headers(n_conns: int = 16, megabytes: int = 64) -> str:
+                line = b"X-Filler: " + b"a" * 7988 + b"\r\n"
+
+                async def one_conn() -> tuple[str, int]:
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+
+                    async def answer() -> bytes:  # read while writing: the reset after the answer would drop it
+                        try:
+                            return await asyncio.wait_for(reader.read(64), 60)
+                        except (OSError, TimeoutError):
+                            return b""
+
+                    got = asyncio.create_task(answer())
+                    writer.write(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+                    sent = 0
+                    try:
+                        for _ in range(megabytes * MiB // len(line)):
+                            if got.done():
+                                break
+                            writer.write(line)
+                            sent += len(line)
+                            await writer.drain()
+                    except OSError:  # refused and closed by the server
+                        pass
+                    reply = await got
+                    writer.close()
+                    return (reply[9:12].decode("ascii", "replace") if reply else "closed"), sent
+
+                res = await asyncio.gather(*[one_conn() for _ in range(n_conns)])
+                return f"{counts([r[0] for r in res])}; {sum(r[1] for r in res) / MiB:.0f} MiB written before"
+
+            await attack("16 connections x 64 MiB of header lines", endless_headers(), tag="header")
+
+            async def wide(body: bytes) -> str:
+                t = time.perf_counter()
+                r = await client.post(
+                    "/v1/refine?fps=30", content=body, headers={**bearer(attacker_key), "Content-Type": "text/csv"}
+                )
+                took = time.perf_counter() - t
+                return f"{r.status_code} in {took:.2f} s, a {len(r.content)} B reply to {len(body) / 1e3:.0f} kB"
+
+            await attack("CSV header of 100,000 columns", wide(wide_csv), tag="wide")
+            await attack("CSV header of 3,000 columns", wide(wide_csv_3000), 2.0, tag="wide")
+
+            async def flood(n: int = 30, seconds: float = 8.0) -> str:
+                import orjson
+
+                stats: collections.Counter = collections.Counter()
+                stop_at = time.perf_counter() + seconds
+
+                async def one_stream(i: int) -> None:
+                    try:
+                        async with websockets.connect(
+                            ws_url,
+                            additional_headers=bearer(flood_keys[i % len(flood_keys)]),
+                            max_size=2**22,
+                            compression=None,
+                        ) as ws:
+                            await ws.send(json.dumps({"type": "start", "fps": 30, "camera": camera}))
+                            first = json.loads(await ws.recv())
+                            if first["type"] != "started":
+                                stats[first.get("code", first["type"])] += 1
+                                return
+
+                            async def rx() -> None:
+                                async for raw in ws:
+                                    d = orjson.loads(raw)
+                                    stats[d.get("code") or d["type"]] += 1
+
+                            rt = asyncio.create_task(rx())
+                            k = 0
+                            while time.perf_counter() < stop_at:
+                                await ws.send(msgs[(k + 53 * i) % len(msgs)])
+                                k += 1
+                                if k % 8 == 0:
+                                    await asyncio.sleep(0)
+                            stats["sent"] += k
+                            rt.cancel()
+                    except websockets.ConnectionClosed as exc:
+                        stats[f"closed {exc.rcvd.code if exc.rcvd else 'none'}"] += 1
+                    except OSError as exc:
+                        stats[type(exc).__name__] += 1
+
+                await asyncio.gather(*[one_stream(i) for i in range(n)])
+                return ", ".join(f"{k} {v}" for k, v in stats.most_common())
+
+            await attack("a tenant floods 30 streams as fast as it can (8 s)", flood(), tag="flood")
+
+            async def max_jobs(n: int) -> str:
+                async def one_job(i: int) -> str:
+                    t = time.perf_counter()
+                    r = await client.post(
+                        "/v1/refine",
+                        content=max_parquet,
+                        headers={**bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"},
+                    )
+                    body = await r.aread()
+                    return f"{r.status_code} ({len(body) / 1e6:.0f} MB, {time.perf_counter() - t:.0f} s)"
+
+                return "; ".join(await asyncio.gather(*[one_job(i) for i in range(n)]))
+
+            await attack(
+                f"one job of 36,000 frames ({len(max_parquet) / 1e6:.1f} MB Parquet)", max_jobs(1), tag="maxjob"
+            )
+            await attack("three jobs of 36,000 frames at once", max_jobs(3), tag="maxjob")
 
             # before the big jobs: afterwards freed memory is reused and the growth would read low
             async def idle_streams() -> str:
@@ -512,7 +654,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
         sampler.stop.set()
         stop_server(proc)
     # the p99 of each window, now that the child has sent its records
-    rows = [(name, status, peak, others, *legit.p99(t0, t1)) for name, status, peak, others, t0, t1 in rows]
+    rows = [(name, status, peak, pss, others, *legit.p99(t0, t1)) for name, status, peak, pss, others, t0, t1 in rows]
     t_all = (legit.records[0][0], legit.records[-1][0]) if legit.records else (0, 0)
     p99, n = legit.p99(*t_all)
     rows.append(
@@ -520,6 +662,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             "whole run",
             f"legitimate stream errors: {legit.errors or 'none'}",
             sampler.peak(0, float("inf")) / MiB,
+            sampler.peak_pss(0, float("inf")) / MiB,
             float("nan"),
             p99,
             n,
@@ -532,20 +675,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--streams", type=int, default=10, help="legitimate 30 frames/s streams")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--only",
+        type=lambda v: set(v.split(",")),
+        default=None,
+        help="comma-separated attack groups: none, header, wide, flood, maxjob (issue 22), issue10 (all the others)",
+    )
     args = ap.parse_args()
     rows = asyncio.run(main_async(args))
     w = max(len(r[0]) for r in rows)
     s = max(len(r[1]) for r in rows)
     print(
-        f"{'attack':<{w}}  {'status seen':<{s}}  {'peak MiB':>8}  {'legit p99 ms':>12}  {'frames':>6}  "
-        f"{'other load':>10}"
+        f"{'attack':<{w}}  {'status seen':<{s}}  {'peak RSS':>8}  {'peak PSS':>8}  {'legit p99 ms':>12}  "
+        f"{'frames':>6}  {'other load':>10}"
     )
-    for name, status, peak, others, p99, n in rows:
-        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {p99:12.1f}  {n:6d}  {others:10.2f}")
+    for name, status, peak, pss, others, p99, n in rows:
+        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {pss:8.0f}  {p99:12.1f}  {n:6d}  {others:10.2f}")
     print(
-        "peak MiB: resident memory of the server's processes; legit p99: round trip of the legitimate streams' "
-        "frames sent during the attack; other load: cores used meanwhile by processes outside the server and this "
-        "benchmark (the host is shared)"
+        "peak RSS / PSS: MiB of the server's processes (summed RSS counts the pages the workers share with the "
+        "supervisor once per process, PSS once); legit p99: round trip of the legitimate streams' frames sent during "
+        "the attack; other load: cores used meanwhile by processes outside the server and this benchmark (the host "
+        "is shared)"
     )
 
 
