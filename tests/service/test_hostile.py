@@ -547,3 +547,58 @@ def test_a_killed_workers_upload_spool_is_removed_when_the_server_restarts(tmp_p
         assert not folders[0].exists()
     finally:
         srv.stop()
+
+
+# --- 3. fair shares between tenants, admission control -----------------------------------------------------------
+def test_fair_share_drops_only_the_tenant_over_its_share():
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.5, clock=lambda: now[0])
+    fair.opened(1)  # the flooder: one stream
+    for _ in range(3):  # the victim: three streams
+        fair.opened(2)
+    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its share (0.375)
+    assert not fair.contended() and not fair.over_share(1) and fair.admit()
+    fair.charge(1, 0.45)  # the flooder takes the worker to its budget
+    assert fair.contended() and not fair.admit()
+    assert fair.share(1) == pytest.approx(0.125) and fair.share(2) == pytest.approx(0.375)
+    assert fair.over_share(1) and not fair.over_share(2)
+    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody is dropped
+    assert not fair.contended() and not fair.over_share(1) and fair.admit()
+    fair.closed(1)
+    assert fair.share(2) == pytest.approx(0.5)
+
+
+def test_a_busy_worker_drops_the_flooders_frames_and_refuses_new_streams(tmp_path, svc_recording):
+    """Before: one tenant's flood made every tenant wait (p99 7 ms -> 2.7-4.5 s) and got the others' frames
+    refused; no share per tenant, no admission control. Here the budget is tiny (one frame fills it for seconds),
+    so the shares are enforced from the first frame on."""
+    from service_helpers import ThreadServer
+
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'fair.sqlite3'}"
+    keys = {"A": make_key(db_url, "flooder"), "B": make_key(db_url, "victim")}
+    with ThreadServer(db_url, warmup=False, worker_busy_share=1e-7, max_frame_rate=5000.0) as srv:
+        streams = {}
+        for name in ("A", "B"):
+            ws = connect(ws_url(srv.url), additional_headers=bearer(keys[name])).__enter__()
+            ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": rec.camera.to_dict()}))
+            assert recv(ws)["type"] == "started"
+            streams[name] = ws
+        a, b = streams["A"], streams["B"]
+        a.send(_frame(rec, 0, seq=0))
+        assert recv(a)["type"] == "result"  # within its share until it has used some of the worker's time
+        for t in range(1, 4):
+            a.send(_frame(rec, t, seq=t))
+            reply = recv(a)
+            assert reply["type"] == "error" and reply["code"] == "rate_limited" and "share" in reply["message"]
+        b.send(_frame(rec, 0, seq=0))
+        assert recv(b)["type"] == "result"  # the other tenant is not dropped for the flooder's usage
+        with connect(ws_url(srv.url), additional_headers=bearer(keys["B"])) as c:
+            code, reason, _ = expect_close(c)
+        assert code == 1013 and reason.startswith("server_busy"), (code, reason)
+        a.send(json.dumps({"type": "end"}))  # small messages still pass: the flooder can end its stream
+        assert recv(a)["type"] == "ended"
+        a.close()
+        b.close()

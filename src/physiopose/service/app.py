@@ -33,6 +33,7 @@ import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.context import AuthThrottled, ServiceContext, json_response
 from physiopose.service.db import Storage, make_engine
+from physiopose.service.fairness import FairShare
 from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
 from physiopose.service.models import (
     EndedMessage,
@@ -207,6 +208,7 @@ def create_app(
         Authenticator(storage, settings.auth_cache_s),
         db_url=db_url,
         failures=FailureLimiter(settings.auth_failures_per_minute),
+        fair=FairShare(settings.worker_busy_share),
     )
     install_log_redaction()
     app = FastAPI(

@@ -21,6 +21,7 @@ from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBea
 from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.db import ParticipantRecord, Principal, Storage
+from physiopose.service.fairness import FairShare
 from physiopose.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
@@ -51,6 +52,7 @@ class ServiceContext:
     refine_executor: ThreadPoolExecutor | None = None
     refines_pending: int = 0
     failures: FailureLimiter | None = None
+    fair: FairShare = field(default_factory=lambda: FairShare(0.0))
     _store_limiter: anyio.CapacityLimiter | None = None
 
     @property

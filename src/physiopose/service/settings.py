@@ -62,6 +62,10 @@ class ServiceSettings:
     """Time allowed for receiving a ``POST /v1/refine`` body (408 beyond: a slow upload cannot hold a slot)."""
     header_timeout_s: float = 10.0
     """Time allowed for a request's headers after the connection opens (slowloris); the connection is then closed."""
+    worker_busy_share: float = 0.8
+    """Share of its core a worker spends on frames before it divides its time between tenants (each gets a share in
+    proportion to its open streams there; frames beyond are dropped as ``rate_limited``, the over-share tenant's
+    only) and refuses new streams (close 1013); 0: off. See physiopose.service.fairness."""
     max_header_bytes: int = 32 * 1024
     """Largest request head (request line and headers) a connection may send; beyond, 431 and the connection is
     closed. uvicorn's httptools parser has no bound: 16 connections sending endless header lines took 1 GiB."""

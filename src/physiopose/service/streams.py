@@ -1,7 +1,8 @@
 """WebSocket ``/v1/stream``: one refinement session per connection (protocol in ``docs/SERVICE.md``).
 
 Close codes: 1000 normal end, 1003 binary message, 1007 not JSON, 1008 policy (authentication, stream limit,
-protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error. Every
+protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error, 1013 the
+worker is at capacity (a new stream; physiopose.service.fairness). Every
 other bad message gets an ``error`` message and the stream continues.
 """
 
@@ -54,6 +55,7 @@ CLOSE_INVALID_PAYLOAD = 1007
 CLOSE_POLICY = 1008
 CLOSE_TOO_BIG = 1009
 CLOSE_INTERNAL = 1011
+CLOSE_TRY_AGAIN = 1013
 
 
 WORKER_HEADER = "x-physiopose-worker"
@@ -61,6 +63,10 @@ WORKER_HEADER = "x-physiopose-worker"
 
 _FRAMES_DETECTED = metrics.FRAMES.labels("true")  # labelled children resolved once, not per frame
 _FRAMES_EMPTY = metrics.FRAMES.labels("false")
+
+
+_SMALL_MESSAGE = 1024
+"""Messages up to this size are parsed even for a tenant over its share (an ``end``; a frame is ~6 KiB)."""
 
 
 class _Closed(Exception):
@@ -86,6 +92,7 @@ class StreamSession:
         self.settings = ctx.settings
         self.ws = ws
         self.principal = principal
+        self.tenant_id = principal.tenant_id if principal is not None else -1
         self.stream_id = stream_id
         self.refiner: Refiner | None = None
         self.start: StartMessage | None = None
@@ -162,6 +169,7 @@ class StreamSession:
         self.registered = False
         metrics.OPEN_STREAMS.dec()
         self.ctx.local_streams.pop(self.stream_id, None)
+        self.ctx.fair.closed(self.principal.tenant_id)
         try:
             await anyio.to_thread.run_sync(self.ctx.storage.close_stream, self.stream_id)
         except Exception:  # noqa: BLE001
@@ -223,10 +231,18 @@ class StreamSession:
             await self.fail(
                 CLOSE_TOO_BIG, "message_too_big", f"message of {n_bytes} bytes exceeds the limit of {limit} bytes"
             )
+        fair = self.ctx.fair
+        if self.refiner is not None and n_bytes > _SMALL_MESSAGE and fair.enabled and fair.over_share(self.tenant_id):
+            # a frame (start and end messages are small) of a tenant over its share of a busy worker: dropped
+            # before it costs a parse (physiopose.service.fairness)
+            await self.error("rate_limited", "this tenant's share of a busy server is used up; frame dropped")
+            return False
         try:
             m = CLIENT_MESSAGE.validate_json(text)
         except ValidationError as exc:
             await self._invalid(exc, text)
+            if self.refiner is not None:
+                fair.charge(self.tenant_id, time.perf_counter() - t0)
             return False
         if isinstance(m, FrameMessage):
             await self._frame(m, t0)
@@ -379,6 +395,7 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
+        self.ctx.fair.charge(self.tenant_id, time.perf_counter() - t0)
         session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
@@ -462,6 +479,14 @@ async def stream_endpoint(websocket: WebSocket) -> None:
                 "unauthorized",
                 "missing or invalid API key (send 'Authorization: Bearer <key>', 'X-API-Key: <key>' or ?api_key=<key>)",
             )
+        if not ctx.fair.admit():
+            metrics.REJECTED.labels("server_busy").inc()
+            tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
+            await tmp.fail(
+                CLOSE_TRY_AGAIN,
+                "server_busy",
+                "this server is at capacity; the streams already open keep it: retry in a few seconds",
+            )
         n_open = await anyio.to_thread.run_sync(
             ctx.storage.open_stream,
             stream_id,
@@ -480,6 +505,7 @@ async def stream_endpoint(websocket: WebSocket) -> None:
             )
         session.registered = True
         ctx.local_streams[stream_id] = session
+        ctx.fair.opened(principal.tenant_id)
         metrics.OPEN_STREAMS.inc()
         try:
             await session.run()
