@@ -128,6 +128,22 @@ def test_ordinary_requests_and_bodies_pass_the_header_bound(hostile_server):
             assert c.get(hostile_server.url + "/healthz", headers={"X-Long": "v" * 20_000}).status_code == 200
 
 
+# --- 2. linear parsers, bounded messages --------------------------------------------------------------------------
+@pytest.mark.parametrize("n_columns", [3_000, 100_000])
+def test_a_wide_csv_upload_is_a_short_422(hostile_server, n_columns):
+    """Before: 100,000 column names (690 kB) held the worker's refine slot for ~5 minutes in a quadratic check; at
+    3,000 columns the 422 echoed every name (26 kB for a 17 kB upload). The server keeps answering meanwhile."""
+    body = (",".join(f"c{i}" for i in range(n_columns)) + "\n" + ",".join(["1"] * n_columns) + "\n").encode()
+    r = httpx.post(
+        hostile_server.url + "/v1/refine?fps=30",
+        content=body,
+        headers={**bearer(hostile_server.keys["A"]), "Content-Type": "text/csv"},
+        timeout=120,
+    )
+    assert r.status_code == 422 and len(r.content) < 400, r.content[:500]
+    assert "a landmark table" in r.json()["detail"]
+
+
 # --- 4. numbers at the edge: 4xx / an error message, never a 500 or a 1011 --------------------------------------
 @pytest.fixture(scope="module")
 def small_json(svc_recording) -> bytes:

@@ -6,9 +6,12 @@ tenant's frames wait behind its own: their p99 went from 7 ms to 2.7-4.5 s, thei
 ``rate_limited`` when they finally arrived together, and their streams were closed (issue 22). Per-stream limits
 cannot prevent that; what is shared is the worker's time, so that is what is divided:
 
-* Every frame's handling time (parsing, validation, the engine, the result; ``server_ms``) is charged to its
-  tenant, as a decayed sum over about a second (``time constant`` :data:`TAU_S`): a tenant's *usage* is the share
-  of a second the worker spent on its frames lately, and the worker's usage is their sum.
+* Every frame's CPU time in the worker's event-loop thread (parsing, validation, the engine, the result) is
+  charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
+  is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
+  time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
+* Each stream handles one message per turn of the event loop: a message already queued is returned without
+  suspending, and a stream with a backlog kept the loop for all of it while the others waited.
 * The worker is *contended* when its usage reaches ``worker_busy_share`` (0.8: 80 % of its core). Only then are
   shares enforced: each tenant's share is the budget split in proportion to its open streams on this worker (a
   tenant cannot get more by sending faster, only by having more streams, which ``max_streams_per_key`` bounds),

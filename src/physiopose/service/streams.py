@@ -190,7 +190,10 @@ class StreamSession:
         # the message is only an argument of _handle: while the stream waits for the next one, nothing holds the
         # last (its text, parsed lists and validated model were a quarter of an idle stream's memory)
         while not await self._handle(await self._receive()):
-            pass
+            # a message already queued is returned without suspending, so a stream with a backlog (a client
+            # sending as fast as it can) would keep the event loop for its whole backlog while every other stream
+            # of the worker waits: one message per turn (physiopose.service.fairness)
+            await asyncio.sleep(0)
 
     async def _receive(self) -> Message:
         """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
@@ -215,6 +218,7 @@ class StreamSession:
     async def _handle(self, msg: Message) -> bool:
         """Answer one client message; True when the session is over (disconnect or ``end``)."""
         t0 = time.perf_counter()
+        c0 = time.thread_time()  # the CPU the message takes is charged to its tenant (not wall time: a busy host)
         if msg["type"] == "websocket.disconnect":
             self.close_code = msg.get("code")
             return True
@@ -242,10 +246,10 @@ class StreamSession:
         except ValidationError as exc:
             await self._invalid(exc, text)
             if self.refiner is not None:
-                fair.charge(self.tenant_id, time.perf_counter() - t0)
+                fair.charge(self.tenant_id, time.thread_time() - c0)
             return False
         if isinstance(m, FrameMessage):
-            await self._frame(m, t0)
+            await self._frame(m, t0, c0)
         elif isinstance(m, StartMessage):
             await self._start(m)
         elif isinstance(m, EndMessage):
@@ -347,7 +351,7 @@ class StreamSession:
             return True
         return False
 
-    async def _frame(self, m: FrameMessage, t0: float) -> None:
+    async def _frame(self, m: FrameMessage, t0: float, c0: float) -> None:
         if self.refiner is None:
             await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', m.seq)
         if not self._take_token():
@@ -395,7 +399,7 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
-        self.ctx.fair.charge(self.tenant_id, time.perf_counter() - t0)
+        self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
         session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
