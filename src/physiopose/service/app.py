@@ -27,11 +27,13 @@ from typing import Any
 import anyio
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.context import AuthThrottled, ServiceContext, json_response
 from physiopose.service.db import Storage, make_engine
+from physiopose.service.fairness import FairShare
 from physiopose.service.hardening import BodyLimit, SecurityHeaders, install_log_redaction
 from physiopose.service.models import (
     EndedMessage,
@@ -43,9 +45,11 @@ from physiopose.service.models import (
     StartedMessage,
     StartMessage,
     format_validation_error,
+    one_line,
 )
 from physiopose.service.routers import operations, participants, refine, stream
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
+from physiopose.service.uploads import purge_stale_uploads
 from physiopose.web import router as device_page_router
 
 __all__ = ["AuthThrottled", "ServiceContext", "app_from_env", "create_app", "warm_up"]
@@ -99,6 +103,12 @@ def _lifespan(ctx: ServiceContext) -> Callable[[FastAPI], contextlib.AbstractAsy
             initializer=refine.lower_priority,
         )
         try:
+            spools = await anyio.to_thread.run_sync(purge_stale_uploads)
+            if spools:
+                log.info("removed %d upload folders of worker processes that are gone", spools)
+        except Exception:  # noqa: BLE001
+            log.exception("removing stale upload folders failed")
+        try:
             purged = await anyio.to_thread.run_sync(ctx.storage.purge_dead_streams)
             if purged:
                 log.info("forgot %d open streams of worker processes that are gone", purged)
@@ -126,6 +136,16 @@ async def _validation_error(request: Request, exc: Exception) -> Response:
     # one line, never the offending input (FastAPI's default echoes it, and cannot serialise a NaN)
     assert isinstance(exc, RequestValidationError)
     return json_response({"detail": format_validation_error(exc)}, 422)
+
+
+async def _http_error(request: Request, exc: Exception) -> Response:
+    # every error detail is one bounded line (some quote what a file or a library said about the input)
+    assert isinstance(exc, StarletteHTTPException)
+    detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    response = json_response({"detail": one_line(detail)}, exc.status_code)
+    if exc.headers:
+        response.headers.update(exc.headers)
+    return response
 
 
 _UNREFERENCED_MODELS = (
@@ -188,6 +208,7 @@ def create_app(
         Authenticator(storage, settings.auth_cache_s),
         db_url=db_url,
         failures=FailureLimiter(settings.auth_failures_per_minute),
+        fair=FairShare(settings.worker_busy_share),
     )
     install_log_redaction()
     app = FastAPI(
@@ -209,6 +230,7 @@ def create_app(
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, exempt=("/v1/refine",))
     app.add_middleware(SecurityHeaders)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.include_router(operations.router)
     app.include_router(participants.router)
     app.include_router(refine.router)

@@ -1,7 +1,8 @@
 """WebSocket ``/v1/stream``: one refinement session per connection (protocol in ``docs/SERVICE.md``).
 
 Close codes: 1000 normal end, 1003 binary message, 1007 not JSON, 1008 policy (authentication, stream limit,
-protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error. Every
+protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error, 1013 the
+worker is at capacity (a new stream; physiopose.service.fairness). Every
 other bad message gets an ``error`` message and the stream continues.
 """
 
@@ -25,7 +26,16 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from physiopose.service import metrics
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
-from physiopose.service.models import CLIENT_MESSAGE, EndMessage, FrameMessage, StartMessage, format_validation_error
+from physiopose.service.db import TenantGone
+from physiopose.service.models import (
+    CLIENT_MESSAGE,
+    MAX_SEQ,
+    EndMessage,
+    FrameMessage,
+    StartMessage,
+    format_validation_error,
+    one_line,
+)
 from physiopose.skeleton import BONE_TYPES
 from physiopose.web import records as session_records
 
@@ -45,6 +55,7 @@ CLOSE_INVALID_PAYLOAD = 1007
 CLOSE_POLICY = 1008
 CLOSE_TOO_BIG = 1009
 CLOSE_INTERNAL = 1011
+CLOSE_TRY_AGAIN = 1013
 
 
 WORKER_HEADER = "x-physiopose-worker"
@@ -52,6 +63,10 @@ WORKER_HEADER = "x-physiopose-worker"
 
 _FRAMES_DETECTED = metrics.FRAMES.labels("true")  # labelled children resolved once, not per frame
 _FRAMES_EMPTY = metrics.FRAMES.labels("false")
+
+
+_SMALL_MESSAGE = 1024
+"""Messages up to this size are parsed even for a tenant over its share (an ``end``; a frame is ~6 KiB)."""
 
 
 class _Closed(Exception):
@@ -77,6 +92,7 @@ class StreamSession:
         self.settings = ctx.settings
         self.ws = ws
         self.principal = principal
+        self.tenant_id = principal.tenant_id if principal is not None else -1
         self.stream_id = stream_id
         self.refiner: Refiner | None = None
         self.start: StartMessage | None = None
@@ -119,7 +135,7 @@ class StreamSession:
     async def error(self, code: str, message: str, seq: int | None = None) -> None:
         metrics.REJECTED.labels(code).inc()
         self.consecutive_errors += 1
-        await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": False})
+        await self.send({"type": "error", "code": code, "message": one_line(message), "seq": seq, "fatal": False})
         if self.consecutive_errors >= self.settings.max_consecutive_errors:
             await self.fail(
                 CLOSE_POLICY,
@@ -131,7 +147,7 @@ class StreamSession:
         """Send a fatal error and close the stream with ``close_code`` (raises ``_Closed``)."""
         metrics.REJECTED.labels(code).inc()
         try:
-            await self.send({"type": "error", "code": code, "message": message, "seq": seq, "fatal": True})
+            await self.send({"type": "error", "code": code, "message": one_line(message), "seq": seq, "fatal": True})
         except _Closed:
             pass
         await self.close(close_code, f"{code}: {message}")
@@ -153,6 +169,7 @@ class StreamSession:
         self.registered = False
         metrics.OPEN_STREAMS.dec()
         self.ctx.local_streams.pop(self.stream_id, None)
+        self.ctx.fair.closed(self.principal.tenant_id)
         try:
             await anyio.to_thread.run_sync(self.ctx.storage.close_stream, self.stream_id)
         except Exception:  # noqa: BLE001
@@ -173,7 +190,10 @@ class StreamSession:
         # the message is only an argument of _handle: while the stream waits for the next one, nothing holds the
         # last (its text, parsed lists and validated model were a quarter of an idle stream's memory)
         while not await self._handle(await self._receive()):
-            pass
+            # a message already queued is returned without suspending, so a stream with a backlog (a client
+            # sending as fast as it can) would keep the event loop for its whole backlog while every other stream
+            # of the worker waits: one message per turn (physiopose.service.fairness)
+            await asyncio.sleep(0)
 
     async def _receive(self) -> Message:
         """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
@@ -198,6 +218,7 @@ class StreamSession:
     async def _handle(self, msg: Message) -> bool:
         """Answer one client message; True when the session is over (disconnect or ``end``)."""
         t0 = time.perf_counter()
+        c0 = time.thread_time()  # the CPU the message takes is charged to its tenant (not wall time: a busy host)
         if msg["type"] == "websocket.disconnect":
             self.close_code = msg.get("code")
             return True
@@ -214,13 +235,21 @@ class StreamSession:
             await self.fail(
                 CLOSE_TOO_BIG, "message_too_big", f"message of {n_bytes} bytes exceeds the limit of {limit} bytes"
             )
+        fair = self.ctx.fair
+        if self.refiner is not None and n_bytes > _SMALL_MESSAGE and fair.enabled and fair.over_share(self.tenant_id):
+            # a frame (start and end messages are small) of a tenant over its share of a busy worker: dropped
+            # before it costs a parse (physiopose.service.fairness)
+            await self.error("rate_limited", "this tenant's share of a busy server is used up; frame dropped")
+            return False
         try:
             m = CLIENT_MESSAGE.validate_json(text)
         except ValidationError as exc:
             await self._invalid(exc, text)
+            if self.refiner is not None:
+                fair.charge(self.tenant_id, time.thread_time() - c0)
             return False
         if isinstance(m, FrameMessage):
-            await self._frame(m, t0)
+            await self._frame(m, t0, c0)
         elif isinstance(m, StartMessage):
             await self._start(m)
         elif isinstance(m, EndMessage):
@@ -240,8 +269,10 @@ class StreamSession:
                 # only a string names a message type ({"type": [1]} used to raise TypeError: unhashable list)
                 if isinstance(raw.get("type"), str):
                     kind = raw["type"]
-                if isinstance(raw.get("seq"), int) and not isinstance(raw.get("seq"), bool):
-                    seq = raw["seq"]
+                # echoed only if it is one the schema accepts (an integer of 2**64 made the reply fail: 1011)
+                given = raw.get("seq")
+                if isinstance(given, int) and not isinstance(given, bool) and 0 <= given <= MAX_SEQ:
+                    seq = given
         except ValueError:
             pass
         code = {"frame": "invalid_frame", "start": "invalid_start"}.get(kind or "", "invalid_message")
@@ -282,7 +313,13 @@ class StreamSession:
         self.consecutive_errors = 0
         initial = refiner.bone_ratios.to_dict()
         if self.store:
-            await anyio.to_thread.run_sync(self._put, initial, self.base_frames, True, limiter=self.ctx.store_limiter)
+            try:
+                await anyio.to_thread.run_sync(
+                    self._put, initial, self.base_frames, True, limiter=self.ctx.store_limiter
+                )
+            except TenantGone:
+                self.store = False
+                await self.fail(CLOSE_POLICY, "key_revoked", "the tenant of this stream's API key was deleted")
         cam = refiner.camera.to_dict() if refiner.camera is not None else None
         await self.send(
             {
@@ -314,7 +351,7 @@ class StreamSession:
             return True
         return False
 
-    async def _frame(self, m: FrameMessage, t0: float) -> None:
+    async def _frame(self, m: FrameMessage, t0: float, c0: float) -> None:
         if self.refiner is None:
             await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', m.seq)
         if not self._take_token():
@@ -362,6 +399,7 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
+        self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
         session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
@@ -386,6 +424,11 @@ class StreamSession:
             await anyio.to_thread.run_sync(self._put, state, self.base_frames + frames, limiter=self.ctx.store_limiter)
             self.stored_frames = max(self.stored_frames, frames)
             metrics.STATE_STORES.labels("ok").inc()
+        except TenantGone:  # deleted while the stream ran: nothing more to store, the stream ends (1008)
+            metrics.STATE_STORES.labels("tenant_gone").inc()
+            self.store = False
+            log.info("tenant %s was deleted: ending stream %s", self.principal.tenant, self.stream_id)
+            self.revoke()
         except Exception:  # noqa: BLE001 - a failed store must not end the stream; the next one retries
             metrics.STATE_STORES.labels("error").inc()
             log.exception("storing participant %s (tenant %s) failed", self.participant_id, self.principal.tenant)
@@ -440,6 +483,14 @@ async def stream_endpoint(websocket: WebSocket) -> None:
                 "unauthorized",
                 "missing or invalid API key (send 'Authorization: Bearer <key>', 'X-API-Key: <key>' or ?api_key=<key>)",
             )
+        if not ctx.fair.admit():
+            metrics.REJECTED.labels("server_busy").inc()
+            tmp = StreamSession(ctx, websocket, None, stream_id)  # type: ignore[arg-type]
+            await tmp.fail(
+                CLOSE_TRY_AGAIN,
+                "server_busy",
+                "this server is at capacity; the streams already open keep it: retry in a few seconds",
+            )
         n_open = await anyio.to_thread.run_sync(
             ctx.storage.open_stream,
             stream_id,
@@ -458,6 +509,7 @@ async def stream_endpoint(websocket: WebSocket) -> None:
             )
         session.registered = True
         ctx.local_streams[stream_id] = session
+        ctx.fair.opened(principal.tenant_id)
         metrics.OPEN_STREAMS.inc()
         try:
             await session.run()
