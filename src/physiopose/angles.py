@@ -141,3 +141,28 @@ def body_angles(landmarks: np.ndarray) -> dict[str, np.ndarray]:
     lead = p.shape[:-2]
     ang = _angles_kernel(np.ascontiguousarray(p.reshape(-1, 33, 3)))
     return {name: ang[:, i].reshape(lead) for i, name in enumerate(ANGLE_NAMES)}
+
+
+ANGLE_DEFINITIONS: dict[str, str] = {
+    "elbow_flexion": "180° minus the angle at the elbow between upper arm and forearm: 0° with the arm straight, "
+    "about 145° fully bent. In 3D, any plane.",
+    "shoulder_elevation": "Humerothoracic elevation: the upper arm against the trunk's long axis (shoulder mid-point "
+    "to hip mid-point) pointing down. 0° arm hanging by the trunk, 90° horizontal, 180° overhead; flexion, "
+    "abduction and any plane between give the same value (the plane of elevation is not measured).",
+    "hip_flexion": "The thigh against the trunk's long axis pointing down (not against the pelvis): 0° standing "
+    "upright, 90° thigh perpendicular to the trunk (sitting). Unsigned: hip extension behind the trunk is also "
+    "positive.",
+    "knee_flexion": "180° minus the angle at the knee between thigh and shank: 0° with the leg straight, 90° at a "
+    "right angle. In 3D, any plane.",
+}
+"""One short definition per joint (the same for left and right), what the report, the PDF, angles.csv's sidecar
+and the device page show next to the values; the module docstring has the formulas."""
+
+
+def angle_definition(name: str) -> str:
+    """The definition of an angle of :data:`ANGLE_NAMES` (``left_knee_flexion`` → the knee's)."""
+    joint = name.split("_", 1)[1] if name.startswith(("left_", "right_")) else name
+    try:
+        return ANGLE_DEFINITIONS[joint]
+    except KeyError:
+        raise ValueError(f"unknown body angle {name!r}; known: {', '.join(ANGLE_NAMES)}") from None

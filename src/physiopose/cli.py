@@ -71,7 +71,9 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
 def _cli_errors() -> Iterator[None]:
     """Turn the expected exceptions into a one-line message and exit code 1 (Ctrl-C: 130).
 
-    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback."""
+    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback. Every command starts here: the warnings
+    recorded for the run (:data:`_WARNINGS`) start empty."""
+    _WARNINGS.clear()
     if os.environ.get("PHYSIOPOSE_DEBUG"):
         yield
         return
@@ -173,6 +175,22 @@ NoPeopleScanOpt = Annotated[
 ]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
+PdfOpt = Annotated[
+    bool,
+    typer.Option(
+        "--pdf",
+        help="Also write report.pdf, the printable session report (participant, quality, range of motion, plots, "
+        "angle definitions); `physiopose report RUN_DIR --pdf` writes it for an earlier run.",
+    ),
+]
+AllowTruncatedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--allow-truncated",
+        help="Go on (with a warning) when fewer frames decode than the video declares (a damaged file); "
+        "refused without it.",
+    ),
+]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
 ModelOpt = Annotated[
     str | None,
@@ -295,9 +313,16 @@ def _camera(width, height, intrinsics, camera_name, hfov, normalized=None, world
     return cam, info
 
 
+_WARNINGS: list[str] = []
+"""The warning lines printed by the command running now (emptied as each command starts, :func:`_cli_errors`):
+the run's summary.json (``warnings``) and its report's quality box list them."""
+
+
 def _warn(message: str) -> None:
-    """One warning line on stderr (printed with -q too)."""
-    typer.echo(f"physiopose: warning: {' '.join(str(message).split())}", err=True)
+    """One warning line on stderr (printed with -q too), recorded for the run's summary and report."""
+    line = " ".join(str(message).split())
+    _WARNINGS.append(line)
+    typer.echo(f"physiopose: warning: {line}", err=True)
 
 
 def _select_people(data, person: str | None, frames: str | None):
@@ -362,14 +387,24 @@ def _one_of_several(path, person, max_frames, model_arg, rotate=0):
     return found.pick(track), {"scan": found.to_dict(), "chosen": chosen}
 
 
-def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan):
-    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people."""
+def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated=False):
+    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people.
+    Fewer frames decoded than the video declares: refused, or a warning with ``allow_truncated``."""
     from physiopose import runner
 
     if person is not None:
-        return _one_of_several(path, person, max_frames, model_arg, rotate)
-    data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
-    return data, None if no_people_scan else _scan_people(path, data.n_frames, max_frames, rotate)
+        data, in_view = _one_of_several(path, person, max_frames, model_arg, rotate)
+    else:
+        data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
+        in_view = None
+    short = runner.truncation_message(path, data.n_frames, data.declared_frames, max_frames)
+    if short is not None:
+        if not allow_truncated:
+            raise ValueError(f"{short}; give --allow-truncated to measure the frames that decode")
+        _warn(short + " (--allow-truncated: measuring the frames that decode)")
+    if person is None and not no_people_scan:
+        in_view = _scan_people(path, data.n_frames, max_frames, rotate)
+    return data, in_view
 
 
 def _check_all_people_options(all_people: bool, person, bone_ratios, participant, opensim) -> None:
@@ -417,6 +452,7 @@ def _refine_and_write(
     person=None,
     frames=None,
     in_view=None,
+    pdf=False,
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
@@ -433,11 +469,14 @@ def _refine_and_write(
         participant=participant,
     )
     run_data.selection = selection
+    run_data.warnings = list(_WARNINGS)
     if in_view is not None:
         run_data.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
         if chosen is not None:
             run_data.selection.update(chosen)
-    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out)
+    summary = runner.write_outputs(
+        stage, run_data, video=video, overlay=overlay, report=report, final_dir=out, pdf=pdf
+    )
     return run_data, summary
 
 
@@ -568,6 +607,8 @@ def run(
     facing: FacingOpt = "median",
     rotate: RotateOpt = 0,
     all_people: AllPeopleOpt = False,
+    pdf: PdfOpt = False,
+    allow_truncated: AllowTruncatedOpt = False,
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
     summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
@@ -632,6 +673,7 @@ def run(
                     overlay=not no_overlay,
                     report=not no_report,
                     frames=frames,
+                    pdf=pdf,
                 )
             elif path is None:
                 assert webcam is not None  # no video path only with --webcam
@@ -650,7 +692,7 @@ def run(
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
             else:
-                data, in_view = _video_data(path, person, max_frames, model_arg, rotate, no_people_scan)
+                data, in_view = _video_data(path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated)
                 data.rotation_deg = probe.rotation_deg
             if not all_people:
                 run_data, summary = _refine_and_write(
@@ -668,6 +710,7 @@ def run(
                     person=person if path is None else None,  # a video's person was chosen among those in view
                     frames=frames,
                     in_view=in_view if path is not None else None,
+                    pdf=pdf,
                 )
         if all_people:
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
@@ -699,6 +742,7 @@ def refine(
     mass_kg: MassOpt = None,
     facing: FacingOpt = "median",
     all_people: AllPeopleOpt = False,
+    pdf: PdfOpt = False,
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
     from physiopose import people, runner
@@ -732,6 +776,7 @@ def refine(
                     overlay=video is not None,
                     report=not no_report,
                     frames=frames,
+                    pdf=pdf,
                 )
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
             return
@@ -750,6 +795,7 @@ def refine(
                 report=not no_report,
                 person=person,
                 frames=frames,
+                pdf=pdf,
             )
         _finish(
             run_data,
@@ -871,6 +917,24 @@ def opensim_command(
     with _cli_errors():
         _check_opensim_options(True, mass_kg, facing)
         _opensim_step(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, report=not no_report, quiet=quiet)
+
+
+@app.command("report")
+def report_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder written by `physiopose run` or `refine`.")],
+    pdf: Annotated[
+        bool, typer.Option("--pdf", help="Write RUN_DIR/report.pdf from the run's summary.json and angles.csv.")
+    ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing report.pdf.")] = False,
+) -> None:
+    """The printable session report of an earlier run (report.pdf: participant, how far to trust it, range of
+    motion and repetitions, left/right, the angle plots, the angle definitions)."""
+    from physiopose.report import write_run_pdf
+
+    with _cli_errors():
+        if not pdf:
+            raise ValueError("give --pdf (report.html is written by `run` and `refine` themselves)")
+        typer.echo(f"{write_run_pdf(run_dir, overwrite=overwrite)}")
 
 
 # --- commands from other modules (keep these lines; each module registers its own command) ---

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from physiopose import motion as _motion
 from physiopose.angles import ANGLE_NAMES
 from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS, bone_lengths
 
@@ -82,30 +83,137 @@ _ANGLE_ROWS = (
 )
 
 
+SEVERAL = "#f5cba7"
+DOUBT = "#fcf3b0"
+PEAK = "#c0392b"
+_DOUBT_FLAGS = ("low_visibility", "off_ray", "blazepose_disagree", "person_change")
+
+
+def _bands(ax: Any, t: np.ndarray, mask: np.ndarray | None, colour: str, hatch: str | None = None) -> None:
+    """Shade the frames where ``mask`` is True (each frame ± half a frame step)."""
+    if mask is None or not np.any(mask) or t.size < 2:
+        return
+    from physiopose.quality import bands
+
+    dt = float(np.median(np.diff(t)))
+    for a, b in bands(mask):
+        ax.axvspan(t[a] - dt / 2, t[b] + dt / 2, color=colour, lw=0, zorder=0, hatch=hatch)
+
+
 def angles_figure(
     time_s: np.ndarray,
     blazepose: Mapping[str, np.ndarray],
     refined: Mapping[str, np.ndarray],
     detected: np.ndarray | None = None,
+    flags: Mapping[str, np.ndarray] | None = None,
+    peaks: Mapping[str, Sequence[int]] | None = None,
+    figsize: tuple[float, float] = (12, 10),
 ) -> Any:
-    """Body angles over time: 4 rows (elbow, shoulder, hip, knee) × 2 columns (left, right)."""
+    """Body angles over time: 4 rows (elbow, shoulder, hip, knee) × 2 columns (left, right).
+
+    ``flags`` (:func:`physiopose.quality.flag_masks`) shades the frames to doubt: several people in view (orange),
+    low visibility, joints off their lines of sight, BlazePose's outputs disagreeing or a change of person
+    (yellow); frames without a person are pink. ``peaks``: each angle's repetition peaks (frames), marked red."""
     plt = _plt()
     t = np.asarray(time_s, dtype=float)
-    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(4, 2, figsize=figsize, sharex=True, constrained_layout=True)
+    several = None if flags is None else flags.get("several_people")
+    doubt = None
+    if flags is not None:
+        doubt = np.zeros(t.size, bool)
+        for k in _DOUBT_FLAGS:
+            if k in flags:
+                doubt |= np.asarray(flags[k], bool)
     for r, (title, left, right) in enumerate(_ANGLE_ROWS):
         for c, name in enumerate((left, right)):
             ax = axes[r, c]
             _nan_gaps(ax, t, detected)
+            _bands(ax, t, several, SEVERAL)
+            _bands(ax, t, doubt, DOUBT)
             ax.plot(t, blazepose[name], color=BLAZE, lw=1.0, label="BlazePose (world landmarks)")
             ax.plot(t, refined[name], color=REFINED, lw=1.8, label="refined")
+            if peaks is not None and peaks.get(name):
+                idx = np.asarray(peaks[name], dtype=int)
+                ax.plot(t[idx], np.asarray(refined[name])[idx], "v", color=PEAK, ms=6, label="repetition peak")
             ax.set_title(f"{'left' if c == 0 else 'right'} {title}", fontsize=11)
             ax.set_ylabel("degrees")
             ax.grid(alpha=0.3)
             ax.tick_params(labelsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside upper center", ncol=2, fontsize=10, frameon=False)
+    from matplotlib.patches import Patch
+
+    handles, labels = [], []
+    for ax in axes.ravel():
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    extra = [
+        (several, Patch(color=SEVERAL), "several people in view"),
+        (doubt, Patch(color=DOUBT), "doubtful frames (quality flags)"),
+        (None if detected is None else ~np.asarray(detected, bool), Patch(color="#f2d7d5"), "no person"),
+    ]
+    for mask, h, lab in extra:
+        if mask is not None and np.any(mask):
+            handles.append(h)
+            labels.append(lab)
+    fig.legend(handles, labels, loc="outside upper center", ncol=min(len(labels), 3), fontsize=10, frameon=False)
+    return fig
+
+
+def angle_definitions_figure(figsize: tuple[float, float] = (7.5, 5.2)) -> Any:
+    """A side view of a stick figure with the four angles drawn (the same on the left and right): what each
+    angle measures and where its 0° is (:data:`physiopose.angles.ANGLE_DEFINITIONS`)."""
+    plt = _plt()
+    from matplotlib.patches import Arc
+
+    fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+
+    def pt(origin: np.ndarray, length: float, deg: float) -> np.ndarray:  # deg: 0 = straight down, + = forward
+        r = np.radians(deg)
+        return origin + length * np.array([np.sin(r), -np.cos(r)])
+
+    shoulder, hip = np.array([0.0, 1.45]), np.array([0.0, 0.9])
+    head = shoulder + np.array([0.0, 0.2])
+    elbow = pt(shoulder, 0.3, 70)  # shoulder elevation 70°
+    wrist = pt(elbow, 0.27, 70 + 60)  # elbow flexion 60°
+    knee = pt(hip, 0.45, 60)  # hip flexion 60°
+    ankle = pt(knee, 0.45, 60 - 70)  # knee flexion 70°
+    for a, b in ((shoulder, hip), (shoulder, elbow), (elbow, wrist), (hip, knee), (knee, ankle)):
+        ax.plot(*np.array([a, b]).T, color=REFINED, lw=4, solid_capstyle="round")
+    ax.add_patch(plt.Circle(tuple(head), 0.09, fill=False, color=REFINED, lw=3))
+    for p in (shoulder, elbow, wrist, hip, knee, ankle):
+        ax.plot(*p, "o", color="white", mec=REFINED, mew=2, ms=8, zorder=5)
+
+    def ref(origin: np.ndarray, deg: float, length: float) -> None:
+        ax.plot(*np.array([origin, pt(origin, length, deg)]).T, ls="--", color=BLAZE, lw=1.2)
+
+    def arc(centre: np.ndarray, r: float, a_deg: float, b_deg: float, text: str, colour: str) -> None:
+        # angles measured from straight down, forward positive → matplotlib's from +x, counter-clockwise
+        t1, t2 = sorted((a_deg - 90, b_deg - 90))
+        ax.add_patch(Arc(tuple(centre), 2 * r, 2 * r, theta1=t1, theta2=t2, color=colour, lw=2.2))
+        mid = np.radians(0.5 * (t1 + t2))
+        ax.text(*(centre + (r + 0.05) * np.array([np.cos(mid), np.sin(mid)]) + [0.02, 0]), text, color=colour,
+                fontsize=10, ha="left", va="top")  # fmt: skip
+
+    ref(shoulder, 0, 0.32)  # trunk axis down, from the shoulder
+    arc(shoulder, 0.14, 0, 70, "shoulder\nelevation", "#c0392b")
+    ref(elbow, 70, 0.2)  # the upper arm carried on: 0° of elbow flexion
+    arc(elbow, 0.1, 70, 130, "elbow\nflexion", "#8e44ad")
+    ref(hip, 0, 0.3)  # trunk axis carried down through the hip
+    arc(hip, 0.16, 0, 60, "hip\nflexion", "#d35400")
+    ref(knee, 60, 0.22)  # the thigh carried on: 0° of knee flexion
+    arc(knee, 0.12, -10, 60, "knee\nflexion", "#16a085")
+    ax.annotate("trunk axis\n(shoulder mid-point\n→ hip mid-point)", xy=(-0.01, 1.2), xytext=(-0.9, 1.25),
+                fontsize=8.5, color="#555", arrowprops={"arrowstyle": "->", "color": "#888"})  # fmt: skip
+    ax.text(-0.95, 0.1, "dashed: the 0° line of each angle\n(trunk axis down; the limb carried straight on)",
+            fontsize=8.5, color="#555")  # fmt: skip
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.0, 1.0)
+    ax.set_ylim(0.0, 1.75)
+    ax.axis("off")
+    ax.set_title("The eight body angles (each on the left and the right side), person seen from the side", fontsize=10)
     return fig
 
 
@@ -489,6 +597,8 @@ td, th { border: 1px solid #ddd; padding: 3px 9px; text-align: right; }
 th { background: #f4f4f4; } td:first-child, th:first-child { text-align: left; }
 img { max-width: 100%; } .note { color: #666; font-size: 0.9em; }
 pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
+.trust { border: 2px solid #e0b050; background: #fffbea; padding: 0.2em 1em 0.6em; margin: 1em 0; }
+.trust h2 { border: none; margin-top: 0.5em; } .trust li.warn { color: #8a4b00; font-weight: 600; }
 """
 
 
@@ -510,12 +620,163 @@ def _img(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
 
 
-def report_figures(run: Any) -> dict[str, bytes]:
-    """The report's figures as PNG bytes, keyed ``angles``, ``bones``, ``ratios``, ``skeleton``."""
+# ---------------------------------------------------------------------------------------------------------------
+# what a clinician reads first: quality, range of motion, repetitions, asymmetry, definitions (HTML and PDF)
+# ---------------------------------------------------------------------------------------------------------------
+def _frame_time(summary: Mapping[str, Any], frame: int) -> float | None:
+    inp = summary.get("input", {})
+    fps, t0 = inp.get("fps_used"), inp.get("time_s_first") or 0.0
+    return None if not fps else float(t0) + frame / float(fps)
+
+
+def _ranges_with_times(summary: Mapping[str, Any], ranges: Sequence[Sequence[int]], limit: int = 8) -> str:
+    parts = []
+    for a, b in ranges[:limit]:
+        ta, tb = _frame_time(summary, a), _frame_time(summary, b)
+        when = "" if ta is None or tb is None else (f" ({ta:.2f} s)" if a == b else f" ({ta:.2f}–{tb:.2f} s)")
+        parts.append((f"{a}" if a == b else f"{a}–{b}") + when)
+    more = len(ranges) - limit
+    return ", ".join(parts) + (f" and {more} more" if more > 0 else "")
+
+
+def trust_lines(summary: Mapping[str, Any]) -> tuple[str, list[str], list[str]]:
+    """The "how far to trust this" box: a headline, the warnings the run printed, one line per quality flag
+    (frames and times; :mod:`physiopose.quality`)."""
+    q = summary.get("quality") or {}
+    n, ok = q.get("frames"), q.get("frames_ok")
+    if n:
+        headline = f"{ok} of {n} frames ({100 * ok / n:.0f} %) passed every quality check."
+    else:
+        headline = "No per-frame quality recorded (a run of an older physiopose)."
+    flags = []
+    for name, f in (q.get("flags") or {}).items():
+        flags.append(
+            f"{f.get('meaning', name)} [{name}]: {f['frames']} frames, {_ranges_with_times(summary, f['ranges'])}"
+        )
+    return headline, [str(w) for w in summary.get("warnings") or []], flags
+
+
+def _deg(v: Any, digits: int = 0) -> str:
+    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{digits}f}"
+
+
+ROM_HEADER = ("angle", "min (°)", "at", "max (°)", "at", "range (°)", "repetitions", "peak mean ± SD (°)")
+
+
+def rom_rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    """Per angle: min and max with the frame and time, range, repetitions and their peaks' mean ± SD (plain text)."""
+    s = summary.get("summary", {})
+    roms, reps = s.get("range_of_motion") or {}, s.get("repetitions") or {}
+    rows = []
+    for name in ANGLE_NAMES:
+        r, p = roms.get(name), reps.get(name) or {}
+        if r is None:
+            rows.append([_pretty(name), "–", "", "–", "", "–", "–", "–"])
+            continue
+        peak = "–"
+        if p.get("mean_peak_deg") is not None:
+            sd = p.get("sd_peak_deg")
+            peak = _deg(p["mean_peak_deg"]) + ("" if sd is None else f" ± {sd:.0f}")
+        rows.append(
+            [
+                _pretty(name),
+                _deg(r["min_deg"]),
+                f"frame {r['min_frame']}, {r['min_time_s']:.2f} s",
+                _deg(r["max_deg"]),
+                f"frame {r['max_frame']}, {r['max_time_s']:.2f} s",
+                _deg(r["range_deg"]),
+                str(p.get("count", "–")),
+                peak,
+            ]
+        )
+    return rows
+
+
+ASYMMETRY_HEADER = ("joint", "range left (°)", "range right (°)", "left − right (°)", "symmetry index (%)")
+
+
+def asymmetry_rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    """Per joint: both ranges, their difference and the symmetry index (:func:`physiopose.motion.asymmetry`)."""
+    s = summary.get("summary", {})
+    roms, asym = s.get("range_of_motion") or {}, s.get("asymmetry") or {}
+    rows = []
+    for joint, a in asym.items():
+        lr, rr = roms.get(f"left_{joint}"), roms.get(f"right_{joint}")
+        rows.append(
+            [
+                _pretty(joint),
+                _deg(lr["range_deg"] if lr else None),
+                _deg(rr["range_deg"] if rr else None),
+                _deg(a.get("range_diff_deg")),
+                _deg(a.get("symmetry_index_pct")),
+            ]
+        )
+    return rows
+
+
+def definition_rows() -> list[list[str]]:
+    """``[joint, definition]`` for the four joints (:data:`physiopose.angles.ANGLE_DEFINITIONS`)."""
+    from physiopose.angles import ANGLE_DEFINITIONS
+
+    return [[_pretty(k), v] for k, v in ANGLE_DEFINITIONS.items()]
+
+
+REPETITION_NOTE = (
+    "Repetitions: the peaks of each angle's curve (red triangles in the plots) that rise at least the larger of "
+    f"{_motion.MIN_PROMINENCE_DEG:g}° and {_motion.PROMINENCE_FRACTION:g} × the angle's range above the troughs on "
+    f"both sides, at least {_motion.MIN_PERIOD_S:g} s apart. Symmetry index: |left − right| / the larger range."
+)
+
+
+def _trust_html(summary: Mapping[str, Any]) -> str:
+    headline, warns, flags = trust_lines(summary)
+    items = "".join(f"<li class='warn'>{html.escape(w)}</li>" for w in warns)
+    items += "".join(f"<li>{html.escape(f)}</li>" for f in flags)
+    if not items:
+        items = "<li>No warning, no flagged frame.</li>"
+    return (
+        "<div class='trust'><h2>How far to trust this</h2>"
+        f"<p><b>{html.escape(headline)}</b> Warnings the run printed and the frames flagged (shaded in the plots; "
+        "angles.csv's <code>quality</code> column names each frame's flags):</p>"
+        f"<ul>{items}</ul></div>"
+    )
+
+
+def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    return _table(list(header), [[html.escape(c) for c in row] for row in rows])
+
+
+def _motion_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str:
+    return "\n".join(
+        [
+            "<h2>Range of motion and repetitions</h2>",
+            "<p class='note'>Refined angles, degrees; frames are 0-based rows of angles.csv. "
+            + html.escape(REPETITION_NOTE)
+            + "</p>",
+            _text_table(ROM_HEADER, rom_rows(summary)),
+            "<h3>Left / right</h3>",
+            _text_table(ASYMMETRY_HEADER, asymmetry_rows(summary)),
+            "<h3>What the angles measure</h3>",
+            _img(figures["definitions"], "the body angles drawn on a stick figure") if "definitions" in figures else "",
+            _text_table(("angle", "definition (left and right alike)"), definition_rows()),
+        ]
+    )
+
+
+def report_figures(run: Any, summary: Mapping[str, Any] | None = None) -> dict[str, bytes]:
+    """The report's figures as PNG bytes, keyed ``angles``, ``definitions``, ``bones``, ``ratios``, ``skeleton``
+    (``summary``: the run's summary.json content, for the repetition peaks; computed when None)."""
+    from physiopose import runner
+    from physiopose.quality import flag_masks
+
     d, r = run.data, run.result
     det = d.detected
+    flags = flag_masks(runner.frame_quality(run).flags)
+    reps = runner.summary_figures(run)["repetitions"] if summary is None else summary["summary"]["repetitions"]
+    peaks = {k: v["peak_frames"] for k, v in reps.items()}
     return {
-        "angles": figure_png(angles_figure(d.time_s, run.blazepose_angles, r.angles, det)),
+        "angles": figure_png(angles_figure(d.time_s, run.blazepose_angles, r.angles, det, flags, peaks)),
+        "definitions": figure_png(angle_definitions_figure()),
         "bones": figure_png(bones_figure(d.time_s, d.world, r.world, det)),
         "ratios": figure_png(ratios_figure(d.time_s, r.ratio_history)),
         "skeleton": figure_png(skeleton_figure(d.world, r.world, pick_frames(det, 4), d.time_s)),
@@ -564,11 +825,16 @@ def render_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str
     parts = [
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>physiopose report</title>",
         f"<style>{_CSS}</style></head><body>",
-        f"<h1>physiopose report — {html.escape(Path(str(inp.get('path', ''))).name)}</h1>",
+        f"<h1>physiopose report — {html.escape(Path(str(inp.get('path', ''))).name)}"
+        + (f" — participant {html.escape(str(summary['participant']))}" if summary.get("participant") else "")
+        + "</h1>",
+        _trust_html(summary),
         _table(["", ""], [[html.escape(k), v] for k, v in overview]),
+        _motion_html(summary, figures),
         "<h2>Body angles over time</h2>",
         "<p class='note'>Angles in degrees from BlazePose's world landmarks (grey) and after refinement (blue); "
-        "shaded: frames without a person.</p>",
+        "red triangles: repetition peaks; shaded: several people in view (orange), frames with a quality flag "
+        "(yellow), frames without a person (pink).</p>",
         _img(figures["angles"], "body angles") if "angles" in figures else "",
         _table(["mean angle (°)", "BlazePose", "refined"], ang_rows),
         "<h2>Bone lengths over time</h2>",
@@ -596,7 +862,7 @@ def write_report(path: str | Path, run: Any, summary: Mapping[str, Any]) -> Path
     """Write the single-file ``report.html`` for a run (:class:`physiopose.runner.RunData`)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(render_html(summary, report_figures(run)), encoding="utf-8")
+    p.write_text(render_html(summary, report_figures(run, summary)), encoding="utf-8")
     return p
 
 
@@ -656,3 +922,225 @@ def write_people_html(
     p = Path(path)
     p.write_text(render_people_html(video, tracks, thumbnails, together), encoding="utf-8")
     return p
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# printable report (`physiopose run --pdf`, `physiopose report RUN_DIR --pdf`): matplotlib's PDF backend
+# ---------------------------------------------------------------------------------------------------------------
+A4_IN = (8.27, 11.69)
+PDF_NAME = "report.pdf"
+
+
+def _table_series(table: Any) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray], list[list[str]]]:
+    """angles.csv (a DataFrame or a mapping of columns) → time, BlazePose angles, refined angles, flags."""
+    from physiopose.quality import parse_flags
+
+    missing = [c for c in ("time_s", *(f"refined_{n}" for n in ANGLE_NAMES)) if c not in table]
+    if missing:
+        raise ValueError(f"angles.csv lacks the column {missing[0]!r} (not a physiopose angles table?)")
+    t = np.asarray(table["time_s"], dtype=float)
+    refined = {n: np.asarray(table[f"refined_{n}"], dtype=float) for n in ANGLE_NAMES}
+    blaze = {
+        n: np.asarray(table[f"blazepose_{n}"], dtype=float) if f"blazepose_{n}" in table else np.full(t.size, np.nan)
+        for n in ANGLE_NAMES
+    }
+    det = np.isfinite(np.stack(list(refined.values()))).any(axis=0)
+    flags = (
+        parse_flags(list(table["quality"]))
+        if "quality" in table
+        else [[] if d else ["no_person"] for d in det]  # an older run: only the frames without a person
+    )
+    return t, blaze, refined, flags
+
+
+def _height_text(h: Any) -> str:
+    return "–" if h is None else f"{float(h):.2f} m"
+
+
+class _PdfPage:
+    """A4 text flow for the PDF's first pages: lines and tables from the top down, new page when full."""
+
+    def __init__(self, pdf: Any, plt: Any, footer: str):
+        self.pdf, self.plt, self.footer = pdf, plt, footer
+        self.fig: Any = None
+        self.y = 0.0
+        self.pages = 0
+
+    def _new(self) -> None:
+        self.close()
+        self.fig = self.plt.figure(figsize=A4_IN)
+        self.pages += 1
+        self.fig.text(0.5, 0.02, f"{self.footer} — page {self.pages}", ha="center", fontsize=7.5, color="#777")
+        self.y = 0.95
+
+    def need(self, h: float) -> None:
+        if self.fig is None or self.y - h < 0.05:
+            self._new()
+
+    def text(self, s: str, size: float = 9.5, width: int = 110, colour: str = "#222", bold: bool = False) -> None:
+        import textwrap
+
+        lines = textwrap.wrap(s, width=width) or [""]
+        h = 0.0165 * size / 9.5
+        for ln in lines:
+            self.need(h)
+            self.fig.text(0.07, self.y, ln, fontsize=size, color=colour, weight="bold" if bold else "normal", va="top")
+            self.y -= h
+        self.y -= 0.004
+
+    def table(self, header: Sequence[str], rows: Sequence[Sequence[str]], col_widths: Sequence[float]) -> None:
+        row_h = 0.019
+        h = row_h * (len(rows) + 1)
+        self.need(h)
+        ax = self.fig.add_axes((0.07, self.y - h, 0.86, h))
+        ax.axis("off")
+        tab = ax.table(
+            cellText=[list(r) for r in rows],
+            colLabels=list(header),
+            colWidths=list(col_widths),
+            loc="upper left",
+            cellLoc="left",
+            colLoc="left",
+            bbox=(0, 0, 1, 1),
+        )
+        tab.auto_set_font_size(False)
+        tab.set_fontsize(7.5)
+        for (r, _), cell in tab.get_celld().items():
+            cell.set_edgecolor("#bbb")
+            if r == 0:
+                cell.set_facecolor("#eeeeee")
+        self.y -= h + 0.015
+
+    def close(self) -> None:
+        if self.fig is not None:
+            self.pdf.savefig(self.fig)
+            self.plt.close(self.fig)
+            self.fig = None
+
+
+def write_pdf(path: str | Path, summary: Mapping[str, Any], table: Any) -> Path:
+    """The printable session report: participant and recording, the "how far to trust this" box, the range of
+    motion and repetition table, left/right asymmetry, the angle plots with the quality bands, and the angle
+    definitions with their figure. ``summary``: summary.json's content; ``table``: angles.csv (DataFrame or a
+    mapping of its columns). Text is embedded as TrueType (``pdf.fonttype`` 42), so it can be searched and
+    extracted."""
+    plt = _plt()
+    import matplotlib
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    from physiopose.quality import flag_masks
+
+    t, blaze, refined, flags = _table_series(table)
+    inp, s = summary.get("input", {}), summary.get("summary", {})
+    name = Path(str(inp.get("path", ""))).name
+    who = summary.get("participant")
+    reps = s.get("repetitions") or {}
+    peaks = {k: v.get("peak_frames", []) for k, v in reps.items()}
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "Title": f"physiopose report — {name}",
+        "Subject": f"participant {who}" if who else "participant not given",
+        "Creator": f"physiopose {summary.get('physiopose_version', '')}",
+    }
+    footer = f"physiopose {summary.get('physiopose_version', '')} — {name}" + (f" — participant {who}" if who else "")
+    with matplotlib.rc_context({"pdf.fonttype": 42, "font.family": "DejaVu Sans"}), PdfPages(p, metadata=meta) as pdf:
+        page = _PdfPage(pdf, plt, footer)
+        page.text("physiopose session report", size=16, bold=True)
+        page.text(f"Participant: {who if who else '(not given: --participant ID)'}", size=11, bold=True)
+        page.text(
+            f"Recording: {name} — {s.get('frames', '–')} frames, {_deg(s.get('duration_s'), 2)} s at "
+            f"{_deg(inp.get('fps_used'), 1)} frames/s; created {summary.get('created', '–')}; "
+            f"height {_height_text(summary.get('height_m'))}.",
+        )
+        page.text(f"Input: {inp.get('path', '–')}", size=8, colour="#555", width=130)
+        page.y -= 0.01
+        headline, warns, flag_lines = trust_lines(summary)
+        page.text("How far to trust this", size=12, bold=True)
+        page.text(headline, bold=True)
+        for w in warns:
+            page.text("Warning: " + w, colour="#8a4b00")
+        for f in flag_lines:
+            page.text("• " + f)
+        if not warns and not flag_lines:
+            page.text("No warning, no flagged frame.")
+        page.y -= 0.01
+        page.text("Range of motion and repetitions (refined angles)", size=12, bold=True)
+        page.table(ROM_HEADER, rom_rows(summary), (0.2, 0.07, 0.14, 0.07, 0.14, 0.08, 0.1, 0.14))
+        page.text(REPETITION_NOTE, size=8, colour="#555", width=125)
+        page.text("Left / right", size=12, bold=True)
+        page.table(ASYMMETRY_HEADER, asymmetry_rows(summary), (0.22, 0.17, 0.17, 0.2, 0.2))
+        page.close()
+
+        fig = angles_figure(t, blaze, refined, np.isfinite(refined[ANGLE_NAMES[0]]), flag_masks(flags), peaks,
+                            figsize=(A4_IN[0], A4_IN[1] - 0.6))  # fmt: skip
+        fig.text(0.5, 0.005, f"Body angles over time (degrees) — {footer} — page 2", ha="center", fontsize=7.5,
+                 color="#777")  # fmt: skip
+        pdf.savefig(fig)
+        plt.close(fig)
+
+        page = _PdfPage(pdf, plt, footer)
+        page.pages = 2
+        page.text("What the angles measure", size=12, bold=True)
+        page.need(0.45)
+        ax = page.fig.add_axes((0.07, page.y - 0.42, 0.86, 0.42))
+        ax.axis("off")
+        png = figure_png(angle_definitions_figure(), dpi=150)
+        ax.imshow(plt.imread(_io.BytesIO(png), format="png"))
+        page.y -= 0.45
+        for joint, text in definition_rows():
+            page.text(f"{joint}: {text}")
+        page.text(
+            "All angles are 3D, from the refined skeleton; left and right are the person's own. angles.csv has "
+            "every frame's values and quality flags.",
+            size=8,
+            colour="#555",
+        )
+        page.close()
+    return p
+
+
+def write_run_pdf(run_dir: str | Path, overwrite: bool = False) -> Path:
+    """``physiopose report RUN_DIR --pdf``: RUN_DIR/report.pdf from the run's summary.json and angles.csv, listed
+    in summary.json's ``outputs.files``. An existing report.pdf is refused without ``overwrite`` (as ``run``
+    refuses an existing run); the PDF is written beside it and moved into place, so a failure leaves none."""
+    import os
+    import tempfile
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"run folder not found: {d}")
+    spath = d / "summary.json"
+    try:
+        summary = json.loads(spath.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{d} has no summary.json: not a run folder of `physiopose run` / `refine`") from None
+    except ValueError as exc:
+        raise ValueError(f"{spath} is not valid JSON: {exc}") from None
+    if summary.get("people", {}).get("all_people"):
+        raise ValueError(f"{d} is an --all-people run: give one person's folder, e.g. {d / 'person-0'}")
+    apath = d / "angles.csv"
+    if not apath.is_file():
+        raise FileNotFoundError(f"{d} has no angles.csv")
+    out = d / PDF_NAME
+    if out.exists() and not overwrite:
+        raise ValueError(f"{out} already exists; give --overwrite to replace it")
+    import pandas as pd
+
+    table = pd.read_csv(apath)
+    fd, tmp = tempfile.mkstemp(prefix=".report-", suffix=".pdf", dir=d)
+    os.close(fd)
+    try:
+        write_pdf(tmp, summary, table)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    files = summary.setdefault("outputs", {}).setdefault("files", [])
+    if PDF_NAME not in files:
+        files.append(PDF_NAME)
+        fd, tmp = tempfile.mkstemp(prefix=".summary-", suffix=".json", dir=d)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        os.replace(tmp, spath)
+    return out

@@ -42,6 +42,7 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.metrics import bone_length_variance
+from physiopose.motion import motion_summary
 from physiopose.people import Segment, person_segments
 from physiopose.pipeline import RefinementResult, Refiner, refine_sequence
 from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
@@ -166,6 +167,9 @@ class LandmarkData(pio.LandmarkSequence):
     rotate_deg: int = 0
     """The extra clockwise turn asked for (``--rotate``), applied after the tag, before BlazePose; the overlay
     re-reads the frames with it."""
+    declared_frames: int | None = None
+    """The frame count the video's container declares (None: not a video, or none declared); compared with the
+    frames that decoded by :func:`truncation_message`."""
 
 
 def bundled_demo() -> Path:
@@ -278,11 +282,35 @@ def extract_video(
     with silenced_native_stderr():
         stream = LandmarkStream(video, model, max_frames=max_frames, rotate=rotate)
     with stream:
-        # MediaPipe logs its graph set-up on the first frames
-        frames = _read_stream(stream, "BlazePose", max_frames, progress, video, quiet_frames=2)
+        # MediaPipe logs its graph set-up on the first frames, FFmpeg a line per damaged packet on any frame
+        # ("[h264 @ …] Invalid NAL unit size"): silenced throughout (the progress bar has its own stderr)
+        frames = _read_stream(stream, "BlazePose", max_frames, progress, video, quiet_frames=None)
         data = _stream_data(frames, stream, source=str(video), kind="video")
         data.rotate_deg = stream.rotate
+        data.declared_frames = stream.frame_count_hint
         return data
+
+
+TRUNCATION_TOLERANCE = 1
+"""Frames a video may decode fewer than its container declares without a warning (some containers round the
+count they derive from the duration)."""
+
+
+def truncation_message(
+    video: str | Path, decoded: int, declared: int | None, max_frames: int | None = None
+) -> str | None:
+    """One line when fewer frames decoded than the container declares (a damaged or cut file: OpenCV stops at
+    the first packet it cannot read, silently), None when the counts agree, none is declared, or ``max_frames``
+    asked for fewer."""
+    if declared is None or declared <= 0:
+        return None
+    expected = min(declared, max_frames) if max_frames is not None else declared
+    if expected - decoded <= TRUNCATION_TOLERANCE:
+        return None
+    return (
+        f"{video}: only {decoded} of the {expected} frames the video declares could be decoded (a damaged or cut "
+        f"file; decoding stopped after frame {decoded - 1}, {100 * (1 - decoded / expected):.0f} % missing)"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -351,6 +379,8 @@ class PeoplePass:
     source: str
     elapsed_s: float
     rotate_deg: int = 0
+    declared_frames: int | None = None
+    """The container's declared frame count (:attr:`LandmarkData.declared_frames`)."""
 
     def pick(self, track: Segment) -> LandmarkData:
         """That person's landmarks as a recording (rows where the person is not seen are NaN)."""
@@ -373,6 +403,7 @@ class PeoplePass:
             kind="video",
             elapsed_s=self.elapsed_s,
             rotate_deg=self.rotate_deg,
+            declared_frames=self.declared_frames,
         )
 
     def representative(self, track: Segment) -> tuple[int, tuple[float, float, float, float]]:
@@ -428,6 +459,7 @@ def extract_people(
         source=str(video),
         elapsed_s=stream.elapsed_s,
         rotate_deg=stream.rotate,
+        declared_frames=stream.frame_count_hint,
     )
 
 
@@ -723,6 +755,9 @@ class RunData:
     """What ``--frames`` / ``--person`` kept (recorded in summary.json → ``people.selection``)."""
     in_view: dict[str, Any] | None = None
     """:meth:`PeopleScan.to_dict` or the tracks of the multi-person pass (summary.json → ``people.in_view``)."""
+    warnings: list[str] = field(default_factory=list)
+    """The warning lines the command printed for this run (summary.json → ``warnings``; the report's quality
+    box lists them)."""
 
     @property
     def blazepose_angles(self) -> dict[str, np.ndarray]:
@@ -865,11 +900,64 @@ def _person_column(run: RunData) -> Any:
     return pd.array([None if not np.isfinite(v) else int(v) for v in person_ids(run)], dtype="Int64")
 
 
-def angles_table(run: RunData) -> Any:
+def several_in_view_ranges(run: RunData) -> list[tuple[int, int]]:
+    """The inclusive frame ranges in which the multi-person scan (or pass) saw several people at once."""
+    found = (run.in_view or {}).get("several_in_view_frames") or []
+    return [(int(a), int(b)) for a, b in found]
+
+
+def person_change_frames(run: RunData) -> list[int]:
+    """The first frame of each person after the first (:func:`physiopose.people.person_segments`)."""
+    return [int(seg.first_frame) for seg in run.segments[1:]]
+
+
+@dataclass
+class FrameQuality:
+    """Per-frame quality of a run (:mod:`physiopose.quality`): the three figures and each frame's flags."""
+
+    visibility: np.ndarray
+    ray_residual_mm: np.ndarray
+    blazepose_disagreement_deg: np.ndarray
+    flags: list[list[str]]
+
+
+def frame_quality(run: RunData) -> FrameQuality:
+    """angles.csv's quality columns and summary.json's ``quality`` from the run's arrays (:mod:`physiopose.quality`)."""
+    from physiopose import quality as q
+
+    d, r = run.data, run.result
+    T = d.n_frames
+    vis = q.limb_visibility(d.visibility)
+    resid = q.ray_residual_mm(r.camera_frame, d.normalized, r.camera)
+    width, height = (d.width, d.height) if d.width and d.height else (r.camera.width, r.camera.height)
+    disagree = q.blazepose_disagreement_deg(d.normalized, d.world, width, height)
+    det = d.detected
+    flags = q.frame_flags(
+        det,
+        vis,
+        resid,
+        disagree,
+        several=q.ranges_mask(T, several_in_view_ranges(run)),
+        change=q.change_mask(T, person_change_frames(run)) & det,
+        relabelled=r.swapped.any(axis=1) & det,
+    )
+    return FrameQuality(vis, resid, disagree, flags)
+
+
+QUALITY_COLUMNS: tuple[str, ...] = ("visibility", "ray_residual_mm", "blazepose_disagreement_deg", "quality")
+"""angles.csv's last columns (docs/FILES.md; :mod:`physiopose.quality`)."""
+
+
+def angles_table(run: RunData, quality: FrameQuality | None = None) -> Any:
     """``frame, time_s, person, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined;
-    ``person``: :func:`person_ids`, empty where nobody is seen)."""
+    ``person``: :func:`person_ids`, empty where nobody is seen), then :data:`QUALITY_COLUMNS`: the limb
+    visibility, the residual on the lines of sight (mm), BlazePose's image/world disagreement (degrees) and the
+    frame's flags (``ok`` or ``;``-joined, :mod:`physiopose.quality`)."""
     import pandas as pd
 
+    from physiopose.quality import flags_text
+
+    qual = quality if quality is not None else frame_quality(run)
     cols: dict[str, Any] = {
         "frame": np.arange(run.data.n_frames),
         "time_s": run.data.time_s,
@@ -880,6 +968,10 @@ def angles_table(run: RunData) -> Any:
         cols[f"blazepose_{name}"] = before[name]
     for name in ANGLE_NAMES:
         cols[f"refined_{name}"] = run.result.angles[name]
+    cols["visibility"] = np.round(qual.visibility, 4)
+    cols["ray_residual_mm"] = np.round(qual.ray_residual_mm, 2)
+    cols["blazepose_disagreement_deg"] = np.round(qual.blazepose_disagreement_deg, 2)
+    cols["quality"] = [flags_text(f) for f in qual.flags]
     return pd.DataFrame(cols)
 
 
@@ -907,7 +999,8 @@ def _finite_mean(v: np.ndarray) -> float | None:
 
 
 def summary_figures(run: RunData) -> dict[str, Any]:
-    """Frames, detection rate, bone-length variance before/after (mm²), mean angles (degrees)."""
+    """Frames, detection rate, bone-length variance before/after (mm²), mean angles (degrees), and of the refined
+    angles the range of motion, repetitions and left/right asymmetry (:func:`physiopose.motion.motion_summary`)."""
     d, r = run.data, run.result
     det = d.detected
     before = bone_length_variance(d.world)
@@ -930,10 +1023,16 @@ def summary_figures(run: RunData) -> dict[str, Any]:
         "left_right_relabelled_frames": {"upper": int(r.swapped[:, 0].sum()), "lower": int(r.swapped[:, 1].sum())},
         "mean_solver_iterations": _finite_mean(r.iterations[det]),
         "bone_ratios_final": r.bone_ratios.to_dict()["ratios"],
+        **motion_summary(d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}),
     }
 
 
-def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]:
+def summary_dict(
+    run: RunData, outdir: Path, files: list[str], quality: FrameQuality | None = None
+) -> dict[str, Any]:
+    """summary.json's content (docs/FILES.md §8); ``quality``: :func:`frame_quality` when already computed."""
+    from physiopose.quality import quality_summary
+
     d = run.data
     timings = dict(run.timings)
     timings.setdefault("refinement_s", run.refine_s)
@@ -955,6 +1054,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "width": d.width,
                 "height": d.height,
                 "frames": d.n_frames,
+                "declared_frames": d.declared_frames,
                 "nominal_fps": d.fps,
                 "fps_used": run.fps,
                 "fps_source": run.fps_source,
@@ -970,6 +1070,8 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
             "bone_ratios_source": run.bone_ratios_source,
             "parameters": run.result.config.to_dict(),
             "summary": summary_figures(run),
+            "quality": quality_summary((quality or frame_quality(run)).flags),
+            "warnings": list(run.warnings),
             "people": {
                 "segments": run.selection.get("people_seen") or [seg.to_dict() for seg in run.segments],
                 "refined_separately": len(run.segments) > 1,
@@ -1131,17 +1233,21 @@ def write_outputs(
     report: bool = True,
     progress: bool | None = None,
     final_dir: str | Path | None = None,
+    pdf: bool = False,
 ) -> dict[str, Any]:
     """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json).
 
-    ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary."""
+    ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary. ``pdf``:
+    also the printable ``report.pdf`` (:func:`physiopose.report.write_pdf`)."""
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     d, r = run.data, run.result
     files: list[str] = []
     t0 = time.perf_counter()
     files += write_landmark_files(out, run)
-    angles_table(run).to_csv(out / "angles.csv", index=False, lineterminator="\n")
+    qual = frame_quality(run)
+    table = angles_table(run, qual)
+    table.to_csv(out / "angles.csv", index=False, lineterminator="\n")
     bones_table(run).to_csv(out / "bones.csv", index=False, lineterminator="\n")
     files += ["angles.csv", "bones.csv"]
     pio.write_trc(out / "refined.trc", d.time_s, r.world, LANDMARK_NAMES, units="m", data_rate=run.fps)
@@ -1158,7 +1264,7 @@ def write_outputs(
         from physiopose.overlay import write_overlay
 
         t0 = time.perf_counter()
-        with progress_bar("Overlay", d.n_frames, progress) as bar:
+        with progress_bar("Overlay", d.n_frames, progress) as bar, silenced_native_stderr():
             write_overlay(
                 video,
                 out / "overlay.mp4",
@@ -1179,7 +1285,8 @@ def write_outputs(
     summary = summary_dict(
         run,
         Path(final_dir) if final_dir is not None else out,
-        files + ["summary.json"] + (["report.html"] if report else []),
+        files + ["summary.json"] + (["report.html"] if report else []) + (["report.pdf"] if pdf else []),
+        qual,
     )
     if report:
         from physiopose.report import write_report
@@ -1188,6 +1295,12 @@ def write_outputs(
         write_report(out / "report.html", run, summary)
         run.timings["report_s"] = time.perf_counter() - t0
         summary["timings"]["report_s"] = run.timings["report_s"]
+    if pdf:
+        from physiopose.report import write_pdf
+
+        t0 = time.perf_counter()
+        write_pdf(out / "report.pdf", summary, table)
+        summary["timings"]["report_pdf_s"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary
 
