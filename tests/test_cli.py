@@ -122,12 +122,15 @@ def test_landmark_tables_name_the_person_of_each_frame_as_angles_csv_does(run_di
 def test_angles_csv(run_dir):
     df = pd.read_csv(run_dir / "angles.csv")
     expected = (
-        ["frame", "time_s", "person"] + [f"blazepose_{a}" for a in ANGLE_NAMES] + [f"refined_{a}" for a in ANGLE_NAMES]
+        ["frame", "time_s", "person"]
+        + [f"blazepose_{a}" for a in ANGLE_NAMES]
+        + [f"refined_{a}" for a in ANGLE_NAMES]
+        + list(runner.QUALITY_COLUMNS)
     )
     assert list(df.columns) == expected
     assert len(df) == N_FRAMES
     assert df["frame"].tolist() == list(range(N_FRAMES))
-    angle_cols = expected[3:]
+    angle_cols = expected[3 : 3 + 2 * len(ANGLE_NAMES)]
     missing = _missing(run_dir)
     assert missing[GAP].all()
     assert df.loc[missing, angle_cols].isna().all().all()
@@ -512,3 +515,46 @@ def test_optional_command_with_broken_dependency_is_not_hidden(monkeypatch):
 
     with pytest.raises(ModuleNotFoundError, match="scipy_x"):
         cli._register_optional_commands(typer.Typer())
+
+
+def test_angles_csv_quality_column_flags_the_black_frames(run_dir):
+    df = pd.read_csv(run_dir / "angles.csv")
+    missing = _missing(run_dir)
+    assert (df.loc[missing, "quality"] == "no_person").all()
+    assert df.loc[~missing, "quality"].map(lambda q: "no_person" not in q).all()
+    assert df.loc[~missing, ["visibility", "ray_residual_mm", "blazepose_disagreement_deg"]].notna().all().all()
+
+
+def test_summary_json_quality_motion_and_warnings(run_dir):
+    s = json.loads((run_dir / "summary.json").read_text())
+    q = s["quality"]
+    assert q["frames"] == N_FRAMES and q["flags"]["no_person"]["frames"] == int(_missing(run_dir).sum())
+    assert isinstance(s["warnings"], list)
+    df = pd.read_csv(run_dir / "angles.csv")
+    for name in ANGLE_NAMES:  # the range of motion of angles.csv's refined columns
+        rom = s["summary"]["range_of_motion"][name]
+        col = df[f"refined_{name}"]
+        assert rom["min_deg"] == pytest.approx(col.min()) and rom["max_deg"] == pytest.approx(col.max())
+        assert rom["min_frame"] == int(col.idxmin()) and rom["max_frame"] == int(col.idxmax())
+        assert s["summary"]["repetitions"][name]["count"] == len(s["summary"]["repetitions"][name]["peak_frames"])
+
+
+def test_report_command_writes_the_pdf_of_a_run(run_dir, tmp_path):
+    if not shutil.which("pdftotext"):
+        pytest.skip("pdftotext (poppler-utils) not installed")
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    res = invoke("report", copy, "--pdf")
+    assert res.exit_code == 0, res.output
+    text = subprocess.run(["pdftotext", str(copy / "report.pdf"), "-"], capture_output=True, text=True).stdout
+    assert "Participant: p01" in text and "Range of motion and repetitions" in text
+    assert "report.pdf" in json.loads((copy / "summary.json").read_text())["outputs"]["files"]
+    again = invoke("report", copy, "--pdf")
+    assert again.exit_code == 1 and "give --overwrite" in again.stderr
+
+
+def test_report_command_needs_pdf(run_dir):
+    res = invoke("report", run_dir)
+    assert res.exit_code == 1 and res.stderr.strip() == (
+        "physiopose: error: give --pdf (report.html is written by `run` and `refine` themselves)"
+    )

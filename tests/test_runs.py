@@ -394,3 +394,64 @@ def test_calibration_size_fit(calibrated, video, fit):
         assert (fitted.fx, fitted.cx, fitted.cy) == (cam.fx, cam.cx, cam.cy)
         dx, dy = calibrated[0] - video[0], calibrated[1] - video[1]
         assert f"cropped at the right/bottom edge by {dx}x{dy} px" in note and "resized" in note
+
+
+# --------------------------------------------------------------------------------------------------------------
+# a damaged video (issue 24): fewer frames decode than it declares
+# --------------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cut_video(tmp_path_factory) -> Path:
+    """60 frames of the demo as MJPEG in AVI, the file cut at 40 %: the header still declares 60 frames, about 24
+    decode (FFmpeg logs "overread" on the cut frame)."""
+    cap = cv2.VideoCapture(str(DEMO))
+    frames = [cap.read()[1] for _ in range(60)]
+    cap.release()
+    whole = tmp_path_factory.mktemp("cut") / "whole.avi"
+    w = cv2.VideoWriter(str(whole), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (640, 360))
+    for f in frames:
+        w.write(f)
+    w.release()
+    data = whole.read_bytes()
+    cut = whole.with_name("cut.avi")
+    cut.write_bytes(data[: int(0.4 * len(data))])
+    probe = cv2.VideoCapture(str(cut))
+    assert probe.get(cv2.CAP_PROP_FRAME_COUNT) == 60
+    return cut
+
+
+def test_a_cut_video_is_refused(cut_video, tmp_path):
+    res = invoke("run", cut_video, "-o", tmp_path / "out", "--no-overlay", "--no-people-scan")
+    assert res.exit_code == 1
+    line = _error_line(res)
+    assert "of the 60 frames the video declares could be decoded" in line and "--allow-truncated" in line
+    assert not (tmp_path / "out").exists() and _staging_left(tmp_path) == []
+
+
+def test_a_cut_video_with_allow_truncated_warns_and_records_it(cut_video, tmp_path):
+    out = tmp_path / "out"
+    res = invoke("run", cut_video, "-o", out, "--no-overlay", "--no-people-scan", "--allow-truncated", "-q")
+    assert res.exit_code == 0, res.output
+    warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("physiopose: warning: ")]
+    assert len(warnings) == 1 and "of the 60 frames the video declares could be decoded" in warnings[0]
+    assert "@ 0x" not in res.stderr  # FFmpeg's own "[mjpeg @ 0x…] overread" line stays hidden
+    s = json.loads((out / "summary.json").read_text())
+    assert s["input"]["declared_frames"] == 60 and s["input"]["frames"] < 40
+    assert s["warnings"] == [warnings[0].removeprefix("physiopose: warning: ")]
+    assert "of the 60 frames the video declares" in (out / "report.html").read_text()
+
+
+def test_truncation_message_rule():
+    assert runner.truncation_message("v.mp4", 100, 100) is None
+    assert runner.truncation_message("v.mp4", 99, 100) is None  # one frame: a rounded count
+    assert runner.truncation_message("v.mp4", 23, None) is None
+    assert runner.truncation_message("v.mp4", 30, 100, max_frames=30) is None
+    msg = runner.truncation_message("v.mp4", 23, 100)
+    assert msg is not None and "only 23 of the 100 frames" in msg and "77 % missing" in msg
+
+
+def test_refine_pdf_lists_and_writes_report_pdf(landmarks, tmp_path):
+    out = tmp_path / "out"
+    res = invoke("refine", landmarks, "-o", out, "--pdf", "--participant", "P-9", "-q")
+    assert res.exit_code == 0, res.output
+    assert (out / "report.pdf").read_bytes().startswith(b"%PDF-")
+    assert "report.pdf" in json.loads((out / "summary.json").read_text())["outputs"]["files"]

@@ -474,9 +474,7 @@ def _refine_and_write(
         run_data.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
         if chosen is not None:
             run_data.selection.update(chosen)
-    summary = runner.write_outputs(
-        stage, run_data, video=video, overlay=overlay, report=report, final_dir=out, pdf=pdf
-    )
+    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out, pdf=pdf)
     return run_data, summary
 
 
@@ -692,7 +690,9 @@ def run(
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
             else:
-                data, in_view = _video_data(path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated)
+                data, in_view = _video_data(
+                    path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated
+                )
                 data.rotation_deg = probe.rotation_deg
             if not all_people:
                 run_data, summary = _refine_and_write(

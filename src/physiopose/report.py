@@ -644,7 +644,7 @@ def trust_lines(summary: Mapping[str, Any]) -> tuple[str, list[str], list[str]]:
     (frames and times; :mod:`physiopose.quality`)."""
     q = summary.get("quality") or {}
     n, ok = q.get("frames"), q.get("frames_ok")
-    if n:
+    if n and ok is not None:
         headline = f"{ok} of {n} frames ({100 * ok / n:.0f} %) passed every quality check."
     else:
         headline = "No per-frame quality recorded (a run of an older physiopose)."
@@ -1073,7 +1073,7 @@ def write_pdf(path: str | Path, summary: Mapping[str, Any], table: Any) -> Path:
         page.close()
 
         fig = angles_figure(t, blaze, refined, np.isfinite(refined[ANGLE_NAMES[0]]), flag_masks(flags), peaks,
-                            figsize=(A4_IN[0], A4_IN[1] - 0.6))  # fmt: skip
+                            figsize=A4_IN)  # fmt: skip
         fig.text(0.5, 0.005, f"Body angles over time (degrees) — {footer} — page 2", ha="center", fontsize=7.5,
                  color="#777")  # fmt: skip
         pdf.savefig(fig)

@@ -1027,9 +1027,7 @@ def summary_figures(run: RunData) -> dict[str, Any]:
     }
 
 
-def summary_dict(
-    run: RunData, outdir: Path, files: list[str], quality: FrameQuality | None = None
-) -> dict[str, Any]:
+def summary_dict(run: RunData, outdir: Path, files: list[str], quality: FrameQuality | None = None) -> dict[str, Any]:
     """summary.json's content (docs/FILES.md §8); ``quality``: :func:`frame_quality` when already computed."""
     from physiopose.quality import quality_summary
 
