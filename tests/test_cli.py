@@ -251,7 +251,7 @@ def test_overlay_frame_count(run_dir):
 def test_report_html(run_dir):
     text = (run_dir / "report.html").read_text()
     assert text.startswith("<!DOCTYPE html>")
-    assert text.count("data:image/png;base64,") == 4
+    assert text.count("data:image/png;base64,") == 5  # angles, angle definitions, bones, ratios, 3D view
     assert "Body angles over time" in text and "Bone lengths over time" in text and "3D view" in text
 
 

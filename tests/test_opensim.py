@@ -268,7 +268,8 @@ def test_opensim_command_facing_camera(run_dir, tmp_path):
     short = _short_copy(run_dir, tmp_path / "short", 15)
     coords = {}
     for facing in ("camera", "median"):
-        res = invoke("opensim", short, "--facing", facing, "--height-m", "1.80")
+        again = ["--overwrite"] if facing == "median" else []  # the second step replaces the first
+        res = invoke("opensim", short, "--facing", facing, "--height-m", "1.80", *again)
         assert res.exit_code == 0, res.output
         assert "ms/frame" in res.stdout
         coords[facing] = _coords(short)
@@ -292,6 +293,23 @@ def test_opensim_command_facing_camera(run_dir, tmp_path):
     assert err.max() < 0.03, err  # about 1 degree
     page = (short / "report.html").read_text()
     assert page.count("<!-- physiopose:opensim -->") == 1  # the section replaced, not added twice
+
+
+def test_a_second_opensim_step_is_refused_without_overwrite(run_dir, tmp_path):
+    short = _short_copy(run_dir, tmp_path / "short", 15)
+    (short / "opensim").mkdir()
+    earlier = json.dumps({"mass_kg": 80.0, "frames_solved": 15})
+    (short / "opensim" / "opensim.json").write_text(earlier)
+    res = invoke("opensim", short, "--mass-kg", "75")
+    assert res.exit_code == 1
+    assert res.stderr.strip() == (
+        f"physiopose: error: {short / 'opensim'} already holds an OpenSim step (a 80.0 kg model, 15 frames); give "
+        "--overwrite to replace it"
+    )
+    assert (short / "opensim" / "opensim.json").read_text() == earlier  # untouched
+    with pytest.raises(ValueError, match="give --overwrite"):
+        pos.check_output_dir(short)
+    assert pos.check_output_dir(short, overwrite=True) == short / "opensim"
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -284,7 +284,9 @@ def test_rotate_gives_the_upright_result(upright_and_sideways, tmp_path):
     assert len(notes) == 1 and "--rotate 90° clockwise" in notes[0] and "frames turned to 640x360" in notes[0]
     a, b = pd.read_csv(tmp_path / "up" / "angles.csv"), pd.read_csv(tmp_path / "turned" / "angles.csv")
     assert a["refined_left_knee_flexion"].notna().sum() >= N_ROT // 2
-    np.testing.assert_allclose(b.drop(columns="person"), a.drop(columns="person"), rtol=0, atol=1e-9)
+    numbers = [c for c in a.columns if c not in ("person", "quality")]
+    np.testing.assert_allclose(b[numbers], a[numbers], rtol=0, atol=1e-9)
+    assert b["quality"].tolist() == a["quality"].tolist()
     s = json.loads((tmp_path / "turned" / "summary.json").read_text())["input"]
     assert (s["width"], s["height"], s["rotate_deg"], s["rotation_deg_applied"]) == (640, 360, 90, 0)
     ov = cv2.VideoCapture(str(tmp_path / "turned" / "overlay.mp4"))  # drawn on the turned frames

@@ -516,14 +516,20 @@ def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) ->
     import_opensim()
 
 
-def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool):
+def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool, overwrite: bool = False):
     """Scale + IK on a run folder, then summary.json, report.html and the printed summary."""
     from physiopose import opensim as pos
     from physiopose import runner
 
     with runner.progress_bar("OpenSim IK", None) as bar:
         res = pos.run_opensim(
-            run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, progress=bar.advance, on_total=bar.set_total
+            run_dir,
+            height_m=height_m,
+            mass_kg=mass_kg,
+            facing=facing,
+            progress=bar.advance,
+            on_total=bar.set_total,
+            overwrite=overwrite,
         )
     pos.update_run_summary(run_dir, res)
     if report:
@@ -911,12 +917,26 @@ def opensim_command(
     facing: FacingOpt = "median",
     no_report: Annotated[bool, typer.Option("--no-report", help="Leave the run's report.html as it is.")] = False,
     quiet: QuietOpt = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an earlier RUN_DIR/opensim/ (refused without it).")
+    ] = False,
 ) -> None:
     """Scale an OpenSim model to the person of a run folder and run inverse kinematics on its refined landmarks:
     writes RUN_DIR/opensim/ (scaled .osim, IK .mot in degrees, marker errors, setups) for the OpenSim GUI."""
     with _cli_errors():
         _check_opensim_options(True, mass_kg, facing)
-        _opensim_step(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, report=not no_report, quiet=quiet)
+        from physiopose.opensim import check_output_dir
+
+        check_output_dir(run_dir, overwrite)  # before any work, as `run` checks its folder
+        _opensim_step(
+            run_dir,
+            height_m=height_m,
+            mass_kg=mass_kg,
+            facing=facing,
+            report=not no_report,
+            quiet=quiet,
+            overwrite=overwrite,
+        )
 
 
 @app.command("report")

@@ -956,6 +956,20 @@ def _extract_geometry(out: Path) -> None:
             target.write_bytes(src.read())
 
 
+def check_output_dir(run_dir: str | Path, overwrite: bool = False) -> Path:
+    """``RUN_DIR/opensim/``, refused (ValueError, one line) when it already holds files and not ``overwrite``."""
+    out = Path(run_dir) / OUTPUT_DIR
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        what = ""
+        try:
+            info = json.loads((out / "opensim.json").read_text(encoding="utf-8"))
+            what = f" (a {info['mass_kg']:.1f} kg model, {info.get('frames_solved')} frames)"
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        raise ValueError(f"{out} already holds an OpenSim step{what}; give --overwrite to replace it")
+    return out
+
+
 def run_opensim(
     run_dir: str | Path,
     *,
@@ -964,8 +978,12 @@ def run_opensim(
     facing: str = "median",
     progress: Callable[[int], None] | None = None,
     on_total: Callable[[int], None] | None = None,
+    overwrite: bool = False,
 ) -> OpenSimResult:
     """Scale the model to the person of a run folder and run inverse kinematics; write ``RUN_DIR/opensim/``.
+
+    An earlier ``RUN_DIR/opensim/`` is refused without ``overwrite`` (:func:`check_output_dir`), the rule of
+    ``physiopose run``: a second step with other options (another mass) must not replace the first silently.
 
     Args:
         run_dir: a folder written by ``physiopose run`` / ``refine`` (needs ``refined.trc``; uses
@@ -979,6 +997,7 @@ def run_opensim(
         OpenSimNotInstalled, FileNotFoundError, RecordingTooShort, ValueError: see the module docstring.
     """
     import_opensim()
+    check_output_dir(run_dir, overwrite)
     folder = read_run_folder(run_dir)
     return opensim_on_folder(
         folder,

@@ -55,6 +55,7 @@ OUTPUT_FILES: tuple[str, ...] = (
     "landmarks.csv",
     "landmarks.csv.meta.json",
     "angles.csv",
+    "angles.csv.meta.json",
     "bones.csv",
     "refined.trc",
     "angles.mot",
@@ -975,6 +976,47 @@ def angles_table(run: RunData, quality: FrameQuality | None = None) -> Any:
     return pd.DataFrame(cols)
 
 
+ANGLES_META_FORMAT = "physiopose.angles_meta"
+
+
+def angles_meta(run: RunData) -> dict[str, Any]:
+    """``angles.csv.meta.json``: what each column of angles.csv holds (unit), each angle's definition
+    (:data:`physiopose.angles.ANGLE_DEFINITIONS`) and each quality flag's meaning and threshold
+    (:mod:`physiopose.quality`), so that the table can be read without the report."""
+    from physiopose import quality as q
+    from physiopose.angles import angle_definition
+
+    columns: dict[str, str] = {
+        "frame": "0-based frame (row) index",
+        "time_s": "the container's time stamp, seconds",
+        "person": "id of the person the row describes (empty: nobody seen)",
+    }
+    for src, what in (("blazepose", "from BlazePose's world landmarks"), ("refined", "after refinement")):
+        for name in ANGLE_NAMES:
+            columns[f"{src}_{name}"] = f"degrees, {what}"
+    columns.update(
+        visibility="BlazePose's visibility, mean over the 12 limb landmarks (0-1)",
+        ray_residual_mm="median distance of the refined limb joints from their lines of sight, mm",
+        blazepose_disagreement_deg="median angle between a limb bone's image and world directions, degrees",
+        quality="'ok' or the frame's flags joined by ';' (see flags)",
+    )
+    return {
+        "format": ANGLES_META_FORMAT,
+        "format_version": 1,
+        "frames": run.data.n_frames,
+        "fps": run.fps,
+        "columns": columns,
+        "angle_definitions": {name: angle_definition(name) for name in ANGLE_NAMES},
+        "flags": dict(q.FLAG_TEXT),
+        "thresholds": {
+            "low_visibility": q.LOW_VISIBILITY,
+            "off_ray_mm": q.OFF_RAY_MM,
+            "blazepose_disagree_deg": q.DISAGREE_DEG,
+            "person_change_margin_frames": q.PERSON_CHANGE_MARGIN,
+        },
+    }
+
+
 def bones_table(run: RunData) -> Any:
     """``frame, time_s, person, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
     import pandas as pd
@@ -1246,8 +1288,9 @@ def write_outputs(
     qual = frame_quality(run)
     table = angles_table(run, qual)
     table.to_csv(out / "angles.csv", index=False, lineterminator="\n")
+    (out / "angles.csv.meta.json").write_text(json.dumps(angles_meta(run), indent=2) + "\n", encoding="utf-8")
     bones_table(run).to_csv(out / "bones.csv", index=False, lineterminator="\n")
-    files += ["angles.csv", "bones.csv"]
+    files += ["angles.csv", "angles.csv.meta.json", "bones.csv"]
     pio.write_trc(out / "refined.trc", d.time_s, r.world, LANDMARK_NAMES, units="m", data_rate=run.fps)
     pio.write_mot(out / "angles.mot", d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}, in_degrees=True)
     files += ["refined.trc", "angles.mot"]
