@@ -190,6 +190,10 @@ def test_scaled_segments_follow_the_learnt_bone_ratios(run_dir, info, osim):
     )
     assert got["thigh"] / got["shank"] == pytest.approx(ratios["femur"] / ratios["tibia"], rel=1e-2)
     assert got["thigh"] / got["shank"] != pytest.approx(generic["thigh"] / generic["shank"], rel=1e-2)
+    # the foot scales within 30 % of the legs (measured, or the legs' factor when BlazePose's feet are implausible)
+    foot = info["scaling"]["factors"]["foot"]
+    legs = np.mean([info["scaling"]["factors"][k] for k in ("thigh", "shank")])
+    assert abs(foot / legs - 1) <= pos.FOOT_TOLERANCE + 0.01, (foot, legs)
 
 
 def test_pelvis_rotation_about_zero_with_median_facing(run_dir, info):
@@ -293,6 +297,38 @@ def test_opensim_command_facing_camera(run_dir, tmp_path):
     assert err.max() < 0.03, err  # about 1 degree
     page = (short / "report.html").read_text()
     assert page.count("<!-- physiopose:opensim -->") == 1  # the section replaced, not added twice
+
+
+def test_foot_target_kept_when_plausible_else_scaled_with_the_legs():
+    generic = {"thigh": 0.40, "shank": 0.40, "foot": 0.20}
+    kept, info = pos.foot_target({"thigh": 0.44, "shank": 0.44, "foot": 0.21}, generic)
+    assert kept["foot"] == 0.21 and info["foot_length_source"].startswith("median heel-toe")
+    # the issue's case: an 8.6 cm foot (factor 0.43) beside legs scaled 1.1
+    fixed, info = pos.foot_target({"thigh": 0.44, "shank": 0.44, "foot": 0.086}, generic)
+    assert fixed["foot"] == pytest.approx(1.1 * 0.20) and fixed["thigh"] == 0.44
+    assert info["foot_measured_m"] == 0.086 and info["foot_factor_measured"] == pytest.approx(0.43)
+    assert "8.6 cm" in info["foot_length_source"] and "legs' scale factor 1.100" in info["foot_length_source"]
+
+
+def test_arm_elevation_from_flexion_and_adduction():
+    flex = np.array([0.0, 90.0, 0.0, 60.0, 30.0])
+    add = np.array([0.0, 0.0, -90.0, 0.0, -45.0])  # abduction is negative adduction
+    got = pos.derived_coordinates({"arm_flex_l": flex, "arm_add_l": add})
+    assert set(got) == {"arm_elevation_l"}
+    expected = [0.0, 90.0, 90.0, 60.0, np.degrees(np.arccos(np.cos(np.radians(30)) * np.cos(np.radians(45))))]
+    np.testing.assert_allclose(got["arm_elevation_l"], expected, atol=1e-9)
+
+
+def test_angle_agreement_compares_the_shoulder_like_with_like():
+    t = np.linspace(0, 1, 20)
+    raised_sideways = 90 * t  # abduction: arm_flex stays 0
+    coords = {"arm_flex_r": np.zeros(20), "arm_add_r": -raised_sideways, "hip_flexion_r": 10 + 30 * t}
+    body = {"right_shoulder_elevation": raised_sideways + 2.0, "right_hip_flexion": 30 * t}
+    agree = pos.angle_agreement(body, coords)
+    sh = agree["right_shoulder_elevation"]
+    assert sh["opensim"] == "arm_elevation_r" and sh["mean_abs_diff_deg"] == pytest.approx(2.0)
+    assert sh["definition"].startswith("same angle")
+    assert agree["right_hip_flexion"]["definition"].startswith("different definitions")
 
 
 def test_a_second_opensim_step_is_refused_without_overwrite(run_dir, tmp_path):

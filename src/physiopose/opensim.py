@@ -213,13 +213,37 @@ ANGLE_COUNTERPARTS: dict[str, str] = {
     "right_elbow_flexion": "elbow_flex_r",
     "left_hip_flexion": "hip_flexion_l",
     "right_hip_flexion": "hip_flexion_r",
-    "left_shoulder_elevation": "arm_flex_l",
-    "right_shoulder_elevation": "arm_flex_r",
+    "left_shoulder_elevation": "arm_elevation_l",
+    "right_shoulder_elevation": "arm_elevation_r",
 }
 """The OpenSim coordinate plotted next to each physiopose body angle. Knee and elbow flexion are the same angle
-(0° straight); OpenSim's hip flexion is the thigh against the pelvis (physiopose's against the trunk, so they
-differ by pelvis tilt and lumbar extension) and ``arm_flex`` is shoulder flexion in the sagittal plane only
-(physiopose's shoulder elevation ignores the plane)."""
+(0° straight). The shoulder is compared like with like: ``arm_elevation`` (:func:`derived_coordinates`) is the
+humerus's elevation from the torso's long axis in any plane, computed from ``arm_flex`` and ``arm_add``, as
+physiopose's humerothoracic elevation (``arm_flex`` alone is flexion in the sagittal plane only, which an arm
+raised sideways leaves near 0°). OpenSim's hip flexion stays the thigh against the pelvis (physiopose's is against
+the trunk): they differ by pelvis tilt and lumbar extension, a difference of definition, not an error."""
+
+DEFINITION_NOTES: dict[str, str] = {
+    "elbow_flexion": "same angle",
+    "knee_flexion": "same angle",
+    "shoulder_elevation": "same angle: elevation in any plane from arm_flex and arm_add",
+    "hip_flexion": "different definitions: thigh vs trunk (physiopose) / vs pelvis (OpenSim)",
+}
+"""How each compared pair relates (``angle_agreement`` → ``definition``)."""
+
+
+def derived_coordinates(coordinates: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``arm_elevation_l/r`` (degrees) from ``arm_flex`` and ``arm_add``: the shoulder joint turns the humerus by
+    ``R_z(arm_flex) R_x(arm_add) R_y(arm_rot)`` (the model's axis order), so the humerus's long axis ends at
+    ``arccos(cos(arm_flex) · cos(arm_add))`` from the torso's (``arm_rot`` turns about that axis and leaves it)."""
+    out: dict[str, np.ndarray] = {}
+    for side in ("l", "r"):
+        f, a = coordinates.get(f"arm_flex_{side}"), coordinates.get(f"arm_add_{side}")
+        if f is None or a is None:
+            continue
+        c = np.cos(np.radians(np.asarray(f, dtype=float))) * np.cos(np.radians(np.asarray(a, dtype=float)))
+        out[f"arm_elevation_{side}"] = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    return out
 
 OUTPUT_DIR = "opensim"
 OUTPUT_FILES: tuple[str, ...] = (
@@ -614,6 +638,34 @@ def _scale_set(osim: Any, body_factors: Mapping[str, list[float]]) -> Any:
     return ss
 
 
+FOOT_TOLERANCE = 0.3
+"""The foot's scale factor may differ from the legs' (thigh and shank, mean) by this fraction; beyond it the
+measured heel–toe length is taken as BlazePose's (a foot pointing at the camera is foreshortened in its world
+landmarks, which the refinement does not model: no foot bone) and the foot is scaled with the legs."""
+
+
+def foot_target(
+    targets: Mapping[str, float], generic: Mapping[str, float], tolerance: float = FOOT_TOLERANCE
+) -> tuple[dict[str, float], dict[str, Any]]:
+    """The targets with the foot's checked against the legs: ``(targets, info)``; ``info`` says which length was
+    used (``foot_length_source``), the measured one and both factors. ``generic``: the generic model's pair
+    distances (:func:`pair_distances`)."""
+    out = dict(targets)
+    leg = float(np.mean([targets[k] / generic[k] for k in ("thigh", "shank")]))
+    measured = float(targets["foot"])
+    foot = measured / generic["foot"]
+    info: dict[str, Any] = {"foot_measured_m": measured, "foot_factor_measured": foot, "leg_factor": leg}
+    if abs(foot / leg - 1) <= tolerance:
+        info["foot_length_source"] = "median heel-toe distance of the refined landmarks"
+        return out, info
+    out["foot"] = leg * generic["foot"]
+    info["foot_length_source"] = (
+        f"the legs' scale factor {leg:.3f}: the refined landmarks' heel-toe distance ({100 * measured:.1f} cm) gives "
+        f"{foot:.3f}, more than {100 * tolerance:.0f} % from it (BlazePose's feet foreshortened)"
+    )
+    return out, info
+
+
 def solve_scale_factors(
     osim: Any, model_file: Path, marker_file: Path, targets: Mapping[str, float], passes: int = 4
 ) -> tuple[dict[str, float], dict[str, float]]:
@@ -925,8 +977,9 @@ def angle_agreement(
     """Per physiopose angle: mean absolute difference (degrees), mean difference and correlation with its OpenSim
     counterpart (:data:`ANGLE_COUNTERPARTS`) over the frames where both exist."""
     out: dict[str, dict[str, str | float | None]] = {}  # the coordinate's name, frame count, figures
+    coords = {**coordinates, **derived_coordinates(coordinates)}
     for name, coord in ANGLE_COUNTERPARTS.items():
-        a, b = body_angles.get(name), coordinates.get(coord)
+        a, b = body_angles.get(name), coords.get(coord)
         if a is None or b is None or a.shape != b.shape:
             continue
         ok = np.isfinite(a) & np.isfinite(b)
@@ -940,6 +993,7 @@ def angle_agreement(
             "mean_abs_diff_deg": float(np.abs(d).mean()),
             "mean_diff_deg": float(d.mean()),
             "correlation": r,
+            "definition": DEFINITION_NOTES[name.split("_", 1)[1]],
         }
     return out
 
@@ -1085,6 +1139,9 @@ def opensim_on_folder(
     with _opensim_log(osim, out / "opensim.log"):
         t0 = time.perf_counter()
         mass = float(mass_kg) if mass_kg is not None else generic_mass(osim, src / GENERIC_MODEL)
+        generic_pairs = pair_distances(osim, _load_model(osim, src / GENERIC_MODEL, src / MARKER_SET))
+        targets, foot_info = foot_target(targets, generic_pairs)
+        scale_info.update(foot_info)
         factors, achieved = solve_scale_factors(osim, src / GENERIC_MODEL, src / MARKER_SET, targets)
         body_factors = _body_factors(factors)
         setup = write_scaling_setup(

@@ -372,14 +372,14 @@ _OPENSIM_ROWS = (
     (
         "shoulder",
         ("left_shoulder_elevation", "right_shoulder_elevation"),
-        ("arm_flex_l", "arm_flex_r"),
-        "elevation (any plane) vs flexion",
+        ("arm_elevation_l", "arm_elevation_r"),
+        "elevation, any plane, both",
     ),
     (
         "hip flexion",
         ("left_hip_flexion", "right_hip_flexion"),
         ("hip_flexion_l", "hip_flexion_r"),
-        "thigh vs trunk / vs pelvis",
+        "thigh vs trunk / vs pelvis: different definitions",
     ),
     ("knee flexion", ("left_knee_flexion", "right_knee_flexion"), ("knee_angle_l", "knee_angle_r"), "same angle"),
 )
@@ -478,9 +478,12 @@ def marker_error_figure(
 
 def opensim_figures(res: Any) -> dict[str, bytes]:
     """The OpenSim section's figures for a :class:`physiopose.opensim.OpenSimResult`."""
+    from physiopose.opensim import derived_coordinates
+
     det = res.solved
+    coords = {**res.coordinates, **derived_coordinates(res.coordinates)}
     return {
-        "opensim_angles": figure_png(opensim_angles_figure(res.time_s, res.body_angles, res.coordinates, det)),
+        "opensim_angles": figure_png(opensim_angles_figure(res.time_s, res.body_angles, coords, det)),
         "opensim_coordinates": figure_png(opensim_coordinates_figure(res.time_s, res.coordinates, det)),
         "marker_errors": figure_png(
             marker_error_figure(res.time_s, res.marker_rms_m, res.marker_rms_body_m, res.marker_max_m, det)
@@ -542,6 +545,7 @@ def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
             _fmt(a["mean_diff_deg"]),
             _fmt(a["mean_abs_diff_deg"]),
             _fmt(a["correlation"], 2),
+            html.escape(str(a.get("definition", ""))),
         ]
         for k, a in agree.items()
     ]
@@ -554,10 +558,15 @@ def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
         _table(["", ""], [[html.escape(k), v] for k, v in overview]),
         "<h3>Joint angles: OpenSim next to physiopose</h3>",
         "<p class='note'>OpenSim's coordinates (red) and physiopose's refined body angles (blue), degrees. Knee and "
-        "elbow flexion are the same angle; OpenSim's hip flexion is measured against the pelvis (physiopose's "
-        "against the trunk) and arm flexion only in the sagittal plane.</p>",
+        "elbow flexion are the same angle; the shoulder is compared like with like, OpenSim's arm elevation in any "
+        "plane (arccos(cos arm_flex · cos arm_add)) against physiopose's humerothoracic elevation; OpenSim's hip "
+        "flexion is measured against the pelvis, physiopose's against the trunk: their difference is one of "
+        "definition (pelvis tilt, lumbar extension), not an error.</p>",
         _img(figures["opensim_angles"], "OpenSim joint angles") if "opensim_angles" in figures else "",
-        _table(["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation"], ang_rows),
+        _table(
+            ["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation", "definitions"],
+            ang_rows,
+        ),
         "<h3>Other OpenSim coordinates</h3>",
         _img(figures["opensim_coordinates"], "OpenSim coordinates") if "opensim_coordinates" in figures else "",
         "<h3>Marker errors over time</h3>",
