@@ -111,10 +111,15 @@ def test_broken_input_reported_in_one_line_and_the_others_done(first_batch, inpu
     assert res.exit_code == 1
     lines = res.output.strip().splitlines()
     errors = [ln for ln in lines if ln.startswith("physiopose: error:")]
-    assert errors == [
-        f"physiopose: error: {inputs / 'broken.mp4'}: not a readable video file (OpenCV could not open it): "
-        f"{inputs / 'broken.mp4'}"
+    assert errors == [  # the path said once (the command's error names it already)
+        f"physiopose: error: not a readable video file (OpenCV could not open it): {inputs / 'broken.mp4'}"
     ]
+    assert lines[0] == (
+        "physiopose: batch of 5 inputs: 0 finished earlier, 5 to run on 1 worker (a line as each one finishes)"
+    )
+    progress = [ln for ln in lines if ln.startswith("physiopose: [")]
+    assert [ln.split("]")[0] for ln in progress] == [f"physiopose: [{k}/5" for k in range(1, 6)]
+    assert sum(": done, " in ln for ln in progress) == 4 and sum(": failed" in ln for ln in progress) == 1
     assert "Traceback" not in res.output
     assert lines[-1].startswith("batch: 5 inputs: 4 done, 0 skipped (finished earlier), 1 failed;")
     log = (out / "batch.log").read_text(encoding="utf-8")
@@ -172,6 +177,48 @@ def test_summary_table_values(first_batch):
     assert float(rows["walk.csv@b"]["duration_s"]) == pytest.approx(29 / 30, rel=1e-3)
     page = (out / "batch.html").read_text(encoding="utf-8")
     assert page.count("<tr>") == 6 and 'class="failed"' in page and 'href="clip@a/"' in page
+    assert '<td class="notes">' in page
+
+
+def test_input_lines_show_the_warnings_and_the_path_once():
+    item = batch.BatchInput("/data/two.mp4", "video", "two")
+    log = "physiopose: warning: several people in view at once (frames 57-117)\nphysiopose: note: x\n"
+    row = {
+        "status": "done",
+        "wall_s": 12.34,
+        "output": "/out/two",
+        "frames": 120,
+        "frames_with_person": 118,
+        "log": log,
+    }
+    assert batch.input_lines(item, row, done=2, total=3) == [
+        "physiopose: [2/3] two.mp4: done, 12.3 s -> /out/two (120 frames, 118 with a person)",
+        "physiopose: warning: /data/two.mp4: several people in view at once (frames 57-117)",
+    ]
+    failed = {"status": "failed", "wall_s": 1.0, "output": "", "error": "/data/two.mp4: only 23 of the 100 frames"}
+    assert (
+        batch.input_lines(item, failed, done=3, total=3)[1]
+        == "physiopose: error: /data/two.mp4: only 23 of the 100 frames"
+    )
+    failed["error"] = "no person detected"
+    assert batch.input_lines(item, failed, done=3, total=3)[1] == "physiopose: error: /data/two.mp4: no person detected"
+
+
+def test_html_links_each_report(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "report.html").write_text("x")
+    for k in (0, 1):
+        (tmp_path / "b" / f"person-{k}").mkdir(parents=True)
+        (tmp_path / "b" / f"person-{k}" / "report.html").write_text("x")
+    rows = [
+        {"input": "/i/a.mp4", "kind": "video", "status": "done", "output": str(tmp_path / "a"), "notes": "n1 | n2"},
+        {"input": "/i/b.mp4", "kind": "video", "status": "done", "output": str(tmp_path / "b")},
+    ]
+    batch.write_summary_html(tmp_path / "batch.html", rows)
+    page = (tmp_path / "batch.html").read_text()
+    assert '<a href="a/report.html">a/report.html</a>' in page
+    assert 'href="b/person-0/report.html"' in page and 'href="b/person-1/report.html"' in page
+    assert "n1<br>n2" in page
 
 
 def test_same_files_as_refine(first_batch, inputs, tmp_path):

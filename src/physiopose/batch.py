@@ -594,6 +594,11 @@ def run_batch(
     if todo:
         with dask_client(workers, scheduler, timeout_s) as client:
             n_workers = len(client.nthreads())
+            typer.echo(
+                f"physiopose: batch of {len(items)} inputs: {len(rows)} finished earlier, {len(todo)} to run on "
+                f"{n_workers} worker{'s' if n_workers != 1 else ''} (a line as each one finishes)",
+                err=True,
+            )
             rows.update(_run_on_cluster(client, todo, out, options, log, progress, done=len(rows)))
     ordered = [rows[item.name] for item in items]
     write_summary_csv(out / SUMMARY_CSV, ordered)
@@ -641,11 +646,38 @@ def _run_on_cluster(
                 tb = "".join(traceback.format_tb(fut.traceback())) if fut.status == "error" else ""
                 row = _lost_row(item, exc, tb)
             log.row(row)
-            if row["status"] == "failed":
-                echo(f"physiopose: error: {item.path}: {row['error']}")
+            for line in input_lines(item, row, done=done + len(rows) + 1, total=done + len(todo)):
+                echo(line)
             rows[item.name] = row
             advance()
     return rows
+
+
+def _with_path(path: str, message: str) -> str:
+    """``path: message``, unless the message names the input already (most of the commands' errors do)."""
+    return message if path in message or Path(path).name in message else f"{path}: {message}"
+
+
+def input_lines(item: BatchInput, row: dict[str, Any], *, done: int, total: int) -> list[str]:
+    """What the batch prints when an input finishes: a progress line (``done``/``total``, what it wrote, its wall
+    time), then the warnings its command printed (several people in view, a change of person, a truncated video:
+    ``run`` prints them, the batch shows them too, not only in its table), or its error — the input's path said
+    once."""
+    name = Path(item.path).name
+    wall = row.get("wall_s")
+    took = "" if wall is None else f", {wall:.1f} s"
+    if row["status"] == "failed":
+        return [
+            f"physiopose: [{done}/{total}] {name}: failed{took}",
+            f"physiopose: error: {_with_path(item.path, row['error'])}",
+        ]
+    frames = row.get("frames")
+    what = "" if frames is None else f" ({frames} frames, {row.get('frames_with_person')} with a person)"
+    lines = [f"physiopose: [{done}/{total}] {name}: done{took} -> {row['output']}{what}"]
+    for ln in (row.get("log") or "").splitlines():
+        if ln.startswith("physiopose: warning: "):
+            lines.append("physiopose: warning: " + _with_path(item.path, ln.removeprefix("physiopose: warning: ")))
+    return lines
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -688,6 +720,7 @@ def _html_row(r: dict[str, Any], base: Path) -> str:
     except ValueError:
         rel = out.as_posix()
     link = f"{rel}/report.html" if (out / "report.html").is_file() else f"{rel}/"
+    people = sorted(out.glob("person-*/report.html")) if not (out / "report.html").is_file() else []
     before, after = r.get("bone_length_variance_before_mm2"), r.get("bone_length_variance_after_mm2")
     variance = "" if before is None or after is None else f"{before:.0f} → {after:.0f}"
     duration = "" if r.get("duration_s") is None else f"{r['duration_s']:.2f}"
@@ -699,10 +732,23 @@ def _html_row(r: dict[str, Any], base: Path) -> str:
         html.escape(_cell(r.get("people"))),
         duration,
         variance,
-        "" if r["status"] == "failed" else f'<a href="{html.escape(link)}">{html.escape(rel)}</a>',
-        html.escape(r.get("error") or r.get("notes") or ""),
+        "" if r["status"] == "failed" else _links(rel, link, people),
+        "<br>".join(html.escape(part) for part in (r.get("error") or r.get("notes") or "").split(" | ")),
     ]
-    return "<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
+    classes = [""] * (len(cells) - 1) + [' class="notes"']
+    return "<tr>" + "".join(f"<td{k}>{c}</td>" for k, c in zip(classes, cells, strict=True)) + "</tr>"
+
+
+def _links(rel: str, link: str, people: Sequence[Path]) -> str:
+    """The output cell: the run's report (the folder when it has none), or each person's report of an
+    ``--all-people`` run."""
+    if people:
+        return "<br>".join(
+            f'<a href="{html.escape(f"{rel}/{p.parent.name}/report.html")}">'
+            f"{html.escape(f'{rel}/{p.parent.name}/report.html')}</a>"
+            for p in people
+        )
+    return f'<a href="{html.escape(link)}">{html.escape(link)}</a>'
 
 
 def write_summary_html(path: Path, rows: Sequence[dict[str, Any]], title: str = "physiopose batch") -> None:
@@ -718,6 +764,7 @@ def write_summary_html(path: Path, rows: Sequence[dict[str, Any]], title: str = 
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; }}
 table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; }}
+td {{ vertical-align: top; }} td.notes {{ max-width: 36em; overflow-wrap: anywhere; font-size: 0.9em; }}
 .done {{ color: #176f2c; }} .skipped {{ color: #555; }} .failed {{ color: #b00020; font-weight: bold; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>

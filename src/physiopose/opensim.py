@@ -245,6 +245,7 @@ def derived_coordinates(coordinates: Mapping[str, np.ndarray]) -> dict[str, np.n
         out[f"arm_elevation_{side}"] = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
     return out
 
+
 OUTPUT_DIR = "opensim"
 OUTPUT_FILES: tuple[str, ...] = (
     "markers.trc",

@@ -564,7 +564,7 @@ def opensim_section(info: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
         "definition (pelvis tilt, lumbar extension), not an error.</p>",
         _img(figures["opensim_angles"], "OpenSim joint angles") if "opensim_angles" in figures else "",
         _table(
-            ["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "correlation", "definitions"],
+            ["physiopose angle", "OpenSim coordinate", "mean diff (°)", "mean |diff| (°)", "r", "definitions"],
             ang_rows,
         ),
         "<h3>Other OpenSim coordinates</h3>",
