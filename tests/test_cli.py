@@ -558,3 +558,11 @@ def test_report_command_needs_pdf(run_dir):
     assert res.exit_code == 1 and res.stderr.strip() == (
         "physiopose: error: give --pdf (report.html is written by `run` and `refine` themselves)"
     )
+
+
+def test_help_is_120_columns_off_a_terminal_and_cuts_no_default():
+    res = invoke("serve", "--help")
+    assert res.exit_code == 0, res.output
+    widths = {len(line) for line in res.stdout.splitlines() if line.startswith("╭")}
+    assert widths == {cli.HELP_WIDTH}
+    assert "…" not in res.stdout  # the defaults (a SQLite URL, a folder under ~/.local/share) in full

@@ -17,6 +17,29 @@ from typing import Annotated
 import numpy as np
 import typer
 
+HELP_WIDTH = 120
+"""Width of ``--help`` when stdout is not a terminal (piped into ``less``, a file, a test): rich would take 80
+columns and cut long defaults (paths, URLs) with "…". A terminal keeps its own width; ``TERMINAL_WIDTH`` (typer's
+setting) overrides both."""
+
+
+def _help_width() -> None:
+    import sys
+
+    import typer.rich_utils as ru
+
+    if os.environ.get("TERMINAL_WIDTH"):
+        return
+    try:
+        tty = sys.stdout.isatty()
+    except (AttributeError, ValueError):
+        tty = False
+    if not tty:
+        ru.MAX_WIDTH = HELP_WIDTH
+
+
+_help_width()
+
 app = typer.Typer(
     name="physiopose",
     help="Physics-informed refinement of MediaPipe BlazePose landmarks into 3D posture and body angles.",
