@@ -186,3 +186,22 @@ def artefact_dir(tmp_path: Path) -> Path:
     d = Path(env) if env else tmp_path / "artefacts"
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+@pytest.fixture(scope="module")
+def switch_webm(tmp_path_factory: pytest.TempPathFactory, web_requirements: None) -> Path:
+    """Issue 24: 0.5 s of the demo at 60 frames/s, then the same frames shifted by half the image's width (the
+    person jumps across the image: a change of person by physiopose.people's rule), as VP8 WebM."""
+    import cv2
+    import numpy as np
+
+    frames = list(demo_frames()[WEBM_FRAMES])[:30]
+    frames += [np.roll(f, f.shape[1] // 2, axis=1) for f in frames]
+    path = tmp_path_factory.mktemp("clip") / "switch60.webm"
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), 60, (w, h))
+    assert writer.isOpened(), "OpenCV cannot write VP8 WebM"
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    return path

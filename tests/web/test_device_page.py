@@ -39,10 +39,13 @@ class Monitor:
     sent: list[Any] = field(default_factory=list)
     received: list[dict] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
+    console: list[str] = field(default_factory=list)
+    """Every console message, as ``type: text`` (MediaPipe's warnings, the browser's failed loads)."""
 
     def attach(self, ctx: Any, page: Any) -> None:
         ctx.on("request", self.requests.append)
         page.on("pageerror", lambda e: self.errors.append(str(e)))
+        page.on("console", lambda m: self.console.append(f"{m.type}: {m.text}"))
         page.on("websocket", self._socket)
 
     def _socket(self, ws: Any) -> None:
@@ -375,3 +378,41 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
     shown = page.evaluate("window.physiopose.rateLimited")
     assert n["frames"] // 3 - 1 <= shown <= n["frames"] // 3, (shown, n)
     assert math.isfinite(page.evaluate("window.physiopose.fps"))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# issue 24: the file's frame rate, BlazePose's time stamps, a change of person, a new participant's 404
+# --------------------------------------------------------------------------------------------------------------
+def test_video_file_rate_read_from_the_file_and_time_stamps_increase(device_server, switch_webm, launch):
+    page, mon = open_page(launch, device_server)
+    wait_state(page, "ready")
+    page.check("input[name=source][value=file]")
+    page.set_input_files("#file", str(switch_webm))
+    page.wait_for_function("window.physiopose.fileFps !== null", timeout=20000)
+    assert page.evaluate("window.physiopose.fileFps") == 60
+    assert page.input_value("#file-fps") == "60" and "60 frames/s read from the file" in page.text_content(
+        "#file-fps-hint"
+    )
+    page.select_option("#model", "0")
+    for _ in range(2):  # twice: the second run's time line follows the first's
+        page.click("#start")
+        page.wait_for_function("window.physiopose.finished", timeout=120000)
+        assert page.evaluate("window.physiopose.fileFrames") == 60  # every frame of the 60 fps file
+        page.evaluate("window.physiopose.finished = false")
+    stamps = page.evaluate("window.physiopose.poseTimestamps")
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert not [m for m in mon.console if "New timestamp" in m], mon.console[:5]
+    changes = page.evaluate("window.physiopose.warnings")
+    assert changes and all(w["kind"] == "person_change" for w in changes)
+    assert "may have changed at 0.5" in changes[0]["text"]  # frame 30 of 60 per second
+    assert page.is_visible("#warnings")
+
+
+def test_a_new_participant_is_not_looked_up(device_server, launch):
+    page, mon = open_page(launch, device_server)
+    wait_state(page, "ready")
+    page.fill("#new-participant", "P-new-24")
+    page.click("#add-participant")
+    page.wait_for_function("document.getElementById('stored-ratios').textContent.startsWith('New participant')")
+    assert not [r.url for r in mon.requests if "/v1/participants/P-new-24" in r.url]
+    assert not [m for m in mon.console if "404" in m], mon.console

@@ -16,6 +16,18 @@ const EDGES = [
   [23, 24], [23, 25], [24, 26], [25, 27], [26, 28], [27, 29], [28, 30], [29, 31], [30, 32], [27, 31], [28, 32],
 ];
 const PLOT_SECONDS = 10;
+// what each angle measures (physiopose.angles.ANGLE_DEFINITIONS), shown as the angle rows' tooltips
+const DEFINITIONS = {
+  elbow_flexion: "180° minus the angle at the elbow between upper arm and forearm: 0° arm straight.",
+  shoulder_elevation: "Humerothoracic elevation: upper arm against the trunk's long axis pointing down; 0° hanging, " +
+    "90° horizontal, 180° overhead, in any plane.",
+  hip_flexion: "Thigh against the trunk's long axis pointing down (not the pelvis): 0° upright, 90° sitting; unsigned.",
+  knee_flexion: "180° minus the angle at the knee between thigh and shank: 0° leg straight.",
+};
+// a change of the tracked person (physiopose.people.person_segments' rule): the hip mid-point jumps more than
+// 1.5 torso lengths (+0.25 per missed frame), or the torso's length changes more than x2 (x1.6 over a gap)
+const JUMP_TORSO = 1.5, JUMP_PER_GAP_FRAME = 0.25, SIZE_RATIO = 1.6, SIZE_RATIO_NO_GAP = 2.0;
+const COMMON_RATES = [23.976, 24, 25, 29.97, 30, 48, 50, 59.94, 60, 90, 100, 119.88, 120];
 const NO_PERSON_FRAMES = 3; // frames without a person before the page says so
 const $ = (id) => document.getElementById(id);
 
@@ -37,7 +49,115 @@ const stats = {
   shownFrame: null, // the service frame number whose angles are on screen
   page2d: [], // file mode: per source frame, the 33 [x, y] BlazePose gave (for comparisons with Python)
   state: "idle", finished: false, summary: null,
+  warnings: [], // [{kind, text}] shown under the state line (a change of person)
+  fileFps: null, fileFpsSource: null, // file mode: the rate read from the file, and how
+  poseTimestamps: [], // the last timestamps (ms) given to BlazePose, strictly increasing
 };
+let lastPoseMs = 0; // BlazePose's graph needs strictly increasing timestamps across runs and sources
+function nextPoseMs(wanted) {
+  const t = Math.max(wanted, lastPoseMs + 1);
+  lastPoseMs = t;
+  stats.poseTimestamps.push(t);
+  if (stats.poseTimestamps.length > 50) stats.poseTimestamps.shift();
+  return t;
+}
+
+function addWarning(kind, text) {
+  stats.warnings.push({ kind, text });
+  const ul = $("warnings");
+  const li = document.createElement("li");
+  li.dataset.kind = kind;
+  li.textContent = text;
+  ul.appendChild(li);
+  ul.hidden = false;
+}
+function clearWarnings() {
+  stats.warnings = [];
+  $("warnings").innerHTML = "";
+  $("warnings").hidden = true;
+}
+
+// the tracked person changes? (the hip mid-point and torso length in pixels of the last frame with a person)
+function personChange(lm, info) {
+  if (!run || !run.video) return;
+  const w = run.video.videoWidth || 1, h = run.video.videoHeight || 1;
+  if (!lm) { if (run.lastBody) run.lastBody.gap += 1; return; }
+  const px = (i) => [lm[i].x * w, lm[i].y * h];
+  const mid = (a, b) => [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2];
+  const hip = mid(px(23), px(24));
+  const sh = mid(px(11), px(12));
+  const torso = Math.hypot(sh[0] - hip[0], sh[1] - hip[1]);
+  const prev = run.lastBody;
+  run.lastBody = { hip, torso, gap: 0 };
+  if (!prev || !(torso > 0) || !(prev.torso > 0)) return;
+  const size = Math.max(torso, prev.torso);
+  const jump = Math.hypot(hip[0] - prev.hip[0], hip[1] - prev.hip[1]) / size;
+  const ratio = size / Math.min(torso, prev.torso);
+  const when = info.timestamp !== undefined ? ` at ${info.timestamp.toFixed(2)} s` : "";
+  let why = null;
+  if (jump > JUMP_TORSO + JUMP_PER_GAP_FRAME * prev.gap) why = `the hip mid-point jumped ${jump.toFixed(1)} torso lengths`;
+  else if (ratio > (prev.gap ? SIZE_RATIO : SIZE_RATIO_NO_GAP)) why = `the body's size changed x${ratio.toFixed(1)}`;
+  if (why) {
+    addWarning("person_change", `The tracked person may have changed${when} (${why}): BlazePose here follows one ` +
+      "person, and the service refines whoever it follows as one person (bone ratios are not restarted). If " +
+      "several people are in view, record one at a time, or run `physiopose people VIDEO` on the recording.");
+  }
+}
+
+// a video file's frame rate: the steps between the frames the browser presents while the file plays
+// (requestVideoFrameCallback's mediaTime: the frames' own time stamps; a dropped frame only makes a step longer),
+// snapped to a common rate (a whole one within 0.5 %, else any within 1 %)
+async function measureFileFps(video) {
+  if (!video.requestVideoFrameCallback) return null;
+  const times = [];
+  await new Promise((resolve) => {
+    const stop = setTimeout(resolve, 3000);
+    const cb = (now, meta) => {
+      times.push(meta.mediaTime);
+      if (times.length >= 15) { clearTimeout(stop); resolve(); return; }
+      video.requestVideoFrameCallback(cb);
+    };
+    video.requestVideoFrameCallback(cb);
+    video.muted = true;
+    video.playbackRate = 0.5; // fewer dropped frames on a slow machine
+    video.play().catch(() => { clearTimeout(stop); resolve(); });
+  });
+  video.pause();
+  video.playbackRate = 1;
+  const steps = [];
+  for (let i = 1; i < times.length; i++) if (times[i] - times[i - 1] > 1e-4) steps.push(times[i] - times[i - 1]);
+  if (steps.length < 3) return null;
+  // the steps of consecutive frames (a dropped frame's step is about twice as long), averaged: a container's
+  // millisecond time stamps make 60 frames/s alternate 16 and 17 ms
+  const shortest = Math.min(...steps);
+  const single = steps.filter((d) => d < 1.5 * shortest);
+  const fps = single.length / single.reduce((a, b) => a + b, 0);
+  // millisecond time stamps cannot tell 59.94 from 60 over a few frames: a whole rate within 0.5 % wins
+  const whole = COMMON_RATES.find((r) => Number.isInteger(r) && Math.abs(fps / r - 1) < 0.005);
+  if (whole) return whole;
+  const near = COMMON_RATES.find((r) => Math.abs(fps / r - 1) < 0.01);
+  return near ?? Math.round(fps * 100) / 100;
+}
+
+async function onFileChosen() {
+  const f = $("file").files[0];
+  if (!f) return;
+  const video = $("video");
+  video.srcObject = null;
+  video.src = URL.createObjectURL(f);
+  const ok = await new Promise((resolve) => {
+    video.onloadeddata = () => resolve(true);
+    video.onerror = () => resolve(false);
+  });
+  if (!ok) return;
+  const fps = await measureFileFps(video);
+  stats.fileFps = fps;
+  stats.fileFpsSource = fps ? "read from the file" : null;
+  if (fps) $("file-fps").value = String(fps);
+  $("file-fps-hint").textContent = fps
+    ? `${fps} frames/s read from the file (change it to process fewer frames).`
+    : "This browser cannot read the file's frame rate: check the fps box (every frame is processed at its rate).";
+}
 window.physiopose = stats;
 
 // --- state banner ---------------------------------------------------------------------------------------------
@@ -110,10 +230,12 @@ async function connect() {
   }
 }
 
+const addedHere = new Set(); // participants added in this page, not yet stored: nothing to ask the service
 async function showStoredRatios() {
   const id = $("participant").value;
   const el = $("stored-ratios");
   if (!id) { el.textContent = "Anonymous: starts from the paper's initial ratios, nothing is stored."; return; }
+  if (addedHere.has(id)) { el.textContent = "New participant: created by the first session."; return; }
   try {
     const p = await (await api(`/v1/participants/${encodeURIComponent(id)}`)).json();
     const r = p.bone_ratios.ratios;
@@ -131,7 +253,7 @@ function addParticipant() {
     return;
   }
   const sel = $("participant");
-  if (![...sel.options].some((o) => o.value === id)) sel.add(new Option(id, id));
+  if (![...sel.options].some((o) => o.value === id)) { sel.add(new Option(id, id)); addedHere.add(id); }
   sel.value = id;
   $("new-participant").value = "";
   showStoredRatios();
@@ -399,7 +521,9 @@ function initTables() {
   const tb = $("angles").tBodies[0];
   for (const a of ANGLES) {
     const tr = tb.insertRow();
-    tr.insertCell().textContent = a.replaceAll("_", " ");
+    const name = tr.insertCell();
+    name.textContent = a.replaceAll("_", " ");
+    name.title = DEFINITIONS[a.slice(a.indexOf("_") + 1)];
     const v = tr.insertCell();
     v.className = "value";
     v.id = `angle-${a}`;
@@ -515,6 +639,7 @@ function handlePose(r, info) {
   const found = !!(r.poseLandmarks && r.poseWorldLandmarks);
   if (found) { stats.detected += 1; run.missing = 0; } else run.missing += 1;
   drawOverlay(r.image, r.poseLandmarks);
+  personChange(found ? r.poseLandmarks : null, info);
   if (info.index !== undefined) {
     stats.page2d[info.index] = found ? r.poseLandmarks.map((p) => [p.x, p.y]) : null;
   }
@@ -552,7 +677,7 @@ async function cameraLoop(video) {
     const tSend = performance.now();
     const tCapture = captured ?? tSend; // end to end counts from the camera's capture time when known
     run.pending = { tCapture, timestamp: (tSend - run.t0) / 1000 };
-    await getPose().send({ image: video });
+    await getPose().send({ image: video }, nextPoseMs(tSend));
     const now = performance.now();
     pushSample(stats.blazeposeSamples, now - tSend);
     if (captured !== null) stats.captureTimes = (stats.captureTimes || 0) + 1;
@@ -577,11 +702,12 @@ async function fileLoop(video, fps) {
   const n = Math.floor(video.duration * fps + 1e-6);
   stats.fileFrames = n;
   const t0 = performance.now();
+  const base = lastPoseMs + 1000; // the file's time line after anything BlazePose saw before (another run)
   for (let i = 0; i < n && run && run.active; i++) {
     await seek(video, (i + 0.5) / fps); // the middle of frame i's display interval: exactly frame i
     const tCapture = performance.now();
     run.pending = { tCapture, timestamp: i / fps, index: i };
-    await getPose().send({ image: video }, (i * 1000) / fps);
+    await getPose().send({ image: video }, nextPoseMs(base + (i * 1000) / fps));
     stats.fps = (i + 1) / ((performance.now() - t0) / 1000);
     $("fps").textContent = stats.fps.toFixed(1);
   }
@@ -591,6 +717,7 @@ async function startRun() {
   if (run) return;
   saveKey(apiKey());
   $("summary").hidden = true;
+  clearWarnings();
   const video = $("video");
   const source = document.querySelector("input[name=source]:checked").value;
   let fps = 30;
@@ -626,7 +753,7 @@ async function startRun() {
     blazeposeSamples: [],
   });
   for (const a of ANGLES) history[a].length = 0;
-  run = { active: true, seq: 0, t0: performance.now(), missing: 0, frameTimes: [], media, source, video };
+  run = { active: true, seq: 0, t0: performance.now(), missing: 0, frameTimes: [], media, source, video, lastBody: null };
   run.stream = new Stream(start);
   setState("connecting", "Connecting to the service…", "idle");
   onPose = (r) => handlePose(r, run.pending);
@@ -679,13 +806,17 @@ async function showSummary() {
   $("summary").hidden = false;
   $("summary-text").textContent = `${s.frames} frames answered by the service, ${s.frames_detected} refined (a person in view), over ` +
     `${s.duration_s.toFixed(1)} s` + (stats.sessions.length > 1 ? `, last of ${stats.sessions.length} sessions (reconnects)` : "") +
-    (s.truncated ? "; the record was truncated at the service's limit" : "") + ".";
+    (s.truncated ? "; the record was truncated at the service's limit" : "") + "." +
+    (stats.warnings.length ? ` Warnings during the session: ${stats.warnings.length} (listed under the state line).` : "") +
+    " This page follows one person: several people in view at once are not detected here.";
   const tb = $("rom").tBodies[0];
   tb.innerHTML = "";
   for (const a of ANGLES) {
     const v = s.range_of_motion_deg[a];
     const tr = tb.insertRow();
-    tr.insertCell().textContent = a.replaceAll("_", " ");
+    const name = tr.insertCell();
+    name.textContent = a.replaceAll("_", " ");
+    name.title = DEFINITIONS[a.slice(a.indexOf("_") + 1)];
     for (const k of ["min", "max", "range"]) {
       const td = tr.insertCell();
       td.className = "num";
@@ -725,6 +856,7 @@ $("forget").onclick = () => {
   $("start").disabled = true; setState("idle", "Key forgotten. Enter an API key to start.", "idle");
 };
 $("participant").onchange = showStoredRatios;
+$("file").onchange = onFileChosen;
 $("add-participant").onclick = addParticipant;
 $("start").onclick = startRun;
 $("stop").onclick = () => stopRun(true);
