@@ -217,3 +217,24 @@ def test_angle_definitions_cover_every_angle():
         assert "0°" in angle_definition(name)
     with pytest.raises(ValueError, match="unknown body angle"):
         angle_definition("left_wrist_flexion")
+
+
+def test_unflagged_range_leaves_out_the_doubtful_frames(run_data):
+    q = runner.frame_quality(run_data)
+    q.flags[20] = ["off_ray"]  # a doubtful frame at the angle's maximum ...
+    ang = run_data.result.angles["right_elbow_flexion"].copy()
+    run_data.result.angles["right_elbow_flexion"][20] = 179.0
+    try:
+        got = runner.unflagged_range_of_motion(run_data, q)
+    finally:
+        run_data.result.angles["right_elbow_flexion"][:] = ang
+    rom = got["range_of_motion_unflagged"]["right_elbow_flexion"]
+    keep = np.array([not f for f in q.flags])  # the synthetic run has no other flag than the gap's no_person
+    assert rom["max_deg"] == pytest.approx(np.nanmax(ang[keep])) and rom["max_frame"] != 20  # ... is left out
+    assert got["unflagged_frames"] == int(keep.sum()) == 39
+
+
+def test_report_lists_each_repetition_peak():
+    summary = {"summary": {"repetitions": {"left_knee_flexion": {"count": 2, "peak_times_s": [1.0, 3.0],
+                                                                 "peak_deg": [100.4, 98.6]}}}}  # fmt: skip
+    assert report.repetition_lines(summary) == ["left knee flexion: 1.00 s: 100°, 3.00 s: 99°"]

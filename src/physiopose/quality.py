@@ -72,6 +72,16 @@ FLAGS: tuple[str, ...] = (
 )
 """Every flag, in the order they are listed."""
 
+DOUBT_FLAGS: tuple[str, ...] = (
+    "low_visibility",
+    "off_ray",
+    "blazepose_disagree",
+    "person_change",
+    "left_right_relabelled",
+)
+"""The flags that make a frame's angles doubtful in themselves (``several_people`` is about whom BlazePose follows,
+which the frame's own figures cannot tell): the range of motion "over unflagged frames" leaves these out."""
+
 FLAG_TEXT: dict[str, str] = {
     "no_person": "no person",
     "low_visibility": f"BlazePose's limb visibility below {LOW_VISIBILITY:g}",

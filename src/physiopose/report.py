@@ -669,18 +669,29 @@ def _deg(v: Any, digits: int = 0) -> str:
     return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{digits}f}"
 
 
-ROM_HEADER = ("angle", "min (°)", "at", "max (°)", "at", "range (°)", "repetitions", "peak mean ± SD (°)")
+ROM_HEADER = (
+    "angle",
+    "min (°)",
+    "at",
+    "max (°)",
+    "at",
+    "range (°)",
+    "range, unflagged (°)",
+    "repetitions",
+    "peak mean ± SD (°)",
+)
 
 
 def rom_rows(summary: Mapping[str, Any]) -> list[list[str]]:
     """Per angle: min and max with the frame and time, range, repetitions and their peaks' mean ± SD (plain text)."""
     s = summary.get("summary", {})
     roms, reps = s.get("range_of_motion") or {}, s.get("repetitions") or {}
+    clean = s.get("range_of_motion_unflagged") or {}
     rows = []
     for name in ANGLE_NAMES:
-        r, p = roms.get(name), reps.get(name) or {}
+        r, p, c = roms.get(name), reps.get(name) or {}, clean.get(name)
         if r is None:
-            rows.append([_pretty(name), "–", "", "–", "", "–", "–", "–"])
+            rows.append([_pretty(name), "–", "", "–", "", "–", "–", "–", "–"])
             continue
         peak = "–"
         if p.get("mean_peak_deg") is not None:
@@ -694,11 +705,24 @@ def rom_rows(summary: Mapping[str, Any]) -> list[list[str]]:
                 _deg(r["max_deg"]),
                 f"frame {r['max_frame']}, {r['max_time_s']:.2f} s",
                 _deg(r["range_deg"]),
+                "–" if c is None else f"{_deg(c['range_deg'])} ({_deg(c['min_deg'])}–{_deg(c['max_deg'])})",
                 str(p.get("count", "–")),
                 peak,
             ]
         )
     return rows
+
+
+def repetition_lines(summary: Mapping[str, Any]) -> list[str]:
+    """One line per angle with repetitions: each peak's time and value."""
+    reps = summary.get("summary", {}).get("repetitions") or {}
+    out = []
+    for name in ANGLE_NAMES:
+        p = reps.get(name) or {}
+        if p.get("count"):
+            peaks = ", ".join(f"{t:.2f} s: {v:.0f}°" for t, v in zip(p["peak_times_s"], p["peak_deg"], strict=True))
+            out.append(f"{_pretty(name)}: {peaks}")
+    return out
 
 
 ASYMMETRY_HEADER = ("joint", "range left (°)", "range right (°)", "left − right (°)", "symmetry index (%)")
@@ -763,6 +787,12 @@ def _motion_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
             + html.escape(REPETITION_NOTE)
             + "</p>",
             _text_table(ROM_HEADER, rom_rows(summary)),
+            "<p class='note'>Range, unflagged: over the frames without a doubt flag (low visibility, joints off "
+            "their lines of sight, BlazePose's outputs disagreeing, a change of person, left/right relabelled; "
+            f"{_fmt(summary.get('summary', {}).get('unflagged_frames'))} frames), with its min–max.</p>",
+            "<details><summary>Each repetition's peak</summary><ul>"
+            + "".join(f"<li>{html.escape(ln)}</li>" for ln in repetition_lines(summary))
+            + "</ul></details>",
             "<h3>Left / right</h3>",
             _text_table(ASYMMETRY_HEADER, asymmetry_rows(summary)),
             "<h3>What the angles measure</h3>",
@@ -1075,8 +1105,16 @@ def write_pdf(path: str | Path, summary: Mapping[str, Any], table: Any) -> Path:
             page.text("No warning, no flagged frame.")
         page.y -= 0.01
         page.text("Range of motion and repetitions (refined angles)", size=12, bold=True)
-        page.table(ROM_HEADER, rom_rows(summary), (0.2, 0.07, 0.14, 0.07, 0.14, 0.08, 0.1, 0.14))
-        page.text(REPETITION_NOTE, size=8, colour="#555", width=125)
+        page.table(ROM_HEADER, rom_rows(summary), (0.17, 0.06, 0.12, 0.06, 0.12, 0.07, 0.13, 0.1, 0.13))
+        page.text(
+            REPETITION_NOTE + " Range, unflagged: over the frames without a doubt flag (low visibility, off the "
+            "lines of sight, BlazePose's outputs disagreeing, a change of person, left/right relabelled).",
+            size=8,
+            colour="#555",
+            width=125,
+        )
+        for ln in repetition_lines(summary):
+            page.text("Peaks — " + ln, size=8, width=125)
         page.text("Left / right", size=12, bold=True)
         page.table(ASYMMETRY_HEADER, asymmetry_rows(summary), (0.22, 0.17, 0.17, 0.2, 0.2))
         page.close()

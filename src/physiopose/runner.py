@@ -945,6 +945,22 @@ def frame_quality(run: RunData) -> FrameQuality:
     return FrameQuality(vis, resid, disagree, flags)
 
 
+def unflagged_range_of_motion(run: RunData, quality: FrameQuality) -> dict[str, Any]:
+    """``range_of_motion_unflagged``: each refined angle's range of motion over the frames without a doubt flag
+    (:data:`physiopose.quality.DOUBT_FLAGS`: an extreme in a frame whose joints are off their rays or relabelled is
+    more often BlazePose's than the person's), None where no frame is left; ``unflagged_frames``: how many."""
+    from physiopose.motion import range_of_motion
+    from physiopose.quality import DOUBT_FLAGS
+
+    keep = np.array([not (set(f) & set(DOUBT_FLAGS)) for f in quality.flags], dtype=bool)
+    t = run.data.time_s
+    out = {}
+    for name in ANGLE_NAMES:
+        rom = range_of_motion(t, np.where(keep, run.result.angles[name], np.nan))
+        out[name] = None if rom is None else rom.to_dict()
+    return {"range_of_motion_unflagged": out, "unflagged_frames": int((keep & run.data.detected).sum())}
+
+
 QUALITY_COLUMNS: tuple[str, ...] = ("visibility", "ray_residual_mm", "blazepose_disagreement_deg", "quality")
 """angles.csv's last columns (docs/FILES.md; :mod:`physiopose.quality`)."""
 
@@ -1073,6 +1089,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str], quality: FrameQua
     """summary.json's content (docs/FILES.md §8); ``quality``: :func:`frame_quality` when already computed."""
     from physiopose.quality import quality_summary
 
+    qual = quality if quality is not None else frame_quality(run)
     d = run.data
     timings = dict(run.timings)
     timings.setdefault("refinement_s", run.refine_s)
@@ -1109,8 +1126,8 @@ def summary_dict(run: RunData, outdir: Path, files: list[str], quality: FrameQua
             "height_m": run.height_m,
             "bone_ratios_source": run.bone_ratios_source,
             "parameters": run.result.config.to_dict(),
-            "summary": summary_figures(run),
-            "quality": quality_summary((quality or frame_quality(run)).flags),
+            "summary": {**summary_figures(run), **unflagged_range_of_motion(run, qual)},
+            "quality": quality_summary(qual.flags),
             "warnings": list(run.warnings),
             "people": {
                 "segments": run.selection.get("people_seen") or [seg.to_dict() for seg in run.segments],
