@@ -442,6 +442,15 @@ def test_a_cut_video_with_allow_truncated_warns_and_records_it(cut_video, tmp_pa
     assert "of the 60 frames the video declares" in (out / "report.html").read_text()
 
 
+def test_extract_refuses_a_cut_video_too(cut_video, tmp_path):
+    res = invoke("extract", cut_video, "-o", tmp_path / "lm.parquet")
+    assert res.exit_code == 1 and "--allow-truncated" in _error_line(res)
+    assert not (tmp_path / "lm.parquet").exists()
+    res = invoke("extract", cut_video, "-o", tmp_path / "lm.parquet", "--allow-truncated")
+    assert res.exit_code == 0, res.output
+    assert len(pio.read_landmarks(tmp_path / "lm.parquet").time_s) < 40
+
+
 def test_truncation_message_rule():
     assert runner.truncation_message("v.mp4", 100, 100) is None
     assert runner.truncation_message("v.mp4", 99, 100) is None  # one frame: a rounded count

@@ -850,6 +850,7 @@ def extract(
     model: ModelOpt = None,
     max_frames: MaxFramesOpt = None,
     rotate: RotateOpt = 0,
+    allow_truncated: AllowTruncatedOpt = False,
 ) -> None:
     """BlazePose only: write the video's landmarks (normalized and world) to a landmark file."""
     from physiopose import io as pio
@@ -863,6 +864,11 @@ def extract(
         probe = runner.probe_video(video, rotate)  # still images refused, rotation tag / --rotate said
         _note(probe.rotation_note)
         data = runner.extract_video(video, _model_arg(model), max_frames=max_frames, rotate=rotate)
+        short = runner.truncation_message(video, data.n_frames, data.declared_frames, max_frames)
+        if short is not None:
+            if not allow_truncated:
+                raise ValueError(f"{short}; give --allow-truncated to write the frames that decode")
+            _warn(short + " (--allow-truncated: writing the frames that decode)")
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
         fps, _ = runner.choose_fps(data.time_s, data.fps)
