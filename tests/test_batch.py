@@ -120,6 +120,10 @@ def test_broken_input_reported_in_one_line_and_the_others_done(first_batch, inpu
     progress = [ln for ln in lines if ln.startswith("physiopose: [")]
     assert [ln.split("]")[0] for ln in progress] == [f"physiopose: [{k}/5" for k in range(1, 6)]
     assert sum(": done, " in ln for ln in progress) == 4 and sum(": failed" in ln for ln in progress) == 1
+    # the workers' progress, as run shows it on a terminal: BlazePose and the refinement per input
+    assert f"physiopose: clip.mp4: BlazePose 0/{CLIP_FRAMES} frames" in lines
+    assert f"physiopose: clip.mp4: Refinement {CLIP_FRAMES}/{CLIP_FRAMES} frames" in lines
+    assert f"physiopose: walk.csv: Refinement {LANDMARK_FRAMES}/{LANDMARK_FRAMES} frames" in lines
     assert "Traceback" not in res.output
     assert lines[-1].startswith("batch: 5 inputs: 4 done, 0 skipped (finished earlier), 1 failed;")
     log = (out / "batch.log").read_text(encoding="utf-8")

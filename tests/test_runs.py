@@ -466,3 +466,18 @@ def test_refine_pdf_lists_and_writes_report_pdf(landmarks, tmp_path):
     assert res.exit_code == 0, res.output
     assert (out / "report.pdf").read_bytes().startswith(b"%PDF-")
     assert "report.pdf" in json.loads((out / "summary.json").read_text())["outputs"]["files"]
+
+
+def test_progress_listener_told_at_start_and_each_quarter():
+    told = []
+    token = runner.PROGRESS_LISTENER.set(lambda what, done, total: told.append((what, done, total)))
+    try:
+        with runner.progress_bar("BlazePose", 8, enabled=False) as bar:
+            for _ in range(8):
+                bar.advance()
+    finally:
+        runner.PROGRESS_LISTENER.reset(token)
+    assert told == [("BlazePose", n, 8) for n in (0, 2, 4, 6, 8)]
+    with runner.progress_bar("BlazePose", 8, enabled=False) as bar:  # no listener: nothing told
+        bar.advance()
+    assert len(told) == 5

@@ -296,15 +296,39 @@ def _notes(text: str) -> str:
     return " | ".join(keep)
 
 
-def process_input(item: BatchInput, folder: str, options: BatchOptions, expected_version: str) -> dict[str, Any]:
+def _worker_events(topic: str | None, item: BatchInput) -> Callable[[str, int, int | None], None] | None:
+    """A progress listener (:data:`physiopose.runner.PROGRESS_LISTENER`) that sends Dask events on ``topic`` from
+    this worker to the batch's client; None outside a worker or without a topic."""
+    if topic is None:
+        return None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+
+    def tell(what: str, done: int, total: int | None) -> None:
+        worker.log_event(topic, {"input": item.path, "what": what, "done": done, "total": total})
+
+    return tell
+
+
+def process_input(
+    item: BatchInput, folder: str, options: BatchOptions, expected_version: str, events: str | None = None
+) -> dict[str, Any]:
     """Run one input on this process, exactly as ``physiopose run`` (a video) or ``physiopose refine`` (a
     landmark file) would with ``-o folder -q``, and return its row of the batch table. Every error is caught and
     returned in the row (``status`` failed, ``error`` one line, ``traceback``); the command's printed lines are
-    kept (``notes``, ``log``). Progress bars stay off (stderr is captured, not a terminal)."""
+    kept (``notes``, ``log``). Progress bars stay off (stderr is captured, not a terminal); with ``events`` (a Dask
+    topic) the progress goes to the client as events instead (:func:`_worker_events`)."""
     import numpy as np
 
     import physiopose
-    from physiopose import cli
+    from physiopose import cli, runner
+
+    tell = _worker_events(events, item)
+    token = runner.PROGRESS_LISTENER.set(tell)
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"input": item.path, "kind": item.kind, "output": folder, "status": "done", "error": ""}
@@ -335,6 +359,8 @@ def process_input(item: BatchInput, folder: str, options: BatchOptions, expected
             said = [ln for ln in buf.getvalue().splitlines() if ln.startswith("physiopose: error: ")]
             error = said[-1].removeprefix("physiopose: error: ") if said else f"exit code {exc.exit_code}"
         row.update(status="failed", error=" ".join(error.split()), output="", traceback=traceback.format_exc())
+    finally:
+        runner.PROGRESS_LISTENER.reset(token)
     row["wall_s"] = time.perf_counter() - t0
     row["notes"] = _notes(buf.getvalue())
     row["log"] = buf.getvalue()
@@ -623,6 +649,7 @@ def _run_on_cluster(
 
     dd = import_dask()
     token = uuid.uuid4().hex[:8]
+    topic = f"physiopose-batch-{token}"
     futures = {
         client.submit(
             process_input,
@@ -630,6 +657,7 @@ def _run_on_cluster(
             str(out / item.name),
             options,
             physiopose.__version__,
+            topic,
             key=f"physiopose-batch-{token}-{i}",
             pure=False,
             retries=0,
@@ -638,6 +666,12 @@ def _run_on_cluster(
     }
     rows: dict[str, dict[str, Any]] = {}
     with _progress(done + len(todo), done, progress) as (advance, echo):
+
+        def on_event(event: Any) -> None:  # the workers' progress (process_input's events), on the client's loop
+            with contextlib.suppress(Exception):
+                echo(progress_line(event[1]))
+
+        client.subscribe_topic(topic, on_event)
         for fut in dd.as_completed(list(futures), loop=client.loop):
             item = futures[fut]
             try:
@@ -650,7 +684,16 @@ def _run_on_cluster(
                 echo(line)
             rows[item.name] = row
             advance()
+        with contextlib.suppress(Exception):
+            client.unsubscribe_topic(topic)
     return rows
+
+
+def progress_line(event: dict[str, Any]) -> str:
+    """A worker's progress event as one line: ``physiopose: clip.mp4: BlazePose 60/120 frames``."""
+    name = Path(str(event.get("input", "?"))).name
+    done, total = event.get("done", 0), event.get("total")
+    return f"physiopose: {name}: {event.get('what', '?')} {done}" + (f"/{total}" if total else "") + " frames"
 
 
 def _with_path(path: str, message: str) -> str:

@@ -18,6 +18,7 @@ keep the container's own time stamps (``time_s``). Below 20 frames/s the 10 Hz l
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import json
 import math
@@ -93,6 +94,34 @@ class _RichProgress:
         self._p.update(self._task, total=total)
 
 
+class _ListenerProgress:
+    """Progress told to a listener (``physiopose batch``'s workers: an event per quarter of the frames)."""
+
+    def __init__(self, listener: Any, description: str, total: int | None):
+        self._listen, self._what, self._total, self._done, self._next = listener, description, total, 0, 0.25
+        self._tell()
+
+    def _tell(self) -> None:
+        try:
+            self._listen(self._what, self._done, self._total)
+        except Exception:  # noqa: BLE001 - progress is best effort, never the end of a run
+            pass
+
+    def advance(self, n: int = 1) -> None:
+        self._done += n
+        if self._total and self._done >= self._next * self._total:
+            self._tell()
+            self._next = math.floor(4 * self._done / self._total) / 4 + 0.25
+
+    def set_total(self, total: int | None) -> None:
+        self._total = total
+
+
+PROGRESS_LISTENER: contextvars.ContextVar[Any] = contextvars.ContextVar("physiopose_progress_listener", default=None)
+"""``listener(description, frames done, total or None)``, told at the start and each quarter of every progress bar
+that is not shown (no terminal): how ``physiopose batch`` reports its workers' progress."""
+
+
 def progress_enabled() -> bool:
     """Progress bars are shown only when stderr is an interactive terminal."""
     try:
@@ -107,7 +136,8 @@ def progress_bar(description: str, total: int | None, enabled: bool | None = Non
     if enabled is None:
         enabled = progress_enabled()
     if not enabled:
-        yield _NullProgress()
+        listener = PROGRESS_LISTENER.get()
+        yield _NullProgress() if listener is None else _ListenerProgress(listener, description, total)
         return
     try:
         from rich.console import Console
