@@ -672,13 +672,13 @@ def _deg(v: Any, digits: int = 0) -> str:
 ROM_HEADER = (
     "angle",
     "min (°)",
-    "at",
+    "at frame (s)",
     "max (°)",
-    "at",
+    "at frame (s)",
     "range (°)",
-    "range, unflagged (°)",
+    "unflagged (°)",
     "repetitions",
-    "peak mean ± SD (°)",
+    "peaks (°)",
 )
 
 
@@ -701,9 +701,9 @@ def rom_rows(summary: Mapping[str, Any]) -> list[list[str]]:
             [
                 _pretty(name),
                 _deg(r["min_deg"]),
-                f"frame {r['min_frame']}, {r['min_time_s']:.2f} s",
+                f"{r['min_frame']} ({r['min_time_s']:.2f})",
                 _deg(r["max_deg"]),
-                f"frame {r['max_frame']}, {r['max_time_s']:.2f} s",
+                f"{r['max_frame']} ({r['max_time_s']:.2f})",
                 _deg(r["range_deg"]),
                 "–" if c is None else f"{_deg(c['range_deg'])} ({_deg(c['min_deg'])}–{_deg(c['max_deg'])})",
                 str(p.get("count", "–")),
@@ -787,7 +787,8 @@ def _motion_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> st
             + html.escape(REPETITION_NOTE)
             + "</p>",
             _text_table(ROM_HEADER, rom_rows(summary)),
-            "<p class='note'>Range, unflagged: over the frames without a doubt flag (low visibility, joints off "
+            "<p class='note'>Peaks: the repetitions' peaks, mean ± SD. Unflagged: the range over the frames without a "
+            "doubt flag (low visibility, joints off "
             "their lines of sight, BlazePose's outputs disagreeing, a change of person, left/right relabelled; "
             f"{_fmt(summary.get('summary', {}).get('unflagged_frames'))} frames), with its min–max.</p>",
             "<details><summary>Each repetition's peak</summary><ul>"
@@ -1105,9 +1106,10 @@ def write_pdf(path: str | Path, summary: Mapping[str, Any], table: Any) -> Path:
             page.text("No warning, no flagged frame.")
         page.y -= 0.01
         page.text("Range of motion and repetitions (refined angles)", size=12, bold=True)
-        page.table(ROM_HEADER, rom_rows(summary), (0.17, 0.06, 0.12, 0.06, 0.12, 0.07, 0.13, 0.1, 0.13))
+        page.table(ROM_HEADER, rom_rows(summary), (0.2, 0.07, 0.11, 0.07, 0.11, 0.08, 0.13, 0.1, 0.13))
         page.text(
-            REPETITION_NOTE + " Range, unflagged: over the frames without a doubt flag (low visibility, off the "
+            REPETITION_NOTE + " Peaks: their mean ± SD. Unflagged: the range (min–max) over the frames without a "
+            "doubt flag (low visibility, off the "
             "lines of sight, BlazePose's outputs disagreeing, a change of person, left/right relabelled).",
             size=8,
             colour="#555",
