@@ -284,7 +284,9 @@ def test_rotate_gives_the_upright_result(upright_and_sideways, tmp_path):
     assert len(notes) == 1 and "--rotate 90° clockwise" in notes[0] and "frames turned to 640x360" in notes[0]
     a, b = pd.read_csv(tmp_path / "up" / "angles.csv"), pd.read_csv(tmp_path / "turned" / "angles.csv")
     assert a["refined_left_knee_flexion"].notna().sum() >= N_ROT // 2
-    np.testing.assert_allclose(b.drop(columns="person"), a.drop(columns="person"), rtol=0, atol=1e-9)
+    numbers = [c for c in a.columns if c not in ("person", "quality")]
+    np.testing.assert_allclose(b[numbers], a[numbers], rtol=0, atol=1e-9)
+    assert b["quality"].tolist() == a["quality"].tolist()
     s = json.loads((tmp_path / "turned" / "summary.json").read_text())["input"]
     assert (s["width"], s["height"], s["rotate_deg"], s["rotation_deg_applied"]) == (640, 360, 90, 0)
     ov = cv2.VideoCapture(str(tmp_path / "turned" / "overlay.mp4"))  # drawn on the turned frames
@@ -394,3 +396,88 @@ def test_calibration_size_fit(calibrated, video, fit):
         assert (fitted.fx, fitted.cx, fitted.cy) == (cam.fx, cam.cx, cam.cy)
         dx, dy = calibrated[0] - video[0], calibrated[1] - video[1]
         assert f"cropped at the right/bottom edge by {dx}x{dy} px" in note and "resized" in note
+
+
+# --------------------------------------------------------------------------------------------------------------
+# a damaged video (issue 24): fewer frames decode than it declares
+# --------------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cut_video(tmp_path_factory) -> Path:
+    """60 frames of the demo as MJPEG in AVI, the file cut at 40 %: the header still declares 60 frames, about 24
+    decode (FFmpeg logs "overread" on the cut frame)."""
+    cap = cv2.VideoCapture(str(DEMO))
+    frames = [cap.read()[1] for _ in range(60)]
+    cap.release()
+    whole = tmp_path_factory.mktemp("cut") / "whole.avi"
+    w = cv2.VideoWriter(str(whole), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (640, 360))
+    for f in frames:
+        w.write(f)
+    w.release()
+    data = whole.read_bytes()
+    cut = whole.with_name("cut.avi")
+    cut.write_bytes(data[: int(0.4 * len(data))])
+    probe = cv2.VideoCapture(str(cut))
+    assert probe.get(cv2.CAP_PROP_FRAME_COUNT) == 60
+    return cut
+
+
+def test_a_cut_video_is_refused(cut_video, tmp_path):
+    res = invoke("run", cut_video, "-o", tmp_path / "out", "--no-overlay", "--no-people-scan")
+    assert res.exit_code == 1
+    line = _error_line(res)
+    assert "of the 60 frames the video declares could be decoded" in line and "--allow-truncated" in line
+    assert not (tmp_path / "out").exists() and _staging_left(tmp_path) == []
+
+
+def test_a_cut_video_with_allow_truncated_warns_and_records_it(cut_video, tmp_path):
+    out = tmp_path / "out"
+    res = invoke("run", cut_video, "-o", out, "--no-overlay", "--no-people-scan", "--allow-truncated", "-q")
+    assert res.exit_code == 0, res.output
+    warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("physiopose: warning: ")]
+    assert len(warnings) == 1 and "of the 60 frames the video declares could be decoded" in warnings[0]
+    assert "@ 0x" not in res.stderr  # FFmpeg's own "[mjpeg @ 0x…] overread" line stays hidden
+    s = json.loads((out / "summary.json").read_text())
+    assert s["input"]["declared_frames"] == 60 and s["input"]["frames"] < 40
+    assert s["warnings"] == [warnings[0].removeprefix("physiopose: warning: ")]
+    assert "of the 60 frames the video declares" in (out / "report.html").read_text()
+
+
+def test_extract_refuses_a_cut_video_too(cut_video, tmp_path):
+    res = invoke("extract", cut_video, "-o", tmp_path / "lm.parquet")
+    assert res.exit_code == 1 and "--allow-truncated" in _error_line(res)
+    assert not (tmp_path / "lm.parquet").exists()
+    res = invoke("extract", cut_video, "-o", tmp_path / "lm.parquet", "--allow-truncated")
+    assert res.exit_code == 0, res.output
+    assert len(pio.read_landmarks(tmp_path / "lm.parquet").time_s) < 40
+
+
+def test_truncation_message_rule():
+    assert runner.truncation_message("v.mp4", 100, 100) is None
+    assert runner.truncation_message("v.mp4", 99, 100) is None  # one frame: a rounded count
+    assert runner.truncation_message("v.mp4", 23, None) is None
+    assert runner.truncation_message("v.mp4", 30, 100, max_frames=30) is None
+    msg = runner.truncation_message("v.mp4", 23, 100)
+    assert msg is not None and "only 23 of the 100 frames" in msg and "77 % missing" in msg
+
+
+def test_refine_pdf_lists_and_writes_report_pdf(landmarks, tmp_path):
+    out = tmp_path / "out"
+    res = invoke("refine", landmarks, "-o", out, "--pdf", "--participant", "P-9", "-q")
+    assert res.exit_code == 0, res.output
+    assert (out / "report.pdf").read_bytes().startswith(b"%PDF-")
+    assert "report.pdf" in json.loads((out / "summary.json").read_text())["outputs"]["files"]
+
+
+def test_progress_listener_told_at_start_and_each_quarter():
+    told = []
+    token = runner.PROGRESS_LISTENER.set(lambda what, done, total: told.append((what, done, total)))
+    try:
+        with runner.progress_bar("BlazePose", 8, enabled=False) as bar:
+            for _ in range(8):
+                bar.advance()
+    finally:
+        runner.PROGRESS_LISTENER.reset(token)
+    assert told == [("BlazePose", n, 8) for n in (0, 2, 4, 6, 8)]
+    with runner.progress_bar("BlazePose", 8, enabled=False) as bar:  # no listener: nothing told
+        bar.advance()
+    assert len(told) == 5

@@ -297,15 +297,39 @@ def _notes(text: str) -> str:
     return " | ".join(keep)
 
 
-def process_input(item: BatchInput, folder: str, options: BatchOptions, expected_version: str) -> dict[str, Any]:
+def _worker_events(topic: str | None, item: BatchInput) -> Callable[[str, int, int | None], None] | None:
+    """A progress listener (:data:`physiopose.runner.PROGRESS_LISTENER`) that sends Dask events on ``topic`` from
+    this worker to the batch's client; None outside a worker or without a topic."""
+    if topic is None:
+        return None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+
+    def tell(what: str, done: int, total: int | None) -> None:
+        worker.log_event(topic, {"input": item.path, "what": what, "done": done, "total": total})
+
+    return tell
+
+
+def process_input(
+    item: BatchInput, folder: str, options: BatchOptions, expected_version: str, events: str | None = None
+) -> dict[str, Any]:
     """Run one input on this process, exactly as ``physiopose run`` (a video) or ``physiopose refine`` (a
     landmark file) would with ``-o folder -q``, and return its row of the batch table. Every error is caught and
     returned in the row (``status`` failed, ``error`` one line, ``traceback``); the command's printed lines are
-    kept (``notes``, ``log``). Progress bars stay off (stderr is captured, not a terminal)."""
+    kept (``notes``, ``log``). Progress bars stay off (stderr is captured, not a terminal); with ``events`` (a Dask
+    topic) the progress goes to the client as events instead (:func:`_worker_events`)."""
     import numpy as np
 
     import physiopose
-    from physiopose import cli
+    from physiopose import cli, runner
+
+    tell = _worker_events(events, item)
+    token = runner.PROGRESS_LISTENER.set(tell)
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"input": item.path, "kind": item.kind, "output": folder, "status": "done", "error": ""}
@@ -336,6 +360,8 @@ def process_input(item: BatchInput, folder: str, options: BatchOptions, expected
             said = [ln for ln in buf.getvalue().splitlines() if ln.startswith("physiopose: error: ")]
             error = said[-1].removeprefix("physiopose: error: ") if said else f"exit code {exc.exit_code}"
         row.update(status="failed", error=" ".join(error.split()), output="", traceback=traceback.format_exc())
+    finally:
+        runner.PROGRESS_LISTENER.reset(token)
     row["wall_s"] = time.perf_counter() - t0
     row["notes"] = _notes(buf.getvalue())
     row["log"] = buf.getvalue()
@@ -595,6 +621,11 @@ def run_batch(
     if todo:
         with dask_client(workers, scheduler, timeout_s) as client:
             n_workers = len(client.nthreads())
+            typer.echo(
+                f"physiopose: batch of {len(items)} inputs: {len(rows)} finished earlier, {len(todo)} to run on "
+                f"{n_workers} worker{'s' if n_workers != 1 else ''} (a line as each one finishes)",
+                err=True,
+            )
             rows.update(_run_on_cluster(client, todo, out, options, log, progress, done=len(rows)))
     ordered = [rows[item.name] for item in items]
     write_summary_csv(out / SUMMARY_CSV, ordered)
@@ -619,6 +650,7 @@ def _run_on_cluster(
 
     dd = import_dask()
     token = uuid.uuid4().hex[:8]
+    topic = f"physiopose-batch-{token}"
     futures = {
         client.submit(
             process_input,
@@ -626,6 +658,7 @@ def _run_on_cluster(
             str(out / item.name),
             options,
             physiopose.__version__,
+            topic,
             key=f"physiopose-batch-{token}-{i}",
             pure=False,
             retries=0,
@@ -634,6 +667,12 @@ def _run_on_cluster(
     }
     rows: dict[str, dict[str, Any]] = {}
     with _progress(done + len(todo), done, progress) as (advance, echo):
+
+        def on_event(event: Any) -> None:  # the workers' progress (process_input's events), on the client's loop
+            with contextlib.suppress(Exception):
+                echo(progress_line(event[1]))
+
+        client.subscribe_topic(topic, on_event)
         for fut in dd.as_completed(list(futures), loop=client.loop):
             item = futures[fut]
             try:
@@ -642,11 +681,47 @@ def _run_on_cluster(
                 tb = "".join(traceback.format_tb(fut.traceback())) if fut.status == "error" else ""
                 row = _lost_row(item, exc, tb)
             log.row(row)
-            if row["status"] == "failed":
-                echo(f"physiopose: error: {item.path}: {row['error']}")
+            for line in input_lines(item, row, done=done + len(rows) + 1, total=done + len(todo)):
+                echo(line)
             rows[item.name] = row
             advance()
+        with contextlib.suppress(Exception):
+            client.unsubscribe_topic(topic)
     return rows
+
+
+def progress_line(event: dict[str, Any]) -> str:
+    """A worker's progress event as one line: ``physiopose: clip.mp4: BlazePose 60/120 frames``."""
+    name = Path(str(event.get("input", "?"))).name
+    done, total = event.get("done", 0), event.get("total")
+    return f"physiopose: {name}: {event.get('what', '?')} {done}" + (f"/{total}" if total else "") + " frames"
+
+
+def _with_path(path: str, message: str) -> str:
+    """``path: message``, unless the message names the input already (most of the commands' errors do)."""
+    return message if path in message or Path(path).name in message else f"{path}: {message}"
+
+
+def input_lines(item: BatchInput, row: dict[str, Any], *, done: int, total: int) -> list[str]:
+    """What the batch prints when an input finishes: a progress line (``done``/``total``, what it wrote, its wall
+    time), then the warnings its command printed (several people in view, a change of person, a truncated video:
+    ``run`` prints them, the batch shows them too, not only in its table), or its error — the input's path said
+    once."""
+    name = Path(item.path).name
+    wall = row.get("wall_s")
+    took = "" if wall is None else f", {wall:.1f} s"
+    if row["status"] == "failed":
+        return [
+            f"physiopose: [{done}/{total}] {name}: failed{took}",
+            f"physiopose: error: {_with_path(item.path, row['error'])}",
+        ]
+    frames = row.get("frames")
+    what = "" if frames is None else f" ({frames} frames, {row.get('frames_with_person')} with a person)"
+    lines = [f"physiopose: [{done}/{total}] {name}: done{took} -> {row['output']}{what}"]
+    for ln in (row.get("log") or "").splitlines():
+        if ln.startswith("physiopose: warning: "):
+            lines.append("physiopose: warning: " + _with_path(item.path, ln.removeprefix("physiopose: warning: ")))
+    return lines
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -689,6 +764,7 @@ def _html_row(r: dict[str, Any], base: Path) -> str:
     except ValueError:
         rel = out.as_posix()
     link = f"{rel}/report.html" if (out / "report.html").is_file() else f"{rel}/"
+    people = sorted(out.glob("person-*/report.html")) if not (out / "report.html").is_file() else []
     before, after = r.get("bone_length_variance_before_mm2"), r.get("bone_length_variance_after_mm2")
     variance = "" if before is None or after is None else f"{before:.0f} → {after:.0f}"
     duration = "" if r.get("duration_s") is None else f"{r['duration_s']:.2f}"
@@ -700,10 +776,23 @@ def _html_row(r: dict[str, Any], base: Path) -> str:
         html.escape(_cell(r.get("people"))),
         duration,
         variance,
-        "" if r["status"] == "failed" else f'<a href="{html.escape(link)}">{html.escape(rel)}</a>',
-        html.escape(r.get("error") or r.get("notes") or ""),
+        "" if r["status"] == "failed" else _links(rel, link, people),
+        "<br>".join(html.escape(part) for part in (r.get("error") or r.get("notes") or "").split(" | ")),
     ]
-    return "<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
+    classes = [""] * (len(cells) - 1) + [' class="notes"']
+    return "<tr>" + "".join(f"<td{k}>{c}</td>" for k, c in zip(classes, cells, strict=True)) + "</tr>"
+
+
+def _links(rel: str, link: str, people: Sequence[Path]) -> str:
+    """The output cell: the run's report (the folder when it has none), or each person's report of an
+    ``--all-people`` run."""
+    if people:
+        return "<br>".join(
+            f'<a href="{html.escape(f"{rel}/{p.parent.name}/report.html")}">'
+            f"{html.escape(f'{rel}/{p.parent.name}/report.html')}</a>"
+            for p in people
+        )
+    return f'<a href="{html.escape(link)}">{html.escape(link)}</a>'
 
 
 def write_summary_html(path: Path, rows: Sequence[dict[str, Any]], title: str = "physiopose batch") -> None:
@@ -719,6 +808,7 @@ def write_summary_html(path: Path, rows: Sequence[dict[str, Any]], title: str = 
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; }}
 table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; }}
+td {{ vertical-align: top; }} td.notes {{ max-width: 36em; overflow-wrap: anywhere; font-size: 0.9em; }}
 .done {{ color: #176f2c; }} .skipped {{ color: #555; }} .failed {{ color: #b00020; font-weight: bold; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>

@@ -17,6 +17,29 @@ from typing import Annotated
 import numpy as np
 import typer
 
+HELP_WIDTH = 120
+"""Width of ``--help`` when stdout is not a terminal (piped into ``less``, a file, a test): rich would take 80
+columns and cut long defaults (paths, URLs) with "…". A terminal keeps its own width; ``TERMINAL_WIDTH`` (typer's
+setting) overrides both."""
+
+
+def _help_width() -> None:
+    import sys
+
+    import typer.rich_utils as ru
+
+    if os.environ.get("TERMINAL_WIDTH"):
+        return
+    try:
+        tty = sys.stdout.isatty()
+    except (AttributeError, ValueError):
+        tty = False
+    if not tty:
+        ru.MAX_WIDTH = HELP_WIDTH
+
+
+_help_width()
+
 app = typer.Typer(
     name="physiopose",
     help="Physics-informed refinement of MediaPipe BlazePose landmarks into 3D posture and body angles.",
@@ -71,7 +94,9 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
 def _cli_errors() -> Iterator[None]:
     """Turn the expected exceptions into a one-line message and exit code 1 (Ctrl-C: 130).
 
-    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback."""
+    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback. Every command starts here: the warnings
+    recorded for the run (:data:`_WARNINGS`) start empty."""
+    _WARNINGS.clear()
     if os.environ.get("PHYSIOPOSE_DEBUG"):
         yield
         return
@@ -181,6 +206,22 @@ PriorOpt = Annotated[
 ]
 NoOverlayOpt = Annotated[bool, typer.Option("--no-overlay", help="Do not write overlay.mp4.")]
 NoReportOpt = Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")]
+PdfOpt = Annotated[
+    bool,
+    typer.Option(
+        "--pdf",
+        help="Also write report.pdf, the printable session report (participant, quality, range of motion, plots, "
+        "angle definitions); `physiopose report RUN_DIR --pdf` writes it for an earlier run.",
+    ),
+]
+AllowTruncatedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--allow-truncated",
+        help="Go on (with a warning) when fewer frames decode than the video declares (a damaged file); "
+        "refused without it.",
+    ),
+]
 MaxFramesOpt = Annotated[int | None, typer.Option("--max-frames", min=1, help="Process only the first N frames.")]
 ModelOpt = Annotated[
     str | None,
@@ -303,9 +344,16 @@ def _camera(width, height, intrinsics, camera_name, hfov, normalized=None, world
     return cam, info
 
 
+_WARNINGS: list[str] = []
+"""The warning lines printed by the command running now (emptied as each command starts, :func:`_cli_errors`):
+the run's summary.json (``warnings``) and its report's quality box list them."""
+
+
 def _warn(message: str) -> None:
-    """One warning line on stderr (printed with -q too)."""
-    typer.echo(f"physiopose: warning: {' '.join(str(message).split())}", err=True)
+    """One warning line on stderr (printed with -q too), recorded for the run's summary and report."""
+    line = " ".join(str(message).split())
+    _WARNINGS.append(line)
+    typer.echo(f"physiopose: warning: {line}", err=True)
 
 
 def _select_people(data, person: str | None, frames: str | None):
@@ -370,14 +418,24 @@ def _one_of_several(path, person, max_frames, model_arg, rotate=0):
     return found.pick(track), {"scan": found.to_dict(), "chosen": chosen}
 
 
-def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan):
-    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people."""
+def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated=False):
+    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people.
+    Fewer frames decoded than the video declares: refused, or a warning with ``allow_truncated``."""
     from physiopose import runner
 
     if person is not None:
-        return _one_of_several(path, person, max_frames, model_arg, rotate)
-    data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
-    return data, None if no_people_scan else _scan_people(path, data.n_frames, max_frames, rotate)
+        data, in_view = _one_of_several(path, person, max_frames, model_arg, rotate)
+    else:
+        data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
+        in_view = None
+    short = runner.truncation_message(path, data.n_frames, data.declared_frames, max_frames)
+    if short is not None:
+        if not allow_truncated:
+            raise ValueError(f"{short}; give --allow-truncated to measure the frames that decode")
+        _warn(short + " (--allow-truncated: measuring the frames that decode)")
+    if person is None and not no_people_scan:
+        in_view = _scan_people(path, data.n_frames, max_frames, rotate)
+    return data, in_view
 
 
 def _check_all_people_options(all_people: bool, person, bone_ratios, participant, opensim) -> None:
@@ -440,6 +498,7 @@ def _refine_and_write(
     frames=None,
     in_view=None,
     config=None,
+    pdf=False,
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
@@ -458,11 +517,12 @@ def _refine_and_write(
         config=config if config is not None else DEFAULT_CONFIG,
     )
     run_data.selection = selection
+    run_data.warnings = list(_WARNINGS)
     if in_view is not None:
         run_data.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
         if chosen is not None:
             run_data.selection.update(chosen)
-    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out)
+    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out, pdf=pdf)
     return run_data, summary
 
 
@@ -504,14 +564,20 @@ def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) ->
     import_opensim()
 
 
-def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool):
+def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool, overwrite: bool = False):
     """Scale + IK on a run folder, then summary.json, report.html and the printed summary."""
     from physiopose import opensim as pos
     from physiopose import runner
 
     with runner.progress_bar("OpenSim IK", None) as bar:
         res = pos.run_opensim(
-            run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, progress=bar.advance, on_total=bar.set_total
+            run_dir,
+            height_m=height_m,
+            mass_kg=mass_kg,
+            facing=facing,
+            progress=bar.advance,
+            on_total=bar.set_total,
+            overwrite=overwrite,
         )
     pos.update_run_summary(run_dir, res)
     if report:
@@ -594,6 +660,8 @@ def run(
     rotate: RotateOpt = 0,
     all_people: AllPeopleOpt = False,
     prior: PriorOpt = "default",
+    pdf: PdfOpt = False,
+    allow_truncated: AllowTruncatedOpt = False,
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
     summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
@@ -660,6 +728,7 @@ def run(
                     report=not no_report,
                     frames=frames,
                     config=config,
+                    pdf=pdf,
                 )
             elif path is None:
                 assert webcam is not None  # no video path only with --webcam
@@ -679,7 +748,9 @@ def run(
                 camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
                 _note(camera[1].get("note"))
             else:
-                data, in_view = _video_data(path, person, max_frames, model_arg, rotate, no_people_scan)
+                data, in_view = _video_data(
+                    path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated
+                )
                 data.rotation_deg = probe.rotation_deg
             if not all_people:
                 run_data, summary = _refine_and_write(
@@ -698,6 +769,7 @@ def run(
                     frames=frames,
                     in_view=in_view if path is not None else None,
                     config=config,
+                    pdf=pdf,
                 )
         if all_people:
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
@@ -730,6 +802,7 @@ def refine(
     facing: FacingOpt = "median",
     all_people: AllPeopleOpt = False,
     prior: PriorOpt = "default",
+    pdf: PdfOpt = False,
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
     from physiopose import people, runner
@@ -765,6 +838,7 @@ def refine(
                     report=not no_report,
                     frames=frames,
                     config=config,
+                    pdf=pdf,
                 )
             typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
             return
@@ -784,6 +858,7 @@ def refine(
                 person=person,
                 frames=frames,
                 config=config,
+                pdf=pdf,
             )
         _finish(
             run_data,
@@ -809,6 +884,7 @@ def extract(
     model: ModelOpt = None,
     max_frames: MaxFramesOpt = None,
     rotate: RotateOpt = 0,
+    allow_truncated: AllowTruncatedOpt = False,
 ) -> None:
     """BlazePose only: write the video's landmarks (normalized and world) to a landmark file."""
     from physiopose import io as pio
@@ -822,6 +898,11 @@ def extract(
         probe = runner.probe_video(video, rotate)  # still images refused, rotation tag / --rotate said
         _note(probe.rotation_note)
         data = runner.extract_video(video, _model_arg(model), max_frames=max_frames, rotate=rotate)
+        short = runner.truncation_message(video, data.n_frames, data.declared_frames, max_frames)
+        if short is not None:
+            if not allow_truncated:
+                raise ValueError(f"{short}; give --allow-truncated to write the frames that decode")
+            _warn(short + " (--allow-truncated: writing the frames that decode)")
         if not data.detected.any():
             raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
         fps, _ = runner.choose_fps(data.time_s, data.fps)
@@ -899,12 +980,44 @@ def opensim_command(
     facing: FacingOpt = "median",
     no_report: Annotated[bool, typer.Option("--no-report", help="Leave the run's report.html as it is.")] = False,
     quiet: QuietOpt = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an earlier RUN_DIR/opensim/ (refused without it).")
+    ] = False,
 ) -> None:
     """Scale an OpenSim model to the person of a run folder and run inverse kinematics on its refined landmarks:
     writes RUN_DIR/opensim/ (scaled .osim, IK .mot in degrees, marker errors, setups) for the OpenSim GUI."""
     with _cli_errors():
         _check_opensim_options(True, mass_kg, facing)
-        _opensim_step(run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, report=not no_report, quiet=quiet)
+        from physiopose.opensim import check_output_dir
+
+        check_output_dir(run_dir, overwrite)  # before any work, as `run` checks its folder
+        _opensim_step(
+            run_dir,
+            height_m=height_m,
+            mass_kg=mass_kg,
+            facing=facing,
+            report=not no_report,
+            quiet=quiet,
+            overwrite=overwrite,
+        )
+
+
+@app.command("report")
+def report_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder written by `physiopose run` or `refine`.")],
+    pdf: Annotated[
+        bool, typer.Option("--pdf", help="Write RUN_DIR/report.pdf from the run's summary.json and angles.csv.")
+    ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing report.pdf.")] = False,
+) -> None:
+    """The printable session report of an earlier run (report.pdf: participant, how far to trust it, range of
+    motion and repetitions, left/right, the angle plots, the angle definitions)."""
+    from physiopose.report import write_run_pdf
+
+    with _cli_errors():
+        if not pdf:
+            raise ValueError("give --pdf (report.html is written by `run` and `refine` themselves)")
+        typer.echo(f"{write_run_pdf(run_dir, overwrite=overwrite)}")
 
 
 # --- commands from other modules (keep these lines; each module registers its own command) ---

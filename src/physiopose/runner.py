@@ -18,6 +18,7 @@ keep the container's own time stamps (``time_s``). Below 20 frames/s the 10 Hz l
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import json
 import math
@@ -42,6 +43,7 @@ from physiopose.bones import BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
 from physiopose.metrics import bone_length_variance
+from physiopose.motion import motion_summary
 from physiopose.people import Segment, person_segments
 from physiopose.pipeline import RefinementResult, Refiner, refine_sequence
 from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
@@ -54,6 +56,7 @@ OUTPUT_FILES: tuple[str, ...] = (
     "landmarks.csv",
     "landmarks.csv.meta.json",
     "angles.csv",
+    "angles.csv.meta.json",
     "bones.csv",
     "refined.trc",
     "angles.mot",
@@ -91,6 +94,34 @@ class _RichProgress:
         self._p.update(self._task, total=total)
 
 
+class _ListenerProgress:
+    """Progress told to a listener (``physiopose batch``'s workers: an event per quarter of the frames)."""
+
+    def __init__(self, listener: Any, description: str, total: int | None):
+        self._listen, self._what, self._total, self._done, self._next = listener, description, total, 0, 0.25
+        self._tell()
+
+    def _tell(self) -> None:
+        try:
+            self._listen(self._what, self._done, self._total)
+        except Exception:  # noqa: BLE001 - progress is best effort, never the end of a run
+            pass
+
+    def advance(self, n: int = 1) -> None:
+        self._done += n
+        if self._total and self._done >= self._next * self._total:
+            self._tell()
+            self._next = math.floor(4 * self._done / self._total) / 4 + 0.25
+
+    def set_total(self, total: int | None) -> None:
+        self._total = total
+
+
+PROGRESS_LISTENER: contextvars.ContextVar[Any] = contextvars.ContextVar("physiopose_progress_listener", default=None)
+"""``listener(description, frames done, total or None)``, told at the start and each quarter of every progress bar
+that is not shown (no terminal): how ``physiopose batch`` reports its workers' progress."""
+
+
 def progress_enabled() -> bool:
     """Progress bars are shown only when stderr is an interactive terminal."""
     try:
@@ -105,7 +136,8 @@ def progress_bar(description: str, total: int | None, enabled: bool | None = Non
     if enabled is None:
         enabled = progress_enabled()
     if not enabled:
-        yield _NullProgress()
+        listener = PROGRESS_LISTENER.get()
+        yield _NullProgress() if listener is None else _ListenerProgress(listener, description, total)
         return
     try:
         from rich.console import Console
@@ -166,6 +198,9 @@ class LandmarkData(pio.LandmarkSequence):
     rotate_deg: int = 0
     """The extra clockwise turn asked for (``--rotate``), applied after the tag, before BlazePose; the overlay
     re-reads the frames with it."""
+    declared_frames: int | None = None
+    """The frame count the video's container declares (None: not a video, or none declared); compared with the
+    frames that decoded by :func:`truncation_message`."""
 
 
 def bundled_demo() -> Path:
@@ -278,11 +313,35 @@ def extract_video(
     with silenced_native_stderr():
         stream = LandmarkStream(video, model, max_frames=max_frames, rotate=rotate)
     with stream:
-        # MediaPipe logs its graph set-up on the first frames
-        frames = _read_stream(stream, "BlazePose", max_frames, progress, video, quiet_frames=2)
+        # MediaPipe logs its graph set-up on the first frames, FFmpeg a line per damaged packet on any frame
+        # ("[h264 @ …] Invalid NAL unit size"): silenced throughout (the progress bar has its own stderr)
+        frames = _read_stream(stream, "BlazePose", max_frames, progress, video, quiet_frames=None)
         data = _stream_data(frames, stream, source=str(video), kind="video")
         data.rotate_deg = stream.rotate
+        data.declared_frames = stream.frame_count_hint
         return data
+
+
+TRUNCATION_TOLERANCE = 1
+"""Frames a video may decode fewer than its container declares without a warning (some containers round the
+count they derive from the duration)."""
+
+
+def truncation_message(
+    video: str | Path, decoded: int, declared: int | None, max_frames: int | None = None
+) -> str | None:
+    """One line when fewer frames decoded than the container declares (a damaged or cut file: OpenCV stops at
+    the first packet it cannot read, silently), None when the counts agree, none is declared, or ``max_frames``
+    asked for fewer."""
+    if declared is None or declared <= 0:
+        return None
+    expected = min(declared, max_frames) if max_frames is not None else declared
+    if expected - decoded <= TRUNCATION_TOLERANCE:
+        return None
+    return (
+        f"{video}: only {decoded} of the {expected} frames the video declares could be decoded (a damaged or cut "
+        f"file; decoding stopped after frame {decoded - 1}, {100 * (1 - decoded / expected):.0f} % missing)"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -351,6 +410,8 @@ class PeoplePass:
     source: str
     elapsed_s: float
     rotate_deg: int = 0
+    declared_frames: int | None = None
+    """The container's declared frame count (:attr:`LandmarkData.declared_frames`)."""
 
     def pick(self, track: Segment) -> LandmarkData:
         """That person's landmarks as a recording (rows where the person is not seen are NaN)."""
@@ -373,6 +434,7 @@ class PeoplePass:
             kind="video",
             elapsed_s=self.elapsed_s,
             rotate_deg=self.rotate_deg,
+            declared_frames=self.declared_frames,
         )
 
     def representative(self, track: Segment) -> tuple[int, tuple[float, float, float, float]]:
@@ -428,6 +490,7 @@ def extract_people(
         source=str(video),
         elapsed_s=stream.elapsed_s,
         rotate_deg=stream.rotate,
+        declared_frames=stream.frame_count_hint,
     )
 
 
@@ -723,6 +786,9 @@ class RunData:
     """What ``--frames`` / ``--person`` kept (recorded in summary.json → ``people.selection``)."""
     in_view: dict[str, Any] | None = None
     """:meth:`PeopleScan.to_dict` or the tracks of the multi-person pass (summary.json → ``people.in_view``)."""
+    warnings: list[str] = field(default_factory=list)
+    """The warning lines the command printed for this run (summary.json → ``warnings``; the report's quality
+    box lists them)."""
 
     @property
     def blazepose_angles(self) -> dict[str, np.ndarray]:
@@ -865,11 +931,80 @@ def _person_column(run: RunData) -> Any:
     return pd.array([None if not np.isfinite(v) else int(v) for v in person_ids(run)], dtype="Int64")
 
 
-def angles_table(run: RunData) -> Any:
+def several_in_view_ranges(run: RunData) -> list[tuple[int, int]]:
+    """The inclusive frame ranges in which the multi-person scan (or pass) saw several people at once."""
+    found = (run.in_view or {}).get("several_in_view_frames") or []
+    return [(int(a), int(b)) for a, b in found]
+
+
+def person_change_frames(run: RunData) -> list[int]:
+    """The first frame of each person after the first (:func:`physiopose.people.person_segments`)."""
+    return [int(seg.first_frame) for seg in run.segments[1:]]
+
+
+@dataclass
+class FrameQuality:
+    """Per-frame quality of a run (:mod:`physiopose.quality`): the three figures and each frame's flags."""
+
+    visibility: np.ndarray
+    ray_residual_mm: np.ndarray
+    blazepose_disagreement_deg: np.ndarray
+    flags: list[list[str]]
+
+
+def frame_quality(run: RunData) -> FrameQuality:
+    """angles.csv's quality columns and summary.json's ``quality`` from the run's arrays (:mod:`physiopose.quality`)."""
+    from physiopose import quality as q
+
+    d, r = run.data, run.result
+    T = d.n_frames
+    vis = q.limb_visibility(d.visibility)
+    resid = q.ray_residual_mm(r.camera_frame, d.normalized, r.camera)
+    width, height = (d.width, d.height) if d.width and d.height else (r.camera.width, r.camera.height)
+    disagree = q.blazepose_disagreement_deg(d.normalized, d.world, width, height)
+    det = d.detected
+    flags = q.frame_flags(
+        det,
+        vis,
+        resid,
+        disagree,
+        several=q.ranges_mask(T, several_in_view_ranges(run)),
+        change=q.change_mask(T, person_change_frames(run)) & det,
+        relabelled=r.swapped.any(axis=1) & det,
+    )
+    return FrameQuality(vis, resid, disagree, flags)
+
+
+def unflagged_range_of_motion(run: RunData, quality: FrameQuality) -> dict[str, Any]:
+    """``range_of_motion_unflagged``: each refined angle's range of motion over the frames without a doubt flag
+    (:data:`physiopose.quality.DOUBT_FLAGS`: an extreme in a frame whose joints are off their rays or relabelled is
+    more often BlazePose's than the person's), None where no frame is left; ``unflagged_frames``: how many."""
+    from physiopose.motion import range_of_motion
+    from physiopose.quality import DOUBT_FLAGS
+
+    keep = np.array([not (set(f) & set(DOUBT_FLAGS)) for f in quality.flags], dtype=bool)
+    t = run.data.time_s
+    out = {}
+    for name in ANGLE_NAMES:
+        rom = range_of_motion(t, np.where(keep, run.result.angles[name], np.nan))
+        out[name] = None if rom is None else rom.to_dict()
+    return {"range_of_motion_unflagged": out, "unflagged_frames": int((keep & run.data.detected).sum())}
+
+
+QUALITY_COLUMNS: tuple[str, ...] = ("visibility", "ray_residual_mm", "blazepose_disagreement_deg", "quality")
+"""angles.csv's last columns (docs/FILES.md; :mod:`physiopose.quality`)."""
+
+
+def angles_table(run: RunData, quality: FrameQuality | None = None) -> Any:
     """``frame, time_s, person, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined;
-    ``person``: :func:`person_ids`, empty where nobody is seen)."""
+    ``person``: :func:`person_ids`, empty where nobody is seen), then :data:`QUALITY_COLUMNS`: the limb
+    visibility, the residual on the lines of sight (mm), BlazePose's image/world disagreement (degrees) and the
+    frame's flags (``ok`` or ``;``-joined, :mod:`physiopose.quality`)."""
     import pandas as pd
 
+    from physiopose.quality import flags_text
+
+    qual = quality if quality is not None else frame_quality(run)
     cols: dict[str, Any] = {
         "frame": np.arange(run.data.n_frames),
         "time_s": run.data.time_s,
@@ -880,7 +1015,52 @@ def angles_table(run: RunData) -> Any:
         cols[f"blazepose_{name}"] = before[name]
     for name in ANGLE_NAMES:
         cols[f"refined_{name}"] = run.result.angles[name]
+    cols["visibility"] = np.round(qual.visibility, 4)
+    cols["ray_residual_mm"] = np.round(qual.ray_residual_mm, 2)
+    cols["blazepose_disagreement_deg"] = np.round(qual.blazepose_disagreement_deg, 2)
+    cols["quality"] = [flags_text(f) for f in qual.flags]
     return pd.DataFrame(cols)
+
+
+ANGLES_META_FORMAT = "physiopose.angles_meta"
+
+
+def angles_meta(run: RunData) -> dict[str, Any]:
+    """``angles.csv.meta.json``: what each column of angles.csv holds (unit), each angle's definition
+    (:data:`physiopose.angles.ANGLE_DEFINITIONS`) and each quality flag's meaning and threshold
+    (:mod:`physiopose.quality`), so that the table can be read without the report."""
+    from physiopose import quality as q
+    from physiopose.angles import angle_definition
+
+    columns: dict[str, str] = {
+        "frame": "0-based frame (row) index",
+        "time_s": "the container's time stamp, seconds",
+        "person": "id of the person the row describes (empty: nobody seen)",
+    }
+    for src, what in (("blazepose", "from BlazePose's world landmarks"), ("refined", "after refinement")):
+        for name in ANGLE_NAMES:
+            columns[f"{src}_{name}"] = f"degrees, {what}"
+    columns.update(
+        visibility="BlazePose's visibility, mean over the 12 limb landmarks (0-1)",
+        ray_residual_mm="median distance of the refined limb joints from their lines of sight, mm",
+        blazepose_disagreement_deg="median angle between a limb bone's image and world directions, degrees",
+        quality="'ok' or the frame's flags joined by ';' (see flags)",
+    )
+    return {
+        "format": ANGLES_META_FORMAT,
+        "format_version": 1,
+        "frames": run.data.n_frames,
+        "fps": run.fps,
+        "columns": columns,
+        "angle_definitions": {name: angle_definition(name) for name in ANGLE_NAMES},
+        "flags": dict(q.FLAG_TEXT),
+        "thresholds": {
+            "low_visibility": q.LOW_VISIBILITY,
+            "off_ray_mm": q.OFF_RAY_MM,
+            "blazepose_disagree_deg": q.DISAGREE_DEG,
+            "person_change_margin_frames": q.PERSON_CHANGE_MARGIN,
+        },
+    }
 
 
 def bones_table(run: RunData) -> Any:
@@ -907,7 +1087,8 @@ def _finite_mean(v: np.ndarray) -> float | None:
 
 
 def summary_figures(run: RunData) -> dict[str, Any]:
-    """Frames, detection rate, bone-length variance before/after (mm²), mean angles (degrees)."""
+    """Frames, detection rate, bone-length variance before/after (mm²), mean angles (degrees), and of the refined
+    angles the range of motion, repetitions and left/right asymmetry (:func:`physiopose.motion.motion_summary`)."""
     d, r = run.data, run.result
     det = d.detected
     before = bone_length_variance(d.world)
@@ -930,10 +1111,15 @@ def summary_figures(run: RunData) -> dict[str, Any]:
         "left_right_relabelled_frames": {"upper": int(r.swapped[:, 0].sum()), "lower": int(r.swapped[:, 1].sum())},
         "mean_solver_iterations": _finite_mean(r.iterations[det]),
         "bone_ratios_final": r.bone_ratios.to_dict()["ratios"],
+        **motion_summary(d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}),
     }
 
 
-def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]:
+def summary_dict(run: RunData, outdir: Path, files: list[str], quality: FrameQuality | None = None) -> dict[str, Any]:
+    """summary.json's content (docs/FILES.md §8); ``quality``: :func:`frame_quality` when already computed."""
+    from physiopose.quality import quality_summary
+
+    qual = quality if quality is not None else frame_quality(run)
     d = run.data
     timings = dict(run.timings)
     timings.setdefault("refinement_s", run.refine_s)
@@ -955,6 +1141,7 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
                 "width": d.width,
                 "height": d.height,
                 "frames": d.n_frames,
+                "declared_frames": d.declared_frames,
                 "nominal_fps": d.fps,
                 "fps_used": run.fps,
                 "fps_source": run.fps_source,
@@ -969,7 +1156,9 @@ def summary_dict(run: RunData, outdir: Path, files: list[str]) -> dict[str, Any]
             "height_m": run.height_m,
             "bone_ratios_source": run.bone_ratios_source,
             "parameters": run.result.config.to_dict(),
-            "summary": summary_figures(run),
+            "summary": {**summary_figures(run), **unflagged_range_of_motion(run, qual)},
+            "quality": quality_summary(qual.flags),
+            "warnings": list(run.warnings),
             "people": {
                 "segments": run.selection.get("people_seen") or [seg.to_dict() for seg in run.segments],
                 "refined_separately": len(run.segments) > 1,
@@ -1131,19 +1320,24 @@ def write_outputs(
     report: bool = True,
     progress: bool | None = None,
     final_dir: str | Path | None = None,
+    pdf: bool = False,
 ) -> dict[str, Any]:
     """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json).
 
-    ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary."""
+    ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary. ``pdf``:
+    also the printable ``report.pdf`` (:func:`physiopose.report.write_pdf`)."""
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     d, r = run.data, run.result
     files: list[str] = []
     t0 = time.perf_counter()
     files += write_landmark_files(out, run)
-    angles_table(run).to_csv(out / "angles.csv", index=False, lineterminator="\n")
+    qual = frame_quality(run)
+    table = angles_table(run, qual)
+    table.to_csv(out / "angles.csv", index=False, lineterminator="\n")
+    (out / "angles.csv.meta.json").write_text(json.dumps(angles_meta(run), indent=2) + "\n", encoding="utf-8")
     bones_table(run).to_csv(out / "bones.csv", index=False, lineterminator="\n")
-    files += ["angles.csv", "bones.csv"]
+    files += ["angles.csv", "angles.csv.meta.json", "bones.csv"]
     pio.write_trc(out / "refined.trc", d.time_s, r.world, LANDMARK_NAMES, units="m", data_rate=run.fps)
     pio.write_mot(out / "angles.mot", d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}, in_degrees=True)
     files += ["refined.trc", "angles.mot"]
@@ -1158,7 +1352,7 @@ def write_outputs(
         from physiopose.overlay import write_overlay
 
         t0 = time.perf_counter()
-        with progress_bar("Overlay", d.n_frames, progress) as bar:
+        with progress_bar("Overlay", d.n_frames, progress) as bar, silenced_native_stderr():
             write_overlay(
                 video,
                 out / "overlay.mp4",
@@ -1179,7 +1373,8 @@ def write_outputs(
     summary = summary_dict(
         run,
         Path(final_dir) if final_dir is not None else out,
-        files + ["summary.json"] + (["report.html"] if report else []),
+        files + ["summary.json"] + (["report.html"] if report else []) + (["report.pdf"] if pdf else []),
+        qual,
     )
     if report:
         from physiopose.report import write_report
@@ -1188,6 +1383,12 @@ def write_outputs(
         write_report(out / "report.html", run, summary)
         run.timings["report_s"] = time.perf_counter() - t0
         summary["timings"]["report_s"] = run.timings["report_s"]
+    if pdf:
+        from physiopose.report import write_pdf
+
+        t0 = time.perf_counter()
+        write_pdf(out / "report.pdf", summary, table)
+        summary["timings"]["report_pdf_s"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary
 
