@@ -61,6 +61,11 @@ def serve(
             "worker accepts first takes the connection, unevenly); 'auto': reuseport on Linux, else shared"
         ),
     ),
+    prior: str | None = typer.Option(
+        None,
+        "--prior",
+        help="posture prior of every stream and job: default (shipped), none, or a .npz of `physiopose prior train`",
+    ),
 ) -> None:
     """Run the refinement service (WebSocket /v1/stream, REST /v1/refine, /v1/participants, /healthz, /metrics)."""
     import uvicorn
@@ -69,6 +74,11 @@ def serve(
     from physiopose.service.migrate import upgrade
     from physiopose.service.settings import ServiceSettings
 
+    if prior is not None:
+        from physiopose.cli import _cli_errors, prior_config
+
+        with _cli_errors():  # a bad file fails here, in one line, before any worker starts
+            os.environ["PHYSIOPOSE_PRIOR"] = prior_config(prior).prior
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
     mode = _balance_mode(balance)

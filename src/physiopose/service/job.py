@@ -23,6 +23,7 @@ import numpy as np
 from fastapi import HTTPException
 from pydantic import ValidationError
 
+from physiopose.config import RefinementConfig
 from physiopose.service.models import CameraSpec, format_validation_error
 
 _WORLD_LIMIT_M = 5.0  # the WebSocket frame limits (physiopose.service.models), applied to uploads too
@@ -111,6 +112,7 @@ def compute(path: Path, suffix: str, spec: dict[str, Any], out: Path | None = No
             camera=camera,
             bone_ratios=state,
             height_m=spec["height_m"],
+            config=RefinementConfig(prior=spec.get("prior", "default")),
             progress=_yield_gil,
         )
     except ValueError as exc:

@@ -88,6 +88,9 @@ class ServiceSettings:
     """Connections a worker may open beyond ``db_pool_size`` at a peak (closed again when returned)."""
     warmup: bool = True
     """Compile/load the engine at startup so the first stream does not wait for numba."""
+    prior: str = "default"
+    """The posture prior every stream and refine job uses (``physiopose serve --prior``): ``default`` (shipped),
+    ``none`` (the engine without it) or a prior file (:mod:`physiopose.prior`)."""
     docs: bool = True
     """Serve the interactive API documentation ``/docs`` and ``/redoc`` (their scripts come from a CDN, see
     docs/SERVICE.md); ``/openapi.json`` is always served."""

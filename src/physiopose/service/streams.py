@@ -23,6 +23,7 @@ from pydantic import ValidationError
 from starlette.types import Message
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
+from physiopose.config import RefinementConfig
 from physiopose.service import metrics
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
@@ -300,7 +301,13 @@ class StreamSession:
         resumed = start.resumed
         try:
             camera = m.camera.to_camera() if m.camera is not None else None
-            refiner = Refiner(camera=camera, fps=m.fps, bone_ratios=start.state, height_m=m.height_m)
+            refiner = Refiner(
+                camera=camera,
+                fps=m.fps,
+                bone_ratios=start.state,
+                height_m=m.height_m,
+                config=RefinementConfig(prior=self.settings.prior),
+            )
         except ValueError as exc:
             await self.error("invalid_start", str(exc))
             return

@@ -331,6 +331,7 @@ def refine_job(
         raise HTTPException(422, f"bone_ratios: {exc}") from None
     spec = {
         "max_frames": settings.max_refine_frames,
+        "prior": settings.prior,
         "fps": options.fps,
         "height_m": options.height_m,
         "camera": options.camera.model_dump() if options.camera is not None else None,
