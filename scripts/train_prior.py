@@ -53,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples-per-round", type=int, default=200_000)
     ap.add_argument("--epochs-per-round", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-augment", action="store_true", help="no mirrored or rescaled bodies")
+    ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
     if "S2" in subjects or "S1" in subjects:
@@ -78,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         samples_per_round=args.samples_per_round,
         epochs_per_round=args.epochs_per_round,
         seed=args.seed,
-        taps_s=TAPS_S,
+        taps_s=(0.0,) if args.single_frame else TAPS_S,
+        augment=not args.no_augment,
     )
     meta = {
         "licence": LICENCE,

@@ -108,7 +108,7 @@ def mlp_forward(x: np.ndarray, weights, biases, mean: np.ndarray, std: np.ndarra
     for i in range(n):
         for li in range(N_LIMBS):
             mu[i, li] = np.tanh(np.float64(h[i, li]))
-            lv = min(max(np.float64(h[i, N_LIMBS + li]), LOGVAR_MIN), LOGVAR_MAX)
+            lv = min(max(float(h[i, N_LIMBS + li]), LOGVAR_MIN), LOGVAR_MAX)
             sigma[i, li] = np.exp(0.5 * lv)
     return mu, sigma
 

@@ -207,7 +207,7 @@ def fit_error_model(pairs: list[tuple[np.ndarray, np.ndarray]], fps: float = 60.
     rho = np.clip(ac_num / ac_den, 0.0, 0.999)
     gross_std = float(np.sqrt(np.mean(mag[gross] ** 2) / 2)) if gross.any() else 0.5
     return ErrorModel(
-        tuple(tuple(float(v) for v in o) for o in offsets),  # type: ignore[arg-type]
+        tuple((float(o[0]), float(o[1]), float(o[2])) for o in offsets),
         tuple(float(v) for v in std),
         tuple(float(v) for v in rho),
         p_gross,
@@ -299,11 +299,12 @@ def synthesize(
     n: int,
     error_model: ErrorModel,
     taps_s: tuple[float, ...],
+    augment: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
     frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
-    camera with BlazePose-like 2D (another body: :func:`augment_bodies`), and the true limb inclinations
-    ``(n, 13)`` at that frame.
+    camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`), and the true limb
+    inclinations ``(n, 13)`` at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     lengths = np.array([len(s) for s in sequences])
@@ -318,7 +319,8 @@ def synthesize(
         for k, tau in enumerate(taps_s):
             idx = np.maximum(t0 - int(round(tau * fps[i])), 0)
             joints[sel, k] = sequences[i][idx]
-    joints = augment_bodies(rng, joints)
+    if augment:
+        joints = augment_bodies(rng, joints)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])
     rot, t = random_cameras(rng, root)
     cam = np.einsum("nij,nkmj->nkmi", rot, joints) + t[:, None, None, :]

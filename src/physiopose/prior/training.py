@@ -33,6 +33,8 @@ class TrainingOptions:
     seed: int = 0
     taps_s: tuple[float, ...] = TAPS_S
     threads: int = 2
+    augment: bool = True
+    """Mirrored and rescaled bodies (:func:`physiopose.prior.synthesis.augment_bodies`)."""
 
 
 def _import_torch():
@@ -65,7 +67,7 @@ def train(
     rng = np.random.default_rng(options.seed)
     nf = n_features(len(options.taps_s))
     # standardisation from a first draw
-    x0, _ = synthesize(rng, list(sequences), list(fps), 50_000, error_model, options.taps_s)
+    x0, _ = synthesize(rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment)
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
     layers: list = []
@@ -89,7 +91,9 @@ def train(
     t_start = time.perf_counter()
     step = 0
     for r in range(options.rounds):
-        x, y = synthesize(rng, list(sequences), list(fps), options.samples_per_round, error_model, options.taps_s)
+        x, y = synthesize(
+            rng, list(sequences), list(fps), options.samples_per_round, error_model, options.taps_s, options.augment
+        )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
         n = len(xt)
@@ -116,7 +120,7 @@ def train(
             weights.append(np.ascontiguousarray(m.weight.detach().numpy().T.astype(np.float32)))
             biases.append(np.ascontiguousarray(m.bias.detach().numpy().astype(np.float32)))
     test_x, _ = synthesize(np.random.default_rng(options.seed + 1), list(sequences), list(fps), 64, error_model,
-                           options.taps_s)  # fmt: skip
+                           options.taps_s, options.augment)  # fmt: skip
     with torch.no_grad():
         xt = ((torch.tensor(test_x, dtype=torch.float64) - mean_t) / std_t).float()
         mu, logvar = heads(net(xt))
@@ -131,6 +135,8 @@ def train(
             "batch": options.batch,
             "lr": options.lr,
             "seed": options.seed,
+            "augment_bodies": options.augment,
+            "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),
             "training_seconds": round(time.perf_counter() - t_start, 1),
             "torch": str(torch.__version__),
