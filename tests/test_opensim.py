@@ -190,7 +190,7 @@ def test_scaled_segments_follow_the_learnt_bone_ratios(run_dir, info, osim):
     )
     assert got["thigh"] / got["shank"] == pytest.approx(ratios["femur"] / ratios["tibia"], rel=1e-2)
     assert got["thigh"] / got["shank"] != pytest.approx(generic["thigh"] / generic["shank"], rel=1e-2)
-    # the foot scales within 30 % of the legs (measured, or the legs' factor when BlazePose's feet are implausible)
+    # the foot scales within FOOT_TOLERANCE of the legs (measured, or the legs' factor when BlazePose's feet are off)
     foot = info["scaling"]["factors"]["foot"]
     legs = np.mean([info["scaling"]["factors"][k] for k in ("thigh", "shank")])
     assert abs(foot / legs - 1) <= pos.FOOT_TOLERANCE + 0.01, (foot, legs)

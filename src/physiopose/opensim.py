@@ -43,7 +43,9 @@ The vertical is the camera's up (its −y axis), as in ``refined.trc``.
 length is its learnt bone ratio (``bone_ratios.json``) times the summed fixed-bone length ``S``:
 ``S = 1.775 · height`` with ``--height-m`` (the engine's gauge, ``physiopose.pipeline.FIXED_SUM_PER_HEIGHT``),
 otherwise the run's own scale (the median over frames of the refined skeleton's summed fixed bones). The feet,
-which the engine carries rigidly from the ankles, use the median heel–toe distance of the refined landmarks.
+which the engine carries rigidly from the ankles, use the median heel–toe distance of the refined landmarks, unless
+its factor is more than :data:`FOOT_TOLERANCE` from the legs' (BlazePose's feet foreshortened): then the legs'
+factor (:func:`foot_target`, ``opensim.json`` → ``scaling.foot_length_source``).
 A body's factor is the target over the same marker pair's distance in the model (default pose), refined by a few
 fixed-point passes because a pair such as hip–knee spans two bodies; the scaled model then matches every target
 to < 0.5 %. When ``height_m`` differs from the run's own scale, the markers are scaled by the same ratio. The
@@ -639,10 +641,13 @@ def _scale_set(osim: Any, body_factors: Mapping[str, list[float]]) -> Any:
     return ss
 
 
-FOOT_TOLERANCE = 0.3
+FOOT_TOLERANCE = 0.2
 """The foot's scale factor may differ from the legs' (thigh and shank, mean) by this fraction; beyond it the
 measured heel–toe length is taken as BlazePose's (a foot pointing at the camera is foreshortened in its world
-landmarks, which the refinement does not model: no foot bone) and the foot is scaled with the legs."""
+landmarks, which the refinement does not model: no foot bone) and the foot is scaled with the legs. Adults' foot
+length is about 15 % of their stature, varying by a few percent from person to person, so 20 % is well outside
+the anatomy; the bundled demo's refined heel–toe distance (13.3 cm, a factor 0.66 beside the legs' 0.90: 27 % off)
+and the issue's 8.6 cm foot (0.43) are both replaced."""
 
 
 def foot_target(
