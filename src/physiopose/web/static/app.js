@@ -217,7 +217,7 @@ async function connect() {
     const sel = $("participant");
     const keep = sel.value;
     sel.length = 1;
-    for (const id of ids) sel.add(new Option(id, id));
+    for (const id of ids) { sel.add(new Option(id, id)); addedHere.delete(id); } // stored now: look them up
     if (ids.includes(keep)) sel.value = keep;
     setState("ready", `Connected: ${ids.length} participant(s). Pick a source and press Start.`, "idle");
     $("start").disabled = false;
@@ -745,6 +745,7 @@ async function startRun() {
   width = video.videoWidth;
   height = video.videoHeight;
   const participant = $("participant").value || undefined;
+  if (participant) addedHere.delete(participant); // this session creates it: look it up from now on
   const start = { type: "start", fps, camera: { width, height } };
   if (participant) start.participant_id = participant;
   Object.assign(stats, {
