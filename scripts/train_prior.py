@@ -53,7 +53,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples-per-round", type=int, default=200_000)
     ap.add_argument("--epochs-per-round", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-augment", action="store_true", help="no mirrored or rescaled bodies")
+    ap.add_argument(
+        "--augment",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="mirrored and rescaled bodies (off for the shipped prior, which was made with --no-augment)",
+    )
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
@@ -81,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         epochs_per_round=args.epochs_per_round,
         seed=args.seed,
         taps_s=(0.0,) if args.single_frame else TAPS_S,
-        augment=not args.no_augment,
+        augment=args.augment,
     )
     meta = {
         "licence": LICENCE,

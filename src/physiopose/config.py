@@ -68,6 +68,9 @@ class RefinementConfig:
     w_prior: float = 3.0
     """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.cost`). 0 switches it off,
     like ``prior="none"``."""
+    prior_torso: str = "all"
+    """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
+    lateral trunk and pelvis left to the world landmarks), ``"none"``."""
     prior_sigma: float = 0.2
     """σ_P: the prior's limb inclinations count with weight 1 / (1 + σ²/σ_P²), σ the network's own uncertainty of
     the inclination w_z ∈ [−1, 1]."""

@@ -28,6 +28,7 @@ from physiopose.cost import (
     LIMB_A,
     LIMB_B,
     S_TARGET,
+    TORSO_LIMBS,
     W_PRIOR,
     FrameProblem,
     pairwise_angles,
@@ -47,6 +48,7 @@ from physiopose.skeleton import (
     JOINT_OF_LANDMARK,
     JOINTS,
     L_ELBOW,
+    LIMBS,
     N_JOINTS,
     N_LANDMARKS,
     N_POINTS,
@@ -69,6 +71,8 @@ _LANDMARK_PERMS = np.stack([swap_labels(np.arange(N_LANDMARKS), up, lo, axis=-1)
 """(4, 33): landmark permutation of each labelling."""
 _TORSO_STATE = np.array([BONE_TYPES.index(t) for t in ("shoulder_width", "spine", "lateral_trunk", "lateral_trunk")])
 _L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
+_SPINE_LIMB = [name for name, _, _ in LIMBS].index("spine")
+_PELVIS_LIMB = [name for name, _, _ in LIMBS].index("pelvis")
 
 # Named entries of the options vector (a flat array, so that compiled code can take it; filled by step_options).
 (
@@ -99,8 +103,9 @@ _L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
     O_WIDTH,
     O_HEIGHT,
     O_PRIOR_SIGMA,
-) = range(27)
-N_OPTIONS = 27
+    O_PRIOR_TORSO,
+) = range(28)
+N_OPTIONS = 28
 
 # Named entries of StepState.scalars.
 (
@@ -118,7 +123,7 @@ N_SCALARS = 9
 
 
 def step_options(config, fps: float, camera, height_m: float | None) -> np.ndarray:
-    """``(27,)`` options vector of :func:`frame_step` from a :class:`physiopose.config.RefinementConfig`, the
+    """``(28,)`` options vector of :func:`frame_step` from a :class:`physiopose.config.RefinementConfig`, the
     stream's frame rate, its :class:`physiopose.camera.Camera` and the person's height (None: BlazePose's scale)."""
     o = np.zeros(N_OPTIONS)
     o[O_SWAP_CHECK] = float(config.swap_check)
@@ -141,6 +146,7 @@ def step_options(config, fps: float, camera, height_m: float | None) -> np.ndarr
     o[O_FX], o[O_FY], o[O_CX], o[O_CY] = camera.fx, camera.fy, camera.cx, camera.cy
     o[O_WIDTH], o[O_HEIGHT] = camera.width, camera.height
     o[O_PRIOR_SIGMA] = config.prior_sigma
+    o[O_PRIOR_TORSO] = {"all": 2.0, "spine": 1.0, "none": 0.0}[config.prior_torso]
     return o
 
 
@@ -461,19 +467,33 @@ def _problem(
     for t in range(_TORSO_STATE.shape[0]):
         torso_target[t] = ratios[_TORSO_STATE[t]] * factors[t]
         torso_gain[t] = gains[_TORSO_STATE[t]]
-    prior_w = np.zeros(n_limbs)
-    if weights_base[W_PRIOR] > 0.0:
-        prior_dirs = directions_with_inclinations(prior_mu, rays, kw_u)
-        s2 = opts[O_PRIOR_SIGMA] ** 2
-        for li in range(n_limbs):
-            prior_w[li] = limb_w[li] / (1.0 + prior_sigma[li] ** 2 / s2)
-    else:
-        prior_dirs = np.zeros((n_limbs, 3))
+    prior_dirs, prior_w = _prior_targets(prior_mu, prior_sigma, rays, kw_u, limb_w, opts, weights_base[W_PRIOR] > 0.0)
     problem = FrameProblem(
         rays, sight_a, rho, kw_u, limb_w, pairwise_angles(kw), bone_target, bone_gain, torso_target, torso_gain,
         weights, rate_targets, prior_dirs, prior_w,
     )  # fmt: skip
     return problem, wpts, filt_pairs, raw_pairs
+
+
+@numba.njit(cache=True)
+def _prior_targets(prior_mu, prior_sigma, rays, world_dirs, limb_w, opts, active):
+    """J_P's limb directions (the predicted inclinations μ with the 2D limbs' directions) and weights
+    ``c = ω / (1 + σ²/σ_P²)`` (13, 3) and (13,); zeros when the prior is not ``active``. With ``prior_torso`` not
+    "all", the torso segments but (for "spine") the spine get no weight."""
+    n_limbs = LIMB_A.shape[0]
+    prior_w = np.zeros(n_limbs)
+    if not active:
+        return np.zeros((n_limbs, 3)), prior_w
+    prior_dirs = directions_with_inclinations(prior_mu, rays, world_dirs)
+    s2 = opts[O_PRIOR_SIGMA] ** 2
+    for li in range(n_limbs):
+        prior_w[li] = limb_w[li] / (1.0 + prior_sigma[li] ** 2 / s2)
+    if opts[O_PRIOR_TORSO] < 2.0:
+        for t in range(TORSO_LIMBS.shape[0]):
+            if not (opts[O_PRIOR_TORSO] == 1.0 and TORSO_LIMBS[t] == _SPINE_LIMB):
+                prior_w[TORSO_LIMBS[t]] = 0.0
+        prior_w[_PELVIS_LIMB] = 0.0
+    return prior_dirs, prior_w
 
 
 @numba.njit(cache=True)

@@ -33,8 +33,9 @@ class TrainingOptions:
     seed: int = 0
     taps_s: tuple[float, ...] = TAPS_S
     threads: int = 2
-    augment: bool = True
-    """Mirrored and rescaled bodies (:func:`physiopose.prior.synthesis.augment_bodies`)."""
+    augment: bool = False
+    """Mirrored and rescaled bodies (:func:`physiopose.prior.synthesis.augment_bodies`); off for the shipped prior
+    (on S1 it cost 0.15° on the tuning takes and 0.08° on the held-out ones: docs/PRIOR.md)."""
 
 
 def _import_torch():
