@@ -120,12 +120,6 @@ def train(
         if isinstance(m, torch.nn.Linear):
             weights.append(np.ascontiguousarray(m.weight.detach().numpy().T.astype(np.float32)))
             biases.append(np.ascontiguousarray(m.bias.detach().numpy().astype(np.float32)))
-    test_x, _ = synthesize(np.random.default_rng(options.seed + 1), list(sequences), list(fps), 64, error_model,
-                           options.taps_s, options.augment)  # fmt: skip
-    with torch.no_grad():
-        xt = ((torch.tensor(test_x, dtype=torch.float64) - mean_t) / std_t).float()
-        mu, logvar = heads(net(xt))
-        sigma = torch.exp(0.5 * logvar)
     info = dict(meta or {})
     info.update(
         {
@@ -143,14 +137,34 @@ def train(
             "torch": str(torch.__version__),
         }
     )
-    return PosturePrior(
-        tuple(weights),
-        tuple(biases),
-        mean.astype(np.float64),
-        std.astype(np.float64),
-        tuple(options.taps_s),
-        info,
-        test_x.astype(np.float64),
-        mu.numpy().astype(np.float64),
-        sigma.numpy().astype(np.float64),
+    prior = PosturePrior(
+        tuple(weights), tuple(biases), mean.astype(np.float64), std.astype(np.float64), tuple(options.taps_s), info
     )
+    return with_test_vectors(prior, options.seed + 1)
+
+
+def with_test_vectors(prior: PosturePrior, seed: int, n: int = 64) -> PosturePrior:
+    """The prior with fixed test inputs and PyTorch's outputs for them (the runtime is checked against these).
+
+    The inputs are drawn from the standardised input distribution (``mean + std·N(0, 1)``), not from the training
+    data, so the file carries nothing of the motion capture but the weights learnt from it.
+    """
+    from dataclasses import replace
+
+    torch = _import_torch()
+    layers: list = []
+    for i, (w, b) in enumerate(zip(prior.weights, prior.biases, strict=True)):
+        lin = torch.nn.Linear(w.shape[0], w.shape[1])
+        with torch.no_grad():
+            lin.weight.copy_(torch.tensor(w.T))
+            lin.bias.copy_(torch.tensor(b))
+        layers.append(lin)
+        if i < len(prior.weights) - 1:
+            layers.append(torch.nn.ReLU())
+    net = torch.nn.Sequential(*layers).float().eval()
+    x = prior.mean + prior.std * np.random.default_rng(seed).normal(size=(n, prior.n_features))
+    with torch.no_grad():
+        z = net(((torch.tensor(x) - torch.tensor(prior.mean)) / torch.tensor(prior.std)).float())
+        mu = torch.tanh(z[:, :N_LIMBS])
+        sigma = torch.exp(0.5 * torch.clamp(z[:, N_LIMBS:], LOGVAR_MIN, LOGVAR_MAX))
+    return replace(prior, test_x=x, test_mu=mu.numpy().astype(np.float64), test_sigma=sigma.numpy().astype(np.float64))
