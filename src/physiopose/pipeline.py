@@ -8,6 +8,9 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    input so that the filter never blends two labellings. BlazePose's
    swaps last well under a second on our recordings, so a relabelling that persists longer than
    ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
+   **Posture prior** (beyond the paper, :mod:`physiopose.prior`): the relabelled 2D of this frame joins the
+   stream's ring buffer, and the network predicts each limb's inclination out of the image plane, with its
+   uncertainty, from the taps of the last 0.4 s (``J_P`` of step 5; ``prior="none"``: skipped).
 2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.filtering`); a gap
    (frame with no person) resets it and the next frame restarts it at steady state.
 3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.camera.Camera`). The world
