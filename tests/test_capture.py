@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from physiopose import capture
 from physiopose.capture import CaptureResult, FrameLandmarks, LandmarkStream, extract_landmarks, iter_landmarks
 from physiopose.io import LandmarkSequence, read_landmarks, write_landmarks
 
@@ -73,7 +74,7 @@ def test_shapes_and_ranges(result: LandmarkSequence) -> None:
     assert result.time_s.shape == (T,)
     assert (result.width, result.height) == SIZE
     assert result.fps == pytest.approx(30.0)
-    assert "solutions.pose" in result.model and "full" in result.model
+    assert "tasks.PoseLandmarker" in result.model and result.model.endswith(":pose_landmarker_full.task")
     det = result.detected
     assert det[N_BLACK:].mean() > 0.8, "the person should be found in most demo frames"
     xy = result.normalized[det, :, :2]
@@ -87,7 +88,9 @@ def test_shapes_and_ranges(result: LandmarkSequence) -> None:
     assert np.abs(w).max() < 2.0  # metres, hip-centred
     hip_mid = 0.5 * (w[:, 23] + w[:, 24])
     assert np.abs(hip_mid).max() < 0.05
-    assert np.all(np.isnan(result.presence))  # the legacy solution does not report presence
+    pres = result.presence[det]
+    assert np.all((pres >= 0) & (pres <= 1))  # the Tasks API reports presence
+    assert np.all(np.isnan(result.presence[~det]))
 
 
 def test_time_monotone(result: LandmarkSequence) -> None:
@@ -178,9 +181,9 @@ def _assert_same_sequence(a: LandmarkSequence, b: LandmarkSequence) -> None:
 def test_capture_is_a_landmark_sequence(clip: Path, result: LandmarkSequence) -> None:
     assert CaptureResult is LandmarkSequence  # the old name, kept for users
     assert type(result) is LandmarkSequence
-    assert result.presence is not None and np.isnan(result.presence).all()  # the legacy back end has none
+    assert result.presence is not None and np.isfinite(result.presence[result.detected]).all()
     assert result.fps == pytest.approx(30.0) and result.source == str(clip)
-    assert result.model.endswith("solutions.pose:full")
+    assert result.model.endswith("tasks.PoseLandmarker:pose_landmarker_full.task")
     assert np.isfinite(result.elapsed_s) and result.elapsed_s > 0
     np.testing.assert_array_equal(result.frame, np.arange(N_BLACK + N_PERSON))
 
@@ -201,41 +204,25 @@ def test_capture_round_trips_through_landmark_files(result: LandmarkSequence, tm
     assert back.n_frames == N_BLACK + N_PERSON and not back.detected[:N_BLACK].any()
 
 
-def _make_task_bundle(path: Path) -> Path:
-    """A PoseLandmarker ``.task`` built from the two models bundled with mediapipe 0.10.21 (no download)."""
-    mw = pytest.importorskip("mediapipe.tasks.python.metadata.metadata_writers.metadata_writer")
-    import mediapipe
+def test_task_path_is_the_same_model_as_its_name(clip: Path, tmp_path: Path) -> None:
+    """A .task given by path runs the same network as the shipped bundle of that name: same landmarks."""
+    pytest.importorskip("mediapipe")
+    import shutil
 
-    modules = Path(mediapipe.__file__).parent / "modules"
-    specs = (
-        (modules / "pose_detection" / "pose_detection.tflite", "pose_detector.tflite", 127.5, 127.5, 2),
-        (modules / "pose_landmark" / "pose_landmark_full.tflite", "pose_landmarks_detector.tflite", 0.0, 255.0, 5),
-    )
-    with zipfile.ZipFile(path, "w") as z:
-        for src, name, mean, std, n_out in specs:
-            if not src.is_file():
-                pytest.skip(f"bundled model missing: {src}")
-            writer = mw.MetadataWriter.create(bytearray(src.read_bytes())).add_general_info(name)
-            writer.add_image_input([mean], [std])
-            for k in range(n_out):
-                writer.add_feature_output(name=f"output_{k}")
-            model, _ = writer.populate()
-            z.writestr(name, bytes(model))
-    return path
+    task = shutil.copyfile(capture.bundled_model("lite"), tmp_path / "my_model.task")
+    by_path = extract_landmarks(clip, model=task, max_frames=N_BLACK + 6)
+    by_name = extract_landmarks(clip, model="lite", max_frames=N_BLACK + 6)
+    assert by_path.model.endswith(":my_model.task") and by_name.model.endswith(":pose_landmarker_lite.task")
+    np.testing.assert_array_equal(by_path.normalized, by_name.normalized)
 
 
-def test_tasks_api_backend(clip: Path, result: LandmarkSequence, tmp_path: Path) -> None:
-    task = _make_task_bundle(tmp_path / "pose_landmarker_full.task")
-    res = extract_landmarks(clip, model=task)
-    assert "PoseLandmarker" in res.model
-    assert res.normalized.shape == result.normalized.shape
-    assert not res.detected[:N_BLACK].any() and res.detected[N_BLACK:].mean() > 0.7
-    both = res.detected & result.detected
+def test_lite_and_full_are_different_networks_on_the_same_person(clip: Path, result: LandmarkSequence) -> None:
+    pytest.importorskip("mediapipe")
+    lite = extract_landmarks(clip, model="lite")
+    both = lite.detected & result.detected
     assert both.sum() > 10
-    pres = res.presence[res.detected]
-    assert np.all((pres >= 0) & (pres <= 1))
-    diff = np.abs(res.normalized[both, :, :2] - result.normalized[both, :, :2])
-    assert np.median(diff) < 0.01  # same network, same image: nearly the same landmarks
+    diff = np.abs(lite.normalized[both, :, :2] - result.normalized[both, :, :2])
+    assert 0 < np.median(diff) < 0.02  # another network (not the same bytes), but the same person
 
 
 def test_missing_file() -> None:
@@ -347,3 +334,84 @@ def test_stream_rotate_gives_turned_size(tmp_path: Path) -> None:
     assert (res.width, res.height, res.n_frames) == (96, 160, 3)
     with pytest.raises(ValueError, match="--rotate"):
         LandmarkStream(plain, rotate=30)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the shipped .task bundles (physiopose/data/models, scripts/build_task_bundles.py)
+# ---------------------------------------------------------------------------------------------------------------
+def _sums() -> dict[str, str]:
+    lines = (capture.MODELS_DIR / "SHA256SUMS").read_text(encoding="utf-8").splitlines()
+    return {name: digest for digest, name in (ln.split() for ln in lines if ln.strip())}
+
+
+def _bundles() -> list[Path]:
+    """The bundles of this installation: lite and full (package data), heavy if physiopose[heavy] is installed."""
+    found = sorted(capture.MODELS_DIR.glob("*.task"))
+    heavy = capture._heavy_package_task()
+    return found + ([heavy] if heavy is not None else [])
+
+
+def test_every_bundle_has_its_recorded_hash() -> None:
+    import hashlib
+
+    sums = _sums()
+    assert sorted(sums) == [f"pose_landmarker_{n}.task" for n in ("full", "heavy", "lite")]
+    assert [p.name for p in sorted(capture.MODELS_DIR.glob("*.task"))] == [
+        "pose_landmarker_full.task",
+        "pose_landmarker_lite.task",
+    ]
+    for path in _bundles():
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == sums[path.name], path
+
+
+def test_bundles_are_reproducible_zips() -> None:
+    """What the build script writes: the detector and one landmark network, stored, fixed time stamps."""
+    for path in _bundles():
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+            assert [i.filename for i in infos] == ["pose_detector.tflite", "pose_landmarks_detector.tflite"]
+            assert all(i.compress_type == zipfile.ZIP_STORED and i.date_time == (1980, 1, 1, 0, 0, 0) for i in infos)
+            assert z.testzip() is None
+
+
+def test_the_three_bundles_share_one_detector() -> None:
+    detectors = set()
+    for path in _bundles():
+        with zipfile.ZipFile(path) as z:
+            detectors.add(z.read("pose_detector.tflite"))
+    assert len(detectors) == 1
+
+
+def test_bundled_model_by_name() -> None:
+    assert capture.bundled_model() == capture.MODELS_DIR / "pose_landmarker_full.task"
+    assert capture.bundled_model("lite").name == "pose_landmarker_lite.task"
+    with pytest.raises(ValueError, match="one of"):
+        capture.bundled_model("enormous")
+
+
+def test_a_damaged_bundle_is_refused_with_its_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    shutil.copyfile(capture.MODELS_DIR / "SHA256SUMS", tmp_path / "SHA256SUMS")
+    data = bytearray((capture.MODELS_DIR / "pose_landmarker_lite.task").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / "pose_landmarker_lite.task").write_bytes(bytes(data))
+    monkeypatch.setattr(capture, "MODELS_DIR", tmp_path)
+    monkeypatch.setattr(capture, "_VERIFIED", {})
+    with pytest.raises(RuntimeError, match=r"pose_landmarker_lite\.task: SHA-256 .* is not the recorded"):
+        capture.bundled_model("lite")
+
+
+def test_a_bundle_not_shipped_names_the_ones_that_are(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    shutil.copyfile(capture.MODELS_DIR / "SHA256SUMS", tmp_path / "SHA256SUMS")
+    shutil.copyfile(capture.MODELS_DIR / "pose_landmarker_lite.task", tmp_path / "pose_landmarker_lite.task")
+    monkeypatch.setattr(capture, "MODELS_DIR", tmp_path)
+    monkeypatch.setattr(capture, "_heavy_package_task", lambda: None)
+    with pytest.raises(
+        FileNotFoundError, match=r"heavy pose model is not in this .*physiopose\[heavy\].*pose_landmarker_lite"
+    ):
+        capture.bundled_model("heavy")
+    with pytest.raises(FileNotFoundError, match=r"full pose model is not in this installation; shipped: pose_landm"):
+        capture.bundled_model("full")

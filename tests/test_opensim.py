@@ -34,7 +34,7 @@ try:
 except ImportError:  # pragma: no cover - CI installs it (.ci/run); never skip there
     if os.environ.get("CI"):
         raise
-    pytest.skip("the opensim package is not installed (pip install --no-deps 'opensim==4.6')", allow_module_level=True)
+    pytest.skip("the opensim package is not installed (pip install 'physiopose[opensim]')", allow_module_level=True)
 pytest.importorskip("mediapipe")
 typer_testing = pytest.importorskip("typer.testing")
 
@@ -81,9 +81,15 @@ def test_version_is_the_tested_one():
     import opensim as o
 
     assert pos.OPENSIM_REQUIREMENT == f"opensim=={o.__version__}" == "opensim==4.6"
-    ci = Path(__file__).resolve().parents[1] / ".ci" / "run"
-    if ci.is_file():
-        assert f'--no-deps "{pos.OPENSIM_REQUIREMENT}"' in ci.read_text()
+    # the extra installs it as an ordinary dependency, within the tested release
+    from importlib.metadata import requires
+
+    from packaging.requirements import Requirement
+
+    reqs = [Requirement(r) for r in requires("physiopose") or []]
+    (req,) = [r for r in reqs if r.name == "opensim"]
+    assert req.marker is not None and req.marker.evaluate({"extra": "opensim"})
+    assert "4.6" in req.specifier and "4.7" not in req.specifier and "4.5" not in req.specifier
 
 
 def test_every_file_written(run_dir, info):
@@ -381,7 +387,7 @@ def _one_line(proc: subprocess.CompletedProcess) -> str:
 def test_error_missing_opensim_package(run_dir, tmp_path):
     hide = "import sys; sys.modules['opensim'] = None; "  # what `import opensim` does when it is absent
     line = _one_line(_cli(tmp_path, "opensim", run_dir, pre=hide))
-    assert "'opensim' package" in line and "pip install --no-deps 'opensim==4.6'" in line
+    assert "'opensim' package" in line and "pip install 'physiopose[opensim]'" in line
     # `run --opensim` says so before running BlazePose
     line = _one_line(_cli(tmp_path, "run", "--opensim", "-o", tmp_path / "never", pre=hide))
     assert "'opensim' package" in line and not (tmp_path / "never").exists()

@@ -1,13 +1,20 @@
 """BlazePose front end: run MediaPipe Pose on a video (or a webcam) and collect its landmarks as arrays.
 
-Two back ends are supported:
+The back end is MediaPipe's Tasks API, ``mediapipe.tasks.python.vision.PoseLandmarker`` in VIDEO running mode,
+fed the container timestamps (ms, made strictly increasing), from a ``.task`` bundle:
 
-* **default** (``model=None``, or one of ``"lite"``, ``"full"``, ``"heavy"``): the legacy solution
-  ``mediapipe.solutions.pose.Pose(static_image_mode=False, model_complexity=...)`` of mediapipe 0.10.21. The
-  "full" model (``pose_landmark_full.tflite``) is bundled with the wheel, so this runs fully offline. The legacy
-  solution does not report per-landmark *presence*; it is returned as NaN.
-* **Tasks API** (``model`` = path to a ``.task`` bundle): ``mediapipe.tasks.python.vision.PoseLandmarker`` in
-  VIDEO running mode, fed the container timestamps (ms, made strictly increasing). This back end reports presence.
+* ``model=None`` or one of ``"lite"``, ``"full"``, ``"heavy"``: the bundles shipped with physiopose
+  (``physiopose/data/models/pose_landmarker_<name>.task``; heavy in the ``physiopose[heavy]`` extra), built by
+  ``scripts/build_task_bundles.py`` from Google's Apache-2.0 BlazePose models as mediapipe 0.10.21 and
+  ``@mediapipe/pose`` released them, and checked against ``SHA256SUMS`` beside them when first opened. The default
+  is "full", the model mediapipe's legacy ``solutions.pose`` used; MediaPipe's current releases ship no model, and
+  nothing is downloaded.
+* ``model`` = path to another ``.task`` bundle.
+
+The legacy ``solutions.pose`` API (mediapipe <= 0.10.21, NumPy < 2, Python <= 3.12) is gone. On the bundled clip
+and Pose2Sim's four views the Tasks API's landmarks differ from it by a median 1.1-6.4 px in the image (the two
+track the person differently between frames; CHANGELOG.md has the figures), and ``evaluate --multiview`` on
+pose2sim-single is as accurate. The Tasks API reports per-landmark *presence* too.
 
 Frames are read with OpenCV. Timestamps come from the container (``CAP_PROP_POS_MSEC`` read right after each
 frame is decoded, which is that frame's presentation time), so variable-frame-rate files get their true times.
@@ -41,9 +48,11 @@ import numpy as np
 from physiopose.io.sequence import LandmarkSequence
 from physiopose.skeleton import N_LANDMARKS
 
-LEGACY_COMPLEXITY: dict[str, int] = {"lite": 0, "full": 1, "heavy": 2}
-"""Names accepted for the legacy solution's models → ``model_complexity``. Only "full" is bundled with the
-mediapipe 0.10.21 wheel; "lite"/"heavy" would be downloaded by mediapipe and therefore fail offline."""
+MODELS_DIR = Path(__file__).resolve().parent / "data" / "models"
+"""Where the shipped ``.task`` bundles and their ``SHA256SUMS`` are (package data)."""
+MODEL_NAMES = ("lite", "full", "heavy")
+"""Names ``model`` accepts for the shipped bundles (``pose_landmarker_<name>.task``)."""
+DEFAULT_MODEL = "full"
 
 _VIDEO_HINT = "install the video extras with `pip install physiopose[video]`"
 
@@ -130,34 +139,6 @@ def _landmarks_to_arrays(
     return normalized, world, vis, pres
 
 
-class _LegacyPose:
-    """``mediapipe.solutions.pose.Pose`` (bundled model, offline)."""
-
-    def __init__(self, complexity_name: str, min_detection_confidence: float, min_tracking_confidence: float):
-        mp = _import_mediapipe()
-        self._pose = mp.solutions.pose.Pose(
-            static_image_mode=False,
-            model_complexity=LEGACY_COMPLEXITY[complexity_name],
-            smooth_landmarks=True,
-            enable_segmentation=False,
-            min_detection_confidence=min_detection_confidence,
-            min_tracking_confidence=min_tracking_confidence,
-        )
-        self.name = f"mediapipe-{getattr(mp, '__version__', '?')}:solutions.pose:{complexity_name}"
-
-    def process(self, rgb: np.ndarray, timestamp_ms: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        res = self._pose.process(rgb)
-        if res.pose_landmarks is None or res.pose_world_landmarks is None:
-            return _nan_frame()
-        norm = res.pose_landmarks.landmark
-        # protobuf: an unset optional field reads as 0.0, so check it explicitly
-        has_presence = len(norm) > 0 and norm[0].HasField("presence")
-        return _landmarks_to_arrays(norm, res.pose_world_landmarks.landmark, has_presence)
-
-    def close(self) -> None:
-        self._pose.close()
-
-
 class _TasksPose:
     """``mediapipe.tasks.python.vision.PoseLandmarker`` in VIDEO mode, from a ``.task`` bundle."""
 
@@ -191,9 +172,72 @@ class _TasksPose:
         self._landmarker.close()
 
 
+_VERIFIED: dict[Path, str] = {}
+
+
+def _recorded_sums() -> dict[str, str]:
+    sums = MODELS_DIR / "SHA256SUMS"
+    if not sums.is_file():
+        raise FileNotFoundError(f"{sums} is missing: this installation of physiopose is incomplete (reinstall it)")
+    out = {}
+    for line in sums.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            digest, name = line.split()
+            out[name] = digest
+    return out
+
+
+def _heavy_package_task() -> Path | None:
+    """The heavy bundle of the ``physiopose-model-heavy`` package (``pip install 'physiopose[heavy]'``), if any."""
+    try:
+        import physiopose_model_heavy
+    except ImportError:
+        return None
+    return Path(physiopose_model_heavy.TASK)
+
+
+def bundled_model(name: str = DEFAULT_MODEL) -> Path:
+    """The shipped ``pose_landmarker_<name>.task`` (``name`` one of :data:`MODEL_NAMES`), checked once per process
+    against the SHA-256 recorded in ``SHA256SUMS`` (a truncated or altered file fails here, with its name, rather
+    than as a confusing MediaPipe error or as different landmarks).
+
+    lite and full are in physiopose's wheel. heavy (30.7 MB) is in the package ``physiopose-model-heavy``
+    (``pip install 'physiopose[heavy]'``): with it the wheel would be 86 MB, near PyPI's 100 MB limit.
+
+    Raises:
+        ValueError: an unknown name.
+        FileNotFoundError: the bundle is not in this installation.
+        RuntimeError: its hash is not the recorded one.
+    """
+    if name not in MODEL_NAMES:
+        raise ValueError(f"model must be one of {list(MODEL_NAMES)} or a path to a '.task' file, got {name!r}")
+    path = MODELS_DIR / f"pose_landmarker_{name}.task"
+    if not path.is_file() and name == "heavy":
+        path = _heavy_package_task() or path
+    sums = _recorded_sums()
+    if not path.is_file() or path.name not in sums:
+        shipped = sorted(n for n in sums if (MODELS_DIR / n).is_file())
+        extra = " (install it with `pip install 'physiopose[heavy]'`)" if name == "heavy" else ""
+        raise FileNotFoundError(
+            f"the {name} pose model is not in this installation{extra}; shipped: {', '.join(shipped)}. "
+            "Or pass the path of a .task bundle (scripts/build_task_bundles.py builds them)"
+        )
+    if _VERIFIED.get(path) != sums[path.name]:
+        import hashlib
+
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        if digest != sums[path.name]:
+            raise RuntimeError(
+                f"{path}: SHA-256 {digest} is not the recorded {sums[path.name]} (SHA256SUMS): the file is damaged, "
+                "reinstall physiopose"
+            )
+        _VERIFIED[path] = digest
+    return path
+
+
 def _make_backend(
     model: str | Path | None, min_detection_confidence: float, min_tracking_confidence: float
-) -> _LegacyPose | _TasksPose:
+) -> _TasksPose:
     for name, v in (
         ("min_detection_confidence", min_detection_confidence),
         ("min_tracking_confidence", min_tracking_confidence),
@@ -201,14 +245,13 @@ def _make_backend(
         if not (0.0 <= v <= 1.0):
             raise ValueError(f"{name} must be in [0, 1], got {v}")
     if model is None:
-        return _LegacyPose("full", min_detection_confidence, min_tracking_confidence)
-    if isinstance(model, str) and model.lower() in LEGACY_COMPLEXITY:
-        return _LegacyPose(model.lower(), min_detection_confidence, min_tracking_confidence)
+        model = DEFAULT_MODEL
+    if isinstance(model, str) and model.lower() in MODEL_NAMES:
+        return _TasksPose(bundled_model(model.lower()), min_detection_confidence, min_tracking_confidence)
     path = Path(model)
     if path.suffix.lower() != ".task":
         raise ValueError(
-            f"model must be None, one of {sorted(LEGACY_COMPLEXITY)} or a path to a MediaPipe '.task' file, "
-            f"got {model!r}"
+            f"model must be None, one of {list(MODEL_NAMES)} or a path to a MediaPipe '.task' file, got {model!r}"
         )
     if not path.is_file():
         raise FileNotFoundError(f"pose model file not found: {path}")
@@ -361,7 +404,8 @@ class LandmarkStream:
 
     Args:
         source: a video path or a camera index (int).
-        model: None (bundled "full" legacy model), "lite"/"full"/"heavy", or a path to a ``.task`` bundle.
+        model: None (the shipped "full" bundle), "lite"/"full"/"heavy" (shipped bundles), or a path to a
+            ``.task`` bundle.
         max_frames: stop after this many frames (None = all).
         progress: print a progress line to stderr.
         return_images: attach each decoded BGR frame to its :class:`FrameLandmarks`.
@@ -467,47 +511,15 @@ class LandmarkStream:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# several people: the Tasks API pose landmarker with num_poses, from the models bundled with mediapipe
+# several people: the Tasks API pose landmarker with num_poses, from the shipped bundle
 # ---------------------------------------------------------------------------------------------------------------
 MAX_PEOPLE = 4
 """``num_poses`` of the multi-person landmarker."""
 
-_BUNDLED_TASK: Path | None = None
-
 
 def bundled_pose_task() -> Path:
-    """A PoseLandmarker ``.task`` bundle (a zip of a detector and a landmark model with their metadata) built
-    from the two models that ship with the mediapipe 0.10.21 wheel (pose detector + full landmark model), once per
-    process in a temporary folder: the Tasks API, and so ``num_poses``, without a download."""
-    global _BUNDLED_TASK
-    if _BUNDLED_TASK is not None and _BUNDLED_TASK.is_file():
-        return _BUNDLED_TASK
-    import tempfile
-    import zipfile
-
-    mp = _import_mediapipe()
-    try:
-        from mediapipe.tasks.python.metadata.metadata_writers import metadata_writer as mw
-    except ImportError as exc:  # pragma: no cover - part of the mediapipe wheel
-        raise ImportError(f"mediapipe's metadata writer is missing, cannot build a pose task: {exc}") from exc
-    modules = Path(mp.__file__).parent / "modules"
-    specs = (
-        (modules / "pose_detection" / "pose_detection.tflite", "pose_detector.tflite", 127.5, 127.5, 2),
-        (modules / "pose_landmark" / "pose_landmark_full.tflite", "pose_landmarks_detector.tflite", 0.0, 255.0, 5),
-    )
-    path = Path(tempfile.mkdtemp(prefix="physiopose-task-")) / "pose_landmarker_full_bundled.task"
-    with zipfile.ZipFile(path, "w") as z:
-        for src, name, mean, std, n_out in specs:
-            if not src.is_file():
-                raise ImportError(f"mediapipe's bundled model is missing: {src}")
-            writer = mw.MetadataWriter.create(bytearray(src.read_bytes())).add_general_info(name)
-            writer.add_image_input([mean], [std])
-            for k in range(n_out):
-                writer.add_feature_output(name=f"output_{k}")
-            model, _ = writer.populate()
-            z.writestr(name, bytes(model))
-    _BUNDLED_TASK = path
-    return path
+    """The multi-person landmarker's bundle: the shipped full model (:func:`bundled_model`)."""
+    return bundled_model(DEFAULT_MODEL)
 
 
 @dataclass
@@ -704,8 +716,8 @@ def extract_landmarks(
 
     Args:
         video_path: path to a video file readable by OpenCV.
-        model: None (mediapipe's bundled "full" model via ``solutions.pose``, offline), "lite"/"full"/"heavy",
-            or a path to a ``.task`` bundle (Tasks API, VIDEO mode, container timestamps).
+        model: None (the shipped "full" bundle), "lite"/"full"/"heavy" (shipped bundles), or a path to a
+            ``.task`` bundle (Tasks API, VIDEO mode, container timestamps).
         progress: print progress to stderr.
         max_frames: process only the first ``max_frames`` frames.
         min_detection_confidence, min_tracking_confidence: passed to MediaPipe.

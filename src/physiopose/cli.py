@@ -178,8 +178,8 @@ ModelOpt = Annotated[
     str | None,
     typer.Option(
         "--model",
-        help="BlazePose model: a MediaPipe .task file (Tasks API, e.g. the heavy model); "
-        "default: mediapipe's bundled full model (offline).",
+        help="BlazePose model: lite, full or heavy (the .task bundles shipped with physiopose), or the path of "
+        "a MediaPipe .task file (Tasks API); default: full.",
     ),
 ]
 QuietOpt = Annotated[bool, typer.Option("-q", "--quiet", help="No summary table (the output folder is still printed).")]
@@ -214,7 +214,7 @@ def _model_arg(model: str | None) -> str | None:
         return model.lower()
     p = Path(model)
     if p.suffix.lower() != ".task":
-        raise ValueError(f"--model must be a MediaPipe .task file, got {model!r}")
+        raise ValueError(f"--model must be lite, full, heavy or a MediaPipe .task file, got {model!r}")
     if not p.is_file():
         raise FileNotFoundError(f"model file not found: {p}")
     return str(p)

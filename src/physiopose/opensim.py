@@ -102,11 +102,10 @@ from physiopose import io as pio
 from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS, LANDMARK_INDEX, LANDMARK_NAMES, fixed_bone_sum
 
 OPENSIM_REQUIREMENT = "opensim==4.6"
-"""The OpenSim release physiopose is tested with (the only one on PyPI). Install it with ``pip install --no-deps
-opensim==4.6``: its metadata asks for numpy >= 2.1, which mediapipe 0.10.21 (numpy < 2) excludes, while its
-bindings are built for NumPy's 1.23 C-API and run on numpy 1.26 (the tests run it so)."""
+"""The OpenSim release physiopose is tested with (the only one on PyPI; the ``opensim`` extra asks for
+``opensim>=4.6,<4.7``, an ordinary dependency since the core moved to NumPy 2)."""
 
-INSTALL_HINT = f"pip install --no-deps '{OPENSIM_REQUIREMENT}'"
+INSTALL_HINT = "pip install 'physiopose[opensim]'"
 
 MIN_FRAMES = 10
 """Fewest frames with every scaling marker for which a model is scaled: the feet and the run's own scale are
@@ -262,8 +261,7 @@ def import_opensim() -> Any:
     except ImportError as exc:
         if getattr(exc, "name", None) == "opensim":
             raise OpenSimNotInstalled(
-                f"the OpenSim step needs the 'opensim' package, which is not installed: "
-                f"{INSTALL_HINT} (docs/CLI.md says why --no-deps)"
+                f"the OpenSim step needs the 'opensim' package, which is not installed: {INSTALL_HINT}"
             ) from None
         raise OpenSimNotInstalled(
             f"the 'opensim' package cannot be imported ({exc}); reinstall it: {INSTALL_HINT}"

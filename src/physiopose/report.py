@@ -236,7 +236,7 @@ def skeleton_figure(
             else np.zeros((1, 3))
         )
         centre = 0.5 * (allp.max(0) + allp.min(0))
-        half = max(0.5 * float((allp.max(0) - allp.min(0)).max()), 0.3)
+        half = max(0.5 * float(np.max(allp.max(0) - allp.min(0))), 0.3)
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_zlim(centre[2] - half, centre[2] + half)

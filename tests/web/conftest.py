@@ -17,8 +17,10 @@ from typing import Any
 
 import pytest
 
+import physiopose
+
 CHROMIUM = os.environ.get("PHYSIOPOSE_CHROMIUM", "/usr/bin/chromium")
-DEMO = Path(__file__).resolve().parents[2] / "src" / "physiopose" / "data" / "demo.mp4"
+DEMO = Path(physiopose.__file__).resolve().parent / "data" / "demo.mp4"  # package data (also of an installed wheel)
 WEBM_FRAMES = slice(36, 96)
 CHROMIUM_ARGS = [
     "--headless",

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -112,7 +112,7 @@ class MultiviewReference:
             arrays[f"t_{n}"] = cam.t
             arrays[f"width_{n}"] = np.int64(cam.width)
             arrays[f"height_{n}"] = np.int64(cam.height)
-        np.savez_compressed(path, **arrays)
+        np.savez_compressed(path, **cast(dict[str, Any], arrays))  # NumPy 2's stubs: **kwds vs allow_pickle
 
     @classmethod
     def load(cls, path: str | Path) -> MultiviewReference:

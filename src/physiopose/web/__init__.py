@@ -4,9 +4,11 @@
 
 * ``/`` — the page (``static/index.html``), or a 503 page naming the command that installs its assets;
 * ``/web/<file>`` — the page's own script and style sheet (``static/``, package data);
-* ``/vendor/pose/<file>`` and ``/vendor/three/<path>`` — the npm packages ``@mediapipe/pose`` (its lite, full and
-  heavy models and WebAssembly runtime) and ``three``, from ``web/node_modules`` of the repository (``npm ci
-  --prefix web``) or ``$PHYSIOPOSE_WEB_MODULES``; nothing is fetched from elsewhere;
+* ``/vendor/pose/<file>`` and ``/vendor/three/<path>`` — the files of the npm packages ``@mediapipe/pose`` (its
+  lite, full and heavy models and WebAssembly runtime) and ``three`` that the page loads: package data of the
+  wheel (``physiopose/web/vendor``, copied and hash-checked by the build), or a checkout's ``web/node_modules``
+  (``npm ci --prefix web``), or ``$PHYSIOPOSE_WEB_MODULES`` (:mod:`physiopose.web.assets`); nothing is fetched
+  from elsewhere;
 * ``/v1/sessions/{session_id}`` (summary) and ``/v1/sessions/{session_id}/landmarks.csv``, ``refined.trc``,
   ``angles.mot`` — a finished stream's refined frames (:mod:`physiopose.web.records`), written with
   :mod:`physiopose.io`'s writers, for the tenant that streamed them.
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import os
 import re
 import tempfile
 from pathlib import Path
@@ -27,28 +28,12 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from physiopose.service.context import json_response, require_principal
 from physiopose.service.db import Principal
-from physiopose.web import records
+from physiopose.web import assets, records
+from physiopose.web.assets import ENV_MODULES, POSE_FILES, THREE_FILES
 
 __all__ = ["POSE_FILES", "node_modules", "router"]
 
 STATIC = Path(__file__).parent / "static"
-ENV_MODULES = "PHYSIOPOSE_WEB_MODULES"
-POSE_FILES = (
-    "pose.js",
-    "pose_solution_packed_assets_loader.js",
-    "pose_solution_packed_assets.data",
-    "pose_solution_simd_wasm_bin.js",
-    "pose_solution_simd_wasm_bin.wasm",
-    "pose_solution_simd_wasm_bin.data",
-    "pose_solution_wasm_bin.js",
-    "pose_solution_wasm_bin.wasm",
-    "pose_web.binarypb",
-    "pose_landmark_lite.tflite",
-    "pose_landmark_full.tflite",
-    "pose_landmark_heavy.tflite",
-)
-"""The files of ``@mediapipe/pose`` the page may load (every file of the package but its README and typings)."""
-THREE_FILES = ("build/three.module.js", "examples/jsm/controls/OrbitControls.js")
 _PAGE_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 _TYPES = {
     ".js": "text/javascript",
@@ -79,18 +64,14 @@ router = APIRouter()
 
 
 def node_modules() -> Path:
-    """Where the page's npm packages are: ``$PHYSIOPOSE_WEB_MODULES``, else ``<repository>/web/node_modules``."""
-    env = os.environ.get(ENV_MODULES)
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "web" / "node_modules"
+    """Where the page's npm files are: ``$PHYSIOPOSE_WEB_MODULES``, else the package's ``web/vendor`` (a wheel),
+    else ``<repository>/web/node_modules`` (a checkout): :func:`physiopose.web.assets.asset_root`."""
+    return assets.asset_root()
 
 
 def missing_assets() -> list[str]:
     """The asset files the page needs that are not installed (empty when it can run)."""
-    root = node_modules()
-    need = [f"@mediapipe/pose/{f}" for f in POSE_FILES] + [f"three/{f}" for f in THREE_FILES]
-    return [n for n in need if not (root / n).is_file()]
+    return assets.missing(node_modules())
 
 
 def _missing_page(missing: list[str]) -> str:
@@ -101,8 +82,9 @@ def _missing_page(missing: list[str]) -> str:
         "</head><body><h1>The device page's assets are not installed</h1>"
         f"<p>The page runs BlazePose in your browser from files this server serves itself, and it cannot find "
         f"them under <code>{node_modules()}</code>:</p><ul>{shown}{more}</ul>"
-        "<p>Install them in the repository with <code>npm ci --prefix web</code> (Node.js and npm needed; "
-        f"the README's set-up command does it), or point <code>{ENV_MODULES}</code> at a <code>node_modules</code> "
+        "<p>A wheel of physiopose carries them (its build copies them in); a checkout installed in editable mode "
+        "serves them from <code>web/node_modules</code>: install them there with <code>npm ci --prefix web</code> "
+        f"(Node.js and npm needed), or point <code>{ENV_MODULES}</code> at a <code>node_modules</code> "
         "folder holding <code>@mediapipe/pose</code> and <code>three</code>, then reload.</p>"
         "<p>The REST and WebSocket API (<code>/v1/...</code>) work without them.</p></body></html>"
     )

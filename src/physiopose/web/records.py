@@ -161,7 +161,7 @@ class FinishedRecord:
             v = a["angles"][det, k] if det.any() else np.zeros(0)
             v = v[np.isfinite(v)]
             rom[name] = (
-                {"min": float(v.min()), "max": float(v.max()), "range": float(v.max() - v.min())} if v.size else None
+                {"min": float(np.min(v)), "max": float(np.max(v)), "range": float(np.ptp(v))} if v.size else None
             )
         m = self.meta
         return {
@@ -276,7 +276,9 @@ def write_spool(rec: SessionRecord) -> Path:
     tmp = d / f".{rec.session_id}.tmp.npz"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, meta=np.array(json.dumps(rec.meta())), **rec.arrays())
+        # an Any-typed mapping: NumPy 2's stubs type **kwds so that a dict of arrays seems to hit allow_pickle
+        arrays: dict[str, Any] = dict(rec.arrays())
+        np.savez(fh, meta=np.array(json.dumps(rec.meta())), **arrays)
     os.replace(tmp, path)
     return path
 
