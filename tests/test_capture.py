@@ -415,3 +415,51 @@ def test_a_bundle_not_shipped_names_the_ones_that_are(tmp_path: Path, monkeypatc
         capture.bundled_model("heavy")
     with pytest.raises(FileNotFoundError, match=r"full pose model is not in this installation; shipped: pose_landm"):
         capture.bundled_model("full")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the clock MediaPipe is given (capture.CLOCKS)
+# ---------------------------------------------------------------------------------------------------------------
+def test_unknown_clock_is_refused(clip: Path) -> None:
+    pytest.importorskip("mediapipe")
+    with pytest.raises(ValueError, match=r"clock must be one of \['legacy', 'container'\]"):
+        extract_landmarks(clip, clock="wall")
+
+
+def test_the_clocks_agree_on_a_30_fps_video(clip: Path, result: LandmarkSequence) -> None:
+    """At 30 frames/s the container's time stamps are the legacy clock's: the same landmarks."""
+    res = extract_landmarks(clip, clock="container")
+    assert res.model == result.model + ":clock=container"
+    np.testing.assert_array_equal(res.normalized, result.normalized)
+    np.testing.assert_array_equal(res.time_s, result.time_s)
+
+
+@pytest.fixture(scope="module")
+def clip_60fps(clip: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The clip's frames written at 60 frames/s."""
+    cv2 = pytest.importorskip("cv2")
+    path = tmp_path_factory.mktemp("clip60") / "clip60.mp4"
+    vw = _writer(path, 60.0, SIZE)
+    cap = cv2.VideoCapture(str(clip))
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        vw.write(frame)
+    cap.release()
+    vw.release()
+    return path
+
+
+def test_at_60_fps_the_clocks_differ_but_the_times_are_the_containers(clip_60fps: Path) -> None:
+    pytest.importorskip("mediapipe")
+    legacy = extract_landmarks(clip_60fps)
+    container = extract_landmarks(clip_60fps, clock="container")
+    n = N_BLACK + N_PERSON
+    for res in (legacy, container):
+        np.testing.assert_allclose(res.time_s, np.arange(n) / 60.0, atol=2e-3)  # time_s: the container's
+    both = legacy.detected & container.detected
+    assert both.sum() > 10
+    # the smoothing filter saw the motion at half the speed with the legacy clock: other (close) landmarks
+    diff = np.abs(legacy.normalized[both, :, :2] - container.normalized[both, :, :2])
+    assert diff.max() > 0 and np.median(diff) < 0.01

@@ -1,7 +1,8 @@
 """BlazePose front end: run MediaPipe Pose on a video (or a webcam) and collect its landmarks as arrays.
 
-The back end is MediaPipe's Tasks API, ``mediapipe.tasks.python.vision.PoseLandmarker`` in VIDEO running mode,
-fed the container timestamps (ms, made strictly increasing), from a ``.task`` bundle:
+The back end is MediaPipe's Tasks API, ``mediapipe.tasks.python.vision.PoseLandmarker`` in VIDEO running mode
+(time stamps strictly increasing: by default the legacy solution's 30 frames/s clock, or the container's; see
+:data:`CLOCKS`), from a ``.task`` bundle:
 
 * ``model=None`` or one of ``"lite"``, ``"full"``, ``"heavy"``: the bundles shipped with physiopose
   (``physiopose/data/models/pose_landmarker_<name>.task``; heavy in the ``physiopose[heavy]`` extra), built by
@@ -53,6 +54,21 @@ MODELS_DIR = Path(__file__).resolve().parent / "data" / "models"
 MODEL_NAMES = ("lite", "full", "heavy")
 """Names ``model`` accepts for the shipped bundles (``pose_landmarker_<name>.task``)."""
 DEFAULT_MODEL = "full"
+
+LEGACY_CLOCK_FPS = 30.0
+CLOCKS = ("legacy", "container")
+"""The time stamps ``PoseLandmarker.detect_for_video`` is given, which set how its landmark smoothing filter
+treats motion between frames (the frames' ``time_s`` are the container's time stamps either way):
+
+* ``"legacy"`` (the default): frame index × 1/30 s, whatever the video's rate: what mediapipe's legacy
+  ``solutions.pose`` did (``SolutionBase.process`` steps its clock by 33,333 µs per frame "to simulate the 30 fps
+  video"), and what physiopose's engine was tuned and checked with on pose2sim-single (60 frames/s).
+* ``"container"``: the container's presentation times. Measured on pose2sim-single (``evaluate --multiview``,
+  mean of the four 60 frames/s views; CHANGELOG.md): MPJPE 3D / XY / mean angle error 111.2 mm / 64.4 mm / 11.2°
+  against 97.2 / 50.8 / 10.7 with the legacy clock (mediapipe 0.10.21's legacy path: 95.3 / 48.1 / 10.7): the
+  filter then smooths a 60 frames/s video half as much, and BlazePose's left/right flips on cam02 multiply.
+  On a 30 frames/s video the two are the same."""
+DEFAULT_CLOCK = "legacy"
 
 _VIDEO_HINT = "install the video extras with `pip install physiopose[video]`"
 
@@ -411,6 +427,8 @@ class LandmarkStream:
         return_images: attach each decoded BGR frame to its :class:`FrameLandmarks`.
         min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
         rotate: turn every frame this many degrees clockwise after the rotation tag (:func:`rotate_frame`).
+        clock: the time stamps MediaPipe is given (:data:`CLOCKS`; the frames' ``time_s`` are the container's
+            either way).
     """
 
     def __init__(
@@ -424,9 +442,13 @@ class LandmarkStream:
         min_detection_confidence: float = 0.5,
         min_tracking_confidence: float = 0.5,
         rotate: int = 0,
+        clock: str = DEFAULT_CLOCK,
     ):
         if max_frames is not None and max_frames < 0:
             raise ValueError(f"max_frames must be >= 0 or None, got {max_frames}")
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {list(CLOCKS)}, got {clock!r}")
+        self.clock = clock
         self.rotate = check_rotation(rotate)
         self._cv2 = _import_cv2()
         # open the source first so that a bad path fails before mediapipe is loaded
@@ -436,7 +458,7 @@ class LandmarkStream:
         except BaseException:
             self._cap.release()
             raise
-        self.model: str = self._backend.name
+        self.model: str = self._backend.name + (":clock=container" if clock == "container" else "")
         fps = float(self._cap.get(self._cv2.CAP_PROP_FPS) or 0.0)
         self.fps: float = fps if math.isfinite(fps) and fps > 0 else float("nan")
         n = int(self._cap.get(self._cv2.CAP_PROP_FRAME_COUNT) or 0)
@@ -497,7 +519,8 @@ class LandmarkStream:
                 t = self._timestamp_s(index, t_start, last_t)
                 last_t = t
                 rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-                normalized, world, vis, pres = self._backend.process(rgb, int(round(t * 1000.0)))
+                ms = index * 1000.0 / LEGACY_CLOCK_FPS if self.clock == "legacy" else t * 1000.0
+                normalized, world, vis, pres = self._backend.process(rgb, int(round(ms)))
                 self.elapsed_s += time.perf_counter() - t0
                 if self.progress and (index % 25 == 0):
                     total = f"/{self.frame_count_hint}" if self.frame_count_hint else ""
@@ -679,6 +702,7 @@ def iter_landmarks(
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
     rotate: int = 0,
+    clock: str = DEFAULT_CLOCK,
 ) -> Generator[FrameLandmarks, None, None]:
     """Yield BlazePose results frame by frame from a video file or a camera (e.g. a webcam, index 0).
 
@@ -698,6 +722,7 @@ def iter_landmarks(
         min_detection_confidence=min_detection_confidence,
         min_tracking_confidence=min_tracking_confidence,
         rotate=rotate,
+        clock=clock,
     ) as stream:
         yield from stream
 
@@ -711,6 +736,7 @@ def extract_landmarks(
     min_detection_confidence: float = 0.5,
     min_tracking_confidence: float = 0.5,
     rotate: int = 0,
+    clock: str = DEFAULT_CLOCK,
 ) -> LandmarkSequence:
     """Run BlazePose on every frame of a video file.
 
@@ -722,6 +748,7 @@ def extract_landmarks(
         max_frames: process only the first ``max_frames`` frames.
         min_detection_confidence, min_tracking_confidence: passed to MediaPipe.
         rotate: turn the frames this many degrees clockwise after the rotation tag (:func:`rotate_frame`).
+        clock: the time stamps MediaPipe is given (:data:`CLOCKS`).
 
     Returns:
         :class:`~physiopose.io.LandmarkSequence` with ``T`` = number of decoded frames (frames without a person
@@ -742,6 +769,7 @@ def extract_landmarks(
         min_detection_confidence=min_detection_confidence,
         min_tracking_confidence=min_tracking_confidence,
         rotate=rotate,
+        clock=clock,
     ) as stream:
         frames = list(stream)
         if not frames and max_frames != 0:
