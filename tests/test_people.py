@@ -19,8 +19,9 @@ from physiopose import io as pio  # noqa: E402
 SPORTS2D = Path("/work/shared/data/sports2d-demo/demo.mp4")
 CliRunner = typer_testing.CliRunner
 # what a viewer sees in the Sports2D demo (issue 9): the man on the box, a woman leaving at the left edge, a man
-# crouching on the right
-EXPECTED = [(3, 168), (170, 200), (202, 226)]
+# crouching on the right; the frames as MediaPipe's Tasks API tracker (full model) follows them (mediapipe
+# 0.10.21's legacy solutions.pose gave 3-168, 170-200, 202-226: each change two frames apart)
+EXPECTED = [(3, 166), (168, 201), (203, 226)]
 
 
 def invoke(*args):
@@ -68,7 +69,7 @@ def test_person_change_warned_in_one_line(sports2d_run):
     _, res = sports2d_run
     warnings = _lines(res.stderr, "physiopose: warning: ")
     assert len(warnings) == 1
-    assert "person 1 frames 170-200" in warnings[0] and "--person" in warnings[0]
+    assert "person 1 frames 168-201" in warnings[0] and "--person" in warnings[0]
 
 
 def test_person_segments_in_summary(sports2d_run):
@@ -82,10 +83,10 @@ def test_person_segments_in_summary(sports2d_run):
 def test_each_person_refined_apart(sports2d_run, sports2d, tmp_path):
     """Bone ratios restart at a person change: person 1 refined within the whole run equals person 1 alone."""
     out, _ = sports2d_run
-    res = invoke("refine", sports2d, "-o", tmp_path / "one", "--frames", "170:202", "--no-report", "-q")
+    res = invoke("refine", sports2d, "-o", tmp_path / "one", "--frames", "168:202", "--no-report", "-q")
     assert res.exit_code == 0, res.output
-    whole = pd.read_csv(out / "bones.csv").iloc[170:202]
-    alone = pd.read_csv(tmp_path / "one" / "bones.csv").iloc[170:202]
+    whole = pd.read_csv(out / "bones.csv").iloc[168:202]
+    alone = pd.read_csv(tmp_path / "one" / "bones.csv").iloc[168:202]
     ratio_cols = [c for c in whole.columns if c.startswith("ratio_")]
     np.testing.assert_allclose(whole[ratio_cols].to_numpy(), alone[ratio_cols].to_numpy(), rtol=0, atol=1e-9)
 
@@ -113,7 +114,7 @@ def test_unknown_person_lists_people(sports2d, tmp_path):
     res = invoke("refine", sports2d, "-o", tmp_path / "p", "--person", "7")
     assert res.exit_code == 1
     (line,) = _lines(res.stderr, "physiopose: error: ")
-    assert "0: frames 3-168" in line
+    assert "0: frames 3-166" in line
     assert not (tmp_path / "p").exists()
 
 
@@ -258,7 +259,7 @@ def test_refine_all_people_follows_the_changes_of_person(sports2d, tmp_path):
         assert kept.min() == first and kept.max() == last
         df = pd.read_csv(out / r["folder"] / "angles.csv")
         assert set(df["person"].dropna().astype(int)) == {r["id"]}
-    res = invoke("refine", sports2d, "-o", tmp_path / "one", "--frames", "170:202", "--no-report", "-q")
+    res = invoke("refine", sports2d, "-o", tmp_path / "one", "--frames", "168:202", "--no-report", "-q")
     assert res.exit_code == 0, res.output
     alone = json.loads((tmp_path / "one" / "bone_ratios.json").read_text())
     assert json.loads((out / "person-1" / "bone_ratios.json").read_text()) == alone

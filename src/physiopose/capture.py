@@ -13,9 +13,9 @@ The back end is MediaPipe's Tasks API, ``mediapipe.tasks.python.vision.PoseLandm
 * ``model`` = path to another ``.task`` bundle.
 
 The legacy ``solutions.pose`` API (mediapipe <= 0.10.21, NumPy < 2, Python <= 3.12) is gone. On the bundled clip
-and Pose2Sim's four views the Tasks API's landmarks differ from it by a median 1.1-6.4 px in the image (the two
-track the person differently between frames; CHANGELOG.md has the figures), and ``evaluate --multiview`` on
-pose2sim-single is as accurate. The Tasks API reports per-landmark *presence* too.
+and Pose2Sim's four views the Tasks API's landmarks differ from its by a median 1.1 px (640×360) and 3.7-4.9 px
+(1080×1920) in the image, and ``evaluate --multiview`` on pose2sim-single gives the same mean angle error (10.7°)
+at an MPJPE 2 mm higher (CHANGELOG.md has the figures). The Tasks API reports per-landmark *presence* too.
 
 Frames are read with OpenCV. Timestamps come from the container (``CAP_PROP_POS_MSEC`` read right after each
 frame is decoded, which is that frame's presentation time), so variable-frame-rate files get their true times.

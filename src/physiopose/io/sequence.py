@@ -53,7 +53,7 @@ class LandmarkSequence:
         frame: ``(T,)`` frame numbers as stored (``0..T-1`` for files physiopose writes).
         presence: ``(T, 33)`` BlazePose presence in [0, 1], or ``None`` where the source does not report it.
         model, source: which pose model produced the landmarks and from what (a video path, ``camera:<index>``, a
-            file); empty when unknown. E.g. ``"mediapipe-0.10.21:solutions.pose:full"``.
+            file); empty when unknown. E.g. ``"mediapipe-1.5.0:tasks.PoseLandmarker:pose_landmarker_full.task"``.
         elapsed_s: wall-clock seconds spent decoding the video and running BlazePose (NaN when read from a file);
             not compared.
 
