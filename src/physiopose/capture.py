@@ -37,6 +37,7 @@ mediapipe and OpenCV are imported lazily, so ``import physiopose.capture`` works
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Generator, Iterator
@@ -130,6 +131,31 @@ time spent; :meth:`~physiopose.io.LandmarkSequence.save_npz`/``load_npz`` its ca
 # ---------------------------------------------------------------------------------------------------------------
 # pose back ends
 # ---------------------------------------------------------------------------------------------------------------
+def _close_quietly(close: Any) -> None:
+    """Call ``close()`` with file descriptor 2 on /dev/null: closing a MediaPipe 1.x task makes TensorFlow Lite
+    write ``INFO: [accelerator_registry.cc:43] DestroyAccelerator ...`` lines straight to fd 2, which no log level
+    setting reaches and which would break the CLI's one-line errors. ``physiopose --verbose``
+    (``physiopose.runner.VERBOSE_NATIVE_LOGS``) lets them through."""
+    runner = sys.modules.get("physiopose.runner")
+    if runner is not None and getattr(runner, "VERBOSE_NATIVE_LOGS", False):
+        close()
+        return
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+    except (OSError, ValueError):
+        close()
+        return
+    try:
+        os.dup2(devnull, 2)
+        close()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def _nan_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return (
         np.full((N_LANDMARKS, 3), np.nan),
@@ -185,7 +211,7 @@ class _TasksPose:
         return _landmarks_to_arrays(res.pose_landmarks[0], res.pose_world_landmarks[0], has_presence=True)
 
     def close(self) -> None:
-        self._landmarker.close()
+        _close_quietly(self._landmarker.close)
 
 
 _VERIFIED: dict[Path, str] = {}
@@ -622,7 +648,7 @@ class PeopleStream:
 
     def close(self) -> None:
         self._cap.release()
-        self._landmarker.close()
+        _close_quietly(self._landmarker.close)
 
     def __iter__(self) -> Iterator[PeopleFrame]:
         cv2 = self._cv2

@@ -83,4 +83,5 @@ def test_keys_create_command_prints_a_working_key(shared_server):
         timeout=60,
         check=True,
     ).stdout
-    assert key.split("_")[1] in listed and key.split("_")[2] not in listed
+    _, key_id, secret = key.split("_", 2)  # the secret is base64url: it may hold "_" itself
+    assert key_id in listed and secret not in listed
