@@ -566,7 +566,7 @@ def test_a_killed_workers_upload_spool_is_removed_when_the_server_restarts(tmp_p
 
 
 # --- 3. fair shares between tenants, admission control -----------------------------------------------------------
-def test_fair_share_drops_only_the_tenant_over_its_share():
+def test_fair_share_holds_back_only_the_tenant_over_its_share():
     from physiopose.service.fairness import FairShare
 
     now = [0.0]
@@ -586,16 +586,17 @@ def test_fair_share_drops_only_the_tenant_over_its_share():
     assert fair.share(2) == pytest.approx(0.5)
 
 
-def test_a_busy_worker_drops_the_flooders_frames_and_refuses_new_streams(tmp_path, svc_recording):
+def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):
     """Before: one tenant's flood made every tenant wait (p99 7 ms -> 2.7-4.5 s) and got the others' frames
     refused; no share per tenant, no admission control. Here the budget is tiny (one frame fills it for seconds),
-    so the shares are enforced from the first frame on."""
+    so the shares are enforced from the first frame on: the flooder's next frame waits (it is answered, late), the
+    other tenant's frame is answered at once, and a new stream is refused with 1013."""
     from service_helpers import ThreadServer
 
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'fair.sqlite3'}"
     keys = {"A": make_key(db_url, "flooder"), "B": make_key(db_url, "victim")}
-    with ThreadServer(db_url, warmup=False, worker_busy_share=1e-7, max_frame_rate=5000.0) as srv:
+    with ThreadServer(db_url, warmup=False, worker_busy_share=1e-6, max_frame_rate=5000.0) as srv:
         streams = {}
         for name in ("A", "B"):
             ws = connect(ws_url(srv.url), additional_headers=bearer(keys[name])).__enter__()
@@ -604,17 +605,34 @@ def test_a_busy_worker_drops_the_flooders_frames_and_refuses_new_streams(tmp_pat
             streams[name] = ws
         a, b = streams["A"], streams["B"]
         a.send(_frame(rec, 0, seq=0))
-        assert recv(a)["type"] == "result"  # within its share until it has used some of the worker's time
-        for t in range(1, 4):
-            a.send(_frame(rec, t, seq=t))
-            reply = recv(a)
-            assert reply["type"] == "error" and reply["code"] == "rate_limited" and "share" in reply["message"]
+        assert recv(a)["seq"] == 0  # within its share until it has used some of the worker's time
+        a.send(_frame(rec, 1, seq=1))  # now over its share: this one waits
         b.send(_frame(rec, 0, seq=0))
-        assert recv(b)["type"] == "result"  # the other tenant is not dropped for the flooder's usage
+        assert recv(b)["type"] == "result"  # the other tenant does not wait for the flooder's usage
+        with pytest.raises(TimeoutError):
+            a.recv(timeout=0)  # the flooder's frame is still waiting
         with connect(ws_url(srv.url), additional_headers=bearer(keys["B"])) as c:
             code, reason, _ = expect_close(c)
         assert code == 1013 and reason.startswith("server_busy"), (code, reason)
-        a.send(json.dumps({"type": "end"}))  # small messages still pass: the flooder can end its stream
-        assert recv(a)["type"] == "ended"
-        a.close()
-        b.close()
+        late = recv(a)  # answered once the flooder's usage has decayed to its share: late, not lost
+        assert late["type"] == "result" and late["seq"] == 1, late
+        for ws in (a, b):
+            ws.send(json.dumps({"type": "end"}))
+            ws.close()
+
+
+def test_the_wait_lasts_until_the_usage_has_decayed_to_the_share():
+    import math
+
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.4, clock=lambda: now[0])
+    fair.opened(1)
+    fair.opened(2)
+    fair.charge(1, 0.3)  # share 0.2: over it by a factor 1.5
+    fair.charge(2, 0.1)
+    assert fair.over_share(1) and not fair.over_share(2)
+    assert fair.wait_s(1) == pytest.approx(min(0.25, math.log(1.5)))
+    now[0] += math.log(1.5) + 1e-6
+    assert not fair.over_share(1)

@@ -10,13 +10,15 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
   is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
   time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
-* Each stream handles one message per turn of the event loop: a message already queued is returned without
-  suspending, and a stream with a backlog kept the loop for all of it while the others waited.
+* On a contended worker each stream handles one message per turn of the event loop: a message already queued is
+  returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
 * The worker is *contended* when its usage reaches ``worker_busy_share`` (0.8: 80 % of its core). Only then are
   shares enforced: each tenant's share is the budget split in proportion to its open streams on this worker (a
   tenant cannot get more by sending faster, only by having more streams, which ``max_streams_per_key`` bounds),
-  and a frame of a tenant over its share is dropped with ``rate_limited`` *before it is parsed*. Tenants within
-  their share are never dropped: the flooding tenant's frames are, its own streams only.
+  and the streams of a tenant over its share *wait*: they read no message until the tenant's usage has decayed to
+  its share. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
+  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
+  client's own sends block, and its frames are late, its own streams only. Tenants within their share never wait.
 * A new stream is refused (close 1013 ``server_busy``, retry later) while the worker is contended: admitting it
   would degrade the streams already open.
 
@@ -93,8 +95,16 @@ class FairShare:
         return 0.0 if u is None else u.decayed(self._clock())
 
     def over_share(self, tenant_id: int) -> bool:
-        """Drop this tenant's next frame? Only when the worker is contended and the tenant is over its share."""
+        """Must this tenant's streams wait? Only when the worker is contended and the tenant is over its share."""
         return self.contended() and self.usage(tenant_id) >= self.share(tenant_id)
+
+    def wait_s(self, tenant_id: int) -> float:
+        """How long until the tenant's usage has decayed to its share (between 5 and 250 ms: the share is checked
+        again then, and a revocation is noticed)."""
+        usage, share = self.usage(tenant_id), self.share(tenant_id)
+        if usage <= share or share <= 0:
+            return 0.005
+        return min(0.25, max(0.005, TAU_S * math.log(usage / share)))
 
     def admit(self) -> bool:
         """May a new stream open on this worker (it is not contended)?"""

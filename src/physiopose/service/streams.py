@@ -65,10 +65,6 @@ _FRAMES_DETECTED = metrics.FRAMES.labels("true")  # labelled children resolved o
 _FRAMES_EMPTY = metrics.FRAMES.labels("false")
 
 
-_SMALL_MESSAGE = 1024
-"""Messages up to this size are parsed even for a tenant over its share (an ``end``; a frame is ~6 KiB)."""
-
-
 class _Closed(Exception):
     """The session is over (the close has been sent or the client is gone)."""
 
@@ -189,11 +185,26 @@ class StreamSession:
     async def run(self) -> None:
         # the message is only an argument of _handle: while the stream waits for the next one, nothing holds the
         # last (its text, parsed lists and validated model were a quarter of an idle stream's memory)
-        while not await self._handle(await self._receive()):
-            # a message already queued is returned without suspending, so a stream with a backlog (a client
-            # sending as fast as it can) would keep the event loop for its whole backlog while every other stream
-            # of the worker waits: one message per turn (physiopose.service.fairness)
-            await asyncio.sleep(0)
+        fair = self.ctx.fair
+        while True:
+            if fair.enabled and self.refiner is not None:
+                await self._wait_for_share()
+            if await self._handle(await self._receive()):
+                return
+            if fair.enabled and fair.contended():
+                # a message already queued is returned without suspending, so a stream with a backlog (a client
+                # sending as fast as it can) keeps the event loop for its whole backlog while every other stream
+                # of the worker waits: on a busy worker, one message per turn (physiopose.service.fairness; not
+                # always: the extra turn of the loop per message slowed a worker catching up with a backlog)
+                await asyncio.sleep(0)
+
+    async def _wait_for_share(self) -> None:
+        """While the worker is busy and this stream's tenant is over its share, read nothing: the tenant's messages
+        wait in the connection (whose queue then stops reading the socket: the client's sends block), costing the
+        worker nothing, until the tenant's usage has decayed to its share."""
+        fair = self.ctx.fair
+        while not self.revoked and fair.over_share(self.tenant_id):
+            await asyncio.sleep(fair.wait_s(self.tenant_id))
 
     async def _receive(self) -> Message:
         """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
@@ -236,16 +247,11 @@ class StreamSession:
                 CLOSE_TOO_BIG, "message_too_big", f"message of {n_bytes} bytes exceeds the limit of {limit} bytes"
             )
         fair = self.ctx.fair
-        if self.refiner is not None and n_bytes > _SMALL_MESSAGE and fair.enabled and fair.over_share(self.tenant_id):
-            # a frame (start and end messages are small) of a tenant over its share of a busy worker: dropped
-            # before it costs a parse (physiopose.service.fairness)
-            await self.error("rate_limited", "this tenant's share of a busy server is used up; frame dropped")
-            return False
         try:
             m = CLIENT_MESSAGE.validate_json(text)
         except ValidationError as exc:
             await self._invalid(exc, text)
-            if self.refiner is not None:
+            if self.refiner is not None and fair.enabled:
                 fair.charge(self.tenant_id, time.thread_time() - c0)
             return False
         if isinstance(m, FrameMessage):
@@ -399,7 +405,8 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
-        self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
+        if self.ctx.fair.enabled:
+            self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
         session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
