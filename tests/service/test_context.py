@@ -9,12 +9,17 @@ from physiopose.service.context import starting_state
 from physiopose.service.db import Storage
 from physiopose.service.migrate import upgrade
 from physiopose.service.models import BoneRatios
-from physiopose.skeleton import BONE_TYPES
+from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS
 
 
-def _state(ratio: float, n: int) -> dict:
+def _state(shift: float, n: int) -> dict:
+    """A human state: the initial ratios with ``shift`` moved from the humerus to the ulna (the fixed ratios still
+    sum to 1, as the service requires since issue 22)."""
+    ratios = dict(INITIAL_RATIOS)
+    ratios["ulna"] += shift
+    ratios["humerus"] -= shift
     return {
-        "ratios": {t: ratio for t in BONE_TYPES},
+        "ratios": ratios,
         "std": {t: 0.002 for t in BONE_TYPES},
         "n_updates": {t: n for t in BONE_TYPES},
     }
@@ -31,17 +36,17 @@ def storage(tmp_path):
 
 def test_stored_state_given_ratios_reset_and_no_participant(storage):
     tenant = storage.get_or_create_tenant("t")
-    storage.put_participant(tenant, "anna", _state(0.11, 40), frames_total=40)
+    storage.put_participant(tenant, "anna", _state(0.001, 40), frames_total=40)
 
     resumed = starting_state(storage, tenant, "anna", None, reset=False)
     assert resumed.resumed and resumed.base_frames == 40
-    assert resumed.state_dict() == _state(0.11, 40)  # exactly as stored
+    assert resumed.state_dict() == _state(0.001, 40)  # exactly as stored
     assert resumed.state is not None and resumed.state.n_updates.tolist() == [40] * len(BONE_TYPES)
 
-    given = BoneRatios.model_validate(_state(0.12, 3))
+    given = BoneRatios.model_validate(_state(0.002, 3))
     explicit = starting_state(storage, tenant, "anna", given, reset=False)  # given ratios win over the stored ones
     assert not explicit.resumed and explicit.base_frames == 0 and explicit.record is not None
-    assert explicit.state_dict() == BoneRatioState.from_dict(_state(0.12, 3)).to_dict()
+    assert explicit.state_dict() == BoneRatioState.from_dict(_state(0.002, 3)).to_dict()
 
     reset = starting_state(storage, tenant, "anna", None, reset=True)
     assert not reset.resumed and reset.state is None and reset.state_dict() is None and reset.base_frames == 0
@@ -58,7 +63,7 @@ def test_stored_state_given_ratios_reset_and_no_participant(storage):
 
 def test_invalid_given_ratios_raise_value_error(storage):
     tenant = storage.get_or_create_tenant("t")
-    bad = _state(0.11, 1)
+    bad = _state(0.001, 1)
     del bad["ratios"]["ulna"]
     model = BoneRatios.model_construct(**bad)  # past the model's own checks: the state itself refuses it
     with pytest.raises(ValueError, match="missing.*ulna"):
