@@ -319,7 +319,10 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
                     return
                 t0 = time.perf_counter()
                 c0 = cpu_marks()
-                status = await coro
+                try:
+                    status = await coro
+                except Exception as exc:  # noqa: BLE001 - one attack's client failing must not lose the table
+                    status = f"benchmark client failed: {type(exc).__name__}"
                 rest = min_s - (time.perf_counter() - t0)
                 if rest > 0:
                     await asyncio.sleep(rest)
@@ -437,12 +440,16 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             async def max_jobs(n: int) -> str:
                 async def one_job(i: int) -> str:
                     t = time.perf_counter()
-                    r = await client.post(
-                        "/v1/refine",
-                        content=max_parquet,
-                        headers={**bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"},
-                    )
-                    body = await r.aread()
+                    try:
+                        r = await client.post(
+                            "/v1/refine",
+                            content=max_parquet,
+                            headers={**bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"},
+                            timeout=1800,  # one took 164 s on the loaded 2-core host; three share two workers
+                        )
+                        body = await r.aread()
+                    except httpx.HTTPError as exc:
+                        return f"{type(exc).__name__} after {time.perf_counter() - t:.0f} s"
                     return f"{r.status_code} ({len(body) / 1e6:.0f} MB, {time.perf_counter() - t:.0f} s)"
 
                 return "; ".join(await asyncio.gather(*[one_job(i) for i in range(n)]))
