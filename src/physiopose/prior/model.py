@@ -22,6 +22,7 @@ import json
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,7 +71,7 @@ class PosturePrior:
     def save(self, path: str | Path) -> Path:
         """Write the ``.npz`` (module docstring); returns the path."""
         p = Path(path)
-        arrays: dict[str, np.ndarray] = {
+        arrays: dict[str, Any] = {
             "format": np.array(FORMAT),
             "meta": np.array(json.dumps(self.meta, sort_keys=True)),
             "taps_s": np.asarray(self.taps_s, dtype=np.float64),
