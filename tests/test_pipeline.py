@@ -1,4 +1,12 @@
-"""End-to-end behaviour of the refinement on a synthetic person with known bones and a known camera."""
+"""End-to-end behaviour of the refinement on a synthetic person with known bones and a known camera.
+
+The accuracy checks on the synthetic person run the engine without the posture prior (``NO_PRIOR``): the prior
+learnt BlazePose's landmark definitions (its hips ~3 cm above the joint centres, its knees higher along the
+thigh: docs/PRIOR.md), which the synthetic person's 2D does not have, so with it the synthetic MPJPE is hardly
+better than the noisy input's (0.99× at ``w_prior`` 3, 0.75× at 1, 0.83× without), while its angles still improve
+(0.69×). The prior's accuracy is measured on motion capture with real BlazePose output (README, "Accuracy");
+its behaviour in the step is tested below and in ``tests/prior``.
+"""
 
 import numpy as np
 import pytest
@@ -9,11 +17,13 @@ from physiopose.pipeline import FIXED_SUM_PER_HEIGHT
 from physiopose.skeleton import JOINTS, fixed_bone_sum, swap_labels
 from physiopose.synthetic import synthetic_recording
 
+NO_PRIOR = pp.RefinementConfig(prior="none")
+
 
 @pytest.fixture(scope="module")
 def refined(recording):
     rec = recording
-    return pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    return pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera, config=NO_PRIOR)
 
 
 def test_refinement_recovers_the_posture_better_than_blazepose(recording, refined):
@@ -80,11 +90,20 @@ def test_missing_frames_come_out_nan_and_the_stream_continues(short_recording):
     n, w = rec.normalized.copy(), rec.world.copy()
     n[10:15] = np.nan
     w[10:15] = np.nan
-    res = pp.refine_sequence(n, w, rec.visibility, rec.fps, rec.camera)
+    res = pp.refine_sequence(n, w, rec.visibility, rec.fps, rec.camera, config=NO_PRIOR)
     assert np.isnan(res.world[10:15]).all() and not res.detected[10:15].any()
     assert np.isfinite(res.world[15:]).all()
     assert metrics.mpjpe(res.world[15:], rec.true_world[15:]) < metrics.mpjpe(rec.world[15:], rec.true_world[15:])
     assert np.isnan(res.angles["left_knee_flexion"][12])
+
+
+def test_the_prior_improves_the_synthetic_persons_angles(recording):
+    """With the prior the body angles still improve on the synthetic person (the MPJPE hardly does: docstring)."""
+    rec = recording
+    res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    assert metrics.mean_angle_error(res.world, rec.true_world) < 0.8 * metrics.mean_angle_error(
+        rec.world, rec.true_world
+    )
 
 
 def test_learnt_ratios_are_accepted_back(recording, refined):
@@ -134,7 +153,7 @@ def test_a_relabelling_that_persists_restarts_on_blazeposes_labels(short_recordi
         swap_labels(w[:5], True, True),
         swap_labels(v[:5], True, True, axis=-1),
     )
-    res = pp.refine_sequence(n, w, v, rec.fps, rec.camera)
+    res = pp.refine_sequence(n, w, v, rec.fps, rec.camera, config=NO_PRIOR)
     run = int(pp.pipeline.DEFAULT_CONFIG.max_relabel_s * rec.fps)
     assert res.swapped[5 : 5 + run].all()  # consistent with its (wrong) start ...
     assert not res.swapped[6 + run :].any()  # ... until it restarts on BlazePose's labels
@@ -188,7 +207,7 @@ def test_default_camera_refinement_beats_blazepose_over_recordings():
     blazepose, refined = [], []
     for seed in range(16):
         rec = synthetic_recording(n_frames=60, fps=30.0, seed=seed)
-        res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps)
+        res = pp.refine_sequence(rec.normalized, rec.world, rec.visibility, rec.fps, config=NO_PRIOR)
         blazepose.append(metrics.mpjpe(rec.world, rec.true_world))
         refined.append(metrics.mpjpe(res.world, rec.true_world))
     assert np.mean(refined) < 0.95 * np.mean(blazepose)
