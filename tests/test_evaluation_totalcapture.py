@@ -250,9 +250,11 @@ def test_results_have_the_new_fields(tc_eval):
             assert d["spikes"]["total"] == sum(res["views"][n]["methods"][m]["spikes"]["total"] for n in members)
             pooled = np.concatenate([ev.scores[n][m].angles[k] for n in members for k in ev.scores[n][m].angles])
             assert d["angle_error_p95_deg"] == pytest.approx(np.nanpercentile(pooled, 95))
-    # the refinement (calibrated camera) beats BlazePose's world landmarks on this easy synthetic motion
+    # the refinement (calibrated camera) beats BlazePose's world landmarks on this easy synthetic motion; in MPJPE
+    # without the posture prior (it learnt BlazePose's landmark definitions, which the synthetic person's 2D lacks:
+    # tests/test_pipeline.py's docstring)
     s = res["summary"]["all"]
-    assert s["refined_reset"]["mpjpe_3d_mm"]["mean"] < s["blazepose"]["mpjpe_3d_mm"]["mean"]
+    assert s["refined_no_prior"]["mpjpe_3d_mm"]["mean"] < s["blazepose"]["mpjpe_3d_mm"]["mean"]
     assert s["refined_reset"]["bone_length_variance_mm2"]["mean"] < s["blazepose"]["bone_length_variance_mm2"]["mean"]
 
 
