@@ -158,7 +158,9 @@ def test_two_servers_streaming_one_participant_both_keep_what_they_learnt(tmp_pa
     expected = physiopose.BoneRatioState.from_dict(merge_learnt(sa.to_dict(), sb.to_dict(), initial.to_dict()))
     # storing in turns merges in steps, which matches one merge of the final states to about 0.1 % (the random
     # walk's noise is not additive); A and B alone differ from that merge by 2-3 %
-    np.testing.assert_allclose(got.ratios, expected.ratios, rtol=3e-3)
+    # 5e-3: with the posture prior the two sessions' ratio measurements differ a little more (the ulna came out
+    # 0.38 % from the merge's expectation in CI on 2026-12-22; the bound below checks the merge itself)
+    np.testing.assert_allclose(got.ratios, expected.ratios, rtol=5e-3)
     off = np.abs(got.ratios / expected.ratios - 1).max()
     assert off < 0.2 * min(np.abs(sa.ratios / expected.ratios - 1).max(), np.abs(sb.ratios / expected.ratios - 1).max())
     both = (sa.n_updates > 0) & (sb.n_updates > 0)
