@@ -35,6 +35,7 @@ from physiopose.prior.synthesis import fit_error_model
 from physiopose.prior.training import TrainingOptions, train
 from physiopose.prior.validation import blazepose_pairs, validate
 
+TRAINING_SUBJECTS = ("S3", "S4", "S5")
 TUNING = ("acting3", "freestyle1")
 HELD_OUT = ("freestyle2", "freestyle3")
 LICENCE = (
@@ -62,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
-    if "S2" in subjects or "S1" in subjects:
-        ap.error("S2 is the team's held-out check and S1 the development set: train on other subjects")
+    if not set(subjects) <= set(TRAINING_SUBJECTS):
+        ap.error(f"train on {', '.join(TRAINING_SUBJECTS)} only (S1 is the development set; the others are held out)")
     t0 = time.perf_counter()
     mocap = read_totalcapture(args.root, subjects)
     cal = read_calibration(args.root / "totalcapture_dataset" / "calibration_params.json")

@@ -20,7 +20,8 @@ def test_shipped_prior_states_its_licence_and_data():
     meta = load_prior().meta
     assert "research use only" in meta["licence"]
     assert meta["training_data"] and all(d["sha256"] for d in meta["training_data"])
-    assert not any("/S2/" in d["name"] or d["name"].startswith("TotalCapture/S2") for d in meta["training_data"])
+    subjects = {d["name"].split("/")[1] for d in meta["training_data"]}
+    assert subjects == {"S3", "S4", "S5"}  # only the training subjects, by name
 
 
 def test_round_trip(tmp_path, tiny_prior):
