@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         default=False,
         help="mirrored and rescaled bodies (off for the shipped prior, which was made with --no-augment)",
     )
+    ap.add_argument("--mix-arms", type=float, default=0.0, help="share of samples given another frame's arms")
+    ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
+    ap.add_argument("--threads", type=int, default=2, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
@@ -80,14 +83,17 @@ def main(argv: list[str] | None = None) -> int:
     tuning, held_out = s1(TUNING), s1(HELD_OUT)
     error_model = fit_error_model(blazepose_pairs(tuning))
     print(f"error model from {len(tuning)} S1 tuning camera-sequences: p_gross {error_model.p_gross:.3f}")
+    taps = tuple(float(t) for t in args.taps.split(",")) if args.taps else TAPS_S
     options = TrainingOptions(
         hidden=tuple(int(h) for h in args.hidden.split(",")),
         rounds=args.rounds,
         samples_per_round=args.samples_per_round,
         epochs_per_round=args.epochs_per_round,
         seed=args.seed,
-        taps_s=(0.0,) if args.single_frame else TAPS_S,
+        taps_s=(0.0,) if args.single_frame else taps,
         augment=args.augment,
+        mix_arms=args.mix_arms,
+        threads=args.threads,
     )
     meta = {
         "licence": LICENCE,

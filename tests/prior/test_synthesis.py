@@ -84,3 +84,47 @@ def test_augmented_bodies_keep_the_motion_and_change_the_segments(synthetic_moca
     ratio = total_length(other) / total_length(x)
     assert np.allclose(ratio, ratio[:, :1], rtol=0.02)  # one body per sample, on all its taps
     assert ratio[:, 0].std() > 0.005  # … and a different one per sample
+
+
+def test_recombined_arms_keep_the_trunk_legs_and_arm_lengths(synthetic_mocap):
+    """Another frame's arms on a sample's trunk: trunk and legs untouched, arm segments as long as the donor's,
+    and the donor's elbow angle (a shape within the arm) kept."""
+    from physiopose.prior.synthesis import recombine_arms
+    from physiopose.skeleton import J_L_SHOULDER, JOINT_OF_LANDMARK, L_ELBOW, L_WRIST
+
+    x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
+    donors = synthetic_mocap[100:140].reshape(8, 5, 12, 3)
+    mask = np.array([True, False] * 4)
+    mixed = recombine_arms(x, donors, mask)
+    el, wr = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[L_WRIST]
+    arms = [el, wr, JOINT_OF_LANDMARK[L_ELBOW + 1], JOINT_OF_LANDMARK[L_WRIST + 1]]
+    rest = [j for j in range(N_JOINTS) if j not in arms]
+    np.testing.assert_array_equal(mixed[:, :, rest], x[:, :, rest])
+    np.testing.assert_array_equal(mixed[~mask], x[~mask])
+
+    def upper_arm(a):
+        return np.linalg.norm(a[..., el, :] - a[..., J_L_SHOULDER, :], axis=-1)
+
+    def elbow_cos(a):
+        u, f = a[..., J_L_SHOULDER, :] - a[..., el, :], a[..., wr, :] - a[..., el, :]
+        return np.sum(u * f, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(f, axis=-1)
+
+    np.testing.assert_allclose(upper_arm(mixed[mask]), upper_arm(donors[mask]), rtol=1e-9)
+    np.testing.assert_allclose(elbow_cos(mixed[mask]), elbow_cos(donors[mask]), atol=1e-9)
+    assert np.abs(mixed[mask][:, :, arms] - x[mask][:, :, arms]).max() > 0.01  # the arms did change
+
+
+def test_recombining_a_sample_with_itself_changes_nothing(synthetic_mocap):
+    from physiopose.prior.synthesis import recombine_arms
+
+    x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
+    np.testing.assert_allclose(recombine_arms(x, x, np.ones(8, bool)), x, atol=1e-12)
+
+
+def test_synthesize_without_mixing_draws_as_before(synthetic_mocap):
+    """mix_arms=0 draws no extra random numbers: priors trained before it existed are reproducible."""
+    a = synthesize(np.random.default_rng(5), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S)
+    b = synthesize(np.random.default_rng(5), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S, mix_arms=0.0)
+    np.testing.assert_array_equal(a[0], b[0])
+    c = synthesize(np.random.default_rng(5), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S, mix_arms=1.0)
+    assert not np.array_equal(a[1], c[1])

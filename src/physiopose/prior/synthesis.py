@@ -10,6 +10,9 @@ landscape or portrait (phones and webcams) — so that the model does not learn 
 its segments are rescaled by independent factors (pelvis, trunk, each humerus, forearm, femur and tibia: ±6 %
 standard deviation, Winter's anthropometric spread), so that three subjects' motion does not teach three bodies.
 
+**New poses** (:func:`recombine_arms`): with some probability a sample gets the arms of another random frame
+(relative to its thorax), so that the network sees arm poses with trunks and legs they were not recorded with.
+
 **BlazePose's error model** (:class:`ErrorModel`, fitted by :func:`fit_error_model` on BlazePose/ground-truth pairs).
 BlazePose's landmarks are not motion capture's joint centres, and its errors are smooth in time. Per joint ``j``:
 
@@ -292,25 +295,14 @@ def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: floa
     return out
 
 
-def synthesize(
-    rng: np.random.Generator,
-    sequences: list[np.ndarray],
-    fps: list[float],
-    n: int,
-    error_model: ErrorModel,
-    taps_s: tuple[float, ...],
-    augment: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
-    frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
-    camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`), and the true limb
-    inclinations ``(n, 13)`` at that frame.
-
-    Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
+def _draw_frames(
+    rng: np.random.Generator, sequences: list[np.ndarray], fps: list[float], n: int, taps_s: tuple[float, ...]
+) -> np.ndarray:
+    """``n`` random frames of random sequences (weighted by length) with their taps: ``(n, K, 12, 3)``; taps before
+    a sequence's start repeat its first frame."""
     lengths = np.array([len(s) for s in sequences])
     seq = rng.choice(len(sequences), size=n, p=lengths / lengths.sum())
-    k_taps = len(taps_s)
-    joints = np.empty((n, k_taps, N_JOINTS, 3))
+    joints = np.empty((n, len(taps_s), N_JOINTS, 3))
     for i in range(len(sequences)):
         sel = np.flatnonzero(seq == i)
         if not len(sel):
@@ -319,6 +311,69 @@ def synthesize(
         for k, tau in enumerate(taps_s):
             idx = np.maximum(t0 - int(round(tau * fps[i])), 0)
             joints[sel, k] = sequences[i][idx]
+    return joints
+
+
+_ARMS = ((J_L_SHOULDER, _J[L_ELBOW], _J[L_WRIST]), (J_R_SHOULDER, _J[R_ELBOW], _J[R_WRIST]))
+
+
+def thorax_frames(joints: np.ndarray) -> np.ndarray:
+    """``(..., 12, 3)`` joints → ``(..., 3, 3)`` thorax frames (columns: towards the left shoulder; up the trunk,
+    from the hip to the shoulder mid-point, made orthogonal to the first; their cross product)."""
+    lat = joints[..., J_L_SHOULDER, :] - joints[..., J_R_SHOULDER, :]
+    lat = lat / (np.linalg.norm(lat, axis=-1, keepdims=True) + 1e-12)
+    sh_mid = 0.5 * (joints[..., J_L_SHOULDER, :] + joints[..., J_R_SHOULDER, :])
+    hip_mid = 0.5 * (joints[..., J_L_HIP, :] + joints[..., J_R_HIP, :])
+    up = sh_mid - hip_mid
+    up = up - np.sum(up * lat, axis=-1, keepdims=True) * lat
+    up = up / (np.linalg.norm(up, axis=-1, keepdims=True) + 1e-12)
+    return np.stack([lat, up, np.cross(lat, up)], axis=-1)
+
+
+def recombine_arms(joints: np.ndarray, donors: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """New poses from recorded ones: for the samples where ``mask`` ``(N,)`` is set, both arms of ``donors``
+    ``(N, K, 12, 3)`` (elbows and wrists relative to their shoulder, in the donor's thorax frame,
+    :func:`thorax_frames`) on the trunk and legs of ``joints`` ``(N, K, 12, 3)``, tap by tap.
+
+    Arms move largely independently of the legs and of where the trunk faces, and three subjects' takes hold few of
+    their combinations; the two arms stay together (their coordination is kept). Returns a new array."""
+    out = joints.copy()
+    if not mask.any():
+        return out
+    rec, don = joints[mask], donors[mask]
+    r_rec, r_don = thorax_frames(rec), thorax_frames(don)
+    to_rec = np.einsum("nkab,nkcb->nkac", r_rec, r_don)  # R_rec · R_donᵀ
+    mixed = rec.copy()
+    for shoulder, elbow, wrist in _ARMS:
+        for j in (elbow, wrist):
+            rel = don[:, :, j] - don[:, :, shoulder]
+            mixed[:, :, j] = rec[:, :, shoulder] + np.einsum("nkab,nkb->nka", to_rec, rel)
+    out[mask] = mixed
+    return out
+
+
+def synthesize(
+    rng: np.random.Generator,
+    sequences: list[np.ndarray],
+    fps: list[float],
+    n: int,
+    error_model: ErrorModel,
+    taps_s: tuple[float, ...],
+    augment: bool = True,
+    mix_arms: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
+    frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
+    camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`; with probability
+    ``mix_arms``, the arms of another random frame: :func:`recombine_arms`), and the true limb inclinations
+    ``(n, 13)`` at that frame.
+
+    Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
+    k_taps = len(taps_s)
+    joints = _draw_frames(rng, sequences, fps, n, taps_s)
+    if mix_arms > 0.0:
+        donors = _draw_frames(rng, sequences, fps, n, taps_s)
+        joints = recombine_arms(joints, donors, rng.random(n) < mix_arms)
     if augment:
         joints = augment_bodies(rng, joints)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])

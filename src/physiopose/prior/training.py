@@ -36,6 +36,8 @@ class TrainingOptions:
     augment: bool = False
     """Mirrored and rescaled bodies (:func:`physiopose.prior.synthesis.augment_bodies`); off for the shipped prior
     (on S1 it cost 0.15° on the tuning takes and 0.08° on the held-out ones: docs/PRIOR.md)."""
+    mix_arms: float = 0.0
+    """Share of samples given another frame's arms (:func:`physiopose.prior.synthesis.recombine_arms`)."""
 
 
 def _import_torch():
@@ -68,7 +70,9 @@ def train(
     rng = np.random.default_rng(options.seed)
     nf = n_features(len(options.taps_s))
     # standardisation from a first draw
-    x0, _ = synthesize(rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment)
+    x0, _ = synthesize(
+        rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms
+    )
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
     layers: list = []
@@ -93,7 +97,14 @@ def train(
     step = 0
     for r in range(options.rounds):
         x, y = synthesize(
-            rng, list(sequences), list(fps), options.samples_per_round, error_model, options.taps_s, options.augment
+            rng,
+            list(sequences),
+            list(fps),
+            options.samples_per_round,
+            error_model,
+            options.taps_s,
+            options.augment,
+            options.mix_arms,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
@@ -131,6 +142,7 @@ def train(
             "lr": options.lr,
             "seed": options.seed,
             "augment_bodies": options.augment,
+            "mix_arms": options.mix_arms,
             "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),
             "training_seconds": round(time.perf_counter() - t_start, 1),
