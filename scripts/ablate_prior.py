@@ -31,6 +31,8 @@ DEFAULT_VARIANTS: list[tuple[str, dict]] = [
     ("none", {}),
     ("default", {}),
     ("default", {"w_prior": 1.0}),
+    ("default", {"w_prior": 2.0}),
+    ("default", {"w_prior": 4.0}),
     ("default", {"w_prior": 10.0}),
     ("default", {"w_world": 0.3}),
     ("default", {"prior_sigma": 0.5}),
