@@ -291,22 +291,22 @@ def test_other_bodies_are_capped_before_they_are_read(hard_server):
 
 # --- 2. a batch refine must not stall streams ------------------------------------------------------------------
 def test_batch_response_is_encoded_off_the_event_loop_in_small_pieces(tmp_path, svc_recording, monkeypatch):
-    """Before: the whole response (41 MB for 30,001 frames) was built and json-encoded on the event loop."""
-    from physiopose.service import uploads
+    """Before: the whole response (41 MB for 30,001 frames) was built and json-encoded on the event loop. Now the
+    refine thread appends it to the job's response files a chunk of at most 256 frames at a time (issue 22)."""
+    from physiopose.service import response
 
     rec = svc_recording
     db_url = f"sqlite:///{tmp_path / 'enc.sqlite3'}"
     key = make_key(db_url, "t")
-    threads, pieces = [], []
-    real_encode = uploads.encode_result
+    threads, chunks = [], []
+    real_add = response.ResponseSpool.add
 
-    def spy(*args, **kwargs):
+    def spy(self, chunk):
         threads.append(threading.current_thread().name)
-        out = real_encode(*args, **kwargs)
-        pieces.extend(len(p) for p in out)
-        return out
+        chunks.append(len(chunk["cost"]))
+        return real_add(self, chunk)
 
-    monkeypatch.setattr(uploads, "encode_result", spy)
+    monkeypatch.setattr(response.ResponseSpool, "add", spy)
     n = 600
     normalized = np.concatenate([rec.normalized] * 4)[:n]
     world = np.concatenate([rec.world] * 4)[:n]
@@ -316,7 +316,7 @@ def test_batch_response_is_encoded_off_the_event_loop_in_small_pieces(tmp_path, 
     local = physiopose.refine_sequence(normalized, world, visibility, rec.fps, rec.camera)
     np.testing.assert_allclose(remote.world, local.world, rtol=0, atol=1e-12, equal_nan=True)
     assert threads and all(t.startswith("physiopose-refine") for t in threads), threads
-    assert max(pieces) < 600_000  # 256 frames of 33 x 3 coordinates at most per orjson call
+    assert sum(chunks) == n and max(chunks) <= 256, chunks  # 256 frames of 33 x 3 coordinates per orjson call
 
 
 # --- 3. unauthenticated CPU: cheap hashes, failed attempts limited per address ---------------------------------

@@ -31,6 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
+from physiopose.service.budget import make_ledger
 from physiopose.service.context import AuthThrottled, ServiceContext, json_response
 from physiopose.service.db import Storage, make_engine
 from physiopose.service.fairness import FairShare
@@ -209,6 +210,7 @@ def create_app(
         db_url=db_url,
         failures=FailureLimiter(settings.auth_failures_per_minute),
         fair=FairShare(settings.worker_busy_share),
+        ledger=make_ledger(settings.refine_ledger),
     )
     install_log_redaction()
     app = FastAPI(

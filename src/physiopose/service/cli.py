@@ -111,6 +111,9 @@ def serve(
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="physiopose-metrics-")
         os.environ["PHYSIOPOSE_MIGRATE"] = "0"
+        if not os.environ.get("PHYSIOPOSE_REFINE_LEDGER"):  # the workers' refine jobs share one memory budget
+            ledger_dir = tempfile.mkdtemp(prefix="physiopose-serve-")
+            os.environ["PHYSIOPOSE_REFINE_LEDGER"] = os.path.join(ledger_dir, "refine-jobs.json")
         if HeaderTimeoutProtocol is not None:
             # by name: a worker unpickles its config before it answers the supervisor's health checks, and a class
             # would make it import physiopose first (seconds on a loaded machine; uvicorn kills a silent worker)

@@ -20,6 +20,7 @@ from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBea
 
 from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
+from physiopose.service.budget import Ledger, LocalLedger
 from physiopose.service.db import ParticipantRecord, Principal, Storage
 from physiopose.service.fairness import FairShare
 from physiopose.service.settings import ServiceSettings
@@ -53,6 +54,8 @@ class ServiceContext:
     refines_pending: int = 0
     failures: FailureLimiter | None = None
     fair: FairShare = field(default_factory=lambda: FairShare(0.0))
+    ledger: Ledger = field(default_factory=LocalLedger)
+    """The running refine jobs' prices (physiopose.service.budget), shared by the server's workers."""
     _store_limiter: anyio.CapacityLimiter | None = None
 
     @property

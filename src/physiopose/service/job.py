@@ -25,6 +25,7 @@ from pydantic import ValidationError
 
 from physiopose.config import RefinementConfig
 from physiopose.service.models import CameraSpec, format_validation_error
+from physiopose.service.response import Part, ResponseSpool
 
 _WORLD_LIMIT_M = 5.0  # the WebSocket frame limits (physiopose.service.models), applied to uploads too
 _NORMALIZED_LIMIT = 10.0
@@ -87,48 +88,143 @@ def _resolve_camera(spec: CameraSpec | None, query: dict[str, Any], seq: Any) ->
     return None
 
 
-def compute(path: Path, suffix: str, spec: dict[str, Any], out: Path | None = None) -> tuple[Any, int, dict[str, Any]]:
-    """Parse, check and refine the upload; returns (response pieces without the closing part, frames, new state).
+CHUNK_FRAMES = 1024
+"""Frames refined, encoded and appended to the response files at a time in a child (a chunk's result arrays:
+~1.8 MB; its encoding ~4.5 MB)."""
+WORKER_CHUNK_FRAMES = 256
+"""The same in the worker's refine thread: one orjson call holds the interpreter lock the streams need."""
+_YIELD_FRAMES = 32
+"""In the worker's refine thread, frames refined between two hand-overs of the interpreter (``_yield_gil``)."""
 
-    With ``out``, the pieces are written to that file as they are encoded (a child process; never all in memory)
-    and the first element returned is ``out``.
+
+def _release_reader_memory() -> None:
+    """Give back the memory pool Arrow kept from reading a Parquet upload (~170 MB at 36,000 frames) before the
+    refinement, which runs for minutes, instead of holding it until the process ends."""
+    if "pyarrow" in sys.modules:
+        import pyarrow
+
+        pyarrow.default_memory_pool().release_unused()
+
+
+def refine_in_chunks(
+    seq: Any,
+    fps: float,
+    camera: Any,
+    state: Any,
+    height_m: float | None,
+    config: RefinementConfig,
+    spool: ResponseSpool,
+    chunk_frames: int = CHUNK_FRAMES,
+    in_worker: bool = False,
+) -> Any:
+    """Refine ``seq`` (a :class:`physiopose.io.LandmarkSequence`) with one :class:`physiopose.Refiner`, a chunk of
+    frames at a time, appending each chunk's result to ``spool``; returns the camera used and the final state.
+
+    The same frames as :func:`physiopose.refine_sequence` (which also runs a ``Refiner`` over consecutive parts of
+    the sequence, :meth:`physiopose.pipeline.Refiner.run`): the engine is causal, so the result does not depend on
+    where the parts begin. ValueError as ``refine_sequence`` raises it (a degenerate frame, no person at all).
     """
+    from physiopose.angles import body_angles
+    from physiopose.camera import Camera, estimate_aspect_ratio
+    from physiopose.pipeline import Refiner, _check_frame_arrays
+    from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
+
+    normalized = np.asarray(seq.normalized, dtype=float)
+    world = np.asarray(seq.world, dtype=float)
+    visibility = np.asarray(seq.visibility, dtype=float)
+    detected = _check_frame_arrays(normalized, world, visibility)
+    if not detected.any():
+        raise ValueError("no frame has a person (every frame is NaN): nothing to refine")
+    if camera is None:  # as refine_sequence estimates it: from every detected frame
+        aspect = estimate_aspect_ratio(normalized[detected], world[detected])
+        camera = Camera.from_fov(1000, max(1, int(round(1000 / aspect))))
+    refiner = Refiner(camera, fps, state, height_m, config)
+    total = visibility.shape[0]
+    if in_worker:
+        chunk_frames = min(chunk_frames, WORKER_CHUNK_FRAMES)
+    step = _YIELD_FRAMES if in_worker else chunk_frames
+    for t0 in range(0, total, chunk_frames):
+        t1 = min(t0 + chunk_frames, total)
+        n = t1 - t0
+        out_world = np.full((n, N_LANDMARKS, 3), np.nan)
+        out_cam = np.full((n, N_LANDMARKS, 3), np.nan)
+        history = np.empty((n, len(BONE_TYPES)))
+        option = np.zeros(n, dtype=np.int64)
+        cost = np.full(n, np.nan)
+        iterations = np.zeros(n, dtype=np.int64)
+        for s0 in range(0, n, step):
+            part = slice(s0, min(s0 + step, n))
+            src = slice(t0 + part.start, t0 + part.stop)
+            outs = (out_world[part], out_cam[part], history[part], option[part], cost[part], iterations[part])
+            refiner.run(
+                np.ascontiguousarray(normalized[src, :, :2]),
+                np.ascontiguousarray(world[src]),
+                np.ascontiguousarray(visibility[src]),
+                detected[src],
+                outs,
+            )
+            if in_worker:
+                _yield_gil()
+        spool.add(
+            {
+                "time_s": seq.time_s[t0:t1],
+                "detected": detected[t0:t1],
+                "world": out_world,
+                "camera_frame": out_cam,
+                "angles": body_angles(out_world),
+                "ratio_history": history,
+                "swapped": np.stack([(option & 1) != 0, (option & 2) != 0], axis=1),
+                "cost": cost,
+                "iterations": iterations,
+            }
+        )
+        if in_worker:
+            _yield_gil()
+    return camera, refiner.bone_ratios
+
+
+def compute(
+    path: Path,
+    suffix: str,
+    spec: dict[str, Any],
+    workdir: Path,
+    in_worker: bool = False,
+    chunk_frames: int = CHUNK_FRAMES,
+) -> tuple[list[Part], int, dict[str, Any]]:
+    """Parse, check and refine the upload; returns (the response's pieces without its closing part, frames, new
+    state). The pieces are small byte strings and files in ``workdir`` written a chunk of frames at a time
+    (:mod:`physiopose.service.response`): the result is never in memory whole."""
     import physiopose
-    from physiopose.service.uploads import encode_result, iter_result
 
     seq = _read_upload(path, suffix, spec["max_frames"])
+    _release_reader_memory()
     _check_ranges(seq)
     rate = spec["fps"] or seq.fps
     if rate is None:
         raise HTTPException(422, "frame rate unknown: the file has fewer than two frames and no 'fps'; pass fps")
     camera = _resolve_camera(CameraSpec(**spec["camera"]) if spec["camera"] else None, spec["query_camera"], seq)
     state = physiopose.BoneRatioState.from_dict(spec["state"]) if spec["state"] is not None else None
+    config = RefinementConfig(prior=spec.get("prior", "default"))
+    spool = ResponseSpool(workdir)
     try:
-        res = physiopose.refine_sequence(
-            seq.normalized,
-            seq.world,
-            seq.visibility,
-            fps=float(rate),
-            camera=camera,
-            bone_ratios=state,
-            height_m=spec["height_m"],
-            config=RefinementConfig(prior=spec.get("prior", "default")),
-            progress=_yield_gil,
+        camera, learnt = refine_in_chunks(
+            seq, float(rate), camera, state, spec["height_m"], config, spool, chunk_frames, in_worker
         )
     except ValueError as exc:
+        spool.remove()
         raise HTTPException(422, str(exc)) from None
-    n_frames, learnt, time_s = seq.n_frames, res.bone_ratios.to_dict(), seq.time_s
-    del seq  # the parsed upload is not needed for the encoding
-    if out is None:
-        return encode_result(res, time_s), n_frames, learnt
-    with open(out, "wb") as fh:
-        for piece in iter_result(res, time_s):
-            fh.write(piece)
-    return out, n_frames, learnt
+    except BaseException:
+        spool.remove()
+        raise
+    head = {"n_frames": int(seq.n_frames), "fps": float(rate), "camera": camera.to_dict()}
+    ratios = learnt.to_dict()
+    return spool.parts(head, ratios), int(seq.n_frames), ratios
 
 
-def run_in_child(path: Path, suffix: str, spec: dict[str, Any], timeout_s: float = 3600.0) -> tuple[Path, int, dict]:
-    """:func:`compute` in a child process; returns (file holding the response pieces, frames, new state)."""
+def run_in_child(
+    path: Path, suffix: str, spec: dict[str, Any], timeout_s: float = 3600.0
+) -> tuple[list[Part], int, dict[str, Any]]:
+    """:func:`compute` in a child process; returns what it returns (the pieces' files are in ``path``'s folder)."""
     workdir = path.parent
     spec_path = workdir / "job.pickle"
     spec_path.write_bytes(pickle.dumps({"path": str(path), "suffix": suffix, "spec": spec}, protocol=5))
@@ -150,15 +246,15 @@ def run_in_child(path: Path, suffix: str, spec: dict[str, Any], timeout_s: float
         raise HTTPException(outcome[1], outcome[2])
     if outcome[0] != "ok":
         raise RuntimeError(f"refine child failed: {outcome[1]}")
-    return workdir / "body.json", outcome[1], outcome[2]
+    return outcome[1], outcome[2], outcome[3]
 
 
 def main(argv: list[str]) -> int:
     job = pickle.loads(Path(argv[1]).read_bytes())
     workdir = Path(argv[2])
     try:
-        _, n_frames, state = compute(Path(job["path"]), job["suffix"], job["spec"], workdir / "body.json")
-        outcome: tuple = ("ok", n_frames, state)
+        parts, n_frames, state = compute(Path(job["path"]), job["suffix"], job["spec"], workdir)
+        outcome: tuple = ("ok", parts, n_frames, state)
     except HTTPException as exc:
         outcome = ("error", exc.status_code, str(exc.detail))
     except Exception as exc:  # noqa: BLE001 - a bug: the worker answers 500 and logs this

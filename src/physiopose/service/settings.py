@@ -51,6 +51,16 @@ class ServiceSettings:
     """``POST /v1/refine`` jobs running at once per worker process (the others wait), so streams keep the CPU."""
     max_queued_refines: int = 4
     """``POST /v1/refine`` requests per worker process waiting for a slot; more get 503 (their bodies wait on disk)."""
+    refine_memory_bytes: int = 1280 * 1024 * 1024
+    """Memory the running ``POST /v1/refine`` jobs of all the server's workers may take together, as priced before
+    they start from their frames and rows (physiopose.service.budget; one 36,000-frame Parquet job ~0.8 GiB, one
+    of 3,000 frames ~0.55 GiB). A job that does not fit waits (``refine_queue_timeout_s``); one priced above the
+    whole budget gets 413; 0: no budget."""
+    refine_queue_timeout_s: float = 600.0
+    """How long a priced job waits for the memory it needs before it gets 503 with ``Retry-After``."""
+    refine_ledger: str = ""
+    """File in which the workers of one server share their running jobs' prices (``physiopose serve`` sets it for
+    its workers); empty: this process only."""
     max_body_bytes: int = 1024 * 1024
     """Largest body of every other request (a participant's state is ~1 KiB); read before authentication, so small."""
     max_parse_bytes: int = 384 * 1024 * 1024

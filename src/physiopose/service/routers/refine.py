@@ -25,9 +25,11 @@ from pydantic import ValidationError
 from starlette.background import BackgroundTask
 
 from physiopose.service import metrics
+from physiopose.service.budget import CHILD_BASE_BYTES, JobCost, Ledger, job_cost
 from physiopose.service.context import ServiceContext, get_context, require_principal, starting_state
 from physiopose.service.db import Principal, Storage, TenantGone
 from physiopose.service.models import PARTICIPANT_ID_PATTERN, RefineOptions, RefineResponse, format_validation_error
+from physiopose.service.response import Part, parts_size
 from physiopose.service.settings import ServiceSettings
 from physiopose.service.uploads import json_parse_estimate, new_upload_dir
 
@@ -36,6 +38,9 @@ log = logging.getLogger("physiopose.service")
 router = APIRouter(tags=["refinement"])
 
 _UPLOAD_CHUNK = 1 << 20
+_ADMIT_POLL_S = 0.25
+"""How often a job waiting for memory looks at the ledger again."""
+_RETRY_AFTER_S = 30
 
 _SUFFIX_BY_TYPE = {
     "application/json": ".json",
@@ -191,8 +196,9 @@ async def refine(
 
 async def _receive_and_run(
     request: Request, ctx: ServiceContext, principal: Principal, query: RefineQuery, ctype: str, tmpdir: Path
-) -> tuple[list[bytes] | Path, bytes, int]:
-    """Receive the upload (within ``body_timeout_s``), then run its job in the refine executor when a slot is free."""
+) -> tuple[list[Part], bytes, int]:
+    """Receive the upload (within ``body_timeout_s``), then, when a slot of this worker is free, price its job and
+    wait for the memory it needs (:func:`admit`), then run it in the refine executor."""
     settings = ctx.settings
     try:
         with anyio.fail_after(settings.body_timeout_s):  # TimeoutError (Python 3.10 has no asyncio.timeout)
@@ -206,27 +212,105 @@ async def _receive_and_run(
             422, "give the options either in the multipart 'options' part or as query parameters, not both"
         )
 
-    def job() -> tuple[list[bytes] | Path, bytes, int]:
-        return refine_job(settings, ctx.storage, principal, path, suffix, options, query.camera)
-
     assert ctx.refine_slots is not None and ctx.refine_executor is not None
-    async with ctx.refine_slots:  # parse, refine and encode one job at a time (memory and CPU)
-        return await asyncio.get_running_loop().run_in_executor(ctx.refine_executor, job)
+    loop = asyncio.get_running_loop()
+    async with ctx.refine_slots:  # parse, refine and encode one job at a time per worker (memory and CPU)
+        price = await loop.run_in_executor(ctx.refine_executor, price_job, settings, path, suffix)
+        job_id = f"{os.getpid()}-{tmpdir.name}"
+        await admit(ctx.ledger, job_id, price.bytes, settings)
+
+        def job() -> tuple[list[Part], bytes, int]:
+            try:
+                return refine_job(settings, ctx.storage, principal, path, suffix, options, query.camera, price)
+            finally:  # here, not in the request: a client that goes away does not stop the running job
+                ctx.ledger.release(job_id)
+
+        try:
+            future = ctx.refine_executor.submit(job)
+        except BaseException:
+            ctx.ledger.release(job_id)
+            raise
+        try:
+            return await asyncio.wrap_future(future)
+        except BaseException:
+            if future.cancel():  # it never started, so nothing else gives its memory back
+                ctx.ledger.release(job_id)
+            raise
 
 
-def _streamed(body: list[bytes] | Path, tail: bytes, tmpdir: str) -> StreamingResponse:
-    """The response: the job's pieces (or its child's output file, read a piece at a time off the event loop)."""
-    size = (body.stat().st_size if isinstance(body, Path) else sum(len(p) for p in body)) + len(tail)
+@dataclass(frozen=True)
+class JobPrice:
+    """What a job will cost (:mod:`physiopose.service.budget`) and where it runs."""
+
+    cost: JobCost
+    in_child: bool
+
+    @property
+    def bytes(self) -> int:
+        return self.cost.bytes if self.in_child else self.cost.bytes - CHILD_BASE_BYTES
+
+
+def price_job(settings: ServiceSettings, path: Path, suffix: str) -> JobPrice:
+    """Price the spooled upload before anything parses it (blocking: the refine executor thread). 413 if JSON
+    would take more than ``max_parse_bytes`` to parse or the job more than the whole memory budget; 422 if a
+    Parquet file has no readable footer."""
+    estimate = None
+    if suffix == ".json":
+        estimate = json_parse_estimate(path)
+        if estimate > settings.max_parse_bytes:
+            raise HTTPException(
+                413,
+                f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
+                f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
+                "shorter recording",
+            )
+    try:
+        cost = job_cost(path, suffix, settings.max_refine_frames, estimate)
+    except ValueError as exc:
+        raise HTTPException(422, f"cannot read the upload as {suffix[1:]}: {exc}") from None
+    price = JobPrice(cost, 0 < settings.refine_in_child_bytes <= path.stat().st_size)
+    budget = settings.refine_memory_bytes
+    if budget > 0 and price.bytes > budget:
+        raise HTTPException(
+            413,
+            f"this job would take about {price.bytes >> 20} MiB ({cost.frames} frames at most), more than this "
+            f"server's refine memory of {budget >> 20} MiB: send a shorter recording",
+        )
+    return price
+
+
+async def admit(ledger: Ledger, job_id: str, nbytes: int, settings: ServiceSettings) -> None:
+    """Wait until the job's price fits in the memory the running jobs (of every worker) leave, at most
+    ``refine_queue_timeout_s``; then 503 with ``Retry-After``. ``refine_memory_bytes`` 0: no budget."""
+    budget = settings.refine_memory_bytes
+    if budget <= 0:
+        return
+    deadline = time.monotonic() + settings.refine_queue_timeout_s
+    while not await anyio.to_thread.run_sync(ledger.try_reserve, job_id, nbytes, budget):
+        if time.monotonic() >= deadline:
+            metrics.REFINES.labels("503").inc()
+            raise HTTPException(
+                503,
+                f"this server's refine memory ({budget >> 20} MiB) is taken by running jobs and this job "
+                f"({nbytes >> 20} MiB) waited {settings.refine_queue_timeout_s:g} s; retry later",
+                headers={"Retry-After": str(_RETRY_AFTER_S)},
+            )
+        await asyncio.sleep(_ADMIT_POLL_S)
+
+
+def _streamed(body: list[Part], tail: bytes, tmpdir: str) -> StreamingResponse:
+    """The response: the job's pieces, its files read a piece at a time off the event loop."""
+    size = parts_size(body) + len(tail)
 
     async def content() -> AsyncIterator[bytes]:
         try:
-            if isinstance(body, Path):
-                with open(body, "rb") as fh:
-                    while piece := await anyio.to_thread.run_sync(fh.read, _UPLOAD_CHUNK):
-                        yield piece
-            else:
-                for piece in body:
-                    yield piece
+            for part in body:
+                if isinstance(part, Path):
+                    with open(part, "rb") as fh:
+                        while piece := await anyio.to_thread.run_sync(fh.read, _UPLOAD_CHUNK):
+                            yield piece
+                else:
+                    yield part
             yield tail
         finally:
             shutil.rmtree(tmpdir, ignore_errors=True)
@@ -306,25 +390,17 @@ def refine_job(
     suffix: str,
     options: RefineOptions,
     query_camera: dict[str, Any],
-) -> tuple[list[bytes] | Path, bytes, int]:
-    """Check, refine, store and encode one upload (blocking: runs in the refine executor thread).
+    price: JobPrice,
+) -> tuple[list[Part], bytes, int]:
+    """Check, refine, store and encode one priced upload (blocking: runs in the refine executor thread).
 
-    Returns ``(body, tail, frames)``: ``body`` is a list of byte pieces, or the path of a file holding them (a job
-    run in a child process, :mod:`physiopose.service.job`); ``tail`` is the closing part of the JSON object.
+    Returns ``(body, tail, frames)``: ``body`` the response's pieces (bytes and files in the upload's folder,
+    :mod:`physiopose.service.response`), ``tail`` the closing part of the JSON object.
     """
     import orjson
 
     from physiopose.service import job
 
-    if suffix == ".json":
-        estimate = json_parse_estimate(path)
-        if estimate > settings.max_parse_bytes:
-            raise HTTPException(
-                413,
-                f"this JSON would take about {estimate >> 20} MiB to parse, more than this "
-                f"server's {settings.max_parse_bytes >> 20} MiB: send Parquet or CSV, or a "
-                "shorter recording",
-            )
     try:
         start = starting_state(storage, principal.tenant_id, options.participant_id, options.bone_ratios, options.reset)
     except ValueError as exc:
@@ -339,11 +415,10 @@ def refine_job(
         "state": start.state_dict(),
     }
     t_compute = time.perf_counter()
-    body: list[bytes] | Path
-    if 0 < settings.refine_in_child_bytes <= path.stat().st_size:
+    if price.in_child:
         body, n_frames, new_state = job.run_in_child(path, suffix, spec)
     else:
-        body, n_frames, new_state = job.compute(path, suffix, spec)
+        body, n_frames, new_state = job.compute(path, suffix, spec, path.parent, in_worker=True)
     metrics.REFINE_SECONDS.observe(time.perf_counter() - t_compute)
     stored = False
     if options.participant_id is not None and options.store:
