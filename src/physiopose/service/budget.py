@@ -32,16 +32,16 @@ from typing import Protocol
 
 MiB = 1024 * 1024
 
-# Measured with benchmarks/abuse_service.py's tiled recordings (2026-12-22, physiopose 0.5, Python 3.11; peak
-# resident memory of a refine child, sampled every 5 ms): a 3,000-frame Parquet job 420 MiB, a 36,000-frame one
-# 700 MiB; a CSV reader peaks at about the same per row, a JSON parse at its estimate.
-CHILD_BASE_BYTES = 400 * MiB
-"""A refine child's own memory: the interpreter with NumPy, numba's engine, pandas and Arrow (about 380 MiB)."""
-READ_BYTES_PER_ROW = 120
-"""The table reader's peak per landmark-table row above the child's base (Arrow buffers, then the DataFrame)."""
+# Measured (2026-12-22, Python 3.11, this branch; peak resident memory of ``python -m physiopose.service.job`` on
+# benchmarks/abuse_service.py's tiled recordings, sampled every 10 ms): 3,000 frames of Parquet (198,000 rows)
+# 350 MiB (PSS 286), 36,000 frames (2,376,000 rows) 728 MiB (PSS 687): 310 MiB of base and ~180 B per row.
+CHILD_BASE_BYTES = 320 * MiB
+"""A refine child's own memory: the interpreter with NumPy, numba's engine, the prior, pandas and Arrow."""
+READ_BYTES_PER_ROW = 180
+"""The reader's peak per landmark-table row (Arrow's buffers, then the DataFrame and its columns as arrays)."""
 BYTES_PER_FRAME = 2 * 1024
-"""The dense arrays one frame of input takes (normalized, world, visibility: 33 × 7 float64) and its share of the
-chunk being refined and encoded."""
+"""The dense arrays of one frame of input (normalized, world, visibility: 33 × 7 float64 = 1,848 B), for the
+frames a file may hold however few rows each has; the chunk being refined and encoded is a few MB."""
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,10 @@
 """The computing part of a ``POST /v1/refine`` job: parse, check, refine, encode.
 
+The job refines with one :class:`physiopose.Refiner` a chunk of frames at a time (:func:`refine_in_chunks`) and
+appends each chunk's result to the response's files (:mod:`physiopose.service.response`): its memory is the parsed
+input and one chunk, not the whole result and its 159 MB of JSON (36,000 frames). What it may take is priced
+before it starts (:mod:`physiopose.service.budget`).
+
 Small uploads are computed in the worker's refine thread (:func:`compute`). Uploads of ``refine_in_child_bytes``
 and more run in a child process, ``python -m physiopose.service.job SPEC OUTDIR`` (:func:`run_in_child`): in the
 worker, ``json.loads`` and pandas hold Python's interpreter lock for up to seconds per call on a large file, and

@@ -51,11 +51,11 @@ class ServiceSettings:
     """``POST /v1/refine`` jobs running at once per worker process (the others wait), so streams keep the CPU."""
     max_queued_refines: int = 4
     """``POST /v1/refine`` requests per worker process waiting for a slot; more get 503 (their bodies wait on disk)."""
-    refine_memory_bytes: int = 1280 * 1024 * 1024
+    refine_memory_bytes: int = 1024 * 1024 * 1024
     """Memory the running ``POST /v1/refine`` jobs of all the server's workers may take together, as priced before
-    they start from their frames and rows (physiopose.service.budget; one 36,000-frame Parquet job ~0.8 GiB, one
-    of 3,000 frames ~0.55 GiB). A job that does not fit waits (``refine_queue_timeout_s``); one priced above the
-    whole budget gets 413; 0: no budget."""
+    they start from their rows and frames (physiopose.service.budget: a 36,000-frame Parquet job ~0.8 GiB, one of
+    3,000 frames ~0.4 GiB, so one maximum job runs at a time, or two smaller ones). A job that does not fit waits
+    (``refine_queue_timeout_s``); one priced above the whole budget gets 413; 0: no budget."""
     refine_queue_timeout_s: float = 600.0
     """How long a priced job waits for the memory it needs before it gets 503 with ``Retry-After``."""
     refine_ledger: str = ""

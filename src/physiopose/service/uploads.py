@@ -6,9 +6,10 @@
   parsing, :func:`json_parse_estimate` bounds that from the counts of its structural characters, and a body whose
   estimate exceeds ``max_parse_bytes`` is refused (413). The landmark readers then refuse more frames than
   ``max_refine_frames`` before allocating per-frame arrays (:func:`physiopose.io.read_landmarks`).
-* The response (tens of MB for a long recording) is encoded with orjson straight from the NumPy arrays, a block
-  of frames at a time, in a worker thread: no Python list of floats, and no single call that holds the
-  interpreter for long while streams on the same event loop wait.
+* The response (159 MB for 36,000 frames) is encoded with orjson straight from the NumPy arrays of one chunk of
+  frames at a time as the refinement produces them, into files of the upload's folder
+  (:mod:`physiopose.service.response`), which the route streams: no Python list of floats, no whole response in
+  memory, and no single call that holds the interpreter for long while streams on the same event loop wait.
 """
 
 from __future__ import annotations
@@ -125,14 +126,10 @@ def _array_chunks(arr: np.ndarray) -> Iterator[bytes]:
     yield b"]"
 
 
-def encode_result(res: Any, time_s: np.ndarray) -> list[bytes]:
-    """``RefineResponse`` JSON of a :class:`physiopose.RefinementResult` as byte pieces, all but its last fields:
-    the caller appends ``,"participant_id": …, "stored": …}``."""
-    return list(iter_result(res, time_s))
-
-
 def iter_result(res: Any, time_s: np.ndarray) -> Iterator[bytes]:
-    """The pieces of :func:`encode_result`, one at a time (a child process writes them to a file as they come)."""
+    """``RefineResponse`` JSON of a whole :class:`physiopose.RefinementResult` as byte pieces, all but its last
+    fields (``,"participant_id": …, "stored": …}``). The service writes the same bytes a chunk of frames at a time
+    (:mod:`physiopose.service.response`); this is their reference (tests/service/test_job_memory.py)."""
     head = {"n_frames": int(res.world.shape[0]), "fps": float(res.fps), "camera": res.camera.to_dict()}
     yield orjson.dumps(head)[:-1]
     fields: list[tuple[str, Any]] = [
