@@ -100,6 +100,7 @@ class Legit:
     def __init__(self, url: str, keys: list[str], n: int, msgs: list[str], camera: dict, fps: float = 30.0):
         self.url, self.keys, self.n, self.msgs, self.camera, self.fps = url, keys, n, msgs, camera, fps
         self.records: list[tuple[float, float]] = []
+        self.sends: list[float] = []  # send time of every frame
         self.errors: collections.Counter = collections.Counter()
         self.stopping = False
         self.tasks: list[asyncio.Task] = []
@@ -148,6 +149,7 @@ class Legit:
                     await asyncio.sleep(delay)
                 msg = self.msgs[(k + 97 * i) % len(self.msgs)]  # independent people (load_service.py's offsets)
                 sent[k] = time.perf_counter()
+                self.sends.append(sent[k])
                 await ws.send(f'{{"type": "frame", "seq": {k:d}' + msg[prefix:])
                 k += 1
             await asyncio.sleep(0.5)
@@ -158,6 +160,10 @@ class Legit:
     def p99(self, t0: float, t1: float) -> tuple[float, int]:
         lat = [d for t, d in self.records if t0 <= t <= t1]
         return (float(np.percentile(lat, 99)) * 1000 if lat else float("nan")), len(lat)
+
+    def lost(self, t0: float, t1: float) -> int:
+        """Frames sent in the window that got no result (rejected, e.g. ``rate_limited``, or never answered)."""
+        return sum(1 for t in self.sends if t0 <= t <= t1) - sum(1 for t, _ in self.records if t0 <= t <= t1)
 
     async def stop(self) -> None:
         self.stopping = True
@@ -180,7 +186,7 @@ def _legit_process(url: str, keys: list[str], n: int, conn) -> None:
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(None, conn.recv)
         await legit.stop()
-        conn.send((legit.records, dict(legit.errors)))
+        conn.send((legit.records, legit.sends, dict(legit.errors)))
 
     asyncio.run(run())
 
@@ -195,6 +201,7 @@ class LegitRemote:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_legit_process, args=(url, keys, n, child), daemon=True)
         self.records: list[tuple[float, float]] = []
+        self.sends: list[float] = []
         self.errors: dict = {}
 
     async def start(self) -> None:
@@ -207,10 +214,11 @@ class LegitRemote:
             return
         self.conn.send("stop")
         loop = asyncio.get_running_loop()
-        self.records, self.errors = await loop.run_in_executor(None, self.conn.recv)
+        self.records, self.sends, self.errors = await loop.run_in_executor(None, self.conn.recv)
         self.proc.join(30)
 
     p99 = Legit.p99
+    lost = Legit.lost
 
 
 def counts(statuses: list) -> str:
@@ -235,6 +243,15 @@ def tiled_recording(n: int):
         visibility=np.tile(rec.visibility, (reps, 1))[:n],
         fps=30.0,
     )
+
+
+def zstd_parquet(path: Path) -> bytes:
+    """The table of ``path`` rewritten with zstd at its highest level (issue 22's 2.6 MB file of 36,000 frames)."""
+    import pyarrow.parquet as pq
+
+    out = path.with_suffix(".zstd.parquet")
+    pq.write_table(pq.read_table(path), out, compression="zstd", compression_level=22)
+    return out.read_bytes()
 
 
 async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
@@ -290,7 +307,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     ).read_bytes()
     wide_csv = (",".join(f"c{i}" for i in range(100_000)) + "\n" + ",".join(["1"] * 100_000) + "\n").encode()
     wide_csv_3000 = (",".join(f"c{i}" for i in range(3_000)) + "\n" + ",".join(["1"] * 3_000) + "\n").encode()
-    max_parquet = pio.write_landmarks(tmp / "max.parquet", tiled_recording(36_000)[1]).read_bytes()
+    max_parquet = zstd_parquet(pio.write_landmarks(tmp / "max.parquet", tiled_recording(36_000)[1]))
     key_id = parse_key(attacker_key)[0]
     bogus = [f"ppk_{key_id}_" + f"{i:043d}" for i in range(2000)]
 
@@ -440,17 +457,20 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             async def max_jobs(n: int) -> str:
                 async def one_job(i: int) -> str:
                     t = time.perf_counter()
+                    size = 0
                     try:
-                        r = await client.post(
+                        async with client.stream(
+                            "POST",
                             "/v1/refine",
                             content=max_parquet,
                             headers={**bearer(attacker_key), "Content-Type": "application/vnd.apache.parquet"},
                             timeout=1800,  # one took 164 s on the loaded 2-core host; three share two workers
-                        )
-                        body = await r.aread()
+                        ) as r:
+                            async for piece in r.aiter_raw():  # counted, not kept: 159 MB each
+                                size += len(piece)
                     except httpx.HTTPError as exc:
                         return f"{type(exc).__name__} after {time.perf_counter() - t:.0f} s"
-                    return f"{r.status_code} ({len(body) / 1e6:.0f} MB, {time.perf_counter() - t:.0f} s)"
+                    return f"{r.status_code} ({size / 1e6:.0f} MB, {time.perf_counter() - t:.0f} s)"
 
                 return "; ".join(await asyncio.gather(*[one_job(i) for i in range(n)]))
 
@@ -661,7 +681,10 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
         sampler.stop.set()
         stop_server(proc)
     # the p99 of each window, now that the child has sent its records
-    rows = [(name, status, peak, pss, others, *legit.p99(t0, t1)) for name, status, peak, pss, others, t0, t1 in rows]
+    rows = [
+        (name, status, peak, pss, others, *legit.p99(t0, t1), legit.lost(t0, t1))
+        for name, status, peak, pss, others, t0, t1 in rows
+    ]
     t_all = (legit.records[0][0], legit.records[-1][0]) if legit.records else (0, 0)
     p99, n = legit.p99(*t_all)
     rows.append(
@@ -673,6 +696,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             float("nan"),
             p99,
             n,
+            len(legit.sends) - len(legit.records),
         )
     )
     return rows
@@ -694,15 +718,15 @@ def main() -> None:
     s = max(len(r[1]) for r in rows)
     print(
         f"{'attack':<{w}}  {'status seen':<{s}}  {'peak RSS':>8}  {'peak PSS':>8}  {'legit p99 ms':>12}  "
-        f"{'frames':>6}  {'other load':>10}"
+        f"{'frames':>6}  {'lost':>5}  {'other load':>10}"
     )
-    for name, status, peak, pss, others, p99, n in rows:
-        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {pss:8.0f}  {p99:12.1f}  {n:6d}  {others:10.2f}")
+    for name, status, peak, pss, others, p99, n, lost in rows:
+        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {pss:8.0f}  {p99:12.1f}  {n:6d}  {lost:5d}  {others:10.2f}")
     print(
         "peak RSS / PSS: MiB of the server's processes (summed RSS counts the pages the workers share with the "
         "supervisor once per process, PSS once); legit p99: round trip of the legitimate streams' frames sent during "
-        "the attack; other load: cores used meanwhile by processes outside the server and this benchmark (the host "
-        "is shared)"
+        "the attack; lost: frames they sent meanwhile that got no result; other load: cores used meanwhile by "
+        "processes outside the server and this benchmark (the host is shared)"
     )
 
 
