@@ -636,3 +636,35 @@ def test_the_wait_lasts_until_the_usage_has_decayed_to_the_share():
     assert fair.wait_s(1) == pytest.approx(min(0.25, math.log(1.5)))
     now[0] += math.log(1.5) + 1e-6
     assert not fair.over_share(1)
+
+
+def test_upload_folders_a_killed_server_left_are_removed_when_it_restarts(tmp_path):
+    """Issue 22 item 7, end to end: a server killed (SIGKILL) while an upload arrives leaves its
+    physiopose-upload-* folder in the temp folder; the restarted server removes it as it starts."""
+    import time
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    db_url = f"sqlite:///{tmp_path / 'spool.sqlite3'}"
+    key = make_key(db_url, "t")
+    srv = ServerProcess(db_url, env={"TMPDIR": str(tmp), "PHYSIOPOSE_WARMUP": "0"}).start()
+    try:
+        sock = socket.create_connection(("127.0.0.1", srv.port))
+        head = (
+            "POST /v1/refine?fps=30 HTTP/1.1\r\nHost: x\r\n"
+            f"Authorization: Bearer {key}\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n"
+        )
+        sock.sendall(head.encode() + b"[" * 4096)  # a body that never ends: the job's folder stays open
+        deadline = time.monotonic() + 30
+        while not list(tmp.glob("physiopose-upload-*")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = list(tmp.glob("physiopose-upload-*"))
+        assert left, "the upload folder was never created"
+        srv.kill()
+        sock.close()
+        assert all(p.exists() for p in left)  # nothing removed it: the process was killed
+        srv.start()  # same temp folder
+        assert not [p for p in left if p.exists()]
+        assert not list(tmp.glob("physiopose-upload-*"))
+    finally:
+        srv.stop()

@@ -181,3 +181,74 @@ def test_missing_assets_page_names_the_command(monkeypatch, tmp_path):
         assert c.get("/web/app.js").status_code == 200  # the page's own files are package data
         for path in ("/vendor/pose/README.md", "/vendor/three/package.json", "/web/index.html", "/web/..%2Fapp.js"):
             assert c.get(path).status_code == 404, path
+
+
+def stream_all(client, key: str, n_frames: int) -> tuple[str, list[dict], list[dict]]:
+    """Stream ``n_frames`` frames with ?record=1, then end; returns (session id, results, error messages)."""
+    rec = synthetic_recording(n_frames=n_frames, fps=30.0, seed=4)
+    results, errors = [], []
+    with client.websocket_connect(f"/v1/stream?api_key={client.keys[key]}&record=1") as ws:
+        ws.send_text(json.dumps({"type": "start", "fps": 30.0, "camera": {"width": 640, "height": 480}}))
+        sid = json.loads(ws.receive_text())["session_id"]
+        for t in range(n_frames):
+            frame = {
+                "type": "frame",
+                "seq": t,
+                "timestamp_s": t / 30.0,
+                "normalized": rec.normalized[t, :, :2].tolist(),
+                "world": rec.world[t].tolist(),
+                "visibility": rec.visibility[t].tolist(),
+            }
+            ws.send_text(json.dumps(frame))
+        ws.send_text(json.dumps({"type": "end"}))
+        while (m := json.loads(ws.receive_text()))["type"] != "ended":
+            (results if m["type"] == "result" else errors).append(m)
+    return sid, results, errors
+
+
+def test_a_keys_records_are_capped_in_total(client, monkeypatch):
+    """Issue 22 item 7: before, a key's finished records had no total cap (3,510 B a frame, 32 streams a key).
+    Now its spool (finished and live records) stops at PHYSIOPOSE_RECORD_KEY_BYTES: the record is truncated with
+    its reason, the stream gets one non-fatal record_truncated message and goes on; other keys are unaffected."""
+    cap = records._NPZ_OVERHEAD + 10 * records._BYTES_PER_FRAME + 100
+    monkeypatch.setattr(records, "MAX_KEY_BYTES", cap)
+    sid, results, errors = stream_all(client, "A", 15)
+    assert len(results) == 15  # every frame refined and answered
+    assert [e["code"] for e in errors] == ["record_truncated"], errors
+    assert not errors[0]["fatal"] and errors[0]["seq"] == 10
+    assert "PHYSIOPOSE_RECORD_KEY_BYTES" in errors[0]["message"] and len(errors[0]["message"]) <= 300
+    summary = get(client, f"/v1/sessions/{sid}").json()
+    assert summary["frames"] == 10 and summary["truncated"] and summary["truncated_reason"] == "key_bytes"
+    spool = sum(f.stat().st_size for f in records.spool_dir().glob("*.npz"))
+    assert spool <= cap
+    # the key's spool is full: the next stream's record stops at once (nothing is written), the stream does not
+    sid2, results2, errors2 = stream_all(client, "A", 3)
+    assert len(results2) == 3 and [e["code"] for e in errors2] == ["record_truncated"]
+    assert errors2[0]["seq"] == 0
+    assert get(client, f"/v1/sessions/{sid2}").status_code == 404
+    # another key (here of another tenant) has a spool of its own
+    sid3, results3, errors3 = stream_all(client, "B", 5)
+    assert not errors3
+    assert get(client, f"/v1/sessions/{sid3}", key="B").json()["frames"] == 5
+
+
+def test_records_of_one_key_written_by_two_workers_stay_within_its_cap(monkeypatch, tmp_path):
+    """Two workers' live records of one key (each opened when the spool was empty) are cut when written, under
+    the spool's lock, to what the key's cap leaves."""
+    monkeypatch.setenv(records.ENV_DIR, str(tmp_path / "records"))
+    cap = records._NPZ_OVERHEAD * 2 + 10 * records._BYTES_PER_FRAME
+    monkeypatch.setattr(records, "MAX_KEY_BYTES", cap)
+    monkeypatch.setattr(records, "_live_key_frames", {})  # (other tests' fake sessions never release)
+    a, b = fake_session("aa" * 16), fake_session("bb" * 16)
+    for s in (a, b):
+        for t in range(8):
+            records.on_frame(s, *result_for(t))
+    rec_a, rec_b = records._live.pop(a.stream_id), records._live.pop(b.stream_id)
+    assert (len(rec_a), len(rec_b)) == (8, 3)  # this worker counted a's live frames against b
+    rec_b.key_spooled = rec_a.key_spooled = 0  # as if each worker saw an empty spool
+    assert records.write_spool(rec_a) is not None
+    path_b = records.write_spool(rec_b)
+    assert path_b is not None
+    loaded = records.load(b.stream_id, 7)
+    assert 0 < loaded.frames < 8 and loaded.summary()["truncated_reason"] == "key_bytes"
+    assert records.key_spool_bytes(-1) <= cap

@@ -2,8 +2,11 @@
 
 Only streams opened with ``/v1/stream?record=1`` (the device page does) are recorded: every *refined* frame's
 input landmarks, refined landmarks (hip-centred and camera frame) and body angles, up to
-:data:`MAX_FRAMES` frames per stream and :data:`MAX_WORKER_FRAMES` frames held in memory by all the recording
-streams of a worker process (beyond either, later frames are not recorded and the record says ``truncated``).
+:data:`MAX_FRAMES` frames per stream, :data:`MAX_WORKER_FRAMES` frames held in memory by all the recording
+streams of a worker process, and :data:`MAX_KEY_BYTES` of spool per API key (its finished records and its live
+ones). Beyond any of them later frames are not recorded, the record says ``truncated`` and why
+(``truncated_reason``), and the stream gets one non-fatal ``error`` message ``record_truncated``; the stream itself
+goes on.
 
 When the stream ends (``end``, disconnect, error close, revocation) the record is written to a private spool
 folder (mode 0700, files 0600) as ``<session id>.npz``, where every worker process of the host finds it, and is
@@ -16,7 +19,9 @@ Two hooks in :mod:`physiopose.service.streams` feed it: :func:`on_frame` after e
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import fcntl
 import logging
 import os
 import re
@@ -45,11 +50,23 @@ MAX_FRAMES = _env_int("PHYSIOPOSE_RECORD_MAX_FRAMES", 18000)
 """Frames recorded per stream (10 minutes at 30 frames/s, about 58 MiB in memory while the stream runs)."""
 MAX_WORKER_FRAMES = _env_int("PHYSIOPOSE_RECORD_WORKER_FRAMES", 72000)
 """Frames all the recording streams of one worker process may hold in memory together (about 230 MiB)."""
+MAX_KEY_BYTES = _env_int("PHYSIOPOSE_RECORD_KEY_BYTES", 512 * 1024 * 1024)
+"""Spool one API key's records may take together: its finished records (until they expire) and, on this worker,
+its live ones (3,505 B per frame: 512 MiB is ~153,000 frames, 85 minutes at 30 frames/s). Before issue 22 nothing
+bounded it: 32 streams of a key could leave ~2 GB an hour."""
 TTL_S = _env_int("PHYSIOPOSE_RECORD_TTL_S", 3600)
 """Seconds a finished session's record stays downloadable."""
 ENV_DIR = "PHYSIOPOSE_RECORD_DIR"
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 _BYTES_PER_FRAME = 8 * (N_LANDMARKS * (3 + 3 + 1 + 3 + 3) + len(ANGLE_NAMES) + 1)
+_NPZ_OVERHEAD = 4096
+"""Bytes of a record's file beyond its frames (the zip and array headers and the metadata: ~2.3 KiB)."""
+TRUNCATED_BECAUSE = {
+    "stream_frames": "this stream's limit of {n} frames (PHYSIOPOSE_RECORD_MAX_FRAMES)",
+    "worker_frames": "this worker's limit of {n} frames in all its records (PHYSIOPOSE_RECORD_WORKER_FRAMES)",
+    "key_bytes": "this API key's records fill its {n} MiB of spool (PHYSIOPOSE_RECORD_KEY_BYTES)",
+}
+"""``truncated_reason`` of a record → why, for the ``record_truncated`` message."""
 
 
 class RecordError(Exception):
@@ -67,6 +84,9 @@ class SessionRecord:
     width: int | None
     height: int | None
     participant_id: str | None
+    api_key_id: int = -1
+    key_spooled: int = 0
+    """Bytes of this key's finished records in the spool when the record opened."""
     started_at: float = field(default_factory=time.time)
     time_s: list[float] = field(default_factory=list)
     detected: list[bool] = field(default_factory=list)
@@ -77,6 +97,7 @@ class SessionRecord:
     refined_camera: list[np.ndarray] = field(default_factory=list)
     angles: list[np.ndarray] = field(default_factory=list)
     truncated: bool = False
+    truncated_reason: str | None = None
     timestamps: bool = True  # every frame carried a timestamp_s
 
     def __len__(self) -> int:
@@ -106,6 +127,11 @@ class SessionRecord:
         self.refined_camera.append(np.array(result["camera_frame"], dtype=float) if detected else nan3)
         angles = result["angles"]
         self.angles.append(np.array([np.nan if angles.get(k) is None else angles[k] for k in ANGLE_NAMES], dtype=float))
+
+    def cut(self, frames: int) -> None:
+        """Keep the first ``frames`` frames only."""
+        for name in ("time_s", "detected", "normalized", "world", "visibility", "refined", "refined_camera", "angles"):
+            del getattr(self, name)[frames:]
 
     def arrays(self) -> dict[str, np.ndarray]:
         T = len(self)
@@ -137,6 +163,8 @@ class SessionRecord:
             "participant_id": self.participant_id,
             "started_at": self.started_at,
             "truncated": self.truncated,
+            "truncated_reason": self.truncated_reason,
+            "api_key_id": self.api_key_id,
         }
 
 
@@ -172,6 +200,7 @@ class FinishedRecord:
             "duration_s": float(t[-1] - t[0]) if t.size > 1 else 0.0,
             "fps": m["fps"],
             "truncated": bool(m["truncated"]),
+            "truncated_reason": m.get("truncated_reason"),
             "range_of_motion_deg": rom,
         }
 
@@ -179,6 +208,8 @@ class FinishedRecord:
 # --- the worker's live records (touched by the event loop only) -----------------------------------------------
 _live: dict[str, SessionRecord] = {}
 _declined: set[str] = set()  # streams already found not to ask for a record
+_live_key_frames: dict[int, int] = {}  # frames of the live records by API key id
+_notices: set[asyncio.Task] = set()
 
 
 def _live_frames() -> int:
@@ -200,6 +231,7 @@ def _open(session: Any) -> SessionRecord | None:
         _declined.add(session.stream_id)
         return None
     cam = session.refiner.camera
+    key = int(getattr(session.principal, "api_key_id", -1))
     rec = SessionRecord(
         session_id=session.stream_id,
         tenant_id=int(session.principal.tenant_id),
@@ -208,9 +240,54 @@ def _open(session: Any) -> SessionRecord | None:
         width=int(cam.width) if cam is not None and cam.width else None,
         height=int(cam.height) if cam is not None and cam.height else None,
         participant_id=session.participant_id,
+        api_key_id=key,
+        key_spooled=key_spool_bytes(key),
     )
     _live[session.stream_id] = rec
     return rec
+
+
+def _truncation(rec: SessionRecord) -> str | None:
+    """Why the next frame is not recorded, or None."""
+    if len(rec) >= MAX_FRAMES:
+        return "stream_frames"
+    if _live_frames() >= MAX_WORKER_FRAMES:
+        return "worker_frames"
+    live = _live_key_frames.get(rec.api_key_id, 0) + 1
+    if rec.key_spooled + _NPZ_OVERHEAD + live * _BYTES_PER_FRAME > MAX_KEY_BYTES:
+        return "key_bytes"
+    return None
+
+
+def _why(reason: str) -> str:
+    n = {"stream_frames": MAX_FRAMES, "worker_frames": MAX_WORKER_FRAMES, "key_bytes": MAX_KEY_BYTES >> 20}[reason]
+    return TRUNCATED_BECAUSE[reason].format(n=n)
+
+
+def _notify(session: Any, rec: SessionRecord, seq: int | None) -> None:
+    """Tell the stream once, without stopping it, that its record stops here (sent after this frame's result)."""
+    send = getattr(session, "send", None)
+    try:
+        loop = asyncio.get_running_loop()
+    except RuntimeError:  # not on the event loop (a direct call in a test): nobody to tell
+        return
+    if send is None or rec.truncated_reason is None:
+        return
+    message = {
+        "type": "error",
+        "code": "record_truncated",
+        "message": f"the session record stops at {len(rec)} frames: {_why(rec.truncated_reason)}; the stream goes on",
+        "seq": seq,
+        "fatal": False,
+    }
+
+    async def tell() -> None:
+        with contextlib.suppress(Exception):  # the stream closed meanwhile
+            await send(message)
+
+    task = loop.create_task(tell())
+    _notices.add(task)
+    task.add_done_callback(_notices.discard)
 
 
 def on_frame(session: Any, message: Any, result: dict[str, Any]) -> None:
@@ -222,11 +299,14 @@ def on_frame(session: Any, message: Any, result: dict[str, Any]) -> None:
             return
     if rec.truncated:
         return
-    if len(rec) >= MAX_FRAMES or _live_frames() >= MAX_WORKER_FRAMES:
-        rec.truncated = True
-        log.info("session record %s truncated at %d frames", rec.session_id, len(rec))
+    reason = _truncation(rec)
+    if reason is not None:
+        rec.truncated, rec.truncated_reason = True, reason
+        log.info("session record %s truncated at %d frames (%s)", rec.session_id, len(rec), reason)
+        _notify(session, rec, getattr(message, "seq", None))
         return
     rec.add(message, result)
+    _live_key_frames[rec.api_key_id] = _live_key_frames.get(rec.api_key_id, 0) + 1
 
 
 async def on_release(session: Any) -> None:
@@ -235,7 +315,14 @@ async def on_release(session: Any) -> None:
 
     _declined.discard(session.stream_id)
     rec = _live.pop(session.stream_id, None)
-    if rec is None or len(rec) == 0:
+    if rec is None:
+        return
+    left = _live_key_frames.get(rec.api_key_id, 0) - len(rec)
+    if left > 0:
+        _live_key_frames[rec.api_key_id] = left
+    else:
+        _live_key_frames.pop(rec.api_key_id, None)
+    if len(rec) == 0:
         return
     try:
         await anyio.to_thread.run_sync(write_spool, rec)
@@ -267,19 +354,56 @@ def purge(now: float | None = None) -> int:
     return n
 
 
-def write_spool(rec: SessionRecord) -> Path:
+def _record_path(d: Path, api_key_id: int, session_id: str) -> Path:
+    return d / f"k{api_key_id}-{session_id}.npz"  # the key in the name: its spool is summed without opening files
+
+
+def key_spool_bytes(api_key_id: int, now: float | None = None) -> int:
+    """Bytes of the key's finished records that have not expired (every worker's: they share the spool)."""
+    now = time.time() if now is None else now
+    total = 0
+    for f in spool_dir().glob(f"k{api_key_id}-*.npz"):
+        with contextlib.suppress(OSError):
+            st = f.stat()
+            if now - st.st_mtime <= TTL_S:
+                total += st.st_size
+    return total
+
+
+@contextlib.contextmanager
+def _spool_lock(d: Path):  # type: ignore[no-untyped-def]
+    """Exclusive among the workers of the host: a key's total is checked and its record written in one step."""
+    fd = os.open(d / ".lock", os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def write_spool(rec: SessionRecord) -> Path | None:
+    """Write the record to the spool, cut to what its key's :data:`MAX_KEY_BYTES` leaves (``truncated_reason``
+    ``key_bytes``); None if not one frame fits."""
     import json
 
     d = spool_dir()
     purge()
-    path = d / f"{rec.session_id}.npz"
-    tmp = d / f".{rec.session_id}.tmp.npz"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as fh:
-        # an Any-typed mapping: NumPy 2's stubs type **kwds so that a dict of arrays seems to hit allow_pickle
-        arrays: dict[str, Any] = dict(rec.arrays())
-        np.savez(fh, meta=np.array(json.dumps(rec.meta())), **arrays)
-    os.replace(tmp, path)
+    with _spool_lock(d):
+        fit = (MAX_KEY_BYTES - key_spool_bytes(rec.api_key_id) - _NPZ_OVERHEAD) // _BYTES_PER_FRAME
+        if fit < len(rec):
+            rec.cut(max(0, fit))
+            rec.truncated, rec.truncated_reason = True, "key_bytes"
+            log.info("session record %s cut to %d frames (its key's spool is full)", rec.session_id, len(rec))
+        if len(rec) == 0:
+            return None
+        path = _record_path(d, rec.api_key_id, rec.session_id)
+        tmp = d / f".{rec.session_id}.tmp.npz"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            # an Any-typed mapping: NumPy 2's stubs type **kwds so that a dict of arrays seems to hit allow_pickle
+            arrays: dict[str, Any] = dict(rec.arrays())
+            np.savez(fh, meta=np.array(json.dumps(rec.meta())), **arrays)
+        os.replace(tmp, path)
     return path
 
 
@@ -289,7 +413,9 @@ def load(session_id: str, tenant_id: int) -> FinishedRecord:
 
     if not SESSION_ID.match(session_id):
         raise RecordError("no such session record")
-    path = spool_dir() / f"{session_id}.npz"
+    d = spool_dir()
+    found = sorted(d.glob(f"k*-{session_id}.npz"))  # (session ids are unique: one file at most)
+    path = found[0] if found else d / f"{session_id}.npz"  # a record of an older release: no key in its name
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
