@@ -574,16 +574,79 @@ def test_fair_share_holds_back_only_the_tenant_over_its_share():
     fair.opened(1)  # the flooder: one stream
     for _ in range(3):  # the victim: three streams
         fair.opened(2)
-    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its share (0.375)
+    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its part of the budget (0.375)
     assert not fair.contended() and not fair.over_share(1) and fair.admit()
     fair.charge(1, 0.45)  # the flooder takes the worker to its budget
     assert fair.contended() and not fair.admit()
-    assert fair.share(1) == pytest.approx(0.125) and fair.share(2) == pytest.approx(0.375)
+    # max-min: the victim keeps the 0.1 it uses, the flooder may have the rest of the budget
+    assert fair.share(1) == pytest.approx(0.4) and fair.share(2) == pytest.approx(1.2)
     assert fair.over_share(1) and not fair.over_share(2)
-    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody is dropped
+    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody waits
     assert not fair.contended() and not fair.over_share(1) and fair.admit()
     fair.closed(1)
-    assert fair.share(2) == pytest.approx(0.5)
+    assert fair.share(2) == float("inf")  # alone on the worker: nobody to be fair to
+
+
+def test_fair_shares_are_weighted_by_streams_when_both_tenants_want_more():
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    fair.opened(1)
+    for _ in range(3):
+        fair.opened(2)
+    fair.charge(1, 0.5)
+    fair.charge(2, 0.5)  # the three-stream tenant uses less than its part (0.6): the other gets the rest
+    assert fair.share(1) == pytest.approx(0.3) and fair.over_share(1) and not fair.over_share(2)
+    fair.charge(2, 0.2)  # now both use more than their part: each waits down to it (0.2 and 0.6 of the 0.8)
+    assert fair.share(1) == pytest.approx(0.2) and fair.share(2) == pytest.approx(0.6)
+    assert fair.over_share(1) and fair.over_share(2)
+
+
+def test_a_lagging_loop_lowers_the_capacity_and_the_flooder_waits_before_the_cpu_budget():
+    """Issue 22: on the shared host a worker got 0.3-0.5 of a core and was overloaded long before its frames
+    took 0.8 of one, so the CPU budget never engaged and the flood took the victims' p99 to 10-18 s. A loop that
+    wakes late lowers the capacity, and the tenant above its max-min part waits; on time again, it comes back."""
+    from physiopose.service import fairness
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    for tenant, streams in ((1, 15), (2, 10)):
+        for _ in range(streams):
+            fair.opened(tenant)
+    fair.charge(1, 0.3)  # the flooder; the host gives the worker ~0.4 core in all
+    fair.charge(2, 0.1)  # the victims: 10 streams at 30 frames/s
+    assert not fair.contended() and not fair.over_share(1)  # 0.4 < 0.8: the CPU budget alone never engages
+    fair.note_lag(0.2, 0.22)  # but the frames queue
+    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK)
+    assert fair.contended() and fair.over_share(1) and not fair.over_share(2)
+    assert fair.share(1) == pytest.approx(0.4 * fairness.SHRINK - 0.1)  # what the victims leave
+    assert fair.admit()  # admission stays on the CPU budget
+    fair.note_lag(0.1, 0.12)
+    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK**2)
+    assert fair.over_share(1) and not fair.over_share(2)  # the victims' load is within their part (10 of 25)
+    fair.note_lag(0.001, 1.0)  # on time: the capacity grows back
+    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK**2 + fairness.GROW_PER_S)
+    for _ in range(10):
+        fair.note_lag(0.001, 1.0)
+    assert fair.capacity() == pytest.approx(0.8) and not fair.contended()
+
+
+def test_a_worker_with_one_tenant_never_makes_it_wait():
+    """30 streams of one tenant on an overloaded worker: waiting would protect nobody."""
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    for _ in range(30):
+        fair.opened(1)
+    fair.charge(1, 2.0)
+    for _ in range(20):
+        fair.note_lag(0.5, 0.52)
+    assert fair.contended() and not fair.over_share(1)
+    fair.opened(2)  # another tenant's stream, nothing sent yet: now there is someone to protect
+    assert fair.over_share(1) and not fair.over_share(2)
 
 
 def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):
@@ -630,11 +693,12 @@ def test_the_wait_lasts_until_the_usage_has_decayed_to_the_share():
     fair = FairShare(0.4, clock=lambda: now[0])
     fair.opened(1)
     fair.opened(2)
-    fair.charge(1, 0.3)  # share 0.2: over it by a factor 1.5
+    fair.charge(1, 0.45)  # allowance: the 0.4 budget less the other's 0.1, over it by a factor 1.5
     fair.charge(2, 0.1)
+    assert fair.share(1) == pytest.approx(0.3)
     assert fair.over_share(1) and not fair.over_share(2)
     assert fair.wait_s(1) == pytest.approx(min(0.25, math.log(1.5)))
-    now[0] += math.log(1.5) + 1e-6
+    now[0] += math.log(0.55 / 0.4) + 1e-6  # the worker's usage back at its budget: not contended
     assert not fair.over_share(1)
 
 

@@ -10,24 +10,34 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
   is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
   time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
+* The worker's *capacity* is ``worker_busy_share`` of its core (0.8), or less when its event loop lags: a probe
+  task wakes every :data:`PROBE_S` and measures how late it wakes. A worker whose host gives it less than a core
+  (a shared VM: 0.3-0.5 of one in issue 22's measurement) is overloaded long before its CPU usage reaches 0.8 of a
+  core, and the frames queue; so each probe that wakes :data:`LAG_BUSY_S` late or more lowers the capacity
+  (×:data:`SHRINK`, from what the frames took lately), and unlagged probes raise it again
+  (:data:`GROW_PER_S`) until it is back at the budget.
+* The worker is *contended* when its usage reaches the capacity. Then the capacity is divided max-min fairly,
+  weighted by each tenant's open streams on the worker (water-filling): a tenant that uses less than its weighted
+  part keeps all it uses, and what it leaves is divided between the others, so a flooding tenant's *allowance* is
+  the capacity less what the others use, a victim with a modest load never waits, and a tenant cannot get more by
+  sending faster, only by having more streams (which ``max_streams_per_key`` bounds). The streams of a tenant over
+  its allowance *wait*: they read no message until the tenant's usage has decayed to it. Waiting costs the worker
+  nothing (dropping still cost a receive, a parse and an error reply per frame): the messages stay in the
+  connection, whose bounded queue stops reading the socket, so the flooding client's own sends block, and its
+  frames are late, its own streams only. A worker whose streams are all one tenant's has nobody to be fair to:
+  nobody waits.
 * On a contended worker each stream handles one message per turn of the event loop: a message already queued is
   returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
-* The worker is *contended* when its usage reaches ``worker_busy_share`` (0.8: 80 % of its core). Only then are
-  shares enforced: each tenant's share is the budget split in proportion to its open streams on this worker (a
-  tenant cannot get more by sending faster, only by having more streams, which ``max_streams_per_key`` bounds),
-  and the streams of a tenant over its share *wait*: they read no message until the tenant's usage has decayed to
-  its share. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
-  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
-  client's own sends block, and its frames are late, its own streams only. Tenants within their share never wait.
-* A new stream is refused (close 1013 ``server_busy``, retry later) while the worker is contended: admitting it
-  would degrade the streams already open.
+* A new stream is refused (close 1013 ``server_busy``, retry later) while the worker's CPU usage is at its budget:
+  admitting it would degrade the streams already open.
 
-The usage is measured, not configured per machine: ``worker_busy_share`` is the only knob, a fraction of the
-worker's own core (0: off). Everything here runs on the worker's event loop (no locks); ``clock`` is injectable.
+``worker_busy_share`` is the only knob, a fraction of the worker's own core (0: off). Everything here runs on the
+worker's event loop (no locks); ``clock`` is injectable and the probe's samples go through :meth:`FairShare.note_lag`.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections.abc import Callable
@@ -50,8 +60,21 @@ class _Usage:
         self.at = now
 
 
+PROBE_S = 0.02
+"""How often the lag probe means to wake (seconds)."""
+LAG_BUSY_S = 0.015
+"""A probe this late or later means the frames queue: the capacity shrinks."""
+SHRINK = 0.85
+"""Factor of the capacity per lagging probe."""
+GROW_PER_S = 0.2
+"""Capacity (cores) regained per second of probes that wake on time (under a third of :data:`LAG_BUSY_S` late)."""
+MIN_CAPACITY = 0.02
+"""The capacity never shrinks below this (cores): the tenants always share something."""
+
+
 class FairShare:
-    """Per worker: tenants' usage, their shares under contention, and admission of new streams."""
+    """Per worker: tenants' usage, the worker's capacity, the tenants' allowances under contention, and admission
+    of new streams."""
 
     def __init__(self, busy_share: float, clock: Callable[[], float] = time.monotonic):
         self.busy_share = busy_share
@@ -59,6 +82,8 @@ class FairShare:
         self._usage: dict[int, _Usage] = {}
         self._total = _Usage()
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
+        self._capacity: float | None = None  # lowered by a lagging event loop; None: the budget
+        self._probe: asyncio.Task[None] | None = None
 
     @property
     def enabled(self) -> bool:
@@ -66,6 +91,7 @@ class FairShare:
 
     def opened(self, tenant_id: int) -> None:
         self._streams[tenant_id] = self._streams.get(tenant_id, 0) + 1
+        self._start_probe()
 
     def closed(self, tenant_id: int) -> None:
         n = self._streams.get(tenant_id, 0) - 1
@@ -81,31 +107,92 @@ class FairShare:
         self._usage.setdefault(tenant_id, _Usage(0.0, now)).add(now, seconds)
         self._total.add(now, seconds)
 
-    def contended(self) -> bool:
-        """The worker is at its budget (its recent frames took ``busy_share`` of its time or more)."""
-        return self.enabled and self._total.decayed(self._clock()) >= self.busy_share
+    # --- capacity ---------------------------------------------------------------------------------------------
+    def note_lag(self, lag_s: float, interval_s: float) -> None:
+        """One probe: the event loop woke ``lag_s`` late after ``interval_s`` (seconds)."""
+        if lag_s >= LAG_BUSY_S:
+            base = self._capacity if self._capacity is not None else min(self.busy_share, self.total())
+            self._capacity = max(MIN_CAPACITY, base * SHRINK)
+        elif self._capacity is not None and lag_s < LAG_BUSY_S / 3:
+            self._capacity += GROW_PER_S * max(0.0, interval_s)
+            if self._capacity >= self.busy_share:
+                self._capacity = None
 
-    def share(self, tenant_id: int) -> float:
-        """The tenant's share of the budget: in proportion to its open streams on this worker."""
-        total = sum(self._streams.values())
-        return self.busy_share * self._streams.get(tenant_id, 0) / total if total else self.busy_share
+    def capacity(self) -> float:
+        """What the frames of all tenants may take (cores): the budget, or less while the loop lags."""
+        return self.busy_share if self._capacity is None else min(self.busy_share, self._capacity)
+
+    def _start_probe(self) -> None:
+        if not self.enabled or self._probe is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # not on an event loop (a test driving the clock itself)
+            return
+        self._probe = loop.create_task(self._run_probe())
+
+    async def _run_probe(self) -> None:
+        while True:
+            t0 = self._clock()
+            await asyncio.sleep(PROBE_S)
+            elapsed = self._clock() - t0
+            self.note_lag(elapsed - PROBE_S, elapsed)
+
+    def stop(self) -> None:
+        """End the probe (the worker shuts down)."""
+        if self._probe is not None:
+            self._probe.cancel()
+            self._probe = None
+
+    # --- shares -----------------------------------------------------------------------------------------------
+    def total(self) -> float:
+        return self._total.decayed(self._clock())
+
+    def contended(self) -> bool:
+        """The worker is at its capacity (its recent frames took all of it)."""
+        return self.enabled and self.total() >= self.capacity()
 
     def usage(self, tenant_id: int) -> float:
         u = self._usage.get(tenant_id)
         return 0.0 if u is None else u.decayed(self._clock())
 
+    def _level(self) -> float:
+        """The water level: per open stream, what a tenant that uses more than its part may take (inf: nobody is
+        limited, the tenants' usage fits in the capacity or only one tenant has streams here)."""
+        now = self._clock()
+        if len(self._streams) < 2:
+            return math.inf
+        loads = [(u.decayed(now), max(1, self._streams.get(t, 0))) for t, u in self._usage.items()]
+        loads += [(0.0, n) for t, n in self._streams.items() if t not in self._usage]  # open, nothing sent yet
+        remaining, weights = self.capacity(), sum(w for _, w in loads)
+        if sum(u for u, _ in loads) <= remaining:
+            return math.inf
+        for u, w in sorted(loads, key=lambda uw: uw[0] / uw[1]):
+            if u <= remaining * w / weights:  # uses less than its part: keeps what it uses
+                remaining -= u
+                weights -= w
+            else:
+                return remaining / weights
+        return math.inf
+
+    def share(self, tenant_id: int) -> float:
+        """The tenant's allowance (cores) while the worker is contended: max-min fair, weighted by its open
+        streams on this worker (inf: not limited)."""
+        level = self._level()
+        return level * max(1, self._streams.get(tenant_id, 0)) if math.isfinite(level) else math.inf
+
     def over_share(self, tenant_id: int) -> bool:
-        """Must this tenant's streams wait? Only when the worker is contended and the tenant is over its share."""
-        return self.contended() and self.usage(tenant_id) >= self.share(tenant_id)
+        """Must this tenant's streams wait? Only when the worker is contended and the tenant over its allowance."""
+        return self.contended() and self.usage(tenant_id) > self.share(tenant_id)
 
     def wait_s(self, tenant_id: int) -> float:
-        """How long until the tenant's usage has decayed to its share (between 5 and 250 ms: the share is checked
-        again then, and a revocation is noticed)."""
+        """How long until the tenant's usage has decayed to its allowance (between 5 and 250 ms: the allowance is
+        checked again then, and a revocation is noticed)."""
         usage, share = self.usage(tenant_id), self.share(tenant_id)
         if usage <= share or share <= 0:
             return 0.005
         return min(0.25, max(0.005, TAU_S * math.log(usage / share)))
 
     def admit(self) -> bool:
-        """May a new stream open on this worker (it is not contended)?"""
-        return not self.contended()
+        """May a new stream open on this worker (its CPU usage is under the budget)?"""
+        return not (self.enabled and self.total() >= self.busy_share)
