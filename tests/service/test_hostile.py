@@ -603,10 +603,11 @@ def test_fair_shares_are_weighted_by_streams_when_both_tenants_want_more():
     assert fair.over_share(1) and fair.over_share(2)
 
 
-def test_a_lagging_loop_lowers_the_capacity_and_the_flooder_waits_before_the_cpu_budget():
+def test_a_lagging_loop_holds_back_the_heaviest_tenant_before_the_cpu_budget():
     """Issue 22: on the shared host a worker got 0.3-0.5 of a core and was overloaded long before its frames
     took 0.8 of one, so the CPU budget never engaged and the flood took the victims' p99 to 10-18 s. A loop that
-    wakes late lowers the capacity, and the tenant above its max-min part waits; on time again, it comes back."""
+    wakes late holds back the tenant whose streams each use the most, and only it, until the loop has been on time
+    for CALM_S, even when its usage has decayed below the victims' meanwhile."""
     from physiopose.service import fairness
     from physiopose.service.fairness import FairShare
 
@@ -615,22 +616,24 @@ def test_a_lagging_loop_lowers_the_capacity_and_the_flooder_waits_before_the_cpu
     for tenant, streams in ((1, 15), (2, 10)):
         for _ in range(streams):
             fair.opened(tenant)
-    fair.charge(1, 0.3)  # the flooder; the host gives the worker ~0.4 core in all
-    fair.charge(2, 0.1)  # the victims: 10 streams at 30 frames/s
+    fair.charge(1, 0.3)  # the flooder: 0.02 per stream
+    fair.charge(2, 0.1)  # the victims: 10 streams at 30 frames/s, 0.01 per stream
     assert not fair.contended() and not fair.over_share(1)  # 0.4 < 0.8: the CPU budget alone never engages
     fair.note_lag(0.2, 0.22)  # but the frames queue
-    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK)
-    assert fair.contended() and fair.over_share(1) and not fair.over_share(2)
-    assert fair.share(1) == pytest.approx(0.4 * fairness.SHRINK - 0.1)  # what the victims leave
+    assert fair.held == 1 and fair.contended() and fair.over_share(1) and not fair.over_share(2)
+    assert fair.wait_s(1) == fairness.HELD_WAIT_S
     assert fair.admit()  # admission stays on the CPU budget
-    fair.note_lag(0.1, 0.12)
-    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK**2)
-    assert fair.over_share(1) and not fair.over_share(2)  # the victims' load is within their part (10 of 25)
-    fair.note_lag(0.001, 1.0)  # on time: the capacity grows back
-    assert fair.capacity() == pytest.approx(0.4 * fairness.SHRINK**2 + fairness.GROW_PER_S)
-    for _ in range(10):
-        fair.note_lag(0.001, 1.0)
-    assert fair.capacity() == pytest.approx(0.8) and not fair.contended()
+    now[0] += 3.0  # the flooder waited: its usage decayed below the victims' (who keep sending)
+    fair.charge(2, 0.1)
+    fair.note_lag(0.1, 0.12)  # still lagging (the host): the same tenant stays held back, never the victims
+    assert fair.held == 1 and not fair.over_share(2)
+    fair.note_lag(0.001, 0.02)
+    now[0] += fairness.CALM_S - 0.1
+    fair.note_lag(0.001, 0.02)
+    assert fair.held == 1  # on time, but not for CALM_S yet
+    now[0] += 0.2
+    fair.note_lag(0.001, 0.02)
+    assert fair.held is None and not fair.over_share(1)
 
 
 def test_a_worker_with_one_tenant_never_makes_it_wait():
@@ -644,9 +647,10 @@ def test_a_worker_with_one_tenant_never_makes_it_wait():
     fair.charge(1, 2.0)
     for _ in range(20):
         fair.note_lag(0.5, 0.52)
-    assert fair.contended() and not fair.over_share(1)
+    assert fair.held is None and fair.contended() and not fair.over_share(1)
     fair.opened(2)  # another tenant's stream, nothing sent yet: now there is someone to protect
-    assert fair.over_share(1) and not fair.over_share(2)
+    fair.note_lag(0.5, 0.52)
+    assert fair.held == 1 and fair.over_share(1) and not fair.over_share(2)
 
 
 def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):

@@ -10,22 +10,23 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
   is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
   time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
-* The worker's *capacity* is ``worker_busy_share`` of its core (0.8), or less when its event loop lags: a probe
-  task wakes every :data:`PROBE_S` and measures how late it wakes. A worker whose host gives it less than a core
-  (a shared VM: 0.3-0.5 of one in issue 22's measurement) is overloaded long before its CPU usage reaches 0.8 of a
-  core, and the frames queue; so each probe that wakes :data:`LAG_BUSY_S` late or more lowers the capacity
-  (×:data:`SHRINK`, from what the frames took lately), and unlagged probes raise it again
-  (:data:`GROW_PER_S`) until it is back at the budget.
-* The worker is *contended* when its usage reaches the capacity. Then the capacity is divided max-min fairly,
-  weighted by each tenant's open streams on the worker (water-filling): a tenant that uses less than its weighted
-  part keeps all it uses, and what it leaves is divided between the others, so a flooding tenant's *allowance* is
-  the capacity less what the others use, a victim with a modest load never waits, and a tenant cannot get more by
-  sending faster, only by having more streams (which ``max_streams_per_key`` bounds). The streams of a tenant over
-  its allowance *wait*: they read no message until the tenant's usage has decayed to it. Waiting costs the worker
-  nothing (dropping still cost a receive, a parse and an error reply per frame): the messages stay in the
-  connection, whose bounded queue stops reading the socket, so the flooding client's own sends block, and its
-  frames are late, its own streams only. A worker whose streams are all one tenant's has nobody to be fair to:
-  nobody waits.
+* The worker is *at its budget* when its usage reaches ``worker_busy_share`` of its core (0.8). Then the budget
+  is divided max-min fairly, weighted by each tenant's open streams on the worker (water-filling): a tenant that
+  uses less than its weighted part keeps all it uses, and what it leaves is divided between the others, so a
+  flooding tenant's *allowance* is the budget less what the others use, a victim with a modest load never waits,
+  and a tenant cannot get more by sending faster, only by having more streams (which ``max_streams_per_key``
+  bounds). The streams of a tenant over its allowance *wait*: they read no message until the tenant's usage has
+  decayed to it. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
+  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
+  client's own sends block, and its frames are late, its own streams only.
+* A worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's measurement) is
+  overloaded, its frames queueing for seconds, long before their CPU reaches the budget. So a probe task wakes
+  every :data:`PROBE_S` and measures how late it wakes; one :data:`LAG_BUSY_S` late or more *holds back* the
+  tenant whose streams each use the most (at that moment, and it stays the one held back): all its streams wait
+  until the loop has been on time for :data:`CALM_S`. The others never wait for the lag, so a victim cannot be
+  held back by a collapse of an estimated capacity (a first version shrank the budget while the loop lagged and,
+  when the lag had other causes, held everybody back).
+* A worker whose streams are all one tenant's has nobody to be fair to: nobody waits.
 * On a contended worker each stream handles one message per turn of the event loop: a message already queued is
   returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
 * A new stream is refused (close 1013 ``server_busy``, retry later) while the worker's CPU usage is at its budget:
@@ -63,18 +64,16 @@ class _Usage:
 PROBE_S = 0.02
 """How often the lag probe means to wake (seconds)."""
 LAG_BUSY_S = 0.015
-"""A probe this late or later means the frames queue: the capacity shrinks."""
-SHRINK = 0.85
-"""Factor of the capacity per lagging probe."""
-GROW_PER_S = 0.2
-"""Capacity (cores) regained per second of probes that wake on time (under a third of :data:`LAG_BUSY_S` late)."""
-MIN_CAPACITY = 0.02
-"""The capacity never shrinks below this (cores): the tenants always share something."""
+"""A probe this late or later means the frames queue: the heaviest tenant is held back."""
+CALM_S = 3.0
+"""Probes on time (under a third of :data:`LAG_BUSY_S` late) for this long release the held-back tenant."""
+HELD_WAIT_S = 0.05
+"""How often a held-back tenant's streams look again."""
 
 
 class FairShare:
-    """Per worker: tenants' usage, the worker's capacity, the tenants' allowances under contention, and admission
-    of new streams."""
+    """Per worker: tenants' usage, their allowances at the budget, the tenant held back while the loop lags, and
+    admission of new streams."""
 
     def __init__(self, busy_share: float, clock: Callable[[], float] = time.monotonic):
         self.busy_share = busy_share
@@ -82,7 +81,8 @@ class FairShare:
         self._usage: dict[int, _Usage] = {}
         self._total = _Usage()
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
-        self._capacity: float | None = None  # lowered by a lagging event loop; None: the budget
+        self._held: int | None = None  # the tenant held back while the event loop lags
+        self._calm_since: float | None = None
         self._probe: asyncio.Task[None] | None = None
 
     @property
@@ -100,6 +100,8 @@ class FairShare:
         else:
             self._streams.pop(tenant_id, None)
             self._usage.pop(tenant_id, None)
+            if self._held == tenant_id:
+                self._held = None
 
     def charge(self, tenant_id: int, seconds: float) -> None:
         """``seconds`` of the worker's time went to a frame of ``tenant_id``."""
@@ -107,20 +109,36 @@ class FairShare:
         self._usage.setdefault(tenant_id, _Usage(0.0, now)).add(now, seconds)
         self._total.add(now, seconds)
 
-    # --- capacity ---------------------------------------------------------------------------------------------
+    # --- the event loop's lag ---------------------------------------------------------------------------------
     def note_lag(self, lag_s: float, interval_s: float) -> None:
-        """One probe: the event loop woke ``lag_s`` late after ``interval_s`` (seconds)."""
+        """One probe: the event loop woke ``lag_s`` late after ``interval_s`` (seconds). A late one holds back the
+        tenant whose streams use the most each (until the loop has been on time for :data:`CALM_S`)."""
+        now = self._clock()
         if lag_s >= LAG_BUSY_S:
-            base = self._capacity if self._capacity is not None else min(self.busy_share, self.total())
-            self._capacity = max(MIN_CAPACITY, base * SHRINK)
-        elif self._capacity is not None and lag_s < LAG_BUSY_S / 3:
-            self._capacity += GROW_PER_S * max(0.0, interval_s)
-            if self._capacity >= self.busy_share:
-                self._capacity = None
+            self._calm_since = None
+            if self._held is None:
+                self._held = self._heaviest()
+        elif lag_s < LAG_BUSY_S / 3 and self._held is not None:
+            if self._calm_since is None:
+                self._calm_since = now
+            elif now - self._calm_since >= CALM_S:
+                self._held, self._calm_since = None, None
 
-    def capacity(self) -> float:
-        """What the frames of all tenants may take (cores): the budget, or less while the loop lags."""
-        return self.busy_share if self._capacity is None else min(self.busy_share, self._capacity)
+    def _heaviest(self) -> int | None:
+        """The tenant whose open streams each use the most of the worker (None: fewer than two tenants here)."""
+        if len(self._streams) < 2:
+            return None
+        now = self._clock()
+        per_stream = {t: self._usage[t].decayed(now) / n for t, n in self._streams.items() if t in self._usage}
+        if not per_stream:
+            return None
+        tenant = max(per_stream, key=lambda t: per_stream[t])
+        return tenant if per_stream[tenant] > 0 else None
+
+    @property
+    def held(self) -> int | None:
+        """The tenant held back while the loop lags, if any."""
+        return self._held
 
     def _start_probe(self) -> None:
         if not self.enabled or self._probe is not None:
@@ -148,9 +166,12 @@ class FairShare:
     def total(self) -> float:
         return self._total.decayed(self._clock())
 
+    def _at_budget(self) -> bool:
+        return self.enabled and self.total() >= self.busy_share
+
     def contended(self) -> bool:
-        """The worker is at its capacity (its recent frames took all of it)."""
-        return self.enabled and self.total() >= self.capacity()
+        """The worker is at its budget (its recent frames took ``busy_share`` of its core), or its loop lags."""
+        return self.enabled and (self._held is not None or self.total() >= self.busy_share)
 
     def usage(self, tenant_id: int) -> float:
         u = self._usage.get(tenant_id)
@@ -158,13 +179,13 @@ class FairShare:
 
     def _level(self) -> float:
         """The water level: per open stream, what a tenant that uses more than its part may take (inf: nobody is
-        limited, the tenants' usage fits in the capacity or only one tenant has streams here)."""
+        limited, the tenants' usage fits in the budget or only one tenant has streams here)."""
         now = self._clock()
         if len(self._streams) < 2:
             return math.inf
         loads = [(u.decayed(now), max(1, self._streams.get(t, 0))) for t, u in self._usage.items()]
         loads += [(0.0, n) for t, n in self._streams.items() if t not in self._usage]  # open, nothing sent yet
-        remaining, weights = self.capacity(), sum(w for _, w in loads)
+        remaining, weights = self.busy_share, sum(w for _, w in loads)
         if sum(u for u, _ in loads) <= remaining:
             return math.inf
         for u, w in sorted(loads, key=lambda uw: uw[0] / uw[1]):
@@ -176,18 +197,25 @@ class FairShare:
         return math.inf
 
     def share(self, tenant_id: int) -> float:
-        """The tenant's allowance (cores) while the worker is contended: max-min fair, weighted by its open
+        """The tenant's allowance (cores) while the worker is at its budget: max-min fair, weighted by its open
         streams on this worker (inf: not limited)."""
         level = self._level()
         return level * max(1, self._streams.get(tenant_id, 0)) if math.isfinite(level) else math.inf
 
     def over_share(self, tenant_id: int) -> bool:
-        """Must this tenant's streams wait? Only when the worker is contended and the tenant over its allowance."""
-        return self.contended() and self.usage(tenant_id) > self.share(tenant_id)
+        """Must this tenant's streams wait? When the loop lags and it is the tenant held back, or when the worker is
+        at its budget and the tenant over its allowance."""
+        if not self.enabled:
+            return False
+        if tenant_id == self._held:
+            return True
+        return self._at_budget() and self.usage(tenant_id) > self.share(tenant_id)
 
     def wait_s(self, tenant_id: int) -> float:
         """How long until the tenant's usage has decayed to its allowance (between 5 and 250 ms: the allowance is
         checked again then, and a revocation is noticed)."""
+        if tenant_id == self._held:
+            return HELD_WAIT_S
         usage, share = self.usage(tenant_id), self.share(tenant_id)
         if usage <= share or share <= 0:
             return 0.005
@@ -195,4 +223,4 @@ class FairShare:
 
     def admit(self) -> bool:
         """May a new stream open on this worker (its CPU usage is under the budget)?"""
-        return not (self.enabled and self.total() >= self.busy_share)
+        return not self._at_budget()
