@@ -318,7 +318,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     ws_url = f"ws://127.0.0.1:{port}/v1/stream"
     sampler = Sampler(proc.pid)
     sampler.start()
-    rows: list[tuple[str, str, float, float, int]] = []
+    rows: list[tuple] = []
     legit = LegitRemote(ws_url, legit_keys, args.streams)
     try:
         await legit.start()
@@ -348,7 +348,8 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
                 # cores busy with processes that are neither the server nor this benchmark (other jobs on the host)
                 others = ((c1[0] - c0[0]) - (c1[1] - c0[1]) - (c1[2] - c0[2])) / (t1 - t0)
                 peaks = sampler.peak(t0, t1) / MiB, sampler.peak_pss(t0, t1) / MiB
-                rows.append((name, status, *peaks, max(0.0, others), t0, t1))
+                clients = (c1[2] - c0[2]) / (t1 - t0)  # this benchmark's own clients (attacker and legitimate)
+                rows.append((name, status, *peaks, max(0.0, others), clients, t0, t1))
                 print(f"  {name}: {status}", file=sys.stderr, flush=True)
 
             async def post(
@@ -682,8 +683,8 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
         stop_server(proc)
     # the p99 of each window, now that the child has sent its records
     rows = [
-        (name, status, peak, pss, others, *legit.p99(t0, t1), legit.lost(t0, t1))
-        for name, status, peak, pss, others, t0, t1 in rows
+        (name, status, peak, pss, others, clients, *legit.p99(t0, t1), legit.lost(t0, t1))
+        for name, status, peak, pss, others, clients, t0, t1 in rows
     ]
     t_all = (legit.records[0][0], legit.records[-1][0]) if legit.records else (0, 0)
     p99, n = legit.p99(*t_all)
@@ -693,6 +694,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
             f"legitimate stream errors: {legit.errors or 'none'}",
             sampler.peak(0, float("inf")) / MiB,
             sampler.peak_pss(0, float("inf")) / MiB,
+            float("nan"),
             float("nan"),
             p99,
             n,
@@ -718,15 +720,19 @@ def main() -> None:
     s = max(len(r[1]) for r in rows)
     print(
         f"{'attack':<{w}}  {'status seen':<{s}}  {'peak RSS':>8}  {'peak PSS':>8}  {'legit p99 ms':>12}  "
-        f"{'frames':>6}  {'lost':>5}  {'other load':>10}"
+        f"{'frames':>6}  {'lost':>5}  {'other load':>10}  {'clients':>7}"
     )
-    for name, status, peak, pss, others, p99, n, lost in rows:
-        print(f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {pss:8.0f}  {p99:12.1f}  {n:6d}  {lost:5d}  {others:10.2f}")
+    for name, status, peak, pss, others, clients, p99, n, lost in rows:
+        print(
+            f"{name:<{w}}  {status:<{s}}  {peak:8.0f}  {pss:8.0f}  {p99:12.1f}  {n:6d}  {lost:5d}  {others:10.2f}"
+            f"  {clients:7.2f}"
+        )
     print(
         "peak RSS / PSS: MiB of the server's processes (summed RSS counts the pages the workers share with the "
         "supervisor once per process, PSS once); legit p99: round trip of the legitimate streams' frames sent during "
         "the attack; lost: frames they sent meanwhile that got no result; other load: cores used meanwhile by "
-        "processes outside the server and this benchmark (the host is shared)"
+        "processes outside the server and this benchmark (the host is shared); clients: cores this benchmark's own "
+        "clients used (the attacker's and the legitimate streams', on the same host as the server)"
     )
 
 
