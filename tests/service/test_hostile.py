@@ -736,3 +736,29 @@ def test_upload_folders_a_killed_server_left_are_removed_when_it_restarts(tmp_pa
         assert not list(tmp.glob("physiopose-upload-*"))
     finally:
         srv.stop()
+
+
+def test_the_hold_moves_to_a_flooder_still_connecting_when_the_lag_began_and_comes_back_with_the_lag():
+    from physiopose.service import fairness
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    fair.opened(2)
+    fair.charge(2, 0.01)  # the victim's one stream
+    for _ in range(10):
+        fair.opened(1)
+    fair.charge(1, 0.005)  # the flood has just begun: its streams each use less than the victim's yet
+    fair.note_lag(0.1, 0.12)
+    assert fair.held == 2
+    fair.charge(1, 0.2)  # its streams now use more each than the victim's did when it was held
+    assert not fair.over_share(2) and fair.held == 1  # the victim's own look moves the hold
+    assert fair.over_share(1)
+    for _ in range(2):  # on time for CALM_S: released
+        fair.note_lag(0.001, 0.02)
+        now[0] += fairness.CALM_S
+    assert fair.held is None
+    now[0] += 5.0  # its usage decayed while it was held; the victim's streams look heavier now
+    fair.charge(2, 0.01)
+    fair.note_lag(0.1, 0.12)  # the lag is back within FORGET_S: so is the flooder's hold
+    assert fair.held == 1 and not fair.over_share(2)

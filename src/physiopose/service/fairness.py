@@ -22,10 +22,12 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
 * A worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's measurement) is
   overloaded, its frames queueing for seconds, long before their CPU reaches the budget. So a probe task wakes
   every :data:`PROBE_S` and measures how late it wakes; one :data:`LAG_BUSY_S` late or more *holds back* the
-  tenant whose streams each use the most (at that moment, and it stays the one held back): all its streams wait
-  until the loop has been on time for :data:`CALM_S`. The others never wait for the lag, so a victim cannot be
-  held back by a collapse of an estimated capacity (a first version shrank the budget while the loop lagged and,
-  when the lag had other causes, held everybody back).
+  tenant whose streams each use the most: all its streams wait until the loop has been on time for
+  :data:`CALM_S`. While it waits its usage decays, so it is compared as it was when held: another tenant takes its
+  place only once its streams each use more than that (a flooder still connecting when the lag begins), and a
+  victim never swaps places with it; if the lag comes back within :data:`FORGET_S` of its release, so does its
+  hold. Only one tenant waits for the lag (a first version shrank the budget while
+  the loop lagged and, when the lag had other causes, held everybody back).
 * A worker whose streams are all one tenant's has nobody to be fair to: nobody waits.
 * On a contended worker each stream handles one message per turn of the event loop: a message already queued is
   returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
@@ -67,6 +69,9 @@ LAG_BUSY_S = 0.015
 """A probe this late or later means the frames queue: the heaviest tenant is held back."""
 CALM_S = 3.0
 """Probes on time (under a third of :data:`LAG_BUSY_S` late) for this long release the held-back tenant."""
+FORGET_S = 30.0
+"""A released tenant is held back again at once if the loop lags again within this many seconds (its usage has
+decayed while it waited, and the victims' streams would look the heaviest at that moment)."""
 HELD_WAIT_S = 0.05
 """How often a held-back tenant's streams look again."""
 
@@ -82,6 +87,8 @@ class FairShare:
         self._total = _Usage()
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
         self._held: int | None = None  # the tenant held back while the event loop lags
+        self._held_rate = 0.0  # its usage per stream when it was held
+        self._last_held: tuple[int, float, float] | None = None  # (tenant, usage per stream, released at)
         self._calm_since: float | None = None
         self._probe: asyncio.Task[None] | None = None
 
@@ -112,28 +119,38 @@ class FairShare:
     # --- the event loop's lag ---------------------------------------------------------------------------------
     def note_lag(self, lag_s: float, interval_s: float) -> None:
         """One probe: the event loop woke ``lag_s`` late after ``interval_s`` (seconds). A late one holds back the
-        tenant whose streams use the most each (until the loop has been on time for :data:`CALM_S`)."""
+        tenant whose streams each use the most, until the loop has been on time for :data:`CALM_S`; a tenant whose
+        streams come to use more each than the held one did when it was held takes its place (the held tenant's
+        usage decays while it waits: it is compared as it was, so it cannot swap places with its victims)."""
         now = self._clock()
         if lag_s >= LAG_BUSY_S:
             self._calm_since = None
-            if self._held is None:
-                self._held = self._heaviest()
+            last = self._last_held
+            if self._held is None and last is not None and now - last[2] <= FORGET_S and last[0] in self._streams:
+                self._held, self._held_rate = last[0], last[1]  # the lag is back: so is the tenant that caused it
+            heaviest = self._heaviest()
+            if heaviest is not None and (self._held is None or heaviest[1] > self._held_rate):
+                self._held, self._held_rate = heaviest
         elif lag_s < LAG_BUSY_S / 3 and self._held is not None:
             if self._calm_since is None:
                 self._calm_since = now
             elif now - self._calm_since >= CALM_S:
+                self._last_held = (self._held, self._held_rate, now)
                 self._held, self._calm_since = None, None
 
-    def _heaviest(self) -> int | None:
-        """The tenant whose open streams each use the most of the worker (None: fewer than two tenants here)."""
+    def _heaviest(self) -> tuple[int, float] | None:
+        """The tenant not held back whose open streams each use the most of the worker, and that usage per stream
+        (None: fewer than two tenants here, or none uses anything)."""
         if len(self._streams) < 2:
             return None
         now = self._clock()
-        per_stream = {t: self._usage[t].decayed(now) / n for t, n in self._streams.items() if t in self._usage}
+        per_stream = {
+            t: self._usage[t].decayed(now) / n for t, n in self._streams.items() if t in self._usage and t != self._held
+        }
         if not per_stream:
             return None
         tenant = max(per_stream, key=lambda t: per_stream[t])
-        return tenant if per_stream[tenant] > 0 else None
+        return (tenant, per_stream[tenant]) if per_stream[tenant] > 0 else None
 
     @property
     def held(self) -> int | None:
@@ -208,7 +225,10 @@ class FairShare:
         if not self.enabled:
             return False
         if tenant_id == self._held:
-            return True
+            heaviest = self._heaviest()  # (its streams ask every HELD_WAIT_S) has another come to use more?
+            if heaviest is not None and heaviest[1] > self._held_rate:
+                self._held, self._held_rate = heaviest
+            return tenant_id == self._held
         return self._at_budget() and self.usage(tenant_id) > self.share(tenant_id)
 
     def wait_s(self, tenant_id: int) -> float:
