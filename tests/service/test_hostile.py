@@ -603,41 +603,8 @@ def test_fair_shares_are_weighted_by_streams_when_both_tenants_want_more():
     assert fair.over_share(1) and fair.over_share(2)
 
 
-def test_a_lagging_loop_holds_back_the_heaviest_tenant_before_the_cpu_budget():
-    """Issue 22: on the shared host a worker got 0.3-0.5 of a core and was overloaded long before its frames
-    took 0.8 of one, so the CPU budget never engaged and the flood took the victims' p99 to 10-18 s. A loop that
-    wakes late holds back the tenant whose streams each use the most, and only it, until the loop has been on time
-    for CALM_S, even when its usage has decayed below the victims' meanwhile."""
-    from physiopose.service import fairness
-    from physiopose.service.fairness import FairShare
-
-    now = [0.0]
-    fair = FairShare(0.8, clock=lambda: now[0])
-    for tenant, streams in ((1, 15), (2, 10)):
-        for _ in range(streams):
-            fair.opened(tenant)
-    fair.charge(1, 0.3)  # the flooder: 0.02 per stream
-    fair.charge(2, 0.1)  # the victims: 10 streams at 30 frames/s, 0.01 per stream
-    assert not fair.contended() and not fair.over_share(1)  # 0.4 < 0.8: the CPU budget alone never engages
-    fair.note_lag(0.2, 0.22)  # but the frames queue
-    assert fair.held == 1 and fair.contended() and fair.over_share(1) and not fair.over_share(2)
-    assert fair.wait_s(1) == fairness.HELD_WAIT_S
-    assert fair.admit()  # admission stays on the CPU budget
-    now[0] += 3.0  # the flooder waited: its usage decayed below the victims' (who keep sending)
-    fair.charge(2, 0.1)
-    fair.note_lag(0.1, 0.12)  # still lagging (the host): the same tenant stays held back, never the victims
-    assert fair.held == 1 and not fair.over_share(2)
-    fair.note_lag(0.001, 0.02)
-    now[0] += fairness.CALM_S - 0.1
-    fair.note_lag(0.001, 0.02)
-    assert fair.held == 1  # on time, but not for CALM_S yet
-    now[0] += 0.2
-    fair.note_lag(0.001, 0.02)
-    assert fair.held is None and not fair.over_share(1)
-
-
 def test_a_worker_with_one_tenant_never_makes_it_wait():
-    """30 streams of one tenant on an overloaded worker: waiting would protect nobody."""
+    """30 streams of one tenant on a worker at its budget: waiting would protect nobody."""
     from physiopose.service.fairness import FairShare
 
     now = [0.0]
@@ -645,12 +612,9 @@ def test_a_worker_with_one_tenant_never_makes_it_wait():
     for _ in range(30):
         fair.opened(1)
     fair.charge(1, 2.0)
-    for _ in range(20):
-        fair.note_lag(0.5, 0.52)
-    assert fair.held is None and fair.contended() and not fair.over_share(1)
+    assert fair.contended() and not fair.over_share(1) and not fair.admit()
     fair.opened(2)  # another tenant's stream, nothing sent yet: now there is someone to protect
-    fair.note_lag(0.5, 0.52)
-    assert fair.held == 1 and fair.over_share(1) and not fair.over_share(2)
+    assert fair.over_share(1) and not fair.over_share(2)
 
 
 def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):
@@ -736,29 +700,3 @@ def test_upload_folders_a_killed_server_left_are_removed_when_it_restarts(tmp_pa
         assert not list(tmp.glob("physiopose-upload-*"))
     finally:
         srv.stop()
-
-
-def test_the_hold_moves_to_a_flooder_still_connecting_when_the_lag_began_and_comes_back_with_the_lag():
-    from physiopose.service import fairness
-    from physiopose.service.fairness import FairShare
-
-    now = [0.0]
-    fair = FairShare(0.8, clock=lambda: now[0])
-    fair.opened(2)
-    fair.charge(2, 0.01)  # the victim's one stream
-    for _ in range(10):
-        fair.opened(1)
-    fair.charge(1, 0.005)  # the flood has just begun: its streams each use less than the victim's yet
-    fair.note_lag(0.1, 0.12)
-    assert fair.held == 2
-    fair.charge(1, 0.2)  # its streams now use more each than the victim's did when it was held
-    assert not fair.over_share(2) and fair.held == 1  # the victim's own look moves the hold
-    assert fair.over_share(1)
-    for _ in range(2):  # on time for CALM_S: released
-        fair.note_lag(0.001, 0.02)
-        now[0] += fairness.CALM_S
-    assert fair.held is None
-    now[0] += 5.0  # its usage decayed while it was held; the victim's streams look heavier now
-    fair.charge(2, 0.01)
-    fair.note_lag(0.1, 0.12)  # the lag is back within FORGET_S: so is the flooder's hold
-    assert fair.held == 1 and not fair.over_share(2)

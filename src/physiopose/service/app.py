@@ -126,7 +126,6 @@ def _lifespan(ctx: ServiceContext) -> Callable[[FastAPI], contextlib.AbstractAsy
             yield
         finally:
             heartbeat.cancel()
-            ctx.fair.stop()
             await asyncio.gather(heartbeat, return_exceptions=True)
             ctx.refine_executor.shutdown(wait=False, cancel_futures=True)
             ctx.storage.close()

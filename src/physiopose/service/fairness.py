@@ -19,15 +19,16 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   decayed to it. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
   frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
   client's own sends block, and its frames are late, its own streams only.
-* A worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's measurement) is
-  overloaded, its frames queueing for seconds, long before their CPU reaches the budget. So a probe task wakes
-  every :data:`PROBE_S` and measures how late it wakes; one :data:`LAG_BUSY_S` late or more *holds back* the
-  tenant whose streams each use the most: all its streams wait until the loop has been on time for
-  :data:`CALM_S`. While it waits its usage decays, so it is compared as it was when held: another tenant takes its
-  place only once its streams each use more than that (a flooder still connecting when the lag begins), and a
-  victim never swaps places with it; if the lag comes back within :data:`FORGET_S` of its release, so does its
-  hold. Only one tenant waits for the lag (a first version shrank the budget while
-  the loop lagged and, when the lag had other causes, held everybody back).
+* Not done, measured: a worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's
+  measurement) is overloaded, its frames queueing for seconds, long before their CPU reaches the budget, so the
+  budget never engages. Two ways of acting on the event loop's lag instead (a 20 ms probe) were tried and taken
+  out: shrinking the budget while the loop lagged (when the lag had other causes it shrank below the victims' own
+  load and held them back too: victims' p99 18.6 s under benchmarks/abuse_service.py's flood, 20 streams), and
+  holding back the tenant whose streams each used the most (23 s; in a one-worker test with one victim stream it
+  lowered the victim's worst round trip from 0.8 s to 0.4-0.6 s). On a saturated worker every stream gets about
+  the same CPU, a flooding stream and a 30 frames/s one alike, so usage does not tell the flooder from its
+  victims. That needs the streams' demand, which only physiopose.service.streams sees (a stream whose next message
+  was already waiting when it asked, or that sends faster than its declared fps).
 * A worker whose streams are all one tenant's has nobody to be fair to: nobody waits.
 * On a contended worker each stream handles one message per turn of the event loop: a message already queued is
   returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
@@ -35,12 +36,11 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   admitting it would degrade the streams already open.
 
 ``worker_busy_share`` is the only knob, a fraction of the worker's own core (0: off). Everything here runs on the
-worker's event loop (no locks); ``clock`` is injectable and the probe's samples go through :meth:`FairShare.note_lag`.
+worker's event loop (no locks); ``clock`` is injectable.
 """
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
 from collections.abc import Callable
@@ -63,22 +63,8 @@ class _Usage:
         self.at = now
 
 
-PROBE_S = 0.02
-"""How often the lag probe means to wake (seconds)."""
-LAG_BUSY_S = 0.015
-"""A probe this late or later means the frames queue: the heaviest tenant is held back."""
-CALM_S = 3.0
-"""Probes on time (under a third of :data:`LAG_BUSY_S` late) for this long release the held-back tenant."""
-FORGET_S = 30.0
-"""A released tenant is held back again at once if the loop lags again within this many seconds (its usage has
-decayed while it waited, and the victims' streams would look the heaviest at that moment)."""
-HELD_WAIT_S = 0.05
-"""How often a held-back tenant's streams look again."""
-
-
 class FairShare:
-    """Per worker: tenants' usage, their allowances at the budget, the tenant held back while the loop lags, and
-    admission of new streams."""
+    """Per worker: tenants' usage, their allowances at the budget, and admission of new streams."""
 
     def __init__(self, busy_share: float, clock: Callable[[], float] = time.monotonic):
         self.busy_share = busy_share
@@ -86,11 +72,6 @@ class FairShare:
         self._usage: dict[int, _Usage] = {}
         self._total = _Usage()
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
-        self._held: int | None = None  # the tenant held back while the event loop lags
-        self._held_rate = 0.0  # its usage per stream when it was held
-        self._last_held: tuple[int, float, float] | None = None  # (tenant, usage per stream, released at)
-        self._calm_since: float | None = None
-        self._probe: asyncio.Task[None] | None = None
 
     @property
     def enabled(self) -> bool:
@@ -98,7 +79,6 @@ class FairShare:
 
     def opened(self, tenant_id: int) -> None:
         self._streams[tenant_id] = self._streams.get(tenant_id, 0) + 1
-        self._start_probe()
 
     def closed(self, tenant_id: int) -> None:
         n = self._streams.get(tenant_id, 0) - 1
@@ -107,77 +87,12 @@ class FairShare:
         else:
             self._streams.pop(tenant_id, None)
             self._usage.pop(tenant_id, None)
-            if self._held == tenant_id:
-                self._held = None
 
     def charge(self, tenant_id: int, seconds: float) -> None:
         """``seconds`` of the worker's time went to a frame of ``tenant_id``."""
         now = self._clock()
         self._usage.setdefault(tenant_id, _Usage(0.0, now)).add(now, seconds)
         self._total.add(now, seconds)
-
-    # --- the event loop's lag ---------------------------------------------------------------------------------
-    def note_lag(self, lag_s: float, interval_s: float) -> None:
-        """One probe: the event loop woke ``lag_s`` late after ``interval_s`` (seconds). A late one holds back the
-        tenant whose streams each use the most, until the loop has been on time for :data:`CALM_S`; a tenant whose
-        streams come to use more each than the held one did when it was held takes its place (the held tenant's
-        usage decays while it waits: it is compared as it was, so it cannot swap places with its victims)."""
-        now = self._clock()
-        if lag_s >= LAG_BUSY_S:
-            self._calm_since = None
-            last = self._last_held
-            if self._held is None and last is not None and now - last[2] <= FORGET_S and last[0] in self._streams:
-                self._held, self._held_rate = last[0], last[1]  # the lag is back: so is the tenant that caused it
-            heaviest = self._heaviest()
-            if heaviest is not None and (self._held is None or heaviest[1] > self._held_rate):
-                self._held, self._held_rate = heaviest
-        elif lag_s < LAG_BUSY_S / 3 and self._held is not None:
-            if self._calm_since is None:
-                self._calm_since = now
-            elif now - self._calm_since >= CALM_S:
-                self._last_held = (self._held, self._held_rate, now)
-                self._held, self._calm_since = None, None
-
-    def _heaviest(self) -> tuple[int, float] | None:
-        """The tenant not held back whose open streams each use the most of the worker, and that usage per stream
-        (None: fewer than two tenants here, or none uses anything)."""
-        if len(self._streams) < 2:
-            return None
-        now = self._clock()
-        per_stream = {
-            t: self._usage[t].decayed(now) / n for t, n in self._streams.items() if t in self._usage and t != self._held
-        }
-        if not per_stream:
-            return None
-        tenant = max(per_stream, key=lambda t: per_stream[t])
-        return (tenant, per_stream[tenant]) if per_stream[tenant] > 0 else None
-
-    @property
-    def held(self) -> int | None:
-        """The tenant held back while the loop lags, if any."""
-        return self._held
-
-    def _start_probe(self) -> None:
-        if not self.enabled or self._probe is not None:
-            return
-        try:
-            loop = asyncio.get_running_loop()
-        except RuntimeError:  # not on an event loop (a test driving the clock itself)
-            return
-        self._probe = loop.create_task(self._run_probe())
-
-    async def _run_probe(self) -> None:
-        while True:
-            t0 = self._clock()
-            await asyncio.sleep(PROBE_S)
-            elapsed = self._clock() - t0
-            self.note_lag(elapsed - PROBE_S, elapsed)
-
-    def stop(self) -> None:
-        """End the probe (the worker shuts down)."""
-        if self._probe is not None:
-            self._probe.cancel()
-            self._probe = None
 
     # --- shares -----------------------------------------------------------------------------------------------
     def total(self) -> float:
@@ -187,8 +102,8 @@ class FairShare:
         return self.enabled and self.total() >= self.busy_share
 
     def contended(self) -> bool:
-        """The worker is at its budget (its recent frames took ``busy_share`` of its core), or its loop lags."""
-        return self.enabled and (self._held is not None or self.total() >= self.busy_share)
+        """The worker is at its budget (its recent frames took ``busy_share`` of its core)."""
+        return self._at_budget()
 
     def usage(self, tenant_id: int) -> float:
         u = self._usage.get(tenant_id)
@@ -220,22 +135,12 @@ class FairShare:
         return level * max(1, self._streams.get(tenant_id, 0)) if math.isfinite(level) else math.inf
 
     def over_share(self, tenant_id: int) -> bool:
-        """Must this tenant's streams wait? When the loop lags and it is the tenant held back, or when the worker is
-        at its budget and the tenant over its allowance."""
-        if not self.enabled:
-            return False
-        if tenant_id == self._held:
-            heaviest = self._heaviest()  # (its streams ask every HELD_WAIT_S) has another come to use more?
-            if heaviest is not None and heaviest[1] > self._held_rate:
-                self._held, self._held_rate = heaviest
-            return tenant_id == self._held
+        """Must this tenant's streams wait? Only when the worker is at its budget and the tenant over its allowance."""
         return self._at_budget() and self.usage(tenant_id) > self.share(tenant_id)
 
     def wait_s(self, tenant_id: int) -> float:
         """How long until the tenant's usage has decayed to its allowance (between 5 and 250 ms: the allowance is
         checked again then, and a revocation is noticed)."""
-        if tenant_id == self._held:
-            return HELD_WAIT_S
         usage, share = self.usage(tenant_id), self.share(tenant_id)
         if usage <= share or share <= 0:
             return 0.005
