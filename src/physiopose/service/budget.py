@@ -84,7 +84,7 @@ def parquet_rows(path: Path) -> int:
     try:
         return int(pq.read_metadata(path).num_rows)
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
-        raise ValueError(f"not a readable parquet file: {str(exc).replace(str(path), 'upload')}") from None
+        raise ValueError(f"no readable parquet footer ({str(exc).replace(str(path), 'upload')})") from None
 
 
 def job_cost(path: Path, suffix: str, max_frames: int, json_estimate: int | None = None) -> JobCost:

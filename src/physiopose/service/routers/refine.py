@@ -287,8 +287,7 @@ async def admit(ledger: Ledger, job_id: str, nbytes: int, settings: ServiceSetti
         return
     deadline = time.monotonic() + settings.refine_queue_timeout_s
     while not await anyio.to_thread.run_sync(ledger.try_reserve, job_id, nbytes, budget):
-        if time.monotonic() >= deadline:
-            metrics.REFINES.labels("503").inc()
+        if time.monotonic() >= deadline:  # (counted in refine_requests_total by the route, as every HTTPException)
             raise HTTPException(
                 503,
                 f"this server's refine memory ({budget >> 20} MiB) is taken by running jobs and this job "
