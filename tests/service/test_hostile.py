@@ -574,16 +574,47 @@ def test_fair_share_holds_back_only_the_tenant_over_its_share():
     fair.opened(1)  # the flooder: one stream
     for _ in range(3):  # the victim: three streams
         fair.opened(2)
-    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its share (0.375)
+    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its part of the budget (0.375)
     assert not fair.contended() and not fair.over_share(1) and fair.admit()
     fair.charge(1, 0.45)  # the flooder takes the worker to its budget
     assert fair.contended() and not fair.admit()
-    assert fair.share(1) == pytest.approx(0.125) and fair.share(2) == pytest.approx(0.375)
+    # max-min: the victim keeps the 0.1 it uses, the flooder may have the rest of the budget
+    assert fair.share(1) == pytest.approx(0.4) and fair.share(2) == pytest.approx(1.2)
     assert fair.over_share(1) and not fair.over_share(2)
-    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody is dropped
+    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody waits
     assert not fair.contended() and not fair.over_share(1) and fair.admit()
     fair.closed(1)
-    assert fair.share(2) == pytest.approx(0.5)
+    assert fair.share(2) == float("inf")  # alone on the worker: nobody to be fair to
+
+
+def test_fair_shares_are_weighted_by_streams_when_both_tenants_want_more():
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    fair.opened(1)
+    for _ in range(3):
+        fair.opened(2)
+    fair.charge(1, 0.5)
+    fair.charge(2, 0.5)  # the three-stream tenant uses less than its part (0.6): the other gets the rest
+    assert fair.share(1) == pytest.approx(0.3) and fair.over_share(1) and not fair.over_share(2)
+    fair.charge(2, 0.2)  # now both use more than their part: each waits down to it (0.2 and 0.6 of the 0.8)
+    assert fair.share(1) == pytest.approx(0.2) and fair.share(2) == pytest.approx(0.6)
+    assert fair.over_share(1) and fair.over_share(2)
+
+
+def test_a_worker_with_one_tenant_never_makes_it_wait():
+    """30 streams of one tenant on a worker at its budget: waiting would protect nobody."""
+    from physiopose.service.fairness import FairShare
+
+    now = [0.0]
+    fair = FairShare(0.8, clock=lambda: now[0])
+    for _ in range(30):
+        fair.opened(1)
+    fair.charge(1, 2.0)
+    assert fair.contended() and not fair.over_share(1) and not fair.admit()
+    fair.opened(2)  # another tenant's stream, nothing sent yet: now there is someone to protect
+    assert fair.over_share(1) and not fair.over_share(2)
 
 
 def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):
@@ -630,9 +661,42 @@ def test_the_wait_lasts_until_the_usage_has_decayed_to_the_share():
     fair = FairShare(0.4, clock=lambda: now[0])
     fair.opened(1)
     fair.opened(2)
-    fair.charge(1, 0.3)  # share 0.2: over it by a factor 1.5
+    fair.charge(1, 0.45)  # allowance: the 0.4 budget less the other's 0.1, over it by a factor 1.5
     fair.charge(2, 0.1)
+    assert fair.share(1) == pytest.approx(0.3)
     assert fair.over_share(1) and not fair.over_share(2)
     assert fair.wait_s(1) == pytest.approx(min(0.25, math.log(1.5)))
-    now[0] += math.log(1.5) + 1e-6
+    now[0] += math.log(0.55 / 0.4) + 1e-6  # the worker's usage back at its budget: not contended
     assert not fair.over_share(1)
+
+
+def test_upload_folders_a_killed_server_left_are_removed_when_it_restarts(tmp_path):
+    """Issue 22 item 7, end to end: a server killed (SIGKILL) while an upload arrives leaves its
+    physiopose-upload-* folder in the temp folder; the restarted server removes it as it starts."""
+    import time
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    db_url = f"sqlite:///{tmp_path / 'spool.sqlite3'}"
+    key = make_key(db_url, "t")
+    srv = ServerProcess(db_url, env={"TMPDIR": str(tmp), "PHYSIOPOSE_WARMUP": "0"}).start()
+    try:
+        sock = socket.create_connection(("127.0.0.1", srv.port))
+        head = (
+            "POST /v1/refine?fps=30 HTTP/1.1\r\nHost: x\r\n"
+            f"Authorization: Bearer {key}\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n"
+        )
+        sock.sendall(head.encode() + b"[" * 4096)  # a body that never ends: the job's folder stays open
+        deadline = time.monotonic() + 30
+        while not list(tmp.glob("physiopose-upload-*")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = list(tmp.glob("physiopose-upload-*"))
+        assert left, "the upload folder was never created"
+        srv.kill()
+        sock.close()
+        assert all(p.exists() for p in left)  # nothing removed it: the process was killed
+        srv.start()  # same temp folder
+        assert not [p for p in left if p.exists()]
+        assert not list(tmp.glob("physiopose-upload-*"))
+    finally:
+        srv.stop()

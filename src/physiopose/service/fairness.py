@@ -10,20 +10,33 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
   is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
   time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
+* The worker is *at its budget* when its usage reaches ``worker_busy_share`` of its core (0.8). Then the budget
+  is divided max-min fairly, weighted by each tenant's open streams on the worker (water-filling): a tenant that
+  uses less than its weighted part keeps all it uses, and what it leaves is divided between the others, so a
+  flooding tenant's *allowance* is the budget less what the others use, a victim with a modest load never waits,
+  and a tenant cannot get more by sending faster, only by having more streams (which ``max_streams_per_key``
+  bounds). The streams of a tenant over its allowance *wait*: they read no message until the tenant's usage has
+  decayed to it. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
+  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
+  client's own sends block, and its frames are late, its own streams only.
+* Not done, measured: a worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's
+  measurement) is overloaded, its frames queueing for seconds, long before their CPU reaches the budget, so the
+  budget never engages. Two ways of acting on the event loop's lag instead (a 20 ms probe) were tried and taken
+  out: shrinking the budget while the loop lagged (when the lag had other causes it shrank below the victims' own
+  load and held them back too: victims' p99 18.6 s under benchmarks/abuse_service.py's flood, 20 streams), and
+  holding back the tenant whose streams each used the most (23 s; in a one-worker test with one victim stream it
+  lowered the victim's worst round trip from 0.8 s to 0.4-0.6 s). On a saturated worker every stream gets about
+  the same CPU, a flooding stream and a 30 frames/s one alike, so usage does not tell the flooder from its
+  victims. That needs the streams' demand, which only physiopose.service.streams sees (a stream whose next message
+  was already waiting when it asked, or that sends faster than its declared fps).
+* A worker whose streams are all one tenant's has nobody to be fair to: nobody waits.
 * On a contended worker each stream handles one message per turn of the event loop: a message already queued is
   returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
-* The worker is *contended* when its usage reaches ``worker_busy_share`` (0.8: 80 % of its core). Only then are
-  shares enforced: each tenant's share is the budget split in proportion to its open streams on this worker (a
-  tenant cannot get more by sending faster, only by having more streams, which ``max_streams_per_key`` bounds),
-  and the streams of a tenant over its share *wait*: they read no message until the tenant's usage has decayed to
-  its share. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
-  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
-  client's own sends block, and its frames are late, its own streams only. Tenants within their share never wait.
-* A new stream is refused (close 1013 ``server_busy``, retry later) while the worker is contended: admitting it
-  would degrade the streams already open.
+* A new stream is refused (close 1013 ``server_busy``, retry later) while the worker's CPU usage is at its budget:
+  admitting it would degrade the streams already open.
 
-The usage is measured, not configured per machine: ``worker_busy_share`` is the only knob, a fraction of the
-worker's own core (0: off). Everything here runs on the worker's event loop (no locks); ``clock`` is injectable.
+``worker_busy_share`` is the only knob, a fraction of the worker's own core (0: off). Everything here runs on the
+worker's event loop (no locks); ``clock`` is injectable.
 """
 
 from __future__ import annotations
@@ -51,7 +64,7 @@ class _Usage:
 
 
 class FairShare:
-    """Per worker: tenants' usage, their shares under contention, and admission of new streams."""
+    """Per worker: tenants' usage, their allowances at the budget, and admission of new streams."""
 
     def __init__(self, busy_share: float, clock: Callable[[], float] = time.monotonic):
         self.busy_share = busy_share
@@ -81,31 +94,58 @@ class FairShare:
         self._usage.setdefault(tenant_id, _Usage(0.0, now)).add(now, seconds)
         self._total.add(now, seconds)
 
-    def contended(self) -> bool:
-        """The worker is at its budget (its recent frames took ``busy_share`` of its time or more)."""
-        return self.enabled and self._total.decayed(self._clock()) >= self.busy_share
+    # --- shares -----------------------------------------------------------------------------------------------
+    def total(self) -> float:
+        return self._total.decayed(self._clock())
 
-    def share(self, tenant_id: int) -> float:
-        """The tenant's share of the budget: in proportion to its open streams on this worker."""
-        total = sum(self._streams.values())
-        return self.busy_share * self._streams.get(tenant_id, 0) / total if total else self.busy_share
+    def _at_budget(self) -> bool:
+        return self.enabled and self.total() >= self.busy_share
+
+    def contended(self) -> bool:
+        """The worker is at its budget (its recent frames took ``busy_share`` of its core)."""
+        return self._at_budget()
 
     def usage(self, tenant_id: int) -> float:
         u = self._usage.get(tenant_id)
         return 0.0 if u is None else u.decayed(self._clock())
 
+    def _level(self) -> float:
+        """The water level: per open stream, what a tenant that uses more than its part may take (inf: nobody is
+        limited, the tenants' usage fits in the budget or only one tenant has streams here)."""
+        now = self._clock()
+        if len(self._streams) < 2:
+            return math.inf
+        loads = [(u.decayed(now), max(1, self._streams.get(t, 0))) for t, u in self._usage.items()]
+        loads += [(0.0, n) for t, n in self._streams.items() if t not in self._usage]  # open, nothing sent yet
+        remaining, weights = self.busy_share, sum(w for _, w in loads)
+        if sum(u for u, _ in loads) <= remaining:
+            return math.inf
+        for u, w in sorted(loads, key=lambda uw: uw[0] / uw[1]):
+            if u <= remaining * w / weights:  # uses less than its part: keeps what it uses
+                remaining -= u
+                weights -= w
+            else:
+                return remaining / weights
+        return math.inf
+
+    def share(self, tenant_id: int) -> float:
+        """The tenant's allowance (cores) while the worker is at its budget: max-min fair, weighted by its open
+        streams on this worker (inf: not limited)."""
+        level = self._level()
+        return level * max(1, self._streams.get(tenant_id, 0)) if math.isfinite(level) else math.inf
+
     def over_share(self, tenant_id: int) -> bool:
-        """Must this tenant's streams wait? Only when the worker is contended and the tenant is over its share."""
-        return self.contended() and self.usage(tenant_id) >= self.share(tenant_id)
+        """Must this tenant's streams wait? Only when the worker is at its budget and the tenant over its allowance."""
+        return self._at_budget() and self.usage(tenant_id) > self.share(tenant_id)
 
     def wait_s(self, tenant_id: int) -> float:
-        """How long until the tenant's usage has decayed to its share (between 5 and 250 ms: the share is checked
-        again then, and a revocation is noticed)."""
+        """How long until the tenant's usage has decayed to its allowance (between 5 and 250 ms: the allowance is
+        checked again then, and a revocation is noticed)."""
         usage, share = self.usage(tenant_id), self.share(tenant_id)
         if usage <= share or share <= 0:
             return 0.005
         return min(0.25, max(0.005, TAU_S * math.log(usage / share)))
 
     def admit(self) -> bool:
-        """May a new stream open on this worker (it is not contended)?"""
-        return not self.contended()
+        """May a new stream open on this worker (its CPU usage is under the budget)?"""
+        return not self._at_budget()
