@@ -306,6 +306,19 @@ def test_no_prior_is_the_engine_without_the_prior_term(short_recording):
     assert not np.allclose(none.camera_frame, with_prior.camera_frame, atol=1e-4)
 
 
+def test_the_world_factor_scales_j_w_only_while_the_prior_is_on(short_recording):
+    """``prior_world_factor`` f with the prior is ``w_world`` × f (bit for bit); without the prior it does nothing."""
+    rec = short_recording
+    args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    cfg = pp.RefinementConfig
+    factor = pp.refine_sequence(*args, config=cfg(w_world=0.8, prior_world_factor=0.5))
+    product = pp.refine_sequence(*args, config=cfg(w_world=0.4, prior_world_factor=1.0))
+    assert np.array_equal(factor.camera_frame, product.camera_frame)
+    off = [pp.refine_sequence(*args, config=cfg(prior="none", prior_world_factor=f)) for f in (0.3, 1.0)]
+    assert np.array_equal(off[0].camera_frame, off[1].camera_frame)
+    assert not np.allclose(factor.camera_frame, off[0].camera_frame, atol=1e-4)
+
+
 @pytest.mark.parametrize("t", [3, 17, 27], ids=["warm-up", "steady", "after-gap"])
 def test_streamed_prior_sees_the_causal_taps_of_the_recording(short_recording, t):
     """The compiled step's ring buffer feeds the network the same taps as the offline

@@ -12,10 +12,10 @@ on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". W
   spikes (28 against 42), not fewer.
 * ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) and the
   angle-rate band ``J_R`` (``w_angle_rate``, ``angle_rate_deg``) on: single-frame spikes 50 → 0 on S1.
-* The posture prior (issue 20): ``w_prior`` 3 and ``prior_sigma`` 0.2, chosen on the tuning takes among
-  ``w_prior`` 1, 3, 10 (mean angle error 9.78°, 9.29°, 9.36° with the first trained prior); ``w_W`` 0.3 beside it,
-  ``prior_sigma`` 0.5, the prior kept off the torso segments, or the angle bands off changed the mean by at most
-  ±0.07° (docs/PRIOR.md, ``scripts/ablate_prior.py``).
+* The posture prior (issue 20): ``w_prior`` 3 and ``prior_sigma`` 0.2, chosen on the tuning takes with the first
+  trained prior; with the second, J_W at 0.3 of its weight while the prior is on (``prior_world_factor``, the
+  tuning takes' mean angle error 9.18° → 9.06°). The figures of each choice are in docs/PRIOR.md
+  (``scripts/ablate_prior.py``).
 * Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowered the mean angle error by 0.02–0.05°
   but raised the single-frame spikes from 35 to 50–80, measured before ``J_R`` existed), the Kalman noise.
 
@@ -72,6 +72,10 @@ class RefinementConfig:
     w_prior: float = 3.0
     """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.cost`). 0 switches it off,
     like ``prior="none"``."""
+    prior_world_factor: float = 0.3
+    """Factor on w_W while the prior is on: the prior's J_P takes over most of the world landmarks' J_W (on S1's
+    tuning takes, mean angle error 9.18°, 9.09°, 9.06°, 9.06°, 9.09° for factors 1, 0.5, 0.3, 0.1, 0: the world
+    landmarks add little beside the prior, docs/PRIOR.md). Without the prior w_W applies unchanged."""
     prior_torso: str = "all"
     """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
     lateral trunk and pelvis left to the world landmarks), ``"none"``."""

@@ -54,7 +54,7 @@ from physiopose.angles import ANGLE_NAMES, body_angles, frame_angles
 from physiopose.bones import BoneRatioEstimator, BoneRatioState
 from physiopose.camera import Camera, estimate_aspect_ratio
 from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.cost import LIMB_A, LIMB_B, W_PRIOR, FrameProblem, frame_weights, limb_vectors
+from physiopose.cost import LIMB_A, LIMB_B, W_PRIOR, W_WORLD, FrameProblem, frame_weights, limb_vectors
 from physiopose.prior import PosturePrior, load_prior
 from physiopose.prior.features import tap_offsets
 from physiopose.skeleton import (
@@ -345,6 +345,8 @@ class Refiner:
         self._weights_base = frame_weights(config)
         if self.prior is None:
             self._weights_base[W_PRIOR] = 0.0
+        else:
+            self._weights_base[W_WORLD] *= config.prior_world_factor
         self._options: np.ndarray | None = None  # set once the camera is known
 
     @property
