@@ -2,6 +2,10 @@
 
     python scripts/train_prior.py /work/cache/Blaze2Cap -o src/physiopose/data/prior/default.npz
 
+The defaults are the shipped prior's recipe (512×3 hidden, 40 rounds, arms recombined on half the samples, one
+PyTorch thread: the result depends on the thread count); the first shipped prior was
+``--hidden 256,256,256 --rounds 10 --mix-arms 0 --threads 2``.
+
 Data (a local copy of the BlazeWild/Blaze2Cap layout; nothing of it is committed):
 
 * **training**: TotalCapture ground-truth joint centres of subjects S3, S4, S5 (``--subjects``), seen through
@@ -49,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("root", type=Path, help="local copy of the Blaze2Cap layout")
     ap.add_argument("-o", "--output", type=Path, default=Path("src/physiopose/data/prior/default.npz"))
     ap.add_argument("--subjects", default="S3,S4,S5", help="training subjects (never S2)")
-    ap.add_argument("--hidden", default="256,256,256")
-    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--hidden", default="512,512,512")
+    ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--samples-per-round", type=int, default=200_000)
     ap.add_argument("--epochs-per-round", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -60,9 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         default=False,
         help="mirrored and rescaled bodies (off for the shipped prior, which was made with --no-augment)",
     )
-    ap.add_argument("--mix-arms", type=float, default=0.0, help="share of samples given another frame's arms")
+    ap.add_argument("--mix-arms", type=float, default=0.5, help="share of samples given another frame's arms")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
-    ap.add_argument("--threads", type=int, default=2, help="PyTorch threads (the result depends on it)")
+    ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
