@@ -32,7 +32,9 @@ def test_solution_is_a_stationary_point(frame_problem):
     start = x0 + 0.01
     g0 = np.empty(36)
     cost_grad(start, g0, problem)
-    res = solve(start, problem)
+    # unpreconditioned, the stiff bone terms need more than 200 iterations; ftol 0: stop on the gradient alone
+    res = solve(start, problem, max_iterations=5000, ftol=0.0)
+    assert res.status in (0, 1)
     g = np.empty(36)
     cost_grad(res.x, g, problem)
     assert np.abs(g).max() < 1e-3 * np.abs(g0).max()
