@@ -11,7 +11,10 @@
             ...
 
 Only landmarks leave this machine; a webcam's images are processed locally by :mod:`physiopose.capture`.
-Needs ``httpx`` and ``websockets`` (the ``service`` extra).
+Streams use the binary frame format when the server offers it (``started["binary"]``; float32, a third of JSON's
+bytes and less CPU on both ends), JSON otherwise or with ``open_stream(..., binary=False)``;
+:meth:`StreamSession.send_batch` sends several frames in one message. Needs ``httpx`` and ``websockets`` (the
+``service`` extra).
 """
 
 from __future__ import annotations
@@ -163,11 +166,12 @@ def _frame_from_json(d: dict[str, Any], latency_s: float) -> StreamedFrame:
     )
 
 
-def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
+def _recv_message(ws: Any, timeout: float | None) -> dict[str, Any] | bytes:
+    """The next server message: a JSON message as a dict, a binary (results) message as bytes."""
     from websockets.exceptions import ConnectionClosed
 
     try:
-        text = ws.recv(timeout=timeout)
+        data = ws.recv(timeout=timeout)
     except ConnectionClosed as exc:
         rcvd = exc.rcvd
         raise StreamClosed(
@@ -175,16 +179,54 @@ def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
             f"{rcvd.reason if rcvd else ''}".strip(),
             rcvd.code if rcvd else None,
         ) from None
-    return json.loads(text)
+    return data if isinstance(data, bytes) else json.loads(data)
+
+
+def _recv_json(ws: Any, timeout: float | None) -> dict[str, Any]:
+    d = _recv_message(ws, timeout)
+    if isinstance(d, bytes):
+        raise ServiceError(f"unexpected binary message of {len(d)} bytes before the session started")
+    return d
+
+
+def _frames_from_results(data: bytes, now: float, sent: dict[int, float]) -> list[StreamedFrame]:
+    """The refined frames of a binary results message (:mod:`physiopose.service.wire`)."""
+    from physiopose.service import wire
+
+    r = wire.decode_results(data)
+    out = []
+    for k in range(r["frame"].shape[0]):
+        seq = int(r["seq"][k])
+        t_sent = sent.pop(seq, None) if seq != wire.NO_SEQ else None
+        ts = float(r["timestamp_s"][k])
+        out.append(
+            StreamedFrame(
+                world=r["world"][k].astype(float),
+                camera_frame=r["camera_frame"][k].astype(float),
+                angles=dict(zip(ANGLE_NAMES, r["angles"][k].astype(float).tolist(), strict=True)),
+                bone_ratios=r["bone_ratios"][k].astype(float),
+                detected=bool(r["detected"][k]),
+                swapped=(bool(r["swapped"][k, 0]), bool(r["swapped"][k, 1])),
+                cost=float(r["cost"][k]),
+                iterations=int(r["iterations"][k]),
+                index=int(r["frame"][k]),
+                seq=None if seq == wire.NO_SEQ else seq,
+                time_s=None if math.isnan(ts) else ts,
+                latency_s=now - t_sent if t_sent is not None else math.nan,
+                server_ms=float(r["server_ms"][k]),
+            )
+        )
+    return out
 
 
 class StreamSession:
     """One open ``/v1/stream`` session (from :meth:`Client.open_stream`). Not thread-safe.
 
-    ``step()`` sends a frame and waits for its result; ``send()``/``recv()`` let several frames be in flight.
+    ``step()`` sends a frame and waits for its result; ``send()``/``recv()`` let several frames be in flight, and
+    ``send_batch()`` sends several in one message (binary format only; with JSON, one message each).
     """
 
-    def __init__(self, ws: Any, started: dict[str, Any]):
+    def __init__(self, ws: Any, started: dict[str, Any], binary: bool | None = None, dtype: str = "float32"):
         self._ws = ws
         self.started = started
         self.session_id: str = started["session_id"]
@@ -198,15 +240,55 @@ class StreamSession:
         self._last_ts: float | None = None
         self.ended: dict[str, Any] | None = None
         self.closed = False
+        offer = started.get("binary")
+        if binary and not offer:
+            raise ServiceError("the server does not offer the binary frame format (an older server?)")
+        self.binary: bool = bool(offer) and binary is not False
+        """Frames go out in the binary format (offered by the server, not declined)."""
+        self.dtype = dtype
+        self.max_batch_frames: int = int(offer.get("max_batch_frames", 1)) if offer else 1
+        self._ready: collections.deque[StreamedFrame] = collections.deque()  # decoded, not yet returned
 
     # --- low level --------------------------------------------------------------------------------------------
     def recv_raw(self, timeout: float | None = 30.0) -> dict[str, Any]:
-        """The next server message as a dict; raises :class:`StreamClosed` when the server has closed."""
+        """The next server JSON message as a dict (results of binary frames that arrive meanwhile are kept for
+        :meth:`recv`); raises :class:`StreamClosed` when the server has closed."""
+        while True:
+            d = self._recv_any(timeout)
+            if not isinstance(d, bytes):
+                return d
+            self._ready.extend(_frames_from_results(d, time.perf_counter(), self._sent))
+
+    def _recv_any(self, timeout: float | None) -> dict[str, Any] | bytes:
         try:
-            return _recv_json(self._ws, timeout)
+            return _recv_message(self._ws, timeout)
         except StreamClosed:
             self.closed = True
             raise
+
+    def _timestamp(self, timestamp_s: float | None) -> float | None:
+        """``timestamp_s`` if it may be sent (finite and increasing: the server rejects others), else None."""
+        if (
+            timestamp_s is not None
+            and math.isfinite(timestamp_s)
+            and (self._last_ts is None or timestamp_s > self._last_ts)
+        ):
+            self._last_ts = float(timestamp_s)
+            return self._last_ts
+        return None
+
+    @staticmethod
+    def _person(
+        normalized: np.ndarray | None, world: np.ndarray | None, visibility: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        if normalized is None or world is None or visibility is None:
+            return None
+        n = np.asarray(normalized, dtype=float)
+        w = np.asarray(world, dtype=float)
+        v = np.asarray(visibility, dtype=float)
+        if np.isnan(n[..., :2]).all() and np.isnan(w).all():
+            return None
+        return n[:, :2], w, v
 
     def send(
         self,
@@ -216,37 +298,67 @@ class StreamSession:
         timestamp_s: float | None = None,
     ) -> int:
         """Send one frame (None or NaN arrays = no person); returns its sequence number."""
+        if self.binary:
+            return self.send_batch([(normalized, world, visibility, timestamp_s)])[0]
         seq = self._seq
         self._seq += 1
         msg: dict[str, Any] = {"type": "frame", "seq": seq}
-        if (
-            timestamp_s is not None
-            and math.isfinite(timestamp_s)
-            and (self._last_ts is None or timestamp_s > self._last_ts)
-        ):
-            msg["timestamp_s"] = float(timestamp_s)
-            self._last_ts = float(timestamp_s)
-        detected = normalized is not None and world is not None and visibility is not None
-        if detected:
-            n = np.asarray(normalized, dtype=float)
-            w = np.asarray(world, dtype=float)
-            v = np.asarray(visibility, dtype=float)
-            if np.isnan(n[..., :2]).all() and np.isnan(w).all():
-                detected = False
-        if detected:
-            msg["normalized"] = to_json_list(n[:, :2])
-            msg["world"] = to_json_list(w)
-            msg["visibility"] = to_json_list(v)
+        ts = self._timestamp(timestamp_s)
+        if ts is not None:
+            msg["timestamp_s"] = ts
+        person = self._person(normalized, world, visibility)
+        if person is not None:
+            msg["normalized"] = to_json_list(person[0])
+            msg["world"] = to_json_list(person[1])
+            msg["visibility"] = to_json_list(person[2])
         else:
             msg.update(normalized=None, world=None, visibility=None)
         self._sent[seq] = time.perf_counter()
         self._ws.send(json.dumps(msg))
         return seq
 
+    def send_batch(self, frames: Iterable[tuple[Any, ...]]) -> list[int]:
+        """Send frames ``(normalized, world, visibility[, timestamp_s])`` in binary messages of up to
+        ``max_batch_frames`` each (one JSON message per frame if the session does not use the binary format);
+        returns their sequence numbers. Each is answered (or rejected) as if sent alone."""
+        items = list(frames)
+        if not self.binary:
+            return [self.send(*item) for item in items]
+        from physiopose.service import wire
+
+        seqs: list[int] = []
+        for start in range(0, len(items), self.max_batch_frames):
+            chunk = items[start : start + self.max_batch_frames]
+            k = len(chunk)
+            n = np.full((k, N_LANDMARKS, 2), np.nan)
+            w = np.full((k, N_LANDMARKS, 3), np.nan)
+            v = np.full((k, N_LANDMARKS), np.nan)
+            ts = np.full(k, np.nan)
+            seq = np.arange(self._seq, self._seq + k)
+            for i, item in enumerate(chunk):
+                person = self._person(*item[:3])
+                if person is not None:
+                    n[i], w[i], v[i] = person
+                t = self._timestamp(item[3] if len(item) > 3 else None)
+                if t is not None:
+                    ts[i] = t
+            self._seq += k
+            now = time.perf_counter()
+            for s_ in seq.tolist():
+                self._sent[s_] = now
+            self._ws.send(wire.encode_frames(n, w, v, seq, ts, self.dtype))
+            seqs.extend(seq.tolist())
+        return seqs
+
     def recv(self, timeout: float | None = 30.0) -> StreamedFrame:
         """The next frame result; raises :class:`FrameRejected` for a rejected frame (the stream continues)."""
         while True:
-            d = self.recv_raw(timeout)
+            if self._ready:
+                return self._ready.popleft()
+            d = self._recv_any(timeout)
+            if isinstance(d, bytes):
+                self._ready.extend(_frames_from_results(d, time.perf_counter(), self._sent))
+                continue
             kind = d.get("type")
             if kind == "result":
                 t_sent = self._sent.pop(d["seq"], None) if "seq" in d else None
@@ -267,8 +379,8 @@ class StreamSession:
 
     @property
     def in_flight(self) -> int:
-        """Frames sent whose result (or rejection) has not been received yet."""
-        return len(self._sent)
+        """Frames sent whose result (or rejection) has not been received (or returned by :meth:`recv`) yet."""
+        return len(self._sent) + len(self._ready)
 
     # --- convenience ------------------------------------------------------------------------------------------
     def step(
@@ -474,8 +586,12 @@ class Client:
         reset: bool = False,
         store: bool = True,
         open_timeout: float = 30.0,
+        binary: bool | None = None,
     ) -> StreamSession:
-        """Open a WebSocket session; use :meth:`StreamSession.step` per frame and :meth:`StreamSession.end`."""
+        """Open a WebSocket session; use :meth:`StreamSession.step` per frame and :meth:`StreamSession.end`.
+
+        ``binary``: None (default) uses the binary frame format if the server offers it, False keeps JSON, True
+        requires it (:class:`ServiceError` if not offered)."""
         from websockets.sync.client import connect
 
         # __enter__ marks the connection as managed here (websockets >= 17.1 warns otherwise); closed by the session
@@ -504,7 +620,11 @@ class Client:
                 ws.close()
                 cls = InvalidInput if d.get("code") == "invalid_start" else ServiceError
                 raise cls(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
-        return StreamSession(ws, d)
+        try:
+            return StreamSession(ws, d, binary=binary)
+        except ServiceError:
+            ws.close()
+            raise
 
     def stream(
         self,
@@ -523,6 +643,7 @@ class Client:
         model: str | Path | None = None,
         max_frames: int | None = None,
         hfov_deg: float | None = None,
+        binary: bool | None = None,
     ) -> Iterator[StreamedFrame]:
         """Stream frames to the service and yield each refined frame, in order.
 
@@ -539,6 +660,7 @@ class Client:
                 server's per-stream frame-rate limit allows.
             window: frames in flight before waiting for results.
             on_error: ``"raise"`` (default) or ``"skip"`` a frame the server rejects.
+            binary: the frame format, as in :meth:`open_stream` (default: binary if the server offers it).
         The session ends (state stored) when the source is exhausted or the generator is closed.
         """
         frames, meta = _frames_from_source(source, model=model, max_frames=max_frames)
@@ -550,7 +672,9 @@ class Client:
             if hfov_deg is not None:
                 camera["hfov_deg"] = float(hfov_deg)
         rate = float(fps or meta.get("fps") or 30.0)
-        session = self.open_stream(rate, camera, participant_id, height_m, bone_ratios, reset=reset, store=store)
+        session = self.open_stream(
+            rate, camera, participant_id, height_m, bone_ratios, reset=reset, store=store, binary=binary
+        )
         pacer = _Pacer(float(session.limits.get("max_frame_rate", rate)) * 0.95, realtime and not meta.get("live"))
         results = _Results(session, skip_rejected=on_error == "skip")
         ok = False

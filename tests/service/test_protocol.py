@@ -112,7 +112,7 @@ def test_bad_frames_are_rejected_and_the_stream_continues(shared_server, svc_rec
     "payload,code,name",
     [
         ('{"type": "frame", "seq": 1, "world": [[0, 0', 1007, "invalid_json"),
-        (b"\x00\x01binary", 1003, "binary_not_supported"),
+        (b"\x00\x01binary", 1003, "unsupported_binary"),
         ("x" * (200 * 1024), 1009, "message_too_big"),
         (
             '{"type": "start", "fps": 30, "camera": {"width": 1280, "height": 720, "pad": "' + "y" * 100_000 + '"}}',

@@ -67,6 +67,11 @@ def warm_up() -> float:
     r = physiopose.Refiner(rec.camera, rec.fps)
     r.step(rec.normalized[0], rec.world[0], rec.visibility[0])
     r.step(None)
+    # the stream's compiled frame checks, for every array type its frames come in (JSON, binary float32/64):
+    # compiled (or loaded from numba's cache) at the first frame otherwise, a pause of 0.1-0.5 s
+    from physiopose.service import framecheck
+
+    framecheck.warm_up()
     return time.perf_counter() - t
 
 

@@ -333,6 +333,16 @@ class Limits(BaseModel):
     idle_timeout_s: float
 
 
+class BinaryOffer(BaseModel):
+    """The binary frame format the server accepts beside JSON (``docs/SERVICE.md``, "Binary frames")."""
+
+    version: int = Field(description="Version of the format (the magic numbers end in it).")
+    frames_magic: str = Field(description="First 4 bytes of a binary frames message (client -> server).")
+    results_magic: str = Field(description="First 4 bytes of a binary results message (server -> client).")
+    dtypes: list[str] = Field(description="Float types a frames message may use (its results use the same).")
+    max_batch_frames: int = Field(description="Most frames one binary message may carry.")
+
+
 class StartedMessage(BaseModel):
     type: Literal["started"] = "started"
     session_id: str
@@ -342,6 +352,9 @@ class StartedMessage(BaseModel):
     camera: CameraOut | None
     fps: float
     limits: Limits
+    binary: BinaryOffer | None = Field(
+        None, description="Offered: the client may send binary batches of frames from now on (None: JSON only)."
+    )
 
 
 class ResultMessage(BaseModel):

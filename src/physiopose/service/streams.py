@@ -1,9 +1,13 @@
 """WebSocket ``/v1/stream``: one refinement session per connection (protocol in ``docs/SERVICE.md``).
 
-Close codes: 1000 normal end, 1003 binary message, 1007 not JSON, 1008 policy (authentication, stream limit,
-protocol order, idle timeout, too many rejected messages), 1009 message too big, 1011 internal error, 1013 the
-worker is at capacity (a new stream; physiopose.service.fairness). Every
-other bad message gets an ``error`` message and the stream continues.
+Frames come as JSON text messages or, once ``started`` has offered it, as binary batches
+(:mod:`physiopose.service.wire`); both are checked by the compiled checks of :mod:`physiopose.service.framecheck`
+(JSON's pydantic model only answers the messages those do not accept, for its error message).
+
+Close codes: 1000 normal end, 1003 a binary message of another format or dtype, 1007 not JSON / a binary message
+of the wrong size, 1008 policy (authentication, stream limit, protocol order, idle timeout, too many rejected
+messages), 1009 message too big, 1011 internal error, 1013 the worker is at capacity (a new stream;
+physiopose.service.fairness). Every other bad message gets an ``error`` message and the stream continues.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import os
 import time
 import uuid
@@ -23,11 +28,13 @@ from pydantic import ValidationError
 from starlette.types import Message
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
+from physiopose.angles import ANGLE_NAMES
 from physiopose.config import RefinementConfig
-from physiopose.service import metrics
+from physiopose.service import framecheck, metrics, wire
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.db import TenantGone
+from physiopose.service.frames import FrameInput, parse_json_frame
 from physiopose.service.models import (
     CLIENT_MESSAGE,
     MAX_SEQ,
@@ -41,7 +48,7 @@ from physiopose.skeleton import BONE_TYPES
 from physiopose.web import records as session_records
 
 if TYPE_CHECKING:
-    from physiopose.pipeline import Refiner
+    from physiopose.pipeline import FrameResult, Refiner
     from physiopose.service.context import ServiceContext
     from physiopose.service.db import Principal
     from physiopose.service.sharing import Snapshot
@@ -110,6 +117,11 @@ class StreamSession:
         self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
         self.revoked = False
         self._receive_timeout: Any = None  # the asyncio.timeout around the current receive
+        self.max_batch_frames = int(wire.offer(self.settings.max_message_bytes)["max_batch_frames"])
+        try:  # ?record=1 (physiopose.web.records): binary batches then also build each frame's JSON payload
+            self.recording = str(ws.query_params.get("record")).lower() in ("1", "true", "yes")
+        except AttributeError:
+            self.recording = False
 
     def revoke(self) -> None:
         """The stream's API key was revoked or deleted: end the stream (1008) now, or after the current message."""
@@ -126,6 +138,12 @@ class StreamSession:
         try:
             # orjson: ~15x faster than json.dumps on a result (33×3 floats twice); NaN goes out as null
             await self.ws.send_text(orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY).decode())
+        except (WebSocketDisconnect, RuntimeError, OSError) as exc:
+            raise _Closed() from exc
+
+    async def send_bytes(self, data: bytes) -> None:
+        try:
+            await self.ws.send_bytes(data)
         except (WebSocketDisconnect, RuntimeError, OSError) as exc:
             raise _Closed() from exc
 
@@ -236,17 +254,18 @@ class StreamSession:
             return True
         text = msg.get("text")
         if text is None:
-            await self.fail(
-                CLOSE_UNSUPPORTED,
-                "binary_not_supported",
-                "binary messages are not accepted: send JSON text messages",
-            )
+            await self._binary(msg.get("bytes") or b"", t0, c0)
+            return False
         limit = self.settings.max_message_bytes
         n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
         if n_bytes > limit:
             await self.fail(
                 CLOSE_TOO_BIG, "message_too_big", f"message of {n_bytes} bytes exceeds the limit of {limit} bytes"
             )
+        fast = parse_json_frame(text)  # a valid frame without the model (None: anything else, to the model)
+        if fast is not None:
+            await self._json_frame(fast, t0, c0)
+            return False
         fair = self.ctx.fair
         try:
             m = CLIENT_MESSAGE.validate_json(text)
@@ -256,7 +275,7 @@ class StreamSession:
                 fair.charge(self.tenant_id, time.thread_time() - c0)
             return False
         if isinstance(m, FrameMessage):
-            await self._frame(m, t0, c0)
+            await self._json_frame(FrameInput.from_model(m), t0, c0)
         elif isinstance(m, StartMessage):
             await self._start(m)
         elif isinstance(m, EndMessage):
@@ -344,6 +363,7 @@ class StreamSession:
                 "camera": cam,
                 "fps": refiner.fps,
                 "limits": self.settings.limits(),
+                "binary": wire.offer(self.settings.max_message_bytes),
             }
         )
 
@@ -364,42 +384,45 @@ class StreamSession:
             return True
         return False
 
-    async def _frame(self, m: FrameMessage, t0: float, c0: float) -> None:
-        if self.refiner is None:
-            await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', m.seq)
+    async def _refine(self, f: FrameInput) -> FrameResult | None:
+        """Refine one frame of a started session (a JSON message or one of a binary batch); None if it was
+        rejected (its error has been sent)."""
+        assert self.refiner is not None  # both callers end a session that has not started
         if not self._take_token():
             await self.error(
-                "rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped", m.seq
+                "rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped", f.seq
             )
-            return
-        if m.timestamp_s is not None:
-            if self.last_timestamp is not None and not m.timestamp_s > self.last_timestamp:
+            return None
+        if f.timestamp_s is not None:
+            if self.last_timestamp is not None and not f.timestamp_s > self.last_timestamp:
                 await self.error(
                     "invalid_frame",
-                    f"timestamp_s={m.timestamp_s!r} does not increase (previous {self.last_timestamp!r})",
-                    m.seq,
+                    f"timestamp_s={f.timestamp_s!r} does not increase (previous {self.last_timestamp!r})",
+                    f.seq,
                 )
-                return
+                return None
         try:
-            if m.normalized is None:
-                fr = self.refiner.step(None)
-            else:
-                n = np.array([p[:2] for p in m.normalized], dtype=float)
-                fr = self.refiner.step(n, np.array(m.world, dtype=float), np.array(m.visibility, dtype=float))
+            fr = self.refiner.step(f.normalized, f.world, f.visibility)
         except ValueError as exc:
-            await self.error("invalid_frame", str(exc), m.seq)
-            return
-        if m.timestamp_s is not None:
-            self.last_timestamp = m.timestamp_s
-        index = self.frames
+            await self.error("invalid_frame", str(exc), f.seq)
+            return None
+        if f.timestamp_s is not None:
+            self.last_timestamp = f.timestamp_s
         self.frames += 1
         self.consecutive_errors = 0
+        (_FRAMES_DETECTED if fr.detected else _FRAMES_EMPTY).inc()
+        if self.store and self.frames % self.settings.store_every == 0:
+            self._schedule_store()
+        return fr
+
+    def _payload(self, fr: FrameResult, f: FrameInput, t0: float) -> dict[str, Any]:
+        """The JSON ``result`` message of the session's last refined frame."""
         detected = bool(fr.detected)
-        payload = {
+        return {
             "type": "result",
-            "frame": index,
-            "seq": m.seq,
-            "timestamp_s": m.timestamp_s,
+            "frame": self.frames - 1,
+            "seq": f.seq,
+            "timestamp_s": f.timestamp_s,
             "detected": detected,
             # arrays as they are: orjson writes float64 arrays itself (the same digits as lists of floats, NaN as
             # null) without a list of 99 Python floats per array
@@ -412,14 +435,84 @@ class StreamSession:
             "iterations": int(fr.iterations),
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
+
+    async def _json_frame(self, f: FrameInput, t0: float, c0: float) -> None:
+        if self.refiner is None:
+            await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', f.seq)
+        fr = await self._refine(f)
+        if fr is None:
+            return
+        payload = self._payload(fr, f, t0)
         if self.ctx.fair.enabled:
             self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
-        session_records.on_frame(self, m, payload)  # streams opened with ?record=1 keep their refined frames
+        session_records.on_frame(self, f, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
-        (_FRAMES_DETECTED if detected else _FRAMES_EMPTY).inc()
         metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
-        if self.store and self.frames % self.settings.store_every == 0:
-            self._schedule_store()
+
+    async def _binary(self, data: bytes, t0: float, c0: float) -> None:
+        """A binary batch of frames (:mod:`physiopose.service.wire`): each frame is refined (or rejected, with an
+        ``error`` naming its place in the batch) as if sent alone, and the results go back as one binary message."""
+        limit = self.settings.max_message_bytes
+        if len(data) > limit:
+            await self.fail(
+                CLOSE_TOO_BIG, "message_too_big", f"message of {len(data)} bytes exceeds the limit of {limit} bytes"
+            )
+        try:
+            batch = wire.decode_frames(data, self.max_batch_frames)
+        except wire.WireError as exc:
+            await self.fail(exc.close_code, exc.code, str(exc))
+        if self.refiner is None:
+            await self.fail(
+                CLOSE_POLICY,
+                "protocol_error",
+                'send a "start" message before frames (its answer offers the binary format)',
+            )
+        codes, where, _ = framecheck.check_batch(
+            batch.seq, batch.timestamp_s, batch.normalized, batch.world, batch.visibility
+        )
+        out = wire.ResultWriter(batch.count, batch.itemsize)
+        for k in range(batch.count):
+            raw_seq = int(batch.seq[k])
+            seq = None if raw_seq == wire.NO_SEQ or codes[k] == framecheck.BAD_SEQ else raw_seq
+            raw_ts = float(batch.timestamp_s[k])
+            ts = None if math.isnan(raw_ts) else raw_ts
+            code = int(codes[k])
+            if code > framecheck.ABSENT:
+                values = (batch.normalized[k], batch.world[k], batch.visibility[k])
+                message = framecheck.describe(code, where[k], values, raw_seq, raw_ts)
+                await self.error("invalid_frame", f"frame {k} of the batch of {batch.count}: {message}", seq)
+                continue
+            if code == framecheck.ABSENT:
+                f = FrameInput(seq, ts, None, None, None)
+            else:
+                f = FrameInput(seq, ts, batch.normalized[k], batch.world[k], batch.visibility[k])
+            fr = await self._refine(f)
+            if fr is None:
+                continue
+            self._write_result(out, fr, raw_seq if seq is not None else wire.NO_SEQ, raw_ts, t0)
+            if self.recording:
+                session_records.on_frame(self, f, self._payload(fr, f, t0))
+            metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
+        if self.ctx.fair.enabled:
+            self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
+        if out.count:
+            await self.send_bytes(out.tobytes())
+
+    def _write_result(self, out: wire.ResultWriter, fr: FrameResult, seq: int, ts: float, t0: float) -> None:
+        j = out.count
+        out.frame[j] = self.frames - 1
+        out.seq[j] = seq
+        out.timestamp_s[j] = ts
+        out.world[j] = fr.world
+        out.camera_frame[j] = fr.camera_frame
+        out.angles[j] = [fr.angles[name] for name in ANGLE_NAMES]
+        out.bone_ratios[j] = fr.bone_ratios
+        out.cost[j] = fr.cost
+        out.iterations[j] = fr.iterations
+        out.detected[j] = bool(fr.detected)
+        out.swapped[j] = fr.swapped
+        out.server_ms[j] = (time.perf_counter() - t0) * 1000.0
+        out.count = j + 1
 
     # --- storing the participant's state ------------------------------------------------------------------------
     def _schedule_store(self) -> asyncio.Task:

@@ -21,11 +21,12 @@ router.add_api_websocket_route("/v1/stream", stream_endpoint, name="stream")
 
 CLOSE_CODES = {
     "1000": "session ended",
-    "1003": "binary message",
-    "1007": "message is not JSON",
+    "1003": "a binary message that is not the offered frame format (magic) or uses another dtype",
+    "1007": "a text message that is not JSON, or a binary message whose size does not match its header",
     "1008": "policy: authentication, stream limit, protocol order, idle timeout or too many rejected messages",
     "1009": "message too big",
     "1011": "internal error",
+    "1013": "the worker is at capacity (a new stream): retry in a few seconds",
 }
 
 
