@@ -20,6 +20,12 @@ its parsing nor a collection of its own adds to the latencies it measures).
     python benchmarks/load_service.py --server-args "--balance shared"   # the old single shared socket
     python benchmarks/load_service.py --streams 60 --timeline           # p99 per half second: stalls or load?
     python benchmarks/load_service.py --streams 60 --lockstep           # all streams play the same frame at once
+    python benchmarks/load_service.py --protocol binary                 # the binary frame format (float32)
+    python benchmarks/load_service.py --protocol binary --batch 3       # 3 frames per message (10 messages/s)
+    python benchmarks/load_service.py --server-args "--ws websockets"   # another uvicorn WebSocket implementation
+
+With ``--batch B`` a stream sends a message of B frames every B/30 s; each frame's latency is its message's round
+trip (the B-1 frame periods a frame waited in the client's buffer are the client's choice and not counted).
 """
 
 from __future__ import annotations
@@ -56,6 +62,10 @@ stream of a worker together."""
 STREAM_OFFSET = 97
 """Frames between the starting points of consecutive streams in the 300-frame recording (prime to 300: all
 starting points differ)."""
+PROTOCOL = "json"
+"""``json`` (text messages) or ``binary`` (the binary frame format, float32, offered by servers since issue 23)."""
+BATCH = 1
+"""Frames per message (``--batch``; binary only)."""
 
 
 def run_async(coro: Any) -> Any:
@@ -220,7 +230,34 @@ def stop_server(proc: subprocess.Popen) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict]:
+class BinaryFrames:
+    """The recording's frames as the binary format's float32 field bytes, joined into a batch message at send time
+    (physiopose.service.wire: header, seq, timestamp_s, then normalized, world and visibility of every frame)."""
+
+    def __init__(self, rec: Any):
+        from physiopose.service import wire
+
+        self.wire = wire
+        n = rec.normalized[:, :, :2].astype("<f4")
+        w = rec.world.astype("<f4")
+        v = rec.visibility.astype("<f4")
+        self.fields = [[a[t].tobytes() for t in range(a.shape[0])] for a in (n, w, v)]
+        self.nan_ts = np.full(64, np.nan).tobytes()
+
+    def __len__(self) -> int:
+        return len(self.fields[0])
+
+    def message(self, frames: list[int], first_seq: int) -> bytes:
+        k = len(frames)
+        parts = [self.wire.HEADER.pack(self.wire.FRAME_MAGIC, 4, 0, k)]
+        parts.append(np.arange(first_seq, first_seq + k, dtype="<i8").tobytes())
+        parts.append(self.nan_ts[: 8 * k])
+        for field in self.fields:
+            parts.extend(field[t] for t in frames)
+        return b"".join(parts)
+
+
+def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict, BinaryFrames]:
     from physiopose.synthetic import synthetic_recording
 
     rec = synthetic_recording(n_frames=n_frames, fps=fps, seed=5)
@@ -237,7 +274,7 @@ def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict]:
                 }
             )
         )
-    return msgs, rec.camera.to_dict()
+    return msgs, rec.camera.to_dict(), BinaryFrames(rec)
 
 
 async def _connect(url: str, key: str):
@@ -250,6 +287,66 @@ async def _connect(url: str, key: str):
         compression=COMPRESSION,
         open_timeout=120,
     )
+
+
+async def _receive_results(ws: Any, i: int, worker: str, sent: dict[int, float], t_measure: float, stats: dict):
+    """Match the stream's results (JSON or binary) to their send times until the server says ``ended``."""
+    lat, sent_at, served_by = stats["latency"], stats["sent_at"], stats["served_by"]
+
+    def answered(seqs: list[int], now: float) -> None:
+        for seq in seqs:
+            t0 = sent.pop(seq, None)
+            if t0 is not None and t0 >= t_measure:
+                lat.append(now - t0)
+                sent_at.append(t0)
+                served_by.append(worker)
+                stats["answered"] += 1
+
+    async for raw in ws:
+        now = time.perf_counter()
+        if isinstance(raw, bytes):  # a binary results message: header (count at bytes 6-7), frame, seq arrays
+            count = int.from_bytes(raw[6:8], "little")
+            answered(np.frombuffer(raw, "<i8", count, 8 + 8 * count).tolist(), now)
+            continue
+        d = orjson.loads(raw)
+        kind = d.get("type")
+        if kind == "result":
+            answered([d["seq"]], now)
+        elif kind == "error":
+            stats["errors"].append(f"stream {i}: {d.get('code')}: {d.get('message')}")
+        elif kind == "ended":
+            return
+
+
+async def _send_frames(
+    ws: Any, i: int, msgs: list[str], fps: float, t_start: float, t_end: float, t_measure: float, stats: dict, sent
+) -> None:
+    """Frames on a fixed schedule (a batch of ``BATCH`` goes out when its last frame is due) until ``t_end``."""
+    period = 1.0 / fps
+    k = 0
+    prefix_len = len('{"type": "frame", "seq": 0')
+    offset = 0 if LOCKSTEP else STREAM_OFFSET * i
+    binary: BinaryFrames | None = stats["binary"] if PROTOCOL == "binary" else None
+    batch = BATCH if binary is not None else 1
+    while True:
+        target = t_start + (k + batch - 1) * period
+        if target >= t_end:
+            break
+        delay = target - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if binary is not None:
+            msg: str | bytes = binary.message([(k + j + offset) % len(binary) for j in range(batch)], k)
+        else:
+            msg = msgs[(k + offset) % len(msgs)]
+            msg = f'{{"type": "frame", "seq": {k:d}' + msg[prefix_len:]
+        now = time.perf_counter()
+        for j in range(batch):
+            sent[k + j] = now
+        if now >= t_measure:
+            stats["sent"] += batch
+        await ws.send(msg)
+        k += batch
 
 
 async def run_stream(
@@ -265,9 +362,6 @@ async def run_stream(
     stats: dict,
 ) -> None:
     sent: dict[int, float] = {}
-    lat = stats["latency"]
-    sent_at = stats["sent_at"]
-    served_by = stats["served_by"]
     try:
         ws = await _connect(url, key)
         async with ws:
@@ -278,43 +372,12 @@ async def run_stream(
             if started.get("type") != "started":
                 stats["errors"].append(f"stream {i}: {started}")
                 return
+            if PROTOCOL == "binary" and not started.get("binary"):
+                stats["errors"].append(f"stream {i}: the server does not offer the binary format")
+                return
             stats["open"] += 1
-
-            async def receiver() -> None:
-                async for raw in ws:
-                    now = time.perf_counter()
-                    d = orjson.loads(raw)
-                    kind = d.get("type")
-                    if kind == "result":
-                        t0 = sent.pop(d["seq"], None)
-                        if t0 is not None and t0 >= t_measure:
-                            lat.append(now - t0)
-                            sent_at.append(t0)
-                            served_by.append(worker)
-                            stats["answered"] += 1
-                    elif kind == "error":
-                        stats["errors"].append(f"stream {i}: {d.get('code')}: {d.get('message')}")
-                    elif kind == "ended":
-                        return
-
-            rtask = asyncio.create_task(receiver())
-            period = 1.0 / fps
-            k = 0
-            prefix_len = len('{"type": "frame", "seq": 0')
-            while True:
-                target = t_start + k * period
-                if target >= t_end:
-                    break
-                delay = target - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                msg = msgs[(k + (0 if LOCKSTEP else STREAM_OFFSET * i)) % len(msgs)]
-                msg = f'{{"type": "frame", "seq": {k:d}' + msg[prefix_len:]
-                sent[k] = time.perf_counter()
-                if sent[k] >= t_measure:
-                    stats["sent"] += 1
-                await ws.send(msg)
-                k += 1
+            rtask = asyncio.create_task(_receive_results(ws, i, worker, sent, t_measure, stats))
+            await _send_frames(ws, i, msgs, fps, t_start, t_end, t_measure, stats, sent)
             await asyncio.sleep(0.5)  # let the last results arrive
             stats["lost"] += sum(1 for t0 in sent.values() if t0 >= t_measure)
             await ws.send('{"type": "end"}')
@@ -391,8 +454,10 @@ async def run_load(
     camera: dict,
     connect_interval: float = 0.0,
     profile_dir: Path | None = None,
+    binary: BinaryFrames | None = None,
 ) -> dict:
     stats: dict = {
+        "binary": binary,
         "latency": [],
         "sent_at": [],
         "served_by": [],
@@ -496,10 +561,15 @@ def summarize_profile(path: Path) -> list[tuple[str, float]]:
     return [(name, 100.0 * shares[name] / max(1, total)) for name in names]
 
 
+def protocol_name() -> str:
+    return PROTOCOL if PROTOCOL == "json" or BATCH == 1 else f"{PROTOCOL}x{BATCH}"
+
+
 def _row(n: int, s: dict, fps: float, rss_idle: int) -> dict:
     lat = np.array(s["latency"]) * 1000 if s["latency"] else np.array([np.nan])
     frames_per_s = s["answered"] / s["duration"]
     return {
+        "protocol": protocol_name(),
         "streams": n,
         "frames_per_s": frames_per_s,
         "expected": n * fps,
@@ -523,8 +593,8 @@ def _row(n: int, s: dict, fps: float, rss_idle: int) -> dict:
 
 
 HEADER = (
-    f"{'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'errors':>6} "
-    f"{'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'ms CPU/frame':>12} {'load gen':>8} {'others':>6} "
+    f"{'protocol':>9} {'streams':>7} {'frames/s':>9} {'expected':>8} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
+    f"{'errors':>6} {'lost':>5} {'MiB/stream':>10} {'srv CPU':>7} {'ms CPU/frame':>12} {'load gen':>8} {'others':>6} "
     f"{'load avg':>8}  split (workers' CPU)"
 )
 
@@ -559,8 +629,8 @@ def _print_row(row: dict) -> None:
     cpu = "/".join(f"{c:.2f}" for c in row["worker_cpu_cores"])
     split = "/".join(str(c) for c in row["streams_per_worker"])
     print(
-        f"{row['streams']:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} {row['p50_ms']:>7.1f} "
-        f"{row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
+        f"{row['protocol']:>9} {row['streams']:>7} {row['frames_per_s']:>9.1f} {row['expected']:>8.0f} "
+        f"{row['p50_ms']:>7.1f} {row['p99_ms']:>7.1f} {row['max_ms']:>7.1f} {row['errors']:>6} {row['lost']:>5} "
         f"{row['mib_per_stream']:>10.2f} {row['server_cpu_cores']:>7.2f} {row['server_ms_cpu_per_frame']:>12.2f} "
         f"{row['loadgen_cpu_cores']:>8.2f} {row['other_cpu_cores']:>6.2f} {row['load_avg_1min']:>8.2f}  "
         f"{split} ({cpu})",
@@ -598,15 +668,23 @@ def _args() -> argparse.Namespace:
     ap.add_argument(
         "--timeline", action="store_true", help="also print each run's p99 per half second (stalls vs load)"
     )
+    ap.add_argument(
+        "--protocol", choices=("json", "binary"), default="json", help="frame format of the streams (default json)"
+    )
+    ap.add_argument("--batch", type=int, default=1, help="frames per message (binary only; default 1)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     return ap.parse_args()
 
 
 def main() -> None:
-    global COMPRESSION, LOCKSTEP
+    global COMPRESSION, LOCKSTEP, PROTOCOL, BATCH
     args = _args()
     COMPRESSION = "deflate" if args.deflate else None
     LOCKSTEP = args.lockstep
+    PROTOCOL = args.protocol
+    BATCH = max(1, args.batch)
+    if BATCH > 1 and PROTOCOL != "binary":
+        raise SystemExit("--batch needs --protocol binary (a JSON message carries one frame)")
     counts = [int(x) for x in args.sweep.split(",")] if args.sweep else [args.streams]
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -614,7 +692,7 @@ def main() -> None:
     from physiopose.service.db import Storage
     from physiopose.service.migrate import upgrade
 
-    msgs, camera = encode_frames(300, args.fps)
+    msgs, camera, binary = encode_frames(300, args.fps)
     results: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="physiopose-load-") as tmp:
         db_url = f"sqlite:///{Path(tmp) / 'load.sqlite3'}"
@@ -629,11 +707,11 @@ def main() -> None:
         proc = start_server(db_url, args.workers, port, Path(tmp) / "server.log", args.server_args.split())
         try:
             # a short warm-up load first, so one-time allocations (first frames, imports) are not counted per stream
-            run_async(run_load(url, key, 2 * args.workers, 2.0, args.fps, 0.5, proc.pid, msgs, camera))
+            run_async(run_load(url, key, 2 * args.workers, 2.0, args.fps, 0.5, proc.pid, msgs, camera, binary=binary))
             time.sleep(1.0)
             rss_idle = tree_rss_bytes(proc.pid)
             print(
-                f"server: {args.workers} worker(s) {args.server_args}"
+                f"server: {args.workers} worker(s) {args.server_args}; protocol {protocol_name()}"
                 f"{' (permessage-deflate)' if args.deflate else ''}"
                 f"{' (lockstep: every stream plays the same frame at once)' if args.lockstep else ''}"
                 f", pid {proc.pid}, RSS {rss_idle / 2**20:.0f} MiB "
@@ -668,6 +746,7 @@ def main() -> None:
                         camera,
                         args.connect_interval,
                         prof,
+                        binary,
                     )
                 )
                 row = _row(n, s, args.fps, rss_idle)

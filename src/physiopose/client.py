@@ -11,8 +11,9 @@
             ...
 
 Only landmarks leave this machine; a webcam's images are processed locally by :mod:`physiopose.capture`.
-Streams use the binary frame format when the server offers it (``started["binary"]``; float32, a third of JSON's
-bytes and less CPU on both ends), JSON otherwise or with ``open_stream(..., binary=False)``;
+Streams use the binary frame format when the server offers it (``started["binary"]``; float64 by default, so the
+results are exactly ``refine_sequence``'s, with less CPU on both ends than JSON; ``open_stream(..., dtype="float32")``
+halves the bytes), JSON otherwise or with ``open_stream(..., binary=False)``;
 :meth:`StreamSession.send_batch` sends several frames in one message. Needs ``httpx`` and ``websockets`` (the
 ``service`` extra).
 """
@@ -226,7 +227,7 @@ class StreamSession:
     ``send_batch()`` sends several in one message (binary format only; with JSON, one message each).
     """
 
-    def __init__(self, ws: Any, started: dict[str, Any], binary: bool | None = None, dtype: str = "float32"):
+    def __init__(self, ws: Any, started: dict[str, Any], binary: bool | None = None, dtype: str = "float64"):
         self._ws = ws
         self.started = started
         self.session_id: str = started["session_id"]
@@ -587,11 +588,13 @@ class Client:
         store: bool = True,
         open_timeout: float = 30.0,
         binary: bool | None = None,
+        dtype: str = "float64",
     ) -> StreamSession:
         """Open a WebSocket session; use :meth:`StreamSession.step` per frame and :meth:`StreamSession.end`.
 
         ``binary``: None (default) uses the binary frame format if the server offers it, False keeps JSON, True
-        requires it (:class:`ServiceError` if not offered)."""
+        requires it (:class:`ServiceError` if not offered). ``dtype``: the binary format's float type, float64
+        (exact) or float32 (BlazePose's own precision, half the bytes)."""
         from websockets.sync.client import connect
 
         # __enter__ marks the connection as managed here (websockets >= 17.1 warns otherwise); closed by the session
@@ -621,7 +624,7 @@ class Client:
                 cls = InvalidInput if d.get("code") == "invalid_start" else ServiceError
                 raise cls(f"{d.get('code')}: {d.get('message')}", None, d.get("code"))
         try:
-            return StreamSession(ws, d, binary=binary)
+            return StreamSession(ws, d, binary=binary, dtype=dtype)
         except ServiceError:
             ws.close()
             raise

@@ -261,7 +261,7 @@ def test_python_client_uses_the_binary_format_and_batches(shared_server, svc_rec
     n, w, v = f32(rec, 0, T)
     ref = physiopose.refine_sequence(n.astype(float), w.astype(float), v.astype(float), rec.fps, rec.camera)
     with Client(shared_server.url, shared_server.keys["A"]) as c:
-        with c.open_stream(rec.fps, rec.camera) as s:
+        with c.open_stream(rec.fps, rec.camera, dtype="float32") as s:
             assert s.binary
             first = s.step(n[0], w[0], v[0], 0.0)
             seqs = s.send_batch([(n[t], w[t], v[t], t / rec.fps) for t in range(1, T)])
@@ -276,3 +276,14 @@ def test_python_client_uses_the_binary_format_and_batches(shared_server, svc_rec
     np.testing.assert_array_equal(got.astype(np.float32), ref.world.astype(np.float32))
     np.testing.assert_allclose(as_json.world, frames[0].world, atol=1e-6)
     assert frames[1].latency_s > 0
+
+
+def test_python_client_default_is_exact(shared_server, svc_recording):
+    rec = svc_recording
+    ref = physiopose.refine_sequence(rec.normalized[:5], rec.world[:5], rec.visibility[:5], rec.fps, rec.camera)
+    with Client(shared_server.url, shared_server.keys["A"]) as c:
+        with c.open_stream(rec.fps, rec.camera) as s:
+            assert s.binary and s.dtype == "float64"
+            s.send_batch([(rec.normalized[t], rec.world[t], rec.visibility[t]) for t in range(5)])
+            got = np.stack([s.recv().world for _ in range(5)])
+    np.testing.assert_array_equal(got, ref.world)
