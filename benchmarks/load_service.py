@@ -18,6 +18,7 @@ its parsing nor a collection of its own adds to the latencies it measures).
     python benchmarks/load_service.py --idle 100            # memory of 100 idle streams (start, 3 frames, silence)
     python benchmarks/load_service.py --streams 60 --profile /tmp/prof   # py-spy profile of each worker meanwhile
     python benchmarks/load_service.py --server-args "--balance shared"   # the old single shared socket
+    python benchmarks/load_service.py --server-args "--balance reuseport"   # the kernel's hash (before issue 23)
     python benchmarks/load_service.py --streams 60 --timeline           # p99 per half second: stalls or load?
     python benchmarks/load_service.py --streams 60 --lockstep           # all streams play the same frame at once
     python benchmarks/load_service.py --protocol binary                 # the binary frame format (float32)
@@ -181,7 +182,9 @@ def start_server(db_url: str, workers: int, port: int, log_path: Path, extra: li
         start_new_session=True,
     )
     try:
-        _wait_ready(proc, port, workers, log_path, "--balance shared" not in " ".join(extra))
+        joined = " ".join(extra)
+        listeners = 0 if "--balance shared" in joined else (workers if "--balance reuseport" in joined else 1)
+        _wait_ready(proc, port, workers, log_path, listeners)
     except BaseException:
         stop_server(proc)
         raise
@@ -199,7 +202,10 @@ def _listening(port: int) -> int:
     return n
 
 
-def _wait_ready(proc: subprocess.Popen, port: int, workers: int, log_path: Path, per_worker_sockets: bool) -> None:
+def _wait_ready(proc: subprocess.Popen, port: int, workers: int, log_path: Path, listeners: int) -> None:
+    """Until the server answers and is ready: ``listeners`` listening sockets (one per worker with
+    ``--balance reuseport``; the supervisor's one with ``least-loaded``, which listens once every worker is ready),
+    or for a shared socket (``listeners`` 0: workers listen as they become ready) a few answers and 2 s."""
     import httpx
 
     deadline = time.monotonic() + 300
@@ -207,15 +213,15 @@ def _wait_ready(proc: subprocess.Popen, port: int, workers: int, log_path: Path,
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"server exited ({proc.returncode}); see {log_path}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                healthy += 1
-        except httpx.HTTPError:
-            pass
-        # with one SO_REUSEPORT socket per worker, every worker listens once its warm-up is done
-        ready = _listening(port) >= workers if per_worker_sockets and workers > 1 else healthy >= 3
-        if healthy and ready:
-            time.sleep(0.5 if per_worker_sockets else 2.0)
+        ready = _listening(port) >= listeners if listeners else True
+        if ready:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                    healthy += 1
+            except httpx.HTTPError:
+                pass
+        if healthy and (listeners or healthy >= 3):
+            time.sleep(0.5 if listeners else 2.0)
             return
         time.sleep(0.2)
     raise RuntimeError("server did not start")

@@ -34,8 +34,9 @@ def wait_listening(port: int, n: int, proc: subprocess.Popen, timeout: float = 3
 
 
 def start_server(tmp: Path, workers: int, env: dict | None = None, args: tuple[str, ...] = ()) -> ServerProcess:
-    """``physiopose serve --workers N`` on ``tmp/service.sqlite3``, returned once every worker listens (with two or
-    more, each on its own ``SO_REUSEPORT`` socket; a worker listens after its warm-up).
+    """``physiopose serve --workers N`` on ``tmp/service.sqlite3``, returned once the server listens (by default
+    once every worker is ready to take connections from the supervisor; with ``--balance reuseport``, once every
+    worker listens on its own socket, after its warm-up).
 
     Not ``ServerProcess.start``: workers warming up the engine on a loaded machine can take longer than its 60 s,
     and a server that is not ready yet must still be stopped.
@@ -53,7 +54,9 @@ def start_server(tmp: Path, workers: int, env: dict | None = None, args: tuple[s
             stderr=subprocess.STDOUT,
         )
     try:
-        wait_listening(srv.port, 1 if "shared" in args else workers, proc=srv.proc)
+        # reuseport: one socket per worker, each listening after its warm-up; least-loaded (the default): the
+        # supervisor's socket, listening once every worker is ready; shared: uvicorn's one socket
+        wait_listening(srv.port, workers if "reuseport" in args else 1, proc=srv.proc)
     except BaseException:
         srv.stop()
         raise

@@ -1,5 +1,7 @@
-"""Connections spread over the worker processes: ``physiopose serve --workers 2`` gives each worker a listening
-socket of its own (``SO_REUSEPORT``), and the kernel hands every new connection to one of them by a hash."""
+"""Connections spread over the worker processes: ``physiopose serve --workers 2`` hands every new connection to the
+worker with the fewest open connections (the supervisor accepts them: physiopose.service.handoff); with
+``--balance reuseport`` each worker has a listening socket of its own (``SO_REUSEPORT``), and the kernel hands every
+new connection to one of them by a hash."""
 
 from __future__ import annotations
 
@@ -21,9 +23,10 @@ from service_helpers import make_key
 
 from physiopose.service.cli import ReusePortListener, _balance_mode, reuseport_socket
 from physiopose.service.db import Storage
+from physiopose.service.handoff import Dispatcher, WorkerSlot, least_loaded, recv_fds
 from physiopose.service.streams import WORKER_HEADER
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT balancing is Linux's")
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the balancing modes are Linux's")
 
 N_STREAMS = 40
 MIN_SHARE = 5
@@ -75,14 +78,120 @@ def two_workers(tmp_path_factory):
         srv.stop()
 
 
-def test_streams_of_one_run_spread_over_both_workers(two_workers):
+def test_streams_are_handed_to_the_least_loaded_worker(two_workers):
     srv = two_workers
-    assert listening_sockets(srv.port) == 2  # one SO_REUSEPORT socket per worker (a shared socket would be 1)
+    assert listening_sockets(srv.port) == 1  # the supervisor's socket; the workers listen on none
     pids = asyncio.run(open_streams(srv.url.replace("http", "ws") + "/v1/stream", srv.key, N_STREAMS))
     counts = Counter(pids)
-    assert len(counts) == 2, counts
     assert all(parent_pid(pid) == srv.proc.pid for pid in counts)  # the supervisor's two worker processes
+    assert sorted(counts.values()) == [N_STREAMS // 2, N_STREAMS // 2], counts  # exactly even, not a hash's split
+
+
+def test_reuseport_streams_of_one_run_spread_over_both_workers(tmp_path):
+    key = make_key(f"sqlite:///{tmp_path / 'service.sqlite3'}", "clinic")
+    srv = start_server(tmp_path, 2, {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "100"}, args=("--balance", "reuseport"))
+    try:
+        assert listening_sockets(srv.port) == 2  # one SO_REUSEPORT socket per worker (a shared socket would be 1)
+        pids = asyncio.run(open_streams(srv.url.replace("http", "ws") + "/v1/stream", key, N_STREAMS))
+    finally:
+        srv.stop()
+    counts = Counter(pids)
+    assert len(counts) == 2, counts
     assert min(counts.values()) >= MIN_SHARE, counts
+
+
+def test_least_loaded_counts_connections_handed_over_but_not_reported():
+    a, b = WorkerSlot(1, handed=3, received=3, open=3), WorkerSlot(2, handed=2, received=0, open=0)
+    assert a.load == 3 and b.load == 2 and least_loaded([a, b]) is b
+    b.handed += 1
+    assert least_loaded([a, b]) is a  # a tie: the one handed fewer
+    a.open = 1  # two of a's connections closed
+    assert least_loaded([a, b]) is a
+
+
+class FakeWorker:
+    """A worker's end of the hand-off, driven by the test: registers, receives descriptors, reports."""
+
+    def __init__(self, path: str, pid: int):
+        self.channel = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.channel.connect(path)
+        self.channel.sendall(pid.to_bytes(8, "little"))
+        self.received: list[socket.socket] = []
+
+    def report(self, open_now: int) -> None:
+        self.channel.sendall(len(self.received).to_bytes(8, "little") + open_now.to_bytes(8, "little", signed=True))
+
+    def close(self) -> None:
+        for c in self.received:
+            c.close()
+        self.channel.close()
+
+
+def test_the_dispatcher_hands_each_connection_to_the_least_loaded_worker(tmp_path):
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    d = Dispatcher(listener, str(tmp_path / "handoff.sock"), workers=2)
+    d.start()
+    w1 = FakeWorker(str(tmp_path / "handoff.sock"), 101)
+    clients: list[socket.socket] = []
+    try:
+        assert listening_sockets(port) == 0  # one of the two workers registered: not listening yet
+        w2 = FakeWorker(str(tmp_path / "handoff.sock"), 102)
+        deadline = time.monotonic() + 30
+        while listening_sockets(port) != 1:  # both registered: the supervisor listens
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+
+        def connect_and_find(n: int = 1) -> list[FakeWorker]:
+            """Open ``n`` connections one after the other; the worker each was handed to."""
+            out = []
+            for _ in range(n):
+                c = socket.create_connection(("127.0.0.1", port))
+                clients.append(c)
+                c.sendall(b"x")
+                got = None
+                deadline = time.monotonic() + 30  # a bound for a broken dispatcher, not a speed requirement
+                while got is None:
+                    assert time.monotonic() < deadline, "the connection was handed to no worker"
+                    for w in (w1, w2):
+                        if w.channel.fileno() < 0:
+                            continue
+                        w.channel.setblocking(False)
+                        fds = recv_fds(w.channel)
+                        if fds:
+                            w.received.extend(socket.socket(fileno=fd) for fd in fds)
+                            got = w
+                            break
+                assert got.received[-1].recv(1) == b"x"  # the worker holds the client's own connection
+                out.append(got)
+            return out
+
+        # nothing reported yet: connections alternate, counted as handed over and not received
+        first = connect_and_find(4)
+        assert Counter(w is w1 for w in first) == Counter({True: 2, False: 2})
+        # w1 reports its 2 connections open, w2 that both of its closed: the next three all go to w2 ...
+        w1.report(2)
+        w2.report(0)
+        deadline = time.monotonic() + 30
+        while d.slots and sorted(s.open for s in d.slots.values()) != [0, 2]:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        nxt = connect_and_find(3)
+        assert all(w is w2 for w in nxt[:2])  # loads 2/0 -> 2/1 -> 2/2, then either
+        # a worker that goes away gets no more connections
+        w2.close()
+        deadline = time.monotonic() + 30
+        while len(d.slots) != 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert all(w is w1 for w in connect_and_find(2))
+    finally:
+        for c in clients:
+            c.close()
+        w1.close()
+        d.stop()
+        listener.close()
 
 
 async def stream_until_closed(url: str, key: str, rec, n_frames: int, on_sent) -> int:
@@ -146,14 +255,14 @@ def served_by(url: str, key: str) -> int:
     return asyncio.run(open_streams(url, key, 1))[0]
 
 
-def test_sighup_replaces_each_worker_with_one_on_a_socket_of_its_own(two_workers):
+def test_sighup_replaces_each_worker_and_the_new_ones_take_the_connections(two_workers):
     srv = two_workers
     url = srv.url.replace("http", "ws") + "/v1/stream"
     old = worker_pids(srv.proc.pid)
     assert len(old) == 2
     srv.proc.send_signal(signal.SIGHUP)  # uvicorn's rolling restart: a new worker ready before an old one stops
     deadline = time.monotonic() + 300
-    while not (len(new := worker_pids(srv.proc.pid)) == 2 and not new & old and listening_sockets(srv.port) == 2):
+    while not (len(new := worker_pids(srv.proc.pid)) == 2 and not new & old and listening_sockets(srv.port) == 1):
         assert time.monotonic() < deadline, "the workers were not replaced"
         time.sleep(0.2)
     assert served_by(url, srv.key) in new
@@ -210,7 +319,8 @@ def test_a_port_in_use_fails_before_any_worker_starts():
 
 
 def test_balance_modes():
-    assert _balance_mode("auto") == "reuseport"
+    assert _balance_mode("auto") == "least-loaded"
+    assert _balance_mode("least-loaded") == "least-loaded"
     assert _balance_mode("shared") == "shared"
     assert _balance_mode("reuseport") == "reuseport"
     import typer

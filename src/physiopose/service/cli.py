@@ -56,9 +56,11 @@ def serve(
         "auto",
         "--balance",
         help=(
-            "how connections reach the workers: 'reuseport' (each worker listens on its own SO_REUSEPORT socket and "
-            "the kernel spreads connections evenly by a hash of their addresses), 'shared' (one socket; whichever "
-            "worker accepts first takes the connection, unevenly); 'auto': reuseport on Linux, else shared"
+            "how connections reach the workers: 'least-loaded' (the supervisor accepts every connection and hands it "
+            "to the worker with the fewest open connections), 'reuseport' (each worker listens on its own "
+            "SO_REUSEPORT socket and the kernel spreads connections by a hash of their addresses: 36/24 splits "
+            "happen), 'shared' (one socket; whichever worker accepts first takes the connection, unevenly); 'auto': "
+            "least-loaded on Linux, else shared"
         ),
     ),
     prior: str | None = typer.Option(
@@ -146,7 +148,7 @@ def serve(
         )
 
 
-BALANCE_MODES = ("auto", "reuseport", "shared")
+BALANCE_MODES = ("auto", "least-loaded", "reuseport", "shared")
 WORKER_HEALTHCHECK_S = 30
 """Seconds a worker may take to answer the supervisor's ping before it is killed and replaced (uvicorn's default,
 5 s, killed workers still importing on a machine whose other jobs took the CPU, over and over)."""
@@ -158,11 +160,19 @@ def _balance_mode(balance: str) -> str:
         typer.echo(f"error: --balance must be one of {', '.join(BALANCE_MODES)}, not {balance!r}", err=True)
         raise typer.Exit(2)
     if balance == "auto":
-        return "reuseport" if sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT") else "shared"
+        return "least-loaded" if sys.platform.startswith("linux") and _can_hand_off() else "shared"
     if balance == "reuseport" and not hasattr(socket, "SO_REUSEPORT"):
         typer.echo("error: --balance reuseport: this system has no SO_REUSEPORT", err=True)
         raise typer.Exit(2)
+    if balance == "least-loaded" and not _can_hand_off():
+        typer.echo("error: --balance least-loaded: this system cannot pass sockets between processes", err=True)
+        raise typer.Exit(2)
     return balance
+
+
+def _can_hand_off() -> bool:
+    """Can the supervisor pass accepted sockets to its workers (Unix sockets with SCM_RIGHTS, SOCK_SEQPACKET)?"""
+    return all(hasattr(socket, name) for name in ("AF_UNIX", "SCM_RIGHTS", "SOCK_SEQPACKET", "CMSG_SPACE"))
 
 
 def reuseport_socket(host: str, port: int) -> socket.socket:
@@ -233,10 +243,20 @@ class ReusePortListener:
 
 def _run_workers(config: Any, mode: str) -> None:
     """uvicorn's multi-worker supervisor (graceful SIGINT/SIGTERM, SIGHUP restarts, SIGTTIN/SIGTTOU, dead workers
-    replaced), with each worker on its own ``SO_REUSEPORT`` socket (``reuseport``) or all on one (``shared``)."""
+    replaced), with connections handed to the least-loaded worker by the supervisor (``least-loaded``,
+    :mod:`physiopose.service.handoff`), each worker on its own ``SO_REUSEPORT`` socket (``reuseport``) or all on one
+    (``shared``)."""
     from uvicorn.supervisors import Multiprocess
 
     log = logging.getLogger("uvicorn.error")
+    if mode == "least-loaded":
+        from physiopose.service.handoff import run_supervisor
+
+        listener = config.bind_socket()  # bound now (a port in use fails here), listening once the workers are ready
+        listener.set_inheritable(False)
+        with tempfile.TemporaryDirectory(prefix="physiopose-handoff-") as registry:
+            run_supervisor(config, listener, registry)
+        return
     if mode == "shared":
         sockets = [config.bind_socket()]
         listener = None
