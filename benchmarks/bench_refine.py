@@ -16,6 +16,7 @@ Usage:  python benchmarks/bench_refine.py [--recording data/landmarks/pose2sim-s
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import time
 from pathlib import Path
@@ -53,8 +54,12 @@ def timed(solver: str, data, frames: slice, repeat: int, config):
 
 
 def stream_latencies(data, repeat: int, config) -> np.ndarray:
-    """Per-frame wall time (ms) of :meth:`physiopose.Refiner.step` over the recording, ``repeat`` times."""
+    """Per-frame wall time (ms) of :meth:`physiopose.Refiner.step` over the recording, ``repeat`` times, in steady
+    state: after one frame of a first ``Refiner`` (the streaming path's compiled functions, ``frame_step`` and the
+    frame check, are loaded from numba's cache at their first call, 0.1-0.5 s, once per process: the service does
+    that in its warm-up, before a worker takes connections)."""
     n, w, v, fps, cam = data
+    pp.Refiner(cam, fps, config=config).step(n[0], w[0], v[0])
     out = []
     for _ in range(repeat):
         refiner = pp.Refiner(cam, fps, config=config)
@@ -63,6 +68,26 @@ def stream_latencies(data, repeat: int, config) -> np.ndarray:
             refiner.step(n[t], w[t], v[t])
             out.append(time.perf_counter() - t0)
     return np.array(out) * 1e3
+
+
+class GcPauses:
+    """The garbage collector's runs (count, longest) while it is installed (``gc.callbacks``)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.longest_ms = 0.0
+        self._t0 = 0.0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.count += 1
+            self.longest_ms = max(self.longest_ms, (time.perf_counter() - self._t0) * 1e3)
+
+    def stop(self) -> None:
+        gc.callbacks.remove(self._callback)
 
 
 def main() -> None:
@@ -101,10 +126,14 @@ def main() -> None:
         print(f"{label:22s} {count:7d} {fps:10.1f} {cost:12.6f} {its:11.1f}")
     print(f"prior on / off, compiled, whole recording: {rows[1][2] / rows[0][2]:.2f}x the speed")
     for label, cfg in (("no prior", no_prior), ("prior", with_prior)):
+        pauses = GcPauses()
         step_ms = stream_latencies(data, args.repeat, cfg)
+        pauses.stop()
         print(
-            f"Refiner.step, {label} (one frame at a time, as the service streams; {step_ms.size} frames): "
-            f"median {np.median(step_ms):.3f} ms, p99 {np.percentile(step_ms, 99):.3f} ms, max {step_ms.max():.3f} ms"
+            f"Refiner.step, {label} (one frame at a time, as the service streams; {step_ms.size} frames, steady "
+            f"state): median {np.median(step_ms):.3f} ms, p99 {np.percentile(step_ms, 99):.3f} ms, max "
+            f"{step_ms.max():.3f} ms ({int((step_ms > 10).sum())} over 10 ms); garbage collections meanwhile: "
+            f"{pauses.count}, longest {pauses.longest_ms:.2f} ms"
         )
     rows = rows[1:]
     print(f"speed-up of compiled over scipy (analytic gradient), whole recording: {rows[0][2] / rows[1][2]:.1f}x")

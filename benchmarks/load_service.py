@@ -263,7 +263,7 @@ class BinaryFrames:
         return b"".join(parts)
 
 
-def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict, BinaryFrames]:
+def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict, BinaryFrames | None]:
     from physiopose.synthetic import synthetic_recording
 
     rec = synthetic_recording(n_frames=n_frames, fps=fps, seed=5)
@@ -280,7 +280,11 @@ def encode_frames(n_frames: int, fps: float) -> tuple[list[str], dict, BinaryFra
                 }
             )
         )
-    return msgs, rec.camera.to_dict(), BinaryFrames(rec)
+    try:
+        binary: BinaryFrames | None = BinaryFrames(rec)
+    except ImportError:  # a physiopose without the binary format (before issue 23): JSON only
+        binary = None
+    return msgs, rec.camera.to_dict(), binary
 
 
 async def _connect(url: str, key: str):

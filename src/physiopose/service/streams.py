@@ -470,7 +470,19 @@ class StreamSession:
         codes, where, _ = framecheck.check_batch(
             batch.seq, batch.timestamp_s, batch.normalized, batch.world, batch.visibility
         )
-        out = wire.ResultWriter(batch.count, batch.itemsize)
+        out = wire.ResultWriter.take(batch.itemsize)
+        try:
+            await self._binary_frames(batch, codes, where, out, t0)
+            if self.ctx.fair.enabled:
+                self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
+            if out.count:
+                await self.send_bytes(out.tobytes())
+        finally:
+            out.give_back()
+
+    async def _binary_frames(
+        self, batch: wire.FrameBatch, codes: np.ndarray, where: np.ndarray, out: wire.ResultWriter, t0: float
+    ) -> None:
         for k in range(batch.count):
             raw_seq = int(batch.seq[k])
             seq = None if raw_seq == wire.NO_SEQ or codes[k] == framecheck.BAD_SEQ else raw_seq
@@ -493,10 +505,6 @@ class StreamSession:
             if self.recording:
                 session_records.on_frame(self, f, self._payload(fr, f, t0))
             metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
-        if self.ctx.fair.enabled:
-            self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
-        if out.count:
-            await self.send_bytes(out.tobytes())
 
     def _write_result(self, out: wire.ResultWriter, fr: FrameResult, seq: int, ts: float, t0: float) -> None:
         j = out.count

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -192,7 +193,28 @@ def encode_frames(
 
 
 class ResultWriter:
-    """The results of one binary batch, filled frame by frame on the server and sent as one message."""
+    """The results of one binary batch, filled frame by frame on the server and sent as one message.
+
+    :meth:`take` and :meth:`give_back` keep the writers of finished batches for the next ones (a worker needs as many
+    as it has batches in progress at once, usually one): its 12 arrays are not allocated for every message."""
+
+    _free: ClassVar[dict[int, list[ResultWriter]]] = {}
+    MAX_FREE = 8
+
+    @classmethod
+    def take(cls, itemsize: int) -> ResultWriter:
+        """An empty writer for up to :data:`MAX_BATCH_FRAMES` results of ``itemsize``-byte floats."""
+        free = cls._free.get(itemsize)
+        if free:
+            w = free.pop()
+            w.count = 0
+            return w
+        return cls(MAX_BATCH_FRAMES, itemsize)
+
+    def give_back(self) -> None:
+        free = self._free.setdefault(self.itemsize, [])
+        if len(free) < self.MAX_FREE and self.frame.shape[0] == MAX_BATCH_FRAMES:
+            free.append(self)
 
     def __init__(self, capacity: int, itemsize: int):
         dt = DTYPES[itemsize]
