@@ -1,7 +1,7 @@
 """The device page in a real browser (headless Chromium + Playwright) against a real ``physiopose serve``.
 
-Every request and WebSocket message the page sends is recorded and checked: only landmark JSON leaves the page,
-and only to the service's own address.
+Every request and WebSocket message the page sends is recorded and checked: only landmarks leave the page (JSON, or
+frames in the binary format, which holds nothing else), and only to the service's own address.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from physiopose.angles import ANGLE_NAMES
+from physiopose.service import wire
+from physiopose.skeleton import BONE_TYPES
 
 pytestmark = pytest.mark.usefixtures("web_requirements")
 
@@ -51,10 +53,10 @@ class Monitor:
     def _socket(self, ws: Any) -> None:
         self.sockets.append(ws.url)
         ws.on("framesent", self.sent.append)
-        ws.on("framereceived", lambda p: self.received.append(json.loads(p)))
+        ws.on("framereceived", lambda p: self.received.extend(decode_received(p)))
 
     def frames_sent(self) -> list[dict]:
-        return [m for m in map(json.loads, self.sent) if m.get("type") == "frame"]
+        return [m for m in map(decode_sent, self.sent) if m.get("type") == "frame"]
 
     def results(self) -> list[dict]:
         return [m for m in self.received if m.get("type") == "result"]
@@ -74,7 +76,11 @@ class Monitor:
             assert urlsplit(url).netloc == host and urlsplit(url).path == "/v1/stream", url
         assert self.sent, "nothing sent on the WebSocket"
         for payload in self.sent:
-            assert isinstance(payload, str), "a binary WebSocket message"
+            if isinstance(payload, bytes):  # a binary frames message: exactly the format's size, nothing else
+                assert len(payload) == wire.frames_size(1, 4), f"a binary message of {len(payload)} bytes"
+                m = decode_sent(payload)
+                assert m["normalized"] is None or np.isfinite(m["world"]).all()
+                continue
             assert len(payload) < 8192, f"a {len(payload)}-character message"
             assert not _ENCODED_RUN.search(payload), f"encoded data in {payload[:120]}"
             m = json.loads(payload)
@@ -83,6 +89,56 @@ class Monitor:
                 assert len(m["normalized"]) == len(m["world"]) == len(m["visibility"]) == 33
                 assert all(len(p) == 2 for p in m["normalized"]) and all(len(p) == 3 for p in m["world"])
                 assert all(isinstance(v, (int, float)) for p in m["world"] for v in p)
+
+
+def decode_sent(payload: str | bytes) -> dict:
+    """A message the page sent, as JSON's dict (a binary frames message of one frame too)."""
+    if isinstance(payload, str):
+        return json.loads(payload)
+    b = wire.decode_frames(payload, max_frames=1)
+    person = not np.isnan(b.world[0]).all()
+    ts = float(b.timestamp_s[0])
+    return {
+        "type": "frame",
+        "seq": int(b.seq[0]),
+        "timestamp_s": None if math.isnan(ts) else ts,
+        "normalized": b.normalized[0].astype(float).tolist() if person else None,
+        "world": b.world[0].astype(float).tolist() if person else None,
+        "visibility": b.visibility[0].astype(float).tolist() if person else None,
+    }
+
+
+def decode_received(payload: str | bytes) -> list[dict]:
+    """A message the page received, as JSON's dicts (a binary results message: one per frame, as the page reads
+    it: NaN as None, float32 values as the numbers they are)."""
+    if isinstance(payload, str):
+        return [json.loads(payload)]
+    r = wire.decode_results(payload)
+
+    def num(v: float) -> float | None:
+        return None if math.isnan(v) else v
+
+    out = []
+    for k in range(r["frame"].shape[0]):
+        detected = bool(r["detected"][k])
+        out.append(
+            {
+                "type": "result",
+                "frame": int(r["frame"][k]),
+                "seq": None if r["seq"][k] == wire.NO_SEQ else int(r["seq"][k]),
+                "timestamp_s": num(float(r["timestamp_s"][k])),
+                "detected": detected,
+                "world": r["world"][k].astype(float).tolist() if detected else None,
+                "camera_frame": r["camera_frame"][k].astype(float).tolist() if detected else None,
+                "angles": {a: num(float(v)) for a, v in zip(ANGLE_NAMES, r["angles"][k].tolist(), strict=True)},
+                "bone_ratios": dict(zip(BONE_TYPES, r["bone_ratios"][k].astype(float).tolist(), strict=True)),
+                "swapped": [bool(x) for x in r["swapped"][k]],
+                "cost": num(float(r["cost"][k])),
+                "iterations": int(r["iterations"][k]),
+                "server_ms": float(r["server_ms"][k]),
+            }
+        )
+    return out
 
 
 def open_page(launch: Any, server: Any, camera: Path | None = None, key: str | None = None, **kw: Any) -> Any:
@@ -148,6 +204,8 @@ def test_camera_session_refined_downloads_and_privacy(device_server, demo_y4m, l
         "(({page2d, lastResult, rttSamples, e2eSamples, blazeposeSamples, ...s}) => s)(window.physiopose)"
     )
     assert not mon.errors, mon.errors
+    # the service offers the binary frame format: the page's frames went in it (one float32 frame per message)
+    assert stats["protocol"] == "binary" and any(isinstance(p, bytes) for p in mon.sent)
 
     # the person was detected, every frame taken was sent, and the service refined >= 90 % of those
     sent = mon.frames_sent()
@@ -302,7 +360,7 @@ def test_server_unreachable_reconnects_and_counts_unsent(device_server, demo_y4m
         frames = {"n": 0}
 
         def to_server(message: Any) -> None:
-            if len(attempts) == 1 and json.loads(message).get("type") == "frame":
+            if len(attempts) == 1 and decode_sent(message).get("type") == "frame":
                 frames["n"] += 1
                 if frames["n"] > 10:
                     server.close()
@@ -339,7 +397,7 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
         server = ws.connect_to_server()
 
         def to_server(message: Any) -> None:
-            m = json.loads(message)
+            m = decode_sent(message)
             if m.get("type") == "frame":
                 n["frames"] += 1
                 if n["frames"] % 3 == 0:

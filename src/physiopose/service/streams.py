@@ -502,8 +502,8 @@ class StreamSession:
             if fr is None:
                 continue
             self._write_result(out, fr, raw_seq if seq is not None else wire.NO_SEQ, raw_ts, t0)
-            if self.recording:
-                session_records.on_frame(self, f, self._payload(fr, f, t0))
+            if self.recording:  # the record keeps what the client was sent: the batch's float type's values
+                session_records.on_frame(self, f, self._payload(sent_as(fr, out), f, t0))
             metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
 
     def _write_result(self, out: wire.ResultWriter, fr: FrameResult, seq: int, ts: float, t0: float) -> None:
@@ -569,6 +569,23 @@ class StreamSession:
             }
         )
         await self.close(CLOSE_NORMAL, "session ended")
+
+
+def sent_as(fr: FrameResult, out: wire.ResultWriter) -> FrameResult:
+    """``fr`` with the values of the last result written to ``out`` (rounded to its float type), for the record."""
+    from dataclasses import replace
+
+    j = out.count - 1
+    if out.itemsize == 8:
+        return fr
+    return replace(
+        fr,
+        world=out.world[j].astype(float),
+        camera_frame=out.camera_frame[j].astype(float),
+        angles=dict(zip(ANGLE_NAMES, out.angles[j].astype(float).tolist(), strict=True)),
+        bone_ratios=out.bone_ratios[j].astype(float),
+        cost=float(out.cost[j]),
+    )
 
 
 async def stream_endpoint(websocket: WebSocket) -> None:

@@ -1,6 +1,7 @@
 // physiopose device page: BlazePose (@mediapipe/pose) in this browser, landmarks to the service's /v1/stream,
 // the refined 3D skeleton, body angles and bone ratios back. No image or video frame ever leaves the page: the
-// only things sent are the JSON messages of docs/SERVICE.md (start / frame / end) and GET requests.
+// only things sent are the messages of docs/SERVICE.md (JSON start / end; frames in the binary format when the
+// service offers it, else JSON) and GET requests.
 import * as THREE from "three";
 import { OrbitControls } from "/vendor/three/examples/jsm/controls/OrbitControls.js";
 
@@ -327,6 +328,78 @@ function getPose() {
   return pose;
 }
 
+// --- the binary frame format (docs/SERVICE.md "Binary frames", physiopose.service.wire) -------------------------
+// little-endian: an 8-byte header (magic, dtype byte 4 = float32, flags 0, uint16 count), then each field for
+// every frame of the message. The page sends one frame per message (a live camera: no frame waits for others).
+const N_LM = 33;
+const FRAMES_MAGIC = [0x50, 0x50, 0x46, 0x31]; // "PPF1"
+
+function encodeFrame(frame) {
+  const buf = new ArrayBuffer(8 + 16 + N_LM * 6 * 4);
+  const dv = new DataView(buf);
+  FRAMES_MAGIC.forEach((c, i) => dv.setUint8(i, c));
+  dv.setUint8(4, 4);
+  dv.setUint8(5, 0);
+  dv.setUint16(6, 1, true);
+  dv.setBigInt64(8, BigInt(frame.seq), true);
+  dv.setFloat64(16, frame.timestamp_s ?? NaN, true);
+  let off = 24;
+  const put = (v) => { dv.setFloat32(off, v ?? NaN, true); off += 4; };
+  const person = frame.normalized !== null;
+  for (let i = 0; i < N_LM; i++) { put(person ? frame.normalized[i][0] : NaN); put(person ? frame.normalized[i][1] : NaN); }
+  for (let i = 0; i < N_LM; i++) for (let d = 0; d < 3; d++) put(person ? frame.world[i][d] : NaN);
+  for (let i = 0; i < N_LM; i++) put(person ? frame.visibility[i] : NaN);
+  return buf;
+}
+
+function decodeResults(buf) {
+  // a results message ("PPR1") as the JSON protocol's result objects, one per frame
+  const dv = new DataView(buf);
+  const size = dv.getUint8(4);
+  const k = dv.getUint16(6, true);
+  const getF = size === 4 ? (o) => dv.getFloat32(o, true) : (o) => dv.getFloat64(o, true);
+  const num = (v) => (Number.isNaN(v) ? null : v);
+  let off = 8;
+  const field = (bytes) => { const at = off; off += bytes * k; return at; };
+  const frameAt = field(8), seqAt = field(8), tsAt = field(8);
+  const worldAt = field(size * N_LM * 3), camAt = field(size * N_LM * 3);
+  const anglesAt = field(size * ANGLES.length), ratiosAt = field(size * BONES.length);
+  const costAt = field(size), msAt = field(size), itAt = field(4), detAt = field(1), swAt = field(2);
+  const points = (at, j) => {
+    const out = [];
+    for (let i = 0; i < N_LM; i++) {
+      const b = at + (j * N_LM + i) * 3 * size;
+      out.push([getF(b), getF(b + size), getF(b + 2 * size)]);
+    }
+    return out;
+  };
+  const results = [];
+  for (let j = 0; j < k; j++) {
+    const detected = dv.getUint8(detAt + j) === 1;
+    const seq = Number(dv.getBigInt64(seqAt + 8 * j, true));
+    const angles = {};
+    ANGLES.forEach((a, i) => { angles[a] = num(getF(anglesAt + (j * ANGLES.length + i) * size)); });
+    const ratios = {};
+    BONES.forEach((b, i) => { ratios[b] = getF(ratiosAt + (j * BONES.length + i) * size); });
+    results.push({
+      type: "result",
+      frame: Number(dv.getBigInt64(frameAt + 8 * j, true)),
+      seq: seq === -1 ? null : seq,
+      timestamp_s: num(dv.getFloat64(tsAt + 8 * j, true)),
+      detected,
+      world: detected ? points(worldAt, j) : null,
+      camera_frame: detected ? points(camAt, j) : null,
+      angles,
+      bone_ratios: ratios,
+      swapped: [dv.getUint8(swAt + 2 * j) === 1, dv.getUint8(swAt + 2 * j + 1) === 1],
+      cost: num(getF(costAt + j * size)),
+      iterations: dv.getInt32(itAt + 4 * j, true),
+      server_ms: getF(msAt + j * size),
+    });
+  }
+  return results;
+}
+
 // --- the stream -----------------------------------------------------------------------------------------------
 class Stream {
   constructor(startMessage) {
@@ -353,14 +426,21 @@ class Stream {
     let ws;
     try { ws = new WebSocket(this.url()); } catch (e) { this.reconnect(); return; }
     this.ws = ws;
+    this.binary = false; // until a "started" offers the binary format
+    ws.binaryType = "arraybuffer";
     ws.onopen = () => ws.send(JSON.stringify(this.startMessage));
-    ws.onmessage = (ev) => this.message(JSON.parse(ev.data));
+    ws.onmessage = (ev) => {
+      if (typeof ev.data === "string") this.message(JSON.parse(ev.data));
+      else for (const m of decodeResults(ev.data)) this.message(m);
+    };
     ws.onclose = (ev) => this.closed(ev);
   }
 
   message(m) {
     if (m.type === "started") {
       this.open = true;
+      this.binary = !!(m.binary && m.binary.version === 1 && m.binary.dtypes.includes("float32"));
+      stats.protocol = this.binary ? "binary" : "json";
       this.retry = 0;
       stats.sessions.push(m.session_id);
       this.readyResolve();
@@ -426,7 +506,7 @@ class Stream {
       return false;
     }
     this.sentAt.set(frame.seq, [tCapture, performance.now()]);
-    this.ws.send(JSON.stringify(frame));
+    this.ws.send(this.binary ? encodeFrame(frame) : JSON.stringify(frame));
     stats.sent += 1;
     return true;
   }
