@@ -482,11 +482,14 @@ async def run_load(
     t_measure = t0 + warmup
     t_end = t_measure + duration
     rng = random.Random(n)
+    # each stream's schedule starts at a random phase of its message period: independent clients (a batch of B
+    # frames every B/30 s; phases only over 1/30 s would send every stream's batch within the same 33 ms)
+    phase = (BATCH if PROTOCOL == "binary" else 1) / fps
     tasks = []
     for i in range(n):
         tasks.append(
             asyncio.create_task(
-                run_stream(i, url, key, msgs, camera, fps, t0 + rng.uniform(0, 1 / fps), t_end, t_measure, stats)
+                run_stream(i, url, key, msgs, camera, fps, t0 + rng.uniform(0, phase), t_end, t_measure, stats)
             )
         )
         if connect_interval > 0:

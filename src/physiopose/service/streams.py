@@ -117,7 +117,7 @@ class StreamSession:
         self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
         self.revoked = False
         self._receive_timeout: Any = None  # the asyncio.timeout around the current receive
-        self.max_batch_frames = int(wire.offer(self.settings.max_message_bytes)["max_batch_frames"])
+        self.max_batch_frames = wire.max_batch_frames(self.settings.max_message_bytes)
         try:  # ?record=1 (physiopose.web.records): binary batches then also build each frame's JSON payload
             self.recording = str(ws.query_params.get("record")).lower() in ("1", "true", "yes")
         except AttributeError:

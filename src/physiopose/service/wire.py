@@ -61,15 +61,21 @@ def results_size(count: int, itemsize: int) -> int:
     return HEADER.size + count * (24 + itemsize * (N_LANDMARKS * 6 + N_ANGLES + N_RATIOS + 2) + 4 + 1 + 2)
 
 
-def offer(max_message_bytes: int) -> dict[str, object]:
-    """What the ``started`` message says about the binary format (the largest batch fits the message limit)."""
+def max_batch_frames(max_message_bytes: int) -> int:
+    """Most frames a message may carry under the server's message limit (float64 frames fit), at most
+    :data:`MAX_BATCH_FRAMES`."""
     fits = (max_message_bytes - HEADER.size) // (16 + 8 * N_LANDMARKS * 6)
+    return max(1, min(MAX_BATCH_FRAMES, fits))
+
+
+def offer(max_message_bytes: int) -> dict[str, object]:
+    """What the ``started`` message says about the binary format."""
     return {
         "version": 1,
         "frames_magic": FRAME_MAGIC.decode(),
         "results_magic": RESULT_MAGIC.decode(),
         "dtypes": list(DTYPE_NAMES.values()),
-        "max_batch_frames": max(1, min(MAX_BATCH_FRAMES, fits)),
+        "max_batch_frames": max_batch_frames(max_message_bytes),
     }
 
 
