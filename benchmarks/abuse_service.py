@@ -259,7 +259,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     import websockets
 
     from physiopose import io as pio
-    from physiopose.bones import BoneRatioState
+    from physiopose.engine.bones import BoneRatioState
     from physiopose.service.auth import create_api_key, parse_key
     from physiopose.service.db import Storage
     from physiopose.service.migrate import upgrade

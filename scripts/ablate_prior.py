@@ -6,7 +6,8 @@
 ``DIR`` is a local copy of the Blaze2Cap layout. Every variant refines S1's 30 camera-sequences that pass the
 calibration check (intrinsics known unless ``--no-intrinsics``), with bone ratios reset per camera-sequence, and
 is scored against the Vicon joint centres: pooled over frames and the eight body angles, the mean angle error,
-its 95th percentile, the share of angle errors under 12°, single-frame spikes (:func:`physiopose.metrics.angle_spikes`),
+its 95th percentile, the share of angle errors under 12°, single-frame spikes
+(:func:`physiopose.evaluation.accuracy.angle_spikes`),
 mean 3D and XY joint error per camera-sequence (mm), mean bone-length variance (mm²), and each angle's mean
 error. ``blazepose`` as the prior scores BlazePose's world landmarks. Subject S2 is never read.
 """
@@ -21,8 +22,8 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 import physiopose as pp
-from physiopose import metrics
-from physiopose.angles import ANGLE_NAMES
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.evaluation import accuracy as metrics
 from physiopose.evaluation import totalcapture as tc
 from physiopose.evaluation.core import TOTALCAPTURE_TUNING_SEQUENCES
 

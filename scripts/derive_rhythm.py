@@ -1,6 +1,6 @@
-"""Derive the scapulohumeral-rhythm polynomials of physiopose.scapulohumeral from a clavicle kinematic model.
+"""Derive the scapulohumeral-rhythm polynomials of physiopose.engine.scapulohumeral from a clavicle kinematic model.
 
-Model (all lengths as fractions of the summed fixed bone length S, see physiopose.skeleton.INITIAL_RATIOS):
+Model (all lengths as fractions of the summed fixed bone length S, see physiopose.engine.skeleton.INITIAL_RATIOS):
 * The glenohumeral centre (BlazePose's shoulder landmark) moves with the distal clavicle, which rotates about the
   sternoclavicular joint. Clavicle length 0.048·S (= 0.085·stature, Winter 2009, with S = 1.775·stature).
 * At rest (arms hanging, humerothoracic elevation beta = 5°) the clavicle is elevated 5° and retracted 20°.

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from physiopose.engine.posture_prior.features import TAPS_S
 from physiopose.evaluation.totalcapture import find_sequences, load_camera_sequence, read_calibration
-from physiopose.prior.features import TAPS_S
 from physiopose.prior.mocap import read_totalcapture
 from physiopose.prior.synthesis import fit_error_model
 from physiopose.prior.training import TrainingOptions, train

@@ -1,4 +1,4 @@
-"""Reproducible tuning of the cost weights and λ parameters (physiopose.config) on development data only.
+"""Reproducible tuning of the cost weights and λ parameters (physiopose.engine.config) on development data only.
 
 Tuning set:   pose2sim-single cam01 and cam03 (against the leave-one-out multi-view reference of each view,
               data/reference/pose2sim-single/reference.npz) and synthetic recordings with seeds 0 and 1.
@@ -19,7 +19,7 @@ much that it barely learns a person within a few hundred frames, against the spe
 individual's anatomy from confident frames"). On these short recordings of one near-average person that looks
 better (cam03 alone drives the objective down; the synthetic people, whose ratios differ from the prior, get
 worse), so it is excluded as a design constraint rather than left to the search. w_W is fixed at 1 (only weight ratios
-matter) and λ2 = λ3 = 0.5 (see physiopose.config). The result is what physiopose.config's defaults hold.
+matter) and λ2 = λ3 = 0.5 (see physiopose.engine.config). The result is what physiopose.engine.config's defaults hold.
 
 Usage:
     python scripts/tune.py            # search, print the best configuration
@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 import physiopose as pp
-from physiopose import metrics
-from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.engine.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.evaluation import accuracy as metrics
 from physiopose.synthetic import synthetic_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -207,7 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nsearch took {time.perf_counter() - t0:.0f} s; tuned values:")
     print(json.dumps(tuned, indent=2))
     differ = {k: (v, getattr(DEFAULT_CONFIG, k)) for k, v in tuned.items() if v != getattr(DEFAULT_CONFIG, k)}
-    print("physiopose.config defaults agree" if not differ else f"differs from physiopose.config: {differ}")
+    print(
+        "physiopose.engine.config defaults agree" if not differ else f"differs from physiopose.engine.config: {differ}"
+    )
     return 0
 
 

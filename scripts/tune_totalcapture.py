@@ -30,9 +30,9 @@ from dataclasses import asdict
 import numpy as np
 
 import physiopose as pp
-from physiopose import metrics
-from physiopose.angles import ANGLE_NAMES
-from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.evaluation import accuracy as metrics
 from physiopose.evaluation import totalcapture as tc
 from physiopose.evaluation.core import TOTALCAPTURE_TUNING_SEQUENCES
 

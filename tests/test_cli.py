@@ -19,7 +19,7 @@ typer_testing = pytest.importorskip("typer.testing")
 
 from physiopose import ANGLE_NAMES, Camera, cli, refine_sequence, runner  # noqa: E402  # noqa: E402
 from physiopose import io as pio  # noqa: E402
-from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths  # noqa: E402
+from physiopose.engine.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths  # noqa: E402
 
 DEMO = runner.bundled_demo()
 N_BEFORE, N_GAP, N_AFTER = 36, 12, 24
@@ -140,7 +140,7 @@ def test_angles_csv(run_dir):
     assert rest[angle_cols].notna().all().all()
     assert ((rest[angle_cols] >= 0) & (rest[angle_cols] <= 180)).all().all()
     seq = pio.read_landmarks(run_dir / "landmarks.parquet")
-    from physiopose.angles import body_angles
+    from physiopose.engine.angles import body_angles
 
     np.testing.assert_allclose(
         df["refined_left_knee_flexion"], body_angles(seq.refined)["left_knee_flexion"], rtol=1e-9, equal_nan=True

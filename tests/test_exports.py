@@ -30,16 +30,16 @@ def test_the_supervisors_imports_and_migrations_load_no_engine(tmp_path):
         f"upgrade('sqlite:///{db}')"
     )
     assert db.exists()  # the migrations ran
-    assert not {"numba", "numpy", "scipy", "physiopose.pipeline"} & loaded
+    assert not {"numba", "numpy", "scipy", "physiopose.engine.pipeline"} & loaded
 
 
 def test_the_cli_starts_without_the_engine_or_scipy():
     loaded = _modules_after("import physiopose.cli")
-    assert "physiopose.cli" in loaded and not {"numba", "scipy", "physiopose.pipeline"} & loaded
+    assert "physiopose.cli" in loaded and not {"numba", "scipy", "physiopose.engine.pipeline"} & loaded
 
 
 def test_public_names_resolve_on_first_use():
-    from physiopose.pipeline import Refiner
+    from physiopose.engine.pipeline import Refiner
 
     assert physiopose.Refiner is Refiner
     assert {"Refiner", "refine_sequence", "Camera", "__version__"} <= set(dir(physiopose))

@@ -41,7 +41,7 @@ typer_testing = pytest.importorskip("typer.testing")
 from physiopose import cli  # noqa: E402
 from physiopose import io as pio  # noqa: E402
 from physiopose import opensim as pos  # noqa: E402
-from physiopose.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, fixed_bone_sum  # noqa: E402
+from physiopose.engine.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, fixed_bone_sum  # noqa: E402
 
 MASS = 72.5
 
@@ -404,7 +404,7 @@ def test_median_heading_ignores_single_flips():
 
 
 def test_scale_targets_with_height(run_dir):
-    from physiopose.pipeline import FIXED_SUM_PER_HEIGHT
+    from physiopose.engine.pipeline import FIXED_SUM_PER_HEIGHT
 
     assert pos.FIXED_SUM_PER_HEIGHT == FIXED_SUM_PER_HEIGHT  # the engine's gauge, copied to avoid loading numba
     folder = pos.read_run_folder(run_dir)

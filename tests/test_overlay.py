@@ -35,7 +35,7 @@ def test_project_refined_matches_blazepose_2d(rec, refined):
     proj = overlay.project_refined(refined.camera_frame, rec.camera)
     assert proj.shape == (30, 33, 2)
     # the refined skeleton reprojects close to the 2D landmarks it was fitted to (joints only)
-    from physiopose.skeleton import JOINTS
+    from physiopose.engine.skeleton import JOINTS
 
     err = np.linalg.norm(
         (proj[:, JOINTS] - rec.normalized[:, JOINTS, :2]) * [rec.camera.width, rec.camera.height], axis=-1

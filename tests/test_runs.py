@@ -383,7 +383,7 @@ def test_default_outdir_rules(tmp_path):
     ],
 )
 def test_calibration_size_fit(calibrated, video, fit):
-    from physiopose.camera import Camera
+    from physiopose.engine.camera import Camera
 
     cam = Camera(1500.0, 1500.0, calibrated[0] / 2, calibrated[1] / 2, *calibrated)
     if fit is None:

@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from physiopose.engine.skeleton import N_LANDMARKS
 from physiopose.io.sequence import LandmarkSequence
-from physiopose.skeleton import N_LANDMARKS
 
 MODELS_DIR = Path(__file__).resolve().parent / "data" / "models"
 """Where the shipped ``.task`` bundles and their ``SHA256SUMS`` are (package data)."""

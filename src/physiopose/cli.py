@@ -470,8 +470,8 @@ def _all_people(people_list, stage: Path, out: Path, *, source: str, in_view, qu
 def prior_config(prior: str):
     """``--prior`` → the refinement configuration using it; a file is loaded (and checked) here, before any
     video is read, so that a bad file fails with a one-line reason."""
-    from physiopose.config import DEFAULT_CONFIG
-    from physiopose.pipeline import resolve_prior
+    from physiopose.engine.config import DEFAULT_CONFIG
+    from physiopose.engine.pipeline import resolve_prior
 
     value = str(prior).strip()
     if value.lower() in ("none", "default"):
@@ -502,7 +502,7 @@ def _refine_and_write(
 ):
     """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
     from physiopose import runner
-    from physiopose.config import DEFAULT_CONFIG
+    from physiopose.engine.config import DEFAULT_CONFIG
 
     cam, info = camera
     data, selection = _select_people(data, person, frames)
@@ -944,7 +944,7 @@ def people_command(
     import json
 
     from physiopose import people, runner
-    from physiopose.report import write_people_html
+    from physiopose.clinical_report import write_people_html
 
     with _cli_errors():
         if output is not None:
@@ -1012,7 +1012,7 @@ def report_command(
 ) -> None:
     """The printable session report of an earlier run (report.pdf: participant, how far to trust it, range of
     motion and repetitions, left/right, the angle plots, the angle definitions)."""
-    from physiopose.report import write_run_pdf
+    from physiopose.clinical_report import write_run_pdf
 
     with _cli_errors():
         if not pdf:

@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.angles import ANGLE_NAMES
-from physiopose.bones import BoneRatioState
-from physiopose.camera import Camera
-from physiopose.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.bones import BoneRatioState
+from physiopose.engine.camera import Camera
+from physiopose.engine.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.engine.pipeline import FrameResult, RefinementResult
+from physiopose.engine.skeleton import BONE_TYPES, N_LANDMARKS
 from physiopose.io import to_json_list
-from physiopose.pipeline import FrameResult, RefinementResult
-from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
 
 __all__ = ["Client", "StreamSession", "StreamedFrame", "ServiceError", "InvalidInput", "FrameRejected", "StreamClosed"]
 

@@ -41,7 +41,7 @@ The vertical is the camera's up (its −y axis), as in ``refined.trc``.
 
 **Scaling** (OpenSim's ScaleTool, manual scale factors, mass distribution preserved). Each segment's target
 length is its learnt bone ratio (``bone_ratios.json``) times the summed fixed-bone length ``S``:
-``S = 1.775 · height`` with ``--height-m`` (the engine's gauge, ``physiopose.pipeline.FIXED_SUM_PER_HEIGHT``),
+``S = 1.775 · height`` with ``--height-m`` (the engine's gauge, ``physiopose.engine.pipeline.FIXED_SUM_PER_HEIGHT``),
 otherwise the run's own scale (the median over frames of the refined skeleton's summed fixed bones). The feet,
 which the engine carries rigidly from the ankles, use the median heel–toe distance of the refined landmarks, unless
 its factor is more than :data:`FOOT_TOLERANCE` from the legs' (BlazePose's feet foreshortened): then the legs'
@@ -101,7 +101,7 @@ from typing import Any
 import numpy as np
 
 from physiopose import io as pio
-from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS, LANDMARK_INDEX, LANDMARK_NAMES, fixed_bone_sum
+from physiopose.engine.skeleton import BONE_TYPES, INITIAL_RATIOS, LANDMARK_INDEX, LANDMARK_NAMES, fixed_bone_sum
 
 OPENSIM_REQUIREMENT = "opensim==4.6"
 """The OpenSim release physiopose is tested with (the only one on PyPI; the ``opensim`` extra asks for
@@ -115,7 +115,8 @@ medians over frames, and below a third of a second at 30 frames/s the bone ratio
 anthropometric start."""
 
 FIXED_SUM_PER_HEIGHT = 1.775
-"""Summed fixed bone length per unit of height, the engine's gauge (``physiopose.pipeline.FIXED_SUM_PER_HEIGHT``)."""
+"""Summed fixed bone length per unit of height, the engine's gauge
+(``physiopose.engine.pipeline.FIXED_SUM_PER_HEIGHT``)."""
 
 FOOT_MARKER_HEIGHT_M = 0.05
 """Height of the lowest foot marker above the sole in the generic model standing (toe marker 5.0 cm, heel 6.6 cm
@@ -563,7 +564,7 @@ def scale_targets(folder: RunFolder, height_m: float | None) -> tuple[dict[str, 
     if folder.bone_ratios is not None:
         ratios, r_source = dict(folder.bone_ratios), "bone_ratios.json (learnt)"
     else:
-        from physiopose.skeleton import bone_lengths
+        from physiopose.engine.skeleton import bone_lengths
 
         bl = bone_lengths(lm)
         s = fixed_bone_sum(lm)
@@ -1289,7 +1290,7 @@ def update_run_summary(run_dir: str | Path, res: OpenSimResult) -> dict[str, Any
 def update_run_report(run_dir: str | Path, res: OpenSimResult) -> Path | None:
     """Put the OpenSim section (joint angles next to the body angles, marker errors) into the run's
     ``report.html`` (replacing an earlier one); None when the run has no report."""
-    from physiopose import report
+    from physiopose import clinical_report as report
 
     path = Path(run_dir) / "report.html"
     if not path.is_file():

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from physiopose.camera import Camera
-from physiopose.skeleton import (
+from physiopose.engine.camera import Camera
+from physiopose.engine.skeleton import (
     L_ANKLE,
     L_ELBOW,
     L_HIP,

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.skeleton import hip_mid, shoulder_mid
+from physiopose.engine.skeleton import hip_mid, shoulder_mid
 
 JUMP_TORSO = 1.5
 """Hip mid-point jump between consecutive frames with a person, in torso lengths, that means another person."""

@@ -38,15 +38,15 @@ import numpy as np
 
 import physiopose
 from physiopose import io as pio
-from physiopose.angles import ANGLE_NAMES, body_angles
-from physiopose.bones import BoneRatioState
-from physiopose.camera import Camera, estimate_aspect_ratio
-from physiopose.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.metrics import bone_length_variance
+from physiopose.engine.angles import ANGLE_NAMES, body_angles
+from physiopose.engine.bones import BoneRatioState
+from physiopose.engine.camera import Camera, estimate_aspect_ratio
+from physiopose.engine.config import DEFAULT_CONFIG, RefinementConfig
+from physiopose.engine.pipeline import RefinementResult, Refiner, refine_sequence
+from physiopose.engine.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
+from physiopose.evaluation.accuracy import bone_length_variance
 from physiopose.motion import motion_summary
 from physiopose.people import Segment, person_segments
-from physiopose.pipeline import RefinementResult, Refiner, refine_sequence
-from physiopose.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
 
 DEMO_VIDEO_NAME = "demo.mp4"
 DEFAULT_FPS = 30.0
@@ -1027,10 +1027,10 @@ ANGLES_META_FORMAT = "physiopose.angles_meta"
 
 def angles_meta(run: RunData) -> dict[str, Any]:
     """``angles.csv.meta.json``: what each column of angles.csv holds (unit), each angle's definition
-    (:data:`physiopose.angles.ANGLE_DEFINITIONS`) and each quality flag's meaning and threshold
+    (:data:`physiopose.engine.angles.ANGLE_DEFINITIONS`) and each quality flag's meaning and threshold
     (:mod:`physiopose.quality`), so that the table can be read without the report."""
     from physiopose import quality as q
-    from physiopose.angles import angle_definition
+    from physiopose.engine.angles import angle_definition
 
     columns: dict[str, str] = {
         "frame": "0-based frame (row) index",
@@ -1325,7 +1325,7 @@ def write_outputs(
     """Write every output file into ``outdir`` (created); returns the summary dict (also in summary.json).
 
     ``final_dir``: where the folder will be moved to (:func:`staged_outdir`), recorded in the summary. ``pdf``:
-    also the printable ``report.pdf`` (:func:`physiopose.report.write_pdf`)."""
+    also the printable ``report.pdf`` (:func:`physiopose.clinical_report.write_pdf`)."""
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     d, r = run.data, run.result
@@ -1377,14 +1377,14 @@ def write_outputs(
         qual,
     )
     if report:
-        from physiopose.report import write_report
+        from physiopose.clinical_report import write_report
 
         t0 = time.perf_counter()
         write_report(out / "report.html", run, summary)
         run.timings["report_s"] = time.perf_counter() - t0
         summary["timings"]["report_s"] = run.timings["report_s"]
     if pdf:
-        from physiopose.report import write_pdf
+        from physiopose.clinical_report import write_pdf
 
         t0 = time.perf_counter()
         write_pdf(out / "report.pdf", summary, table)

@@ -16,9 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physiopose.camera import Camera
-from physiopose.io import LandmarkSequence
-from physiopose.skeleton import (
+from physiopose.engine.camera import Camera
+from physiopose.engine.skeleton import (
     INITIAL_RATIOS,
     L_HIP,
     L_SHOULDER,
@@ -29,6 +28,7 @@ from physiopose.skeleton import (
     hip_centred,
     hip_mid,
 )
+from physiopose.io import LandmarkSequence
 
 
 @dataclass(kw_only=True)

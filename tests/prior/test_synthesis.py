@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from physiopose.prior.features import TAPS_S, n_features
+from physiopose.engine.posture_prior.features import TAPS_S, n_features
+from physiopose.engine.skeleton import N_JOINTS, N_LIMBS
 from physiopose.prior.synthesis import ErrorModel, fit_error_model, focal, random_cameras, segment_frames, synthesize
-from physiopose.skeleton import N_JOINTS, N_LIMBS
 
 
 def test_random_cameras_look_at_the_person_from_all_round():
@@ -68,8 +68,8 @@ def test_synthesize_gives_features_and_targets(synthetic_mocap):
 
 
 def test_augmented_bodies_keep_the_motion_and_change_the_segments(synthetic_mocap):
+    from physiopose.engine.skeleton import FIXED_BONE_PAIRS
     from physiopose.prior.synthesis import augment_bodies
-    from physiopose.skeleton import FIXED_BONE_PAIRS
 
     x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
 
@@ -89,8 +89,8 @@ def test_augmented_bodies_keep_the_motion_and_change_the_segments(synthetic_moca
 def test_recombined_arms_keep_the_trunk_legs_and_arm_lengths(synthetic_mocap):
     """Another frame's arms on a sample's trunk: trunk and legs untouched, arm segments as long as the donor's,
     and the donor's elbow angle (a shape within the arm) kept."""
+    from physiopose.engine.skeleton import J_L_SHOULDER, JOINT_OF_LANDMARK, L_ELBOW, L_WRIST
     from physiopose.prior.synthesis import recombine_arms
-    from physiopose.skeleton import J_L_SHOULDER, JOINT_OF_LANDMARK, L_ELBOW, L_WRIST
 
     x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
     donors = synthetic_mocap[100:140].reshape(8, 5, 12, 3)

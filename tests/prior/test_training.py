@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from physiopose.prior.model import load_prior
+from physiopose.engine.posture_prior.model import load_prior
 from physiopose.prior.synthesis import ErrorModel
 
 torch = pytest.importorskip("torch")

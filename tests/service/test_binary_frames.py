@@ -10,8 +10,8 @@ import pytest
 from test_protocol import expect_close, open_session, recv
 
 import physiopose
-from physiopose.angles import ANGLE_NAMES
 from physiopose.client import Client
+from physiopose.engine.angles import ANGLE_NAMES
 from physiopose.service import framecheck, wire
 from physiopose.service.frames import parse_json_frame
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from physiopose import io as pio
-from physiopose.bones import BoneRatioState
 from physiopose.client import Client, InvalidInput, _encode_recording
+from physiopose.engine.bones import BoneRatioState
 from physiopose.synthetic import synthetic_recording
 
 

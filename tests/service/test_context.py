@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from physiopose.bones import BoneRatioState
+from physiopose.engine.bones import BoneRatioState
+from physiopose.engine.skeleton import BONE_TYPES, INITIAL_RATIOS
 from physiopose.service.context import starting_state
 from physiopose.service.db import Storage
 from physiopose.service.migrate import upgrade
 from physiopose.service.models import BoneRatios
-from physiopose.skeleton import BONE_TYPES, INITIAL_RATIOS
 
 
 def _state(shift: float, n: int) -> dict:

@@ -8,10 +8,10 @@ import threading
 
 import pytest
 
-from physiopose.bones import BoneRatioState
+from physiopose.engine.bones import BoneRatioState
+from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service.db import Principal, Storage
 from physiopose.service.migrate import current_revision, head_revision, upgrade
-from physiopose.skeleton import BONE_TYPES
 
 
 @pytest.fixture

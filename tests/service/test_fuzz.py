@@ -25,7 +25,7 @@ from service_helpers import make_key  # noqa: E402
 
 import physiopose  # noqa: E402
 from physiopose import io as pio  # noqa: E402
-from physiopose.skeleton import BONE_TYPES, FIXED_BONE_TYPE_INDEX  # noqa: E402
+from physiopose.engine.skeleton import BONE_TYPES, FIXED_BONE_TYPE_INDEX  # noqa: E402
 
 FUZZ = settings(
     max_examples=60,

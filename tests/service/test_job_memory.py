@@ -90,7 +90,7 @@ def test_a_job_holds_one_chunk_of_results_at_a_time(tmp_path, svc_recording, mon
     """Before: compute() refined the whole recording into (T, 33, 3) arrays (and, in the worker, encoded the
     response as a list of pieces in memory). Now every output array the engine writes has at most a chunk of
     frames, and the response is files on disk."""
-    from physiopose.pipeline import Refiner
+    from physiopose.engine.pipeline import Refiner
 
     rec = svc_recording
     path = pio.write_landmarks(tmp_path / "up.parquet", _tiled(rec, 1500))

@@ -10,9 +10,9 @@ import pytest
 
 import physiopose
 from physiopose import io as pio
-from physiopose.camera import Camera
 from physiopose.client import Client, InvalidInput, StreamedFrame
-from physiopose.skeleton import BONE_TYPES
+from physiopose.engine.camera import Camera
+from physiopose.engine.skeleton import BONE_TYPES
 
 
 def assert_same(a, b, atol=1e-12):

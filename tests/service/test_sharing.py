@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from physiopose.bones import BoneRatioState
+from physiopose.engine.bones import BoneRatioState
+from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service.sharing import merge_learnt
-from physiopose.skeleton import BONE_TYPES
 
 
 def kalman(state: BoneRatioState, measurements: list[tuple[str, float, float]]) -> BoneRatioState:

@@ -17,9 +17,9 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 
-from physiopose.angles import ANGLE_NAMES
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service import wire
-from physiopose.skeleton import BONE_TYPES
 
 pytestmark = pytest.mark.usefixtures("web_requirements")
 

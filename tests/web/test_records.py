@@ -16,7 +16,7 @@ pytest.importorskip("httpx")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from physiopose import io as pio  # noqa: E402
-from physiopose.angles import ANGLE_NAMES  # noqa: E402
+from physiopose.engine.angles import ANGLE_NAMES  # noqa: E402
 from physiopose.service.app import create_app  # noqa: E402
 from physiopose.service.auth import create_api_key  # noqa: E402
 from physiopose.service.db import Storage  # noqa: E402

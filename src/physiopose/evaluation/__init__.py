@@ -1,7 +1,7 @@
 """Evaluation against references: the paper's metrics, baselines, statistics and report.
 
 * :mod:`physiopose.evaluation.core`: run every method on each sequence, score, pool, test; ``results.json``.
-* :mod:`physiopose.evaluation.runners`: multi-view recordings (leave-one-out reference), reference files and
+* :mod:`physiopose.evaluation.procedures`: multi-view recordings (leave-one-out reference), reference files and
   TotalCapture (:mod:`physiopose.evaluation.totalcapture` reads its files).
 * :mod:`physiopose.evaluation.stats`: Wilcoxon signed-rank tests and Holm–Bonferroni correction.
 * :mod:`physiopose.evaluation.report`: Markdown + PNG report.
@@ -27,11 +27,11 @@ if TYPE_CHECKING:
         summarize,
         write_results,
     )
-    from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
+    from physiopose.evaluation.procedures import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
 
 _CORE = ("METHODS", "Evaluation", "SequenceInput", "SequenceScores", "evaluate_sequences", "score_sequence")
 _PUBLIC = {name: "physiopose.evaluation.core" for name in (*_CORE, "summarize", "write_results")} | {
-    name: "physiopose.evaluation.runners"
+    name: "physiopose.evaluation.procedures"
     for name in ("evaluate_multiview", "evaluate_reference_file", "evaluate_totalcapture")
 }
 """Imported on first use (PEP 562): the main CLI imports :mod:`physiopose.evaluation.cli` to register

@@ -195,7 +195,7 @@ def evaluate(
         )
     if split not in ("tuning", "held-out"):
         raise _fail(f"--split must be 'tuning' or 'held-out', got {split!r}", 2)
-    from physiopose.evaluation.runners import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
+    from physiopose.evaluation.procedures import evaluate_multiview, evaluate_reference_file, evaluate_totalcapture
 
     if totalcapture is not None:
         tc_subjects, tc_sequences, tc_cameras = _totalcapture_selection(subjects, sequences, cameras)

@@ -2,8 +2,8 @@
 
 A *sequence* is one video (a view of a multi-camera recording, or a recording with a file reference) with its
 BlazePose landmarks, its camera intrinsics and a reference ``(T, 33, 3)`` in the camera frame (which shares the
-axes of BlazePose's world landmarks). All metrics hip-centre both skeletons (:mod:`physiopose.metrics`), so the
-reference may be camera-frame or hip-centred.
+axes of BlazePose's world landmarks). All metrics hip-centre both skeletons (:mod:`physiopose.evaluation.accuracy`), so
+the reference may be camera-frame or hip-centred.
 
 Methods, side by side (:data:`METHODS`): BlazePose world as-is, the causal 10 Hz Butterworth, one-euro smoothing,
 bone-length-only, and the physiopose refinement with bone ratios reset at each video or reused from the previous
@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from physiopose import baselines, metrics
-from physiopose.angles import ANGLE_NAMES
-from physiopose.camera import Camera
-from physiopose.config import DEFAULT_CONFIG
-from physiopose.evaluation import stats
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.camera import Camera
+from physiopose.engine.config import DEFAULT_CONFIG
+from physiopose.engine.skeleton import JOINTS, LANDMARK_NAMES, bone_lengths, fixed_bone_sum
+from physiopose.evaluation import accuracy as metrics
+from physiopose.evaluation import baselines, stats
 from physiopose.io import to_jsonable
-from physiopose.skeleton import JOINTS, LANDMARK_NAMES, bone_lengths, fixed_bone_sum
 
 SCHEMA = "physiopose.evaluation/1"
 
@@ -68,7 +68,7 @@ TUNING_VIEWS: dict[str, tuple[str, ...]] = {
 
 TOTALCAPTURE_TUNING_SEQUENCES: tuple[str, ...] = ("acting3", "freestyle1")
 """TotalCapture takes (every subject, every camera) the engine may be tuned on; every other take is held out
-(confirmation). See :func:`physiopose.evaluation.runners.evaluate_totalcapture`."""
+(confirmation). See :func:`physiopose.evaluation.procedures.evaluate_totalcapture`."""
 
 
 @dataclass
@@ -189,8 +189,8 @@ def summarize(scores: Sequence[SequenceScores]) -> dict[str, Any]:
 
     MPJPE/PA-MPJPE mean and std are over all (frame, joint) errors; angle errors over frames; the 95th
     percentile and the share under 12° over all (frame, angle) errors; spikes (frames,
-    :func:`physiopose.metrics.spike_frames`) summed per angle and in total; bone-length variance is per sequence,
-    so it is averaged over the sequences.
+    :func:`physiopose.evaluation.accuracy.spike_frames`) summed per angle and in total; bone-length variance is per
+    sequence, so it is averaged over the sequences.
     """
     cat = lambda f: np.concatenate([f(s) for s in scores])  # noqa: E731
     j3 = cat(lambda s: s.joint_3d)
@@ -380,7 +380,7 @@ _CONVENTIONS = {
     "spikes": f"frames of an angle that belong to a run of 1-{metrics.SPIKE_MAX_FRAMES} frames differing by "
     f"more than {metrics.SPIKE_THRESHOLD_DEG:g} degrees, with the same sign, from both the frame "
     "before and the frame after the run, where the reference angle does not do the same "
-    "(physiopose.metrics.spike_frames); per angle and total, summed over sequences",
+    "(physiopose.evaluation.accuracy.spike_frames); per angle and total, summed over sequences",
     "bone_length_variance": "per bone, variance over frames after one scale per sequence matching the "
     "reference's mean summed fixed bone length",
     "bone_length_bias": "mean bone length (after that scale) minus the reference's mean bone length",

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.angles import ANGLE_NAMES
+from physiopose.engine.angles import ANGLE_NAMES
 from physiopose.evaluation.core import JOINT_LABELS, METHOD_LABELS, METHODS, Evaluation
 
 COLORS = {
@@ -579,7 +579,8 @@ def _md_angles(d: _Doc) -> list[str]:
         L.append(_table(["method"] + [_ANGLE_SHORT[k] for k in ANGLE_NAMES] + ["mean", "p95", "< 12°"], rows))
     L.append(
         f"**Spikes per angle (frames, all {d.unit})**: a run of 1–3 frames more than 40° away (same sign) from "
-        "the frames on both sides, where the reference does not do the same (`physiopose.metrics.spike_frames`)\n"
+        "the frames on both sides, where the reference does not do the same "
+        "(`physiopose.evaluation.accuracy.spike_frames`)\n"
     )
     rows = d.label_rows(
         lambda m: [str(d.M("all", m)["spikes"][k]) for k in ANGLE_NAMES] + [str(d.M("all", m)["spikes"]["total"])]

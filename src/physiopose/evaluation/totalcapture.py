@@ -27,7 +27,7 @@ Two things do not come with the files and are estimated per camera-sequence (:fu
 TotalCapture is licensed for research use without redistribution: physiopose reads a local copy and ships none
 of it (the tests use a synthetic folder in the same layout).
 
-The evaluation route built on this module is :func:`physiopose.evaluation.runners.evaluate_totalcapture`
+The evaluation route built on this module is :func:`physiopose.evaluation.procedures.evaluate_totalcapture`
 (``physiopose evaluate --totalcapture DIR``; ``docs/EVALUATION.md``).
 """
 
@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from physiopose.camera import Camera
-from physiopose.skeleton import (
+from physiopose.engine.camera import Camera
+from physiopose.engine.skeleton import (
     JOINTS,
     L_ANKLE,
     L_ELBOW,

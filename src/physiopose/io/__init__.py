@@ -10,7 +10,7 @@ Every format is documented in ``docs/FILES.md``. In short:
 * **OpenSim** ``.trc`` (marker trajectories) and ``.mot`` (Storage, e.g. joint angles). TRC markers are rotated
   from BlazePose/camera axes (x right, y down, z away from the camera) to OpenSim's Y-up right-handed frame with
   :data:`BLAZEPOSE_TO_OPENSIM`: ``X_os = x, Y_os = −y, Z_os = −z`` (a 180° rotation about x).
-* **Intrinsics** (``.json`` or Pose2Sim/OpenCV-style ``.toml``) → :class:`physiopose.camera.Camera`.
+* **Intrinsics** (``.json`` or Pose2Sim/OpenCV-style ``.toml``) → :class:`physiopose.engine.camera.Camera`.
 * **Bone-ratio state** (``.json``): the engine's ``BoneRatioState.to_dict()``, optionally keyed by participant.
 
 pandas (and pyarrow for parquet) are imported only by the functions that need them (the ``io`` extra); the

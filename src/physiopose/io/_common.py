@@ -55,7 +55,8 @@ BLAZEPOSE_TO_OPENSIM: np.ndarray = np.diag([1.0, -1.0, -1.0])
 (X right in the image, Y up, Z toward the camera): ``p_os = BLAZEPOSE_TO_OPENSIM @ p``. It is its own inverse."""
 
 UNITS_PER_M: dict[str, float] = {"m": 1.0, "mm": 1000.0, "cm": 100.0}
-"""Length unit → units per metre: the one unit table (TRC files here, references in :mod:`physiopose.datasets`)."""
+"""Length unit → units per metre: the one unit table (TRC files here, references in
+:mod:`physiopose.evaluation.references`)."""
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from physiopose.camera import Camera
+from physiopose.engine.camera import Camera
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     pass

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from physiopose.skeleton import N_LANDMARKS
+from physiopose.engine.skeleton import N_LANDMARKS
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas

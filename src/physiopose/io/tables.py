@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from physiopose.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, N_LANDMARKS
+from physiopose.engine.skeleton import LANDMARK_INDEX, LANDMARK_NAMES, N_LANDMARKS
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas

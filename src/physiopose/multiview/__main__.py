@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from physiopose.metrics import mpjpe
+from physiopose.evaluation.accuracy import mpjpe
 from physiopose.multiview.reference import build_reference
 
 

@@ -4,7 +4,7 @@ Conventions
 -----------
 * Pixel coordinates ``(u, v)``: origin at the top-left pixel corner of the image, u right, v down.
 * ``R``, ``t`` map **world → camera**: ``X_cam = R @ X_world + t``; the camera frame has x right, y down and z
-  forward (OpenCV), the same axes as BlazePose's world landmarks and :class:`physiopose.camera.Camera`.
+  forward (OpenCV), the same axes as BlazePose's world landmarks and :class:`physiopose.engine.camera.Camera`.
 * Distortion coefficients follow OpenCV's order ``(k1, k2, p1, p2[, k3])``.
 
 Qualisys ``.qca.txt`` files (as shipped with Pose2Sim) store, per camera, the focal length and principal point in
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.camera import Camera
+from physiopose.engine.camera import Camera
 from physiopose.io import camera_tables, read_toml
 
 QUALISYS_SUBPIXEL = 64.0
@@ -100,7 +100,7 @@ class CalibratedCamera:
 
     # -- conversions ---------------------------------------------------------------------------------------
     def to_camera(self) -> Camera:
-        """The intrinsics as a :class:`physiopose.camera.Camera` (distortion is not modelled there)."""
+        """The intrinsics as a :class:`physiopose.engine.camera.Camera` (distortion is not modelled there)."""
         return Camera.from_matrix(self.K, self.width, self.height)
 
     def with_image_size(self, width: int, height: int) -> CalibratedCamera:

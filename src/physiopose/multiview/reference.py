@@ -9,12 +9,12 @@ from typing import Any, cast
 
 import numpy as np
 
-from physiopose.camera import Camera
+from physiopose.engine.camera import Camera
+from physiopose.engine.skeleton import JOINTS, N_LANDMARKS
+from physiopose.evaluation.accuracy import bone_length_stats
 from physiopose.io._common import open_npz
-from physiopose.metrics import bone_length_stats
 from physiopose.multiview.calibration import CalibratedCamera, read_calibration
 from physiopose.multiview.triangulation import triangulate
-from physiopose.skeleton import JOINTS, N_LANDMARKS
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -53,7 +53,7 @@ class MultiviewReference:
     landmarks: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def camera(self, name: str) -> Camera:
-        """The view's intrinsics as a :class:`physiopose.camera.Camera` (video image size)."""
+        """The view's intrinsics as a :class:`physiopose.engine.camera.Camera` (video image size)."""
         return self.cameras[name].to_camera()
 
     def stats(self, joints_only: bool = True) -> dict[str, Any]:

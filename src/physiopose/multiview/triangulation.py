@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physiopose.engine.skeleton import LOWER_BODY, MIRROR, N_LANDMARKS, UPPER_BODY, swap_labels
 from physiopose.multiview.calibration import CalibratedCamera
-from physiopose.skeleton import LOWER_BODY, MIRROR, N_LANDMARKS, UPPER_BODY, swap_labels
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -220,7 +220,7 @@ def triangulate(
     """Robust visibility-weighted triangulation of BlazePose landmarks seen by calibrated cameras.
 
     Steps: undistort every observation (``cv2.undistortPoints``); optionally undo left/right label swaps per
-    view, frame and body part (:func:`physiopose.skeleton.swap_labels` relabelling: none / upper / lower / both,
+    view, frame and body part (:func:`physiopose.engine.skeleton.swap_labels` relabelling: none / upper / lower / both,
     keeping the labelling most consistent with the other views); weighted linear DLT; iteratively drop the worst
     view of a landmark while its reprojection error exceeds ``max(outlier_min_px, outlier_factor × median)``
     (median over all used observations) and at least three views remain; optional Gauss–Newton refinement of

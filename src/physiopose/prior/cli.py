@@ -49,9 +49,9 @@ def train_command(
 ) -> None:
     """Train a posture prior (needs PyTorch) on motion capture and write it as an .npz for --prior."""
     from physiopose.cli import _cli_errors
+    from physiopose.engine.posture_prior.model import load_prior
 
     from .mocap import read_mocap_file, read_totalcapture
-    from .model import load_prior
     from .synthesis import ErrorModel
     from .training import TrainingOptions, train
 
@@ -98,8 +98,7 @@ def info_command(
 ) -> None:
     """What a prior file holds: its network, its training data and licence, its validation figures."""
     from physiopose.cli import _cli_errors
-
-    from .model import load_prior
+    from physiopose.engine.posture_prior.model import load_prior
 
     with _cli_errors():
         prior = load_prior(path)

@@ -4,10 +4,10 @@
   gt_skel_gbl_pos.txt`` (the Vicon joint centres, inches, Y up; :mod:`physiopose.evaluation.totalcapture`). Only
   the subjects asked for are read — nothing is globbed, so a held-out subject is never touched by accident.
 * **Files** (:func:`read_mocap_file`): TRC, C3D, NPZ or CSV joint centres through
-  :func:`physiopose.datasets.load_reference` and its joint mapping (``{BlazePose name: file name(s)}``), with the
-  file's up axis named (``up="y"`` or ``"z"``).
+  :func:`physiopose.evaluation.references.load_reference` and its joint mapping (``{BlazePose name: file name(s)}``),
+  with the file's up axis named (``up="y"`` or ``"z"``).
 
-Each returns ``(T, 12, 3)`` metres in :data:`physiopose.skeleton.JOINTS` order and the frame rate.
+Each returns ``(T, 12, 3)`` metres in :data:`physiopose.engine.skeleton.JOINTS` order and the frame rate.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.skeleton import JOINTS
+from physiopose.engine.skeleton import JOINTS
 
 
 @dataclass
@@ -74,7 +74,7 @@ def read_mocap_file(
     path: str | Path, mapping: Mapping[Any, Any] | None = None, up: str = "y", units: str = "m"
 ) -> MocapSequence:
     """One TRC/C3D/NPZ/CSV file of joint centres (lab frame), turned so that +Y is up."""
-    from physiopose.datasets import load_reference
+    from physiopose.evaluation.references import load_reference
 
     if up not in ("y", "z"):
         raise ValueError(f"up must be 'y' or 'z', got {up!r}")

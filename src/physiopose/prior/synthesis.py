@@ -21,7 +21,8 @@ BlazePose's landmarks are not motion capture's joint centres, and its errors are
   Vicon hip joint centres. Fitted by least squares on the linearised projection ``Δp ≈ ∂π/∂X · B_j·o_j`` of
   hip-centred 2D residuals (so a calibration's translation error drops out), all joints at once since the hips'
   offsets move the centre;
-* a residual 2D noise, per joint, in units of the 2D size ``s`` (:mod:`physiopose.prior.features`): standard
+* a residual 2D noise, per joint, in units of the 2D size ``s`` (:mod:`physiopose.engine.posture_prior.features`):
+standard
   deviation ``σ_j`` and a first-order autoregression with lag-one correlation ``ρ_j`` at 60 frames/s, so that the
   taps of one sample share most of their error as BlazePose's frames do;
 * gross errors: with probability ``p_gross`` a joint of a sample is off by ``N(0, σ_gross²)`` (units of ``s``) on all
@@ -36,7 +37,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from physiopose.skeleton import (
+from physiopose.engine.posture_prior.features import limb_inclinations, prior_features
+from physiopose.engine.skeleton import (
     J_L_HIP,
     J_L_SHOULDER,
     J_R_HIP,
@@ -53,8 +55,6 @@ from physiopose.skeleton import (
     R_WRIST,
     points_from_joints,
 )
-
-from .features import limb_inclinations, prior_features
 
 _J = JOINT_OF_LANDMARK
 SEGMENT_OF_JOINT: tuple[tuple[int, int, str], ...] = (
@@ -362,11 +362,11 @@ def synthesize(
     augment: bool = True,
     mix_arms: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.prior.features.prior_features`) of a random
-    frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a random
-    camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`; with probability
-    ``mix_arms``, the arms of another random frame: :func:`recombine_arms`), and the true limb inclinations
-    ``(n, 13)`` at that frame.
+    """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
+    of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
+    random camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`; with probability
+    ``mix_arms``, the arms of another random frame: :func:`recombine_arms`), and the true limb inclinations ``(n, 13)``
+    at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     k_taps = len(taps_s)

@@ -3,7 +3,8 @@
 ``pip install torch`` (the CPU build is enough) is needed for this module alone. :func:`train` draws fresh
 synthetic samples (:func:`physiopose.prior.synthesis.synthesize`) for every round, fits an MLP with the Gaussian
 negative log-likelihood ``½·(log σ² + (w_z − μ)²/σ²)`` per limb, and returns a
-:class:`physiopose.prior.model.PosturePrior` whose file also stores fixed test inputs with PyTorch's outputs.
+:class:`physiopose.engine.posture_prior.model.PosturePrior` whose file also stores fixed test inputs with PyTorch's
+outputs.
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physiopose.skeleton import N_LIMBS
+from physiopose.engine.posture_prior.features import LOGVAR_MAX, LOGVAR_MIN, TAPS_S, n_features
+from physiopose.engine.posture_prior.model import PosturePrior
+from physiopose.engine.skeleton import N_LIMBS
 
-from .features import LOGVAR_MAX, LOGVAR_MIN, TAPS_S, n_features
-from .model import PosturePrior
 from .synthesis import ErrorModel, synthesize
 
 

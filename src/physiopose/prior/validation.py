@@ -1,9 +1,9 @@
 """How well a posture prior predicts limb inclinations on real BlazePose output with motion-capture ground truth.
 
 :func:`validate` runs the prior on BlazePose's own 2D of TotalCapture camera-sequences and compares its limb
-inclinations ``w_z`` (:mod:`physiopose.prior.features`) with the ground truth's, beside those of BlazePose's world
-landmarks as the engine uses them (turned to face the hip mid-point's line of sight). Errors are reported as the
-inclination angle ``asin(w_z)`` in degrees.
+inclinations ``w_z`` (:mod:`physiopose.engine.posture_prior.features`) with the ground truth's, beside those of
+BlazePose's world landmarks as the engine uses them (turned to face the hip mid-point's line of sight). Errors are
+reported as the inclination angle ``asin(w_z)`` in degrees.
 """
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from physiopose.skeleton import JOINTS, points_from_joints
-
-from .features import limb_inclinations, sequence_taps, tap_offsets
-from .model import PosturePrior
+from physiopose.engine.posture_prior.features import limb_inclinations, sequence_taps, tap_offsets
+from physiopose.engine.posture_prior.model import PosturePrior
+from physiopose.engine.skeleton import JOINTS, points_from_joints
 
 
 def focal_of(camera, normalized: np.ndarray) -> np.ndarray:
@@ -41,7 +40,7 @@ def blazepose_pairs(camera_sequences: Sequence) -> list[tuple[np.ndarray, np.nda
 def _world_inclinations(world: np.ndarray, focal_2d: np.ndarray) -> np.ndarray:
     """The world landmarks' limb inclinations as the engine takes them: the world skeleton turned so that its
     optical axis is the hip mid-point's line of sight, ``w_z = ŵ · r_a``."""
-    from physiopose.step import _look_at
+    from physiopose.engine.step import _look_at
 
     rays = np.concatenate([focal_2d, np.ones(focal_2d.shape[:-1] + (1,))], axis=-1)
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -55,7 +54,7 @@ def _world_inclinations(world: np.ndarray, focal_2d: np.ndarray) -> np.ndarray:
         pts_w = points_from_joints(w)
         pts_r = points_from_joints(rays[t])
         pts_r /= np.linalg.norm(pts_r, axis=-1, keepdims=True)
-        from physiopose.prior.features import LIMB_A, LIMB_B
+        from physiopose.engine.posture_prior.features import LIMB_A, LIMB_B
 
         k = pts_w[LIMB_B] - pts_w[LIMB_A]
         k /= np.linalg.norm(k, axis=-1, keepdims=True)

@@ -26,7 +26,7 @@ from physiopose.service.fairness import FairShare
 from physiopose.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
-    from physiopose.bones import BoneRatioState
+    from physiopose.engine.bones import BoneRatioState
     from physiopose.service.models import BoneRatios
     from physiopose.service.sharing import Snapshot
     from physiopose.service.streams import StreamSession
@@ -131,7 +131,7 @@ def starting_state(
 
     Raises ``ValueError`` for given ratios that are no valid state (the caller words the error).
     """
-    from physiopose.bones import BoneRatioState
+    from physiopose.engine.bones import BoneRatioState
 
     state = bone_ratios.to_state() if bone_ratios is not None else None
     record = storage.get_participant(tenant_id, participant_id) if participant_id is not None else None

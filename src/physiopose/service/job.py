@@ -28,7 +28,7 @@ import numpy as np
 from fastapi import HTTPException
 from pydantic import ValidationError
 
-from physiopose.config import RefinementConfig
+from physiopose.engine.config import RefinementConfig
 from physiopose.service.models import CameraSpec, format_validation_error
 from physiopose.service.response import Part, ResponseSpool
 
@@ -126,13 +126,13 @@ def refine_in_chunks(
     frames at a time, appending each chunk's result to ``spool``; returns the camera used and the final state.
 
     The same frames as :func:`physiopose.refine_sequence` (which also runs a ``Refiner`` over consecutive parts of
-    the sequence, :meth:`physiopose.pipeline.Refiner.run`): the engine is causal, so the result does not depend on
-    where the parts begin. ValueError as ``refine_sequence`` raises it (a degenerate frame, no person at all).
+    the sequence, :meth:`physiopose.engine.pipeline.Refiner.run`): the engine is causal, so the result does not depend
+    on where the parts begin. ValueError as ``refine_sequence`` raises it (a degenerate frame, no person at all).
     """
-    from physiopose.angles import body_angles
-    from physiopose.camera import Camera, estimate_aspect_ratio
-    from physiopose.pipeline import Refiner, _check_frame_arrays
-    from physiopose.skeleton import BONE_TYPES, N_LANDMARKS
+    from physiopose.engine.angles import body_angles
+    from physiopose.engine.camera import Camera, estimate_aspect_ratio
+    from physiopose.engine.pipeline import Refiner, _check_frame_arrays
+    from physiopose.engine.skeleton import BONE_TYPES, N_LANDMARKS
 
     normalized = np.asarray(seq.normalized, dtype=float)
     world = np.asarray(seq.world, dtype=float)

@@ -11,8 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
-from physiopose.angles import ANGLE_NAMES
-from physiopose.skeleton import BONE_TYPES, FIXED_BONES, INITIAL_RATIOS
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.skeleton import BONE_TYPES, FIXED_BONES, INITIAL_RATIOS
 
 N = 33
 PARTICIPANT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:@-]{0,127}$"
@@ -105,7 +105,7 @@ class CameraSpec(BaseModel):
                 raise ValueError(f"{name}={c:.6g} px lies more than an image size ({size} px) outside the image")
 
     def to_camera(self):  # -> physiopose.Camera
-        from physiopose.camera import Camera
+        from physiopose.engine.camera import Camera
 
         if self.fx is not None:
             return Camera(float(self.fx), float(self.fy), float(self.cx), float(self.cy), self.width, self.height)
@@ -126,7 +126,8 @@ _Ratio = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, lt=1)]
 _Std = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=1e-9, lt=1)]
 
 RATIO_BAND = (0.5, 2.0)
-"""A bone's ratio must lie within these factors of the paper's initial ratio (``physiopose.skeleton.INITIAL_RATIOS``):
+"""A bone's ratio must lie within these factors of the paper's initial ratio
+(``physiopose.engine.skeleton.INITIAL_RATIOS``):
 the engine rejects measurements more than 15 % away from it, so its own estimates stay well inside; ratios all
 ``1e-300`` used to be accepted and streams then reported ratios of 0."""
 FIXED_SUM_TOLERANCE = 0.01
@@ -205,7 +206,7 @@ class BoneRatios(BaseModel):
         return self
 
     def to_state(self):  # -> physiopose.BoneRatioState
-        from physiopose.bones import BoneRatioState
+        from physiopose.engine.bones import BoneRatioState
 
         return BoneRatioState.from_dict(self.model_dump())
 

@@ -19,7 +19,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import orjson
 
-from physiopose.angles import ANGLE_NAMES
+from physiopose.engine.angles import ANGLE_NAMES
 
 Part = bytes | Path
 """A piece of the response: bytes, or a file whose whole content is the piece."""

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.skeleton import BONE_TYPES
+from physiopose.engine.skeleton import BONE_TYPES
 
 MAX_UPDATES = 2**53 - 1  # as physiopose.service.models.MAX_UPDATES: exact in JSON
 

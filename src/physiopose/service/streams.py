@@ -28,8 +28,9 @@ from pydantic import ValidationError
 from starlette.types import Message
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from physiopose.angles import ANGLE_NAMES
-from physiopose.config import RefinementConfig
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.config import RefinementConfig
+from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service import framecheck, metrics, wire
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
@@ -44,11 +45,10 @@ from physiopose.service.models import (
     format_validation_error,
     one_line,
 )
-from physiopose.skeleton import BONE_TYPES
 from physiopose.web import records as session_records
 
 if TYPE_CHECKING:
-    from physiopose.pipeline import FrameResult, Refiner
+    from physiopose.engine.pipeline import FrameResult, Refiner
     from physiopose.service.context import ServiceContext
     from physiopose.service.db import Principal
     from physiopose.service.sharing import Snapshot
@@ -314,7 +314,7 @@ class StreamSession:
         if m.fps > self.settings.max_fps:
             await self.error("invalid_start", f"fps={m.fps:g} exceeds this server's limit of {self.settings.max_fps:g}")
             return
-        from physiopose.pipeline import Refiner
+        from physiopose.engine.pipeline import Refiner
 
         try:
             start = await anyio.to_thread.run_sync(

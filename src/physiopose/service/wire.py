@@ -14,7 +14,8 @@ so both ends read them as views, NumPy's ``frombuffer`` or JavaScript's typed ar
                 normalized dtype[count, 33, 2], world dtype[count, 33, 3], visibility dtype[count, 33]
     results     frame int64[count], seq int64[count], timestamp_s float64[count],
                 world dtype[count, 33, 3], camera_frame dtype[count, 33, 3], angles dtype[count, 8]
-                (``physiopose.ANGLE_NAMES``' order), bone_ratios dtype[count, 8] (``physiopose.skeleton.BONE_TYPES``'
+                (``physiopose.ANGLE_NAMES``' order), bone_ratios dtype[count, 8]
+                (``physiopose.engine.skeleton.BONE_TYPES``'
                 order), cost dtype[count], server_ms dtype[count], iterations int32[count], detected uint8[count],
                 swapped uint8[count, 2]
 
@@ -31,7 +32,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from physiopose.skeleton import BONE_TYPES
+from physiopose.engine.skeleton import BONE_TYPES
 
 N_LANDMARKS = 33
 N_ANGLES = 8

@@ -154,8 +154,8 @@ def _load(session_id: str, principal: Principal) -> records.FinishedRecord:
 def render_download(rec: records.FinishedRecord, name: str) -> bytes:
     """The file ``name`` of a finished record, written by :mod:`physiopose.io` (as ``physiopose run`` does)."""
     from physiopose import io as pio
-    from physiopose.angles import ANGLE_NAMES
-    from physiopose.skeleton import LANDMARK_NAMES
+    from physiopose.engine.angles import ANGLE_NAMES
+    from physiopose.engine.skeleton import LANDMARK_NAMES
 
     a, m = rec.arrays, rec.meta
     if rec.frames == 0:

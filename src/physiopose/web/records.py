@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.angles import ANGLE_NAMES
-from physiopose.skeleton import N_LANDMARKS
+from physiopose.engine.angles import ANGLE_NAMES
+from physiopose.engine.skeleton import N_LANDMARKS
 
 log = logging.getLogger("physiopose.service")
 

@@ -17,7 +17,7 @@ const EDGES = [
   [23, 24], [23, 25], [24, 26], [25, 27], [26, 28], [27, 29], [28, 30], [29, 31], [30, 32], [27, 31], [28, 32],
 ];
 const PLOT_SECONDS = 10;
-// what each angle measures (physiopose.angles.ANGLE_DEFINITIONS), shown as the angle rows' tooltips
+// what each angle measures (physiopose.engine.angles.ANGLE_DEFINITIONS), shown as the angle rows' tooltips
 const DEFINITIONS = {
   elbow_flexion: "180° minus the angle at the elbow between upper arm and forearm: 0° arm straight.",
   shoulder_elevation: "Humerothoracic elevation: upper arm against the trunk's long axis pointing down; 0° hanging, " +

@@ -1,0 +1,165 @@
+"""All tunable parameters of the refinement in one place.
+
+The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values). They were first chosen by
+``scripts/tune.py`` on the pose2sim development views, then revised on motion capture: a coordinate search on the
+TotalCapture *tuning* takes of subject S1 (acting3, freestyle1; ``scripts/tune_totalcapture.py``), confirmed
+on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". What changed there and why:
+
+* ``world_faces_hip_ray`` and ``world_inclination_only`` on: the world landmarks are used for what they are good
+  at (each limb's inclination out of the image plane, in axes facing the person's crop) and the 2D for the rest.
+* ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: down-weighting low-visibility landmarks made the angles worse on
+  the tuning takes (mean angle error 11.26° without the floor against 11.37° with it) and gave more single-frame
+  spikes (28 against 42), not fewer.
+* ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) and the
+  angle-rate band ``J_R`` (``w_angle_rate``, ``angle_rate_deg``) on: single-frame spikes 50 → 0 on S1.
+* The posture prior (issue 20): ``w_prior`` 3 and ``prior_sigma`` 0.2, chosen on the tuning takes with the first
+  trained prior; with the second, J_W at 0.3 of its weight while the prior is on (``prior_world_factor``, the
+  tuning takes' mean angle error 9.18° → 9.06°). The figures of each choice are in docs/PRIOR.md
+  (``scripts/ablate_prior.py``).
+* Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowered the mean angle error by 0.02–0.05°
+  but raised the single-frame spikes from 35 to 50–80, measured before ``J_R`` existed), the Kalman noise.
+
+Notes on the choices that the paper's equations force:
+
+* ``(1 − λ·ξ)²`` with ``ξ = cos θ``: near ``θ = 0`` it is ``(1 − λ)² + λ(1 − λ)·θ² + O(θ⁴)``. With ``λ = 1`` the
+  quadratic term vanishes and the penalty grows only with ``θ⁴`` (a flat, weak minimum); with ``λ > 1`` the
+  minimum moves away from ``θ = 0``. ``λ·f ≤ 1/2`` gives the stiffest quadratic minimum at ``θ = 0``
+  (``λ(1−λ) = 1/4`` at ``λ = 1/2``) and keeps the stiffness increasing with ``f``. We therefore use
+  ``λ2 = λ3 = 0.5`` and set the strength with the weights ``w_W`` and ``w_S``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    # --- cost weights (J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M, plus the scale gauge) -----------------------
+    w_world: float = 1.0
+    """w_W: world-likeness (relative inter-limb angles + absolute limb directions)."""
+    w_sight: float = 30000.0
+    """w_S: line of sight."""
+    w_bone: float = 100.0
+    """w_B: single-bone ratios (ulna, humerus, femur, tibia, pelvis)."""
+    w_multi: float = 3000.0
+    """w_M: torso segments following arm elevation (shoulder width, spine, lateral trunk)."""
+    w_gauge: float = 1.0
+    """Weight of the scale gauge (Σ fixed bones / S_target − 1)²; the rest of the cost is scale invariant."""
+    lambda1: float = 0.0
+    """λ1: relative orientation (inter-limb angle differences, radians²)."""
+    lambda2: float = 0.5
+    """λ2: absolute orientation, (1 − λ2·ξ)²."""
+    lambda3: float = 0.5
+    """λ3: line of sight, (1 − λ3·f(v)·ξ)²."""
+    lambda4: float = 1.0
+    """λ4: visibility weighting f(v) = 1/2 + 1/2·exp(−λ4·(1 − v))."""
+    lambda5: float = 10.0
+    """λ5: bone ratio, (λ5·(b − b*))²."""
+    w_angle_trust: float = 10.0
+    """w_H: weight of the clinical-angle trust region J_H (beyond the paper; see :mod:`physiopose.engine.cost`)."""
+    angle_trust_deg: float = 40.0
+    """δ: J_H is zero while each body angle stays within this many degrees of the world landmarks' angle."""
+    w_angle_rate: float = 10.0
+    """w_R: weight of the angle-rate band J_R (beyond the paper; see :mod:`physiopose.engine.cost`)."""
+    angle_rate_deg: float = 10.0
+    """ε: J_R is zero while each body angle changes from the previous frame by at most the change that the filtered
+    and the raw world landmarks agree on (:func:`physiopose.engine.pipeline._agreed_change`) plus this many degrees."""
+    prior: str = "default"
+    """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
+    ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without
+    it, bit for bit as before the prior existed; ``--prior none`` on the command line)."""
+    w_prior: float = 3.0
+    """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.engine.cost`). 0 switches it off,
+    like ``prior="none"``."""
+    prior_world_factor: float = 0.3
+    """Factor on w_W while the prior is on: the prior's J_P takes over most of the world landmarks' J_W (on S1's
+    tuning takes, mean angle error 9.18°, 9.09°, 9.06°, 9.06°, 9.09° for factors 1, 0.5, 0.3, 0.1, 0: the world
+    landmarks add little beside the prior, docs/PRIOR.md). Without the prior w_W applies unchanged."""
+    prior_torso: str = "all"
+    """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
+    lateral trunk and pelvis left to the world landmarks), ``"none"``."""
+    prior_sigma: float = 0.2
+    """σ_P: the prior's limb inclinations count with weight 1 / (1 + σ²/σ_P²), σ the network's own uncertainty of
+    the inclination w_z ∈ [−1, 1]."""
+    consistency_gain: float = 0.0
+    """Extra factor on w_B and w_M once the bone ratios are consistent: the weight of each ratio term is
+    multiplied by 1 + consistency_gain·(1 − σ/σ0), σ the ratio's Kalman posterior std, σ0 its prior std."""
+
+    # --- bone-ratio Kalman filter ----------------------------------------------------------------------------
+    ratio_prior_std: float = 0.06
+    """Prior std of each ratio, relative to its initial value (anthropometric spread)."""
+    ratio_measurement_std: float = 0.30
+    """Std of a single full-confidence ratio measurement, relative to the initial value."""
+    ratio_process_std: float = 0.0005
+    """Per-frame random-walk std (relative): keeps the filter able to adapt slowly."""
+    max_inclination_deg: float = 50.0
+    """Limbs more inclined than this to the image plane are not measured (paper)."""
+    max_ratio_deviation: float = 0.15
+    """Ratio measurements further than this (relative) from the initial value are rejected (paper)."""
+    min_confidence: float = 0.5
+    """Measurements below this confidence (visibility · cos(inclination)) do not update the filter."""
+
+    world_scale_prior: float = 2.65
+    """Prior of the world landmarks' summed fixed bone length S (m) for the output scale without a height:
+    BlazePose's world skeletons have S ≈ 2.5–2.7 m on all development recordings (its canonical body size)."""
+    world_scale_prior_weight: float = 10.0
+    """Weight of that prior, in full-visibility frames."""
+
+    # --- robustness beyond the paper ------------------------------------------------------------------------
+    swap_check: bool = True
+    """Test the left/right relabellings of upper and lower body against the previous solution."""
+    swap_margin: float = 0.65
+    """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
+    max_relabel_s: float = 1.0
+    """A relabelling kept for longer than this (s) restarts the track on BlazePose's own labels."""
+    visibility_floor: float = 0.0
+    """Landmarks below this visibility lose their line-of-sight and world-direction pull (weight ∝ (v/floor)²)
+    and follow the bone model and the previous frame (0: off, the default since the motion-capture tuning)."""
+
+    world_faces_hip_ray: bool = True
+    """Treat the world landmarks' axes as those of a camera looking along the hip mid-point's line of sight
+    (BlazePose estimates them from a crop around the person) rather than along the optical axis."""
+
+    world_inclination_only: bool = True
+    """Use only the world limbs' inclination out of the image plane (the depth evidence); their direction within
+    the image plane comes from the 2D landmarks (:func:`physiopose.engine.pipeline.inclination_dirs`). On TotalCapture
+    S1 this lowers the world directions' error against the ground truth from 17.8° to 16.7° (mean of 10 limbs)."""
+
+    # --- solver ---------------------------------------------------------------------------------------------
+    precondition_depth: float = 30.0
+    """Assumed curvature of the cost along the lines of sight (for the solver's preconditioning only; it changes
+    iterations, not the solution)."""
+    max_iterations: int = 200
+    history: int = 10
+    gtol: float = 1e-5
+    ftol: float = 1e-6
+    """Stop when an iteration lowers J by less than ftol·max(|J|, 1) (J ≈ 0.1 at the optimum). On TotalCapture S1
+    (30 camera-sequences, 63,887 frames) 1e-6 against 1e-7 changed the mean body-angle error by +0.0002° (11.6758°
+    → 11.6760°; held-out takes 12.330° both; without intrinsics 11.7102° → 11.7091°) and MPJPE by −0.004 mm, with
+    no spike either way, and took 25–40 % fewer iterations (synthetic load 69.6 → 41.6 per frame, Sports2D 70.5 →
+    47.4, pose2sim views 31–50 → 23–33); 3e-6 and 1e-5 began to cost accuracy (+0.003°, +0.005°). 1e-7 in turn was
+    within 0.01 mm of SciPy's default 2.2e-9 on the development recordings and saved a third of its iterations.
+    Single frames change by more than the mean (median 0.2–1.8 mm, an angle by up to 14° on one Sports2D frame):
+    where a limb's two depth branches are nearly equally good, where the solver stops can decide the branch."""
+
+    # --- input filtering ------------------------------------------------------------------------------------
+    cutoff_hz: float = 10.0
+    filter_order: int = 4
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RefinementConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown refinement parameters: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def with_(self, **changes) -> RefinementConfig:
+        return replace(self, **changes)
+
+
+DEFAULT_CONFIG = RefinementConfig()
