@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from physiopose.engine.cost import S_TARGET, W_GAUGE, cost_grad, cost_reference, visibility_weight
+from physiopose.engine.cost import CostWeights, cost_grad, cost_reference, visibility_weight
 from physiopose.engine.pipeline import fixed_bone_sum_joints
 
 
@@ -19,24 +19,13 @@ def test_compiled_cost_equals_the_plain_reference(frame_problem):
 
 
 def _with_weights(problem, **named):
-    """The problem with some weights changed by name (FrameProblem.weights order)."""
-    from physiopose.engine import cost
+    """The problem with some of its CostWeights changed by name."""
+    return problem._replace(weights=problem.weights._replace(**named))
 
-    index = {
-        "w_world": cost.W_WORLD,
-        "w_gauge": cost.W_GAUGE,
-        "lambda1": cost.LAMBDA1,
-        "s_target": cost.S_TARGET,
-        "w_angle_trust": cost.W_TRUST,
-        "angle_trust": cost.TRUST_MARGIN,
-        "w_angle_rate": cost.W_RATE,
-        "angle_rate": cost.RATE_MARGIN,
-        "w_prior": cost.W_PRIOR,
-    }
-    w = problem.weights.copy()
-    for k, v in named.items():
-        w[index[k]] = v
-    return problem._replace(weights=w)
+
+def _only(**named) -> CostWeights:
+    """CostWeights all zero but the named ones."""
+    return CostWeights(**{k: named.get(k, 0.0) for k in CostWeights._fields})
 
 
 @pytest.mark.parametrize(
@@ -44,9 +33,9 @@ def _with_weights(problem, **named):
     [
         {},
         {"lambda1": 0.3},  # relative inter-limb angles on
-        {"w_angle_trust": 5.0, "angle_trust": 0.05},  # trust region, most pairs beyond δ
-        {"w_angle_trust": 5.0, "angle_trust": 0.0, "lambda1": 0.1},
-        {"w_angle_rate": 5.0, "angle_rate": 0.02},  # rate band (the problem's rate targets are set below)
+        {"w_trust": 5.0, "trust_margin": 0.05},  # trust region, most pairs beyond δ
+        {"w_trust": 5.0, "trust_margin": 0.0, "lambda1": 0.1},
+        {"w_rate": 5.0, "rate_margin": 0.02},  # rate band (the problem's rate targets are set below)
         {"w_prior": 3.0},  # posture prior J_P (its directions are turned away from x0's limbs below)
         {"w_prior": 0.0},  # … and without it
     ],
@@ -81,9 +70,7 @@ def test_analytic_gradient_matches_finite_differences(frame_problem, named, gain
 
 def test_cost_without_gauge_is_invariant_to_scale_about_the_camera(frame_problem):
     problem, x0 = frame_problem
-    weights = problem.weights.copy()
-    weights[W_GAUGE] = 0.0
-    p = problem._replace(weights=weights)
+    p = _with_weights(problem, w_gauge=0.0)
     f1, g1 = _grad(x0, p)
     f2, _ = _grad(1.7 * x0, p)
     assert f2 == pytest.approx(f1, rel=1e-9)
@@ -93,14 +80,12 @@ def test_cost_without_gauge_is_invariant_to_scale_about_the_camera(frame_problem
 
 def test_gauge_penalises_only_the_summed_fixed_bones(frame_problem):
     problem, x0 = frame_problem
-    x = x0 * problem.weights[S_TARGET] / fixed_bone_sum_joints(x0.reshape(12, 3))  # S = S_target exactly
-    weights = problem.weights.copy()
-    weights[W_GAUGE] = 0.0
-    f_free, _ = _grad(x, problem._replace(weights=weights))
+    x = x0 * problem.s_target / fixed_bone_sum_joints(x0.reshape(12, 3))  # S = S_target exactly
+    f_free, _ = _grad(x, _with_weights(problem, w_gauge=0.0))
     f_at, _ = _grad(x, problem)
     assert f_at == pytest.approx(f_free, rel=1e-12)
     f_off, _ = _grad(1.1 * x, problem)
-    assert f_off - f_free == pytest.approx(problem.weights[W_GAUGE] * 0.1**2, rel=1e-9)
+    assert f_off - f_free == pytest.approx(problem.weights.w_gauge * 0.1**2, rel=1e-9)
 
 
 def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame_problem):
@@ -114,9 +99,9 @@ def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame
     world_angles = alpha.copy()  # the world agrees with x0 on every pair ...
     world_angles[i, j] = world_angles[j, i] = alpha[i, j] + 0.5  # ... but the left elbow, 0.5 rad more
     p = problem._replace(world_angles=world_angles, limb_w=np.ones_like(problem.limb_w))
-    base = cost_reference(x0, _with_weights(p, w_angle_trust=0.0, lambda1=0.0))
-    within = cost_reference(x0, _with_weights(p, w_angle_trust=7.0, angle_trust=0.6, lambda1=0.0))
-    beyond = cost_reference(x0, _with_weights(p, w_angle_trust=7.0, angle_trust=0.2, lambda1=0.0))
+    base = cost_reference(x0, _with_weights(p, w_trust=0.0, lambda1=0.0))
+    within = cost_reference(x0, _with_weights(p, w_trust=7.0, trust_margin=0.6, lambda1=0.0))
+    beyond = cost_reference(x0, _with_weights(p, w_trust=7.0, trust_margin=0.2, lambda1=0.0))
     assert within == pytest.approx(base, rel=1e-12)
     assert beyond - base == pytest.approx(7.0 * 0.3**2, rel=1e-9)
 
@@ -125,16 +110,12 @@ def test_angle_trust_region_is_zero_within_the_margin_and_quadratic_beyond(frame
 def test_line_of_sight_term_is_quadratic_not_quartic_at_lambda_half(frame_problem, theta):
     """J_S with λ3·f(v) = 1/2 and one joint θ off its line of sight (same distance): (1/K)·((1 − ½cos θ)² − ¼),
     i.e. ≈ θ²/48 for K = 12 joints, a real quadratic minimum (at λ3·f = 1 it would be (1 − cos θ)²/12, quartic)."""
-    from physiopose.engine import cost
-
     problem, x0 = frame_problem
-    weights = np.zeros(cost.N_WEIGHTS)
-    weights[cost.W_SIGHT] = 1.0
-    weights[cost.S_TARGET] = 1.0
+    weights = _only(w_sight=1.0)
     joints = x0.reshape(12, 3)
     dist = np.linalg.norm(joints, axis=1)
     rays = joints / dist[:, None]  # every joint on its line of sight: J_S = 0
-    p = problem._replace(rays=rays, sight_a=np.full(12, 0.5), sight_rho=np.ones(12), weights=weights)
+    p = problem._replace(rays=rays, sight_a=np.full(12, 0.5), sight_rho=np.ones(12), weights=weights, s_target=1.0)
     assert cost_reference(joints.ravel(), p) == pytest.approx(0.0, abs=1e-15)
     # turn joint 0 by θ about an axis perpendicular to its ray
     r = rays[0]
@@ -164,11 +145,10 @@ def test_prior_term_by_hand(frame_problem):
     problem, x0 = frame_problem
     k = cost.limb_vectors(points_from_joints(x0.reshape(12, 3)))
     dirs = k / np.linalg.norm(k, axis=1, keepdims=True)
-    w = np.zeros_like(problem.weights)
-    w[cost.W_PRIOR], w[cost.LAMBDA2], w[cost.S_TARGET] = 2.0, 0.5, 1.0
+    w = _only(w_prior=2.0, lambda2=0.5)
     c = np.zeros(len(dirs))
     c[3] = 0.7
-    p = problem._replace(weights=w, prior_dirs=dirs, prior_w=c)
+    p = problem._replace(weights=w, s_target=1.0, prior_dirs=dirs, prior_w=c)
     assert _grad(x0, p)[0] == pytest.approx(0.0, abs=1e-12)
     theta = 0.4
     axis = np.cross(dirs[3], [0.0, 0.0, 1.0])

@@ -107,43 +107,56 @@ ANGLE_LIMB_PAIRS = np.array(
 body angle is that angle or 180° minus it, so both deviate from the world landmarks' by the same amount."""
 
 
-# Positions of the named weights in FrameProblem.weights (a flat array, so that compiled code can take it);
-# :func:`frame_weights` fills it from a RefinementConfig by name.
-(
-    W_WORLD,
-    W_SIGHT,
-    W_BONE,
-    W_MULTI,
-    W_GAUGE,
-    LAMBDA1,
-    LAMBDA2,
-    LAMBDA5,
-    S_TARGET,
-    W_TRUST,
-    TRUST_MARGIN,
-    W_RATE,
-    RATE_MARGIN,
-    W_PRIOR,
-) = range(14)
-N_WEIGHTS = 14
+class CostWeights(NamedTuple):
+    """The weights and margins of the frame cost ``J`` (a NamedTuple of floats, so that compiled code reads them by
+    name): built once per stream from a :class:`physiopose.engine.config.RefinementConfig` by
+    :func:`cost_weights`. ``w_sight`` is read here only (the solver's preconditioner takes it from here too)."""
+
+    w_world: float
+    """w_W, the world landmarks' limb directions (J_W)."""
+    w_sight: float
+    """w_S, the lines of sight (J_S)."""
+    w_bone: float
+    """w_B, the bone-length ratios (J_B)."""
+    w_multi: float
+    """w_M, the relative limb angles (J_M)."""
+    w_gauge: float
+    """w_G, the summed fixed bones' gauge ``S = S_target`` (J_G)."""
+    lambda1: float
+    """λ1 of J_S."""
+    lambda2: float
+    """λ2 of J_W and J_P."""
+    lambda5: float
+    """λ5 of J_M."""
+    w_trust: float
+    """w_H, the clinical-angle trust region (J_H)."""
+    trust_margin: float
+    """δ of J_H, radians."""
+    w_rate: float
+    """w_R, the angle-rate band (J_R)."""
+    rate_margin: float
+    """ε of J_R, radians."""
+    w_prior: float
+    """w_P, the posture prior (J_P); 0 without a prior."""
 
 
-def frame_weights(config, s_target: float = 1.0) -> np.ndarray:
-    """``(14,)`` FrameProblem.weights from a :class:`physiopose.engine.config.RefinementConfig` (margins in radians)."""
-    w = np.empty(N_WEIGHTS)
-    w[W_WORLD], w[W_SIGHT], w[W_BONE], w[W_MULTI], w[W_GAUGE] = (
-        config.w_world,
-        config.w_sight,
-        config.w_bone,
-        config.w_multi,
-        config.w_gauge,
+def cost_weights(config) -> CostWeights:
+    """:class:`CostWeights` of a :class:`physiopose.engine.config.RefinementConfig` (margins in radians)."""
+    return CostWeights(
+        w_world=float(config.w_world),
+        w_sight=float(config.w_sight),
+        w_bone=float(config.w_bone),
+        w_multi=float(config.w_multi),
+        w_gauge=float(config.w_gauge),
+        lambda1=float(config.lambda1),
+        lambda2=float(config.lambda2),
+        lambda5=float(config.lambda5),
+        w_trust=float(config.w_angle_trust),
+        trust_margin=float(np.radians(config.angle_trust_deg)),
+        w_rate=float(config.w_angle_rate),
+        rate_margin=float(np.radians(config.angle_rate_deg)),
+        w_prior=float(config.w_prior),
     )
-    w[LAMBDA1], w[LAMBDA2], w[LAMBDA5] = config.lambda1, config.lambda2, config.lambda5
-    w[S_TARGET] = s_target
-    w[W_TRUST], w[TRUST_MARGIN] = config.w_angle_trust, np.radians(config.angle_trust_deg)
-    w[W_RATE], w[RATE_MARGIN] = config.w_angle_rate, np.radians(config.angle_rate_deg)
-    w[W_PRIOR] = config.w_prior
-    return w
 
 
 class FrameProblem(NamedTuple):
@@ -152,9 +165,8 @@ class FrameProblem(NamedTuple):
     Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
     limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
     torso_gain (4,); rate_targets (8,) radians, α' + (^Wα − ^Wα') per body angle (NaN: none, e.g. a first frame);
-    weights (14,) = (w_W, w_S, w_B, w_M, w_G, λ1, λ2, λ5, S_target, w_H, δ, w_R, ε, w_P) with δ, ε in radians;
     prior_dirs (13,3) unit, the posture prior's limb directions ^P k; prior_w (13,) their weights c_i (zeros
-    without a prior).
+    without a prior); weights the stream's :class:`CostWeights`; s_target the gauge's ``S_target`` (metres).
     """
 
     rays: np.ndarray
@@ -167,10 +179,11 @@ class FrameProblem(NamedTuple):
     bone_gain: np.ndarray
     torso_target: np.ndarray
     torso_gain: np.ndarray
-    weights: np.ndarray
     rate_targets: np.ndarray
     prior_dirs: np.ndarray
     prior_w: np.ndarray
+    weights: CostWeights
+    s_target: float
 
 
 def visibility_weight(v: np.ndarray, lambda4: float) -> np.ndarray:
@@ -237,15 +250,10 @@ def _angle_band(ku, kn, gk, targets, margin, weight, limb_w):
 @numba.njit(cache=True)
 def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noqa: C901
     """Cost J at ``x`` (36,); writes dJ/dx into ``grad`` (36,). See the module docstring for J."""
-    w_w, w_s, w_b, w_m, w_g = (
-        p.weights[W_WORLD],
-        p.weights[W_SIGHT],
-        p.weights[W_BONE],
-        p.weights[W_MULTI],
-        p.weights[W_GAUGE],
-    )
-    lam1, lam2, lam5, s_target = p.weights[LAMBDA1], p.weights[LAMBDA2], p.weights[LAMBDA5], p.weights[S_TARGET]
-    w_h, delta, w_r, eps = p.weights[W_TRUST], p.weights[TRUST_MARGIN], p.weights[W_RATE], p.weights[RATE_MARGIN]
+    cw = p.weights
+    w_w, w_s, w_b, w_m, w_g = cw.w_world, cw.w_sight, cw.w_bone, cw.w_multi, cw.w_gauge
+    lam1, lam2, lam5, s_target = cw.lambda1, cw.lambda2, cw.lambda5, p.s_target
+    w_h, delta, w_r, eps = cw.w_trust, cw.trust_margin, cw.w_rate, cw.rate_margin
     nj = N_JOINTS
     pts = np.empty((N_POINTS, 3))
     for j in range(nj):
@@ -291,7 +299,7 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
             gk[li, d] += c * (p.world_dirs[li, d] - xi * ku[li, d])
 
     # --- posture prior J_P (skipped without a prior: w_P = 0) ---
-    w_p = p.weights[W_PRIOR]
+    w_p = cw.w_prior
     for li in range(nl if w_p > 0.0 else 0):
         xi = p.prior_dirs[li, 0] * ku[li, 0] + p.prior_dirs[li, 1] * ku[li, 1] + p.prior_dirs[li, 2] * ku[li, 2]
         res = 1.0 - lam2 * xi
@@ -386,7 +394,8 @@ def cost_grad(x: np.ndarray, grad: np.ndarray, p: FrameProblem) -> float:  # noq
 
 def cost_reference(x: np.ndarray, p: FrameProblem) -> float:
     """The same cost as :func:`cost_grad`, written directly from the equations in NumPy (no gradient)."""
-    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, s_target, w_h, delta, w_r, eps, w_p = p.weights
+    w_w, w_s, w_b, w_m, w_g, lam1, lam2, lam5, w_h, delta, w_r, eps, w_p = p.weights
+    s_target = p.s_target
     joints = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
     pts = points_from_joints(joints)
     # J_S

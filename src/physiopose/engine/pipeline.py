@@ -55,8 +55,9 @@ from physiopose.engine.angles import ANGLE_NAMES, body_angles, frame_angles
 from physiopose.engine.bones import BoneRatioEstimator, BoneRatioState
 from physiopose.engine.camera import Camera, estimate_aspect_ratio
 from physiopose.engine.config import DEFAULT_CONFIG, RefinementConfig
-from physiopose.engine.cost import LIMB_A, LIMB_B, W_PRIOR, W_WORLD, FrameProblem, frame_weights, limb_vectors
+from physiopose.engine.cost import LIMB_A, LIMB_B, FrameProblem, cost_weights, limb_vectors
 from physiopose.engine.posture_prior.features import tap_offsets
+from physiopose.engine.posture_prior.model import PosturePrior, load_prior
 from physiopose.engine.skeleton import (
     BONE_TYPES,
     JOINTS,
@@ -70,6 +71,9 @@ from physiopose.engine.skeleton import (
 from physiopose.engine.solver import solve_scipy
 from physiopose.engine.step import (
     FIXED_SUM_PER_HEIGHT,
+    PriorNetwork,
+    SequenceOutput,
+    StepOptions,
     StepState,
     fixed_bone_sum_joints,
     frame_finish,
@@ -81,7 +85,6 @@ from physiopose.engine.step import (
     step_options,
     swapped_of,
 )
-from physiopose.prior import PosturePrior, load_prior
 
 __all__ = [
     "FIXED_SUM_PER_HEIGHT",
@@ -286,19 +289,19 @@ def resolve_prior(prior: PriorSpec, config: RefinementConfig = DEFAULT_CONFIG) -
     raise TypeError(f"prior must be a PosturePrior, a file, 'default' or None, not {type(prior).__name__}")
 
 
-def _disabled_prior(n_layers: int) -> tuple:
+def _disabled_prior(n_layers: int) -> PriorNetwork:
     """Placeholder arrays of the compiled step's prior argument when there is no prior (same numba types as a
     prior with ``n_layers`` layers, so no second compilation)."""
     w = tuple(np.zeros((1, 1), dtype=np.float32) for _ in range(n_layers))
     b = tuple(np.zeros(1, dtype=np.float32) for _ in range(n_layers))
-    return w, b, np.zeros(1), np.ones(1), np.zeros(1, dtype=np.int64)
+    return PriorNetwork(w, b, np.zeros(1), np.ones(1), np.zeros(1, dtype=np.int64))
 
 
-def prior_arrays(prior: PosturePrior | None, fps: float) -> tuple:
-    """The compiled step's ``prior`` argument: (weights, biases, mean, std, tap offsets in frames at ``fps``)."""
+def prior_arrays(prior: PosturePrior | None, fps: float) -> PriorNetwork:
+    """The compiled step's ``prior`` argument (tap offsets in frames at ``fps``)."""
     if prior is None:
         return _disabled_prior(4)
-    return prior.weights, prior.biases, prior.mean, prior.std, tap_offsets(prior.taps_s, fps)
+    return PriorNetwork(prior.weights, prior.biases, prior.mean, prior.std, tap_offsets(prior.taps_s, fps))
 
 
 class Refiner:
@@ -342,13 +345,13 @@ class Refiner:
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
         self.prior = resolve_prior(prior, config)
         self._prior = prior_arrays(self.prior, self.fps)
-        self._state = StepState.new(config, self.fps, self.estimator, int(self._prior[4].max()) + 1)
-        self._weights_base = frame_weights(config)
+        self._state = StepState.new(config, self.fps, self.estimator, int(self._prior.tap_offsets.max()) + 1)
+        weights = cost_weights(config)
         if self.prior is None:
-            self._weights_base[W_PRIOR] = 0.0
+            self._weights = weights._replace(w_prior=0.0)
         else:
-            self._weights_base[W_WORLD] *= config.prior_world_factor
-        self._options: np.ndarray | None = None  # set once the camera is known
+            self._weights = weights._replace(w_world=weights.w_world * config.prior_world_factor)
+        self._options: StepOptions | None = None  # set once the camera is known
 
     @property
     def bone_ratios(self) -> BoneRatioState:
@@ -396,8 +399,8 @@ class Refiner:
         nan = np.full((N_LANDMARKS, 3), np.nan)
         return FrameResult(nan, nan.copy(), {k: float("nan") for k in ANGLE_NAMES}, self.estimator.ratios.copy(), False)
 
-    def options(self, n: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """The step's options vector (:func:`physiopose.engine.step.step_options`); without a camera, its aspect ratio
+    def options(self, n: np.ndarray, w: np.ndarray) -> StepOptions:
+        """The step's options (:func:`physiopose.engine.step.step_options`); without a camera, its aspect ratio
         is estimated from this first detected frame (``(33, 2)``, ``(33, 3)``)."""
         if self._options is None:
             if self.camera is None:
@@ -418,33 +421,31 @@ class Refiner:
         n = np.ascontiguousarray(np.asarray(normalized, dtype=float)[:, :2])
         w = np.asarray(world, dtype=float)
         v = np.asarray(visibility, dtype=float)
-        problem, x0, _, _ = frame_setup(
-            n, w, v, self.options(n, w), self._weights_base, self._state.arrays(), self._prior
-        )
+        problem, x0, _, _ = frame_setup(n, w, v, self.options(n, w), self._weights, self._state, self._prior)
         return problem, x0
 
     def _detected(self, n: np.ndarray, w: np.ndarray, v: np.ndarray, out_world, out_cam) -> tuple[int, float, int]:
         """One detected frame (validated ``(33, 2)``, ``(33, 3)``, ``(33,)``) into ``out_world``/``out_cam``."""
         opts = self.options(n, w)
-        state = self._state.arrays()
+        state = self._state
         if self.solver == "lbfgs":
-            return frame_step(n, w, v, opts, self._weights_base, state, self._prior, out_world, out_cam)
+            return frame_step(n, w, v, opts, self._weights, state, self._prior, out_world, out_cam)
         cfg = self.config
-        problem, x0, _, carry = frame_setup(n, w, v, opts, self._weights_base, state, self._prior)
+        problem, x0, _, carry = frame_setup(n, w, v, opts, self._weights, state, self._prior)
         sol = solve_scipy(x0, problem, self.solver == "scipy", cfg.history, cfg.max_iterations, cfg.gtol, cfg.ftol)
         frame_finish(np.ascontiguousarray(sol.x), carry, state, out_world, out_cam)
-        return carry[0], sol.cost, sol.iterations
+        return carry.option, sol.cost, sol.iterations
 
     def run(self, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, detected: np.ndarray, out):
         """Frames ``(T, 33, 2)``, ``(T, 33, 3)``, ``(T, 33)`` with ``detected`` (T,) bool, validated, in one compiled
         loop (the compiled solver) or frame by frame; writes ``out`` = (world, camera frame (T, 33, 3), ratio
         history (T, 8), relabelling option (T,), cost (T,), iterations (T,))."""
+        out = SequenceOutput(*out)
         out_world, out_cam, history, option, cost, iterations = out
         first = int(np.argmax(detected))
         opts = self.options(normalized[first], world[first])
         if self.solver == "lbfgs":
-            state = self._state.arrays()
-            sequence_steps(normalized, world, visibility, detected, opts, self._weights_base, state, self._prior, out)
+            sequence_steps(normalized, world, visibility, detected, opts, self._weights, self._state, self._prior, out)
             return
         for t in range(normalized.shape[0]):
             if detected[t]:

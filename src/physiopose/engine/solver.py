@@ -24,6 +24,7 @@ import numba
 import numpy as np
 from scipy.optimize import minimize
 
+from physiopose.engine.config import DEFAULT_CONFIG
 from physiopose.engine.cost import FrameProblem, cost_grad, cost_reference
 
 
@@ -62,7 +63,12 @@ def _eval(z, g, p, basis, xbuf, gbuf):
 
 
 @numba.njit(cache=True)
-def _lbfgs(z0, p, basis, m, max_iter, gtol, ftol):  # noqa: C901
+def lbfgs(  # noqa: C901
+    z0: np.ndarray, p: FrameProblem, basis: np.ndarray, m: int, max_iter: int, gtol: float, ftol: float
+) -> tuple[np.ndarray, float, int, int, int]:
+    """L-BFGS with memory ``m`` on the frame cost in preconditioned variables ``z`` (``x_j = basis_j z_j``) from
+    ``z0`` (36,): stops when ‖∇_z J‖∞ < ``gtol``, the relative decrease of J is below ``ftol``, the line search fails
+    or after ``max_iter`` iterations. Returns (x (36,), J, iterations, evaluations, status) as :class:`SolveResult`."""
     n = z0.shape[0]
     xbuf = np.empty(n)
     gbuf = np.empty(n)
@@ -206,7 +212,8 @@ def ray_basis(rays: np.ndarray, lateral_stiffness: np.ndarray, depth_stiffness: 
 
 
 @numba.njit(cache=True)
-def _to_z(x, basis):
+def to_z(x: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """``x`` (36,) → preconditioned variables ``z`` (36,) of ``basis`` (12, 3, 3)."""
     # inverse of _to_x for bases with orthogonal columns: z_c = (b_c · x) / ‖b_c‖²
     z = np.empty(x.shape[0])
     for j in range(basis.shape[0]):
@@ -226,22 +233,23 @@ _IDENTITY = np.tile(np.eye(3), (12, 1, 1))
 def solve(
     x0: np.ndarray,
     problem: FrameProblem,
-    history: int = 10,
-    max_iterations: int = 200,
-    gtol: float = 1e-5,
-    ftol: float = 2.220446049250313e-09,
+    history: int = DEFAULT_CONFIG.history,
+    max_iterations: int = DEFAULT_CONFIG.max_iterations,
+    gtol: float = DEFAULT_CONFIG.gtol,
+    ftol: float = DEFAULT_CONFIG.ftol,
     basis: np.ndarray | None = None,
 ) -> SolveResult:
-    """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS.
+    """Minimise the frame cost from ``x0`` (36,) with the compiled L-BFGS, by default with the settings the engine
+    uses (:class:`physiopose.engine.config.RefinementConfig`'s defaults).
 
     Args:
-        basis: optional ``(12, 3, 3)`` preconditioning bases with orthogonal columns (:func:`ray_basis`); the
-            gradient test ``gtol``
-            applies to the gradient in the preconditioned variables.
+        basis: optional ``(12, 3, 3)`` preconditioning bases with orthogonal columns (:func:`ray_basis`; the
+            engine's are :func:`physiopose.engine.step.preconditioner`'s); the gradient test ``gtol`` applies to the
+            gradient in the preconditioned variables. None: unpreconditioned.
     """
     b = _IDENTITY if basis is None else basis
-    z0 = _to_z(np.ascontiguousarray(x0, dtype=np.float64), b)
-    x, f, it, nfev, status = _lbfgs(z0, problem, b, history, max_iterations, gtol, ftol)
+    z0 = to_z(np.ascontiguousarray(x0, dtype=np.float64), b)
+    x, f, it, nfev, status = lbfgs(z0, problem, b, history, max_iterations, gtol, ftol)
     return SolveResult(x, float(f), int(it), int(nfev), int(status))
 
 

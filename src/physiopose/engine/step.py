@@ -4,7 +4,9 @@
 :func:`physiopose.engine.pipeline.refine_sequence` (a compiled loop over a recording) both run :func:`frame_step`, so
 that there is one definition of what a frame does (the steps are listed in :mod:`physiopose.engine.pipeline`'s
 docstring). Everything a stream remembers between frames lives in the arrays of a :class:`StepState`, which the compiled
-code updates in place; the parameters it reads per frame are the named entries of :func:`step_options`' vector.
+code updates in place; the parameters it reads per frame are a :class:`StepOptions` (:func:`step_options`), the cost's
+weights a :class:`physiopose.engine.cost.CostWeights`, the posture prior a :class:`PriorNetwork`: named fields, also in
+compiled code.
 
 The whole step (relabelling, filter, lines of sight, bone-ratio Kalman update, the frame problem, the L-BFGS
 solve and the carried landmarks) is compiled with numba, because calling a dozen small compiled functions and
@@ -14,7 +16,7 @@ NumPy operations from Python per frame cost more than the solve itself (``benchm
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -27,9 +29,8 @@ from physiopose.engine.cost import (
     FIXED_B,
     LIMB_A,
     LIMB_B,
-    S_TARGET,
     TORSO_LIMBS,
-    W_PRIOR,
+    CostWeights,
     FrameProblem,
     pairwise_angles,
 )
@@ -58,7 +59,7 @@ from physiopose.engine.skeleton import (
     fill_mid_points,
     swap_labels,
 )
-from physiopose.engine.solver import _lbfgs, _to_z, ray_basis
+from physiopose.engine.solver import lbfgs, ray_basis, to_z
 
 FIXED_SUM_PER_HEIGHT = 1.775
 """Summed fixed bone length S per metre of stature (step 6 of :mod:`physiopose.engine.pipeline`'s docstring)."""
@@ -74,95 +75,158 @@ _L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
 _SPINE_LIMB = [name for name, _, _ in LIMBS].index("spine")
 _PELVIS_LIMB = [name for name, _, _ in LIMBS].index("pelvis")
 
-# Named entries of the options vector (a flat array, so that compiled code can take it; filled by step_options).
-(
-    O_SWAP_CHECK,
-    O_SWAP_MARGIN,
-    O_MAX_RELABEL_FRAMES,
-    O_FACES_HIP_RAY,
-    O_INCLINATION_ONLY,
-    O_VISIBILITY_FLOOR,
-    O_LAMBDA3,
-    O_LAMBDA4,
-    O_W_SIGHT,
-    O_PRECONDITION_DEPTH,
-    O_HISTORY,
-    O_MAX_ITERATIONS,
-    O_GTOL,
-    O_FTOL,
-    O_MAX_INCLINATION,
-    O_MIN_CONFIDENCE,
-    O_MAX_RATIO_DEVIATION,
-    O_RATIO_MEASUREMENT_STD,
-    O_CONSISTENCY_GAIN,
-    O_S_HEIGHT,
-    O_FX,
-    O_FY,
-    O_CX,
-    O_CY,
-    O_WIDTH,
-    O_HEIGHT,
-    O_PRIOR_SIGMA,
-    O_PRIOR_TORSO,
-) = range(28)
-N_OPTIONS = 28
 
-# Named entries of StepState.scalars.
-(
-    S_HAS_PREV,
-    S_FILTER_STARTED,
-    S_RUN_UPPER,
-    S_RUN_LOWER,
-    S_WORLD_SUM,
-    S_WORLD_W,
-    S_HAS_PAIRS,
-    S_PRIOR_COUNT,
-    S_PRIOR_HEAD,
-) = range(9)
-N_SCALARS = 9
+class StepOptions(NamedTuple):
+    """The per-stream parameters :func:`frame_step` reads (a NamedTuple, so that compiled code reads them by name),
+    from :func:`step_options`. Angles in radians, lengths in metres, camera in pixels."""
 
-
-def step_options(config, fps: float, camera, height_m: float | None) -> np.ndarray:
-    """``(28,)`` options vector of :func:`frame_step` from a :class:`physiopose.engine.config.RefinementConfig`, the
-    stream's frame rate, its :class:`physiopose.engine.camera.Camera` and the person's height (None: BlazePose's
-    scale)."""
-    o = np.zeros(N_OPTIONS)
-    o[O_SWAP_CHECK] = float(config.swap_check)
-    o[O_SWAP_MARGIN] = config.swap_margin
-    o[O_MAX_RELABEL_FRAMES] = config.max_relabel_s * fps
-    o[O_FACES_HIP_RAY] = float(config.world_faces_hip_ray)
-    o[O_INCLINATION_ONLY] = float(config.world_inclination_only)
-    o[O_VISIBILITY_FLOOR] = config.visibility_floor
-    o[O_LAMBDA3], o[O_LAMBDA4] = config.lambda3, config.lambda4
-    o[O_W_SIGHT] = config.w_sight
-    o[O_PRECONDITION_DEPTH] = config.precondition_depth
-    o[O_HISTORY], o[O_MAX_ITERATIONS] = config.history, config.max_iterations
-    o[O_GTOL], o[O_FTOL] = config.gtol, config.ftol
-    o[O_MAX_INCLINATION] = np.radians(config.max_inclination_deg)
-    o[O_MIN_CONFIDENCE] = config.min_confidence
-    o[O_MAX_RATIO_DEVIATION] = config.max_ratio_deviation
-    o[O_RATIO_MEASUREMENT_STD] = config.ratio_measurement_std
-    o[O_CONSISTENCY_GAIN] = config.consistency_gain
-    o[O_S_HEIGHT] = FIXED_SUM_PER_HEIGHT * height_m if height_m else 0.0
-    o[O_FX], o[O_FY], o[O_CX], o[O_CY] = camera.fx, camera.fy, camera.cx, camera.cy
-    o[O_WIDTH], o[O_HEIGHT] = camera.width, camera.height
-    o[O_PRIOR_SIGMA] = config.prior_sigma
-    o[O_PRIOR_TORSO] = {"all": 2.0, "spine": 1.0, "none": 0.0}[config.prior_torso]
-    return o
+    swap_check: bool
+    """Relabel left/right where that agrees better with the previous frame (``RefinementConfig.swap_check``)."""
+    swap_margin: float
+    """A relabelling is adopted below this fraction of the given labels' disagreement."""
+    max_relabel_frames: float
+    """A relabelling that lasts longer than this many frames restarts the track (``max_relabel_s`` × fps)."""
+    faces_hip_ray: bool
+    """Turn the world landmarks to face the hip mid-point's line of sight."""
+    inclination_only: bool
+    """Keep only the world limbs' inclinations out of the image plane."""
+    visibility_floor: float
+    """ρ = min(1, (v / floor)²) below it (0: off)."""
+    lambda3: float
+    """λ3 of the lines of sight' weights ``λ3·f(v)``."""
+    lambda4: float
+    """λ4 of ``f(v) = ½ + ½·exp(−λ4·(1 − v))``."""
+    precondition_depth: float
+    """The preconditioner's nominal stiffness along the lines of sight."""
+    history: int
+    """L-BFGS memory."""
+    max_iterations: int
+    """L-BFGS iteration cap."""
+    gtol: float
+    """L-BFGS gradient tolerance."""
+    ftol: float
+    """L-BFGS relative cost-decrease tolerance."""
+    max_inclination: float
+    """Bones inclined more than this out of the image plane are not measured (radians)."""
+    min_confidence: float
+    """Ratio measurements below this confidence are not used."""
+    max_ratio_deviation: float
+    """Ratio measurements farther than this fraction from the initial ratio are rejected."""
+    ratio_measurement_std: float
+    """The Kalman filter's measurement noise (relative)."""
+    consistency_gain: float
+    """g of the ratio terms' gains ``1 + g·(1 − σ/σ0)``."""
+    s_height: float
+    """``S_target = 1.775·height`` when the height is given, else 0 (BlazePose's scale)."""
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: float
+    height: float
+    prior_sigma: float
+    """σ_P of the posture prior's weights ``c = ω / (1 + σ²/σ_P²)``."""
+    prior_torso: int
+    """Posture prior on the torso segments: 2 all, 1 the spine only, 0 none."""
 
 
-@dataclass
-class StepState:
-    """What a stream remembers between frames (arrays updated in place by the compiled step).
+PRIOR_TORSO = {"all": 2, "spine": 1, "none": 0}
+"""``RefinementConfig.prior_torso`` → :attr:`StepOptions.prior_torso`."""
 
-    The bone-ratio Kalman state is the estimator's own :class:`physiopose.engine.bones.BoneRatioState` arrays.
+
+def step_options(config, fps: float, camera, height_m: float | None) -> StepOptions:
+    """:class:`StepOptions` from a :class:`physiopose.engine.config.RefinementConfig`, the stream's frame rate, its
+    :class:`physiopose.engine.camera.Camera` and the person's height (None: BlazePose's scale). Every field has one
+    type whatever the inputs' (one compiled specialisation)."""
+    return StepOptions(
+        swap_check=bool(config.swap_check),
+        swap_margin=float(config.swap_margin),
+        max_relabel_frames=float(config.max_relabel_s * fps),
+        faces_hip_ray=bool(config.world_faces_hip_ray),
+        inclination_only=bool(config.world_inclination_only),
+        visibility_floor=float(config.visibility_floor),
+        lambda3=float(config.lambda3),
+        lambda4=float(config.lambda4),
+        precondition_depth=float(config.precondition_depth),
+        history=int(config.history),
+        max_iterations=int(config.max_iterations),
+        gtol=float(config.gtol),
+        ftol=float(config.ftol),
+        max_inclination=float(np.radians(config.max_inclination_deg)),
+        min_confidence=float(config.min_confidence),
+        max_ratio_deviation=float(config.max_ratio_deviation),
+        ratio_measurement_std=float(config.ratio_measurement_std),
+        consistency_gain=float(config.consistency_gain),
+        s_height=float(FIXED_SUM_PER_HEIGHT * height_m) if height_m else 0.0,
+        fx=float(camera.fx),
+        fy=float(camera.fy),
+        cx=float(camera.cx),
+        cy=float(camera.cy),
+        width=float(camera.width),
+        height=float(camera.height),
+        prior_sigma=float(config.prior_sigma),
+        prior_torso=PRIOR_TORSO[config.prior_torso],
+    )
+
+
+STREAM_SCALARS = np.dtype(
+    [
+        ("has_prev", np.float64),  # the previous frame's solution is valid (1) or not (0)
+        ("filter_started", np.float64),  # the low-pass has been started since the last gap
+        ("run_upper", np.float64),  # frames the upper body has been relabelled in a row
+        ("run_lower", np.float64),  # … the lower body
+        ("world_sum", np.float64),  # the world scale's running weighted sum of summed fixed bones
+        ("world_w", np.float64),  # … and of weights
+        ("has_pairs", np.float64),  # the previous frame's limb-pair angles are valid
+        ("prior_count", np.float64),  # frames in the prior's ring buffer since the last gap
+        ("prior_head", np.float64),  # the ring buffer's newest slot
+    ]
+)
+"""The named scalars a stream carries between frames (one record of :attr:`StepState.scalars`, read and written by
+name in compiled code)."""
+
+
+class PriorNetwork(NamedTuple):
+    """The posture prior as the compiled step takes it (:func:`physiopose.engine.pipeline.prior_arrays`)."""
+
+    weights: tuple
+    """Per layer ``(in, out)`` float32."""
+    biases: tuple
+    """Per layer ``(out,)`` float32."""
+    mean: np.ndarray
+    """(F,) input standardisation."""
+    std: np.ndarray
+    """(F,)."""
+    tap_offsets: np.ndarray
+    """(K,) int64 delays of the input taps in frames."""
+
+
+class StepState(NamedTuple):
+    """What a stream remembers between frames: arrays that the compiled step updates in place.
+
+    The filter's arrays are a :class:`physiopose.engine.filtering.StreamingLowpass`'s; the bone-ratio Kalman state
+    is the estimator's own :class:`physiopose.engine.bones.BoneRatioState` arrays (shared, so the estimator sees
+    every update).
     """
 
-    filter: StreamingLowpass
-    estimator: BoneRatioEstimator
+    filter_sos: np.ndarray
+    """(S, 6) the low-pass's second-order sections."""
+    filter_zi: np.ndarray
+    """(S, 2) their steady state for a unit input."""
+    filter_state: np.ndarray
+    """(S, 2, 165) their delays."""
+    ratios: np.ndarray
+    """(8,) bone-length ratios (Kalman means)."""
+    variances: np.ndarray
+    """(8,) their variances."""
+    n_updates: np.ndarray
+    """(8,) measurements taken per ratio."""
+    process_variance: np.ndarray
+    """(8,) the random walk's variance per frame."""
+    prior_std: np.ndarray
+    """(8,) the anthropometric prior's standard deviation."""
     scalars: np.ndarray
-    """(9,) the S_* entries: previous solution valid, filter started, relabelled-run lengths, scale running sums,
-    previous pair angles valid, frames in the prior's buffer since the last gap and the buffer's newest slot."""
+    """(1,) record of :data:`STREAM_SCALARS`."""
     prev_x: np.ndarray
     """(36,) previous frame's solution (camera frame, metres)."""
     prev_pairs: np.ndarray
@@ -177,14 +241,22 @@ class StepState:
 
     @classmethod
     def new(cls, config, fps: float, estimator: BoneRatioEstimator, prior_len: int = 1) -> StepState:
+        """A stream's start: filter delays zero, the world scale's running mean started from its prior."""
         lowpass = StreamingLowpass(fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
-        scalars = np.zeros(N_SCALARS)
+        scalars = np.zeros(1, dtype=STREAM_SCALARS)
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
-        scalars[S_WORLD_SUM] = config.world_scale_prior * config.world_scale_prior_weight
-        scalars[S_WORLD_W] = config.world_scale_prior_weight
+        scalars["world_sum"] = config.world_scale_prior * config.world_scale_prior_weight
+        scalars["world_w"] = config.world_scale_prior_weight
+        s = estimator.state
         return cls(
-            lowpass,
-            estimator,
+            lowpass.sos,
+            lowpass.zi,
+            lowpass.state,
+            s.ratios,
+            s.variances,
+            s.n_updates,
+            estimator.process_variance,
+            estimator.prior_std,
             scalars,
             np.zeros(3 * N_JOINTS),
             np.zeros((3, ANGLE_LIMB_PAIRS.shape[0])),
@@ -193,56 +265,74 @@ class StepState:
             np.zeros((max(1, int(prior_len)), N_JOINTS, 2)),
         )
 
-    def arrays(self) -> tuple:
-        """The ``state`` tuple of :func:`frame_setup` and :func:`frame_step`: (filter sections, steady state,
-        delays, ratios, variances, n_updates, process variance, prior std, scalars, prev_x, prev_pairs, ref_2d,
-        ref_dirs, prior buffer)."""
-        s = self.estimator.state
-        e = self.estimator
-        return (
-            self.filter.sos,
-            self.filter.zi,
-            self.filter.state,
-            s.ratios,
-            s.variances,
-            s.n_updates,
-            e.process_variance,
-            e.prior_std,
-            self.scalars,
-            self.prev_x,
-            self.prev_pairs,
-            self.ref_2d,
-            self.ref_dirs,
-            self.prior_buf,
-        )
+
+class StepCarry(NamedTuple):
+    """What :func:`frame_setup` hands to :func:`frame_finish` around the solve."""
+
+    option: int
+    """The relabelling (0 none, bit 0 upper, bit 1 lower body)."""
+    s_target: float
+    """The gauge's summed fixed bones (metres)."""
+    s_world_mean: float
+    """The world landmarks' running summed fixed bones."""
+    world_filtered: np.ndarray
+    """(33, 3) the filtered (and turned) world landmarks."""
+    world_points: np.ndarray
+    """(14, 3) their joints and mid-points."""
+    filtered_pairs: np.ndarray
+    """(8,) the filtered world's body-angle limb-pair angles."""
+    raw_pairs: np.ndarray
+    """(8,) the raw world's."""
+
+
+class SequenceOutput(NamedTuple):
+    """:func:`sequence_steps`' outputs, written per frame."""
+
+    world: np.ndarray
+    """(T, 33, 3) hip-centred refined landmarks."""
+    camera_frame: np.ndarray
+    """(T, 33, 3) camera-frame refined landmarks."""
+    ratio_history: np.ndarray
+    """(T, 8) bone ratios after each frame."""
+    option: np.ndarray
+    """(T,) relabelling option."""
+    cost: np.ndarray
+    """(T,) converged cost."""
+    iterations: np.ndarray
+    """(T,) solver iterations."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
 def frame_missing(scalars: np.ndarray) -> None:
     """A frame with no person: the filter restarts at the next frame, the solve starts again from the world
-    landmarks, and relabelling starts over."""
-    scalars[S_FILTER_STARTED] = 0.0
-    scalars[S_HAS_PREV] = 0.0
-    scalars[S_RUN_UPPER] = 0.0
-    scalars[S_RUN_LOWER] = 0.0
-    scalars[S_PRIOR_COUNT] = 0.0
+    landmarks, and relabelling starts over. ``scalars``: :attr:`StepState.scalars`."""
+    sc = scalars[0]
+    sc.filter_started = 0.0
+    sc.has_prev = 0.0
+    sc.run_upper = 0.0
+    sc.run_lower = 0.0
+    sc.prior_count = 0.0
 
 
 @numba.njit(cache=True)
-def frame_setup(n_raw, w_raw, v, opts, weights_base, state, prior):
+def frame_setup(
+    n_raw: np.ndarray,
+    w_raw: np.ndarray,
+    v: np.ndarray,
+    opts: StepOptions,
+    weights: CostWeights,
+    state: StepState,
+    prior: PriorNetwork,
+) -> tuple[FrameProblem, np.ndarray, np.ndarray, StepCarry]:
     """Steps 1–5 of :mod:`physiopose.engine.pipeline` up to the solve: ``(33, 2)`` normalized, ``(33, 3)`` world and
-    ``(33,)`` visibility of a detected frame → (problem, x0 (36,), basis (12, 3, 3), carry) with carry =
-    (option index of the relabelling, s_target, s_world_mean, filtered world (33, 3), its points (14, 3),
-    filtered and raw pair angles (8,) each). Updates the state arrays in place. ``prior`` is the posture prior's
-    (weights, biases, mean, std, tap offsets in frames) (:func:`physiopose.engine.pipeline.prior_arrays`)."""
-    sos, zi, fstate, ratios, variances, n_updates, q, prior_std, scalars, prev_x, prev_pairs, ref_2d, ref_dirs = state[
-        :13
-    ]
-    prior_buf = state[13]
-    option, n, w, vis = _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs)
-    prior_mu, prior_sigma = _posture_prior(n, opts, scalars, prior_buf, prior, weights_base[W_PRIOR] > 0.0)
-    n_f, w_f = _lowpass(n, w, sos, zi, fstate, scalars)
+    ``(33,)`` visibility of a detected frame → (problem, x0 (36,), basis (12, 3, 3), carry). Updates ``state`` in
+    place. ``weights.w_prior`` 0 switches the posture prior off."""
+    sc = state.scalars[0]
+    ratios, prev_x = state.ratios, state.prev_x
+    option, n, w, vis = _relabel(n_raw, w_raw, v, opts, sc, state.ref_2d, state.ref_dirs)
+    prior_mu, prior_sigma = _posture_prior(n, opts, sc, state.prior_buf, prior, weights.w_prior > 0.0)
+    n_f, w_f = _lowpass(n, w, state.filter_sos, state.filter_zi, state.filter_state, sc)
     rays, w_f = _lines_of_sight(n_f, w_f, opts)
     wj = np.empty((N_JOINTS, 3))
     w_raw_j = np.empty((N_JOINTS, 3))
@@ -251,19 +341,19 @@ def frame_setup(n_raw, w_raw, v, opts, weights_base, state, prior):
         wj[j] = w_f[JOINTS[j]]
         w_raw_j[j] = w[JOINTS[j]]
         vj[j] = vis[JOINTS[j]]
-    factors, gains = _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n_updates, q, prior_std)
-    s_target, s_world_mean = _scale_target(wj, vj, scalars, opts)
+    factors, gains = _bone_ratio_update(wj, vj, rays, sc, opts, state)
+    s_target, s_world_mean = _scale_target(wj, vj, sc, opts)
     problem, wpts, filt_pairs, raw_pairs = _problem(
-        rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs, prior_mu,
+        rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights, sc, state.prev_pairs, prior_mu,
         prior_sigma,
     )  # fmt: skip
-    x0 = prev_x.copy() if scalars[S_HAS_PREV] != 0.0 else initial_guess(rays, wj)
-    basis = _preconditioner(x0, problem, opts)
-    return problem, x0, basis, (option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs)
+    x0 = prev_x.copy() if sc.has_prev != 0.0 else initial_guess(rays, wj)
+    basis = preconditioner(x0, problem, opts)
+    return problem, x0, basis, StepCarry(option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs)
 
 
 @numba.njit(cache=True)
-def _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs):
+def _relabel(n_raw, w_raw, v, opts, sc, ref_2d, ref_dirs):
     """Step 1: the left/right labelling of the raw input that agrees best with the previous frame's input as
     relabelled (:func:`_label_scores`), adopted only if its disagreement is below ``swap_margin`` × the given
     labels'. BlazePose's own swaps are short-lived: a relabelling that persists beyond ``max_relabel_s`` means that
@@ -271,19 +361,19 @@ def _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs):
     BlazePose's labels. Returns (option, relabelled (33, 2), (33, 3), (33,)); ``ref_2d``/``ref_dirs`` become this
     frame's."""
     option = 0
-    if opts[O_SWAP_CHECK] != 0.0 and scalars[S_HAS_PREV] != 0.0:
+    if opts.swap_check and sc.has_prev != 0.0:
         scores = _label_scores(n_raw, w_raw, v, ref_2d, ref_dirs, SWAP_PERMS)
         best = int(np.argmin(scores))
-        if best != 0 and scores[best] < opts[O_SWAP_MARGIN] * scores[0]:
+        if best != 0 and scores[best] < opts.swap_margin * scores[0]:
             option = best
-        scalars[S_RUN_UPPER] = scalars[S_RUN_UPPER] + 1.0 if option & 1 else 0.0
-        scalars[S_RUN_LOWER] = scalars[S_RUN_LOWER] + 1.0 if option & 2 else 0.0
-        if max(scalars[S_RUN_UPPER], scalars[S_RUN_LOWER]) > opts[O_MAX_RELABEL_FRAMES]:
+        sc.run_upper = sc.run_upper + 1.0 if option & 1 else 0.0
+        sc.run_lower = sc.run_lower + 1.0 if option & 2 else 0.0
+        if max(sc.run_upper, sc.run_lower) > opts.max_relabel_frames:
             option = 0
-            scalars[S_RUN_UPPER] = 0.0
-            scalars[S_RUN_LOWER] = 0.0
-            scalars[S_FILTER_STARTED] = 0.0
-            scalars[S_HAS_PREV] = 0.0
+            sc.run_upper = 0.0
+            sc.run_lower = 0.0
+            sc.filter_started = 0.0
+            sc.has_prev = 0.0
     perm = _LANDMARK_PERMS[option]
     n = np.empty((N_LANDMARKS, 2))
     w = np.empty((N_LANDMARKS, 3))
@@ -301,20 +391,20 @@ def _relabel(n_raw, w_raw, v, opts, scalars, ref_2d, ref_dirs):
 
 
 @numba.njit(cache=True)
-def _posture_prior(n, opts, scalars, buf, prior, active):
+def _posture_prior(n, opts, sc, buf, prior, active):
     """Step 1b: this frame's relabelled joints, in focal-plane coordinates ``((x·W − c_x)/f_x, (y·H − c_y)/f_y)``,
     into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
     predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive)."""
-    weights, biases, mean, std, offsets = prior
+    offsets = prior.tap_offsets
     size = buf.shape[0]
-    head = (int(scalars[S_PRIOR_HEAD]) + 1) % size
+    head = (int(sc.prior_head) + 1) % size
     for j in range(N_JOINTS):
-        buf[head, j, 0] = (n[JOINTS[j], 0] * opts[O_WIDTH] - opts[O_CX]) / opts[O_FX]
-        buf[head, j, 1] = (n[JOINTS[j], 1] * opts[O_HEIGHT] - opts[O_CY]) / opts[O_FY]
-    scalars[S_PRIOR_HEAD] = head
-    count = min(scalars[S_PRIOR_COUNT] + 1.0, size)
-    scalars[S_PRIOR_COUNT] = count
+        buf[head, j, 0] = (n[JOINTS[j], 0] * opts.width - opts.cx) / opts.fx
+        buf[head, j, 1] = (n[JOINTS[j], 1] * opts.height - opts.cy) / opts.fy
+    sc.prior_head = head
+    count = min(sc.prior_count + 1.0, size)
+    sc.prior_count = count
     n_limbs = LIMB_A.shape[0]
     if not active:
         return np.zeros(n_limbs), np.full(n_limbs, np.inf)
@@ -322,20 +412,20 @@ def _posture_prior(n, opts, scalars, buf, prior, active):
     for k in range(offsets.shape[0]):
         back = min(offsets[k], int(count) - 1)
         taps[0, k] = buf[(head - back) % size]
-    mu, sigma = mlp_forward(prior_features(taps), weights, biases, mean, std)
+    mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
     return mu[0], sigma[0]
 
 
 @numba.njit(cache=True)
-def _lowpass(n, w, sos, zi, fstate, scalars):
+def _lowpass(n, w, sos, zi, fstate, sc):
     """Step 2: one sample of the causal low-pass (:mod:`physiopose.engine.filtering`) on normalized x, y and world x,
     y, z; the first sample of a stream or after a gap starts it at steady state. Returns filtered (33, 2), (33, 3)."""
     x = np.empty(N_LANDMARKS * 5)
     x[: 2 * N_LANDMARKS] = n.reshape(-1)
     x[2 * N_LANDMARKS :] = w.reshape(-1)
-    if scalars[S_FILTER_STARTED] == 0.0:
+    if sc.filter_started == 0.0:
         sos_restart(zi, fstate, x)
-        scalars[S_FILTER_STARTED] = 1.0
+        sc.filter_started = 1.0
     y = np.empty_like(x)
     sos_step(sos, fstate, x, y)
     n_f = np.empty((N_LANDMARKS, 2))
@@ -354,13 +444,13 @@ def _lines_of_sight(n_f, w_f, opts):
     optical axis to the hip mid-point's line of sight (``world_faces_hip_ray``). Returns rays (12, 3), world (33, 3)."""
     rays = np.empty((N_JOINTS, 3))
     for j in range(N_JOINTS):
-        rx = (n_f[JOINTS[j], 0] * opts[O_WIDTH] - opts[O_CX]) / opts[O_FX]
-        ry = (n_f[JOINTS[j], 1] * opts[O_HEIGHT] - opts[O_CY]) / opts[O_FY]
+        rx = (n_f[JOINTS[j], 0] * opts.width - opts.cx) / opts.fx
+        ry = (n_f[JOINTS[j], 1] * opts.height - opts.cy) / opts.fy
         rn = np.sqrt(rx * rx + ry * ry + 1.0)
         rays[j, 0], rays[j, 1], rays[j, 2] = rx / rn, ry / rn, 1.0 / rn
-    if opts[O_FACES_HIP_RAY] == 0.0:
+    if not opts.faces_hip_ray:
         return rays, w_f
-    rot = _look_at(0.5 * (rays[J_L_HIP] + rays[J_R_HIP]))
+    rot = look_at(0.5 * (rays[J_L_HIP] + rays[J_R_HIP]))
     turned = np.empty((N_LANDMARKS, 3))
     for i in range(N_LANDMARKS):
         for r in range(3):
@@ -369,7 +459,7 @@ def _lines_of_sight(n_f, w_f, opts):
 
 
 @numba.njit(cache=True)
-def _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n_updates, q, prior_std):
+def _bone_ratio_update(wj, vj, rays, sc, opts, state):
     """Step 4: arm elevations from the world joints (humerothoracic, as :mod:`physiopose.engine.angles` defines them) →
     torso factors u(β) (:mod:`physiopose.engine.scapulohumeral`); this frame's ratio measurements at the previous
     solution's depths (ones before there is one) and one Kalman update (:mod:`physiopose.engine.bones`).
@@ -379,39 +469,39 @@ def _bone_ratio_update(wj, vj, rays, prev_x, scalars, opts, ratios, variances, n
         angle_between(wj[_L_EL] - wj[J_L_SHOULDER], down), angle_between(wj[_R_EL] - wj[J_R_SHOULDER], down)
     )
     depth = np.ones(N_JOINTS)
-    if scalars[S_HAS_PREV] != 0.0:
+    if sc.has_prev != 0.0:
         for j in range(N_JOINTS):
-            depth[j] = prev_x[3 * j + 2]
+            depth[j] = state.prev_x[3 * j + 2]
     focal = np.empty((N_JOINTS, 2))
     for j in range(N_JOINTS):
         focal[j, 0] = rays[j, 0] / rays[j, 2]
         focal[j, 1] = rays[j, 1] / rays[j, 2]
     m_ratios, m_conf = measure_ratio_arrays(
-        focal, depth, wj, vj, factors, ratios, opts[O_MAX_INCLINATION], opts[O_MIN_CONFIDENCE],
-        opts[O_MAX_RATIO_DEVIATION],
+        focal, depth, wj, vj, factors, state.ratios, opts.max_inclination, opts.min_confidence,
+        opts.max_ratio_deviation,
     )  # fmt: skip
     kalman_update(
-        ratios, variances, n_updates, q, m_ratios, m_conf, opts[O_MIN_CONFIDENCE], opts[O_RATIO_MEASUREMENT_STD]
-    )
-    return factors, ratio_consistency_gains(variances, prior_std, opts[O_CONSISTENCY_GAIN])
+        state.ratios, state.variances, state.n_updates, state.process_variance, m_ratios, m_conf,
+        opts.min_confidence, opts.ratio_measurement_std,
+    )  # fmt: skip
+    return factors, ratio_consistency_gains(state.variances, state.prior_std, opts.consistency_gain)
 
 
 @numba.njit(cache=True)
-def _scale_target(wj, vj, scalars, opts):
+def _scale_target(wj, vj, sc, opts):
     """Step 6's target: ``S_target = 1.775·height`` if the height is given, else the running mean of the world
     joints' summed fixed bones weighted by (mean joint visibility)⁴ (BlazePose shrinks the skeleton it is unsure
     of), started from a prior. Returns (S_target, running mean)."""
     weight = (vj.sum() / N_JOINTS) ** 4
-    scalars[S_WORLD_SUM] += weight * fixed_bone_sum_joints(wj)
-    scalars[S_WORLD_W] += weight
-    s_world_mean = scalars[S_WORLD_SUM] / scalars[S_WORLD_W]
-    return (opts[O_S_HEIGHT] if opts[O_S_HEIGHT] > 0.0 else s_world_mean), s_world_mean
+    sc.world_sum += weight * fixed_bone_sum_joints(wj)
+    sc.world_w += weight
+    s_world_mean = sc.world_sum / sc.world_w
+    return (opts.s_height if opts.s_height > 0.0 else s_world_mean), s_world_mean
 
 
 @numba.njit(cache=True)
 def _problem(
-    rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights_base, scalars, prev_pairs, prior_mu,
-    prior_sigma,
+    rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights, sc, prev_pairs, prior_mu, prior_sigma,
 ):  # fmt: skip
     """Step 5: the frame's :class:`physiopose.engine.cost.FrameProblem` — line-of-sight weights ``λ3·f(v)`` and ``ρ``,
     world limb directions (their inclinations only, with ``world_inclination_only``) and weights, the world
@@ -421,9 +511,9 @@ def _problem(
     ``c = ω / (1 + σ²/σ_P²)`` (zeros without a prior).
     Returns (problem, world points (14, 3), filtered and raw pair angles (8,))."""
     rho = np.ones(N_JOINTS)
-    if opts[O_VISIBILITY_FLOOR] > 0.0:
+    if opts.visibility_floor > 0.0:
         for j in range(N_JOINTS):
-            rho[j] = min(1.0, (vj[j] / opts[O_VISIBILITY_FLOOR]) ** 2)
+            rho[j] = min(1.0, (vj[j] / opts.visibility_floor) ** 2)
     rho_pts = np.empty(N_POINTS)
     rho_pts[:N_JOINTS] = rho
     rho_pts[P_SHOULDER_MID] = min(rho[J_L_SHOULDER], rho[J_R_SHOULDER])
@@ -439,7 +529,7 @@ def _problem(
         kw_n[li] = np.sqrt(kw[li, 0] ** 2 + kw[li, 1] ** 2 + kw[li, 2] ** 2)
         kw_u[li] = kw[li] / kw_n[li]
         limb_w[li] = min(rho_pts[LIMB_A[li]], rho_pts[LIMB_B[li]])
-    if opts[O_INCLINATION_ONLY] != 0.0:
+    if opts.inclination_only:
         kw_u = inclination_dirs(kw_u, rays)
         for li in range(n_limbs):
             kw[li] = kw_u[li] * kw_n[li]
@@ -447,16 +537,14 @@ def _problem(
     raw_pairs = _pair_angles(w_raw_j)
     n_pairs = ANGLE_LIMB_PAIRS.shape[0]
     rate_targets = np.full(n_pairs, np.nan)
-    if scalars[S_HAS_PAIRS] != 0.0 and scalars[S_HAS_PREV] != 0.0:
+    if sc.has_pairs != 0.0 and sc.has_prev != 0.0:
         for k in range(n_pairs):
             rate_targets[k] = prev_pairs[0, k] + _agreed_change_one(
                 filt_pairs[k] - prev_pairs[1, k], raw_pairs[k] - prev_pairs[2, k]
             )
-    weights = weights_base.copy()
-    weights[S_TARGET] = s_target
     sight_a = np.empty(N_JOINTS)
     for j in range(N_JOINTS):
-        sight_a[j] = opts[O_LAMBDA3] * (0.5 + 0.5 * np.exp(-opts[O_LAMBDA4] * (1.0 - vj[j])))
+        sight_a[j] = opts.lambda3 * (0.5 + 0.5 * np.exp(-opts.lambda4 * (1.0 - vj[j])))
     n_fixed = FIXED_BONE_TYPE_INDEX.shape[0]
     bone_target = np.empty(n_fixed)
     bone_gain = np.empty(n_fixed)
@@ -468,10 +556,10 @@ def _problem(
     for t in range(_TORSO_STATE.shape[0]):
         torso_target[t] = ratios[_TORSO_STATE[t]] * factors[t]
         torso_gain[t] = gains[_TORSO_STATE[t]]
-    prior_dirs, prior_w = _prior_targets(prior_mu, prior_sigma, rays, kw_u, limb_w, opts, weights_base[W_PRIOR] > 0.0)
+    prior_dirs, prior_w = _prior_targets(prior_mu, prior_sigma, rays, kw_u, limb_w, opts, weights.w_prior > 0.0)
     problem = FrameProblem(
         rays, sight_a, rho, kw_u, limb_w, pairwise_angles(kw), bone_target, bone_gain, torso_target, torso_gain,
-        weights, rate_targets, prior_dirs, prior_w,
+        rate_targets, prior_dirs, prior_w, weights, s_target,
     )  # fmt: skip
     return problem, wpts, filt_pairs, raw_pairs
 
@@ -486,19 +574,19 @@ def _prior_targets(prior_mu, prior_sigma, rays, world_dirs, limb_w, opts, active
     if not active:
         return np.zeros((n_limbs, 3)), prior_w
     prior_dirs = directions_with_inclinations(prior_mu, rays, world_dirs)
-    s2 = opts[O_PRIOR_SIGMA] ** 2
+    s2 = opts.prior_sigma**2
     for li in range(n_limbs):
         prior_w[li] = limb_w[li] / (1.0 + prior_sigma[li] ** 2 / s2)
-    if opts[O_PRIOR_TORSO] < 2.0:
+    if opts.prior_torso < 2:
         for t in range(TORSO_LIMBS.shape[0]):
-            if not (opts[O_PRIOR_TORSO] == 1.0 and TORSO_LIMBS[t] == _SPINE_LIMB):
+            if not (opts.prior_torso == 1 and TORSO_LIMBS[t] == _SPINE_LIMB):
                 prior_w[TORSO_LIMBS[t]] = 0.0
         prior_w[_PELVIS_LIMB] = 0.0
     return prior_dirs, prior_w
 
 
 @numba.njit(cache=True)
-def _preconditioner(x0, problem, opts):
+def preconditioner(x0, problem, opts):
     """The solver's per-joint bases (:func:`physiopose.engine.solver.ray_basis`): the line-of-sight term's curvature
     across each ray, ``2·w_S·ρ·max(a(1 − a), 0.05) / (K·‖x0‖²)`` plus the nominal ``precondition_depth``, and the
     nominal one along it."""
@@ -507,30 +595,30 @@ def _preconditioner(x0, problem, opts):
         d2 = x0[3 * j] ** 2 + x0[3 * j + 1] ** 2 + x0[3 * j + 2] ** 2
         a = problem.sight_a[j]
         h_lat[j] = (
-            2 * opts[O_W_SIGHT] * problem.sight_rho[j] * max(a * (1 - a), 0.05) / (N_JOINTS * d2)
-            + opts[O_PRECONDITION_DEPTH]
+            2 * problem.weights.w_sight * problem.sight_rho[j] * max(a * (1 - a), 0.05) / (N_JOINTS * d2)
+            + opts.precondition_depth
         )
-    return ray_basis(problem.rays, h_lat, opts[O_PRECONDITION_DEPTH])
+    return ray_basis(problem.rays, h_lat, opts.precondition_depth)
 
 
 @numba.njit(cache=True)
-def frame_finish(x, carry, state, out_world, out_cam):
+def frame_finish(x: np.ndarray, carry: StepCarry, state: StepState, out_world: np.ndarray, out_cam: np.ndarray) -> None:
     """Steps 6–7 of :mod:`physiopose.engine.pipeline` after the solve: scale ``x`` (36,) to S = S_target about the
     camera centre, remember it, and write all 33 landmarks (camera frame and hip-centred world) into ``out_cam`` and
     ``out_world`` (33, 3)."""
-    option, s_target, s_world_mean, w_f, wpts, filt_pairs, raw_pairs = carry
-    scalars, prev_x, prev_pairs = state[8], state[9], state[10]
+    s_target, w_f, wpts = carry.s_target, carry.world_filtered, carry.world_points
+    sc, prev_x, prev_pairs = state.scalars[0], state.prev_x, state.prev_pairs
     joints = x.reshape(N_JOINTS, 3) * (s_target / fixed_bone_sum_joints(x.reshape(N_JOINTS, 3)))
     prev_x[:] = joints.reshape(-1)
-    scalars[S_HAS_PREV] = 1.0
+    sc.has_prev = 1.0
     prev_pairs[0] = _pair_angles(joints)
-    prev_pairs[1] = filt_pairs
-    prev_pairs[2] = raw_pairs
-    scalars[S_HAS_PAIRS] = 1.0
+    prev_pairs[1] = carry.filtered_pairs
+    prev_pairs[2] = carry.raw_pairs
+    sc.has_pairs = 1.0
     pts = _points(joints)
     for j in range(N_JOINTS):
         out_cam[JOINTS[j]] = joints[j]
-    carry_scale = s_target / s_world_mean
+    carry_scale = s_target / carry.s_world_mean
     for c in range(CARRIED.shape[0]):
         par = CARRIED_PARENTS[c]
         out_cam[CARRIED[c]] = pts[par] + carry_scale * (w_f[CARRIED[c]] - wpts[par])
@@ -539,36 +627,51 @@ def frame_finish(x, carry, state, out_world, out_cam):
 
 
 @numba.njit(cache=True)
-def frame_step(n_raw, w_raw, v, opts, weights_base, state, prior, out_world, out_cam):
+def frame_step(
+    n_raw: np.ndarray,
+    w_raw: np.ndarray,
+    v: np.ndarray,
+    opts: StepOptions,
+    weights: CostWeights,
+    state: StepState,
+    prior: PriorNetwork,
+    out_world: np.ndarray,
+    out_cam: np.ndarray,
+) -> tuple[int, float, int]:
     """One detected frame with the compiled L-BFGS: :func:`frame_setup`, solve, :func:`frame_finish`.
 
     Returns:
         (relabelling option: 0 none, bit 0 upper, bit 1 lower body; converged cost; iterations).
     """
-    problem, x0, basis, carry = frame_setup(n_raw, w_raw, v, opts, weights_base, state, prior)
-    z0 = _to_z(x0, basis)
-    x, f, it, _, _ = _lbfgs(
-        z0, problem, basis, int(opts[O_HISTORY]), int(opts[O_MAX_ITERATIONS]), opts[O_GTOL], opts[O_FTOL]
-    )
+    problem, x0, basis, carry = frame_setup(n_raw, w_raw, v, opts, weights, state, prior)
+    z0 = to_z(x0, basis)
+    x, f, it, _, _ = lbfgs(z0, problem, basis, opts.history, opts.max_iterations, opts.gtol, opts.ftol)
     frame_finish(x, carry, state, out_world, out_cam)
-    return carry[0], f, it
+    return carry.option, f, it
 
 
 @numba.njit(cache=True)
-def sequence_steps(normalized, world, visibility, detected, opts, weights_base, state, prior, out):
-    """:func:`frame_step` over frames ``(T, 33, 2)``, ``(T, 33, 3)``, ``(T, 33)`` with ``detected`` (T,) bool;
-    writes ``out`` = (world, camera frame (T, 33, 3), ratio history (T, 8), relabelling option (T,), cost (T,),
-    iterations (T,)) of each frame (undetected frames' landmarks, cost and iterations are left as they are)."""
-    out_world, out_cam, history, option, cost, iterations = out
-    scalars, ratios = state[8], state[3]
+def sequence_steps(
+    normalized: np.ndarray,
+    world: np.ndarray,
+    visibility: np.ndarray,
+    detected: np.ndarray,
+    opts: StepOptions,
+    weights: CostWeights,
+    state: StepState,
+    prior: PriorNetwork,
+    out: SequenceOutput,
+) -> None:
+    """:func:`frame_step` over frames ``(T, 33, 2)``, ``(T, 33, 3)``, ``(T, 33)`` with ``detected`` (T,) bool; writes
+    ``out`` for each frame (undetected frames' landmarks, cost and iterations are left as they are)."""
     for t in range(normalized.shape[0]):
         if detected[t]:
-            option[t], cost[t], iterations[t] = frame_step(
-                normalized[t], world[t], visibility[t], opts, weights_base, state, prior, out_world[t], out_cam[t]
+            out.option[t], out.cost[t], out.iterations[t] = frame_step(
+                normalized[t], world[t], visibility[t], opts, weights, state, prior, out.world[t], out.camera_frame[t]
             )
         else:
-            frame_missing(scalars)
-        history[t] = ratios
+            frame_missing(state.scalars)
+        out.ratio_history[t] = state.ratios
 
 
 def swapped_of(option: int) -> tuple[bool, bool]:
@@ -775,7 +878,7 @@ def directions_with_inclinations(wz: np.ndarray, rays: np.ndarray, fallback_dirs
 
 
 @numba.njit(cache=True)
-def _look_at(direction: np.ndarray) -> np.ndarray:
+def look_at(direction: np.ndarray) -> np.ndarray:
     """Rotation taking the optical axis (0, 0, 1) to ``direction`` by the shortest arc (Rodrigues)."""
     d = direction / np.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
     s = np.sqrt(d[0] ** 2 + d[1] ** 2)  # ‖(0,0,1) × d‖, the axis being (−d_y, d_x, 0)

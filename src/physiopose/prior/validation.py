@@ -40,7 +40,7 @@ def blazepose_pairs(camera_sequences: Sequence) -> list[tuple[np.ndarray, np.nda
 def _world_inclinations(world: np.ndarray, focal_2d: np.ndarray) -> np.ndarray:
     """The world landmarks' limb inclinations as the engine takes them: the world skeleton turned so that its
     optical axis is the hip mid-point's line of sight, ``w_z = ŵ · r_a``."""
-    from physiopose.engine.step import _look_at
+    from physiopose.engine.step import look_at
 
     rays = np.concatenate([focal_2d, np.ones(focal_2d.shape[:-1] + (1,))], axis=-1)
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -48,7 +48,7 @@ def _world_inclinations(world: np.ndarray, focal_2d: np.ndarray) -> np.ndarray:
     for t in range(len(world)):
         if not (np.isfinite(world[t]).all() and np.isfinite(rays[t]).all()):
             continue
-        rot = _look_at(np.ascontiguousarray(0.5 * (rays[t, 6] + rays[t, 7])))
+        rot = look_at(np.ascontiguousarray(0.5 * (rays[t, 6] + rays[t, 7])))
         w = world[t] @ rot.T
         # direction from the turned world limbs, reference ray from the 2D (as inclination_dirs does)
         pts_w = points_from_joints(w)
