@@ -270,11 +270,12 @@ def test_inclination_dirs_leave_a_direction_that_agrees_with_the_2d_unchanged():
 
 
 def test_agreed_change_is_the_smaller_change_of_the_same_sign():
-    from physiopose.engine.step import agreed_change as _agreed_change
+    from physiopose.engine.step import agreed_change
 
-    filtered = np.array([0.3, -0.2, 0.5, 0.1, 0.0, -0.4])
-    raw = np.array([0.1, -0.6, -0.5, 0.1, 0.2, -0.1])
-    assert _agreed_change(filtered, raw) == pytest.approx([0.1, -0.2, 0.0, 0.1, 0.0, -0.1])
+    filtered = [0.3, -0.2, 0.5, 0.1, 0.0, -0.4]
+    raw = [0.1, -0.6, -0.5, 0.1, 0.2, -0.1]
+    got = [agreed_change(f, r) for f, r in zip(filtered, raw, strict=True)]
+    assert got == pytest.approx([0.1, -0.2, 0.0, 0.1, 0.0, -0.1])
 
 
 def test_rate_band_removes_a_single_frame_elbow_jump_that_the_world_does_not_make(short_recording):

@@ -29,7 +29,7 @@ BlazePose nor the person made (measured on TotalCapture, see the README).
 ``J_R`` (also beyond the paper; weights ``w_R = w_angle_rate``, ``ε``) limits the same thing from frame to frame:
 ``α'`` is the previous frame's solution and ``Δ^W α`` the change since the previous frame that the filtered and the
 raw world landmarks agree on (the smaller of their two changes when both have the same sign, else 0:
-:func:`physiopose.engine.pipeline._agreed_change`), so a body angle may change by that much, plus ``ε``, for free. The
+:func:`physiopose.engine.step.agreed_change`), so a body angle may change by that much, plus ``ε``, for free. The
 targets ``α' + Δ^W α`` come in ``FrameProblem.rate_targets``. It is causal (only the previous frame) and does not
 choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
 
@@ -186,9 +186,11 @@ class FrameProblem(NamedTuple):
     s_target: float
 
 
-def visibility_weight(v: np.ndarray, lambda4: float) -> np.ndarray:
-    """The paper's f(v) = ½ + ½·exp(−λ4·(1 − v))."""
-    return 0.5 + 0.5 * np.exp(-lambda4 * (1.0 - np.asarray(v, dtype=float)))
+@numba.njit(cache=True)
+def visibility_weight(v: float, lambda4: float) -> float:
+    """The paper's f(v) = ½ + ½·exp(−λ4·(1 − v)) of a landmark's visibility ``v`` (the lines of sight' weights
+    ``λ3·f(v)``, built per frame by :mod:`physiopose.engine.step`)."""
+    return 0.5 + 0.5 * np.exp(-lambda4 * (1.0 - v))
 
 
 def limb_vectors(points: np.ndarray) -> np.ndarray:

@@ -33,6 +33,7 @@ from physiopose.engine.cost import (
     CostWeights,
     FrameProblem,
     pairwise_angles,
+    visibility_weight,
 )
 from physiopose.engine.filtering import StreamingLowpass, sos_restart, sos_step
 from physiopose.engine.posture_prior.features import mlp_forward, prior_features
@@ -539,12 +540,12 @@ def _problem(
     rate_targets = np.full(n_pairs, np.nan)
     if sc.has_pairs != 0.0 and sc.has_prev != 0.0:
         for k in range(n_pairs):
-            rate_targets[k] = prev_pairs[0, k] + _agreed_change_one(
+            rate_targets[k] = prev_pairs[0, k] + agreed_change(
                 filt_pairs[k] - prev_pairs[1, k], raw_pairs[k] - prev_pairs[2, k]
             )
     sight_a = np.empty(N_JOINTS)
     for j in range(N_JOINTS):
-        sight_a[j] = opts.lambda3 * (0.5 + 0.5 * np.exp(-opts.lambda4 * (1.0 - vj[j])))
+        sight_a[j] = opts.lambda3 * visibility_weight(vj[j], opts.lambda4)
     n_fixed = FIXED_BONE_TYPE_INDEX.shape[0]
     bone_target = np.empty(n_fixed)
     bone_gain = np.empty(n_fixed)
@@ -752,18 +753,13 @@ def _pair_angles(joints: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _agreed_change_one(filtered: float, raw: float) -> float:
+def agreed_change(filtered: float, raw: float) -> float:
     """The change of a body angle that the filtered and the raw world landmarks agree on: the smaller of the two
     where they have the same sign, else 0. A single-frame outlier of BlazePose moves the raw angle only; the filter's
     response to a jump (it blends two postures into one that neither shows) moves the filtered one only."""
     if np.sign(filtered) != np.sign(raw):
         return 0.0
     return np.sign(raw) * min(abs(filtered), abs(raw))
-
-
-def agreed_change(filtered: np.ndarray, raw: np.ndarray) -> np.ndarray:
-    """Element-wise :func:`_agreed_change_one` of two arrays of angle changes."""
-    return np.array([_agreed_change_one(float(f), float(r)) for f, r in zip(filtered, raw, strict=True)])
 
 
 @numba.njit(cache=True)
