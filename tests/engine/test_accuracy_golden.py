@@ -1,9 +1,9 @@
-"""Golden regression: the README's pose2sim-single accuracy table, recomputed from the bundled development data.
+"""Golden regression: docs/ACCURACY.md's pose2sim-single accuracy table, recomputed from the bundled development data.
 
-The README's table (MPJPE 3D / MPJPE XY / mean body-angle error / bone-length variance, BlazePose and physiopose
-per view) is parsed from the README itself and recomputed from ``data/landmarks/pose2sim-single/<view>.npz``
+The table (MPJPE 3D / MPJPE XY / mean body-angle error / bone-length variance, BlazePose and physiopose per view,
+docs/ACCURACY.md "Development views: pose2sim-single") is parsed from that page itself and recomputed from ``data/landmarks/pose2sim-single/<view>.npz``
 against the bundled leave-one-out reference ``data/reference/pose2sim-single/reference.npz``, to the printed
-precision. An accuracy change (better or worse) therefore fails this test until the README says so: it must be a
+precision. An accuracy change (better or worse) therefore fails this test until docs/ACCURACY.md says so: it must be a
 deliberate, reviewed change.
 """
 
@@ -20,9 +20,9 @@ ROOT = Path(__file__).resolve().parents[2]
 _ROW = re.compile(r"^\| (cam0\d) \((?:tuning|held-out)\) \| ([^|]+) \| ([^|]+) \|")
 
 
-def _readme_rows() -> dict[str, tuple[list[float], list[float]]]:
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = text[text.index("### Development views: pose2sim-single") :]
+def _documented_rows() -> dict[str, tuple[list[float], list[float]]]:
+    text = (ROOT / "docs" / "ACCURACY.md").read_text(encoding="utf-8")
+    section = text[text.index("## Development views: pose2sim-single") :]
     rows = {}
     for line in section.splitlines():
         m = _ROW.match(line)
@@ -31,15 +31,15 @@ def _readme_rows() -> dict[str, tuple[list[float], list[float]]]:
     return rows
 
 
-ROWS = _readme_rows()
+ROWS = _documented_rows()
 
 
-def test_the_readme_has_the_four_views():
+def test_the_accuracy_page_has_the_four_views():
     assert sorted(ROWS) == ["cam01", "cam02", "cam03", "cam04"]
 
 
 @pytest.mark.parametrize("view", sorted(ROWS))
-def test_readme_accuracy_table_is_what_the_code_gives(view, tmp_path):
+def test_documented_accuracy_table_is_what_the_code_gives(view, tmp_path):
     ev = evaluate_reference_file(
         ROOT / "data/reference/pose2sim-single/reference.npz",
         ROOT / f"data/landmarks/pose2sim-single/{view}.npz",
@@ -56,4 +56,4 @@ def test_readme_accuracy_table_is_what_the_code_gives(view, tmp_path):
             round(d["angle_error_deg"]["mean"], 1),
             round(d["bone_length_variance_mm2"]["mean"]),
         ]
-        assert got == expected, f"{view} {method}: README says {expected}, the code gives {got}"
+        assert got == expected, f"{view} {method}: docs/ACCURACY.md says {expected}, the code gives {got}"

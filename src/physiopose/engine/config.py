@@ -3,21 +3,8 @@
 The weights ``w_*`` and ``λ1…λ5`` are the paper's (it publishes no values). They were first chosen by
 ``scripts/tune.py`` on the pose2sim development views, then revised on motion capture: a coordinate search on the
 TotalCapture *tuning* takes of subject S1 (acting3, freestyle1; ``scripts/tune_totalcapture.py``), confirmed
-on its held-out takes (freestyle2, freestyle3) — see the README, "Accuracy". What changed there and why:
-
-* ``world_faces_hip_ray`` and ``world_inclination_only`` on: the world landmarks are used for what they are good
-  at (each limb's inclination out of the image plane, in axes facing the person's crop) and the 2D for the rest.
-* ``visibility_floor`` 0.3 → 0 and ``λ4`` 3 → 1: down-weighting low-visibility landmarks made the angles worse on
-  the tuning takes (mean angle error 11.26° without the floor against 11.37° with it) and gave more single-frame
-  spikes (28 against 42), not fewer.
-* ``w_B`` 30 → 100; the clinical-angle trust region ``J_H`` (``w_angle_trust``, ``angle_trust_deg``) and the
-  angle-rate band ``J_R`` (``w_angle_rate``, ``angle_rate_deg``) on: single-frame spikes 50 → 0 on S1.
-* The posture prior (issue 20): ``w_prior`` 3 and ``prior_sigma`` 0.2, chosen on the tuning takes with the first
-  trained prior; with the second, J_W at 0.3 of its weight while the prior is on (``prior_world_factor``, the
-  tuning takes' mean angle error 9.18° → 9.06°). The figures of each choice are in docs/PRIOR.md
-  (``scripts/ablate_prior.py``).
-* Kept: ``w_W``, ``w_S``, ``w_M``, ``λ2``, the 10 Hz cut-off (12–15 Hz lowered the mean angle error by 0.02–0.05°
-  but raised the single-frame spikes from 35 to 50–80, measured before ``J_R`` existed), the Kalman noise.
+on its held-out takes (freestyle2, freestyle3). Each revision of a default, with the figures that decided it and
+its date, is in ``docs/DECISIONS.md``; the accuracy the defaults give is in ``docs/ACCURACY.md``.
 
 Notes on the choices that the paper's equations force:
 
@@ -35,6 +22,12 @@ from dataclasses import asdict, dataclass, fields, replace
 
 @dataclass(frozen=True)
 class RefinementConfig:
+    """Every weight, λ, gate and solver setting of the refinement (immutable; :data:`DEFAULT_CONFIG` is the default).
+
+    ``RefinementConfig(prior="none")`` or ``DEFAULT_CONFIG.with_(w_bone=50.0)`` make variants; :meth:`to_dict` and
+    :meth:`from_dict` round-trip it through JSON.
+    """
+
     # --- cost weights (J = w_W·J_W + w_S·J_S + w_B·J_B + w_M·J_M, plus the scale gauge) -----------------------
     w_world: float = 1.0
     """w_W: world-likeness (relative inter-limb angles + absolute limb directions)."""
@@ -64,7 +57,7 @@ class RefinementConfig:
     """w_R: weight of the angle-rate band J_R (beyond the paper; see :mod:`physiopose.engine.cost`)."""
     angle_rate_deg: float = 10.0
     """ε: J_R is zero while each body angle changes from the previous frame by at most the change that the filtered
-    and the raw world landmarks agree on (:func:`physiopose.engine.pipeline._agreed_change`) plus this many degrees."""
+    and the raw world landmarks agree on (:func:`physiopose.engine.step.agreed_change`) plus this many degrees."""
     prior: str = "default"
     """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
     ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without
@@ -73,9 +66,9 @@ class RefinementConfig:
     """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.engine.cost`). 0 switches it off,
     like ``prior="none"``."""
     prior_world_factor: float = 0.3
-    """Factor on w_W while the prior is on: the prior's J_P takes over most of the world landmarks' J_W (on S1's
-    tuning takes, mean angle error 9.18°, 9.09°, 9.06°, 9.06°, 9.09° for factors 1, 0.5, 0.3, 0.1, 0: the world
-    landmarks add little beside the prior, docs/PRIOR.md). Without the prior w_W applies unchanged."""
+    """Factor on w_W while the prior is on: the prior's J_P takes over most of the world landmarks' J_W (the world
+    landmarks add little beside the prior; docs/DECISIONS.md, docs/PRIOR.md). Without the prior w_W applies
+    unchanged."""
     prior_torso: str = "all"
     """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
     lateral trunk and pelvis left to the world landmarks), ``"none"``."""
@@ -123,35 +116,41 @@ class RefinementConfig:
 
     world_inclination_only: bool = True
     """Use only the world limbs' inclination out of the image plane (the depth evidence); their direction within
-    the image plane comes from the 2D landmarks (:func:`physiopose.engine.pipeline.inclination_dirs`). On TotalCapture
-    S1 this lowers the world directions' error against the ground truth from 17.8° to 16.7° (mean of 10 limbs)."""
+    the image plane comes from the 2D landmarks (:func:`physiopose.engine.step.inclination_dirs`)."""
 
     # --- solver ---------------------------------------------------------------------------------------------
     precondition_depth: float = 30.0
     """Assumed curvature of the cost along the lines of sight (for the solver's preconditioning only; it changes
     iterations, not the solution)."""
     max_iterations: int = 200
+    """Most L-BFGS iterations per frame (:mod:`physiopose.engine.solver`)."""
     history: int = 10
+    """L-BFGS memory: the number of recent (step, gradient change) pairs that form the inverse-Hessian estimate."""
     gtol: float = 1e-5
+    """Stop when the largest gradient component ``max|∇J|`` is at most this."""
     ftol: float = 1e-6
-    """Stop when an iteration lowers J by less than ftol·max(|J|, 1) (J ≈ 0.1 at the optimum). On TotalCapture S1
-    (30 camera-sequences, 63,887 frames) 1e-6 against 1e-7 changed the mean body-angle error by +0.0002° (11.6758°
-    → 11.6760°; held-out takes 12.330° both; without intrinsics 11.7102° → 11.7091°) and MPJPE by −0.004 mm, with
-    no spike either way, and took 25–40 % fewer iterations (synthetic load 69.6 → 41.6 per frame, Sports2D 70.5 →
-    47.4, pose2sim views 31–50 → 23–33); 3e-6 and 1e-5 began to cost accuracy (+0.003°, +0.005°). 1e-7 in turn was
-    within 0.01 mm of SciPy's default 2.2e-9 on the development recordings and saved a third of its iterations.
-    Single frames change by more than the mean (median 0.2–1.8 mm, an angle by up to 14° on one Sports2D frame):
-    where a limb's two depth branches are nearly equally good, where the solver stops can decide the branch."""
+    """Stop when an iteration lowers J by less than ftol of it: ``(J_k − J_{k+1}) / max(|J_k|, |J_{k+1}|, 1) ≤ ftol``
+    (J ≈ 0.1 at the optimum). Where a limb's two depth branches are nearly equally good, where the solver stops can
+    decide the branch; the figures behind 1e-6 are in docs/DECISIONS.md."""
 
     # --- input filtering ------------------------------------------------------------------------------------
     cutoff_hz: float = 10.0
+    """Cut-off of the causal Butterworth low-pass on the input landmarks (paper: 10 Hz; the stream's fps must exceed
+    twice it, :mod:`physiopose.engine.filtering`)."""
     filter_order: int = 4
+    """Order of that filter (paper: 4th order)."""
 
     def to_dict(self) -> dict:
+        """Every field by name (JSON-able: floats, ints, bools, strings)."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> RefinementConfig:
+        """The configuration of :meth:`to_dict`'s dictionary; fields it lacks keep their defaults.
+
+        Raises:
+            ValueError: a key that is not a field (named in the message).
+        """
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -159,7 +158,9 @@ class RefinementConfig:
         return cls(**d)
 
     def with_(self, **changes) -> RefinementConfig:
+        """A copy with the given fields changed (:func:`dataclasses.replace`)."""
         return replace(self, **changes)
 
 
 DEFAULT_CONFIG = RefinementConfig()
+"""The defaults, as ``refine_sequence`` and ``Refiner`` use them when no ``config`` is given."""
