@@ -43,6 +43,8 @@ autosummary_generate = True
 autosummary_imported_members = False
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
+# a class's docstring is its own: not SQLAlchemy's, pydantic's or FastAPI's (whose Sphinx labels do not exist here)
+autodoc_inherit_docstrings = False
 # ignore-module-all: each object is documented once, in the module that defines it (not again where a package
 # re-exports it in __all__: physiopose.Camera is physiopose.engine.camera.Camera)
 autodoc_default_options = {"members": True, "show-inheritance": True, "ignore-module-all": True}

@@ -51,9 +51,9 @@ fixed-point passes because a pair such as hip–knee spans two bodies; the scale
 to < 0.5 %. When ``height_m`` differs from the run's own scale, the markers are scaled by the same ratio. The
 pairs, and the bodies each scales (Pose2Sim's measurement set, plus the shoulder width for the torso's width):
 
-=================  ==========================  ==============================================================
+=================== =========================== ==============================================================
 bone ratio          marker pairs                bodies (axes)
-=================  ==========================  ==============================================================
+=================== =========================== ==============================================================
 ``pelvis``          LHip–RHip                   pelvis, sacrum (XYZ)
 ``femur``           L/RHip–L/RKnee              femur_l/r (XYZ)
 ``tibia``           L/RKnee–L/RAnkle            tibia_l/r (XYZ)
@@ -62,7 +62,7 @@ bone ratio          marker pairs                bodies (axes)
 ``ulna``            L/RElbow–L/RWrist           ulna, radius, hand (XYZ)
 ``lateral_trunk``   L/RShoulder–L/RHip          torso (X, Y), head (XYZ)
 ``shoulder_width``  LShoulder–RShoulder         torso (Z)
-=================  ==========================  ==============================================================
+=================== =========================== ==============================================================
 
 Mass: ``mass_kg`` when given, else the generic model's 75.2 kg (it does not affect inverse kinematics).
 
@@ -957,10 +957,6 @@ class OpenSimResult:
     """physiopose's refined body angles of the run (from ``angles.csv``), for the comparison."""
     info: dict[str, Any] = field(default_factory=dict)
     """The content of ``opensim.json``."""
-
-    @property
-    def n_solved(self) -> int:
-        return int(self.solved.sum())
 
 
 def _finite_stats(v: np.ndarray) -> dict[str, float | None]:

@@ -1,10 +1,10 @@
 """Golden regression: docs/ACCURACY.md's pose2sim-single accuracy table, recomputed from the bundled development data.
 
 The table (MPJPE 3D / MPJPE XY / mean body-angle error / bone-length variance, BlazePose and physiopose per view,
-docs/ACCURACY.md "Development views: pose2sim-single") is parsed from that page itself and recomputed from ``data/landmarks/pose2sim-single/<view>.npz``
-against the bundled leave-one-out reference ``data/reference/pose2sim-single/reference.npz``, to the printed
-precision. An accuracy change (better or worse) therefore fails this test until docs/ACCURACY.md says so: it must be a
-deliberate, reviewed change.
+docs/ACCURACY.md "Development views: pose2sim-single") is parsed from that page itself and recomputed from
+``data/landmarks/pose2sim-single/<view>.npz`` against the bundled leave-one-out reference
+``data/reference/pose2sim-single/reference.npz``, to the printed precision. An accuracy change (better or worse)
+therefore fails this test until docs/ACCURACY.md says so: it must be a deliberate, reviewed change.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 * :func:`blazepose_world`: the world landmarks as they come.
 * :func:`butterworth`: the engine's causal 4th-order 10 Hz Butterworth
-(:class:`physiopose.engine.filtering.StreamingLowpass`,
-  the same filter and start-up the pipeline uses), per coordinate.
+  (:class:`physiopose.engine.filtering.StreamingLowpass`, the same filter and start-up the pipeline uses), per
+  coordinate.
 * :func:`one_euro`: the 1€ filter (Casiez, Roussel & Vogel, CHI 2012), vectorised over coordinates, with MediaPipe's
   parameters for *world* landmarks by default (``pose_landmark_filtering.pbtxt``: ``min_cutoff 0.1``, ``beta 40``,
   ``derivate_cutoff 1.0``, no value scaling) and MediaPipe's speed estimate (difference to the previous *raw*

@@ -468,7 +468,7 @@ def estimate_time_offset(
     Args:
         est_time, est_signal: ``(T1,)`` and ``(T1, C)`` (or ``(T1,)``) channels of the estimate.
         ref_time, ref_signal: ``(T2,)`` and ``(T2, C)`` the same channels of the reference.
-        max_offset_s: largest |offset| searched (default: any offset leaving half of the shorter recording
+        max_offset_s: largest ``|offset|`` searched (default: any offset leaving half of the shorter recording
             overlapping).
         step_s: search grid (default: the estimate's frame period); the peak is refined by a parabola.
 

@@ -1,5 +1,7 @@
 """``physiopose prior train`` and ``physiopose prior info``: a lab trains the posture prior on its own motion capture.
 
+Usage::
+
     physiopose prior train trials/*.trc --mapping mapping.json -o prior.npz      # TRC/C3D/NPZ/CSV joint centres
     physiopose prior train --totalcapture ~/data/Blaze2Cap --subjects S3,S4,S5 -o prior.npz
     physiopose prior info prior.npz

@@ -22,9 +22,8 @@ BlazePose's landmarks are not motion capture's joint centres, and its errors are
   hip-centred 2D residuals (so a calibration's translation error drops out), all joints at once since the hips'
   offsets move the centre;
 * a residual 2D noise, per joint, in units of the 2D size ``s`` (:mod:`physiopose.engine.posture_prior.features`):
-standard
-  deviation ``σ_j`` and a first-order autoregression with lag-one correlation ``ρ_j`` at 60 frames/s, so that the
-  taps of one sample share most of their error as BlazePose's frames do;
+  standard deviation ``σ_j`` and a first-order autoregression with lag-one correlation ``ρ_j`` at 60 frames/s, so
+  that the taps of one sample share most of their error as BlazePose's frames do;
 * gross errors: with probability ``p_gross`` a joint of a sample is off by ``N(0, σ_gross²)`` (units of ``s``) on all
   its taps.
 
