@@ -13,6 +13,8 @@ added to physiopose appears in the reference without editing anything here.
 
 from __future__ import annotations
 
+from sphinx.ext.napoleon.docstring import GoogleDocstring
+
 import physiopose
 
 project = "physiopose"
@@ -54,6 +56,17 @@ add_module_names = False
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
+
+
+
+def _attribute_docstring_as_written(self: GoogleDocstring) -> list[str]:
+    """Napoleon reads an attribute docstring's first line ``X: text`` as "of type X". physiopose's attribute
+    docstrings put a symbol or a shape there (``w_W: world-likeness``, ``(T, 33, 3) ...``), not a type: they are
+    parsed as any other docstring (its sections still recognised), the type coming from the annotation."""
+    return type(self)(self._consume_to_end(), self._config).lines()
+
+
+GoogleDocstring._parse_attribute_docstring = _attribute_docstring_as_written  # type: ignore[method-assign]
 
 html_theme = "alabaster"
 html_title = f"physiopose {release}"
