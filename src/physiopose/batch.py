@@ -1,4 +1,4 @@
-"""``physiopose batch INPUTS... -o OUT``: many recordings at once on a Dask cluster (added to the main CLI by
+"""``physiopose batch INPUTS… -o OUT``: many recordings at once on a Dask cluster (added to the main CLI by
 :func:`register`).
 
 Each input (a video, or a landmark file) gets the same output folder as ``physiopose run`` / ``physiopose refine``

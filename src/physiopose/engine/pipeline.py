@@ -19,8 +19,7 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    its direction within the image plane coming from the 2D (``world_inclination_only``, :func:`inclination_dirs`).
 4. **Bone ratios**: one Kalman update from this frame's measurements (:mod:`physiopose.engine.bones`).
 5. **Solve** the frame cost (:mod:`physiopose.engine.cost`) with L-BFGS (:mod:`physiopose.engine.solver`), warm-started
-from
-   the previous frame; the first frame (and the first after a gap) starts from the world landmarks placed on
+   from the previous frame; the first frame (and the first after a gap) starts from the world landmarks placed on
    the hip mid-point's line of sight at the depth that best explains their 2D extent.
    Low-visibility joints (below ``visibility_floor``, off by default) lose line-of-sight and world-direction
    weight ∝ (v/floor)² and follow the bone model and the previous frame instead of their noise. The clinical-angle
@@ -204,7 +203,7 @@ def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: n
 
 
 MAX_ABS_COORDINATE = 1e3
-"""Largest |coordinate| of a detected frame: normalized landmarks in image sizes, world landmarks in metres
+"""Largest ``|coordinate|`` of a detected frame: normalized landmarks in image sizes, world landmarks in metres
 (BlazePose's lie within a few units; far beyond, the frame is not BlazePose output and squares overflow)."""
 MIN_LIMB_M = 1e-4
 """Shortest world limb of a detected frame (0.1 mm): a modelled limb without length has no direction, and the
