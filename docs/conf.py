@@ -34,7 +34,7 @@ extensions = [
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 templates_path = ["_templates"]
-exclude_patterns = ["_build", "api/_*"]
+exclude_patterns = ["_build"]
 
 # myst-parser: `#heading` anchors of the Markdown pages resolve (docs/SERVICE.md#binary-frames, ...)
 myst_heading_anchors = 4
@@ -56,7 +56,6 @@ add_module_names = False
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
-
 
 
 def _attribute_docstring_as_written(self: GoogleDocstring) -> list[str]:

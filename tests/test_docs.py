@@ -233,6 +233,19 @@ def test_the_readme_example_is_found():
     assert ("import physiopose as pp") in {stmt for _, stmt in DOC_IMPORTS}
 
 
+def test_the_readme_example_runs():
+    """The README's Python example is complete (a synthetic person, no data to fetch): it runs as written."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    blocks = [m.group(1) for m in _FENCE.finditer(text)]
+    assert len(blocks) == 1, "the README has one Python example"
+    namespace: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        exec(compile(blocks[0], "README.md", "exec"), namespace)
+    res, frame = namespace["res"], namespace["frame"]
+    assert res.world.shape == (90, 33, 3) and frame.world.shape == (33, 3)
+
+
 @pytest.mark.parametrize(("where", "stmt"), DOC_IMPORTS, ids=[f"{w} {s}" for w, s in DOC_IMPORTS])
 def test_documented_import_works(where, stmt):
     with warnings.catch_warnings():
