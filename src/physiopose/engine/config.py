@@ -57,7 +57,7 @@ class RefinementConfig:
     """w_R: weight of the angle-rate band J_R (beyond the paper; see :mod:`physiopose.engine.cost`)."""
     angle_rate_deg: float = 10.0
     """ε: J_R is zero while each body angle changes from the previous frame by at most the change that the filtered
-    and the raw world landmarks agree on (:func:`physiopose.engine.step._agreed_change_one`) plus this many degrees."""
+    and the raw world landmarks agree on (:func:`physiopose.engine.step.agreed_change`) plus this many degrees."""
     prior: str = "default"
     """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
     ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without

@@ -29,7 +29,7 @@ BlazePose nor the person made (measured on TotalCapture, see the README).
 ``J_R`` (also beyond the paper; weights ``w_R = w_angle_rate``, ``ε``) limits the same thing from frame to frame:
 ``α'`` is the previous frame's solution and ``Δ^W α`` the change since the previous frame that the filtered and the
 raw world landmarks agree on (the smaller of their two changes when both have the same sign, else 0:
-:func:`physiopose.engine.step._agreed_change_one`), so a body angle may change by that much, plus ``ε``, for free. The
+:func:`physiopose.engine.pipeline._agreed_change`), so a body angle may change by that much, plus ``ε``, for free. The
 targets ``α' + Δ^W α`` come in ``FrameProblem.rate_targets``. It is causal (only the previous frame) and does not
 choose a depth branch by continuity: the branch may still change, at most ``ε`` faster than the evidence.
 
