@@ -1,12 +1,13 @@
 """The build's one step beyond pyproject.toml: the device page's npm files into the wheel.
 
 ``physiopose serve`` serves a page that runs BlazePose in the browser from files of the npm packages
-``@mediapipe/pose`` and ``three`` (pinned by ``web/package-lock.json``). They are not committed; this build step
-copies the 14 files the page loads (not the 80 MB of ``node_modules``) into ``physiopose/web/vendor/`` of the
-build, after checking each against its SHA-256 in ``physiopose/web/assets.py``. When ``web/node_modules`` is
-absent (a fresh checkout, or the sdist) it runs ``npm ci --prefix web`` first, so building needs Node.js and npm
+``@mediapipe/pose`` and ``three`` (pinned by ``device-page-npm/package-lock.json``). They are not committed; this
+build step copies the 14 files the page loads (not the 80 MB of ``node_modules``) into
+``physiopose/service/vendor/`` of the build, after checking each against its SHA-256 in
+``physiopose/service/page_assets.py``. When ``device-page-npm/node_modules`` is absent (a fresh checkout, or the
+sdist) it runs ``npm ci --prefix device-page-npm`` first, so building needs Node.js and npm
 (``PHYSIOPOSE_SKIP_WEB_ASSETS=1`` builds without the page's files: ``serve`` then answers 503 at ``/``, naming
-them). An editable install skips the copy: the checkout's ``web/node_modules`` is served directly.
+them). An editable install skips the copy: the checkout's ``device-page-npm/node_modules`` is served directly.
 """
 
 from __future__ import annotations
@@ -28,18 +29,20 @@ class build_py_with_web_assets(build_py):  # noqa: N801 - setuptools' command na
         super().run()
         if getattr(self, "editable_mode", False) or os.environ.get("PHYSIOPOSE_SKIP_WEB_ASSETS") == "1":
             return
-        assets = runpy.run_path(str(HERE / "src" / "physiopose" / "web" / "assets.py"))
-        modules = HERE / "web" / "node_modules"
+        # (run as a file: importing physiopose.service here would need the package's dependencies)
+        assets = runpy.run_path(str(HERE / "src" / "physiopose" / "service" / "page_assets.py"))
+        folder = HERE / assets["NPM_FOLDER"]
+        modules = folder / "node_modules"
         if assets["missing"](modules):
             npm = shutil.which("npm")
             if npm is None:
                 raise SystemExit(
                     "building physiopose needs the device page's npm files: install Node.js and npm (or run "
-                    "`npm ci --prefix web` elsewhere and copy web/node_modules here), or set "
-                    "PHYSIOPOSE_SKIP_WEB_ASSETS=1 to build without them"
+                    f"`{assets['INSTALL_COMMAND']}` elsewhere and copy {assets['NPM_FOLDER']}/node_modules here), "
+                    "or set PHYSIOPOSE_SKIP_WEB_ASSETS=1 to build without them"
                 )
-            subprocess.run([npm, "ci", "--prefix", str(HERE / "web"), "--no-audit", "--no-fund"], check=True)
-        target = Path(self.build_lib) / "physiopose" / "web" / "vendor"
+            subprocess.run([npm, "ci", "--prefix", str(folder), "--no-audit", "--no-fund"], check=True)
+        target = Path(self.build_lib) / "physiopose" / "service" / "vendor"
         if target.exists():
             shutil.rmtree(target)
         assets["vendor"](modules, target)

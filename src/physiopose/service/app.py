@@ -6,9 +6,14 @@ router each in :mod:`physiopose.service.routers`:
 * ``WS /v1/stream`` — frame-by-frame refinement (:mod:`physiopose.service.streams`);
 * ``POST /v1/refine`` — a whole recording (landmark JSON, Parquet or CSV, as ``physiopose.io`` reads them);
 * ``GET/PUT/DELETE /v1/participants/{id}``, ``GET /v1/participants`` — the learnt bone ratios, per tenant;
+* ``GET /v1/sessions/{id}`` and its downloads — a finished recorded stream (:mod:`physiopose.service.records`);
+* ``GET /``, ``/web/...``, ``/vendor/...`` — the device page (:mod:`physiopose.service.routers.device_page`);
 * ``GET /healthz``, ``GET /metrics``.
 
 There is no endpoint that accepts images or video: the service only ever sees landmarks.
+
+A handler's answer is its response model (:mod:`physiopose.service.models`); one that does not validate (a NaN or
+an infinity it computed, which JSON cannot carry) is logged and answered 500 with a one-line detail.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ from typing import Any
 
 import anyio
 from fastapi import FastAPI, Request, Response
-from fastapi.exceptions import RequestValidationError
+from fastapi.exceptions import RequestValidationError, ResponseValidationError
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import physiopose
@@ -48,10 +54,10 @@ from physiopose.service.models import (
     format_validation_error,
     one_line,
 )
-from physiopose.service.routers import operations, participants, refine, stream
+from physiopose.service.routers import device_page, operations, participants, refine, stream
+from physiopose.service.routers import sessions as recorded_sessions
 from physiopose.service.settings import ENV_DB_URL, ServiceSettings, default_db_url
 from physiopose.service.uploads import purge_stale_uploads
-from physiopose.web import router as device_page_router
 
 __all__ = ["AuthThrottled", "ServiceContext", "app_from_env", "create_app", "warm_up"]
 
@@ -154,6 +160,27 @@ async def _http_error(request: Request, exc: Exception) -> Response:
     return response
 
 
+async def _invalid_response(conn: Request, exc: Exception) -> Response:
+    """A handler computed a body its response model refuses (a non-finite number, above all): a bug of the server,
+    so a logged 500 with one line naming the field, never the values (nor invalid JSON, nor a silent null).
+
+    ``ResponseValidationError`` is FastAPI's check of a returned value against the route's model; a pydantic
+    ``ValidationError`` escaping a handler is a model the handler built itself. (A WebSocket's error is not an
+    HTTP response: re-raised, it closes the stream as before.)"""
+    if conn.scope.get("type") != "http":
+        raise exc
+    if isinstance(exc, ResponseValidationError):
+        errors = list(exc.errors())
+        where = "; ".join(
+            ".".join(str(p) for p in e.get("loc", ()) if p != "response") + f": {e.get('msg', 'invalid')}"
+            for e in errors[:3]
+        )
+    else:
+        where = format_validation_error(exc)
+    log.error("%s %s: the response failed its model (%s)", conn.method, conn.url.path, one_line(where))
+    return json_response({"detail": one_line(f"internal error: the response failed its model ({where})")}, 500)
+
+
 _UNREFERENCED_MODELS = (
     RefineOptions,
     StartMessage,
@@ -238,11 +265,14 @@ def create_app(
     app.add_middleware(SecurityHeaders)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(ResponseValidationError, _invalid_response)
+    app.add_exception_handler(ValidationError, _invalid_response)
     app.include_router(operations.router)
     app.include_router(participants.router)
     app.include_router(refine.router)
     app.include_router(stream.router)
-    app.include_router(device_page_router)  # GET / (the device page), its assets, /v1/sessions/...
+    app.include_router(recorded_sessions.router)
+    app.include_router(device_page.router)  # GET / (the device page) and its assets
     app.openapi = _openapi_with_all_models(app)  # type: ignore[method-assign]
     return app
 

@@ -1,24 +1,22 @@
-"""What every request handler and stream shares: :class:`ServiceContext`, the authentication dependency, and the
-one rule for the bone-ratio state a session starts from.
+"""What every request handler and stream shares: :class:`ServiceContext` (authentication included) and the one
+rule for the bone-ratio state a session starts from.
 
-The routers (:mod:`physiopose.service.routers`) and the WebSocket sessions (:mod:`physiopose.service.streams`)
-import this module, and :mod:`physiopose.service.app` puts them together; nothing here imports the app.
+The routers (:mod:`physiopose.service.routers`, which get the context and the caller through
+:mod:`physiopose.service.deps`) and the WebSocket sessions (:mod:`physiopose.service.streams`) import this module,
+and :mod:`physiopose.service.app` puts them together; nothing here imports the app.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import anyio
-from fastapi import Depends, HTTPException, Request, Response, status
-from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi import Response
 
-from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.budget import Ledger, LocalLedger
 from physiopose.service.db import ParticipantRecord, Principal, Storage
@@ -140,42 +138,6 @@ def starting_state(
         assert record is not None
         state = BoneRatioState.from_dict(record.state)
     return StartingState(state, record, resumed)
-
-
-# --- dependencies -------------------------------------------------------------------------------------------------
-_bearer = HTTPBearer(auto_error=False, description="API key as a bearer token: 'Authorization: Bearer ppk_...'")
-_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key in the X-API-Key header")
-
-
-def get_context(request: Request) -> ServiceContext:
-    """The application's :class:`ServiceContext` (a FastAPI dependency)."""
-    ctx: ServiceContext = request.app.state.ctx
-    return ctx
-
-
-async def require_principal(
-    request: Request,
-    bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
-    header_key: str | None = Depends(_header),
-    ctx: ServiceContext = Depends(get_context),
-) -> Principal:
-    """The tenant and key of the request's API key (bearer token or ``X-API-Key``); 401 or 429 otherwise."""
-    key = (bearer.credentials if bearer is not None else None) or header_key
-    try:
-        principal = await ctx.authenticate(key, request.client.host if request.client else None)
-    except AuthThrottled as exc:
-        metrics.AUTH_FAILURES.inc()
-        raise HTTPException(
-            429,
-            "too many failed authentications from this address; retry later",
-            headers={"Retry-After": str(math.ceil(exc.retry_after))},
-        ) from None
-    if principal is None:
-        metrics.AUTH_FAILURES.inc()
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED, "missing or invalid API key", headers={"WWW-Authenticate": "Bearer"}
-        )
-    return principal
 
 
 def json_response(content: Any, status_code: int = 200) -> Response:

@@ -145,16 +145,6 @@ class ParticipantRecord:
 
         return Snapshot(self.version, self.state, self.frames_total)
 
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "participant_id": self.participant_id,
-            "bone_ratios": self.state,
-            "frames_total": self.frames_total,
-            "sessions": self.sessions,
-            "created_at": iso(self.created_at),
-            "updated_at": iso(self.updated_at),
-        }
-
 
 def is_postgres(db_url: str) -> bool:
     return db_url.startswith(("postgresql", "postgres"))

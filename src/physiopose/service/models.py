@@ -2,12 +2,17 @@
 
 Input validation is strict: numbers must be JSON numbers (no strings, no booleans, no NaN/Infinity, no null
 inside a landmark), lists have exact lengths, values lie in physical ranges, and unknown keys are rejected.
+
+Output is checked too: the REST handlers return the models below that derive from :class:`ResponseBody`, which
+refuses NaN and infinities anywhere in them (JSON has no such numbers), so a handler that computed one answers a
+logged 500 (:func:`physiopose.service.app.create_app`'s handler of invalid responses), never invalid JSON or a
+silent null.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
@@ -112,7 +117,15 @@ class CameraSpec(BaseModel):
         return Camera.from_fov(self.width, self.height, self.hfov_deg)
 
 
-class CameraOut(BaseModel):
+class ResponseBody(BaseModel):
+    """A REST response body: every float in it (nested lists and mappings included) must be finite.
+
+    (``allow_inf_nan`` is a model's own setting: a model nested in a response derives from this class too.)"""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+
+class CameraOut(ResponseBody):
     fx: float
     fy: float
     cx: float
@@ -428,7 +441,7 @@ class EndedMessage(BaseModel):
 
 
 # --- REST -------------------------------------------------------------------------------------------------------
-class ParticipantOut(BaseModel):
+class ParticipantOut(ResponseBody):
     participant_id: str
     bone_ratios: BoneRatios
     frames_total: int = Field(description="Frames refined for this participant, as of the stored state.")
@@ -442,7 +455,7 @@ class ParticipantPut(BaseModel):
     bone_ratios: BoneRatios
 
 
-class ParticipantList(BaseModel):
+class ParticipantList(ResponseBody):
     participants: list[str]
 
 
@@ -471,7 +484,7 @@ class RefineOptions(BaseModel):
     store: bool = True
 
 
-class RefineResponse(BaseModel):
+class RefineResponse(ResponseBody):
     """A refined recording (``physiopose.RefinementResult`` as JSON; NaN is null)."""
 
     n_frames: int
@@ -491,11 +504,46 @@ class RefineResponse(BaseModel):
     stored: bool
 
 
-class Health(BaseModel):
+class Health(ResponseBody):
     status: Literal["ok", "degraded"]
     version: str
     database: str
     schema_revision: str | None
+
+
+class RangeOfMotion(ResponseBody):
+    min: float = Field(description="Smallest value, degrees.")
+    max: float = Field(description="Largest value, degrees.")
+    range: float = Field(description="max - min, degrees.")
+
+
+class SessionSummary(ResponseBody):
+    """A finished recorded stream (``GET /v1/sessions/{session_id}``)."""
+
+    session_id: str
+    participant_id: str | None
+    frames: int = Field(description="Refined frames recorded.")
+    frames_detected: int = Field(description="Of them, frames with a person.")
+    duration_s: float = Field(description="Time from the first recorded frame to the last.")
+    fps: float
+    truncated: bool = Field(description="The record stopped before the stream did (see truncated_reason).")
+    truncated_reason: str | None = Field(
+        description="Why: stream_frames, worker_frames or key_bytes (physiopose.service.records.TRUNCATED_BECAUSE)."
+    )
+    range_of_motion_deg: dict[str, RangeOfMotion | None] = Field(
+        description=f"Each body angle's range over the frames with a person (null: never measured): "
+        f"{', '.join(ANGLE_NAMES)}."
+    )
+    downloads: list[str] = Field(description="Paths of the session's files.")
+
+
+class StreamSchema(ResponseBody):
+    """``GET /v1/stream/schema``: the JSON Schemas of the WebSocket messages."""
+
+    url: str
+    client_to_server: dict[str, dict[str, Any]] = Field(description="Message name -> JSON Schema.")
+    server_to_client: dict[str, dict[str, Any]] = Field(description="Message name -> JSON Schema.")
+    close_codes: dict[str, str] = Field(description="WebSocket close code -> when the server closes with it.")
 
 
 MAX_DETAIL_CHARS = 300

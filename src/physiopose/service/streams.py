@@ -32,6 +32,7 @@ from physiopose.engine.angles import ANGLE_NAMES
 from physiopose.engine.config import RefinementConfig
 from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service import framecheck, metrics, wire
+from physiopose.service import records as session_records
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.db import TenantGone
@@ -45,7 +46,6 @@ from physiopose.service.models import (
     format_validation_error,
     one_line,
 )
-from physiopose.web import records as session_records
 
 if TYPE_CHECKING:
     from physiopose.engine.pipeline import FrameResult, Refiner
@@ -118,7 +118,7 @@ class StreamSession:
         self.revoked = False
         self._receive_timeout: Any = None  # the asyncio.timeout around the current receive
         self.max_batch_frames = wire.max_batch_frames(self.settings.max_message_bytes)
-        try:  # ?record=1 (physiopose.web.records): binary batches then also build each frame's JSON payload
+        try:  # ?record=1 (physiopose.service.records): binary batches then also build each frame's JSON payload
             self.recording = str(ws.query_params.get("record")).lower() in ("1", "true", "yes")
         except AttributeError:
             self.recording = False

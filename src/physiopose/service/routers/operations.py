@@ -3,36 +3,36 @@
 from __future__ import annotations
 
 import anyio
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Response
 
 import physiopose
 from physiopose.service import metrics
-from physiopose.service.context import ServiceContext, get_context, json_response
+from physiopose.service.deps import ContextDep
 from physiopose.service.models import Health
 
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/healthz", response_model=Health, summary="Liveness and database check")
-async def healthz(ctx: ServiceContext = Depends(get_context)) -> Response:
+@router.get(
+    "/healthz",
+    summary="Liveness and database check",
+    responses={503: {"model": Health, "description": "the database cannot be reached"}},
+)
+async def healthz(ctx: ContextDep, response: Response) -> Health:
     from physiopose.service.migrate import current_revision
 
     try:
         await anyio.to_thread.run_sync(ctx.storage.ping)
         rev = await anyio.to_thread.run_sync(current_revision, ctx.db_url)
-        return json_response(
-            {"status": "ok", "version": physiopose.__version__, "database": "ok", "schema_revision": rev}
-        )
     except Exception as exc:  # noqa: BLE001
-        return json_response(
-            {
-                "status": "degraded",
-                "version": physiopose.__version__,
-                "database": f"error: {type(exc).__name__}",
-                "schema_revision": None,
-            },
-            503,
+        response.status_code = 503
+        return Health(
+            status="degraded",
+            version=physiopose.__version__,
+            database=f"error: {type(exc).__name__}",
+            schema_revision=None,
         )
+    return Health(status="ok", version=physiopose.__version__, database="ok", schema_revision=rev)
 
 
 @router.get(

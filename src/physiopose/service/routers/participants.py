@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import re
+from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, Depends, HTTPException, Response
 
-from physiopose.service.context import ServiceContext, get_context, json_response, require_principal
-from physiopose.service.db import Principal, TenantGone
-from physiopose.service.models import PARTICIPANT_ID_PATTERN, ParticipantList, ParticipantOut, ParticipantPut
+from physiopose.service.db import ParticipantRecord, TenantGone, iso
+from physiopose.service.deps import ContextDep, PrincipalDep
+from physiopose.service.models import (
+    PARTICIPANT_ID_PATTERN,
+    BoneRatios,
+    ParticipantList,
+    ParticipantOut,
+    ParticipantPut,
+)
 
 router = APIRouter(prefix="/v1/participants", tags=["participants"])
 
@@ -25,43 +32,52 @@ def participant_id_path(participant_id: str) -> str:
     return participant_id
 
 
-@router.get("", response_model=ParticipantList, summary="Participant ids of your tenant")
-async def list_participants(
-    principal: Principal = Depends(require_principal), ctx: ServiceContext = Depends(get_context)
-) -> Response:
+ParticipantIdDep = Annotated[str, Depends(participant_id_path)]
+"""The path's participant id (422 before the handler runs if it is none)."""
+
+
+def participant_out(rec: ParticipantRecord) -> ParticipantOut:
+    """The response body of a stored participant."""
+    return ParticipantOut(
+        participant_id=rec.participant_id,
+        bone_ratios=BoneRatios.model_validate(rec.state),
+        frames_total=rec.frames_total,
+        sessions=rec.sessions,
+        created_at=iso(rec.created_at),
+        updated_at=iso(rec.updated_at),
+    )
+
+
+@router.get("", summary="Participant ids of your tenant")
+async def list_participants(principal: PrincipalDep, ctx: ContextDep) -> ParticipantList:
     ids = await anyio.to_thread.run_sync(ctx.storage.list_participants, principal.tenant_id)
-    return json_response({"participants": ids})
+    return ParticipantList(participants=ids)
 
 
 @router.get(
     "/{participant_id}",
-    response_model=ParticipantOut,
     summary="A participant's learnt bone ratios",
     responses={404: {"description": "no such participant"}},
 )
-async def get_participant(
-    principal: Principal = Depends(require_principal),
-    participant_id: str = Depends(participant_id_path),
-    ctx: ServiceContext = Depends(get_context),
-) -> Response:
+async def get_participant(principal: PrincipalDep, participant_id: ParticipantIdDep, ctx: ContextDep) -> ParticipantOut:
     rec = await anyio.to_thread.run_sync(ctx.storage.get_participant, principal.tenant_id, participant_id)
     if rec is None:
         raise HTTPException(404, f"no participant {participant_id!r}")
-    return json_response(rec.to_json())
+    return participant_out(rec)
 
 
 @router.put(
     "/{participant_id}",
-    response_model=ParticipantOut,
     summary="Set a participant's bone ratios (creates the participant)",
     responses={201: {"model": ParticipantOut, "description": "created"}},
 )
 async def put_participant(
     body: ParticipantPut,
-    principal: Principal = Depends(require_principal),
-    participant_id: str = Depends(participant_id_path),
-    ctx: ServiceContext = Depends(get_context),
-) -> Response:
+    principal: PrincipalDep,
+    participant_id: ParticipantIdDep,
+    ctx: ContextDep,
+    response: Response,
+) -> ParticipantOut:
     try:
         state = body.bone_ratios.to_state().to_dict()
     except ValueError as exc:
@@ -72,7 +88,8 @@ async def put_participant(
         )
     except TenantGone:  # deleted since this worker verified the key (its cache, at most auth_cache_s)
         raise HTTPException(401, "the tenant of this API key was deleted") from None
-    return json_response(rec.to_json(), 201 if created else 200)
+    response.status_code = 201 if created else 200
+    return participant_out(rec)
 
 
 @router.delete(
@@ -81,11 +98,7 @@ async def put_participant(
     summary="Forget a participant",
     responses={404: {"description": "no such participant"}},
 )
-async def delete_participant(
-    principal: Principal = Depends(require_principal),
-    participant_id: str = Depends(participant_id_path),
-    ctx: ServiceContext = Depends(get_context),
-) -> Response:
+async def delete_participant(principal: PrincipalDep, participant_id: ParticipantIdDep, ctx: ContextDep) -> Response:
     ok = await anyio.to_thread.run_sync(ctx.storage.delete_participant, principal.tenant_id, participant_id)
     if not ok:
         raise HTTPException(404, f"no participant {participant_id!r}")

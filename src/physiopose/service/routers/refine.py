@@ -16,18 +16,19 @@ import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import anyio
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 from starlette.background import BackgroundTask
 
 from physiopose.service import metrics
 from physiopose.service.budget import CHILD_BASE_BYTES, JobCost, Ledger, job_cost
-from physiopose.service.context import ServiceContext, get_context, require_principal, starting_state
+from physiopose.service.context import ServiceContext, starting_state
 from physiopose.service.db import Principal, Storage, TenantGone
+from physiopose.service.deps import ContextDep, PrincipalDep
 from physiopose.service.models import PARTICIPANT_ID_PATTERN, RefineOptions, RefineResponse, format_validation_error
 from physiopose.service.response import Part, parts_size
 from physiopose.service.settings import ServiceSettings
@@ -134,6 +135,10 @@ def refine_query(
     return RefineQuery(fps, participant_id, height_m, camera, reset, store)
 
 
+RefineQueryDep = Annotated[RefineQuery, Depends(refine_query)]
+"""The request's query parameters, checked (422 before the handler runs otherwise)."""
+
+
 def _check_request(request: Request, ctx: ServiceContext) -> str:
     """Refuse what can be refused from the headers alone (size, type, a full queue); returns the content type."""
     settings = ctx.settings
@@ -171,11 +176,11 @@ def _check_request(request: Request, ctx: ServiceContext) -> str:
     openapi_extra={"requestBody": _REQUEST_BODY},
 )
 async def refine(
-    request: Request,
-    principal: Principal = Depends(require_principal),
-    query: RefineQuery = Depends(refine_query),
-    ctx: ServiceContext = Depends(get_context),
-) -> Response:
+    request: Request, principal: PrincipalDep, query: RefineQueryDep, ctx: ContextDep
+) -> StreamingResponse:
+    # (no docstring: FastAPI would publish it.) The response is streamed from the job's encoded pieces (it is as
+    # large as the recording, so it is never one object): RefineResponse documents it, and its encoder
+    # (physiopose.service.response) writes each NaN as null.
     t_start = time.perf_counter()
     ctype = _check_request(request, ctx)
     ctx.refines_pending += 1

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter
 
-from physiopose.service.context import json_response
 from physiopose.service.models import (
     EndedMessage,
     EndMessage,
@@ -13,6 +12,7 @@ from physiopose.service.models import (
     ResultMessage,
     StartedMessage,
     StartMessage,
+    StreamSchema,
 )
 from physiopose.service.streams import stream_endpoint
 
@@ -35,9 +35,7 @@ CLOSE_CODES = {
     tags=["refinement"],
     summary="JSON Schemas of the WebSocket /v1/stream messages (for client generators)",
 )
-async def stream_schema() -> Response:
+async def stream_schema() -> StreamSchema:
     client = {m.__name__: m.model_json_schema() for m in (StartMessage, FrameMessage, EndMessage)}
     server = {m.__name__: m.model_json_schema() for m in (StartedMessage, ResultMessage, ErrorMessage, EndedMessage)}
-    return json_response(
-        {"url": "/v1/stream", "client_to_server": client, "server_to_client": server, "close_codes": CLOSE_CODES}
-    )
+    return StreamSchema(url="/v1/stream", client_to_server=client, server_to_client=server, close_codes=CLOSE_CODES)

@@ -17,11 +17,11 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from physiopose import io as pio  # noqa: E402
 from physiopose.engine.angles import ANGLE_NAMES  # noqa: E402
+from physiopose.service import records  # noqa: E402
 from physiopose.service.app import create_app  # noqa: E402
 from physiopose.service.auth import create_api_key  # noqa: E402
 from physiopose.service.db import Storage  # noqa: E402
 from physiopose.synthetic import synthetic_recording  # noqa: E402
-from physiopose.web import records  # noqa: E402
 
 
 @pytest.fixture
@@ -170,13 +170,13 @@ def test_a_spool_folder_others_can_read_is_refused(monkeypatch, tmp_path):
 
 
 def test_missing_assets_page_names_the_command(monkeypatch, tmp_path):
-    from physiopose import web
+    from physiopose.service import page_assets
 
-    monkeypatch.setenv(web.ENV_MODULES, str(tmp_path / "empty"))
+    monkeypatch.setenv(page_assets.ENV_MODULES, str(tmp_path / "empty"))
     app = create_app(f"sqlite:///{tmp_path / 's.sqlite3'}", warmup=False)
     with TestClient(app) as c:
         r = c.get("/")
-        assert r.status_code == 503 and "npm ci --prefix web" in r.text
+        assert r.status_code == 503 and "npm ci --prefix device-page-npm" in r.text
         assert c.get("/vendor/pose/pose.js").status_code == 404
         assert c.get("/web/app.js").status_code == 200  # the page's own files are package data
         for path in ("/vendor/pose/README.md", "/vendor/three/package.json", "/web/index.html", "/web/..%2Fapp.js"):
@@ -210,7 +210,7 @@ def test_a_keys_records_are_capped_in_total(client, monkeypatch):
     """Issue 22 item 7: before, a key's finished records had no total cap (3,510 B a frame, 32 streams a key).
     Now its spool (finished and live records) stops at PHYSIOPOSE_RECORD_KEY_BYTES: the record is truncated with
     its reason, the stream gets one non-fatal record_truncated message and goes on; other keys are unaffected."""
-    cap = records._NPZ_OVERHEAD + 10 * records._BYTES_PER_FRAME + 100
+    cap = records.NPZ_OVERHEAD + 10 * records.BYTES_PER_FRAME + 100
     monkeypatch.setattr(records, "MAX_KEY_BYTES", cap)
     sid, results, errors = stream_all(client, "A", 15)
     assert len(results) == 15  # every frame refined and answered
@@ -236,7 +236,7 @@ def test_records_of_one_key_written_by_two_workers_stay_within_its_cap(monkeypat
     """Two workers' live records of one key (each opened when the spool was empty) are cut when written, under
     the spool's lock, to what the key's cap leaves."""
     monkeypatch.setenv(records.ENV_DIR, str(tmp_path / "records"))
-    cap = records._NPZ_OVERHEAD * 2 + 10 * records._BYTES_PER_FRAME
+    cap = records.NPZ_OVERHEAD * 2 + 10 * records.BYTES_PER_FRAME
     monkeypatch.setattr(records, "MAX_KEY_BYTES", cap)
     monkeypatch.setattr(records, "_live_key_frames", {})  # (other tests' fake sessions never release)
     a, b = fake_session("aa" * 16), fake_session("bb" * 16)

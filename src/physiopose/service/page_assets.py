@@ -1,15 +1,17 @@
 """The device page's npm files: which ones, their SHA-256, and where they are found.
 
+The page itself (``static/``) and these files are served by :mod:`physiopose.service.routers.device_page`.
 This module imports nothing but the standard library, because the build (``setup.py``) runs it to copy these
-files from ``web/node_modules`` into the package (``physiopose/web/vendor/``, package data of the wheel) and to
-check them against the hashes below; a different npm release than ``web/package-lock.json`` pins fails the build
-instead of shipping a page that was not tested with it.
+files from ``device-page-npm/node_modules`` into the package (``physiopose/service/vendor/``, package data of the
+wheel) and to check them against the hashes below; a different npm release than
+``device-page-npm/package-lock.json`` pins fails the build instead of shipping a page that was not tested with it.
 
 Where :func:`asset_root` finds them, in this order:
 
 1. ``$PHYSIOPOSE_WEB_MODULES`` (a ``node_modules`` folder of your own);
-2. ``physiopose/web/vendor/`` beside this file: an installed wheel (or a non-editable ``pip install .``);
-3. ``<repository>/web/node_modules``: a checkout after ``npm ci --prefix web`` (an editable install).
+2. ``physiopose/service/vendor/`` beside this file: an installed wheel (or a non-editable ``pip install .``);
+3. ``<repository>/device-page-npm/node_modules``: a checkout after ``npm ci --prefix device-page-npm`` (an
+   editable install).
 
 The first folder that exists is used (an existing folder that lacks files is reported by the page's 503 and
 :func:`missing`, not passed over silently).
@@ -23,7 +25,11 @@ from pathlib import Path
 
 ENV_MODULES = "PHYSIOPOSE_WEB_MODULES"
 VENDOR = Path(__file__).resolve().parent / "vendor"
-REPO_MODULES = Path(__file__).resolve().parents[3] / "web" / "node_modules"
+NPM_FOLDER = "device-page-npm"
+"""The repository's npm folder (``package.json``, ``package-lock.json``) that pins the page's npm packages."""
+INSTALL_COMMAND = f"npm ci --prefix {NPM_FOLDER}"
+"""What installs them in a checkout (Node.js and npm needed)."""
+REPO_MODULES = Path(__file__).resolve().parents[3] / NPM_FOLDER / "node_modules"
 
 POSE_FILES = (
     "pose.js",
@@ -64,7 +70,7 @@ _THREE_SHA256 = {
 SHA256 = {f"@mediapipe/pose/{k}": v for k, v in _POSE_SHA256.items()} | {
     f"three/{k}": v for k, v in _THREE_SHA256.items()
 }
-"""SHA-256 of each file as ``web/package-lock.json``'s releases ship it (``@mediapipe/pose`` 0.5.1675469404,
+"""SHA-256 of each file as ``device-page-npm/package-lock.json``'s releases ship it (``@mediapipe/pose`` 0.5.1675469404,
 ``three`` 0.170.0; the empty ``simd_wasm_bin.data`` is the package's own)."""
 
 FILES = tuple(f"@mediapipe/pose/{f}" for f in POSE_FILES) + tuple(f"three/{f}" for f in THREE_FILES)
@@ -102,13 +108,13 @@ def vendor(node_modules: Path, target: Path) -> list[Path]:
 
     absent = missing(node_modules)
     if absent:
-        raise FileNotFoundError(f"{node_modules} lacks the device page's files {absent}: run `npm ci --prefix web`")
+        raise FileNotFoundError(f"{node_modules} lacks the device page's files {absent}: run `{INSTALL_COMMAND}`")
     for name in FILES:
         got = sha256_file(node_modules / name)
         if got != SHA256[name]:
             raise ValueError(
                 f"{node_modules / name}: SHA-256 {got} is not the pinned release's {SHA256[name]} "
-                "(web/package-lock.json and physiopose.web.assets.SHA256 disagree)"
+                f"({NPM_FOLDER}/package-lock.json and physiopose.service.page_assets.SHA256 disagree)"
             )
     written = []
     for name in FILES:

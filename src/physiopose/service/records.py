@@ -10,8 +10,9 @@ goes on.
 
 When the stream ends (``end``, disconnect, error close, revocation) the record is written to a private spool
 folder (mode 0700, files 0600) as ``<session id>.npz``, where every worker process of the host finds it, and is
-deleted after :data:`TTL_S` seconds. The download endpoints (:mod:`physiopose.web`) turn it into files with
-:mod:`physiopose.io`'s own writers (landmark CSV, TRC, MOT), for the tenant whose key streamed it only.
+deleted after :data:`TTL_S` seconds. The download endpoints (:mod:`physiopose.service.routers.sessions`) turn it
+into files with :mod:`physiopose.io`'s own writers (:func:`render_download`: landmark CSV, TRC, MOT), for the
+tenant whose key streamed it only.
 
 Two hooks in :mod:`physiopose.service.streams` feed it: :func:`on_frame` after each refined frame and
 :func:`on_release` when the stream releases its slot.
@@ -58,8 +59,10 @@ TTL_S = _env_int("PHYSIOPOSE_RECORD_TTL_S", 3600)
 """Seconds a finished session's record stays downloadable."""
 ENV_DIR = "PHYSIOPOSE_RECORD_DIR"
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
-_BYTES_PER_FRAME = 8 * (N_LANDMARKS * (3 + 3 + 1 + 3 + 3) + len(ANGLE_NAMES) + 1)
-_NPZ_OVERHEAD = 4096
+BYTES_PER_FRAME = 8 * (N_LANDMARKS * (3 + 3 + 1 + 3 + 3) + len(ANGLE_NAMES) + 1)
+"""Bytes one recorded frame takes, in memory and in its file (float64: normalized, world, visibility, refined in
+both frames, the angles and the time)."""
+NPZ_OVERHEAD = 4096
 """Bytes of a record's file beyond its frames (the zip and array headers and the metadata: ~2.3 KiB)."""
 TRUNCATED_BECAUSE = {
     "stream_frames": "this stream's limit of {n} frames (PHYSIOPOSE_RECORD_MAX_FRAMES)",
@@ -254,7 +257,7 @@ def _truncation(rec: SessionRecord) -> str | None:
     if _live_frames() >= MAX_WORKER_FRAMES:
         return "worker_frames"
     live = _live_key_frames.get(rec.api_key_id, 0) + 1
-    if rec.key_spooled + _NPZ_OVERHEAD + live * _BYTES_PER_FRAME > MAX_KEY_BYTES:
+    if rec.key_spooled + NPZ_OVERHEAD + live * BYTES_PER_FRAME > MAX_KEY_BYTES:
         return "key_bytes"
     return None
 
@@ -389,7 +392,7 @@ def write_spool(rec: SessionRecord) -> Path | None:
     d = spool_dir()
     purge()
     with _spool_lock(d):
-        fit = (MAX_KEY_BYTES - key_spool_bytes(rec.api_key_id) - _NPZ_OVERHEAD) // _BYTES_PER_FRAME
+        fit = (MAX_KEY_BYTES - key_spool_bytes(rec.api_key_id) - NPZ_OVERHEAD) // BYTES_PER_FRAME
         if fit < len(rec):
             rec.cut(max(0, fit))
             rec.truncated, rec.truncated_reason = True, "key_bytes"
@@ -427,6 +430,46 @@ def load(session_id: str, tenant_id: int) -> FinishedRecord:
     return FinishedRecord(meta, arrays)
 
 
-def memory_estimate(frames: int) -> int:
-    """Bytes a record of ``frames`` frames holds in memory (float64 arrays)."""
-    return frames * _BYTES_PER_FRAME
+# --- downloads ------------------------------------------------------------------------------------------------
+DOWNLOADS = {
+    "landmarks.csv": "text/csv",
+    "landmarks.csv.meta.json": "application/json",
+    "refined.trc": "text/plain",
+    "angles.mot": "text/plain",
+}
+"""The files a finished record can be downloaded as → their media type."""
+
+
+def render_download(rec: FinishedRecord, name: str) -> bytes:
+    """The file ``name`` (one of :data:`DOWNLOADS`) of a finished record, written by :mod:`physiopose.io`'s writers
+    (as ``physiopose run`` writes them). ValueError for a record without frames."""
+    from physiopose import io as pio
+    from physiopose.engine.skeleton import LANDMARK_NAMES
+
+    if name not in DOWNLOADS:
+        raise KeyError(name)
+    a, m = rec.arrays, rec.meta
+    if rec.frames == 0:
+        raise ValueError("the session has no refined frame")
+    with tempfile.TemporaryDirectory(prefix="physiopose-download-") as tmp:
+        out = Path(tmp)
+        if name.startswith("landmarks.csv"):
+            seq = pio.LandmarkSequence(
+                time_s=a["time_s"],
+                normalized=a["normalized"],
+                world=a["world"],
+                visibility=a["visibility"],
+                fps=m["fps"],
+                refined=a["refined"],
+                refined_camera=a["refined_camera"],
+                width=m["width"],
+                height=m["height"],
+                source="device page stream",
+            )
+            pio.write_landmarks(out / "landmarks.csv", seq, width=m["width"], height=m["height"], fps=m["fps"])
+        elif name == "refined.trc":
+            pio.write_trc(out / name, a["time_s"], a["refined"], LANDMARK_NAMES, units="m", data_rate=m["fps"])
+        else:
+            cols = {k: a["angles"][:, i] for i, k in enumerate(ANGLE_NAMES)}
+            pio.write_mot(out / name, a["time_s"], cols, in_degrees=True)
+        return (out / name).read_bytes()

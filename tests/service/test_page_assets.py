@@ -1,4 +1,4 @@
-"""Where the device page's npm files are found (physiopose.web.assets) and the build's copy of them."""
+"""Where the device page's npm files are found (physiopose.service.page_assets) and the build's copy of them."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from physiopose.web import assets
+from physiopose.service import page_assets as assets
 
 
 @pytest.fixture
@@ -52,7 +52,7 @@ def test_every_file_has_a_pinned_hash() -> None:
 def _installed_root() -> Path:
     root = assets.asset_root()
     if assets.missing(root):
-        pytest.skip(f"the device page's npm files are not installed under {root} (npm ci --prefix web)")
+        pytest.skip(f"the device page's npm files are not installed under {root} ({assets.INSTALL_COMMAND})")
     return root
 
 
@@ -78,5 +78,5 @@ def test_vendor_refuses_a_file_of_another_release(tmp_path: Path) -> None:
 
 def test_vendor_refuses_an_incomplete_folder(tmp_path: Path) -> None:
     (tmp_path / "node_modules").mkdir()
-    with pytest.raises(FileNotFoundError, match=r"npm ci --prefix web"):
+    with pytest.raises(FileNotFoundError, match=r"npm ci --prefix device-page-npm"):
         assets.vendor(tmp_path / "node_modules", tmp_path / "out")

@@ -3,8 +3,8 @@
 Chromium is Debian's ``chromium`` (``/usr/bin/chromium``; Playwright cannot download its own browsers here),
 driven by Playwright. The fake camera plays a ``.y4m`` clip written from the bundled demo video
 (``physiopose/data/demo.mp4``) with OpenCV. Outside CI the tests skip when Chromium, Playwright or the page's
-npm assets (``npm ci --prefix web``) are missing; in CI (``CI=true``) they fail instead, so a missing install
-step cannot pass unnoticed.
+npm assets (``npm ci --prefix device-page-npm``) are missing; in CI (``CI=true``) they fail instead, so a missing
+install step cannot pass unnoticed.
 """
 
 from __future__ import annotations
@@ -49,11 +49,12 @@ def _requirements() -> None:
         _unavailable("playwright is not installed (pip install -e '.[dev]')")
     pytest.importorskip("fastapi")
     pytest.importorskip("cv2")
-    from physiopose.web import missing_assets
+    from physiopose.service.page_assets import INSTALL_COMMAND
+    from physiopose.service.routers.device_page import missing_assets
 
     missing = missing_assets()
     if missing:
-        _unavailable(f"the device page's npm assets are not installed ({missing[0]}, ...): npm ci --prefix web")
+        _unavailable(f"the device page's npm assets are not installed ({missing[0]}, ...): {INSTALL_COMMAND}")
 
 
 def write_y4m(frames: list[Any], path: Path, fps: int = 30) -> Path:
@@ -125,7 +126,7 @@ def empty_y4m(tmp_path_factory: pytest.TempPathFactory, web_requirements: None) 
 def device_server(tmp_path_factory: pytest.TempPathFactory, web_requirements: None) -> Iterator[Any]:
     """``python -m physiopose.service serve`` (as ``physiopose serve`` runs it) on a free port, a fresh SQLite
     file, a private session-record folder, and two tenants' keys."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/service
     from service_helpers import ServerProcess, make_key
 
     tmp = tmp_path_factory.mktemp("device-server")
