@@ -14,8 +14,8 @@ looped), streams for ``--seconds`` per model and prints, per model, from the pag
 * refined / sent frames.
 
 Run: ``python benchmarks/bench_device_page.py [--seconds 15] [--models lite,full,heavy]``. Needs the page's
-assets (``npm ci --prefix web``), ``/usr/bin/chromium`` and playwright. Prints the machine's load average: other
-jobs on the 2 cores change the figures; compare models within one run.
+assets (``npm ci --prefix device-page-npm``), ``/usr/bin/chromium`` and playwright. Prints the machine's load
+average: other jobs on the 2 cores change the figures; compare models within one run.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "service"))
-sys.path.insert(0, str(ROOT / "tests" / "web"))
+sys.path.insert(0, str(ROOT / "tests" / "service" / "device_page"))
 
 MODELS = {"lite": "0", "full": "1", "heavy": "2"}
 
@@ -83,11 +83,12 @@ def main() -> None:
     from playwright.sync_api import sync_playwright
     from service_helpers import ServerProcess, make_key
 
-    from physiopose.web import missing_assets
+    from physiopose.service.page_assets import INSTALL_COMMAND
+    from physiopose.service.routers.device_page import missing_assets
 
     missing = missing_assets()
     if missing:
-        sys.exit(f"the page's assets are missing ({missing[0]}, ...): npm ci --prefix web")
+        sys.exit(f"the page's assets are missing ({missing[0]}, ...): {INSTALL_COMMAND}")
     with tempfile.TemporaryDirectory(prefix="bench-device-page-") as tmp:
         t = Path(tmp)
         y4m = write_y4m(demo_frames(), t / "demo.y4m")

@@ -8,8 +8,8 @@ as MediaPipe released them:
 * ``pose_detection.tflite`` (the detector) and ``pose_landmark_full.tflite``: the ``mediapipe==0.10.21`` wheel
   (``mediapipe/modules/...``), the last release that shipped them;
 * ``pose_landmark_lite.tflite`` and ``pose_landmark_heavy.tflite``: the npm package ``@mediapipe/pose``
-  0.5.1675469404 (pinned by ``web/package-lock.json``; its ``pose_landmark_full.tflite`` is byte-identical to the
-  wheel's, so the three landmark networks are one release).
+  0.5.1675469404 (pinned by ``device-page-npm/package-lock.json``; its ``pose_landmark_full.tflite`` is
+  byte-identical to the wheel's, so the three landmark networks are one release).
 
 Every input is checked against its SHA-256 below before it is used, and the output is byte-for-byte reproducible
 (entries in a fixed order, stored uncompressed, fixed time stamps), so ``--check`` can confirm that the shipped
@@ -21,7 +21,7 @@ lite and full go into ``src/physiopose/data/models`` (physiopose's wheel), heavy
 
 Run it with **mediapipe 0.10.21** installed (Python 3.11 or 3.12, NumPy < 2, e.g. a throw-away venv): its metadata
 writer is used, and mediapipe 1.x's cannot run (its compiled ``_pywrap_metadata_version`` is not in the wheel).
-It also needs ``npm ci --prefix web`` (lite and heavy come from there)::
+It also needs ``npm ci --prefix device-page-npm`` (lite and heavy come from there)::
 
     python scripts/build_task_bundles.py                  # downloads the 0.10.21 wheel with pip (no deps, 36 MB)
     python scripts/build_task_bundles.py --wheel mediapipe-0.10.21-cp311-cp311-manylinux_2_28_x86_64.whl
@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "src" / "physiopose" / "data" / "models"
 HEAVY_OUT = ROOT / "packages" / "physiopose-model-heavy" / "src" / "physiopose_model_heavy"
 """heavy goes into a package of its own (physiopose[heavy]): in physiopose's wheel it would make it 86 MB."""
-NODE_POSE = ROOT / "web" / "node_modules" / "@mediapipe" / "pose"
+NODE_POSE = ROOT / "device-page-npm" / "node_modules" / "@mediapipe" / "pose"
 SUMS = "SHA256SUMS"
 
 WHEEL_REQUIREMENT = "mediapipe==0.10.21"
@@ -98,7 +98,7 @@ def read_inputs(wheel: Path, node_pose: Path) -> dict[str, bytes]:
             else:
                 f = node_pose / path
                 if not f.is_file():
-                    raise SystemExit(f"{f} is missing: run `npm ci --prefix web` first")
+                    raise SystemExit(f"{f} is missing: run `npm ci --prefix device-page-npm` first")
                 out[name] = f.read_bytes()
     for name, data in out.items():
         if sha256(data) != SHA256[name]:

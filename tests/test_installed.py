@@ -48,11 +48,11 @@ def test_the_package_is_the_installed_one() -> None:
 
 def test_package_data_is_complete() -> None:
     """The demo clip, the OpenSim model, the page's own files, the BlazePose bundles and the page's npm files."""
-    for rel in ("data/demo.mp4", "web/static/index.html", "web/static/app.js", "web/static/style.css"):
+    for rel in ("data/demo.mp4", "service/static/index.html", "service/static/app.js", "service/static/style.css"):
         assert (PACKAGE / rel).is_file(), rel
     assert list((PACKAGE / "data" / "opensim").glob("*.osim")), "the OpenSim model is missing"
     assert capture.bundled_model("lite").is_file() and capture.bundled_model("full").is_file()
-    from physiopose.web import assets
+    from physiopose.service import page_assets as assets
 
     if INSTALLED:
         assert assets.asset_root() == assets.VENDOR  # the wheel's copy, not a checkout's node_modules
@@ -136,7 +136,7 @@ def _get(url: str) -> tuple[int, bytes]:
 
 
 def test_serve_answers_the_page_and_every_asset(server: str) -> None:
-    from physiopose.web import assets
+    from physiopose.service import page_assets as assets
 
     status, body = _get(server + "/")
     assert status == 200 and b"<html" in body.lower()
