@@ -121,7 +121,7 @@ def _lifespan(ctx: ServiceContext) -> Callable[[FastAPI], contextlib.AbstractAsy
         except Exception:  # noqa: BLE001
             log.exception("removing stale upload folders failed")
         try:
-            purged = await anyio.to_thread.run_sync(ctx.storage.purge_dead_streams)
+            purged = await anyio.to_thread.run_sync(ctx.storage.streams.purge_dead)
             if purged:
                 log.info("forgot %d open streams of worker processes that are gone", purged)
         except Exception:  # noqa: BLE001

@@ -99,7 +99,7 @@ def create_api_key(storage: Storage, tenant: str, label: str | None = None) -> s
     if not tenant or len(tenant) > 128:
         raise ValueError("tenant name must be 1-128 characters")
     full, key_id, secret = generate_key()
-    storage.add_api_key(tenant, key_id, hash_secret(secret), label)
+    storage.tenants.add_key(tenant, key_id, hash_secret(secret), label)
     return full
 
 
@@ -142,7 +142,7 @@ class Authenticator:
         if parsed is None:
             return None
         key_id, secret = parsed
-        found = self.storage.find_key(key_id)
+        found = self.storage.tenants.find_key(key_id)
         if found is None:
             verify_secret(secret, _DUMMY_HASH)  # same work whether or not the key id exists
             return None
@@ -151,7 +151,7 @@ class Authenticator:
             return None
         if is_legacy_hash(stored):  # an scrypt hash from before: store the cheap keyed hash from now on
             try:
-                self.storage.update_key_hash(key_id, stored, hash_secret(secret))
+                self.storage.tenants.update_key_hash(key_id, stored, hash_secret(secret))
             except Exception:  # noqa: BLE001 - the key is valid; re-hashing is retried on its next use
                 log.exception("re-hashing key %s failed", key_id)
         with self._lock:

@@ -340,7 +340,7 @@ def keys_list(
     upgrade(url)
     storage = Storage(url)
     try:
-        for k in storage.list_keys(tenant):
+        for k in storage.tenants.list_keys(tenant):
             state = f"revoked {k['revoked_at']}" if k["revoked_at"] else "active"
             typer.echo(f"{k['key_id']}\t{k['tenant']}\t{state}\t{k['created_at']}\t{k['label'] or ''}")
     finally:
@@ -360,7 +360,7 @@ def keys_revoke(
     upgrade(url)
     storage = Storage(url)
     try:
-        if not storage.revoke_key(key_id):
+        if not storage.tenants.revoke_key(key_id):
             typer.echo(f"error: no active key {key_id!r}", err=True)
             raise typer.Exit(1)
     finally:
@@ -383,7 +383,7 @@ def tenants_list(db: str | None = typer.Option(None, "--db", help=DB_HELP)) -> N
     upgrade(url)
     storage = Storage(url)
     try:
-        for t in storage.list_tenants():
+        for t in storage.tenants.list_all():
             typer.echo(f"{t['tenant']}\t{t['keys']} keys\t{t['participants']} participants\t{t['created_at']}")
     finally:
         storage.close()
@@ -406,7 +406,7 @@ def tenants_delete(
     upgrade(url)
     storage = Storage(url)
     try:
-        counts = storage.delete_tenant(tenant)
+        counts = storage.tenants.delete(tenant)
     finally:
         storage.close()
     if counts is None:

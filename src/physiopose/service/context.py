@@ -132,7 +132,7 @@ def starting_state(
     from physiopose.engine.bones import BoneRatioState
 
     state = bone_ratios.to_state() if bone_ratios is not None else None
-    record = storage.get_participant(tenant_id, participant_id) if participant_id is not None else None
+    record = storage.participants.get(tenant_id, participant_id) if participant_id is not None else None
     resumed = record is not None and state is None and not reset
     if resumed:
         assert record is not None

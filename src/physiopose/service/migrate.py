@@ -27,7 +27,7 @@ def upgrade(db_url: str, revision: str = "head") -> None:
     """
     from alembic import command
 
-    from physiopose.service.db import is_postgres, make_engine
+    from physiopose.service.db.backend import is_postgres, make_engine
 
     cfg = alembic_config(db_url)
     if not is_postgres(db_url):
@@ -54,7 +54,7 @@ def upgrade(db_url: str, revision: str = "head") -> None:
 def current_revision(db_url: str) -> str | None:
     from alembic.runtime.migration import MigrationContext
 
-    from physiopose.service.db import make_engine
+    from physiopose.service.db.backend import make_engine
 
     engine = make_engine(db_url)
     try:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from alembic import context
 
-from physiopose.service.db import Base, make_engine
+from physiopose.service.db.backend import make_engine
+from physiopose.service.db.tables import Base
 
 config = context.config
 target_metadata = Base.metadata

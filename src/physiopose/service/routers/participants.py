@@ -50,7 +50,7 @@ def participant_out(rec: ParticipantRecord) -> ParticipantOut:
 
 @router.get("", summary="Participant ids of your tenant")
 async def list_participants(principal: PrincipalDep, ctx: ContextDep) -> ParticipantList:
-    ids = await anyio.to_thread.run_sync(ctx.storage.list_participants, principal.tenant_id)
+    ids = await anyio.to_thread.run_sync(ctx.storage.participants.list_ids, principal.tenant_id)
     return ParticipantList(participants=ids)
 
 
@@ -60,7 +60,7 @@ async def list_participants(principal: PrincipalDep, ctx: ContextDep) -> Partici
     responses={404: {"description": "no such participant"}},
 )
 async def get_participant(principal: PrincipalDep, participant_id: ParticipantIdDep, ctx: ContextDep) -> ParticipantOut:
-    rec = await anyio.to_thread.run_sync(ctx.storage.get_participant, principal.tenant_id, participant_id)
+    rec = await anyio.to_thread.run_sync(ctx.storage.participants.get, principal.tenant_id, participant_id)
     if rec is None:
         raise HTTPException(404, f"no participant {participant_id!r}")
     return participant_out(rec)
@@ -84,7 +84,7 @@ async def put_participant(
         raise HTTPException(422, f"bone_ratios: {exc}") from None
     try:
         rec, created = await anyio.to_thread.run_sync(
-            ctx.storage.put_participant, principal.tenant_id, participant_id, state
+            ctx.storage.participants.put, principal.tenant_id, participant_id, state
         )
     except TenantGone:  # deleted since this worker verified the key (its cache, at most auth_cache_s)
         raise HTTPException(401, "the tenant of this API key was deleted") from None
@@ -99,7 +99,7 @@ async def put_participant(
     responses={404: {"description": "no such participant"}},
 )
 async def delete_participant(principal: PrincipalDep, participant_id: ParticipantIdDep, ctx: ContextDep) -> Response:
-    ok = await anyio.to_thread.run_sync(ctx.storage.delete_participant, principal.tenant_id, participant_id)
+    ok = await anyio.to_thread.run_sync(ctx.storage.participants.delete, principal.tenant_id, participant_id)
     if not ok:
         raise HTTPException(404, f"no participant {participant_id!r}")
     return Response(status_code=204)

@@ -427,7 +427,7 @@ def refine_job(
     stored = False
     if options.participant_id is not None and options.store:
         try:
-            storage.store_learnt(
+            storage.participants.store_learnt(
                 principal.tenant_id,
                 options.participant_id,
                 new_state,
