@@ -21,7 +21,7 @@ import websockets
 from serve_helpers import listening_sockets, start_server
 from service_helpers import make_key
 
-from physiopose.service.cli import ReusePortListener, _balance_mode, reuseport_socket
+from physiopose.service.cli import ReusePortListener, balance_mode, reuseport_socket
 from physiopose.service.db import Storage
 from physiopose.service.handoff import Dispatcher, WorkerSlot, least_loaded, recv_fds
 from physiopose.service.streams import WORKER_HEADER
@@ -319,11 +319,11 @@ def test_a_port_in_use_fails_before_any_worker_starts():
 
 
 def test_balance_modes():
-    assert _balance_mode("auto") == "least-loaded"
-    assert _balance_mode("least-loaded") == "least-loaded"
-    assert _balance_mode("shared") == "shared"
-    assert _balance_mode("reuseport") == "reuseport"
+    assert balance_mode("auto") == "least-loaded"
+    assert balance_mode("least-loaded") == "least-loaded"
+    assert balance_mode("shared") == "shared"
+    assert balance_mode("reuseport") == "reuseport"
     import typer
 
     with pytest.raises(typer.Exit):
-        _balance_mode("round-robin")
+        balance_mode("round-robin")

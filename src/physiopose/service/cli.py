@@ -83,7 +83,7 @@ def serve(
             os.environ["PHYSIOPOSE_PRIOR"] = prior_config(prior).prior
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
-    mode = _balance_mode(balance)
+    mode = balance_mode(balance)
     for name, value in (
         ("MAX_STREAMS_PER_KEY", max_streams_per_key),
         ("MAX_FRAME_RATE", max_frame_rate),
@@ -157,7 +157,7 @@ WORKER_HEALTHCHECK_S = 30
 5 s, killed workers still importing on a machine whose other jobs took the CPU, over and over)."""
 
 
-def _balance_mode(balance: str) -> str:
+def balance_mode(balance: str) -> str:
     """``reuseport`` or ``shared`` for ``--balance`` (``auto``: reuseport where the kernel balances it, Linux)."""
     if balance not in BALANCE_MODES:
         typer.echo(f"error: --balance must be one of {', '.join(BALANCE_MODES)}, not {balance!r}", err=True)
