@@ -83,7 +83,7 @@ def serve(
             os.environ["PHYSIOPOSE_PRIOR"] = prior_config(prior).prior
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
-    mode = _balance_mode(balance)
+    mode = balance_mode(balance)
     for name, value in (
         ("MAX_STREAMS_PER_KEY", max_streams_per_key),
         ("MAX_FRAME_RATE", max_frame_rate),
@@ -157,7 +157,7 @@ WORKER_HEALTHCHECK_S = 30
 5 s, killed workers still importing on a machine whose other jobs took the CPU, over and over)."""
 
 
-def _balance_mode(balance: str) -> str:
+def balance_mode(balance: str) -> str:
     """``reuseport`` or ``shared`` for ``--balance`` (``auto``: reuseport where the kernel balances it, Linux)."""
     if balance not in BALANCE_MODES:
         typer.echo(f"error: --balance must be one of {', '.join(BALANCE_MODES)}, not {balance!r}", err=True)
@@ -340,7 +340,7 @@ def keys_list(
     upgrade(url)
     storage = Storage(url)
     try:
-        for k in storage.list_keys(tenant):
+        for k in storage.tenants.list_keys(tenant):
             state = f"revoked {k['revoked_at']}" if k["revoked_at"] else "active"
             typer.echo(f"{k['key_id']}\t{k['tenant']}\t{state}\t{k['created_at']}\t{k['label'] or ''}")
     finally:
@@ -360,7 +360,7 @@ def keys_revoke(
     upgrade(url)
     storage = Storage(url)
     try:
-        if not storage.revoke_key(key_id):
+        if not storage.tenants.revoke_key(key_id):
             typer.echo(f"error: no active key {key_id!r}", err=True)
             raise typer.Exit(1)
     finally:
@@ -383,7 +383,7 @@ def tenants_list(db: str | None = typer.Option(None, "--db", help=DB_HELP)) -> N
     upgrade(url)
     storage = Storage(url)
     try:
-        for t in storage.list_tenants():
+        for t in storage.tenants.list_all():
             typer.echo(f"{t['tenant']}\t{t['keys']} keys\t{t['participants']} participants\t{t['created_at']}")
     finally:
         storage.close()
@@ -406,7 +406,7 @@ def tenants_delete(
     upgrade(url)
     storage = Storage(url)
     try:
-        counts = storage.delete_tenant(tenant)
+        counts = storage.tenants.delete(tenant)
     finally:
         storage.close()
     if counts is None:
