@@ -15,10 +15,9 @@ SERVICE = PACKAGE / "service"
 
 CROSS_MODULE_PRIVATE_IMPORTS = {
     ("service/cli.py", "physiopose.cli", "_cli_errors"),
-    ("service/job.py", "physiopose.engine.pipeline", "_check_frame_arrays"),
 }
-"""The two that remain: names private to modules outside the service (physiopose.cli, physiopose.engine.pipeline),
-to be imported under public names once those modules give them one (the test fails for a new one, and for one of
+"""The one that remains: a name private to a module outside the service (physiopose.cli), to be imported under a
+public name once that module gives it one (the test fails for a new one, and for one of
 these that is gone, so that the list only shrinks)."""
 
 

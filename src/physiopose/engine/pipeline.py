@@ -156,7 +156,7 @@ def _as_state(bone_ratios: BoneRatioState | dict | None) -> BoneRatioState | Non
     )
 
 
-def _check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+def check_frame_arrays(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> np.ndarray:
     """Validate (…,33,2|3), (…,33,3), (…,33) arrays; return a (…,) bool "person detected" mask."""
     lead = visibility.shape[:-1]
     if (  # fast path for the common case (one frame, everything finite and in range), compiled
@@ -215,7 +215,7 @@ cost (which divides by limb lengths) is undefined at the initial guess built fro
 
 @numba.njit(cache=True)
 def _refinable_frame(normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray) -> bool:
-    """One frame ``(33, 2|3)``, ``(33, 3)``, ``(33,)`` that :func:`_check_frame_arrays` accepts as detected: every
+    """One frame ``(33, 2|3)``, ``(33, 3)``, ``(33,)`` that :func:`check_frame_arrays` accepts as detected: every
     value finite, visibility in [0, 1], no coordinate beyond :data:`MAX_ABS_COORDINATE` (normalized x, y and world)
     and every modelled world limb at least :data:`MIN_LIMB_M` long. False sends the frame to the full check, which
     says what is wrong (or that it is a frame without a person)."""
@@ -373,7 +373,7 @@ class Refiner:
         n = np.asarray(normalized, dtype=float)
         w = np.asarray(world, dtype=float)
         v = np.asarray(visibility, dtype=float)
-        detected = _check_frame_arrays(n, w, v)
+        detected = check_frame_arrays(n, w, v)
         if not bool(detected):
             return self.missing()
         out_world = np.empty((N_LANDMARKS, 3))
@@ -494,7 +494,7 @@ def refine_sequence(
     visibility = np.asarray(visibility, dtype=float)
     if visibility.ndim != 2:
         raise ValueError(f"visibility must have shape (T, 33), got {visibility.shape}")
-    detected = _check_frame_arrays(normalized, world, visibility)
+    detected = check_frame_arrays(normalized, world, visibility)
     if not detected.any():
         raise ValueError("no frame has a person (every frame is NaN): nothing to refine")
     if camera is None:

@@ -131,13 +131,13 @@ def refine_in_chunks(
     """
     from physiopose.engine.angles import body_angles
     from physiopose.engine.camera import Camera, estimate_aspect_ratio
-    from physiopose.engine.pipeline import Refiner, _check_frame_arrays
+    from physiopose.engine.pipeline import Refiner, check_frame_arrays
     from physiopose.engine.skeleton import BONE_TYPES, N_LANDMARKS
 
     normalized = np.asarray(seq.normalized, dtype=float)
     world = np.asarray(seq.world, dtype=float)
     visibility = np.asarray(seq.visibility, dtype=float)
-    detected = _check_frame_arrays(normalized, world, visibility)
+    detected = check_frame_arrays(normalized, world, visibility)
     if not detected.any():
         raise ValueError("no frame has a person (every frame is NaN): nothing to refine")
     if camera is None:  # as refine_sequence estimates it: from every detected frame
