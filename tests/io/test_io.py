@@ -714,12 +714,12 @@ def test_bone_ratios_rejects_nan(tmp_path, state) -> None:
 
 
 def test_declared_frame_rate_wins_when_the_time_stamps_agree():
-    from physiopose.io._common import _frame_rate
+    from physiopose.io._common import frame_rate_of
 
     t = np.arange(60) / 30.0  # 1/median(diff) is 30.000000000000007 in floating point
-    assert _frame_rate(t, 30.0) == 30.0
-    assert _frame_rate(t, 25.0) == pytest.approx(30.0)  # a declared rate the stamps contradict is ignored
-    assert _frame_rate(t[:1], 30.0) == 30.0
+    assert frame_rate_of(t, 30.0) == 30.0
+    assert frame_rate_of(t, 25.0) == pytest.approx(30.0)  # a declared rate the stamps contradict is ignored
+    assert frame_rate_of(t[:1], 30.0) == 30.0
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -930,3 +930,44 @@ def test_a_long_cell_is_cut_in_the_message(tmp_path, table) -> None:
     with pytest.raises(ValueError, match="column 'x' must be numeric") as err:
         io.read_landmarks(p)
     assert len(str(err.value)) < 300
+
+
+def _io_imports() -> dict[str, set[str]]:
+    """Each module of physiopose.io → the physiopose.io modules it imports (at any depth of its code) and the
+    underscore names it imports from them."""
+    import ast
+
+    folder = Path(io.__file__).parent
+    graph: dict[str, set[str]] = {}
+    for path in sorted(folder.glob("*.py")):
+        if path.stem == "__init__":
+            continue
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("physiopose.io."):
+                target = node.module.removeprefix("physiopose.io.")
+                deps.add(target)
+                deps |= {f"{target}:{a.name}" for a in node.names if a.name.startswith("_")}
+        graph[path.stem] = deps
+    return graph
+
+
+def test_io_modules_import_each_other_without_a_cycle_or_private_names() -> None:
+    """Before: landmark_json → sequence → tables → landmark_json, and the helpers of _common imported by their
+    underscore names."""
+    graph = _io_imports()
+    private = sorted(f"{m} imports {d}" for m, deps in graph.items() for d in deps if ":" in d)
+    assert private == []
+    done: set[str] = set()
+
+    def visit(module: str, path: tuple[str, ...]) -> None:
+        assert module not in path, " → ".join((*path, module))
+        if module in done:
+            return
+        for dep in graph.get(module, set()):
+            visit(dep, (*path, module))
+        done.add(module)
+
+    for module in graph:
+        visit(module, ())
+    assert {"sequence", "long_table", "tables", "landmark_json"} <= done

@@ -17,11 +17,14 @@ pandas (and pyarrow for parquet) are imported only by the functions that need th
 JSON, TRC, MOT, intrinsics and bone-ratio functions need only numpy.
 
 The package's modules follow these sections: :mod:`~physiopose.io.sequence` (:class:`LandmarkSequence`, the one
-recording type), :mod:`~physiopose.io.tables` (long tables; :func:`read_landmarks`/:func:`write_landmarks` pick a
-format by suffix), :mod:`~physiopose.io.landmark_json`, :mod:`~physiopose.io.opensim_files` (TRC, MOT),
+recording type), :mod:`~physiopose.io.long_table` (the long format, built from arrays),
+:mod:`~physiopose.io.tables` (long tables in files; :func:`read_landmarks`/:func:`write_landmarks` pick a format by
+suffix), :mod:`~physiopose.io.landmark_json`, :mod:`~physiopose.io.opensim_files` (TRC, MOT),
 :mod:`~physiopose.io.intrinsics` (and the one TOML reader), :mod:`~physiopose.io.bone_ratios`, and
-:mod:`~physiopose.io._common` (constants, the unit table, the NumPy → JSON codec). Every public name is importable
-from ``physiopose.io`` itself.
+:mod:`~physiopose.io._common` (constants, the unit table, the NumPy → JSON codec, the small checks and writers the
+other modules share). They import each other without a cycle (``_common`` ← ``long_table`` ← ``sequence`` ←
+``landmark_json`` ← ``tables``; ``tests/io/test_io.py`` checks it) and never another module's underscore names.
+Every public name is importable from ``physiopose.io`` itself.
 """
 
 from __future__ import annotations

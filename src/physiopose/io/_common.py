@@ -38,12 +38,12 @@ SOURCES: tuple[str, ...] = (SOURCE_NORMALIZED, SOURCE_WORLD, SOURCE_REFINED, SOU
 FORMAT_VERSION = 1
 """Version of physiopose's own file layouts (landmark-table metadata, landmark JSON, bone-ratio files)."""
 
-_PARQUET_META_KEY = b"physiopose"
-_CSV_META_PREFIX = "# physiopose "
-_TABLE_SUFFIXES = (".parquet", ".pq", ".csv", ".json")
+PARQUET_META_KEY = b"physiopose"
+CSV_META_PREFIX = "# physiopose "
+TABLE_SUFFIXES = (".parquet", ".pq", ".csv", ".json")
 
 # JSON keys per source: (key written, other keys accepted on read)
-_JSON_KEYS: dict[str, tuple[str, tuple[str, ...]]] = {
+JSON_KEYS: dict[str, tuple[str, tuple[str, ...]]] = {
     SOURCE_NORMALIZED: ("pose_landmarks", ("landmarks",)),
     SOURCE_WORLD: ("pose_world_landmarks", ("world_landmarks",)),
     SOURCE_REFINED: ("refined_world_landmarks", ("refined_landmarks",)),
@@ -64,7 +64,9 @@ UNITS_PER_M: dict[str, float] = {"m": 1.0, "mm": 1000.0, "cm": 100.0}
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _require_file(path: PathLike, what: str) -> Path:
+def require_file(path: PathLike, what: str) -> Path:
+    """``path`` as a :class:`Path` if it is an existing file; FileNotFoundError (missing) or ValueError (a folder,
+    a device) saying which ``what`` file it is."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{what} file not found: {p}")
@@ -92,7 +94,7 @@ def open_npz(path: PathLike, required: Iterable[str], name: str, kind: str | Non
         yield z
 
 
-def _num(value: float) -> str:
+def exact_text(value: float) -> str:
     """Shortest text that reads back as exactly ``value``; ``NaN`` for NaN; ``-0.0`` printed as ``0.0``."""
     v = float(value)
     if math.isnan(v):
@@ -100,13 +102,15 @@ def _num(value: float) -> str:
     return repr(v + 0.0)
 
 
-def _rate_text(rate: float) -> str:
+def rate_text(rate: float) -> str:
     """A rate in Hz for a header, to 10 significant digits (``30``, ``29.97002997``): time-stamp jitter in an
     estimated rate (``30.000000000000007``) does not reach the file."""
     return format(float(rate), ".10g")
 
 
-def _check_time(time_s: np.ndarray, what: str = "time_s") -> np.ndarray:
+def check_time(time_s: np.ndarray, what: str = "time_s") -> np.ndarray:
+    """``time_s`` as a float array if it is 1-D, finite and strictly increasing (ValueError naming ``what`` and the
+    first offending frame otherwise)."""
     t = np.asarray(time_s, dtype=float)
     if t.ndim != 1:
         raise ValueError(f"{what} must be 1-D (T,), got shape {t.shape}")
@@ -136,7 +140,7 @@ def estimate_fps(time_s: np.ndarray) -> float | None:
     return 1.0 / dt
 
 
-def _frame_rate(time_s: np.ndarray, declared: float | None) -> float | None:
+def frame_rate_of(time_s: np.ndarray, declared: float | None) -> float | None:
     """The declared frame rate when the time stamps agree with it (within 1 %), else the time stamps' estimate."""
     est = estimate_fps(time_s)
     if declared is not None and math.isfinite(float(declared)) and float(declared) > 0:
@@ -182,7 +186,7 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder, so readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     mode = path.stat().st_mode & 0o777 if path.exists() else 0o644  # mkstemp's 0600 would hide the file
@@ -198,15 +202,17 @@ def _write_text_atomic(path: Path, text: str) -> None:
         raise
 
 
-def _load_json(path: PathLike, what: str) -> Any:
-    p = _require_file(path, what)
+def load_json(path: PathLike, what: str) -> Any:
+    """The JSON document of the ``what`` file at ``path`` (:func:`require_file`; ValueError if it is no JSON)."""
+    p = require_file(path, what)
     try:
         return json.loads(p.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{what} file {p} is not valid JSON: {exc}") from None
 
 
-def _import_pandas() -> Any:
+def import_pandas() -> Any:
+    """pandas, or an ImportError that says which extra installs it (landmark tables only need it)."""
     try:
         import pandas as pd
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -214,7 +220,9 @@ def _import_pandas() -> Any:
     return pd
 
 
-def _opt_int(value: Any, where: str, what: str) -> int | None:
+def optional_int(value: Any, where: str, what: str) -> int | None:
+    """None, or ``value`` as a positive integer (an integral float such as ``640.0`` too); ValueError naming
+    ``where`` and ``what`` otherwise (image sizes of metadata)."""
     if value is None:
         return None
     try:

@@ -13,9 +13,9 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 from physiopose.io._common import (
     FORMAT_VERSION,
     PathLike,
-    _load_json,
-    _require_file,
-    _write_text_atomic,
+    load_json,
+    require_file,
+    write_text_atomic,
 )
 
 # ----------------------------------------------------------------------------------------------------------
@@ -26,7 +26,7 @@ BONE_RATIOS_FORMAT = "physiopose.bone_ratios"
 
 
 def _read_bone_doc(p: Path) -> dict[str, Any]:
-    doc = _load_json(p, "bone-ratio")
+    doc = load_json(p, "bone-ratio")
     if not isinstance(doc, dict) or doc.get("format") != BONE_RATIOS_FORMAT:
         raise ValueError(f'{p}: not a bone-ratio file (expected a JSON object with "format": "{BONE_RATIOS_FORMAT}")')
     if "participants" in doc and not isinstance(doc["participants"], dict):
@@ -66,7 +66,7 @@ def write_bone_ratios(path: PathLike, state_dict: Mapping[str, Any], participant
         doc["state"] = state
     else:
         doc.setdefault("participants", {})[participant] = state
-    _write_text_atomic(p, json.dumps(doc, indent=2, sort_keys=False, allow_nan=False) + "\n")
+    write_text_atomic(p, json.dumps(doc, indent=2, sort_keys=False, allow_nan=False) + "\n")
     return p
 
 
@@ -81,7 +81,7 @@ def read_bone_ratios(path: PathLike, participant: str | None = None) -> dict[str
         FileNotFoundError: no such file.
         ValueError: not a bone-ratio file, or the requested state is absent (the message lists participants).
     """
-    p = _require_file(path, "bone-ratio")
+    p = require_file(path, "bone-ratio")
     doc = _read_bone_doc(p)
     people = doc.get("participants", {})
     if participant is None:
@@ -97,5 +97,5 @@ def read_bone_ratios(path: PathLike, participant: str | None = None) -> dict[str
 
 def list_participants(path: PathLike) -> list[str]:
     """Participant ids stored in a bone-ratio file, sorted."""
-    p = _require_file(path, "bone-ratio")
+    p = require_file(path, "bone-ratio")
     return sorted(_read_bone_doc(p).get("participants", {}))

@@ -14,9 +14,9 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 from physiopose.io._common import (
     PathLike,
-    _load_json,
-    _opt_int,
-    _require_file,
+    load_json,
+    optional_int,
+    require_file,
 )
 
 # ----------------------------------------------------------------------------------------------------------
@@ -32,7 +32,7 @@ def read_toml(path: PathLike, what: str = "calibration") -> dict[str, Any]:
     """
     import tomllib
 
-    p = _require_file(path, what)
+    p = require_file(path, what)
     try:
         with open(p, "rb") as fh:
             return tomllib.load(fh)
@@ -58,8 +58,8 @@ def _camera_from_mapping(d: Mapping[str, Any], where: str) -> Camera:
         raise ValueError(f"{where}: image size missing; give 'width' and 'height' (or 'size' = [W, H])")
 
     w, h = size_from(d)
-    width = _opt_int(w, where, "width")
-    height = _opt_int(h, where, "height")
+    width = optional_int(w, where, "width")
+    height = optional_int(h, where, "height")
     assert width is not None and height is not None
     K_raw = d.get("K", d.get("matrix"))
     if K_raw is not None:
@@ -106,10 +106,10 @@ def read_intrinsics(path: PathLike, name: str | None = None) -> Camera:
         FileNotFoundError: no such file.
         ValueError: malformed file, or ``name`` not found (the message lists the cameras).
     """
-    p = _require_file(path, "intrinsics")
+    p = require_file(path, "intrinsics")
     suffix = p.suffix.lower()
     if suffix == ".json":
-        d = _load_json(p, "intrinsics")
+        d = load_json(p, "intrinsics")
         if not isinstance(d, Mapping):
             raise ValueError(f"{p}: intrinsics JSON must be an object, got {type(d).__name__}")
         return _camera_from_mapping(d, str(p))

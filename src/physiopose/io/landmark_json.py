@@ -16,8 +16,8 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     pass
 
 from physiopose.io._common import (
-    _JSON_KEYS,
     FORMAT_VERSION,
+    JSON_KEYS,
     SOURCE_NORMALIZED,
     SOURCE_REFINED,
     SOURCE_REFINED_CAMERA,
@@ -25,12 +25,12 @@ from physiopose.io._common import (
     SOURCES,
     LandmarkLimitError,
     PathLike,
-    _check_time,
-    _frame_rate,
-    _load_json,
-    _opt_int,
-    _write_text_atomic,
+    check_time,
+    frame_rate_of,
+    load_json,
+    optional_int,
     to_json_list,
+    write_text_atomic,
 )
 from physiopose.io.sequence import LandmarkSequence
 
@@ -125,7 +125,7 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
     allocated per frame before every item has been checked to be a frame object.
     """
     p = Path(path)
-    frames, meta = _json_frames(_load_json(p, "landmark JSON"), p, max_frames)
+    frames, meta = _json_frames(load_json(p, "landmark JSON"), p, max_frames)
     fps_meta = meta.get("fps")
     T = len(frames)
     time_s = np.empty(T)
@@ -135,7 +135,7 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
     for i, fr in enumerate(frames):
         where = f"{p}: frame {i}"
         time_s[i] = _frame_time(fr, i, fps_meta, where)
-        for s, (key, alts) in _JSON_KEYS.items():
+        for s, (key, alts) in JSON_KEYS.items():
             present = [k for k in (key, *alts) if k in fr]
             if not present:
                 continue
@@ -143,11 +143,11 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
             parsed = _parse_json_landmarks(fr[present[0]], f"{where} {present[0]}")
             if parsed is not None:
                 arrays[s][i], vis[s][i] = parsed
-    _check_time(time_s, f"{p}: frame times")
+    check_time(time_s, f"{p}: frame times")
     if not (seen[SOURCE_NORMALIZED] or seen[SOURCE_WORLD]):
         raise ValueError(f"{p}: no frame has 'pose_landmarks'/'landmarks' or 'pose_world_landmarks'/'world_landmarks'")
     visibility = np.where(np.isnan(vis[SOURCE_NORMALIZED]), vis[SOURCE_WORLD], vis[SOURCE_NORMALIZED])
-    fps = _frame_rate(time_s, fps_meta)
+    fps = frame_rate_of(time_s, fps_meta)
     return LandmarkSequence(
         time_s=time_s,
         normalized=arrays[SOURCE_NORMALIZED],
@@ -156,8 +156,8 @@ def read_landmarks_json(path: PathLike, *, max_frames: int | None = None) -> Lan
         fps=fps,
         refined=arrays[SOURCE_REFINED] if seen[SOURCE_REFINED] else None,
         refined_camera=arrays[SOURCE_REFINED_CAMERA] if seen[SOURCE_REFINED_CAMERA] else None,
-        width=_opt_int(meta.get("width"), str(p), "width"),
-        height=_opt_int(meta.get("height"), str(p), "height"),
+        width=optional_int(meta.get("width"), str(p), "width"),
+        height=optional_int(meta.get("height"), str(p), "height"),
     )
 
 
@@ -184,19 +184,19 @@ def encode_landmarks_json(
     width = seq.width if width is None else width
     height = seq.height if height is None else height
     fps = seq.fps if fps is None else fps
-    _check_time(seq.time_s)
+    check_time(seq.time_s)
     frames = []
     for i in range(seq.n_frames):
         fr: dict[str, Any] = {"frame": int(seq.frame[i]), "time_s": float(seq.time_s[i])}
         for s, arr in seq.sources().items():
             v = seq.visibility[i] if s in (SOURCE_NORMALIZED, SOURCE_WORLD) else None
-            fr[_JSON_KEYS[s][0]] = _json_landmark_list(arr[i], v)
+            fr[JSON_KEYS[s][0]] = _json_landmark_list(arr[i], v)
         frames.append(fr)
     doc: dict[str, Any] = {
         "format_version": FORMAT_VERSION,
         "fps": None if fps is None else float(fps),
-        "width": _opt_int(width, "write_landmarks_json", "width"),
-        "height": _opt_int(height, "write_landmarks_json", "height"),
+        "width": optional_int(width, "write_landmarks_json", "width"),
+        "height": optional_int(height, "write_landmarks_json", "height"),
         "frames": frames,
     }
     return json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n"
@@ -218,5 +218,5 @@ def write_landmarks_json(
     The output is strict JSON (no NaN literals).
     """
     p = Path(path)
-    _write_text_atomic(p, encode_landmarks_json(seq, width=width, height=height, fps=fps))
+    write_text_atomic(p, encode_landmarks_json(seq, width=width, height=height, fps=fps))
     return p

@@ -17,12 +17,12 @@ from physiopose.io._common import (
     BLAZEPOSE_TO_OPENSIM,
     UNITS_PER_M,
     PathLike,
-    _check_time,
-    _num,
-    _rate_text,
-    _require_file,
-    _write_text_atomic,
+    check_time,
     estimate_fps,
+    exact_text,
+    rate_text,
+    require_file,
+    write_text_atomic,
 )
 
 # ----------------------------------------------------------------------------------------------------------
@@ -114,7 +114,7 @@ def write_trc(
         The path written.
     """
     p = Path(path)
-    t = _check_time(time_s)
+    t = check_time(time_s)
     m = np.asarray(markers, dtype=float)
     T = t.shape[0]
     if m.ndim != 3 or m.shape[0] != T or m.shape[2] != 3:
@@ -139,7 +139,7 @@ def write_trc(
     if convert_axes:
         m = m @ BLAZEPOSE_TO_OPENSIM.T
     m = m * UNITS_PER_M[units]
-    rate = _rate_text(data_rate)
+    rate = rate_text(data_rate)
     lines = [
         f"PathFileType\t4\t(X/Y/Z)\t{p.name}",
         "\t".join(_TRC_KEYS),
@@ -150,14 +150,14 @@ def write_trc(
     ]
     ok = np.all(np.isfinite(m), axis=2)
     for f in range(T):
-        parts = [str(f + 1), _num(t[f])]
+        parts = [str(f + 1), exact_text(t[f])]
         for k in range(N):
             if ok[f, k]:
-                parts.extend(_num(c) for c in m[f, k])
+                parts.extend(exact_text(c) for c in m[f, k])
             else:
                 parts.extend(("", "", ""))
         lines.append("\t".join(parts) + "\t")
-    _write_text_atomic(p, "\n".join(lines) + "\n")
+    write_text_atomic(p, "\n".join(lines) + "\n")
     return p
 
 
@@ -217,7 +217,7 @@ def read_trc(path: PathLike, *, convert_axes: bool = True) -> TrcData:
     Returns:
         :class:`TrcData`, coordinates in metres; empty fields and ``NaN`` read as NaN.
     """
-    p = _require_file(path, "TRC")
+    p = require_file(path, "TRC")
     lines = p.read_text(encoding="utf-8").splitlines()
     header, names = _trc_header(lines, p)
     n_markers, data_rate, units = len(names), float(header["DataRate"]), header["Units"]
@@ -310,7 +310,7 @@ def write_mot(
         The path written.
     """
     p = Path(path)
-    t = _check_time(time_s)
+    t = check_time(time_s)
     T = t.shape[0]
     title = p.stem if name is None else name
     if not title or "\n" in title or "=" in title or title.strip() == "endheader":
@@ -336,8 +336,8 @@ def write_mot(
         "\t".join(["time", *labels]),
     ]
     for i in range(T):
-        lines.append("\t".join([_num(t[i]), *(_num(c[i]) for c in cols)]))
-    _write_text_atomic(p, "\n".join(lines) + "\n")
+        lines.append("\t".join([exact_text(t[i]), *(exact_text(c[i]) for c in cols)]))
+    write_text_atomic(p, "\n".join(lines) + "\n")
     return p
 
 
@@ -346,7 +346,7 @@ def read_mot(path: PathLike) -> MotData:
 
     Data may be tab- or whitespace-separated; ``nan``/``NaN`` read as NaN.
     """
-    p = _require_file(path, "MOT")
+    p = require_file(path, "MOT")
     lines = p.read_text(encoding="utf-8").splitlines()
     try:
         end = next(i for i, ln in enumerate(lines) if ln.strip() == "endheader")

@@ -22,6 +22,7 @@ from physiopose.io._common import (
     PathLike,
     open_npz,
 )
+from physiopose.io.long_table import landmarks_to_frame
 
 _Seq = TypeVar("_Seq", bound="LandmarkSequence")
 
@@ -121,8 +122,6 @@ class LandmarkSequence:
 
     def to_frame(self) -> pandas.DataFrame:
         """This sequence as a long landmark table (see :func:`landmarks_to_frame`)."""
-        from physiopose.io.tables import landmarks_to_frame
-
         vis: dict[str, np.ndarray] = {SOURCE_NORMALIZED: self.visibility, SOURCE_WORLD: self.visibility}
         return landmarks_to_frame(self.time_s, self.sources(), vis, frame=self.frame)
 

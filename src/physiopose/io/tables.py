@@ -16,109 +16,29 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas
 
 from physiopose.io._common import (
-    _CSV_META_PREFIX,
-    _PARQUET_META_KEY,
-    _TABLE_SUFFIXES,
+    CSV_META_PREFIX,
     FORMAT_VERSION,
     LANDMARK_COLUMNS,
+    PARQUET_META_KEY,
     PERSON_COLUMN,
     SOURCE_NORMALIZED,
     SOURCE_REFINED,
     SOURCE_REFINED_CAMERA,
     SOURCE_WORLD,
     SOURCES,
+    TABLE_SUFFIXES,
     LandmarkLimitError,
     PathLike,
-    _check_time,
-    _frame_rate,
-    _import_pandas,
-    _opt_int,
-    _require_file,
-    _write_text_atomic,
+    check_time,
+    frame_rate_of,
+    import_pandas,
+    optional_int,
+    require_file,
+    write_text_atomic,
 )
 from physiopose.io.landmark_json import read_landmarks_json, write_landmarks_json
+from physiopose.io.long_table import landmarks_to_frame
 from physiopose.io.sequence import LandmarkSequence
-
-
-def _check_source_name(source: str) -> None:
-    if source not in SOURCES:
-        raise ValueError(f"unknown landmark source {source!r}; expected one of {', '.join(SOURCES)}")
-
-
-def landmarks_to_frame(
-    time_s: np.ndarray,
-    sources: Mapping[str, np.ndarray],
-    visibility: np.ndarray | Mapping[str, np.ndarray] | None = None,
-    *,
-    frame: np.ndarray | None = None,
-) -> pandas.DataFrame:
-    """Build a long-format landmark table.
-
-    Args:
-        time_s: ``(T,)`` seconds, finite and strictly increasing.
-        sources: source name (one of :data:`SOURCES`) → ``(T, 33, 3)`` landmarks. NaN rows (no person) are kept.
-        visibility: ``(T, 33)`` used for every source, or a mapping source → ``(T, 33)``; sources missing from
-            the mapping (or ``None``) get NaN visibility.
-        frame: ``(T,)`` frame numbers; default ``0..T-1``.
-
-    Returns:
-        DataFrame with the columns :data:`LANDMARK_COLUMNS` and ``T × 33 × len(sources)`` rows, ordered by frame,
-        then source (in :data:`SOURCES` order), then landmark.
-    """
-    pd = _import_pandas()
-    t = _check_time(time_s)
-    T = t.shape[0]
-    if not sources:
-        raise ValueError("sources is empty: give at least one of " + ", ".join(SOURCES))
-    frames = np.arange(T, dtype=np.int64) if frame is None else np.asarray(frame, dtype=np.int64)
-    if frames.shape != (T,):
-        raise ValueError(f"frame must have shape ({T},), got {frames.shape}")
-    names = [s for s in SOURCES if s in sources]
-    for s in sources:
-        _check_source_name(s)
-
-    def vis_for(source: str) -> np.ndarray:
-        if visibility is None:
-            v = None
-        elif isinstance(visibility, Mapping):
-            for key in visibility:
-                _check_source_name(key)
-            v = visibility.get(source)
-        else:
-            v = visibility
-        if v is None:
-            return np.full((T, N_LANDMARKS), np.nan)
-        v = np.asarray(v, dtype=float)
-        if v.shape != (T, N_LANDMARKS):
-            raise ValueError(f"visibility for source {source!r} must have shape ({T}, 33), got {v.shape}")
-        return v
-
-    S = len(names)
-    xyz = np.empty((T, S, N_LANDMARKS, 3))
-    vis = np.empty((T, S, N_LANDMARKS))
-    for k, s in enumerate(names):
-        arr = np.asarray(sources[s], dtype=float)
-        if arr.shape != (T, N_LANDMARKS, 3):
-            raise ValueError(f"landmarks for source {s!r} must have shape ({T}, 33, 3), got {arr.shape}")
-        xyz[:, k] = arr
-        vis[:, k] = vis_for(s)
-    n = T * S * N_LANDMARKS
-    lm = np.tile(np.arange(N_LANDMARKS, dtype=np.int64), T * S)
-    df = pd.DataFrame(
-        {
-            "frame": np.repeat(frames, S * N_LANDMARKS),
-            "time_s": np.repeat(t, S * N_LANDMARKS),
-            "landmark": lm,
-            "name": np.asarray(LANDMARK_NAMES, dtype=object)[lm],
-            "source": np.tile(np.repeat(np.asarray(names, dtype=object), N_LANDMARKS), T),
-            "x": xyz[..., 0].reshape(n),
-            "y": xyz[..., 1].reshape(n),
-            "z": xyz[..., 2].reshape(n),
-            "visibility": vis.reshape(n),
-        },
-        columns=list(LANDMARK_COLUMNS),
-    )
-    return df
 
 
 def _columns_of(df: pandas.DataFrame) -> list[str]:
@@ -162,7 +82,7 @@ def _check_columns(df: pandas.DataFrame, where: str) -> None:
     types where due. Linear in the number of columns (a ``Counter``, not ``list.count`` per column)."""
     from collections import Counter
 
-    pd = _import_pandas()
+    pd = import_pandas()
     cols = [str(c) for c in df.columns]
     _check_column_count(len(cols), where)
     expected = _columns_of(df)
@@ -207,7 +127,7 @@ def _check_columns(df: pandas.DataFrame, where: str) -> None:
 def _source_index(df: pandas.DataFrame, where: str) -> np.ndarray:
     """``(N,)`` position of each row's ``source`` in :data:`SOURCES` (by factorising the column: no per-row
     strings); an unknown source is a one-line ValueError."""
-    pd = _import_pandas()
+    pd = import_pandas()
     codes, uniques = pd.factorize(df["source"])
     names = [str(u) for u in uniques]
     unknown = sorted(set(names) - set(SOURCES))
@@ -222,7 +142,7 @@ def _check_rows(df: pandas.DataFrame, where: str) -> None:
     """Landmark indices, sources and names valid; no (frame, landmark, source) twice; one finite time a frame.
 
     Works on integer codes of the string columns (a 30,000-frame table has two million rows)."""
-    pd = _import_pandas()
+    pd = import_pandas()
     lm = df["landmark"].astype(np.int64).to_numpy()
     out = (lm < 0) | (lm >= N_LANDMARKS)
     if out.any():
@@ -276,7 +196,7 @@ def _sequence_from_table(
         raise LandmarkLimitError(f"{where}: {T} frames, more than the limit of {max_frames}")
     time_s = np.empty(T)
     time_s[inverse] = df["time_s"].astype(float).to_numpy()
-    _check_time(time_s, f"{where}: time_s (ordered by frame)")
+    check_time(time_s, f"{where}: time_s (ordered by frame)")
     lm = df["landmark"].astype(np.int64).to_numpy()
     src = _source_index(df, where)
     xyz = df[["x", "y", "z"]].astype(float).to_numpy()
@@ -300,7 +220,7 @@ def _sequence_from_table(
                 f"{SOURCE_NORMALIZED!r} and {SOURCE_WORLD!r}"
             )
     visibility = np.where(np.isnan(visib[SOURCE_NORMALIZED]), visib[SOURCE_WORLD], visib[SOURCE_NORMALIZED])
-    fps = _frame_rate(time_s, meta.get("fps"))
+    fps = frame_rate_of(time_s, meta.get("fps"))
     return LandmarkSequence(
         time_s=time_s,
         normalized=arrays[SOURCE_NORMALIZED],
@@ -309,15 +229,15 @@ def _sequence_from_table(
         fps=fps,
         refined=arrays.get(SOURCE_REFINED),
         refined_camera=arrays.get(SOURCE_REFINED_CAMERA),
-        width=_opt_int(meta.get("width"), where, "width"),
-        height=_opt_int(meta.get("height"), where, "height"),
+        width=optional_int(meta.get("width"), where, "width"),
+        height=optional_int(meta.get("height"), where, "height"),
         frame=frames,
     )
 
 
 def _with_person(df: pandas.DataFrame, person: np.ndarray) -> pandas.DataFrame:
     """``df`` with :data:`PERSON_COLUMN` from ``person`` (T,) per frame (NaN: nobody), frames in table order."""
-    pd = _import_pandas()
+    pd = import_pandas()
     frames = np.unique(df["frame"].to_numpy())
     ids = np.asarray(person, dtype=float)
     if ids.shape != frames.shape:
@@ -335,7 +255,7 @@ def _table_and_meta(
     fps: float | None,
     person: np.ndarray | None = None,
 ) -> tuple[pandas.DataFrame, dict[str, Any]]:
-    pd = _import_pandas()
+    pd = import_pandas()
     if isinstance(data, LandmarkSequence):
         df = data.to_frame()
         width = data.width if width is None else width
@@ -365,9 +285,9 @@ def _table_and_meta(
         df[c] = df[c].astype(np.float64)
     meta: dict[str, Any] = {"format_version": FORMAT_VERSION}
     if width is not None:
-        meta["width"] = _opt_int(width, "write_landmarks", "width")
+        meta["width"] = optional_int(width, "write_landmarks", "width")
     if height is not None:
-        meta["height"] = _opt_int(height, "write_landmarks", "height")
+        meta["height"] = optional_int(height, "write_landmarks", "height")
     if fps is not None:
         meta["fps"] = float(fps)
     meta["frames"] = int(df["frame"].nunique())
@@ -377,9 +297,9 @@ def _table_and_meta(
 
 def _suffix(path: Path) -> str:
     s = path.suffix.lower()
-    if s not in _TABLE_SUFFIXES:
+    if s not in TABLE_SUFFIXES:
         raise ValueError(
-            f"unsupported landmark file suffix {path.suffix!r} for {path}; use one of {', '.join(_TABLE_SUFFIXES)}"
+            f"unsupported landmark file suffix {path.suffix!r} for {path}; use one of {', '.join(TABLE_SUFFIXES)}"
         )
     return s
 
@@ -427,12 +347,12 @@ def write_landmarks(
 
         table = pa.Table.from_pandas(df, preserve_index=False)
         schema_meta = dict(table.schema.metadata or {})
-        schema_meta[_PARQUET_META_KEY] = json.dumps(meta).encode("utf-8")
+        schema_meta[PARQUET_META_KEY] = json.dumps(meta).encode("utf-8")
         pq.write_table(table.replace_schema_metadata(schema_meta), p)
     else:
         with open(p, "w", encoding="utf-8", newline="\n") as fh:  # a plain CSV: pandas/spreadsheets read it as is
             df.to_csv(fh, index=False, lineterminator="\n")
-        _write_text_atomic(csv_meta_path(p), json.dumps({"format": CSV_META_FORMAT, **meta}, indent=2) + "\n")
+        write_text_atomic(csv_meta_path(p), json.dumps({"format": CSV_META_FORMAT, **meta}, indent=2) + "\n")
     return p
 
 
@@ -447,8 +367,8 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
         ``(df, metadata)``: the validated long table and the file's metadata dict (``width``, ``height``, ``fps``
         when recorded; empty for files without metadata).
     """
-    pd = _import_pandas()
-    p = _require_file(path, "landmark")
+    pd = import_pandas()
+    p = require_file(path, "landmark")
     kind = _suffix(p)
     if kind == ".json":
         raise ValueError(f"{p} is a JSON dump, not a table; use read_landmarks or read_landmarks_json")
@@ -467,7 +387,7 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
             if isinstance(exc, LandmarkLimitError):
                 raise
             raise ValueError(f"{p} is not a readable parquet file: {exc}") from None
-        raw = (table.schema.metadata or {}).get(_PARQUET_META_KEY)
+        raw = (table.schema.metadata or {}).get(PARQUET_META_KEY)
         if raw is not None:
             meta = _parse_meta(raw.decode("utf-8"), p)
         df = table.to_pandas(self_destruct=True, split_blocks=True)  # frees the Arrow buffers as it converts
@@ -475,8 +395,8 @@ def read_landmarks_table(path: PathLike, *, max_frames: int | None = None) -> tu
     else:
         with open(p, encoding="utf-8") as fh:
             first = fh.readline(1 << 20)  # bounded: a file of one 60 MB line is no landmark table either
-            if first.startswith(_CSV_META_PREFIX):  # files of physiopose <= 0.2.0: the metadata as a first line
-                meta = _parse_meta(first[len(_CSV_META_PREFIX) :], p)
+            if first.startswith(CSV_META_PREFIX):  # files of physiopose <= 0.2.0: the metadata as a first line
+                meta = _parse_meta(first[len(CSV_META_PREFIX) :], p)
             else:
                 fh.seek(0)
                 meta = _read_csv_sidecar(p)
