@@ -28,6 +28,7 @@ from physiopose.cli import app  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 CLIP_FRAMES = 6
 LANDMARK_FRAMES = 30
+ALL_PEOPLE_FRAMES = 30
 
 
 def _clip(path: Path, n: int) -> Path:
@@ -401,11 +402,55 @@ def test_only_a_finished_run_folder_counts_as_done(first_batch, tmp_path):
 
 
 def test_rotate_reaches_run_but_not_refine():
-    from physiopose import cli
+    options = batch.BatchOptions(rotate=90, no_overlay=True, no_report=True)
+    video = options.run_options(batch.BatchInput("/x/clip.mp4", "video", "clip"), "/out/clip")
+    table = options.run_options(batch.BatchInput("/x/walk.csv", "landmarks", "walk"), "/out/walk")
+    assert isinstance(video, runner.RunOptions) and isinstance(table, runner.RunOptions)
+    assert (video.video, video.landmarks, video.outdir) == (Path("/x/clip.mp4"), None, Path("/out/clip"))
+    assert video.rotate == 90 and not video.overlay and not video.report  # the videos' command turns their frames
+    assert (table.landmarks, table.video) == (Path("/x/walk.csv"), None)
+    assert table.rotate == 0 and not table.report  # landmark files have no frames to turn
 
-    options = batch.BatchOptions(rotate=90, no_overlay=True)
-    assert options.for_command(cli.run)["rotate"] == 90  # the videos' command turns their frames
-    assert "rotate" not in options.for_command(cli.refine)  # landmark files have no frames to turn
+
+def test_all_people_gives_each_person_a_folder_as_run_does(inputs, cluster, tmp_path):
+    """Before: batch had no --all-people (its per-person folders were not a row of the table)."""
+    folder = tmp_path / "in"
+    _clip(folder / "clip.mp4", ALL_PEOPLE_FRAMES)  # the multi-person landmarker sees nobody in the first 6 frames
+    shutil.copy(inputs / "b" / "walk.csv", folder / "walk.csv")
+    shutil.copy(inputs / "b" / "walk.csv.meta.json", folder / "walk.csv.meta.json")
+    out = tmp_path / "out"
+    res = _invoke(str(folder), "-o", str(out), "--scheduler", cluster.scheduler_address, "--all-people", "--no-report")
+    assert res.exit_code == 0, res.output
+    rows = {Path(r["input"]).name: r for r in csv.DictReader(open(out / "batch.csv", encoding="utf-8"))}
+    assert {r["status"] for r in rows.values()} == {"done"}
+    for name in ("clip", "walk"):
+        top = json.loads((out / name / "summary.json").read_text(encoding="utf-8"))
+        assert top["people"]["all_people"] is True
+        folders = [p["folder"] for p in top["people"]["runs"]]
+        assert folders and top["outputs"]["files"] == [f + "/" for f in folders] + ["summary.json"]
+        for f in folders:
+            assert runner.completed_run_summary(out / name / f) is not None  # each a full run folder
+        assert runner.completed_run_summary(out / name) is not None  # the batch skips it when run again
+    walk = rows["walk.csv"]
+    assert walk["frames"] == str(LANDMARK_FRAMES) and walk["people"] == str(len(folders))
+    same = tmp_path / "refined"
+    ref = CliRunner().invoke(
+        app, ["refine", str(folder / "walk.csv"), "-o", str(same), "--all-people", "--no-report", "-q"]
+    )
+    assert ref.exit_code == 0, ref.output
+    person = folders[0]
+    assert sorted(p.name for p in (out / "walk" / person).iterdir()) == sorted(
+        p.name for p in (same / person).iterdir()
+    )
+    mine = (out / "walk" / person / "angles.csv").read_text(encoding="utf-8")
+    assert mine == (same / person / "angles.csv").read_text(encoding="utf-8")
+
+
+def test_all_people_with_one_persons_option_refused_before_any_work(inputs, tmp_path):
+    res = _invoke(str(inputs), "-o", str(tmp_path / "out"), "--all-people", "--person", "largest")
+    assert res.exit_code == 1
+    assert "--all-people refines everyone separately; --person names one person" in res.output
+    assert not (tmp_path / "out").exists()
 
 
 def test_bad_rotation_refused_before_any_work(inputs, tmp_path):

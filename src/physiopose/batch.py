@@ -3,10 +3,12 @@
 
 Each input (a video, or a landmark file) gets the same output folder as ``physiopose run`` / ``physiopose refine``
 would write, under ``OUT`` (:func:`output_names`); the work of one input is exactly those commands' code path
-(:func:`process_input` calls :func:`physiopose.cli.run` / :func:`physiopose.cli.refine`), run as one Dask task on
-one worker. A failed input is a row of the summary with its error, never the end of the batch. Inputs whose
-folder is already a finished run (:func:`physiopose.runner.completed_run_summary`) are skipped, so a batch that
-was interrupted or had failures is simply run again.
+(:func:`process_input` calls :func:`physiopose.runner.run_video` / :func:`physiopose.runner.refine_file` with the
+:class:`physiopose.runner.RunOptions` of :meth:`BatchOptions.run_options`), run as one Dask task on one worker. A
+failed input is a row of the summary with its error, never the end of the batch. Inputs whose folder is already a
+finished run (:func:`physiopose.runner.completed_run_summary`) are skipped, so a batch that was interrupted or had
+failures is simply run again. With ``--all-people`` each input's folder holds a folder per person, as
+``run --all-people`` writes it.
 
 Nothing heavy is imported at module level: the main CLI imports this module for every command; dask is imported
 only when a batch starts (``pip install "physiopose[batch]"``).
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import dataclasses
 import glob
 import html
 import io
@@ -24,7 +25,6 @@ import json
 import logging
 import os
 import tempfile
-import threading
 import time
 import traceback
 import uuid
@@ -206,9 +206,9 @@ def batch_inputs(specs: Sequence[str | Path], outdir: Path) -> list[BatchInput]:
 # ---------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class BatchOptions:
-    """The options of ``run``/``refine`` that apply to every input of a batch (same names as their parameters;
-    each command gets those it has: ``model``, ``max_frames``, ``no_overlay``, ``no_people_scan``, ``rotate`` are
-    for videos only)."""
+    """The options of ``run``/``refine`` that apply to every input of a batch (named as the flags; each input
+    gets those of its command, :meth:`run_options`: ``model``, ``max_frames``, ``no_overlay``, ``no_people_scan``,
+    ``rotate`` are for videos only)."""
 
     intrinsics: str | None = None
     camera_name: str | None = None
@@ -223,44 +223,45 @@ class BatchOptions:
     rotate: int = 0
     overwrite: bool = False
     prior: str = "default"
+    all_people: bool = False
 
-    def for_command(self, command: Callable[..., Any]) -> dict[str, Any]:
-        """Keyword arguments for ``command`` (:func:`physiopose.cli.run` or ``refine``): those it accepts."""
-        import inspect
+    def run_options(self, item: BatchInput, folder: str | Path) -> Any:
+        """The :class:`physiopose.runner.RunOptions` of one input written into ``folder``: a video's (``run``)
+        or a landmark file's (``refine``). Raises ValueError as the commands refuse their options."""
+        from physiopose.runner import RunOptions
 
-        accepted = inspect.signature(command).parameters
-        kwargs: dict[str, Any] = {k: v for k, v in dataclasses.asdict(self).items() if k in accepted}
-        if kwargs.get("intrinsics") is not None:
-            kwargs["intrinsics"] = Path(kwargs["intrinsics"])
-        return kwargs
+        common: dict[str, Any] = dict(
+            outdir=Path(folder),
+            intrinsics=None if self.intrinsics is None else Path(self.intrinsics),
+            camera_name=self.camera_name,
+            hfov=self.hfov,
+            person=self.person,
+            frames=self.frames,
+            report=not self.no_report,
+            overwrite=self.overwrite,
+            prior=self.prior,
+            all_people=self.all_people,
+        )
+        if item.kind != "video":
+            return RunOptions(landmarks=Path(item.path), **common)
+        return RunOptions(
+            video=Path(item.path),
+            model=self.model,
+            max_frames=self.max_frames,
+            overlay=not self.no_overlay,
+            people_scan=not self.no_people_scan,
+            rotate=self.rotate,
+            **common,
+        )
 
+    def check(self) -> None:
+        """Refuse what every input would refuse, before any worker starts: the options of a video's and of a
+        landmark file's run (:class:`physiopose.runner.RunOptions`), and the prior file (loaded once here)."""
+        from physiopose.runner import prior_config
 
-_debug_lock = threading.Lock()
-_debug_users = 0
-_debug_previous: list[str | None] = [None]
-
-
-@contextlib.contextmanager
-def _exceptions_through() -> Iterator[None]:
-    """``PHYSIOPOSE_DEBUG=1`` for the duration: the command's errors reach :func:`process_input` as exceptions
-    with their traceback (for the log) instead of a printed line and an exit code. Counted, so that several
-    tasks on one multi-threaded worker do not unset it under each other."""
-    global _debug_users
-    with _debug_lock:
-        if _debug_users == 0:
-            _debug_previous[0] = os.environ.get("PHYSIOPOSE_DEBUG")
-            os.environ["PHYSIOPOSE_DEBUG"] = "1"
-        _debug_users += 1
-    try:
-        yield
-    finally:
-        with _debug_lock:
-            _debug_users -= 1
-            if _debug_users == 0:
-                if _debug_previous[0] is None:
-                    os.environ.pop("PHYSIOPOSE_DEBUG", None)
-                else:
-                    os.environ["PHYSIOPOSE_DEBUG"] = _debug_previous[0]
+        for kind in ("video", "landmarks"):
+            self.run_options(BatchInput(path="input", kind=kind, name="input"), "output")
+        prior_config(self.prior)
 
 
 def one_line(exc: BaseException) -> str:
@@ -274,10 +275,14 @@ def one_line(exc: BaseException) -> str:
 
 def summary_figures(summary: dict[str, Any]) -> dict[str, Any]:
     """The batch table's figures from a run's ``summary.json``. ``people``: the people the multi-person scan saw
-    in view (videos), else the people seen in turn (tracked-person changes; 1 for one person)."""
+    in view (videos), else the people seen in turn (tracked-person changes; 1 for one person). An ``--all-people``
+    run's top-level summary gives the input's frames and the people refined (each one's figures are in its own
+    ``person-<id>/summary.json``)."""
+    people = summary.get("people") or {}
+    if people.get("all_people"):
+        return {"frames": (summary.get("input") or {}).get("frames"), "people": len(people.get("runs") or [])}
     s = summary.get("summary", {})
     variance = s.get("bone_length_variance_mm2", {})
-    people = summary.get("people") or {}
     in_view = people.get("in_view") or {}
     tracks = in_view.get("tracks") or []
     segments = people.get("segments") or []
@@ -326,7 +331,7 @@ def process_input(
     import numpy as np
 
     import physiopose
-    from physiopose import cli, runner
+    from physiopose import runner
 
     tell = _worker_events(events, item)
     token = runner.PROGRESS_LISTENER.set(tell)
@@ -335,31 +340,28 @@ def process_input(
     row: dict[str, Any] = {"input": item.path, "kind": item.kind, "output": folder, "status": "done", "error": ""}
     row["worker"] = f"{os.uname().nodename}:{os.getpid()}"
     buf = io.StringIO()
+    log = runner.RunLog(lambda kind, line: buf.write(f"physiopose: {kind}: {line}\n"))
     try:
         if physiopose.__version__ != expected_version:
             raise RuntimeError(
                 f"this worker runs physiopose {physiopose.__version__}, the batch was started with "
                 f"{expected_version}: install the same version on every worker"
             )
-        command: Callable[..., None] = cli.run if item.kind == "video" else cli.refine
-        source: dict[str, Any] = {"video" if item.kind == "video" else "landmarks": Path(item.path)}
+        run_options = options.run_options(item, folder)
+        entry = runner.run_video if item.kind == "video" else runner.refine_file
         with (
-            _exceptions_through(),
             contextlib.redirect_stdout(buf),
             contextlib.redirect_stderr(buf),
             np.errstate(divide="ignore", invalid="ignore", over="ignore"),
             warnings.catch_warnings(),
         ):
             warnings.simplefilter("ignore", RuntimeWarning)  # degenerate input: the error message says it
-            command(**source, outdir=Path(folder), quiet=True, **options.for_command(command))
+            outcome = entry(run_options, log)
+        buf.write(f"outputs in {outcome.outdir}/: " + ", ".join(outcome.summary["outputs"]["files"]) + "\n")
         summary = json.loads((Path(folder) / "summary.json").read_text(encoding="utf-8"))
         row.update(summary_figures(summary))
     except Exception as exc:  # one input's failure is a row of the table, never the end of the batch
-        error = one_line(exc)
-        if isinstance(exc, typer.Exit):  # the command reported the error itself (printed line, exit code)
-            said = [ln for ln in buf.getvalue().splitlines() if ln.startswith("physiopose: error: ")]
-            error = said[-1].removeprefix("physiopose: error: ") if said else f"exit code {exc.exit_code}"
-        row.update(status="failed", error=" ".join(error.split()), output="", traceback=traceback.format_exc())
+        row.update(status="failed", error=one_line(exc), output="", traceback=traceback.format_exc())
     finally:
         runner.PROGRESS_LISTENER.reset(token)
     row["wall_s"] = time.perf_counter() - t0
@@ -716,7 +718,12 @@ def input_lines(item: BatchInput, row: dict[str, Any], *, done: int, total: int)
             f"physiopose: error: {_with_path(item.path, row['error'])}",
         ]
     frames = row.get("frames")
-    what = "" if frames is None else f" ({frames} frames, {row.get('frames_with_person')} with a person)"
+    if frames is None:
+        what = ""
+    elif row.get("frames_with_person") is None:  # --all-people: each person in a folder of their own
+        what = f" ({frames} frames, {row.get('people')} people, each in OUT/{Path(row['output']).name}/person-<id>/)"
+    else:
+        what = f" ({frames} frames, {row.get('frames_with_person')} with a person)"
     lines = [f"physiopose: [{done}/{total}] {name}: done{took} -> {row['output']}{what}"]
     for ln in (row.get("log") or "").splitlines():
         if ln.startswith("physiopose: warning: "):
@@ -860,11 +867,17 @@ def batch(
     prior: str = typer.Option(
         "default", "--prior", help="Posture prior for every input (as run): default, none, or a .npz file."
     ),
+    all_people: bool = typer.Option(
+        False,
+        "--all-people",
+        help="Refine every person of each input separately into OUT/<name>/person-<id>/ (as run --all-people).",
+    ),
 ) -> None:
     """Run many videos and landmark files on a Dask cluster: each gets the outputs of `run`/`refine` in its own
     folder under OUT; finished ones are skipped; a table OUT/batch.csv and OUT/batch.html. Exit code 1 if any
     input failed (each said in one line; tracebacks in OUT/batch.log)."""
     from physiopose import cli
+    from physiopose.runner import prior_name
 
     options = BatchOptions(
         intrinsics=None if intrinsics is None else str(intrinsics),
@@ -879,13 +892,11 @@ def batch(
         no_people_scan=no_people_scan,
         rotate=rotate,
         overwrite=overwrite,
-        prior=prior if prior.lower() in ("default", "none") else str(Path(prior).expanduser().resolve()),
+        prior=prior_name(prior),  # a file's absolute path: the workers may run elsewhere
+        all_people=all_people,
     )
-    with cli._cli_errors():
-        from physiopose.capture import check_rotation
-
-        check_rotation(rotate)  # before any worker starts
-        cli.prior_config(prior)  # a bad prior file fails here, not once per input
+    with cli.cli_errors():
+        options.check()  # bad options and a bad prior file fail here, not once per input
         result = run_batch(inputs, outdir, options=options, workers=workers, scheduler=scheduler, timeout_s=timeout)
     c = result.counts
     where = f"{result.workers} worker{'s' if result.workers != 1 else ''}" if result.workers else "no work to do"

@@ -91,12 +91,11 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
 
 
 @contextlib.contextmanager
-def _cli_errors() -> Iterator[None]:
-    """Turn the expected exceptions into a one-line message and exit code 1 (Ctrl-C: 130).
+def cli_errors() -> Iterator[None]:
+    """Turn the expected exceptions (:data:`USER_ERRORS`) into a one-line message and exit code 1 (Ctrl-C: 130).
 
-    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback. Every command starts here: the warnings
-    recorded for the run (:data:`_WARNINGS`) start empty."""
-    _WARNINGS.clear()
+    ``PHYSIOPOSE_DEBUG=1`` lets them through with their traceback. Every command runs inside it (the commands
+    that other modules register too)."""
     if os.environ.get("PHYSIOPOSE_DEBUG"):
         yield
         return
@@ -256,26 +255,30 @@ FacingOpt = Annotated[
 ]
 
 
-def _model_arg(model: str | None) -> str | None:
-    if model is None:
-        return None
-    if model.lower() in ("lite", "full", "heavy"):
-        return model.lower()
-    p = Path(model)
-    if p.suffix.lower() != ".task":
-        raise ValueError(f"--model must be lite, full, heavy or a MediaPipe .task file, got {model!r}")
-    if not p.is_file():
-        raise FileNotFoundError(f"model file not found: {p}")
-    return str(p)
+def echo_note(message: str | None) -> None:
+    """One line on stderr about something the run decided for the user (printed with -q too)."""
+    if message:
+        typer.echo(f"physiopose: note: {' '.join(str(message).split())}", err=True)
 
 
-def _default_outdir(source, kind: str = "video") -> Path:
-    """runs/<stem>, unique per input (:func:`physiopose.runner.default_outdir`); a note when the name is derived."""
+def echo_warning(message: str) -> None:
+    """One warning line on stderr (printed with -q too)."""
+    typer.echo(f"physiopose: warning: {' '.join(str(message).split())}", err=True)
+
+
+def run_log():
+    """A :class:`physiopose.runner.RunLog` that prints each note and warning as it comes (they also go into the
+    run's summary.json and report)."""
     from physiopose import runner
 
-    out, note = runner.default_outdir(source, kind)
-    _note(note)
-    return out
+    return runner.RunLog(lambda kind, line: echo_warning(line) if kind == "warning" else echo_note(line))
+
+
+def prior_config(prior: str):
+    """``--prior`` → the refinement configuration using it (:func:`physiopose.runner.prior_config`)."""
+    from physiopose import runner
+
+    return runner.prior_config(prior)
 
 
 def _print_summary(summary: dict, outdir: Path) -> None:
@@ -322,269 +325,16 @@ def _print_summary(summary: dict, outdir: Path) -> None:
     console.print(f"outputs in {outdir}/: " + ", ".join(summary["outputs"]["files"]))
 
 
-def _note(message: str | None) -> None:
-    """One line on stderr about something the run decided for the user (printed with -q too)."""
-    if message:
-        typer.echo(f"physiopose: note: {' '.join(str(message).split())}", err=True)
-
-
-def _camera(width, height, intrinsics, camera_name, hfov, normalized=None, world=None):
-    """The camera (validated before any work) and its summary entry; a note when a calibration was fitted."""
-    from physiopose import runner
-
-    cam, info = runner.make_camera(
-        width,
-        height,
-        intrinsics=intrinsics,
-        camera_name=camera_name,
-        hfov_deg=hfov,
-        normalized=normalized,
-        world=world,
-    )
-    return cam, info
-
-
-_WARNINGS: list[str] = []
-"""The warning lines printed by the command running now (emptied as each command starts, :func:`_cli_errors`):
-the run's summary.json (``warnings``) and its report's quality box list them."""
-
-
-def _warn(message: str) -> None:
-    """One warning line on stderr (printed with -q too), recorded for the run's summary and report."""
-    line = " ".join(str(message).split())
-    _WARNINGS.append(line)
-    typer.echo(f"physiopose: warning: {line}", err=True)
-
-
-def _select_people(data, person: str | None, frames: str | None):
-    """Apply --frames, then --person; warn in one line when the tracked person changes and nobody was chosen."""
-    from physiopose import people, runner
-
-    selection: dict = {}
-    if frames is not None:
-        a, b = people.parse_frames(frames, data.n_frames)
-        data = runner.keep_frames(data, a, b)
-        selection["frames"] = [a, b]
-    segs = people.person_segments(data.normalized, data.width, data.height)
-    if person is not None:
-        seg = people.choose_segment(segs, person)
-        data = runner.keep_frames(data, seg.start, seg.stop)
-        selection.update(
-            person=person, person_id=seg.id, people_seen=[s.to_dict() for s in segs], person_frames=seg.frames_text
-        )
-        if len(segs) > 1:
-            _note(f"--person {person}: person {seg.id}, frames {seg.frames_text} (of: {people.changes_text(segs)})")
-    elif len(segs) > 1:
-        _warn(
-            f"the tracked person changes: {people.changes_text(segs)}. Each is refined separately (bone ratios "
-            "restart); choose one with --person ID or --frames A:B"
-        )
-    return data, selection
-
-
-def _scan_people(path, n_frames, max_frames, rotate=0):
-    """Several people in view at once? One warning line with the frame ranges and where each one is."""
-    from physiopose import runner
-
-    try:
-        scan = runner.scan_people(path, n_frames=n_frames, max_frames=max_frames, rotate=rotate)
-    except (ImportError, RuntimeError, ValueError, OSError) as exc:  # best effort: the single-person run stands
-        _note(f"could not look for several people in view ({exc}); --no-people-scan skips this")
-        return None
-    if scan.together:
-        ranges = ", ".join(f"{a}-{b}" for a, b in scan.together)
-        where = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in scan.tracks)
-        _warn(
-            f"several people in view at once (frames {ranges}; one frame in {scan.step} looked at): BlazePose "
-            f"follows one of them. People: {where}. Measure one with --person X,Y (or largest, center)"
-        )
-    return {"scan": scan.to_dict()}
-
-
-def _one_of_several(path, person, max_frames, model_arg, rotate=0):
-    """--person on a video: the multi-person landmarker on every frame, identities kept, one person's landmarks."""
-    from physiopose import people, runner
-
-    if model_arg is not None:
-        raise ValueError(
-            "--person on a video uses the multi-person landmarker built from mediapipe's models; "
-            "it cannot be combined with --model"
-        )
-    found = runner.extract_people(path, max_frames=max_frames, rotate=rotate)
-    track = people.choose_segment(found.tracks, person)
-    listed = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in found.tracks)
-    _note(f"--person {person}: person {track.id} of {len(found.tracks)} in view ({listed})")
-    chosen = {"person": person, "person_id": track.id, "person_frames": track.frames_text}
-    return found.pick(track), {"scan": found.to_dict(), "chosen": chosen}
-
-
-def _video_data(path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated=False):
-    """A video's landmarks: the chosen person's (``--person``), else BlazePose's and a look for several people.
-    Fewer frames decoded than the video declares: refused, or a warning with ``allow_truncated``."""
-    from physiopose import runner
-
-    if person is not None:
-        data, in_view = _one_of_several(path, person, max_frames, model_arg, rotate)
-    else:
-        data = runner.extract_video(path, model_arg, max_frames=max_frames, rotate=rotate)
-        in_view = None
-    short = runner.truncation_message(path, data.n_frames, data.declared_frames, max_frames)
-    if short is not None:
-        if not allow_truncated:
-            raise ValueError(f"{short}; give --allow-truncated to measure the frames that decode")
-        _warn(short + " (--allow-truncated: measuring the frames that decode)")
-    if person is None and not no_people_scan:
-        in_view = _scan_people(path, data.n_frames, max_frames, rotate)
-    return data, in_view
-
-
-def _check_all_people_options(all_people: bool, person, bone_ratios, participant, opensim) -> None:
-    """--all-people measures everyone: options naming one person conflict with it (refused before any work)."""
-    if not all_people:
-        return
-    for given, name in ((person, "--person"), (bone_ratios, "--bone-ratios"), (participant, "--participant")):
-        if given is not None:
-            raise ValueError(f"--all-people refines everyone separately; {name} names one person: give either")
-    if opensim:
-        raise ValueError("--all-people cannot be combined with --opensim: run `physiopose opensim OUTDIR/person-<id>`")
-
-
-def _all_people(people_list, stage: Path, out: Path, *, source: str, in_view, quiet, **kw):
-    """--all-people: each person ``(segment, their LandmarkData)`` refined and written into person-<id>/, then
-    the top-level summary.json listing them; returns that summary."""
-    from physiopose import runner
-
-    if not people_list:
-        raise runner.NoPersonError(f"no person detected in any frame of {source}")
-    runs = []
-    for seg, pdata in people_list:
-        sub = runner.PERSON_FOLDER.format(id=seg.id)
-        chosen = {"person_id": seg.id, "person_frames": seg.frames_text, "all_people": True}
-        _, summary = _refine_and_write(pdata, stage / sub, out / sub, in_view={"scan": in_view, "chosen": chosen}, **kw)
+def print_outcome(outcome, quiet: bool) -> None:
+    """What `run`/`refine` print once the folder is in place: the summary tables (each person's with
+    --all-people) or, with -q, only the line naming the folder and its files."""
+    for folder, summary in outcome.people:
         if not quiet:
-            _print_summary(summary, out / sub)
-        runs.append((seg, summary))
-    return runner.write_people_summary(stage, out, people_list[0][1], runs, in_view)
-
-
-def prior_config(prior: str):
-    """``--prior`` → the refinement configuration using it; a file is loaded (and checked) here, before any
-    video is read, so that a bad file fails with a one-line reason."""
-    from physiopose.engine.config import DEFAULT_CONFIG
-    from physiopose.engine.pipeline import resolve_prior
-
-    value = str(prior).strip()
-    if value.lower() in ("none", "default"):
-        return DEFAULT_CONFIG.with_(prior=value.lower())
-    path = Path(value).expanduser().resolve()
-    resolve_prior(str(path))
-    return DEFAULT_CONFIG.with_(prior=str(path))
-
-
-def _refine_and_write(
-    data,
-    stage: Path,
-    out: Path,
-    *,
-    camera,
-    bone_state,
-    bone_source,
-    video,
-    height_m,
-    participant,
-    overlay,
-    report,
-    person=None,
-    frames=None,
-    in_view=None,
-    config=None,
-    pdf=False,
-):
-    """Refine and write every file into the staging folder ``stage`` (moved to ``out`` by the caller)."""
-    from physiopose import runner
-    from physiopose.engine.config import DEFAULT_CONFIG
-
-    cam, info = camera
-    data, selection = _select_people(data, person, frames)
-    run_data = runner.refine_landmarks(
-        data,
-        cam,
-        camera_info=info,
-        bone_ratios=bone_state,
-        bone_ratios_source=bone_source,
-        height_m=height_m,
-        participant=participant,
-        config=config if config is not None else DEFAULT_CONFIG,
-    )
-    run_data.selection = selection
-    run_data.warnings = list(_WARNINGS)
-    if in_view is not None:
-        run_data.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
-        if chosen is not None:
-            run_data.selection.update(chosen)
-    summary = runner.write_outputs(stage, run_data, video=video, overlay=overlay, report=report, final_dir=out, pdf=pdf)
-    return run_data, summary
-
-
-def _finish(
-    run_data, summary, out: Path, *, bone_ratios, participant, quiet, opensim, height_m, mass_kg, facing, report
-):
-    """After the run folder is in place: the bone-ratio file, the printed summary, the OpenSim step."""
-    from physiopose import io as pio
-
-    if bone_ratios is not None:
-        pio.write_bone_ratios(bone_ratios, run_data.result.bone_ratios.to_dict(), participant)
-    if quiet:
-        typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
+            _print_summary(summary, folder)
+    if outcome.people or quiet:
+        typer.echo(f"outputs in {outcome.outdir}/: " + ", ".join(outcome.summary["outputs"]["files"]))
     else:
-        _print_summary(summary, out)
-    if opensim:
-        _opensim_step(out, height_m=height_m, mass_kg=mass_kg, facing=facing, report=report, quiet=quiet)
-
-
-def _check_people_options(person: str | None, frames: str | None) -> None:
-    from physiopose import people
-
-    if person is not None:
-        people.check_person_arg(person)
-    if frames is not None:
-        people.parse_frames(frames, 2**62)
-
-
-def _check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) -> None:
-    """Fail before any work: the opensim package, and options that only make sense with --opensim."""
-    if facing not in ("median", "camera"):
-        raise ValueError(f"--facing must be 'median' or 'camera', got {facing!r}")
-    if not opensim:
-        if mass_kg is not None:
-            raise ValueError("--mass-kg is for the OpenSim model: give it with --opensim")
-        return
-    from physiopose.opensim import import_opensim
-
-    import_opensim()
-
-
-def _opensim_step(run_dir: Path, *, height_m, mass_kg, facing, report: bool, quiet: bool, overwrite: bool = False):
-    """Scale + IK on a run folder, then summary.json, report.html and the printed summary."""
-    from physiopose import opensim as pos
-    from physiopose import runner
-
-    with runner.progress_bar("OpenSim IK", None) as bar:
-        res = pos.run_opensim(
-            run_dir,
-            height_m=height_m,
-            mass_kg=mass_kg,
-            facing=facing,
-            progress=bar.advance,
-            on_total=bar.set_total,
-            overwrite=overwrite,
-        )
-    pos.update_run_summary(run_dir, res)
-    if report:
-        pos.update_run_report(run_dir, res)
-    if not quiet:
-        _print_opensim_summary(res)
-    return res
+        _print_summary(outcome.summary, outcome.outdir)
 
 
 def _print_opensim_summary(res) -> None:
@@ -665,116 +415,40 @@ def run(
 ) -> None:
     """BlazePose on a video, refinement, and every output file: landmarks, angles, bones, OpenSim TRC/MOT,
     summary.json, overlay.mp4 and report.html (with --opensim also a scaled model and inverse kinematics)."""
-    from physiopose import runner
-    from physiopose.capture import check_rotation
 
-    with _cli_errors():
-        if webcam is not None and (video is not None or all_people):
-            raise ValueError(f"give either {'--all-people' if all_people else 'a VIDEO'} or --webcam, not both")
-        _check_opensim_options(opensim, mass_kg, facing)
-        _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
-        check_rotation(rotate)
-        config = prior_config(prior)
-        model_arg = _model_arg(model)
-        if all_people and model_arg is not None:
-            raise ValueError("--all-people uses the multi-person landmarker; it cannot be combined with --model")
-        path = None if webcam is not None else (video if video is not None else runner.bundled_demo())
-        if outdir is not None:
-            out = Path(outdir)
-        else:
-            out = _default_outdir(f"camera:{webcam}", "webcam") if path is None else _default_outdir(path)
-        runner.check_outdir(out, overwrite)
-        _check_people_options(person, frames)
-        bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
-        camera = None
-        if path is not None:
-            probe = runner.probe_video(path, rotate)
-            camera = _camera(probe.width, probe.height, intrinsics, camera_name, hfov)
-            _note(probe.rotation_note)
-            _note(camera[1].get("note"))
-        elif intrinsics is not None:
-            runner.read_intrinsics(intrinsics, camera_name)  # a bad file fails before the camera opens
-        finish = dict(
-            bone_ratios=bone_ratios,
-            participant=participant,
-            quiet=quiet,
-            opensim=opensim,
+    from physiopose import runner
+
+    with cli_errors():
+        options = runner.RunOptions(
+            video=video,
+            webcam=webcam,
+            outdir=outdir,
+            intrinsics=intrinsics,
+            camera_name=camera_name,
+            hfov=hfov,
             height_m=height_m,
+            participant=participant,
+            bone_ratios=bone_ratios,
+            model=model,
+            max_frames=max_frames,
+            overlay=not no_overlay,
+            report=not no_report,
+            pdf=pdf,
+            people_scan=not no_people_scan,
+            overwrite=overwrite,
+            person=person,
+            frames=frames,
+            all_people=all_people,
+            rotate=rotate,
+            prior=prior,
+            allow_truncated=allow_truncated,
+            opensim=opensim,
             mass_kg=mass_kg,
             facing=facing,
-            report=not no_report,
         )
-        with runner.staged_outdir(out, overwrite) as stage:
-            if all_people:
-                assert path is not None  # --all-people is refused with --webcam
-                found = runner.extract_people(path, max_frames=max_frames, rotate=rotate)
-                everyone = [(t, found.pick(t)) for t in found.tracks]
-                for _, d in everyone:
-                    d.rotation_deg = probe.rotation_deg
-                summary = _all_people(
-                    everyone,
-                    stage,
-                    out,
-                    source=str(path),
-                    in_view=found.to_dict(),
-                    quiet=quiet,
-                    camera=camera,
-                    bone_state=None,
-                    bone_source="initial (--all-people: each person starts from the initial ratios)",
-                    video=path,
-                    height_m=height_m,
-                    participant=None,
-                    overlay=not no_overlay,
-                    report=not no_report,
-                    frames=frames,
-                    config=config,
-                    pdf=pdf,
-                )
-            elif path is None:
-                assert webcam is not None  # no video path only with --webcam
-                data = runner.capture_webcam(
-                    webcam,
-                    model=model_arg,
-                    max_frames=max_frames,
-                    intrinsics=intrinsics,
-                    camera_name=camera_name,
-                    hfov_deg=hfov,
-                    bone_ratios=bone_state,
-                    height_m=height_m,
-                    overlay_path=None if no_overlay else stage / "overlay.mp4",
-                    rotate=rotate,
-                    config=config,
-                )
-                camera = _camera(data.width, data.height, intrinsics, camera_name, hfov)
-                _note(camera[1].get("note"))
-            else:
-                data, in_view = _video_data(
-                    path, person, max_frames, model_arg, rotate, no_people_scan, allow_truncated
-                )
-                data.rotation_deg = probe.rotation_deg
-            if not all_people:
-                run_data, summary = _refine_and_write(
-                    data,
-                    stage,
-                    out,
-                    camera=camera,
-                    bone_state=bone_state,
-                    bone_source=bone_source,
-                    video=path,
-                    height_m=height_m,
-                    participant=participant,
-                    overlay=path is not None and not no_overlay,
-                    report=not no_report,
-                    person=person if path is None else None,  # a video's person was chosen among those in view
-                    frames=frames,
-                    in_view=in_view if path is not None else None,
-                    config=config,
-                    pdf=pdf,
-                )
-        if all_people:
-            typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
-            return
-        _finish(run_data, summary, out, **finish)
+        outcome = runner.run_video(options, run_log(), on_written=lambda done: print_outcome(done, quiet))
+        if outcome.opensim is not None and not quiet:
+            _print_opensim_summary(outcome.opensim)
 
 
 @app.command()
@@ -805,74 +479,34 @@ def refine(
     pdf: PdfOpt = False,
 ) -> None:
     """Refine landmarks from a file (no video needed) and write the same outputs as `run`."""
-    from physiopose import people, runner
 
-    with _cli_errors():
-        config = prior_config(prior)
-        _check_opensim_options(opensim, mass_kg, facing)
-        _check_all_people_options(all_people, person, bone_ratios, participant, opensim)
-        out = Path(outdir) if outdir is not None else _default_outdir(landmarks)
-        runner.check_outdir(out, overwrite)
-        _check_people_options(person, frames)
-        bone_state, bone_source = runner.load_bone_ratios(bone_ratios, participant)
-        data = runner.load_landmark_file(landmarks)
-        camera = _camera(data.width, data.height, intrinsics, camera_name, hfov, data.normalized, data.world)
-        _note(camera[1].get("note"))
-        if all_people:  # the people seen in turn (person_segments), each into person-<id>/
-            segs = people.person_segments(data.normalized, data.width, data.height)
-            with runner.staged_outdir(out, overwrite) as stage:
-                summary = _all_people(
-                    [(seg, runner.keep_frames(data, seg.start, seg.stop)) for seg in segs],
-                    stage,
-                    out,
-                    source=str(landmarks),
-                    in_view={"tracks": [seg.to_dict() for seg in segs], "frame_step": 1, "model": data.model},
-                    quiet=quiet,
-                    camera=camera,
-                    bone_state=None,
-                    bone_source="initial (--all-people: each person starts from the initial ratios)",
-                    video=video,
-                    height_m=height_m,
-                    participant=None,
-                    overlay=video is not None,
-                    report=not no_report,
-                    frames=frames,
-                    config=config,
-                    pdf=pdf,
-                )
-            typer.echo(f"outputs in {out}/: " + ", ".join(summary["outputs"]["files"]))
-            return
-        with runner.staged_outdir(out, overwrite) as stage:
-            run_data, summary = _refine_and_write(
-                data,
-                stage,
-                out,
-                camera=camera,
-                bone_state=bone_state,
-                bone_source=bone_source,
-                video=video,
-                height_m=height_m,
-                participant=participant,
-                overlay=video is not None,
-                report=not no_report,
-                person=person,
-                frames=frames,
-                config=config,
-                pdf=pdf,
-            )
-        _finish(
-            run_data,
-            summary,
-            out,
-            bone_ratios=bone_ratios,
-            participant=participant,
-            quiet=quiet,
-            opensim=opensim,
+    from physiopose import runner
+
+    with cli_errors():
+        options = runner.RunOptions(
+            landmarks=landmarks,
+            video=video,
+            outdir=outdir,
+            intrinsics=intrinsics,
+            camera_name=camera_name,
+            hfov=hfov,
             height_m=height_m,
+            participant=participant,
+            bone_ratios=bone_ratios,
+            report=not no_report,
+            pdf=pdf,
+            overwrite=overwrite,
+            person=person,
+            frames=frames,
+            all_people=all_people,
+            prior=prior,
+            opensim=opensim,
             mass_kg=mass_kg,
             facing=facing,
-            report=not no_report,
         )
+        outcome = runner.refine_file(options, run_log(), on_written=lambda done: print_outcome(done, quiet))
+        if outcome.opensim is not None and not quiet:
+            _print_opensim_summary(outcome.opensim)
 
 
 @app.command()
@@ -887,35 +521,18 @@ def extract(
     allow_truncated: AllowTruncatedOpt = False,
 ) -> None:
     """BlazePose only: write the video's landmarks (normalized and world) to a landmark file."""
-    from physiopose import io as pio
     from physiopose import runner
 
-    with _cli_errors():
-        if output.suffix.lower() not in (".parquet", ".pq", ".csv", ".json"):
-            raise ValueError(f"output must end in .parquet, .csv or .json, got {output.name!r}")
-        if output.parent != Path(""):
-            runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
-        probe = runner.probe_video(video, rotate)  # still images refused, rotation tag / --rotate said
-        _note(probe.rotation_note)
-        data = runner.extract_video(video, _model_arg(model), max_frames=max_frames, rotate=rotate)
-        short = runner.truncation_message(video, data.n_frames, data.declared_frames, max_frames)
-        if short is not None:
-            if not allow_truncated:
-                raise ValueError(f"{short}; give --allow-truncated to write the frames that decode")
-            _warn(short + " (--allow-truncated: writing the frames that decode)")
-        if not data.detected.any():
-            raise runner.NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
-        fps, _ = runner.choose_fps(data.time_s, data.fps)
-        seq = pio.LandmarkSequence(
-            time_s=data.time_s,
-            normalized=data.normalized,
-            world=data.world,
-            visibility=data.visibility,
-            fps=fps,
-            width=data.width,
-            height=data.height,
+    with cli_errors():
+        data = runner.extract_file(
+            video,
+            output,
+            model=model,
+            max_frames=max_frames,
+            rotate=rotate,
+            allow_truncated=allow_truncated,
+            log=run_log(),
         )
-        pio.write_landmarks(output, seq, width=data.width, height=data.height, fps=fps)
         typer.echo(
             f"{output}: {data.n_frames} frames, person in {int(data.detected.sum())} "
             f"({100 * data.detected.mean():.1f} %), model {data.model}, "
@@ -946,13 +563,13 @@ def people_command(
     from physiopose import people, runner
     from physiopose.clinical_report import write_people_html
 
-    with _cli_errors():
+    with cli_errors():
         if output is not None:
             if output.suffix.lower() not in (".json", ".html", ".htm"):
                 raise ValueError(f"-o must end in .json or .html, got {output.name!r}")
             if output.parent != Path(""):
                 runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
-        _note(runner.probe_video(video, rotate).rotation_note)
+        echo_note(runner.probe_video(video, rotate).rotation_note)
         found = runner.extract_people(video, max_frames=max_frames, rotate=rotate)
         tracks = found.tracks
         together = people.overlapping(tracks)
@@ -986,20 +603,19 @@ def opensim_command(
 ) -> None:
     """Scale an OpenSim model to the person of a run folder and run inverse kinematics on its refined landmarks:
     writes RUN_DIR/opensim/ (scaled .osim, IK .mot in degrees, marker errors, setups) for the OpenSim GUI."""
-    with _cli_errors():
-        _check_opensim_options(True, mass_kg, facing)
-        from physiopose.opensim import check_output_dir
+    from physiopose import runner
 
+    with cli_errors():
+        runner.check_opensim_options(True, mass_kg, facing)
+        from physiopose.opensim import check_output_dir, import_opensim
+
+        import_opensim()
         check_output_dir(run_dir, overwrite)  # before any work, as `run` checks its folder
-        _opensim_step(
-            run_dir,
-            height_m=height_m,
-            mass_kg=mass_kg,
-            facing=facing,
-            report=not no_report,
-            quiet=quiet,
-            overwrite=overwrite,
+        res = runner.opensim_step(
+            run_dir, height_m=height_m, mass_kg=mass_kg, facing=facing, report=not no_report, overwrite=overwrite
         )
+        if not quiet:
+            _print_opensim_summary(res)
 
 
 @app.command("report")
@@ -1014,7 +630,7 @@ def report_command(
     motion and repetitions, left/right, the angle plots, the angle definitions)."""
     from physiopose.clinical_report import write_run_pdf
 
-    with _cli_errors():
+    with cli_errors():
         if not pdf:
             raise ValueError("give --pdf (report.html is written by `run` and `refine` themselves)")
         typer.echo(f"{write_run_pdf(run_dir, overwrite=overwrite)}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -46,7 +47,7 @@ from physiopose.engine.pipeline import RefinementResult, Refiner, refine_sequenc
 from physiopose.engine.skeleton import BONE_TYPES, LANDMARK_NAMES, bone_lengths
 from physiopose.evaluation.accuracy import bone_length_variance
 from physiopose.motion import motion_summary
-from physiopose.people import Segment, person_segments
+from physiopose.people import Segment, changes_text, check_person_arg, choose_segment, parse_frames, person_segments
 
 DEMO_VIDEO_NAME = "demo.mp4"
 DEFAULT_FPS = 30.0
@@ -790,8 +791,10 @@ class RunData:
     """The warning lines the command printed for this run (summary.json → ``warnings``; the report's quality
     box lists them)."""
 
-    @property
+    @functools.cached_property
     def blazepose_angles(self) -> dict[str, np.ndarray]:
+        """The body angles of BlazePose's own world landmarks (computed once: the tables, the summary and the
+        report all show them)."""
         return body_angles(self.data.world)
 
 
@@ -807,13 +810,15 @@ def refine_landmarks(
     config: RefinementConfig = DEFAULT_CONFIG,
     progress: bool | None = None,
     split_people: bool = True,
+    segments: list[Segment] | None = None,
 ) -> RunData:
     """Refine a recording with :func:`physiopose.refine_sequence`, with a progress bar.
 
     Where the tracked person changes (:func:`physiopose.people.person_segments`; ``split_people``), each
     person's frames are refined separately, from the same starting bone ratios; the final state is that of the
     person with the most frames (``RunData.bone_ratios_person``). numba's first-call compilation is done before
-    the timing (:func:`warm_up`, ``timings.compile_s``).
+    the timing (:func:`warm_up`, ``timings.compile_s``). ``segments``: the people seen in turn when the caller
+    found them already (:func:`physiopose.people.person_segments` of these very landmarks), not looked for again.
 
     Raises:
         NoPersonError: no frame has a person.
@@ -824,7 +829,10 @@ def refine_landmarks(
         raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {data.source}")
     fps, fps_source = choose_fps(data.time_s, data.fps)
     config = config_for_fps(fps, config)
-    segments = person_segments(data.normalized, data.width, data.height) if split_people else []
+    if not split_people:
+        segments = []
+    elif segments is None:
+        segments = person_segments(data.normalized, data.width, data.height)
     pieces = [(s.start, s.stop) for s in segments] if len(segments) > 1 else [(0, data.n_frames)]
     compile_s = warm_up(data, camera, fps, config)
     t0 = time.perf_counter()
@@ -1539,4 +1547,642 @@ def capture_webcam(
         raise RuntimeError(f"camera {index} delivered no frame")
     data = _stream_data(frames, stream, source=f"camera:{int(index)}", kind="webcam")
     data.rotate_deg = stream.rotate
+    return data
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# a run: its options, its messages, and the two entry points (`physiopose run`, `physiopose refine`)
+# ---------------------------------------------------------------------------------------------------------------
+MODELS: tuple[str, ...] = ("lite", "full", "heavy")
+"""The BlazePose models shipped with physiopose (:attr:`RunOptions.model`; else the path of a MediaPipe ``.task``)."""
+
+FACINGS: tuple[str, ...] = ("median", "camera")
+"""Values of :attr:`RunOptions.facing`, the OpenSim heading (:func:`physiopose.opensim.run_opensim`)."""
+
+ALL_PEOPLE_BONE_SOURCE = "initial (--all-people: each person starts from the initial ratios)"
+"""``bone_ratios_source`` of each person's run with ``all_people``."""
+
+
+def model_name(model: str | Path | None) -> str | None:
+    """``--model`` as :func:`extract_video` takes it: None, one of :data:`MODELS` (any case) or the path of a
+    ``.task`` file (ValueError for anything else; whether the file exists is checked by :func:`check_model_file`)."""
+    if model is None:
+        return None
+    if str(model).lower() in MODELS:
+        return str(model).lower()
+    if Path(model).suffix.lower() != ".task":
+        raise ValueError(f"--model must be lite, full, heavy or a MediaPipe .task file, got {str(model)!r}")
+    return str(Path(model))
+
+
+def check_model_file(model: str | None) -> None:
+    """A ``.task`` model (:func:`model_name`) must be a file (FileNotFoundError); the shipped ones always are."""
+    if model is not None and model not in MODELS and not Path(model).is_file():
+        raise FileNotFoundError(f"model file not found: {Path(model)}")
+
+
+def prior_name(prior: str | Path) -> str:
+    """``--prior`` as the configuration records it: ``"default"``, ``"none"`` or a file's absolute path."""
+    value = str(prior).strip()
+    if value.lower() in ("none", "default"):
+        return value.lower()
+    return str(Path(value).expanduser().resolve())
+
+
+def prior_config(prior: str | Path) -> RefinementConfig:
+    """``--prior`` → the refinement configuration using it; a file is loaded (and checked) here, before any video
+    is read, so that a bad file fails with a one-line reason."""
+    from physiopose.engine.pipeline import resolve_prior
+
+    value = prior_name(prior)
+    if value not in ("none", "default"):
+        resolve_prior(value)
+    return DEFAULT_CONFIG.with_(prior=value)
+
+
+def check_opensim_options(opensim: bool, mass_kg: float | None, facing: str) -> None:
+    """``facing`` one of :data:`FACINGS`; ``mass_kg`` only with ``opensim`` (ValueError otherwise)."""
+    if facing not in FACINGS:
+        raise ValueError(f"--facing must be 'median' or 'camera', got {facing!r}")
+    if not opensim and mass_kg is not None:
+        raise ValueError("--mass-kg is for the OpenSim model: give it with --opensim")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What one run does: the options of ``physiopose run`` (:func:`run_video`) and ``physiopose refine``
+    (:func:`refine_file`), named as their flags (``overlay``, ``report``, ``people_scan`` are ``--no-overlay``,
+    ``--no-report``, ``--no-people-scan`` the other way round) with the same defaults (docs/CLI.md).
+
+    Checked when made (ValueError, one line, before any file is read): ``webcam`` with a video, landmarks or
+    ``all_people``; ``intrinsics`` with ``hfov``; ``model`` (:func:`model_name`; not with ``all_people``);
+    ``rotate`` (:func:`physiopose.capture.check_rotation`); ``person`` and ``frames`` (their syntax);
+    ``all_people`` with the options that name one person (``person``, ``bone_ratios``, ``participant``) or with
+    ``opensim``; ``facing`` and ``mass_kg`` (:func:`check_opensim_options`). Paths become :class:`Path`, ``model``
+    and ``prior`` their canonical form (:func:`prior_name`: a file's absolute path). What needs the file system or
+    other packages (the model file, the prior file, the opensim package, the output folder) is checked by the entry
+    points first, still before any work.
+    """
+
+    video: Path | None = None
+    """:func:`run_video`: the video (None: the bundled demo, or the camera ``webcam``); :func:`refine_file`: the
+    video the landmarks come from, to draw ``overlay.mp4`` (None: no overlay)."""
+    landmarks: Path | None = None
+    """:func:`refine_file`: the landmark file (``.parquet``/``.csv`` long table or MediaPipe-style ``.json``)."""
+    webcam: int | None = None
+    """:func:`run_video`: a camera index instead of a video (live BlazePose and refinement, then the files)."""
+    outdir: Path | None = None
+    """The output folder (None: :func:`default_outdir`, with a note when its name is derived)."""
+    intrinsics: Path | None = None
+    camera_name: str | None = None
+    hfov: float | None = None
+    height_m: float | None = None
+    participant: str | None = None
+    bone_ratios: Path | None = None
+    """A bone-ratio file: read at the start when it exists, written at the end (after the folder is in place)."""
+    model: str | None = None
+    max_frames: int | None = None
+    overlay: bool = True
+    report: bool = True
+    pdf: bool = False
+    people_scan: bool = True
+    overwrite: bool = False
+    person: str | None = None
+    frames: str | None = None
+    all_people: bool = False
+    rotate: int = 0
+    prior: str = "default"
+    allow_truncated: bool = False
+    opensim: bool = False
+    mass_kg: float | None = None
+    facing: str = "median"
+
+    def __post_init__(self) -> None:
+        from physiopose.capture import check_rotation
+
+        for name in ("video", "landmarks", "outdir", "intrinsics", "bone_ratios"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                object.__setattr__(self, name, Path(value))
+        self._check_input()
+        check_opensim_options(self.opensim, self.mass_kg, self.facing)
+        self._check_all_people()
+        object.__setattr__(self, "rotate", check_rotation(self.rotate))
+        object.__setattr__(self, "model", model_name(self.model))
+        if self.all_people and self.model is not None:
+            raise ValueError("--all-people uses the multi-person landmarker; it cannot be combined with --model")
+        object.__setattr__(self, "prior", prior_name(self.prior))
+        if self.person is not None:
+            check_person_arg(self.person)
+        if self.frames is not None:
+            parse_frames(self.frames, 2**62)
+        if self.intrinsics is not None and self.hfov is not None:
+            raise ValueError("give either --intrinsics or --hfov, not both")
+
+    def _check_input(self) -> None:
+        if self.webcam is None:
+            return
+        if self.video is not None or self.all_people:
+            raise ValueError(f"give either {'--all-people' if self.all_people else 'a VIDEO'} or --webcam, not both")
+        if self.landmarks is not None:
+            raise ValueError("give either LANDMARKS or --webcam, not both")
+        if isinstance(self.webcam, bool) or self.webcam < 0:
+            raise ValueError(f"--webcam must be a camera index (0, 1, …), got {self.webcam!r}")
+
+    def _check_all_people(self) -> None:
+        """``all_people`` measures everyone: options naming one person conflict with it."""
+        if not self.all_people:
+            return
+        for given, name in (
+            (self.person, "--person"),
+            (self.bone_ratios, "--bone-ratios"),
+            (self.participant, "--participant"),
+        ):
+            if given is not None:
+                raise ValueError(f"--all-people refines everyone separately; {name} names one person: give either")
+        if self.opensim:
+            raise ValueError(
+                "--all-people cannot be combined with --opensim: run `physiopose opensim OUTDIR/person-<id>`"
+            )
+
+
+class RunLog:
+    """The notes and warnings of a run, one line each (whitespace folded): told to ``listener(kind, line)`` as they
+    come (``kind`` is ``"note"`` or ``"warning"``; the CLI prints ``physiopose: <kind>: <line>`` on stderr) and
+    kept: :attr:`warnings` go into each ``summary.json`` (``warnings``) and the report's quality box."""
+
+    def __init__(self, listener: Any = None):
+        self.listener = listener
+        self.notes: list[str] = []
+        self.warnings: list[str] = []
+
+    def note(self, message: str | None) -> None:
+        """Something the run decided for the user (a derived folder name, a fitted calibration…); None: nothing."""
+        if message:
+            line = " ".join(str(message).split())
+            self.notes.append(line)
+            self._tell("note", line)
+
+    def warn(self, message: str) -> None:
+        """Something that makes the result doubtful (several people in view, a change of person, missing frames)."""
+        line = " ".join(str(message).split())
+        self.warnings.append(line)
+        self._tell("warning", line)
+
+    def _tell(self, kind: str, line: str) -> None:
+        if self.listener is not None:
+            self.listener(kind, line)
+
+
+@dataclass
+class RunOutcome:
+    """What :func:`run_video` / :func:`refine_file` did."""
+
+    outdir: Path
+    """The run folder, in place."""
+    summary: dict[str, Any]
+    """Its ``summary.json`` as written (before the OpenSim step; with ``all_people`` the top-level one)."""
+    run: RunData | None = None
+    """The run (None with ``all_people``: see :attr:`people`)."""
+    people: list[tuple[Path, dict[str, Any]]] = field(default_factory=list)
+    """With ``all_people``: each person's folder and ``summary.json``."""
+    opensim: Any = None
+    """With ``opensim``: the :class:`physiopose.opensim.OpenSimResult`."""
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """How the landmarks of one run are refined and written, resolved from :class:`RunOptions` by the entry
+    point before any landmark is read (:func:`refine_and_write` takes it)."""
+
+    camera: tuple[Camera, dict[str, Any]] | None
+    """:func:`make_camera`'s camera and summary entry (None until a camera's first frame gives the size)."""
+    config: RefinementConfig
+    bone_state: BoneRatioState | None
+    bone_source: str
+    participant: str | None
+    height_m: float | None
+    overlay_video: Path | None
+    """The video to draw ``overlay.mp4`` from (None: no overlay)."""
+    report: bool
+    pdf: bool
+    frames: str | None
+    person: str | None
+    """``--person`` applied to the landmarks (the people seen in turn); None when the person was chosen among
+    those in view (a video's multi-person pass) or with ``all_people``."""
+
+    def for_everyone(self) -> RunPlan:
+        """The plan of each person's run with ``all_people``: initial bone ratios, no participant, no person."""
+        return dataclasses.replace(
+            self, bone_state=None, bone_source=ALL_PEOPLE_BONE_SOURCE, participant=None, person=None
+        )
+
+
+def _prepare(
+    options: RunOptions, source: str | Path, kind: str, log: RunLog
+) -> tuple[Path, RefinementConfig, tuple[BoneRatioState | None, str]]:
+    """What fails before any work and needs more than the options: the opensim package, the prior and model
+    files, the output folder (named by :func:`default_outdir` when not given), the bone-ratio file (read)."""
+    if options.opensim:
+        from physiopose.opensim import import_opensim
+
+        import_opensim()
+    config = prior_config(options.prior)
+    check_model_file(options.model)
+    if options.outdir is not None:
+        out = options.outdir
+    else:
+        out, derived = default_outdir(source, kind)
+        log.note(derived)
+    check_outdir(out, options.overwrite)
+    return out, config, load_bone_ratios(options.bone_ratios, options.participant)
+
+
+def _plan(
+    options: RunOptions,
+    prepared: tuple[Path, RefinementConfig, tuple[BoneRatioState | None, str]],
+    camera: tuple[Camera, dict[str, Any]] | None,
+    overlay_video: Path | None,
+    person: str | None,
+) -> RunPlan:
+    _, config, (bone_state, bone_source) = prepared
+    return RunPlan(
+        camera=camera,
+        config=config,
+        bone_state=bone_state,
+        bone_source=bone_source,
+        participant=options.participant,
+        height_m=options.height_m,
+        overlay_video=overlay_video,
+        report=options.report,
+        pdf=options.pdf,
+        frames=options.frames,
+        person=person,
+    )
+
+
+def _camera_of(
+    options: RunOptions, data_or_size: Any, log: RunLog, first_note: str | None = None
+) -> tuple[Camera, dict[str, Any]]:
+    """:func:`make_camera` for the options and a recording (or a probe's size), made before any work; the notes
+    ``first_note`` (the video's rotation) and, when a calibration was fitted to the size, that one."""
+    camera = make_camera(
+        data_or_size.width,
+        data_or_size.height,
+        intrinsics=options.intrinsics,
+        camera_name=options.camera_name,
+        hfov_deg=options.hfov,
+        normalized=getattr(data_or_size, "normalized", None),
+        world=getattr(data_or_size, "world", None),
+    )
+    log.note(first_note)
+    log.note(camera[1].get("note"))
+    return camera
+
+
+def run_video(options: RunOptions, log: RunLog | None = None, on_written: Any = None) -> RunOutcome:
+    """``physiopose run``: BlazePose on a video (the bundled demo when ``options.video`` is None) or a camera,
+    refinement and every output file, staged beside ``outdir`` and moved into place (:func:`staged_outdir`); then
+    the bone-ratio file and, with ``opensim``, the OpenSim step.
+
+    The landmarks flow down once: checked (:class:`RunOptions`, :func:`_prepare`, the video probed and the camera
+    made before BlazePose), read (:func:`video_landmarks`; every person with ``all_people``), refined
+    (:func:`refine_and_write`: ``--frames``/``--person``, :func:`refine_landmarks`), written (:func:`write_outputs`).
+    ``log`` gets the notes and warnings; ``on_written(outcome)`` is called once the folder is in place, before the
+    OpenSim step (the CLI prints the summary there).
+
+    Raises:
+        ValueError, FileNotFoundError, PermissionError, RuntimeError, ImportError: before any work for bad options,
+        files or folders; :class:`NoPersonError` when no frame has a person.
+    """
+    log = RunLog() if log is None else log
+    if options.landmarks is not None:
+        raise ValueError("run_video reads a video or a camera: refine a landmark file with refine_file")
+    path = None if options.webcam is not None else (options.video or bundled_demo())
+    if path is None:
+        prepared = _prepare(options, f"camera:{options.webcam}", "webcam", log)
+        if options.intrinsics is not None:
+            read_intrinsics(options.intrinsics, options.camera_name)  # a bad file fails before the camera opens
+        plan = _plan(options, prepared, None, None, options.person)
+    else:
+        prepared = _prepare(options, path, "video", log)
+        probe = probe_video(path, options.rotate)
+        camera = _camera_of(options, probe, log, probe.rotation_note)
+        plan = _plan(options, prepared, camera, path if options.overlay else None, None)
+    out = prepared[0]
+    with staged_outdir(out, options.overwrite) as stage:
+        if path is None:
+            data = capture_webcam_for(options, plan, stage)
+            plan = dataclasses.replace(plan, camera=_camera_of(options, data, log))
+            outcome = _one_run(data, stage, out, plan, log, None)
+        elif options.all_people:
+            found = extract_people(path, max_frames=options.max_frames, rotate=options.rotate)
+            everyone = [(t, found.pick(t)) for t in found.tracks]
+            for _, d in everyone:
+                d.rotation_deg = probe.rotation_deg
+            outcome = refine_everyone(everyone, stage, out, plan.for_everyone(), log, str(path), found.to_dict())
+        else:
+            data, in_view = video_landmarks(path, options, log)
+            data.rotation_deg = probe.rotation_deg
+            outcome = _one_run(data, stage, out, plan, log, in_view)
+    return _finish(outcome, options, on_written)
+
+
+def refine_file(options: RunOptions, log: RunLog | None = None, on_written: Any = None) -> RunOutcome:
+    """``physiopose refine``: a landmark file (``options.landmarks``) refined and written as :func:`run_video`
+    writes a video's run (``options.video``, when given, only draws ``overlay.mp4``); with ``all_people`` each
+    person seen in turn (:func:`physiopose.people.person_segments`) into ``person-<id>/``. Raises as
+    :func:`run_video`; ValueError for the options that are a video's only (``webcam``, ``model``, ``max_frames``,
+    ``rotate``)."""
+    log = RunLog() if log is None else log
+    if options.landmarks is None:
+        raise ValueError("refine_file refines a landmark file: give RunOptions(landmarks=...)")
+    video_only = {"webcam": None, "model": None, "max_frames": None, "rotate": 0}
+    for name, default in video_only.items():
+        if getattr(options, name) != default:
+            raise ValueError(f"{name} is for a video (run_video); a landmark file has no frames to read")
+    prepared = _prepare(options, options.landmarks, "landmarks", log)
+    out = prepared[0]
+    data = load_landmark_file(options.landmarks)
+    camera = _camera_of(options, data, log)
+    plan = _plan(options, prepared, camera, options.video if options.overlay else None, options.person)
+    with staged_outdir(out, options.overwrite) as stage:
+        if options.all_people:  # the people seen in turn, each into person-<id>/
+            segs = person_segments(data.normalized, data.width, data.height)
+            everyone = [(seg, keep_frames(data, seg.start, seg.stop)) for seg in segs]
+            in_view = {"tracks": [seg.to_dict() for seg in segs], "frame_step": 1, "model": data.model}
+            outcome = refine_everyone(everyone, stage, out, plan.for_everyone(), log, str(options.landmarks), in_view)
+        else:
+            outcome = _one_run(data, stage, out, plan, log, None)
+    return _finish(outcome, options, on_written)
+
+
+def capture_webcam_for(options: RunOptions, plan: RunPlan, stage: Path) -> LandmarkData:
+    """:func:`capture_webcam` with the run's options; the live overlay is recorded into the staging folder."""
+    return capture_webcam(
+        options.webcam,  # type: ignore[arg-type]  # run_video calls this only with a camera
+        model=options.model,
+        max_frames=options.max_frames,
+        intrinsics=options.intrinsics,
+        camera_name=options.camera_name,
+        hfov_deg=options.hfov,
+        bone_ratios=plan.bone_state,
+        height_m=options.height_m,
+        overlay_path=stage / "overlay.mp4" if options.overlay else None,
+        rotate=options.rotate,
+        config=plan.config,
+    )
+
+
+def _one_run(
+    data: LandmarkData, stage: Path, out: Path, plan: RunPlan, log: RunLog, in_view: dict[str, Any] | None
+) -> RunOutcome:
+    run, summary = refine_and_write(data, stage, out, plan, log, in_view)
+    return RunOutcome(out, summary, run)
+
+
+def _finish(outcome: RunOutcome, options: RunOptions, on_written: Any) -> RunOutcome:
+    """After the folder is in place: the bone-ratio file, ``on_written``, the OpenSim step."""
+    if options.bone_ratios is not None and outcome.run is not None:
+        run = outcome.run
+        pio.write_bone_ratios(options.bone_ratios, run.result.bone_ratios.to_dict(), options.participant)
+    if on_written is not None:
+        on_written(outcome)
+    if options.opensim:
+        outcome.opensim = opensim_step(
+            outcome.outdir,
+            height_m=options.height_m,
+            mass_kg=options.mass_kg,
+            facing=options.facing,
+            report=options.report,
+        )
+    return outcome
+
+
+def video_landmarks(path: Path, options: RunOptions, log: RunLog) -> tuple[LandmarkData, dict[str, Any] | None]:
+    """A video's landmarks: the chosen person's (``person``: the multi-person landmarker on every frame), else
+    BlazePose's, and (``people_scan``) a look for several people in view; the second value is what goes into
+    summary.json → ``people.in_view`` (``{"scan": …, "chosen": …}``). Fewer frames decoded than the video declares:
+    refused, or a warning with ``allow_truncated``."""
+    if options.person is not None:
+        data, in_view = one_of_several(path, options, log)
+    else:
+        data = extract_video(path, options.model, max_frames=options.max_frames, rotate=options.rotate)
+        in_view = None
+    short = truncation_message(path, data.n_frames, data.declared_frames, options.max_frames)
+    if short is not None:
+        if not options.allow_truncated:
+            raise ValueError(f"{short}; give --allow-truncated to measure the frames that decode")
+        log.warn(short + " (--allow-truncated: measuring the frames that decode)")
+    if options.person is None and options.people_scan:
+        in_view = scan_for_people(path, data.n_frames, options, log)
+    return data, in_view
+
+
+def one_of_several(path: Path, options: RunOptions, log: RunLog) -> tuple[LandmarkData, dict[str, Any]]:
+    """``person`` on a video: the multi-person landmarker on every frame, identities kept, one person's landmarks."""
+    if options.model is not None:
+        raise ValueError(
+            "--person on a video uses the multi-person landmarker built from mediapipe's models; "
+            "it cannot be combined with --model"
+        )
+    person = str(options.person)
+    found = extract_people(path, max_frames=options.max_frames, rotate=options.rotate)
+    track = choose_segment(found.tracks, person)
+    listed = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in found.tracks)
+    log.note(f"--person {person}: person {track.id} of {len(found.tracks)} in view ({listed})")
+    chosen = {"person": person, "person_id": track.id, "person_frames": track.frames_text}
+    return found.pick(track), {"scan": found.to_dict(), "chosen": chosen}
+
+
+def scan_for_people(path: Path, n_frames: int, options: RunOptions, log: RunLog) -> dict[str, Any] | None:
+    """Several people in view at once (:func:`scan_people`)? One warning with the frame ranges and where each one
+    is. Best effort: when the scan cannot run, a note and the single-person run stands (None)."""
+    try:
+        scan = scan_people(path, n_frames=n_frames, max_frames=options.max_frames, rotate=options.rotate)
+    except (ImportError, RuntimeError, ValueError, OSError) as exc:
+        log.note(f"could not look for several people in view ({exc}); --no-people-scan skips this")
+        return None
+    if scan.together:
+        ranges = ", ".join(f"{a}-{b}" for a, b in scan.together)
+        where = "; ".join(f"{t.id} at x,y {t.hip[0]:.2f},{t.hip[1]:.2f} frames {t.frames_text}" for t in scan.tracks)
+        log.warn(
+            f"several people in view at once (frames {ranges}; one frame in {scan.step} looked at): BlazePose "
+            f"follows one of them. People: {where}. Measure one with --person X,Y (or largest, center)"
+        )
+    return {"scan": scan.to_dict()}
+
+
+def select_people(
+    data: LandmarkData, person: str | None, frames: str | None, log: RunLog
+) -> tuple[LandmarkData, dict[str, Any], list[Segment] | None]:
+    """Apply ``frames`` (A:B), then ``person`` (among the people seen in turn); warn in one line when the tracked
+    person changes and nobody was chosen. Returns the landmarks, summary.json's ``people.selection``, and the
+    people seen in turn in the landmarks returned (None when choosing a person changed them)."""
+    selection: dict[str, Any] = {}
+    if frames is not None:
+        a, b = parse_frames(frames, data.n_frames)
+        data = keep_frames(data, a, b)
+        selection["frames"] = [a, b]
+    segs = person_segments(data.normalized, data.width, data.height)
+    if person is not None:
+        seg = choose_segment(segs, person)
+        data = keep_frames(data, seg.start, seg.stop)
+        selection.update(
+            person=person, person_id=seg.id, people_seen=[s.to_dict() for s in segs], person_frames=seg.frames_text
+        )
+        if len(segs) > 1:
+            log.note(f"--person {person}: person {seg.id}, frames {seg.frames_text} (of: {changes_text(segs)})")
+        return data, selection, None
+    if len(segs) > 1:
+        log.warn(
+            f"the tracked person changes: {changes_text(segs)}. Each is refined separately (bone ratios "
+            "restart); choose one with --person ID or --frames A:B"
+        )
+    return data, selection, segs
+
+
+def refine_and_write(
+    data: LandmarkData, stage: Path, out: Path, plan: RunPlan, log: RunLog, in_view: dict[str, Any] | None = None
+) -> tuple[RunData, dict[str, Any]]:
+    """One run: ``--frames``/``--person`` (:func:`select_people`), :func:`refine_landmarks`, every file into the
+    staging folder ``stage`` (:func:`write_outputs`; moved to ``out`` by the caller). ``in_view``:
+    ``{"scan": summary.json's people.in_view, "chosen": what goes into people.selection}``."""
+    if plan.camera is None:
+        raise ValueError("the run's camera is not known yet")  # pragma: no cover - run_video sets it
+    cam, info = plan.camera
+    data, selection, segments = select_people(data, plan.person, plan.frames, log)
+    run = refine_landmarks(
+        data,
+        cam,
+        camera_info=info,
+        bone_ratios=plan.bone_state,
+        bone_ratios_source=plan.bone_source,
+        height_m=plan.height_m,
+        participant=plan.participant,
+        config=plan.config,
+        segments=segments,
+    )
+    run.selection = selection
+    run.warnings = list(log.warnings)
+    if in_view is not None:
+        run.in_view, chosen = in_view.get("scan", in_view), in_view.get("chosen")
+        if chosen is not None:
+            run.selection.update(chosen)
+    video = plan.overlay_video
+    summary = write_outputs(
+        stage, run, video=video, overlay=video is not None, report=plan.report, final_dir=out, pdf=plan.pdf
+    )
+    return run, summary
+
+
+def refine_everyone(
+    everyone: list[tuple[Segment, LandmarkData]],
+    stage: Path,
+    out: Path,
+    plan: RunPlan,
+    log: RunLog,
+    source: str,
+    in_view: dict[str, Any],
+) -> RunOutcome:
+    """``all_people``: each person ``(segment, their landmarks)`` refined and written into ``person-<id>/``
+    (:func:`refine_and_write`), then the top-level summary.json listing them (:func:`write_people_summary`)."""
+    if not everyone:
+        raise NoPersonError(f"no person detected in any frame of {source}")
+    runs = []
+    folders = []
+    for seg, pdata in everyone:
+        sub = PERSON_FOLDER.format(id=seg.id)
+        chosen = {"person_id": seg.id, "person_frames": seg.frames_text, "all_people": True}
+        _, summary = refine_and_write(pdata, stage / sub, out / sub, plan, log, {"scan": in_view, "chosen": chosen})
+        runs.append((seg, summary))
+        folders.append((out / sub, summary))
+    top = write_people_summary(stage, out, everyone[0][1], runs, in_view)
+    return RunOutcome(out, top, None, folders)
+
+
+def opensim_step(
+    run_dir: str | Path,
+    *,
+    height_m: float | None = None,
+    mass_kg: float | None = None,
+    facing: str = "median",
+    report: bool = True,
+    overwrite: bool = False,
+) -> Any:
+    """Scale an OpenSim model and run inverse kinematics on a run folder (:func:`physiopose.opensim.run_opensim`,
+    with a progress bar), then record it in the folder's summary.json and (``report``) report.html; returns the
+    :class:`physiopose.opensim.OpenSimResult`."""
+    from physiopose import opensim as pos
+
+    with progress_bar("OpenSim IK", None) as bar:
+        res = pos.run_opensim(
+            run_dir,
+            height_m=height_m,
+            mass_kg=mass_kg,
+            facing=facing,
+            progress=bar.advance,
+            on_total=bar.set_total,
+            overwrite=overwrite,
+        )
+    pos.update_run_summary(run_dir, res)
+    if report:
+        pos.update_run_report(run_dir, res)
+    return res
+
+
+LANDMARK_FILE_SUFFIXES: tuple[str, ...] = (".parquet", ".pq", ".csv", ".json")
+"""What ``physiopose extract`` writes (:func:`physiopose.io.write_landmarks` picks the format by suffix)."""
+
+
+def extract_file(
+    video: str | Path,
+    output: str | Path,
+    *,
+    model: str | None = None,
+    max_frames: int | None = None,
+    rotate: int = 0,
+    allow_truncated: bool = False,
+    log: RunLog | None = None,
+) -> LandmarkData:
+    """``physiopose extract``: BlazePose on a video (:func:`extract_video`) and its landmarks (normalized and world,
+    the frame rate of :func:`choose_fps`) written to ``output`` (``.parquet``/``.csv``/``.json``). The suffix, the
+    folder, the model and the video are checked before BlazePose; fewer frames decoded than the video declares
+    are refused, or a warning with ``allow_truncated``. Returns the landmarks.
+
+    Raises:
+        NoPersonError: no frame has a person (nothing is written).
+    """
+    from physiopose.capture import check_rotation
+
+    log = RunLog() if log is None else log
+    out = Path(output)
+    if out.suffix.lower() not in LANDMARK_FILE_SUFFIXES:
+        raise ValueError(f"output must end in .parquet, .csv or .json, got {out.name!r}")
+    model = model_name(model)
+    check_model_file(model)
+    check_rotation(rotate)
+    if out.parent != Path(""):
+        check_outdir(out.parent, overwrite=True)  # not under a file, writable: before BlazePose
+    probe = probe_video(video, rotate)  # still images refused, rotation tag / rotate said
+    log.note(probe.rotation_note)
+    data = extract_video(video, model, max_frames=max_frames, rotate=rotate)
+    short = truncation_message(video, data.n_frames, data.declared_frames, max_frames)
+    if short is not None:
+        if not allow_truncated:
+            raise ValueError(f"{short}; give --allow-truncated to write the frames that decode")
+        log.warn(short + " (--allow-truncated: writing the frames that decode)")
+    if not data.detected.any():
+        raise NoPersonError(f"no person detected in any of the {data.n_frames} frames of {video}")
+    fps, _ = choose_fps(data.time_s, data.fps)
+    seq = pio.LandmarkSequence(
+        time_s=data.time_s,
+        normalized=data.normalized,
+        world=data.world,
+        visibility=data.visibility,
+        fps=fps,
+        width=data.width,
+        height=data.height,
+    )
+    pio.write_landmarks(out, seq, width=data.width, height=data.height, fps=fps)
     return data

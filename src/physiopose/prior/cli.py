@@ -48,14 +48,14 @@ def train_command(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output file.")] = False,
 ) -> None:
     """Train a posture prior (needs PyTorch) on motion capture and write it as an .npz for --prior."""
-    from physiopose.cli import _cli_errors
+    from physiopose.cli import cli_errors
     from physiopose.engine.posture_prior.model import load_prior
 
     from .mocap import read_mocap_file, read_totalcapture
     from .synthesis import ErrorModel
     from .training import TrainingOptions, train
 
-    with _cli_errors():
+    with cli_errors():
         if output.exists() and not overwrite:
             raise ValueError(f"{output} exists: pass --overwrite to replace it")
         if not mocap and totalcapture is None:
@@ -97,10 +97,10 @@ def info_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the whole metadata as JSON.")] = False,
 ) -> None:
     """What a prior file holds: its network, its training data and licence, its validation figures."""
-    from physiopose.cli import _cli_errors
+    from physiopose.cli import cli_errors
     from physiopose.engine.posture_prior.model import load_prior
 
-    with _cli_errors():
+    with cli_errors():
         prior = load_prior(path)
         if as_json:
             typer.echo(json.dumps(prior.meta, indent=1, sort_keys=True))

@@ -77,7 +77,8 @@ def serve(
     from physiopose.service.settings import ServiceSettings
 
     if prior is not None:
-        from physiopose.cli import _cli_errors, prior_config
+        from physiopose.cli import cli_errors as _cli_errors
+        from physiopose.cli import prior_config
 
         with _cli_errors():  # a bad file fails here, in one line, before any worker starts
             os.environ["PHYSIOPOSE_PRIOR"] = prior_config(prior).prior
