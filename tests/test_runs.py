@@ -481,3 +481,67 @@ def test_progress_listener_told_at_start_and_each_quarter():
     with runner.progress_bar("BlazePose", 8, enabled=False) as bar:  # no listener: nothing told
         bar.advance()
     assert len(told) == 5
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the runner's entry points: one options object, checked when made; the CLI calls the same functions
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("options", "said"),
+    [
+        (dict(webcam=0, video="a.mp4"), "give either a VIDEO or --webcam, not both"),
+        (dict(webcam=0, all_people=True), "give either --all-people or --webcam, not both"),
+        (dict(webcam=-1), "--webcam must be a camera index"),
+        (dict(all_people=True, person="largest"), "--person names one person"),
+        (dict(all_people=True, participant="ann"), "--participant names one person"),
+        (dict(all_people=True, opensim=True), "--all-people cannot be combined with --opensim"),
+        (dict(all_people=True, model="lite"), "--all-people uses the multi-person landmarker"),
+        (dict(model="big"), "--model must be lite, full, heavy or a MediaPipe .task file"),
+        (dict(rotate=45), "--rotate must be 0, 90, 180 or 270"),
+        (dict(facing="north"), "--facing must be 'median' or 'camera'"),
+        (dict(mass_kg=70.0), "--mass-kg is for the OpenSim model"),
+        (dict(person="tallest"), "tallest"),
+        (dict(frames="9:3"), "9:3"),
+        (dict(intrinsics="cam.json", hfov=60.0), "give either --intrinsics or --hfov, not both"),
+    ],
+)
+def test_run_options_refuse_what_the_commands_refuse(options, said):
+    with pytest.raises(ValueError) as err:
+        runner.RunOptions(**options)
+    assert said in str(err.value)
+
+
+def test_run_options_are_canonical_and_frozen(tmp_path):
+    opts = runner.RunOptions(video=str(tmp_path / "a.mp4"), model="LITE", prior=str(tmp_path / ".." / "p.npz"))
+    assert opts.video == tmp_path / "a.mp4" and isinstance(opts.video, Path)
+    assert opts.model == "lite"
+    assert opts.prior == str((tmp_path.parent / "p.npz").resolve())  # a file's absolute path, as recorded
+    assert runner.RunOptions(prior=" None ").prior == "none"
+    with pytest.raises(AttributeError):
+        opts.overwrite = True  # type: ignore[misc]
+
+
+def test_refine_file_writes_what_the_cli_writes(landmarks, tmp_path):
+    """The CLI only parses and prints: `physiopose refine` and runner.refine_file give the same files."""
+    res = invoke("refine", landmarks, "-o", tmp_path / "cli", "--no-report", "-q", "--frames", "3:28")
+    assert res.exit_code == 0, res.output
+    lines: list[tuple[str, str]] = []
+    outcome = runner.refine_file(
+        runner.RunOptions(landmarks=landmarks, outdir=tmp_path / "py", report=False, frames="3:28"),
+        runner.RunLog(lambda kind, line: lines.append((kind, line))),
+    )
+    assert outcome.outdir == tmp_path / "py" and outcome.run is not None and outcome.people == []
+    assert outcome.summary == json.loads((tmp_path / "py" / "summary.json").read_text())
+    cli_files, py_files = _files(tmp_path / "cli"), _files(tmp_path / "py")
+    assert sorted(cli_files) == sorted(py_files)
+    for name in ("landmarks.csv", "angles.csv", "bones.csv", "refined.trc", "angles.mot", "bone_ratios.json"):
+        assert cli_files[name] == py_files[name], name
+    assert all(kind in ("note", "warning") for kind, _ in lines)
+
+
+def test_refine_file_refuses_a_videos_options_and_run_video_a_landmark_file(landmarks, tmp_path, no_blazepose):
+    with pytest.raises(ValueError, match="rotate is for a video"):
+        runner.refine_file(runner.RunOptions(landmarks=landmarks, outdir=tmp_path / "a", rotate=90))
+    with pytest.raises(ValueError, match="refine a landmark file with refine_file"):
+        runner.run_video(runner.RunOptions(landmarks=landmarks, outdir=tmp_path / "b"))
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

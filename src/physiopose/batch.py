@@ -24,7 +24,6 @@ import io
 import json
 import logging
 import os
-import tempfile
 import time
 import traceback
 import uuid
@@ -742,16 +741,12 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+def write_text_atomic(path: Path, text: str) -> None:
+    """:func:`physiopose.io.write_text_atomic`: written beside, then moved into place (a reader never sees half a
+    table; the file is readable by others, as every output of a run)."""
+    from physiopose.io import write_text_atomic as write
+
+    write(path, text)
 
 
 def write_summary_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
@@ -761,7 +756,7 @@ def write_summary_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     w.writerow(COLUMNS)
     for r in rows:
         w.writerow([_cell(r.get(c)) for c in COLUMNS])
-    _write_atomic(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 def _html_row(r: dict[str, Any], base: Path) -> str:
@@ -827,7 +822,7 @@ failed. Tracebacks of failed inputs: <code>{LOG_FILE}</code>; the same table: <c
 </table>
 </body></html>
 """
-    _write_atomic(path, text)
+    write_text_atomic(path, text)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -51,9 +51,9 @@ app = typer.Typer(
 
 def _version_callback(value: bool) -> None:
     if value:
-        from physiopose import __version__
+        import physiopose
 
-        typer.echo(f"physiopose {__version__}")
+        typer.echo(f"physiopose {physiopose.__version__}")
         raise typer.Exit()
 
 

@@ -46,6 +46,7 @@ from physiopose.io._common import (
     to_json_list,
     to_json_scalar,
     to_jsonable,
+    write_text_atomic,
 )
 from physiopose.io.bone_ratios import (
     BONE_RATIOS_FORMAT,
@@ -124,5 +125,6 @@ __all__ = [
     "write_landmarks",
     "write_landmarks_json",
     "write_mot",
+    "write_text_atomic",
     "write_trc",
 ]
