@@ -1,9 +1,18 @@
 """Orchestration behind the ``physiopose`` command: video → BlazePose landmarks → refinement → files and pictures.
 
-The CLI (:mod:`physiopose.cli`) only parses options and reports errors; everything else is here so that it can
-be used from Python too::
+The CLI (:mod:`physiopose.cli`) only parses options and prints; everything else is here so that it can be used
+from Python too. A run is one :class:`RunOptions` (checked when made) given to :func:`run_video` (``physiopose
+run``) or :func:`refine_file` (``physiopose refine``); ``physiopose batch`` gives each input's to the same
+functions. The landmarks then flow down once: checked before any work (the options, the files and folder, the
+video's size and the camera), read (BlazePose, or the file), refined (:func:`refine_and_write`: ``--frames`` and
+``--person``, then :func:`refine_landmarks`), collected (:class:`RunData`) and written (:func:`write_outputs`) into
+a staging folder moved into place at the end (:func:`staged_outdir`)::
 
     from physiopose import runner
+    outcome = runner.run_video(runner.RunOptions(video="squat.mp4", outdir="runs/squat"))
+
+The steps, one by one::
+
     data = runner.extract_video("squat.mp4")                 # BlazePose (physiopose.capture)
     cam, cam_info = runner.make_camera(data.width, data.height)
     run = runner.refine_landmarks(data, cam)                 # physiopose.refine_sequence, with a progress bar
@@ -1845,9 +1854,10 @@ def run_video(options: RunOptions, log: RunLog | None = None, on_written: Any = 
     refinement and every output file, staged beside ``outdir`` and moved into place (:func:`staged_outdir`); then
     the bone-ratio file and, with ``opensim``, the OpenSim step.
 
-    The landmarks flow down once: checked (:class:`RunOptions`, :func:`_prepare`, the video probed and the camera
-    made before BlazePose), read (:func:`video_landmarks`; every person with ``all_people``), refined
-    (:func:`refine_and_write`: ``--frames``/``--person``, :func:`refine_landmarks`), written (:func:`write_outputs`).
+    The landmarks flow down once: checked (:class:`RunOptions`; then the opensim package, the prior and model
+    files, the output folder, the bone-ratio file; the video probed and the camera made before BlazePose), read
+    (:func:`video_landmarks`; every person with ``all_people``), refined (:func:`refine_and_write`:
+    ``--frames``/``--person``, :func:`refine_landmarks`), written (:func:`write_outputs`).
     ``log`` gets the notes and warnings; ``on_written(outcome)`` is called once the folder is in place, before the
     OpenSim step (the CLI prints the summary there).
 
