@@ -545,3 +545,25 @@ def test_refine_file_refuses_a_videos_options_and_run_video_a_landmark_file(land
     with pytest.raises(ValueError, match="refine a landmark file with refine_file"):
         runner.run_video(runner.RunOptions(landmarks=landmarks, outdir=tmp_path / "b"))
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_run_video_from_a_camera_writes_the_run_of_its_frames(landmarks, tmp_path, monkeypatch):
+    """The --webcam path of run_video (no camera here: capture_webcam gives a recording's landmarks)."""
+    asked: dict = {}
+
+    def camera(index, **kwargs):
+        asked.update(kwargs, index=index)
+        data = runner.load_landmark_file(landmarks)
+        data.kind, data.source = "webcam", f"camera:{index}"
+        return data
+
+    monkeypatch.setattr(runner, "capture_webcam", camera)
+    opts = runner.RunOptions(webcam=2, outdir=tmp_path / "cam", report=False, overlay=False, hfov=70.0)
+    outcome = runner.run_video(opts)
+    assert asked["index"] == 2 and asked["overlay_path"] is None and asked["hfov_deg"] == 70.0
+    assert outcome.summary["input"]["kind"] == "webcam" and outcome.summary["input"]["path"] == "camera:2"
+    assert outcome.summary["camera"]["source"] == "hfov" and outcome.summary["camera"]["hfov_deg"] == 70.0
+    assert sorted(p.name for p in outcome.outdir.iterdir()) == sorted(outcome.summary["outputs"]["files"])
+    with_overlay = runner.RunOptions(webcam=2, outdir=tmp_path / "cam2", report=False)
+    runner.run_video(with_overlay)
+    assert asked["overlay_path"].name == "overlay.mp4"  # recorded live, into the staging folder

@@ -942,10 +942,11 @@ def person_ids(run: RunData) -> np.ndarray:
     return ids
 
 
-def _person_column(run: RunData) -> Any:
+def person_column(ids: np.ndarray) -> Any:
+    """:func:`person_ids` as the tables' ``person`` column (pandas ``Int64``, empty where nobody is seen)."""
     import pandas as pd
 
-    return pd.array([None if not np.isfinite(v) else int(v) for v in person_ids(run)], dtype="Int64")
+    return pd.array([None if not np.isfinite(v) else int(v) for v in ids], dtype="Int64")
 
 
 def several_in_view_ranges(run: RunData) -> list[tuple[int, int]]:
@@ -1012,11 +1013,12 @@ QUALITY_COLUMNS: tuple[str, ...] = ("visibility", "ray_residual_mm", "blazepose_
 """angles.csv's last columns (docs/FILES.md; :mod:`physiopose.quality`)."""
 
 
-def angles_table(run: RunData, quality: FrameQuality | None = None) -> Any:
+def angles_table(run: RunData, quality: FrameQuality | None = None, person: np.ndarray | None = None) -> Any:
     """``frame, time_s, person, blazepose_<angle>…, refined_<angle>…`` in degrees (BlazePose world vs refined;
     ``person``: :func:`person_ids`, empty where nobody is seen), then :data:`QUALITY_COLUMNS`: the limb
     visibility, the residual on the lines of sight (mm), BlazePose's image/world disagreement (degrees) and the
-    frame's flags (``ok`` or ``;``-joined, :mod:`physiopose.quality`)."""
+    frame's flags (``ok`` or ``;``-joined, :mod:`physiopose.quality`). ``quality``, ``person``: :func:`frame_quality`
+    and :func:`person_ids` when already computed."""
     import pandas as pd
 
     from physiopose.quality import flags_text
@@ -1025,7 +1027,7 @@ def angles_table(run: RunData, quality: FrameQuality | None = None) -> Any:
     cols: dict[str, Any] = {
         "frame": np.arange(run.data.n_frames),
         "time_s": run.data.time_s,
-        "person": _person_column(run),
+        "person": person_column(person_ids(run) if person is None else person),
     }
     before = run.blazepose_angles
     for name in ANGLE_NAMES:
@@ -1080,14 +1082,15 @@ def angles_meta(run: RunData) -> dict[str, Any]:
     }
 
 
-def bones_table(run: RunData) -> Any:
-    """``frame, time_s, person, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman)."""
+def bones_table(run: RunData, person: np.ndarray | None = None) -> Any:
+    """``frame, time_s, person, blazepose_<bone>…, refined_<bone>…`` (metres), ``ratio_<bone type>…`` (Kalman);
+    ``person``: :func:`person_ids` when already computed."""
     import pandas as pd
 
     cols: dict[str, Any] = {
         "frame": np.arange(run.data.n_frames),
         "time_s": run.data.time_s,
-        "person": _person_column(run),
+        "person": person_column(person_ids(run) if person is None else person),
     }
     for prefix, pts in (("blazepose", run.data.world), ("refined", run.result.world)):
         for name, v in bone_lengths(pts).items():
@@ -1306,8 +1309,11 @@ def completed_run_summary(outdir: str | Path) -> dict[str, Any] | None:
 # ---------------------------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------------------------
-def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
+def write_landmark_files(outdir: Path, run: RunData, person: np.ndarray | None = None) -> list[str]:
+    """``landmarks.parquet`` and ``landmarks.csv`` (with its metadata side file) of a run; their names.
+    ``person``: :func:`person_ids` when already computed."""
     d, r = run.data, run.result
+    ids = person_ids(run) if person is None else person
     seq = pio.LandmarkSequence(
         time_s=d.time_s,
         normalized=d.normalized,
@@ -1321,7 +1327,7 @@ def write_landmark_files(outdir: Path, run: RunData) -> list[str]:
     )
     names = []
     for name in ("landmarks.parquet", "landmarks.csv"):
-        pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps, person=person_ids(run))
+        pio.write_landmarks(outdir / name, seq, width=d.width, height=d.height, fps=run.fps, person=ids)
         names.append(name)
     names.append(pio.csv_meta_path(outdir / "landmarks.csv").name)  # the CSV's metadata (a plain CSV)
     return names
@@ -1348,12 +1354,13 @@ def write_outputs(
     d, r = run.data, run.result
     files: list[str] = []
     t0 = time.perf_counter()
-    files += write_landmark_files(out, run)
+    person = person_ids(run)  # the collected per-frame columns, computed once for every table
+    files += write_landmark_files(out, run, person)
     qual = frame_quality(run)
-    table = angles_table(run, qual)
+    table = angles_table(run, qual, person)
     table.to_csv(out / "angles.csv", index=False, lineterminator="\n")
     (out / "angles.csv.meta.json").write_text(json.dumps(angles_meta(run), indent=2) + "\n", encoding="utf-8")
-    bones_table(run).to_csv(out / "bones.csv", index=False, lineterminator="\n")
+    bones_table(run, person).to_csv(out / "bones.csv", index=False, lineterminator="\n")
     files += ["angles.csv", "angles.csv.meta.json", "bones.csv"]
     pio.write_trc(out / "refined.trc", d.time_s, r.world, LANDMARK_NAMES, units="m", data_rate=run.fps)
     pio.write_mot(out / "angles.mot", d.time_s, {k: r.angles[k] for k in ANGLE_NAMES}, in_degrees=True)
