@@ -558,35 +558,19 @@ def people_command(
 ) -> None:
     """Every person in view (MediaPipe's multi-person pose landmarker, identities kept from frame to frame): one
     line per person with id, frame range, frames seen, mean hip position and box, for `run --person`."""
-    import json
-
-    from physiopose import people, runner
-    from physiopose.clinical_report import write_people_html
+    from physiopose import runner
 
     with cli_errors():
-        if output is not None:
-            if output.suffix.lower() not in (".json", ".html", ".htm"):
-                raise ValueError(f"-o must end in .json or .html, got {output.name!r}")
-            if output.parent != Path(""):
-                runner.check_outdir(output.parent, overwrite=True)  # not under a file, writable: before BlazePose
-        echo_note(runner.probe_video(video, rotate).rotation_note)
-        found = runner.extract_people(video, max_frames=max_frames, rotate=rotate)
-        tracks = found.tracks
-        together = people.overlapping(tracks)
-        for t in tracks:
+        found = runner.people_file(video, output, max_frames=max_frames, rotate=rotate, log=run_log())
+        for t in found.tracks:
             x0, y0, x1, y1 = t.box
             typer.echo(
                 f"person {t.id}: frames {t.frames_text} ({t.frames_with_person} seen), hip at x,y "
                 f"{t.hip[0]:.2f},{t.hip[1]:.2f}, box {x0:.2f},{y0:.2f}-{x1:.2f},{y1:.2f}"
             )
+        together = found.to_dict()["several_in_view_frames"]
         if together:
             typer.echo("several in view at once: frames " + ", ".join(f"{a}-{b}" for a, b in together))
-        if output is not None and output.suffix.lower() == ".json":
-            doc = {"video": str(video), "tracks": [t.to_dict() for t in tracks], "several_in_view_frames": together}
-            output.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        elif output is not None:
-            thumbs = runner.track_thumbnails(video, found)
-            write_people_html(output, str(video), [t.to_dict() for t in tracks], thumbs, together)
 
 
 @app.command("opensim")

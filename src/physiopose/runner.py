@@ -2203,3 +2203,42 @@ def extract_file(
     )
     pio.write_landmarks(out, seq, width=data.width, height=data.height, fps=fps)
     return data
+
+
+PEOPLE_FILE_SUFFIXES: tuple[str, ...] = (".json", ".html", ".htm")
+"""What ``physiopose people -o`` writes: the tracks as data (``.json``) or a page with a thumbnail of each person."""
+
+
+def people_file(
+    video: str | Path,
+    output: str | Path | None = None,
+    *,
+    max_frames: int | None = None,
+    rotate: int = 0,
+    log: RunLog | None = None,
+) -> PeoplePass:
+    """``physiopose people``: every person in view (:func:`extract_people`) and, with ``output``, the tracks
+    written as JSON (``{"video", "tracks", "several_in_view_frames"}``) or as a page with a thumbnail of each
+    (:func:`physiopose.clinical_report.write_people_html`). The suffix and the folder are checked before the
+    landmarker runs."""
+    log = RunLog() if log is None else log
+    out = None if output is None else Path(output)
+    if out is not None:
+        if out.suffix.lower() not in PEOPLE_FILE_SUFFIXES:
+            raise ValueError(f"-o must end in .json or .html, got {out.name!r}")
+        if out.parent != Path(""):
+            check_outdir(out.parent, overwrite=True)  # not under a file, writable: before BlazePose
+    log.note(probe_video(video, rotate).rotation_note)
+    found = extract_people(video, max_frames=max_frames, rotate=rotate)
+    if out is None:
+        return found
+    tracks = [t.to_dict() for t in found.tracks]
+    together = found.to_dict()["several_in_view_frames"]
+    if out.suffix.lower() == ".json":
+        doc = {"video": str(video), "tracks": tracks, "several_in_view_frames": together}
+        out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    else:
+        from physiopose.clinical_report import write_people_html
+
+        write_people_html(out, str(video), tracks, track_thumbnails(video, found), together)
+    return found
