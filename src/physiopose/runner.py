@@ -38,7 +38,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -1727,7 +1727,7 @@ class RunLog:
     come (``kind`` is ``"note"`` or ``"warning"``; the CLI prints ``physiopose: <kind>: <line>`` on stderr) and
     kept: :attr:`warnings` go into each ``summary.json`` (``warnings``) and the report's quality box."""
 
-    def __init__(self, listener: Any = None):
+    def __init__(self, listener: Callable[[str, str], object] | None = None):
         self.listener = listener
         self.notes: list[str] = []
         self.warnings: list[str] = []
@@ -1794,11 +1794,10 @@ class RunPlan:
         )
 
 
-def _prepare(
-    options: RunOptions, source: str | Path, kind: str, log: RunLog
-) -> tuple[Path, RefinementConfig, tuple[BoneRatioState | None, str]]:
+def _prepare(options: RunOptions, source: str | Path, kind: str, log: RunLog) -> tuple[Path, RunPlan]:
     """What fails before any work and needs more than the options: the opensim package, the prior and model
-    files, the output folder (named by :func:`default_outdir` when not given), the bone-ratio file (read)."""
+    files, the output folder (named by :func:`default_outdir` when not given), the bone-ratio file (read). Returns
+    the folder and the plan, without a camera, an overlay or a person yet (the entry point adds them)."""
     if options.opensim:
         from physiopose.opensim import import_opensim
 
@@ -1811,30 +1810,21 @@ def _prepare(
         out, derived = default_outdir(source, kind)
         log.note(derived)
     check_outdir(out, options.overwrite)
-    return out, config, load_bone_ratios(options.bone_ratios, options.participant)
-
-
-def _plan(
-    options: RunOptions,
-    prepared: tuple[Path, RefinementConfig, tuple[BoneRatioState | None, str]],
-    camera: tuple[Camera, dict[str, Any]] | None,
-    overlay_video: Path | None,
-    person: str | None,
-) -> RunPlan:
-    _, config, (bone_state, bone_source) = prepared
-    return RunPlan(
-        camera=camera,
+    bone_state, bone_source = load_bone_ratios(options.bone_ratios, options.participant)
+    plan = RunPlan(
+        camera=None,
         config=config,
         bone_state=bone_state,
         bone_source=bone_source,
         participant=options.participant,
         height_m=options.height_m,
-        overlay_video=overlay_video,
+        overlay_video=None,
         report=options.report,
         pdf=options.pdf,
         frames=options.frames,
-        person=person,
+        person=None,
     )
+    return out, plan
 
 
 def _camera_of(
@@ -1856,7 +1846,9 @@ def _camera_of(
     return camera
 
 
-def run_video(options: RunOptions, log: RunLog | None = None, on_written: Any = None) -> RunOutcome:
+def run_video(
+    options: RunOptions, log: RunLog | None = None, on_written: Callable[[RunOutcome], None] | None = None
+) -> RunOutcome:
     """``physiopose run``: BlazePose on a video (the bundled demo when ``options.video`` is None) or a camera,
     refinement and every output file, staged beside ``outdir`` and moved into place (:func:`staged_outdir`); then
     the bone-ratio file and, with ``opensim``, the OpenSim step.
@@ -1877,16 +1869,15 @@ def run_video(options: RunOptions, log: RunLog | None = None, on_written: Any = 
         raise ValueError("run_video reads a video or a camera: refine a landmark file with refine_file")
     path = None if options.webcam is not None else (options.video or bundled_demo())
     if path is None:
-        prepared = _prepare(options, f"camera:{options.webcam}", "webcam", log)
+        out, plan = _prepare(options, f"camera:{options.webcam}", "webcam", log)
         if options.intrinsics is not None:
             read_intrinsics(options.intrinsics, options.camera_name)  # a bad file fails before the camera opens
-        plan = _plan(options, prepared, None, None, options.person)
+        plan = dataclasses.replace(plan, person=options.person)  # a video's is chosen among those in view
     else:
-        prepared = _prepare(options, path, "video", log)
+        out, plan = _prepare(options, path, "video", log)
         probe = probe_video(path, options.rotate)
         camera = _camera_of(options, probe, log, probe.rotation_note)
-        plan = _plan(options, prepared, camera, path if options.overlay else None, None)
-    out = prepared[0]
+        plan = dataclasses.replace(plan, camera=camera, overlay_video=path if options.overlay else None)
     with staged_outdir(out, options.overwrite) as stage:
         if path is None:
             data = capture_webcam_for(options, plan, stage)
@@ -1905,7 +1896,9 @@ def run_video(options: RunOptions, log: RunLog | None = None, on_written: Any = 
     return _finish(outcome, options, on_written)
 
 
-def refine_file(options: RunOptions, log: RunLog | None = None, on_written: Any = None) -> RunOutcome:
+def refine_file(
+    options: RunOptions, log: RunLog | None = None, on_written: Callable[[RunOutcome], None] | None = None
+) -> RunOutcome:
     """``physiopose refine``: a landmark file (``options.landmarks``) refined and written as :func:`run_video`
     writes a video's run (``options.video``, when given, only draws ``overlay.mp4``); with ``all_people`` each
     person seen in turn (:func:`physiopose.people.person_segments`) into ``person-<id>/``. Raises as
@@ -1918,11 +1911,11 @@ def refine_file(options: RunOptions, log: RunLog | None = None, on_written: Any 
     for name, default in video_only.items():
         if getattr(options, name) != default:
             raise ValueError(f"{name} is for a video (run_video); a landmark file has no frames to read")
-    prepared = _prepare(options, options.landmarks, "landmarks", log)
-    out = prepared[0]
+    out, plan = _prepare(options, options.landmarks, "landmarks", log)
     data = load_landmark_file(options.landmarks)
     camera = _camera_of(options, data, log)
-    plan = _plan(options, prepared, camera, options.video if options.overlay else None, options.person)
+    overlay = options.video if options.overlay else None
+    plan = dataclasses.replace(plan, camera=camera, overlay_video=overlay, person=options.person)
     with staged_outdir(out, options.overwrite) as stage:
         if options.all_people:  # the people seen in turn, each into person-<id>/
             segs = person_segments(data.normalized, data.width, data.height)
@@ -1958,7 +1951,7 @@ def _one_run(
     return RunOutcome(out, summary, run)
 
 
-def _finish(outcome: RunOutcome, options: RunOptions, on_written: Any) -> RunOutcome:
+def _finish(outcome: RunOutcome, options: RunOptions, on_written: Callable[[RunOutcome], None] | None) -> RunOutcome:
     """After the folder is in place: the bone-ratio file, ``on_written``, the OpenSim step."""
     if options.bone_ratios is not None and outcome.run is not None:
         run = outcome.run
