@@ -77,10 +77,9 @@ def serve(
     from physiopose.service.settings import ServiceSettings
 
     if prior is not None:
-        from physiopose.cli import cli_errors as _cli_errors
-        from physiopose.cli import prior_config
+        from physiopose.cli import cli_errors, prior_config
 
-        with _cli_errors():  # a bad file fails here, in one line, before any worker starts
+        with cli_errors():  # a bad file fails here, in one line, before any worker starts
             os.environ["PHYSIOPOSE_PRIOR"] = prior_config(prior).prior
     url = _db(db)
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
