@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -80,3 +82,14 @@ def test_vendor_refuses_an_incomplete_folder(tmp_path: Path) -> None:
     (tmp_path / "node_modules").mkdir()
     with pytest.raises(FileNotFoundError, match=r"npm ci --prefix device-page-npm"):
         assets.vendor(tmp_path / "node_modules", tmp_path / "out")
+
+
+def test_the_builds_asset_helper_needs_only_the_standard_library() -> None:
+    path = Path(assets.__file__)
+    imported = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            imported.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Import):
+            imported.update(alias.name.split(".")[0] for alias in node.names)
+    assert imported and imported <= set(sys.stdlib_module_names) | {"__future__"}, imported
