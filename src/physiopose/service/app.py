@@ -32,6 +32,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 import physiopose
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.budget import make_ledger
+from physiopose.service.clock import SYSTEM_CLOCK, Clock
 from physiopose.service.context import AuthThrottled, ServiceContext, json_response
 from physiopose.service.db import Storage, make_engine
 from physiopose.service.fairness import FairShare
@@ -78,9 +79,13 @@ def warm_up() -> float:
 
 async def _heartbeat(ctx: ServiceContext) -> None:
     """Keep this worker's open streams marked alive (the per-key stream limit spans worker processes), and end
-    the streams (and forget the cached verification) of keys that were revoked or deleted."""
+    the streams (and forget the cached verification) of keys that were revoked or deleted.
+
+    Every ``stream_heartbeat_s`` on the context's clock (physiopose.service.clock), counted from the end of the
+    previous round (a slow database delays the next round, rounds never pile up); the first round one period
+    after the worker starts. A round that fails is logged and the next one runs as usual."""
     while True:
-        await asyncio.sleep(ctx.settings.stream_heartbeat_s)
+        await ctx.clock.sleep(ctx.settings.stream_heartbeat_s)
         try:
             await anyio.to_thread.run_sync(ctx.storage.heartbeat_streams, sorted(ctx.local_streams))
             sessions = list(ctx.local_streams.values())
@@ -187,6 +192,7 @@ def create_app(
     *,
     settings: ServiceSettings | None = None,
     migrate: bool = True,
+    clock: Clock = SYSTEM_CLOCK,
     **limits: Any,
 ) -> FastAPI:
     """Build the service application.
@@ -196,6 +202,7 @@ def create_app(
             data directory). SQLite files are created; the schema is brought up to date with Alembic.
         settings: limits (:class:`ServiceSettings`); default from ``PHYSIOPOSE_*`` environment variables.
         migrate: run the Alembic migrations now (``physiopose serve`` runs them once before starting workers).
+        clock: what the service's timers read (:mod:`physiopose.service.clock`; tests give one they advance).
         **limits: individual :class:`ServiceSettings` fields overriding ``settings``.
     """
     db_url = db_url or default_db_url()
@@ -211,11 +218,12 @@ def create_app(
     ctx = ServiceContext(
         settings,
         storage,
-        Authenticator(storage, settings.auth_cache_s),
+        Authenticator(storage, settings.auth_cache_s, clock=clock.monotonic),
         db_url=db_url,
-        failures=FailureLimiter(settings.auth_failures_per_minute),
-        fair=FairShare(settings.worker_busy_share),
+        failures=FailureLimiter(settings.auth_failures_per_minute, clock=clock.monotonic),
+        fair=FairShare(settings.worker_busy_share, clock=clock.monotonic),
         ledger=make_ledger(settings.refine_ledger),
+        clock=clock,
     )
     install_log_redaction()
     app = FastAPI(

@@ -109,11 +109,13 @@ def parse_key(key: str) -> tuple[str, str] | None:
 
 
 class Authenticator:
-    """Verifies API keys against the database, with a short per-process cache."""
+    """Verifies API keys against the database, with a short per-process cache (``cache_s`` on ``clock``, a
+    monotonic clock: ``ServiceContext.clock.monotonic``)."""
 
-    def __init__(self, storage: Storage, cache_s: float = 30.0):
+    def __init__(self, storage: Storage, cache_s: float = 30.0, clock: Callable[[], float] = time.monotonic):
         self.storage = storage
         self.cache_s = cache_s
+        self._clock = clock
         self._pepper = secrets.token_bytes(32)
         self._cache: dict[bytes, tuple[Principal, float]] = {}
         self._lock = threading.Lock()
@@ -123,7 +125,7 @@ class Authenticator:
         if not key:
             return None
         hit = self._cache.get(self._tag(key))
-        return hit[0] if hit is not None and hit[1] > time.monotonic() else None
+        return hit[0] if hit is not None and hit[1] > self._clock() else None
 
     def _tag(self, key: str) -> bytes:
         return hmac.new(self._pepper, key.encode("utf-8", "surrogatepass"), hashlib.sha256).digest()
@@ -133,7 +135,7 @@ class Authenticator:
         if not key:
             return None
         tag = self._tag(key)
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             hit = self._cache.get(tag)
         if hit is not None and hit[1] > now:
@@ -184,6 +186,9 @@ class FailureLimiter:
     401s against a limit of 60. The counting is done here rather than with ``limits``' moving window, which has no
     way to give a place back, so a success would have counted as a failure. ``reserve`` and ``release`` run on the
     worker's event loop (no await between the check and the count); a lock makes them safe from threads too.
+
+    ``clock`` is a monotonic clock (seconds; the service gives ``ServiceContext.clock.monotonic``,
+    physiopose.service.clock): a failure at ``t`` counts while ``clock() < t + window_s``.
     """
 
     MAX_ADDRESSES = 100_000

@@ -21,6 +21,7 @@ from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBea
 from physiopose.service import metrics
 from physiopose.service.auth import Authenticator, FailureLimiter
 from physiopose.service.budget import Ledger, LocalLedger
+from physiopose.service.clock import SYSTEM_CLOCK, Clock
 from physiopose.service.db import ParticipantRecord, Principal, Storage
 from physiopose.service.fairness import FairShare
 from physiopose.service.settings import ServiceSettings
@@ -56,6 +57,9 @@ class ServiceContext:
     fair: FairShare = field(default_factory=lambda: FairShare(0.0))
     ledger: Ledger = field(default_factory=LocalLedger)
     """The running refine jobs' prices (physiopose.service.budget), shared by the server's workers."""
+    clock: Clock = SYSTEM_CLOCK
+    """What the worker's timers read (physiopose.service.clock): the streams' frame-rate limit and timeouts, the
+    heartbeat; ``create_app`` gives the same clock's ``monotonic`` to ``auth``, ``failures`` and ``fair``."""
     _store_limiter: anyio.CapacityLimiter | None = None
 
     @property

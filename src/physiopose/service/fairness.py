@@ -36,7 +36,9 @@ cannot prevent that; what is shared is the worker's time, so that is what is div
   admitting it would degrade the streams already open.
 
 ``worker_busy_share`` is the only knob, a fraction of the worker's own core (0: off). Everything here runs on the
-worker's event loop (no locks); ``clock`` is injectable.
+worker's event loop (no locks); ``clock`` is a monotonic clock (seconds), injectable: the service gives
+``ServiceContext.clock.monotonic`` (physiopose.service.clock), and the streams wait :meth:`FairShare.wait_s` on
+that clock's ``sleep``.
 """
 
 from __future__ import annotations

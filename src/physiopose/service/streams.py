@@ -32,6 +32,7 @@ from physiopose.engine.angles import ANGLE_NAMES
 from physiopose.engine.config import RefinementConfig
 from physiopose.engine.skeleton import BONE_TYPES
 from physiopose.service import framecheck, metrics, wire
+from physiopose.service.clock import SYSTEM_CLOCK, Clock
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.db import TenantGone
@@ -54,8 +55,6 @@ if TYPE_CHECKING:
     from physiopose.service.sharing import Snapshot
 
 log = logging.getLogger("physiopose.service")
-
-_HAS_TIMEOUT = hasattr(asyncio, "timeout")
 
 CLOSE_NORMAL = 1000
 CLOSE_UNSUPPORTED = 1003
@@ -90,6 +89,35 @@ def api_key_from(headers: Any, query: Any) -> str | None:
     return query.get("api_key") or None
 
 
+class TokenBucket:
+    """A rate limit with bursts: ``rate`` tokens per second accrue up to ``burst``; each event takes one.
+
+    With ``n(t)`` the tokens at time ``t`` (``clock()``, seconds) and ``t0`` the previous :meth:`take`:
+    ``n(t) = min(burst, n(t0) + (t - t0) * rate)``; an event at ``t`` is allowed iff ``n(t) >= 1``, and then
+    ``n(t) -= 1``. The bucket starts full: ``burst`` events at once, then ``rate`` per second. A stream's frames
+    (``max_frame_rate``, ``burst = max(1, max_frame_rate * rate_burst_s)``; excess frames get ``rate_limited``).
+    """
+
+    __slots__ = ("_clock", "at", "burst", "rate", "tokens")
+
+    def __init__(self, rate: float, burst: float, clock: Clock = SYSTEM_CLOCK):
+        self.rate = rate
+        self.burst = burst
+        self.tokens = burst
+        self._clock = clock.monotonic
+        self.at = self._clock()
+
+    def take(self) -> bool:
+        """Take a token if there is one (True), else nothing (False); either way the bucket has refilled to now."""
+        now = self._clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
 class StreamSession:
     def __init__(self, ctx: ServiceContext, ws: WebSocket, principal: Principal, stream_id: str):
         self.ctx = ctx
@@ -107,16 +135,17 @@ class StreamSession:
         self.stored_frames = 0
         self.last_timestamp: float | None = None
         self.consecutive_errors = 0
-        self.burst = max(1.0, self.settings.max_frame_rate * self.settings.rate_burst_s)
-        self.tokens = self.burst
-        self.last_token_time = time.monotonic()
+        self.clock = ctx.clock
+        self.frame_rate = TokenBucket(
+            self.settings.max_frame_rate, max(1.0, self.settings.max_frame_rate * self.settings.rate_burst_s), ctx.clock
+        )
         self.close_code: int | None = None
         self._store_task: asyncio.Task | None = None
         self._since: Snapshot | None = None  # what this session last stored (physiopose.service.sharing)
         self._scheduled_frames = 0
         self.registered = False  # holds a slot in the per-key stream count (released by ``release``)
         self.revoked = False
-        self._receive_timeout: Any = None  # the asyncio.timeout around the current receive
+        self._receive_timeout: asyncio.Timeout | None = None  # the clock's timeout around the current receive
         self.max_batch_frames = wire.max_batch_frames(self.settings.max_message_bytes)
         try:  # ?record=1 (physiopose.web.records): binary batches then also build each frame's JSON payload
             self.recording = str(ws.query_params.get("record")).lower() in ("1", "true", "yes")
@@ -223,20 +252,23 @@ class StreamSession:
         worker nothing, until the tenant's usage has decayed to its share."""
         fair = self.ctx.fair
         while not self.revoked and fair.over_share(self.tenant_id):
-            await asyncio.sleep(fair.wait_s(self.tenant_id))
+            await self.clock.sleep(fair.wait_s(self.tenant_id))
 
     async def _receive(self) -> Message:
         """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
-        revoked key."""
+        revoked key.
+
+        The timeout counts on the context's clock (:mod:`physiopose.service.clock`) from the moment the stream
+        asks for a message: a stream whose client sent nothing for ``idle_timeout_s`` (``start_timeout_s`` before
+        its start message) is closed then, not earlier. One ``asyncio.Timeout`` per receive, no task.
+        """
         s = self.settings
         timeout = s.idle_timeout_s if self.refiner is not None else s.start_timeout_s
         try:
             if self.revoked:
                 raise TimeoutError
-            if _HAS_TIMEOUT:  # no task per message (asyncio.wait_for creates one before Python 3.12)
-                async with asyncio.timeout(timeout) as self._receive_timeout:
-                    return await self.ws.receive()
-            return await asyncio.wait_for(self.ws.receive(), timeout)
+            async with self.clock.timeout(timeout) as self._receive_timeout:
+                return await self.ws.receive()
         except TimeoutError:
             if self.revoked:
                 await self.fail(CLOSE_POLICY, "key_revoked", "the API key of this stream was revoked")
@@ -374,21 +406,11 @@ class StreamSession:
         )
 
     # --- frames -------------------------------------------------------------------------------------------------
-    def _take_token(self) -> bool:
-        rate = self.settings.max_frame_rate
-        now = time.monotonic()
-        self.tokens = min(self.burst, self.tokens + (now - self.last_token_time) * rate)
-        self.last_token_time = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
-
     async def _refine(self, f: FrameInput) -> FrameResult | None:
         """Refine one frame of a started session (a JSON message or one of a binary batch); None if it was
         rejected (its error has been sent)."""
         assert self.refiner is not None  # both callers end a session that has not started
-        if not self._take_token():
+        if not self.frame_rate.take():
             await self.error(
                 "rate_limited", f"more than {self.settings.max_frame_rate:g} frames/s; frame dropped", f.seq
             )
