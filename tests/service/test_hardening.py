@@ -21,6 +21,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from fake_clock import FakeClock, wait_for
 from service_helpers import ServerProcess, ThreadServer, make_key
 from sqlalchemy import text
 from websockets.exceptions import ConnectionClosed
@@ -32,6 +33,8 @@ from physiopose.client import Client
 from physiopose.service import auth as auth_mod
 from physiopose.service.auth import hash_secret_scrypt, parse_key
 from physiopose.service.db import Storage, make_engine
+from physiopose.service.settings import ServiceSettings
+from physiopose.service.streams import WORKER_HEADER
 
 MiB = 1024 * 1024
 
@@ -518,27 +521,54 @@ def test_uploaded_coordinates_have_the_websockets_limits(hard_server, svc_record
 
 
 # --- 7. the smaller ones ---------------------------------------------------------------------------------------
+def open_stream_workers(db_url: str) -> list[int]:
+    """``worker_pid`` of every row of ``active_streams`` (the streams the per-key limit counts)."""
+    engine = make_engine(db_url)
+    try:
+        with engine.connect() as conn:
+            return sorted(conn.execute(text("SELECT worker_pid FROM active_streams")).scalars())
+    finally:
+        engine.dispose()
+
+
 def test_a_crashed_servers_streams_do_not_lock_the_key_out(tmp_path, db_url, svc_recording):
-    """Before: the dead worker's stream rows counted against the key for stream_stale_s (45 s)."""
+    """Before: the dead worker's stream rows counted against the key for stream_stale_s (45 s). Now a worker that
+    starts forgets the rows of this host's dead workers: the key's slot is free at once, not when the row is stale."""
     rec = svc_recording
     key = make_key(db_url, "t")
-    env = {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "1"}
+    # a row goes stale only after an hour here: the slot can only come free by the dead worker's row being dropped
+    env = {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "1", "PHYSIOPOSE_STREAM_STALE_S": "3600"}
     srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
     try:
         ws = start_stream(srv.url, key, rec)
-        srv.kill()
+        dead = int(ws.response.headers[WORKER_HEADER])
+        with connect(ws_url(srv.url), additional_headers=bearer(key)) as second:  # the key's one slot is taken
+            code, reason, _ = expect_close(second)
+        assert code == 1008 and "too_many_streams" in reason
+        srv.kill()  # SIGKILL: the stream's row is never deleted by its worker
         ws.close()
+        assert open_stream_workers(db_url) == [dead]
         srv = ServerProcess(db_url, env=env, log_path=tmp_path / "server.log").start()
-        start_stream(srv.url, key, rec).close()  # at once, not 45 s later
+        ws = start_stream(srv.url, key, rec)  # the key's slot is free again
+        alive = int(ws.response.headers[WORKER_HEADER])
+        assert alive != dead and open_stream_workers(db_url) == [alive]  # the dead worker's row is gone
+        ws.close()
     finally:
         srv.stop()
+
+
+def heartbeat_round(clock: FakeClock) -> None:
+    """Run the in-process server's next heartbeat round: once it sleeps on ``clock``, advance it by the period."""
+    wait_for(lambda: clock.pending("sleep"), what="the heartbeat's sleep")
+    clock.advance(ServiceSettings().stream_heartbeat_s)
 
 
 def test_revoking_or_deleting_ends_open_streams(db_url, svc_recording):
     rec = svc_recording
     key = make_key(db_url, "t")
     other = make_key(db_url, "doomed")
-    with ThreadServer(db_url, warmup=False, stream_heartbeat_s=0.2) as srv:
+    clock = FakeClock()  # the heartbeat (every 10 s) runs when the test advances the server's clock
+    with ThreadServer(db_url, warmup=False, clock=clock) as srv:
         ws = start_stream(srv.url, key, rec)
         ws_other = start_stream(srv.url, other, rec, participant_id="p1")
         storage = Storage(db_url)
@@ -546,9 +576,10 @@ def test_revoking_or_deleting_ends_open_streams(db_url, svc_recording):
             assert storage.revoke_key(parse_key(key)[0])
         finally:
             storage.close()
+        heartbeat_round(clock)
         code, reason, messages = expect_close(ws)
         assert code == 1008 and "key_revoked" in reason and messages[-1]["fatal"]
-        assert httpx.get(srv.url + "/v1/participants", headers=bearer(key)).status_code == 401  # cache forgotten
+        assert httpx.get(srv.url + "/v1/participants", headers=bearer(key)).status_code == 401  # forgotten, 20 s early
         # deleting a tenant: its keys, participants and streams go
         out = subprocess.run(
             [sys.executable, "-m", "physiopose.service", "tenants", "delete", "doomed", "--yes", "--db", db_url],
@@ -558,6 +589,7 @@ def test_revoking_or_deleting_ends_open_streams(db_url, svc_recording):
             check=True,
         )
         assert "deleted tenant doomed" in out.stdout
+        heartbeat_round(clock)
         code, reason, _ = expect_close(ws_other)
         assert code == 1008 and "key_revoked" in reason
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(other)).status_code == 401

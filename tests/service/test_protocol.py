@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import time
 
 import httpx
 import numpy as np
 import pytest
+from fake_clock import FakeClock, wait_for
 from service_helpers import ThreadServer, make_key
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
@@ -33,6 +33,11 @@ def frame_msg(rec, t: int, **extra) -> dict:
 
 def recv(ws) -> dict:
     return json.loads(ws.recv(timeout=15))
+
+
+def kind(reply: dict) -> str:
+    """``result``, or the code of an error."""
+    return reply["type"] if reply["type"] == "result" else reply["code"]
 
 
 def expect_close(ws) -> tuple[int, str, list]:
@@ -170,12 +175,25 @@ def test_frames_before_start_and_bad_start(shared_server, svc_recording):
         assert code == 1008 and "start" in reason
 
 
-def test_stream_limits(db_url, svc_recording):
-    """Per-stream frame-rate cap, streams per key, consecutive errors and idle timeout (in-process server)."""
+@pytest.fixture(scope="module")
+def warm_engine():
+    """The engine compiled, or loaded from numba's cache, in this process: an in-process server's first frame
+    would otherwise hold its event loop for that (8 s from the cache on a busy machine, a minute cold), longer than
+    the guards on the replies."""
+    from physiopose.service.app import warm_up
+
+    warm_up()
+
+
+def test_stream_limits(db_url, svc_recording, warm_engine):
+    """Per-stream frame-rate cap, streams per key, consecutive errors and idle timeout (in-process server on a
+    clock that only the test moves: the counts are exact and nothing waits for time to pass)."""
     rec = svc_recording
     key = make_key(db_url, "t")
+    clock = FakeClock()
     with ThreadServer(
         db_url,
+        clock=clock,
         max_frame_rate=20.0,
         rate_burst_s=1.0,
         max_streams_per_key=2,
@@ -183,17 +201,21 @@ def test_stream_limits(db_url, svc_recording):
         idle_timeout_s=2.5,
         warmup=False,
         max_upload_bytes=10_000,
+        # the fair share's usage cannot decay on a clock that stands still, and the first frame's compilation can
+        # be a second of CPU: admission would refuse the next streams (1013). Not what this test is about.
+        worker_busy_share=0.0,
     ) as srv:
-        # frame-rate cap: a burst beyond the bucket is rejected frame by frame, the stream continues
+        # frame-rate cap: a burst beyond the bucket (20 frames) is rejected frame by frame, the stream continues
         ws = open_session(srv.url, key, rec)
         for t in range(30):
             ws.send(json.dumps(frame_msg(rec, t)))
-        replies = [recv(ws) for _ in range(30)]
-        kinds = [r["type"] if r["type"] == "result" else r["code"] for r in replies]
-        assert kinds.count("result") >= 15 and "rate_limited" in kinds, kinds
-        time.sleep(1.0)  # tokens refill
-        ws.send(json.dumps(frame_msg(rec, 30)))
-        assert recv(ws)["type"] == "result"
+        kinds = [kind(recv(ws)) for _ in range(30)]
+        assert kinds == ["result"] * 20 + ["rate_limited"] * 10, kinds
+        clock.advance(1.0)  # a second refills 20 tokens
+        for t in range(30, 51):
+            ws.send(json.dumps(frame_msg(rec, t)))
+        kinds = [kind(recv(ws)) for _ in range(21)]
+        assert kinds == ["result"] * 20 + ["rate_limited"], kinds
         # a second stream is allowed, a third is not (2 per key)
         ws2 = open_session(srv.url, key, rec)
         with connect(ws_url(srv.url), additional_headers={"Authorization": f"Bearer {key}"}) as ws3:
@@ -208,9 +230,12 @@ def test_stream_limits(db_url, svc_recording):
         code, reason, messages = expect_close(ws4)
         assert code == 1008 and "too_many_errors" in reason
         assert [m["code"] for m in messages] == ["invalid_frame"] * 15 + ["too_many_errors"]
-        # idle timeout
+        # idle timeout: once the other streams are gone and ws waits for its next message (since its last frame,
+        # 1 s on the clock), 2.5 s later it is closed
+        wait_for(lambda: clock.pending("timeout") == [clock.monotonic() + 2.5], what="ws alone waiting")
+        clock.advance(2.5)
         code, reason, _ = expect_close(ws)
-        assert code == 1008 and "idle_timeout" in reason
+        assert code == 1008 and reason == "idle_timeout: no message for 2.5 s"
         # upload cap of POST /v1/refine
         r = httpx.post(
             srv.url + "/v1/refine",

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 
+import httpx
 import pytest
 import websockets
 from serve_helpers import start_server
@@ -22,6 +24,23 @@ def rss_bytes(pid: int) -> int:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024
     raise RuntimeError("no VmRSS")
+
+
+def open_streams(url: str) -> float:
+    """The server's ``physiopose_open_streams`` gauge (``GET /metrics``): streams registered and not yet released."""
+    text = httpx.get(url + "/metrics", timeout=10).text
+    values = re.findall(r"^physiopose_open_streams(?:\{[^}]*\})? (\S+)$", text, re.MULTILINE)
+    assert values, "no physiopose_open_streams in /metrics"
+    return sum(map(float, values))
+
+
+async def until_open_streams(url: str, n: int, guard_s: float = 60.0) -> None:
+    """Wait until the server counts ``n`` open streams; ``guard_s`` only fails a test that would hang."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + guard_s
+    while (got := await asyncio.to_thread(open_streams, url)) != n:
+        assert loop.time() < deadline, f"the server counts {got:g} open streams, not {n}, after {guard_s:g} s"
+        await asyncio.sleep(0.05)
 
 
 def frame(rec, t: int) -> str:
@@ -47,17 +66,20 @@ async def open_idle(url: str, key: str, rec, i: int, compression: str | None):
     return ws
 
 
-async def idle_growth(url: str, key: str, rec, pid: int, compression: str | None) -> float:
+async def idle_growth(http_url: str, key: str, rec, pid: int, compression: str | None) -> float:
     """Resident memory growth of the worker per idle stream (bytes), after a first round that is closed again
-    (the first streams' one-time allocations: imports on first use, pools, buffers)."""
+    (the first streams' one-time allocations: imports on first use, pools, buffers). Each measurement is taken
+    once the server has done with the streams what the test names: released all of the first round (their final
+    stores written), registered all of the second."""
+    url = http_url.replace("http", "ws") + "/v1/stream"
     first = [await open_idle(url, key, rec, i, compression) for i in range(5)]
     for ws in first:
         await ws.close()
-    await asyncio.sleep(1.0)
+    await until_open_streams(http_url, 0)
     before = rss_bytes(pid)
     conns = [await open_idle(url, key, rec, 100 + i, compression) for i in range(N_IDLE)]
     try:
-        await asyncio.sleep(1.0)
+        await until_open_streams(http_url, N_IDLE)
         return (rss_bytes(pid) - before) / N_IDLE
     finally:
         for ws in conns:
@@ -69,8 +91,7 @@ def test_an_idle_stream_holds_well_under_a_mebibyte(tmp_path, svc_recording, com
     key = make_key(f"sqlite:///{tmp_path / 'service.sqlite3'}", "clinic")
     srv = start_server(tmp_path, 1, {"PHYSIOPOSE_MAX_STREAMS_PER_KEY": "200"})
     try:
-        url = srv.url.replace("http", "ws") + "/v1/stream"
-        per_stream = asyncio.run(idle_growth(url, key, svc_recording, srv.proc.pid, compression))
+        per_stream = asyncio.run(idle_growth(srv.url, key, svc_recording, srv.proc.pid, compression))
     finally:
         srv.stop()
     assert per_stream < BOUND_MIB * 2**20, f"{per_stream / 2**20:.3f} MiB per idle stream"
