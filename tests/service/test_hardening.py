@@ -363,19 +363,23 @@ def test_failed_authentications_are_limited_per_address(tmp_path, svc_recording)
     db_url = f"sqlite:///{tmp_path / 'rl.sqlite3'}"
     key = make_key(db_url, "t")
     bogus = key[: key.rindex("_") + 1] + "Z" * 43
-    with ThreadServer(db_url, warmup=False, auth_failures_per_minute=5) as srv:
+    clock = FakeClock()  # the window moves only when the test says so
+    with ThreadServer(db_url, warmup=False, auth_failures_per_minute=5, clock=clock) as srv:
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(key)).status_code == 200
         codes = [httpx.get(srv.url + "/v1/participants", headers=bearer(bogus)).status_code for _ in range(6)]
         assert codes == [401] * 5 + [429], codes
         r = httpx.get(srv.url + "/v1/participants", headers=bearer(bogus))
-        assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+        assert r.status_code == 429 and r.headers["retry-after"] == "60"  # the first failure leaves in 60 s
         assert r.json()["detail"].startswith("too many failed authentications")
         with connect(ws_url(srv.url), additional_headers=bearer(bogus)) as ws:
             code, reason, _ = expect_close(ws)
-        assert code == 1008 and "too_many_auth_failures" in reason
+        assert code == 1008 and "too_many_auth_failures" in reason and "retry in 60 s" in reason
         # a key this worker has verified keeps working from the same address
         assert httpx.get(srv.url + "/v1/participants", headers=bearer(key)).status_code == 200
         start_stream(srv.url, key, svc_recording).close()
+        # a minute later the failures have left the window: the address may try again
+        clock.advance(60.0)
+        assert httpx.get(srv.url + "/v1/participants", headers=bearer(bogus)).status_code == 401
 
 
 # --- 4. keys in the log ----------------------------------------------------------------------------------------
