@@ -14,13 +14,14 @@ from typing import Any
 
 import pytest
 from fake_clock import FakeClock, wait_for
+from service_helpers import make_key
 from starlette.websockets import WebSocketState
 
 from physiopose.service.app import _heartbeat
-from physiopose.service.auth import Authenticator, FailureLimiter, hash_secret
+from physiopose.service.auth import Authenticator, FailureLimiter, parse_key
 from physiopose.service.clock import SYSTEM_CLOCK, Clock, SystemClock
 from physiopose.service.context import ServiceContext
-from physiopose.service.db import Principal
+from physiopose.service.db import Principal, Storage
 from physiopose.service.settings import ServiceSettings
 from physiopose.service.streams import StreamSession, TokenBucket
 
@@ -162,25 +163,24 @@ def test_a_failure_counts_for_exactly_the_window():
     assert limiter.blocked("a") is None and limiter.reserve("a") is None
 
 
-def test_a_verified_key_is_trusted_for_cache_s():
+def test_a_verified_key_is_trusted_for_cache_s(tmp_path):
+    """The cache is also the revocation delay: a revoked key still works for what is left of its ``cache_s``."""
+    db_url = f"sqlite:///{tmp_path / 'keys.sqlite3'}"
+    key = make_key(db_url, "clinic")
     clock = FakeClock()
-    secret = "S" * 43
-    lookups: list[str] = []
-
-    class Keys:
-        def find_key(self, key_id: str) -> tuple[str, Principal]:
-            lookups.append(key_id)
-            return hash_secret(secret), PRINCIPAL
-
-    auth = Authenticator(Keys(), cache_s=30.0, clock=clock.monotonic)  # type: ignore[arg-type]
-    key = f"ppk_{PRINCIPAL.key_id}_{secret}"
-    assert auth.cached(key) is None
-    assert auth.verify(key) == PRINCIPAL and lookups == [PRINCIPAL.key_id]
-    clock.advance(30.0 - EPS)
-    assert auth.cached(key) == PRINCIPAL and auth.verify(key) == PRINCIPAL and len(lookups) == 1
-    clock.advance(EPS)
-    assert auth.cached(key) is None
-    assert auth.verify(key) == PRINCIPAL and len(lookups) == 2
+    storage = Storage(db_url)
+    try:
+        auth = Authenticator(storage, cache_s=30.0, clock=clock.monotonic)
+        assert auth.cached(key) is None
+        principal = auth.verify(key)
+        assert principal is not None and principal.tenant == "clinic"
+        assert storage.revoke_key(parse_key(key)[0])
+        clock.advance(30.0 - EPS)
+        assert auth.cached(key) == principal and auth.verify(key) == principal  # not looked up again
+        clock.advance(EPS)
+        assert auth.cached(key) is None and auth.verify(key) is None  # looked up: revoked
+    finally:
+        storage.close()
 
 
 # --- the stream's start and idle timeouts ------------------------------------------------------------------
