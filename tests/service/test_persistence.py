@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
+from fake_clock import wait_for
 from service_helpers import ServerProcess, make_key
 
 import physiopose
@@ -94,7 +93,8 @@ def test_sigkill_mid_stream_loses_at_most_store_every_frames(tmp_path, db_url, s
         s = c.open_stream(rec.fps, rec.camera, participant_id="bob")
         for t in range(sent):  # every frame answered, so the server has refined all of them
             s.step(rec.normalized[t], rec.world[t], rec.visibility[t])
-        time.sleep(0.3)  # let the store scheduled after frame 60 reach the database
+        # the store scheduled after frame 60 has reached the database (not a fixed sleep: a slow machine waits)
+        wait_for(lambda: (c.get_participant("bob") or {}).get("frames_total", 0) >= 60, what="the store of frame 60")
         srv.kill()  # SIGKILL mid-stream: no shutdown code runs, the session never ends
         assert srv.proc.returncode == -9
         s.close()
