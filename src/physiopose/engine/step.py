@@ -16,7 +16,7 @@ NumPy operations from Python per frame cost more than the solve itself (``benchm
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numba
 import numpy as np
@@ -61,6 +61,10 @@ from physiopose.engine.skeleton import (
     swap_labels,
 )
 from physiopose.engine.solver import lbfgs, ray_basis, to_z
+
+if TYPE_CHECKING:
+    from physiopose.engine.camera import Camera
+    from physiopose.engine.config import RefinementConfig
 
 FIXED_SUM_PER_HEIGHT = 1.775
 """Summed fixed bone length S per metre of stature (step 6 of :mod:`physiopose.engine.pipeline`'s docstring)."""
@@ -135,7 +139,7 @@ PRIOR_TORSO = {"all": 2, "spine": 1, "none": 0}
 """``RefinementConfig.prior_torso`` → :attr:`StepOptions.prior_torso`."""
 
 
-def step_options(config, fps: float, camera, height_m: float | None) -> StepOptions:
+def step_options(config: RefinementConfig, fps: float, camera: Camera, height_m: float | None) -> StepOptions:
     """:class:`StepOptions` from a :class:`physiopose.engine.config.RefinementConfig`, the stream's frame rate, its
     :class:`physiopose.engine.camera.Camera` and the person's height (None: BlazePose's scale). Every field has one
     type whatever the inputs' (one compiled specialisation)."""
@@ -185,6 +189,21 @@ STREAM_SCALARS = np.dtype(
 )
 """The named scalars a stream carries between frames (one record of :attr:`StepState.scalars`, read and written by
 name in compiled code)."""
+
+
+class StreamScalars(Protocol):
+    """One record of :data:`STREAM_SCALARS` as the compiled step reads and writes it (``sc.has_prev = 1.0``); the
+    type of the ``sc`` arguments below."""
+
+    has_prev: float
+    filter_started: float
+    run_upper: float
+    run_lower: float
+    world_sum: float
+    world_w: float
+    has_pairs: float
+    prior_count: float
+    prior_head: float
 
 
 class PriorNetwork(NamedTuple):
@@ -354,7 +373,15 @@ def frame_setup(
 
 
 @numba.njit(cache=True)
-def _relabel(n_raw, w_raw, v, opts, sc, ref_2d, ref_dirs):
+def _relabel(
+    n_raw: np.ndarray,
+    w_raw: np.ndarray,
+    v: np.ndarray,
+    opts: StepOptions,
+    sc: StreamScalars,
+    ref_2d: np.ndarray,
+    ref_dirs: np.ndarray,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Step 1: the left/right labelling of the raw input that agrees best with the previous frame's input as
     relabelled (:func:`_label_scores`), adopted only if its disagreement is below ``swap_margin`` × the given
     labels'. BlazePose's own swaps are short-lived: a relabelling that persists beyond ``max_relabel_s`` means that
@@ -392,7 +419,9 @@ def _relabel(n_raw, w_raw, v, opts, sc, ref_2d, ref_dirs):
 
 
 @numba.njit(cache=True)
-def _posture_prior(n, opts, sc, buf, prior, active):
+def _posture_prior(
+    n: np.ndarray, opts: StepOptions, sc: StreamScalars, buf: np.ndarray, prior: PriorNetwork, active: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Step 1b: this frame's relabelled joints, in focal-plane coordinates ``((x·W − c_x)/f_x, (y·H − c_y)/f_y)``,
     into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
@@ -418,7 +447,9 @@ def _posture_prior(n, opts, sc, buf, prior, active):
 
 
 @numba.njit(cache=True)
-def _lowpass(n, w, sos, zi, fstate, sc):
+def _lowpass(
+    n: np.ndarray, w: np.ndarray, sos: np.ndarray, zi: np.ndarray, fstate: np.ndarray, sc: StreamScalars
+) -> tuple[np.ndarray, np.ndarray]:
     """Step 2: one sample of the causal low-pass (:mod:`physiopose.engine.filtering`) on normalized x, y and world x,
     y, z; the first sample of a stream or after a gap starts it at steady state. Returns filtered (33, 2), (33, 3)."""
     x = np.empty(N_LANDMARKS * 5)
@@ -439,7 +470,7 @@ def _lowpass(n, w, sos, zi, fstate, sc):
 
 
 @numba.njit(cache=True)
-def _lines_of_sight(n_f, w_f, opts):
+def _lines_of_sight(n_f: np.ndarray, w_f: np.ndarray, opts: StepOptions) -> tuple[np.ndarray, np.ndarray]:
     """Step 3: unit lines of sight of the 12 joints, ``r ∝ ((x·W − cx)/fx, (y·H − cy)/fy, 1)``
     (:meth:`physiopose.engine.camera.Camera.rays`), and the world landmarks turned by the rotation that takes the
     optical axis to the hip mid-point's line of sight (``world_faces_hip_ray``). Returns rays (12, 3), world (33, 3)."""
@@ -460,7 +491,9 @@ def _lines_of_sight(n_f, w_f, opts):
 
 
 @numba.njit(cache=True)
-def _bone_ratio_update(wj, vj, rays, sc, opts, state):
+def _bone_ratio_update(
+    wj: np.ndarray, vj: np.ndarray, rays: np.ndarray, sc: StreamScalars, opts: StepOptions, state: StepState
+) -> tuple[np.ndarray, np.ndarray]:
     """Step 4: arm elevations from the world joints (humerothoracic, as :mod:`physiopose.engine.angles` defines them) →
     torso factors u(β) (:mod:`physiopose.engine.scapulohumeral`); this frame's ratio measurements at the previous
     solution's depths (ones before there is one) and one Kalman update (:mod:`physiopose.engine.bones`).
@@ -489,7 +522,7 @@ def _bone_ratio_update(wj, vj, rays, sc, opts, state):
 
 
 @numba.njit(cache=True)
-def _scale_target(wj, vj, sc, opts):
+def _scale_target(wj: np.ndarray, vj: np.ndarray, sc: StreamScalars, opts: StepOptions) -> tuple[float, float]:
     """Step 6's target: ``S_target = 1.775·height`` if the height is given, else the running mean of the world
     joints' summed fixed bones weighted by (mean joint visibility)⁴ (BlazePose shrinks the skeleton it is unsure
     of), started from a prior. Returns (S_target, running mean)."""
@@ -502,8 +535,21 @@ def _scale_target(wj, vj, sc, opts):
 
 @numba.njit(cache=True)
 def _problem(
-    rays, wj, w_raw_j, vj, factors, ratios, gains, s_target, opts, weights, sc, prev_pairs, prior_mu, prior_sigma,
-):  # fmt: skip
+    rays: np.ndarray,
+    wj: np.ndarray,
+    w_raw_j: np.ndarray,
+    vj: np.ndarray,
+    factors: np.ndarray,
+    ratios: np.ndarray,
+    gains: np.ndarray,
+    s_target: float,
+    opts: StepOptions,
+    weights: CostWeights,
+    sc: StreamScalars,
+    prev_pairs: np.ndarray,
+    prior_mu: np.ndarray,
+    prior_sigma: np.ndarray,
+) -> tuple[FrameProblem, np.ndarray, np.ndarray, np.ndarray]:
     """Step 5: the frame's :class:`physiopose.engine.cost.FrameProblem` — line-of-sight weights ``λ3·f(v)`` and ``ρ``,
     world limb directions (their inclinations only, with ``world_inclination_only``) and weights, the world
     limbs' pairwise angles (the trust region's targets), the angle-rate band's targets ``α' + agreed change``
@@ -566,7 +612,15 @@ def _problem(
 
 
 @numba.njit(cache=True)
-def _prior_targets(prior_mu, prior_sigma, rays, world_dirs, limb_w, opts, active):
+def _prior_targets(
+    prior_mu: np.ndarray,
+    prior_sigma: np.ndarray,
+    rays: np.ndarray,
+    world_dirs: np.ndarray,
+    limb_w: np.ndarray,
+    opts: StepOptions,
+    active: bool,
+) -> tuple[np.ndarray, np.ndarray]:
     """J_P's limb directions (the predicted inclinations μ with the 2D limbs' directions) and weights
     ``c = ω / (1 + σ²/σ_P²)`` (13, 3) and (13,); zeros when the prior is not ``active``. With ``prior_torso`` not
     "all", the torso segments but (for "spine") the spine get no weight."""
@@ -587,7 +641,7 @@ def _prior_targets(prior_mu, prior_sigma, rays, world_dirs, limb_w, opts, active
 
 
 @numba.njit(cache=True)
-def preconditioner(x0, problem, opts):
+def preconditioner(x0: np.ndarray, problem: FrameProblem, opts: StepOptions) -> np.ndarray:
     """The solver's per-joint bases (:func:`physiopose.engine.solver.ray_basis`): the line-of-sight term's curvature
     across each ray, ``2·w_S·ρ·max(a(1 − a), 0.05) / (K·‖x0‖²)`` plus the nominal ``precondition_depth``, and the
     nominal one along it."""
@@ -763,7 +817,9 @@ def agreed_change(filtered: float, raw: float) -> float:
 
 
 @numba.njit(cache=True)
-def _label_scores(n, w, v, ref_2d, ref_dirs, perms):
+def _label_scores(
+    n: np.ndarray, w: np.ndarray, v: np.ndarray, ref_2d: np.ndarray, ref_dirs: np.ndarray, perms: np.ndarray
+) -> np.ndarray:
     """Disagreement of each labelling (rows of ``perms``: joint → landmark index) with the reference frame.
 
     Visibility-weighted mean squared 2D distance of the labelling's joints to the reference (relative to the
@@ -799,7 +855,7 @@ def _label_scores(n, w, v, ref_2d, ref_dirs, perms):
 
 
 @numba.njit(cache=True)
-def _unit_limbs(joints):
+def _unit_limbs(joints: np.ndarray) -> np.ndarray:
     """``(12, 3)`` joints → ``(13, 3)`` unit limb vectors of :data:`physiopose.engine.skeleton.LIMBS`."""
     pts = _points(joints)
     out = np.empty((LIMB_A.shape[0], 3))
