@@ -1861,8 +1861,9 @@ def run_video(
     OpenSim step (the CLI prints the summary there).
 
     Raises:
-        ValueError, FileNotFoundError, PermissionError, RuntimeError, ImportError: before any work for bad options,
-        files or folders; :class:`NoPersonError` when no frame has a person.
+        ValueError: before any work, for bad options, files or folders (also ``FileNotFoundError``,
+            ``PermissionError``, ``RuntimeError``, ``ImportError``, as the case is).
+        NoPersonError: no frame has a person.
     """
     log = RunLog() if log is None else log
     if options.landmarks is not None:
