@@ -526,7 +526,7 @@ def _scale_target(wj: np.ndarray, vj: np.ndarray, sc: StreamScalars, opts: StepO
     """Step 6's target: ``S_target = 1.775·height`` if the height is given, else the running mean of the world
     joints' summed fixed bones weighted by (mean joint visibility)⁴ (BlazePose shrinks the skeleton it is unsure
     of), started from a prior. Returns (S_target, running mean)."""
-    weight = (vj.sum() / N_JOINTS) ** 4
+    weight = float(vj.sum() / N_JOINTS) ** 4
     sc.world_sum += weight * fixed_bone_sum_joints(wj)
     sc.world_w += weight
     s_world_mean = sc.world_sum / sc.world_w
