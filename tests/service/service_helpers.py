@@ -173,3 +173,45 @@ def make_key(db_url: str, tenant: str) -> str:
         return create_api_key(storage, tenant)
     finally:
         storage.close()
+
+
+def stream_synthetic(
+    client,
+    key: str,
+    n_frames: int,
+    *,
+    record: bool = True,
+    gap: int | None = None,
+    seed: int = 3,
+    start: dict | None = None,
+) -> tuple[dict, list[dict], dict]:
+    """Stream ``n_frames`` frames of a synthetic person through an in-process app's WebSocket (FastAPI's
+    ``TestClient``), frame ``gap`` without a person, with ``?record=1`` when ``record``; ``start`` replaces the
+    start message's fields after ``type``. Returns (started, results, ended)."""
+    import json
+
+    from physiopose.synthetic import synthetic_recording
+
+    rec = synthetic_recording(n_frames=n_frames, fps=30.0, seed=seed)
+    query = f"api_key={key}" + ("&record=1" if record else "")
+    first = {"fps": 30.0, "camera": {"width": 640, "height": 480}} if start is None else start
+    results = []
+    with client.websocket_connect(f"/v1/stream?{query}") as ws:
+        ws.send_text(json.dumps({"type": "start", **first}))
+        started = json.loads(ws.receive_text())
+        for t in range(n_frames):
+            frame: dict = {"type": "frame", "seq": t, "timestamp_s": t / 30.0}
+            if t == gap:
+                frame.update(normalized=None, world=None, visibility=None)
+            else:
+                frame.update(
+                    normalized=rec.normalized[t, :, :2].tolist(),
+                    world=rec.world[t].tolist(),
+                    visibility=rec.visibility[t].tolist(),
+                )
+            ws.send_text(json.dumps(frame))
+            results.append(json.loads(ws.receive_text()))
+        ws.send_text(json.dumps({"type": "end"}))
+        ended = json.loads(ws.receive_text())
+        assert ended["type"] == "ended", ended
+    return started, results, ended

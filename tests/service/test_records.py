@@ -14,6 +14,7 @@ pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
 
 from fastapi.testclient import TestClient  # noqa: E402
+from service_helpers import stream_synthetic  # noqa: E402
 
 from physiopose import io as pio  # noqa: E402
 from physiopose.engine.angles import ANGLE_NAMES  # noqa: E402
@@ -39,26 +40,7 @@ def client(tmp_path, monkeypatch):
 
 def stream(client, n_frames: int = 12, record: bool = True, gap: int | None = 5) -> tuple[str, list[dict]]:
     """Stream a synthetic person (frame ``gap`` without a person); returns the session id and the results."""
-    rec = synthetic_recording(n_frames=n_frames, fps=30.0, seed=3)
-    query = f"api_key={client.keys['A']}" + ("&record=1" if record else "")
-    results = []
-    with client.websocket_connect(f"/v1/stream?{query}") as ws:
-        ws.send_text(json.dumps({"type": "start", "fps": 30.0, "camera": {"width": 640, "height": 480}}))
-        started = json.loads(ws.receive_text())
-        for t in range(n_frames):
-            frame = {"type": "frame", "seq": t, "timestamp_s": t / 30.0}
-            if t == gap:
-                frame.update(normalized=None, world=None, visibility=None)
-            else:
-                frame.update(
-                    normalized=rec.normalized[t, :, :2].tolist(),
-                    world=rec.world[t].tolist(),
-                    visibility=rec.visibility[t].tolist(),
-                )
-            ws.send_text(json.dumps(frame))
-            results.append(json.loads(ws.receive_text()))
-        ws.send_text(json.dumps({"type": "end"}))
-        assert json.loads(ws.receive_text())["type"] == "ended"
+    started, results, _ = stream_synthetic(client, client.keys["A"], n_frames, record=record, gap=gap, seed=3)
     return started["session_id"], results
 
 

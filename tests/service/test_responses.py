@@ -14,6 +14,7 @@ pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
 
 from fastapi.testclient import TestClient  # noqa: E402
+from service_helpers import stream_synthetic  # noqa: E402
 from sqlalchemy import text  # noqa: E402
 
 from physiopose.service import records  # noqa: E402
@@ -21,7 +22,6 @@ from physiopose.service.app import create_app  # noqa: E402
 from physiopose.service.auth import create_api_key  # noqa: E402
 from physiopose.service.db import Storage  # noqa: E402
 from physiopose.service.models import SessionSummary  # noqa: E402
-from physiopose.synthetic import synthetic_recording  # noqa: E402
 
 
 @pytest.fixture
@@ -33,28 +33,6 @@ def app_and_url(tmp_path, monkeypatch):
     key = create_api_key(storage, "tenant-a")
     storage.close()
     return app, db_url, {"X-API-Key": key}
-
-
-def _stream(client: TestClient, headers: dict[str, str], n_frames: int = 4) -> str:
-    """A recorded stream of ``n_frames`` frames of a synthetic person; returns its session id once it ended."""
-    rec = synthetic_recording(n_frames=n_frames, fps=30.0, seed=5)
-    with client.websocket_connect(f"/v1/stream?api_key={headers['X-API-Key']}&record=1") as ws:
-        ws.send_text(json.dumps({"type": "start", "fps": 30.0, "camera": {"width": 640, "height": 480}}))
-        sid = json.loads(ws.receive_text())["session_id"]
-        for t in range(n_frames):
-            frame = {
-                "type": "frame",
-                "seq": t,
-                "timestamp_s": t / 30.0,
-                "normalized": rec.normalized[t, :, :2].tolist(),
-                "world": rec.world[t].tolist(),
-                "visibility": rec.visibility[t].tolist(),
-            }
-            ws.send_text(json.dumps(frame))
-            assert json.loads(ws.receive_text())["type"] == "result"
-        ws.send_text(json.dumps({"type": "end"}))
-        assert json.loads(ws.receive_text())["type"] == "ended"
-    return sid
 
 
 def _rewrite_record(sid: str, **changes: np.ndarray) -> None:
@@ -80,7 +58,9 @@ def _assert_refused(r, field: str, caplog: pytest.LogCaptureFixture) -> None:
 def test_a_session_summary_with_an_infinite_duration_is_a_logged_500(app_and_url, caplog):
     app, _db_url, headers = app_and_url
     with TestClient(app) as client:
-        sid = _stream(client, headers)
+        started, results, _ = stream_synthetic(client, headers["X-API-Key"], 4, seed=5)
+        assert [r["type"] for r in results] == ["result"] * 4
+        sid = started["session_id"]
         ok = client.get(f"/v1/sessions/{sid}", headers=headers)
         assert ok.status_code == 200 and ok.json()["frames"] == 4  # the record as the stream left it
         _rewrite_record(sid, time_s=np.array([0.0, 1 / 30, 2 / 30, np.inf]))
@@ -93,21 +73,10 @@ def test_a_stored_state_with_a_nan_is_a_logged_500_not_a_null(app_and_url, caplo
     """The store refuses NaN (json.dumps(allow_nan=False)); a row written by something else may still hold one."""
     app, db_url, headers = app_and_url
     with TestClient(app) as client:
-        rec = synthetic_recording(n_frames=40, fps=30.0, seed=6)
-        with client.websocket_connect(f"/v1/stream?api_key={headers['X-API-Key']}") as ws:
-            ws.send_text(json.dumps({"type": "start", "fps": 30.0, "participant_id": "p01"}))
-            json.loads(ws.receive_text())
-            for t in range(rec.normalized.shape[0]):
-                frame = {
-                    "type": "frame",
-                    "normalized": rec.normalized[t, :, :2].tolist(),
-                    "world": rec.world[t].tolist(),
-                    "visibility": rec.visibility[t].tolist(),
-                }
-                ws.send_text(json.dumps(frame))
-                json.loads(ws.receive_text())
-            ws.send_text(json.dumps({"type": "end"}))
-            assert json.loads(ws.receive_text())["stored"]
+        ended = stream_synthetic(
+            client, headers["X-API-Key"], 40, record=False, seed=6, start={"fps": 30.0, "participant_id": "p01"}
+        )[2]
+        assert ended["stored"]
         good = client.get("/v1/participants/p01", headers=headers)
         assert good.status_code == 200 and set(good.json()["bone_ratios"]["ratios"]) >= {"femur", "tibia"}
         storage = Storage(db_url)
