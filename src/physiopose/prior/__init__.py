@@ -17,19 +17,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from physiopose._exports import lazy_exports
+from physiopose.engine import posture_prior
 
 if TYPE_CHECKING:
-    from physiopose.engine.posture_prior.features import TAPS_S, prior_features
-    from physiopose.engine.posture_prior.model import DEFAULT_PRIOR, PosturePrior, load_prior
-
-_PUBLIC = {
-    "DEFAULT_PRIOR": "physiopose.engine.posture_prior.model",
-    "PosturePrior": "physiopose.engine.posture_prior.model",
-    "load_prior": "physiopose.engine.posture_prior.model",
-    "TAPS_S": "physiopose.engine.posture_prior.features",
-    "prior_features": "physiopose.engine.posture_prior.features",
-}
-
-__getattr__, __dir__ = lazy_exports(__name__, globals(), _PUBLIC)
+    from physiopose.engine.posture_prior import DEFAULT_PRIOR, TAPS_S, PosturePrior, load_prior, prior_features
 
 __all__ = ["DEFAULT_PRIOR", "TAPS_S", "PosturePrior", "load_prior", "prior_features"]
+
+# the runtime's names, re-exported from where they live (physiopose.engine.posture_prior, itself lazy: no numba yet)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), dict.fromkeys(__all__, posture_prior.__name__))
