@@ -8,9 +8,10 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
    input so that the filter never blends two labellings. BlazePose's
    swaps last well under a second on our recordings, so a relabelling that persists longer than
    ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
-   **Posture prior** (beyond the paper, :mod:`physiopose.prior`): the relabelled 2D of this frame joins the
-   stream's ring buffer, and the network predicts each limb's inclination out of the image plane, with its
-   uncertainty, from the taps of the last 0.4 s (``J_P`` of step 5; ``prior="none"``: skipped).
+   **Posture prior** (beyond the paper, :mod:`physiopose.engine.posture_prior`; trained by
+   :mod:`physiopose.prior`): the relabelled 2D of this frame joins the stream's ring buffer, and the network
+   predicts each limb's inclination out of the image plane, with its uncertainty, from the taps of the last 0.4 s
+   (``J_P`` of step 5; ``prior="none"``: skipped).
 2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.engine.filtering`); a gap
    (frame with no person) resets it and the next frame restarts it at steady state.
 3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.engine.camera.Camera`). The world
@@ -437,8 +438,9 @@ class Refiner:
 
     def run(self, normalized: np.ndarray, world: np.ndarray, visibility: np.ndarray, detected: np.ndarray, out):
         """Frames ``(T, 33, 2)``, ``(T, 33, 3)``, ``(T, 33)`` with ``detected`` (T,) bool, validated, in one compiled
-        loop (the compiled solver) or frame by frame; writes ``out`` = (world, camera frame (T, 33, 3), ratio
-        history (T, 8), relabelling option (T,), cost (T,), iterations (T,))."""
+        loop (the compiled solver) or frame by frame; writes ``out``, a :class:`physiopose.engine.step.SequenceOutput`
+        or a tuple in its order (world, camera frame (T, 33, 3), ratio history (T, 8), relabelling option (T,),
+        cost (T,), iterations (T,))."""
         out = SequenceOutput(*out)
         out_world, out_cam, history, option, cost, iterations = out
         first = int(np.argmax(detected))
