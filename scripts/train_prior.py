@@ -15,6 +15,15 @@ Data (a local copy of the BlazeWild/Blaze2Cap layout; nothing of it is committed
 * **validation** (printed and stored in the metadata): S1's *held-out* takes (freestyle2, freestyle3), the prior
   applied to BlazePose's own 2D, its limb inclinations against the ground truth's, beside the world landmarks'.
 
+* **more poses** (``--cmu-bvh DIR``): the CMU Graphics Lab Motion Capture Database (free for research and
+  commercial use), as the ``.bvh`` files of DragonForgedTheArtist/IClone-CMU-Mocap (``All_BVH/subjects/*/``;
+  subjects 1, 2, 3, 5, 6, 7: playground climbing, walking, punching, swordplay, washing, dance, basketball). That
+  conversion put CMU's motion onto one game character (iClone's CC_Base rig: shanks 0.50 m, forearms longer than
+  upper arms), so each take's segments are rescaled to the TotalCapture training bodies' median lengths
+  (:func:`physiopose.prior.synthesis.with_segment_lengths`): CMU's joint angles on measured people's proportions.
+  ``--cmu-amc DIR`` adds CMU's own ASF/AMC files (cyun9601/CMU-MOCAP-Data, subjects 1–3) for the takes the BVH
+  folder lacks (a take in both is read once, from the BVH), rescaled the same way.
+
 Subject S2 is never read (the team's independent check). TotalCapture is licensed for research use only, so the
 shipped model is too: the metadata and the README say so.
 
@@ -34,8 +43,8 @@ import numpy as np
 
 from physiopose.engine.posture_prior.features import TAPS_S
 from physiopose.evaluation.totalcapture import find_sequences, load_camera_sequence, read_calibration
-from physiopose.prior.mocap import read_totalcapture
-from physiopose.prior.synthesis import fit_error_model
+from physiopose.prior.mocap import read_mocap_file, read_totalcapture
+from physiopose.prior.synthesis import fit_error_model, segment_lengths, with_segment_lengths
 from physiopose.prior.training import TrainingOptions, train
 from physiopose.prior.validation import blazepose_pairs, validate
 
@@ -46,6 +55,26 @@ LICENCE = (
     "Trained on TotalCapture (University of Surrey) ground truth of subjects S3, S4, S5; TotalCapture is licensed "
     "for non-commercial research use only, so this model is for research use only."
 )
+CMU_LICENCE = (
+    " Also trained on the CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu; free for research and "
+    "commercial use), subjects 1, 2, 3, 5, 6, 7 (BVH of DragonForgedTheArtist/IClone-CMU-Mocap, ASF/AMC of "
+    "cyun9601/CMU-MOCAP-Data), segments rescaled to the TotalCapture bodies' lengths."
+)
+CMU_ASF_MAPPING = {
+    # BlazePose landmark → the CMU bone whose end is the joint
+    "left_shoulder": "lclavicle", "right_shoulder": "rclavicle", "left_elbow": "lhumerus", "right_elbow": "rhumerus",
+    "left_wrist": "lradius", "right_wrist": "rradius", "left_hip": "lhipjoint", "right_hip": "rhipjoint",
+    "left_knee": "lfemur", "right_knee": "rfemur", "left_ankle": "ltibia", "right_ankle": "rtibia",
+}  # fmt: skip
+CC_BASE_MAPPING = {
+    # BlazePose landmark → the joint of iClone's CC_Base rig where its segment starts
+    "left_shoulder": "CC_Base_L_Upperarm", "right_shoulder": "CC_Base_R_Upperarm",
+    "left_elbow": "CC_Base_L_Forearm", "right_elbow": "CC_Base_R_Forearm",
+    "left_wrist": "CC_Base_L_Hand", "right_wrist": "CC_Base_R_Hand",
+    "left_hip": "CC_Base_L_Thigh", "right_hip": "CC_Base_R_Thigh",
+    "left_knee": "CC_Base_L_Calf", "right_knee": "CC_Base_R_Calf",
+    "left_ankle": "CC_Base_L_Foot", "right_ankle": "CC_Base_R_Foot",
+}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,12 +97,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
     ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
+    ap.add_argument("--cmu-bvh", type=Path, default=None, help="folder of the CMU .bvh files (CC_Base rig) to add")
+    ap.add_argument("--cmu-amc", type=Path, default=None, help="folder of CMU .asf/.amc files (takes not in --cmu-bvh)")
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
     if not set(subjects) <= set(TRAINING_SUBJECTS):
         ap.error(f"train on {', '.join(TRAINING_SUBJECTS)} only (S1 is the development set; the others are held out)")
     t0 = time.perf_counter()
     mocap = read_totalcapture(args.root, subjects)
+    names = [f"TotalCapture/{m.name}" for m in mocap]
+    lengths = np.mean([segment_lengths(m.joints) for m in mocap], axis=0)
+    cmu_takes: set[str] = set()
+    for folder, suffix, mapping, what in (
+        (args.cmu_bvh, "bvh", CC_BASE_MAPPING, "IClone-CMU-Mocap BVH"),
+        (args.cmu_amc, "amc", CMU_ASF_MAPPING, "CMU ASF/AMC"),
+    ):
+        if folder is None:
+            continue
+        files = sorted(folder.glob(f"*.{suffix}"))
+        if not files:
+            ap.error(f"{folder}: no .{suffix} files")
+        n0 = len(mocap)
+        for f in files:
+            take = "_".join(f"{int(x):02d}" for x in f.stem.split("_"))  # 002_05 (BVH) and 02_05 (AMC) alike
+            if take in cmu_takes:
+                continue
+            cmu_takes.add(take)
+            m = read_mocap_file(f, mapping, up="y", units="cm")
+            m.joints = with_segment_lengths(m.joints, lengths)
+            if m.fps > 90:  # CMU's 120 frames/s → 60: frames are drawn by count, so a second weighs as much as TC's
+                m.joints, m.fps = m.joints[::2], m.fps / 2
+            mocap.append(m)
+            names.append(f"CMU/{f.name} ({what}, segments rescaled)")
+        print(f"CMU {what}: {len(mocap) - n0} takes, {sum(len(m.joints) for m in mocap[n0:])} frames")
     cal = read_calibration(args.root / "totalcapture_dataset" / "calibration_params.json")
 
     def s1(takes):
@@ -100,10 +156,11 @@ def main(argv: list[str] | None = None) -> int:
         threads=args.threads,
     )
     meta = {
-        "licence": LICENCE,
+        "licence": LICENCE + (CMU_LICENCE if cmu_takes else ""),
         "training_data": [
-            {"name": f"TotalCapture/{m.name}", "frames": len(m.joints), "sha256": m.sha256} for m in mocap
-        ],  # fmt: skip
+            {"name": n, "frames": len(m.joints), "fps": m.fps, "sha256": m.sha256}
+            for n, m in zip(names, mocap, strict=True)
+        ],
         "error_model_data": [f"TotalCapture/{c.name} (BlazePose heavy, Blaze2Cap)" for c in tuning],
         "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
         "python": platform.python_version(),

@@ -184,3 +184,68 @@ def test_resample_linear_and_nan_outside():
     out = datasets.resample(ts, v, np.array([-0.5, 0.0, 0.25, 2.0, 2.5]))
     assert np.isnan(out[0, 0]) and np.isnan(out[4, 0])
     assert np.allclose(out[1:4, 0], [0.0, 2.5, 20.0])
+
+
+BVH = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation
+  JOINT Knee
+  {
+    OFFSET 0 -40 0
+    CHANNELS 3 Zrotation Yrotation Xrotation
+    JOINT Ankle
+    {
+      OFFSET 0 -40 0
+      CHANNELS 3 Zrotation Yrotation Xrotation
+      End Site
+      {
+        OFFSET 0 0 10
+      }
+    }
+  }
+}
+MOTION
+Frames: 2
+Frame Time: 0.02
+0 100 0 0 0 0 0 0 0 0 0 0
+10 100 0 0 0 0 0 0 90 0 0 0
+"""
+
+
+@pytest.fixture()
+def leg_bvh(tmp_path):
+    p = tmp_path / "leg.bvh"
+    p.write_text(BVH)
+    return p
+
+
+def test_bvh_joint_positions_are_the_hierarchy_forward_kinematics(leg_bvh):
+    t, pts, names, rate = datasets.read_bvh(leg_bvh, units="cm")
+    assert names == ["Hips", "Knee", "Ankle"] and rate == pytest.approx(50.0)
+    np.testing.assert_allclose(t, [0.0, 0.02])
+    np.testing.assert_allclose(pts[0], [[0, 1, 0], [0, 0.6, 0], [0, 0.2, 0]], atol=1e-6)
+    # frame 2: root moved 10 cm along x; the knee's Xrotation 90 turns the shank (0, -40, 0) into (0, 0, -40)
+    np.testing.assert_allclose(pts[1], [[0.1, 1, 0], [0.1, 0.6, 0], [0.1, 0.6, -0.4]], atol=1e-6)
+
+
+def test_bvh_mapping_reads_only_the_mapped_joints(leg_bvh):
+    ref = datasets.load_reference(leg_bvh, {"left_knee": "Knee", "left_ankle": "Ankle"}, units="cm")
+    assert ref.frame == "lab" and ref.fps == pytest.approx(50.0)
+    np.testing.assert_allclose(ref.joints[1, LANDMARK_NAMES.index("left_ankle")], [0.1, 0.6, -0.4], atol=1e-6)
+    assert np.isnan(ref.joints[:, LANDMARK_NAMES.index("left_hip")]).all()
+
+
+def test_bvh_unknown_joints_and_units_are_refused(leg_bvh):
+    with pytest.raises(ValueError, match=r"no joints \['Toe'\]"):
+        datasets.read_bvh(leg_bvh, joints=["Toe"])
+    with pytest.raises(ValueError, match="units must be one of"):
+        datasets.read_bvh(leg_bvh, units="furlong")
+
+
+def test_a_broken_bvh_is_refused_with_its_name(tmp_path):
+    bad = tmp_path / "bad.bvh"
+    bad.write_text(BVH.replace("Frame Time: 0.02\n", "").split("MOTION")[0] + "MOTION\nFrames: x\n")
+    with pytest.raises(ValueError, match="bad.bvh: not a readable BVH file"):
+        datasets.read_bvh(bad)

@@ -128,3 +128,21 @@ def test_synthesize_without_mixing_draws_as_before(synthetic_mocap):
     np.testing.assert_array_equal(a[0], b[0])
     c = synthesize(np.random.default_rng(5), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S, mix_arms=1.0)
     assert not np.array_equal(a[1], c[1])
+
+
+def test_with_segment_lengths_sets_the_lengths_and_keeps_the_directions(synthetic_mocap):
+    from physiopose.prior.synthesis import _CHAINS, J_L_HIP, J_R_HIP, segment_lengths, with_segment_lengths
+
+    target = segment_lengths(synthetic_mocap) * np.r_[0.9, 0.9, np.linspace(0.8, 1.2, 10)]  # hips: one scale
+    out = with_segment_lengths(synthetic_mocap, target)
+    np.testing.assert_allclose(segment_lengths(out), target, rtol=1e-9)
+
+    def directions(x):
+        hip_mid = 0.5 * (x[:, J_L_HIP] + x[:, J_R_HIP])
+        d = np.stack([x[:, c] - (hip_mid if p == -1 else x[:, p]) for p, c, _ in _CHAINS], axis=1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    np.testing.assert_allclose(directions(out), directions(synthetic_mocap), atol=1e-12)
+    np.testing.assert_allclose(  # rebuilt from the hip mid-point: it stays where it was
+        out[:, [J_L_HIP, J_R_HIP]].mean(axis=1), synthetic_mocap[:, [J_L_HIP, J_R_HIP]].mean(axis=1), atol=1e-12
+    )

@@ -1,5 +1,5 @@
-"""Reference (ground-truth) loaders for evaluation: TRC/C3D marker or joint-centre files, CSV/NPZ joint arrays and
-physiopose's own multi-view references, brought onto an estimate's time line and into its camera frame.
+"""Reference (ground-truth) loaders for evaluation: TRC/C3D marker or joint-centre files, BVH skeletons, CSV/NPZ
+joint arrays and physiopose's own multi-view references, brought onto an estimate's time line and into its camera frame.
 
 Every loader returns a :class:`JointReference`: joint positions ``(T, 33, 3)`` in **BlazePose indexing** (NaN for
 landmarks the reference does not have), metres, with the reference's own time stamps. The steps to compare it
@@ -23,7 +23,11 @@ with a single-view estimate are then:
 TRC axes: :func:`physiopose.io.read_trc` converts OpenSim axes (Y up) to BlazePose axes by default
 (``convert_axes=True``), the inverse of :func:`physiopose.io.write_trc`. A TRC file in *lab* coordinates that is
 to be moved into a camera frame with that camera's extrinsics must be read with ``convert_axes=False`` (the
-extrinsics refer to the raw lab coordinates). C3D files are always read in their own (lab) axes.
+extrinsics refer to the raw lab coordinates). C3D and BVH files are always read in their own (lab) axes.
+
+BVH (:func:`read_bvh`): the joints' world positions, frame by frame, by the hierarchy's forward kinematics
+(``bvhio``); a BVH joint is where its segment starts, so a knee is the shank's joint, not the thigh's. BVH files
+do not say their unit: ``units`` (``"cm"`` for the CMU conversions) is the caller's.
 """
 
 from __future__ import annotations
@@ -381,6 +385,94 @@ def load_csv(
     return JointReference(t, joints, f, frame, str(p), m)
 
 
+def _import_bvhio() -> Any:
+    import warnings
+
+    try:
+        with warnings.catch_warnings():  # bvhio 1.5 imports PyGLM as `glm`, which PyGLM 2.8 calls deprecated
+            warnings.simplefilter("ignore", PendingDeprecationWarning)
+            import bvhio
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("reading BVH files needs the `bvhio` package: `pip install bvhio`") from exc
+    return bvhio
+
+
+def read_bvh(
+    path: PathLike, units: str = "cm", joints: Sequence[str] | None = None
+) -> tuple[np.ndarray, np.ndarray, list[str], float]:
+    """World positions of a BVH file's joints: ``(time_s (T,), points (T, N, 3) metres, names, rate)``.
+
+    Args:
+        path: the ``.bvh`` file.
+        units: the file's length unit (BVH does not record it): ``"m"``, ``"cm"`` or ``"mm"``.
+        joints: the joints to compute (default: all, in the hierarchy's order); unknown names are refused.
+
+    The positions are the hierarchy's forward kinematics (``bvhio``'s ``loadPose``), in the file's own axes.
+    """
+    bvhio = _import_bvhio()
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"BVH file not found: {p}")
+    if units not in UNITS_PER_M:
+        raise ValueError(f"units must be one of {sorted(UNITS_PER_M)}, got {units!r}")
+    try:
+        bvh = bvhio.readAsBvh(str(p))
+        root = bvhio.convertBvhToHierarchy(bvh.Root)
+    except Exception as exc:  # bvhio raises bare exceptions (ValueError, IndexError, …) on malformed files
+        raise ValueError(f"{p}: not a readable BVH file ({type(exc).__name__}: {exc})") from exc
+    layout = {j.Name: j for j, _, _ in root.layout()}
+    names = list(layout) if joints is None else list(joints)
+    unknown = [n for n in names if n not in layout]
+    if unknown:
+        raise ValueError(f"{p}: no joints {unknown} (the file has {list(layout)[:12]}…)")
+    n_frames, rate = int(bvh.FrameCount), 1.0 / float(bvh.FrameTime)
+    if n_frames < 1 or not np.isfinite(rate) or rate <= 0:
+        raise ValueError(f"{p}: {n_frames} frames at a frame time of {bvh.FrameTime}")
+    sel = [layout[n] for n in names]
+    pts = np.empty((n_frames, len(sel), 3))
+    for t in range(n_frames):
+        root.loadPose(t)
+        for k, j in enumerate(sel):
+            pts[t, k] = tuple(j.PositionWorld)
+    return np.arange(n_frames) / rate, pts / UNITS_PER_M[units], names, rate
+
+
+def load_bvh(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, units: str = "cm") -> JointReference:
+    """A BVH skeleton's joint positions (lab axes; see :func:`read_bvh`), mapped to BlazePose's landmarks."""
+    names: list[str] | None = None
+    if mapping is not None:  # only the mapped joints: forward kinematics of 100-joint rigs is the slow part
+        vals = [v if isinstance(v, list) else [v] for v in mapping.values()]
+        names = list(dict.fromkeys(str(n) for v in vals for n in v))
+        if not all(isinstance(k, str | int) for k in mapping):
+            raise ValueError("a BVH joint mapping is {BlazePose name: BVH joint name(s)}")
+    t, pts, found, rate = read_bvh(path, units, names)
+    joints, m = map_to_blazepose(pts, found, mapping)
+    return JointReference(t, joints, rate, "lab", str(path), m)
+
+
+def asf_of(amc: PathLike) -> Path:
+    """The skeleton of an ``.amc`` motion: ``<subject>.asf`` beside it (CMU's ``02_05.amc`` → ``02.asf``), else
+    the folder's only ``.asf``."""
+    p = Path(amc)
+    named = p.with_name(p.stem.split("_", 1)[0] + ".asf")
+    if named.is_file():
+        return named
+    found = sorted(p.parent.glob("*.asf"))
+    if len(found) == 1:
+        return found[0]
+    raise FileNotFoundError(f"{p}: no skeleton {named.name} beside it (and {len(found)} other .asf files)")
+
+
+def load_amc(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, fps: float = 120.0) -> JointReference:
+    """An Acclaim ``.amc`` motion with its ``.asf`` skeleton (:func:`asf_of`), as bone ends
+    (:mod:`physiopose.io.acclaim`); AMC files do not record their rate: ``fps`` (CMU: 120)."""
+    from physiopose.io.acclaim import read_asf_amc
+
+    pts, names = read_asf_amc(asf_of(path), path)
+    joints, m = map_to_blazepose(pts, names, mapping)
+    return JointReference(np.arange(len(pts)) / fps, joints, fps, "lab", str(path), m)
+
+
 def load_reference(
     path: PathLike,
     mapping: Mapping[Any, Any] | None = None,
@@ -390,18 +482,27 @@ def load_reference(
     convert_axes: bool = True,
     units: str = "m",
 ) -> JointReference:
-    """Load a reference by suffix: ``.trc``, ``.c3d``, ``.npz``, ``.csv`` (see the specific loaders)."""
+    """Load a reference by suffix: ``.trc``, ``.c3d``, ``.bvh``, ``.amc`` (with its ``.asf``), ``.npz``, ``.csv``
+    (see the specific loaders).
+
+    ``units`` is the length unit of ``.csv`` and ``.bvh`` files (the others record theirs); ``fps`` the rate of
+    ``.npz``/``.csv`` files without time stamps and of ``.amc`` files (default 120, CMU's).
+    """
     p = Path(path)
     s = p.suffix.lower()
     if s == ".trc":
         return load_trc(p, mapping, convert_axes=convert_axes)
     if s == ".c3d":
         return load_c3d(p, mapping)
+    if s == ".bvh":
+        return load_bvh(p, mapping, units=units)
+    if s == ".amc":
+        return load_amc(p, mapping, fps=fps or 120.0)
     if s == ".npz":
         return load_npz(p, mapping, view=view, fps=fps)
     if s == ".csv":
         return load_csv(p, mapping, fps=fps, units=units)
-    raise ValueError(f"unsupported reference file {p.name!r}: use .trc, .c3d, .npz or .csv")
+    raise ValueError(f"unsupported reference file {p.name!r}: use .trc, .c3d, .bvh, .amc, .npz or .csv")
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 Usage::
 
-    physiopose prior train trials/*.trc --mapping mapping.json -o prior.npz      # TRC/C3D/NPZ/CSV joint centres
+    physiopose prior train trials/*.trc --mapping mapping.json -o prior.npz      # TRC/C3D/BVH/AMC/NPZ/CSV
+    physiopose prior train cmu/*.amc --mapping cmu.json --units cm -o prior.npz  # CMU's ASF/AMC (ASF beside)
     physiopose prior train --totalcapture ~/data/Blaze2Cap --subjects S3,S4,S5 -o prior.npz
     physiopose prior info prior.npz
     physiopose run video.mp4 --prior prior.npz
@@ -27,7 +28,8 @@ prior_app = typer.Typer(help="The learnt posture prior: train one on your motion
 @prior_app.command("train")
 def train_command(
     mocap: Annotated[
-        list[Path] | None, typer.Argument(help="Motion-capture files of joint centres: .trc, .c3d, .npz, .csv.")
+        list[Path] | None,
+        typer.Argument(help="Motion capture: .trc, .c3d, .bvh, .amc (its .asf beside it), .npz, .csv joint centres."),
     ] = None,
     output: Annotated[Path, typer.Option("-o", "--output", help="The prior file to write (.npz).")] = Path("prior.npz"),
     totalcapture: Annotated[
@@ -39,6 +41,9 @@ def train_command(
         typer.Option("--mapping", help="JSON {BlazePose landmark name: file joint name(s)} for the files."),
     ] = None,
     up: Annotated[str, typer.Option("--up", help="The files' vertical axis: y or z.")] = "y",
+    units: Annotated[
+        str, typer.Option("--units", help="Length unit of .bvh and .csv files (they do not record it): m, cm, mm.")
+    ] = "m",
     fps: Annotated[float | None, typer.Option("--fps", help="Frame rate of .npz/.csv files without their own.")] = None,
     error_model: Annotated[
         Path | None, typer.Option("--error-model", help="BlazePose's error model (JSON); default: the shipped one's.")
@@ -47,6 +52,9 @@ def train_command(
     rounds: Annotated[int, typer.Option("--rounds", min=1, help="Rounds of fresh synthetic samples.")] = 10,
     samples: Annotated[int, typer.Option("--samples-per-round", min=1024, help="Samples per round.")] = 200_000,
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    mix_arms: Annotated[
+        float, typer.Option("--mix-arms", min=0.0, max=1.0, help="Share of samples given another frame's arms.")
+    ] = 0.5,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output file.")] = False,
 ) -> None:
     """Train a posture prior (needs PyTorch) on motion capture and write it as an .npz for --prior."""
@@ -72,7 +80,7 @@ def train_command(
             names = [s.strip() for s in subjects.split(",") if s.strip()]
             seqs += read_totalcapture(totalcapture, names)
         for f in mocap or []:
-            seq = read_mocap_file(f, joint_map, up=up)
+            seq = read_mocap_file(f, joint_map, up=up, units=units)
             if fps is not None:
                 seq.fps = float(fps)
             seqs.append(seq)
@@ -81,7 +89,11 @@ def train_command(
         else:
             em = ErrorModel.from_dict(load_prior().meta["error_model"])
         options = TrainingOptions(
-            hidden=tuple(int(h) for h in hidden.split(",")), rounds=rounds, samples_per_round=samples, seed=seed
+            hidden=tuple(int(h) for h in hidden.split(",")),
+            rounds=rounds,
+            samples_per_round=samples,
+            seed=seed,
+            mix_arms=mix_arms,
         )
         meta = {
             "training_data": [{"name": s.name, "frames": len(s.joints), "sha256": s.sha256} for s in seqs],

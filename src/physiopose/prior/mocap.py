@@ -3,9 +3,10 @@
 * **TotalCapture layout** (:func:`read_totalcapture`): ``DIR/totalcapture_dataset/positions/<S>/<take>/
   gt_skel_gbl_pos.txt`` (the Vicon joint centres, inches, Y up; :mod:`physiopose.evaluation.totalcapture`). Only
   the subjects asked for are read — nothing is globbed, so a held-out subject is never touched by accident.
-* **Files** (:func:`read_mocap_file`): TRC, C3D, NPZ or CSV joint centres through
+* **Files** (:func:`read_mocap_file`): TRC, C3D, BVH, AMC (with its ASF), NPZ or CSV joint centres through
   :func:`physiopose.evaluation.references.load_reference` and its joint mapping (``{BlazePose name: file name(s)}``),
-  with the file's up axis named (``up="y"`` or ``"z"``).
+  with the file's up axis named (``up="y"`` or ``"z"``) and, for BVH and CSV, its length unit. A body whose mean
+  thigh is not 0.25–0.65 m long is refused: the unit or the mapping is wrong.
 
 Each returns ``(T, 12, 3)`` metres in :data:`physiopose.engine.skeleton.JOINTS` order and the frame rate.
 """
@@ -20,7 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from physiopose.engine.skeleton import JOINTS
+from physiopose.engine.skeleton import JOINT_OF_LANDMARK, JOINTS, L_HIP, L_KNEE, R_HIP, R_KNEE
+
+THIGH_RANGE_M = (0.25, 0.65)
+"""Median hip–knee distance a read body must have (adults and children): outside it the unit or mapping is wrong."""
+_HIP_L, _HIP_R = JOINT_OF_LANDMARK[L_HIP], JOINT_OF_LANDMARK[R_HIP]
+_KNEE_L, _KNEE_R = JOINT_OF_LANDMARK[L_KNEE], JOINT_OF_LANDMARK[R_KNEE]
 
 
 @dataclass
@@ -73,7 +79,10 @@ def read_totalcapture(root: str | Path, subjects: Sequence[str]) -> list[MocapSe
 def read_mocap_file(
     path: str | Path, mapping: Mapping[Any, Any] | None = None, up: str = "y", units: str = "m"
 ) -> MocapSequence:
-    """One TRC/C3D/NPZ/CSV file of joint centres (lab frame), turned so that +Y is up."""
+    """One TRC/C3D/BVH/AMC/NPZ/CSV file of joint centres (lab frame), turned so that +Y is up.
+
+    ``units``: the length unit of BVH and CSV files (``"m"``, ``"cm"``, ``"mm"``; the other formats record theirs).
+    """
     from physiopose.evaluation.references import load_reference
 
     if up not in ("y", "z"):
@@ -83,7 +92,7 @@ def read_mocap_file(
     kwargs: dict[str, Any] = {}
     if suffix == ".trc":
         kwargs["convert_axes"] = False
-    if suffix == ".csv":
+    if suffix in (".csv", ".bvh"):
         kwargs["units"] = units
     ref = load_reference(p, mapping, **kwargs)
     joints = ref.joints[:, JOINTS]
@@ -95,4 +104,10 @@ def read_mocap_file(
     joints = _clean(joints)
     if len(joints) < 10:
         raise ValueError(f"{p}: fewer than 10 frames with all 12 joints")
+    thigh = float(np.median(np.linalg.norm(joints[:, [_HIP_L, _HIP_R]] - joints[:, [_KNEE_L, _KNEE_R]], axis=-1)))
+    if not THIGH_RANGE_M[0] <= thigh <= THIGH_RANGE_M[1]:
+        raise ValueError(
+            f"{p}: the thighs are {thigh:.3g} m long (expected {THIGH_RANGE_M[0]}-{THIGH_RANGE_M[1]} m): "
+            f"wrong length unit (read as {units!r}) or joint mapping"
+        )
     return MocapSequence(p.name, joints, float(ref.fps), file_sha256(p))

@@ -294,6 +294,34 @@ def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: floa
     return out
 
 
+def segment_lengths(joints: np.ndarray) -> np.ndarray:
+    """Median length of each segment of :data:`_CHAINS` over a sequence: ``(T, 12, 3)`` → ``(12,)`` metres
+    (hip mid-point to each hip and each shoulder, then the upper arms, forearms, thighs and shanks)."""
+    hip_mid = 0.5 * (joints[:, J_L_HIP] + joints[:, J_R_HIP])
+    out = np.empty(len(_CHAINS))
+    for k, (parent, child, _group) in enumerate(_CHAINS):
+        p = hip_mid if parent == -1 else joints[:, parent]
+        out[k] = np.median(np.linalg.norm(joints[:, child] - p, axis=-1))
+    return out
+
+
+def with_segment_lengths(joints: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The same motion with other proportions: ``(T, 12, 3)`` joints whose :func:`segment_lengths` are
+    ``lengths`` ``(12,)``, each segment's direction kept (rebuilt from the hip mid-point outwards, as
+    :func:`augment_bodies` does). The two hips share one scale (the mean of theirs), so that the hip mid-point
+    stays where it is. For motion retargeted onto a character whose proportions are not a person's."""
+    src = np.asarray(joints, dtype=float)
+    scale = np.asarray(lengths, dtype=float) / segment_lengths(src)
+    scale[:2] = scale[:2].mean()  # _CHAINS[0], [1]: the hips
+    out = src.copy()
+    hip_mid = 0.5 * (src[:, J_L_HIP] + src[:, J_R_HIP])
+    for k, (parent, child, _group) in enumerate(_CHAINS):
+        p_src = hip_mid if parent == -1 else src[:, parent]
+        p_new = hip_mid if parent == -1 else out[:, parent]
+        out[:, child] = p_new + scale[k] * (src[:, child] - p_src)
+    return out
+
+
 def _draw_frames(
     rng: np.random.Generator, sequences: list[np.ndarray], fps: list[float], n: int, taps_s: tuple[float, ...]
 ) -> np.ndarray:
