@@ -468,6 +468,92 @@ def test_video_file_rate_read_from_the_file_and_time_stamps_increase(device_serv
     assert page.is_visible("#warnings")
 
 
+# the page's person-change rule (PersonTracker) on given landmarks, against physiopose.people.person_segments
+W, H, TORSO = 640, 360, 40.0
+RUN_RULE = """({cases, fps, width, height}) => cases.map((frames) => {
+    const tracker = new window.physiopose.PersonTracker();
+    const out = [];
+    frames.forEach((f, i) => {
+        const why = tracker.update(f && f.map(([x, y]) => ({x, y})), i / fps, width, height);
+        if (why) out.push([i, why.includes("jumped") ? "jump" : "size"]);
+    });
+    return out;
+})"""
+
+
+def run_rule(page: Any, cases: list[list[np.ndarray | None]], fps: int) -> list[list[Any]]:
+    """The changes the page's PersonTracker finds in each case, frame ``i`` at ``i / fps`` s: [frame, why]."""
+    page.wait_for_function("() => typeof window.physiopose?.PersonTracker === 'function'")
+    frames = [[None if f is None else f.tolist() for f in case] for case in cases]
+    return page.evaluate(RUN_RULE, {"cases": frames, "fps": fps, "width": W, "height": H})
+
+
+def _pose(hip: tuple[float, float], torso: float) -> np.ndarray:
+    """33 landmarks (image fractions): hips 20 px either side of ``hip`` (pixels), shoulders ``torso`` px above."""
+    xy = np.tile(np.asarray(hip, float), (33, 1))
+    xy[[23, 24], 0] += (-20, 20)
+    xy[[11, 12]] = xy[[23, 24]] - (0, torso)
+    return xy / (W, H)
+
+
+def _rule_cases() -> list[list[np.ndarray | None]]:
+    """Frames (33 landmarks or None: no person) just either side of each limit of the rule, a frame with a torso of
+    no length, and a random walk with gaps and jumps."""
+    cases: list[list[np.ndarray | None]] = []
+    for gap in range(7):  # the hip's jump, with ``gap`` frames without a person before it
+        for k in (0.97, 1.03):
+            jump = (1.5 + 0.25 * gap) * k * TORSO
+            cases.append([_pose((200, 200), TORSO)] * 3 + [None] * gap + [_pose((200 + jump, 200), TORSO)] * 2)
+    for gap, ratios in ((0, (1.95, 2.05)), (1, (1.55, 1.65)), (3, (1.55, 1.65))):  # the torso's length
+        for r in ratios:
+            cases.append([_pose((300, 250), TORSO)] * 3 + [None] * gap + [_pose((300, 250), TORSO * r)] * 2)
+    flat = _pose((200, 200), 0.0)  # shoulders on the hips: a frame without a person (a gap), for both
+    for jump in (1.85, 2.15):  # the limit after two such frames: 2.0
+        cases.append([_pose((200, 200), TORSO), flat, flat, _pose((200 + jump * TORSO, 200), TORSO)])
+    rng = np.random.default_rng(24)
+    hip, torso, walk = np.array([320.0, 200.0]), TORSO, []
+    for _ in range(300):
+        u = rng.random()
+        if u < 0.1:
+            walk.append(None)
+            continue
+        if u < 0.16:
+            hip = np.array([rng.uniform(60, 580), rng.uniform(80, 300)])
+            torso = rng.uniform(25, 90)
+        hip = hip + rng.normal(0, 3, 2)
+        walk.append(_pose(tuple(hip), torso))
+    cases.append(walk)
+    return cases
+
+
+def _cli_changes(frames: list[np.ndarray | None]) -> list[list[Any]]:
+    """Where physiopose.people.person_segments starts a new person, and why ("jump" or "size")."""
+    from physiopose.people import person_segments
+
+    arr = np.stack([np.full((33, 2), np.nan) if f is None else f for f in frames])
+    return [[s.first_frame, "jump" if "jumped" in s.reason else "size"] for s in person_segments(arr, W, H)[1:]]
+
+
+def test_person_change_rule_is_the_clis_at_30_fps(device_server, launch):
+    page, _ = open_page(launch, device_server)
+    cases = _rule_cases()
+    expected = [_cli_changes(frames) for frames in cases]
+    assert sum(map(len, expected)) >= 20 and sum(not e for e in expected) >= 8  # changes and near misses
+    assert run_rule(page, cases, 30) == expected
+
+
+def test_person_change_rule_counts_the_gap_in_seconds(device_server, launch):
+    """At 60 frames/s (each frame of the 30 frames/s cases twice) the page finds the same changes at the same
+    times: the allowance grows with the time without a person, not with the frames missed."""
+    page, _ = open_page(launch, device_server)
+    cases = [[f for f in frames for _ in (0, 1)] for frames in _rule_cases()]
+    expected = [[[2 * i, why] for i, why in _cli_changes(frames[::2])] for frames in cases]
+    # counted in frames (person_segments on the 60 frames/s frames), a jump just over the limit after a gap is no
+    # change: the cases tell the two rules apart
+    assert [_cli_changes(frames) for frames in cases] != expected
+    assert run_rule(page, cases, 60) == expected
+
+
 def test_a_new_participant_is_not_looked_up(device_server, launch):
     page, mon = open_page(launch, device_server)
     wait_state(page, "ready")

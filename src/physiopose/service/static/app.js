@@ -25,9 +25,11 @@ const DEFINITIONS = {
   hip_flexion: "Thigh against the trunk's long axis pointing down (not the pelvis): 0° upright, 90° sitting; unsigned.",
   knee_flexion: "180° minus the angle at the knee between thigh and shank: 0° leg straight.",
 };
-// a change of the tracked person (physiopose.people.person_segments' rule): the hip mid-point jumps more than
-// 1.5 torso lengths (+0.25 per missed frame), or the torso's length changes more than x2 (x1.6 over a gap)
+// a change of the tracked person (physiopose.people.person_segments' rule, its constants): the hip mid-point jumps
+// more than 1.5 torso lengths (+0.25 per 1/30 s without a person), or the torso's length changes more than x2
+// (x1.6 over a gap). See PersonTracker.
 const JUMP_TORSO = 1.5, JUMP_PER_GAP_FRAME = 0.25, SIZE_RATIO = 1.6, SIZE_RATIO_NO_GAP = 2.0;
+const GAP_FRAME_S = 1 / 30; // the frame the CLI's allowance per missed frame was measured at (30 frames/s)
 const COMMON_RATES = [23.976, 24, 25, 29.97, 30, 48, 50, 59.94, 60, 90, 100, 119.88, 120];
 const NO_PERSON_FRAMES = 3; // frames without a person before the page says so
 const $ = (id) => document.getElementById(id);
@@ -78,31 +80,68 @@ function clearWarnings() {
   $("warnings").hidden = true;
 }
 
-// the tracked person changes? (the hip mid-point and torso length in pixels of the last frame with a person)
+// Changes of the tracked person, frame by frame: physiopose.people.person_segments' rule, with the time without a
+// person in seconds. The CLI allows JUMP_PER_GAP_FRAME more torso lengths per missed frame of the video, limits
+// measured on a 30 frames/s recording; the page allows as much per 1/30 s without a person, whatever the rate of
+// the frames it is given: the CLI's rule on a 30 frames/s file, and the same allowance per second on a 60
+// frames/s file or a camera BlazePose follows at whatever rate it manages. (Counted in frames, a 60 frames/s file
+// doubles it: issue 24's switch clip, 3.8 torso lengths after 11 frames without a person, was allowed 4.25.) A
+// frame whose torso has no length counts as one without a person, as in person_segments.
+class PersonTracker {
+  constructor() {
+    this.last = null; // the last frame with a person: {hip, torso} (pixels)
+    this.missed = 0; // frames without a person since then
+    this.missedSince = null; // the time of the first of them
+  }
+
+  // one frame: its 33 landmarks (image fractions, or null: no person), its time (s) and the image's size; the
+  // reason when the person changes at this frame, else null
+  update(lm, t, width, height) {
+    const body = lm ? PersonTracker.body(lm, width || 1, height || 1) : null;
+    if (!body) {
+      if (this.last) {
+        if (this.missed === 0) this.missedSince = t;
+        this.missed += 1;
+      }
+      return null;
+    }
+    const prev = this.last, missed = this.missed;
+    // 1/30 s steps without a person (rounded to a millionth: k frames at 30 frames/s are k steps exactly); the
+    // missed frames themselves if the frames have no times
+    const gapS = missed && Number.isFinite(t) && Number.isFinite(this.missedSince) ? t - this.missedSince : null;
+    const steps = gapS === null ? missed : Math.round((gapS / GAP_FRAME_S) * 1e6) / 1e6;
+    this.last = body;
+    this.missed = 0;
+    this.missedSince = null;
+    if (!prev) return null;
+    const size = Math.max(body.torso, prev.torso);
+    const jump = Math.hypot(body.hip[0] - prev.hip[0], body.hip[1] - prev.hip[1]) / size;
+    const ratio = size / Math.min(body.torso, prev.torso);
+    const over = !missed ? "" : gapS === null ? ` over a ${missed}-frame gap` : ` over ${gapS.toFixed(2)} s without a person`;
+    if (jump > JUMP_TORSO + JUMP_PER_GAP_FRAME * steps) return `the hip mid-point jumped ${jump.toFixed(1)} torso lengths${over}`;
+    if (ratio > (missed ? SIZE_RATIO : SIZE_RATIO_NO_GAP)) return `the body's size changed x${ratio.toFixed(1)}${over}`;
+    return null;
+  }
+
+  // the hip mid-point and the torso's length (shoulder mid-point to hip mid-point) in pixels, or null
+  static body(lm, w, h) {
+    const px = (i) => [lm[i].x * w, lm[i].y * h];
+    const mid = (a, b) => [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2];
+    const hip = mid(px(23), px(24));
+    const sh = mid(px(11), px(12));
+    const torso = Math.hypot(sh[0] - hip[0], sh[1] - hip[1]);
+    return Number.isFinite(hip[0]) && Number.isFinite(hip[1]) && torso > 0 ? { hip, torso } : null;
+  }
+}
+
 function personChange(lm, info) {
   if (!run || !run.video) return;
-  const w = run.video.videoWidth || 1, h = run.video.videoHeight || 1;
-  if (!lm) { if (run.lastBody) run.lastBody.gap += 1; return; }
-  const px = (i) => [lm[i].x * w, lm[i].y * h];
-  const mid = (a, b) => [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2];
-  const hip = mid(px(23), px(24));
-  const sh = mid(px(11), px(12));
-  const torso = Math.hypot(sh[0] - hip[0], sh[1] - hip[1]);
-  const prev = run.lastBody;
-  run.lastBody = { hip, torso, gap: 0 };
-  if (!prev || !(torso > 0) || !(prev.torso > 0)) return;
-  const size = Math.max(torso, prev.torso);
-  const jump = Math.hypot(hip[0] - prev.hip[0], hip[1] - prev.hip[1]) / size;
-  const ratio = size / Math.min(torso, prev.torso);
+  const why = run.people.update(lm, info.timestamp, run.video.videoWidth, run.video.videoHeight);
+  if (!why) return;
   const when = info.timestamp !== undefined ? ` at ${info.timestamp.toFixed(2)} s` : "";
-  let why = null;
-  if (jump > JUMP_TORSO + JUMP_PER_GAP_FRAME * prev.gap) why = `the hip mid-point jumped ${jump.toFixed(1)} torso lengths`;
-  else if (ratio > (prev.gap ? SIZE_RATIO : SIZE_RATIO_NO_GAP)) why = `the body's size changed x${ratio.toFixed(1)}`;
-  if (why) {
-    addWarning("person_change", `The tracked person may have changed${when} (${why}): BlazePose here follows one ` +
-      "person, and the service refines whoever it follows as one person (bone ratios are not restarted). If " +
-      "several people are in view, record one at a time, or run `physiopose people VIDEO` on the recording.");
-  }
+  addWarning("person_change", `The tracked person may have changed${when} (${why}): BlazePose here follows one ` +
+    "person, and the service refines whoever it follows as one person (bone ratios are not restarted). If " +
+    "several people are in view, record one at a time, or run `physiopose people VIDEO` on the recording.");
 }
 
 // a video file's frame rate: the steps between the frames the browser presents while the file plays
@@ -160,6 +199,7 @@ async function onFileChosen() {
     : "This browser cannot read the file's frame rate: check the fps box (every frame is processed at its rate).";
 }
 window.physiopose = stats;
+stats.PersonTracker = PersonTracker; // the person-change rule, for tests on given landmarks
 
 // --- state banner ---------------------------------------------------------------------------------------------
 function setState(state, text, level) {
@@ -834,7 +874,8 @@ async function startRun() {
     blazeposeSamples: [],
   });
   for (const a of ANGLES) history[a].length = 0;
-  run = { active: true, seq: 0, t0: performance.now(), missing: 0, frameTimes: [], media, source, video, lastBody: null };
+  run = { active: true, seq: 0, t0: performance.now(), missing: 0, frameTimes: [], media, source, video,
+    people: new PersonTracker() };
   run.stream = new Stream(start);
   setState("connecting", "Connecting to the service…", "idle");
   onPose = (r) => handlePose(r, run.pending);
