@@ -193,8 +193,10 @@ def artefact_dir(tmp_path: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def switch_webm(tmp_path_factory: pytest.TempPathFactory, web_requirements: None) -> Path:
-    """Issue 24: 0.5 s of the demo at 60 frames/s, then the same frames shifted by half the image's width (the
-    person jumps across the image: a change of person by physiopose.people's rule), as VP8 WebM."""
+    """Issue 24: 0.5 s of the demo at 60 frames/s, then the same frames shifted (wrapped) by half the image's width,
+    as VP8 WebM. The man on the box is then cut by the image's edge and the woman walks where he stood: BlazePose
+    loses him and finds her some frames later, 3.7-3.8 torso lengths from his hip mid-point (the page: 11 frames
+    without a person, 0.18 s; ``physiopose.capture``: 5), a change of person by physiopose.people's rule."""
     import cv2
     import numpy as np
 

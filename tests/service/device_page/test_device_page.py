@@ -441,30 +441,55 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
 # --------------------------------------------------------------------------------------------------------------
 # issue 24: the file's frame rate, BlazePose's time stamps, a change of person, a new participant's 404
 # --------------------------------------------------------------------------------------------------------------
-def test_video_file_rate_read_from_the_file_and_time_stamps_increase(device_server, switch_webm, launch):
-    page, mon = open_page(launch, device_server)
+def open_file(launch: Any, server: Any, clip: Path) -> tuple[Any, Monitor]:
+    """The page with ``clip`` chosen as its video file (its rate read) and BlazePose's lite model."""
+    page, mon = open_page(launch, server)
     wait_state(page, "ready")
     page.check("input[name=source][value=file]")
-    page.set_input_files("#file", str(switch_webm))
+    page.set_input_files("#file", str(clip))
     page.wait_for_function("window.physiopose.fileFps !== null", timeout=20000)
+    page.select_option("#model", "0")
+    return page, mon
+
+
+def run_file(page: Any) -> None:
+    page.click("#start")
+    page.wait_for_function("window.physiopose.finished", timeout=120000)
+    page.evaluate("window.physiopose.finished = false")
+
+
+def test_video_file_rate_read_from_the_file(device_server, switch_webm, launch):
+    page, _ = open_file(launch, device_server, switch_webm)
     assert page.evaluate("window.physiopose.fileFps") == 60
     assert page.input_value("#file-fps") == "60" and "60 frames/s read from the file" in page.text_content(
         "#file-fps-hint"
     )
-    page.select_option("#model", "0")
+    run_file(page)
+    assert page.evaluate("window.physiopose.fileFrames") == 60  # every frame of the 60 fps file
+
+
+def test_pose_time_stamps_increase_across_runs(device_server, switch_webm, launch):
+    page, mon = open_file(launch, device_server, switch_webm)
     for _ in range(2):  # twice: the second run's time line follows the first's
-        page.click("#start")
-        page.wait_for_function("window.physiopose.finished", timeout=120000)
-        assert page.evaluate("window.physiopose.fileFrames") == 60  # every frame of the 60 fps file
-        page.evaluate("window.physiopose.finished = false")
+        run_file(page)
     stamps = page.evaluate("window.physiopose.poseTimestamps")
-    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert len(stamps) == 50 and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
     assert not [m for m in mon.console if "New timestamp" in m], mon.console[:5]
+
+
+def test_person_change_warned_on_the_switch_clip(device_server, switch_webm, launch):
+    """The man on the box, then (at 0.5 s) the same frames shifted by half the width: the page's BlazePose loses
+    him and, 11 frames later (measured), finds the woman where he stood (3.7-3.8 torso lengths from his last hip
+    mid-point). One warning, at the first frame with her."""
+    page, _ = open_file(launch, device_server, switch_webm)
+    run_file(page)
+    page2d = page.evaluate("window.physiopose.page2d")
+    assert any(page2d[:30]), "no person before the switch"
+    first_after = next((i for i in range(30, 60) if page2d[i] is not None), None)
+    assert first_after is not None, "no person after the switch"
     changes = page.evaluate("window.physiopose.warnings")
-    if not changes:  # seen once, in CI against the installed wheel's page after issues 22/25 merged; not diagnosed
-        pytest.xfail("no person-change warning on the switch clip (open: see the closing note of 2026-12-22)")
-    assert all(w["kind"] == "person_change" for w in changes)
-    assert "may have changed at 0.5" in changes[0]["text"]  # frame 30 of 60 per second
+    assert [w["kind"] for w in changes] == ["person_change"], changes
+    assert f"may have changed at {first_after / 60:.2f} s (the hip mid-point jumped" in changes[0]["text"]
     assert page.is_visible("#warnings")
 
 
