@@ -441,31 +441,142 @@ def test_rate_limited_state(device_server, demo_y4m, launch):
 # --------------------------------------------------------------------------------------------------------------
 # issue 24: the file's frame rate, BlazePose's time stamps, a change of person, a new participant's 404
 # --------------------------------------------------------------------------------------------------------------
-def test_video_file_rate_read_from_the_file_and_time_stamps_increase(device_server, switch_webm, launch):
-    page, mon = open_page(launch, device_server)
+def open_file(launch: Any, server: Any, clip: Path) -> tuple[Any, Monitor]:
+    """The page with ``clip`` chosen as its video file (its rate read) and BlazePose's lite model."""
+    page, mon = open_page(launch, server)
     wait_state(page, "ready")
     page.check("input[name=source][value=file]")
-    page.set_input_files("#file", str(switch_webm))
+    page.set_input_files("#file", str(clip))
     page.wait_for_function("window.physiopose.fileFps !== null", timeout=20000)
+    page.select_option("#model", "0")
+    return page, mon
+
+
+def run_file(page: Any) -> None:
+    page.click("#start")
+    page.wait_for_function("window.physiopose.finished", timeout=120000)
+    page.evaluate("window.physiopose.finished = false")
+
+
+def test_video_file_rate_read_from_the_file(device_server, switch_webm, launch):
+    page, _ = open_file(launch, device_server, switch_webm)
     assert page.evaluate("window.physiopose.fileFps") == 60
     assert page.input_value("#file-fps") == "60" and "60 frames/s read from the file" in page.text_content(
         "#file-fps-hint"
     )
-    page.select_option("#model", "0")
+    run_file(page)
+    assert page.evaluate("window.physiopose.fileFrames") == 60  # every frame of the 60 fps file
+
+
+def test_pose_time_stamps_increase_across_runs(device_server, switch_webm, launch):
+    page, mon = open_file(launch, device_server, switch_webm)
     for _ in range(2):  # twice: the second run's time line follows the first's
-        page.click("#start")
-        page.wait_for_function("window.physiopose.finished", timeout=120000)
-        assert page.evaluate("window.physiopose.fileFrames") == 60  # every frame of the 60 fps file
-        page.evaluate("window.physiopose.finished = false")
+        run_file(page)
     stamps = page.evaluate("window.physiopose.poseTimestamps")
-    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert len(stamps) == 50 and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
     assert not [m for m in mon.console if "New timestamp" in m], mon.console[:5]
+
+
+def test_person_change_warned_on_the_switch_clip(device_server, switch_webm, launch):
+    """The man on the box, then (at 0.5 s) the same frames shifted by half the width: the page's BlazePose loses
+    him and, 11 frames later (measured), finds the woman where he stood (3.7-3.8 torso lengths from his last hip
+    mid-point). One warning, at the first frame with her."""
+    page, _ = open_file(launch, device_server, switch_webm)
+    run_file(page)
+    page2d = page.evaluate("window.physiopose.page2d")
+    assert any(page2d[:30]), "no person before the switch"
+    first_after = next((i for i in range(30, 60) if page2d[i] is not None), None)
+    assert first_after is not None, "no person after the switch"
     changes = page.evaluate("window.physiopose.warnings")
-    if not changes:  # seen once, in CI against the installed wheel's page after issues 22/25 merged; not diagnosed
-        pytest.xfail("no person-change warning on the switch clip (open: see the closing note of 2026-12-22)")
-    assert all(w["kind"] == "person_change" for w in changes)
-    assert "may have changed at 0.5" in changes[0]["text"]  # frame 30 of 60 per second
+    assert [w["kind"] for w in changes] == ["person_change"], changes
+    assert f"may have changed at {first_after / 60:.2f} s (the hip mid-point jumped" in changes[0]["text"]
     assert page.is_visible("#warnings")
+
+
+# the page's person-change rule (PersonTracker) on given landmarks, against physiopose.people.person_segments
+W, H, TORSO = 640, 360, 40.0
+RUN_RULE = """({cases, fps, width, height}) => cases.map((frames) => {
+    const tracker = new window.physiopose.PersonTracker();
+    const out = [];
+    frames.forEach((f, i) => {
+        const why = tracker.update(f && f.map(([x, y]) => ({x, y})), i / fps, width, height);
+        if (why) out.push([i, why.includes("jumped") ? "jump" : "size"]);
+    });
+    return out;
+})"""
+
+
+def run_rule(page: Any, cases: list[list[np.ndarray | None]], fps: int) -> list[list[Any]]:
+    """The changes the page's PersonTracker finds in each case, frame ``i`` at ``i / fps`` s: [frame, why]."""
+    page.wait_for_function("() => typeof window.physiopose?.PersonTracker === 'function'")
+    frames = [[None if f is None else f.tolist() for f in case] for case in cases]
+    return page.evaluate(RUN_RULE, {"cases": frames, "fps": fps, "width": W, "height": H})
+
+
+def _pose(hip: tuple[float, float], torso: float) -> np.ndarray:
+    """33 landmarks (image fractions): hips 20 px either side of ``hip`` (pixels), shoulders ``torso`` px above."""
+    xy = np.tile(np.asarray(hip, float), (33, 1))
+    xy[[23, 24], 0] += (-20, 20)
+    xy[[11, 12]] = xy[[23, 24]] - (0, torso)
+    return xy / (W, H)
+
+
+def _rule_cases() -> list[list[np.ndarray | None]]:
+    """Frames (33 landmarks or None: no person) just either side of each limit of the rule, a frame with a torso of
+    no length, and a random walk with gaps and jumps."""
+    cases: list[list[np.ndarray | None]] = []
+    for gap in range(7):  # the hip's jump, with ``gap`` frames without a person before it
+        for k in (0.97, 1.03):
+            jump = (1.5 + 0.25 * gap) * k * TORSO
+            cases.append([_pose((200, 200), TORSO)] * 3 + [None] * gap + [_pose((200 + jump, 200), TORSO)] * 2)
+    for gap, ratios in ((0, (1.95, 2.05)), (1, (1.55, 1.65)), (3, (1.55, 1.65))):  # the torso's length
+        for r in ratios:
+            cases.append([_pose((300, 250), TORSO)] * 3 + [None] * gap + [_pose((300, 250), TORSO * r)] * 2)
+    flat = _pose((200, 200), 0.0)  # shoulders on the hips: a frame without a person (a gap), for both
+    for jump in (1.85, 2.15):  # the limit after two such frames: 2.0
+        cases.append([_pose((200, 200), TORSO), flat, flat, _pose((200 + jump * TORSO, 200), TORSO)])
+    rng = np.random.default_rng(24)
+    hip, torso, walk = np.array([320.0, 200.0]), TORSO, []
+    for _ in range(300):
+        u = rng.random()
+        if u < 0.1:
+            walk.append(None)
+            continue
+        if u < 0.16:
+            hip = np.array([rng.uniform(60, 580), rng.uniform(80, 300)])
+            torso = rng.uniform(25, 90)
+        hip = hip + rng.normal(0, 3, 2)
+        walk.append(_pose(tuple(hip), torso))
+    cases.append(walk)
+    return cases
+
+
+def _cli_changes(frames: list[np.ndarray | None]) -> list[list[Any]]:
+    """Where physiopose.people.person_segments starts a new person, and why ("jump" or "size")."""
+    from physiopose.people import person_segments
+
+    arr = np.stack([np.full((33, 2), np.nan) if f is None else f for f in frames])
+    return [[s.first_frame, "jump" if "jumped" in s.reason else "size"] for s in person_segments(arr, W, H)[1:]]
+
+
+def test_person_change_rule_is_the_clis_at_30_fps(device_server, launch):
+    page, _ = open_page(launch, device_server)
+    cases = _rule_cases()
+    expected = [_cli_changes(frames) for frames in cases]
+    assert sum(map(len, expected)) >= 20 and sum(not e for e in expected) >= 8  # changes and near misses
+    assert run_rule(page, cases, 30) == expected
+
+
+def test_person_change_rule_counts_the_gap_in_seconds(device_server, launch):
+    """At 60 frames/s (each frame of the 30 frames/s cases twice) the page finds the same changes at the same
+    times: the allowance grows with the time without a person, not with the frames missed."""
+    page, _ = open_page(launch, device_server)
+    cases = [[f for f in frames for _ in (0, 1)] for frames in _rule_cases()]
+    expected = [[[2 * i, why] for i, why in _cli_changes(frames[::2])] for frames in cases]
+    # counted in frames (person_segments on the 60 frames/s frames), a jump just over the limit after a gap is no
+    # change: the cases tell the two rules apart
+    assert [_cli_changes(frames) for frames in cases] != expected
+    assert run_rule(page, cases, 60) == expected
 
 
 def test_a_new_participant_is_not_looked_up(device_server, launch):
