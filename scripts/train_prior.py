@@ -99,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
     ap.add_argument("--cmu-bvh", type=Path, default=None, help="folder of the CMU .bvh files (CC_Base rig) to add")
     ap.add_argument("--cmu-amc", type=Path, default=None, help="folder of CMU .asf/.amc files (takes not in --cmu-bvh)")
+    ap.add_argument(
+        "--cmu-use",
+        choices=("all", "arms"),
+        default="all",
+        help="CMU's frames as samples of their own (all) or only as the recombined arms' donors, beside TotalCapture's",
+    )
     args = ap.parse_args(argv)
     subjects = [s for s in args.subjects.split(",") if s]
     if not set(subjects) <= set(TRAINING_SUBJECTS):
@@ -166,7 +172,17 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "numpy": np.__version__,
     }
-    prior = train([m.joints for m in mocap], [m.fps for m in mocap], error_model, options, meta)
+    n_tc = len(mocap) - len(cmu_takes)
+    if cmu_takes and args.cmu_use == "arms":  # CMU's arms on TotalCapture's trunks and legs, TC's own arms too
+        if args.mix_arms <= 0:
+            ap.error("--cmu-use arms needs --mix-arms > 0")
+        meta["cmu_use"] = "arm donors only"
+        donors = ([m.joints for m in mocap], [m.fps for m in mocap])
+        bodies = mocap[:n_tc]
+        seqs, rates = [m.joints for m in bodies], [m.fps for m in bodies]
+        prior = train(seqs, rates, error_model, options, meta, arm_donors=donors)
+    else:
+        prior = train([m.joints for m in mocap], [m.fps for m in mocap], error_model, options, meta)
     figures = {"held_out": validate(prior, held_out), "tuning": validate(prior, tuning)}
     prior.meta["validation"] = figures
     print(json.dumps(figures, indent=1))

@@ -146,3 +146,21 @@ def test_with_segment_lengths_sets_the_lengths_and_keeps_the_directions(syntheti
     np.testing.assert_allclose(  # rebuilt from the hip mid-point: it stays where it was
         out[:, [J_L_HIP, J_R_HIP]].mean(axis=1), synthetic_mocap[:, [J_L_HIP, J_R_HIP]].mean(axis=1), atol=1e-12
     )
+
+
+def test_arm_donors_change_the_arms_only(synthetic_mocap):
+    """Recombined arms from other motion (``arm_donors``): the same draws, the trunk's and legs' targets unchanged."""
+    own = synthesize(np.random.default_rng(8), [synthetic_mocap], [30.0], 300, ErrorModel.none(), TAPS_S, False, 1.0)
+    same = synthesize(
+        np.random.default_rng(8), [synthetic_mocap], [30.0], 300, ErrorModel.none(), TAPS_S, False, 1.0,
+        ([synthetic_mocap], [30.0]),
+    )  # fmt: skip
+    np.testing.assert_array_equal(own[1], same[1])  # donors given as the sequences themselves: nothing changes
+    other = synthetic_mocap[::-1].copy()  # another motion of the same length: the same random draws
+    mixed = synthesize(
+        np.random.default_rng(8), [synthetic_mocap], [30.0], 300, ErrorModel.none(), TAPS_S, False, 1.0,
+        ([other], [30.0]),
+    )  # fmt: skip
+    assert len(mixed[1]) == len(own[1])
+    np.testing.assert_allclose(mixed[1][:, 4:], own[1][:, 4:], atol=1e-12)  # limbs 4–12: legs, pelvis, trunk
+    assert np.abs(mixed[1][:, :4] - own[1][:, :4]).max() > 0.1  # forearms and upper arms: the donors'

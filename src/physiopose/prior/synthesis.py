@@ -388,18 +388,20 @@ def synthesize(
     taps_s: tuple[float, ...],
     augment: bool = True,
     mix_arms: float = 0.0,
+    arm_donors: tuple[list[np.ndarray], list[float]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
     of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
     random camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`; with probability
-    ``mix_arms``, the arms of another random frame: :func:`recombine_arms`), and the true limb inclinations ``(n, 13)``
-    at that frame.
+    ``mix_arms``, the arms of another random frame: :func:`recombine_arms`, drawn from ``arm_donors``' sequences and
+    frame rates if given, else from ``sequences``), and the true limb inclinations ``(n, 13)`` at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     k_taps = len(taps_s)
     joints = _draw_frames(rng, sequences, fps, n, taps_s)
     if mix_arms > 0.0:
-        donors = _draw_frames(rng, sequences, fps, n, taps_s)
+        d_seqs, d_fps = arm_donors if arm_donors is not None else (sequences, fps)
+        donors = _draw_frames(rng, d_seqs, d_fps, n, taps_s)
         joints = recombine_arms(joints, donors, rng.random(n) < mix_arms)
     if augment:
         joints = augment_bodies(rng, joints)

@@ -58,8 +58,12 @@ def train(
     options: TrainingOptions = TrainingOptions(),
     meta: dict | None = None,
     log: Callable[[str], object] = print,
+    arm_donors: tuple[Sequence[np.ndarray], Sequence[float]] | None = None,
 ) -> PosturePrior:
     """Train a prior on motion capture ``sequences`` (each ``(T, 12, 3)`` lab-frame joint centres, +Y up, metres).
+
+    ``arm_donors`` (sequences, frame rates): where the recombined arms (``options.mix_arms``) come from, if not from
+    ``sequences`` (:func:`physiopose.prior.synthesis.synthesize`).
 
     Deterministic for a given seed, data and thread count (PyTorch's CPU kernels, one process).
     """
@@ -71,8 +75,9 @@ def train(
     rng = np.random.default_rng(options.seed)
     nf = n_features(len(options.taps_s))
     # standardisation from a first draw
+    donors = None if arm_donors is None else (list(arm_donors[0]), list(arm_donors[1]))
     x0, _ = synthesize(
-        rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms
+        rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors
     )
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
@@ -106,6 +111,7 @@ def train(
             options.taps_s,
             options.augment,
             options.mix_arms,
+            donors,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
