@@ -178,7 +178,7 @@ def _legit_process(url: str, keys: list[str], n: int, conn) -> None:
     """
 
     async def run() -> None:
-        msgs, camera = encode_frames(300, 30.0)
+        msgs, camera, _ = encode_frames(300, 30.0)
         legit = Legit(url, keys, n, msgs, camera)
         await legit.start()
         await asyncio.sleep(2.0)
@@ -276,7 +276,7 @@ async def main_async(args: argparse.Namespace) -> list[tuple]:  # noqa: C901
     storage.close()
 
     # payloads, built before anything is measured (the load generator shares this process)
-    msgs, camera = encode_frames(300, 30.0)
+    msgs, camera, _ = encode_frames(300, 30.0)
     rec, long_seq = tiled_recording(30_001)
     long_parquet = pio.write_landmarks(tmp / "long.parquet", long_seq).read_bytes()
     mid_parquet = pio.write_landmarks(tmp / "mid.parquet", tiled_recording(3_000)[1]).read_bytes()
