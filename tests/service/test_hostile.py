@@ -566,108 +566,114 @@ def test_a_killed_workers_upload_spool_is_removed_when_the_server_restarts(tmp_p
 
 
 # --- 3. fair shares between tenants, admission control -----------------------------------------------------------
-def test_fair_share_holds_back_only_the_tenant_over_its_share():
-    from physiopose.service.fairness import FairShare
-
-    now = [0.0]
-    fair = FairShare(0.5, clock=lambda: now[0])
-    fair.opened(1)  # the flooder: one stream
-    for _ in range(3):  # the victim: three streams
-        fair.opened(2)
-    fair.charge(2, 0.1)  # the victim uses 0.1 s/s, under its part of the budget (0.375)
-    assert not fair.contended() and not fair.over_share(1) and fair.admit()
-    fair.charge(1, 0.45)  # the flooder takes the worker to its budget
-    assert fair.contended() and not fair.admit()
-    # max-min: the victim keeps the 0.1 it uses, the flooder may have the rest of the budget
-    assert fair.share(1) == pytest.approx(0.4) and fair.share(2) == pytest.approx(1.2)
-    assert fair.over_share(1) and not fair.over_share(2)
-    now[0] += 3.0  # three time constants later: usage decayed below the budget, nobody waits
-    assert not fair.contended() and not fair.over_share(1) and fair.admit()
-    fair.closed(1)
-    assert fair.share(2) == float("inf")  # alone on the worker: nobody to be fair to
+# (physiopose.service.fairness; its rules one by one, without a server: tests/service/test_fairness.py)
+def _open(url: str, key: str, rec, fps: float = 30.0):
+    ws = connect(ws_url(url), additional_headers=bearer(key)).__enter__()
+    ws.send(json.dumps({"type": "start", "fps": fps, "camera": rec.camera.to_dict()}))
+    assert recv(ws)["type"] == "started"
+    return ws
 
 
-def test_fair_shares_are_weighted_by_streams_when_both_tenants_want_more():
-    from physiopose.service.fairness import FairShare
-
-    now = [0.0]
-    fair = FairShare(0.8, clock=lambda: now[0])
-    fair.opened(1)
-    for _ in range(3):
-        fair.opened(2)
-    fair.charge(1, 0.5)
-    fair.charge(2, 0.5)  # the three-stream tenant uses less than its part (0.6): the other gets the rest
-    assert fair.share(1) == pytest.approx(0.3) and fair.over_share(1) and not fair.over_share(2)
-    fair.charge(2, 0.2)  # now both use more than their part: each waits down to it (0.2 and 0.6 of the 0.8)
-    assert fair.share(1) == pytest.approx(0.2) and fair.share(2) == pytest.approx(0.6)
-    assert fair.over_share(1) and fair.over_share(2)
+def _pace_waits(clock) -> list[float]:
+    """Deadlines of the sleeps on ``clock`` due within a second (a stream's pace; the heartbeat's are 10 s away)."""
+    now = clock.monotonic()
+    return [d for d in clock.pending("sleep") if d < now + 1]
 
 
-def test_a_worker_with_one_tenant_never_makes_it_wait():
-    """30 streams of one tenant on a worker at its budget: waiting would protect nobody."""
-    from physiopose.service.fairness import FairShare
-
-    now = [0.0]
-    fair = FairShare(0.8, clock=lambda: now[0])
-    for _ in range(30):
-        fair.opened(1)
-    fair.charge(1, 2.0)
-    assert fair.contended() and not fair.over_share(1) and not fair.admit()
-    fair.opened(2)  # another tenant's stream, nothing sent yet: now there is someone to protect
-    assert fair.over_share(1) and not fair.over_share(2)
+def _nothing_more(ws) -> bool:
+    try:
+        ws.recv(timeout=0)
+    except TimeoutError:
+        return True
+    return False
 
 
-def test_a_busy_worker_makes_the_flooder_wait_and_refuses_new_streams(tmp_path, svc_recording):
-    """Before: one tenant's flood made every tenant wait (p99 7 ms -> 2.7-4.5 s) and got the others' frames
-    refused; no share per tenant, no admission control. Here the budget is tiny (one frame fills it for seconds),
-    so the shares are enforced from the first frame on: the flooder's next frame waits (it is answered, late), the
-    other tenant's frame is answered at once, and a new stream is refused with 1013."""
+def test_a_flooding_tenants_frames_wait_and_the_other_tenants_do_not(tmp_path, svc_recording):
+    """Before: 30 streams of one tenant sending as fast as they could took the other tenants' p99 from 7 ms to
+    2.3-4.5 s. Here the flooder's stream sends 20 frames at once, faster than the 30 frames/s it declared, on a
+    worker that another tenant's stream shares: it reads its first frame, then the rest wait unread on the
+    server's clock, which stands still; the other tenant's frames are answered at once meanwhile; each step of the
+    clock by one frame of the flooder's pace lets exactly one more of its frames in, and none is lost."""
+    from fake_clock import FakeClock, wait_for
     from service_helpers import ThreadServer
 
+    from physiopose.service.fairness import PACE_HEADROOM
+
     rec = svc_recording
+    rate = 30.0 * (1 + PACE_HEADROOM)
     db_url = f"sqlite:///{tmp_path / 'fair.sqlite3'}"
-    keys = {"A": make_key(db_url, "flooder"), "B": make_key(db_url, "victim")}
-    with ThreadServer(db_url, warmup=False, worker_busy_share=1e-6, max_frame_rate=5000.0) as srv:
-        streams = {}
-        for name in ("A", "B"):
-            ws = connect(ws_url(srv.url), additional_headers=bearer(keys[name])).__enter__()
-            ws.send(json.dumps({"type": "start", "fps": 30.0, "camera": rec.camera.to_dict()}))
-            assert recv(ws)["type"] == "started"
-            streams[name] = ws
-        a, b = streams["A"], streams["B"]
-        a.send(_frame(rec, 0, seq=0))
-        assert recv(a)["seq"] == 0  # within its share until it has used some of the worker's time
-        a.send(_frame(rec, 1, seq=1))  # now over its share: this one waits
-        b.send(_frame(rec, 0, seq=0))
-        assert recv(b)["type"] == "result"  # the other tenant does not wait for the flooder's usage
-        with pytest.raises(TimeoutError):
-            a.recv(timeout=0)  # the flooder's frame is still waiting
-        with connect(ws_url(srv.url), additional_headers=bearer(keys["B"])) as c:
-            code, reason, _ = expect_close(c)
-        assert code == 1013 and reason.startswith("server_busy"), (code, reason)
-        late = recv(a)  # answered once the flooder's usage has decayed to its share: late, not lost
-        assert late["type"] == "result" and late["seq"] == 1, late
+    keys = {"flooder": make_key(db_url, "flooder"), "victim": make_key(db_url, "victim")}
+    clock = FakeClock()
+    with ThreadServer(db_url, warmup=False, max_frame_rate=5000.0, clock=clock) as srv:
+        a = _open(srv.url, keys["flooder"], rec)
+        b = _open(srv.url, keys["victim"], rec)
+        for k in range(20):
+            a.send(_frame(rec, k, seq=k))
+        assert recv(a)["seq"] == 0
+        wait_for(lambda: _pace_waits(clock), what="the flooder's pace to hold it back")
+        b.send(_frame(rec, 0, seq=0))  # within its own pace: answered although the flooder's frames wait
+        assert recv(b)["seq"] == 0
+        assert _nothing_more(a)  # its second frame waits: the clock has not moved
+        for k in range(1, 20):  # one frame of the pace at a time: one more frame each
+            clock.advance(1 / rate + 1e-9)  # (+1e-9: the sums of the clock and of a deadline round apart)
+            got = recv(a)
+            assert got["type"] == "result" and got["seq"] == k, got
+            wait_for(lambda: _pace_waits(clock), what="the next wait")
+            assert _nothing_more(a)
+        clock.advance(1 / rate)
+        b.send(_frame(rec, 1, seq=1))
+        assert recv(b)["seq"] == 1
         for ws in (a, b):
             ws.send(json.dumps({"type": "end"}))
+            assert recv(ws)["type"] == "ended"
             ws.close()
 
 
-def test_the_wait_lasts_until_the_usage_has_decayed_to_the_share():
-    import math
+def test_a_worker_of_one_tenant_never_makes_it_wait(tmp_path, svc_recording):
+    """The same flood with no other tenant's stream on the worker: nobody to be fair to, every frame is read at
+    once (the clock stands still)."""
+    from fake_clock import FakeClock
+    from service_helpers import ThreadServer
 
-    from physiopose.service.fairness import FairShare
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'alone.sqlite3'}"
+    key = make_key(db_url, "flooder")
+    with ThreadServer(db_url, warmup=False, max_frame_rate=5000.0, clock=FakeClock()) as srv:
+        a, a2 = _open(srv.url, key, rec), _open(srv.url, key, rec)
+        for k in range(40):
+            a.send(_frame(rec, k, seq=k))
+        assert [recv(a)["seq"] for _ in range(40)] == list(range(40))
+        for ws in (a, a2):
+            ws.close()
 
-    now = [0.0]
-    fair = FairShare(0.4, clock=lambda: now[0])
-    fair.opened(1)
-    fair.opened(2)
-    fair.charge(1, 0.45)  # allowance: the 0.4 budget less the other's 0.1, over it by a factor 1.5
-    fair.charge(2, 0.1)
-    assert fair.share(1) == pytest.approx(0.3)
-    assert fair.over_share(1) and not fair.over_share(2)
-    assert fair.wait_s(1) == pytest.approx(min(0.25, math.log(1.5)))
-    now[0] += math.log(0.55 / 0.4) + 1e-6  # the worker's usage back at its budget: not contended
-    assert not fair.over_share(1)
+
+def test_a_full_worker_refuses_new_streams_and_keeps_the_open_ones(tmp_path, svc_recording):
+    """Before: no admission control, a new stream degraded the open ones. Here the CPU budget is tiny (one frame
+    fills it, on a clock that stands still): a new stream is closed with 1013 ``server_busy`` after the handshake,
+    the open one goes on, and once the clock has moved on (its usage decayed) new streams are admitted again."""
+    from fake_clock import FakeClock
+    from service_helpers import ThreadServer
+
+    rec = svc_recording
+    db_url = f"sqlite:///{tmp_path / 'full.sqlite3'}"
+    key = make_key(db_url, "tenant")
+    clock = FakeClock()
+    with ThreadServer(db_url, warmup=False, worker_busy_share=1e-6, max_frame_rate=5000.0, clock=clock) as srv:
+        a = _open(srv.url, key, rec)
+        a.send(_frame(rec, 0, seq=0))
+        assert recv(a)["seq"] == 0
+        with connect(ws_url(srv.url), additional_headers=bearer(key)) as c:
+            code, reason, messages = expect_close(c)
+        assert code == 1013 and reason.startswith("server_busy"), (code, reason)
+        assert messages[0]["code"] == "server_busy" and messages[0]["fatal"] is True
+        a.send(_frame(rec, 1, seq=1))
+        assert recv(a)["seq"] == 1  # the open stream keeps the worker
+        clock.advance(30.0)  # 30 time constants (within the idle timeout): the usage has decayed to nothing
+        b = _open(srv.url, key, rec)
+        for ws in (a, b):
+            ws.send(json.dumps({"type": "end"}))
+            assert recv(ws)["type"] == "ended"
+            ws.close()
 
 
 def test_upload_folders_a_killed_server_left_are_removed_when_it_restarts(tmp_path):

@@ -9,8 +9,9 @@ Each worker's :class:`~physiopose.service.context.ServiceContext` holds one :cla
   receive, physiopose.service.streams);
 * the heartbeat's period (``stream_heartbeat_s``: :meth:`Clock.sleep`, physiopose.service.app);
 * the failed-authentication window and the API-key cache (:class:`physiopose.service.auth.FailureLimiter`,
-  :class:`physiopose.service.auth.Authenticator`) and the fair share's decay and waits
-  (:class:`physiopose.service.fairness.FairShare`), which take ``clock.monotonic``.
+  :class:`physiopose.service.auth.Authenticator`), the fair share's decayed sums
+  (:class:`physiopose.service.fairness.FairShare`) and each stream's pace
+  (:class:`physiopose.service.fairness.Pace`, waited on with :meth:`Clock.sleep`), which take ``clock.monotonic``.
 
 The contract (what a test double must keep):
 

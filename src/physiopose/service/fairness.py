@@ -1,84 +1,142 @@
-"""Fair shares of a worker's time between tenants, and admission control for new streams.
+"""Fair shares of a worker between tenants: each stream's pace, the tenants' turns, admission of new streams.
 
-One worker process refines the frames of all its streams on one event loop, in the order they arrive. A tenant
-that floods (30 streams sending as fast as they can, each within its own ``max_frame_rate``) made every other
-tenant's frames wait behind its own: their p99 went from 7 ms to 2.7-4.5 s, their frames were refused as
-``rate_limited`` when they finally arrived together, and their streams were closed (issue 22). Per-stream limits
-cannot prevent that; what is shared is the worker's time, so that is what is divided:
+One worker process refines the frames of all its streams on one event loop. A tenant that floods (issue 22: 30
+streams sending as fast as they can) made every other tenant's frames wait behind its own: their p99 went from
+7 ms to 2.3-4.5 s, and their frames were refused as ``rate_limited`` when they finally arrived together. What is
+shared is the worker's event loop, so that is what is divided, by *demand*, which only the WebSocket sessions
+(physiopose.service.streams) see: a stream sending faster than it declared, and the messages the streams have
+read and wait to be handled. (An earlier version divided a CPU budget by the CPU each tenant had used: it never
+engaged on a host that gave the worker less than its core, and on a saturated worker every stream gets about the
+same CPU, so usage did not tell the flooder from its victims.) The rules apply on a worker *shared* by streams of
+at least two tenants; a worker whose streams are all one tenant's has nobody to be fair to, and neither applies:
 
-* Every frame's CPU time in the worker's event-loop thread (parsing, validation, the engine, the result) is
-  charged to its tenant, as a decayed sum over about a second (time constant :data:`TAU_S`): a tenant's *usage*
-  is the share of a second of the worker's CPU its frames took lately, and the worker's usage is their sum. CPU
-  time, not wall time: on a host whose other processes take the cores, wall times grow and would read as usage.
-* The worker is *at its budget* when its usage reaches ``worker_busy_share`` of its core (0.8). Then the budget
-  is divided max-min fairly, weighted by each tenant's open streams on the worker (water-filling): a tenant that
-  uses less than its weighted part keeps all it uses, and what it leaves is divided between the others, so a
-  flooding tenant's *allowance* is the budget less what the others use, a victim with a modest load never waits,
-  and a tenant cannot get more by sending faster, only by having more streams (which ``max_streams_per_key``
-  bounds). The streams of a tenant over its allowance *wait*: they read no message until the tenant's usage has
-  decayed to it. Waiting costs the worker nothing (dropping still cost a receive, a parse and an error reply per
-  frame): the messages stay in the connection, whose bounded queue stops reading the socket, so the flooding
-  client's own sends block, and its frames are late, its own streams only.
-* Not done, measured: a worker whose host gives it less than a core (a shared VM: 0.3-0.5 of one in issue 22's
-  measurement) is overloaded, its frames queueing for seconds, long before their CPU reaches the budget, so the
-  budget never engages. Two ways of acting on the event loop's lag instead (a 20 ms probe) were tried and taken
-  out: shrinking the budget while the loop lagged (when the lag had other causes it shrank below the victims' own
-  load and held them back too: victims' p99 18.6 s under benchmarks/abuse_service.py's flood, 20 streams), and
-  holding back the tenant whose streams each used the most (23 s; in a one-worker test with one victim stream it
-  lowered the victim's worst round trip from 0.8 s to 0.4-0.6 s). On a saturated worker every stream gets about
-  the same CPU, a flooding stream and a 30 frames/s one alike, so usage does not tell the flooder from its
-  victims. That needs the streams' demand, which only physiopose.service.streams sees (a stream whose next message
-  was already waiting when it asked, or that sends faster than its declared fps).
-* A worker whose streams are all one tenant's has nobody to be fair to: nobody waits.
-* On a contended worker each stream handles one message per turn of the event loop: a message already queued is
-  returned without suspending, and a stream with a backlog kept the loop for all of it while the others waited.
-* A new stream is refused (close 1013 ``server_busy``, retry later) while the worker's CPU usage is at its budget:
-  admitting it would degrade the streams already open.
+* **A stream's pace** (:class:`Pace`). A stream declared its frame rate (``fps`` in its start message). It may
+  read frames at that rate plus :data:`PACE_HEADROOM`, and catch up at once, after its frames were held up, with
+  what it saved by sending below that pace, up to ``rate_burst_s`` of it; a stream that sends faster reads its
+  next message only when its pace allows it. The excess *waits unread*: it stays in the connection, whose queue
+  stops reading the socket, so it costs the worker nothing (no receive, no parse, no reply) and the sender's own
+  writes block. Its frames come back late and none is dropped (so the protocol has no new answer); its own
+  streams only. Frames count, not messages (a binary batch of 8 frames spends 8).
+* **The tenants' turns** (:meth:`FairShare.turn`). Every message a stream has read waits for its turn, and the
+  turns go, one per turn of the event loop, to the waiting stream of the tenant that has had the least of the
+  worker's time (start-time fair queueing, one share per tenant however many streams it has: each turn's CPU time
+  is added to its tenant's *virtual time*; a tenant that starts waiting again starts from the virtual time of the
+  turn last given, so time it left unused is not saved up; a tenant's own streams take their turns in the order
+  they asked). So a tenant that uses less than an equal part of the worker is served first and its frames do not
+  queue behind another's backlog; what it leaves goes to the tenants that want more (the worker is never idle
+  while a stream waits); tenants that all want more get equal parts (max-min fair), so neither sending faster nor
+  opening more streams buys a tenant more than the others. One turn per turn of the loop also means that a stream
+  with a backlog no longer keeps the loop for all of it, and that the loop reads the sockets between two turns.
 
-``worker_busy_share`` is the only knob, a fraction of the worker's own core (0: off). Everything here runs on the
-worker's event loop (no locks); ``clock`` is a monotonic clock (seconds), injectable: the service gives
-``ServiceContext.clock.monotonic`` (physiopose.service.clock), and the streams wait :meth:`FairShare.wait_s` on
-that clock's ``sleep``.
+**Admission** (:meth:`FairShare.admit`): a new stream is refused (close 1013 ``server_busy``, retry later) while
+the worker is *full*, so that it does not degrade the streams already open: while the turns of the last second or
+so (time constant :data:`TAU_S`) waited :data:`FULL_WAIT_S` on average (the worker does not keep up with what its
+streams send within their paces, whatever the reason: a flood, a host that gives the worker less than a core), or
+while its event-loop thread's CPU is at ``worker_busy_share`` of a core.
+
+``worker_busy_share`` is the knob: the CPU budget of admission, and 0 turns all of this off. Everything here runs
+on the worker's event loop (no locks); ``clock`` is a monotonic clock (seconds), injectable: the service gives
+``ServiceContext.clock.monotonic`` (physiopose.service.clock), and the streams wait :meth:`Pace.wait_s` on that
+clock's ``sleep``. The turns' order is the event loop's, not the clock's.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
 TAU_S = 1.0
-"""Time constant of the decayed usage sums (seconds): usage reacts within about a second."""
+"""Time constant of the decayed sums (seconds): the CPU usage and the turns' waits react within about a second."""
+
+PACE_HEADROOM = 0.25
+"""A stream's pace is its declared frame rate plus this fraction: a stream whose frames were held up for longer
+than its burst catches up at a quarter of its rate."""
+
+FULL_WAIT_S = 0.05
+"""The worker is full (admission) while the turns of the last second waited this long on average (seconds)."""
+
+_EPS = 1e-6  # tokens: rounding of the clock's sums, not a frame
 
 
 @dataclass
-class _Usage:
-    value: float = 0.0  # busy seconds per second, decayed
+class _Decayed:
+    """A sum that decays with time constant :data:`TAU_S`."""
+
+    value: float = 0.0
     at: float = 0.0
 
     def decayed(self, now: float) -> float:
         return self.value * math.exp(-(now - self.at) / TAU_S) if now > self.at else self.value
 
-    def add(self, now: float, seconds: float) -> None:
-        self.value = self.decayed(now) + seconds / TAU_S
+    def add(self, now: float, amount: float) -> None:
+        self.value = self.decayed(now) + amount
         self.at = now
 
 
+class Pace:
+    """A stream's own share: the frame rate it declared, plus :data:`PACE_HEADROOM`.
+
+    A token bucket that may go into debt: ``rate = fps * (1 + PACE_HEADROOM)`` tokens per second accrue up to
+    ``burst = max(1, rate * burst_s)``, starting at zero (a new stream has nothing to catch up with, and a flood
+    gets no burst at its start); each message read spends its frames (at least one); the stream may read its next
+    message while the tokens are not negative, else after :meth:`wait_s`. So in any time ``t`` a stream reads at
+    most ``burst + 1 + rate * t`` frames; one that sends within its declared rate never waits; one whose frames
+    were held up (its network, a stall of the server) reads them at once within the tokens it saved meanwhile.
+    """
+
+    __slots__ = ("_clock", "at", "burst", "rate", "tokens")
+
+    def __init__(self, fps: float, burst_s: float, clock: Callable[[], float] = time.monotonic):
+        self.rate = fps * (1.0 + PACE_HEADROOM)
+        self.burst = max(1.0, self.rate * burst_s)
+        self.tokens = 0.0
+        self._clock = clock
+        self.at = clock()
+
+    def _refill(self) -> None:
+        now = self._clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+
+    def spend(self, frames: int) -> None:
+        """A message of ``frames`` frames (a message without frames counts as one) was read."""
+        self._refill()
+        self.tokens -= max(1, frames)
+
+    def wait_s(self) -> float:
+        """Seconds until the stream may read its next message (0: now)."""
+        self._refill()
+        return 0.0 if self.tokens >= -_EPS else -self.tokens / self.rate
+
+
+_Waiting = deque[tuple[asyncio.Future[None], float]]  # a tenant's streams waiting for a turn: (turn, asked at)
+
+
 class FairShare:
-    """Per worker: tenants' usage, their allowances at the budget, and admission of new streams."""
+    """Per worker: the tenants' open streams and their turns, the worker's CPU, admission of new streams."""
 
     def __init__(self, busy_share: float, clock: Callable[[], float] = time.monotonic):
         self.busy_share = busy_share
         self._clock = clock
-        self._usage: dict[int, _Usage] = {}
-        self._total = _Usage()
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
+        self._vtime: dict[int, float] = {}  # tenant id -> its virtual time (CPU seconds of its turns)
+        self._v = 0.0  # the virtual time of the turn last given
+        self._waiting: dict[int, _Waiting] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._dispatching = False  # a _dispatch is scheduled
+        self._cpu = _Decayed()  # CPU seconds of the worker's messages (/ TAU_S: a share of a core)
+        self._waited = _Decayed()  # seconds the turns waited
+        self._turns = _Decayed()  # turns given
 
     @property
     def enabled(self) -> bool:
         return self.busy_share > 0
 
+    # --- streams --------------------------------------------------------------------------------------------
     def opened(self, tenant_id: int) -> None:
         self._streams[tenant_id] = self._streams.get(tenant_id, 0) + 1
 
@@ -88,66 +146,86 @@ class FairShare:
             self._streams[tenant_id] = n
         else:
             self._streams.pop(tenant_id, None)
-            self._usage.pop(tenant_id, None)
+            if not self._waiting.get(tenant_id):
+                self._vtime.pop(tenant_id, None)
+
+    @property
+    def shared(self) -> bool:
+        """Streams of at least two tenants are open on this worker: the paces and the turns apply."""
+        return self.enabled and len(self._streams) >= 2
+
+    # --- turns ----------------------------------------------------------------------------------------------
+    async def turn(self, tenant_id: int) -> None:
+        """Wait for this tenant's next turn: at once if the worker is not shared, otherwise through the queue, even
+        when it is empty (so that the event loop reads the sockets between two turns)."""
+        if not self.shared:
+            return
+        loop = asyncio.get_running_loop()
+        if loop is not self._loop:  # a new event loop (tests): nothing of the old one's can be woken
+            self._loop, self._waiting, self._dispatching = loop, {}, False
+        turn: asyncio.Future[None] = loop.create_future()
+        queue = self._waiting.setdefault(tenant_id, deque())
+        if not queue:  # the tenant starts waiting: from the virtual time of the turn last given, never from earlier
+            self._vtime[tenant_id] = max(self._vtime.get(tenant_id, 0.0), self._v)
+        queue.append((turn, self._clock()))
+        if not self._dispatching:
+            self._dispatching = True
+            loop.call_soon(self._dispatch)
+        await turn  # cancelled while waiting: the future is cancelled with it, and _dispatch skips it
+
+    def _dispatch(self) -> None:
+        """Give one turn, to the stream that asked first of the waiting tenant with the least virtual time; then
+        again on the next turn of the loop while a stream waits (after the one given this turn has run)."""
+        self._dispatching = False
+        best: int | None = None
+        for t, queue in list(self._waiting.items()):
+            while queue and queue[0][0].done():  # cancelled
+                queue.popleft()
+            if not queue:
+                del self._waiting[t]
+                if t not in self._streams:
+                    self._vtime.pop(t, None)
+            elif best is None or self._vtime[t] < self._vtime[best]:
+                best = t
+        if best is None:
+            return
+        turn, asked = self._waiting[best].popleft()
+        now = self._clock()
+        self._v = self._vtime[best]
+        self._waited.add(now, max(0.0, now - asked))
+        self._turns.add(now, 1.0)
+        turn.set_result(None)  # its stream runs on the next turn of the loop, before the next _dispatch
+        if self._loop is not None and any(self._waiting.values()):
+            self._dispatching = True
+            self._loop.call_soon(self._dispatch)
+
+    def waiting(self) -> dict[int, int]:
+        """Streams waiting for a turn, per tenant."""
+        counts = {t: sum(1 for f, _ in q if not f.done()) for t, q in self._waiting.items()}
+        return {t: n for t, n in counts.items() if n}
 
     def charge(self, tenant_id: int, seconds: float) -> None:
-        """``seconds`` of the worker's time went to a frame of ``tenant_id``."""
+        """A message of ``tenant_id`` took ``seconds`` of the worker's CPU: its tenant's virtual time and the
+        worker's usage advance by them."""
+        self._cpu.add(self._clock(), seconds)
+        self._vtime[tenant_id] = self._vtime.get(tenant_id, self._v) + seconds
+
+    # --- admission ------------------------------------------------------------------------------------------
+    def cpu(self) -> float:
+        """The worker's recent CPU on its streams' messages, as a share of a core."""
+        return self._cpu.decayed(self._clock()) / TAU_S
+
+    def turn_wait(self) -> float:
+        """The average wait of the turns given in the last second or so (seconds; 0 if fewer than one)."""
         now = self._clock()
-        self._usage.setdefault(tenant_id, _Usage(0.0, now)).add(now, seconds)
-        self._total.add(now, seconds)
+        n = self._turns.decayed(now)
+        return self._waited.decayed(now) / n if n >= 1.0 else 0.0
 
-    # --- shares -----------------------------------------------------------------------------------------------
-    def total(self) -> float:
-        return self._total.decayed(self._clock())
-
-    def _at_budget(self) -> bool:
-        return self.enabled and self.total() >= self.busy_share
-
-    def contended(self) -> bool:
-        """The worker is at its budget (its recent frames took ``busy_share`` of its core)."""
-        return self._at_budget()
-
-    def usage(self, tenant_id: int) -> float:
-        u = self._usage.get(tenant_id)
-        return 0.0 if u is None else u.decayed(self._clock())
-
-    def _level(self) -> float:
-        """The water level: per open stream, what a tenant that uses more than its part may take (inf: nobody is
-        limited, the tenants' usage fits in the budget or only one tenant has streams here)."""
-        now = self._clock()
-        if len(self._streams) < 2:
-            return math.inf
-        loads = [(u.decayed(now), max(1, self._streams.get(t, 0))) for t, u in self._usage.items()]
-        loads += [(0.0, n) for t, n in self._streams.items() if t not in self._usage]  # open, nothing sent yet
-        remaining, weights = self.busy_share, sum(w for _, w in loads)
-        if sum(u for u, _ in loads) <= remaining:
-            return math.inf
-        for u, w in sorted(loads, key=lambda uw: uw[0] / uw[1]):
-            if u <= remaining * w / weights:  # uses less than its part: keeps what it uses
-                remaining -= u
-                weights -= w
-            else:
-                return remaining / weights
-        return math.inf
-
-    def share(self, tenant_id: int) -> float:
-        """The tenant's allowance (cores) while the worker is at its budget: max-min fair, weighted by its open
-        streams on this worker (inf: not limited)."""
-        level = self._level()
-        return level * max(1, self._streams.get(tenant_id, 0)) if math.isfinite(level) else math.inf
-
-    def over_share(self, tenant_id: int) -> bool:
-        """Must this tenant's streams wait? Only when the worker is at its budget and the tenant over its allowance."""
-        return self._at_budget() and self.usage(tenant_id) > self.share(tenant_id)
-
-    def wait_s(self, tenant_id: int) -> float:
-        """How long until the tenant's usage has decayed to its allowance (between 5 and 250 ms: the allowance is
-        checked again then, and a revocation is noticed)."""
-        usage, share = self.usage(tenant_id), self.share(tenant_id)
-        if usage <= share or share <= 0:
-            return 0.005
-        return min(0.25, max(0.005, TAU_S * math.log(usage / share)))
+    def full(self) -> bool:
+        """The worker no longer keeps up: its turns wait :data:`FULL_WAIT_S` on average, or its CPU is at
+        ``busy_share`` of a core."""
+        return self.enabled and (self.turn_wait() >= FULL_WAIT_S or self.cpu() >= self.busy_share)
 
     def admit(self) -> bool:
-        """May a new stream open on this worker (its CPU usage is under the budget)?"""
-        return not self._at_budget()
+        """May a new stream open on this worker?"""
+        return not self.full()

@@ -73,9 +73,9 @@ class ServiceSettings:
     header_timeout_s: float = 10.0
     """Time allowed for a request's headers after the connection opens (slowloris); the connection is then closed."""
     worker_busy_share: float = 0.8
-    """Share of its core a worker spends on frames before it divides its time between tenants (each gets a share in
-    proportion to its open streams there; frames beyond are dropped as ``rate_limited``, the over-share tenant's
-    only) and refuses new streams (close 1013); 0: off. See physiopose.service.fairness."""
+    """Share of its core a worker's event-loop thread may spend on its streams' messages before it refuses new
+    streams (close 1013), as it does while their turns wait; 0 turns off the fair shares between tenants as well
+    (each stream's pace, the tenants' turns: physiopose.service.fairness)."""
     max_header_bytes: int = 32 * 1024
     """Largest request head (request line and headers) a connection may send; beyond, 431 and the connection is
     closed. uvicorn's httptools parser has no bound: 16 connections sending endless header lines took 1 GiB."""

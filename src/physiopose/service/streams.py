@@ -6,8 +6,12 @@ Frames come as JSON text messages or, once ``started`` has offered it, as binary
 
 Close codes: 1000 normal end, 1003 a binary message of another format or dtype, 1007 not JSON / a binary message
 of the wrong size, 1008 policy (authentication, stream limit, protocol order, idle timeout, too many rejected
-messages), 1009 message too big, 1011 internal error, 1013 the worker is at capacity (a new stream;
+messages), 1009 message too big, 1011 internal error, 1013 the worker is full (a new stream;
 physiopose.service.fairness). Every other bad message gets an ``error`` message and the stream continues.
+
+On a worker shared by streams of several tenants, each message waits for its tenant's turn, and a stream that
+sends faster than the ``fps`` it declared reads its next message only when its pace allows it (the excess waits
+unread in the connection, late but not dropped): physiopose.service.fairness.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from physiopose.service.clock import SYSTEM_CLOCK, Clock
 from physiopose.service.codec import to_json_scalar
 from physiopose.service.context import AuthThrottled, starting_state
 from physiopose.service.db import TenantGone
+from physiopose.service.fairness import Pace
 from physiopose.service.frames import FrameInput, parse_json_frame
 from physiopose.service.models import (
     CLIENT_MESSAGE,
@@ -127,6 +132,8 @@ class StreamSession:
         self.tenant_id = principal.tenant_id if principal is not None else -1
         self.stream_id = stream_id
         self.refiner: Refiner | None = None
+        self.pace: Pace | None = None  # the frame rate it declared, once started (physiopose.service.fairness)
+        self.message_frames = 1  # frames in the message being handled (what it spends of the pace)
         self.start: StartMessage | None = None
         self.participant_id: str | None = None
         self.store = False
@@ -235,24 +242,29 @@ class StreamSession:
         # last (its text, parsed lists and validated model were a quarter of an idle stream's memory)
         fair = self.ctx.fair
         while True:
-            if fair.enabled and self.refiner is not None:
-                await self._wait_for_share()
-            if await self._handle(await self._receive()):
-                return
-            if fair.enabled and fair.contended():
-                # a message already queued is returned without suspending, so a stream with a backlog (a client
-                # sending as fast as it can) keeps the event loop for its whole backlog while every other stream
-                # of the worker waits: on a busy worker, one message per turn (physiopose.service.fairness; not
-                # always: the extra turn of the loop per message slowed a worker catching up with a backlog)
-                await asyncio.sleep(0)
+            pace = self.pace  # None until the start message (which does not count)
+            if pace is not None and fair.shared:
+                await self._keep_pace(pace)
+            msg = await self._receive()
+            await fair.turn(self.tenant_id)  # at once unless the worker is shared (physiopose.service.fairness)
+            c0 = time.thread_time()  # the CPU the message takes is charged to its tenant
+            self.message_frames = 1
+            try:
+                if await self._handle(msg):
+                    return
+            finally:
+                if fair.enabled:
+                    fair.charge(self.tenant_id, time.thread_time() - c0)
+                if pace is not None:
+                    pace.spend(self.message_frames)
 
-    async def _wait_for_share(self) -> None:
-        """While the worker is busy and this stream's tenant is over its share, read nothing: the tenant's messages
-        wait in the connection (whose queue then stops reading the socket: the client's sends block), costing the
-        worker nothing, until the tenant's usage has decayed to its share."""
-        fair = self.ctx.fair
-        while not self.revoked and fair.over_share(self.tenant_id):
-            await self.clock.sleep(fair.wait_s(self.tenant_id))
+    async def _keep_pace(self, pace: Pace) -> None:
+        """While this stream has read more frames than its pace allows (physiopose.service.fairness.Pace: a
+        client sending faster than the fps it declared), read nothing: its messages wait in the connection (whose
+        queue then stops reading the socket: the client's sends block), costing the worker nothing, and are read
+        late, not dropped. Checked again at least every 250 ms, so that a revoked key is noticed."""
+        while not self.revoked and (wait := pace.wait_s()) > 0:
+            await self.clock.sleep(min(0.25, wait))
 
     async def _receive(self) -> Message:
         """The next ASGI message, within the idle (or start) timeout; ends the stream (1008) on a timeout or a
@@ -280,13 +292,12 @@ class StreamSession:
     async def _handle(self, msg: Message) -> bool:
         """Answer one client message; True when the session is over (disconnect or ``end``)."""
         t0 = time.perf_counter()
-        c0 = time.thread_time()  # the CPU the message takes is charged to its tenant (not wall time: a busy host)
         if msg["type"] == "websocket.disconnect":
             self.close_code = msg.get("code")
             return True
         text = msg.get("text")
         if text is None:
-            await self._binary(msg.get("bytes") or b"", t0, c0)
+            await self._binary(msg.get("bytes") or b"", t0)
             return False
         limit = self.settings.max_message_bytes
         n_bytes = len(text) if text.isascii() else len(text.encode("utf-8", "surrogatepass"))
@@ -296,18 +307,15 @@ class StreamSession:
             )
         fast = parse_json_frame(text)  # a valid frame without the model (None: anything else, to the model)
         if fast is not None:
-            await self._json_frame(fast, t0, c0)
+            await self._json_frame(fast, t0)
             return False
-        fair = self.ctx.fair
         try:
             m = CLIENT_MESSAGE.validate_json(text)
         except ValidationError as exc:
             await self._invalid(exc, text)
-            if self.refiner is not None and fair.enabled:
-                fair.charge(self.tenant_id, time.thread_time() - c0)
             return False
         if isinstance(m, FrameMessage):
-            await self._json_frame(FrameInput.from_model(m), t0, c0)
+            await self._json_frame(FrameInput.from_model(m), t0)
         elif isinstance(m, StartMessage):
             await self._start(m)
         elif isinstance(m, EndMessage):
@@ -369,6 +377,7 @@ class StreamSession:
             await self.error("invalid_start", str(exc))
             return
         self.refiner = refiner
+        self.pace = Pace(refiner.fps, self.settings.rate_burst_s, self.clock.monotonic)
         self.start = m
         self.participant_id = m.participant_id
         self.store = m.participant_id is not None and m.store
@@ -458,20 +467,18 @@ class StreamSession:
             "server_ms": round((time.perf_counter() - t0) * 1000.0, 3),
         }
 
-    async def _json_frame(self, f: FrameInput, t0: float, c0: float) -> None:
+    async def _json_frame(self, f: FrameInput, t0: float) -> None:
         if self.refiner is None:
             await self.fail(CLOSE_POLICY, "protocol_error", 'send a "start" message before frames', f.seq)
         fr = await self._refine(f)
         if fr is None:
             return
         payload = self._payload(fr, f, t0)
-        if self.ctx.fair.enabled:
-            self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
         session_records.on_frame(self, f, payload)  # streams opened with ?record=1 keep their refined frames
         await self.send(payload)
         metrics.FRAME_LATENCY.observe(time.perf_counter() - t0)
 
-    async def _binary(self, data: bytes, t0: float, c0: float) -> None:
+    async def _binary(self, data: bytes, t0: float) -> None:
         """A binary batch of frames (:mod:`physiopose.service.wire`): each frame is refined (or rejected, with an
         ``error`` naming its place in the batch) as if sent alone, and the results go back as one binary message."""
         limit = self.settings.max_message_bytes
@@ -492,11 +499,10 @@ class StreamSession:
         codes, where, _ = framecheck.check_batch(
             batch.seq, batch.timestamp_s, batch.normalized, batch.world, batch.visibility
         )
+        self.message_frames = batch.count  # its pace counts frames, not messages
         out = wire.ResultWriter.take(batch.itemsize)
         try:
             await self._binary_frames(batch, codes, where, out, t0)
-            if self.ctx.fair.enabled:
-                self.ctx.fair.charge(self.tenant_id, time.thread_time() - c0)
             if out.count:
                 await self.send_bytes(out.tobytes())
         finally:
