@@ -1,8 +1,9 @@
 """Issue 22: the service under a hostile tenant (and a hostile stranger).
 
 One test (or a group) per finding, each failing on the service as it was before the fixes: unbounded request
-headers, a quadratic column check, 500/1011 on valid-looking numbers, the racy failed-authentication limit, and the
-clean-ups (a deleted tenant's stores, upload spools after a crash). Real servers: a ``physiopose serve`` subprocess
+headers, a quadratic column check, 500/1011 on valid-looking numbers, a tenant's flood and admission of new
+streams, the racy failed-authentication limit, and the clean-ups (a deleted tenant's stores, upload spools after a
+crash). Real servers: a ``physiopose serve`` subprocess
 for memory, in-process uvicorn servers where a test needs a setting small.
 """
 
@@ -623,6 +624,51 @@ def test_a_flooding_tenants_frames_wait_and_the_other_tenants_do_not(tmp_path, s
         clock.advance(1 / rate)
         b.send(_frame(rec, 1, seq=1))
         assert recv(b)["seq"] == 1
+        for ws in (a, b):
+            ws.send(json.dumps({"type": "end"}))
+            assert recv(ws)["type"] == "ended"
+            ws.close()
+
+
+def test_a_binary_batch_spends_its_frames_of_the_pace(tmp_path, svc_recording):
+    """The binary protocol alike, counted in frames: after a batch of 4 frames the flooder's next batch waits 4
+    frames of its pace (not one), then comes in whole; the other tenant's batch is answered meanwhile."""
+    from fake_clock import FakeClock, wait_for
+    from service_helpers import ThreadServer
+
+    from physiopose.service import wire
+    from physiopose.service.fairness import PACE_HEADROOM
+
+    rec = svc_recording
+    rate = 30.0 * (1 + PACE_HEADROOM)
+
+    def batch(t0: int) -> bytes:
+        n, w, v = (rec.normalized[t0 : t0 + 4, :, :2], rec.world[t0 : t0 + 4], rec.visibility[t0 : t0 + 4])
+        return wire.encode_frames(n, w, v, seq=np.arange(t0, t0 + 4))
+
+    def results(ws) -> list[int]:
+        data = ws.recv(timeout=30)
+        assert isinstance(data, bytes), data
+        return wire.decode_results(data)["seq"].tolist()
+
+    db_url = f"sqlite:///{tmp_path / 'fair-binary.sqlite3'}"
+    keys = {"flooder": make_key(db_url, "flooder"), "victim": make_key(db_url, "victim")}
+    clock = FakeClock()
+    with ThreadServer(db_url, warmup=False, max_frame_rate=5000.0, clock=clock) as srv:
+        a = _open(srv.url, keys["flooder"], rec)
+        b = _open(srv.url, keys["victim"], rec)
+        a.send(batch(0))
+        a.send(batch(4))
+        assert results(a) == [0, 1, 2, 3]
+        wait_for(lambda: _pace_waits(clock), what="the flooder's pace to hold it back")
+        b.send(batch(0))
+        assert results(b) == [0, 1, 2, 3]
+        clock.advance(3 / rate)  # three frames of its pace: not yet
+        wait_for(lambda: _pace_waits(clock), what="the flooder's next wait")
+        assert _nothing_more(a)
+        clock.advance(1 / rate + 1e-9)  # the fourth
+        assert results(a) == [4, 5, 6, 7]
+        clock.advance(8 / rate)
         for ws in (a, b):
             ws.send(json.dumps({"type": "end"}))
             assert recv(ws)["type"] == "ended"
