@@ -12,7 +12,7 @@ from collections import Counter
 import pytest
 from fake_clock import FakeClock
 
-from physiopose.service.fairness import FULL_WAIT_S, PACE_HEADROOM, FairShare, Pace
+from physiopose.service.fairness import AHEAD_S, FULL_WAIT_S, PACE_HEADROOM, FairShare, Pace
 
 # --- a stream's pace -----------------------------------------------------------------------------------------
 BURST_S = 2.0  # the service's rate_burst_s
@@ -38,6 +38,23 @@ def test_a_stream_sending_faster_than_it_declared_waits_for_its_pace_from_its_fi
         clock.advance(1 / rate)
         assert pace.wait_s() == 0.0
         pace.spend(1)
+
+
+def test_a_stream_its_pace_held_back_is_ahead_of_its_rate_for_a_while():
+    clock = FakeClock()
+    flood, steady = Pace(30.0, BURST_S, clock.monotonic), Pace(30.0, BURST_S, clock.monotonic)
+    for _ in range(150):  # five seconds: the flooder reads whenever its pace lets it, the other at 30 frames/s
+        while flood.wait_s() == 0.0:
+            flood.spend(1)
+        assert flood.ahead()
+        assert steady.wait_s() == 0.0
+        steady.spend(1)
+        assert not steady.ahead()
+        clock.advance(1 / 30)
+    clock.advance(AHEAD_S / 2)  # a long wait for its turn let its tokens accrue: still ahead
+    assert flood.wait_s() == 0.0 and flood.ahead()
+    clock.advance(AHEAD_S / 2)  # not held back for AHEAD_S: within its rate again
+    assert not flood.ahead()
 
 
 def test_a_batch_spends_its_frames_and_a_message_without_frames_one():
@@ -118,34 +135,57 @@ def test_the_victim_gets_the_next_turn_while_the_flooder_waits():
     assert len(order) > 100  # meanwhile the flooder had every turn nobody else wanted
 
 
-def test_backlogged_tenants_share_the_turns_equally_however_many_streams_they_have():
-    """Tenant 1 with one stream and tenant 2 with three, all with endless backlogs: half the turns each (opening
-    more streams buys a tenant nothing), and tenant 2's streams take theirs in turn."""
+def _counts(fair: FairShare, streams: dict[str, int], n: int, cost: float = 0.002) -> tuple[Counter, Counter]:
+    """Streams named ``name`` of tenant ``streams[name]``, all with endless backlogs: who got the first ``n``
+    turns, by tenant and by stream."""
 
     async def main() -> tuple[Counter, Counter]:
-        fair = _fair(FakeClock(), {1: 1, 2: 3})
-        order: list[int] = []
-        streams: list[str] = []
+        tenants: list[int] = []
+        names: list[str] = []
 
-        async def named(name: str, tenant: int) -> None:
-            for _ in range(10_000):
+        async def one(name: str, tenant: int) -> None:
+            for _ in range(100_000):
                 await fair.turn(tenant)
-                order.append(tenant)
-                streams.append(name)
-                fair.charge(tenant, 0.002)
+                tenants.append(tenant)
+                names.append(name)
+                fair.charge(tenant, cost)
 
-        tasks = [asyncio.create_task(named("1a", 1))]
-        tasks += [asyncio.create_task(named(f"2{c}", 2)) for c in "abc"]
-        while len(order) < 400:
+        tasks = [asyncio.create_task(one(name, tenant)) for name, tenant in streams.items()]
+        while len(tenants) < n:
             await asyncio.sleep(0)
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        return Counter(order[:400]), Counter(streams[:400])
+        return Counter(tenants[:n]), Counter(names[:n])
 
-    tenants, streams = asyncio.run(main())
+    return asyncio.run(main())
+
+
+def test_backlogged_tenants_share_the_turns_in_proportion_to_their_streams():
+    """Tenant 1 with one stream and tenant 2 with three, all within their rates and with endless backlogs (the
+    worker does not keep up): a quarter and three quarters of the turns, tenant 2's streams in turn."""
+    fair = _fair(FakeClock(), {1: 1, 2: 3})
+    tenants, names = _counts(fair, {"1a": 1, "2a": 2, "2b": 2, "2c": 2}, 400)
+    assert tenants[1] == pytest.approx(100, abs=2) and tenants[2] == pytest.approx(300, abs=2), tenants
+    assert all(names[f"2{c}"] == pytest.approx(100, abs=2) for c in "abc"), names
+
+
+def test_a_stream_its_pace_holds_back_adds_nothing_to_its_tenants_share():
+    """Tenant 2's five streams send faster than they declared (their paces held them back just now), tenant 1's
+    one does not: tenant 2 counts as one stream, and the two tenants get half the turns each."""
+    clock = FakeClock()
+    fair = _fair(clock, {1: 1, 2: 5})
+    for _ in range(5):
+        pace = Pace(30.0, BURST_S, clock.monotonic)
+        pace.spend(2)
+        assert pace.wait_s() > 0 and pace.ahead()
+        fair.paced(2, pace)
+    fair.paced(1, Pace(30.0, BURST_S, clock.monotonic))
+    assert fair.weight(1) == 1 and fair.weight(2) == 1
+    tenants, _ = _counts(fair, {"1a": 1, **{f"2{c}": 2 for c in "abcde"}}, 400)
     assert tenants[1] == pytest.approx(200, abs=2) and tenants[2] == pytest.approx(200, abs=2), tenants
-    assert all(streams[f"2{c}"] == pytest.approx(200 / 3, abs=2) for c in "abc"), streams
+    clock.advance(AHEAD_S)  # not held back for AHEAD_S: its streams count again
+    assert fair.weight(2) == 5
 
 
 def test_turns_are_shared_by_cpu_time_not_by_messages():

@@ -16,17 +16,21 @@ at least two tenants; a worker whose streams are all one tenant's has nobody to 
   next message only when its pace allows it. The excess *waits unread*: it stays in the connection, whose queue
   stops reading the socket, so it costs the worker nothing (no receive, no parse, no reply) and the sender's own
   writes block. Its frames come back late and none is dropped (so the protocol has no new answer); its own
-  streams only. Frames count, not messages (a binary batch of 8 frames spends 8).
+  streams only. Frames count, not messages (a binary batch of 8 frames spends 8). A stream its pace held back
+  in the last :data:`AHEAD_S` is *ahead of its rate*.
 * **The tenants' turns** (:meth:`FairShare.turn`). Every message a stream has read waits for its turn, and the
   turns go, one per turn of the event loop, to the waiting stream of the tenant that has had the least of the
-  worker's time (start-time fair queueing, one share per tenant however many streams it has: each turn's CPU time
-  is added to its tenant's *virtual time*; a tenant that starts waiting again starts from the virtual time of the
-  turn last given, so time it left unused is not saved up; a tenant's own streams take their turns in the order
-  they asked). So a tenant that uses less than an equal part of the worker is served first and its frames do not
-  queue behind another's backlog; what it leaves goes to the tenants that want more (the worker is never idle
-  while a stream waits); tenants that all want more get equal parts (max-min fair), so neither sending faster nor
-  opening more streams buys a tenant more than the others. One turn per turn of the loop also means that a stream
-  with a backlog no longer keeps the loop for all of it, and that the loop reads the sockets between two turns.
+  worker's time for its weight (start-time fair queueing: each turn's CPU time, divided by the tenant's
+  :meth:`FairShare.weight`, is added to its *virtual time*; a tenant that starts waiting again starts from the
+  virtual time of the turn last given, so time it left unused is not saved up; a tenant's own streams take their
+  turns in the order they asked). A tenant's weight is its open streams on the worker less those *ahead of their
+  rate* (a stream its pace held back in the last :data:`AHEAD_S`: its client sends faster than it declared), at
+  least one. So a tenant that uses less than its part is served first and its frames do not queue behind
+  another's backlog; what it leaves goes to the tenants that want more (the worker is never idle while a stream
+  waits); tenants that all want more get parts in proportion to their streams that send within their rates:
+  sending faster than declared buys nothing, and streams that do count for nothing. One turn per turn of the loop
+  also means that a stream with a backlog no longer keeps the loop for all of it, and that the loop reads the
+  sockets between two turns.
 
 **Admission** (:meth:`FairShare.admit`): a new stream is refused (close 1013 ``server_busy``, retry later) while
 the worker is *full*, so that it does not degrade the streams already open: while the turns of the last second or
@@ -55,6 +59,10 @@ TAU_S = 1.0
 PACE_HEADROOM = 0.25
 """A stream's pace is its declared frame rate plus this fraction: a stream whose frames were held up for longer
 than its burst catches up at a quarter of its rate."""
+
+AHEAD_S = 1.0
+"""A stream its pace held back this recently sends faster than it declared (seconds): it adds nothing to its
+tenant's share of the turns."""
 
 FULL_WAIT_S = 0.05
 """The worker is full (admission) while the turns of the last second waited this long on average (seconds)."""
@@ -86,9 +94,11 @@ class Pace:
     message while the tokens are not negative, else after :meth:`wait_s`. So in any time ``t`` a stream reads at
     most ``burst + 1 + rate * t`` frames; one that sends within its declared rate never waits; one whose frames
     were held up (its network, a stall of the server) reads them at once within the tokens it saved meanwhile.
+    A stream its pace held back in the last :data:`AHEAD_S` is *ahead* of its rate (:meth:`ahead`): its client
+    sends faster than it declared.
     """
 
-    __slots__ = ("_clock", "at", "burst", "rate", "tokens")
+    __slots__ = ("_clock", "at", "burst", "held", "rate", "tokens")
 
     def __init__(self, fps: float, burst_s: float, clock: Callable[[], float] = time.monotonic):
         self.rate = fps * (1.0 + PACE_HEADROOM)
@@ -96,11 +106,13 @@ class Pace:
         self.tokens = 0.0
         self._clock = clock
         self.at = clock()
+        self.held = -math.inf  # when the pace last held the stream back
 
-    def _refill(self) -> None:
+    def _refill(self) -> float:
         now = self._clock()
         self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
         self.at = now
+        return now
 
     def spend(self, frames: int) -> None:
         """A message of ``frames`` frames (a message without frames counts as one) was read."""
@@ -108,9 +120,16 @@ class Pace:
         self.tokens -= max(1, frames)
 
     def wait_s(self) -> float:
-        """Seconds until the stream may read its next message (0: now)."""
-        self._refill()
-        return 0.0 if self.tokens >= -_EPS else -self.tokens / self.rate
+        """Seconds until the stream may read its next message (0: now; otherwise the pace holds it back)."""
+        now = self._refill()
+        if self.tokens >= -_EPS:
+            return 0.0
+        self.held = now
+        return -self.tokens / self.rate
+
+    def ahead(self) -> bool:
+        """Did the pace hold the stream back in the last :data:`AHEAD_S`?"""
+        return self._clock() - self.held < AHEAD_S
 
 
 _Waiting = deque[tuple[asyncio.Future[None], float]]  # a tenant's streams waiting for a turn: (turn, asked at)
@@ -123,6 +142,7 @@ class FairShare:
         self.busy_share = busy_share
         self._clock = clock
         self._streams: dict[int, int] = {}  # tenant id -> streams open on this worker
+        self._paces: dict[int, list[Pace]] = {}  # tenant id -> the paces of its started streams
         self._vtime: dict[int, float] = {}  # tenant id -> its virtual time (CPU seconds of its turns)
         self._v = 0.0  # the virtual time of the turn last given
         self._waiting: dict[int, _Waiting] = {}
@@ -140,7 +160,16 @@ class FairShare:
     def opened(self, tenant_id: int) -> None:
         self._streams[tenant_id] = self._streams.get(tenant_id, 0) + 1
 
-    def closed(self, tenant_id: int) -> None:
+    def paced(self, tenant_id: int, pace: Pace) -> None:
+        """A stream of ``tenant_id`` has started, with this pace."""
+        self._paces.setdefault(tenant_id, []).append(pace)
+
+    def closed(self, tenant_id: int, pace: Pace | None = None) -> None:
+        paces = self._paces.get(tenant_id, [])
+        if pace is not None and any(p is pace for p in paces):
+            paces.remove(pace)
+        if not paces:
+            self._paces.pop(tenant_id, None)
         n = self._streams.get(tenant_id, 0) - 1
         if n > 0:
             self._streams[tenant_id] = n
@@ -204,11 +233,17 @@ class FairShare:
         counts = {t: sum(1 for f, _ in q if not f.done()) for t, q in self._waiting.items()}
         return {t: n for t, n in counts.items() if n}
 
+    def weight(self, tenant_id: int) -> int:
+        """The tenant's share of the turns: its open streams less those ahead of their rate (:meth:`Pace.ahead`),
+        at least one."""
+        ahead = sum(1 for p in self._paces.get(tenant_id, ()) if p.ahead())
+        return max(1, self._streams.get(tenant_id, 0) - ahead)
+
     def charge(self, tenant_id: int, seconds: float) -> None:
-        """A message of ``tenant_id`` took ``seconds`` of the worker's CPU: its tenant's virtual time and the
-        worker's usage advance by them."""
+        """A message of ``tenant_id`` took ``seconds`` of the worker's CPU: its tenant's virtual time advances by
+        them divided by its :meth:`weight`, the worker's usage by them."""
         self._cpu.add(self._clock(), seconds)
-        self._vtime[tenant_id] = self._vtime.get(tenant_id, self._v) + seconds
+        self._vtime[tenant_id] = self._vtime.get(tenant_id, self._v) + seconds / self.weight(tenant_id)
 
     # --- admission ------------------------------------------------------------------------------------------
     def cpu(self) -> float:

@@ -220,7 +220,7 @@ class StreamSession:
         self.registered = False
         metrics.OPEN_STREAMS.dec()
         self.ctx.local_streams.pop(self.stream_id, None)
-        self.ctx.fair.closed(self.principal.tenant_id)
+        self.ctx.fair.closed(self.principal.tenant_id, self.pace)
         try:
             await anyio.to_thread.run_sync(self.ctx.storage.close_stream, self.stream_id)
         except Exception:  # noqa: BLE001
@@ -378,6 +378,8 @@ class StreamSession:
             return
         self.refiner = refiner
         self.pace = Pace(refiner.fps, self.settings.rate_burst_s, self.clock.monotonic)
+        if self.registered:
+            self.ctx.fair.paced(self.tenant_id, self.pace)
         self.start = m
         self.participant_id = m.participant_id
         self.store = m.participant_id is not None and m.store
