@@ -38,6 +38,13 @@ so (time constant :data:`TAU_S`) waited :data:`FULL_WAIT_S` on average (the work
 streams send within their paces, whatever the reason: a flood, a host that gives the worker less than a core), or
 while its event-loop thread's CPU is at ``worker_busy_share`` of a core.
 
+Not done, measured (docs/SERVICE.md, "Issue 22's attacks"): when what the streams send within their paces is
+more than a worker does (on the shared 2-core host, 30 legitimate streams and 15 flooding ones per worker), the
+flood's streams are not held back by their pace, so they count in their tenant's weight, and the legitimate
+frames wait for seconds; and admission counts turn waits only on a shared worker, so a flood that connects to
+workers of one tenant is admitted. Refusing it would take admission on every worker by the streams' backlog (a
+stream whose next message was already waiting when it asked for it).
+
 ``worker_busy_share`` is the knob: the CPU budget of admission, and 0 turns all of this off. Everything here runs
 on the worker's event loop (no locks); ``clock`` is a monotonic clock (seconds), injectable: the service gives
 ``ServiceContext.clock.monotonic`` (physiopose.service.clock), and the streams wait :meth:`Pace.wait_s` on that
