@@ -39,7 +39,8 @@ streams send within their paces, whatever the reason: a flood, a host that gives
 while its event-loop thread's CPU is at ``worker_busy_share`` of a core.
 
 Not done, measured (docs/SERVICE.md, "Issue 22's attacks"): when what the streams send within their paces is
-more than a worker does (on the shared 2-core host, 30 legitimate streams and 15 flooding ones per worker), the
+more than a worker does (30 legitimate streams and 15 flooding ones per worker on the 2-core host while other jobs
+took most of a core; on the idle host the same kept the legitimate p99 at 8.5 ms), the
 flood's streams are not held back by their pace, so they count in their tenant's weight, and the legitimate
 frames wait for seconds; and admission counts turn waits only on a shared worker, so a flood that connects to
 workers of one tenant is admitted. Refusing it would take admission on every worker by the streams' backlog (a
