@@ -172,17 +172,13 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "numpy": np.__version__,
     }
-    n_tc = len(mocap) - len(cmu_takes)
+    bodies, donors = mocap, None
     if cmu_takes and args.cmu_use == "arms":  # CMU's arms on TotalCapture's trunks and legs, TC's own arms too
         if args.mix_arms <= 0:
             ap.error("--cmu-use arms needs --mix-arms > 0")
         meta["cmu_use"] = "arm donors only"
-        donors = ([m.joints for m in mocap], [m.fps for m in mocap])
-        bodies = mocap[:n_tc]
-        seqs, rates = [m.joints for m in bodies], [m.fps for m in bodies]
-        prior = train(seqs, rates, error_model, options, meta, arm_donors=donors)
-    else:
-        prior = train([m.joints for m in mocap], [m.fps for m in mocap], error_model, options, meta)
+        bodies, donors = mocap[: len(mocap) - len(cmu_takes)], ([m.joints for m in mocap], [m.fps for m in mocap])
+    prior = train([m.joints for m in bodies], [m.fps for m in bodies], error_model, options, meta, arm_donors=donors)
     figures = {"held_out": validate(prior, held_out), "tuning": validate(prior, tuning)}
     prior.meta["validation"] = figures
     print(json.dumps(figures, indent=1))

@@ -9,6 +9,7 @@ for memory, in-process uvicorn servers where a test needs a setting small.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import threading
@@ -589,25 +590,39 @@ def _nothing_more(ws) -> bool:
     return False
 
 
-def test_a_flooding_tenants_frames_wait_and_the_other_tenants_do_not(tmp_path, svc_recording):
-    """Before: 30 streams of one tenant sending as fast as they could took the other tenants' p99 from 7 ms to
-    2.3-4.5 s. Here the flooder's stream sends 20 frames at once, faster than the 30 frames/s it declared, on a
-    worker that another tenant's stream shares: it reads its first frame, then the rest wait unread on the
-    server's clock, which stands still; the other tenant's frames are answered at once meanwhile; each step of the
-    clock by one frame of the flooder's pace lets exactly one more of its frames in, and none is lost."""
-    from fake_clock import FakeClock, wait_for
+@contextlib.contextmanager
+def _flooder_and_victim(tmp_path, rec):
+    """A server on a clock that stands still, a stream of tenant "flooder" and one of tenant "victim" on it:
+    ``(clock, flooder's stream, victim's stream)``; both streams ended (and checked to end) afterwards."""
+    from fake_clock import FakeClock
     from service_helpers import ThreadServer
 
-    from physiopose.service.fairness import PACE_HEADROOM
-
-    rec = svc_recording
-    rate = 30.0 * (1 + PACE_HEADROOM)
     db_url = f"sqlite:///{tmp_path / 'fair.sqlite3'}"
     keys = {"flooder": make_key(db_url, "flooder"), "victim": make_key(db_url, "victim")}
     clock = FakeClock()
     with ThreadServer(db_url, warmup=False, max_frame_rate=5000.0, clock=clock) as srv:
         a = _open(srv.url, keys["flooder"], rec)
         b = _open(srv.url, keys["victim"], rec)
+        yield clock, a, b
+        for ws in (a, b):
+            ws.send(json.dumps({"type": "end"}))
+            assert recv(ws)["type"] == "ended"
+            ws.close()
+
+
+def test_a_flooding_tenants_frames_wait_and_the_other_tenants_do_not(tmp_path, svc_recording):
+    """Before: 30 streams of one tenant sending as fast as they could took the other tenants' p99 from 7 ms to
+    2.3-4.5 s. Here the flooder's stream sends 20 frames at once, faster than the 30 frames/s it declared, on a
+    worker that another tenant's stream shares: it reads its first frame, then the rest wait unread on the
+    server's clock, which stands still; the other tenant's frames are answered at once meanwhile; each step of the
+    clock by one frame of the flooder's pace lets exactly one more of its frames in, and none is lost."""
+    from fake_clock import wait_for
+
+    from physiopose.service.fairness import PACE_HEADROOM
+
+    rec = svc_recording
+    rate = 30.0 * (1 + PACE_HEADROOM)
+    with _flooder_and_victim(tmp_path, rec) as (clock, a, b):
         for k in range(20):
             a.send(_frame(rec, k, seq=k))
         assert recv(a)["seq"] == 0
@@ -624,17 +639,12 @@ def test_a_flooding_tenants_frames_wait_and_the_other_tenants_do_not(tmp_path, s
         clock.advance(1 / rate)
         b.send(_frame(rec, 1, seq=1))
         assert recv(b)["seq"] == 1
-        for ws in (a, b):
-            ws.send(json.dumps({"type": "end"}))
-            assert recv(ws)["type"] == "ended"
-            ws.close()
 
 
 def test_a_binary_batch_spends_its_frames_of_the_pace(tmp_path, svc_recording):
     """The binary protocol alike, counted in frames: after a batch of 4 frames the flooder's next batch waits 4
     frames of its pace (not one), then comes in whole; the other tenant's batch is answered meanwhile."""
-    from fake_clock import FakeClock, wait_for
-    from service_helpers import ThreadServer
+    from fake_clock import wait_for
 
     from physiopose.service import wire
     from physiopose.service.fairness import PACE_HEADROOM
@@ -651,12 +661,7 @@ def test_a_binary_batch_spends_its_frames_of_the_pace(tmp_path, svc_recording):
         assert isinstance(data, bytes), data
         return wire.decode_results(data)["seq"].tolist()
 
-    db_url = f"sqlite:///{tmp_path / 'fair-binary.sqlite3'}"
-    keys = {"flooder": make_key(db_url, "flooder"), "victim": make_key(db_url, "victim")}
-    clock = FakeClock()
-    with ThreadServer(db_url, warmup=False, max_frame_rate=5000.0, clock=clock) as srv:
-        a = _open(srv.url, keys["flooder"], rec)
-        b = _open(srv.url, keys["victim"], rec)
+    with _flooder_and_victim(tmp_path, rec) as (clock, a, b):
         a.send(batch(0))
         a.send(batch(4))
         assert results(a) == [0, 1, 2, 3]
@@ -669,10 +674,6 @@ def test_a_binary_batch_spends_its_frames_of_the_pace(tmp_path, svc_recording):
         clock.advance(1 / rate + 1e-9)  # the fourth
         assert results(a) == [4, 5, 6, 7]
         clock.advance(8 / rate)
-        for ws in (a, b):
-            ws.send(json.dumps({"type": "end"}))
-            assert recv(ws)["type"] == "ended"
-            ws.close()
 
 
 def test_a_worker_of_one_tenant_never_makes_it_wait(tmp_path, svc_recording):

@@ -441,10 +441,10 @@ def load_bvh(path: PathLike, mapping: Mapping[Any, Any] | None = None, *, units:
     """A BVH skeleton's joint positions (lab axes; see :func:`read_bvh`), mapped to BlazePose's landmarks."""
     names: list[str] | None = None
     if mapping is not None:  # only the mapped joints: forward kinematics of 100-joint rigs is the slow part
-        vals = [v if isinstance(v, list) else [v] for v in mapping.values()]
-        names = list(dict.fromkeys(str(n) for v in vals for n in v))
         if not all(isinstance(k, str | int) for k in mapping):
             raise ValueError("a BVH joint mapping is {BlazePose name: BVH joint name(s)}")
+        vals = [v if isinstance(v, list) else [v] for v in mapping.values()]
+        names = list(dict.fromkeys(str(n) for v in vals for n in v))
     t, pts, found, rate = read_bvh(path, units, names)
     joints, m = map_to_blazepose(pts, found, mapping)
     return JointReference(t, joints, rate, "lab", str(path), m)

@@ -276,6 +276,22 @@ _CHAINS = (
 )  # fmt: skip
 
 
+_GROUPS = np.array([group for _parent, _child, group in _CHAINS])
+"""Scale group of each segment of :data:`_CHAINS`."""
+
+
+def _rescaled(joints: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``(..., 12, 3)`` joints with each segment of :data:`_CHAINS` scaled by ``scale`` ``(..., 12)`` (one factor
+    per segment, broadcast over the leading axes), its direction kept: rebuilt from the hip mid-point outwards."""
+    out = joints.copy()
+    hip_mid = 0.5 * (joints[..., J_L_HIP, :] + joints[..., J_R_HIP, :])
+    for k, (parent, child, _group) in enumerate(_CHAINS):
+        p_src = hip_mid if parent == -1 else joints[..., parent, :]
+        p_new = hip_mid if parent == -1 else out[..., parent, :]
+        out[..., child, :] = p_new + scale[..., k, None] * (joints[..., child, :] - p_src)
+    return out
+
+
 def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: float = 0.06) -> np.ndarray:
     """``(N, K, 12, 3)`` lab-frame samples (K taps of one body each) → other bodies doing the same: mirrored
     (lab x → −x with left and right exchanged) with probability ½, segments rescaled by ``N(1, scale_std²)``
@@ -285,13 +301,7 @@ def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: floa
     flip = rng.random(n) < 0.5
     out[flip] = out[flip][:, :, _MIRROR] * np.array([-1.0, 1.0, 1.0])
     scale = np.clip(rng.normal(1.0, scale_std, (n, 10)), 0.8, 1.2)
-    src = out.copy()
-    hip_mid = 0.5 * (src[:, :, J_L_HIP] + src[:, :, J_R_HIP])
-    for parent, child, group in _CHAINS:
-        p_src = hip_mid if parent == -1 else src[:, :, parent]
-        p_new = hip_mid if parent == -1 else out[:, :, parent]
-        out[:, :, child] = p_new + scale[:, None, group, None] * (src[:, :, child] - p_src)
-    return out
+    return _rescaled(out, scale[:, None, _GROUPS])
 
 
 def segment_lengths(joints: np.ndarray) -> np.ndarray:
@@ -307,19 +317,13 @@ def segment_lengths(joints: np.ndarray) -> np.ndarray:
 
 def with_segment_lengths(joints: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """The same motion with other proportions: ``(T, 12, 3)`` joints whose :func:`segment_lengths` are
-    ``lengths`` ``(12,)``, each segment's direction kept (rebuilt from the hip mid-point outwards, as
-    :func:`augment_bodies` does). The two hips share one scale (the mean of theirs), so that the hip mid-point
+    ``lengths`` ``(12,)``, each segment's direction kept (rebuilt from the hip mid-point outwards, as in
+    :func:`augment_bodies`). The two hips share one scale (the mean of theirs), so that the hip mid-point
     stays where it is. For motion retargeted onto a character whose proportions are not a person's."""
     src = np.asarray(joints, dtype=float)
     scale = np.asarray(lengths, dtype=float) / segment_lengths(src)
     scale[:2] = scale[:2].mean()  # _CHAINS[0], [1]: the hips
-    out = src.copy()
-    hip_mid = 0.5 * (src[:, J_L_HIP] + src[:, J_R_HIP])
-    for k, (parent, child, _group) in enumerate(_CHAINS):
-        p_src = hip_mid if parent == -1 else src[:, parent]
-        p_new = hip_mid if parent == -1 else out[:, parent]
-        out[:, child] = p_new + scale[k] * (src[:, child] - p_src)
-    return out
+    return _rescaled(src, scale)
 
 
 def _draw_frames(
