@@ -5,7 +5,8 @@ Methods, all minimising the same per-frame cost from the same inputs:
 * scipy     — SciPy's L-BFGS-B driving the compiled cost and analytic gradient;
 * scipy-fd  — the plain reference: SciPy's L-BFGS-B with its finite-difference gradient on the NumPy cost.
 Also prints the per-frame latency of ``Refiner.step`` (median, p99), the streaming path the service uses. The
-compiled rows are given with the posture prior (``--prior``, default the shipped one) and without it.
+compiled rows are given with the posture prior (``--prior``, default the shipped one), with it read once per frame
+(``prior_mirror=False``) and without it.
 Each method refines the whole recording (warm-started frame to frame, as in use); the finite-difference
 reference is run on the first --fd-frames frames only (it is slow), and the compiled solver's figures are also
 given on those frames. Speeds are the best of --repeat runs. Mean converged costs are printed per method.
@@ -99,12 +100,13 @@ def main() -> None:
     args = ap.parse_args()
     with_prior = pp.RefinementConfig(prior=args.prior)
     no_prior = pp.RefinementConfig(prior="none")
+    one_reading = with_prior.with_(prior_mirror=False)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     data = load(args.recording)
     all_frames = slice(None)
     head = slice(0, args.fd_frames)
-    for cfg in (with_prior, no_prior):  # warm-up: compile (cached on disk afterwards)
+    for cfg in (with_prior, no_prior, one_reading):  # warm-up: compile (cached on disk afterwards)
         pp.refine_sequence(*data[:3], data[3], data[4], config=cfg)
     n_frames = data[0].shape[0]
     print(
@@ -116,6 +118,7 @@ def main() -> None:
     for label, solver, frames, repeat, cfg in (
         ("compiled, no prior", "lbfgs", all_frames, args.repeat, no_prior),
         ("compiled, prior", "lbfgs", all_frames, args.repeat, with_prior),
+        ("compiled, prior once", "lbfgs", all_frames, args.repeat, one_reading),
         ("scipy, prior", "scipy", all_frames, max(1, args.repeat // 2), with_prior),
         ("compiled, prior", "lbfgs", head, args.repeat, with_prior),
         ("scipy-fd, prior", "scipy-fd", head, 1, with_prior),
@@ -125,6 +128,8 @@ def main() -> None:
         rows.append((label, count, fps, cost))
         print(f"{label:22s} {count:7d} {fps:10.1f} {cost:12.6f} {its:11.1f}")
     print(f"prior on / off, compiled, whole recording: {rows[1][2] / rows[0][2]:.2f}x the speed")
+    print(f"prior read twice (prior_mirror) / once: {rows[1][2] / rows[2][2]:.2f}x the speed")
+    del rows[2]
     for label, cfg in (("no prior", no_prior), ("prior", with_prior)):
         pauses = GcPauses()
         step_ms = stream_latencies(data, args.repeat, cfg)

@@ -93,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         default=False,
         help="mirrored and rescaled bodies (off for the shipped prior, which was made with --no-augment)",
     )
+    ap.add_argument("--augment-scale", type=float, default=0.06, help="with --augment: segment rescaling std (0: mirror only)")
+    ap.add_argument("--dropout", type=float, default=0.0, help="dropout after each hidden layer while training")
     ap.add_argument("--mix-arms", type=float, default=0.5, help="share of samples given another frame's arms")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
     ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
@@ -158,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         taps_s=(0.0,) if args.single_frame else taps,
         augment=args.augment,
+        augment_scale_std=args.augment_scale,
+        dropout=args.dropout,
         mix_arms=args.mix_arms,
         threads=args.threads,
     )

@@ -341,11 +341,35 @@ def test_streamed_prior_sees_the_causal_taps_of_the_recording(short_recording, t
     focal = focal_of(rec.camera, normalized[:, JOINTS, :2])
     valid = np.isfinite(focal).all(axis=(1, 2))
     taps = sequence_taps(focal, valid, tap_offsets(prior.taps_s, rec.fps))[t : t + 1]
-    mu, sigma = prior.predict(taps)
+    mu, sigma = prior.predict(taps, mirror=True)  # as RefinementConfig.prior_mirror reads it
     expected = directions_with_inclinations(mu[0], problem.rays, problem.world_dirs)
-    np.testing.assert_allclose(problem.prior_dirs, expected, atol=1e-9)
+    # float32 layers: the step runs the frame and its mirror image as one 2-row product, predict() as two
+    np.testing.assert_allclose(problem.prior_dirs, expected, atol=1e-6)
     c = pp.RefinementConfig().prior_sigma
-    np.testing.assert_allclose(problem.prior_w, problem.limb_w / (1 + sigma[0] ** 2 / c**2), rtol=1e-9)
+    np.testing.assert_allclose(problem.prior_w, problem.limb_w / (1 + sigma[0] ** 2 / c**2), rtol=1e-5)
+
+
+def test_prior_mirror_off_reads_the_network_once(short_recording):
+    """``prior_mirror=False``: the step's inclinations are the network's single reading of the taps."""
+    from physiopose.engine.posture_prior.features import sequence_taps, tap_offsets
+    from physiopose.engine.step import directions_with_inclinations
+    from physiopose.prior import load_prior
+    from physiopose.prior.validation import focal_of
+
+    rec, t = short_recording, 12
+    refiner = pp.Refiner(rec.camera, rec.fps, config=pp.RefinementConfig(prior_mirror=False))
+    for k in range(t):
+        refiner.step(rec.normalized[k], rec.world[k], rec.visibility[k])
+    problem, _ = refiner.setup(rec.normalized[t], rec.world[t], rec.visibility[t])
+    prior = load_prior()
+    focal = focal_of(rec.camera, rec.normalized[:, JOINTS, :2])
+    taps = sequence_taps(focal, np.isfinite(focal).all(axis=(1, 2)), tap_offsets(prior.taps_s, rec.fps))[t : t + 1]
+    single, _ = prior.predict(taps)
+    mirrored, _ = prior.predict(taps, mirror=True)
+    np.testing.assert_allclose(
+        problem.prior_dirs, directions_with_inclinations(single[0], problem.rays, problem.world_dirs), atol=1e-9
+    )
+    assert not np.allclose(single, mirrored, atol=1e-4)
 
 
 def test_an_unreadable_prior_fails_when_the_refiner_is_made(tmp_path, short_recording):

@@ -72,6 +72,10 @@ class RefinementConfig:
     prior_torso: str = "all"
     """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
     lateral trunk and pelvis left to the world landmarks), ``"none"``."""
+    prior_mirror: bool = True
+    """Read the prior on each frame and on its mirror image (left and right exchanged, ``x → −x``) and combine the
+    two readings (:func:`physiopose.engine.posture_prior.features.combine_mirrored`): a test-time use of the
+    body's symmetry that the network does not have exactly (docs/PRIOR.md). False: one reading."""
     prior_sigma: float = 0.2
     """σ_P: the prior's limb inclinations count with weight 1 / (1 + σ²/σ_P²), σ the network's own uncertainty of
     the inclination w_z ∈ [−1, 1]."""

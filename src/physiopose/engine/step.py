@@ -36,7 +36,7 @@ from physiopose.engine.cost import (
     visibility_weight,
 )
 from physiopose.engine.filtering import StreamingLowpass, sos_restart, sos_step
-from physiopose.engine.posture_prior.features import mlp_forward, prior_features
+from physiopose.engine.posture_prior.features import combine_mirrored, mirror_taps, mlp_forward, prior_features
 from physiopose.engine.scapulohumeral import torso_factors
 from physiopose.engine.skeleton import (
     BONE_TYPES,
@@ -133,6 +133,8 @@ class StepOptions(NamedTuple):
     """σ_P of the posture prior's weights ``c = ω / (1 + σ²/σ_P²)``."""
     prior_torso: int
     """Posture prior on the torso segments: 2 all, 1 the spine only, 0 none."""
+    prior_mirror: bool
+    """Read the prior on the frame and on its mirror image and combine the two (``RefinementConfig.prior_mirror``)."""
 
 
 PRIOR_TORSO = {"all": 2, "spine": 1, "none": 0}
@@ -171,6 +173,7 @@ def step_options(config: RefinementConfig, fps: float, camera: Camera, height_m:
         height=float(camera.height),
         prior_sigma=float(config.prior_sigma),
         prior_torso=PRIOR_TORSO[config.prior_torso],
+        prior_mirror=bool(config.prior_mirror),
     )
 
 
@@ -425,7 +428,9 @@ def _posture_prior(
     """Step 1b: this frame's relabelled joints, in focal-plane coordinates ``((x·W − c_x)/f_x, (y·H − c_y)/f_y)``,
     into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
-    predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive)."""
+    predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive); with ``prior_mirror``, the
+    frame and its mirror image through the network at once, combined by
+    :func:`physiopose.engine.posture_prior.features.combine_mirrored`."""
     offsets = prior.tap_offsets
     size = buf.shape[0]
     head = (int(sc.prior_head) + 1) % size
@@ -442,7 +447,12 @@ def _posture_prior(
     for k in range(offsets.shape[0]):
         back = min(offsets[k], int(count) - 1)
         taps[0, k] = buf[(head - back) % size]
-    mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
+    if not opts.prior_mirror:
+        mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
+        return mu[0], sigma[0]
+    both = np.concatenate((taps, mirror_taps(taps)))
+    mu, sigma = mlp_forward(prior_features(both), prior.weights, prior.biases, prior.mean, prior.std)
+    mu, sigma = combine_mirrored(mu[:1], sigma[:1], mu[1:], sigma[1:])
     return mu[0], sigma[0]
 
 

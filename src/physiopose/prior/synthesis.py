@@ -393,10 +393,12 @@ def synthesize(
     augment: bool = True,
     mix_arms: float = 0.0,
     arm_donors: tuple[list[np.ndarray], list[float]] | None = None,
+    scale_std: float = 0.06,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
     of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
-    random camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies`; with probability
+    random camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies` with ``scale_std``,
+    0 for mirrored bodies of the same proportions; with probability
     ``mix_arms``, the arms of another random frame: :func:`recombine_arms`, drawn from ``arm_donors``' sequences and
     frame rates if given, else from ``sequences``), and the true limb inclinations ``(n, 13)`` at that frame.
 
@@ -408,7 +410,7 @@ def synthesize(
         donors = _draw_frames(rng, d_seqs, d_fps, n, taps_s)
         joints = recombine_arms(joints, donors, rng.random(n) < mix_arms)
     if augment:
-        joints = augment_bodies(rng, joints)
+        joints = augment_bodies(rng, joints, scale_std)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])
     rot, t = random_cameras(rng, root)
     cam = np.einsum("nij,nkmj->nkmi", rot, joints) + t[:, None, None, :]

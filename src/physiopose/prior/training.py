@@ -37,6 +37,10 @@ class TrainingOptions:
     augment: bool = False
     """Mirrored and rescaled bodies (:func:`physiopose.prior.synthesis.augment_bodies`); off for the shipped prior
     (on S1 it cost 0.15° on the tuning takes and 0.08° on the held-out ones: docs/PRIOR.md)."""
+    augment_scale_std: float = 0.06
+    """With ``augment``: the segments' rescaling (0: mirrored bodies with their own proportions)."""
+    dropout: float = 0.0
+    """Dropout after each hidden layer while training (none at inference, where the layers are used as trained)."""
     mix_arms: float = 0.0
     """Share of samples given another frame's arms (:func:`physiopose.prior.synthesis.recombine_arms`)."""
 
@@ -77,14 +81,17 @@ def train(
     # standardisation from a first draw
     donors = None if arm_donors is None else (list(arm_donors[0]), list(arm_donors[1]))
     x0, _ = synthesize(
-        rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors
-    )
+        rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors,
+        options.augment_scale_std,
+    )  # fmt: skip
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
     layers: list = []
     prev = nf
     for h in options.hidden:
         layers += [torch.nn.Linear(prev, h), torch.nn.ReLU()]
+        if options.dropout > 0:
+            layers.append(torch.nn.Dropout(options.dropout))
         prev = h
     layers.append(torch.nn.Linear(prev, 2 * N_LIMBS))
     net = torch.nn.Sequential(*layers).float()
@@ -112,6 +119,7 @@ def train(
             options.augment,
             options.mix_arms,
             donors,
+            options.augment_scale_std,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
@@ -149,6 +157,8 @@ def train(
             "lr": options.lr,
             "seed": options.seed,
             "augment_bodies": options.augment,
+            "augment_scale_std": options.augment_scale_std,
+            "dropout": options.dropout,
             "mix_arms": options.mix_arms,
             "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),

@@ -62,16 +62,17 @@ def _world_inclinations(world: np.ndarray, focal_2d: np.ndarray) -> np.ndarray:
     return out
 
 
-def validate(prior: PosturePrior, camera_sequences: Sequence, fps: float = 60.0) -> dict:
+def validate(prior: PosturePrior, camera_sequences: Sequence, fps: float = 60.0, mirror: bool = True) -> dict:
     """Mean absolute inclination error (degrees) of the prior and of the world landmarks, pooled over frames and
-    limbs, and the share of limbs whose true ``w_z`` lies within the prior's ±σ; per limb as well."""
+    limbs, and the share of limbs whose true ``w_z`` lies within the prior's ±σ; per limb as well. ``mirror``: the
+    prior read as the engine reads it by default (``RefinementConfig.prior_mirror``), else one reading per frame."""
     err_p, err_w, within, sig = [], [], [], []
     for cs in camera_sequences:
         f2 = focal_of(cs.calibration.camera, cs.normalized[:, JOINTS, :2])
         ref = cs.reference[:, JOINTS]
         valid = np.isfinite(f2).all(axis=(1, 2)) & np.isfinite(ref).all(axis=(1, 2))
         taps = sequence_taps(f2, valid, tap_offsets(prior.taps_s, fps))
-        mu, sigma = prior.predict(np.ascontiguousarray(np.nan_to_num(taps[valid])))
+        mu, sigma = prior.predict(np.ascontiguousarray(np.nan_to_num(taps[valid])), mirror)
         truth = limb_inclinations(np.ascontiguousarray(points_from_joints(ref[valid])))
         world = _world_inclinations(cs.world[valid][:, JOINTS], f2[valid])
         deg = np.degrees
@@ -82,6 +83,7 @@ def validate(prior: PosturePrior, camera_sequences: Sequence, fps: float = 60.0)
     ep, ew = np.concatenate(err_p), np.concatenate(err_w)
     return {
         "camera_sequences": len(camera_sequences),
+        "mirror": mirror,
         "frames": int(len(ep)),
         "prior_inclination_error_deg": round(float(np.nanmean(ep)), 2),
         "world_inclination_error_deg": round(float(np.nanmean(ew)), 2),

@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from physiopose.engine.posture_prior.features import (
+    MIRROR_JOINTS,
+    MIRROR_LIMBS,
+    combine_mirrored,
     limb_inclinations,
+    mirror_taps,
     n_features,
     prior_features,
     sequence_taps,
@@ -73,3 +77,56 @@ def test_sequence_taps_hold_the_first_frame_after_a_gap():
     assert np.isnan(taps[3]).all()
     assert taps[5, :, 0, 0].tolist() == [5.0, 4.0]  # frame 3 is a gap: the run starts at 4
     assert taps[7, :, 0, 0].tolist() == [7.0, 5.0]
+
+
+
+def test_mirror_tables_exchange_left_and_right():
+    from physiopose.engine.skeleton import JOINTS, LANDMARK_NAMES
+
+    names = [LANDMARK_NAMES[j] for j in JOINTS]
+    assert names[MIRROR_JOINTS[names.index("left_wrist")]] == "right_wrist"
+    assert names[MIRROR_JOINTS[names.index("right_knee")]] == "left_knee"
+    limb = [n for n, _, _ in LIMBS]
+    assert limb[MIRROR_LIMBS[limb.index("left_forearm")]] == "right_forearm"
+    assert limb[MIRROR_LIMBS[limb.index("right_lateral_trunk")]] == "left_lateral_trunk"
+    assert limb[MIRROR_LIMBS[limb.index("spine")]] == "spine"
+    # right → left limbs mirror to left → right, which are not limbs of LIMBS
+    assert MIRROR_LIMBS[limb.index("pelvis")] == MIRROR_LIMBS[limb.index("shoulder_girdle")] == -1
+    valid = MIRROR_LIMBS >= 0
+    assert (MIRROR_LIMBS[MIRROR_LIMBS[valid]] == np.flatnonzero(valid)).all()
+
+
+def test_mirror_taps_negate_x_and_exchange_the_sides():
+    taps = np.random.default_rng(3).normal(size=(2, 3, N_JOINTS, 2))
+    m = mirror_taps(taps)
+    j = 4  # left wrist → the right wrist's slot
+    np.testing.assert_array_equal(m[:, :, MIRROR_JOINTS[j], 0], -taps[:, :, j, 0])
+    np.testing.assert_array_equal(m[:, :, MIRROR_JOINTS[j], 1], taps[:, :, j, 1])
+    np.testing.assert_array_equal(mirror_taps(m), taps)
+
+
+def test_a_mirrored_body_has_the_mirror_limbs_inclinations():
+    """The premise of combine_mirrored: the mirror image about the optical axis of a 3D body (x → −x, sides
+    exchanged) has, at limb MIRROR_LIMBS[l], limb l's inclination."""
+    rng = np.random.default_rng(4)
+    joints = rng.normal(0, 0.3, (5, N_JOINTS, 3)) + (0.4, -0.2, 3.5)
+    mirrored = np.empty_like(joints)  # slot MIRROR_JOINTS[j] holds joint j's image
+    mirrored[:, MIRROR_JOINTS] = joints * np.array([-1.0, 1.0, 1.0])
+    w = limb_inclinations(np.ascontiguousarray(points_from_joints(joints)))
+    wm = limb_inclinations(np.ascontiguousarray(points_from_joints(mirrored)))
+    valid = MIRROR_LIMBS >= 0
+    np.testing.assert_allclose(wm[:, MIRROR_LIMBS[valid]], w[:, valid], atol=1e-12)
+
+
+def test_combine_mirrored_by_hand():
+    """Limb 0 read as 0.2 ± 0.1 and (as its mirror image, limb 1 of the mirrored reading) 0.4 ± 0.2:
+    μ̄ = (0.2·100 + 0.4·25) / 125 = 0.24, σ̄² = 2/125 + 0.1² = 0.026; the pelvis keeps the first reading."""
+    mu, sigma = np.full((1, 13), 0.1), np.full((1, 13), 0.5)
+    mu_m, sigma_m = np.full((1, 13), -0.3), np.full((1, 13), 0.5)
+    mu[0, 0], sigma[0, 0], mu_m[0, MIRROR_LIMBS[0]], sigma_m[0, MIRROR_LIMBS[0]] = 0.2, 0.1, 0.4, 0.2
+    pelvis = [n for n, _, _ in LIMBS].index("pelvis")
+    out_mu, out_sigma = combine_mirrored(mu, sigma, mu_m, sigma_m)
+    assert out_mu[0, 0] == pytest.approx(0.24)
+    assert out_sigma[0, 0] == pytest.approx(np.sqrt(0.026))
+    assert out_mu[0, pelvis] == 0.1 and out_sigma[0, pelvis] == 0.5
+    assert out_mu[0, 2] == pytest.approx(-0.1) and out_sigma[0, 2] == pytest.approx(np.sqrt(0.25 + 0.04))

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from physiopose.engine.skeleton import J_L_HIP, J_R_HIP, LIMB_PAIRS, N_JOINTS, N_LIMBS
+from physiopose.engine.skeleton import J_L_HIP, J_R_HIP, JOINTS, LANDMARK_NAMES, LIMB_PAIRS, LIMBS, N_JOINTS, N_LIMBS
 
 TAPS_S: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4)
 """Delays (seconds) of the frames the prior sees: the current one and four before it (0.4 s of context)."""
@@ -113,9 +113,76 @@ def mlp_forward(x: np.ndarray, weights, biases, mean: np.ndarray, std: np.ndarra
     return mu, sigma
 
 
+def _mirror_name(name: str) -> str:
+    return name.replace("left", "\0").replace("right", "left").replace("\0", "right")
+
+
+MIRROR_JOINTS = np.array(
+    [[LANDMARK_NAMES[j] for j in JOINTS].index(_mirror_name(LANDMARK_NAMES[j])) for j in JOINTS], dtype=np.int64
+)
+"""(12,) the joint that is each joint's mirror image (left ↔ right)."""
+_LIMB_NAMES = [name for name, _, _ in LIMBS]
+MIRROR_LIMBS = np.array(
+    [
+        _LIMB_NAMES.index(_mirror_name(name)) if tuple(LIMB_PAIRS[_LIMB_NAMES.index(_mirror_name(name))])
+        == (MIRROR_JOINTS[a] if a < N_JOINTS else a, MIRROR_JOINTS[b] if b < N_JOINTS else b) else -1
+        for name, a, b in LIMBS
+    ],
+    dtype=np.int64,
+)
+"""(13,) the limb that is each limb's mirror image, −1 where it is not a limb of :data:`LIMBS` (the pelvis and the
+shoulder girdle, right → left, mirror to left → right: their inclination is taken at the other end's line of
+sight)."""
+
+
+@numba.njit(cache=True)
+def mirror_taps(taps: np.ndarray) -> np.ndarray:
+    """``(N, K, 12, 2)`` focal-plane joints → their mirror image ``(N, K, 12, 2)``: ``x → −x`` (a mirror about the
+    optical axis, which a pinhole camera maps to the same image mirrored) with left and right joints exchanged."""
+    out = np.empty_like(taps)
+    for i in range(taps.shape[0]):
+        for k in range(taps.shape[1]):
+            for j in range(N_JOINTS):
+                out[i, k, MIRROR_JOINTS[j], 0] = -taps[i, k, j, 0]
+                out[i, k, MIRROR_JOINTS[j], 1] = taps[i, k, j, 1]
+    return out
+
+
+@numba.njit(cache=True)
+def combine_mirrored(
+    mu: np.ndarray, sigma: np.ndarray, mu_m: np.ndarray, sigma_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""The prior's two readings of frames, as seen (μ, σ ``(N, 13)``) and mirrored (μ', σ' ``(N, 13)``, the
+    network's outputs for :func:`mirror_taps` of the same taps), → one (μ, σ) ``(N, 13)``.
+
+    A mirror about the optical axis keeps every dot product, so limb ``MIRROR_LIMBS[l]`` of the mirrored body has
+    limb ``l``'s inclination ``w_z``. The two readings of a limb are combined by precision (inverse variance), and
+    their disagreement is added to the uncertainty::
+
+        μ̄ = (μ/σ² + μ'/σ'²) / (1/σ² + 1/σ'²),    σ̄² = 2 / (1/σ² + 1/σ'²) + ((μ − μ') / 2)²
+
+    (``μ'``, ``σ'`` those of limb ``MIRROR_LIMBS[l]``). Limbs without a mirror image (−1) keep the first reading.
+    """
+    out_mu = mu.copy()
+    out_sigma = sigma.copy()
+    for i in range(mu.shape[0]):
+        for li in range(N_LIMBS):
+            m = MIRROR_LIMBS[li]
+            if m < 0:
+                continue
+            p1, p2 = 1.0 / sigma[i, li] ** 2, 1.0 / sigma_m[i, m] ** 2
+            out_mu[i, li] = (mu[i, li] * p1 + mu_m[i, m] * p2) / (p1 + p2)
+            out_sigma[i, li] = np.sqrt(2.0 / (p1 + p2) + (0.5 * (mu[i, li] - mu_m[i, m])) ** 2)
+    return out_mu, out_sigma
+
+
 __all__ = [
+    "MIRROR_JOINTS",
+    "MIRROR_LIMBS",
     "TAPS_S",
+    "combine_mirrored",
     "limb_inclinations",
+    "mirror_taps",
     "mlp_forward",
     "n_features",
     "prior_features",

@@ -28,7 +28,7 @@ import numpy as np
 
 from physiopose.engine.skeleton import N_LIMBS
 
-from .features import mlp_forward, n_features, prior_features
+from .features import combine_mirrored, mirror_taps, mlp_forward, n_features, prior_features
 
 FORMAT = "physiopose-posture-prior/1"
 DEFAULT_PRIOR = "default"
@@ -62,12 +62,18 @@ class PosturePrior:
             raise ValueError(f"features must be (N, {self.n_features}), got {x.shape}")
         return mlp_forward(x, self.weights, self.biases, self.mean, self.std)
 
-    def predict(self, taps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(N, K, 12, 2)`` focal-plane joints (tap 0 current) → (μ, σ) ``(N, 13)``."""
+    def predict(self, taps: np.ndarray, mirror: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, K, 12, 2)`` focal-plane joints (tap 0 current) → (μ, σ) ``(N, 13)``; with ``mirror``, the taps and
+        their mirror image combined as the engine does with ``RefinementConfig.prior_mirror``
+        (:func:`physiopose.engine.posture_prior.features.combine_mirrored`)."""
         taps = np.ascontiguousarray(np.asarray(taps, dtype=np.float64))
         if taps.ndim != 4 or taps.shape[1:] != (len(self.taps_s), 12, 2):
             raise ValueError(f"taps must be (N, {len(self.taps_s)}, 12, 2), got {taps.shape}")
-        return self.predict_features(prior_features(taps))
+        mu, sigma = self.predict_features(prior_features(taps))
+        if not mirror:
+            return mu, sigma
+        mu_m, sigma_m = self.predict_features(prior_features(mirror_taps(taps)))
+        return combine_mirrored(mu, sigma, mu_m, sigma_m)
 
     def save(self, path: str | Path) -> Path:
         """Write the ``.npz`` (module docstring); returns the path."""
