@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         default=False,
         help="mirrored and rescaled bodies (off for the shipped prior, which was made with --no-augment)",
     )
-    ap.add_argument("--augment-scale", type=float, default=0.06, help="with --augment: segment rescaling std (0: mirror only)")
+    ap.add_argument("--augment-scale", type=float, default=0.06, help="with --augment: segment rescaling (0: mirror)")
     ap.add_argument("--dropout", type=float, default=0.0, help="dropout after each hidden layer while training")
     ap.add_argument("--mix-arms", type=float, default=0.5, help="share of samples given another frame's arms")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")

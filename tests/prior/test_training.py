@@ -4,6 +4,7 @@ where it is not installed; the runtime never needs it)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -24,6 +25,21 @@ def test_trained_prior_runs_in_numpy_as_in_pytorch(tmp_path, synthetic_mocap):
     np.testing.assert_allclose(mu, back.test_mu, atol=1e-5)
     np.testing.assert_allclose(sigma, back.test_sigma, rtol=1e-5, atol=1e-6)
     assert back.meta["seed"] == 3 and back.meta["hidden"] == [16, 16]
+
+
+def test_dropout_is_for_training_only(synthetic_mocap):
+    """With dropout the exported layers are the trained ones (no dropout layer, no rescaling) and run in NumPy as
+    PyTorch's evaluation mode does."""
+    from physiopose.prior.training import TrainingOptions, train
+
+    opts = TrainingOptions(hidden=(16, 16), rounds=1, samples_per_round=4096, epochs_per_round=1, batch=256)
+    opts = replace(opts, dropout=0.3)
+    prior = train([synthetic_mocap], [30.0], ErrorModel.none(), opts, {"licence": "test"}, log=lambda _: None)
+    assert [w.shape for w in prior.weights] == [(prior.n_features, 16), (16, 16), (16, 26)]
+    mu, sigma = prior.predict_features(prior.test_x)
+    np.testing.assert_allclose(mu, prior.test_mu, atol=1e-5)
+    np.testing.assert_allclose(sigma, prior.test_sigma, rtol=1e-5, atol=1e-6)
+    assert prior.meta["dropout"] == 0.3
 
 
 def test_prior_train_command_on_a_trc_file(tmp_path, synthetic_mocap):

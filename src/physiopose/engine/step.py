@@ -429,8 +429,8 @@ def _posture_prior(
     into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
     predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive); with ``prior_mirror``, the
-    frame and its mirror image through the network at once, combined by
-    :func:`physiopose.engine.posture_prior.features.combine_mirrored`."""
+    frame and its mirror image through the network, combined by
+    :func:`physiopose.engine.posture_prior.features.combine_mirrored`; each a forward pass of its own."""
     offsets = prior.tap_offsets
     size = buf.shape[0]
     head = (int(sc.prior_head) + 1) % size
@@ -450,9 +450,10 @@ def _posture_prior(
     if not opts.prior_mirror:
         mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
         return mu[0], sigma[0]
-    both = np.concatenate((taps, mirror_taps(taps)))
-    mu, sigma = mlp_forward(prior_features(both), prior.weights, prior.biases, prior.mean, prior.std)
-    mu, sigma = combine_mirrored(mu[:1], sigma[:1], mu[1:], sigma[1:])
+    # one row at a time: BLAS multiplies a single row ~8x faster than two (a vector product; measured 28 vs 218 µs)
+    mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
+    mu_m, sigma_m = mlp_forward(prior_features(mirror_taps(taps)), prior.weights, prior.biases, prior.mean, prior.std)
+    mu, sigma = combine_mirrored(mu, sigma, mu_m, sigma_m)
     return mu[0], sigma[0]
 
 

@@ -79,7 +79,6 @@ def test_sequence_taps_hold_the_first_frame_after_a_gap():
     assert taps[7, :, 0, 0].tolist() == [7.0, 5.0]
 
 
-
 def test_mirror_tables_exchange_left_and_right():
     from physiopose.engine.skeleton import JOINTS, LANDMARK_NAMES
 

@@ -20,6 +20,10 @@ deviation ``σ`` of that prediction::
 with ``MLP`` = affine layers with ReLU between them, inputs standardised by the training set's mean and standard
 deviation. Trained by :mod:`physiopose.prior.training` with the Gaussian negative log-likelihood, so ``σ`` is large
 where the 2D does not tell the depth (a limb across the line of sight's two branches) and small where it does.
+
+**Mirror image.** The engine reads the network twice per frame (``RefinementConfig.prior_mirror``): on the taps
+and on their mirror image about the optical axis (:func:`mirror_taps`), whose limb ``MIRROR_LIMBS[l]`` has limb
+``l``'s inclination; :func:`combine_mirrored` makes one (μ, σ) of the two readings.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from physiopose.engine.skeleton import J_L_HIP, J_R_HIP, JOINTS, LANDMARK_NAMES, LIMB_PAIRS, LIMBS, N_JOINTS, N_LIMBS
+from physiopose.engine.skeleton import J_L_HIP, J_R_HIP, JOINTS, LANDMARK_NAMES, LIMB_PAIRS, N_JOINTS, N_LIMBS
 
 TAPS_S: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4)
 """Delays (seconds) of the frames the prior sees: the current one and four before it (0.4 s of context)."""
@@ -121,13 +125,15 @@ MIRROR_JOINTS = np.array(
     [[LANDMARK_NAMES[j] for j in JOINTS].index(_mirror_name(LANDMARK_NAMES[j])) for j in JOINTS], dtype=np.int64
 )
 """(12,) the joint that is each joint's mirror image (left ↔ right)."""
-_LIMB_NAMES = [name for name, _, _ in LIMBS]
+
+
+def _mirror_point(p: int) -> int:
+    return int(MIRROR_JOINTS[p]) if p < N_JOINTS else p  # the shoulder and hip mid-points are their own images
+
+
+_PAIRS = [(int(a), int(b)) for a, b in LIMB_PAIRS]
 MIRROR_LIMBS = np.array(
-    [
-        _LIMB_NAMES.index(_mirror_name(name)) if tuple(LIMB_PAIRS[_LIMB_NAMES.index(_mirror_name(name))])
-        == (MIRROR_JOINTS[a] if a < N_JOINTS else a, MIRROR_JOINTS[b] if b < N_JOINTS else b) else -1
-        for name, a, b in LIMBS
-    ],
+    [_PAIRS.index(m) if (m := (_mirror_point(a), _mirror_point(b))) in _PAIRS else -1 for a, b in _PAIRS],
     dtype=np.int64,
 )
 """(13,) the limb that is each limb's mirror image, −1 where it is not a limb of :data:`LIMBS` (the pelvis and the
