@@ -306,6 +306,20 @@ def test_no_prior_is_the_engine_without_the_prior_term(short_recording):
     assert not np.allclose(none.camera_frame, with_prior.camera_frame, atol=1e-4)
 
 
+def test_the_bone_factor_scales_j_b_only_while_the_prior_is_on(short_recording):
+    """``prior_bone_factor`` f with the prior is ``w_bone`` × f (bit for bit); without the prior it does nothing."""
+    rec = short_recording
+    args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    cfg = pp.RefinementConfig
+    factor = pp.refine_sequence(*args, config=cfg(w_bone=80.0, prior_bone_factor=2.0))
+    product = pp.refine_sequence(*args, config=cfg(w_bone=160.0, prior_bone_factor=1.0))
+    assert np.array_equal(factor.camera_frame, product.camera_frame)
+    off = [pp.refine_sequence(*args, config=cfg(prior="none", prior_bone_factor=f)) for f in (2.0, 1.0)]
+    assert np.array_equal(off[0].camera_frame, off[1].camera_frame)
+    unscaled = pp.refine_sequence(*args, config=cfg(w_bone=80.0, prior_bone_factor=1.0))
+    assert not np.allclose(factor.camera_frame, unscaled.camera_frame, atol=1e-6)
+
+
 def test_the_world_factor_scales_j_w_only_while_the_prior_is_on(short_recording):
     """``prior_world_factor`` f with the prior is ``w_world`` × f (bit for bit); without the prior it does nothing."""
     rec = short_recording

@@ -69,6 +69,9 @@ class RefinementConfig:
     """Factor on w_W while the prior is on: the prior's J_P takes over most of the world landmarks' J_W (the world
     landmarks add little beside the prior; docs/DECISIONS.md, docs/PRIOR.md). Without the prior w_W applies
     unchanged."""
+    prior_bone_factor: float = 2.0
+    """Factor on w_B while the prior is on: the prior pulls limbs out of the image plane, and the fixed bones' J_B
+    holds their lengths against it (docs/DECISIONS.md). Without the prior w_B applies unchanged."""
     prior_torso: str = "all"
     """Which torso segments the prior's J_P acts on: ``"all"``, ``"spine"`` (the spine only; shoulder girdle,
     lateral trunk and pelvis left to the world landmarks), ``"none"``."""

@@ -350,7 +350,9 @@ class Refiner:
         if self.prior is None:
             self._weights = weights._replace(w_prior=0.0)
         else:
-            self._weights = weights._replace(w_world=weights.w_world * config.prior_world_factor)
+            self._weights = weights._replace(
+                w_world=weights.w_world * config.prior_world_factor, w_bone=weights.w_bone * config.prior_bone_factor
+            )
         self._options: StepOptions | None = None  # set once the camera is known
 
     @property

@@ -259,7 +259,7 @@ def run_methods(
     out["refined_reused"] = res2.world
     no_prior = (config or DEFAULT_CONFIG).with_(prior="none")
     out["refined_no_prior"] = timed(
-        "refined_no_prior", lambda: refine_sequence(seq.normalized, w, seq.visibility, config=no_prior, **kw)
+        "refined_no_prior", lambda: refine_sequence(seq.normalized, w, seq.visibility, **{**kw, "config": no_prior})
     ).world
     info = {
         "ratios_reset": res.bone_ratios,
