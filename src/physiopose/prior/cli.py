@@ -126,8 +126,9 @@ def info_command(
         data = prior.meta.get("training_data", [])
         typer.echo(f"training data: {len(data)} sequences, {sum(d.get('frames', 0) for d in data)} frames")
         for split, fig in prior.meta.get("validation", {}).items():
+            reading = "read as seen and mirrored" if fig.get("mirror") else "one reading per frame"
             typer.echo(
-                f"validation ({split}, {fig['camera_sequences']} camera-sequences): limb inclination error "
+                f"validation ({split}, {fig['camera_sequences']} camera-sequences, {reading}): limb inclination error "
                 f"{fig['prior_inclination_error_deg']}° (BlazePose's world landmarks "
                 f"{fig['world_inclination_error_deg']}°)"
             )

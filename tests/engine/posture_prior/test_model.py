@@ -21,8 +21,10 @@ def test_shipped_prior_states_its_licence_and_data():
     meta = load_prior().meta
     assert "research use only" in meta["licence"]
     assert meta["training_data"] and all(d["sha256"] for d in meta["training_data"])
-    subjects = {d["name"].split("/")[1] for d in meta["training_data"]}
-    assert subjects == {"S3", "S4", "S5"}  # only the training subjects, by name
+    tc = [d["name"] for d in meta["training_data"] if d["name"].startswith("TotalCapture/")]
+    assert {name.split("/")[1] for name in tc} == {"S3", "S4", "S5"}  # only the training subjects, by name
+    others = {d["name"].split("/")[0] for d in meta["training_data"] if not d["name"].startswith("TotalCapture/")}
+    assert others == {"CMU"} and "CMU Graphics Lab" in meta["licence"]  # the arms' donors, named in the licence
 
 
 def test_round_trip(tmp_path, tiny_prior):
