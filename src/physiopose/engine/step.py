@@ -430,7 +430,7 @@ def _posture_prior(
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
     predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive); with ``prior_mirror``, the
     frame and its mirror image through the network, combined by
-    :func:`physiopose.engine.posture_prior.features.combine_mirrored`; each a forward pass of its own."""
+    :func:`physiopose.engine.posture_prior.features.combine_mirrored`."""
     offsets = prior.tap_offsets
     size = buf.shape[0]
     head = (int(sc.prior_head) + 1) % size
@@ -450,10 +450,9 @@ def _posture_prior(
     if not opts.prior_mirror:
         mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
         return mu[0], sigma[0]
-    # one row at a time: BLAS multiplies a single row ~8x faster than two (a vector product; measured 28 vs 218 µs)
-    mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
-    mu_m, sigma_m = mlp_forward(prior_features(mirror_taps(taps)), prior.weights, prior.biases, prior.mean, prior.std)
-    mu, sigma = combine_mirrored(mu, sigma, mu_m, sigma_m)
+    both = np.concatenate((taps, mirror_taps(taps)))  # one pass over the weights for both rows
+    mu, sigma = mlp_forward(prior_features(both), prior.weights, prior.biases, prior.mean, prior.std)
+    mu, sigma = combine_mirrored(mu[:1], sigma[:1], mu[1:], sigma[1:])
     return mu[0], sigma[0]
 
 
