@@ -62,3 +62,22 @@ def test_a_missing_frame_resets_the_streams_named_scalars_but_not_the_scale():
     reset = {"has_prev", "filter_started", "run_upper", "run_lower", "prior_count"}
     assert {n for n in STREAM_SCALARS.names if sc[n][0] == 0.0} == reset
     assert all(sc[n][0] == 3.0 for n in set(STREAM_SCALARS.names) - reset)  # the world scale, pairs, ring head kept
+
+
+def test_rate_targets_are_angles_between_limbs(short_recording):
+    """J_R's targets α' + Δ^W α are clipped to [0, π]: on the synthetic person's 10th frame the left knee's would be
+    −11° (the world landmarks straighten it by more than it was bent), which pinned the knee straight at the angle's
+    non-differentiable point and kept the solver from converging (tests/engine/test_solver.py)."""
+    import physiopose as pp
+
+    rec = short_recording
+    refiner = pp.Refiner(rec.camera, rec.fps)
+    targets = []
+    for t in range(30):
+        problem, _ = refiner.setup(rec.normalized[t], rec.world[t], rec.visibility[t])
+        targets.append(problem.rate_targets)
+        refiner.step(rec.normalized[t], rec.world[t], rec.visibility[t])
+    targets = np.array(targets)
+    finite = targets[np.isfinite(targets)]
+    assert finite.size and finite.min() >= 0.0 and finite.max() <= np.pi
+    assert targets[9, 4] == 0.0  # the left knee's (ANGLE_LIMB_PAIRS order: elbows, shoulders, knees, hips)

@@ -164,7 +164,8 @@ class FrameProblem(NamedTuple):
 
     Shapes: rays (12,3) unit; sight_a (12,) = λ3·f(v); sight_rho (12,); world_dirs (13,3) unit;
     limb_w (13,); world_angles (13,13) radians; bone_target (9,); bone_gain (9,); torso_target (4,);
-    torso_gain (4,); rate_targets (8,) radians, α' + (^Wα − ^Wα') per body angle (NaN: none, e.g. a first frame);
+    torso_gain (4,); rate_targets (8,) radians, α' + (^Wα − ^Wα') per body angle, clipped to [0, π] (NaN: none,
+    e.g. a first frame);
     prior_dirs (13,3) unit, the posture prior's limb directions ^P k; prior_w (13,) their weights c_i (zeros
     without a prior); weights the stream's :class:`CostWeights`; s_target the gauge's ``S_target`` (metres).
     """

@@ -596,9 +596,10 @@ def _problem(
     rate_targets = np.full(n_pairs, np.nan)
     if sc.has_pairs != 0.0 and sc.has_prev != 0.0:
         for k in range(n_pairs):
-            rate_targets[k] = prev_pairs[0, k] + agreed_change(
-                filt_pairs[k] - prev_pairs[1, k], raw_pairs[k] - prev_pairs[2, k]
-            )
+            target = prev_pairs[0, k] + agreed_change(filt_pairs[k] - prev_pairs[1, k], raw_pairs[k] - prev_pairs[2, k])
+            # an angle between two limbs lies in [0, π]: a target beyond would pin it to 0 (or π), where it is not
+            # differentiable (a straight knee held straight by J_R, a kink the solver cannot converge at)
+            rate_targets[k] = min(max(target, 0.0), np.pi)
     sight_a = np.empty(N_JOINTS)
     for j in range(N_JOINTS):
         sight_a[j] = opts.lambda3 * visibility_weight(vj[j], opts.lambda4)
