@@ -61,7 +61,8 @@ class RefinementConfig:
     prior: str = "default"
     """The learnt posture prior (:mod:`physiopose.prior`): ``"default"`` (the one shipped in
     ``physiopose/data/prior/``), a ``.npz`` file of ``physiopose prior train``, or ``"none"`` (the engine without
-    it, bit for bit as before the prior existed; ``--prior none`` on the command line)."""
+    it, bit for bit as before the prior existed but for J_R's targets clipped to [0, π] on 2026-12-24; ``--prior none``
+    on the command line)."""
     w_prior: float = 3.0
     """w_P: weight of the posture prior's term J_P (beyond the paper; :mod:`physiopose.engine.cost`). 0 switches it off,
     like ``prior="none"``."""
