@@ -306,31 +306,24 @@ def test_no_prior_is_the_engine_without_the_prior_term(short_recording):
     assert not np.allclose(none.camera_frame, with_prior.camera_frame, atol=1e-4)
 
 
-def test_the_bone_factor_scales_j_b_only_while_the_prior_is_on(short_recording):
-    """``prior_bone_factor`` f with the prior is ``w_bone`` × f (bit for bit); without the prior it does nothing."""
+@pytest.mark.parametrize(
+    ("weight", "factor", "value", "f"),
+    [("w_world", "prior_world_factor", 0.8, 0.5), ("w_bone", "prior_bone_factor", 80.0, 2.0)],
+)
+def test_a_prior_factor_scales_its_weight_only_while_the_prior_is_on(short_recording, weight, factor, value, f):
+    """``prior_world_factor`` / ``prior_bone_factor`` f with the prior is ``w_world`` / ``w_bone`` × f (bit for bit);
+    without the prior it does nothing."""
     rec = short_recording
     args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
     cfg = pp.RefinementConfig
-    factor = pp.refine_sequence(*args, config=cfg(w_bone=80.0, prior_bone_factor=2.0))
-    product = pp.refine_sequence(*args, config=cfg(w_bone=160.0, prior_bone_factor=1.0))
-    assert np.array_equal(factor.camera_frame, product.camera_frame)
-    off = [pp.refine_sequence(*args, config=cfg(prior="none", prior_bone_factor=f)) for f in (2.0, 1.0)]
+    scaled = pp.refine_sequence(*args, config=cfg(**{weight: value, factor: f}))
+    product = pp.refine_sequence(*args, config=cfg(**{weight: value * f, factor: 1.0}))
+    assert np.array_equal(scaled.camera_frame, product.camera_frame)
+    off = [pp.refine_sequence(*args, config=cfg(prior="none", **{factor: g})) for g in (f, 1.0)]
     assert np.array_equal(off[0].camera_frame, off[1].camera_frame)
-    unscaled = pp.refine_sequence(*args, config=cfg(w_bone=80.0, prior_bone_factor=1.0))
-    assert not np.allclose(factor.camera_frame, unscaled.camera_frame, atol=1e-6)
-
-
-def test_the_world_factor_scales_j_w_only_while_the_prior_is_on(short_recording):
-    """``prior_world_factor`` f with the prior is ``w_world`` × f (bit for bit); without the prior it does nothing."""
-    rec = short_recording
-    args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
-    cfg = pp.RefinementConfig
-    factor = pp.refine_sequence(*args, config=cfg(w_world=0.8, prior_world_factor=0.5))
-    product = pp.refine_sequence(*args, config=cfg(w_world=0.4, prior_world_factor=1.0))
-    assert np.array_equal(factor.camera_frame, product.camera_frame)
-    off = [pp.refine_sequence(*args, config=cfg(prior="none", prior_world_factor=f)) for f in (0.3, 1.0)]
-    assert np.array_equal(off[0].camera_frame, off[1].camera_frame)
-    assert not np.allclose(factor.camera_frame, off[0].camera_frame, atol=1e-4)
+    assert not np.allclose(scaled.camera_frame, off[0].camera_frame, atol=1e-4)
+    unscaled = pp.refine_sequence(*args, config=cfg(**{weight: value, factor: 1.0}))
+    assert not np.allclose(scaled.camera_frame, unscaled.camera_frame, atol=1e-6)
 
 
 @pytest.mark.parametrize("t", [3, 17, 27], ids=["warm-up", "steady", "after-gap"])
@@ -357,10 +350,9 @@ def test_streamed_prior_sees_the_causal_taps_of_the_recording(short_recording, t
     taps = sequence_taps(focal, valid, tap_offsets(prior.taps_s, rec.fps))[t : t + 1]
     mu, sigma = prior.predict(taps, mirror=True)  # as RefinementConfig.prior_mirror reads it
     expected = directions_with_inclinations(mu[0], problem.rays, problem.world_dirs)
-    # float32 layers: the step runs the frame and its mirror image as one 2-row product, predict() as two
-    np.testing.assert_allclose(problem.prior_dirs, expected, atol=1e-6)
+    np.testing.assert_allclose(problem.prior_dirs, expected, atol=1e-9)
     c = pp.RefinementConfig().prior_sigma
-    np.testing.assert_allclose(problem.prior_w, problem.limb_w / (1 + sigma[0] ** 2 / c**2), rtol=1e-5)
+    np.testing.assert_allclose(problem.prior_w, problem.limb_w / (1 + sigma[0] ** 2 / c**2), rtol=1e-9)
 
 
 def test_prior_mirror_off_reads_the_network_once(short_recording):

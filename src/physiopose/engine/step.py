@@ -36,7 +36,7 @@ from physiopose.engine.cost import (
     visibility_weight,
 )
 from physiopose.engine.filtering import StreamingLowpass, sos_restart, sos_step
-from physiopose.engine.posture_prior.features import combine_mirrored, mirror_taps, mlp_forward, prior_features
+from physiopose.engine.posture_prior.features import read_prior
 from physiopose.engine.scapulohumeral import torso_factors
 from physiopose.engine.skeleton import (
     BONE_TYPES,
@@ -428,9 +428,8 @@ def _posture_prior(
     """Step 1b: this frame's relabelled joints, in focal-plane coordinates ``((x·W − c_x)/f_x, (y·H − c_y)/f_y)``,
     into the ring buffer; with the prior ``active``, its taps (``t − offset_k`` frames, held at the oldest frame
     since the last gap) through the network (:mod:`physiopose.engine.posture_prior.features`). Returns the limbs'
-    predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive); with ``prior_mirror``, the
-    frame and its mirror image through the network, combined by
-    :func:`physiopose.engine.posture_prior.features.combine_mirrored`."""
+    predicted inclinations μ and uncertainties σ (13,) each (σ = ∞ when inactive), read as seen and, with
+    ``prior_mirror``, mirrored (:func:`physiopose.engine.posture_prior.features.read_prior`)."""
     offsets = prior.tap_offsets
     size = buf.shape[0]
     head = (int(sc.prior_head) + 1) % size
@@ -447,12 +446,7 @@ def _posture_prior(
     for k in range(offsets.shape[0]):
         back = min(offsets[k], int(count) - 1)
         taps[0, k] = buf[(head - back) % size]
-    if not opts.prior_mirror:
-        mu, sigma = mlp_forward(prior_features(taps), prior.weights, prior.biases, prior.mean, prior.std)
-        return mu[0], sigma[0]
-    both = np.concatenate((taps, mirror_taps(taps)))  # one pass over the weights for both rows
-    mu, sigma = mlp_forward(prior_features(both), prior.weights, prior.biases, prior.mean, prior.std)
-    mu, sigma = combine_mirrored(mu[:1], sigma[:1], mu[1:], sigma[1:])
+    mu, sigma = read_prior(taps, prior.weights, prior.biases, prior.mean, prior.std, opts.prior_mirror)
     return mu[0], sigma[0]
 
 

@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from physiopose.engine.posture_prior.features import limb_inclinations, prior_features
+from physiopose.engine.posture_prior.features import MIRROR_JOINTS, limb_inclinations, prior_features
 from physiopose.engine.skeleton import (
     J_L_HIP,
     J_L_SHOULDER,
@@ -262,11 +262,6 @@ def _rot_z(a):
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-_MIRROR = np.array(
-    [J_R_SHOULDER, J_L_SHOULDER, _J[R_ELBOW], _J[L_ELBOW], _J[R_WRIST], _J[L_WRIST], J_R_HIP, J_L_HIP, _J[R_KNEE],
-     _J[L_KNEE], _J[R_ANKLE], _J[L_ANKLE]]
-)  # fmt: skip
-"""Joint index of each joint's mirror image (left ↔ right)."""
 _CHAINS = (
     # (parent, child, scale group) in the order the chain is rebuilt; -1 is the hip mid-point
     (-1, J_L_HIP, 0), (-1, J_R_HIP, 0), (-1, J_L_SHOULDER, 1), (-1, J_R_SHOULDER, 1),
@@ -299,7 +294,7 @@ def augment_bodies(rng: np.random.Generator, joints: np.ndarray, scale_std: floa
     n = joints.shape[0]
     out = joints.copy()
     flip = rng.random(n) < 0.5
-    out[flip] = out[flip][:, :, _MIRROR] * np.array([-1.0, 1.0, 1.0])
+    out[flip] = out[flip][:, :, MIRROR_JOINTS] * np.array([-1.0, 1.0, 1.0])
     scale = np.clip(rng.normal(1.0, scale_std, (n, 10)), 0.8, 1.2)
     return _rescaled(out, scale[:, None, _GROUPS])
 

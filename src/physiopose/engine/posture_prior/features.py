@@ -39,6 +39,8 @@ TAPS_S: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4)
 LIMB_A = np.ascontiguousarray(LIMB_PAIRS[:, 0])
 LIMB_B = np.ascontiguousarray(LIMB_PAIRS[:, 1])
 LOGVAR_MIN, LOGVAR_MAX = -12.0, 4.0
+AFFINE_BLOCK = 8
+"""Rows :func:`affine` takes together: their outputs stay in the first-level cache while the weights stream past."""
 
 
 def n_features(n_taps: int) -> int:
@@ -99,21 +101,23 @@ def limb_inclinations(points_cam: np.ndarray) -> np.ndarray:
 @numba.njit(cache=True, fastmath=True)
 def affine(h: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``h @ w + b`` for ``(N, in)`` float32 rows, ``(in, out)`` weights and ``(out,)`` biases, as a sum of the
-    weight rows that ``h`` does not zero (after a ReLU about half are zero, and their rows are skipped), every
-    weight row read once for all ``N`` rows. For the one or two rows of the per-frame step this is faster than BLAS
-    (1 row 19 µs against 43 µs, 2 rows 30 µs against 322 µs, the shipped four-layer prior on one core), whose
-    matrix product has a large fixed cost for a few rows."""
+    weight rows that ``h`` does not zero (after a ReLU about half are zero, and their rows are skipped), in blocks
+    of :data:`AFFINE_BLOCK` rows that read each weight row once. For the one or two rows of the per-frame step this
+    is faster than BLAS (1 row 19 µs against 43 µs, 2 rows 30 µs against 322 µs, the shipped four-layer prior on
+    one core), whose matrix product has a large fixed cost for a few rows."""
     n, n_in = h.shape
     n_out = w.shape[1]
     out = np.empty((n, n_out), dtype=np.float32)
     for i in range(n):
         out[i, :] = b
-    for k in range(n_in):
-        for i in range(n):
-            hk = h[i, k]
-            if hk != 0.0:
-                for j in range(n_out):  # an explicit loop: no temporary array, vectorised by LLVM
-                    out[i, j] += hk * w[k, j]
+    for start in range(0, n, AFFINE_BLOCK):
+        stop = min(start + AFFINE_BLOCK, n)
+        for k in range(n_in):
+            for i in range(start, stop):
+                hk = h[i, k]
+                if hk != 0.0:
+                    for j in range(n_out):  # an explicit loop: no temporary array, vectorised by LLVM
+                        out[i, j] += hk * w[k, j]
     return out
 
 
@@ -204,6 +208,21 @@ def combine_mirrored(
     return out_mu, out_sigma
 
 
+@numba.njit(cache=True)
+def read_prior(
+    taps: np.ndarray, weights, biases, mean: np.ndarray, std: np.ndarray, mirror: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, K, 12, 2)`` focal-plane taps → (μ, σ) ``(N, 13)``: the network on :func:`prior_features`, and with
+    ``mirror`` also on the mirror image (:func:`mirror_taps`, in the same pass over the weights), the two readings
+    combined by :func:`combine_mirrored`. What the compiled step and
+    :meth:`physiopose.engine.posture_prior.model.PosturePrior.predict` both run."""
+    if not mirror:
+        return mlp_forward(prior_features(taps), weights, biases, mean, std)
+    n = taps.shape[0]
+    mu, sigma = mlp_forward(prior_features(np.concatenate((taps, mirror_taps(taps)))), weights, biases, mean, std)
+    return combine_mirrored(mu[:n], sigma[:n], mu[n:], sigma[n:])
+
+
 __all__ = [
     "MIRROR_JOINTS",
     "MIRROR_LIMBS",
@@ -215,6 +234,7 @@ __all__ = [
     "mlp_forward",
     "n_features",
     "prior_features",
+    "read_prior",
 ]
 
 

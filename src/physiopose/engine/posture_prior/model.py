@@ -28,7 +28,7 @@ import numpy as np
 
 from physiopose.engine.skeleton import N_LIMBS
 
-from .features import combine_mirrored, mirror_taps, mlp_forward, n_features, prior_features
+from .features import mlp_forward, n_features, read_prior
 
 FORMAT = "physiopose-posture-prior/1"
 DEFAULT_PRIOR = "default"
@@ -64,16 +64,12 @@ class PosturePrior:
 
     def predict(self, taps: np.ndarray, mirror: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(N, K, 12, 2)`` focal-plane joints (tap 0 current) → (μ, σ) ``(N, 13)``; with ``mirror``, the taps and
-        their mirror image combined as the engine does with ``RefinementConfig.prior_mirror``
-        (:func:`physiopose.engine.posture_prior.features.combine_mirrored`)."""
+        their mirror image combined as the engine does with ``RefinementConfig.prior_mirror`` (both through
+        :func:`physiopose.engine.posture_prior.features.read_prior`)."""
         taps = np.ascontiguousarray(np.asarray(taps, dtype=np.float64))
         if taps.ndim != 4 or taps.shape[1:] != (len(self.taps_s), 12, 2):
             raise ValueError(f"taps must be (N, {len(self.taps_s)}, 12, 2), got {taps.shape}")
-        mu, sigma = self.predict_features(prior_features(taps))
-        if not mirror:
-            return mu, sigma
-        mu_m, sigma_m = self.predict_features(prior_features(mirror_taps(taps)))
-        return combine_mirrored(mu, sigma, mu_m, sigma_m)
+        return read_prior(taps, self.weights, self.biases, self.mean, self.std, mirror)
 
     def save(self, path: str | Path) -> Path:
         """Write the ``.npz`` (module docstring); returns the path."""
