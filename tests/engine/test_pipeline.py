@@ -326,6 +326,33 @@ def test_a_prior_factor_scales_its_weight_only_while_the_prior_is_on(short_recor
     assert not np.allclose(scaled.camera_frame, unscaled.camera_frame, atol=1e-6)
 
 
+@pytest.mark.parametrize(("prior", "sections"), [("default", 1), ("none", 2)])
+def test_the_low_pass_has_the_prior_filter_order_only_while_the_prior_is_on(short_recording, prior, sections):
+    """With the prior the stream's low-pass is ``prior_filter_order``'s Butterworth (2nd order: one second-order
+    section), without it ``filter_order``'s (the paper's 4th: two), designed for the stream's fps and cutoff."""
+    from physiopose.engine.filtering import design_lowpass
+
+    rec = short_recording
+    cfg = pp.RefinementConfig(prior=prior)
+    refiner = pp.Refiner(rec.camera, rec.fps, config=cfg)
+    order = cfg.prior_filter_order if prior != "none" else cfg.filter_order
+    assert refiner._state.filter_sos.shape[0] == sections
+    np.testing.assert_array_equal(refiner._state.filter_sos, design_lowpass(rec.fps, cfg.cutoff_hz, order))
+
+
+def test_the_unused_filter_order_changes_nothing(short_recording):
+    """With the prior ``filter_order`` does nothing (bit for bit), without it ``prior_filter_order`` does nothing;
+    the order in use changes the results."""
+    rec = short_recording
+    args = (rec.normalized, rec.world, rec.visibility, rec.fps, rec.camera)
+    cfg = pp.RefinementConfig
+    run = lambda **kw: pp.refine_sequence(*args, config=cfg(**kw)).camera_frame  # noqa: E731
+    assert np.array_equal(run(filter_order=3), run(filter_order=5))
+    assert not np.allclose(run(prior_filter_order=3), run(prior_filter_order=5), atol=1e-4)
+    assert np.array_equal(run(prior="none", prior_filter_order=3), run(prior="none", prior_filter_order=5))
+    assert not np.allclose(run(prior="none", filter_order=3), run(prior="none", filter_order=5), atol=1e-4)
+
+
 @pytest.mark.parametrize("t", [3, 17, 27], ids=["warm-up", "steady", "after-gap"])
 def test_streamed_prior_sees_the_causal_taps_of_the_recording(short_recording, t):
     """The compiled step's ring buffer feeds the network the same taps as the offline

@@ -146,7 +146,13 @@ class RefinementConfig:
     """Cut-off of the causal Butterworth low-pass on the input landmarks (paper: 10 Hz; the stream's fps must exceed
     twice it, :mod:`physiopose.engine.filtering`)."""
     filter_order: int = 4
-    """Order of that filter (paper: 4th order)."""
+    """Order of that filter (paper: 4th order) without the posture prior."""
+    prior_filter_order: int = 2
+    """Order of that filter while the posture prior is on. The prior reads each frame's own 2D and its past (its
+    taps are not low-passed); beside it, the 4th-order filter's delay (~2.5 frames at 60 frames/s, its group delay at
+    low frequencies) cost more than its smoothing gained: 2nd order gave 9.65° → 9.53° on TotalCapture S1 (both
+    splits), 9.85° → 9.74° on the pose2sim views, a steadier Sports2D skeleton, no spikes (docs/DECISIONS.md).
+    Without the prior ``filter_order`` applies unchanged."""
 
     def to_dict(self) -> dict:
         """Every field by name (JSON-able: floats, ints, bools, strings)."""

@@ -345,7 +345,13 @@ class Refiner:
         self.estimator = BoneRatioEstimator(_as_state(bone_ratios), config)
         self.prior = resolve_prior(prior, config)
         self._prior = prior_arrays(self.prior, self.fps)
-        self._state = StepState.new(config, self.fps, self.estimator, int(self._prior.tap_offsets.max()) + 1)
+        self._state = StepState.new(
+            config,
+            self.fps,
+            self.estimator,
+            int(self._prior.tap_offsets.max()) + 1,
+            config.filter_order if self.prior is None else config.prior_filter_order,
+        )
         weights = cost_weights(config)
         if self.prior is None:
             self._weights = weights._replace(w_prior=0.0)

@@ -263,9 +263,13 @@ class StepState(NamedTuple):
     prior's input taps; L = the longest tap + 1)."""
 
     @classmethod
-    def new(cls, config, fps: float, estimator: BoneRatioEstimator, prior_len: int = 1) -> StepState:
-        """A stream's start: filter delays zero, the world scale's running mean started from its prior."""
-        lowpass = StreamingLowpass(fps, N_LANDMARKS * 5, config.cutoff_hz, config.filter_order)
+    def new(
+        cls, config, fps: float, estimator: BoneRatioEstimator, prior_len: int = 1, filter_order: int | None = None
+    ) -> StepState:
+        """A stream's start: filter delays zero, the world scale's running mean started from its prior. The low-pass
+        has ``filter_order`` (None: ``config.filter_order``)."""
+        order = config.filter_order if filter_order is None else filter_order
+        lowpass = StreamingLowpass(fps, N_LANDMARKS * 5, config.cutoff_hz, order)
         scalars = np.zeros(1, dtype=STREAM_SCALARS)
         # visibility-weighted running mean of the world landmarks' summed fixed bones, started from a prior
         scalars["world_sum"] = config.world_scale_prior * config.world_scale_prior_weight
