@@ -1,6 +1,7 @@
 """Causal low-pass filtering of the landmark streams (paper, "Data Filtering").
 
-A 4th-order Butterworth low-pass with a 10 Hz cutoff is designed for the stream's real frame rate with
+A Butterworth low-pass with a 10 Hz cutoff (paper: 4th order; 2nd while the posture prior is on,
+``RefinementConfig.prior_filter_order``) is designed for the stream's real frame rate with
 :func:`scipy.signal.butter` as second-order sections and run causally, one sample at a time, in transposed
 direct form II (the recursion of :func:`scipy.signal.sosfilt`). For each section with coefficients
 ``(b0, b1, b2, 1, a1, a2)`` and state ``(z0, z1)``::

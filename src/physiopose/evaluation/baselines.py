@@ -1,7 +1,7 @@
 """Baselines the refinement is compared with, each on BlazePose's world landmarks ``(T, 33, 3)`` alone (no 2D).
 
 * :func:`blazepose_world`: the world landmarks as they come.
-* :func:`butterworth`: the engine's causal 4th-order 10 Hz Butterworth
+* :func:`butterworth`: the paper's causal 4th-order 10 Hz Butterworth (the engine's filter without the prior)
   (:class:`physiopose.engine.filtering.StreamingLowpass`, the same filter and start-up the pipeline uses), per
   coordinate.
 * :func:`one_euro`: the 1€ filter (Casiez, Roussel & Vogel, CHI 2012), vectorised over coordinates, with MediaPipe's
