@@ -111,7 +111,13 @@ class RefinementConfig:
     swap_check: bool = True
     """Test the left/right relabellings of upper and lower body against the previous solution."""
     swap_margin: float = 0.65
-    """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given."""
+    """A relabelling is adopted only if its disagreement is below swap_margin × that of the labels as given (frame
+    by frame), or, with the forward recursion, entering one costs ``−ln swap_margin``."""
+    prior_forward_relabel: bool = True
+    """While the posture prior is on, choose the labelling by the causal forward recursion over the four labellings
+    (:func:`physiopose.engine.step.forward_labelling`) instead of frame by frame: a swap of BlazePose's that began
+    unnoticed is recognised when it ends, instead of being taken for a new swap and kept until ``max_relabel_s``
+    (docs/DECISIONS.md). Without the prior the frame-by-frame rule applies unchanged."""
     max_relabel_s: float = 1.0
     """A relabelling kept for longer than this (s) restarts the track on BlazePose's own labels."""
     visibility_floor: float = 0.0

@@ -415,7 +415,9 @@ class Refiner:
                 aspect = estimate_aspect_ratio(n[None], w[None])
                 width = 1000
                 self.camera = Camera.from_fov(width, max(1, int(round(width / aspect))))
-            self._options = step_options(self.config, self.fps, self.camera, self.height_m)
+            self._options = step_options(
+                self.config, self.fps, self.camera, self.height_m, prior_on=self.prior is not None
+            )
         return self._options
 
     def setup(

@@ -77,6 +77,8 @@ _LANDMARK_PERMS = np.stack([swap_labels(np.arange(N_LANDMARKS), up, lo, axis=-1)
 """(4, 33): landmark permutation of each labelling."""
 _TORSO_STATE = np.array([BONE_TYPES.index(t) for t in ("shoulder_width", "spine", "lateral_trunk", "lateral_trunk")])
 _L_EL, _R_EL = JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[R_ELBOW]
+_TRACK_START_COSTS = np.array([0.0, np.inf, np.inf, np.inf])
+"""The forward labelling's path costs at a track's start (:func:`forward_labelling`): BlazePose's labels."""
 _SPINE_LIMB = [name for name, _, _ in LIMBS].index("spine")
 _PELVIS_LIMB = [name for name, _, _ in LIMBS].index("pelvis")
 
@@ -91,6 +93,9 @@ class StepOptions(NamedTuple):
     """A relabelling is adopted below this fraction of the given labels' disagreement."""
     max_relabel_frames: float
     """A relabelling that lasts longer than this many frames restarts the track (``max_relabel_s`` × fps)."""
+    forward_relabel: bool
+    """Choose the labelling by :func:`forward_labelling` (``prior_forward_relabel`` with the prior on), else frame by
+    frame (:func:`greedy_labelling`)."""
     faces_hip_ray: bool
     """Turn the world landmarks to face the hip mid-point's line of sight."""
     inclination_only: bool
@@ -141,14 +146,18 @@ PRIOR_TORSO = {"all": 2, "spine": 1, "none": 0}
 """``RefinementConfig.prior_torso`` → :attr:`StepOptions.prior_torso`."""
 
 
-def step_options(config: RefinementConfig, fps: float, camera: Camera, height_m: float | None) -> StepOptions:
+def step_options(
+    config: RefinementConfig, fps: float, camera: Camera, height_m: float | None, *, prior_on: bool
+) -> StepOptions:
     """:class:`StepOptions` from a :class:`physiopose.engine.config.RefinementConfig`, the stream's frame rate, its
-    :class:`physiopose.engine.camera.Camera` and the person's height (None: BlazePose's scale). Every field has one
-    type whatever the inputs' (one compiled specialisation)."""
+    :class:`physiopose.engine.camera.Camera`, the person's height (None: BlazePose's scale) and whether the posture
+    prior is on (the ``prior_*`` settings apply only then). Every field has one type whatever the inputs' (one
+    compiled specialisation)."""
     return StepOptions(
         swap_check=bool(config.swap_check),
         swap_margin=float(config.swap_margin),
         max_relabel_frames=float(config.max_relabel_s * fps),
+        forward_relabel=bool(prior_on and config.prior_forward_relabel),
         faces_hip_ray=bool(config.world_faces_hip_ray),
         inclination_only=bool(config.world_inclination_only),
         visibility_floor=float(config.visibility_floor),
@@ -188,6 +197,7 @@ STREAM_SCALARS = np.dtype(
         ("has_pairs", np.float64),  # the previous frame's limb-pair angles are valid
         ("prior_count", np.float64),  # frames in the prior's ring buffer since the last gap
         ("prior_head", np.float64),  # the ring buffer's newest slot
+        ("prev_option", np.float64),  # the previous frame's labelling (0–3, as ``_relabel``'s option)
     ]
 )
 """The named scalars a stream carries between frames (one record of :attr:`StepState.scalars`, read and written by
@@ -207,6 +217,7 @@ class StreamScalars(Protocol):
     has_pairs: float
     prior_count: float
     prior_head: float
+    prev_option: float
 
 
 class PriorNetwork(NamedTuple):
@@ -258,6 +269,8 @@ class StepState(NamedTuple):
     """(12, 2) previous frame's input joints as relabelled (normalized)."""
     ref_dirs: np.ndarray
     """(13, 3) previous frame's input world limb directions as relabelled."""
+    label_costs: np.ndarray
+    """(4,) the forward recursion's path cost of each labelling of the current frame (:func:`forward_labelling`)."""
     prior_buf: np.ndarray
     """(L, 12, 2) ring buffer of the last L frames' relabelled joints in focal-plane coordinates (the posture
     prior's input taps; L = the longest tap + 1)."""
@@ -289,6 +302,7 @@ class StepState(NamedTuple):
             np.zeros((3, ANGLE_LIMB_PAIRS.shape[0])),
             np.zeros((N_JOINTS, 2)),
             np.zeros((LIMB_A.shape[0], 3)),
+            np.array(_TRACK_START_COSTS),
             np.zeros((max(1, int(prior_len)), N_JOINTS, 2)),
         )
 
@@ -357,7 +371,7 @@ def frame_setup(
     place. ``weights.w_prior`` 0 switches the posture prior off."""
     sc = state.scalars[0]
     ratios, prev_x = state.ratios, state.prev_x
-    option, n, w, vis = _relabel(n_raw, w_raw, v, opts, sc, state.ref_2d, state.ref_dirs)
+    option, n, w, vis = _relabel(n_raw, w_raw, v, opts, sc, state.ref_2d, state.ref_dirs, state.label_costs)
     prior_mu, prior_sigma = _posture_prior(n, opts, sc, state.prior_buf, prior, weights.w_prior > 0.0)
     n_f, w_f = _lowpass(n, w, state.filter_sos, state.filter_zi, state.filter_state, sc)
     rays, w_f = _lines_of_sight(n_f, w_f, opts)
@@ -388,19 +402,21 @@ def _relabel(
     sc: StreamScalars,
     ref_2d: np.ndarray,
     ref_dirs: np.ndarray,
+    costs: np.ndarray,
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 1: the left/right labelling of the raw input that agrees best with the previous frame's input as
-    relabelled (:func:`_label_scores`), adopted only if its disagreement is below ``swap_margin`` × the given
-    labels'. BlazePose's own swaps are short-lived: a relabelling that persists beyond ``max_relabel_s`` means that
-    the track itself took the wrong side (e.g. while the person turned sideways), so the track restarts on
-    BlazePose's labels. Returns (option, relabelled (33, 2), (33, 3), (33,)); ``ref_2d``/``ref_dirs`` become this
-    frame's."""
+    """Step 1: the left/right labelling of the raw input, from its four labellings' disagreement with the previous
+    frame's input as relabelled (:func:`_label_scores`): frame by frame (:func:`greedy_labelling`) or by the forward
+    recursion (:func:`forward_labelling`, path costs ``costs`` (4,), restarted with the track). BlazePose's own
+    swaps are short-lived: a relabelling that persists beyond ``max_relabel_s`` means that the track itself took the
+    wrong side (e.g. while the person turned sideways), so the track restarts on BlazePose's labels. Returns
+    (option, relabelled (33, 2), (33, 3), (33,)); ``ref_2d``/``ref_dirs`` become this frame's."""
     option = 0
     if opts.swap_check and sc.has_prev != 0.0:
         scores = _label_scores(n_raw, w_raw, v, ref_2d, ref_dirs, SWAP_PERMS)
-        best = int(np.argmin(scores))
-        if best != 0 and scores[best] < opts.swap_margin * scores[0]:
-            option = best
+        if opts.forward_relabel:
+            option = forward_labelling(scores, costs, int(sc.prev_option), opts.swap_margin)
+        else:
+            option = greedy_labelling(scores, opts.swap_margin)
         sc.run_upper = sc.run_upper + 1.0 if option & 1 else 0.0
         sc.run_lower = sc.run_lower + 1.0 if option & 2 else 0.0
         if max(sc.run_upper, sc.run_lower) > opts.max_relabel_frames:
@@ -409,6 +425,9 @@ def _relabel(
             sc.run_lower = 0.0
             sc.filter_started = 0.0
             sc.has_prev = 0.0
+    if sc.has_prev == 0.0:  # a track starts (or restarts) on BlazePose's labels
+        costs[:] = _TRACK_START_COSTS
+    sc.prev_option = option
     perm = _LANDMARK_PERMS[option]
     n = np.empty((N_LANDMARKS, 2))
     w = np.empty((N_LANDMARKS, 3))
@@ -823,6 +842,49 @@ def agreed_change(filtered: float, raw: float) -> float:
     if np.sign(filtered) != np.sign(raw):
         return 0.0
     return np.sign(raw) * min(abs(filtered), abs(raw))
+
+
+@numba.njit(cache=True)
+def greedy_labelling(scores: np.ndarray, margin: float) -> int:
+    """The labelling (0 as given, bit 0 upper body swapped, bit 1 lower) whose disagreement ``scores`` (4,) with the
+    previous frame as relabelled is least, if it is below ``margin`` × that of the labels as given, else 0."""
+    best = int(np.argmin(scores))
+    return best if best != 0 and scores[best] < margin * scores[0] else 0
+
+
+@numba.njit(cache=True)
+def forward_labelling(scores: np.ndarray, costs: np.ndarray, prev: int, margin: float) -> int:
+    r"""The labelling of the current frame by the causal forward (min-sum) recursion over the four labellings
+    ``s`` (0 as given, bit 0 upper body swapped, bit 1 lower; ``⊕`` is exclusive or)::
+
+        A_t(s) = min_s' [ A_{t−1}(s') + ln D_t(s ⊕ s' ⊕ o_{t−1}) + κ·[s ⊄ s'] ],   κ = −ln margin,
+        o_t = argmin_s A_t(s)
+
+    ``scores`` (4,) are D_t, frame t's labellings' disagreement with frame t − 1 as relabelled (labelling
+    ``prev`` = o_{t−1}), so ``D_t(s ⊕ s' ⊕ o_{t−1})`` is that of frame t labelled s with frame t − 1 labelled s'
+    (a disagreement is a sum over joints and limbs, unchanged when both frames are relabelled alike). Swapping a
+    half that was not swapped costs κ, ending a swap nothing. ``costs`` (4,): A_{t−1} in, A_t − min A_t out
+    (``(0, ∞, ∞, ∞)`` at a track's start: BlazePose's labels).
+
+    Unlike :func:`greedy_labelling` (the previous frame's choice only), every labelling of the previous frame
+    stays a hypothesis: when a swap of BlazePose's began too smoothly to be taken (its D ratio above ``margin``), its
+    end still looks like a swap frame by frame, but here the path through the swapped labelling explains both frames
+    better, and BlazePose's labels are kept. With one previous labelling (the others at ∞) the first swap is taken
+    exactly as :func:`greedy_labelling` would take it.
+    """
+    kappa = -np.log(margin)
+    new = np.full(4, np.inf)
+    for st in range(4):
+        for sp in range(4):
+            if not np.isfinite(costs[sp]):
+                continue
+            c = costs[sp] + np.log(scores[st ^ sp ^ prev] + 1e-12) + (kappa if (st & ~sp) != 0 else 0.0)
+            if c < new[st]:
+                new[st] = c
+    best = int(np.argmin(new))
+    for st in range(4):
+        costs[st] = new[st] - new[best]
+    return best
 
 
 @numba.njit(cache=True)

@@ -38,7 +38,8 @@ SCHEMA = "physiopose.evaluation/1"
 
 METHODS: dict[str, str] = {
     "blazepose": "BlazePose world landmarks as they come",
-    "butterworth": "BlazePose world through the causal 4th-order 10 Hz Butterworth (the paper's filter; the pipeline's without the prior)",
+    "butterworth": "BlazePose world through the causal 4th-order 10 Hz Butterworth (the paper's filter; the "
+    "pipeline's without the prior)",
     "one_euro": "BlazePose world through a one-euro filter, MediaPipe's world parameters "
     "(min_cutoff 0.1 Hz, beta 40, d_cutoff 1 Hz)",
     "bone_length_only": "BlazePose world projected onto constant bone lengths (per-sequence medians, shared "
