@@ -291,11 +291,16 @@ def test_opensim_command_facing_camera(run_dir, tmp_path):
         assert got["scaling"]["summed_fixed_bones_m"] == pytest.approx(1.775 * 1.80)
     assert got["rotation_about_vertical_deg"] == pytest.approx(-got["heading_deg"])
     cam, med = coords["camera"].columns, coords["median"].columns
-    # IK starts from the model's default pose, which is not turned with the markers: on this clip (the third
-    # prior's markers) the left knee of frame 0 stays at its 0° limit in both conventions and frame 1 leaves it for
-    # two different minima (47° / 54°; physiopose's own knee flexion there is 49°). From frame 2 on they agree.
-    for name in ("knee_angle_r", "knee_angle_l", "hip_flexion_r", "hip_adduction_l", "elbow_flex_l", "pelvis_ty"):
-        np.testing.assert_allclose(cam[name][2:], med[name][2:], atol=1.0, err_msg=name)  # IK accuracy 1e-5
+    # The turned problem is not exactly the same for the optimiser: the pelvis's Euler angles (tilt, list, then
+    # rotation about the vertical) are not turned with it, so where the markers fix a coordinate loosely the two
+    # solutions settle apart. On the third prior's markers of 2026-12-24 frame 0's left knee stayed at its 0° limit in
+    # one convention and frame 1 left it for two minima; on this clip's markers of the same day's third session the
+    # hips, knees and elbows agree within 0.6° / 0.6° / 1.03° from frame 0 (the humeral rotation, which shares the
+    # elbow's markers, within 2.4°; wrists, feet and neck, which no marker fixes, not at all). Compared from frame 2,
+    # within 1.5° (a convention error turns or mirrors angles by tens of degrees).
+    for name in ("knee_angle_r", "knee_angle_l", "hip_flexion_r", "hip_adduction_l", "elbow_flex_l"):
+        np.testing.assert_allclose(cam[name][2:], med[name][2:], atol=1.5, err_msg=name)  # degrees
+    np.testing.assert_allclose(cam["pelvis_ty"][2:], med["pelvis_ty"][2:], atol=0.005)  # metres: the height
 
     # the pelvis orientation (tilt about Z, then list about X, then rotation about Y, body-fixed) turned by the
     # difference of the two conventions' rotations; tilt and list themselves change: they are about the ground's
