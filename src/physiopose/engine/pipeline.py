@@ -4,15 +4,18 @@ Per frame (:meth:`Refiner.step`; :func:`refine_sequence` runs the same steps ove
 
 1. **Left/right relabelling** (beyond the paper): the four labellings (as given, upper body swapped, lower body
    swapped, both) are compared with the previous frame's input as relabelled (2D positions and world limb
-   directions); a relabelling is adopted only when it agrees clearly better (``swap_margin``). Done on the raw
-   input so that the filter never blends two labellings. BlazePose's
+   directions); a relabelling is adopted only when it agrees clearly better (``swap_margin``), frame by frame or,
+   with the prior on, by a forward recursion that keeps the previous frame's four labellings as hypotheses
+   (:func:`physiopose.engine.step.forward_labelling`, ``prior_forward_relabel``). Done on the raw input so that the
+   filter never blends two labellings. BlazePose's
    swaps last well under a second on our recordings, so a relabelling that persists longer than
    ``max_relabel_s`` is taken as the track having taken the wrong side: the track restarts on BlazePose's labels.
    **Posture prior** (beyond the paper, :mod:`physiopose.engine.posture_prior`; trained by
    :mod:`physiopose.prior`): the relabelled 2D of this frame joins the stream's ring buffer, and the network
    predicts each limb's inclination out of the image plane, with its uncertainty, from the taps of the last 0.4 s
    (``J_P`` of step 5; ``prior="none"``: skipped).
-2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.engine.filtering`); a gap
+2. **Filtering**: causal Butterworth on normalized x, y and world x, y, z (:mod:`physiopose.engine.filtering`; 4th
+   order, 2nd with the prior: ``prior_filter_order``); a gap
    (frame with no person) resets it and the next frame restarts it at steady state.
 3. **Lines of sight** from the filtered normalized landmarks (:class:`physiopose.engine.camera.Camera`). The world
    landmarks are turned to face the hip mid-point's line of sight (``world_faces_hip_ray``: BlazePose estimates
