@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--augment-scale", type=float, default=0.06, help="with --augment: segment rescaling (0: mirror)")
     ap.add_argument("--dropout", type=float, default=0.0, help="dropout after each hidden layer while training")
     ap.add_argument("--mix-arms", type=float, default=0.5, help="share of samples given another frame's arms")
+    ap.add_argument("--split-arms", type=float, default=0.0, help="of those, the share with a second frame's right arm")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
     ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
@@ -163,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         augment_scale_std=args.augment_scale,
         dropout=args.dropout,
         mix_arms=args.mix_arms,
+        split_arms=args.split_arms,
         threads=args.threads,
     )
     meta = {

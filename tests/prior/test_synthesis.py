@@ -130,6 +130,41 @@ def test_synthesize_without_mixing_draws_as_before(synthetic_mocap):
     assert not np.array_equal(a[1], c[1])
 
 
+def test_one_arm_recombined_leaves_the_other_as_it_was(synthetic_mocap):
+    """``sides=(1,)``: the right arm is the donor's (its elbow angle), the left arm and the rest untouched; both
+    sides one after the other are both sides at once."""
+    from physiopose.engine.skeleton import J_R_SHOULDER, JOINT_OF_LANDMARK, R_ELBOW, R_WRIST
+    from physiopose.prior.synthesis import recombine_arms
+
+    x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
+    donors = synthetic_mocap[100:140].reshape(8, 5, 12, 3)
+    mask = np.ones(8, bool)
+    right = recombine_arms(x, donors, mask, (1,))
+    r_el, r_wr = JOINT_OF_LANDMARK[R_ELBOW], JOINT_OF_LANDMARK[R_WRIST]
+    others = [j for j in range(N_JOINTS) if j not in (r_el, r_wr)]
+    np.testing.assert_array_equal(right[:, :, others], x[:, :, others])
+    assert np.abs(right[:, :, [r_el, r_wr]] - x[:, :, [r_el, r_wr]]).max() > 0.01
+
+    def elbow_cos(a):
+        u, f = a[..., J_R_SHOULDER, :] - a[..., r_el, :], a[..., r_wr, :] - a[..., r_el, :]
+        return np.sum(u * f, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(f, axis=-1)
+
+    np.testing.assert_allclose(elbow_cos(right), elbow_cos(donors), atol=1e-9)
+    both = recombine_arms(recombine_arms(x, donors, mask, (0,)), donors, mask, (1,))
+    np.testing.assert_allclose(both, recombine_arms(x, donors, mask), atol=1e-12)
+
+
+def test_split_arms_combine_two_donors_and_draw_nothing_without_it(synthetic_mocap):
+    """``split_arms=0`` draws exactly as before; with ``split_arms=1`` every recombined sample's right arm comes
+    from a second donor, so the samples change."""
+    args = (np.random.default_rng(5), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S)
+    a = synthesize(*args, mix_arms=1.0)
+    b = synthesize(np.random.default_rng(5), *args[1:], mix_arms=1.0, split_arms=0.0)
+    np.testing.assert_array_equal(a[0], b[0])
+    c = synthesize(np.random.default_rng(5), *args[1:], mix_arms=1.0, split_arms=1.0)
+    assert not np.array_equal(a[0], c[0])
+
+
 def test_with_segment_lengths_sets_the_lengths_and_keeps_the_directions(synthetic_mocap):
     from physiopose.prior.synthesis import _CHAINS, J_L_HIP, J_R_HIP, segment_lengths, with_segment_lengths
 

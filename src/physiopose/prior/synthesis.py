@@ -356,13 +356,16 @@ def thorax_frames(joints: np.ndarray) -> np.ndarray:
     return np.stack([lat, up, np.cross(lat, up)], axis=-1)
 
 
-def recombine_arms(joints: np.ndarray, donors: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """New poses from recorded ones: for the samples where ``mask`` ``(N,)`` is set, both arms of ``donors``
-    ``(N, K, 12, 3)`` (elbows and wrists relative to their shoulder, in the donor's thorax frame,
-    :func:`thorax_frames`) on the trunk and legs of ``joints`` ``(N, K, 12, 3)``, tap by tap.
+def recombine_arms(
+    joints: np.ndarray, donors: np.ndarray, mask: np.ndarray, sides: tuple[int, ...] = (0, 1)
+) -> np.ndarray:
+    """New poses from recorded ones: for the samples where ``mask`` ``(N,)`` is set, the arms ``sides`` (0 the
+    left, 1 the right; both by default) of ``donors`` ``(N, K, 12, 3)`` (elbows and wrists relative to their
+    shoulder, in the donor's thorax frame, :func:`thorax_frames`) on the trunk and legs of ``joints``
+    ``(N, K, 12, 3)``, tap by tap.
 
     Arms move largely independently of the legs and of where the trunk faces, and three subjects' takes hold few of
-    their combinations; the two arms stay together (their coordination is kept). Returns a new array."""
+    their combinations; by default the two arms stay together (their coordination is kept). Returns a new array."""
     out = joints.copy()
     if not mask.any():
         return out
@@ -370,7 +373,7 @@ def recombine_arms(joints: np.ndarray, donors: np.ndarray, mask: np.ndarray) -> 
     r_rec, r_don = thorax_frames(rec), thorax_frames(don)
     to_rec = np.einsum("nkab,nkcb->nkac", r_rec, r_don)  # R_rec · R_donᵀ
     mixed = rec.copy()
-    for shoulder, elbow, wrist in _ARMS:
+    for shoulder, elbow, wrist in (_ARMS[i] for i in sides):
         for j in (elbow, wrist):
             rel = don[:, :, j] - don[:, :, shoulder]
             mixed[:, :, j] = rec[:, :, shoulder] + np.einsum("nkab,nkb->nka", to_rec, rel)
@@ -389,13 +392,15 @@ def synthesize(
     mix_arms: float = 0.0,
     arm_donors: tuple[list[np.ndarray], list[float]] | None = None,
     scale_std: float = 0.06,
+    split_arms: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
     of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
     random camera with BlazePose-like 2D (with ``augment``, another body: :func:`augment_bodies` with ``scale_std``,
     0 for mirrored bodies of the same proportions; with probability
     ``mix_arms``, the arms of another random frame: :func:`recombine_arms`, drawn from ``arm_donors``' sequences and
-    frame rates if given, else from ``sequences``), and the true limb inclinations ``(n, 13)`` at that frame.
+    frame rates if given, else from ``sequences``; of those, a share ``split_arms`` with the right arm of a second
+    donor, so that the two arms' poses are combined too), and the true limb inclinations ``(n, 13)`` at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     k_taps = len(taps_s)
@@ -403,7 +408,14 @@ def synthesize(
     if mix_arms > 0.0:
         d_seqs, d_fps = arm_donors if arm_donors is not None else (sequences, fps)
         donors = _draw_frames(rng, d_seqs, d_fps, n, taps_s)
-        joints = recombine_arms(joints, donors, rng.random(n) < mix_arms)
+        mask = rng.random(n) < mix_arms
+        if split_arms > 0.0:  # (no extra draws without it: the same samples as before for a given seed)
+            second = _draw_frames(rng, d_seqs, d_fps, n, taps_s)
+            split = rng.random(n) < split_arms
+            right = np.where(split[:, None, None, None], second, donors)
+            joints = recombine_arms(recombine_arms(joints, donors, mask, (0,)), right, mask, (1,))
+        else:
+            joints = recombine_arms(joints, donors, mask)
     if augment:
         joints = augment_bodies(rng, joints, scale_std)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])

@@ -43,6 +43,8 @@ class TrainingOptions:
     """Dropout after each hidden layer while training (none at inference, where the layers are used as trained)."""
     mix_arms: float = 0.0
     """Share of samples given another frame's arms (:func:`physiopose.prior.synthesis.recombine_arms`)."""
+    split_arms: float = 0.0
+    """Of those, the share whose right arm comes from a second frame (:func:`physiopose.prior.synthesis.synthesize`)."""
 
 
 def _import_torch():
@@ -82,7 +84,7 @@ def train(
     donors = None if arm_donors is None else (list(arm_donors[0]), list(arm_donors[1]))
     x0, _ = synthesize(
         rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors,
-        options.augment_scale_std,
+        options.augment_scale_std, options.split_arms,
     )  # fmt: skip
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
@@ -120,6 +122,7 @@ def train(
             options.mix_arms,
             donors,
             options.augment_scale_std,
+            options.split_arms,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
@@ -160,6 +163,7 @@ def train(
             "augment_scale_std": options.augment_scale_std,
             "dropout": options.dropout,
             "mix_arms": options.mix_arms,
+            "split_arms": options.split_arms,
             "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),
             "training_seconds": round(time.perf_counter() - t_start, 1),
