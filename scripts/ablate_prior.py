@@ -9,7 +9,9 @@ is scored against the Vicon joint centres: pooled over frames and the eight body
 its 95th percentile, the share of angle errors under 12°, single-frame spikes
 (:func:`physiopose.evaluation.accuracy.angle_spikes`),
 mean 3D and XY joint error per camera-sequence (mm), mean bone-length variance (mm²), and each angle's mean
-error. ``blazepose`` as the prior scores BlazePose's world landmarks. Subject S2 is never read.
+error; frames whose landmarks are not on the subject are not scored (as in ``physiopose evaluate``;
+``--score-off-subject`` scores them). ``blazepose`` as the prior scores BlazePose's world landmarks. Subject S2 is
+never read.
 """
 
 from __future__ import annotations
@@ -55,17 +57,18 @@ def load(root: str) -> list[tc.CameraSequence]:
 
 
 def score(args: tuple) -> tuple:
-    s, prior, changes, intrinsics = args
+    s, prior, changes, intrinsics, off_subject = args
+    reference = s.reference if off_subject else s.scored_reference()
     if prior == "blazepose":
         est = s.world
     else:
         cfg = pp.RefinementConfig(prior=prior).with_(**changes)
         cam = s.calibration.camera if intrinsics else None
         est = pp.refine_sequence(s.normalized, s.world, s.visibility, tc.FPS, cam, config=cfg).world
-    err = metrics.angle_errors(est, s.reference)
-    spikes = sum(int(v.sum()) for v in metrics.angle_spikes(est, s.reference).values())
-    j3 = float(np.nanmean(metrics.joint_errors(est, s.reference, "3d"))) * 1e3
-    jxy = float(np.nanmean(metrics.joint_errors(est, s.reference, "xy"))) * 1e3
+    err = metrics.angle_errors(est, reference)
+    spikes = sum(int(v.sum()) for v in metrics.angle_spikes(est, reference).values())
+    j3 = float(np.nanmean(metrics.joint_errors(est, reference, "3d"))) * 1e3
+    jxy = float(np.nanmean(metrics.joint_errors(est, reference, "xy"))) * 1e3
     bone_var = float(np.mean(list(metrics.bone_length_variance(est).values())))
     return s.sequence in TOTALCAPTURE_TUNING_SEQUENCES, err, spikes, j3, jxy, bone_var
 
@@ -93,6 +96,7 @@ def main() -> None:
     ap.add_argument("--variant", nargs=2, action="append", metavar=("PRIOR", "JSON"),
                     help="a prior (default, none, blazepose or a file) and config changes as JSON")  # fmt: skip
     ap.add_argument("--no-intrinsics", action="store_true")
+    ap.add_argument("--score-off-subject", action="store_true", help="also score frames off the subject")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     variants = [(p, json.loads(c)) for p, c in a.variant] if a.variant else DEFAULT_VARIANTS
@@ -101,7 +105,7 @@ def main() -> None:
     with ProcessPoolExecutor(a.workers) as pool:
         for prior, changes in variants:
             t0 = time.perf_counter()
-            rows = list(pool.map(score, [(s, prior, changes, not a.no_intrinsics) for s in seqs]))
+            rows = list(pool.map(score, [(s, prior, changes, not a.no_intrinsics, a.score_off_subject) for s in seqs]))
             label = prior + (" " + json.dumps(changes) if changes else "")
             print("\n".join(summary_lines(rows, label)) + f"   ({time.perf_counter() - t0:.0f} s)", flush=True)
 

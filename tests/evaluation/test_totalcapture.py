@@ -269,6 +269,61 @@ def test_statistics_run_on_two_second_blocks(tc_eval):
     assert st["summary"]["groups"]["refined_reset vs blazepose"]["mpjpe_3d"]["n"] == 8
 
 
+def test_frames_off_the_subject_are_found_by_their_distance_not_by_swaps(tc_root):
+    """A frame whose landmarks lie two body sizes from the projected ground truth is off the subject; the same
+    frame with left and right exchanged (a BlazePose swap) or missing is not."""
+    from physiopose.engine.skeleton import swap_labels
+
+    cal = tc.read_calibration(tc_root / "totalcapture_dataset/calibration_params.json")
+    cs = tc.load_camera_sequence(
+        tc_root / "blazeposeall/S1/walking2/blaze_S1_walking2_cam1.npy",
+        tc_root / "totalcapture_dataset/positions/S1/walking2/gt_skel_gbl_pos.txt",
+        cal[1], "S1", "walking2", 1,
+    )  # fmt: skip
+    assert not cs.off_subject.any()
+    cam = cs.calibration.camera
+    n = cs.normalized.copy()
+    px = cam.project(cs.reference[10, tc.JOINTS]) * [cam.width, cam.height]
+    size = np.hypot(*(px.max(axis=0) - px.min(axis=0)))
+    n[10, :, 0] += 2.0 * size / cam.width  # two body sizes to the right
+    n[20] = swap_labels(n[20], True, True)
+    n[30] = np.nan
+    off = tc.off_subject_frames(cs.reference, n, cam)
+    assert np.flatnonzero(off).tolist() == [10]
+    assert not tc.off_subject_frames(cs.reference, n, cam, max_ratio=2.5)[10]  # the bound is the size ratio
+
+
+def test_frames_off_the_subject_are_counted_and_not_scored(tc_root, tmp_path):
+    """50 frames of one camera-sequence moved off the subject: listed with their count, left out of every method's
+    scores (50 frames fewer than with ``score_off_subject``), the rest scored as before."""
+    import shutil
+
+    from physiopose.evaluation.procedures import evaluate_totalcapture
+
+    root = tmp_path / "tc"
+    shutil.copytree(tc_root, root)
+    f = root / "blazeposeall/S1/walking2/blaze_S1_walking2_cam1.npy"
+    a = np.load(f)
+    a[100:150, :, 5] += 1.5  # 2880 px to the right: another object's landmarks
+    np.save(f, a)
+    kw = dict(sequences=["walking2"], cameras=[1], report=False)
+    gated = evaluate_totalcapture(root, tmp_path / "gated", **kw).results
+    every = evaluate_totalcapture(root, tmp_path / "every", score_off_subject=True, **kw).results
+    name = "S1/walking2/cam1"
+    assert gated["excluded_frames"] == [
+        {"name": name, "frames": 50, "scored": False, "reason": gated["excluded_frames"][0]["reason"]}
+    ]
+    assert "not on the subject" in gated["excluded_frames"][0]["reason"]
+    assert gated["views"][name]["off_subject_frames"] == 50 and every["excluded_frames"][0]["scored"] is True
+    for m in ("blazepose", "refined_reset"):
+        assert every["summary"]["all"][m]["n_frames"] - gated["summary"]["all"][m]["n_frames"] == 50
+    # the frames left out were BlazePose's worst by far
+    assert (
+        gated["summary"]["all"]["blazepose"]["mpjpe_xy_mm"]["mean"]
+        < every["summary"]["all"]["blazepose"]["mpjpe_xy_mm"]["mean"]
+    )
+
+
 def test_no_intrinsics_refines_without_a_camera(tc_root, tmp_path):
     from physiopose.evaluation.procedures import evaluate_totalcapture
 

@@ -49,6 +49,12 @@ def _print_pooled(results: dict) -> None:
         typer.echo(f"rejected ({len(rej)}, not scored):")
         for d in rej:
             typer.echo(f"  {d['name']}: {d['reason']}")
+    exc = results.get("excluded_frames") or []
+    if exc:
+        scored = exc[0]["scored"]
+        typer.echo(f"frames off the subject ({sum(d['frames'] for d in exc)}, {'scored' if scored else 'not scored'}):")
+        for d in exc:
+            typer.echo(f"  {d['name']}: {d['frames']} frames; {d['reason']}")
 
 
 def _print_summary(results: dict) -> None:
@@ -147,6 +153,12 @@ def evaluate(
         help="With --totalcapture: refine without the calibrated intrinsics (camera=None, "
         "the engine's default field of view).",
     ),
+    score_off_subject: bool = typer.Option(
+        False,
+        "--score-off-subject",
+        help="With --totalcapture: also score the frames whose BlazePose landmarks are not on the subject "
+        "(counted and left out by default).",
+    ),
     landmarks: Path | None = typer.Option(
         None,
         "--landmarks",
@@ -199,8 +211,10 @@ def evaluate(
 
     if totalcapture is not None:
         tc_subjects, tc_sequences, tc_cameras = _totalcapture_selection(subjects, sequences, cameras)
-    elif sequences is not None or cameras is not None or no_intrinsics or subjects != "S1":
-        raise _fail("--subjects, --sequences, --cameras and --no-intrinsics go with --totalcapture", 2)
+    elif sequences is not None or cameras is not None or no_intrinsics or score_off_subject or subjects != "S1":
+        raise _fail(
+            "--subjects, --sequences, --cameras, --no-intrinsics and --score-off-subject go with --totalcapture", 2
+        )
 
     if opensim and multiview is None:
         raise _fail("--opensim goes with --multiview", 2)
@@ -214,6 +228,7 @@ def evaluate(
                 sequences=tc_sequences,
                 cameras=tc_cameras,
                 intrinsics=not no_intrinsics,
+                score_off_subject=score_off_subject,
                 report=not no_report,
                 command=command,
                 progress=True,

@@ -281,6 +281,7 @@ def evaluate_totalcapture(
     cameras: Sequence[int] | None = None,
     intrinsics: bool = True,
     max_reprojection_px: float = 40.0,
+    score_off_subject: bool = False,
     report: bool = True,
     command: str | None = None,
     progress: bool = False,
@@ -301,6 +302,9 @@ def evaluate_totalcapture(
             view (False). The lag and the calibration check always use the calibration.
         max_reprojection_px: a camera-sequence whose median reprojection distance (ground truth vs BlazePose's 2D,
             at its lag) exceeds this is not scored; it is listed in ``results["rejected"]``, the report and the CLI.
+        score_off_subject: also score the frames whose landmarks are not on the subject
+            (:func:`physiopose.evaluation.totalcapture.off_subject_frames`; by default they are counted in each
+            sequence's ``info["off_subject_frames"]`` and ``results["excluded_frames"]``, and not scored).
 
     Statistics run on 2 s blocks of frames (:data:`TOTALCAPTURE_BLOCK_S`), not on single frames.
 
@@ -341,6 +345,7 @@ def evaluate_totalcapture(
 
     seqs: list[SequenceInput] = []
     rejected: list[dict[str, Any]] = []
+    excluded: list[dict[str, Any]] = []
     lags: dict[str, int] = {}
     for subject, take, cam_id, lm_file, gt_file in found:
         name = f"{subject}/{take}/cam{cam_id}"
@@ -369,6 +374,8 @@ def evaluate_totalcapture(
             "reprojection_px": cs.reprojection_px,
             "lag_errors_px": {str(k): v for k, v in cs.lag_errors_px.items()},
             "intrinsics": "calibrated" if intrinsics else "none (engine's default field of view)",
+            "off_subject_frames": int(np.count_nonzero(cs.off_subject)),
+            "off_subject_scored": bool(score_off_subject),
         }
         if not np.isfinite(cs.reprojection_px) or cs.reprojection_px > max_reprojection_px:
             rejected.append(
@@ -386,6 +393,16 @@ def evaluate_totalcapture(
             )
             continue
         lags[name] = cs.lag
+        if info["off_subject_frames"]:
+            excluded.append(
+                {
+                    "name": name,
+                    "frames": info["off_subject_frames"],
+                    "scored": bool(score_off_subject),
+                    "reason": "BlazePose's landmarks are not on the subject: their median distance from the projected "
+                    f"ground truth exceeds {tc.MAX_OFF_SUBJECT:g}x the subject's 2D size",
+                }
+            )
         seqs.append(
             SequenceInput(
                 name=name,
@@ -395,7 +412,7 @@ def evaluate_totalcapture(
                 visibility=cs.visibility,
                 fps=tc.FPS,
                 camera=cs.calibration.camera if intrinsics else None,
-                reference=cs.reference,
+                reference=cs.reference if score_off_subject else cs.scored_reference(),
                 person=subject,
                 info=info,
             )
@@ -427,6 +444,9 @@ def evaluate_totalcapture(
         "(per camera-sequence, the same lag for every method)",
         "rejected": f"camera-sequences whose median reprojection distance exceeds {max_reprojection_px:g} px are not "
         "scored (results.rejected)",
+        "off_subject": "frames whose BlazePose joints lie, at their median, farther from the projected ground truth "
+        f"than {tc.MAX_OFF_SUBJECT:g}x the subject's 2D size (its bounding-box diagonal) are "
+        + ("scored all the same" if score_off_subject else "not scored, for every method (results.excluded_frames)"),
         "statistics": f"Wilcoxon tests on {TOTALCAPTURE_BLOCK_S:g} s block means, not single frames",
     }
     ev = evaluate_sequences(
@@ -436,7 +456,7 @@ def evaluate_totalcapture(
         command=command,
         block_s=TOTALCAPTURE_BLOCK_S,
         conventions=conventions,
-        extra={"dataset": "totalcapture", "rejected": rejected},
+        extra={"dataset": "totalcapture", "rejected": rejected, "excluded_frames": excluded},
         on_sequence=_progress_printer(progress),
     )
     out = Path(outdir)

@@ -23,6 +23,12 @@ Two things do not come with the files and are estimated per camera-sequence (:fu
 * **Calibration fit.** The median reprojection distance at that lag is reported; a camera-sequence whose
   calibration does not fit its landmarks (above ``max_reprojection_px``, 40 px by default) is reported as
   rejected and not scored.
+* **Frames off the subject.** A frame whose BlazePose joints lie, at their median, farther from the projected
+  ground truth than the subject's own 2D size (the diagonal of its joints' bounding box, :func:`off_subject_frames`)
+  shows something else than the subject: BlazePose has locked onto another object or the video is out of step with
+  the motion capture (S1's freestyle1/cam5 from frame ~1400 on: its landmarks 2–4 body sizes away and nearly
+  still while the subject walks). Such frames are counted and not scored, for every method alike; the refinement
+  still runs on them, as it would live. On S1 the worst frame that is on the subject is at 0.51 of its size.
 
 TotalCapture is licensed for research use without redistribution: physiopose reads a local copy and ships none
 of it (the tests use a synthetic folder in the same layout).
@@ -64,6 +70,8 @@ FPS = 60.0
 IMAGE_SIZE = (1920, 1080)
 MAX_LAG = 10
 MAX_REPROJECTION_PX = 40.0
+MAX_OFF_SUBJECT = 1.0
+"""A frame is off the subject when its median joint distance exceeds this many times the subject's 2D size."""
 
 JOINT_MAP: dict[int, str] = {
     L_SHOULDER: "LeftArm",
@@ -120,6 +128,15 @@ class CameraSequence:
     """Median distance (pixels) between the projected ground truth and BlazePose's 2D at that lag."""
     lag_errors_px: dict[int, float]
     """The same median for every lag tried."""
+    off_subject: np.ndarray | None = None
+    """(T,) frames whose landmarks are not on the subject (:func:`off_subject_frames`); None: not computed."""
+
+    def scored_reference(self) -> np.ndarray:
+        """``reference`` with the frames off the subject NaN (not scored)."""
+        ref = self.reference.copy()
+        if self.off_subject is not None:
+            ref[self.off_subject] = np.nan
+        return ref
 
     @property
     def name(self) -> str:
@@ -253,6 +270,25 @@ def reprojection_errors(reference_cam: np.ndarray, normalized: np.ndarray, camer
         return np.sqrt((d**2).sum(-1))
 
 
+def off_subject_frames(
+    reference_cam: np.ndarray, normalized: np.ndarray, camera: Camera, max_ratio: float = MAX_OFF_SUBJECT
+) -> np.ndarray:
+    """``(T,)`` True where BlazePose's landmarks are not on the subject: the median over the twelve joints of the
+    pixel distance between the projected ground truth ``reference_cam`` ``(T, 33, 3)`` and ``normalized``
+    ``(T, 33, 2|3)`` exceeds ``max_ratio`` × the diagonal of the projected ground truth's bounding box (its 2D size).
+    Frames without the ground truth or the landmarks are False (they are not scored anyway)."""
+    d = reprojection_errors(reference_cam, normalized, camera)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        px = camera.project(reference_cam[:, JOINTS]) * np.array([camera.width, camera.height])
+    out = np.zeros(len(d), dtype=bool)
+    ok = np.isfinite(d).any(axis=1) & np.isfinite(px).all(axis=(1, 2))
+    if ok.any():
+        med = np.nanmedian(d[ok], axis=1)
+        size = np.hypot(*(px[ok].max(axis=1) - px[ok].min(axis=1)).T)
+        out[ok] = med > max_ratio * size
+    return out
+
+
 def align(
     gt_lab: np.ndarray,
     names: Sequence[str],
@@ -295,10 +331,12 @@ def load_camera_sequence(
     camera_id: int,
     max_lag: int = MAX_LAG,
 ) -> CameraSequence:
-    """Read one camera-sequence and align its ground truth (:func:`align`)."""
+    """Read one camera-sequence, align its ground truth (:func:`align`) and find its frames off the subject
+    (:func:`off_subject_frames`)."""
     normalized, world, visibility = read_landmarks(landmark_file)
     gt, names = read_positions(gt_file)
     ref, lag, errs = align(gt, names, normalized, calibration, max_lag)
+    off = off_subject_frames(ref, normalized, calibration.camera)
     return CameraSequence(
-        subject, sequence, camera_id, normalized, world, visibility, ref, calibration, lag, errs[lag], errs
+        subject, sequence, camera_id, normalized, world, visibility, ref, calibration, lag, errs[lag], errs, off
     )
