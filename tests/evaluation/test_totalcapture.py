@@ -307,7 +307,9 @@ def test_frames_off_the_subject_are_counted_and_not_scored(tc_root, tmp_path):
     a[100:150, :, 5] += 1.5  # 2880 px to the right: another object's landmarks
     np.save(f, a)
     kw = dict(sequences=["walking2"], cameras=[1], report=False)
-    gated = evaluate_totalcapture(root, tmp_path / "gated", **kw).results
+    gated = evaluate_totalcapture(root, tmp_path / "gated", **{**kw, "report": True}).results
+    report = (tmp_path / "gated" / "report.md").read_text()
+    assert "### Frames off the subject (not scored)" in report and "| S1/walking2/cam1 | 50 |" in report
     every = evaluate_totalcapture(root, tmp_path / "every", score_off_subject=True, **kw).results
     name = "S1/walking2/cam1"
     assert gated["excluded_frames"] == [

@@ -536,6 +536,13 @@ def _md_sequences(d: _Doc) -> list[str]:
         L.append(_table(["sequence", "median reprojection (px)", "lag (frames)", "reason"], rows))
     else:
         L.append("None.\n")
+    excluded = res.get("excluded_frames")
+    if excluded:
+        how = "scored all the same (--score-off-subject)" if excluded[0]["scored"] else "not scored"
+        L.append(f"### Frames off the subject ({how})\n")
+        L.append(
+            _table(["sequence", "frames", "reason"], [[e["name"], str(e["frames"]), e["reason"]] for e in excluded])
+        )
     return L
 
 
