@@ -73,8 +73,9 @@ def score(args: tuple[tc.CameraSequence, dict | None]) -> dict[str, np.ndarray]:
         est = pp.refine_sequence(
             s.normalized, s.world, s.visibility, tc.FPS, s.calibration.camera, config=RefinementConfig(**cfg)
         ).world
-    err = metrics.angle_errors(est, s.reference)
-    err["spikes"] = np.array([sum(int(v.sum()) for v in metrics.angle_spikes(est, s.reference).values())])
+    reference = s.scored_reference()  # not the frames off the subject, as physiopose evaluate
+    err = metrics.angle_errors(est, reference)
+    err["spikes"] = np.array([sum(int(v.sum()) for v in metrics.angle_spikes(est, reference).values())])
     return err
 
 

@@ -30,9 +30,11 @@ def focal_of(camera, normalized: np.ndarray) -> np.ndarray:
 
 def blazepose_pairs(camera_sequences: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
     """TotalCapture :class:`~physiopose.evaluation.totalcapture.CameraSequence` s → ``[(BlazePose focal (T, 12, 2),
-    ground truth camera frame (T, 12, 3))]`` for :func:`physiopose.prior.synthesis.fit_error_model`."""
+    ground truth camera frame (T, 12, 3))]`` for :func:`physiopose.prior.synthesis.fit_error_model`; frames whose
+    landmarks are not on the subject have no ground truth (NaN: their "errors" are another object's, not
+    BlazePose's on the subject)."""
     return [
-        (focal_of(cs.calibration.camera, cs.normalized[:, JOINTS, :2]), cs.reference[:, JOINTS])
+        (focal_of(cs.calibration.camera, cs.normalized[:, JOINTS, :2]), cs.scored_reference()[:, JOINTS])
         for cs in camera_sequences
     ]
 
@@ -69,7 +71,7 @@ def validate(prior: PosturePrior, camera_sequences: Sequence, fps: float = 60.0,
     err_p, err_w, within, sig = [], [], [], []
     for cs in camera_sequences:
         f2 = focal_of(cs.calibration.camera, cs.normalized[:, JOINTS, :2])
-        ref = cs.reference[:, JOINTS]
+        ref = cs.scored_reference()[:, JOINTS]  # not the frames off the subject
         valid = np.isfinite(f2).all(axis=(1, 2)) & np.isfinite(ref).all(axis=(1, 2))
         taps = sequence_taps(f2, valid, tap_offsets(prior.taps_s, fps))
         mu, sigma = prior.predict(np.ascontiguousarray(np.nan_to_num(taps[valid])), mirror)
