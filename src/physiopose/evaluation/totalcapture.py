@@ -128,14 +128,13 @@ class CameraSequence:
     """Median distance (pixels) between the projected ground truth and BlazePose's 2D at that lag."""
     lag_errors_px: dict[int, float]
     """The same median for every lag tried."""
-    off_subject: np.ndarray | None = None
-    """(T,) frames whose landmarks are not on the subject (:func:`off_subject_frames`); None: not computed."""
+    off_subject: np.ndarray
+    """(T,) frames whose landmarks are not on the subject (:func:`off_subject_frames`)."""
 
     def scored_reference(self) -> np.ndarray:
         """``reference`` with the frames off the subject NaN (not scored)."""
         ref = self.reference.copy()
-        if self.off_subject is not None:
-            ref[self.off_subject] = np.nan
+        ref[self.off_subject] = np.nan
         return ref
 
     @property
