@@ -97,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dropout", type=float, default=0.0, help="dropout after each hidden layer while training")
     ap.add_argument("--mix-arms", type=float, default=0.5, help="share of samples given another frame's arms")
     ap.add_argument("--split-arms", type=float, default=0.0, help="of those, the share with a second frame's right arm")
+    ap.add_argument(
+        "--flex-elbows", type=float, default=0.0, help="share of elbows bent or straightened about their hinge axis"
+    )
+    ap.add_argument("--flex-std", type=float, default=30.0, help="with --flex-elbows: the change's std (degrees)")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
     ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
@@ -165,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         dropout=args.dropout,
         mix_arms=args.mix_arms,
         split_arms=args.split_arms,
+        flex_elbows=args.flex_elbows,
+        flex_std_deg=args.flex_std,
         threads=args.threads,
     )
     meta = {

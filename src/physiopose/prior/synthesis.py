@@ -12,6 +12,8 @@ standard deviation, Winter's anthropometric spread), so that three subjects' mot
 
 **New poses** (:func:`recombine_arms`): with some probability a sample gets the arms of another random frame
 (relative to its thorax), so that the network sees arm poses with trunks and legs they were not recorded with.
+With :func:`flex_elbows` an elbow of a sample is bent or straightened about its own hinge axis (the normal of the
+plane of upper arm and forearm, kept), so that flexions are seen in arm positions that were recorded with others.
 
 **BlazePose's error model** (:class:`ErrorModel`, fitted by :func:`fit_error_model` on BlazePose/ground-truth pairs).
 BlazePose's landmarks are not motion capture's joint centres, and its errors are smooth in time. Per joint ``j``:
@@ -381,6 +383,51 @@ def recombine_arms(
     return out
 
 
+ELBOW_FLEXION_MAX_DEG = 150.0
+"""Largest elbow flexion :func:`flex_elbows` makes (the range of active elbow flexion, ~145–150°)."""
+
+_MIN_HINGE_DEG = 10.0
+
+
+def elbow_flexions(joints: np.ndarray) -> np.ndarray:
+    """``(..., 12, 3)`` joints → ``(..., 2)`` elbow flexions (left, right), degrees: ``θ = ∠(e − s, w − e)``, 0 for a
+    straight arm."""
+    out = []
+    for shoulder, elbow, wrist in _ARMS:
+        u = joints[..., elbow, :] - joints[..., shoulder, :]
+        f = joints[..., wrist, :] - joints[..., elbow, :]
+        c = np.sum(u * f, axis=-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(f, axis=-1) + 1e-12)
+        out.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return np.stack(out, axis=-1)
+
+
+def flex_elbows(joints: np.ndarray, delta_deg: np.ndarray) -> np.ndarray:
+    r"""Other elbow flexions of recorded arms: ``(N, K, 12, 3)`` samples (K taps) with each elbow's flexion changed
+    by ``delta_deg`` ``(N, 2)`` (left, right; the same on every tap, so the motion stays smooth), clipped to
+    ``[0, ELBOW_FLEXION_MAX_DEG]``.
+
+    The forearm ``f = w − e`` turns about the hinge axis ``n = (u × f)/|u × f|`` (``u = e − s``) by
+    ``δ = θ' − θ``: ``f' = f·cos δ + (n × f)·sin δ`` (Rodrigues; ``n ⟂ f``), so the shoulder and elbow stay, the
+    forearm keeps its length and the plane of the arm (hence the humerus's rotation) is kept. An arm that is
+    nearly straight (θ < 10°) on any tap has no defined hinge axis and is left as it was. Returns a new array."""
+    out = joints.copy()
+    theta = elbow_flexions(joints)  # (N, K, 2)
+    for side, (shoulder, elbow, wrist) in enumerate(_ARMS):
+        ok = (theta[:, :, side] >= _MIN_HINGE_DEG).all(axis=1) & (delta_deg[:, side] != 0.0)
+        if not ok.any():
+            continue
+        j = joints[ok]
+        u = j[:, :, elbow] - j[:, :, shoulder]
+        f = j[:, :, wrist] - j[:, :, elbow]
+        n = np.cross(u, f)
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        t = theta[ok][:, :, side]
+        d = np.radians(np.clip(t + delta_deg[ok][:, side, None], 0.0, ELBOW_FLEXION_MAX_DEG) - t)[..., None]
+        f_new = f * np.cos(d) + np.cross(n, f) * np.sin(d)
+        out[np.flatnonzero(ok)[:, None], np.arange(j.shape[1])[None, :], wrist] = j[:, :, elbow] + f_new
+    return out
+
+
 def synthesize(
     rng: np.random.Generator,
     sequences: list[np.ndarray],
@@ -393,6 +440,8 @@ def synthesize(
     arm_donors: tuple[list[np.ndarray], list[float]] | None = None,
     scale_std: float = 0.06,
     split_arms: float = 0.0,
+    flex_elbows_share: float = 0.0,
+    flex_std_deg: float = 30.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
     of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
@@ -400,7 +449,9 @@ def synthesize(
     0 for mirrored bodies of the same proportions; with probability
     ``mix_arms``, the arms of another random frame: :func:`recombine_arms`, drawn from ``arm_donors``' sequences and
     frame rates if given, else from ``sequences``; of those, a share ``split_arms`` with the right arm of a second
-    donor, so that the two arms' poses are combined too), and the true limb inclinations ``(n, 13)`` at that frame.
+    donor, so that the two arms' poses are combined too; with probability ``flex_elbows_share`` per elbow, its
+    flexion changed by ``N(0, flex_std_deg²)``: :func:`flex_elbows`), and the true limb inclinations ``(n, 13)`` at
+    that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     k_taps = len(taps_s)
@@ -416,6 +467,9 @@ def synthesize(
             joints = recombine_arms(recombine_arms(joints, donors, mask, (0,)), right, mask, (1,))
         else:
             joints = recombine_arms(joints, donors, mask)
+    if flex_elbows_share > 0.0:  # (no extra draws without it)
+        delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < flex_elbows_share)
+        joints = flex_elbows(joints, delta)
     if augment:
         joints = augment_bodies(rng, joints, scale_std)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])

@@ -45,6 +45,10 @@ class TrainingOptions:
     """Share of samples given another frame's arms (:func:`physiopose.prior.synthesis.recombine_arms`)."""
     split_arms: float = 0.0
     """Of those, the share whose right arm comes from a second frame (:func:`physiopose.prior.synthesis.synthesize`)."""
+    flex_elbows: float = 0.0
+    """Share of elbows bent or straightened about their hinge axis (:func:`physiopose.prior.synthesis.flex_elbows`)."""
+    flex_std_deg: float = 30.0
+    """With ``flex_elbows``: the standard deviation of the change of flexion (degrees)."""
 
 
 def _import_torch():
@@ -84,7 +88,7 @@ def train(
     donors = None if arm_donors is None else (list(arm_donors[0]), list(arm_donors[1]))
     x0, _ = synthesize(
         rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors,
-        options.augment_scale_std, options.split_arms,
+        options.augment_scale_std, options.split_arms, options.flex_elbows, options.flex_std_deg,
     )  # fmt: skip
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
@@ -123,6 +127,8 @@ def train(
             donors,
             options.augment_scale_std,
             options.split_arms,
+            options.flex_elbows,
+            options.flex_std_deg,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
@@ -164,6 +170,8 @@ def train(
             "dropout": options.dropout,
             "mix_arms": options.mix_arms,
             "split_arms": options.split_arms,
+            "flex_elbows": options.flex_elbows,
+            "flex_std_deg": options.flex_std_deg,
             "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),
             "training_seconds": round(time.perf_counter() - t_start, 1),
