@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--flex-elbows", type=float, default=0.0, help="share of elbows bent or straightened about their hinge axis"
     )
-    ap.add_argument("--flex-std", type=float, default=30.0, help="with --flex-elbows: the change's std (degrees)")
+    ap.add_argument("--flex-knees", type=float, default=0.0, help="share of knees bent or straightened likewise")
+    ap.add_argument("--flex-std", type=float, default=30.0, help="with --flex-elbows/knees: the change's std (degrees)")
     ap.add_argument("--taps", default=None, help="tap delays in seconds, comma-separated (default: 0,0.1,0.2,0.3,0.4)")
     ap.add_argument("--threads", type=int, default=1, help="PyTorch threads (the result depends on it)")
     ap.add_argument("--single-frame", action="store_true", help="the current frame only (no temporal taps)")
@@ -171,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         split_arms=args.split_arms,
         flex_elbows=args.flex_elbows,
         flex_std_deg=args.flex_std,
+        flex_knees=args.flex_knees,
         threads=args.threads,
     )
     meta = {

@@ -201,44 +201,44 @@ def test_arm_donors_change_the_arms_only(synthetic_mocap):
     assert np.abs(mixed[1][:, :4] - own[1][:, :4]).max() > 0.1  # forearms and upper arms: the donors'
 
 
-def test_flex_elbows_bends_about_the_hinge_axis_by_hand():
+def test_flex_hinges_bends_about_the_hinge_axis_by_hand():
     """An arm bent at 90° in the x–y plane, flexed by +30°: the wrist at 120°, on the same circle about the elbow
     in the same plane; the shoulder, the elbow and every other joint stay."""
     from physiopose.engine.skeleton import J_L_SHOULDER, JOINT_OF_LANDMARK, L_ELBOW, L_WRIST
-    from physiopose.prior.synthesis import elbow_flexions, flex_elbows
+    from physiopose.prior.synthesis import flex_hinges, hinge_flexions
 
     x = np.zeros((1, 1, N_JOINTS, 3))
     x[0, 0, :, 2] = np.arange(N_JOINTS)  # distinct points for the other joints
     sh, el, wr = J_L_SHOULDER, JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[L_WRIST]
     x[0, 0, sh], x[0, 0, el], x[0, 0, wr] = [0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.25, 0.0]  # u = +x, f = +y
-    out = flex_elbows(x, np.array([[30.0, 0.0]]))
+    out = flex_hinges(x, np.array([[30.0, 0.0]]))
     # f' = f·cos 30° + (n × f)·sin 30°, n = z: 0.25·(cos 30°·y − sin 30°·x)
     np.testing.assert_allclose(out[0, 0, wr], [0.3 - 0.125, 0.25 * np.cos(np.radians(30)), 0.0], atol=1e-12)
-    np.testing.assert_allclose(elbow_flexions(out)[0, 0, 0], 120.0, atol=1e-9)
+    np.testing.assert_allclose(hinge_flexions(out)[0, 0, 0], 120.0, atol=1e-9)
     others = [j for j in range(N_JOINTS) if j != wr]
     np.testing.assert_array_equal(out[:, :, others], x[:, :, others])
 
 
-def test_flex_elbows_clips_to_the_range_and_leaves_straight_arms(synthetic_mocap):
+def test_flex_hinges_clips_to_the_range_and_leaves_straight_arms(synthetic_mocap):
     """Flexions stay within [0, 150°], forearms keep their length and the arm its plane; an arm straight on one
     tap (no hinge axis) is left as it was."""
     from physiopose.engine.skeleton import J_L_SHOULDER, JOINT_OF_LANDMARK, L_ELBOW, L_WRIST
-    from physiopose.prior.synthesis import ELBOW_FLEXION_MAX_DEG, elbow_flexions, flex_elbows
+    from physiopose.prior.synthesis import FLEXION_MAX_DEG, flex_hinges, hinge_flexions
 
     x = synthetic_mocap[:40].reshape(8, 5, 12, 3).copy()
     sh, el, wr = J_L_SHOULDER, JOINT_OF_LANDMARK[L_ELBOW], JOINT_OF_LANDMARK[L_WRIST]
     x[0, 2, wr] = x[0, 2, el] + 0.25 * (x[0, 2, el] - x[0, 2, sh]) / np.linalg.norm(x[0, 2, el] - x[0, 2, sh])
     delta = np.full((8, 2), 200.0)
     delta[1::2] = -200.0
-    out = flex_elbows(x, delta)
-    t_in, t_out = elbow_flexions(x), elbow_flexions(out)
+    out = flex_hinges(x, delta)
+    t_in, t_out = hinge_flexions(x), hinge_flexions(out)
     bent = np.repeat((t_in >= 10.0).all(axis=1)[:, None, :], 5, axis=1)  # (8, 5, 2): has a hinge axis
     assert not bent[0, 0, 0] and bent[2::2].sum() > 10 and bent[1::2].sum() > 10
     np.testing.assert_array_equal(out[0, :, wr], x[0, :, wr])
     np.testing.assert_array_equal(t_out[~bent], t_in[~bent])
     up = np.zeros((8, 1, 1), bool)
     up[::2] = True
-    np.testing.assert_allclose(t_out[bent & up], ELBOW_FLEXION_MAX_DEG, atol=1e-6)
+    np.testing.assert_allclose(t_out[bent & up], FLEXION_MAX_DEG, atol=1e-6)
     np.testing.assert_allclose(t_out[bent & ~up], 0.0, atol=1e-3)  # (arccos of a cosine 1 − 1e-11: 3e-4°)
     np.testing.assert_allclose(
         np.linalg.norm(out[:, :, wr] - out[:, :, el], axis=-1), np.linalg.norm(x[:, :, wr] - x[:, :, el], axis=-1)
@@ -250,7 +250,7 @@ def test_flex_elbows_clips_to_the_range_and_leaves_straight_arms(synthetic_mocap
     np.testing.assert_allclose(cos, 1.0, atol=1e-9)  # the arm's plane (the hinge axis) kept
 
 
-def test_flex_elbows_share_draws_nothing_without_it(synthetic_mocap):
+def test_flex_hinges_share_draws_nothing_without_it(synthetic_mocap):
     """``flex_elbows_share=0`` gives exactly the samples as before; with it, only arm limbs' targets change."""
     args = (np.random.default_rng(6), [synthetic_mocap], [30.0], 200, ErrorModel.none(), TAPS_S, False)
     a = synthesize(*args)
@@ -258,3 +258,20 @@ def test_flex_elbows_share_draws_nothing_without_it(synthetic_mocap):
     np.testing.assert_array_equal(a[0], b[0])
     c = synthesize(np.random.default_rng(6), *args[1:], flex_elbows_share=1.0)
     assert not np.array_equal(a[0], c[0])
+
+
+def test_flex_hinges_of_the_knees_move_the_ankles_only(synthetic_mocap):
+    """``hinges=KNEES``: the knees' flexions change by the given amount (where bent), only the ankles move."""
+    from physiopose.engine.skeleton import JOINT_OF_LANDMARK, L_ANKLE, R_ANKLE
+    from physiopose.prior.synthesis import KNEES, flex_hinges, hinge_flexions
+
+    x = synthetic_mocap[:40].reshape(8, 5, 12, 3)
+    delta = np.tile([[20.0, -5.0]], (8, 1))
+    out = flex_hinges(x, delta, KNEES)
+    ankles = [JOINT_OF_LANDMARK[L_ANKLE], JOINT_OF_LANDMARK[R_ANKLE]]
+    others = [j for j in range(N_JOINTS) if j not in ankles]
+    np.testing.assert_array_equal(out[:, :, others], x[:, :, others])
+    t_in, t_out = hinge_flexions(x, KNEES), hinge_flexions(out, KNEES)
+    bent = np.repeat((t_in >= 10.0).all(axis=1)[:, None, :], 5, axis=1)
+    assert bent.sum() > 10
+    np.testing.assert_allclose((t_out - t_in)[bent], np.broadcast_to(delta[:, None, :], bent.shape)[bent], atol=1e-6)

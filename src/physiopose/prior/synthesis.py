@@ -12,8 +12,8 @@ standard deviation, Winter's anthropometric spread), so that three subjects' mot
 
 **New poses** (:func:`recombine_arms`): with some probability a sample gets the arms of another random frame
 (relative to its thorax), so that the network sees arm poses with trunks and legs they were not recorded with.
-With :func:`flex_elbows` an elbow of a sample is bent or straightened about its own hinge axis (the normal of the
-plane of upper arm and forearm, kept), so that flexions are seen in arm positions that were recorded with others.
+With :func:`flex_hinges` an elbow (or a knee) of a sample is bent or straightened about its own hinge axis (the
+normal of the limb's plane, kept), so that flexions are seen in limb positions that were recorded with others.
 
 **BlazePose's error model** (:class:`ErrorModel`, fitted by :func:`fit_error_model` on BlazePose/ground-truth pairs).
 BlazePose's landmarks are not motion capture's joint centres, and its errors are smooth in time. Per joint ``j``:
@@ -383,48 +383,53 @@ def recombine_arms(
     return out
 
 
-ELBOW_FLEXION_MAX_DEG = 150.0
-"""Largest elbow flexion :func:`flex_elbows` makes (the range of active elbow flexion, ~145–150°)."""
+ELBOWS = _ARMS
+"""(proximal, hinge, distal) joints of the elbows (left, right): shoulder, elbow, wrist."""
+KNEES = ((J_L_HIP, _J[L_KNEE], _J[L_ANKLE]), (J_R_HIP, _J[R_KNEE], _J[R_ANKLE]))
+"""(proximal, hinge, distal) joints of the knees (left, right): hip, knee, ankle."""
+FLEXION_MAX_DEG = 150.0
+"""Largest flexion :func:`flex_hinges` makes (active elbow flexion reaches ~145–150°, the knee's ~140–150°)."""
 
 _MIN_HINGE_DEG = 10.0
 
 
-def elbow_flexions(joints: np.ndarray) -> np.ndarray:
-    """``(..., 12, 3)`` joints → ``(..., 2)`` elbow flexions (left, right), degrees: ``θ = ∠(e − s, w − e)``, 0 for a
-    straight arm."""
+def hinge_flexions(joints: np.ndarray, hinges=ELBOWS) -> np.ndarray:
+    """``(..., 12, 3)`` joints → ``(..., 2)`` flexions of the two ``hinges`` (left, right), degrees:
+    ``θ = ∠(e − s, w − e)`` for (proximal ``s``, hinge ``e``, distal ``w``), 0 for a straight limb."""
     out = []
-    for shoulder, elbow, wrist in _ARMS:
-        u = joints[..., elbow, :] - joints[..., shoulder, :]
-        f = joints[..., wrist, :] - joints[..., elbow, :]
+    for prox, hinge, dist in hinges:
+        u = joints[..., hinge, :] - joints[..., prox, :]
+        f = joints[..., dist, :] - joints[..., hinge, :]
         c = np.sum(u * f, axis=-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(f, axis=-1) + 1e-12)
         out.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
     return np.stack(out, axis=-1)
 
 
-def flex_elbows(joints: np.ndarray, delta_deg: np.ndarray) -> np.ndarray:
-    r"""Other elbow flexions of recorded arms: ``(N, K, 12, 3)`` samples (K taps) with each elbow's flexion changed
-    by ``delta_deg`` ``(N, 2)`` (left, right; the same on every tap, so the motion stays smooth), clipped to
-    ``[0, ELBOW_FLEXION_MAX_DEG]``.
+def flex_hinges(joints: np.ndarray, delta_deg: np.ndarray, hinges=ELBOWS) -> np.ndarray:
+    r"""Other flexions of recorded elbows (or knees, ``hinges=KNEES``): ``(N, K, 12, 3)`` samples (K taps) with each
+    hinge's flexion changed by ``delta_deg`` ``(N, 2)`` (left, right; the same on every tap, so the motion stays
+    smooth), clipped to ``[0, FLEXION_MAX_DEG]``.
 
-    The forearm ``f = w − e`` turns about the hinge axis ``n = (u × f)/|u × f|`` (``u = e − s``) by
-    ``δ = θ' − θ``: ``f' = f·cos δ + (n × f)·sin δ`` (Rodrigues; ``n ⟂ f``), so the shoulder and elbow stay, the
-    forearm keeps its length and the plane of the arm (hence the humerus's rotation) is kept. An arm that is
-    nearly straight (θ < 10°) on any tap has no defined hinge axis and is left as it was. Returns a new array."""
+    The distal segment ``f = w − e`` (forearm, shank) turns about the hinge axis ``n = (u × f)/|u × f|``
+    (``u = e − s``) by ``δ = θ' − θ``: ``f' = f·cos δ + (n × f)·sin δ`` (Rodrigues; ``n ⟂ f``), so the proximal
+    joints stay, the segment keeps its length and the plane of the limb (hence the proximal segment's rotation) is
+    kept. A limb that is nearly straight (θ < 10°) on any tap has no defined hinge axis and is left as it was.
+    Returns a new array."""
     out = joints.copy()
-    theta = elbow_flexions(joints)  # (N, K, 2)
-    for side, (shoulder, elbow, wrist) in enumerate(_ARMS):
+    theta = hinge_flexions(joints, hinges)  # (N, K, 2)
+    for side, (prox, hinge, dist) in enumerate(hinges):
         ok = (theta[:, :, side] >= _MIN_HINGE_DEG).all(axis=1) & (delta_deg[:, side] != 0.0)
         if not ok.any():
             continue
         j = joints[ok]
-        u = j[:, :, elbow] - j[:, :, shoulder]
-        f = j[:, :, wrist] - j[:, :, elbow]
+        u = j[:, :, hinge] - j[:, :, prox]
+        f = j[:, :, dist] - j[:, :, hinge]
         n = np.cross(u, f)
         n /= np.linalg.norm(n, axis=-1, keepdims=True)
         t = theta[ok][:, :, side]
-        d = np.radians(np.clip(t + delta_deg[ok][:, side, None], 0.0, ELBOW_FLEXION_MAX_DEG) - t)[..., None]
+        d = np.radians(np.clip(t + delta_deg[ok][:, side, None], 0.0, FLEXION_MAX_DEG) - t)[..., None]
         f_new = f * np.cos(d) + np.cross(n, f) * np.sin(d)
-        out[np.flatnonzero(ok)[:, None], np.arange(j.shape[1])[None, :], wrist] = j[:, :, elbow] + f_new
+        out[np.flatnonzero(ok)[:, None], np.arange(j.shape[1])[None, :], dist] = j[:, :, hinge] + f_new
     return out
 
 
@@ -442,6 +447,7 @@ def synthesize(
     split_arms: float = 0.0,
     flex_elbows_share: float = 0.0,
     flex_std_deg: float = 30.0,
+    flex_knees_share: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` training samples: features φ ``(n, F)`` (:func:`physiopose.engine.posture_prior.features.prior_features`)
     of a random frame of a random sequence (``(T, 12, 3)`` lab-frame joint centres, +Y up, metres, at ``fps``) seen by a
@@ -450,7 +456,8 @@ def synthesize(
     ``mix_arms``, the arms of another random frame: :func:`recombine_arms`, drawn from ``arm_donors``' sequences and
     frame rates if given, else from ``sequences``; of those, a share ``split_arms`` with the right arm of a second
     donor, so that the two arms' poses are combined too; with probability ``flex_elbows_share`` per elbow, its
-    flexion changed by ``N(0, flex_std_deg²)``: :func:`flex_elbows`), and the true limb inclinations ``(n, 13)`` at
+    flexion changed by ``N(0, flex_std_deg²)``: :func:`flex_hinges`; the knees likewise with
+    ``flex_knees_share``), and the true limb inclinations ``(n, 13)`` at
     that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
@@ -469,7 +476,10 @@ def synthesize(
             joints = recombine_arms(joints, donors, mask)
     if flex_elbows_share > 0.0:  # (no extra draws without it)
         delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < flex_elbows_share)
-        joints = flex_elbows(joints, delta)
+        joints = flex_hinges(joints, delta, ELBOWS)
+    if flex_knees_share > 0.0:  # (no extra draws without it)
+        delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < flex_knees_share)
+        joints = flex_hinges(joints, delta, KNEES)
     if augment:
         joints = augment_bodies(rng, joints, scale_std)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])

@@ -46,9 +46,11 @@ class TrainingOptions:
     split_arms: float = 0.0
     """Of those, the share whose right arm comes from a second frame (:func:`physiopose.prior.synthesis.synthesize`)."""
     flex_elbows: float = 0.0
-    """Share of elbows bent or straightened about their hinge axis (:func:`physiopose.prior.synthesis.flex_elbows`)."""
+    """Share of elbows bent or straightened about their hinge axis (:func:`physiopose.prior.synthesis.flex_hinges`)."""
     flex_std_deg: float = 30.0
-    """With ``flex_elbows``: the standard deviation of the change of flexion (degrees)."""
+    """With ``flex_elbows`` or ``flex_knees``: the standard deviation of the change of flexion (degrees)."""
+    flex_knees: float = 0.0
+    """Share of knees bent or straightened likewise."""
 
 
 def _import_torch():
@@ -89,6 +91,7 @@ def train(
     x0, _ = synthesize(
         rng, list(sequences), list(fps), 50_000, error_model, options.taps_s, options.augment, options.mix_arms, donors,
         options.augment_scale_std, options.split_arms, options.flex_elbows, options.flex_std_deg,
+        options.flex_knees,
     )  # fmt: skip
     mean = x0.mean(axis=0)
     std = np.maximum(x0.std(axis=0), 1e-3)
@@ -129,6 +132,7 @@ def train(
             options.split_arms,
             options.flex_elbows,
             options.flex_std_deg,
+            options.flex_knees,
         )
         xt = ((torch.tensor(x, dtype=torch.float64) - mean_t) / std_t).float()
         yt = torch.tensor(y, dtype=torch.float32)
@@ -172,6 +176,7 @@ def train(
             "split_arms": options.split_arms,
             "flex_elbows": options.flex_elbows,
             "flex_std_deg": options.flex_std_deg,
+            "flex_knees": options.flex_knees,
             "taps_s": list(options.taps_s),
             "error_model": error_model.to_dict(),
             "training_seconds": round(time.perf_counter() - t_start, 1),
