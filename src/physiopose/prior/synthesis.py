@@ -395,7 +395,9 @@ _MIN_HINGE_DEG = 10.0
 
 def hinge_flexions(joints: np.ndarray, hinges=ELBOWS) -> np.ndarray:
     """``(..., 12, 3)`` joints → ``(..., 2)`` flexions of the two ``hinges`` (left, right), degrees:
-    ``θ = ∠(e − s, w − e)`` for (proximal ``s``, hinge ``e``, distal ``w``), 0 for a straight limb."""
+    ``θ = ∠(e − s, w − e)`` for (proximal ``s``, hinge ``e``, distal ``w``), 0 for a straight limb. (By the
+    arccosine, not :func:`physiopose.engine.angles.vector_angle`'s atan2: the shipped prior's samples were drawn
+    with it, and another rounding would not reproduce them.)"""
     out = []
     for prox, hinge, dist in hinges:
         u = joints[..., hinge, :] - joints[..., prox, :]
