@@ -393,7 +393,7 @@ FLEXION_MAX_DEG = 150.0
 _MIN_HINGE_DEG = 10.0
 
 
-def hinge_flexions(joints: np.ndarray, hinges=ELBOWS) -> np.ndarray:
+def hinge_flexions(joints: np.ndarray, hinges: tuple[tuple[int, int, int], ...] = ELBOWS) -> np.ndarray:
     """``(..., 12, 3)`` joints → ``(..., 2)`` flexions of the two ``hinges`` (left, right), degrees:
     ``θ = ∠(e − s, w − e)`` for (proximal ``s``, hinge ``e``, distal ``w``), 0 for a straight limb. (By the
     arccosine, not :func:`physiopose.engine.angles.vector_angle`'s atan2: the shipped prior's samples were drawn
@@ -407,7 +407,9 @@ def hinge_flexions(joints: np.ndarray, hinges=ELBOWS) -> np.ndarray:
     return np.stack(out, axis=-1)
 
 
-def flex_hinges(joints: np.ndarray, delta_deg: np.ndarray, hinges=ELBOWS) -> np.ndarray:
+def flex_hinges(
+    joints: np.ndarray, delta_deg: np.ndarray, hinges: tuple[tuple[int, int, int], ...] = ELBOWS
+) -> np.ndarray:
     r"""Other flexions of recorded elbows (or knees, ``hinges=KNEES``): ``(N, K, 12, 3)`` samples (K taps) with each
     hinge's flexion changed by ``delta_deg`` ``(N, 2)`` (left, right; the same on every tap, so the motion stays
     smooth), clipped to ``[0, FLEXION_MAX_DEG]``.
@@ -431,7 +433,7 @@ def flex_hinges(joints: np.ndarray, delta_deg: np.ndarray, hinges=ELBOWS) -> np.
         t = theta[ok][:, :, side]
         d = np.radians(np.clip(t + delta_deg[ok][:, side, None], 0.0, FLEXION_MAX_DEG) - t)[..., None]
         f_new = f * np.cos(d) + np.cross(n, f) * np.sin(d)
-        out[np.flatnonzero(ok)[:, None], np.arange(j.shape[1])[None, :], dist] = j[:, :, hinge] + f_new
+        out[ok, :, dist] = j[:, :, hinge] + f_new
     return out
 
 
@@ -459,8 +461,7 @@ def synthesize(
     frame rates if given, else from ``sequences``; of those, a share ``split_arms`` with the right arm of a second
     donor, so that the two arms' poses are combined too; with probability ``flex_elbows_share`` per elbow, its
     flexion changed by ``N(0, flex_std_deg²)``: :func:`flex_hinges`; the knees likewise with
-    ``flex_knees_share``), and the true limb inclinations ``(n, 13)`` at
-    that frame.
+    ``flex_knees_share``), and the true limb inclinations ``(n, 13)`` at that frame.
 
     Taps before a sequence's start repeat its first frame (as the runtime does after a gap)."""
     k_taps = len(taps_s)
@@ -476,12 +477,10 @@ def synthesize(
             joints = recombine_arms(recombine_arms(joints, donors, mask, (0,)), right, mask, (1,))
         else:
             joints = recombine_arms(joints, donors, mask)
-    if flex_elbows_share > 0.0:  # (no extra draws without it)
-        delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < flex_elbows_share)
-        joints = flex_hinges(joints, delta, ELBOWS)
-    if flex_knees_share > 0.0:  # (no extra draws without it)
-        delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < flex_knees_share)
-        joints = flex_hinges(joints, delta, KNEES)
+    for share, hinges in ((flex_elbows_share, ELBOWS), (flex_knees_share, KNEES)):
+        if share > 0.0:  # (no extra draws without it)
+            delta = rng.normal(0.0, flex_std_deg, (n, 2)) * (rng.random((n, 2)) < share)
+            joints = flex_hinges(joints, delta, hinges)
     if augment:
         joints = augment_bodies(rng, joints, scale_std)
     root = 0.5 * (joints[:, 0, J_L_HIP] + joints[:, 0, J_R_HIP])
